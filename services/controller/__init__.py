@@ -1,0 +1,1 @@
+"""The FASM controller service: robot state, obstacle estimates and the reference in, joint velocities out."""

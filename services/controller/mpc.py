@@ -1,0 +1,335 @@
+"""The FASM controller: one condensed QP per control step (paper, eqs. `CBF`, `CBF2`, `sc`, `op`).
+
+Decision variables z = [u_0, ..., u_{N-1}, gamma], u_i in R^6 [rad/s], and one decay rate per barrier point and
+obstacle, gamma[m, p] (p = 0 is the end effector, penalised by P_gamma; p >= 1 the critical points, by P_j).
+
+    min  sum_{i=0}^{N-1} Q ||x_e,i+1 - s||^2 + R ||u_i||^2 + P_gamma gamma_e^2 + P_j sum_j gamma_j^2
+    s.t. x_{i+1} = x_0 + ts J(theta_k) (u_0 + ... + u_i)                    (Jacobians frozen at theta_k)
+         H(x_{p,i+1}, o_{i+1}) >= (1 - gamma[m, p]) H(x_{p,i}, o_i)         (flexible CBFSC, every p, m, i)
+         H(x, o) = ||x - o|| - (d_min + R_o + r_d),  o_i = C A^i D_hat       (GPIO prediction)
+         |u_i| <= u_max,  theta_k + ts (u_0 + ... + u_i) in Theta,  gamma_min <= gamma <= 1
+
+H(x_{i+1}) is replaced by its tangent at the reference prediction (the previous solution shifted), a lower bound of
+the convex norm, so the rows stay conservative; H(x_i) for i >= 1 is evaluated on that reference (SPEC decision 5).
+For N = 1 only the tangent remains. MPC-DC is the same problem with gamma fixed to 1 (H(x_{i+1}) >= 0); the
+fixed-gamma CBF MPC fixes gamma to a constant.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from fasm.errors import ConfigError
+from fasm.obstacle import ObstacleEstimate, predict_positions
+from fasm.robot import Kinematics, RobotModel
+from fasm.rotations import same_hemisphere
+from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
+
+CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
+N_JOINTS = 6
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Controller parameters, SI units. Defaults are the paper's (section "Experimental Studies")."""
+
+    kind: str = "fasm"
+    horizon: int = 1
+    ts_s: float = 0.04
+    Q: float = 2000.0
+    R: float = 50.0
+    p_gamma: float = 1000.0
+    p_j: float | None = None  # None: the same as p_gamma (the paper gives no value)
+    gamma_min: float = 1e-6  # the paper's open bound 0 < gamma
+    gamma_fixed: float = 0.2  # the decay rate of the fixed-gamma CBF MPC
+    u_max_rad_s: float = 0.6
+    joint_min_rad: tuple[float, ...] = (-2.5, -2.5, -2.5, -2.5, -2.0, -2.0)
+    joint_max_rad: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.0, 0.0)
+    accel_limit_rad_s2: float | None = None  # None: no limit on the change of u between steps
+    d_min_m: float = 0.001
+    max_obstacles: int = 1
+    solver: SolverSettings = field(default_factory=SolverSettings)
+
+    def __post_init__(self) -> None:
+        if self.kind not in CONTROLLER_KINDS:
+            raise ConfigError(f"controller kind {self.kind!r} is unknown; choose one of {', '.join(CONTROLLER_KINDS)}")
+        if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 50):
+            raise ConfigError(f"horizon={self.horizon!r}: expected a whole number of steps from 1 to 50")
+        positive = {"ts_s": self.ts_s, "Q": self.Q, "R": self.R, "p_gamma": self.p_gamma, "u_max_rad_s": self.u_max_rad_s}
+        if self.p_j is not None:
+            positive["p_j"] = self.p_j
+        if self.accel_limit_rad_s2 is not None:
+            positive["accel_limit_rad_s2"] = self.accel_limit_rad_s2
+        for name, value in positive.items():
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}={value!r}: expected a positive finite number")
+        if not 0 < self.gamma_min <= 1:
+            raise ConfigError(f"gamma_min={self.gamma_min!r}: expected 0 < gamma_min <= 1")
+        if not 0 < self.gamma_fixed <= 1:
+            raise ConfigError(f"gamma_fixed={self.gamma_fixed!r}: expected 0 < gamma_fixed <= 1")
+        if not self.d_min_m >= 0:
+            raise ConfigError(f"d_min_m={self.d_min_m!r}: expected a distance >= 0 m")
+        if len(self.joint_min_rad) != N_JOINTS or len(self.joint_max_rad) != N_JOINTS:
+            raise ConfigError(f"joint_min_rad and joint_max_rad need {N_JOINTS} values each")
+        if any(lo >= hi for lo, hi in zip(self.joint_min_rad, self.joint_max_rad)):
+            raise ConfigError(f"joint box {self.joint_min_rad} .. {self.joint_max_rad}: every minimum must be below its maximum")
+        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
+            raise ConfigError(f"max_obstacles={self.max_obstacles!r}: expected a whole number >= 0")
+
+    @property
+    def p_j_effective(self) -> float:
+        return self.p_gamma if self.p_j is None else self.p_j
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired end-effector pose s in the world frame W."""
+
+    position_W: np.ndarray
+    quat_wxyz: np.ndarray
+
+    @property
+    def pose(self) -> np.ndarray:
+        return np.concatenate([self.position_W, self.quat_wxyz])
+
+
+@dataclass(frozen=True)
+class StepDiagnostics:
+    """What one control step saw and decided. Arrays are indexed [obstacle slot, barrier point]."""
+
+    H_m: np.ndarray  # H(x_p, o) with r_safe = d_min + R_o + r_d [m]; +inf for an empty slot
+    gamma: np.ndarray  # decay rates chosen (or fixed)
+    qp_status: str
+    qp_found: bool
+    braking: bool
+    iterations: int
+    build_time_ms: float
+    solve_time_ms: float
+    step_time_ms: float
+    n_obstacles: int
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    u_rad_s: np.ndarray
+    diagnostics: StepDiagnostics
+
+
+@dataclass(frozen=True)
+class ProblemLayout:
+    """Sizes and constant structure of the condensed QP."""
+
+    horizon: int
+    n_points: int
+    max_obstacles: int
+    has_accel_rows: bool
+
+    @property
+    def n_u(self) -> int:
+        return N_JOINTS * self.horizon
+
+    @property
+    def n_gamma(self) -> int:
+        return self.n_points * self.max_obstacles
+
+    @property
+    def n(self) -> int:
+        return self.n_u + self.n_gamma
+
+    @property
+    def n_cbf_rows(self) -> int:
+        return self.max_obstacles * self.n_points * self.horizon
+
+    @property
+    def m(self) -> int:
+        return self.n_cbf_rows + self.n_u * (2 if self.has_accel_rows else 1)
+
+
+def stage_weights(horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """L (N x N) with L[i, l] = 1 for l <= i (x_{i+1} uses u_0..u_i); W[a, b] = N - max(a, b); w[a] = N - a."""
+    idx = np.arange(horizon)
+    L = (idx[None, :] <= idx[:, None]).astype(float)
+    W = (horizon - np.maximum(idx[:, None], idx[None, :])).astype(float)
+    return L, W, (horizon - idx).astype(float)
+
+
+def tracking_cost(config: MPCConfig, J_ee: np.ndarray, pose_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H_uu, g_u) of sum_i Q ||e + ts J_ee (u_0 + ... + u_i)||^2 + R ||u_i||^2, with e = x_e,0 - s (7,)."""
+    N, ts = config.horizon, config.ts_s
+    _, W, w = stage_weights(N)
+    K = J_ee.T @ J_ee
+    H = 2.0 * config.Q * ts * ts * np.kron(W, K) + 2.0 * config.R * np.eye(N_JOINTS * N)
+    g = 2.0 * config.Q * ts * np.kron(w, J_ee.T @ pose_error)
+    return H, g
+
+
+def decay_rate_cost(config: MPCConfig, layout: ProblemLayout) -> np.ndarray:
+    """Diagonal of the Hessian block of sum_i P ||gamma||^2: N stages share one gamma per point and obstacle."""
+    per_point = np.full(layout.n_points, config.p_j_effective)
+    per_point[0] = config.p_gamma
+    return 2.0 * config.horizon * np.tile(per_point, layout.max_obstacles)
+
+
+def cbf_rows(
+    config: MPCConfig,
+    kin: Kinematics,
+    u_reference: np.ndarray,
+    obstacle_centres: np.ndarray,
+    r_safe_m: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flexible CBFSC rows, ordered (obstacle, point, stage), and H(x_p, o) now.
+
+    Returns (C_u (M P N, 6N), c_gamma (M, P, N), lower (M, P, N), H_now (M, P)) such that the row of (m, p, i) reads
+        C_u[row] @ u + c_gamma[m, p, i] * gamma[m, p] >= lower[m, p, i].
+    `obstacle_centres` (M, N+1, 3) are the predicted centres at the stage times; `u_reference` (N, 6) is the
+    previous solution shifted by one step, around which the distances are linearised.
+    """
+    N, ts = config.horizon, config.ts_s
+    L, _, _ = stage_weights(N)
+    J = kin.J_points  # (P, 3, 6)
+    cum_u = np.vstack([np.zeros(N_JOINTS), np.cumsum(u_reference, axis=0)])  # (N+1, 6)
+    x_ref = kin.points_W[:, None, :] + ts * np.einsum("pkj,ij->pik", J, cum_u)  # (P, N+1, 3)
+    diff = x_ref[None] - obstacle_centres[:, None]  # (M, P, N+1, 3)
+    dist = np.linalg.norm(diff, axis=-1)
+    H_ref = dist - r_safe_m[:, None, None]  # (M, P, N+1); exact at stage 0
+    safe_dist = np.where(dist[..., 1:] > 1e-9, dist[..., 1:], 1.0)
+    normal = np.where((dist[..., 1:] > 1e-9)[..., None], diff[..., 1:, :] / safe_dist[..., None], np.array([0.0, 0.0, 1.0]))
+    # H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe,  n the unit normal at the reference.
+    a = ts * np.einsum("mpik,pkj->mpij", normal, J)  # (M, P, N, 6)
+    C_u = (L[None, None, :, :, None] * a[:, :, :, None, :]).reshape(-1, N_JOINTS * N)
+    offset = np.einsum("mpik,mpik->mpi", normal, kin.points_W[None, :, None, :] - obstacle_centres[:, None, 1:, :])
+    H_prev = H_ref[..., :-1]  # H(x_i) on the reference, i = 0..N-1
+    lower = r_safe_m[:, None, None] + H_prev - offset
+    return C_u, H_prev, lower, H_ref[..., 0]
+
+
+def joint_box_bounds(config: MPCConfig, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on ts (u_0 + ... + u_i); a bound already broken only forbids moving further out (SPEC decision 3)."""
+    lo = np.minimum(np.asarray(config.joint_min_rad), q) - q
+    hi = np.maximum(np.asarray(config.joint_max_rad), q) - q
+    return np.tile(lo, config.horizon), np.tile(hi, config.horizon)
+
+
+def braking_command(config: MPCConfig, u_prev: np.ndarray) -> np.ndarray:
+    """The safe action when the QP fails: towards rest as fast as the acceleration limit allows, within U."""
+    if config.accel_limit_rad_s2 is None:
+        return np.zeros(N_JOINTS)
+    step = config.accel_limit_rad_s2 * config.ts_s
+    u = np.sign(u_prev) * np.maximum(np.abs(u_prev) - step, 0.0)
+    return np.clip(u, -config.u_max_rad_s, config.u_max_rad_s)
+
+
+class FasmController:
+    """Builds and solves the QP of one control step; keeps only the warm start and the previous solution."""
+
+    def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
+        self.config = config
+        self.robot = robot
+        self.layout = ProblemLayout(config.horizon, robot.n_points, config.max_obstacles, config.accel_limit_rad_s2 is not None)
+        self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
+        L, _, _ = stage_weights(config.horizon)
+        self._C_box = config.ts_s * np.kron(L, np.eye(N_JOINTS))
+        D = np.eye(config.horizon) - np.eye(config.horizon, k=-1)
+        self._C_accel = np.kron(D, np.eye(N_JOINTS))
+        self._gamma_hessian = decay_rate_cost(config, self.layout)
+        self._u_reference = np.zeros((config.horizon, N_JOINTS))
+        self.u_prev = np.zeros(N_JOINTS)
+
+    def reset(self, u_prev: np.ndarray | None = None) -> None:
+        self._u_reference[:] = 0.0
+        self.u_prev = np.zeros(N_JOINTS) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
+
+    def gamma_bounds(self) -> tuple[float, float]:
+        c = self.config
+        if c.kind == "fasm":
+            return c.gamma_min, 1.0
+        fixed = 1.0 if c.kind == "mpc-dc" else c.gamma_fixed
+        return fixed, fixed
+
+    def build(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> tuple[DenseQP, np.ndarray]:
+        """The QP of this step and H of every (obstacle slot, point) now; a pure function of its inputs and the
+        previous solution."""
+        c, lay = self.config, self.layout
+        if len(obstacles) > lay.max_obstacles:
+            raise ConfigError(f"{len(obstacles)} obstacles given to a controller built for at most {lay.max_obstacles}")
+        N, n_u = c.horizon, lay.n_u
+        quat = same_hemisphere(kin.ee_quat_wxyz, reference.quat_wxyz)
+        J_ee = kin.J_ee if quat is kin.ee_quat_wxyz else np.vstack([kin.J_ee[:3], -kin.J_ee[3:]])
+        pose_error = np.concatenate([kin.ee_pos_W - reference.position_W, quat - reference.quat_wxyz])
+        H = np.zeros((lay.n, lay.n))
+        g = np.zeros(lay.n)
+        H[:n_u, :n_u], g[:n_u] = tracking_cost(c, J_ee, pose_error)
+        H[n_u:, n_u:] = np.diag(self._gamma_hessian)
+
+        C = np.zeros((lay.m, lay.n))
+        lower = np.full(lay.m, -INF)
+        upper = np.full(lay.m, INF)
+        H_now = np.full((lay.max_obstacles, lay.n_points), INF)
+        if obstacles:
+            M = len(obstacles)
+            times = t_s + c.ts_s * np.arange(N + 1)
+            centres = np.stack([predict_positions(o, times) for o in obstacles])
+            r_safe = np.array([c.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
+            C_u, c_gamma, low, H_now[:M] = cbf_rows(c, kin, self._u_reference, centres, r_safe)
+            rows = M * lay.n_points * N
+            C[:rows, :n_u] = C_u
+            gamma_col = n_u + np.repeat(np.arange(M * lay.n_points), N)
+            C[np.arange(rows), gamma_col] = c_gamma.reshape(-1)
+            lower[:rows] = low.reshape(-1)
+        r0 = lay.n_cbf_rows
+        C[r0 : r0 + n_u, :n_u] = self._C_box
+        lower[r0 : r0 + n_u], upper[r0 : r0 + n_u] = joint_box_bounds(c, q)
+        if lay.has_accel_rows:
+            r1 = r0 + n_u
+            step = c.accel_limit_rad_s2 * c.ts_s
+            C[r1:, :n_u] = self._C_accel
+            lower[r1:] = -step
+            upper[r1:] = step
+            lower[r1 : r1 + N_JOINTS] += self.u_prev
+            upper[r1 : r1 + N_JOINTS] += self.u_prev
+        g_lo, g_hi = self.gamma_bounds()
+        l_box = np.concatenate([np.full(n_u, -c.u_max_rad_s), np.full(lay.n_gamma, g_lo)])
+        u_box = np.concatenate([np.full(n_u, c.u_max_rad_s), np.full(lay.n_gamma, g_hi)])
+        return DenseQP(H, g, C, lower, upper, l_box, u_box), H_now
+
+    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> ControlStep:
+        """The joint velocities [rad/s] to apply now, and what led to them."""
+        c, lay = self.config, self.layout
+        t0 = time.perf_counter()
+        q = np.asarray(q, dtype=float)
+        kin = self.robot.kinematics(q)
+        qp, H_now = self.build(q, kin, reference, obstacles, t_s)
+        t_built = time.perf_counter()
+        solution: QPSolution = self.solver.solve(qp)
+        if solution.found:
+            u_all = solution.z[: lay.n_u].reshape(c.horizon, N_JOINTS)
+            u = np.clip(u_all[0], -c.u_max_rad_s, c.u_max_rad_s)
+            if c.accel_limit_rad_s2 is not None:
+                step = c.accel_limit_rad_s2 * c.ts_s
+                u = np.clip(u, self.u_prev - step, self.u_prev + step)
+            self._u_reference = np.vstack([u_all[1:], u_all[-1:]])
+            gamma = solution.z[lay.n_u :].reshape(lay.max_obstacles, lay.n_points)
+        else:
+            u = braking_command(c, self.u_prev)
+            self._u_reference = np.repeat(u[None], c.horizon, axis=0)
+            gamma = np.full((lay.max_obstacles, lay.n_points), np.nan)
+        self.u_prev = u
+        t_end = time.perf_counter()
+        diagnostics = StepDiagnostics(
+            H_m=H_now,
+            gamma=gamma,
+            qp_status=solution.status,
+            qp_found=solution.found,
+            braking=not solution.found,
+            iterations=solution.iterations,
+            build_time_ms=1e3 * (t_built - t0),
+            solve_time_ms=solution.solve_time_ms,
+            step_time_ms=1e3 * (t_end - t0),
+            n_obstacles=len(obstacles),
+        )
+        return ControlStep(u, diagnostics)

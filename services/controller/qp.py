@@ -1,0 +1,130 @@
+"""The boundary to the QP solver: a validated dense problem, a solution record, and a warm-started ProxQP adapter.
+
+    minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
+
+Rows without a bound carry +-inf, so the problem keeps one size and one ProxQP object lives for the whole run.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from fasm.errors import SolverError
+
+
+@dataclass(frozen=True)
+class DenseQP:
+    H: np.ndarray  # (n, n), symmetric positive definite
+    g: np.ndarray  # (n,)
+    C: np.ndarray  # (m, n)
+    l: np.ndarray  # (m,)
+    u: np.ndarray  # (m,)
+    l_box: np.ndarray  # (n,)
+    u_box: np.ndarray  # (n,)
+
+    @property
+    def n(self) -> int:
+        return self.H.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.C.shape[0]
+
+    def validate(self) -> None:
+        """Raise SolverError naming the first array with a wrong shape or a NaN."""
+        n, m = self.n, self.m
+        expected = {"H": (n, n), "g": (n,), "C": (m, n), "l": (m,), "u": (m,), "l_box": (n,), "u_box": (n,)}
+        for name, shape in expected.items():
+            value = getattr(self, name)
+            if value.shape != shape:
+                raise SolverError(f"QP array {name} has shape {value.shape}, expected {shape}")
+            if np.isnan(value).any():
+                raise SolverError(f"QP array {name} holds NaN at {np.argwhere(np.isnan(value))[:3].tolist()}")
+        if not (np.isfinite(self.H).all() and np.isfinite(self.g).all() and np.isfinite(self.C).all()):
+            raise SolverError("QP arrays H, g and C must be finite")
+
+    def max_violation(self, z: np.ndarray) -> float:
+        """Largest amount by which z breaks a constraint or a bound (0 when feasible)."""
+        Cz = self.C @ z
+        return float(
+            max(
+                np.max(self.l - Cz, initial=0.0),
+                np.max(Cz - self.u, initial=0.0),
+                np.max(self.l_box - z, initial=0.0),
+                np.max(z - self.u_box, initial=0.0),
+            )
+        )
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    z: np.ndarray
+    found: bool  # solved to tolerance and checked feasible
+    status: str
+    iterations: int
+    solve_time_ms: float
+    max_violation: float
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    eps_abs: float = 1e-6
+    eps_rel: float = 0.0
+    max_iter: int = 200
+    feasibility_tol: float = 1e-5
+
+
+class ProxQPSolver:
+    """One dense ProxQP problem of fixed size, warm-started from the previous solution at every solve."""
+
+    def __init__(self, n: int, m: int, settings: SolverSettings = SolverSettings()) -> None:
+        from proxsuite import proxqp
+
+        self._proxqp = proxqp
+        self.settings = settings
+        self.n, self.m = n, m
+        self._qp = self._new_qp()
+        self._initialised = False
+
+    def solve(self, qp: DenseQP) -> QPSolution:
+        if (qp.n, qp.m) != (self.n, self.m):
+            raise SolverError(f"QP of size n={qp.n}, m={qp.m} given to a solver built for n={self.n}, m={self.m}")
+        t0 = time.perf_counter()
+        arrays = dict(H=qp.H, g=qp.g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
+        if not self._initialised:
+            self._qp.init(A=None, b=None, **arrays)
+            self._initialised = True
+        else:
+            # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
+            self._qp.update(**arrays, update_preconditioner=False)
+        self._qp.solve()
+        results = self._qp.results
+        z = np.array(results.x, dtype=float)
+        status = results.info.status
+        solve_time_ms = 1e3 * (time.perf_counter() - t0)
+        finite = bool(np.isfinite(z).all())
+        violation = qp.max_violation(z) if finite else float("inf")
+        found = (
+            status == self._proxqp.QPSolverOutput.PROXQP_SOLVED
+            and finite
+            and violation <= self.settings.feasibility_tol
+        )
+        if not found:
+            # A failed solve must not seed the next one.
+            self._initialised = False
+            self._qp = self._new_qp()
+        return QPSolution(z, found, str(status).rsplit(".", 1)[-1], int(results.info.iter), solve_time_ms, violation)
+
+    def _new_qp(self):
+        """A ProxQP object with explicit tolerances and an iteration cap (the defaults are loose and unbounded)."""
+        qp = self._proxqp.dense.QP(self.n, 0, self.m, True)
+        s = qp.settings
+        s.eps_abs = self.settings.eps_abs
+        s.eps_rel = self.settings.eps_rel
+        s.max_iter = self.settings.max_iter
+        s.verbose = False
+        s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        return qp

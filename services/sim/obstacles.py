@@ -1,0 +1,44 @@
+"""Moving obstacles and the sensor that reports their positions at a rate, with noise and latency."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from fasm.scenario import ObstacleSettings, SensorSettings
+
+
+@dataclass(frozen=True)
+class Measurement:
+    obstacle_id: int
+    t_meas_s: float  # when the position was sampled
+    t_avail_s: float  # when the sample reaches the observer
+    position_W: np.ndarray
+
+
+class ObstacleSensor:
+    """Samples every obstacle at rate_hz; each sample carries Gaussian noise and arrives latency_s later."""
+
+    def __init__(self, settings: SensorSettings, obstacles: tuple[ObstacleSettings, ...]) -> None:
+        self.settings = settings
+        self.obstacles = obstacles
+        self.period_s = 1.0 / settings.rate_hz
+        self._rng = np.random.default_rng(settings.seed)
+        self._next_sample = 0
+        self._in_flight: deque[Measurement] = deque()
+
+    def poll(self, t_s: float) -> list[Measurement]:
+        """Take the samples due by t_s and return those that have arrived by t_s, oldest first."""
+        while self._next_sample * self.period_s <= t_s + 1e-9:
+            t_meas = self._next_sample * self.period_s
+            for i, obstacle in enumerate(self.obstacles):
+                noise = self._rng.normal(0.0, self.settings.noise_std_m, 3) if self.settings.noise_std_m > 0 else 0.0
+                position = obstacle.position_at(t_meas) + noise
+                self._in_flight.append(Measurement(i, t_meas, t_meas + self.settings.latency_s, position))
+            self._next_sample += 1
+        arrived = []
+        while self._in_flight and self._in_flight[0].t_avail_s <= t_s + 1e-9:
+            arrived.append(self._in_flight.popleft())
+        return arrived

@@ -1,0 +1,43 @@
+"""A kinematic joint-velocity plant: the command acts after a delay, the joints follow it with a first-order lag
+and an acceleration cap, and the angles integrate the joint velocities (SPEC decision 8)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from fasm.scenario import PlantSettings
+
+
+class KinematicPlant:
+    """theta' = qd,  qd' = clip((u(t - delay) - qd) / lag, +-a_max); lag = 0 and no cap give qd = u(t - delay)."""
+
+    def __init__(self, settings: PlantSettings, q0_rad: np.ndarray) -> None:
+        self.settings = settings
+        self.q = np.asarray(q0_rad, dtype=float).copy()
+        self.qd = np.zeros_like(self.q)
+        self.t_s = 0.0
+        self._pending: deque[tuple[float, np.ndarray]] = deque()
+        self._active = np.zeros_like(self.q)
+
+    def command(self, t_s: float, u_rad_s: np.ndarray) -> None:
+        """A joint-velocity command [rad/s] issued at t_s; it takes effect at t_s + delay."""
+        self._pending.append((t_s + self.settings.delay_s, np.asarray(u_rad_s, dtype=float).copy()))
+
+    def substep(self) -> None:
+        """Advance by one substep."""
+        s = self.settings
+        dt = s.substep_s
+        while self._pending and self._pending[0][0] <= self.t_s + 1e-12:
+            self._active = self._pending.popleft()[1]
+        if s.lag_s > 0:
+            qdd = (self._active - self.qd) / max(s.lag_s, dt)
+        else:
+            qdd = (self._active - self.qd) / dt
+        if s.accel_limit_rad_s2 is not None:
+            qdd = np.clip(qdd, -s.accel_limit_rad_s2, s.accel_limit_rad_s2)
+        qd_next = self.qd + dt * qdd
+        self.q = self.q + 0.5 * dt * (self.qd + qd_next)
+        self.qd = qd_next
+        self.t_s += dt

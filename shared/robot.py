@@ -1,0 +1,175 @@
+"""The UR5 of example-robot-data, loaded with pinocchio: critical points, end-effector pose and their Jacobians.
+
+World frame W is the URDF's `base_link` (SPEC decision 3). Joint order is the URDF's: shoulder_pan, shoulder_lift,
+elbow, wrist_1, wrist_2, wrist_3.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.metadata
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from fasm.errors import ModelError
+from fasm.rotations import quat_rate_matrix, quat_wxyz_from_xyzw, rotation_matrix_from_quat_wxyz
+
+URDF_IN_WHEEL = "ur_description/urdf/ur5_robot.urdf"
+END_EFFECTOR_FRAME = "ee_link"
+JOINT_NAMES = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    "wrist_1_joint",
+    "wrist_2_joint",
+    "wrist_3_joint",
+)
+
+
+@dataclass(frozen=True)
+class CriticalPoint:
+    """A point fixed on a link: `offset_m` is expressed in the frame of `frame` [m]."""
+
+    frame: str
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+# One point on every moving link of the UR5, as in the paper (six in all): link midpoints where the link is long.
+DEFAULT_CRITICAL_POINTS = (
+    CriticalPoint("shoulder_link", (0.0, 0.0, 0.0)),
+    CriticalPoint("upper_arm_link", (0.0, -0.06, 0.2125)),
+    CriticalPoint("forearm_link", (0.0, 0.0, 0.196)),
+    CriticalPoint("wrist_1_link", (0.0, 0.0, 0.0)),
+    CriticalPoint("wrist_2_link", (0.0, 0.0, 0.0)),
+    CriticalPoint("wrist_3_link", (0.0, 0.0, 0.0)),
+)
+
+
+class Kinematics(NamedTuple):
+    """Kinematic quantities at one configuration, all in the world frame W.
+
+    `points_W` (P+1, 3) and `J_points` (P+1, 3, 6) hold the barrier points: row 0 is the end-effector origin, rows
+    1..P the critical points. `J_ee` (7, 6) maps joint velocities [rad/s] to d/dt (position [m], quat_wxyz).
+    """
+
+    points_W: np.ndarray
+    J_points: np.ndarray
+    ee_pos_W: np.ndarray
+    ee_quat_wxyz: np.ndarray
+    J_ee: np.ndarray
+
+
+def example_robot_data_dir() -> Path:
+    """The `robots/` folder inside the installed example-robot-data wheel."""
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError as e:
+        raise ModelError(
+            "the UR5 model comes from the example-robot-data wheel, which is not installed: "
+            "run `make venv` (or `pip install example-robot-data`)"
+        ) from e
+    for file in dist.files or ():
+        if str(file).endswith(URDF_IN_WHEEL):
+            urdf = Path(dist.locate_file(file))
+            if urdf.is_file():
+                return urdf.parents[2]
+    raise ModelError(
+        f"example-robot-data {dist.version} is installed but holds no {URDF_IN_WHEEL}: "
+        "reinstall it with `pip install --force-reinstall example-robot-data`"
+    )
+
+
+def ur5_urdf_path() -> Path:
+    """Path of `ur5_robot.urdf` inside the installed example-robot-data wheel."""
+    return example_robot_data_dir() / URDF_IN_WHEEL
+
+
+class RobotModel:
+    """UR5 kinematics for a fixed set of critical points.
+
+    Holds a pinocchio model and its `Data` workspace; `kinematics(q)` is a function of q alone.
+    """
+
+    def __init__(self, critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS) -> None:
+        import pinocchio as pin
+
+        self._pin = pin
+        self.model = pin.buildModelFromUrdf(str(ur5_urdf_path()))
+        if tuple(self.model.names[1:]) != JOINT_NAMES:
+            raise ModelError(f"unexpected joints in {ur5_urdf_path()}: {list(self.model.names[1:])}, expected {JOINT_NAMES}")
+        self.critical_points = tuple(critical_points)
+        self.ee_frame_id = self._frame_id(END_EFFECTOR_FRAME)
+        self.point_frame_ids = [self.ee_frame_id]
+        for i, point in enumerate(self.critical_points):
+            parent = self.model.frames[self._frame_id(point.frame)]
+            placement = parent.placement * pin.SE3(np.eye(3), np.asarray(point.offset_m, dtype=float))
+            frame = pin.Frame(f"fasm_critical_point_{i}", parent.parentJoint, placement, pin.FrameType.OP_FRAME)
+            self.point_frame_ids.append(self.model.addFrame(frame))
+        self.data = self.model.createData()
+        self.nq = self.model.nq
+
+    @property
+    def n_points(self) -> int:
+        """Number of barrier points: the end effector plus the critical points."""
+        return len(self.point_frame_ids)
+
+    def _frame_id(self, name: str) -> int:
+        if not self.model.existFrame(name):
+            names = sorted({f.name for f in self.model.frames if not f.name.startswith("fasm_")})
+            raise ModelError(f"frame {name!r} is not in the UR5 model; frames are: {', '.join(names)}")
+        return self.model.getFrameId(name)
+
+    def kinematics(self, q: np.ndarray) -> Kinematics:
+        """Positions and Jacobians of every barrier point and the end-effector pose at joint angles q [rad]."""
+        pin = self._pin
+        q = np.asarray(q, dtype=float)
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        frame_ref = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        n = len(self.point_frame_ids)
+        points = np.empty((n, 3))
+        jacobians = np.empty((n, 3, self.nq))
+        J_ee6 = None
+        for i, fid in enumerate(self.point_frame_ids):
+            J6 = pin.getFrameJacobian(self.model, self.data, fid, frame_ref)
+            points[i] = self.data.oMf[fid].translation
+            jacobians[i] = J6[:3]
+            if i == 0:
+                J_ee6 = J6
+        ee = self.data.oMf[self.ee_frame_id]
+        quat_wxyz = quat_wxyz_from_xyzw(pin.Quaternion(ee.rotation).coeffs())
+        J_ee = np.vstack([J_ee6[:3], quat_rate_matrix(quat_wxyz) @ J_ee6[3:]])
+        return Kinematics(points, jacobians, points[0].copy(), quat_wxyz, J_ee)
+
+    def inverse_kinematics(
+        self,
+        ee_pos_W: np.ndarray,
+        ee_quat_wxyz: np.ndarray,
+        q_seed: np.ndarray,
+        tol: float = 1e-10,
+        max_iter: int = 200,
+    ) -> np.ndarray:
+        """Joint angles [rad] placing the end effector at the pose, found by damped Newton steps from `q_seed`."""
+        pin = self._pin
+        target = pin.SE3(rotation_matrix_from_quat_wxyz(ee_quat_wxyz), np.asarray(ee_pos_W, dtype=float))
+        q = np.asarray(q_seed, dtype=float).copy()
+        for _ in range(max_iter):
+            pin.framesForwardKinematics(self.model, self.data, q)
+            err = pin.log6(self.data.oMf[self.ee_frame_id].actInv(target)).vector
+            if float(np.linalg.norm(err)) < tol:
+                return (q + np.pi) % (2 * np.pi) - np.pi
+            J = pin.computeFrameJacobian(self.model, self.data, q, self.ee_frame_id, pin.ReferenceFrame.LOCAL)
+            q = q + J.T @ np.linalg.solve(J @ J.T + 1e-10 * np.eye(6), err)
+        raise ModelError(
+            f"no inverse-kinematics solution near q_seed={np.round(q_seed, 3).tolist()} for the end-effector pose "
+            f"p={list(ee_pos_W)} m, q_wxyz={list(ee_quat_wxyz)}: the pose may be out of reach; give a closer seed"
+        )
+
+
+@functools.lru_cache(maxsize=4)
+def ur5(critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS) -> RobotModel:
+    """A shared UR5 model for one set of critical points (built once: parsing the URDF takes milliseconds)."""
+    return RobotModel(critical_points)

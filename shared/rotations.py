@@ -1,0 +1,79 @@
+"""Quaternion conventions in one place: FASM uses unit quaternions ordered w, x, y, z (`quat_wxyz`).
+
+Pinocchio stores x, y, z, w; MuJoCo uses w, x, y, z; UR RTDE uses rotation vectors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def quat_wxyz_from_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Reorder a pinocchio (x, y, z, w) quaternion to (w, x, y, z)."""
+    return np.array([quat_xyzw[3], quat_xyzw[0], quat_xyzw[1], quat_xyzw[2]])
+
+
+def quat_xyzw_from_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Reorder a (w, x, y, z) quaternion to pinocchio's (x, y, z, w)."""
+    return np.array([quat_wxyz[1], quat_wxyz[2], quat_wxyz[3], quat_wxyz[0]])
+
+
+def normalized(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The unit quaternion along `quat_wxyz`."""
+    quat_wxyz = np.asarray(quat_wxyz, dtype=float)
+    norm = float(np.linalg.norm(quat_wxyz))
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f"quaternion {quat_wxyz} has no direction: expected a non-zero finite 4-vector (w, x, y, z)")
+    return quat_wxyz / norm
+
+
+def same_hemisphere(quat_wxyz: np.ndarray, reference_wxyz: np.ndarray) -> np.ndarray:
+    """`quat_wxyz` or `-quat_wxyz`, whichever lies nearer to `reference_wxyz` (q and -q are one rotation)."""
+    return -quat_wxyz if float(np.dot(quat_wxyz, reference_wxyz)) < 0.0 else quat_wxyz
+
+
+def rotation_angle_between(quat_a_wxyz: np.ndarray, quat_b_wxyz: np.ndarray) -> float:
+    """Angle [rad] of the rotation taking a to b, in [0, pi]; blind to the sign of either quaternion."""
+    dot = abs(float(np.dot(normalized(quat_a_wxyz), normalized(quat_b_wxyz))))
+    return 2.0 * float(np.arccos(min(1.0, dot)))
+
+
+def quat_rate_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
+    """G (4 x 3) with dq/dt = G @ omega for an angular velocity omega [rad/s] expressed in the world frame.
+
+    dq/dt = 1/2 [0, omega] (x) q, so G = 1/2 [[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]].
+    """
+    w, x, y, z = quat_wxyz
+    return 0.5 * np.array([[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]])
+
+
+def rotation_matrix_from_quat_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The 3 x 3 rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = normalized(quat_wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_wxyz_from_rotation_matrix(rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(rotation, dtype=float)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = normalized(np.array(q))
+    return -q if q[0] < 0 else q

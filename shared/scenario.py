@@ -1,0 +1,234 @@
+"""Scenarios: the task (start pose and legs), controller, observer, plant, sensor and obstacles of one run.
+
+A scenario is a TOML file; the paper's experiments are built in (`fasm.scenarios`). Units are SI, frame W.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fasm.config import coerce, from_table
+from fasm.controller.mpc import MPCConfig
+from fasm.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Leg:
+    """Track the pose (position_m, quat_wxyz) for duration_s seconds; quat_wxyz defaults to the task's."""
+
+    position_m: tuple[float, ...]
+    duration_s: float
+    quat_wxyz: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        _check_vector("position_m", self.position_m, 3)
+        if self.quat_wxyz is not None:
+            _check_quat(self.quat_wxyz)
+        if not self.duration_s > 0:
+            raise ConfigError(f"duration_s={self.duration_s}: a leg must last a positive time [s]")
+
+
+@dataclass(frozen=True)
+class Task:
+    start_position_m: tuple[float, ...]
+    quat_wxyz: tuple[float, ...]
+    ik_seed_rad: tuple[float, ...]  # picks the inverse-kinematics branch of the start pose (elbow up)
+    legs: tuple[Leg, ...] = ()
+
+    def __post_init__(self) -> None:
+        _check_vector("start_position_m", self.start_position_m, 3)
+        _check_quat(self.quat_wxyz)
+        _check_vector("ik_seed_rad", self.ik_seed_rad, 6)
+        if not self.legs:
+            raise ConfigError("the task needs at least one [[task.legs]] entry with position_m and duration_s")
+
+    @property
+    def duration_s(self) -> float:
+        return float(sum(leg.duration_s for leg in self.legs))
+
+    def leg_at(self, t_s: float) -> Leg:
+        end = 0.0
+        for leg in self.legs:
+            end += leg.duration_s
+            if t_s < end:
+                return leg
+        return self.legs[-1]
+
+    def target_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Reference position [m] and unit quaternion (w, x, y, z) at time t_s."""
+        leg = self.leg_at(t_s)
+        quat = np.asarray(leg.quat_wxyz if leg.quat_wxyz is not None else self.quat_wxyz, dtype=float)
+        return np.asarray(leg.position_m, dtype=float), quat / np.linalg.norm(quat)
+
+
+@dataclass(frozen=True)
+class ObserverSettings:
+    alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
+    eta: float = 0.9999
+    delta_cm: float = 0.8
+    use_margin: bool = True  # add r_d to r_safe (the paper does); false sets r_d = 0
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Kinematic plant: joint velocities track the command with a delay, a first-order lag and an acceleration cap."""
+
+    substep_s: float = 0.002
+    delay_s: float = 0.0
+    lag_s: float = 0.0
+    accel_limit_rad_s2: float | None = None
+
+    def __post_init__(self) -> None:
+        if not self.substep_s > 0:
+            raise ConfigError(f"substep_s={self.substep_s}: expected a positive time step [s]")
+        if self.delay_s < 0 or self.lag_s < 0:
+            raise ConfigError(f"delay_s={self.delay_s}, lag_s={self.lag_s}: expected times >= 0 s")
+        if self.accel_limit_rad_s2 is not None and not self.accel_limit_rad_s2 > 0:
+            raise ConfigError(f"accel_limit_rad_s2={self.accel_limit_rad_s2}: expected a positive limit [rad/s^2]")
+
+
+@dataclass(frozen=True)
+class SensorSettings:
+    """Obstacle position sensor: sample rate, Gaussian noise per axis, and the latency until a sample is seen."""
+
+    rate_hz: float = 25.0
+    noise_std_m: float = 0.0
+    latency_s: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.rate_hz > 0:
+            raise ConfigError(f"rate_hz={self.rate_hz}: expected a positive sample rate [Hz]")
+        if self.noise_std_m < 0 or self.latency_s < 0:
+            raise ConfigError(f"noise_std_m={self.noise_std_m}, latency_s={self.latency_s}: expected values >= 0")
+
+
+@dataclass(frozen=True)
+class ObstacleSettings:
+    """A sphere of radius_m moving at constant velocity from position_m, or along waypoints [[t_s, x, y, z], ...]
+    (linear between them, at rest after the last)."""
+
+    radius_m: float
+    position_m: tuple[float, ...] = ()
+    velocity_m_s: tuple[float, ...] = (0.0, 0.0, 0.0)
+    waypoints: tuple[tuple[float, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.radius_m > 0:
+            raise ConfigError(f"radius_m={self.radius_m}: expected a positive radius [m]")
+        if self.waypoints:
+            if self.position_m:
+                raise ConfigError("give an obstacle either position_m (with velocity_m_s) or waypoints, not both")
+            times = [w[0] for w in self.waypoints]
+            if any(len(w) != 4 for w in self.waypoints) or times != sorted(times) or len(set(times)) != len(times):
+                raise ConfigError(f"waypoints={self.waypoints}: expected rows [t_s, x, y, z] with rising times")
+        else:
+            _check_vector("position_m", self.position_m, 3)
+            _check_vector("velocity_m_s", self.velocity_m_s, 3)
+
+    def position_at(self, t_s: float) -> np.ndarray:
+        if self.waypoints:
+            w = np.asarray(self.waypoints)
+            return np.array([np.interp(t_s, w[:, 0], w[:, i]) for i in (1, 2, 3)])
+        return np.asarray(self.position_m) + t_s * np.asarray(self.velocity_m_s)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    task: Task
+    description: str = ""
+    controller: MPCConfig = field(default_factory=MPCConfig)  # max_obstacles follows the obstacles
+    observer: ObserverSettings = field(default_factory=ObserverSettings)
+    plant: PlantSettings = field(default_factory=PlantSettings)
+    sensor: SensorSettings = field(default_factory=SensorSettings)
+    obstacles: tuple[ObstacleSettings, ...] = ()
+
+    def replace(self, **sections: Any) -> "Scenario":
+        return dataclasses.replace(self, **sections)
+
+
+def _check_vector(name: str, value: tuple[float, ...], size: int) -> None:
+    if len(value) != size:
+        raise ConfigError(f"{name}={list(value)}: expected {size} numbers")
+
+
+def _check_quat(value: tuple[float, ...]) -> None:
+    _check_vector("quat_wxyz", value, 4)
+    if not 0.9 < float(np.linalg.norm(value)) < 1.1:
+        raise ConfigError(f"quat_wxyz={list(value)}: expected a unit quaternion (w, x, y, z), norm {np.linalg.norm(value):.3f}")
+
+
+SECTIONS = ("name", "description", "task", "controller", "observer", "plant", "sensor", "obstacles")
+
+
+def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; a scenario has: {', '.join(SECTIONS)}")
+    try:
+        if "task" not in data:
+            raise ConfigError("the [task] table is missing")
+        task_table = dict(data["task"])
+        legs = task_table.pop("legs", [])
+        if not isinstance(legs, list):
+            raise ConfigError("task.legs must be an array of tables [[task.legs]]")
+        legs = tuple(from_table(Leg, leg, f"task.legs[{i}]") for i, leg in enumerate(legs))
+        task = from_table(Task, task_table, "task", legs=legs)
+        obstacles = []
+        for i, table in enumerate(data.get("obstacles", [])):
+            table = dict(table)
+            rows = table.pop("waypoints", [])
+            if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
+                raise ConfigError(f"obstacles[{i}].waypoints must be a list of [t_s, x, y, z] rows")
+            rows = tuple(coerce(row, tuple[float, ...], f"obstacles[{i}].waypoints[{j}]") for j, row in enumerate(rows))
+            obstacles.append(from_table(ObstacleSettings, table, f"obstacles[{i}]", waypoints=rows))
+        return Scenario(
+            name=str(data.get("name", Path(source).stem)),
+            description=str(data.get("description", "")),
+            task=task,
+            controller=from_table(MPCConfig, data.get("controller", {}), "controller", skip=("solver", "max_obstacles")),
+            observer=from_table(ObserverSettings, data.get("observer", {}), "observer"),
+            plant=from_table(PlantSettings, data.get("plant", {}), "plant"),
+            sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
+            obstacles=tuple(obstacles),
+        )
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from e
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{source}: {e}") from e
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped with FASM."""
+    files = importlib.resources.files("fasm.scenarios")
+    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a scenario file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"scenario file {path} does not exist; built-in scenarios are: {', '.join(builtin_scenarios())}")
+        text, source = path.read_text(), str(path)
+    else:
+        resource = importlib.resources.files("fasm.scenarios") / f"{name_or_path}.toml"
+        if not resource.is_file():
+            raise ConfigError(
+                f"no built-in scenario named {name_or_path!r}; choose one of {', '.join(builtin_scenarios())} "
+                "or give the path of a .toml file"
+            )
+        text, source = resource.read_text(), f"{name_or_path}.toml"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source} is not valid TOML: {e}") from e
+    return scenario_from_dict(data, source)
