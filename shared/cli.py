@@ -1,1 +1,181 @@
-def main(): print("ok")
+"""The `fasm` command: run the paper's experiments, compute observer bounds, benchmark the controller."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from fasm.errors import FasmError
+
+CONTROLLERS = ("fasm", "mpc-dc", "cbf-fixed")
+
+
+def _progress(label: str):
+    """A progress callback printing to stderr: a live bar on a terminal, a line every 25 % otherwise."""
+    tty = sys.stderr.isatty()
+    state = {"last": -1}
+
+    def report(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if tty:
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{label} [{bar:<25}] {pct:3d}%")
+            if done >= total:
+                sys.stderr.write("\n")
+        elif pct // 25 != state["last"] // 25 or done >= total:
+            sys.stderr.write(f"{label}: {pct}%\n")
+        state["last"] = pct
+        sys.stderr.flush()
+
+    return report
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from fasm.scenario import load_scenario
+    from fasm.sim.experiment import run_experiment, with_overrides
+    from fasm.sim.plots import write_figures
+
+    scenario = with_overrides(
+        load_scenario(args.scenario), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s
+    )
+    out = Path(args.out or f"out/{scenario.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = run_experiment(scenario, progress=_progress(f"{scenario.name} ({scenario.controller.kind}, N={scenario.controller.horizon})"))
+    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+    figures = write_figures(result, out)
+    print(summary_text(result.metrics, time.perf_counter() - t0))
+    print(f"wrote {out / 'metrics.json'} and {len(figures)} figures in {out}/")
+    return 0
+
+
+def summary_text(m: dict, wall_s: float | None = None) -> str:
+    c = m["controller"]
+    trig = "-" if m["trigger_time_s"] is None else f"{m['trigger_time_s']:.2f} s"
+    gmax = "-" if m["max_gamma_e"] is None else f"{m['max_gamma_e']:.4f}"
+    min_h = "-" if m["min_h_m"] is None else f"{m['min_h_m'] * 100:.2f} cm"
+    lines = [
+        f"{m['scenario']}: {c['kind']} N={c['horizon']} P_gamma={c['p_gamma']:g}, plant delay {m['plant']['delay_s'] * 1e3:.0f} ms"
+        + (f", {m['steps']} steps in {wall_s:.1f} s" if wall_s is not None else ""),
+        f"  collision: {'YES' if m['collided'] else 'no'}   min h: {min_h}   infeasible steps: {m['infeasible_steps']}",
+        f"  highest end-effector altitude: {m['max_ee_altitude_m']:.4f} m   trigger: {trig}   max gamma_e: {gmax}",
+        f"  final error: {m['final_position_error_m'] * 1e3:.2f} mm, {m['final_orientation_error_rad']:.4f} rad   "
+        f"max |u|: {m['max_abs_joint_velocity']:.3f} rad/s   joint box violated: {'YES' if m['joint_limits_violated'] else 'no'}",
+        f"  controller step: median {m['step_time_ms']['median']:.3f} ms, p99 {m['step_time_ms']['p99']:.3f} ms, max {m['step_time_ms']['max']:.3f} ms",
+    ]
+    return "\n".join(lines)
+
+
+def cmd_observer_bound(args: argparse.Namespace) -> int:
+    from fasm.observer.gpio import GpioGains, gpio_bound
+
+    bound = gpio_bound(GpioGains(tuple(args.alpha), args.ts, args.eta, args.delta))
+    print(json.dumps({
+        "alpha": list(args.alpha), "ts_s": args.ts, "eta": args.eta, "delta_cm": args.delta,
+        "rho": bound.rho, "c1": bound.c1, "c2": bound.c2, "phi_0": bound.phi_0, "r_d": bound.r_d_m,
+        "units": {"r_d": "m", "delta_cm": "cm", "ts_s": "s"},
+    }, indent=2))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from fasm.sim.bench import bench_controller
+
+    print(json.dumps(bench_controller(args.scenario, args.horizon, args.controller, args.repeat), indent=2))
+    return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    import importlib.resources
+
+    from fasm.scenario import builtin_scenarios, load_scenario
+
+    if args.show:
+        load_scenario(args.show)  # the same error for an unknown name
+        print((importlib.resources.files("fasm.scenarios") / f"{args.show}.toml").read_text(), end="")
+        return 0
+    for name in builtin_scenarios():
+        print(f"{name:18s} {load_scenario(name).description}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from fasm.sim.paper import reproduce
+
+    reproduce(Path(args.out), args.which, progress_factory=_progress)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fasm",
+        description="FASM: flexible active safety motion control of a UR5 among moving obstacles, a CBF-guided MPC "
+        "(decay rates optimised online, GPIO obstacle observer, ProxQP). SI units; world frame = URDF base_link.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("experiment", help="run one scenario in the simulator; write metrics.json and figures",
+                       description="Run one scenario closed loop in the deterministic kinematic simulator, with an "
+                       "obstacle-free twin run for the trigger moment, and write DIR/metrics.json and PNG figures.")
+    p.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name (see `fasm scenarios`) or a .toml file")
+    p.add_argument("--controller", choices=CONTROLLERS, help="override the scenario's controller: fasm (flexible "
+                   "decay rates), mpc-dc (distance constraint H >= 0), cbf-fixed (CBF with a fixed decay rate)")
+    p.add_argument("--horizon", type=int, metavar="N", help="prediction horizon in steps of ts")
+    p.add_argument("--p-gamma", type=float, metavar="P", help="penalty P_gamma on the end-effector decay rate")
+    p.add_argument("--delay-s", type=float, metavar="D", help="actuation delay of the plant [s]")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/SCENARIO)")
+    p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("reproduce", help="run the paper's experiments and write the comparison tables",
+                       description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json and "
+                       "summary.md in DIR, with one sub-folder of metrics and figures per run.")
+    p.add_argument("which", nargs="*", choices=["exp1", "exp2", "exp3"], default=[], metavar="EXP",
+                   help="which experiments: exp1, exp2, exp3 (default all)")
+    p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder (default out/paper)")
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("observer-bound", help="print the GPIO error bound (rho, c1, c2, phi_0, r_d) as JSON",
+                       description="Spectral radius of the GPIO error matrix Phi and the bound of the paper's eq. "
+                       "(ineq) with W from (Phi/eta)^T W (Phi/eta) - W = -I. r_d = delta * phi_0 is printed in metres.")
+    p.add_argument("--alpha", type=float, nargs="+", default=[5.0, 10.0, 2.0], help="gains alpha_1..alpha_m")
+    p.add_argument("--ts", type=float, default=0.04, help="sampling period [s]")
+    p.add_argument("--eta", type=float, default=0.9999, help="decay bound, rho(Phi) < eta < 1")
+    p.add_argument("--delta", type=float, default=0.8, help="bound on the initial error ||E_0|| [cm, the paper's unit]")
+    p.set_defaults(func=cmd_observer_bound)
+
+    p = sub.add_parser("bench", help="benchmark the controller step; print JSON timings",
+                       description="Time the full controller step (kinematics, QP build, ProxQP solve) over every "
+                       "step of a closed-loop paper scenario.")
+    bench_sub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
+    pb = bench_sub.add_parser("controller", help="time FasmController.step")
+    pb.add_argument("--horizon", type=int, default=1, metavar="N")
+    pb.add_argument("--controller", choices=CONTROLLERS, default="fasm")
+    pb.add_argument("--scenario", default="exp1-large-fast")
+    pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
+    pb.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
+                       description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "
+                       "with `fasm experiment my.toml`.")
+    p.add_argument("--show", metavar="NAME", help="print the TOML of a built-in scenario")
+    p.set_defaults(func=cmd_scenarios)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except FasmError as e:
+        print(f"fasm: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fasm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -144,6 +144,12 @@ class RobotModel:
         J_ee = np.vstack([J_ee6[:3], quat_rate_matrix(quat_wxyz) @ J_ee6[3:]])
         return Kinematics(points, jacobians, points[0].copy(), quat_wxyz, J_ee)
 
+    def point_positions(self, q: np.ndarray) -> np.ndarray:
+        """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector)."""
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        return np.array([pin.updateFramePlacement(self.model, self.data, fid).translation for fid in self.point_frame_ids])
+
     def inverse_kinematics(
         self,
         ee_pos_W: np.ndarray,

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -150,21 +150,29 @@ class ProblemLayout:
         return self.n_cbf_rows + self.n_u * (2 if self.has_accel_rows else 1)
 
 
-def stage_weights(horizon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """L (N x N) with L[i, l] = 1 for l <= i (x_{i+1} uses u_0..u_i); W[a, b] = N - max(a, b); w[a] = N - a."""
+class StageWeights(NamedTuple):
+    """Constant structure of the condensed prediction over N stages."""
+
+    L: np.ndarray  # (N, N): L[i, l] = 1 for l <= i, as x_{i+1} uses u_0..u_i
+    W: np.ndarray  # (N, N): W[a, b] = N - max(a, b), the stages that see both u_a and u_b
+    w: np.ndarray  # (N,): w[a] = N - a, the stages that see u_a
+
+
+def stage_weights(horizon: int) -> StageWeights:
     idx = np.arange(horizon)
     L = (idx[None, :] <= idx[:, None]).astype(float)
     W = (horizon - np.maximum(idx[:, None], idx[None, :])).astype(float)
-    return L, W, (horizon - idx).astype(float)
+    return StageWeights(L, W, (horizon - idx).astype(float))
 
 
-def tracking_cost(config: MPCConfig, J_ee: np.ndarray, pose_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def tracking_cost(config: MPCConfig, weights: StageWeights, J_ee: np.ndarray, pose_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H_uu, g_u) of sum_i Q ||e + ts J_ee (u_0 + ... + u_i)||^2 + R ||u_i||^2, with e = x_e,0 - s (7,)."""
     N, ts = config.horizon, config.ts_s
-    _, W, w = stage_weights(N)
+    n_u = N_JOINTS * N
     K = J_ee.T @ J_ee
-    H = 2.0 * config.Q * ts * ts * np.kron(W, K) + 2.0 * config.R * np.eye(N_JOINTS * N)
-    g = 2.0 * config.Q * ts * np.kron(w, J_ee.T @ pose_error)
+    H = (2.0 * config.Q * ts * ts) * (weights.W[:, None, :, None] * K[None, :, None, :]).reshape(n_u, n_u)
+    H.flat[:: n_u + 1] += 2.0 * config.R
+    g = (2.0 * config.Q * ts) * (weights.w[:, None] * (J_ee.T @ pose_error)[None, :]).reshape(n_u)
     return H, g
 
 
@@ -177,11 +185,12 @@ def decay_rate_cost(config: MPCConfig, layout: ProblemLayout) -> np.ndarray:
 
 def cbf_rows(
     config: MPCConfig,
+    weights: StageWeights,
     kin: Kinematics,
     u_reference: np.ndarray,
     obstacle_centres: np.ndarray,
     r_safe_m: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Flexible CBFSC rows, ordered (obstacle, point, stage), and H(x_p, o) now.
 
     Returns (C_u (M P N, 6N), c_gamma (M, P, N), lower (M, P, N), H_now (M, P)) such that the row of (m, p, i) reads
@@ -190,18 +199,20 @@ def cbf_rows(
     previous solution shifted by one step, around which the distances are linearised.
     """
     N, ts = config.horizon, config.ts_s
-    L, _, _ = stage_weights(N)
     J = kin.J_points  # (P, 3, 6)
-    cum_u = np.vstack([np.zeros(N_JOINTS), np.cumsum(u_reference, axis=0)])  # (N+1, 6)
-    x_ref = kin.points_W[:, None, :] + ts * np.einsum("pkj,ij->pik", J, cum_u)  # (P, N+1, 3)
+    cum_u = np.zeros((N + 1, N_JOINTS))
+    np.cumsum(u_reference, axis=0, out=cum_u[1:])
+    x_ref = kin.points_W[:, None, :] + ts * (J[:, None, :, :] @ cum_u[None, :, :, None])[..., 0]  # (P, N+1, 3)
     diff = x_ref[None] - obstacle_centres[:, None]  # (M, P, N+1, 3)
-    dist = np.linalg.norm(diff, axis=-1)
+    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
     H_ref = dist - r_safe_m[:, None, None]  # (M, P, N+1); exact at stage 0
-    safe_dist = np.where(dist[..., 1:] > 1e-9, dist[..., 1:], 1.0)
-    normal = np.where((dist[..., 1:] > 1e-9)[..., None], diff[..., 1:, :] / safe_dist[..., None], np.array([0.0, 0.0, 1.0]))
-    # H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe,  n the unit normal at the reference.
+    # H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe with n the unit normal at the reference: a tangent
+    # of the convex norm, so never above it. A point at the centre itself takes the normal +z.
+    d_next = np.maximum(dist[..., 1:], 1e-9)
+    normal = diff[..., 1:, :] / d_next[..., None]
+    normal[dist[..., 1:] <= 1e-9] = (0.0, 0.0, 1.0)
     a = ts * np.einsum("mpik,pkj->mpij", normal, J)  # (M, P, N, 6)
-    C_u = (L[None, None, :, :, None] * a[:, :, :, None, :]).reshape(-1, N_JOINTS * N)
+    C_u = (weights.L[None, None, :, :, None] * a[:, :, :, None, :]).reshape(-1, N_JOINTS * N)
     offset = np.einsum("mpik,mpik->mpi", normal, kin.points_W[None, :, None, :] - obstacle_centres[:, None, 1:, :])
     H_prev = H_ref[..., :-1]  # H(x_i) on the reference, i = 0..N-1
     lower = r_safe_m[:, None, None] + H_prev - offset
@@ -232,11 +243,8 @@ class FasmController:
         self.robot = robot
         self.layout = ProblemLayout(config.horizon, robot.n_points, config.max_obstacles, config.accel_limit_rad_s2 is not None)
         self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
-        L, _, _ = stage_weights(config.horizon)
-        self._C_box = config.ts_s * np.kron(L, np.eye(N_JOINTS))
-        D = np.eye(config.horizon) - np.eye(config.horizon, k=-1)
-        self._C_accel = np.kron(D, np.eye(N_JOINTS))
-        self._gamma_hessian = decay_rate_cost(config, self.layout)
+        self.weights = stage_weights(config.horizon)
+        self._templates = self._constant_parts()
         self._u_reference = np.zeros((config.horizon, N_JOINTS))
         self.u_prev = np.zeros(N_JOINTS)
 
@@ -251,51 +259,62 @@ class FasmController:
         fixed = 1.0 if c.kind == "mpc-dc" else c.gamma_fixed
         return fixed, fixed
 
-    def build(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> tuple[DenseQP, np.ndarray]:
-        """The QP of this step and H of every (obstacle slot, point) now; a pure function of its inputs and the
-        previous solution."""
+    def _constant_parts(self) -> DenseQP:
+        """The rows and bounds that do not change from step to step (copied, then filled, at every build)."""
         c, lay = self.config, self.layout
+        N, n_u = c.horizon, lay.n_u
+        H = np.zeros((lay.n, lay.n))
+        H[n_u:, n_u:] = np.diag(decay_rate_cost(c, lay))
+        C = np.zeros((lay.m, lay.n))
+        r0 = lay.n_cbf_rows
+        C[r0 : r0 + n_u, :n_u] = c.ts_s * np.kron(self.weights.L, np.eye(N_JOINTS))
+        lower = np.full(lay.m, -INF)
+        upper = np.full(lay.m, INF)
+        if lay.has_accel_rows:
+            step = c.accel_limit_rad_s2 * c.ts_s
+            C[r0 + n_u :, :n_u] = np.kron(np.eye(N) - np.eye(N, k=-1), np.eye(N_JOINTS))
+            lower[r0 + n_u :] = -step
+            upper[r0 + n_u :] = step
+        g_lo, g_hi = self.gamma_bounds()
+        l_box = np.concatenate([np.full(n_u, -c.u_max_rad_s), np.full(lay.n_gamma, g_lo)])
+        u_box = np.concatenate([np.full(n_u, c.u_max_rad_s), np.full(lay.n_gamma, g_hi)])
+        return DenseQP(H, np.zeros(lay.n), C, lower, upper, l_box, u_box)
+
+    def build(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> tuple[DenseQP, np.ndarray]:
+        """The QP of this step and H of every (obstacle slot, point) now; a function of its inputs and of the
+        previous solution (the linearisation reference and, with an acceleration limit, u_prev)."""
+        c, lay, base = self.config, self.layout, self._templates
         if len(obstacles) > lay.max_obstacles:
             raise ConfigError(f"{len(obstacles)} obstacles given to a controller built for at most {lay.max_obstacles}")
         N, n_u = c.horizon, lay.n_u
         quat = same_hemisphere(kin.ee_quat_wxyz, reference.quat_wxyz)
         J_ee = kin.J_ee if quat is kin.ee_quat_wxyz else np.vstack([kin.J_ee[:3], -kin.J_ee[3:]])
         pose_error = np.concatenate([kin.ee_pos_W - reference.position_W, quat - reference.quat_wxyz])
-        H = np.zeros((lay.n, lay.n))
-        g = np.zeros(lay.n)
-        H[:n_u, :n_u], g[:n_u] = tracking_cost(c, J_ee, pose_error)
-        H[n_u:, n_u:] = np.diag(self._gamma_hessian)
+        H = base.H.copy()
+        g = base.g.copy()
+        H[:n_u, :n_u], g[:n_u] = tracking_cost(c, self.weights, J_ee, pose_error)
 
-        C = np.zeros((lay.m, lay.n))
-        lower = np.full(lay.m, -INF)
-        upper = np.full(lay.m, INF)
+        C = base.C.copy()
+        lower = base.l.copy()
+        upper = base.u.copy()
         H_now = np.full((lay.max_obstacles, lay.n_points), INF)
         if obstacles:
             M = len(obstacles)
             times = t_s + c.ts_s * np.arange(N + 1)
             centres = np.stack([predict_positions(o, times) for o in obstacles])
             r_safe = np.array([c.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
-            C_u, c_gamma, low, H_now[:M] = cbf_rows(c, kin, self._u_reference, centres, r_safe)
+            C_u, c_gamma, low, H_now[:M] = cbf_rows(c, self.weights, kin, self._u_reference, centres, r_safe)
             rows = M * lay.n_points * N
             C[:rows, :n_u] = C_u
-            gamma_col = n_u + np.repeat(np.arange(M * lay.n_points), N)
-            C[np.arange(rows), gamma_col] = c_gamma.reshape(-1)
+            C[np.arange(rows), n_u + np.repeat(np.arange(M * lay.n_points), N)] = c_gamma.reshape(-1)
             lower[:rows] = low.reshape(-1)
         r0 = lay.n_cbf_rows
-        C[r0 : r0 + n_u, :n_u] = self._C_box
         lower[r0 : r0 + n_u], upper[r0 : r0 + n_u] = joint_box_bounds(c, q)
         if lay.has_accel_rows:
             r1 = r0 + n_u
-            step = c.accel_limit_rad_s2 * c.ts_s
-            C[r1:, :n_u] = self._C_accel
-            lower[r1:] = -step
-            upper[r1:] = step
             lower[r1 : r1 + N_JOINTS] += self.u_prev
             upper[r1 : r1 + N_JOINTS] += self.u_prev
-        g_lo, g_hi = self.gamma_bounds()
-        l_box = np.concatenate([np.full(n_u, -c.u_max_rad_s), np.full(lay.n_gamma, g_lo)])
-        u_box = np.concatenate([np.full(n_u, c.u_max_rad_s), np.full(lay.n_gamma, g_hi)])
-        return DenseQP(H, g, C, lower, upper, l_box, u_box), H_now
+        return DenseQP(H, g, C, lower, upper, base.l_box, base.u_box), H_now
 
     def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> ControlStep:
         """The joint velocities [rad/s] to apply now, and what led to them."""

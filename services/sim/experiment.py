@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from fasm.controller.mpc import FasmController, MPCConfig, Reference
 from fasm.errors import ConfigError
-from fasm.observer.gpio import GpioGains, GpioObserver
+from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
 from fasm.robot import RobotModel, ur5
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
@@ -76,6 +77,12 @@ def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon
     return out
 
 
+def observer_gains(scenario: Scenario) -> GpioGains:
+    """The GPIO runs at the sensor's rate: its ts is the sensor period."""
+    o = scenario.observer
+    return GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm)
+
+
 def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     task = scenario.task
     q0 = robot.inverse_kinematics(np.array(task.start_position_m), np.array(task.quat_wxyz) / np.linalg.norm(task.quat_wxyz), np.array(task.ik_seed_rad))
@@ -88,13 +95,13 @@ def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     return q0
 
 
-def simulate(scenario: Scenario, robot: RobotModel | None = None) -> Trace:
-    """Run the scenario once and record everything."""
+def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None) -> Trace:
+    """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps."""
     robot = robot or ur5()
     sc = scenario
     cfg = dataclasses.replace(sc.controller, max_obstacles=len(sc.obstacles))
     controller = FasmController(cfg, robot)
-    gains = GpioGains(tuple(sc.observer.alpha), 1.0 / sc.sensor.rate_hz, sc.observer.eta, sc.observer.delta_cm)
+    gains = observer_gains(sc)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin) for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
     plant = KinematicPlant(sc.plant, initial_configuration(sc, robot))
@@ -117,8 +124,11 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None) -> Trace:
         dist = np.linalg.norm(points_W[None] - centres[:, None], axis=-1)
         return dist - radii[:, None] - cfg.d_min_m
 
+    report_every = max(1, n_steps // 20)
     for k in range(n_steps):
         t = k * ts
+        if progress is not None and k % report_every == 0:
+            progress(k, n_steps)
         for meas in sensor.poll(t):
             observers[meas.obstacle_id].update(meas.t_meas_s, meas.position_W)
         estimates = [e for e in (obs.estimate() for obs in observers) if e is not None]
@@ -146,10 +156,12 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None) -> Trace:
             plant.substep()
             box_violated |= bool(np.any(plant.q < lo - JOINT_BOX_TOL_RAD) or np.any(plant.q > hi + JOINT_BOX_TOL_RAD))
             if M:
-                points = robot.kinematics(plant.q).points_W
+                points = robot.point_positions(plant.q)
                 h = true_h(points, plant.t_s)
                 min_h = min(min_h, float(h.min()))
                 collided |= bool(np.any(h + cfg.d_min_m < 0.0))
+    if progress is not None:
+        progress(n_steps, n_steps)
     arr = {k: np.asarray(v) for k, v in rec.items() if k != "status"}
     return Trace(
         t_s=arr["t"], q_rad=arr["q"], u_rad_s=arr["u"], ee_pos_W=arr["ee"], ee_quat_wxyz=arr["quat"],
@@ -180,6 +192,7 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
     final_pos_err = float(np.linalg.norm(trace.ee_pos_W[-1] - trace.ref_pos_W[-1]))
     final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])
     finite_gamma = gamma_e[np.isfinite(gamma_e)]
+    r_d = gpio_bound(observer_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
     return {
         "scenario": scenario.name,
         "controller": {"kind": c.kind, "horizon": c.horizon, "p_gamma": c.p_gamma},
@@ -187,6 +200,8 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
         "duration_s": float(len(trace.t_s) * c.ts_s),
         "collided": bool(trace.collided),
         "min_h_m": float(trace.min_h_fine_m) if np.isfinite(trace.min_h_fine_m) else None,
+        # The same distance less the observer margin r_d: below 0 the safety criterion H >= 0 was broken.
+        "min_H_m": float(trace.min_h_fine_m - r_d) if np.isfinite(trace.min_h_fine_m) else None,
         "max_ee_altitude_m": float(trace.ee_pos_W[:, 2].max()),
         "trigger_time_s": trigger_time(trace, baseline) if baseline is not None and scenario.obstacles else None,
         "max_gamma_e": float(finite_gamma.max()) if len(finite_gamma) else None,
@@ -201,9 +216,11 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
     }
 
 
-def run_experiment(scenario: Scenario, with_baseline: bool = True) -> RunResult:
+def run_experiment(scenario: Scenario, with_baseline: bool = True, progress: Callable[[int, int], None] | None = None) -> RunResult:
     """Run the scenario, and its obstacle-free twin for the trigger moment."""
     robot = ur5()
-    trace = simulate(scenario, robot)
-    baseline = simulate(scenario.replace(obstacles=()), robot) if with_baseline and scenario.obstacles else None
+    twin = with_baseline and bool(scenario.obstacles)
+    total = 2 if twin else 1
+    trace = simulate(scenario, robot, (lambda d, n: progress(d, n * total)) if progress else None)
+    baseline = simulate(scenario.replace(obstacles=()), robot, (lambda d, n: progress(n + d, n * total)) if progress else None) if twin else None
     return RunResult(scenario, trace, compute_metrics(scenario, trace, baseline), baseline)

@@ -1,0 +1,35 @@
+# Two commands for a fresh machine with only Python 3.11+: `make demo` runs the main job, `make test` the tests.
+# Each creates (or refreshes) the virtual environment .venv and installs what FASM needs into it.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test venv bench reproduce clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# The main job: the paper's Experiment 1 in the simulator (figures and metrics in out/exp1/).
+demo: $(STAMP)
+	$(BIN)/fasm reproduce exp1 --out out
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+# Speed targets of docs/BENCHMARKS.md.
+bench: $(STAMP)
+	$(BIN)/fasm bench controller --horizon 1
+	$(BIN)/fasm bench controller --horizon 10
+
+# Every table of docs/RESULTS.md.
+reproduce: $(STAMP)
+	$(BIN)/fasm reproduce --out out/paper
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

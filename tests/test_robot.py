@@ -1,0 +1,196 @@
+"""UR5 kinematics (paper, eqs. `jaco1`, `jaco2`) and the quaternion conventions, against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fasm.errors import ModelError
+from fasm.robot import DEFAULT_CRITICAL_POINTS, CriticalPoint, RobotModel
+from fasm.rotations import (
+    normalized,
+    quat_rate_matrix,
+    quat_wxyz_from_rotation_matrix,
+    quat_wxyz_from_xyzw,
+    quat_xyzw_from_wxyz,
+    rotation_angle_between,
+    rotation_matrix_from_quat_wxyz,
+    same_hemisphere,
+)
+
+FD_STEP = 1e-6
+
+
+def random_configurations(rng: np.random.Generator, count: int) -> np.ndarray:
+    return rng.uniform(-np.pi, np.pi, size=(count, 6))
+
+
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues' formula."""
+    k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_shapes(robot, start_q):
+    kin = robot.kinematics(start_q)
+    P = len(DEFAULT_CRITICAL_POINTS) + 1
+    assert robot.n_points == P == 7
+    assert kin.points_W.shape == (P, 3)
+    assert kin.J_points.shape == (P, 3, 6)
+    assert kin.J_ee.shape == (7, 6)
+    np.testing.assert_array_equal(kin.points_W[0], kin.ee_pos_W)
+    np.testing.assert_array_equal(kin.J_points[0], kin.J_ee[:3])
+
+
+def test_point_jacobians_match_finite_differences(robot, rng):
+    for q in random_configurations(rng, 5):
+        kin = robot.kinematics(q)
+        fd = np.empty_like(kin.J_points)
+        for j in range(6):
+            dq = np.zeros(6)
+            dq[j] = FD_STEP
+            fd[:, :, j] = (robot.kinematics(q + dq).points_W - robot.kinematics(q - dq).points_W) / (2 * FD_STEP)
+        np.testing.assert_allclose(kin.J_points, fd, rtol=0, atol=1e-6)
+
+
+def test_end_effector_jacobian_matches_finite_differences_of_position_and_quaternion(robot, rng):
+    for q in random_configurations(rng, 5):
+        kin = robot.kinematics(q)
+        fd = np.empty((7, 6))
+        for j in range(6):
+            dq = np.zeros(6)
+            dq[j] = FD_STEP
+            plus, minus = robot.kinematics(q + dq), robot.kinematics(q - dq)
+            quat_plus = same_hemisphere(plus.ee_quat_wxyz, kin.ee_quat_wxyz)
+            quat_minus = same_hemisphere(minus.ee_quat_wxyz, kin.ee_quat_wxyz)
+            fd[:3, j] = (plus.ee_pos_W - minus.ee_pos_W) / (2 * FD_STEP)
+            fd[3:, j] = (quat_plus - quat_minus) / (2 * FD_STEP)
+        np.testing.assert_allclose(kin.J_ee, fd, rtol=0, atol=1e-6)
+
+
+def test_end_effector_quaternion_is_unit_and_matches_the_rotation(robot, rng):
+    for q in random_configurations(rng, 10):
+        quat = robot.kinematics(q).ee_quat_wxyz
+        assert np.linalg.norm(quat) == pytest.approx(1.0, abs=1e-12)
+        robot.kinematics(q)
+        rotation = robot.data.oMf[robot.ee_frame_id].rotation
+        np.testing.assert_allclose(rotation_matrix_from_quat_wxyz(quat), rotation, atol=1e-12)
+
+
+def test_shoulder_critical_point_is_on_the_base_axis(robot, rng):
+    """The shoulder_link origin lies on the pan axis: it never moves, so its Jacobian is zero."""
+    for q in random_configurations(rng, 3):
+        kin = robot.kinematics(q)
+        np.testing.assert_allclose(kin.points_W[1], [0.0, 0.0, 0.089159], atol=1e-9)
+        np.testing.assert_allclose(kin.J_points[1], 0.0, atol=1e-12)
+
+
+def test_inverse_kinematics_reaches_point_a(robot, exp1_scenario, start_q):
+    task = exp1_scenario.task
+    kin = robot.kinematics(start_q)
+    target_quat = normalized(np.asarray(task.quat_wxyz))
+    assert np.linalg.norm(kin.ee_pos_W - np.asarray(task.start_position_m)) < 1e-8
+    assert rotation_angle_between(kin.ee_quat_wxyz, target_quat) < 1e-8
+    assert np.all(np.abs(start_q) <= np.pi)
+
+
+def test_inverse_kinematics_recovers_a_random_reachable_pose(robot, rng):
+    q_true = rng.uniform(-1.5, 1.5, size=6)
+    kin = robot.kinematics(q_true)
+    q = robot.inverse_kinematics(kin.ee_pos_W, kin.ee_quat_wxyz, q_true + rng.uniform(-0.1, 0.1, size=6))
+    reached = robot.kinematics(q)
+    assert np.linalg.norm(reached.ee_pos_W - kin.ee_pos_W) < 1e-8
+    assert rotation_angle_between(reached.ee_quat_wxyz, kin.ee_quat_wxyz) < 1e-8
+
+
+def test_inverse_kinematics_of_an_unreachable_pose_raises(robot, exp1_scenario):
+    task = exp1_scenario.task
+    with pytest.raises(ModelError, match="out of reach"):
+        robot.inverse_kinematics(np.array([3.0, 0.0, 0.2]), normalized(np.asarray(task.quat_wxyz)), np.asarray(task.ik_seed_rad))
+
+
+def test_unknown_critical_point_frame_lists_the_frames():
+    with pytest.raises(ModelError) as info:
+        RobotModel((CriticalPoint("elbow_of_nowhere"),))
+    message = str(info.value)
+    assert "'elbow_of_nowhere'" in message
+    for frame in ("ee_link", "forearm_link", "wrist_3_link", "base_link"):
+        assert frame in message
+
+
+def test_critical_point_offset_is_expressed_in_its_link_frame(robot, rng):
+    offset = np.array([0.01, -0.02, 0.05])
+    moved = RobotModel((CriticalPoint("forearm_link", tuple(offset)),))
+    for q in random_configurations(rng, 3):
+        robot.kinematics(q)
+        link = robot.data.oMf[robot.model.getFrameId("forearm_link")]
+        np.testing.assert_allclose(moved.kinematics(q).points_W[1], link.translation + link.rotation @ offset, atol=1e-12)
+
+
+# ---- rotations ----
+
+
+def random_unit_quaternions(rng: np.random.Generator, count: int) -> np.ndarray:
+    q = rng.normal(size=(count, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def test_quaternion_reorderings_round_trip(rng):
+    for q in random_unit_quaternions(rng, 20):
+        np.testing.assert_array_equal(quat_wxyz_from_xyzw(quat_xyzw_from_wxyz(q)), q)
+        np.testing.assert_array_equal(quat_xyzw_from_wxyz(q), [q[1], q[2], q[3], q[0]])
+
+
+def test_rotation_matrix_and_quaternion_round_trip(rng):
+    for q in random_unit_quaternions(rng, 200):
+        R = rotation_matrix_from_quat_wxyz(q)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        back = quat_wxyz_from_rotation_matrix(R)
+        assert back[0] >= 0.0
+        np.testing.assert_allclose(back, q if q[0] >= 0 else -q, atol=1e-12)
+
+
+def test_rotation_matrix_of_a_known_quaternion():
+    half = np.pi / 4  # 90 degrees about z
+    R = rotation_matrix_from_quat_wxyz(np.array([np.cos(half), 0.0, 0.0, np.sin(half)]))
+    np.testing.assert_allclose(R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
+
+
+def test_rotation_angle_between_is_sign_blind(rng):
+    for q in random_unit_quaternions(rng, 20):
+        assert rotation_angle_between(q, -q) == 0.0
+        assert rotation_angle_between(q, q) == 0.0
+    axis, angle = np.array([1.0, 2.0, -0.5]), 0.7
+    q0 = random_unit_quaternions(rng, 1)[0]
+    R1 = rotation_about(axis, angle) @ rotation_matrix_from_quat_wxyz(q0)
+    assert rotation_angle_between(q0, quat_wxyz_from_rotation_matrix(R1)) == pytest.approx(angle, abs=1e-9)
+    assert rotation_angle_between(-q0, quat_wxyz_from_rotation_matrix(R1)) == pytest.approx(angle, abs=1e-9)
+
+
+def test_same_hemisphere_picks_the_nearer_sign(rng):
+    for q in random_unit_quaternions(rng, 20):
+        ref = random_unit_quaternions(rng, 1)[0]
+        out = same_hemisphere(q, ref)
+        assert np.dot(out, ref) >= 0
+        assert np.allclose(out, q) or np.allclose(out, -q)
+
+
+def test_normalized_refuses_a_zero_quaternion():
+    with pytest.raises(ValueError, match="no direction"):
+        normalized(np.zeros(4))
+
+
+def test_quat_rate_matrix_matches_finite_differences_of_a_rotation(rng):
+    """dq/dt = G(q) omega for R(t) = exp(t [omega]x) R0, omega in the world frame."""
+    h = 1e-6
+    for q0 in random_unit_quaternions(rng, 20):
+        omega = rng.normal(size=3)
+        R0 = rotation_matrix_from_quat_wxyz(q0)
+        speed = np.linalg.norm(omega)
+        plus = same_hemisphere(quat_wxyz_from_rotation_matrix(rotation_about(omega, speed * h) @ R0), q0)
+        minus = same_hemisphere(quat_wxyz_from_rotation_matrix(rotation_about(omega, -speed * h) @ R0), q0)
+        np.testing.assert_allclose(quat_rate_matrix(q0) @ omega, (plus - minus) / (2 * h), atol=1e-7)
+        # a rate tangent to the unit sphere
+        assert abs(np.dot(q0, quat_rate_matrix(q0) @ omega)) < 1e-12
