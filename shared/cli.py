@@ -103,8 +103,12 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from fasm.sim.paper import reproduce
+    from fasm.errors import ConfigError
+    from fasm.sim.paper import RUNS, reproduce
 
+    unknown = [w for w in args.which if w not in RUNS]
+    if unknown:
+        raise ConfigError(f"unknown experiment(s) {', '.join(unknown)}; choose from {', '.join(RUNS)}")
     reproduce(Path(args.out), args.which, progress_factory=_progress)
     return 0
 
@@ -132,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="run the paper's experiments and write the comparison tables",
                        description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json and "
                        "summary.md in DIR, with one sub-folder of metrics and figures per run.")
-    p.add_argument("which", nargs="*", choices=["exp1", "exp2", "exp3"], default=[], metavar="EXP",
+    p.add_argument("which", nargs="*", default=[], metavar="EXP",
                    help="which experiments: exp1, exp2, exp3 (default all)")
     p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder (default out/paper)")
     p.set_defaults(func=cmd_reproduce)

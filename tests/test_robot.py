@@ -194,3 +194,8 @@ def test_quat_rate_matrix_matches_finite_differences_of_a_rotation(rng):
         np.testing.assert_allclose(quat_rate_matrix(q0) @ omega, (plus - minus) / (2 * h), atol=1e-7)
         # a rate tangent to the unit sphere
         assert abs(np.dot(q0, quat_rate_matrix(q0) @ omega)) < 1e-12
+
+
+def test_point_positions_agree_with_kinematics(robot, rng):
+    for q in random_configurations(rng, 5):
+        np.testing.assert_allclose(robot.point_positions(q), robot.kinematics(q).points_W, atol=1e-12)

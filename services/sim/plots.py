@@ -22,6 +22,7 @@ AXES = ("x", "y", "z")
 QUAT_AXES = ("w", "x", "y", "z")
 NO_OBSTACLE_NOTE = "no obstacle in this scenario"
 MIN_VELOCITY_SPAN_M_S = 0.1  # the velocity panels span at least this much
+MIN_GAMMA_SPAN = 0.05  # and the decay-rate panel at least this much
 VIEW_MARGIN_M = 0.15  # the trajectory views show the obstacle's path only this close to the arm's region
 
 
@@ -106,6 +107,7 @@ def _draw_safety(fig, result: RunResult) -> None:
     ax.set_ylabel("safety function H [m]")
     ax.axhline(0.0, color="k", ls="--", lw=1.0, label="H = 0")
     if tr.H_m.shape[1] == 0:
+        ax.set_ylim(-0.1, 1.0)
         _note(ax)
         return
     H = tr.H_m.min(axis=1)
@@ -133,6 +135,7 @@ def _draw_decay_rates(fig, result: RunResult) -> None:
         ax.plot(tr.t_s, gamma[:, p], lw=2.0 if p == 0 else 1.2, label=rf"$\gamma$, {name}")
     if np.isfinite(gamma).any():
         ax.legend(fontsize=8, ncol=2, loc="best")
+        _min_span(ax, MIN_GAMMA_SPAN)
     else:
         _note(ax, r"no $\gamma$ estimate in this run")
 
@@ -146,9 +149,8 @@ def _draw_obstacle_velocity(fig, result: RunResult) -> None:
     for i, ax in enumerate(axes):
         _time_axis(ax, tr.t_s, label=i == 2)
         ax.set_ylabel(f"$v_{AXES[i]}$ [m/s] (W)")
-        ax.ticklabel_format(axis="y", useOffset=False, style="plain")
         for m in range(n_obstacles):
-            line, = ax.plot(tr.t_s, tr.obstacle_vel_est[:, m, i], lw=1.5, label=f"obstacle {m}: estimate")
+            line, = ax.plot(tr.t_s, tr.obstacle_vel_est[:, m, i], lw=2.5, alpha=0.6, label=f"obstacle {m}: estimate")
             ax.plot(tr.t_s, true_vel[:, m, i], ls="--", lw=1.0, color=line.get_color(), label=f"obstacle {m}: true")
         if n_obstacles:
             _min_span(ax, MIN_VELOCITY_SPAN_M_S)
@@ -159,7 +161,8 @@ def _draw_obstacle_velocity(fig, result: RunResult) -> None:
 
 
 def _min_span(ax, span: float) -> None:
-    """Widen the y range to at least span, so that round-off does not fill a panel."""
+    """Widen the y range to at least span and print plain tick labels, so that round-off does not fill a panel."""
+    ax.ticklabel_format(axis="y", useOffset=False, style="plain")
     lo, hi = ax.get_ylim()
     if hi - lo < span:
         mid = (lo + hi) / 2.0

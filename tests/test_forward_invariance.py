@@ -1,0 +1,75 @@
+"""Forward invariance of the safe set (paper, Theorem 1): start safe, chase a target inside the obstacle, stay safe.
+
+Ideal plant theta_{k+1} = theta_k + ts u_k, exact obstacle estimates (D = [o, v, 0]) with the default observer's r_d,
+so the only approximations left are the controller's: frozen Jacobians and linearised distances.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from fasm.controller.mpc import FasmController, Reference
+from fasm.obstacle import ObstacleEstimate
+from fasm.observer.gpio import GpioGains, gpio_bound
+
+TS = 0.04
+STEPS = 150
+R_D = gpio_bound(GpioGains()).r_d_m
+TOL = 1e-6
+
+unit = st.floats(-1.0, 1.0, allow_nan=False)
+cases = st.fixed_dictionaries(
+    {
+        "dq": st.lists(st.floats(-0.3, 0.3, allow_nan=False), min_size=6, max_size=6),
+        "direction": st.tuples(unit, unit, unit),
+        "gap_m": st.floats(0.005, 0.15),
+        "radius_m": st.floats(0.05, 0.2),
+        "moving": st.booleans(),
+        "velocity": st.tuples(unit, unit, unit),
+        "speed_m_s": st.floats(0.0, 0.05),
+    }
+)
+
+
+def run_case(robot, config, start_q, case, horizon: int) -> None:
+    cfg = dataclasses.replace(config, horizon=horizon)
+    lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
+    q = np.clip(np.asarray(start_q) + np.asarray(case["dq"]), lo, hi)
+    kin = robot.kinematics(q)
+    direction = np.asarray(case["direction"])
+    assume(np.linalg.norm(direction) > 0.1)
+    direction = direction / np.linalg.norm(direction)
+    R_o = case["radius_m"]
+    r_safe = cfg.d_min_m + R_o + R_D
+    # the obstacle centre just outside r_safe of the end effector, along a random direction
+    o0 = kin.ee_pos_W + (r_safe + case["gap_m"]) * direction
+    velocity = np.zeros(3)
+    if case["moving"] and np.linalg.norm(case["velocity"]) > 0.1:
+        velocity = case["speed_m_s"] * np.asarray(case["velocity"]) / np.linalg.norm(case["velocity"])
+    H0 = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe
+    assume(np.all(H0 >= 0.0))  # every barrier point starts outside r_safe
+
+    controller = FasmController(cfg, robot)
+    for k in range(STEPS):
+        t = k * TS
+        o = o0 + t * velocity
+        estimate = ObstacleEstimate(0, t, np.vstack([o, velocity, np.zeros(3)]), TS, R_o, R_D)
+        reference = Reference(o, kin.ee_quat_wxyz)  # chase the obstacle centre: an unsafe target
+        step = controller.step(q, reference, [estimate], t)
+        assert np.all(np.abs(step.u_rad_s) <= cfg.u_max_rad_s)
+        q = q + TS * step.u_rad_s
+        o_next = o0 + (t + TS) * velocity
+        h_true = np.linalg.norm(robot.point_positions(q) - o_next, axis=1) - R_o - cfg.d_min_m
+        assert np.all(h_true >= -TOL), f"step {k + 1}: h = {h_true.min():.6f} m at point {int(h_true.argmin())}"
+
+
+@pytest.mark.parametrize("horizon", [1, 5])
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(case=cases)
+def test_fasm_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, horizon, case):
+    run_case(robot, exp1_scenario.controller, start_q, case, horizon)

@@ -1,0 +1,159 @@
+"""The QP boundary (services/controller/qp.py): known-solution problems, infeasibility and validation."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from fasm.controller.qp import DenseQP, ProxQPSolver, SolverSettings
+from fasm.errors import SolverError
+
+INF = np.inf
+# Known solutions are checked to 1e-6 with a tight residual tolerance: with the default eps_abs = 1e-6 on the
+# residuals, a warm-started solve can stop up to ~1e-5 inside an active bound (ProxQP does not test complementarity).
+TIGHT = SolverSettings(eps_abs=1e-9)
+
+
+def distance_qp(c: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray) -> DenseQP:
+    """min ||z - c||^2 = 1/2 z^T (2I) z - 2 c^T z + const."""
+    n = len(c)
+    return DenseQP(2.0 * np.eye(n), -2.0 * c, C, l, u, l_box, u_box)
+
+
+def test_box_only_gives_the_clipped_point(rng):
+    n, m = 5, 2
+    solver = ProxQPSolver(n, m, TIGHT)
+    for _ in range(5):
+        c = rng.normal(scale=2.0, size=n)
+        lo, hi = -np.ones(n), np.ones(n)
+        qp = distance_qp(c, rng.normal(size=(m, n)), np.full(m, -INF), np.full(m, INF), lo, hi)  # free rows
+        sol = solver.solve(qp)
+        assert sol.found and sol.status == "PROXQP_SOLVED"
+        np.testing.assert_allclose(sol.z, np.clip(c, lo, hi), atol=1e-6)
+        assert sol.max_violation <= 1e-6
+        assert sol.iterations >= 0 and sol.solve_time_ms >= 0
+
+
+def test_default_settings_are_accurate_enough_for_control(rng):
+    """The controller's defaults (eps_abs = 1e-6, warm start): within 1e-4 of the solution, feasible to 1e-6."""
+    n, m = 5, 2
+    solver = ProxQPSolver(n, m)
+    for _ in range(20):
+        c = rng.normal(scale=2.0, size=n)
+        qp = distance_qp(c, rng.normal(size=(m, n)), np.full(m, -INF), np.full(m, INF), -np.ones(n), np.ones(n))
+        sol = solver.solve(qp)
+        assert sol.found
+        np.testing.assert_allclose(sol.z, np.clip(c, -1, 1), atol=1e-4)
+        assert sol.max_violation <= 1e-6
+
+
+def test_active_inequality_gives_the_projection_onto_the_half_space(rng):
+    """min ||z - c||^2 s.t. a^T z >= b with a^T c < b: z = c + (b - a^T c) a / ||a||^2."""
+    n = 4
+    solver = ProxQPSolver(n, 1, TIGHT)
+    for _ in range(5):
+        a = rng.normal(size=n)
+        c = rng.normal(size=n)
+        b = float(a @ c) + rng.uniform(0.5, 2.0)
+        qp = distance_qp(c, a[None, :], np.array([b]), np.array([INF]), np.full(n, -INF), np.full(n, INF))
+        sol = solver.solve(qp)
+        assert sol.found
+        np.testing.assert_allclose(sol.z, c + (b - a @ c) * a / (a @ a), atol=1e-6)
+        assert a @ sol.z == pytest.approx(b, abs=1e-6 * np.linalg.norm(a, 1))
+
+
+def test_inactive_inequality_leaves_the_unconstrained_minimum(rng):
+    n = 3
+    a, c = rng.normal(size=n), rng.normal(size=n)
+    qp = distance_qp(c, a[None, :], np.array([a @ c - 1.0]), np.array([INF]), np.full(n, -10.0), np.full(n, 10.0))
+    sol = ProxQPSolver(n, 1, TIGHT).solve(qp)
+    assert sol.found
+    np.testing.assert_allclose(sol.z, c, atol=1e-6)
+
+
+def test_upper_row_bound_and_box_together():
+    """min ||z - (2, 2)||^2 s.t. z1 + z2 <= 1, z1 <= 0.2: the projection is (0.2, 0.8)."""
+    qp = distance_qp(
+        np.array([2.0, 2.0]), np.array([[1.0, 1.0]]), np.array([-INF]), np.array([1.0]), np.array([-INF, -INF]), np.array([0.2, INF])
+    )
+    sol = ProxQPSolver(2, 1, TIGHT).solve(qp)
+    assert sol.found
+    np.testing.assert_allclose(sol.z, [0.2, 0.8], atol=1e-6)
+
+
+def infeasible_qp() -> DenseQP:
+    """z_0 >= 2 but the box says z_0 <= 1."""
+    n = 3
+    C = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    return DenseQP(np.eye(n), np.zeros(n), C, np.array([2.0, -INF]), np.array([INF, INF]), -np.ones(n), np.ones(n))
+
+
+def test_infeasible_problem_returns_not_found_quickly():
+    solver = ProxQPSolver(3, 2, SolverSettings(max_iter=200))
+    t0 = time.perf_counter()
+    sol = solver.solve(infeasible_qp())
+    elapsed = time.perf_counter() - t0
+    assert not sol.found
+    assert sol.status != "PROXQP_SOLVED" or sol.max_violation > 1e-5
+    assert sol.iterations <= 200
+    assert elapsed < 1.0
+
+
+def test_solver_recovers_after_a_failed_solve(rng):
+    """A failed solve must not poison the next (warm-started) one."""
+    solver = ProxQPSolver(3, 2, TIGHT)
+    assert not solver.solve(infeasible_qp()).found
+    c = np.array([0.3, -2.0, 0.1])
+    qp = distance_qp(c, np.zeros((2, 3)), np.full(2, -INF), np.full(2, INF), -np.ones(3), np.ones(3))
+    sol = solver.solve(qp)
+    assert sol.found
+    np.testing.assert_allclose(sol.z, [0.3, -1.0, 0.1], atol=1e-6)
+
+
+def test_wrong_problem_size_is_refused():
+    solver = ProxQPSolver(3, 2)
+    qp = distance_qp(np.zeros(2), np.zeros((1, 2)), np.zeros(1), np.zeros(1), -np.ones(2), np.ones(2))
+    with pytest.raises(SolverError, match="n=2, m=1.*n=3, m=2"):
+        solver.solve(qp)
+
+
+def valid_qp() -> DenseQP:
+    return distance_qp(np.zeros(3), np.ones((2, 3)), np.full(2, -1.0), np.full(2, 1.0), -np.ones(3), np.ones(3))
+
+
+def test_validate_accepts_a_valid_problem_with_infinite_bounds():
+    qp = valid_qp()
+    qp.validate()
+    DenseQP(qp.H, qp.g, qp.C, np.full(2, -INF), np.full(2, INF), np.full(3, -INF), np.full(3, INF)).validate()
+
+
+@pytest.mark.parametrize(
+    "name, value, expected",
+    [
+        ("g", np.zeros(4), r"QP array g has shape \(4,\), expected \(3,\)"),
+        ("C", np.ones((2, 4)), r"QP array C has shape \(2, 4\), expected \(2, 3\)"),
+        ("u_box", np.ones(2), r"QP array u_box has shape \(2,\), expected \(3,\)"),
+        ("l", np.array([0.0, np.nan]), r"QP array l holds NaN at \[\[1\]\]"),
+        ("H", np.array([[2.0, 0, 0], [0, np.nan, 0], [0, 0, 2.0]]), r"QP array H holds NaN at \[\[1, 1\]\]"),
+    ],
+)
+def test_validate_names_the_bad_array(name, value, expected):
+    fields = {k: getattr(valid_qp(), k) for k in ("H", "g", "C", "l", "u", "l_box", "u_box")}
+    fields[name] = value
+    with pytest.raises(SolverError, match=expected):
+        DenseQP(**fields).validate()
+
+
+def test_validate_refuses_infinite_cost_or_rows():
+    qp = valid_qp()
+    with pytest.raises(SolverError, match="finite"):
+        DenseQP(qp.H, np.array([0.0, INF, 0.0]), qp.C, qp.l, qp.u, qp.l_box, qp.u_box).validate()
+
+
+def test_max_violation_measures_rows_and_box():
+    qp = valid_qp()  # rows: -1 <= z0 + z1 + z2 <= 1, box [-1, 1]
+    assert qp.max_violation(np.zeros(3)) == 0.0
+    assert qp.max_violation(np.array([1.0, 1.0, 0.0])) == pytest.approx(1.0)
+    assert qp.max_violation(np.array([-1.5, 0.0, 0.0])) == pytest.approx(0.5)
