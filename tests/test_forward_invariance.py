@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -21,6 +20,9 @@ TS = 0.04
 STEPS = 150
 R_D = gpio_bound(GpioGains()).r_d_m
 TOL = 1e-6
+# H itself (with r_d) is kept >= 0 only for the linear prediction x + ts J u; the true forward kinematics is curved,
+# so H can dip below zero by a second-order amount (~1e-4 m seen), which r_d (and d_min) absorb.
+LINEARISATION_TOL_M = 1e-3
 
 unit = st.floats(-1.0, 1.0, allow_nan=False)
 cases = st.fixed_dictionaries(
@@ -32,12 +34,14 @@ cases = st.fixed_dictionaries(
         "moving": st.booleans(),
         "velocity": st.tuples(unit, unit, unit),
         "speed_m_s": st.floats(0.0, 0.05),
+        # small P_gamma lets gamma grow, so the arm runs right up to the r_safe boundary: the hardest case
+        "p_gamma": st.sampled_from([1.0, 20.0, 1000.0]),
     }
 )
 
 
 def run_case(robot, config, start_q, case, horizon: int) -> None:
-    cfg = dataclasses.replace(config, horizon=horizon)
+    cfg = dataclasses.replace(config, horizon=horizon, p_gamma=case["p_gamma"])
     lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
     q = np.clip(np.asarray(start_q) + np.asarray(case["dq"]), lo, hi)
     kin = robot.kinematics(q)
@@ -66,10 +70,19 @@ def run_case(robot, config, start_q, case, horizon: int) -> None:
         o_next = o0 + (t + TS) * velocity
         h_true = np.linalg.norm(robot.point_positions(q) - o_next, axis=1) - R_o - cfg.d_min_m
         assert np.all(h_true >= -TOL), f"step {k + 1}: h = {h_true.min():.6f} m at point {int(h_true.argmin())}"
+        assert np.all(h_true - R_D >= -LINEARISATION_TOL_M)
 
 
-@pytest.mark.parametrize("horizon", [1, 5])
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+@SETTINGS
 @given(case=cases)
-def test_fasm_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, horizon, case):
-    run_case(robot, exp1_scenario.controller, start_q, case, horizon)
+def test_fasm_horizon_1_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, case):
+    run_case(robot, exp1_scenario.controller, start_q, case, horizon=1)
+
+
+@SETTINGS
+@given(case=cases)
+def test_fasm_horizon_5_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, case):
+    run_case(robot, exp1_scenario.controller, start_q, case, horizon=5)

@@ -27,17 +27,31 @@ def run_name(scenario: str, kind: str, horizon: int, p_gamma: float | None) -> s
     return f"{scenario}_{kind}_N{horizon}" + (f"_P{p_gamma:g}" if p_gamma is not None else "")
 
 
-def _run_one(job: tuple[str, str, int, float | None, str]) -> dict:
+def run_one(job: tuple[str, str, int, float | None, str | None]) -> dict:
+    """Metrics of one run; with an output folder, also its metrics.json and figures there."""
     scenario_name, kind, horizon, p_gamma, out = job
-    from fasm.sim.plots import write_figures
-
     scenario = with_overrides(load_scenario(scenario_name), controller=kind, horizon=horizon, p_gamma=p_gamma)
     result = run_experiment(scenario)
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
-    write_figures(result, folder)
+    if out is not None:
+        from fasm.sim.plots import write_figures
+
+        folder = Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        write_figures(result, folder)
     return result.metrics
+
+
+def run_many(jobs: list[tuple[str, str, int, float | None, str | None]], progress: Callable[[int, int], None] | None = None) -> list[dict]:
+    """`run_one` over every core, results in the order of `jobs`."""
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        futures = [pool.submit(run_one, job) for job in jobs]
+        results = []
+        for done, future in enumerate(futures, start=1):
+            results.append(future.result())
+            if progress:
+                progress(done, len(futures))
+    return results
 
 
 def _fmt(value, spec: str) -> str:
@@ -86,14 +100,10 @@ def reproduce(out: Path, which: list[str], progress_factory: Callable | None = N
     """Run the chosen experiments over all cores; write per-run folders, summary.json and summary.md."""
     which = which or list(RUNS)
     jobs = [(exp, (s, k, n, p, str(out / exp / run_name(s, k, n, p)))) for exp in which for (s, k, n, p) in RUNS[exp]]
-    report = progress_factory("reproduce") if progress_factory else None
+    metrics = run_many([job for _, job in jobs], progress_factory("reproduce") if progress_factory else None)
     results: dict[str, list[dict]] = {exp: [] for exp in which}
-    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        futures = [(exp, pool.submit(_run_one, job)) for exp, job in jobs]
-        for done, (exp, future) in enumerate(futures, start=1):
-            results[exp].append(future.result())
-            if report:
-                report(done, len(futures))
+    for (exp, _), m in zip(jobs, metrics):
+        results[exp].append(m)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(results, indent=2) + "\n")
     text = summary_markdown(results)
