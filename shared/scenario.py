@@ -166,6 +166,14 @@ def _check_quat(value: tuple[float, ...]) -> None:
         raise ConfigError(f"quat_wxyz={list(value)}: expected a unit quaternion (w, x, y, z), norm {np.linalg.norm(value):.3f}")
 
 
+def _check_observer(scenario: Scenario) -> None:
+    """The observer's gains must give an error bound at the sensor's rate (the GPIO runs at that rate)."""
+    from fasm.observer.gpio import GpioGains, gpio_bound
+
+    o = scenario.observer
+    gpio_bound(GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm))
+
+
 SECTIONS = ("name", "description", "task", "controller", "observer", "plant", "sensor", "obstacles")
 
 
@@ -190,7 +198,7 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
                 raise ConfigError(f"obstacles[{i}].waypoints must be a list of [t_s, x, y, z] rows")
             rows = tuple(coerce(row, tuple[float, ...], f"obstacles[{i}].waypoints[{j}]") for j, row in enumerate(rows))
             obstacles.append(from_table(ObstacleSettings, table, f"obstacles[{i}]", waypoints=rows))
-        return Scenario(
+        scenario = Scenario(
             name=str(data.get("name", Path(source).stem)),
             description=str(data.get("description", "")),
             task=task,
@@ -200,9 +208,11 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
             sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
             obstacles=tuple(obstacles),
         )
+        _check_observer(scenario)
+        return scenario
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from e
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError) as e:  # ObserverError is a ValueError
         raise ConfigError(f"{source}: {e}") from e
 
 

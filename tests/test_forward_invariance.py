@@ -24,15 +24,16 @@ TOL = 1e-6
 # so H can dip below zero by a second-order amount (~1e-4 m seen), which r_d (and d_min) absorb.
 LINEARISATION_TOL_M = 1e-3
 
-unit = st.floats(-1.0, 1.0, allow_nan=False)
+angle = st.floats(0.0, 2 * np.pi)
+elevation = st.floats(-np.pi / 2, np.pi / 2)
 cases = st.fixed_dictionaries(
     {
         "dq": st.lists(st.floats(-0.3, 0.3, allow_nan=False), min_size=6, max_size=6),
-        "direction": st.tuples(unit, unit, unit),
+        "direction": st.tuples(angle, elevation),
         "gap_m": st.floats(0.005, 0.15),
         "radius_m": st.floats(0.05, 0.2),
         "moving": st.booleans(),
-        "velocity": st.tuples(unit, unit, unit),
+        "velocity": st.tuples(angle, elevation),
         "speed_m_s": st.floats(0.0, 0.05),
         # small P_gamma lets gamma grow, so the arm runs right up to the r_safe boundary: the hardest case
         "p_gamma": st.sampled_from([1.0, 20.0, 1000.0]),
@@ -40,21 +41,21 @@ cases = st.fixed_dictionaries(
 )
 
 
+def unit_vector(azimuth: float, elevation: float) -> np.ndarray:
+    return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+
+
 def run_case(robot, config, start_q, case, horizon: int) -> None:
     cfg = dataclasses.replace(config, horizon=horizon, p_gamma=case["p_gamma"])
     lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
     q = np.clip(np.asarray(start_q) + np.asarray(case["dq"]), lo, hi)
     kin = robot.kinematics(q)
-    direction = np.asarray(case["direction"])
-    assume(np.linalg.norm(direction) > 0.1)
-    direction = direction / np.linalg.norm(direction)
+    direction = unit_vector(*case["direction"])
     R_o = case["radius_m"]
     r_safe = cfg.d_min_m + R_o + R_D
     # the obstacle centre just outside r_safe of the end effector, along a random direction
     o0 = kin.ee_pos_W + (r_safe + case["gap_m"]) * direction
-    velocity = np.zeros(3)
-    if case["moving"] and np.linalg.norm(case["velocity"]) > 0.1:
-        velocity = case["speed_m_s"] * np.asarray(case["velocity"]) / np.linalg.norm(case["velocity"])
+    velocity = case["speed_m_s"] * unit_vector(*case["velocity"]) if case["moving"] else np.zeros(3)
     H0 = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe
     assume(np.all(H0 >= 0.0))  # every barrier point starts outside r_safe
 
@@ -73,7 +74,7 @@ def run_case(robot, config, start_q, case, horizon: int) -> None:
         assert np.all(h_true - R_D >= -LINEARISATION_TOL_M)
 
 
-SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+SETTINGS = settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @SETTINGS

@@ -274,6 +274,16 @@ def test_infeasible_step_with_acceleration_limit_slows_down_at_most_that_fast(ro
     np.testing.assert_allclose(u, np.sign(u_prev) * np.maximum(np.abs(u_prev) - accel * TS, 0.0), atol=1e-12)
 
 
+def test_a_nan_estimate_brakes_and_the_next_step_recovers(robot, config, start_q, reference_b):
+    controller = FasmController(config, robot)
+    bad = ObstacleEstimate(0, 0.0, np.array([[np.nan, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]), TS, SMALL_RADIUS, R_D)
+    step = controller.step(start_q, reference_b, [bad], 0.0)
+    assert step.diagnostics.braking
+    np.testing.assert_array_equal(step.u_rad_s, np.zeros(6))
+    recovered = controller.step(start_q, reference_b, [], TS)
+    assert recovered.diagnostics.qp_found and np.any(recovered.u_rad_s != 0)
+
+
 def test_acceleration_limit_holds_on_solved_steps(robot, config, start_q, reference_b):
     accel = 2.0
     controller = FasmController(dataclasses.replace(config, accel_limit_rad_s2=accel), robot)
@@ -366,3 +376,20 @@ def test_horizon_five_also_converges(robot, config, start_q, reference_b):
     assert all(d.qp_found for d in diags)
     assert np.linalg.norm(robot.kinematics(q).ee_pos_W - reference_b.position_W) < 0.2 * e0
     assert np.max(np.abs(commands)) <= U_MAX
+
+
+def test_two_obstacle_slots_and_none(robot, config, start_q, reference_b):
+    kin = robot.kinematics(start_q)
+    two = FasmController(dataclasses.replace(config, max_obstacles=2), robot)
+    near = static_estimate(kin.ee_pos_W + np.array([0.0, -0.25, 0.0]))
+    above = static_estimate(kin.ee_pos_W + np.array([0.0, 0.0, 0.3]))
+    step = two.step(start_q, reference_b, [near, above], 0.0)
+    r_safe = config.d_min_m + SMALL_RADIUS + R_D
+    assert step.diagnostics.qp_found and step.diagnostics.n_obstacles == 2
+    for slot, est in enumerate((near, above)):
+        np.testing.assert_allclose(step.diagnostics.H_m[slot], np.linalg.norm(kin.points_W - est.position_W, axis=1) - r_safe)
+    one = two.step(start_q, reference_b, [near], TS)  # an empty slot stays +inf and costs nothing
+    assert one.diagnostics.qp_found and np.all(np.isinf(one.diagnostics.H_m[1]))
+    none = FasmController(dataclasses.replace(config, max_obstacles=0), robot)
+    step0 = none.step(start_q, reference_b, [], 0.0)
+    assert step0.diagnostics.qp_found and step0.diagnostics.gamma.shape == (0, robot.n_points)

@@ -155,3 +155,26 @@ def test_predict_positions_is_linear_in_time_for_a_velocity_estimate(rng):
     est = ObstacleEstimate(0, 2.0, D, 0.04, 0.1, 0.0)
     t = np.array([2.0, 2.013, 2.5, 3.777])
     np.testing.assert_allclose(predict_positions(est, t), D[0] + (t - 2.0)[:, None] * D[1], atol=1e-12)
+
+
+def test_a_nan_measurement_does_not_poison_the_observer():
+    obs = GpioObserver(0, 0.1, PAPER_GAINS)
+    obs.update(0.0, np.zeros(3))
+    obs.update(0.04, np.zeros(3))
+    try:
+        obs.update(0.08, np.array([np.nan, 0.0, 0.0]))
+    except ObserverError:
+        pass
+    est = obs.update(0.12, np.zeros(3))
+    assert np.all(np.isfinite(est.D))
+
+
+def test_a_repeated_timestamp_does_not_start_the_observer_with_an_absurd_velocity():
+    obs = GpioObserver(0, 0.1, PAPER_GAINS)
+    obs.update(0.0, np.zeros(3))
+    try:
+        obs.update(0.0, np.array([1e-3, 0.0, 0.0]))
+    except ObserverError:
+        pass
+    est = obs.update(0.04, np.zeros(3))
+    assert est is None or np.linalg.norm(est.velocity_W) < 1.0

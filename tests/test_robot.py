@@ -199,3 +199,13 @@ def test_quat_rate_matrix_matches_finite_differences_of_a_rotation(rng):
 def test_point_positions_agree_with_kinematics(robot, rng):
     for q in random_configurations(rng, 5):
         np.testing.assert_allclose(robot.point_positions(q), robot.kinematics(q).points_W, atol=1e-12)
+
+
+@pytest.mark.parametrize("axis", [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (0, 1, -1), (1, 1, 1)])
+def test_half_turns_round_trip(axis):
+    """Rotations by pi (trace -1) take the non-trace branches of Shepperd's method."""
+    R = rotation_about(np.asarray(axis, dtype=float), np.pi)
+    q = quat_wxyz_from_rotation_matrix(R)
+    assert np.linalg.norm(q) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation_matrix_from_quat_wxyz(q), R, atol=1e-12)
+    assert abs(q[0]) < 1e-12

@@ -17,6 +17,7 @@ fixed-gamma CBF MPC fixes gamma to a constant.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple, Sequence
@@ -56,6 +57,13 @@ class MPCConfig:
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("kind", "solver") or value is None:
+                continue
+            values = value if isinstance(value, tuple) else (value,)
+            if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
+                raise ConfigError(f"{f.name}={value!r}: expected {'numbers' if isinstance(value, tuple) else 'a number'}")
         if self.kind not in CONTROLLER_KINDS:
             raise ConfigError(f"controller kind {self.kind!r} is unknown; choose one of {', '.join(CONTROLLER_KINDS)}")
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 50):
@@ -331,8 +339,12 @@ class FasmController:
             if c.accel_limit_rad_s2 is not None:
                 step = c.accel_limit_rad_s2 * c.ts_s
                 u = np.clip(u, self.u_prev - step, self.u_prev + step)
+            # The solver's tolerance must not let a joint creep out of its box: the first step is held inside.
+            box_lo, box_hi = joint_box_bounds(dataclasses.replace(c, horizon=1), q)
+            u = np.clip(u, box_lo / c.ts_s, box_hi / c.ts_s)
             self._u_reference = np.vstack([u_all[1:], u_all[-1:]])
-            gamma = solution.z[lay.n_u :].reshape(lay.max_obstacles, lay.n_points)
+            g_lo, g_hi = self.gamma_bounds()
+            gamma = np.clip(solution.z[lay.n_u :], g_lo, g_hi).reshape(lay.max_obstacles, lay.n_points)
         else:
             u = braking_command(c, self.u_prev)
             self._u_reference = np.repeat(u[None], c.horizon, axis=0)

@@ -93,6 +93,11 @@ class ProxQPSolver:
         if (qp.n, qp.m) != (self.n, self.m):
             raise SolverError(f"QP of size n={qp.n}, m={qp.m} given to a solver built for n={self.n}, m={self.m}")
         t0 = time.perf_counter()
+        try:
+            qp.validate()
+        except SolverError as e:
+            # Bad numbers (a NaN state or estimate) are a failed step, not a crash: the caller brakes.
+            return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {e}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
         arrays = dict(H=qp.H, g=qp.g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
         if not self._initialised:
             self._qp.init(A=None, b=None, **arrays)

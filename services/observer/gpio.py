@@ -114,11 +114,22 @@ class GpioObserver:
         self._alpha = np.asarray(gains.alpha, dtype=float)
         self._xi: np.ndarray | None = None
         self._first: tuple[float, np.ndarray] | None = None
+        self._t_last: float | None = None
         self.t_valid_s: float | None = None
 
     def update(self, t_meas_s: float, o_meas_W: np.ndarray) -> ObstacleEstimate | None:
-        """Consume the measurement taken at `t_meas_s`; return the estimate for t_meas + ts (None until started)."""
+        """Consume the measurement taken at `t_meas_s`; return the estimate for t_meas + ts (None until started).
+
+        A measurement that is not a finite 3-vector, or not newer than the last one, raises ObserverError and
+        leaves the observer as it was."""
         o = np.asarray(o_meas_W, dtype=float)
+        if o.shape != (3,) or not np.isfinite(o).all() or not np.isfinite(t_meas_s):
+            raise ObserverError(f"obstacle {self.obstacle_id}: measurement {o_meas_W!r} at t={t_meas_s} s is not a finite 3-vector [m]")
+        if self._t_last is not None and t_meas_s <= self._t_last:
+            raise ObserverError(
+                f"obstacle {self.obstacle_id}: measurement at t={t_meas_s} s is not newer than the last one at t={self._t_last} s"
+            )
+        self._t_last = t_meas_s
         ts = self.gains.ts_s
         if self._xi is None:
             if self._first is None:
@@ -128,7 +139,7 @@ class GpioObserver:
             xi = np.zeros((self.gains.order, 3))
             xi[0] = o
             if self.gains.order > 1:
-                xi[1] = (o - o0) / max(t_meas_s - t0, 1e-9)
+                xi[1] = (o - o0) / (t_meas_s - t0)
             self._xi = xi
         self._xi = gpio_step(self._xi, o, self._alpha, ts)
         self.t_valid_s = t_meas_s + ts
