@@ -37,10 +37,10 @@ def predict_positions(estimate: ObstacleEstimate, times_s: np.ndarray) -> np.nda
     A^n = sum_j binom(n, j) ts^j S^j (S the shift), extended to real n by the generalised binomial coefficient,
     which equals the paper's matrix power at whole steps.
     """
+    m = len(estimate.D)
     n = (np.asarray(times_s, dtype=float) - estimate.t_s) / estimate.ts_s
-    out = np.repeat(estimate.D[0][None, :], len(n), axis=0)
-    coeff = np.ones_like(n)
-    for j in range(1, len(estimate.D)):
-        coeff = coeff * (n - (j - 1)) / j
-        out += (coeff * estimate.ts_s**j)[:, None] * estimate.D[j][None, :]
-    return out
+    B = np.ones((len(n), m))
+    if m > 1:
+        j = np.arange(1, m)
+        B[:, 1:] = np.cumprod((n[:, None] - (j - 1)) / j, axis=1) * estimate.ts_s**j
+    return B @ estimate.D

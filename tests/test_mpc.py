@@ -14,7 +14,7 @@ from fasm.controller.mpc import (
     Reference,
     braking_command,
     cbf_rows,
-    joint_box_bounds,
+    joint_box_step,
 )
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
@@ -204,10 +204,9 @@ def test_build_refuses_more_obstacles_than_slots(robot, config, start_q, referen
 def test_joint_box_bounds_only_forbid_moving_further_out():
     cfg = MPCConfig(horizon=2)
     q = np.array([0.0, -2.6, 1.0, 0.0, 0.0, 0.1])  # shoulder_lift below -2.5, wrist_3 above 0
-    lo, hi = joint_box_bounds(cfg, q)
-    np.testing.assert_allclose(lo[:6], [-2.5, 0.0, -3.5, -2.5, -2.0, -2.1])
-    np.testing.assert_allclose(hi[:6], [2.5, 5.1, 1.5, 2.5, 2.0, 0.0])
-    np.testing.assert_array_equal(lo[6:], lo[:6])
+    lo, hi = joint_box_step(np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad), q)
+    np.testing.assert_allclose(lo, [-2.5, 0.0, -3.5, -2.5, -2.0, -2.1])
+    np.testing.assert_allclose(hi, [2.5, 5.1, 1.5, 2.5, 2.0, 0.0])
 
 
 def test_braking_command_without_and_with_an_acceleration_limit():
@@ -246,7 +245,9 @@ def test_commands_respect_the_velocity_limit_with_an_obstacle(robot, config, sta
 
 
 def test_infeasible_step_brakes_to_zero(robot, config, start_q, reference_b):
-    controller = FasmController(config, robot)
+    # Inside a 5 m sphere the distance constraint H(x_1) >= 0 cannot be met in one step of 0.6 rad/s.
+    # (FASM's own rows stay feasible there: a tiny gamma only asks H not to fall.)
+    controller = FasmController(dataclasses.replace(config, kind="mpc-dc"), robot)
     controller.reset(np.full(6, 0.3))
     engulfing = static_estimate(robot.kinematics(start_q).ee_pos_W, radius=5.0)
     step = controller.step(start_q, reference_b, [engulfing], 0.0)
@@ -260,7 +261,7 @@ def test_infeasible_step_brakes_to_zero(robot, config, start_q, reference_b):
 
 def test_infeasible_step_with_acceleration_limit_slows_down_at_most_that_fast(robot, config, start_q, reference_b):
     accel = 4.0
-    controller = FasmController(dataclasses.replace(config, accel_limit_rad_s2=accel), robot)
+    controller = FasmController(dataclasses.replace(config, kind="mpc-dc", accel_limit_rad_s2=accel), robot)
     u_prev = np.array([0.5, -0.5, 0.1, -0.1, 0.0, 0.3])
     controller.reset(u_prev)
     engulfing = static_estimate(robot.kinematics(start_q).ee_pos_W, radius=5.0)

@@ -37,7 +37,7 @@ def test_box_only_gives_the_clipped_point(rng):
 
 
 def test_default_settings_are_accurate_enough_for_control(rng):
-    """The controller's defaults (eps_abs = 1e-6, warm start): within 1e-4 of the solution, feasible to 1e-6."""
+    """The controller's defaults (eps_abs = 1e-5, warm start): within 1e-4 of the solution, feasible to eps_abs."""
     n, m = 5, 2
     solver = ProxQPSolver(n, m)
     for _ in range(20):
@@ -46,7 +46,7 @@ def test_default_settings_are_accurate_enough_for_control(rng):
         sol = solver.solve(qp)
         assert sol.found
         np.testing.assert_allclose(sol.z, np.clip(c, -1, 1), atol=1e-4)
-        assert sol.max_violation <= 1e-6
+        assert sol.max_violation <= solver.settings.eps_abs
 
 
 def test_active_inequality_gives_the_projection_onto_the_half_space(rng):

@@ -210,28 +210,29 @@ def cbf_rows(
     J = kin.J_points  # (P, 3, 6)
     cum_u = np.zeros((N + 1, N_JOINTS))
     np.cumsum(u_reference, axis=0, out=cum_u[1:])
-    x_ref = kin.points_W[:, None, :] + ts * (J[:, None, :, :] @ cum_u[None, :, :, None])[..., 0]  # (P, N+1, 3)
+    x_ref = kin.points_W[:, None, :] + ts * np.matmul(cum_u, J.transpose(0, 2, 1))  # (P, N+1, 3)
     diff = x_ref[None] - obstacle_centres[:, None]  # (M, P, N+1, 3)
-    dist = np.sqrt(np.einsum("...k,...k->...", diff, diff))
+    dist = np.sqrt((diff * diff).sum(axis=-1))
     H_ref = dist - r_safe_m[:, None, None]  # (M, P, N+1); exact at stage 0
     # H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe with n the unit normal at the reference: a tangent
     # of the convex norm, so never above it. A point at the centre itself takes the normal +z.
-    d_next = np.maximum(dist[..., 1:], 1e-9)
-    normal = diff[..., 1:, :] / d_next[..., None]
-    normal[dist[..., 1:] <= 1e-9] = (0.0, 0.0, 1.0)
-    a = ts * np.einsum("mpik,pkj->mpij", normal, J)  # (M, P, N, 6)
+    d_next = dist[..., 1:]
+    degenerate = d_next <= 1e-9
+    normal = diff[..., 1:, :] / np.maximum(d_next, 1e-9)[..., None]
+    if degenerate.any():
+        normal[degenerate] = (0.0, 0.0, 1.0)
+    a = ts * np.matmul(normal, J[None])  # (M, P, N, 6)
     C_u = (weights.L[None, None, :, :, None] * a[:, :, :, None, :]).reshape(-1, N_JOINTS * N)
-    offset = np.einsum("mpik,mpik->mpi", normal, kin.points_W[None, :, None, :] - obstacle_centres[:, None, 1:, :])
+    offset = (normal * (kin.points_W[None, :, None, :] - obstacle_centres[:, None, 1:, :])).sum(axis=-1)
     H_prev = H_ref[..., :-1]  # H(x_i) on the reference, i = 0..N-1
     lower = r_safe_m[:, None, None] + H_prev - offset
     return C_u, H_prev, lower, H_ref[..., 0]
 
 
-def joint_box_bounds(config: MPCConfig, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds on ts (u_0 + ... + u_i); a bound already broken only forbids moving further out (SPEC decision 3)."""
-    lo = np.minimum(np.asarray(config.joint_min_rad), q) - q
-    hi = np.maximum(np.asarray(config.joint_max_rad), q) - q
-    return np.tile(lo, config.horizon), np.tile(hi, config.horizon)
+def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds on theta_{i+1} - theta_k [rad]; a bound already broken only forbids moving further out (SPEC
+    decision 3), so the bounds always hold 0."""
+    return np.minimum(joint_min_rad, q) - q, np.maximum(joint_max_rad, q) - q
 
 
 def braking_command(config: MPCConfig, u_prev: np.ndarray) -> np.ndarray:
@@ -253,6 +254,8 @@ class FasmController:
         self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
         self.weights = stage_weights(config.horizon)
         self._templates = self._constant_parts()
+        self._joint_min = np.asarray(config.joint_min_rad, dtype=float)
+        self._joint_max = np.asarray(config.joint_max_rad, dtype=float)
         self._u_reference = np.zeros((config.horizon, N_JOINTS))
         self.u_prev = np.zeros(N_JOINTS)
 
@@ -317,7 +320,9 @@ class FasmController:
             C[np.arange(rows), n_u + np.repeat(np.arange(M * lay.n_points), N)] = c_gamma.reshape(-1)
             lower[:rows] = low.reshape(-1)
         r0 = lay.n_cbf_rows
-        lower[r0 : r0 + n_u], upper[r0 : r0 + n_u] = joint_box_bounds(c, q)
+        box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
+        lower[r0 : r0 + n_u] = np.tile(box_lo, N)
+        upper[r0 : r0 + n_u] = np.tile(box_hi, N)
         if lay.has_accel_rows:
             r1 = r0 + n_u
             lower[r1 : r1 + N_JOINTS] += self.u_prev
@@ -331,17 +336,20 @@ class FasmController:
         q = np.asarray(q, dtype=float)
         kin = self.robot.kinematics(q)
         qp, H_now = self.build(q, kin, reference, obstacles, t_s)
+        box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
         t_built = time.perf_counter()
         solution: QPSolution = self.solver.solve(qp)
         if solution.found:
             u_all = solution.z[: lay.n_u].reshape(c.horizon, N_JOINTS)
-            u = np.clip(u_all[0], -c.u_max_rad_s, c.u_max_rad_s)
+            # Within the solver's tolerance the solution may touch past a bound: hold the command inside U, the
+            # acceleration limit and the joint box.
+            lo = np.maximum(box_lo / c.ts_s, -c.u_max_rad_s)
+            hi = np.minimum(box_hi / c.ts_s, c.u_max_rad_s)
             if c.accel_limit_rad_s2 is not None:
                 step = c.accel_limit_rad_s2 * c.ts_s
-                u = np.clip(u, self.u_prev - step, self.u_prev + step)
-            # The solver's tolerance must not let a joint creep out of its box: the first step is held inside.
-            box_lo, box_hi = joint_box_bounds(dataclasses.replace(c, horizon=1), q)
-            u = np.clip(u, box_lo / c.ts_s, box_hi / c.ts_s)
+                lo = np.maximum(lo, self.u_prev - step)
+                hi = np.minimum(hi, self.u_prev + step)
+            u = np.minimum(np.maximum(u_all[0], lo), hi)
             self._u_reference = np.vstack([u_all[1:], u_all[-1:]])
             g_lo, g_hi = self.gamma_bounds()
             gamma = np.clip(solution.z[lay.n_u :], g_lo, g_hi).reshape(lay.max_obstacles, lay.n_points)

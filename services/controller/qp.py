@@ -71,10 +71,13 @@ class QPSolution:
 
 @dataclass(frozen=True)
 class SolverSettings:
-    eps_abs: float = 1e-6
+    """ProxQP tolerances. 1e-5 (10 um, 1e-5 rad/s) halves the worst solve times against 1e-6 at N = 10 (see
+    docs/BENCHMARKS.md); a solution is used only if no row is broken by more than `feasibility_tol`."""
+
+    eps_abs: float = 1e-5
     eps_rel: float = 0.0
     max_iter: int = 200
-    feasibility_tol: float = 1e-5
+    feasibility_tol: float = 1e-4
 
 
 class ProxQPSolver:

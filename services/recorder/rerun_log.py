@@ -1,0 +1,434 @@
+"""The recorder's rerun side: robot, obstacles and controller diagnostics into an `.rrd` file (all rerun calls of FASM).
+
+Entity tree (timeline `sim_time`, a duration in seconds; rerun adds the wall clock `log_time` itself):
+
+    world                               view coordinates (right-handed, z up), static
+    world/robot/<link>                  collision mesh (static) and pose of the mesh in W
+    world/robot/ee                      end-effector origin (barrier point 0)
+    world/robot/critical_points         critical points 1..P
+    world/ee_path                       end-effector path so far, one strip
+    world/obstacles/<id>                obstacle sphere (radius R_o)
+    world/obstacles/<id>/r_safe         translucent shell of radius d_min + R_o + r_d
+    world/obstacles/<id>/predicted      predicted obstacle path
+    plots/q|qd|u/<joint>                joint angle [rad], velocity [rad/s], command [rad/s]
+    plots/H|gamma/<point>               one series per obstacle slot; points are "ee" then the critical frames
+    plots/timing/solve_ms|step_ms       controller times [ms]
+    plots/latency/<key>                 message latencies [ms]
+    plots/errors/position_m|orientation_rad
+    plots/qp/braking                    1 while the controller brakes, else 0
+    plots/qp/status                     text log: a line whenever the QP status or braking changes
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from fasm.errors import ConfigError, FasmError, ModelError
+from fasm.robot import RobotModel, example_robot_data_dir, ur5_urdf_path
+from fasm.rotations import quat_wxyz_from_rotation_matrix, quat_xyzw_from_wxyz
+
+TIMELINE = "sim_time"
+WORLD = "world"
+ROBOT = "world/robot"
+EE = "world/robot/ee"
+CRITICAL_POINTS = "world/robot/critical_points"
+EE_PATH = "world/ee_path"
+OBSTACLES = "world/obstacles"
+PLOTS = "plots"
+
+_ROBOT_RGBA = (170, 175, 185, 255)
+_EE_RGBA = (230, 40, 40, 255)
+_POINT_RGBA = (40, 110, 230, 255)
+_PATH_RGBA = (40, 180, 90, 255)
+_OBSTACLE_RGBA = (240, 140, 20, 255)
+_SHELL_RGBA = (240, 140, 20, 60)
+_PREDICTED_RGBA = (240, 200, 40, 255)
+
+
+@dataclass(frozen=True)
+class LinkMesh:
+    """A link's collision mesh: the file and its placement in the link frame (the URDF `<collision><origin>`)."""
+
+    link: str
+    mesh_path: Path
+    xyz_link_mesh_m: tuple[float, float, float]
+    rpy_link_mesh_rad: tuple[float, float, float]
+    scale: tuple[float, float, float]
+
+
+def _floats(text: str | None, default: tuple[float, float, float]) -> tuple[float, float, float]:
+    if text is None:
+        return default
+    values = tuple(float(v) for v in text.split())
+    if len(values) != 3:
+        raise ModelError(f"URDF attribute {text!r} has {len(values)} numbers, expected 3")
+    return values  # type: ignore[return-value]
+
+
+def _resolve_mesh(filename: str, urdf_path: Path) -> Path:
+    """File of a URDF mesh: `package://example-robot-data/...` lives in the example-robot-data wheel."""
+    prefix = "package://example-robot-data/"
+    if filename.startswith(prefix):
+        path = example_robot_data_dir().parent / filename[len(prefix) :]
+    elif filename.startswith("package://"):
+        raise ModelError(f"mesh {filename!r} is in an unknown ROS package; only package://example-robot-data/ is known")
+    else:
+        path = urdf_path.parent / filename.removeprefix("file://")
+    if not path.is_file():
+        raise ModelError(f"mesh {filename!r} of {urdf_path} is not a file: looked for {path}")
+    return path
+
+
+def link_meshes(urdf_path: Path | None = None) -> tuple[LinkMesh, ...]:
+    """The collision mesh of every link of the URDF (default: the UR5 of example-robot-data) that has one."""
+    urdf_path = ur5_urdf_path() if urdf_path is None else urdf_path
+    meshes = []
+    for link in ET.parse(urdf_path).getroot().iter("link"):
+        for collision in link.iter("collision"):
+            mesh = collision.find("geometry/mesh")
+            if mesh is None:
+                continue  # primitive shapes (ee_link's 1 cm box) are not drawn
+            origin = collision.find("origin")
+            meshes.append(
+                LinkMesh(
+                    link=link.attrib["name"],
+                    mesh_path=_resolve_mesh(mesh.attrib["filename"], urdf_path),
+                    xyz_link_mesh_m=_floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0)),
+                    rpy_link_mesh_rad=_floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0)),
+                    scale=_floats(mesh.get("scale"), (1.0, 1.0, 1.0)),
+                )
+            )
+    return tuple(meshes)
+
+
+def point_names(robot_model: RobotModel) -> tuple[str, ...]:
+    """Names of the barrier points: "ee", then each critical point's frame (with `_<i>` where a frame repeats)."""
+    frames = [p.frame for p in robot_model.critical_points]
+    return ("ee", *(f if frames.count(f) == 1 else f"{f}_{i}" for i, f in enumerate(frames)))
+
+
+def blueprint() -> rrb.Blueprint:
+    """The opening layout: the 3-D scene on the left, a stack of time series (H, gamma, u, errors, timing) right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="scene", origin=WORLD, contents=f"{WORLD}/**"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="H [m]", origin=f"{PLOTS}/H"),
+                rrb.TimeSeriesView(name="gamma", origin=f"{PLOTS}/gamma"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(name="u [rad/s]", origin=f"{PLOTS}/u"),
+                    rrb.TimeSeriesView(name="q [rad]", origin=f"{PLOTS}/q"),
+                    rrb.TimeSeriesView(name="qd [rad/s]", origin=f"{PLOTS}/qd"),
+                    active_tab=0,
+                ),
+                rrb.TimeSeriesView(name="tracking errors", origin=f"{PLOTS}/errors"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(
+                        name="timing / latency [ms]",
+                        origin=PLOTS,
+                        contents=[f"{PLOTS}/timing/**", f"{PLOTS}/latency/**"],
+                    ),
+                    rrb.TimeSeriesView(name="braking", origin=f"{PLOTS}/qp"),
+                    rrb.TextLogView(name="QP status", origin=f"{PLOTS}/qp"),
+                    active_tab=0,
+                ),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=TIMELINE),
+    )
+
+
+def _path(*parts: object) -> str:
+    """An entity path from parts, each escaped (obstacle ids and latency keys may hold any character)."""
+    return "/".join(rr.escape_entity_path_part(str(p)) for p in parts)
+
+
+def _transform(T_W_mesh: Any, scale: tuple[float, float, float]) -> rr.Transform3D:
+    """A pinocchio SE3 (and the URDF mesh scale) as a rerun transform: translation [m], quaternion x, y, z, w."""
+    quat_xyzw = quat_xyzw_from_wxyz(quat_wxyz_from_rotation_matrix(T_W_mesh.rotation))
+    return rr.Transform3D(
+        translation=T_W_mesh.translation,
+        quaternion=rr.Quaternion(xyzw=quat_xyzw),
+        scale=None if scale == (1.0, 1.0, 1.0) else scale,
+    )
+
+
+def _vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != shape or not np.all(np.isfinite(array)):
+        raise ConfigError(f"{name} must be a finite array of shape {shape}, got shape {array.shape}: {array.tolist()}")
+    return array
+
+
+class RerunRecorder:
+    """Writes one FASM run to an `.rrd` file through its own `rr.RecordingStream`.
+
+    Every `log_*` call stamps its data at `t_s` [s] on the `sim_time` timeline. Methods may be called from several
+    threads (a lock serialises them); `close()` finishes the file, after which logging raises `FasmError`.
+    The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since the last one
+    and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for long runs.
+    A joint state costs about 2 ms (21 rows), so the service should decimate joint states above ~200 Hz.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        robot_model: RobotModel,
+        application_id: str = "fasm",
+        *,
+        point_radius_m: float = 0.02,
+        ee_path_min_step_m: float = 0.005,
+    ) -> None:
+        import pinocchio as pin
+
+        if not point_radius_m > 0.0 or not ee_path_min_step_m >= 0.0:
+            raise ConfigError(
+                f"point_radius_m={point_radius_m} must be > 0 and ee_path_min_step_m={ee_path_min_step_m} >= 0 [m]"
+            )
+        self._pin = pin
+        self.path = Path(path)
+        self._model = robot_model.model
+        self._data = self._model.createData()  # own workspace: leaves the shared RobotModel.data alone
+        self._joint_names = tuple(self._model.names[1:])
+        self._point_frame_ids = tuple(robot_model.point_frame_ids)
+        self.point_names = point_names(robot_model)
+        self._point_radius_m = float(point_radius_m)
+        self._ee_path_min_step_m = float(ee_path_min_step_m)
+        self._ee_path: list[np.ndarray] = []
+        self._shown: set[str] = set()  # optional entities (predictions, shells) currently holding data
+        self._series_slots: dict[str, int] = {}  # H/gamma entity -> number of obstacle slots its series names cover
+        self._last_status: tuple[str, bool] | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+
+        # Link geometry first, so a broken model fails before any file is opened.
+        pin.framesForwardKinematics(self._model, self._data, pin.neutral(self._model))
+        fixed: list[tuple[str, Any, LinkMesh]] = []  # links fixed to W: (entity, T_W_mesh, mesh)
+        self._moving: list[tuple[str, int, Any, LinkMesh]] = []  # moving links: (entity, frame id, T_link_mesh, mesh)
+        meshes = link_meshes()
+        for mesh in meshes:
+            if not self._model.existFrame(mesh.link):
+                raise ModelError(f"URDF link {mesh.link!r} has no frame in the pinocchio model of the UR5")
+            fid = self._model.getFrameId(mesh.link)
+            T_link_mesh = pin.SE3(pin.rpy.rpyToMatrix(*mesh.rpy_link_mesh_rad), np.array(mesh.xyz_link_mesh_m))
+            entity = _path(*ROBOT.split("/"), mesh.link)
+            if self._model.frames[fid].parentJoint == 0:
+                fixed.append((entity, self._data.oMf[fid] * T_link_mesh, mesh))
+            else:
+                self._moving.append((entity, fid, T_link_mesh, mesh))
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = rr.RecordingStream(application_id)
+        self._stream.save(self.path)
+        self._stream.send_blueprint(blueprint(), make_active=True, make_default=True)
+        self._stream.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        for mesh in meshes:
+            entity = _path(*ROBOT.split("/"), mesh.link)
+            asset = rr.Asset3D(path=mesh.mesh_path, media_type=rr.components.MediaType.STL, albedo_factor=_ROBOT_RGBA)
+            self._stream.log(entity, asset, static=True)
+        for entity, T_W_mesh, mesh in fixed:
+            self._stream.log(entity, _transform(T_W_mesh, mesh.scale), static=True)
+        # Styles are static (sent once); each sample then carries positions only.
+        style = rr.Points3D.from_fields(radii=self._point_radius_m, colors=_EE_RGBA, labels=["ee"])
+        self._stream.log(EE, style, static=True)
+        style = rr.Points3D.from_fields(
+            radii=self._point_radius_m, colors=_POINT_RGBA, labels=list(self.point_names[1:]), show_labels=False
+        )
+        self._stream.log(CRITICAL_POINTS, style, static=True)
+        self._stream.log(EE_PATH, rr.LineStrips3D.from_fields(colors=_PATH_RGBA, radii=0.003), static=True)
+
+    # -- context manager ------------------------------------------------------------------------------------------
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # -- logging --------------------------------------------------------------------------------------------------
+
+    def log_joint_state(self, t_s: float, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> None:
+        """Link poses, barrier points, end-effector path and the q [rad], qd [rad/s] series at time t_s [s]."""
+        n = len(self._joint_names)
+        q = _vector("q_rad", q_rad, (n,))
+        qd = _vector("qd_rad_s", qd_rad_s, (n,))
+        with self._lock:
+            self._set_time(t_s)
+            pin, data = self._pin, self._data
+            pin.framesForwardKinematics(self._model, data, q)
+            for entity, fid, T_link_mesh, mesh in self._moving:
+                self._stream.log(entity, _transform(data.oMf[fid] * T_link_mesh, mesh.scale))
+            points_W = np.array([data.oMf[fid].translation for fid in self._point_frame_ids])
+            self._stream.log(EE, rr.Points3D(points_W[:1]))
+            self._stream.log(CRITICAL_POINTS, rr.Points3D(points_W[1:]))
+            ee = points_W[0]
+            if not self._ee_path or float(np.linalg.norm(ee - self._ee_path[-1])) >= self._ee_path_min_step_m:
+                self._ee_path.append(ee)
+                self._stream.log(EE_PATH, rr.LineStrips3D([np.array(self._ee_path)]))
+            for name, value in zip(self._joint_names, q):
+                self._stream.log(_path(PLOTS, "q", name), rr.Scalars(value))
+            for name, value in zip(self._joint_names, qd):
+                self._stream.log(_path(PLOTS, "qd", name), rr.Scalars(value))
+
+    def log_obstacle(
+        self,
+        t_s: float,
+        obstacle_id: int | str,
+        centre_W: np.ndarray,
+        radius_m: float,
+        predicted_W: np.ndarray | None = None,
+        r_d_m: float | None = None,
+        *,
+        d_min_m: float = 0.0,
+    ) -> None:
+        """An obstacle sphere at time t_s [s]; with `r_d_m` [m] also its r_safe = d_min + R_o + r_d shell.
+
+        `predicted_W` (K, 3) [m] is its predicted path. A prediction or shell omitted after being given is cleared.
+        """
+        centre = _vector("centre_W", centre_W, (3,))
+        if not (math.isfinite(radius_m) and radius_m >= 0.0):
+            raise ConfigError(f"radius_m={radius_m} must be a finite radius >= 0 [m]")
+        predicted = None
+        if predicted_W is not None:
+            predicted = np.asarray(predicted_W, dtype=float)
+            if predicted.ndim != 2 or predicted.shape[1] != 3 or not np.all(np.isfinite(predicted)):
+                raise ConfigError(f"predicted_W must be a finite (K, 3) array of positions [m], got {predicted.shape}")
+        if r_d_m is not None and not (math.isfinite(r_d_m) and r_d_m >= 0.0 and d_min_m >= 0.0):
+            raise ConfigError(f"r_d_m={r_d_m} and d_min_m={d_min_m} must be finite distances >= 0 [m]")
+        entity = _path(*OBSTACLES.split("/"), obstacle_id)
+        with self._lock:
+            self._set_time(t_s)
+            self._stream.log(
+                entity,
+                rr.Ellipsoids3D(
+                    centers=[centre],
+                    half_sizes=[[radius_m] * 3],
+                    colors=_OBSTACLE_RGBA,
+                    fill_mode=rr.components.FillMode.Solid,
+                    labels=[str(obstacle_id)],
+                    show_labels=False,
+                ),
+            )
+            shell = f"{entity}/r_safe"
+            if r_d_m is not None:
+                r_safe = d_min_m + radius_m + r_d_m
+                self._stream.log(
+                    shell,
+                    rr.Ellipsoids3D(
+                        centers=[centre],
+                        half_sizes=[[r_safe] * 3],
+                        colors=_SHELL_RGBA,
+                        fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
+                    ),
+                )
+            self._show(shell, r_d_m is not None)
+            path = f"{entity}/predicted"
+            if predicted is not None:
+                self._stream.log(path, rr.LineStrips3D([predicted], colors=_PREDICTED_RGBA, radii=0.002))
+            self._show(path, predicted is not None)
+
+    def log_command(self, t_s: float, u_rad_s: np.ndarray) -> None:
+        """The joint-velocity command u [rad/s] sent at time t_s [s]."""
+        u = _vector("u_rad_s", u_rad_s, (len(self._joint_names),))
+        with self._lock:
+            self._set_time(t_s)
+            for name, value in zip(self._joint_names, u):
+                self._stream.log(_path(PLOTS, "u", name), rr.Scalars(value))
+
+    def log_diagnostics(
+        self,
+        t_s: float,
+        H_m: np.ndarray,
+        gamma: np.ndarray,
+        solve_time_ms: float,
+        step_time_ms: float,
+        qp_status: str,
+        braking: bool,
+        position_error_m: float | None = None,
+        orientation_error_rad: float | None = None,
+    ) -> None:
+        """One controller step: H [m] and gamma, both (M obstacle slots, P barrier points), times [ms], QP outcome.
+
+        Non-finite H (an empty slot is +inf) is logged as NaN, a gap in the plot.
+        """
+        H = np.asarray(H_m, dtype=float)
+        g = np.asarray(gamma, dtype=float)
+        P = len(self.point_names)
+        if H.ndim != 2 or H.shape[1] != P or g.shape != H.shape:
+            raise ConfigError(
+                f"H_m {H.shape} and gamma {g.shape} must both be (M obstacle slots, {P} points: "
+                f"{', '.join(self.point_names)})"
+            )
+        with self._lock:
+            self._set_time(t_s)
+            if H.shape[0] > 0:
+                for name, values in (("H", H), ("gamma", g)):
+                    for p, point in enumerate(self.point_names):
+                        entity = _path(PLOTS, name, point)
+                        self._name_series(entity, values.shape[0])
+                        self._stream.log(entity, rr.Scalars(np.where(np.isfinite(values[:, p]), values[:, p], np.nan)))
+            self._stream.log(f"{PLOTS}/timing/solve_ms", rr.Scalars(float(solve_time_ms)))
+            self._stream.log(f"{PLOTS}/timing/step_ms", rr.Scalars(float(step_time_ms)))
+            self._stream.log(f"{PLOTS}/qp/braking", rr.Scalars(1.0 if braking else 0.0))
+            if position_error_m is not None:
+                self._stream.log(f"{PLOTS}/errors/position_m", rr.Scalars(float(position_error_m)))
+            if orientation_error_rad is not None:
+                self._stream.log(f"{PLOTS}/errors/orientation_rad", rr.Scalars(float(orientation_error_rad)))
+            status = (str(qp_status), bool(braking))
+            if status != self._last_status:
+                self._last_status = status
+                text = f"QP {qp_status}" + (": braking" if braking else "")
+                level = rr.TextLogLevel.WARN if braking else rr.TextLogLevel.INFO
+                self._stream.log(f"{PLOTS}/qp/status", rr.TextLog(text, level=level))
+
+    def log_latency(self, t_s: float, key: str, latency_ms: float) -> None:
+        """Latency [ms] of the message stream `key` at time t_s [s]; a Zenoh key `a/b` becomes `plots/latency/a/b`."""
+        with self._lock:
+            self._set_time(t_s)
+            self._stream.log(_path(PLOTS, "latency", *str(key).split("/")), rr.Scalars(float(latency_ms)))
+
+    def close(self) -> None:
+        """Flush every pending row and close the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._stream.flush()
+            self._stream.disconnect()
+
+    # -- helpers (called with the lock held) ----------------------------------------------------------------------
+
+    def _set_time(self, t_s: float) -> None:
+        if self._closed:
+            raise FasmError(f"the recorder writing {self.path} is closed: create a new RerunRecorder to log more")
+        if not math.isfinite(t_s):
+            raise ConfigError(f"t_s={t_s} must be a finite time [s]")
+        self._stream.set_time(TIMELINE, duration=float(t_s))
+
+    def _show(self, entity: str, present: bool) -> None:
+        """Record whether `entity` holds data now; clear it when it held data and no longer does."""
+        if present:
+            self._shown.add(entity)
+        elif entity in self._shown:
+            self._shown.discard(entity)
+            self._stream.log(entity, rr.Clear(recursive=False))
+
+    def _name_series(self, entity: str, n_slots: int) -> None:
+        """Legend names "obstacle <m>" for the series of a multi-slot entity (static, re-sent when M grows)."""
+        if self._series_slots.get(entity, 0) < n_slots:
+            self._series_slots[entity] = n_slots
+            names = [f"obstacle {m}" for m in range(n_slots)]
+            self._stream.log(entity, rr.SeriesLines(names=names), static=True)
