@@ -55,7 +55,8 @@ def run(tmp_path_factory: pytest.TempPathFactory, robot: RobotModel) -> Run:
     path = tmp_path_factory.mktemp("recorder") / "run.rrd"
     rng = np.random.default_rng(7)
     t = np.arange(K) * DT_S
-    q = Q0_RAD + 0.3 * np.sin(2 * np.pi * t / (K * DT_S))[:, None] * np.array([1.0, 0.5, -0.5, 0.3, 0.3, 0.3])
+    ramp = 0.5 * (1.0 - np.cos(np.pi * t / t[-1]))  # 0 -> 1, smooth at both ends
+    q = Q0_RAD + 0.3 * ramp[:, None] * np.array([1.0, 0.5, -0.5, 0.3, 0.3, 0.3])
     u = rng.normal(size=(K, 6))
     P = robot.n_points
     H = np.stack([0.4 - 0.005 * np.arange(K)[:, None] + 0.01 * np.arange(P), np.full((K, P), np.inf)], axis=1)
@@ -169,9 +170,10 @@ def test_scalar_values_round_trip(back: Readback, run: Run):
     np.testing.assert_array_equal(latency[:, 0], 2.0 + np.arange(0, K, 5))
 
 
-def test_H_and_gamma_have_one_series_per_obstacle_slot_and_empty_slots_are_gaps(back: Readback, run: Run):
-    names = point_names_of(back)
-    for p, name in enumerate(names):
+def test_H_and_gamma_have_one_series_per_obstacle_slot_and_empty_slots_are_gaps(
+    back: Readback, run: Run, robot: RobotModel
+):
+    for p, name in enumerate(point_names(robot)):
         times, H = back.scalars(f"plots/H/{name}")
         np.testing.assert_array_equal(times, ns(run.t_s))
         assert H.shape == (K, 2)
@@ -182,14 +184,10 @@ def test_H_and_gamma_have_one_series_per_obstacle_slot_and_empty_slots_are_gaps(
         assert back.static_value(f"plots/H/{name}", "SeriesLines:names") == ["obstacle 0", "obstacle 1"]
 
 
-def point_names_of(back: Readback) -> list[str]:
-    return [e.removeprefix("plots/H/") for e in back.temporal if e.startswith("plots/H/")]
-
-
 def test_point_names_are_ee_then_the_critical_frames(robot: RobotModel, back: Readback):
     names = point_names(robot)
     assert names == ("ee", *(p.frame for p in robot.critical_points))
-    assert sorted(point_names_of(back)) == sorted(names)
+    assert {e.removeprefix("plots/H/") for e in back.temporal if e.startswith("plots/H/")} == set(names)
 
 
 def test_link_meshes_are_the_seven_collision_stls_at_the_link_origins():
@@ -204,8 +202,8 @@ def test_link_meshes_are_the_seven_collision_stls_at_the_link_origins():
 def test_link_meshes_are_static_assets_with_the_stl_bytes(back: Readback):
     for mesh in link_meshes():
         entity = f"world/robot/{mesh.link}"
-        assert bytes(back.static_value(entity, "Asset3D:blob")) == mesh.mesh_path.read_bytes()
-        assert back.static_value(entity, "Asset3D:media_type") == "model/stl"
+        assert bytes(back.static_value(entity, "Asset3D:blob")[0]) == mesh.mesh_path.read_bytes()
+        assert back.static_value(entity, "Asset3D:media_type") == ["model/stl"]
         assert not back.rows(entity, "Asset3D:blob")[0].size  # never re-sent per sample
 
 
@@ -213,7 +211,8 @@ def test_link_transforms_are_the_pinocchio_frame_placements(back: Readback, run:
     import pinocchio as pin
 
     data = robot.model.createData()
-    np.testing.assert_array_equal(back.static_value("world/robot/base_link", "Transform3D:translation"), [0, 0, 0])
+    np.testing.assert_array_equal(back.static_value("world/robot/base_link", "Transform3D:translation"), [[0, 0, 0]])
+    np.testing.assert_array_equal(back.static_value("world/robot/base_link", "Transform3D:quaternion"), [[0, 0, 0, 1]])
     for link in LINKS[1:]:
         times, translations = back.rows(f"world/robot/{link}", "Transform3D:translation")
         _, quaternions = back.rows(f"world/robot/{link}", "Transform3D:quaternion")
@@ -221,9 +220,9 @@ def test_link_transforms_are_the_pinocchio_frame_placements(back: Readback, run:
         for k in (0, 17, K - 1):
             pin.framesForwardKinematics(robot.model, data, run.q[k])
             oMf = data.oMf[robot.model.getFrameId(link)]
-            np.testing.assert_allclose(translations[k], oMf.translation, atol=1e-6)
-            quat_xyzw = pin.Quaternion(oMf.rotation).coeffs()
-            assert abs(float(np.dot(quaternions[k], quat_xyzw))) == pytest.approx(1.0, abs=1e-6)
+            np.testing.assert_allclose(translations[k][0], oMf.translation, atol=1e-6)
+            quat_xyzw = pin.Quaternion(oMf.rotation).coeffs()  # pinocchio's order is rerun's: x, y, z, w
+            assert abs(float(np.dot(quaternions[k][0], quat_xyzw))) == pytest.approx(1.0, abs=1e-6)
 
 
 def test_barrier_points_are_the_robot_model_positions(back: Readback, run: Run, robot: RobotModel):
@@ -242,13 +241,12 @@ def test_ee_path_grows_by_points_at_least_one_step_apart(back: Readback, run: Ru
     ee_W = np.array([robot.point_positions(q)[0] for q in run.q])
     assert 10 < len(times) <= K
     assert [len(s[0]) for s in strips] == list(range(1, len(times) + 1))  # one row per appended point
-    path = np.array(strips[-1][0])
-    np.testing.assert_allclose(path[0], ee_W[0], atol=1e-6)
-    assert np.all(np.linalg.norm(np.diff(path, axis=0), axis=1) >= MIN_STEP_M - 1e-6)
-    # every path point is one of the logged end-effector positions, in order
-    matches = [int(np.argmin(np.linalg.norm(ee_W - p, axis=1))) for p in path]
-    assert matches == sorted(matches)
-    np.testing.assert_allclose(ee_W[matches], path, atol=1e-6)
+    kept = [ee_W[0]]  # the rule: keep a position once it lies a step away from the last one kept
+    for p in ee_W[1:]:
+        if np.linalg.norm(p - kept[-1]) >= MIN_STEP_M:
+            kept.append(p)
+    np.testing.assert_allclose(np.array(strips[-1][0]), kept, atol=1e-6)
+    np.testing.assert_array_equal(times[0], 0)
 
 
 def test_obstacle_sphere_shell_and_prediction(back: Readback, run: Run):
@@ -296,12 +294,15 @@ def test_blueprint_opens_on_the_scene_and_the_time_series(back: Readback):
 
 def test_bad_shapes_and_a_closed_recorder_raise(tmp_path: Path, robot: RobotModel):
     rec = RerunRecorder(tmp_path / "bad.rrd", robot)
-    with pytest.raises(ConfigError, match=r"H_m \(2, 3\) and gamma \(2, 3\) must both be \(M obstacle slots, 7 points: ee, "):
+    message = r"H_m \(2, 3\) and gamma \(2, 3\) must both be \(M obstacle slots, 7 points: ee, shoulder_link, "
+    with pytest.raises(ConfigError, match=message):
         rec.log_diagnostics(0.0, np.zeros((2, 3)), np.zeros((2, 3)), 1.0, 1.0, "PROXQP_SOLVED", False)
     with pytest.raises(ConfigError, match=r"q_rad must be a finite array of shape \(6,\), got shape \(5,\)"):
         rec.log_joint_state(0.0, np.zeros(5), np.zeros(6))
     with pytest.raises(ConfigError, match=r"t_s=nan must be a finite time \[s\]"):
         rec.log_command(float("nan"), np.zeros(6))
+    with pytest.raises(ConfigError, match=r"entity path parts \['plots', 'latency', 'fasm', ''\] must all be"):
+        rec.log_latency(0.0, "fasm/", 1.0)
     rec.close()
     rec.close()  # idempotent
     with pytest.raises(FasmError, match="is closed: create a new RerunRecorder"):

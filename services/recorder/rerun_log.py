@@ -75,11 +75,11 @@ def _floats(text: str | None, default: tuple[float, float, float]) -> tuple[floa
     return values  # type: ignore[return-value]
 
 
-def _resolve_mesh(filename: str, urdf_path: Path) -> Path:
-    """File of a URDF mesh: `package://example-robot-data/...` lives in the example-robot-data wheel."""
+def _resolve_mesh(filename: str, urdf_path: Path, package_root: Path) -> Path:
+    """File of a URDF mesh: `package://example-robot-data/...` lives under `package_root`, the wheel's share folder."""
     prefix = "package://example-robot-data/"
     if filename.startswith(prefix):
-        path = example_robot_data_dir().parent / filename[len(prefix) :]
+        path = package_root / filename[len(prefix) :]
     elif filename.startswith("package://"):
         raise ModelError(f"mesh {filename!r} is in an unknown ROS package; only package://example-robot-data/ is known")
     else:
@@ -92,6 +92,7 @@ def _resolve_mesh(filename: str, urdf_path: Path) -> Path:
 def link_meshes(urdf_path: Path | None = None) -> tuple[LinkMesh, ...]:
     """The collision mesh of every link of the URDF (default: the UR5 of example-robot-data) that has one."""
     urdf_path = ur5_urdf_path() if urdf_path is None else urdf_path
+    package_root = example_robot_data_dir().parent
     meshes = []
     for link in ET.parse(urdf_path).getroot().iter("link"):
         for collision in link.iter("collision"):
@@ -102,7 +103,7 @@ def link_meshes(urdf_path: Path | None = None) -> tuple[LinkMesh, ...]:
             meshes.append(
                 LinkMesh(
                     link=link.attrib["name"],
-                    mesh_path=_resolve_mesh(mesh.attrib["filename"], urdf_path),
+                    mesh_path=_resolve_mesh(mesh.attrib["filename"], urdf_path, package_root),
                     xyz_link_mesh_m=_floats(None if origin is None else origin.get("xyz"), (0.0, 0.0, 0.0)),
                     rpy_link_mesh_rad=_floats(None if origin is None else origin.get("rpy"), (0.0, 0.0, 0.0)),
                     scale=_floats(mesh.get("scale"), (1.0, 1.0, 1.0)),
@@ -151,7 +152,10 @@ def blueprint() -> rrb.Blueprint:
 
 def _path(*parts: object) -> str:
     """An entity path from parts, each escaped (obstacle ids and latency keys may hold any character)."""
-    return "/".join(rr.escape_entity_path_part(str(p)) for p in parts)
+    texts = [str(p) for p in parts]
+    if not all(texts):
+        raise ConfigError(f"entity path parts {texts} must all be non-empty (an obstacle id or a key like 'a/b')")
+    return "/".join(rr.escape_entity_path_part(t) for t in texts)
 
 
 def _transform(T_W_mesh: Any, scale: tuple[float, float, float]) -> rr.Transform3D:

@@ -1,0 +1,254 @@
+"""Every message of the distributed stack and its binary encoding.
+
+Wire format: two bytes [schema version, message kind] and then the body, a tuple serialised with Zenoh's own
+serialisation (`zenoh.ext.z_serialize`). Why that one: it ships inside eclipse-zenoh (no extra dependency), it is
+typed (decoding checks the layout), and the Rust, C and C++ bindings read the same bytes, so a non-Python node can
+join the stack. Every body starts with the sequence number and the source time [s]. Decoding checks version, kind,
+layout, sizes and finiteness and raises MessageError; services drop and count such messages, never crash.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import ClassVar
+
+import numpy as np
+
+from fasm.errors import FasmError
+
+SCHEMA_VERSION = 1
+N_JOINTS = 6
+
+
+class MessageError(FasmError, ValueError):
+    """A payload that is not a valid message of the expected kind and version."""
+
+
+def _vector(name: str, values, size: int | None) -> np.ndarray:
+    a = np.asarray(values, dtype=float)
+    if a.ndim != 1 or (size is not None and a.size != size):
+        raise MessageError(f"{name} has {a.size} values, expected {size}")
+    if not np.isfinite(a).all():
+        raise MessageError(f"{name} holds a non-finite value: {a.tolist()}")
+    return a
+
+
+_LAYOUTS: dict = {}
+
+
+@dataclass(frozen=True)
+class Message:
+    KIND: ClassVar[int] = 0
+    # field name -> wire type: "u64", "f64", "str", "bool", "vec", or ("vec", size)
+    WIRE: ClassVar[dict] = {}
+
+    def encode(self) -> bytes:
+        from zenoh.ext import UInt64, z_serialize
+
+        body = []
+        for name, wire in self.WIRE.items():
+            value = getattr(self, name)
+            if wire == "vec" or isinstance(wire, tuple):
+                body.append(np.asarray(value, dtype=float).ravel().tolist())
+            elif wire == "u64":
+                body.append(UInt64(int(value)))
+            elif wire == "f64":
+                body.append(float(value))
+            elif wire == "bool":
+                body.append(bool(value))
+            else:
+                body.append(str(value))
+        return bytes([SCHEMA_VERSION, self.KIND]) + z_serialize(tuple(body)).to_bytes()
+
+    @classmethod
+    def decode(cls, payload: bytes):
+        """The message in `payload`, or MessageError naming what is wrong."""
+        from zenoh import ZBytes
+        from zenoh.ext import UInt64, ZDeserializeError, z_deserialize
+
+        if len(payload) < 2:
+            raise MessageError(f"{cls.__name__}: payload of {len(payload)} bytes is too short for a header")
+        if payload[0] != SCHEMA_VERSION:
+            raise MessageError(f"{cls.__name__}: schema version {payload[0]}, expected {SCHEMA_VERSION}")
+        if payload[1] != cls.KIND:
+            raise MessageError(f"{cls.__name__}: message kind {payload[1]}, expected {cls.KIND}")
+        layout = _LAYOUTS.get(cls)
+        if layout is None:
+            types = {"u64": UInt64, "f64": float, "str": str, "bool": bool}
+            layout = _LAYOUTS[cls] = tuple[tuple(list[float] if isinstance(w, tuple) else types.get(w, list[float]) for w in cls.WIRE.values())]
+        try:
+            body = z_deserialize(layout, ZBytes(bytes(payload[2:])))
+        except (ZDeserializeError, ValueError, TypeError) as e:
+            raise MessageError(f"{cls.__name__}: malformed body ({e})") from e
+        values = {}
+        for (name, wire), value in zip(cls.WIRE.items(), body):
+            if wire == "vec" or isinstance(wire, tuple):
+                values[name] = _vector(f"{cls.__name__}.{name}", value, wire[1] if isinstance(wire, tuple) else None)
+            elif wire == "u64":
+                values[name] = int(value)
+            elif wire == "f64":
+                if not np.isfinite(value):
+                    raise MessageError(f"{cls.__name__}.{name} = {value} is not finite")
+                values[name] = float(value)
+            else:
+                values[name] = value
+        msg = cls(**values)
+        msg.check()
+        if len(msg.encode()) != len(payload):
+            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {len(msg.encode())}")
+        return msg
+
+    def check(self) -> None:
+        """Checks beyond the layout (shapes that depend on other fields)."""
+
+
+@dataclass(frozen=True)
+class JointState(Message):
+    """Measured joint angles [rad] and velocities [rad/s] of the arm at t_s (the plant's clock)."""
+
+    KIND: ClassVar[int] = 1
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "q_rad": ("vec", N_JOINTS), "qd_rad_s": ("vec", N_JOINTS)}
+    seq: int
+    t_s: float
+    q_rad: np.ndarray
+    qd_rad_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class JointVelocityCommand(Message):
+    """Joint velocities [rad/s] to apply, computed from the joint state numbered `state_seq`."""
+
+    KIND: ClassVar[int] = 2
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "state_seq": "u64", "u_rad_s": ("vec", N_JOINTS)}
+    seq: int
+    t_s: float
+    state_seq: int
+    u_rad_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class ReferencePose(Message):
+    """Desired end-effector pose in W: position [m] and unit quaternion (w, x, y, z)."""
+
+    KIND: ClassVar[int] = 3
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "position_W": ("vec", 3), "quat_wxyz": ("vec", 4)}
+    seq: int
+    t_s: float
+    position_W: np.ndarray
+    quat_wxyz: np.ndarray
+
+    def check(self) -> None:
+        if not 0.9 < float(np.linalg.norm(self.quat_wxyz)) < 1.1:
+            raise MessageError(f"ReferencePose.quat_wxyz {self.quat_wxyz.tolist()} is not a unit quaternion")
+
+
+@dataclass(frozen=True)
+class ObstacleMeasurement(Message):
+    """A sensed obstacle centre [m] in W, sampled at t_s."""
+
+    KIND: ClassVar[int] = 4
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "radius_m": "f64", "position_W": ("vec", 3)}
+    seq: int
+    t_s: float
+    obstacle_id: int
+    radius_m: float
+    position_W: np.ndarray
+
+    def check(self) -> None:
+        if not self.radius_m > 0:
+            raise MessageError(f"ObstacleMeasurement.radius_m = {self.radius_m}: expected a positive radius")
+
+
+@dataclass(frozen=True)
+class ObstacleEstimateMessage(Message):
+    """The GPIO estimate D = [o, l_1, ..] (m x 3, row-major) valid at t_s, with the error bound r_d [m]."""
+
+    KIND: ClassVar[int] = 5
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "t_meas_s": "f64", "ts_s": "f64",
+                            "radius_m": "f64", "r_d_m": "f64", "D": "vec"}
+    seq: int
+    t_s: float
+    obstacle_id: int
+    t_meas_s: float
+    ts_s: float
+    radius_m: float
+    r_d_m: float
+    D: np.ndarray
+
+    def check(self) -> None:
+        if self.D.size == 0 or self.D.size % 3:
+            raise MessageError(f"ObstacleEstimateMessage.D has {self.D.size} values, expected a multiple of 3")
+        if not (self.ts_s > 0 and self.radius_m > 0 and self.r_d_m >= 0):
+            raise MessageError(f"ObstacleEstimateMessage: ts_s={self.ts_s}, radius_m={self.radius_m}, r_d_m={self.r_d_m} out of range")
+
+    def to_estimate(self):
+        from fasm.obstacle import ObstacleEstimate
+
+        return ObstacleEstimate(self.obstacle_id, self.t_s, self.D.reshape(-1, 3), self.ts_s, self.radius_m, self.r_d_m)
+
+
+@dataclass(frozen=True)
+class ControllerDiagnostics(Message):
+    """One control step: H and gamma per (obstacle slot, point), row-major (n_obstacles x n_points), and more."""
+
+    KIND: ClassVar[int] = 6
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "state_seq": "u64", "n_obstacles": "u64", "n_points": "u64",
+                            "H_m": "vec", "gamma": "vec", "u_rad_s": ("vec", N_JOINTS), "qp_status": "str",
+                            "braking": "bool", "stale": "str", "iterations": "u64", "solve_time_ms": "f64",
+                            "step_time_ms": "f64", "latency_ms": "f64"}
+    seq: int
+    t_s: float
+    state_seq: int
+    n_obstacles: int
+    n_points: int
+    H_m: np.ndarray
+    gamma: np.ndarray
+    u_rad_s: np.ndarray
+    qp_status: str
+    braking: bool
+    stale: str  # "" or the inputs that were too old ("state", "obstacle 0", ...)
+    iterations: int
+    solve_time_ms: float
+    step_time_ms: float
+    latency_ms: float  # state arrival to command publication
+
+    def check(self) -> None:
+        size = self.n_obstacles * self.n_points
+        if self.H_m.size != size or self.gamma.size != size:
+            raise MessageError(f"ControllerDiagnostics: H_m and gamma need {size} values, got {self.H_m.size} and {self.gamma.size}")
+
+
+@dataclass(frozen=True)
+class PlantTruth(Message):
+    """What only the simulator knows: true obstacle centres (M x 3) and the true minimum distances [m] between the
+    robot's collision geometry and each obstacle."""
+
+    KIND: ClassVar[int] = 7
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacles_W": "vec", "radii_m": "vec", "min_distance_m": "vec"}
+    seq: int
+    t_s: float
+    obstacles_W: np.ndarray
+    radii_m: np.ndarray
+    min_distance_m: np.ndarray
+
+    def check(self) -> None:
+        m = self.radii_m.size
+        if self.obstacles_W.size != 3 * m or self.min_distance_m.size != m:
+            raise MessageError(f"PlantTruth: {m} radii need {3 * m} centre values and {m} distances")
+
+
+@dataclass(frozen=True)
+class ServiceStatus(Message):
+    """A service's health: its state and how many messages it dropped, per reason (JSON text)."""
+
+    KIND: ClassVar[int] = 8
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "service": "str", "state": "str", "dropped_json": "str"}
+    seq: int
+    t_s: float
+    service: str
+    state: str
+    dropped_json: str
+
+
+ALL_MESSAGES = (JointState, JointVelocityCommand, ReferencePose, ObstacleMeasurement, ObstacleEstimateMessage,
+                ControllerDiagnostics, PlantTruth, ServiceStatus)
