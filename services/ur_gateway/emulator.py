@@ -857,9 +857,7 @@ class Emulator:
             return ROBOT_MODEL
         if low == "is in remote control":
             return "true"
-        if low == "stop":
-            if self.runtime_state == RUNTIME_STOPPED and self.program is None:
-                return "Failed to execute: stop"
+        if low == "stop":  # ur_rtde's reconnect() sends it after stopScript(): answer "Stopped" when idle too
             self.stop_program()
             return "Stopped"
         if low == "play":
