@@ -1,0 +1,1 @@
+"""The Zenoh router of the stack: authentication and access control for every service."""
