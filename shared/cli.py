@@ -113,6 +113,88 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _keys(args):
+    from fasm.keys import Keys
+
+    return Keys(args.robot)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from fasm.router.node import main
+    from fasm.transport import router_config_path
+
+    return main(Path(args.config) if args.config else router_config_path(), args.listen)
+
+
+def cmd_observer(args: argparse.Namespace) -> int:
+    from fasm.observer.gpio import GpioGains
+    from fasm.observer.node import main
+    from fasm.scenario import load_scenario
+    from fasm.transport import connection_from_args
+
+    sc = load_scenario(args.scenario)
+    gains = GpioGains(tuple(sc.observer.alpha), 1.0 / sc.sensor.rate_hz, sc.observer.eta, sc.observer.delta_cm)
+    return main(connection_from_args(args), _keys(args), gains, sc.observer.use_margin)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    from fasm.controller.node import ControllerNodeSettings, main
+    from fasm.scenario import load_scenario
+    from fasm.sim.experiment import with_overrides
+    from fasm.transport import connection_from_args
+
+    sc = with_overrides(load_scenario(args.scenario), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
+    if not 0 < args.rate_hz <= 500:
+        raise FasmError(f"--rate-hz {args.rate_hz}: expected a rate in (0, 500] Hz")
+    settings = ControllerNodeSettings(args.rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
+    return main(connection_from_args(args), _keys(args), sc, settings)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from fasm.scenario import load_scenario
+    from fasm.sim.node import SimSettings, main
+    from fasm.sim.experiment import with_overrides
+    from fasm.transport import connection_from_args
+
+    sc = with_overrides(load_scenario(args.scenario), delay_s=args.delay_s)
+    wait_for = tuple(n for n in args.wait_for.split(",") if n)
+    return main(connection_from_args(args), _keys(args), sc, SimSettings(args.lockstep, args.command_timeout_s, wait_for))
+
+
+def cmd_recorder(args: argparse.Namespace) -> int:
+    from fasm.recorder.node import main
+    from fasm.scenario import load_scenario
+    from fasm.transport import connection_from_args
+
+    return main(connection_from_args(args), _keys(args), load_scenario(args.scenario), Path(args.out))
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from fasm.stack import UpSettings, up
+
+    out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
+    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip)
+    tty = sys.stderr.isatty()
+
+    def progress(elapsed: float) -> None:
+        line = f"fasm up: running {args.scenario} ({'realtime' if args.realtime else 'lockstep'}), {elapsed:5.1f} s"
+        sys.stderr.write(("\r" + line) if tty else "")
+        sys.stderr.flush()
+
+    t0 = time.perf_counter()
+    metrics = up(settings, progress)
+    if tty:
+        sys.stderr.write("\n")
+    print(summary_text(metrics, time.perf_counter() - t0))
+    lat = metrics.get("state_to_command_latency_ms")
+    if lat:
+        print(f"  state-to-command latency: median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms")
+    if metrics.get("min_geometry_distance_m") is not None:
+        print(f"  closest approach of the real link shapes (MuJoCo): {metrics['min_geometry_distance_m'] * 100:.2f} cm")
+    print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fasm",
@@ -160,6 +242,70 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
     pb.set_defaults(func=cmd_bench)
+
+    from fasm.transport import add_connection_args
+
+    def service(name: str, help_text: str, description: str, user: str | None, scenario: bool = True):
+        sp = sub.add_parser(name, help=help_text, description=description)
+        if scenario:
+            sp.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name or a .toml file")
+        sp.add_argument("--robot", default="ur5", help="robot name in the key expressions (default ur5)")
+        add_connection_args(sp, user)
+        return sp
+
+    p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
+                       description="Start the Zenoh router and every service as separate processes, show progress, "
+                       "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
+                       "(the same metrics as `fasm experiment`), the figures and one log per service.")
+    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="MuJoCo simulator or the UR5 gateway")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", default=True,
+                   help="the sim advances only when the command for its latest state has arrived (default: "
+                   "deterministic, faster than real time)")
+    g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
+    p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("router", help="the Zenoh router with authentication and access control",
+                       description="Open a Zenoh session in router mode from a JSON5 file that zenohd reads unchanged "
+                       "(default: the one shipped in fasm.router, the same as docker-compose.yml mounts).")
+    p.add_argument("--config", metavar="FILE", help="router JSON5 configuration")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="override the listen endpoints")
+    p.set_defaults(func=cmd_router)
+
+    p = service("observer", "the GPIO obstacle observer service", "Obstacle measurements in, one GPIO estimate per "
+                "obstacle out (gains from the scenario's [observer]).", "observer")
+    p.set_defaults(func=cmd_observer)
+
+    p = service("controller", "the FASM controller service", "Joint state, obstacle estimates and the reference in; "
+                "joint-velocity commands and per-step diagnostics out.", "controller")
+    p.add_argument("--controller", choices=CONTROLLERS)
+    p.add_argument("--horizon", type=int, metavar="N")
+    p.add_argument("--p-gamma", type=float, metavar="P")
+    p.add_argument("--rate-hz", type=float, default=500.0, help="most control steps per second of plant time (<= 500)")
+    p.add_argument("--state-max-age-s", type=float, default=0.05, help="brake when no joint state came for this long [s]")
+    p.add_argument("--estimate-max-age-s", type=float, default=0.25, help="brake when an obstacle estimate is older [s]")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="plant time only: no wall-clock staleness check of the state")
+    g.add_argument("--realtime", action="store_true", help="(default)")
+    p.set_defaults(func=cmd_controller)
+
+    p = service("sim", "the MuJoCo UR5 plant service", "The MuJoCo UR5, the scenario's moving obstacles and the "
+                "obstacle sensor; joint state at 500 Hz.", "plant")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="advance only when the command for the latest state came")
+    g.add_argument("--realtime", action="store_true", help="(default) run on the wall clock")
+    p.add_argument("--delay-s", type=float, help="override the scenario's actuation delay [s]")
+    p.add_argument("--command-timeout-s", type=float, default=0.1, help="brake to rest without commands this long [s]")
+    p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
+    p.set_defaults(func=cmd_sim)
+
+    p = service("recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "
+                "when the sim is done, DIR/metrics.json and the figures.", "recorder")
+    p.add_argument("--out", default="out/recording", metavar="DIR")
+    p.set_defaults(func=cmd_recorder)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
                        description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "

@@ -52,11 +52,14 @@ import argparse
 import ipaddress
 import json
 import math
+import os
 import re
 import select
 import socket
 import struct
+import subprocess
 import sys
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -1164,6 +1167,80 @@ class Emulator:
         self.close_listeners()
         if self.control_listener is not None:
             self.control_listener.close()
+
+
+# ------------------------------------------------------------------------------------- driving it from a test
+def send_control(ip: str, command: str, port: int = DEFAULT_CONTROL_PORT, timeout_s: float = 2.0) -> str:
+    """Send one fault-injection command to the emulator at `ip`; return its reply line."""
+    with socket.create_connection((ip, port), timeout=timeout_s) as s:
+        s.sendall((command.strip() + "\n").encode())
+        reply = b""
+        while not reply.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            reply += chunk
+    return reply.decode().strip()
+
+
+class EmulatorProcess:
+    """The emulator as a child process (``with EmulatorProcess("127.0.0.3") as emu: ...``), for tests and demos."""
+
+    def __init__(self, ip: str = "127.0.0.2", frequency: float = 500.0, control_port: int = DEFAULT_CONTROL_PORT,
+                 extra_args: tuple[str, ...] = (), python: str = sys.executable) -> None:
+        self.ip, self.frequency, self.control_port = ip, frequency, control_port
+        self.args = [python, "-m", "fasm.ur_gateway.emulator", "--ip", ip, "--frequency", str(frequency),
+                     "--control-port", str(control_port), *extra_args]
+        self.proc = None
+        self.stderr_path: Path | None = None
+
+    def start(self, timeout_s: float = 10.0) -> "EmulatorProcess":
+        fd, name = tempfile.mkstemp(prefix=f"ur-emulator-{self.ip}-", suffix=".log")
+        self.stderr_path = Path(name)
+        self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=fd, stdin=subprocess.DEVNULL)
+        os.close(fd)
+        deadline = time.monotonic() + timeout_s
+        line = b""
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.05)
+            if ready:
+                line = self.proc.stdout.readline()
+                if line.startswith(b"READY"):
+                    return self
+            if self.proc.poll() is not None:
+                break
+        err = self.stderr_path.read_text(errors="replace")[-2000:]
+        self.stop()
+        raise RuntimeError(f"the UR emulator on {self.ip} did not start within {timeout_s} s: {err or line!r}")
+
+    def control(self, command: str, timeout_s: float = 2.0) -> str:
+        return send_control(self.ip, command, self.control_port, timeout_s)
+
+    def status(self) -> dict:
+        return json.loads(self.control("status"))
+
+    def stop(self, timeout_s: float = 3.0) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            try:
+                self.control("quit", timeout_s=1.0)
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout_s)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self.proc = None
+
+    def __enter__(self) -> "EmulatorProcess":
+        return self.start() if self.proc is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 def build_parser() -> argparse.ArgumentParser:

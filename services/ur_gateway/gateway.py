@@ -761,6 +761,7 @@ class RtdeLink:
         if self._receive is None or not self.is_connected():
             if self._receive is not None and self._lost_at is None:
                 self._lost_at = self.clock()
+                self._last_connect_at = -math.inf  # the first reconnect attempt goes at once
                 self.counters["lost"] += 1
                 what = []
                 try:
@@ -860,17 +861,17 @@ def rotvec_from_rotation_matrix(rotation) -> np.ndarray:
     m = np.asarray(rotation, dtype=float)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
         raise ValueError(f"rotation {rotation!r}: expected a finite 3 x 3 matrix")
-    cos = max(-1.0, min(1.0, (float(np.trace(m)) - 1.0) / 2.0))
-    theta = math.acos(cos)
-    w = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    w = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])  # 2 sin(theta) axis
+    cos = (float(np.trace(m)) - 1.0) / 2.0
+    theta = math.atan2(0.5 * float(np.linalg.norm(w)), cos)  # accurate over all of [0, pi], unlike acos
     if theta < 1e-6:
         return 0.5 * w
     if math.pi - theta > 1e-4:
         return theta / (2.0 * math.sin(theta)) * w
-    # near pi: the axis from the symmetric part, its sign from the (small) antisymmetric part
-    b = (m + np.eye(3)) / 2.0
-    i = int(np.argmax(np.diag(b)))
-    axis = b[:, i] / math.sqrt(max(b[i, i], 1e-300))
+    # near pi: the axis from the symmetric part (k k^T = (sym(R) - cos I) / (1 - cos)), its sign from w
+    kk = ((m + m.T) / 2.0 - cos * np.eye(3)) / (1.0 - cos)
+    i = int(np.argmax(np.diag(kk)))
+    axis = kk[:, i] / math.sqrt(max(kk[i, i], 1e-300))
     if float(np.dot(axis, w)) < 0:
         axis = -axis
     return theta * axis / np.linalg.norm(axis)

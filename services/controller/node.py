@@ -1,0 +1,123 @@
+"""`fasm controller`: joint state, obstacle estimates and the reference in; commands and diagnostics out.
+
+The latest sample of each input wins. A step runs for each new joint state, at most `rate_hz` times a second of
+plant time (up to 500 Hz, independent of the prediction step ts). A state older than `state_max_age_s` of wall time
+(realtime only) or an obstacle estimate older than `estimate_max_age_s` of plant time gives a braking command,
+counted in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import numpy as np
+
+from fasm.controller.mpc import FasmController, Reference, braking_command
+from fasm.keys import Keys
+from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
+from fasm.node import ServiceNode
+from fasm.robot import ur5
+from fasm.scenario import Scenario
+from fasm.transport import Connection
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerNodeSettings:
+    rate_hz: float = 500.0
+    state_max_age_s: float = 0.05
+    estimate_max_age_s: float = 0.25
+    realtime: bool = True
+
+
+def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerNodeSettings) -> int:
+    robot = ur5()
+    config = dataclasses.replace(scenario.controller, max_obstacles=max(1, len(scenario.obstacles)))
+    controller = FasmController(config, robot)
+    with ServiceNode("controller", conn, keys) as node:
+        latest: dict[str, object] = {}
+        estimates: dict[int, ObstacleEstimateMessage] = {}
+        new_state = threading.Event()
+        arrival: dict[int, float] = {}
+
+        def on_state(sample) -> None:
+            msg = node.decode(JointState, sample)
+            if msg is not None:
+                arrival[msg.seq] = time.perf_counter()
+                latest["state"] = msg
+                new_state.set()
+
+        def on_estimate(sample) -> None:
+            msg = node.decode(ObstacleEstimateMessage, sample)
+            if msg is None:
+                return
+            if msg.obstacle_id not in estimates and len(estimates) >= config.max_obstacles:
+                node.count_drop("estimate of an obstacle beyond the controller's slots", f"id {msg.obstacle_id}")
+                return
+            estimates[msg.obstacle_id] = msg
+
+        def on_reference(sample) -> None:
+            msg = node.decode(ReferencePose, sample)
+            if msg is not None:
+                latest["reference"] = msg
+
+        node.session.declare_subscriber(keys.joint_state, on_state)
+        node.session.declare_subscriber(keys.estimate("*"), on_estimate)
+        node.session.declare_subscriber(keys.reference, on_reference)
+        cmd_pub = node.publisher(keys.command, realtime=True)
+        diag_pub = node.publisher(keys.diagnostics)
+        seq = 0
+        t_first: float | None = None
+        t_last_step = -np.inf
+        period = 1.0 / settings.rate_hz
+        counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0}
+        node.announce()
+        node.publish_status("running", force=True)
+        while not node.stop.is_set():
+            fresh = new_state.wait(settings.state_max_age_s if settings.realtime else 0.2)
+            state = latest.get("state")
+            if not fresh:
+                if settings.realtime and state is not None:
+                    # No fresh state: brake on what we sent last, and say why.
+                    u = braking_command(config, controller.u_prev)
+                    controller.reset(u)
+                    seq += 1
+                    counts["stale_state"] += 1
+                    cmd_pub.put(JointVelocityCommand(seq, state.t_s, state.seq, u).encode())
+                node.publish_status("waiting for joint state", **counts)
+                continue
+            new_state.clear()
+            if t_first is None:
+                t_first = state.t_s
+            if state.t_s - t_last_step < period - 1e-9:
+                continue
+            t_last_step = state.t_s
+            ref_msg = latest.get("reference")
+            if ref_msg is not None:
+                reference = Reference(ref_msg.position_W, ref_msg.quat_wxyz)
+            else:
+                reference = Reference(*scenario.task.target_at(state.t_s - t_first))
+            stale = [f"obstacle {i}" for i, e in estimates.items() if state.t_s - e.t_meas_s > settings.estimate_max_age_s]
+            obstacles = [e.to_estimate() for i, e in sorted(estimates.items())]
+            step = controller.step(state.q_rad, reference, obstacles, state.t_s)
+            d = step.diagnostics
+            u = step.u_rad_s
+            if stale:
+                u = braking_command(config, controller.u_prev if not d.braking else u)
+                controller.reset(u)
+                counts["stale_estimate"] += 1
+            seq += 1
+            cmd_pub.put(JointVelocityCommand(seq, state.t_s, state.seq, u).encode())
+            latency_ms = 1e3 * (time.perf_counter() - arrival.pop(state.seq, time.perf_counter()))
+            for old in [k for k in arrival if k < state.seq]:
+                arrival.pop(old, None)
+            counts["steps"] += 1
+            counts["braking"] += int(d.braking or bool(stale))
+            n_obs = len(obstacles)
+            diag_pub.put(ControllerDiagnostics(
+                seq, state.t_s, state.seq, n_obs, robot.n_points, d.H_m[:n_obs].reshape(-1),
+                np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, bool(d.braking or stale),
+                ", ".join(stale), d.iterations, d.solve_time_ms, d.step_time_ms, latency_ms).encode())
+            node.publish_status("running", state.t_s, **counts)
+    return 0

@@ -1,0 +1,137 @@
+"""`fasm recorder`: subscribes to everything; writes the rerun recording, and at the end metrics.json and figures.
+
+Zenoh callbacks only decode and queue (a slow callback would make the router drop samples); one worker thread
+writes the recording, so nothing heard is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from fasm.keys import Keys
+from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, PlantTruth, ServiceStatus
+from fasm.node import ServiceNode
+from fasm.obstacle import predict_positions
+from fasm.robot import ur5
+from fasm.rotations import rotation_angle_between
+from fasm.scenario import Scenario
+from fasm.transport import Connection
+
+STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
+
+
+class _Writer:
+    """Turns messages into rerun calls and keeps what the metrics need."""
+
+    def __init__(self, scenario: Scenario, robot, rec, log) -> None:
+        self.scenario, self.robot, self.rec, self.log = scenario, robot, rec, log
+        self.t0: float | None = None
+        self.t_last_state = -np.inf
+
+    def rel(self, t: float) -> float:
+        return t - (self.t0 if self.t0 is not None else t)
+
+    def handle(self, msg) -> None:
+        sc, rec = self.scenario, self.rec
+        if isinstance(msg, JointState):
+            if self.t0 is None:
+                self.t0 = msg.t_s
+            self.log.states[msg.seq] = msg
+            if msg.t_s - self.t_last_state >= STATE_LOG_PERIOD_S:
+                self.t_last_state = msg.t_s
+                rec.log_joint_state(self.rel(msg.t_s), msg.q_rad, msg.qd_rad_s)
+        elif isinstance(msg, JointVelocityCommand):
+            rec.log_command(self.rel(msg.t_s), msg.u_rad_s)
+        elif isinstance(msg, ControllerDiagnostics):
+            self.log.diagnostics.append(msg)
+            s = self.log.states.get(msg.state_seq)
+            pos_err = rot_err = None
+            if s is not None:
+                kin = self.robot.kinematics(s.q_rad)
+                ref_pos, ref_quat = sc.task.target_at(self.rel(s.t_s))
+                pos_err = float(np.linalg.norm(kin.ee_pos_W - ref_pos))
+                rot_err = rotation_angle_between(kin.ee_quat_wxyz, ref_quat)
+            P = self.robot.n_points
+            if msg.n_obstacles:
+                H = msg.H_m.reshape(msg.n_obstacles, P)
+                g = np.where(msg.gamma < 0, np.nan, msg.gamma).reshape(msg.n_obstacles, P)
+            else:
+                H, g = np.full((1, P), np.inf), np.full((1, P), np.nan)
+            rec.log_diagnostics(self.rel(msg.t_s), H, g, msg.solve_time_ms, msg.step_time_ms, msg.qp_status, msg.braking, pos_err, rot_err)
+            rec.log_latency(self.rel(msg.t_s), "state_to_command", msg.latency_ms)
+        elif isinstance(msg, ObstacleEstimateMessage):
+            self.log.estimates.append(msg)
+            est = msg.to_estimate()
+            times = est.t_s + sc.controller.ts_s * np.arange(sc.controller.horizon + 1)
+            rec.log_obstacle(self.rel(msg.t_s), msg.obstacle_id, est.position_W, msg.radius_m,
+                             predict_positions(est, times), msg.r_d_m, d_min_m=sc.controller.d_min_m)
+        elif isinstance(msg, PlantTruth):
+            self.log.truths.append(msg)
+
+
+def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
+    from fasm.recorder.rerun_log import RerunRecorder
+    from fasm.recorder.stream_metrics import StreamLog, build_result
+
+    robot = ur5()
+    out.mkdir(parents=True, exist_ok=True)
+    log = StreamLog()
+    inbox: queue.Queue = queue.Queue()
+    done = threading.Event()
+    with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot) as rec:
+        writer = _Writer(scenario, robot, rec, log)
+
+        def subscriber(cls):
+            def on_sample(sample) -> None:
+                msg = node.decode(cls, sample)
+                if msg is not None:
+                    inbox.put(msg)
+            return on_sample
+
+        def on_status(sample) -> None:
+            st = node.decode(ServiceStatus, sample)
+            if st is not None and st.service == "sim" and st.state == "done":
+                done.set()
+
+        subs = [node.session.declare_subscriber(key, subscriber(cls)) for key, cls in (
+            (keys.joint_state, JointState), (keys.command, JointVelocityCommand), (keys.diagnostics, ControllerDiagnostics),
+            (keys.estimate("*"), ObstacleEstimateMessage), (keys.truth, PlantTruth))]
+        subs.append(node.session.declare_subscriber(keys.status("sim"), on_status))
+        node.announce()
+        node.publish_status("recording", force=True)
+
+        def drain(block_s: float) -> None:
+            try:
+                msg = inbox.get(timeout=block_s)
+            except queue.Empty:
+                return
+            while True:
+                writer.handle(msg)
+                try:
+                    msg = inbox.get_nowait()
+                except queue.Empty:
+                    return
+
+        while not node.stop.is_set() and not done.is_set():
+            drain(0.1)
+            node.publish_status("recording", states=len(log.states), backlog=inbox.qsize())
+        done.wait(0.5)  # the last messages sent after "done"
+        for sub in subs:
+            sub.undeclare()
+        drain(0.0)
+        try:
+            result = build_result(scenario, robot, log)
+        except ValueError as e:
+            print(f"fasm recorder: {e}", flush=True)
+            return 1
+        (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        from fasm.sim.plots import write_figures
+
+        write_figures(result, out)
+        print(f"fasm recorder: wrote {out / 'recording.rrd'}, {out / 'metrics.json'} and figures", flush=True)
+    return 0

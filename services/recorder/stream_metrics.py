@@ -1,0 +1,92 @@
+"""The distributed run judged like `fasm experiment`: a Trace and the same metrics from the recorded messages."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
+from fasm.robot import RobotModel
+from fasm.scenario import Scenario
+from fasm.sim.experiment import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+
+
+@dataclass
+class StreamLog:
+    """Everything the recorder heard, in arrival order."""
+
+    states: dict[int, JointState] = field(default_factory=dict)
+    diagnostics: list[ControllerDiagnostics] = field(default_factory=list)
+    truths: list[PlantTruth] = field(default_factory=list)
+    estimates: list[ObstacleEstimateMessage] = field(default_factory=list)
+
+
+def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunResult:
+    """One Trace row per controller step (the state it answered); h and the joint box on every state sample."""
+    c = scenario.controller
+    states = sorted(log.states.values(), key=lambda s: s.seq)
+    diags = sorted((d for d in log.diagnostics if d.state_seq in log.states), key=lambda d: d.seq)
+    if not states or not diags:
+        raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
+    t0 = states[0].t_s
+    M, P = len(scenario.obstacles), robot.n_points
+    radii = np.array([o.radius_m for o in scenario.obstacles])
+    lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
+
+    def centres(t: float) -> np.ndarray:
+        return np.array([o.position_at(t) for o in scenario.obstacles]).reshape(M, 3)
+
+    min_h, collided, box = np.inf, False, False
+    for s in states:
+        box |= bool(np.any(s.q_rad < lo - JOINT_BOX_TOL_RAD) or np.any(s.q_rad > hi + JOINT_BOX_TOL_RAD))
+        if M:
+            h = np.linalg.norm(robot.point_positions(s.q_rad)[None] - centres(s.t_s)[:, None], axis=-1) - radii[:, None] - c.d_min_m
+            min_h = min(min_h, float(h.min()))
+            collided |= bool(np.any(h + c.d_min_m < 0))
+    geometry = [float(t.min_distance_m.min()) for t in log.truths if t.min_distance_m.size]
+    collided |= bool(geometry and min(geometry) < 0)
+
+    estimates = sorted(log.estimates, key=lambda e: e.t_s)
+    rows: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel")}
+    for d in diags:
+        s = log.states[d.state_seq]
+        kin = robot.kinematics(s.q_rad)
+        ref_pos, ref_quat = scenario.task.target_at(s.t_s - t0)
+        H = np.full((M, P), np.inf)
+        gamma = np.full((M, P), np.nan)
+        if d.n_obstacles:
+            H[: d.n_obstacles] = d.H_m.reshape(d.n_obstacles, P)
+            g = d.gamma.reshape(d.n_obstacles, P)
+            gamma[: d.n_obstacles] = np.where(g < 0, np.nan, g)
+        est = np.full((M, 3), np.nan)
+        vel = np.full((M, 3), np.nan)
+        for e in estimates:
+            if e.t_s > s.t_s + c.ts_s:
+                break
+            if e.obstacle_id < M:
+                D = e.D.reshape(-1, 3)
+                est[e.obstacle_id], vel[e.obstacle_id] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
+        o = centres(s.t_s)
+        h = np.linalg.norm(kin.points_W[None] - o[:, None], axis=-1) - radii[:, None] - c.d_min_m if M else np.zeros((0, P))
+        for key, value in (("t", s.t_s - t0), ("q", s.q_rad), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
+                           ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", h), ("gamma", gamma), ("obs", o),
+                           ("est", est), ("vel", vel)):
+            rows[key].append(value)
+    a = {k: np.asarray(v) for k, v in rows.items()}
+    K = len(diags)
+    trace = Trace(
+        t_s=a["t"], q_rad=a["q"], u_rad_s=a["u"], ee_pos_W=a["ee"], ee_quat_wxyz=a["quat"], ref_pos_W=a["ref"],
+        ref_quat_wxyz=a["refq"], H_m=a["H"].reshape(K, M, P), h_true_m=a["h"].reshape(K, M, P),
+        gamma=a["gamma"].reshape(K, M, P), obstacle_W=a["obs"].reshape(K, M, 3), obstacle_est_W=a["est"].reshape(K, M, 3),
+        obstacle_vel_est=a["vel"].reshape(K, M, 3), braking=np.array([d.braking for d in diags]),
+        qp_status=[d.qp_status for d in diags], iterations=np.array([d.iterations for d in diags]),
+        solve_time_ms=np.array([d.solve_time_ms for d in diags]), step_time_ms=np.array([d.step_time_ms for d in diags]),
+        min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box,
+    )
+    metrics = compute_metrics(scenario, trace, None)
+    metrics["min_geometry_distance_m"] = min(geometry) if geometry else None
+    latencies = np.array([d.latency_ms for d in diags])
+    metrics["state_to_command_latency_ms"] = {"median": float(np.median(latencies)), "p99": float(np.percentile(latencies, 99)), "max": float(latencies.max())}
+    metrics["states"] = len(states)
+    return RunResult(scenario, trace, metrics, None)

@@ -1,0 +1,139 @@
+"""`fasm up`: the router and every service as separate processes, progress while they run, a clean stop."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from fasm.errors import ConfigError, FasmError
+from fasm.transport import router_config_path
+
+SERVICES = ("recorder", "observer", "controller")
+
+
+def credentials() -> dict[str, str]:
+    """user -> password from the router's dictionary file (the demo identities; change them for a real cell)."""
+    path = router_config_path().parent / "credentials.txt"
+    pairs = (line.split(":", 1) for line in path.read_text().split() if ":" in line)
+    return {user: password for user, password in pairs}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise FasmError(f"the router exited with code {proc.returncode} before listening on port {port}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise FasmError(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s")
+
+
+@dataclass(frozen=True)
+class UpSettings:
+    scenario: str
+    plant: str = "sim"
+    lockstep: bool = True
+    out: Path = Path("out/up")
+    robot_ip: str | None = None
+    port: int | None = None
+    timeout_s: float = 600.0
+
+
+def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
+    """name -> (argv, zenoh user) of every service process."""
+    fasm = [sys.executable, "-m", "fasm.cli"]
+    connect = ["--connect", endpoint]
+    mode = ["--lockstep"] if s.lockstep else ["--realtime"]
+    cmds = {
+        "recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder"),
+        "observer": (fasm + ["observer", s.scenario] + connect, "observer"),
+        "controller": (fasm + ["controller", s.scenario] + mode + connect, "controller"),
+    }
+    if s.plant == "sim":
+        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect, "plant")
+    elif s.plant == "ur":
+        if not s.robot_ip:
+            raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
+        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect, "plant")
+    else:
+        raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
+    return cmds
+
+
+def up(s: UpSettings, progress=None) -> dict:
+    """Run the stack to the end of the scenario; return the recorder's metrics."""
+    s.out.mkdir(parents=True, exist_ok=True)
+    port = s.port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    creds = credentials()
+    logs = {}
+    procs: dict[str, subprocess.Popen] = {}
+
+    def start(name: str, argv: list[str], user: str | None) -> None:
+        env = dict(os.environ)
+        if user is not None:
+            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, creds[user]
+        logs[name] = open(s.out / f"{name}.log", "w")
+        procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT, start_new_session=True)
+
+    interrupted = False
+    try:
+        start("router", [sys.executable, "-m", "fasm.cli", "router", "--listen", endpoint], None)
+        wait_for_port(port, 20.0, procs["router"])
+        commands = service_commands(s, endpoint)
+        for name, (argv, user) in commands.items():
+            start(name, argv, user)
+        plant = "sim" if "sim" in commands else "ur-gateway"
+        t0 = time.monotonic()
+        status = s.out / "sim.log"
+        while procs[plant].poll() is None:
+            for name, p in procs.items():
+                if name != plant and p.poll() is not None and name != "recorder":
+                    raise FasmError(f"the {name} service exited with code {p.returncode}; see {s.out / (name + '.log')}")
+            if time.monotonic() - t0 > s.timeout_s:
+                raise FasmError(f"the run did not finish within {s.timeout_s} s; see the logs in {s.out}")
+            if progress is not None:
+                progress(time.monotonic() - t0)
+            time.sleep(0.2)
+        if procs[plant].returncode != 0:
+            raise FasmError(f"the {plant} exited with code {procs[plant].returncode}; see {status}")
+        try:
+            procs["recorder"].wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            pass
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for name in reversed(list(procs)):
+            p = procs[name]
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for name, p in procs.items():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs.values():
+            f.close()
+    if interrupted:
+        raise KeyboardInterrupt
+    metrics_file = s.out / "metrics.json"
+    if not metrics_file.is_file():
+        raise FasmError(f"the recorder wrote no metrics; see {s.out / 'recorder.log'}")
+    return json.loads(metrics_file.read_text())
