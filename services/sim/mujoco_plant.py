@@ -182,6 +182,10 @@ class MujocoPlant:
         self._t_command_s = t
         return True
 
+    def hold(self) -> None:
+        """Brake to rest now, as when the watchdog fires (the controller is gone); a fresh command lifts it."""
+        self._t_command_s = None
+
     def reset(self, q_rad: np.ndarray) -> None:
         """Place the arm at rest at q_rad [rad] and forget the command (the watchdog holds it); time goes on."""
         q = np.asarray(q_rad, dtype=float)

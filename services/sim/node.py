@@ -74,6 +74,19 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
         def plant_time() -> float:
             return plant.t_s
 
+        hold = threading.Event()
+
+        def on_controller_token(sample) -> None:
+            # A dead controller is seen in milliseconds through its liveliness token: brake without waiting for
+            # the command timeout. A restarted controller's first command resumes motion.
+            if str(sample.kind).endswith("DELETE"):
+                with answered:
+                    pending.clear()
+                    hold.set()
+                print(f"fasm sim: the controller is gone at t={plant.t_s:.3f} s; braking", flush=True)
+
+        node.session.liveliness().declare_subscriber(keys.alive("controller"), on_controller_token)
+
         node.session.declare_subscriber(keys.command, on_command)
         if settings.lockstep and scenario.obstacles:
             node.session.declare_subscriber(keys.estimate("*"), on_estimate)
@@ -113,6 +126,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
 
         def advance() -> None:
             with answered:
+                if hold.is_set():
+                    hold.clear()
+                    plant.hold()
                 while pending and pending[0][0] <= plant.t_s + 0.5 * STEP_S:
                     plant.command(plant.t_s, pending.popleft()[1])
             plant.step()

@@ -36,7 +36,6 @@ import logging
 import math
 import socket
 import struct
-import sys
 import threading
 import time
 from collections import Counter, deque
