@@ -82,6 +82,11 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "stack":
+        from fasm.stack import bench_stack
+
+        print(json.dumps(bench_stack(args.scenario, args.seconds, Path(args.out)), indent=2))
+        return 0
     from fasm.sim.bench import bench_controller
 
     print(json.dumps(bench_controller(args.scenario, args.horizon, args.controller, args.repeat), indent=2))
@@ -158,7 +163,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     sc = with_overrides(load_scenario(args.scenario), delay_s=args.delay_s)
     wait_for = tuple(n for n in args.wait_for.split(",") if n)
-    return main(connection_from_args(args), _keys(args), sc, SimSettings(args.lockstep, args.command_timeout_s, wait_for))
+    settings = SimSettings(args.lockstep, args.command_timeout_s, wait_for, duration_s=args.duration_s)
+    return main(connection_from_args(args), _keys(args), sc, settings)
 
 
 def cmd_recorder(args: argparse.Namespace) -> int:
@@ -242,6 +248,14 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
     pb.set_defaults(func=cmd_bench)
+    pb = bench_sub.add_parser("stack", help="the realtime stack at 500 Hz: state-to-command latency, missed deadlines",
+                              description="Router, observer, controller and the MuJoCo sim as processes, the sim on the "
+                              "wall clock publishing joint state at 500 Hz; the sim times each state to the command "
+                              "that answers it and counts states left unanswered when the next one is due.")
+    pb.add_argument("--seconds", type=float, default=60.0)
+    pb.add_argument("--scenario", default="exp1-large-fast")
+    pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
+    pb.set_defaults(func=cmd_bench)
 
     from fasm.transport import add_connection_args
 
@@ -300,6 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delay-s", type=float, help="override the scenario's actuation delay [s]")
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="brake to rest without commands this long [s]")
     p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
+    p.add_argument("--duration-s", type=float, help="run this long instead of the scenario's task duration [s]")
     p.set_defaults(func=cmd_sim)
 
     p = service("recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "

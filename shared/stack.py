@@ -137,3 +137,51 @@ def up(s: UpSettings, progress=None) -> dict:
     if not metrics_file.is_file():
         raise FasmError(f"the recorder wrote no metrics; see {s.out / 'recorder.log'}")
     return json.loads(metrics_file.read_text())
+
+
+def bench_stack(scenario: str, seconds: float, out: Path) -> dict:
+    """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
+    out.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    creds = credentials()
+    fasm = [sys.executable, "-m", "fasm.cli"]
+    procs: list[subprocess.Popen] = []
+    files = []
+
+    def start(name: str, argv: list[str], user: str | None) -> subprocess.Popen:
+        env = dict(os.environ)
+        if user:
+            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, creds[user]
+        f = open(out / f"{name}.log", "w")
+        files.append(f)
+        p = subprocess.Popen(argv, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        procs.append(p)
+        return p
+
+    try:
+        router = start("router", fasm + ["router", "--listen", endpoint], None)
+        wait_for_port(port, 20.0, router)
+        connect = ["--connect", endpoint]
+        start("observer", fasm + ["observer", scenario] + connect, "observer")
+        start("controller", fasm + ["controller", scenario, "--realtime", "--rate-hz", "500"] + connect, "controller")
+        sim = start("sim", fasm + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
+                                   "--wait-for", "controller,observer"] + connect, "plant")
+        sim.wait(timeout=seconds + 120)
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in files:
+            f.close()
+    lines = [l for l in (out / "sim.log").read_text().splitlines() if l.startswith("fasm sim: report ")]
+    if not lines:
+        raise FasmError(f"the sim wrote no report; see {out / 'sim.log'}")
+    report = json.loads(lines[-1][len("fasm sim: report "):])
+    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "cpus": os.cpu_count()})
+    return report

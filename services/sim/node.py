@@ -9,6 +9,7 @@ deterministic and faster than real time. Without commands for `command_timeout_s
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections import deque
@@ -36,6 +37,7 @@ class SimSettings:
     wait_for: tuple[str, ...] = ("controller", "observer")
     start_timeout_s: float = 30.0
     command_wait_s: float = 10.0  # lockstep: give up when the controller is silent that long
+    duration_s: float | None = None  # None: the scenario's task duration
 
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings) -> int:
@@ -48,17 +50,24 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
     sensor = ObstacleSensor(scenario.sensor, scenario.obstacles)
     delay_s = scenario.plant.delay_s
     ts = scenario.controller.ts_s
-    duration_s = scenario.task.duration_s
+    duration_s = settings.duration_s or scenario.task.duration_s
     with ServiceNode("sim", conn, keys) as node:
         pending: deque[tuple[float, np.ndarray]] = deque()
         answered = threading.Condition()
         last_answer = {"state_seq": -1}
         estimated: dict[int, float] = {}  # obstacle id -> newest measurement time the observer answered
 
+        sent_at: dict[int, float] = {}  # state seq -> perf_counter when published (realtime latency)
+        latencies_ms: list[float] = []
+        missed = {"deadlines": 0}
+
         def on_command(sample) -> None:
             msg = node.decode(JointVelocityCommand, sample)
             if msg is None:
                 return
+            t_sent = sent_at.pop(msg.state_seq, None)
+            if t_sent is not None:
+                latencies_ms.append(1e3 * (time.perf_counter() - t_sent))
             with answered:
                 pending.append((plant_time() + delay_s, msg.u_rad_s))
                 last_answer["state_seq"] = max(last_answer["state_seq"], msg.state_seq)
@@ -114,7 +123,12 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             return all(len(times) < 2 or estimated.get(i, -np.inf) >= times[-1] - 1e-9 for i, times in sent.items())
 
         def publish_state() -> int:
+            if not settings.lockstep and seq["state"] and last_answer["state_seq"] < seq["state"]:
+                missed["deadlines"] += 1  # the previous state got no command before this one
             seq["state"] += 1
+            sent_at[seq["state"]] = time.perf_counter()
+            if len(sent_at) > 1000:
+                sent_at.pop(min(sent_at))
             state_pub.put(JointState(seq["state"], plant.t_s, plant.q, plant.qd).encode())
             return seq["state"]
 
@@ -171,6 +185,11 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             node.publish_status("running", plant.t_s, progress=(k + 1) / n_steps, braking=bool(plant.braking))
         publish_truth()
         publish_state()
-        node.publish_status("done", plant.t_s, force=True, progress=1.0, wall_s=time.perf_counter() - wall0)
+        report = {"states": seq["state"], "commands_matched": len(latencies_ms), "missed_deadlines": missed["deadlines"]}
+        if latencies_ms:
+            lat = np.array(latencies_ms)
+            report["state_to_command_ms"] = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        node.publish_status("done", plant.t_s, force=True, progress=1.0, wall_s=time.perf_counter() - wall0, **report)
         print(f"fasm sim: done, {plant.t_s:.2f} s simulated in {time.perf_counter() - wall0:.1f} s", flush=True)
+        print("fasm sim: report " + json.dumps(report), flush=True)
     return 0
