@@ -34,6 +34,7 @@ def _vector(name: str, values, size: int | None) -> np.ndarray:
 
 
 _LAYOUTS: dict = {}
+_FIXED_SIZES: dict = {}  # message class -> encoded size, for classes whose every field has a fixed size
 
 
 @dataclass(frozen=True)
@@ -94,8 +95,14 @@ class Message:
                 values[name] = value
         msg = cls(**values)
         msg.check()
-        if len(msg.encode()) != len(payload):
-            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {len(msg.encode())}")
+        # The decoder ignores bytes after the body: a payload must be exactly as long as its message's encoding.
+        size = _FIXED_SIZES.get(cls)
+        if size is None:
+            size = len(msg.encode())
+            if all(isinstance(w, tuple) or w in ("u64", "f64", "bool") for w in cls.WIRE.values()):
+                _FIXED_SIZES[cls] = size
+        if size != len(payload):
+            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {size}")
         return msg
 
     def check(self) -> None:

@@ -404,7 +404,8 @@ def test_slow_and_skip_faults(emu):
     """, emu)
     assert out["normal"] > 50  # ~100 packages in 0.2 s at 500 Hz (the reader samples at ~2 kHz)
     gaps = [b - a for a, b in zip(out["slow"], out["slow"][1:])]
-    assert 3 <= len(out["slow"]) <= 9 and all(g == pytest.approx(0.05, abs=1e-6) for g in gaps[1:])
+    # the first value or two are packages sent before `slow` took effect; then one package every 0.05 s
+    assert 4 <= len(out["slow"]) <= 10 and all(g == pytest.approx(0.05, abs=1e-6) for g in gaps[2:])
     # 100 packages skipped: one gap of 0.2 s of robot time, 2 ms steps otherwise
     gaps = [b - a for a, b in zip(out["skipped"], out["skipped"][1:])]
     assert math.isclose(max(gaps), 0.2, abs_tol=0.01)
