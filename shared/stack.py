@@ -139,7 +139,7 @@ def up(s: UpSettings, progress=None) -> dict:
     return json.loads(metrics_file.read_text())
 
 
-def bench_stack(scenario: str, seconds: float, out: Path) -> dict:
+def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0) -> dict:
     """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
     out.mkdir(parents=True, exist_ok=True)
     port = free_port()
@@ -164,7 +164,7 @@ def bench_stack(scenario: str, seconds: float, out: Path) -> dict:
         wait_for_port(port, 20.0, router)
         connect = ["--connect", endpoint]
         start("observer", fasm + ["observer", scenario] + connect, "observer")
-        start("controller", fasm + ["controller", scenario, "--realtime", "--rate-hz", "500"] + connect, "controller")
+        start("controller", fasm + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect, "controller")
         sim = start("sim", fasm + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
                                    "--wait-for", "controller,observer"] + connect, "plant")
         sim.wait(timeout=seconds + 120)

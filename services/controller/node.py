@@ -100,11 +100,12 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 reference = Reference(*scenario.task.target_at(state.t_s - t_first))
             stale = [f"obstacle {i}" for i, e in estimates.items() if state.t_s - e.t_meas_s > settings.estimate_max_age_s]
             obstacles = [e.to_estimate() for i, e in sorted(estimates.items())]
+            u_sent = controller.u_prev.copy()
             step = controller.step(state.q_rad, reference, obstacles, state.t_s)
             d = step.diagnostics
             u = step.u_rad_s
             if stale:
-                u = braking_command(config, controller.u_prev if not d.braking else u)
+                u = braking_command(config, u_sent)
                 controller.reset(u)
                 counts["stale_estimate"] += 1
             seq += 1
