@@ -254,6 +254,9 @@ class FasmController:
         self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
         self.weights = stage_weights(config.horizon)
         self._templates = self._constant_parts()
+        rows = self.layout.n_cbf_rows
+        # Row (m, p, i) of the CBF block holds gamma[m, p] in column n_u + m P + p.
+        self._gamma_entries = (np.arange(rows), self.layout.n_u + np.repeat(np.arange(rows // max(config.horizon, 1)), config.horizon))
         self._joint_min = np.asarray(config.joint_min_rad, dtype=float)
         self._joint_max = np.asarray(config.joint_max_rad, dtype=float)
         self._u_reference = np.zeros((config.horizon, N_JOINTS))
@@ -317,7 +320,7 @@ class FasmController:
             C_u, c_gamma, low, H_now[:M] = cbf_rows(c, self.weights, kin, self._u_reference, centres, r_safe)
             rows = M * lay.n_points * N
             C[:rows, :n_u] = C_u
-            C[np.arange(rows), n_u + np.repeat(np.arange(M * lay.n_points), N)] = c_gamma.reshape(-1)
+            C[self._gamma_entries[0][:rows], self._gamma_entries[1][:rows]] = c_gamma.reshape(-1)
             lower[:rows] = low.reshape(-1)
         r0 = lay.n_cbf_rows
         box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
