@@ -124,10 +124,10 @@ def test_rtde_wire_protocol(emu):
             if ptype == ord("U"):
                 assert body[0] == 1 and len(body) == 1 + 8 + 48 + 4 + 4
                 stamps.append(struct.unpack_from(">d", body, 1)[0])
-        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
-        # 500 Hz of robot time (fewer only when the emulator, starved of CPU, skips to the latest package)
-        assert 400 < rate <= 500.5, f"output packages at {rate:.0f} Hz of robot time, expected 500"
-        assert all(b > a for a, b in zip(stamps, stamps[1:]))
+        # one package per 2 ms robot period; a CPU-starved emulator skips to the latest (as a loaded controller)
+        steps = [(b - a) / 0.002 for a, b in zip(stamps, stamps[1:])]
+        assert all(s_ >= 0.999 and abs(s_ - round(s_)) < 1e-3 for s_ in steps)
+        assert len(stamps) > 30 and sorted(steps)[len(steps) // 4] == pytest.approx(1.0)
         assert 0.15 < stamps[-1] - stamps[0] < 0.45  # robot time runs at wall-clock pace
         # an input data package lands in the input registers
         s.sendall(struct.pack(">HBBid", 3 + 1 + 12, ord("U"), 1, 0, 0.25))
@@ -317,9 +317,9 @@ def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
         ctl("drop")
         t = time.monotonic()
-        while link.is_connected() and time.monotonic() - t < 2.0:
+        while (link.is_connected() or link.receive.isConnected()) and time.monotonic() - t < 2.0:
             time.sleep(0.005)
-        down_after = time.monotonic() - t
+        down_after = time.monotonic() - t  # both interfaces report the loss
         receive_connected = link.receive.isConnected()
         for _ in range(5):
             link.supervise_once(); time.sleep(0.1)
@@ -402,11 +402,11 @@ def test_slow_and_skip_faults(emu):
         skipped = distinct(0.4)
         print(json.dumps({"normal": len(normal), "slow": slow, "skipped": skipped}))
     """, emu)
-    assert out["normal"] > 50  # ~100 packages in 0.2 s at 500 Hz (the reader samples at ~2 kHz)
+    assert out["normal"] > 20  # ~100 packages in 0.2 s at 500 Hz (fewer on a CPU-starved machine)
     gaps = [b - a for a, b in zip(out["slow"], out["slow"][1:])]
     # the first value or two are packages sent before `slow` took effect; then one package every 0.05 s
-    assert 4 <= len(out["slow"]) <= 10 and all(g == pytest.approx(0.05, abs=1e-6) for g in gaps[2:])
+    assert 4 <= len(out["slow"]) <= 10 and all(g == pytest.approx(0.05, abs=0.01) for g in gaps[2:])
     # 100 packages skipped: one gap of 0.2 s of robot time, 2 ms steps otherwise
     gaps = [b - a for a, b in zip(out["skipped"], out["skipped"][1:])]
-    assert math.isclose(max(gaps), 0.2, abs_tol=0.01)
-    assert sorted(gaps)[len(gaps) // 2] == pytest.approx(0.002, abs=1e-6)
+    assert 0.199 < max(gaps) < 0.25  # (more when the emulator, starved of CPU, skips to the latest package)
+    assert min(gaps) == pytest.approx(0.002, abs=1e-6)

@@ -32,7 +32,7 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
   ``safety_mode N``           set safety mode N (1..11); anything but 1 (normal) and 2 (reduced) acts as above
   ``robot_mode N``            set robot mode N (7 running); anything but 7 brakes the arm and ends the program
   ``slow HZ``                 send output data packages at most HZ times per second (0 = back to the robot rate)
-  ``skip N``                  do not send the next N output ticks (the timestamp jumps by N periods)
+  ``skip N``                  send nothing for the next N robot periods (the timestamp then jumps by N periods)
   ``speed_scaling X``         the speed slider / scaling, 0..1, applied to the arm's motion
   ``set_q q0 .. q5``          teleport the arm (stopped) to these joint angles [rad]
   ``stop_program``            stop the running program (as the dashboard's stop)
@@ -43,7 +43,16 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
   ==========================  ==================================================================================
 
 When every port listens, the emulator prints one line ``READY <ip> <control-port>`` on stdout (then flushes).
-Everything runs in one thread: a select loop that also steps the arm at the robot rate.
+Everything runs in one thread: a select loop that also steps the arm at the robot rate; when it falls behind (a
+starved CPU) it steps the missed periods and sends only the latest package, as a loaded controller does.
+:class:`EmulatorProcess` and :func:`send_control` start and drive it from tests.
+
+Emulated: the joints (qd follows the speedJ target under the commanded acceleration, joint limits +-2 pi, speed
+scaling), speedJ, speedStop, stopJ/stopL, servoJ (approximately), moveJ (synchronous and asynchronous),
+setWatchdog (the robot-side RTDE input watchdog) and kickWatchdog, stopScript, triggerProtectiveStop, isSteady;
+other script commands are acknowledged and do nothing. Not emulated: Cartesian kinematics (TCP pose and speed read
+zero, speedL holds the arm still), forces, I/O, IN_USE conflicts between clients' input recipes, the primary and
+secondary interfaces' state streams, PolyScope programs (``load`` only records a name).
 """
 
 from __future__ import annotations
@@ -200,6 +209,7 @@ class Recipe:
     types: list[str]
     struct: struct.Struct | None  # None when the recipe is invalid (a NOT_FOUND or IN_USE name)
     divisor: int = 1  # send every `divisor` ticks (output recipes)
+    last_slot: int = -1  # tick // divisor of the last package sent
 
 
 def _recipe_struct(types: list[str]) -> struct.Struct:
@@ -562,7 +572,8 @@ class Emulator:
         self.frozen = False
         self.dropped = False
         self.slow_divisor = 1
-        self.skip_remaining = 0
+        self._slow_slot = -1
+        self.skip_until_tick = -1
         # bookkeeping
         self.counters = {"rtde_connections": 0, "dashboard_connections": 0, "script_connections": 0,
                          "scripts_received": 0, "packages_sent": 0, "packages_skipped": 0, "inputs_received": 0,
@@ -819,8 +830,10 @@ class Emulator:
 
     def _rtde_send_outputs(self, c: Conn, force: bool = False) -> None:
         for r in c.outputs:
-            if not force and self.tick % r.divisor:
+            slot = self.tick // r.divisor  # a slot, not `tick % divisor == 0`: a catch-up may jump over that tick
+            if not force and slot == r.last_slot:
                 continue
+            r.last_slot = slot
             if len(c.wbuf) > MAX_WRITE_BACKLOG:  # the client does not drain: skip, send only the latest later
                 self.counters["packages_skipped"] += 1
                 continue
@@ -1018,7 +1031,10 @@ class Emulator:
                 hz = float(args[0])
                 self.slow_divisor = 1 if hz <= 0 else max(1, round(self.frequency / hz))
             elif op == "skip":
-                self.skip_remaining = int(args[0])
+                n = int(args[0])
+                if n < 0:
+                    raise ValueError("expected a number of periods >= 0")
+                self.skip_until_tick = self.tick + n
             elif op == "speed_scaling":
                 self.arm.speed_scaling = min(1.0, max(0.0, float(args[0])))
             elif op == "set_q":
@@ -1046,7 +1062,7 @@ class Emulator:
     def resume(self) -> None:
         self.frozen = False
         self.slow_divisor = 1
-        self.skip_remaining = 0
+        self.skip_until_tick = -1
         if self.dropped:
             self.dropped = False
             self.open_listeners()
@@ -1068,7 +1084,7 @@ class Emulator:
             "runtime_state": self.runtime_state, "program": self.loaded_program if self.program else None,
             "program_state": self.program.describe() if self.program else None,
             "frozen": self.frozen, "dropped": self.dropped, "slow_divisor": self.slow_divisor,
-            "skip_remaining": self.skip_remaining,
+            "skip_remaining": max(0, self.skip_until_tick - self.tick),
             "clients": [{"kind": c.kind, "peer": c.peer, "started": c.started} for c in self.conns],
             "counters": dict(self.counters), "inputs_by_recipe": dict(self.inputs_by_recipe),
             "input_int_register_0": self.inputs["input_int_register_0"], "commands": list(self.command_log)[-20:],
@@ -1092,12 +1108,13 @@ class Emulator:
     def publish(self) -> None:
         if self.frozen:
             return
-        if self.skip_remaining > 0:
-            self.skip_remaining -= 1
+        if self.tick <= self.skip_until_tick:
             self.counters["packages_skipped"] += 1
             return
-        if self.tick % self.slow_divisor:
+        slot = self.tick // self.slow_divisor
+        if slot == self._slow_slot:
             return
+        self._slow_slot = slot
         for c in list(self.conns):
             if c.kind == "rtde" and c.started:
                 self._rtde_send_outputs(c)
@@ -1187,8 +1204,9 @@ class EmulatorProcess:
     """The emulator as a child process (``with EmulatorProcess("127.0.0.3") as emu: ...``), for tests and demos."""
 
     def __init__(self, ip: str = "127.0.0.2", frequency: float = 500.0, control_port: int = DEFAULT_CONTROL_PORT,
-                 extra_args: tuple[str, ...] = (), python: str = sys.executable) -> None:
+                 extra_args: tuple[str, ...] = (), python: str = sys.executable, keep_log: bool = False) -> None:
         self.ip, self.frequency, self.control_port = ip, frequency, control_port
+        self.keep_log = keep_log  # keep the emulator's stderr file (`stderr_path`) after stop()
         self.args = [python, "-m", "fasm.ur_gateway.emulator", "--ip", ip, "--frequency", str(frequency),
                      "--control-port", str(control_port), *extra_args]
         self.proc = None
@@ -1235,6 +1253,8 @@ class EmulatorProcess:
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         self.proc = None
+        if self.stderr_path is not None and not self.keep_log:
+            self.stderr_path.unlink(missing_ok=True)
 
     def __enter__(self) -> "EmulatorProcess":
         return self.start() if self.proc is None else self
