@@ -175,6 +175,25 @@ def cmd_recorder(args: argparse.Namespace) -> int:
     return main(connection_from_args(args), _keys(args), load_scenario(args.scenario), Path(args.out))
 
 
+def cmd_ur_gateway(args: argparse.Namespace) -> int:
+    from fasm.transport import connection_from_args
+    from fasm.ur_gateway.node import GatewaySettings, main
+
+    settings = GatewaySettings(
+        robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=args.acceleration_rad_s2,
+        max_speed_rad_s=args.max_speed_rad_s, command_timeout_s=args.command_timeout_s,
+        state_timeout_s=args.state_timeout_s, frequency_hz=args.frequency_hz, duration_s=args.duration_s,
+        scenario=args.scenario,
+    )
+    return main(connection_from_args(args), _keys(args), settings)
+
+
+def cmd_ur_emulator(args: argparse.Namespace) -> int:
+    from fasm.ur_gateway.emulator import main
+
+    return main(args.emulator_args)
+
+
 def cmd_up(args: argparse.Namespace) -> int:
     from fasm.stack import UpSettings, up
 
@@ -322,6 +341,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/recording", metavar="DIR")
     p.set_defaults(func=cmd_recorder)
 
+    p = service("ur-gateway", "the UR5 gateway over RTDE (same keys as the sim)",
+                "Joint state from the robot (RTDEReceive) on the sim's keys at the robot's rate; commands applied with "
+                "speedJ after clamping and checks; speedStop on shutdown, stale commands and faults. Start with "
+                "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "plant", scenario=False)
+    p.add_argument("--robot-ip", required=True, help="the UR controller (or `fasm ur-emulator`) address")
+    p.add_argument("--scenario", help="the scenario the stack runs (for the start pose check and the run's length)")
+    p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
+    p.add_argument("--acceleration-rad-s2", type=float, default=1.4, help="speedJ acceleration [rad/s^2]")
+    p.add_argument("--max-speed-rad-s", type=float, default=0.6, help="clamp every joint command to this [rad/s]")
+    p.add_argument("--command-timeout-s", type=float, default=0.1, help="stop when no fresh command came this long [s]")
+    p.add_argument("--state-timeout-s", type=float, default=0.05, help="stop when the robot's timestamp stands this long [s]")
+    p.add_argument("--frequency-hz", type=float, default=-1.0, help="RTDE rate; -1: 500 Hz e-Series, 125 Hz CB3")
+    p.add_argument("--duration-s", type=float, help="stop the arm and finish after this long (used by fasm up)")
+    p.set_defaults(func=cmd_ur_gateway)
+
+    p = sub.add_parser("ur-emulator", help="a wire-level UR controller emulator (RTDE, dashboard, script) for tests",
+                       description="Emulate a UR e-Series controller on a loopback address: RTDE on 30004, dashboard "
+                       "on 29999, script on 30003, faults injected on a control port. `fasm ur-emulator --help` "
+                       "after the subcommand lists its own options.", add_help=False)
+    p.add_argument("emulator_args", nargs=argparse.REMAINDER, help="options of the emulator (e.g. --ip 127.0.0.2)")
+    p.set_defaults(func=cmd_ur_emulator)
+
     p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
                        description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "
                        "with `fasm experiment my.toml`.")
@@ -331,6 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["ur-emulator"]:  # its options are the emulator's own, --help included
+        from fasm.ur_gateway.emulator import main as emulator_main
+
+        return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -22,6 +22,7 @@ from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
 from fasm.transport import Connection
 
+PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
 
 
@@ -95,13 +96,13 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
 
         def on_status(sample) -> None:
             st = node.decode(ServiceStatus, sample)
-            if st is not None and st.service == "sim" and st.state == "done":
+            if st is not None and st.service in PLANTS and st.state == "done":
                 done.set()
 
         subs = [node.session.declare_subscriber(key, subscriber(cls)) for key, cls in (
             (keys.joint_state, JointState), (keys.command, JointVelocityCommand), (keys.diagnostics, ControllerDiagnostics),
             (keys.estimate("*"), ObstacleEstimateMessage), (keys.truth, PlantTruth))]
-        subs.append(node.session.declare_subscriber(keys.status("sim"), on_status))
+        subs.append(node.session.declare_subscriber(keys.status("*"), on_status))
         node.announce()
         node.publish_status("recording", force=True)
 
