@@ -39,8 +39,8 @@ def predict_positions(estimate: ObstacleEstimate, times_s: np.ndarray) -> np.nda
     """
     m = len(estimate.D)
     n = (np.asarray(times_s, dtype=float) - estimate.t_s) / estimate.ts_s
-    B = np.ones((len(n), m))
-    if m > 1:
-        j = np.arange(1, m)
-        B[:, 1:] = np.cumprod((n[:, None] - (j - 1)) / j, axis=1) * estimate.ts_s**j
+    B = np.empty((len(n), m))
+    B[:, 0] = 1.0
+    for j in range(1, m):  # binom(n, j) ts^j = binom(n, j-1) ts^(j-1) * (n - j + 1) ts / j
+        B[:, j] = B[:, j - 1] * (n - (j - 1)) * (estimate.ts_s / j)
     return B @ estimate.D

@@ -257,6 +257,7 @@ class FasmController:
         rows = self.layout.n_cbf_rows
         # Row (m, p, i) of the CBF block holds gamma[m, p] in column n_u + m P + p.
         self._gamma_entries = (np.arange(rows), self.layout.n_u + np.repeat(np.arange(rows // max(config.horizon, 1)), config.horizon))
+        self._gamma_lo, self._gamma_hi = self.gamma_bounds()
         self._joint_min = np.asarray(config.joint_min_rad, dtype=float)
         self._joint_max = np.asarray(config.joint_max_rad, dtype=float)
         self._u_reference = np.zeros((config.horizon, N_JOINTS))
@@ -353,9 +354,8 @@ class FasmController:
                 lo = np.maximum(lo, self.u_prev - step)
                 hi = np.minimum(hi, self.u_prev + step)
             u = np.minimum(np.maximum(u_all[0], lo), hi)
-            self._u_reference = np.vstack([u_all[1:], u_all[-1:]])
-            g_lo, g_hi = self.gamma_bounds()
-            gamma = np.clip(solution.z[lay.n_u :], g_lo, g_hi).reshape(lay.max_obstacles, lay.n_points)
+            self._u_reference = np.concatenate([u_all[1:], u_all[-1:]])
+            gamma = np.minimum(np.maximum(solution.z[lay.n_u :], self._gamma_lo), self._gamma_hi).reshape(lay.max_obstacles, lay.n_points)
         else:
             u = braking_command(c, self.u_prev)
             self._u_reference = np.repeat(u[None], c.horizon, axis=0)

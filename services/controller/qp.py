@@ -46,6 +46,14 @@ class DenseQP:
         if not (np.isfinite(self.H).all() and np.isfinite(self.g).all() and np.isfinite(self.C).all()):
             raise SolverError("QP arrays H, g and C must be finite")
 
+    def is_finite(self) -> bool:
+        """No NaN anywhere and no infinity outside the bounds (where it means "no bound")."""
+        return bool(
+            np.isfinite(self.H).all() and np.isfinite(self.g).all() and np.isfinite(self.C).all()
+            and not np.isnan(self.l).any() and not np.isnan(self.u).any()
+            and not np.isnan(self.l_box).any() and not np.isnan(self.u_box).any()
+        )
+
     def max_violation(self, z: np.ndarray) -> float:
         """Largest amount by which z breaks a constraint or a bound (0 when feasible)."""
         Cz = self.C @ z
@@ -96,18 +104,24 @@ class ProxQPSolver:
         if (qp.n, qp.m) != (self.n, self.m):
             raise SolverError(f"QP of size n={qp.n}, m={qp.m} given to a solver built for n={self.n}, m={self.m}")
         t0 = time.perf_counter()
-        try:
-            qp.validate()
-        except SolverError as e:
+        if not qp.is_finite():
             # Bad numbers (a NaN state or estimate) are a failed step, not a crash: the caller brakes.
-            return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {e}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
-        arrays = dict(H=qp.H, g=qp.g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
-        if not self._initialised:
-            self._qp.init(A=None, b=None, **arrays)
-            self._initialised = True
-        else:
-            # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
-            self._qp.update(**arrays, update_preconditioner=False)
+            try:
+                qp.validate()
+                reason = "non-finite bounds"
+            except SolverError as e:
+                reason = str(e)
+            return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {reason}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
+        try:
+            if not self._initialised:
+                self._qp.init(H=qp.H, g=qp.g, A=None, b=None, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
+                self._initialised = True
+            else:
+                # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
+                self._qp.update(H=qp.H, g=qp.g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box,
+                                update_preconditioner=False)
+        except ValueError as e:  # proxsuite's message for arrays of the wrong size
+            raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()
         results = self._qp.results
         z = np.array(results.x, dtype=float)
