@@ -15,9 +15,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# The main job: the paper's Experiment 1 in the simulator (figures and metrics in out/exp1/).
+# The main job: the distributed stack (router, observer, controller, MuJoCo sim, recorder as processes) on the
+# paper's fast large obstacle; recording, metrics and figures in out/demo/.
 demo: $(STAMP)
-	$(BIN)/fasm reproduce exp1 --out out
+	$(BIN)/fasm up exp1-large-fast --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -26,6 +27,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/fasm bench controller --horizon 1
 	$(BIN)/fasm bench controller --horizon 10
+	$(BIN)/fasm bench stack --seconds 60
 
 # Every table of docs/RESULTS.md.
 reproduce: $(STAMP)
