@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -43,6 +44,10 @@ class ServiceNode:
     def announce(self) -> None:
         """Declare the liveliness token: call it once the subscriptions are in place, as others wait for it."""
         if self._token is None:
+            # Everything built so far lives for the whole run: keep it out of the garbage collector's scans, which
+            # otherwise grow with the heap and pause the loop.
+            gc.collect()
+            gc.freeze()
             self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
     def publisher(self, key: str, realtime: bool = False):

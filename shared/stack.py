@@ -59,7 +59,8 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     """name -> (argv, zenoh user) of every service process."""
     fasm = [sys.executable, "-m", "fasm.cli"]
     connect = ["--connect", endpoint]
-    mode = ["--lockstep"] if s.lockstep else ["--realtime"]
+    # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
+    mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
     cmds = {
         "recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder"),
         "observer": (fasm + ["observer", s.scenario] + connect, "observer"),
@@ -101,7 +102,7 @@ def up(s: UpSettings, progress=None) -> dict:
             start(name, argv, user)
         plant = "sim" if "sim" in commands else "ur-gateway"
         t0 = time.monotonic()
-        status = s.out / "sim.log"
+        status = s.out / f"{plant}.log"
         while procs[plant].poll() is None:
             for name, p in procs.items():
                 if name != plant and p.poll() is not None and name != "recorder":

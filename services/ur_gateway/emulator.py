@@ -23,6 +23,9 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
 
   ==========================  ==================================================================================
   ``status``                  one line of JSON: q, qd, timestamp, modes, faults, counters, command history
+                              (``counters.commands`` counts command cycles of the control program, a held
+                              speedJ every period; ``speedj_received`` / ``speedj_motion_received`` count the
+                              speedJ input packages that arrived, all of them / those with a non-zero velocity)
   ``freeze``                  stop sending and stop reading on every client socket (sockets stay open; new TCP
                               connections complete in the kernel backlog but get no answer); the arm model keeps
                               running, so the control program's own watchdog still fires
@@ -388,7 +391,9 @@ class ControlProgram:
 
     def on_input(self, recipe_id: int, names: list[str]) -> None:
         if self.watchdog_register in names:
-            self.last_watchdog_input = self.emu.timestamp
+            # the robot time of the arrival by the wall clock: after a stall of the emulator itself (a starved CPU)
+            # the periods it steps to catch up must not count as periods without input
+            self.last_watchdog_input = self.emu.wall_timestamp()
 
     def describe(self) -> dict:
         return {"mode": self.mode, "executing_cmd": self.executing_cmd, "busy": self.busy is not None,
@@ -577,7 +582,7 @@ class Emulator:
         # bookkeeping
         self.counters = {"rtde_connections": 0, "dashboard_connections": 0, "script_connections": 0,
                          "scripts_received": 0, "packages_sent": 0, "packages_skipped": 0, "inputs_received": 0,
-                         "commands": 0, "watchdog_trips": 0}
+                         "commands": 0, "watchdog_trips": 0, "speedj_received": 0, "speedj_motion_received": 0}
         self.inputs_by_recipe: dict[int, int] = {}
         self.last_input_time: float | None = None
         self.command_log: deque = deque(maxlen=200)
@@ -586,6 +591,7 @@ class Emulator:
         self.listeners: dict[str, socket.socket] = {}
         self.control_listener: socket.socket | None = None
         self.running = True
+        self.next_tick: float | None = None  # wall (monotonic) time of the next period, while serving
 
     # ------------------------------------------------------------------------------------------ sockets
     def _listen(self, port: int) -> socket.socket:
@@ -759,6 +765,7 @@ class Emulator:
                 self.inputs[name] = value
             self.counters["inputs_received"] += 1
             self.inputs_by_recipe[rid] = self.inputs_by_recipe.get(rid, 0) + 1
+            self._count_speedj(recipe.names)
             self.last_input_time = time.monotonic()
             if self.program is not None:
                 self.program.on_input(rid, recipe.names)
@@ -766,6 +773,18 @@ class Emulator:
             pass
         else:
             self._log(f"rtde: unknown package type {ptype!r}")
+
+    def _count_speedj(self, names: list[str]) -> None:
+        """Count the speedJ commands that reached the robot (an input package carrying command 9), and those of
+        them asking for motion (a non-zero velocity), whether or not a control program runs to execute them."""
+        off_i = self.program.int_offset if self.program is not None else 0
+        off_d = self.program.double_offset if self.program is not None else 0
+        cmd_reg = f"input_int_register_{off_i}"
+        if cmd_reg not in names or self.inputs.get(cmd_reg) != CMD_SPEEDJ:
+            return
+        self.counters["speedj_received"] += 1
+        if any(float(self.inputs.get(f"input_double_register_{off_d + k}", 0.0)) != 0.0 for k in range(6)):
+            self.counters["speedj_motion_received"] += 1
 
     def value(self, name: str):
         a = self.arm
@@ -827,6 +846,12 @@ class Emulator:
     @property
     def timestamp(self) -> float:
         return CONTROLLER_START_S + self.tick * self.dt
+
+    def wall_timestamp(self) -> float:
+        """The controller time now by the wall clock: `timestamp` plus the periods due but not stepped yet (at most
+        the 50 the loop catches up), for inputs read before a catch-up."""
+        due = int((time.monotonic() - self.next_tick) / self.dt) + 1 if self.next_tick is not None else 0
+        return self.timestamp + min(max(due, 0), 50) * self.dt
 
     def _rtde_send_outputs(self, c: Conn, force: bool = False) -> None:
         for r in c.outputs:
@@ -1124,7 +1149,7 @@ class Emulator:
         self.control_listener = self._listen(self.control_port)
         print(f"READY {self.ip} {self.control_port}", flush=True)
         stdin_buf = b""
-        next_tick = time.monotonic() + self.dt
+        next_tick = self.next_tick = time.monotonic() + self.dt
         while self.running:
             rlist: list = [self.control_listener]
             wlist: list = []
@@ -1178,6 +1203,7 @@ class Emulator:
                 for _ in range(due):
                     self.step()
                 next_tick += due * self.dt
+                self.next_tick = next_tick
                 self.publish()
         for c in list(self.conns):
             self._close(c)

@@ -7,8 +7,8 @@
   clock (``getTimestamp()``) has not advanced within ``state_timeout_s``. ``isConnected()`` is not trusted: a frozen
   controller keeps it True for 2.5 s (docs: shared/notes/ur_rtde.md).
 - :class:`RtdeLink` owns the ur_rtde ``RTDEReceiveInterface`` / ``RTDEControlInterface``, builds and rebuilds them
-  away from the real-time path, and offers the real-time calls (``read_state``, ``speed_j``, ``stop``,
-  ``kick_watchdog``), all of which return at once.
+  away from the real-time path, and offers the real-time calls (``read_state``, ``read_timestamp``, ``speed_j``,
+  ``stop``, ``kick_watchdog``), all of which return at once.
 - :func:`base_link_from_ur_base` / :func:`ur_base_from_base_link`: UR's Cartesian ``base`` frame is the URDF
   ``base_link`` rotated by pi about z (joint angles are frame-free).
 
@@ -388,8 +388,8 @@ def _run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> 
 class RtdeLink:
     """The gateway's RTDE link to one UR: ur_rtde objects built and kept alive off the real-time path.
 
-    Real-time calls (return at once, never raise): :meth:`read_state`, :meth:`speed_j`, :meth:`stop`,
-    :meth:`kick_watchdog`. Blocking calls (run with timeouts): :meth:`connect`, :meth:`speed_stop`,
+    Real-time calls (return at once, never raise): :meth:`read_state`, :meth:`read_timestamp`, :meth:`speed_j`,
+    :meth:`stop`, :meth:`kick_watchdog`. Blocking calls (run with timeouts): :meth:`connect`, :meth:`speed_stop`,
     :meth:`set_watchdog`, :meth:`close`. :meth:`start` runs a supervisor thread that reconnects a lost link (and
     says so, in `events` and the log), warns when the robot's clock stops advancing, and re-uploads the control
     script after the robot ended it (a protective stop, the robot-side watchdog) once the robot is normal again.
@@ -609,6 +609,21 @@ class RtdeLink:
         self._freshness.feed_state(state.timestamp_s, now)
         self.last_state = state
         return state
+
+    def read_timestamp(self) -> float | None:
+        """Only the robot's clock (``getTimestamp()``, about 1 us against 17 us for :meth:`read_state`), for a loop
+        that polls for the next sample; None before the first connection or while a reconnect holds the interface.
+        Never blocks, never raises; feeds nothing (call :meth:`read_state` when it advanced)."""
+        r = self._receive
+        if r is None or not self._receive_lock.acquire(blocking=False):
+            return None
+        try:
+            return float(r.getTimestamp())
+        except Exception:  # noqa: BLE001
+            self.counters["read_error"] += 1
+            return None
+        finally:
+            self._receive_lock.release()
 
     def state_fresh(self) -> bool:
         """The robot's timestamp advanced within `state_timeout_s` (judged at the last read_state)."""
