@@ -33,6 +33,36 @@ def _vector(name: str, values, size: int | None) -> np.ndarray:
     return a
 
 
+def _varint(payload: bytes, pos: int) -> tuple[int, int]:
+    """A LEB128 length prefix (Zenoh's serialisation of sequence lengths) at pos: (value, next position)."""
+    value, shift = 0, 0
+    while True:
+        if pos >= len(payload) or shift > 63:
+            raise MessageError("truncated or oversized length prefix")
+        byte = payload[pos]
+        value |= (byte & 0x7F) << shift
+        pos += 1
+        if not byte & 0x80:
+            return value, pos
+        shift += 7
+
+
+def _check_lengths(cls, payload: bytes) -> None:
+    """Walk the body's layout and refuse a length prefix that claims more bytes than the payload holds: the
+    deserialiser would otherwise try to allocate what a hostile prefix claims (2**40 bytes aborts the process)."""
+    pos = 2
+    for name, wire in cls.WIRE.items():
+        if wire in ("u64", "f64"):
+            pos += 8
+        elif wire == "bool":
+            pos += 1
+        else:
+            n, pos = _varint(payload, pos)
+            pos += n * (1 if wire == "str" else 8)
+        if pos > len(payload):
+            raise MessageError(f"{cls.__name__}.{name}: the payload ends before the field does")
+
+
 _LAYOUTS: dict = {}
 _FIXED_SIZES: dict = {}  # message class -> encoded size, for classes whose every field has a fixed size
 
@@ -73,6 +103,7 @@ class Message:
             raise MessageError(f"{cls.__name__}: schema version {payload[0]}, expected {SCHEMA_VERSION}")
         if payload[1] != cls.KIND:
             raise MessageError(f"{cls.__name__}: message kind {payload[1]}, expected {cls.KIND}")
+        _check_lengths(cls, payload)
         layout = _LAYOUTS.get(cls)
         if layout is None:
             types = {"u64": UInt64, "f64": float, "str": str, "bool": bool}

@@ -51,13 +51,15 @@ class ServiceNode:
             self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
     def publisher(self, key: str, realtime: bool = False):
-        """Latest-value traffic: dropped, not queued, under congestion; real-time priority for the control path."""
+        """Latest-value traffic: dropped, not queued, under congestion; real-time priority for the control path.
+
+        Not `express`: measured here, express samples each take a batch of the small real-time queue and bursts of
+        them were lost under CPU load, while batching lost none at the same latency."""
         z = self.zenoh
         return self.session.declare_publisher(
             key,
             congestion_control=z.CongestionControl.DROP,
             priority=z.Priority.REAL_TIME if realtime else z.Priority.DATA,
-            express=realtime,
         )
 
     def decode(self, cls: type[M], sample) -> M | None:
@@ -107,6 +109,8 @@ class ServiceNode:
 
 def wait_for_services(session, keys: Keys, names: list[str], timeout_s: float, stop: threading.Event | None = None) -> list[str]:
     """Wait until every named service's liveliness token is seen; return the ones still missing."""
+    if not names:
+        return []
     seen: set[str] = set()
     event = threading.Event()
 

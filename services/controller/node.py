@@ -44,6 +44,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         def on_state(sample) -> None:
             msg = node.decode(JointState, sample)
             if msg is not None:
+                if new_state.is_set():  # latest wins: the one waiting is never used, and that is counted
+                    node.count_drop("joint state superseded before a step used it")
                 arrival[msg.seq] = time.perf_counter()
                 latest["state"] = msg
                 new_state.set()
@@ -71,7 +73,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         t_first: float | None = None
         t_last_step = -np.inf
         period = 1.0 / settings.rate_hz
-        counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0}
+        counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0}
         node.announce()
         node.publish_status("running", force=True)
         while not node.stop.is_set():
@@ -88,7 +90,12 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 node.publish_status("waiting for joint state", **counts)
                 continue
             new_state.clear()
-            if t_first is None:
+            if t_first is None or state.t_s < t_last_step:
+                if t_first is not None:  # the plant's clock went back: a restarted plant; start the task over
+                    print(f"fasm controller: plant time went back to {state.t_s} s from {t_last_step} s; starting over", flush=True)
+                    counts["plant_restarts"] += 1
+                    controller.reset()
+                    t_last_step = -np.inf
                 t_first = state.t_s
             if state.t_s - t_last_step < period - 1e-9:
                 continue

@@ -23,6 +23,9 @@ def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True
             msg = node.decode(ObstacleMeasurement, sample)
             if msg is None:
                 return
+            if str(sample.key_expr).rsplit("/", 1)[-1] != str(msg.obstacle_id):
+                node.count_drop("measurement whose obstacle id differs from its key", f"id {msg.obstacle_id} on {sample.key_expr}")
+                return
             with lock:
                 if msg.obstacle_id not in observers:
                     if len(observers) >= max_obstacles:

@@ -112,7 +112,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
             except queue.Empty:
                 return
             while True:
-                writer.handle(msg)
+                try:
+                    writer.handle(msg)
+                except (ValueError, IndexError) as e:  # a message valid alone but not with the rest (its shapes)
+                    node.count_drop(f"inconsistent {type(msg).__name__}", str(e))
                 try:
                     msg = inbox.get_nowait()
                 except queue.Empty:
@@ -128,8 +131,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
         try:
             result = build_result(scenario, robot, log)
         except ValueError as e:
+            # Stopped before any controller step: a finished plant run with nothing recorded is a failure,
+            # a recorder stopped on purpose is not.
             print(f"fasm recorder: {e}", flush=True)
-            return 1
+            return 1 if done.is_set() else 0
         (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
         from fasm.sim.plots import write_figures
 
