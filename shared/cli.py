@@ -82,6 +82,11 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "transport":
+        from fasm.stack import bench_transport
+
+        print(json.dumps(bench_transport(args.count), indent=2))
+        return 0
     if args.target == "stack":
         from fasm.stack import bench_stack
 
@@ -274,6 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--seconds", type=float, default=60.0)
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
+    pb.set_defaults(func=cmd_bench)
+    pb = bench_sub.add_parser("transport", help="the floor: a round trip through the router with no computation",
+                              description="Joint-state-sized samples every 2 ms from a plant client to an echoing "
+                              "controller client and back, through a `fasm router` process.")
+    pb.add_argument("--count", type=int, default=2000)
     pb.set_defaults(func=cmd_bench)
 
     from fasm.transport import add_connection_args

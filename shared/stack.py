@@ -186,3 +186,59 @@ def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0
     report = json.loads(lines[-1][len("fasm sim: report "):])
     report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "cpus": os.cpu_count()})
     return report
+
+
+def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
+    """The floor under `bench_stack`: joint-state-sized samples to an echoing client and back through a `fasm
+    router` process, no computation in between (the same keys, identities and QoS as the stack)."""
+    import threading
+
+    import numpy as np
+
+    from fasm.keys import Keys
+    from fasm.transport import Connection, open_session
+
+    import zenoh
+
+    keys = Keys("bench")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    creds = credentials()
+    router = subprocess.Popen([sys.executable, "-m", "fasm.cli", "router", "--listen", endpoint],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_for_port(port, 20.0, router)
+        plant = open_session(Connection(connect=(endpoint,), user="plant", password=creds["plant"]))
+        controller = open_session(Connection(connect=(endpoint,), user="controller", password=creds["controller"]))
+        qos = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME)
+        state_pub = plant.declare_publisher(keys.joint_state, **qos)
+        cmd_pub = controller.declare_publisher(keys.command, **qos)
+        controller.declare_subscriber(keys.joint_state, lambda s: cmd_pub.put(s.payload))
+        sent: dict[int, float] = {}
+        latencies: list[float] = []
+        lock = threading.Lock()
+
+        def on_echo(sample) -> None:
+            k = int.from_bytes(sample.payload.to_bytes()[:8], "little")
+            with lock:
+                t = sent.pop(k, None)
+            if t is not None:
+                latencies.append(1e3 * (time.perf_counter() - t))
+
+        plant.declare_subscriber(keys.command, on_echo)
+        time.sleep(0.5)
+        filler = bytes(108)  # the size of an encoded JointState
+        for k in range(count):
+            with lock:
+                sent[k] = time.perf_counter()
+            state_pub.put(k.to_bytes(8, "little") + filler)
+            time.sleep(period_s)
+        time.sleep(0.2)
+        plant.close()
+        controller.close()
+    finally:
+        router.send_signal(signal.SIGINT)
+        router.wait(timeout=15)
+    lat = np.array(latencies)
+    return {"samples": count, "echoed": int(lat.size), "period_s": period_s, "round_trip_ms": {
+        "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}, "cpus": os.cpu_count()}
