@@ -431,7 +431,8 @@ class RtdeLink:
         self._control = None
         self._graveyard: list = []  # replaced ur_rtde objects: destroying one holds the GIL 0.5 s
         self._receive_lock = threading.Lock()
-        self._control_lock = threading.Lock()
+        self._control_lock = threading.Lock()  # held by every call into the control interface (see is_connected)
+        self._control_was_connected = False
         self._connect_lock = threading.Lock()
         self._freshness = Watchdog(command_timeout_s=1.0, state_timeout_s=state_timeout_s, clock=clock)
         self.events: deque[LinkEvent] = deque(maxlen=500)
@@ -477,11 +478,32 @@ class RtdeLink:
 
     def is_connected(self) -> bool:
         """Both interfaces (the receive one only, in dry-run) report a connection. Not a freshness test."""
-        r, c = self._receive, self._control
+        r = self._receive
         try:
-            return r is not None and bool(r.isConnected()) and (self.dry_run or (c is not None and c.isConnected()))
+            return r is not None and bool(r.isConnected()) and (self.dry_run or self._control_connected())
         except Exception:  # noqa: BLE001
             return False
+
+    def _control_connected(self) -> bool:
+        """The control interface's isConnected(), asked only under the control lock.
+
+        ur_rtde is not thread-safe across its error paths: a speedJ that hits a broken socket disconnects and
+        reconnects the interface in the calling thread (RTDEControlInterface::sendCommand), and any other call into
+        the object meanwhile (even isConnected()) can crash the process (seen as SIGSEGV against the emulator's
+        `drop`). So every call goes through the lock; while another call holds it, the last answer is given.
+        """
+        c = self._control
+        if c is None:
+            return False
+        if not self._control_lock.acquire(blocking=False):
+            return self._control_was_connected
+        try:
+            self._control_was_connected = bool(c.isConnected())
+        except Exception:  # noqa: BLE001
+            self._control_was_connected = False
+        finally:
+            self._control_lock.release()
+        return self._control_was_connected
 
     def connect(self, timeout_s: float | None = None) -> bool:
         """Probe the robot, then build or reconnect the ur_rtde interfaces in a helper thread; True when up.
@@ -682,7 +704,10 @@ class RtdeLink:
             self.counters[f"{what}_busy"] += 1
             return False
         try:
-            if not c.isConnected():
+            # the receive interface sees a dropped link as soon as the control one: no send then (a send into a
+            # broken socket makes ur_rtde reconnect inside the call, racing its own receive thread)
+            r = self._receive
+            if not c.isConnected() or (r is not None and not r.isConnected()):
                 self.counters[f"{what}_no_link"] += 1
                 return False
             return bool(fn(c))
@@ -781,7 +806,7 @@ class RtdeLink:
                 try:
                     if not self._receive.isConnected():
                         what.append("receive")
-                    if not self.dry_run and (self._control is None or not self._control.isConnected()):
+                    if not self.dry_run and not self._control_connected():
                         what.append("control")
                 except Exception:  # noqa: BLE001
                     pass
@@ -805,10 +830,14 @@ class RtdeLink:
         if (self.auto_rearm and not self.dry_run and self._control is not None
                 and state.safety_mode == SAFETY_MODE_NORMAL and state.robot_mode == ROBOT_MODE_RUNNING
                 and state.runtime_state != RUNTIME_STATE_PLAYING and self.clock() - self._last_rearm_at > 2.0):
-            try:
-                running = self._control.isProgramRunning()
-            except Exception:  # noqa: BLE001
-                running = True
+            running = True
+            if self._control_lock.acquire(blocking=False):  # see _control_connected
+                try:
+                    running = bool(self._control.isProgramRunning())
+                except Exception:  # noqa: BLE001
+                    running = True
+                finally:
+                    self._control_lock.release()
             if not running:
                 self.rearm()
 
