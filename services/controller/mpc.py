@@ -106,9 +106,9 @@ class Reference:
         return np.concatenate([self.position_W, self.quat_wxyz])
 
 
-@dataclass(frozen=True)
-class StepDiagnostics:
-    """What one control step saw and decided. Arrays are indexed [obstacle slot, barrier point]."""
+class StepDiagnostics(NamedTuple):
+    """What one control step saw and decided. Arrays are indexed [obstacle slot, barrier point].
+    (NamedTuples, not frozen dataclasses, for the values made every step: 10 times cheaper to build.)"""
 
     H_m: np.ndarray  # H(x_p, o) with r_safe = d_min + R_o + r_d [m]; +inf for an empty slot
     gamma: np.ndarray  # decay rates chosen (or fixed)
@@ -122,8 +122,7 @@ class StepDiagnostics:
     n_obstacles: int
 
 
-@dataclass(frozen=True)
-class ControlStep:
+class ControlStep(NamedTuple):
     u_rad_s: np.ndarray
     diagnostics: StepDiagnostics
 

@@ -9,14 +9,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from fasm.errors import SolverError
 
 
-@dataclass(frozen=True)
-class DenseQP:
+class DenseQP(NamedTuple):
+    """Immutable like a frozen dataclass; a NamedTuple because it is built every control step, in 0.5 us not 6."""
+
     H: np.ndarray  # (n, n), symmetric positive definite
     g: np.ndarray  # (n,)
     C: np.ndarray  # (m, n)
@@ -67,8 +69,7 @@ class DenseQP:
         )
 
 
-@dataclass(frozen=True)
-class QPSolution:
+class QPSolution(NamedTuple):
     z: np.ndarray
     found: bool  # solved to tolerance and checked feasible
     status: str

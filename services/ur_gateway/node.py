@@ -65,7 +65,7 @@ from fasm.ur_gateway.gateway import (
 
 SERVICE = "ur-gateway"
 POLL_S = 0.0005  # the state loop's poll period (the robot's is 2 ms)
-KICK_PERIOD_S = 0.02  # kick the robot-side watchdog this often while not commanding
+KICK_PERIOD_S = 0.05  # kick the robot-side watchdog this often while not commanding (4 x its 5 Hz)
 ROBOT_WATCHDOG_MAX_HZ = 10.0  # setWatchdog: the robot ends its control script after 1 / f s without any input
 ROBOT_WATCHDOG_MARGIN_S = 0.1  # ... but later than the gateway's own command timeout, by this margin
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
