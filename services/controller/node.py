@@ -40,24 +40,27 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         estimates: dict[int, ObstacleEstimateMessage] = {}
         new_state = threading.Event()
         arrival: dict[int, float] = {}
+        lock = threading.Lock()  # the callbacks write `estimates` and `arrival` while the loop reads them
 
         def on_state(sample) -> None:
             msg = node.decode(JointState, sample)
             if msg is not None:
                 if new_state.is_set():  # latest wins: the one waiting is never used, and that is counted
                     node.count_drop("joint state superseded before a step used it")
-                arrival[msg.seq] = time.perf_counter()
-                latest["state"] = msg
+                with lock:
+                    arrival[msg.seq] = time.perf_counter()
+                    latest["state"] = msg
                 new_state.set()
 
         def on_estimate(sample) -> None:
             msg = node.decode(ObstacleEstimateMessage, sample)
             if msg is None:
                 return
-            if msg.obstacle_id not in estimates and len(estimates) >= config.max_obstacles:
-                node.count_drop("estimate of an obstacle beyond the controller's slots", f"id {msg.obstacle_id}")
-                return
-            estimates[msg.obstacle_id] = msg
+            with lock:
+                if msg.obstacle_id not in estimates and len(estimates) >= config.max_obstacles:
+                    node.count_drop("estimate of an obstacle beyond the controller's slots", f"id {msg.obstacle_id}")
+                    return
+                estimates[msg.obstacle_id] = msg
 
         def on_reference(sample) -> None:
             msg = node.decode(ReferencePose, sample)
@@ -78,7 +81,11 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         node.publish_status("running", force=True)
         while not node.stop.is_set():
             fresh = new_state.wait(settings.state_max_age_s if settings.realtime else 0.2)
-            state = latest.get("state")
+            if fresh:
+                new_state.clear()  # before reading: a state arriving now sets it again and is not lost
+            with lock:
+                state = latest.get("state")
+                known = dict(estimates)
             if not fresh:
                 if settings.realtime and state is not None:
                     # No fresh state: brake on what we sent last, and say why.
@@ -89,13 +96,15 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                     cmd_pub.put(JointVelocityCommand(seq, state.t_s, state.seq, u).encode())
                 node.publish_status("waiting for joint state", **counts)
                 continue
-            new_state.clear()
             if t_first is None or state.t_s < t_last_step:
                 if t_first is not None:  # the plant's clock went back: a restarted plant; start the task over
                     print(f"fasm controller: plant time went back to {state.t_s} s from {t_last_step} s; starting over", flush=True)
                     counts["plant_restarts"] += 1
                     controller.reset()
                     t_last_step = -np.inf
+                    with lock:  # the old run's estimates say nothing about the new one
+                        estimates.clear()
+                    known = {}
                 t_first = state.t_s
             if state.t_s - t_last_step < period - 1e-9:
                 continue
@@ -105,8 +114,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 reference = Reference(ref_msg.position_W, ref_msg.quat_wxyz)
             else:
                 reference = Reference(*scenario.task.target_at(state.t_s - t_first))
-            stale = [f"obstacle {i}" for i, e in estimates.items() if state.t_s - e.t_meas_s > settings.estimate_max_age_s]
-            obstacles = [e.to_estimate() for i, e in sorted(estimates.items())]
+            # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
+            stale = [f"obstacle {i}" for i, e in known.items()
+                     if not -settings.estimate_max_age_s <= state.t_s - e.t_meas_s <= settings.estimate_max_age_s]
+            obstacles = [e.to_estimate() for i, e in sorted(known.items())]
             u_sent = controller.u_prev.copy()
             step = controller.step(state.q_rad, reference, obstacles, state.t_s)
             d = step.diagnostics
@@ -117,9 +128,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 counts["stale_estimate"] += 1
             seq += 1
             cmd_pub.put(JointVelocityCommand(seq, state.t_s, state.seq, u).encode())
-            latency_ms = 1e3 * (time.perf_counter() - arrival.pop(state.seq, time.perf_counter()))
-            for old in [k for k in arrival if k < state.seq]:
-                arrival.pop(old, None)
+            with lock:
+                latency_ms = 1e3 * (time.perf_counter() - arrival.pop(state.seq, time.perf_counter()))
+                for old in [k for k in arrival if k < state.seq]:
+                    del arrival[old]
             counts["steps"] += 1
             counts["braking"] += int(d.braking or bool(stale))
             n_obs = len(obstacles)

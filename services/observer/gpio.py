@@ -15,6 +15,7 @@ from fasm.errors import ObserverError
 from fasm.obstacle import ObstacleEstimate
 
 CM = 0.01  # the paper gives delta and r_d in centimetres (SPEC decision 2)
+RESTART_STEPS = 25  # a gap (or a step back in time) of more than this many samples restarts the observer
 
 
 @dataclass(frozen=True)
@@ -125,12 +126,21 @@ class GpioObserver:
         o = np.asarray(o_meas_W, dtype=float)
         if o.shape != (3,) or not np.isfinite(o).all() or not np.isfinite(t_meas_s):
             raise ObserverError(f"obstacle {self.obstacle_id}: measurement {o_meas_W!r} at t={t_meas_s} s is not a finite 3-vector [m]")
+        ts = self.gains.ts_s
+        if self._t_last is not None and t_meas_s < self._t_last - RESTART_STEPS * ts:
+            self.reset()  # the source's clock went back far: a new run, not a late sample
         if self._t_last is not None and t_meas_s <= self._t_last:
             raise ObserverError(
                 f"obstacle {self.obstacle_id}: measurement at t={t_meas_s} s is not newer than the last one at t={self._t_last} s"
             )
+        if self._xi is not None and self._t_last is not None:
+            missing = int(round((t_meas_s - self._t_last) / ts)) - 1
+            if missing > RESTART_STEPS:
+                self.reset()  # silent too long to bridge: start again from this measurement
+            else:
+                for _ in range(max(missing, 0)):  # lost samples: advance the model without a correction
+                    self._xi = self._xi + ts * np.vstack([self._xi[1:], np.zeros((1, 3))])
         self._t_last = t_meas_s
-        ts = self.gains.ts_s
         if self._xi is None:
             if self._first is None:
                 self._first = (t_meas_s, o)
@@ -144,6 +154,13 @@ class GpioObserver:
         self._xi = gpio_step(self._xi, o, self._alpha, ts)
         self.t_valid_s = t_meas_s + ts
         return self.estimate()
+
+    def reset(self) -> None:
+        """Forget the obstacle: the next two measurements start the observer again."""
+        self._xi = None
+        self._first = None
+        self._t_last = None
+        self.t_valid_s = None
 
     def estimate(self) -> ObstacleEstimate | None:
         if self._xi is None or self.t_valid_s is None:

@@ -43,7 +43,8 @@ class SimSettings:
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings) -> int:
     radii = tuple(o.radius_m for o in scenario.obstacles)
     plant = MujocoPlant(initial_configuration(scenario, ur5()), radii,
-                        accel_limit_rad_s2=scenario.plant.accel_limit_rad_s2 or 4.0,
+                        # speedj always has an acceleration; "no limit" in a scenario becomes a very high one
+                        accel_limit_rad_s2=scenario.plant.accel_limit_rad_s2 or 1e6,
                         # In lockstep the sim waits for every command, so its watchdog would only see plant time stand still.
                         command_timeout_s=1e9 if settings.lockstep else settings.command_timeout_s,
                         timestep_s=STEP_S)
@@ -65,7 +66,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             msg = node.decode(JointVelocityCommand, sample)
             if msg is None:
                 return
-            t_sent = sent_at.pop(msg.state_seq, None)
+            with answered:
+                t_sent = sent_at.pop(msg.state_seq, None)
             if t_sent is not None:
                 latencies_ms.append(1e3 * (time.perf_counter() - t_sent))
             with answered:
@@ -126,9 +128,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             if not settings.lockstep and seq["state"] and last_answer["state_seq"] < seq["state"]:
                 missed["deadlines"] += 1  # the previous state got no command before this one
             seq["state"] += 1
-            sent_at[seq["state"]] = time.perf_counter()
-            if len(sent_at) > 1000:
-                sent_at.pop(min(sent_at))
+            with answered:
+                sent_at[seq["state"]] = time.perf_counter()
+                sent_at.pop(seq["state"] - 1000, None)  # unanswered for 2 s: no longer timed
             state_pub.put(JointState(seq["state"], plant.t_s, plant.q, plant.qd).encode())
             return seq["state"]
 
