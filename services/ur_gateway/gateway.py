@@ -70,6 +70,7 @@ DEFAULT_MAX_SPEED_RAD_S = 1.0  # the filter's cap; the MPC's own |u| <= 0.6 rad/
 HARD_SPEED_LIMIT_RAD_S = 3.15  # RtdeLink never sends more than this, whatever the filter is configured to
 DEFAULT_ACCELERATION_RAD_S2 = 1.4
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
+SHORT_LOCK_WAIT_S = 0.002  # a real-time call waits this long at most for another call into the control interface
 
 
 def _now() -> float:
@@ -695,12 +696,13 @@ class RtdeLink:
             return True
         return self._control_call("kick_watchdog", lambda c: c.kickWatchdog())
 
-    def _control_call(self, what: str, fn) -> bool:
+    def _control_call(self, what: str, fn, wait_s: float = SHORT_LOCK_WAIT_S) -> bool:
         c = self._control
         if c is None:
             self.counters[f"{what}_no_link"] += 1
             return False
-        if not self._control_lock.acquire(blocking=False):  # a reconnect or a speedStop is running
+        # wait out a short holder (an isConnected() of the supervisor, a kick), never a reconnect or a speedStop
+        if not self._control_lock.acquire(timeout=wait_s):
             self.counters[f"{what}_busy"] += 1
             return False
         try:
