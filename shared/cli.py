@@ -82,6 +82,11 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.target == "gateway":
+        from fasm.ur_gateway.bench import bench_gateway
+
+        print(json.dumps(bench_gateway(args.seconds, args.robot_ip, Path(args.out)), indent=2))
+        return 0
     if args.target == "transport":
         from fasm.stack import bench_transport
 
@@ -279,6 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--seconds", type=float, default=60.0)
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
+    pb.set_defaults(func=cmd_bench)
+    pb = bench_sub.add_parser("gateway", help="UR gateway: command arrival to the return of speedJ, against the emulator",
+                              description="Start `fasm ur-emulator` on a loopback address, a router, the gateway and a "
+                              "client sending joint-velocity commands at 500 Hz; the gateway times each command from "
+                              "its arrival to the return of speedJ.")
+    pb.add_argument("--seconds", type=float, default=30.0)
+    pb.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (127.0.0.0/8 only)")
+    pb.add_argument("--out", default="out/bench-gateway", metavar="DIR", help="folder for the processes' logs")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("transport", help="the floor: a round trip through the router with no computation",
                               description="Joint-state-sized samples every 2 ms from a plant client to an echoing "
