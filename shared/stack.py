@@ -44,6 +44,52 @@ def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
     raise FasmError(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s")
 
 
+class ProcessGroup:
+    """Service processes with their own log files and zenoh identities; `close` stops them: SIGINT in reverse start
+    order, then a kill for any still running after `timeout_s`."""
+
+    def __init__(self, out: Path, timeout_s: float = 15.0) -> None:
+        self.out = out
+        self.timeout_s = timeout_s
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+        self._creds = credentials()
+
+    def start(self, name: str, argv: list[str], user: str | None) -> subprocess.Popen:
+        env = dict(os.environ)
+        if user is not None:
+            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, self._creds[user]
+        log = open(self.out / f"{name}.log", "w")
+        self._logs.append(log)
+        proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs[name] = proc
+        return proc
+
+    def close(self) -> None:
+        for proc in reversed(list(self.procs.values())):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=self.timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for log in self._logs:
+            log.close()
+
+
+FASM = [sys.executable, "-m", "fasm.cli"]
+
+
+def start_router(group: ProcessGroup, port: int | None = None) -> str:
+    """A `fasm router` in the group on a loopback port (a free one by default); its endpoint once it listens."""
+    port = port or free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    wait_for_port(port, 20.0, group.start("router", FASM + ["router", "--listen", endpoint], None))
+    return endpoint
+
+
 @dataclass(frozen=True)
 class UpSettings:
     scenario: str
@@ -57,7 +103,7 @@ class UpSettings:
 
 def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
     """name -> (argv, zenoh user) of every service process."""
-    fasm = [sys.executable, "-m", "fasm.cli"]
+    fasm = FASM
     connect = ["--connect", endpoint]
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
@@ -80,32 +126,19 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
 def up(s: UpSettings, progress=None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics."""
     s.out.mkdir(parents=True, exist_ok=True)
-    port = s.port or free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    creds = credentials()
-    logs = {}
-    procs: dict[str, subprocess.Popen] = {}
-
-    def start(name: str, argv: list[str], user: str | None) -> None:
-        env = dict(os.environ)
-        if user is not None:
-            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, creds[user]
-        logs[name] = open(s.out / f"{name}.log", "w")
-        procs[name] = subprocess.Popen(argv, env=env, stdout=logs[name], stderr=subprocess.STDOUT, start_new_session=True)
-
+    group = ProcessGroup(s.out)
+    procs = group.procs
     interrupted = False
     try:
-        start("router", [sys.executable, "-m", "fasm.cli", "router", "--listen", endpoint], None)
-        wait_for_port(port, 20.0, procs["router"])
+        endpoint = start_router(group, s.port)
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
-            start(name, argv, user)
+            group.start(name, argv, user)
         plant = "sim" if "sim" in commands else "ur-gateway"
         t0 = time.monotonic()
-        status = s.out / f"{plant}.log"
         while procs[plant].poll() is None:
             for name, p in procs.items():
-                if name != plant and p.poll() is not None and name != "recorder":
+                if name not in (plant, "recorder") and p.poll() is not None:
                     raise FasmError(f"the {name} service exited with code {p.returncode}; see {s.out / (name + '.log')}")
             if time.monotonic() - t0 > s.timeout_s:
                 raise FasmError(f"the run did not finish within {s.timeout_s} s; see the logs in {s.out}")
@@ -113,7 +146,7 @@ def up(s: UpSettings, progress=None) -> dict:
                 progress(time.monotonic() - t0)
             time.sleep(0.2)
         if procs[plant].returncode != 0:
-            raise FasmError(f"the {plant} exited with code {procs[plant].returncode}; see {status}")
+            raise FasmError(f"the {plant} exited with code {procs[plant].returncode}; see {s.out / (plant + '.log')}")
         try:
             procs["recorder"].wait(timeout=120)
         except subprocess.TimeoutExpired:
@@ -121,17 +154,7 @@ def up(s: UpSettings, progress=None) -> dict:
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        for name in reversed(list(procs)):
-            p = procs[name]
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for name, p in procs.items():
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for f in logs.values():
-            f.close()
+        group.close()
     if interrupted:
         raise KeyboardInterrupt
     metrics_file = s.out / "metrics.json"
@@ -143,43 +166,16 @@ def up(s: UpSettings, progress=None) -> dict:
 def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0) -> dict:
     """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
     out.mkdir(parents=True, exist_ok=True)
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    creds = credentials()
-    fasm = [sys.executable, "-m", "fasm.cli"]
-    procs: list[subprocess.Popen] = []
-    files = []
-
-    def start(name: str, argv: list[str], user: str | None) -> subprocess.Popen:
-        env = dict(os.environ)
-        if user:
-            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, creds[user]
-        f = open(out / f"{name}.log", "w")
-        files.append(f)
-        p = subprocess.Popen(argv, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
-        procs.append(p)
-        return p
-
+    group = ProcessGroup(out)
     try:
-        router = start("router", fasm + ["router", "--listen", endpoint], None)
-        wait_for_port(port, 20.0, router)
-        connect = ["--connect", endpoint]
-        start("observer", fasm + ["observer", scenario] + connect, "observer")
-        start("controller", fasm + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect, "controller")
-        sim = start("sim", fasm + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
-                                   "--wait-for", "controller,observer"] + connect, "plant")
+        connect = ["--connect", start_router(group)]
+        group.start("observer", FASM + ["observer", scenario] + connect, "observer")
+        group.start("controller", FASM + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect, "controller")
+        sim = group.start("sim", FASM + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
+                                         "--wait-for", "controller,observer"] + connect, "plant")
         sim.wait(timeout=seconds + 120)
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for f in files:
-            f.close()
+        group.close()
     lines = [l for l in (out / "sim.log").read_text().splitlines() if l.startswith("fasm sim: report ")]
     if not lines:
         raise FasmError(f"the sim wrote no report; see {out / 'sim.log'}")

@@ -16,8 +16,6 @@ import ipaddress
 import json
 import math
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -47,7 +45,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     from fasm.errors import FasmError
     from fasm.keys import Keys
     from fasm.messages import JointVelocityCommand, ServiceStatus
-    from fasm.stack import credentials, free_port, wait_for_port
+    from fasm.stack import FASM, ProcessGroup, credentials, start_router
     from fasm.transport import Connection, open_session
     from fasm.ur_gateway.emulator import EmulatorProcess
 
@@ -57,33 +55,16 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="fasm-bench-gateway-"))
     out.mkdir(parents=True, exist_ok=True)
     keys = Keys("ur5")
-    creds = credentials()
-    fasm = [sys.executable, "-m", "fasm.cli"]
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    procs: list[subprocess.Popen] = []
-    files = []
-
-    def start(name: str, argv: list[str], user: str | None) -> subprocess.Popen:
-        env = dict(os.environ)
-        if user:
-            env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, creds[user]
-        f = open(out / f"{name}.log", "w")
-        files.append(f)
-        p = subprocess.Popen(argv, env=env, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
-        procs.append(p)
-        return p
-
+    group = ProcessGroup(out)
     emu = EmulatorProcess(robot_ip)
     session = None
     client = {"sent": 0, "late": 0}
     try:
         emu.start()
-        router = start("router", fasm + ["router", "--listen", endpoint], None)
-        wait_for_port(port, 20.0, router)
-        gateway = start("ur-gateway", fasm + ["ur-gateway", "--robot-ip", robot_ip, "--connect", endpoint,
-                                              "--duration-s", str(seconds)], "plant")
-        session = open_session(Connection(connect=(endpoint,), user="controller", password=creds["controller"]))
+        endpoint = start_router(group)
+        gateway = group.start("ur-gateway", FASM + ["ur-gateway", "--robot-ip", robot_ip, "--connect", endpoint,
+                                                    "--duration-s", str(seconds)], "plant")
+        session = open_session(Connection(connect=(endpoint,), user="controller", password=credentials()["controller"]))
         first_state, done = threading.Event(), threading.Event()
         session.declare_subscriber(keys.joint_state, lambda sample: first_state.set())
 
@@ -120,17 +101,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     finally:
         if session is not None:
             session.close()
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        for f in files:
-            f.close()
+        group.close()
         emu.stop()
     lines = [ln for ln in (out / "ur-gateway.log").read_text().splitlines() if ln.startswith(REPORT_PREFIX)]
     if not lines:
