@@ -41,15 +41,18 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         new_state = threading.Event()
         arrival: dict[int, float] = {}
         lock = threading.Lock()  # the callbacks write `estimates` and `arrival` while the loop reads them
+        read_seq = [-1]  # the joint state the loop read last
 
         def on_state(sample) -> None:
             msg = node.decode(JointState, sample)
             if msg is not None:
-                if new_state.is_set():  # latest wins: the one waiting is never used, and that is counted
-                    node.count_drop("joint state superseded before a step used it")
                 with lock:
+                    waiting = latest.get("state")
+                    superseded = waiting is not None and waiting.seq != read_seq[0]
                     arrival[msg.seq] = time.perf_counter()
                     latest["state"] = msg
+                if superseded:  # latest wins: the state that waited was never read, and that is counted
+                    node.count_drop("joint state superseded before a step used it")
                 new_state.set()
 
         def on_estimate(sample) -> None:
@@ -86,6 +89,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             with lock:
                 state = latest.get("state")
                 known = dict(estimates)
+                if state is not None:
+                    read_seq[0] = state.seq
             if not fresh:
                 if settings.realtime and state is not None:
                     # No fresh state: brake on what we sent last, and say why.

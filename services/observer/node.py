@@ -32,7 +32,9 @@ def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True
                         node.count_drop("measurement of an obstacle beyond max_obstacles", f"id {msg.obstacle_id}")
                         return
                     observers[msg.obstacle_id] = GpioObserver(msg.obstacle_id, msg.radius_m, gains, use_margin)
-                    publishers[msg.obstacle_id] = node.publisher(keys.estimate(msg.obstacle_id))
+                    # The control path's priority: a joint state (real-time) must not overtake the estimate it
+                    # follows, or a lockstep run would see the estimate of one step or the other.
+                    publishers[msg.obstacle_id] = node.publisher(keys.estimate(msg.obstacle_id), realtime=True)
                 try:
                     estimate = observers[msg.obstacle_id].update(msg.t_s, msg.position_W)
                 except ObserverError as e:
