@@ -45,20 +45,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fasm.errors import ConfigError
+from fasm.ur_gateway.protocol import (
+    ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES,
+    SAFETY_MODE_NORMAL, describe,
+)
 
 log = logging.getLogger("fasm.ur_gateway")
 
 N_JOINTS = 6
-SAFETY_MODE_NORMAL = 1
-SAFETY_MODE_PROTECTIVE_STOP = 3
-ROBOT_MODE_RUNNING = 7
-RUNTIME_STATE_PLAYING = 2
-SAFETY_MODE_NAMES = {1: "normal", 2: "reduced", 3: "protective stop", 4: "recovery", 5: "safeguard stop",
-                     6: "system emergency stop", 7: "robot emergency stop", 8: "violation", 9: "fault",
-                     10: "validate joint id", 11: "undefined"}
-ROBOT_MODE_NAMES = {-1: "no controller", 0: "disconnected", 1: "confirm safety", 2: "booting", 3: "power off",
-                    4: "power on", 5: "idle", 6: "backdrive", 7: "running", 8: "updating firmware"}
-RUNTIME_STATE_NAMES = {0: "stopping", 1: "stopped", 2: "playing", 3: "pausing", 4: "paused", 5: "resuming"}
 
 RTDE_PORT = 30004
 DASHBOARD_PORT = 29999
@@ -100,14 +94,14 @@ class RobotState:
             return "safety_mode"
         if self.robot_mode != ROBOT_MODE_RUNNING:
             return "robot_mode"
-        if self.runtime_state != RUNTIME_STATE_PLAYING:
+        if self.runtime_state != RUNTIME_PLAYING:
             return "runtime_state"
         return None
 
     def describe(self) -> str:
-        return (f"safety mode {self.safety_mode} ({SAFETY_MODE_NAMES.get(self.safety_mode, '?')}), robot mode "
-                f"{self.robot_mode} ({ROBOT_MODE_NAMES.get(self.robot_mode, '?')}), runtime state "
-                f"{self.runtime_state} ({RUNTIME_STATE_NAMES.get(self.runtime_state, '?')})"
+        return (f"safety mode {self.safety_mode} ({describe(SAFETY_MODE_NAMES, self.safety_mode)}), robot mode "
+                f"{self.robot_mode} ({describe(ROBOT_MODE_NAMES, self.robot_mode)}), runtime state "
+                f"{self.runtime_state} ({describe(RUNTIME_STATE_NAMES, self.runtime_state)})"
                 f"{'' if self.connected else ', link down'}")
 
 
@@ -831,7 +825,7 @@ class RtdeLink:
             self._event("fresh", f"robot timestamp advancing again ({state.timestamp_s:.3f} s)")
         if (self.auto_rearm and not self.dry_run and self._control is not None
                 and state.safety_mode == SAFETY_MODE_NORMAL and state.robot_mode == ROBOT_MODE_RUNNING
-                and state.runtime_state != RUNTIME_STATE_PLAYING and self.clock() - self._last_rearm_at > 2.0):
+                and state.runtime_state != RUNTIME_PLAYING and self.clock() - self._last_rearm_at > 2.0):
             running = True
             if self._control_lock.acquire(blocking=False):  # see _control_connected
                 try:
