@@ -142,14 +142,13 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
-    from fasm.observer.gpio import GpioGains
+    from fasm.observer.gpio import scenario_gains
     from fasm.observer.node import main
     from fasm.scenario import load_scenario
     from fasm.transport import connection_from_args
 
     sc = load_scenario(args.scenario)
-    gains = GpioGains(tuple(sc.observer.alpha), 1.0 / sc.sensor.rate_hz, sc.observer.eta, sc.observer.delta_cm)
-    return main(connection_from_args(args), _keys(args), gains, sc.observer.use_margin)
+    return main(connection_from_args(args), _keys(args), scenario_gains(sc), sc.observer.use_margin)
 
 
 def cmd_controller(args: argparse.Namespace) -> int:

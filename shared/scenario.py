@@ -168,10 +168,9 @@ def _check_quat(value: tuple[float, ...]) -> None:
 
 def _check_observer(scenario: Scenario) -> None:
     """The observer's gains must give an error bound at the sensor's rate (the GPIO runs at that rate)."""
-    from fasm.observer.gpio import GpioGains, gpio_bound
+    from fasm.observer.gpio import gpio_bound, scenario_gains
 
-    o = scenario.observer
-    gpio_bound(GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm))
+    gpio_bound(scenario_gains(scenario))
 
 
 SECTIONS = ("name", "description", "task", "controller", "observer", "plant", "sensor", "obstacles")

@@ -50,6 +50,12 @@ class GpioBound:
         return self.eta**k * np.sqrt(self.c2 / self.c1)
 
 
+def scenario_gains(scenario) -> GpioGains:
+    """The gains of a scenario's [observer]; the GPIO runs at the sensor's rate, so its ts is the sensor period."""
+    o = scenario.observer
+    return GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm)
+
+
 def error_matrix(alpha: tuple[float, ...], ts_s: float) -> np.ndarray:
     """Phi (m x m) of the estimation error system E_{k+1} = Phi E_k (paper, eq. `obser_error2`)."""
     m = len(alpha)

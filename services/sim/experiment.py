@@ -13,7 +13,7 @@ import numpy as np
 
 from fasm.controller.mpc import FasmController, MPCConfig, Reference
 from fasm.errors import ConfigError
-from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
+from fasm.observer.gpio import GpioObserver, gpio_bound, scenario_gains
 from fasm.robot import RobotModel, ur5
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
@@ -77,12 +77,6 @@ def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon
     return out
 
 
-def observer_gains(scenario: Scenario) -> GpioGains:
-    """The GPIO runs at the sensor's rate: its ts is the sensor period."""
-    o = scenario.observer
-    return GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm)
-
-
 def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     task = scenario.task
     q0 = robot.inverse_kinematics(np.array(task.start_position_m), np.array(task.quat_wxyz) / np.linalg.norm(task.quat_wxyz), np.array(task.ik_seed_rad))
@@ -101,7 +95,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     sc = scenario
     cfg = dataclasses.replace(sc.controller, max_obstacles=len(sc.obstacles))
     controller = FasmController(cfg, robot)
-    gains = observer_gains(sc)
+    gains = scenario_gains(sc)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin) for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
     plant = KinematicPlant(sc.plant, initial_configuration(sc, robot))
@@ -192,7 +186,7 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
     final_pos_err = float(np.linalg.norm(trace.ee_pos_W[-1] - trace.ref_pos_W[-1]))
     final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])
     finite_gamma = gamma_e[np.isfinite(gamma_e)]
-    r_d = gpio_bound(observer_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
+    r_d = gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
     return {
         "scenario": scenario.name,
         "controller": {"kind": c.kind, "horizon": c.horizon, "p_gamma": c.p_gamma},
