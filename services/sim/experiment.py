@@ -89,12 +89,14 @@ def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     return q0
 
 
-def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None) -> Trace:
-    """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps."""
+def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,
+             controller_factory: Callable[[MPCConfig, RobotModel], FasmController] = FasmController) -> Trace:
+    """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps.
+    `controller_factory(config, robot)` builds the controller (anything with FasmController's `step`)."""
     robot = robot or ur5()
     sc = scenario
     cfg = dataclasses.replace(sc.controller, max_obstacles=len(sc.obstacles))
-    controller = FasmController(cfg, robot)
+    controller = controller_factory(cfg, robot)
     gains = scenario_gains(sc)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin) for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
