@@ -5,6 +5,7 @@
     fasm/<robot>/reference/pose                  ReferencePose            task -> controller
     fasm/<robot>/obstacles/measurement/<id>      ObstacleMeasurement      sensor -> observer
     fasm/<robot>/obstacles/estimate/<id>         ObstacleEstimateMessage  observer -> controller
+    fasm/<robot>/lockstep/estimate_held          ObstacleEstimateMessage  controller -> sim (lockstep only)
     fasm/<robot>/diagnostics/controller          ControllerDiagnostics    controller -> recorder
     fasm/<robot>/sim/truth                       PlantTruth               sim -> recorder
     fasm/<robot>/status/<service>                ServiceStatus            every service
@@ -50,6 +51,12 @@ class Keys:
 
     def estimate(self, obstacle_id: int | str = "*") -> str:
         return f"{self.root}/obstacles/estimate/{obstacle_id}"
+
+    @property
+    def estimate_held(self) -> str:
+        """Lockstep: the controller echoes each estimate it has stored, so the sim sends the next state only once
+        the controller holds the estimate (the observer -> controller and sim -> controller paths are not ordered)."""
+        return f"{self.root}/lockstep/estimate_held"
 
     @property
     def diagnostics(self) -> str:

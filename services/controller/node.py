@@ -55,6 +55,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                     node.count_drop("joint state superseded before a step used it")
                 new_state.set()
 
+        held_pub = None if settings.realtime else node.publisher(keys.estimate_held, realtime=True)
+
         def on_estimate(sample) -> None:
             msg = node.decode(ObstacleEstimateMessage, sample)
             if msg is None:
@@ -64,6 +66,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                     node.count_drop("estimate of an obstacle beyond the controller's slots", f"id {msg.obstacle_id}")
                     return
                 estimates[msg.obstacle_id] = msg
+            if held_pub is not None:  # lockstep: tell the sim this estimate is in place before its next state
+                held_pub.put(sample.payload)
 
         def on_reference(sample) -> None:
             msg = node.decode(ReferencePose, sample)

@@ -56,7 +56,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
         pending: deque[tuple[float, np.ndarray]] = deque()
         answered = threading.Condition()
         last_answer = {"state_seq": -1}
-        estimated: dict[int, float] = {}  # obstacle id -> newest measurement time the observer answered
+        estimated: dict[int, float] = {}  # obstacle id -> newest measurement time the controller holds an estimate of
 
         sent_at: dict[int, float] = {}  # state seq -> perf_counter when published (realtime latency)
         latencies_ms: list[float] = []
@@ -100,7 +100,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
 
         node.session.declare_subscriber(keys.command, on_command)
         if settings.lockstep and scenario.obstacles:
-            node.session.declare_subscriber(keys.estimate("*"), on_estimate)
+            # Not the observer's estimates themselves: the controller's echo of each one it has stored. Waiting on
+            # those makes the controller hold the estimate before the next state reaches it, whatever the router's
+            # order of forwarding (seen under load: a state overtaking an estimate changed the run).
+            node.session.declare_subscriber(keys.estimate_held, on_estimate)
         state_pub = node.publisher(keys.joint_state, realtime=True)
         truth_pub = node.publisher(keys.truth)
         meas_pubs = [node.publisher(keys.measurement(i)) for i in range(len(scenario.obstacles))]
@@ -121,7 +124,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                 sent[m.obstacle_id].append(m.t_meas_s)
 
         def observer_caught_up() -> bool:
-            """Every obstacle's newest measurement has its estimate (the GPIO answers from the second one on)."""
+            """The controller holds the estimate of every obstacle's newest measurement (the GPIO answers from the
+            second one on)."""
             return all(len(times) < 2 or estimated.get(i, -np.inf) >= times[-1] - 1e-9 for i, times in sent.items())
 
         def publish_state() -> int:
@@ -164,7 +168,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                 publish_measurements(plant.t_s)
                 with answered:
                     if not answered.wait_for(observer_caught_up, settings.command_wait_s):
-                        print("fasm sim: no estimate from the observer; stopping", flush=True)
+                        print(f"fasm sim: the controller holds no estimate of the newest obstacle measurement after "
+                              f"{settings.command_wait_s} s; stopping (are the observer and the controller running, "
+                              "the controller with --lockstep?)", flush=True)
                         return 1
                 publish_truth()
                 state_seq = publish_state()
