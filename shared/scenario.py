@@ -139,6 +139,14 @@ class ObstacleSettings:
             return np.array([np.interp(t_s, w[:, 0], w[:, i]) for i in (1, 2, 3)])
         return np.asarray(self.position_m) + t_s * np.asarray(self.velocity_m_s)
 
+    def positions_at(self, times_s: np.ndarray) -> np.ndarray:
+        """Centres (len(times_s), 3) [m] at many times: position_at, vectorised."""
+        t = np.asarray(times_s, dtype=float)
+        if self.waypoints:
+            w = np.asarray(self.waypoints)
+            return np.stack([np.interp(t, w[:, 0], w[:, i]) for i in (1, 2, 3)], axis=-1)
+        return np.asarray(self.position_m) + t[:, None] * np.asarray(self.velocity_m_s)
+
 
 @dataclass(frozen=True)
 class Scenario:

@@ -121,6 +121,8 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         return dist - radii[:, None] - cfg.d_min_m
 
     report_every = max(1, n_steps // 20)
+    q_sub = np.empty((substeps, len(plant.q)))
+    t_sub = np.empty(substeps)
     for k in range(n_steps):
         t = k * ts
         if progress is not None and k % report_every == 0:
@@ -148,14 +150,17 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
                            ("brake", d.braking), ("status", d.qp_status), ("iter", d.iterations), ("solve", d.solve_time_ms),
                            ("step", d.step_time_ms)):
             rec[key].append(value)
-        for _ in range(substeps):
+        # Every substep is judged (the fine distance of the metrics), in one array operation per control step.
+        for i in range(substeps):
             plant.substep()
-            box_violated |= bool(np.any(plant.q < lo - JOINT_BOX_TOL_RAD) or np.any(plant.q > hi + JOINT_BOX_TOL_RAD))
-            if M:
-                points = robot.point_positions(plant.q)
-                h = true_h(points, plant.t_s)
-                min_h = min(min_h, float(h.min()))
-                collided |= bool(np.any(h + cfg.d_min_m < 0.0))
+            q_sub[i], t_sub[i] = plant.q, plant.t_s
+        box_violated |= bool(np.any(q_sub < lo - JOINT_BOX_TOL_RAD) or np.any(q_sub > hi + JOINT_BOX_TOL_RAD))
+        if M:
+            points = np.stack([robot.point_positions(qi) for qi in q_sub])  # (substeps, P, 3)
+            centres = np.stack([o.positions_at(t_sub) for o in sc.obstacles], axis=1)  # (substeps, M, 3)
+            h = np.linalg.norm(points[:, None] - centres[:, :, None], axis=-1) - radii[None, :, None] - cfg.d_min_m
+            min_h = min(min_h, float(h.min()))
+            collided |= bool(np.any(h + cfg.d_min_m < 0.0))
     if progress is not None:
         progress(n_steps, n_steps)
     arr = {k: np.asarray(v) for k, v in rec.items() if k != "status"}
