@@ -85,7 +85,8 @@ class SolverSettings:
 
     eps_abs: float = 1e-5
     eps_rel: float = 0.0
-    max_iter: int = 200
+    max_iter: int = 50  # outer (proximal) iterations
+    max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
     feasibility_tol: float = 1e-4
 
 
@@ -148,6 +149,7 @@ class ProxQPSolver:
         s.eps_abs = self.settings.eps_abs
         s.eps_rel = self.settings.eps_rel
         s.max_iter = self.settings.max_iter
+        s.max_iter_in = self.settings.max_iter_in
         s.verbose = False
         s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         return qp
