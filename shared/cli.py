@@ -103,6 +103,63 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import dataclasses
+    import importlib.resources
+    import shutil
+
+    from fasm.errors import ConfigError
+    from fasm.sim.plots import write_figures
+    from fasm.sim.sweep import builtin_sweeps, load_sweep, print_progress, run_sweep
+    from fasm.sim.sweep_report import write_report
+
+    if args.list:
+        for name in builtin_sweeps():
+            print(f"{name:12s} {' '.join(load_sweep(name).description.split())}")
+        return 0
+    if args.sweep is None:
+        raise ConfigError("name a sweep: a built-in one (`fasm sweep --list`) or a .toml file")
+    if args.show:
+        load_sweep(args.sweep)  # the same error for an unknown name
+        print((importlib.resources.files("fasm.scenarios") / "sweeps" / f"{args.sweep}.toml").read_text(), end="")
+        return 0
+    spec = load_sweep(args.sweep)
+    if args.runs is not None:
+        if args.runs < 1:
+            raise ConfigError(f"--runs {args.runs}: expected a whole number >= 1")
+        spec = dataclasses.replace(spec, runs=args.runs)
+    out = Path(args.out or f"out/sweep-{spec.name}")
+    if args.replay is not None:
+        from fasm.sim.sweep import replay
+
+        label = args.controller or spec.controllers[0].label
+        result = replay(spec, args.replay, label)
+        folder = out / f"replay-{args.replay}-{label}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        figures = write_figures(result, folder)
+        print(summary_text(result.metrics))
+        print(f"wrote {folder / 'metrics.json'} and {len(figures)} figures in {folder}/")
+        return 0
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    total = spec.runs * len(spec.controllers)
+    print(f"fasm sweep: {spec.name}, {spec.runs} runs x {len(spec.controllers)} controllers = {total}, seed {spec.seed}, "
+          f"into {out}/", flush=True)
+    try:
+        outcome = run_sweep(spec, out, args.workers, print_progress)
+    except KeyboardInterrupt:
+        print(f"fasm sweep: stopped; the finished runs are kept in {out}/records.jsonl; run the same command to resume",
+              file=sys.stderr)
+        return 130
+    command = f"fasm sweep {args.sweep}" + (f" --runs {args.runs}" if args.runs is not None else "")
+    summary = write_report(out, spec.name, spec.seed, outcome.rows, outcome.timings, [c.label for c in spec.controllers], command)
+    print((out / "summary.md").read_text(), end="")
+    print(f"fasm sweep: {outcome.ran} runs computed in {outcome.wall_s:.0f} s ({total - outcome.ran} resumed); "
+          f"wrote {out}/runs.csv, timing.csv, summary.md, summary.json, collision_rate.png, distributions.png")
+    return 0 if summary else 1
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     import importlib.resources
 
@@ -384,6 +441,24 @@ def build_parser() -> argparse.ArgumentParser:
                        "after the subcommand lists its own options.", add_help=False)
     p.add_argument("emulator_args", nargs=argparse.REMAINDER, help="options of the emulator (e.g. --ip 127.0.0.2)")
     p.set_defaults(func=cmd_ur_emulator)
+
+    p = sub.add_parser("sweep", help="Monte-Carlo safety sweep: many random scenarios, every controller on each",
+                       description="Run a sweep file's randomised scenarios (obstacle speed, direction, size, number, "
+                       "timing, sensor rate/noise/latency, actuation delay, plant) with every controller it names, in "
+                       "parallel, and write DIR/runs.csv (one row a run; the same seed gives the same table), "
+                       "timing.csv, summary.md/json (collision rate by obstacle-speed band with 95 % intervals, the "
+                       "recommended FASM configuration, the runs that collided) and figures. Stopped (Ctrl-C), it "
+                       "resumes from DIR on the same command.")
+    p.add_argument("sweep", nargs="?", metavar="SWEEP", help="a built-in sweep (see --list) or a sweep .toml file")
+    p.add_argument("--list", action="store_true", help="list the built-in sweeps")
+    p.add_argument("--show", action="store_true", help="print the built-in sweep's TOML (to copy and edit)")
+    p.add_argument("--runs", type=int, metavar="N", help="override the number of runs")
+    p.add_argument("--workers", type=int, metavar="N", help="processes (default: one per core)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/sweep-NAME)")
+    p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
+    p.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
+    p.add_argument("--controller", metavar="LABEL", help="with --replay: the controller label (default the first)")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
                        description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "

@@ -1,0 +1,526 @@
+"""Monte-Carlo sweeps: many randomised scenarios from one seed, every controller on every scenario.
+
+A sweep file (TOML, built-in ones in `fasm.scenarios/sweeps`) names a base scenario (task, observer, controller
+defaults), a run length, the number of runs, a seed, the distributions of the obstacles, sensor and plant, and
+the controllers to compare. Run i draws its scenario from `numpy.random.default_rng([seed, i])` alone, so any run
+is reproduced from (seed, i) whatever the order, the number of workers or the runs before it.
+
+Each obstacle is aimed: it crosses the nominal (obstacle-free) path of a barrier point drawn at random, at a
+random time, from a random direction, with a random miss distance. Every run is judged like `fasm experiment`
+and classified escapable or not (see `inescapable_reason`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib.resources
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from fasm.controller.mpc import CONTROLLER_KINDS
+from fasm.errors import ConfigError
+from fasm.robot import RobotModel, ur5
+from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSettings, load_scenario
+from fasm.sim.experiment import compute_metrics, simulate, with_overrides
+
+PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
+TABLE_COLUMNS = ("run", "seed", "controller", "kind", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
+                 "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
+                 "escapable", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
+                 "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
+TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "wall_s")
+
+
+@dataclass(frozen=True)
+class Range:
+    """A uniform distribution on [lo, hi]; lo == hi is a fixed value."""
+
+    lo: float
+    hi: float
+
+    def draw(self, rng: np.random.Generator) -> float:
+        return float(rng.uniform(self.lo, self.hi))
+
+
+@dataclass(frozen=True)
+class ControllerChoice:
+    label: str
+    kind: str
+    horizon: int = 1
+    p_gamma: float | None = None  # None: the base scenario's
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    base: str
+    duration_s: float
+    runs: int
+    seed: int
+    obstacle_count: tuple[int, int]
+    speed_m_s: Range
+    radius_m: Range
+    approach_time_s: Range
+    miss_distance_m: Range
+    sensor_rate_hz: Range
+    sensor_noise_m: Range
+    sensor_latency_s: Range
+    delay_s: Range
+    plants: tuple[str, ...]
+    controllers: tuple[ControllerChoice, ...]
+    goal_tolerance_m: float = 0.1  # "reached the goal": the position error stays below this to the end of the run
+    description: str = ""
+
+    def fingerprint(self) -> str:
+        """Changes whenever anything that decides a run's outcome changes (a resumed sweep must match it)."""
+        return hashlib.sha256(repr(dataclasses.replace(self, runs=0)).encode()).hexdigest()[:16]
+
+
+# -- the sweep file --------------------------------------------------------------------------------------------
+
+SWEEP_KEYS = {"name", "description", "base", "duration_s", "runs", "seed", "goal_tolerance_m", "obstacles", "sensor", "plant", "controllers"}
+OBSTACLE_KEYS = {"count", "speed_m_s", "radius_m", "approach_time_s", "miss_distance_m"}
+SENSOR_KEYS = {"rate_hz", "noise_std_m", "latency_s"}
+PLANT_KEYS = {"delay_s", "kinds"}
+CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma"}
+
+
+def builtin_sweeps() -> list[str]:
+    folder = importlib.resources.files("fasm.scenarios") / "sweeps"
+    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_sweep(name_or_path: str) -> SweepSpec:
+    """A built-in sweep by name, or a sweep file by path; every problem is a ConfigError that says what to fix."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"sweep file {path} does not exist; built-in sweeps are: {', '.join(builtin_sweeps())}")
+        text, source = path.read_text(), str(path)
+    else:
+        resource = importlib.resources.files("fasm.scenarios") / "sweeps" / f"{name_or_path}.toml"
+        if not resource.is_file():
+            raise ConfigError(f"no built-in sweep named {name_or_path!r}; choose one of {', '.join(builtin_sweeps())} "
+                              "or give the path of a .toml file")
+        text, source = resource.read_text(), f"sweeps/{name_or_path}.toml"
+    try:
+        return sweep_from_dict(tomllib.loads(text), source)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source} is not valid TOML: {e}") from e
+
+
+def _unknown(table: dict, allowed: set[str], where: str) -> None:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{where}] must be a table")
+    extra = sorted(set(table) - allowed)
+    if extra:
+        raise ConfigError(f"[{where}]: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}")
+
+
+def _range(table: dict, key: str, where: str, default: float | list, lo_limit: float = 0.0, hi_limit: float = math.inf) -> Range:
+    value = table.get(key, default)
+    values = value if isinstance(value, list) else [value]
+    if len(values) not in (1, 2) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
+        raise ConfigError(f"{where}.{key} = {value!r}: expected a number or a range [low, high]")
+    lo, hi = float(values[0]), float(values[-1])
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo_limit <= lo <= hi <= hi_limit):
+        raise ConfigError(f"{where}.{key} = {value!r}: expected {lo_limit:g} <= low <= high"
+                          + ("" if hi_limit == math.inf else f" <= {hi_limit:g}"))
+    return Range(lo, hi)
+
+
+def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
+    try:
+        _unknown(data, SWEEP_KEYS, "sweep")
+        obstacles, sensor, plant = data.get("obstacles", {}), data.get("sensor", {}), data.get("plant", {})
+        _unknown(obstacles, OBSTACLE_KEYS, "obstacles")
+        _unknown(sensor, SENSOR_KEYS, "sensor")
+        _unknown(plant, PLANT_KEYS, "plant")
+        count = obstacles.get("count", [1, 3])
+        count = count if isinstance(count, list) else [count]
+        if len(count) not in (1, 2) or any(isinstance(c, bool) or not isinstance(c, int) for c in count) or not 1 <= count[0] <= count[-1] <= 8:
+            raise ConfigError(f"obstacles.count = {obstacles.get('count')!r}: expected a whole number or a range [low, high] within 1..8")
+        kinds = plant.get("kinds", list(PLANT_KINDS))
+        if not isinstance(kinds, list) or not kinds or any(k not in PLANT_KINDS for k in kinds):
+            raise ConfigError(f"plant.kinds = {kinds!r}: expected a list of {', '.join(PLANT_KINDS)}")
+        controllers = []
+        for i, table in enumerate(data.get("controllers", [])):
+            _unknown(table, CONTROLLER_KEYS, f"controllers[{i}]")
+            kind = table.get("kind", "fasm")
+            if kind not in CONTROLLER_KINDS:
+                raise ConfigError(f"controllers[{i}].kind = {kind!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+            horizon = table.get("horizon", 1)
+            if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 50:
+                raise ConfigError(f"controllers[{i}].horizon = {horizon!r}: expected a whole number from 1 to 50")
+            p_gamma = table.get("p_gamma")
+            if p_gamma is not None and (isinstance(p_gamma, bool) or not isinstance(p_gamma, (int, float)) or not p_gamma > 0):
+                raise ConfigError(f"controllers[{i}].p_gamma = {p_gamma!r}: expected a positive number")
+            label = table.get("label") or f"{kind}-N{horizon}" + (f"-P{p_gamma:g}" if p_gamma is not None else "")
+            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma)))
+        if not controllers:
+            raise ConfigError("no [[controllers]]: name at least one controller to run (kind, horizon, p_gamma)")
+        labels = [c.label for c in controllers]
+        if len(set(labels)) != len(labels):
+            raise ConfigError(f"controller labels must differ: {labels}")
+        runs, seed, duration = data.get("runs", 100), data.get("seed", 0), data.get("duration_s", 10.0)
+        if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
+            raise ConfigError(f"runs = {runs!r}: expected a whole number >= 1")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"seed = {seed!r}: expected a whole number >= 0")
+        if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not duration > 0:
+            raise ConfigError(f"duration_s = {duration!r}: expected a positive time [s]")
+        spec = SweepSpec(
+            name=str(data.get("name", Path(source).stem)), description=str(data.get("description", "")),
+            base=str(data.get("base", "exp1-large-fast")), duration_s=float(duration), runs=runs, seed=seed,
+            obstacle_count=(count[0], count[-1]),
+            speed_m_s=_range(obstacles, "speed_m_s", "obstacles", [0.0, 0.5], hi_limit=5.0),
+            radius_m=_range(obstacles, "radius_m", "obstacles", [0.03, 0.2], lo_limit=1e-3, hi_limit=1.0),
+            approach_time_s=_range(obstacles, "approach_time_s", "obstacles", [1.0, 6.0]),
+            miss_distance_m=_range(obstacles, "miss_distance_m", "obstacles", [0.0, 0.1]),
+            sensor_rate_hz=_range(sensor, "rate_hz", "sensor", 25.0, lo_limit=1.0, hi_limit=1000.0),
+            sensor_noise_m=_range(sensor, "noise_std_m", "sensor", 0.0, hi_limit=0.1),
+            sensor_latency_s=_range(sensor, "latency_s", "sensor", 0.0, hi_limit=1.0),
+            delay_s=_range(plant, "delay_s", "plant", 0.0, hi_limit=1.0),
+            plants=tuple(kinds), controllers=tuple(controllers),
+            goal_tolerance_m=_range(data, "goal_tolerance_m", "sweep", 0.1, lo_limit=1e-4, hi_limit=1.0).lo,
+        )
+        if spec.approach_time_s.hi > spec.duration_s:
+            raise ConfigError(f"obstacles.approach_time_s reaches {spec.approach_time_s.hi} s, after the run ends at {spec.duration_s} s")
+        base = load_scenario(spec.base)
+        # The GPIO must have an error bound at every sensor rate the sweep can draw.
+        for rate in (spec.sensor_rate_hz.lo, spec.sensor_rate_hz.hi):
+            _check_observer(base.replace(sensor=dataclasses.replace(base.sensor, rate_hz=rate)))
+        return spec
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from e
+
+
+def _check_observer(scenario: Scenario) -> None:
+    from fasm.observer.gpio import gpio_bound, scenario_gains
+
+    gpio_bound(scenario_gains(scenario))
+
+
+# -- drawing the runs -------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Nominal:
+    """The base task run without obstacles: where every barrier point is at every control step."""
+
+    t_s: np.ndarray  # (K,)
+    points_W: np.ndarray  # (K, P, 3)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    index: int
+    scenario: Scenario  # obstacles, sensor and plant drawn; the controller still the base's
+    plant: str
+
+
+def base_scenario(spec: SweepSpec) -> Scenario:
+    base = load_scenario(spec.base)
+    legs, start = [], 0.0
+    for leg in base.task.legs:  # the base's legs cut at the sweep's duration; the last one lasts to the end
+        if start + leg.duration_s >= spec.duration_s - 1e-9:
+            legs.append(dataclasses.replace(leg, duration_s=spec.duration_s - start))
+            break
+        legs.append(leg)
+        start += leg.duration_s
+    else:
+        legs[-1] = dataclasses.replace(legs[-1], duration_s=legs[-1].duration_s + spec.duration_s - start)
+    return base.replace(name=spec.name, task=dataclasses.replace(base.task, legs=tuple(legs)), obstacles=())
+
+
+def nominal_motion(spec: SweepSpec, robot: RobotModel | None = None) -> Nominal:
+    robot = robot or ur5()
+    base = base_scenario(spec)
+    ideal = base.replace(plant=PlantSettings(substep_s=base.plant.substep_s))
+    trace = simulate(ideal, robot)
+    return Nominal(trace.t_s, np.stack([robot.point_positions(q) for q in trace.q_rad]))
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / max(np.linalg.norm(v), 1e-12)
+
+
+def draw_run(spec: SweepSpec, nominal: Nominal, index: int) -> RunSpec:
+    """Run `index` of the sweep, from (seed, index) alone. The draws happen in a fixed order whatever is fixed."""
+    rng = np.random.default_rng([spec.seed, index])
+    base = base_scenario(spec)
+    n = int(rng.integers(spec.obstacle_count[0], spec.obstacle_count[1] + 1))
+    obstacles = []
+    for _ in range(n):
+        speed = spec.speed_m_s.draw(rng)
+        radius = spec.radius_m.draw(rng)
+        t_cross = spec.approach_time_s.draw(rng)
+        point = int(rng.integers(0, nominal.points_W.shape[1]))
+        direction = _unit(rng)
+        side = _unit(rng)
+        side -= side.dot(direction) * direction  # the miss is across the path
+        side /= max(np.linalg.norm(side), 1e-12)
+        miss = spec.miss_distance_m.draw(rng)
+        k = min(int(np.searchsorted(nominal.t_s, t_cross)), len(nominal.t_s) - 1)
+        crossing = nominal.points_W[k, point] + miss * side
+        start = crossing - speed * direction * t_cross
+        obstacles.append(ObstacleSettings(radius_m=round(radius, 6), position_m=tuple(float(x) for x in np.round(start, 6)),
+                                          velocity_m_s=tuple(float(x) for x in np.round(speed * direction, 6))))
+    sensor = SensorSettings(rate_hz=spec.sensor_rate_hz.draw(rng), noise_std_m=spec.sensor_noise_m.draw(rng),
+                            latency_s=spec.sensor_latency_s.draw(rng), seed=int(rng.integers(2**31)))
+    delay = spec.delay_s.draw(rng)
+    plant_kind = spec.plants[int(rng.integers(len(spec.plants)))]
+    if plant_kind == "ideal":
+        plant = PlantSettings(substep_s=base.plant.substep_s, delay_s=delay)
+    else:
+        plant = dataclasses.replace(base.plant, delay_s=delay)
+    scenario = base.replace(name=f"{spec.name}-run{index}", obstacles=tuple(obstacles), sensor=sensor, plant=plant)
+    return RunSpec(index, scenario, plant_kind)
+
+
+def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
+    return with_overrides(run.scenario, controller=choice.kind, horizon=choice.horizon, p_gamma=choice.p_gamma)
+
+
+# -- escapability -----------------------------------------------------------------------------------------------
+
+def point_speed_bounds(robot: RobotModel, u_max_rad_s: float) -> np.ndarray:
+    """An upper bound (P,) [m/s] on each barrier point's speed in every configuration when every |qd_j| <= u_max:
+    the point moves at most |qd_i| r_i for joint i, and r_i, its distance from joint i's axis, is at most the
+    length of the kinematic chain from joint i's origin to the point (fixed link lengths, whatever q is)."""
+    model = robot.model
+    bounds = []
+    for fid in robot.point_frame_ids:
+        frame = model.frames[fid]
+        chain = []  # the joints from the point's parent joint back to the base
+        j = frame.parentJoint
+        while j > 0:
+            chain.append(j)
+            j = model.parents[j]
+        reach = float(np.linalg.norm(frame.placement.translation))  # from the parent joint's origin to the point
+        total = 0.0
+        for j in chain:  # chain[0] is the parent joint; reach grows by each link on the way back to the base
+            total += reach
+            reach += float(np.linalg.norm(model.jointPlacements[j].translation))
+        bounds.append(u_max_rad_s * total)
+    return np.array(bounds)
+
+
+def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m_s: np.ndarray, dt_s: float = 0.01) -> str | None:
+    """Why no controller could keep clear, or None when nothing proves it.
+
+    Barrier point p starts at p(0) and moves at most V_p (point_speed_bounds), so at time t it lies in the ball of
+    radius V_p t around p(0). If an obstacle, grown by d_min, contains that whole ball at some t, every motion of
+    the arm collides there: ||p(0) - o(t)|| + V_p t <= R_o + d_min. The test proves inescapability; it does not
+    prove the converse (the arm is one rigid chain, and the bound ignores the reaction delay), so runs counted
+    escapable include some that no controller could save: the rates of docs/SAFETY.md err against us."""
+    points0 = points0_W
+    times = np.arange(0.0, scenario.task.duration_s + 1e-9, dt_s)
+    d_min = scenario.controller.d_min_m
+    for j, obstacle in enumerate(scenario.obstacles):
+        centres = obstacle.positions_at(times)  # (T, 3)
+        gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) + speed_bounds_m_s[None] * times[:, None]
+        hit = np.argwhere(gap <= obstacle.radius_m + d_min)
+        if len(hit):
+            k, p = hit[0]
+            return f"obstacle {j} contains all that barrier point {p} can reach by t = {times[k]:.2f} s"
+    return None
+
+
+# -- one run ----------------------------------------------------------------------------------------------------
+
+def time_to_goal(trace, tolerance_m: float) -> float | None:
+    """The first time from which the end-effector position error stays below `tolerance_m` to the end."""
+    err = np.linalg.norm(trace.ee_pos_W - trace.ref_pos_W, axis=1)
+    far = np.nonzero(err >= tolerance_m)[0]
+    if len(far) == 0:
+        return 0.0
+    if far[-1] == len(err) - 1:
+        return None
+    return float(trace.t_s[far[-1] + 1])
+
+
+def judge(run: RunSpec, choice: ControllerChoice, seed: int, escapable: bool, goal_tolerance_m: float,
+          robot: RobotModel | None = None) -> tuple[dict, dict]:
+    """One controller on one run: the table row (deterministic) and the timing row (measured)."""
+    robot = robot or ur5()
+    scenario = controller_scenario(run, choice)
+    t0 = time.perf_counter()
+    trace = simulate(scenario, robot)
+    wall = time.perf_counter() - t0
+    m = compute_metrics(scenario, trace, None)
+    obstacles = scenario.obstacles
+    row = {
+        "run": run.index, "seed": seed, "controller": choice.label, "kind": choice.kind, "horizon": choice.horizon,
+        "p_gamma": scenario.controller.p_gamma, "n_obstacles": len(obstacles),
+        "max_speed_m_s": max(float(np.linalg.norm(o.velocity_m_s)) for o in obstacles),
+        "max_radius_m": max(o.radius_m for o in obstacles),
+        "sensor_rate_hz": scenario.sensor.rate_hz, "sensor_noise_m": scenario.sensor.noise_std_m,
+        "sensor_latency_s": scenario.sensor.latency_s, "delay_s": scenario.plant.delay_s, "plant": run.plant,
+        "escapable": escapable, "collided": m["collided"], "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
+        "infeasible_steps": m["infeasible_steps"], "final_position_error_m": m["final_position_error_m"],
+        "time_to_goal_s": time_to_goal(trace, goal_tolerance_m), "max_abs_joint_velocity": m["max_abs_joint_velocity"],
+        "joint_limits_violated": m["joint_limits_violated"],
+    }
+    timing = {"run": run.index, "controller": choice.label, "solve_median_ms": m["solve_time_ms"]["median"],
+              "solve_p99_ms": m["solve_time_ms"]["p99"], "step_median_ms": m["step_time_ms"]["median"],
+              "step_p99_ms": m["step_time_ms"]["p99"], "wall_s": wall}
+    return row, timing
+
+
+def _worker(task: tuple[RunSpec, ControllerChoice, int, bool, float]) -> tuple[dict, dict]:
+    return judge(*task)
+
+
+# -- the sweep --------------------------------------------------------------------------------------------------
+
+@dataclass
+class SweepOutcome:
+    rows: list[dict]
+    timings: list[dict]
+    ran: int  # runs computed by this call (the rest were resumed from the folder)
+    complete: bool
+    wall_s: float
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    """The finished records; a last line cut short by an interrupted write is ignored (that run is redone)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            break
+    return records
+
+
+def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
+              progress: Callable[[int, int, int, float], None] | None = None, limit: int | None = None) -> SweepOutcome:
+    """Every (run, controller) pair not yet in `out`, in parallel; finished pairs are appended to
+    `out/records.jsonl` as they come, so a stopped sweep resumes where it was. `limit` stops after that many new
+    pairs (tests). Writes `out/runs.csv` (deterministic) and `out/timing.csv` (measured) at the end."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path, records_path = out / "sweep.json", out / "records.jsonl"
+    meta = {"name": spec.name, "fingerprint": spec.fingerprint(), "seed": spec.seed}
+    if meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        if old.get("fingerprint") != meta["fingerprint"]:
+            raise ConfigError(f"{out} holds runs of a different sweep ({old.get('name')}, fingerprint {old.get('fingerprint')}); "
+                              "give another --out, or --fresh to discard them")
+    meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+    done = {(r["row"]["run"], r["row"]["controller"]): r for r in _read_jsonl(records_path)}
+    records_path.write_text("".join(json.dumps(r) + "\n" for r in done.values()))  # drop a cut-short last line
+
+    robot = ur5()
+    nominal = nominal_motion(spec, robot)
+    bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
+    points0 = nominal.points_W[0]
+    todo = []
+    for i in range(spec.runs):
+        missing = [c for c in spec.controllers if (i, c.label) not in done]
+        if missing:
+            run = draw_run(spec, nominal, i)
+            escapable = inescapable_reason(run.scenario, points0, bounds) is None
+            todo += [(run, c, spec.seed, escapable, spec.goal_tolerance_m) for c in missing]
+    if limit is not None:
+        todo = todo[:limit]
+    total = spec.runs * len(spec.controllers)
+    t0 = time.perf_counter()
+    ran = 0
+    workers = max(1, workers or len(os.sched_getaffinity(0)))
+    if todo:
+        with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            pending = set()
+            queue = iter(todo)
+            try:
+                for task in queue:  # a bounded number in flight: an interrupted sweep loses only those
+                    pending.add(pool.submit(_worker, task))
+                    if len(pending) >= 4 * workers:
+                        break
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        row, timing = f.result()
+                        record = {"row": row, "timing": timing}
+                        sink.write(json.dumps(record) + "\n")
+                        sink.flush()
+                        done[(row["run"], row["controller"])] = record
+                        ran += 1
+                        if progress is not None:
+                            progress(len(done), total, ran, time.perf_counter() - t0)
+                        nxt = next(queue, None)
+                        if nxt is not None:
+                            pending.add(pool.submit(_worker, nxt))
+            except BaseException:
+                for f in pending:
+                    f.cancel()
+                raise
+    order = {c.label: k for k, c in enumerate(spec.controllers)}
+    keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order),
+                  key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
+    rows, timings = [r["row"] for r in keep], [r["timing"] for r in keep]
+    write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
+    write_csv(out / "timing.csv", timings, TIMING_COLUMNS)
+    return SweepOutcome(rows, timings, ran, len(rows) == total, time.perf_counter() - t0)
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, float):
+        return repr(round(value, 9))
+    return str(value)
+
+
+def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...]) -> None:
+    lines = [",".join(columns)] + [",".join(_cell(r[c]) for c in columns) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def read_csv(path: Path) -> list[dict]:
+    lines = path.read_text().splitlines()
+    columns = lines[0].split(",")
+    return [dict(zip(columns, line.split(","))) for line in lines[1:]]
+
+
+def replay(spec: SweepSpec, index: int, label: str):
+    """Run `index` of the sweep with controller `label`, as `fasm experiment` would (with the obstacle-free twin)."""
+    from fasm.sim.experiment import run_experiment
+
+    choices = {c.label: c for c in spec.controllers}
+    if label not in choices:
+        raise ConfigError(f"controller {label!r} is not in sweep {spec.name}; it has: {', '.join(choices)}")
+    if not 0 <= index < spec.runs:
+        raise ConfigError(f"run {index} is not in sweep {spec.name} (runs 0 to {spec.runs - 1})")
+    robot = ur5()
+    run = draw_run(spec, nominal_motion(spec, robot), index)
+    return run_experiment(controller_scenario(run, choices[label]))
+
+
+def print_progress(done: int, total: int, ran: int, elapsed_s: float) -> None:
+    """One line of progress: on a terminal rewritten in place, in a log every 2 %."""
+    rate = ran / elapsed_s if elapsed_s > 0 else 0.0
+    left = (total - done) / rate if rate > 0 else math.inf
+    eta = "?" if not math.isfinite(left) else (f"{left / 60:.0f} min" if left > 90 else f"{left:.0f} s")
+    line = f"fasm sweep: {done}/{total} runs ({100 * done / total:.1f} %), {rate:.2f} runs/s, about {eta} left"
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line.ljust(80) + ("\n" if done == total else ""))
+    elif done == total or done % max(1, total // 50) == 0:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()

@@ -1,0 +1,213 @@
+"""What a sweep's table says: collision rates by obstacle-speed band with confidence intervals, the recommended
+FASM configuration, the seeds of every collision, and the figures (summary.md, summary.json and PNGs)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+SPEED_BANDS_M_S = (0.0, 0.05, 0.10, 0.15, 0.25, 0.35, 0.50)  # band k: (edge k, edge k+1]; the first includes 0
+TARGET_SPEED_M_S = 0.15  # the paper's fast case: the recommended FASM must not collide in escapable runs up to it
+
+
+def band_labels() -> list[str]:
+    e = SPEED_BANDS_M_S
+    return [f"{e[k]:.2f}-{e[k + 1]:.2f}" for k in range(len(e) - 1)]
+
+
+def band_of(speed_m_s: float) -> int:
+    """The band index of an obstacle speed; speeds past the last edge join the last band."""
+    k = int(np.searchsorted(SPEED_BANDS_M_S, speed_m_s, side="left")) - 1
+    return min(max(k, 0), len(SPEED_BANDS_M_S) - 2)
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a rate k/n (sound at k = 0, where the normal approximation says [0, 0])."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _flag(v) -> bool:
+    return v in (True, "1", 1)
+
+
+def _num(v) -> float | None:
+    if v in (None, ""):
+        return None
+    return float(v)
+
+
+def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> dict:
+    """Per controller: the whole picture, and per speed band the collision rate in escapable runs."""
+    nb = len(SPEED_BANDS_M_S) - 1
+    solve = {c: [] for c in controllers}
+    for t in timings:
+        if t["controller"] in solve:
+            solve[t["controller"]].append((_num(t["solve_median_ms"]), _num(t["solve_p99_ms"])))
+    out: dict = {"bands": band_labels(), "controllers": {}}
+    for c in controllers:
+        mine = [r for r in rows if r["controller"] == c]
+        esc = [r for r in mine if _flag(r["escapable"])]
+        hit = [r for r in esc if _flag(r["collided"])]
+        bands = []
+        for b in range(nb):
+            inb = [r for r in esc if band_of(float(r["max_speed_m_s"])) == b]
+            k = sum(_flag(r["collided"]) for r in inb)
+            lo, hi = wilson_interval(k, len(inb))
+            bands.append({"runs": len(inb), "collisions": k, "rate": k / len(inb) if inb else None, "ci95": [lo, hi]})
+        min_h = [float(r["min_h_m"]) for r in esc if r["min_h_m"] not in (None, "")]
+        goal = [_num(r["time_to_goal_s"]) for r in esc]
+        reached = [g for g in goal if g is not None]
+        lo, hi = wilson_interval(len(hit), len(esc))
+        out["controllers"][c] = {
+            "runs": len(mine), "escapable": len(esc), "collisions_escapable": len(hit),
+            "rate_escapable": len(hit) / len(esc) if esc else None, "ci95": [lo, hi],
+            "collisions_all": sum(_flag(r["collided"]) for r in mine),
+            "collision_runs_escapable": sorted(int(r["run"]) for r in hit),
+            "collision_runs_inescapable": sorted(int(r["run"]) for r in mine if _flag(r["collided"]) and not _flag(r["escapable"])),
+            "median_min_h_m": float(np.median(min_h)) if min_h else None,
+            "reached_goal": len(reached), "median_time_to_goal_s": float(np.median(reached)) if reached else None,
+            "runs_with_braking": sum(int(r["infeasible_steps"]) > 0 for r in mine),
+            "median_solve_ms": float(np.median([s[0] for s in solve[c]])) if solve[c] else None,
+            "median_solve_p99_ms": float(np.median([s[1] for s in solve[c]])) if solve[c] else None,
+            "bands": bands,
+        }
+    out["recommended"] = recommend(out, controllers, rows)
+    return out
+
+
+def recommend(summary: dict, controllers: list[str], rows: list[dict]) -> dict | None:
+    """The FASM configuration with the fewest collisions in escapable runs; ties go to the faster approach."""
+    kinds = {r["controller"]: r["kind"] for r in rows}
+    fasm = [c for c in controllers if kinds.get(c) == "fasm"]
+    if not fasm:
+        return None
+    s = summary["controllers"]
+    best = min(fasm, key=lambda c: (s[c]["collisions_escapable"], s[c]["median_time_to_goal_s"] or math.inf))
+    slow = [b for b, label in enumerate(band_labels()) if SPEED_BANDS_M_S[b + 1] <= TARGET_SPEED_M_S + 1e-12]
+    slow_hits = sum(s[best]["bands"][b]["collisions"] for b in slow)
+    slow_runs = sum(s[best]["bands"][b]["runs"] for b in slow)
+    baselines = [c for c in controllers if kinds.get(c) == "mpc-dc"]
+    versus = {}  # per band: "lower" than every MPC-DC, "equal" (the best MPC-DC's rate), or "higher"
+    for b, label in enumerate(band_labels()):
+        mine = s[best]["bands"][b]["rate"]
+        theirs = [s[m]["bands"][b]["rate"] for m in baselines if s[m]["bands"][b]["rate"] is not None]
+        if mine is None or not theirs:
+            versus[label] = "no runs"
+        else:
+            versus[label] = "lower" if mine < min(theirs) else ("equal" if mine == min(theirs) else "higher")
+    return {"controller": best, "escapable_runs_up_to_target": slow_runs, "collisions_up_to_target": slow_hits,
+            "target_speed_m_s": TARGET_SPEED_M_S, "versus_mpc_dc_by_band": versus}
+
+
+def _pct(rate: float | None) -> str:
+    return "-" if rate is None else f"{100 * rate:.1f} %"
+
+
+def summary_markdown(spec_name: str, seed: int, summary: dict, command: str) -> str:
+    s, bands = summary["controllers"], summary["bands"]
+    lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.", "",
+             "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
+             "median min h [cm] | reached goal | median time to goal [s] | runs with braking | median solve / p99 [ms] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c, v in s.items():
+        ci = f"{_pct(v['rate_escapable'])} [{100 * v['ci95'][0]:.1f}, {100 * v['ci95'][1]:.1f}]"
+        mh = "-" if v["median_min_h_m"] is None else f"{100 * v['median_min_h_m']:.2f}"
+        tg = "-" if v["median_time_to_goal_s"] is None else f"{v['median_time_to_goal_s']:.2f}"
+        so = "-" if v["median_solve_ms"] is None else f"{v['median_solve_ms']:.3f} / {v['median_solve_p99_ms']:.2f}"
+        lines.append(f"| {c} | {v['runs']} | {v['escapable']} | {v['collisions_escapable']} | {ci} | {v['collisions_all']} | "
+                     f"{mh} | {v['reached_goal']} | {tg} | {v['runs_with_braking']} | {so} |")
+    lines += ["", "Collision rate in escapable runs by the fastest obstacle's speed [m/s]: collisions / runs, rate "
+              "[95 % Wilson interval].", "", "| controller | " + " | ".join(bands) + " |",
+              "|---|" + "---|" * len(bands)]
+    for c, v in s.items():
+        cells = [f"{b['collisions']}/{b['runs']} {_pct(b['rate'])} [{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]" for b in v["bands"]]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    rec = summary.get("recommended")
+    if rec:
+        versus = ", ".join(f"{band}: {word}" for band, word in rec["versus_mpc_dc_by_band"].items())
+        lines += ["", f"Recommended FASM configuration: **{rec['controller']}** (fewest collisions in escapable runs). "
+                  f"Up to {rec['target_speed_m_s']} m/s: {rec['collisions_up_to_target']} collisions in "
+                  f"{rec['escapable_runs_up_to_target']} escapable runs. Its collision rate against the best MPC-DC's, "
+                  f"by band [m/s]: {versus}."]
+    lines += ["", "Runs with a collision (run index; `fasm sweep SWEEP --replay RUN --controller LABEL` reruns one "
+              "with figures):", ""]
+    for c, v in s.items():
+        esc = ", ".join(map(str, v["collision_runs_escapable"])) or "none"
+        ine = ", ".join(map(str, v["collision_runs_inescapable"])) or "none"
+        lines.append(f"- {c}: escapable: {esc}; inescapable: {ine}")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings: list[dict], controllers: list[str],
+                 command: str) -> dict:
+    summary = summarise(rows, timings, controllers)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command))
+    write_figures(out, summary, rows, timings, controllers)
+    return summary
+
+
+def write_figures(out: Path, summary: dict, rows: list[dict], timings: list[dict], controllers: list[str]) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    e = np.array(SPEED_BANDS_M_S)
+    centres = 0.5 * (e[:-1] + e[1:])
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for k, c in enumerate(controllers):
+        bands = summary["controllers"][c]["bands"]
+        x = centres + (k - len(controllers) / 2) * 0.003  # side by side, not on top of each other
+        rate = np.array([np.nan if b["rate"] is None else 100 * b["rate"] for b in bands])
+        lo = np.array([100 * b["ci95"][0] for b in bands])
+        hi = np.array([100 * b["ci95"][1] for b in bands])
+        ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], marker="o", capsize=3, label=c)
+    ax.axvline(TARGET_SPEED_M_S, color="grey", ls=":", lw=1)
+    ax.set_xlabel("fastest obstacle speed [m/s] (band centres)")
+    ax.set_ylabel("collision rate, escapable runs [%]")
+    ax.set_title("Collision rate by obstacle speed (95 % Wilson intervals)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    written.append(_save(fig, out / "collision_rate.png", plt))
+
+    esc = [r for r in rows if _flag(r["escapable"])]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.5))
+    data = [[100 * float(r["min_h_m"]) for r in esc if r["controller"] == c and r["min_h_m"] not in (None, "")] for c in controllers]
+    axes[0].boxplot(data, showfliers=True, flierprops={"markersize": 2})
+    axes[0].axhline(0.0, color="tab:red", lw=1)
+    axes[0].set_ylabel("min h over the run [cm] (escapable runs)")
+    axes[0].set_title("Closest approach")
+    goal = [[_num(r["time_to_goal_s"]) for r in esc if r["controller"] == c] for c in controllers]
+    axes[1].boxplot([[g for g in gs if g is not None] or [np.nan] for gs in goal], showfliers=True, flierprops={"markersize": 2})
+    for k, gs in enumerate(goal):
+        missed = sum(g is None for g in gs)
+        axes[1].annotate(f"{missed} not", (k + 1, 0.02), xycoords=("data", "axes fraction"), ha="center", fontsize=7)
+    axes[1].set_ylabel("time to come near the goal [s]")
+    axes[1].set_title("Time to reach the goal (escapable runs)")
+    solve = [[_num(t["solve_p99_ms"]) for t in timings if t["controller"] == c] for c in controllers]
+    axes[2].boxplot(solve, showfliers=True, flierprops={"markersize": 2})
+    axes[2].set_yscale("log")
+    axes[2].set_ylabel("p99 solve time of a run [ms]")
+    axes[2].set_title("Solve time (measured; varies with load)")
+    for ax in axes:
+        ax.set_xticks(range(1, len(controllers) + 1), controllers, rotation=30, ha="right", fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+    written.append(_save(fig, out / "distributions.png", plt))
+    return written
+
+
+def _save(fig, path: Path, plt) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,207 @@
+"""Sweeps: the same seed gives the same table, a stopped sweep resumes, escapability and the report's arithmetic."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fasm.cli import main
+from fasm.errors import ConfigError
+from fasm.robot import ur5
+from fasm.scenario import ObstacleSettings
+from fasm.sim.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
+                            run_sweep)
+from fasm.sim.sweep_report import band_of, summarise, wilson_interval
+
+SMALL = """
+name = "small"
+base = "exp1-large-fast"
+duration_s = 3.0
+runs = 3
+seed = 7
+goal_tolerance_m = 0.2
+
+[obstacles]
+count = [1, 2]
+speed_m_s = [0.05, 0.4]
+radius_m = [0.05, 0.15]
+approach_time_s = [0.5, 2.5]
+miss_distance_m = [0.0, 0.05]
+
+[sensor]
+rate_hz = [20.0, 40.0]
+noise_std_m = [0.0, 0.003]
+latency_s = [0.0, 0.03]
+
+[plant]
+delay_s = [0.0, 0.05]
+kinds = ["ideal", "ur"]
+
+[[controllers]]
+kind = "fasm"
+horizon = 1
+
+[[controllers]]
+label = "dc"
+kind = "mpc-dc"
+horizon = 1
+"""
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("sweep") / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+@pytest.fixture(scope="module")
+def first_run(small, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("first")
+    outcome = run_sweep(load_sweep(str(small)), out, workers=2)
+    assert outcome.complete and outcome.ran == 6
+    return out
+
+
+def test_the_same_seed_gives_the_same_table_whatever_the_workers(small, first_run, tmp_path):
+    outcome = run_sweep(load_sweep(str(small)), tmp_path, workers=1)
+    assert (tmp_path / "runs.csv").read_bytes() == (first_run / "runs.csv").read_bytes()
+    rows = read_csv(tmp_path / "runs.csv")
+    assert [(int(r["run"]), r["controller"]) for r in rows] == [(i, c) for i in range(3) for c in ("fasm-N1", "dc")]
+    assert {r["seed"] for r in rows} == {"7"}
+    assert len(outcome.timings) == 6 and all(t["wall_s"] > 0 for t in outcome.timings)
+    # A different seed is a different sweep.
+    other = run_sweep(dataclasses.replace(load_sweep(str(small)), seed=8, runs=1), tmp_path / "other", workers=1)
+    assert other.rows[0]["max_speed_m_s"] != outcome.rows[0]["max_speed_m_s"]
+
+
+def test_a_stopped_sweep_resumes_without_redoing_finished_runs(small, first_run, tmp_path):
+    spec = load_sweep(str(small))
+    partial = run_sweep(spec, tmp_path, workers=1, limit=2)
+    assert partial.ran == 2 and not partial.complete
+    with (tmp_path / "records.jsonl").open("a") as f:
+        f.write('{"row": {"run": 2, "contr')  # a write cut short by the stop
+    resumed = run_sweep(spec, tmp_path, workers=2)
+    assert resumed.ran == 4 and resumed.complete
+    assert (tmp_path / "runs.csv").read_bytes() == (first_run / "runs.csv").read_bytes()
+    assert run_sweep(spec, tmp_path, workers=1).ran == 0  # nothing left to do
+
+
+def test_a_folder_of_another_sweep_is_refused(small, first_run):
+    changed = dataclasses.replace(load_sweep(str(small)), seed=99)
+    with pytest.raises(ConfigError, match="different sweep"):
+        run_sweep(changed, first_run, workers=1)
+
+
+def test_the_command_writes_table_summary_and_figures(small, tmp_path, capsys):
+    out = tmp_path / "cli"
+    assert main(["sweep", str(small), "--runs", "2", "--workers", "1", "--out", str(out)]) == 0
+    for name in ("runs.csv", "timing.csv", "summary.md", "summary.json", "collision_rate.png", "distributions.png"):
+        assert (out / name).stat().st_size > 0, name
+    printed = capsys.readouterr().out
+    assert "Recommended FASM configuration" in printed and "| dc |" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["controllers"]["dc"]["runs"] == 2
+    assert main(["sweep", str(small), "--replay", "1", "--controller", "dc", "--out", str(out)]) == 0
+    replayed = json.loads((out / "replay-1-dc" / "metrics.json").read_text())
+    row = [r for r in read_csv(out / "runs.csv") if r["run"] == "1" and r["controller"] == "dc"][0]
+    assert replayed["min_h_m"] == pytest.approx(float(row["min_h_m"]), abs=1e-9)  # the replay is that run
+
+
+@pytest.mark.parametrize("change, message", [
+    ("runs = 3\nrunz = 4", "unknown key"),
+    ("[obstacles]\nspeed_m_s = [0.5, 0.1]", "low <= high"),
+    ("[[controllers]]\nkind = \"pid\"", "choose one of"),
+    ("[obstacles]\napproach_time_s = [1.0, 9.0]", "after the run ends"),
+    ("[sensor]\nrate_hz = [0.0, 10.0]", "rate_hz"),
+])
+def test_bad_sweep_files_say_what_is_wrong(tmp_path, change, message):
+    text = SMALL
+    section = change.split("\n")[0]
+    if section.startswith("[") and section in text:
+        text = text.replace(section, change, 1)
+        key = change.split("\n")[1].split("=")[0].strip()
+        # drop the old line of that key in the section
+        lines, seen = [], False
+        for line in text.splitlines():
+            if line.startswith(key + " ") and seen:
+                continue
+            seen |= line.startswith(key + " ")
+            lines.append(line)
+        text = "\n".join(lines)
+    else:
+        text = text.replace("runs = 3", change, 1) if "runs" in change else text + "\n" + change
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_sweep(str(path))
+
+
+def test_point_speed_bounds_hold_in_any_configuration():
+    robot = ur5()
+    bounds = point_speed_bounds(robot, 0.6)
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for _ in range(200):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        u = rng.choice([-0.6, 0.6], 6) * rng.uniform(0.5, 1.0, 6)
+        speed = np.linalg.norm(robot.point_positions(q + 1e-7 * u) - robot.point_positions(q), axis=1) / 1e-7
+        assert np.all(speed <= bounds + 1e-6)
+        worst = max(worst, float(np.max(speed / np.maximum(bounds, 1e-9))))
+    assert worst > 0.5  # and it is not a uselessly loose bound
+    assert bounds[1] == 0.0  # the shoulder point lies on the pan axis: it cannot move
+
+
+def test_escapability(small):
+    spec = load_sweep(str(small))
+    robot = ur5()
+    nominal = nominal_motion(spec, robot)
+    bounds = point_speed_bounds(robot, 0.6)
+    run = draw_run(spec, nominal, 0)
+    points0 = nominal.points_W[0]
+    on_shoulder = run.scenario.replace(obstacles=(ObstacleSettings(0.1, tuple(points0[1] + [0.5, 0, 0]), (-0.5, 0.0, 0.0)),))
+    assert "barrier point 1" in inescapable_reason(on_shoulder, points0, bounds)
+    far = run.scenario.replace(obstacles=(ObstacleSettings(0.1, (3.0, 3.0, 3.0), (0.0, 0.0, 0.0)),))
+    assert inescapable_reason(far, points0, bounds) is None
+    at_the_hand = run.scenario.replace(obstacles=(ObstacleSettings(0.05, tuple(points0[0] + [0.5, 0, 0]), (-0.1, 0.0, 0.0)),))
+    assert inescapable_reason(at_the_hand, points0, bounds) is None  # the hand moves faster than 0.1 m/s
+
+
+def test_runs_are_drawn_from_seed_and_index_alone_and_aimed_at_the_arm(small):
+    spec = load_sweep(str(small))
+    nominal = nominal_motion(spec)
+    later = draw_run(spec, nominal, 2)
+    for i in (1, 0):
+        draw_run(spec, nominal, i)
+    assert draw_run(spec, nominal, 2) == later
+    for i in range(3):
+        run = draw_run(spec, nominal, i)
+        assert 1 <= len(run.scenario.obstacles) <= 2
+        for o in run.scenario.obstacles:
+            centres = o.positions_at(nominal.t_s)
+            miss = np.min(np.linalg.norm(nominal.points_W - centres[:, None], axis=-1))
+            assert miss <= 0.05 + 0.4 * 0.04  # crosses some point's path within the miss distance (one step apart)
+            assert 0.05 - 1e-6 <= np.linalg.norm(o.velocity_m_s) <= 0.4 + 1e-6
+
+
+def test_report_arithmetic():
+    lo, hi = wilson_interval(0, 100)
+    assert lo == 0.0 and hi == pytest.approx(0.037, abs=1e-3)
+    lo, hi = wilson_interval(50, 100)
+    assert (lo, hi) == pytest.approx((0.404, 0.596), abs=1e-3)
+    assert [band_of(v) for v in (0.0, 0.05, 0.0501, 0.15, 0.151, 0.5, 0.9)] == [0, 0, 1, 2, 3, 5, 5]
+    rows = [{"run": i, "controller": c, "kind": k, "escapable": i != 3, "collided": hit, "max_speed_m_s": v,
+             "min_h_m": -0.01 if hit else 0.05, "time_to_goal_s": None if hit else 5.0, "infeasible_steps": 0}
+            for i, v in enumerate((0.1, 0.1, 0.3, 0.3))
+            for c, k, hit in (("f", "fasm", i == 3), ("d", "mpc-dc", i in (1, 2)))]
+    s = summarise(rows, [], ["f", "d"])
+    assert s["controllers"]["f"]["collisions_escapable"] == 0 and s["controllers"]["f"]["collision_runs_inescapable"] == [3]
+    assert s["controllers"]["d"]["collision_runs_escapable"] == [1, 2]
+    assert s["controllers"]["d"]["bands"][1] == {"runs": 2, "collisions": 1, "rate": 0.5, "ci95": list(wilson_interval(1, 2))}
+    assert s["recommended"]["controller"] == "f"
+    assert s["recommended"]["versus_mpc_dc_by_band"]["0.05-0.10"] == "lower"
+    assert s["recommended"]["versus_mpc_dc_by_band"]["0.10-0.15"] == "no runs"
