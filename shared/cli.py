@@ -97,6 +97,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         print(json.dumps(bench_stack(args.scenario, args.seconds, Path(args.out)), indent=2))
         return 0
+    if args.target == "reference":
+        from fasm.sim.reference import compare_with_reference, format_comparison
+
+        result = compare_with_reference(tuple(args.scenario or ("exp1-large-fast", "exp1-small-fast")),
+                                        tuple(args.horizon or (1, 5, 10)), args.duration_s,
+                                        progress=lambda what: print(f"fasm bench reference: running {what}", file=sys.stderr, flush=True))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "reference.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out / "reference.md").write_text(format_comparison(result) + "\n")
+        print(format_comparison(result))
+        print(f"wrote {out}/reference.json and reference.md")
+        return 0
     from fasm.sim.bench import bench_controller
 
     print(json.dumps(bench_controller(args.scenario, args.horizon, args.controller, args.repeat), indent=2))
@@ -348,6 +361,16 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--seconds", type=float, default=30.0)
     pb.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (127.0.0.0/8 only)")
     pb.add_argument("--out", default="out/bench-gateway", metavar="DIR", help="folder for the processes' logs")
+    pb.set_defaults(func=cmd_bench)
+    pb = bench_sub.add_parser("reference", help="our controller against the nonlinear CasADi/IPOPT reference, same runs",
+                              description="Run each scenario closed loop with FASM's one-QP-per-step controller and "
+                              "then with the nonlinear reference (the same problem with exact kinematics and distances, "
+                              "CasADi + IPOPT), at each horizon; print safety, tracking and step times side by side "
+                              "and the step-time ratio (reference over ours).")
+    pb.add_argument("--scenario", action="append", metavar="SCENARIO", help="repeatable (default exp1-large-fast, exp1-small-fast)")
+    pb.add_argument("--horizon", action="append", type=int, metavar="N", help="repeatable (default 1, 5, 10)")
+    pb.add_argument("--duration-s", type=float, metavar="S", help="cut each scenario to its first S seconds")
+    pb.add_argument("--out", default="out/bench-reference", metavar="DIR", help="where reference.json and reference.md go")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("transport", help="the floor: a round trip through the router with no computation",
                               description="Joint-state-sized samples every 2 ms from a plant client to an echoing "

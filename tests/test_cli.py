@@ -85,3 +85,15 @@ def test_scenarios_lists_the_paper_experiments():
     out = fasm("scenarios").stdout
     for name in ("exp1-small-fast", "exp1-large-fast", "exp2-small-slow", "exp3-large-fast"):
         assert name in out
+
+
+def test_bench_reference_runs_both_controllers_side_by_side(tmp_path, capsys):
+    from fasm.cli import main
+
+    out = tmp_path / "ref"
+    assert main(["bench", "reference", "--scenario", "exp1-large-fast", "--horizon", "1", "--duration-s", "1.0", "--out", str(out)]) == 0
+    result = json.loads((out / "reference.json").read_text())
+    (run,) = result["runs"]
+    assert run["horizon"] == 1 and run["ours"]["steps"] == run["reference"]["steps"] == 25
+    assert run["step_time_ratio_median"] > 1.0  # IPOPT's interior point is slower than one warm-started QP
+    assert "| exp1-large-fast | 1 | reference |" in capsys.readouterr().out

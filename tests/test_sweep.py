@@ -118,6 +118,7 @@ def test_the_command_writes_table_summary_and_figures(small, tmp_path, capsys):
     ("[[controllers]]\nkind = \"pid\"", "choose one of"),
     ("[obstacles]\napproach_time_s = [1.0, 9.0]", "after the run ends"),
     ("[sensor]\nrate_hz = [0.0, 10.0]", "rate_hz"),
+    ("[[controllers]]\nkind = \"fasm\"\nsolver = \"osqp\"", "solver"),
 ])
 def test_bad_sweep_files_say_what_is_wrong(tmp_path, change, message):
     text = SMALL
@@ -205,3 +206,30 @@ def test_report_arithmetic():
     assert s["recommended"]["controller"] == "f"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.05-0.10"] == "lower"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.10-0.15"] == "no runs"
+
+
+def test_a_changed_controller_is_run_again_and_the_others_are_kept(small, first_run, tmp_path):
+    import shutil
+
+    shutil.copytree(first_run, tmp_path / "out")
+    spec = load_sweep(str(small))
+    changed = dataclasses.replace(spec, controllers=(spec.controllers[0], dataclasses.replace(spec.controllers[1], horizon=2)))
+    outcome = run_sweep(changed, tmp_path / "out", workers=1)
+    assert outcome.ran == 3  # "dc" had a new definition: its three runs again, fasm-N1's kept
+    assert all(r["horizon"] == 2 for r in outcome.rows if r["controller"] == "dc")
+    lines = (tmp_path / "out" / "records.jsonl").read_text().splitlines()
+    assert len(lines) == 9  # the old records of "dc" are still in the file
+
+
+def test_distributions_from_pairs_the_runs_of_two_sweeps_and_runs_the_nonlinear_reference(small, first_run, tmp_path):
+    paired = tmp_path / "paired.toml"
+    paired.write_text(f'name = "paired"\ndistributions_from = "{small}"\nruns = 1\n\n'
+                      '[[controllers]]\nkind = "fasm"\nhorizon = 1\nsolver = "nonlinear"\n')
+    spec = load_sweep(str(paired))
+    assert spec.fingerprint() == load_sweep(str(small)).fingerprint()
+    outcome = run_sweep(spec, tmp_path / "out", workers=1)
+    row = outcome.rows[0]
+    assert row["controller"] == "fasm-N1-nonlinear" and row["solver"] == "nonlinear"
+    ours = [r for r in read_csv(first_run / "runs.csv") if r["run"] == "0" and r["controller"] == "fasm-N1"][0]
+    assert row["max_speed_m_s"] == pytest.approx(float(ours["max_speed_m_s"]), abs=1e-9)  # the same scenario
+    assert row["max_abs_joint_velocity"] <= 0.6 + 1e-9

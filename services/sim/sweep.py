@@ -36,7 +36,7 @@ from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSetti
 from fasm.sim.experiment import compute_metrics, simulate, with_overrides
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
-TABLE_COLUMNS = ("run", "seed", "controller", "kind", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
+TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
                  "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
                  "escapable", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
                  "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
@@ -60,6 +60,16 @@ class ControllerChoice:
     kind: str
     horizon: int = 1
     p_gamma: float | None = None  # None: the base scenario's
+    solver: str = "qp"  # "qp": FasmController (one ProxQP per step); "nonlinear": the CasADi/IPOPT reference
+
+    def factory(self):
+        if self.solver == "nonlinear":
+            from fasm.controller.nmpc import NonlinearReference
+
+            return NonlinearReference
+        from fasm.controller.mpc import FasmController
+
+        return FasmController
 
 
 @dataclass(frozen=True)
@@ -84,17 +94,20 @@ class SweepSpec:
     description: str = ""
 
     def fingerprint(self) -> str:
-        """Changes whenever anything that decides a run's outcome changes (a resumed sweep must match it)."""
-        return hashlib.sha256(repr(dataclasses.replace(self, runs=0)).encode()).hexdigest()[:16]
+        """Changes whenever anything that decides the scenarios changes (a resumed sweep must match it). The
+        controllers are not in it: each record carries its own, and a changed or added controller is simply run."""
+        drawn = dataclasses.replace(self, runs=0, controllers=(), name="", description="")
+        return hashlib.sha256(repr(drawn).encode()).hexdigest()[:16]
 
 
 # -- the sweep file --------------------------------------------------------------------------------------------
 
-SWEEP_KEYS = {"name", "description", "base", "duration_s", "runs", "seed", "goal_tolerance_m", "obstacles", "sensor", "plant", "controllers"}
+SWEEP_KEYS = {"name", "description", "distributions_from", "base", "duration_s", "runs", "seed", "goal_tolerance_m", "obstacles", "sensor", "plant", "controllers"}
 OBSTACLE_KEYS = {"count", "speed_m_s", "radius_m", "approach_time_s", "miss_distance_m"}
 SENSOR_KEYS = {"rate_hz", "noise_std_m", "latency_s"}
 PLANT_KEYS = {"delay_s", "kinds"}
-CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma"}
+CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma", "solver"}
+SOLVERS = ("qp", "nonlinear")
 
 
 def builtin_sweeps() -> list[str]:
@@ -116,9 +129,29 @@ def load_sweep(name_or_path: str) -> SweepSpec:
                               "or give the path of a .toml file")
         text, source = resource.read_text(), f"sweeps/{name_or_path}.toml"
     try:
-        return sweep_from_dict(tomllib.loads(text), source)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source} is not valid TOML: {e}") from e
+    if "distributions_from" in data:
+        # Another sweep's scenarios (base, duration, seed, distributions) with this file's runs and controllers:
+        # run i is then the same scenario in both, and the two tables pair up row by row.
+        other = str(data.pop("distributions_from"))
+        beside = path.parent / other if path.suffix == ".toml" else None
+        parent = load_sweep_table(str(beside) if beside is not None and beside.exists() else other)
+        inherited = {k: v for k, v in parent.items() if k not in ("name", "description", "runs", "controllers")}
+        data = {**inherited, **data}
+    return sweep_from_dict(data, source)
+
+
+def load_sweep_table(name_or_path: str) -> dict[str, Any]:
+    """The raw TOML table of a sweep (for distributions_from)."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.is_file():
+        return tomllib.loads(path.read_text())
+    resource = importlib.resources.files("fasm.scenarios") / "sweeps" / f"{name_or_path}.toml"
+    if not resource.is_file():
+        raise ConfigError(f"distributions_from = {name_or_path!r}: no such sweep; built-in sweeps are: {', '.join(builtin_sweeps())}")
+    return tomllib.loads(resource.read_text())
 
 
 def _unknown(table: dict, allowed: set[str], where: str) -> None:
@@ -167,8 +200,12 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
             p_gamma = table.get("p_gamma")
             if p_gamma is not None and (isinstance(p_gamma, bool) or not isinstance(p_gamma, (int, float)) or not p_gamma > 0):
                 raise ConfigError(f"controllers[{i}].p_gamma = {p_gamma!r}: expected a positive number")
-            label = table.get("label") or f"{kind}-N{horizon}" + (f"-P{p_gamma:g}" if p_gamma is not None else "")
-            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma)))
+            solver = table.get("solver", "qp")
+            if solver not in SOLVERS:
+                raise ConfigError(f"controllers[{i}].solver = {solver!r}: choose one of {', '.join(SOLVERS)}")
+            label = table.get("label") or (f"{kind}-N{horizon}" + (f"-P{p_gamma:g}" if p_gamma is not None else "")
+                                           + ("-nonlinear" if solver == "nonlinear" else ""))
+            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma), solver))
         if not controllers:
             raise ConfigError("no [[controllers]]: name at least one controller to run (kind, horizon, p_gamma)")
         labels = [c.label for c in controllers]
@@ -358,12 +395,13 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, escapable: bool, go
     robot = robot or ur5()
     scenario = controller_scenario(run, choice)
     t0 = time.perf_counter()
-    trace = simulate(scenario, robot)
+    trace = simulate(scenario, robot, controller_factory=choice.factory())
     wall = time.perf_counter() - t0
     m = compute_metrics(scenario, trace, None)
     obstacles = scenario.obstacles
     row = {
-        "run": run.index, "seed": seed, "controller": choice.label, "kind": choice.kind, "horizon": choice.horizon,
+        "run": run.index, "seed": seed, "controller": choice.label, "kind": choice.kind, "solver": choice.solver,
+        "horizon": choice.horizon,
         "p_gamma": scenario.controller.p_gamma, "n_obstacles": len(obstacles),
         "max_speed_m_s": max(float(np.linalg.norm(o.velocity_m_s)) for o in obstacles),
         "max_radius_m": max(o.radius_m for o in obstacles),
@@ -422,8 +460,13 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
             raise ConfigError(f"{out} holds runs of a different sweep ({old.get('name')}, fingerprint {old.get('fingerprint')}); "
                               "give another --out, or --fresh to discard them")
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")
-    done = {(r["row"]["run"], r["row"]["controller"]): r for r in _read_jsonl(records_path)}
-    records_path.write_text("".join(json.dumps(r) + "\n" for r in done.values()))  # drop a cut-short last line
+    choices = {c.label: dataclasses.asdict(c) for c in spec.controllers}
+    records = _read_jsonl(records_path)
+    records_path.write_text("".join(json.dumps(r) + "\n" for r in records))  # drop a cut-short last line
+    # A record counts only for the controller it was made with: a label given a new definition is run again (the
+    # old record stays in the file).
+    done = {(r["row"]["run"], r["row"]["controller"]): r for r in records
+            if choices.get(r["row"]["controller"]) == r.get("choice")}
 
     robot = ur5()
     nominal = nominal_motion(spec, robot)
@@ -455,7 +498,7 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for f in finished:
                         row, timing = f.result()
-                        record = {"row": row, "timing": timing}
+                        record = {"row": row, "timing": timing, "choice": choices[row["controller"]]}
                         sink.write(json.dumps(record) + "\n")
                         sink.flush()
                         done[(row["run"], row["controller"])] = record

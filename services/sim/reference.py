@@ -1,0 +1,112 @@
+"""FASM's one-QP-per-step controller against the nonlinear reference (CasADi + IPOPT) on the same closed-loop runs."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+from fasm.controller.mpc import FasmController
+from fasm.errors import ConfigError
+from fasm.robot import ur5
+from fasm.scenario import Scenario, load_scenario
+from fasm.sim.experiment import compute_metrics, simulate, with_overrides
+
+CONTROLLERS = ("ours", "reference")
+RUN_KEYS = ("collided", "min_h_m", "min_H_m", "final_position_error_m", "final_orientation_error_rad", "max_gamma_e", "infeasible_steps", "steps")
+
+
+def shortened(scenario: Scenario, duration_s: float | None) -> Scenario:
+    """The scenario cut to its first `duration_s` seconds (legs past it dropped, the last one cut); None: unchanged."""
+    if duration_s is None:
+        return scenario
+    if not duration_s > 0:
+        raise ConfigError(f"duration_s={duration_s!r}: expected a positive duration [s] or None for the full scenario")
+    legs, start = [], 0.0
+    for leg in scenario.task.legs:
+        if start >= duration_s:
+            break
+        legs.append(dataclasses.replace(leg, duration_s=min(leg.duration_s, duration_s - start)))
+        start += leg.duration_s
+    return scenario.replace(task=dataclasses.replace(scenario.task, legs=tuple(legs)))
+
+
+def _summary(scenario: Scenario, factory: Callable, robot) -> dict:
+    t0 = time.perf_counter()
+    trace = simulate(scenario, robot, controller_factory=factory)
+    wall_s = time.perf_counter() - t0
+    metrics = compute_metrics(scenario, trace, None)
+    statuses = collections.Counter(s for s, braking in zip(trace.qp_status, trace.braking) if braking)
+    out = {key: metrics[key] for key in RUN_KEYS}
+    out.update(
+        failed_statuses=dict(statuses),
+        step_time_ms_median=float(np.median(trace.step_time_ms)),
+        step_time_ms_p99=float(np.percentile(trace.step_time_ms, 99)),
+        iterations_median=float(np.median(trace.iterations)),
+        run_wall_s=wall_s,
+    )
+    return out
+
+
+def compare_with_reference(
+    scenario_names: Sequence[str] = ("exp1-large-fast", "exp1-small-fast"),
+    horizons: Sequence[int] = (1, 5, 10),
+    duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Run our controller, then the nonlinear reference, on each scenario (kind "fasm") at each horizon.
+
+    Returns {"runs": [{"scenario", "horizon", "duration_s", "ours": {...}, "reference": {...}, "step_time_ratio_median",
+    "step_time_ratio_p99"}, ...]}; each controller's entry has the safety and tracking metrics of compute_metrics
+    (min_h_m, min_H_m, collided, final errors, infeasible_steps = braking steps), the statuses of the failed steps,
+    step-time median and p99 [ms], the median iteration count and the wall time of the whole run [s]. The ratios are
+    reference over ours.
+    """
+    from fasm.controller.nmpc import NonlinearReference
+
+    robot = ur5()
+    runs = []
+    for name in scenario_names:
+        base = shortened(load_scenario(name), duration_s)
+        for horizon in horizons:
+            scenario = with_overrides(base, controller="fasm", horizon=horizon)
+            run = {"scenario": name, "horizon": horizon, "duration_s": scenario.task.duration_s}
+            for label, factory in zip(CONTROLLERS, (FasmController, NonlinearReference)):
+                if progress is not None:
+                    progress(f"{name} N={horizon} {label}")
+                run[label] = _summary(scenario, factory, robot)
+            ours, ref = run["ours"], run["reference"]
+            run["step_time_ratio_median"] = ref["step_time_ms_median"] / ours["step_time_ms_median"]
+            run["step_time_ratio_p99"] = ref["step_time_ms_p99"] / ours["step_time_ms_p99"]
+            runs.append(run)
+    return {"runs": runs}
+
+
+def _number(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def format_comparison(result: dict) -> str:
+    """A markdown table of `compare_with_reference`'s result: one row per run and controller."""
+    header = (
+        "| scenario | N | controller | collided | min h [m] | min H [m] | final pos. err. [m] | final rot. err. [rad] "
+        "| failed steps | step median [ms] | step p99 [ms] | ratio median | ratio p99 | run [s] |"
+    )
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for run in result["runs"]:
+        for label in CONTROLLERS:
+            r = run[label]
+            ratios = (f"{run['step_time_ratio_median']:.1f}", f"{run['step_time_ratio_p99']:.1f}") if label == "reference" else ("", "")
+            failed = f"{r['infeasible_steps']}/{r['steps']}"
+            if r["failed_statuses"]:
+                failed += " (" + ", ".join(f"{s}: {n}" for s, n in sorted(r["failed_statuses"].items())) + ")"
+            lines.append(
+                f"| {run['scenario']} | {run['horizon']} | {label} | {'yes' if r['collided'] else 'no'} "
+                f"| {_number(r['min_h_m'], 4)} | {_number(r['min_H_m'], 4)} | {r['final_position_error_m']:.2e} "
+                f"| {r['final_orientation_error_rad']:.2e} | {failed} | {r['step_time_ms_median']:.2f} "
+                f"| {r['step_time_ms_p99']:.2f} | {ratios[0]} | {ratios[1]} | {r['run_wall_s']:.1f} |"
+            )
+    return "\n".join(lines)
