@@ -233,3 +233,30 @@ def test_distributions_from_pairs_the_runs_of_two_sweeps_and_runs_the_nonlinear_
     ours = [r for r in read_csv(first_run / "runs.csv") if r["run"] == "0" and r["controller"] == "fasm-N1"][0]
     assert row["max_speed_m_s"] == pytest.approx(float(ours["max_speed_m_s"]), abs=1e-9)  # the same scenario
     assert row["max_abs_joint_velocity"] <= 0.6 + 1e-9
+
+
+def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec_path = tmp_path / "longer.toml"
+    spec_path.write_text(small.read_text().replace("runs = 3", "runs = 40"))
+    out = tmp_path / "out"
+    # The handler is set explicitly: a shell's background job starts with SIGINT ignored.
+    code = "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); from fasm.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, "sweep", str(spec_path), "--workers", "2", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    records = out / "records.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not records.exists() or len(records.read_text().splitlines()) < 4):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "run the same command to resume" in err
+    kept = [json.loads(line) for line in records.read_text().splitlines()]
+    assert 4 <= len(kept) < 80
+    resumed = run_sweep(load_sweep(str(spec_path)), out, workers=2)
+    assert resumed.complete and resumed.ran == 80 - len(kept)

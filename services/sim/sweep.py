@@ -139,7 +139,8 @@ def load_sweep(name_or_path: str) -> SweepSpec:
         beside = path.parent / other if path.suffix == ".toml" else None
         parent = load_sweep_table(str(beside) if beside is not None and beside.exists() else other)
         inherited = {k: v for k, v in parent.items() if k not in ("name", "description", "runs", "controllers")}
-        data = {**inherited, **data}
+        data = {**inherited, **{k: ({**inherited[k], **v} if isinstance(v, dict) and isinstance(inherited.get(k), dict) else v)
+                                for k, v in data.items()}}  # a table given here changes only the keys it names
     return sweep_from_dict(data, source)
 
 
@@ -418,6 +419,12 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, escapable: bool, go
     return row, timing
 
 
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _worker(task: tuple[RunSpec, ControllerChoice, int, bool, float]) -> tuple[dict, dict]:
     return judge(*task)
 
@@ -486,31 +493,35 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     ran = 0
     workers = max(1, workers or len(os.sched_getaffinity(0)))
     if todo:
-        with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-            pending = set()
+        with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                                                                 initializer=_ignore_sigint) as pool:
+            def record(f) -> None:
+                nonlocal ran
+                row, timing = f.result()
+                entry = {"row": row, "timing": timing, "choice": choices[row["controller"]]}
+                sink.write(json.dumps(entry) + "\n")
+                sink.flush()
+                done[(row["run"], row["controller"])] = entry
+                ran += 1
+                if progress is not None:
+                    progress(len(done), total, ran, time.perf_counter() - t0)
+
             queue = iter(todo)
+            pending = {pool.submit(_worker, task) for _, task in zip(range(4 * workers), queue)}  # a bounded number in flight
             try:
-                for task in queue:  # a bounded number in flight: an interrupted sweep loses only those
-                    pending.add(pool.submit(_worker, task))
-                    if len(pending) >= 4 * workers:
-                        break
                 while pending:
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for f in finished:
-                        row, timing = f.result()
-                        record = {"row": row, "timing": timing, "choice": choices[row["controller"]]}
-                        sink.write(json.dumps(record) + "\n")
-                        sink.flush()
-                        done[(row["run"], row["controller"])] = record
-                        ran += 1
-                        if progress is not None:
-                            progress(len(done), total, ran, time.perf_counter() - t0)
+                        record(f)
                         nxt = next(queue, None)
                         if nxt is not None:
                             pending.add(pool.submit(_worker, nxt))
-            except BaseException:
-                for f in pending:
-                    f.cancel()
+            except KeyboardInterrupt:
+                # Ctrl-C: the workers ignore it and finish the runs they hold, which are kept; the rest never start.
+                running = [f for f in pending if not f.cancel()]
+                sys.stderr.write(f"\nfasm sweep: stopping after the {len(running)} runs in progress\n")
+                for f in running:
+                    record(f)
                 raise
     order = {c.label: k for k, c in enumerate(spec.controllers)}
     keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order),
