@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test venv bench reproduce clean
+.PHONY: demo test venv bench reproduce safety clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,12 @@ bench: $(STAMP)
 # Every table of docs/RESULTS.md.
 reproduce: $(STAMP)
 	$(BIN)/fasm reproduce --out out/paper
+
+# docs/SAFETY.md: the Monte-Carlo safety sweep (about an hour on 2 cores) and the nonlinear-reference sweep.
+safety: $(STAMP)
+	$(BIN)/fasm sweep safety
+	$(BIN)/fasm sweep reference
+	$(BIN)/fasm bench reference
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -83,6 +83,45 @@ def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> 
     return out
 
 
+FACTORS = (("sensor_noise_m", "sensor noise std [mm]", 1e3), ("delay_s", "actuation delay [ms]", 1e3),
+           ("sensor_rate_hz", "sensor rate [Hz]", 1.0), ("sensor_latency_s", "sensor latency [ms]", 1e3),
+           ("n_obstacles", "obstacles", 1.0), ("plant", "plant", None))
+
+
+def factor_tables(rows: list[dict], controllers: list[str]) -> list[str]:
+    """Collision rate in escapable runs against each other drawn factor: three equal-width bins of its range."""
+    esc = [r for r in rows if _flag(r["escapable"])]
+    lines = []
+    for key, title, scale in FACTORS:
+        if scale is None:
+            bins = sorted({str(r[key]) for r in esc})
+            member = [lambda r, v=v: str(r[key]) == v for v in bins]
+            names = bins
+        else:
+            values = sorted({float(r[key]) for r in esc})
+            if not values:
+                continue
+            if key == "n_obstacles":
+                edges = [v - 0.5 for v in values] + [values[-1] + 0.5]
+            else:
+                lo, hi = values[0], values[-1]
+                edges = list(np.linspace(lo, hi + 1e-12, 4)) if hi > lo else [lo, hi + 1e-12]
+            member = [lambda r, a=a, b=b: a <= float(r[key]) < b for a, b in zip(edges[:-1], edges[1:])]
+            names = ([f"{int(round(a + 0.5))}" for a in edges[:-1]] if key == "n_obstacles" else
+                     [f"{a * scale:.1f}-{b * scale:.1f}" for a, b in zip(edges[:-1], edges[1:])])
+        lines += ["", f"By {title} (escapable runs, collisions / runs):", "",
+                  "| controller | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+        for c in controllers:
+            mine = [r for r in esc if r["controller"] == c]
+            cells = []
+            for test in member:
+                sub = [r for r in mine if test(r)]
+                k = sum(_flag(r["collided"]) for r in sub)
+                cells.append(f"{k}/{len(sub)} {_pct(k / len(sub) if sub else None)}")
+            lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def recommend(summary: dict, controllers: list[str], rows: list[dict]) -> dict | None:
     """The FASM configuration with the fewest collisions in escapable runs; ties go to the faster approach."""
     kinds = {r["controller"]: r["kind"] for r in rows}
@@ -111,7 +150,7 @@ def _pct(rate: float | None) -> str:
     return "-" if rate is None else f"{100 * rate:.1f} %"
 
 
-def summary_markdown(spec_name: str, seed: int, summary: dict, command: str) -> str:
+def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict]) -> str:
     s, bands = summary["controllers"], summary["bands"]
     lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.", "",
              "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
@@ -130,6 +169,7 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str) -> 
     for c, v in s.items():
         cells = [f"{b['collisions']}/{b['runs']} {_pct(b['rate'])} [{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]" for b in v["bands"]]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += factor_tables(rows, list(s))
     rec = summary.get("recommended")
     if rec:
         versus = ", ".join(f"{band}: {word}" for band, word in rec["versus_mpc_dc_by_band"].items())
@@ -150,7 +190,7 @@ def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings
                  command: str) -> dict:
     summary = summarise(rows, timings, controllers)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command))
+    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows))
     write_figures(out, summary, rows, timings, controllers)
     return summary
 
