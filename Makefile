@@ -33,9 +33,10 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	$(BIN)/fasm reproduce --out out/paper
 
-# docs/SAFETY.md: the Monte-Carlo safety sweep (about an hour on 2 cores) and the nonlinear-reference sweep.
+# docs/SAFETY.md: the Monte-Carlo sweeps (safety about an hour on 2 cores, slow and reference) and the reference benchmark.
 safety: $(STAMP)
 	$(BIN)/fasm sweep safety
+	$(BIN)/fasm sweep slow
 	$(BIN)/fasm sweep reference
 	$(BIN)/fasm bench reference
 

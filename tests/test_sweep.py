@@ -260,3 +260,14 @@ def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
     assert 4 <= len(kept) < 80
     resumed = run_sweep(load_sweep(str(spec_path)), out, workers=2)
     assert resumed.complete and resumed.ran == 80 - len(kept)
+
+
+def test_the_builtin_sweeps_load_and_share_the_safety_sweeps_scenarios_where_they_say_so():
+    from fasm.sim.sweep import builtin_sweeps
+
+    assert {"safety", "slow", "reference"} <= set(builtin_sweeps())
+    safety, slow, reference = (load_sweep(n) for n in ("safety", "slow", "reference"))
+    assert safety.runs >= 1000 and slow.runs >= 1000
+    assert reference.fingerprint() == safety.fingerprint()  # run i is the same scenario in both
+    assert slow.speed_m_s.hi == 0.15 and slow.radius_m == safety.radius_m
+    assert {c.solver for c in reference.controllers} == {"qp", "nonlinear"}
