@@ -360,17 +360,17 @@ def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m
     """Why no controller could keep clear, or None when nothing proves it.
 
     Barrier point p starts at p(0) and moves at most V_p (point_speed_bounds), so at time t it lies in the ball of
-    radius V_p t around p(0). If an obstacle, grown by d_min, contains that whole ball at some t, every motion of
-    the arm collides there: ||p(0) - o(t)|| + V_p t <= R_o + d_min. The test proves inescapability; it does not
+    radius V_p t around p(0). If an obstacle contains that whole ball at some t, every motion of the arm collides
+    there (a collision is a barrier point inside a sphere, as `fasm experiment` judges): ||p(0) - o(t)|| + V_p t <=
+    R_o. The test proves inescapability; it does not
     prove the converse (the arm is one rigid chain, and the bound ignores the reaction delay), so runs counted
     escapable include some that no controller could save: the rates of docs/SAFETY.md err against us."""
     points0 = points0_W
     times = np.arange(0.0, scenario.task.duration_s + 1e-9, dt_s)
-    d_min = scenario.controller.d_min_m
     for j, obstacle in enumerate(scenario.obstacles):
         centres = obstacle.positions_at(times)  # (T, 3)
         gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) + speed_bounds_m_s[None] * times[:, None]
-        hit = np.argwhere(gap <= obstacle.radius_m + d_min)
+        hit = np.argwhere(gap < obstacle.radius_m)
         if len(hit):
             k, p = hit[0]
             return f"obstacle {j} contains all that barrier point {p} can reach by t = {times[k]:.2f} s"
