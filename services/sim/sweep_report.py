@@ -211,7 +211,8 @@ def write_figures(out: Path, summary: dict, rows: list[dict], timings: list[dict
         rate = np.array([np.nan if b["rate"] is None else 100 * b["rate"] for b in bands])
         lo = np.array([100 * b["ci95"][0] for b in bands])
         hi = np.array([100 * b["ci95"][1] for b in bands])
-        ax.errorbar(x, rate, yerr=[np.nan_to_num(rate - lo), np.nan_to_num(hi - rate)], marker="o", capsize=3, label=c)
+        err = [np.maximum(np.nan_to_num(rate - lo), 0.0), np.maximum(np.nan_to_num(hi - rate), 0.0)]  # 0 <= rounding
+        ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=c)
     ax.axvline(TARGET_SPEED_M_S, color="grey", ls=":", lw=1)
     ax.set_xlabel("fastest obstacle speed [m/s] (band centres)")
     ax.set_ylabel("collision rate, escapable runs [%]")
