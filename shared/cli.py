@@ -167,7 +167,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 130
     command = f"fasm sweep {args.sweep}" + (f" --runs {args.runs}" if args.runs is not None else "")
     summary = write_report(out, spec.name, spec.seed, outcome.rows, outcome.timings, [c.label for c in spec.controllers], command)
-    print((out / "summary.md").read_text(), end="")
+    report = (out / "summary.md").read_text()
+    headline = report.split("\nBy ", 1)[0].rstrip()  # the rates; the factor tables and run lists stay in the file
+    recommended = [line for line in report.splitlines() if line.startswith("Recommended")]
+    print("\n".join([headline, ""] + recommended))
     print(f"fasm sweep: {outcome.ran} runs computed in {outcome.wall_s:.0f} s ({total - outcome.ran} resumed); "
           f"wrote {out}/runs.csv, timing.csv, summary.md, summary.json, collision_rate.png, distributions.png")
     return 0 if summary else 1

@@ -173,10 +173,11 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, row
     rec = summary.get("recommended")
     if rec:
         versus = ", ".join(f"{band}: {word}" for band, word in rec["versus_mpc_dc_by_band"].items())
+        against = (f" Its collision rate against the best MPC-DC's, by band [m/s]: {versus}."
+                   if any(word != "no runs" for word in rec["versus_mpc_dc_by_band"].values()) else "")
         lines += ["", f"Recommended FASM configuration: **{rec['controller']}** (fewest collisions in escapable runs). "
                   f"Up to {rec['target_speed_m_s']} m/s: {rec['collisions_up_to_target']} collisions in "
-                  f"{rec['escapable_runs_up_to_target']} escapable runs. Its collision rate against the best MPC-DC's, "
-                  f"by band [m/s]: {versus}."]
+                  f"{rec['escapable_runs_up_to_target']} escapable runs." + against]
     lines += ["", "Runs with a collision (run index; `fasm sweep SWEEP --replay RUN --controller LABEL` reruns one "
               "with figures):", ""]
     for c, v in s.items():
