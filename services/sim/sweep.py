@@ -38,7 +38,7 @@ from fasm.sim.experiment import compute_metrics, simulate, with_overrides
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
                  "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
-                 "escapable", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
+                 "escapable", "starts_inside_margin", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
                  "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
 TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "wall_s")
 
@@ -377,6 +377,16 @@ def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m
     return None
 
 
+def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
+    """Whether an obstacle starts closer to a barrier point than the controller's safe radius less R_o (the
+    observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
+    from fasm.observer.gpio import gpio_bound, scenario_gains
+
+    margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
+    return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
+               for o in scenario.obstacles)
+
+
 # -- one run ----------------------------------------------------------------------------------------------------
 
 def time_to_goal(trace, tolerance_m: float) -> float | None:
@@ -524,6 +534,12 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
                     record(f)
                 raise
     order = {c.label: k for k, c in enumerate(spec.controllers)}
+    inside: dict[int, bool] = {}
+    for r in done.values():
+        i = r["row"]["run"]
+        if i < spec.runs and i not in inside:
+            inside[i] = starts_inside_margin(draw_run(spec, nominal, i).scenario, points0)
+        r["row"]["starts_inside_margin"] = inside.get(i)
     keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
     rows, timings = [r["row"] for r in keep], [r["timing"] for r in keep]

@@ -85,7 +85,8 @@ def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> 
 
 FACTORS = (("sensor_noise_m", "sensor noise std [mm]", 1e3), ("delay_s", "actuation delay [ms]", 1e3),
            ("sensor_rate_hz", "sensor rate [Hz]", 1.0), ("sensor_latency_s", "sensor latency [ms]", 1e3),
-           ("n_obstacles", "obstacles", 1.0), ("plant", "plant", None))
+           ("n_obstacles", "obstacles", 1.0), ("plant", "plant", None),
+           ("starts_inside_margin", "whether an obstacle starts inside the observer margin", None))
 
 
 def factor_tables(rows: list[dict], controllers: list[str]) -> list[str]:
