@@ -29,6 +29,7 @@ from fasm.controller.mpc import (
     ControlStep,
     FasmController,
     MPCConfig,
+    ProblemLayout,
     Reference,
     StepDiagnostics,
     braking_command,
@@ -175,8 +176,9 @@ def forward_kinematics_function(robot: RobotModel) -> "casadi.Function":
 
 
 @dataclass(frozen=True)
-class NlpLayout:
-    """Where each block sits in x (decision variables), g (constraints) and p (parameters).
+class NlpLayout(ProblemLayout):
+    """FasmController's layout (n_u, n_gamma, the CBF rows, m rows in all) plus the lifted states; where each block
+    sits in x (decision variables), g (constraints) and p (parameters):
 
     x = [u_0..u_{N-1} (6N), gamma (M P, obstacle-major), theta_1..theta_N (6N, lifted only)]
     g = [CBF rows (M, P, N), then N x 6 rows theta_{i+1} - theta_i - ts u_i = 0 (lifted) or theta_{i+1} - theta_k
@@ -184,31 +186,11 @@ class NlpLayout:
     p = [theta_k (6), reference position (3), reference quaternion (4), centres (M, N+1, 3), r_safe (M)]
     """
 
-    horizon: int
-    n_points: int
-    max_obstacles: int
-    has_accel_rows: bool
-    lifted: bool
-
-    @property
-    def n_u(self) -> int:
-        return N_JOINTS * self.horizon
-
-    @property
-    def n_gamma(self) -> int:
-        return self.n_points * self.max_obstacles
+    lifted: bool = True
 
     @property
     def n_x(self) -> int:
         return self.n_u + self.n_gamma + (self.n_u if self.lifted else 0)
-
-    @property
-    def n_cbf(self) -> int:
-        return self.max_obstacles * self.n_points * self.horizon
-
-    @property
-    def n_g(self) -> int:
-        return self.n_cbf + self.n_u * (2 if self.has_accel_rows else 1)
 
     @property
     def n_p(self) -> int:
@@ -326,8 +308,8 @@ class NonlinearReference:
         lay = self.layout
         N = lay.horizon
         out = lam_g.copy()
-        out[: lay.n_cbf] = _shift(lam_g[: lay.n_cbf].reshape(-1, N, 1))
-        for start in range(lay.n_cbf, lay.n_g, lay.n_u):
+        out[: lay.n_cbf_rows] = _shift(lam_g[: lay.n_cbf_rows].reshape(-1, N, 1))
+        for start in range(lay.n_cbf_rows, lay.m, lay.n_u):
             out[start : start + lay.n_u] = _shift(lam_g[start : start + lay.n_u].reshape(N, N_JOINTS))
         return out
 
@@ -344,8 +326,8 @@ class NonlinearReference:
             quat_ref = -quat_ref
         centres = np.full((M, N + 1, 3), FAR_AWAY_M)
         r_safe = np.zeros(M)
-        lbg = np.full(lay.n_g, -np.inf)
-        ubg = np.full(lay.n_g, np.inf)
+        lbg = np.full(lay.m, -np.inf)
+        ubg = np.full(lay.m, np.inf)
         H_now = np.full((M, P), np.inf)
         if obstacles:
             n = len(obstacles)
@@ -357,7 +339,7 @@ class NonlinearReference:
         box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
         lbx = np.concatenate([np.full(lay.n_u, -c.u_max_rad_s), np.full(lay.n_gamma, self._gamma_lo)])
         ubx = np.concatenate([np.full(lay.n_u, c.u_max_rad_s), np.full(lay.n_gamma, self._gamma_hi)])
-        r0 = lay.n_cbf
+        r0 = lay.n_cbf_rows
         if lay.lifted:
             lbx = np.concatenate([lbx, np.tile(q + box_lo, N)])
             ubx = np.concatenate([ubx, np.tile(q + box_hi, N)])
