@@ -223,29 +223,40 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
         raise ConfigError(f"{source}: {e}") from e
 
 
+def builtin_names(folder: str = "") -> list[str]:
+    """Names of the TOML files shipped in `fasm.scenarios` (or its sub-folder `folder`, e.g. "sweeps")."""
+    files = importlib.resources.files("fasm.scenarios")
+    files = files / folder if folder else files
+    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
 def builtin_scenarios() -> list[str]:
     """Names of the scenarios shipped with FASM."""
-    files = importlib.resources.files("fasm.scenarios")
-    return sorted(p.name[: -len(".toml")] for p in files.iterdir() if p.name.endswith(".toml"))
+    return builtin_names()
+
+
+def read_toml(name_or_path: str, folder: str = "", what: str = "scenario") -> tuple[dict[str, Any], str]:
+    """The table of a built-in file by name (in `fasm.scenarios/folder`) or of a .toml file by path, and where it
+    came from; a missing file or bad TOML is a ConfigError that lists the built-in ones."""
+    path = Path(name_or_path)
+    names = ", ".join(builtin_names(folder))
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError(f"{what} file {path} does not exist; built-in {what}s are: {names}")
+        text, source = path.read_text(), str(path)
+    else:
+        root = importlib.resources.files("fasm.scenarios")
+        resource = (root / folder if folder else root) / f"{name_or_path}.toml"
+        if not resource.is_file():
+            raise ConfigError(f"no built-in {what} named {name_or_path!r}; choose one of {names} or give the path of a .toml file")
+        text, source = resource.read_text(), f"{folder}/{name_or_path}.toml" if folder else f"{name_or_path}.toml"
+    try:
+        return tomllib.loads(text), source
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source} is not valid TOML: {e}") from e
 
 
 def load_scenario(name_or_path: str) -> Scenario:
     """A built-in scenario by name, or a scenario file by path."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise ConfigError(f"scenario file {path} does not exist; built-in scenarios are: {', '.join(builtin_scenarios())}")
-        text, source = path.read_text(), str(path)
-    else:
-        resource = importlib.resources.files("fasm.scenarios") / f"{name_or_path}.toml"
-        if not resource.is_file():
-            raise ConfigError(
-                f"no built-in scenario named {name_or_path!r}; choose one of {', '.join(builtin_scenarios())} "
-                "or give the path of a .toml file"
-            )
-        text, source = resource.read_text(), f"{name_or_path}.toml"
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{source} is not valid TOML: {e}") from e
+    data, source = read_toml(name_or_path)
     return scenario_from_dict(data, source)

@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.resources
 import json
 import math
 import os
 import sys
 import time
-import tomllib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -32,7 +30,7 @@ import numpy as np
 from fasm.controller.mpc import CONTROLLER_KINDS
 from fasm.errors import ConfigError
 from fasm.robot import RobotModel, ur5
-from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSettings, load_scenario
+from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml
 from fasm.sim.experiment import compute_metrics, simulate, with_overrides
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
@@ -111,48 +109,25 @@ SOLVERS = ("qp", "nonlinear")
 
 
 def builtin_sweeps() -> list[str]:
-    folder = importlib.resources.files("fasm.scenarios") / "sweeps"
-    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+    return builtin_names("sweeps")
 
 
 def load_sweep(name_or_path: str) -> SweepSpec:
     """A built-in sweep by name, or a sweep file by path; every problem is a ConfigError that says what to fix."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" or path.exists():
-        if not path.is_file():
-            raise ConfigError(f"sweep file {path} does not exist; built-in sweeps are: {', '.join(builtin_sweeps())}")
-        text, source = path.read_text(), str(path)
-    else:
-        resource = importlib.resources.files("fasm.scenarios") / "sweeps" / f"{name_or_path}.toml"
-        if not resource.is_file():
-            raise ConfigError(f"no built-in sweep named {name_or_path!r}; choose one of {', '.join(builtin_sweeps())} "
-                              "or give the path of a .toml file")
-        text, source = resource.read_text(), f"sweeps/{name_or_path}.toml"
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{source} is not valid TOML: {e}") from e
+    data, source = read_toml(name_or_path, "sweeps", "sweep")
     if "distributions_from" in data:
         # Another sweep's scenarios (base, duration, seed, distributions) with this file's runs and controllers:
         # run i is then the same scenario in both, and the two tables pair up row by row.
         other = str(data.pop("distributions_from"))
-        beside = path.parent / other if path.suffix == ".toml" else None
-        parent = load_sweep_table(str(beside) if beside is not None and beside.exists() else other)
+        beside = Path(name_or_path).parent / other
+        try:
+            parent, _ = read_toml(str(beside) if beside.suffix == ".toml" and beside.is_file() else other, "sweeps", "sweep")
+        except ConfigError as e:
+            raise ConfigError(f"{source}: distributions_from = {other!r}: {e}") from e
         inherited = {k: v for k, v in parent.items() if k not in ("name", "description", "runs", "controllers")}
         data = {**inherited, **{k: ({**inherited[k], **v} if isinstance(v, dict) and isinstance(inherited.get(k), dict) else v)
                                 for k, v in data.items()}}  # a table given here changes only the keys it names
     return sweep_from_dict(data, source)
-
-
-def load_sweep_table(name_or_path: str) -> dict[str, Any]:
-    """The raw TOML table of a sweep (for distributions_from)."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml" and path.is_file():
-        return tomllib.loads(path.read_text())
-    resource = importlib.resources.files("fasm.scenarios") / "sweeps" / f"{name_or_path}.toml"
-    if not resource.is_file():
-        raise ConfigError(f"distributions_from = {name_or_path!r}: no such sweep; built-in sweeps are: {', '.join(builtin_sweeps())}")
-    return tomllib.loads(resource.read_text())
 
 
 def _unknown(table: dict, allowed: set[str], where: str) -> None:
