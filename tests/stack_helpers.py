@@ -16,6 +16,22 @@ from fasm.transport import Connection, open_session
 FASM = [sys.executable, "-m", "fasm.cli"]
 
 
+@contextmanager
+def time_limit(seconds: int):
+    """Raise TimeoutError in the test if its body runs longer than `seconds` (SIGALRM; the main thread only)."""
+
+    def on_alarm(signum, frame):
+        raise TimeoutError(f"test exceeded its hard timeout of {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 def spawn(argv: list[str], user: str | None, log: Path, extra_env: dict | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     if user is not None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import socket
 import struct
 import subprocess
@@ -20,6 +19,7 @@ import time
 import pytest
 
 from fasm.ur_gateway.emulator import EmulatorProcess, main as emulator_main, send_control
+from stack_helpers import time_limit
 
 pytest.importorskip("rtde_receive")
 pytest.importorskip("rtde_control")
@@ -31,15 +31,8 @@ PREFERRED_IP = "127.0.0.2"
 @pytest.fixture(autouse=True)
 def hard_timeout():
     """Fail any test that runs longer than TEST_TIMEOUT_S (the Python parts; children have their own timeouts)."""
-
-    def on_alarm(signum, frame):
-        raise TimeoutError(f"test exceeded its hard timeout of {TEST_TIMEOUT_S} s")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    signal.alarm(TEST_TIMEOUT_S)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, previous)
+    with time_limit(TEST_TIMEOUT_S):
+        yield
 
 
 def _start_emulator(preferred: str) -> EmulatorProcess:

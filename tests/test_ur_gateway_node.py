@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import threading
 import time
 from contextlib import contextmanager
@@ -21,7 +20,7 @@ import pytest
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.ur_gateway.emulator import EmulatorProcess
-from stack_helpers import FASM, client, router, spawn, stop, wait_until
+from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
 
 pytest.importorskip("rtde_receive")
 pytest.importorskip("rtde_control")
@@ -35,16 +34,8 @@ LONG_TESTS = {"test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simula
 
 @pytest.fixture(autouse=True)
 def hard_timeout(request):
-    seconds = LONG_TESTS.get(request.node.name, TEST_TIMEOUT_S)
-
-    def on_alarm(signum, frame):
-        raise TimeoutError(f"test exceeded its hard timeout of {seconds} s")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    signal.alarm(seconds)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, previous)
+    with time_limit(LONG_TESTS.get(request.node.name, TEST_TIMEOUT_S)):
+        yield
 
 
 def start_emulator(extra_args: tuple[str, ...] = ()) -> EmulatorProcess:
