@@ -13,6 +13,7 @@ and classified escapable or not (see `inescapable_reason`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -243,6 +244,7 @@ class RunSpec:
     plant: str
 
 
+@functools.lru_cache(maxsize=8)
 def base_scenario(spec: SweepSpec) -> Scenario:
     base = load_scenario(spec.base)
     legs, start = [], 0.0
@@ -375,9 +377,10 @@ def time_to_goal(trace, tolerance_m: float) -> float | None:
     return float(trace.t_s[far[-1] + 1])
 
 
-def judge(run: RunSpec, choice: ControllerChoice, seed: int, escapable: bool, goal_tolerance_m: float,
+def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: float,
           robot: RobotModel | None = None) -> tuple[dict, dict]:
-    """One controller on one run: the table row (deterministic) and the timing row (measured)."""
+    """One controller on one run: its part of the table row (deterministic; run_sweep adds what the scenario alone
+    decides: escapable, starts_inside_margin) and the timing row (measured)."""
     robot = robot or ur5()
     scenario = controller_scenario(run, choice)
     t0 = time.perf_counter()
@@ -393,7 +396,7 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, escapable: bool, go
         "max_radius_m": max(o.radius_m for o in obstacles),
         "sensor_rate_hz": scenario.sensor.rate_hz, "sensor_noise_m": scenario.sensor.noise_std_m,
         "sensor_latency_s": scenario.sensor.latency_s, "delay_s": scenario.plant.delay_s, "plant": run.plant,
-        "escapable": escapable, "collided": m["collided"], "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
+        "collided": m["collided"], "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
         "infeasible_steps": m["infeasible_steps"], "final_position_error_m": m["final_position_error_m"],
         "time_to_goal_s": time_to_goal(trace, goal_tolerance_m), "max_abs_joint_velocity": m["max_abs_joint_velocity"],
         "joint_limits_violated": m["joint_limits_violated"],
@@ -410,7 +413,7 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _worker(task: tuple[RunSpec, ControllerChoice, int, bool, float]) -> tuple[dict, dict]:
+def _worker(task: tuple[RunSpec, ControllerChoice, int, float]) -> tuple[dict, dict]:
     return judge(*task)
 
 
@@ -465,12 +468,12 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
     points0 = nominal.points_W[0]
     todo = []
+    facts: dict[int, dict] = {}  # what a run's scenario alone decides, the same for every controller
     for i in range(spec.runs):
-        missing = [c for c in spec.controllers if (i, c.label) not in done]
-        if missing:
-            run = draw_run(spec, nominal, i)
-            escapable = inescapable_reason(run.scenario, points0, bounds) is None
-            todo += [(run, c, spec.seed, escapable, spec.goal_tolerance_m) for c in missing]
+        run = draw_run(spec, nominal, i)
+        facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
+                    "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
+        todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
     if limit is not None:
         todo = todo[:limit]
     total = spec.runs * len(spec.controllers)
@@ -509,15 +512,9 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
                     record(f)
                 raise
     order = {c.label: k for k, c in enumerate(spec.controllers)}
-    inside: dict[int, bool] = {}
-    for r in done.values():
-        i = r["row"]["run"]
-        if i < spec.runs and i not in inside:
-            inside[i] = starts_inside_margin(draw_run(spec, nominal, i).scenario, points0)
-        r["row"]["starts_inside_margin"] = inside.get(i)
     keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
-    rows, timings = [r["row"] for r in keep], [r["timing"] for r in keep]
+    rows, timings = [{**r["row"], **facts[r["row"]["run"]]} for r in keep], [r["timing"] for r in keep]
     write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
     write_csv(out / "timing.csv", timings, TIMING_COLUMNS)
     return SweepOutcome(rows, timings, ran, len(rows) == total, time.perf_counter() - t0)
