@@ -53,6 +53,16 @@ class Task:
     def duration_s(self) -> float:
         return float(sum(leg.duration_s for leg in self.legs))
 
+    def cut(self, duration_s: float) -> "Task":
+        """The task's first `duration_s` seconds: legs past it dropped, the last one shortened."""
+        legs, start = [], 0.0
+        for leg in self.legs:
+            if start >= duration_s - 1e-9:
+                break
+            legs.append(dataclasses.replace(leg, duration_s=min(leg.duration_s, duration_s - start)))
+            start += leg.duration_s
+        return dataclasses.replace(self, legs=tuple(legs))
+
     def leg_at(self, t_s: float) -> Leg:
         end = 0.0
         for leg in self.legs:

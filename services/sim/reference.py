@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import collections
-import dataclasses
 import time
 from typing import Callable, Sequence
 
@@ -25,13 +24,7 @@ def shortened(scenario: Scenario, duration_s: float | None) -> Scenario:
         return scenario
     if not duration_s > 0:
         raise ConfigError(f"duration_s={duration_s!r}: expected a positive duration [s] or None for the full scenario")
-    legs, start = [], 0.0
-    for leg in scenario.task.legs:
-        if start >= duration_s:
-            break
-        legs.append(dataclasses.replace(leg, duration_s=min(leg.duration_s, duration_s - start)))
-        start += leg.duration_s
-    return scenario.replace(task=dataclasses.replace(scenario.task, legs=tuple(legs)))
+    return scenario.replace(task=scenario.task.cut(duration_s))
 
 
 def _summary(scenario: Scenario, factory: Callable, robot) -> dict:

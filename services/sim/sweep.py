@@ -247,16 +247,12 @@ class RunSpec:
 @functools.lru_cache(maxsize=8)
 def base_scenario(spec: SweepSpec) -> Scenario:
     base = load_scenario(spec.base)
-    legs, start = [], 0.0
-    for leg in base.task.legs:  # the base's legs cut at the sweep's duration; the last one lasts to the end
-        if start + leg.duration_s >= spec.duration_s - 1e-9:
-            legs.append(dataclasses.replace(leg, duration_s=spec.duration_s - start))
-            break
-        legs.append(leg)
-        start += leg.duration_s
-    else:
-        legs[-1] = dataclasses.replace(legs[-1], duration_s=legs[-1].duration_s + spec.duration_s - start)
-    return base.replace(name=spec.name, task=dataclasses.replace(base.task, legs=tuple(legs)), obstacles=())
+    task = base.task.cut(spec.duration_s)
+    short = spec.duration_s - task.duration_s
+    if short > 1e-9:  # a base task shorter than the sweep: its last leg lasts to the end
+        last = task.legs[-1]
+        task = dataclasses.replace(task, legs=task.legs[:-1] + (dataclasses.replace(last, duration_s=last.duration_s + short),))
+    return base.replace(name=spec.name, task=task, obstacles=())
 
 
 def nominal_motion(spec: SweepSpec, robot: RobotModel | None = None) -> Nominal:
