@@ -124,25 +124,18 @@ class RobotModel:
 
     def kinematics(self, q: np.ndarray) -> Kinematics:
         """Positions and Jacobians of every barrier point and the end-effector pose at joint angles q [rad]."""
-        pin = self._pin
-        q = np.asarray(q, dtype=float)
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
-        frame_ref = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        n = len(self.point_frame_ids)
-        points = np.empty((n, 3))
-        jacobians = np.empty((n, 3, self.nq))
-        J_ee6 = None
-        for i, fid in enumerate(self.point_frame_ids):
-            J6 = pin.getFrameJacobian(self.model, self.data, fid, frame_ref)
-            points[i] = self.data.oMf[fid].translation
-            jacobians[i] = J6[:3]
-            if i == 0:
-                J_ee6 = J6
-        ee = self.data.oMf[self.ee_frame_id]
-        quat_wxyz = quat_wxyz_from_xyzw(pin.Quaternion(ee.rotation).coeffs())
-        J_ee = np.vstack([J_ee6[:3], quat_rate_matrix(quat_wxyz) @ J_ee6[3:]])
-        return Kinematics(points, jacobians, points[0].copy(), quat_wxyz, J_ee)
+        pin, model, data = self._pin, self.model, self.data
+        pin.computeJointJacobians(model, data, np.asarray(q, dtype=float))
+        pin.updateFramePlacements(model, data)
+        oMf, frame_ref = data.oMf, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        # One list comprehension each: the per-call cost of the bindings, not the kinematics, is what takes time here.
+        points = np.array([oMf[fid].translation for fid in self.point_frame_ids])
+        J6 = np.array([pin.getFrameJacobian(model, data, fid, frame_ref) for fid in self.point_frame_ids])
+        quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(oMf[self.ee_frame_id])[3:])  # (x, y, z, qx, qy, qz, qw)
+        J_ee = np.empty((7, self.nq))
+        J_ee[:3] = J6[0, :3]
+        np.matmul(quat_rate_matrix(quat_wxyz), J6[0, 3:], out=J_ee[3:])
+        return Kinematics(points, np.ascontiguousarray(J6[:, :3]), points[0].copy(), quat_wxyz, J_ee)
 
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector)."""

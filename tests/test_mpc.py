@@ -8,18 +8,19 @@ import numpy as np
 import pytest
 
 from fasm.controller.mpc import (
-    stage_weights,
     FasmController,
     MPCConfig,
     Reference,
     braking_command,
     cbf_rows,
     joint_box_step,
+    stage_weights,
+    tracking_cost,
 )
 from fasm.errors import ConfigError
-from fasm.obstacle import ObstacleEstimate
+from fasm.obstacle import ObstacleEstimate, predict_positions
 from fasm.observer.gpio import GpioGains, gpio_bound
-from fasm.rotations import rotation_angle_between
+from fasm.rotations import rotation_angle_between, same_hemisphere
 
 TS = 0.04
 U_MAX = 0.6
@@ -136,7 +137,7 @@ def test_cbf_rows_for_one_stage_are_the_tangent_of_the_flexible_cbfsc(robot, sta
     centres = np.stack([o0, o1])[None]
     r_safe = np.array([0.001 + SMALL_RADIUS + R_D])
     u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
-    C_u, c_gamma, lower, H_now = cbf_rows(cfg, stage_weights(cfg.horizon), kin, u_ref, centres, r_safe)
+    C_u, c_gamma, lower, H_now = cbf_rows(cfg, kin, u_ref, centres, r_safe)
     assert C_u.shape == (P, 6) and c_gamma.shape == (1, P, 1) and lower.shape == (1, P, 1) and H_now.shape == (1, P)
     H0 = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe[0]
     np.testing.assert_allclose(H_now[0], H0, atol=1e-12)
@@ -161,7 +162,7 @@ def test_cbf_rows_over_a_horizon_use_the_reference_prediction(robot, start_q, rn
     centres = (kin.ee_pos_W + np.array([0.0, -0.3, 0.0]) + np.outer(np.arange(N + 1), [0.0, 0.005, 0.0]))[None]
     r_safe = np.array([0.1])
     u_ref = rng.uniform(-0.5, 0.5, size=(N, 6))
-    C_u, c_gamma, lower, _ = cbf_rows(cfg, stage_weights(cfg.horizon), kin, u_ref, centres, r_safe)
+    C_u, c_gamma, lower, _ = cbf_rows(cfg, kin, u_ref, centres, r_safe)
     cum_ref = np.vstack([np.zeros(6), np.cumsum(u_ref, axis=0)])
     x_ref = kin.points_W[:, None] + TS * np.einsum("pkj,ij->pik", kin.J_points, cum_ref)
     u = rng.uniform(-0.6, 0.6, size=(N, 6))
@@ -192,6 +193,58 @@ def test_barrier_sign_far_from_and_inside_an_obstacle(robot, config, start_q, re
     assert H_in[0, 0] < 0
     _, H_none = controller.build(start_q, kin, reference_b, [], 0.0)
     assert np.all(np.isinf(H_none))  # empty slot
+
+
+def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robot, start_q, reference_b, rng):
+    """build() writes into QP arrays it keeps: the result must be the pieces (tracking_cost, cbf_rows,
+    joint_box_step) at their places, whatever the previous builds left there."""
+    N, M = 3, 2
+    cfg = MPCConfig(horizon=N, max_obstacles=M, accel_limit_rad_s2=4.0)
+    controller = FasmController(cfg, robot)
+    kin = robot.kinematics(start_q)
+    P, n_u = robot.n_points, 6 * N
+    controller._u_reference[:] = rng.uniform(-0.3, 0.3, size=(N, 6))
+    controller.u_prev = rng.uniform(-0.3, 0.3, size=6)
+    a = static_estimate(kin.ee_pos_W + [0.0, -0.3, 0.05], velocity=(0.0, 0.1, 0.0))
+    b = static_estimate(kin.points_W[3] + [0.2, 0.1, 0.0], velocity=(-0.05, 0.0, 0.0))
+
+    quat = same_hemisphere(kin.ee_quat_wxyz, reference_b.quat_wxyz)
+    J_ee = kin.J_ee if quat is kin.ee_quat_wxyz else np.vstack([kin.J_ee[:3], -kin.J_ee[3:]])
+    e = np.concatenate([kin.ee_pos_W - reference_b.position_W, quat - reference_b.quat_wxyz])
+    H_uu, g_u = tracking_cost(cfg, stage_weights(N), J_ee, e)
+
+    def expected(obstacles):
+        rows = P * N * len(obstacles)
+        C = np.zeros((controller.layout.m, controller.layout.n))
+        lower = np.full(controller.layout.m, -np.inf)
+        if obstacles:
+            times = 0.0 + TS * np.arange(N + 1)
+            centres = np.stack([predict_positions(o, times) for o in obstacles])
+            r_safe = np.array([cfg.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
+            C_u, c_gamma, low, _ = cbf_rows(cfg, kin, controller._u_reference, centres, r_safe)
+            C[:rows, :n_u] = C_u
+            C[np.arange(rows), n_u + np.arange(rows) // N] = c_gamma.reshape(-1)
+            lower[:rows] = low.reshape(-1)
+        return H_uu, g_u, C[:rows], lower[:rows]
+
+    for obstacles in ([a, b], [a], [], [b, a], [b]):
+        qp, _ = controller.build(start_q, kin, reference_b, obstacles, 0.0)
+        H_uu, g_u, C_rows, low_rows = expected(obstacles)
+        rows = len(C_rows)
+        np.testing.assert_allclose(qp.H[:n_u, :n_u], H_uu, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(qp.g[:n_u], g_u, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(qp.C[:rows], C_rows, atol=1e-12)
+        np.testing.assert_allclose(qp.l[:rows], low_rows, atol=1e-12)
+        cbf_end = controller.layout.n_cbf_rows
+        assert np.all(qp.C[rows:cbf_end] == 0.0) and np.all(qp.l[rows:cbf_end] == -np.inf)  # empty slots bind nothing
+        box_lo, box_hi = joint_box_step(np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad), start_q)
+        np.testing.assert_array_equal(qp.l[cbf_end : cbf_end + n_u], np.tile(box_lo, N))
+        np.testing.assert_array_equal(qp.u[cbf_end : cbf_end + n_u], np.tile(box_hi, N))
+        step = cfg.accel_limit_rad_s2 * TS
+        accel = slice(cbf_end + n_u, cbf_end + n_u + 6)
+        np.testing.assert_allclose(qp.l[accel], controller.u_prev - step)
+        np.testing.assert_allclose(qp.u[accel], controller.u_prev + step)
+        assert np.all(qp.l[cbf_end + n_u + 6 :] == -step)
 
 
 def test_build_refuses_more_obstacles_than_slots(robot, config, start_q, reference_b):

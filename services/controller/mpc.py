@@ -28,6 +28,7 @@ from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate, predict_positions
 from fasm.robot import Kinematics, RobotModel
 from fasm.rotations import same_hemisphere
+from fasm.controller import kernels
 from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
@@ -173,14 +174,18 @@ def stage_weights(horizon: int) -> StageWeights:
 
 
 def tracking_cost(config: MPCConfig, weights: StageWeights, J_ee: np.ndarray, pose_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H_uu, g_u) of sum_i Q ||e + ts J_ee (u_0 + ... + u_i)||^2 + R ||u_i||^2, with e = x_e,0 - s (7,)."""
-    N, ts = config.horizon, config.ts_s
-    n_u = N_JOINTS * N
-    K = J_ee.T @ J_ee
-    H = (2.0 * config.Q * ts * ts) * (weights.W[:, None, :, None] * K[None, :, None, :]).reshape(n_u, n_u)
-    H.flat[:: n_u + 1] += 2.0 * config.R
-    g = (2.0 * config.Q * ts) * (weights.w[:, None] * (J_ee.T @ pose_error)[None, :]).reshape(n_u)
+    """(H_uu, g_u) of sum_i Q ||e + ts J_ee (u_0 + ... + u_i)||^2 + R ||u_i||^2, with e = x_e,0 - s (7,):
+    H_uu = 2 Q ts^2 W (x) J^T J + 2 R I, g_u = 2 Q ts w (x) J^T e (W, w from stage_weights)."""
+    n_u = N_JOINTS * config.horizon
+    H, g = np.empty((n_u, n_u)), np.empty(n_u)
+    _fill_tracking(config, weights, J_ee, pose_error, H, g)
     return H, g
+
+
+def _fill_tracking(config: MPCConfig, weights: StageWeights, J_ee: np.ndarray, pose_error: np.ndarray,
+                   H: np.ndarray, g: np.ndarray) -> None:
+    Q, ts = config.Q, config.ts_s
+    kernels.fill_tracking(weights.W, weights.w, J_ee, pose_error, 2.0 * Q * ts * ts, 2.0 * Q * ts, 2.0 * config.R, H, g)
 
 
 def decay_rate_cost(config: MPCConfig, layout: ProblemLayout) -> np.ndarray:
@@ -192,7 +197,6 @@ def decay_rate_cost(config: MPCConfig, layout: ProblemLayout) -> np.ndarray:
 
 def cbf_rows(
     config: MPCConfig,
-    weights: StageWeights,
     kin: Kinematics,
     u_reference: np.ndarray,
     obstacle_centres: np.ndarray,
@@ -201,31 +205,27 @@ def cbf_rows(
     """Flexible CBFSC rows, ordered (obstacle, point, stage), and H(x_p, o) now.
 
     Returns (C_u (M P N, 6N), c_gamma (M, P, N), lower (M, P, N), H_now (M, P)) such that the row of (m, p, i) reads
-        C_u[row] @ u + c_gamma[m, p, i] * gamma[m, p] >= lower[m, p, i].
-    `obstacle_centres` (M, N+1, 3) are the predicted centres at the stage times; `u_reference` (N, 6) is the
-    previous solution shifted by one step, around which the distances are linearised.
+        C_u[row] @ u + c_gamma[m, p, i] * gamma[m, p] >= lower[m, p, i],
+    with, at the reference prediction x_ref (the previous solution shifted by one step, `u_reference` (N, 6)) and
+    the predicted centres o_i (`obstacle_centres` (M, N+1, 3)):
+        H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe,  n the unit normal of x_ref,i+1 - o_{i+1}
+    (a tangent of the convex norm, so never above it; a point at the centre itself takes n = +z), and
+        H(x_i) = ||x_ref,i - o_i|| - r_safe on the reference (exact at i = 0), c_gamma = H(x_i),
+        lower = r_safe + H(x_i) - n^T (x_0 - o_{i+1}).
+    The controller writes the same rows straight into its QP (kernels.fill_cbf_rows).
     """
-    N, ts = config.horizon, config.ts_s
-    J = kin.J_points  # (P, 3, 6)
-    cum_u = np.zeros((N + 1, N_JOINTS))
-    np.cumsum(u_reference, axis=0, out=cum_u[1:])
-    x_ref = kin.points_W[:, None, :] + ts * np.matmul(cum_u, J.transpose(0, 2, 1))  # (P, N+1, 3)
-    diff = x_ref[None] - obstacle_centres[:, None]  # (M, P, N+1, 3)
-    dist = np.sqrt((diff * diff).sum(axis=-1))
-    H_ref = dist - r_safe_m[:, None, None]  # (M, P, N+1); exact at stage 0
-    # H(x_{i+1}) >= n^T (x_0 + ts J S_i u - o_{i+1}) - r_safe with n the unit normal at the reference: a tangent
-    # of the convex norm, so never above it. A point at the centre itself takes the normal +z.
-    d_next = dist[..., 1:]
-    degenerate = d_next <= 1e-9
-    normal = diff[..., 1:, :] / np.maximum(d_next, 1e-9)[..., None]
-    if degenerate.any():
-        normal[degenerate] = (0.0, 0.0, 1.0)
-    a = ts * np.matmul(normal, J[None])  # (M, P, N, 6)
-    C_u = (weights.L[None, None, :, :, None] * a[:, :, :, None, :]).reshape(-1, N_JOINTS * N)
-    offset = (normal * (kin.points_W[None, :, None, :] - obstacle_centres[:, None, 1:, :])).sum(axis=-1)
-    H_prev = H_ref[..., :-1]  # H(x_i) on the reference, i = 0..N-1
-    lower = r_safe_m[:, None, None] + H_prev - offset
-    return C_u, H_prev, lower, H_ref[..., 0]
+    N = config.horizon
+    M, P = obstacle_centres.shape[0], kin.points_W.shape[0]
+    n_u = N_JOINTS * N
+    C = np.zeros((M * P * N, n_u + M * P))
+    lower = np.empty(M * P * N)
+    H_now = np.empty((M, P))
+    kernels.fill_cbf_rows(config.ts_s, kin.points_W, kin.J_points, np.ascontiguousarray(u_reference, dtype=float),
+                          np.ascontiguousarray(obstacle_centres, dtype=float), np.asarray(r_safe_m, dtype=float),
+                          n_u, n_u, C, lower, H_now)
+    rows = np.arange(M * P * N)
+    c_gamma = C[rows, n_u + rows // N].reshape(M, P, N)
+    return C[:, :n_u], c_gamma, lower.reshape(M, P, N), H_now
 
 
 def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +244,10 @@ def braking_command(config: MPCConfig, u_prev: np.ndarray) -> np.ndarray:
 
 
 class FasmController:
-    """Builds and solves the QP of one control step; keeps only the warm start and the previous solution."""
+    """Builds and solves the QP of one control step; keeps only the warm start and the previous solution.
+
+    The QP lives in arrays allocated once: every build writes the parts that change into them (the constant rows
+    and bounds stay), so a step makes no large allocation and few numpy calls (docs/BENCHMARKS.md)."""
 
     def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
         self.config = config
@@ -252,15 +255,16 @@ class FasmController:
         self.layout = ProblemLayout(config.horizon, robot.n_points, config.max_obstacles, config.accel_limit_rad_s2 is not None)
         self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
         self.weights = stage_weights(config.horizon)
-        self._templates = self._constant_parts()
-        rows = self.layout.n_cbf_rows
-        # Row (m, p, i) of the CBF block holds gamma[m, p] in column n_u + m P + p.
-        self._gamma_entries = (np.arange(rows), self.layout.n_u + np.repeat(np.arange(rows // max(config.horizon, 1)), config.horizon))
+        self._qp = self._constant_parts()
         self._gamma_lo, self._gamma_hi = self.gamma_bounds()
         self._joint_min = np.asarray(config.joint_min_rad, dtype=float)
         self._joint_max = np.asarray(config.joint_max_rad, dtype=float)
         self._u_reference = np.zeros((config.horizon, N_JOINTS))
         self.u_prev = np.zeros(N_JOINTS)
+        self._pose_error = np.zeros(7)
+        self._flip_rows = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])[:, None]
+        self._rows_in_use = 0  # CBF rows filled by the last build; the rest hold zeros and -inf
+        self._box_lo, self._box_hi = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
@@ -274,7 +278,7 @@ class FasmController:
         return fixed, fixed
 
     def _constant_parts(self) -> DenseQP:
-        """The rows and bounds that do not change from step to step (copied, then filled, at every build)."""
+        """The QP arrays with the rows and bounds that do not change from step to step filled in."""
         c, lay = self.config, self.layout
         N, n_u = c.horizon, lay.n_u
         H = np.zeros((lay.n, lay.n))
@@ -296,41 +300,37 @@ class FasmController:
 
     def build(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> tuple[DenseQP, np.ndarray]:
         """The QP of this step and H of every (obstacle slot, point) now; a function of its inputs and of the
-        previous solution (the linearisation reference and, with an acceleration limit, u_prev)."""
-        c, lay, base = self.config, self.layout, self._templates
-        if len(obstacles) > lay.max_obstacles:
-            raise ConfigError(f"{len(obstacles)} obstacles given to a controller built for at most {lay.max_obstacles}")
-        N, n_u = c.horizon, lay.n_u
+        previous solution (the linearisation reference and, with an acceleration limit, u_prev). The QP's arrays
+        are the controller's own and are overwritten by the next build."""
+        c, lay, qp = self.config, self.layout, self._qp
+        M = len(obstacles)
+        if M > lay.max_obstacles:
+            raise ConfigError(f"{M} obstacles given to a controller built for at most {lay.max_obstacles}")
+        N = c.horizon
+        # q and -q are one rotation: the error is taken in the reference's hemisphere.
+        e = self._pose_error
+        np.subtract(kin.ee_pos_W, reference.position_W, out=e[:3])
         quat = same_hemisphere(kin.ee_quat_wxyz, reference.quat_wxyz)
-        J_ee = kin.J_ee if quat is kin.ee_quat_wxyz else np.vstack([kin.J_ee[:3], -kin.J_ee[3:]])
-        pose_error = np.concatenate([kin.ee_pos_W - reference.position_W, quat - reference.quat_wxyz])
-        H = base.H.copy()
-        g = base.g.copy()
-        H[:n_u, :n_u], g[:n_u] = tracking_cost(c, self.weights, J_ee, pose_error)
+        J_ee = kin.J_ee if quat is kin.ee_quat_wxyz else kin.J_ee * self._flip_rows
+        np.subtract(quat, reference.quat_wxyz, out=e[3:])
+        _fill_tracking(c, self.weights, J_ee, e, qp.H, qp.g)
 
-        C = base.C.copy()
-        lower = base.l.copy()
-        upper = base.u.copy()
         H_now = np.full((lay.max_obstacles, lay.n_points), INF)
-        if obstacles:
-            M = len(obstacles)
+        rows = M * lay.n_points * N
+        if rows < self._rows_in_use:  # slots emptied since the last step: their rows bind nothing again
+            qp.C[rows : self._rows_in_use] = 0.0
+            qp.l[rows : self._rows_in_use] = -INF
+        self._rows_in_use = rows
+        if M:
             times = t_s + c.ts_s * np.arange(N + 1)
             centres = np.stack([predict_positions(o, times) for o in obstacles])
             r_safe = np.array([c.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
-            C_u, c_gamma, low, H_now[:M] = cbf_rows(c, self.weights, kin, self._u_reference, centres, r_safe)
-            rows = M * lay.n_points * N
-            C[:rows, :n_u] = C_u
-            C[self._gamma_entries[0][:rows], self._gamma_entries[1][:rows]] = c_gamma.reshape(-1)
-            lower[:rows] = low.reshape(-1)
-        r0 = lay.n_cbf_rows
-        box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
-        lower[r0 : r0 + n_u] = np.tile(box_lo, N)
-        upper[r0 : r0 + n_u] = np.tile(box_hi, N)
-        if lay.has_accel_rows:
-            r1 = r0 + n_u
-            lower[r1 : r1 + N_JOINTS] += self.u_prev
-            upper[r1 : r1 + N_JOINTS] += self.u_prev
-        return DenseQP(H, g, C, lower, upper, base.l_box, base.u_box), H_now
+            kernels.fill_cbf_rows(c.ts_s, kin.points_W, kin.J_points, self._u_reference, centres, r_safe,
+                                  lay.n_u, lay.n_u, qp.C, qp.l, H_now)
+        accel_step = c.accel_limit_rad_s2 * c.ts_s if lay.has_accel_rows else 0.0
+        kernels.fill_bounds(q, self._joint_min, self._joint_max, self.u_prev, accel_step, lay.n_cbf_rows, N,
+                            lay.has_accel_rows, qp.l, qp.u, self._box_lo, self._box_hi)
+        return qp, H_now
 
     def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> ControlStep:
         """The joint velocities [rad/s] to apply now, and what led to them."""
@@ -339,25 +339,25 @@ class FasmController:
         q = np.asarray(q, dtype=float)
         kin = self.robot.kinematics(q)
         qp, H_now = self.build(q, kin, reference, obstacles, t_s)
-        box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
         t_built = time.perf_counter()
         solution: QPSolution = self.solver.solve(qp)
         if solution.found:
             u_all = solution.z[: lay.n_u].reshape(c.horizon, N_JOINTS)
             # Within the solver's tolerance the solution may touch past a bound: hold the command inside U, the
             # acceleration limit and the joint box.
-            lo = np.maximum(box_lo / c.ts_s, -c.u_max_rad_s)
-            hi = np.minimum(box_hi / c.ts_s, c.u_max_rad_s)
+            lo = np.maximum(self._box_lo / c.ts_s, -c.u_max_rad_s)
+            hi = np.minimum(self._box_hi / c.ts_s, c.u_max_rad_s)
             if c.accel_limit_rad_s2 is not None:
                 step = c.accel_limit_rad_s2 * c.ts_s
                 lo = np.maximum(lo, self.u_prev - step)
                 hi = np.minimum(hi, self.u_prev + step)
             u = np.minimum(np.maximum(u_all[0], lo), hi)
-            self._u_reference = np.concatenate([u_all[1:], u_all[-1:]])
+            self._u_reference[:-1] = u_all[1:]
+            self._u_reference[-1] = u_all[-1]
             gamma = np.minimum(np.maximum(solution.z[lay.n_u :], self._gamma_lo), self._gamma_hi).reshape(lay.max_obstacles, lay.n_points)
         else:
             u = braking_command(c, self.u_prev)
-            self._u_reference = np.repeat(u[None], c.horizon, axis=0)
+            self._u_reference[:] = u
             gamma = np.full((lay.max_obstacles, lay.n_points), np.nan)
         self.u_prev = u
         t_end = time.perf_counter()
@@ -374,3 +374,16 @@ class FasmController:
             n_obstacles=len(obstacles),
         )
         return ControlStep(u, diagnostics)
+
+
+def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:
+    """One step of a throwaway controller, so that the compiled kernels are built (or loaded from numba's cache)
+    before a real-time loop starts rather than in its first step."""
+    from fasm.robot import ur5
+
+    config = dataclasses.replace(config or MPCConfig(), max_obstacles=1)
+    robot = robot or ur5()
+    q = 0.5 * (np.asarray(config.joint_min_rad) + np.asarray(config.joint_max_rad))
+    kin = robot.kinematics(q)
+    far = ObstacleEstimate(0, 0.0, np.vstack([kin.ee_pos_W + 1.0, np.zeros((2, 3))]), config.ts_s, 0.1, 0.01)
+    FasmController(config, robot).step(q, Reference(kin.ee_pos_W, kin.ee_quat_wxyz), [far], 0.0)

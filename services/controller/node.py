@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from fasm.controller.mpc import FasmController, Reference, braking_command
+from fasm.controller.mpc import FasmController, Reference, braking_command, compile_kernels
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
 from fasm.node import ServiceNode
@@ -35,6 +35,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
     robot = ur5()
     config = dataclasses.replace(scenario.controller, max_obstacles=max(1, len(scenario.obstacles)))
     controller = FasmController(config, robot)
+    compile_kernels(config, robot)  # not in the first step of the loop
     with ServiceNode("controller", conn, keys) as node:
         latest: dict[str, object] = {}
         estimates: dict[int, ObstacleEstimateMessage] = {}

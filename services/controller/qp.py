@@ -7,6 +7,7 @@ Rows without a bound carry +-inf, so the problem keeps one size and one ProxQP o
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -14,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fasm.errors import SolverError
+from fasm.controller.kernels import all_finite, any_nan, qp_max_violation
 
 
 class DenseQP(NamedTuple):
@@ -50,23 +52,14 @@ class DenseQP(NamedTuple):
 
     def is_finite(self) -> bool:
         """No NaN anywhere and no infinity outside the bounds (where it means "no bound")."""
-        return bool(
-            np.isfinite(self.H).all() and np.isfinite(self.g).all() and np.isfinite(self.C).all()
-            and not np.isnan(self.l).any() and not np.isnan(self.u).any()
-            and not np.isnan(self.l_box).any() and not np.isnan(self.u_box).any()
+        return (
+            all_finite(self.H) and all_finite(self.g) and all_finite(self.C)
+            and not (any_nan(self.l) or any_nan(self.u) or any_nan(self.l_box) or any_nan(self.u_box))
         )
 
     def max_violation(self, z: np.ndarray) -> float:
-        """Largest amount by which z breaks a constraint or a bound (0 when feasible)."""
-        Cz = self.C @ z
-        return float(
-            max(
-                np.max(self.l - Cz, initial=0.0),
-                np.max(Cz - self.u, initial=0.0),
-                np.max(self.l_box - z, initial=0.0),
-                np.max(z - self.u_box, initial=0.0),
-            )
-        )
+        """Largest amount by which z breaks a constraint or a bound (0 when feasible, inf when z is not finite)."""
+        return float(qp_max_violation(self.C, self.l, self.u, self.l_box, self.u_box, np.asarray(z, dtype=float)))
 
 
 class QPSolution(NamedTuple):
@@ -129,18 +122,13 @@ class ProxQPSolver:
         z = np.array(results.x, dtype=float)
         status = results.info.status
         solve_time_ms = 1e3 * (time.perf_counter() - t0)
-        finite = bool(np.isfinite(z).all())
-        violation = qp.max_violation(z) if finite else float("inf")
-        found = (
-            status == self._proxqp.QPSolverOutput.PROXQP_SOLVED
-            and finite
-            and violation <= self.settings.feasibility_tol
-        )
+        violation = qp.max_violation(z)  # inf when z is not finite
+        found = status == self._proxqp.QPSolverOutput.PROXQP_SOLVED and violation <= self.settings.feasibility_tol
         if not found:
             # A failed solve must not seed the next one.
             self._initialised = False
             self._qp = self._new_qp()
-        return QPSolution(z, found, str(status).rsplit(".", 1)[-1], int(results.info.iter), solve_time_ms, violation)
+        return QPSolution(z, found, _status_name(status), int(results.info.iter), solve_time_ms, violation)
 
     def _new_qp(self):
         """A ProxQP object with explicit tolerances and an iteration cap (the defaults are loose and unbounded)."""
@@ -153,3 +141,9 @@ class ProxQPSolver:
         s.verbose = False
         s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         return qp
+
+
+@functools.lru_cache(maxsize=None)
+def _status_name(status) -> str:
+    """"PROXQP_SOLVED" for QPSolverOutput.PROXQP_SOLVED (cached: str() of a nanobind enum takes microseconds)."""
+    return str(status).rsplit(".", 1)[-1]

@@ -1,0 +1,153 @@
+"""Compiled loops that fill the condensed QP in place (numba): the arithmetic of mpc.py's tracking cost and flexible
+CBFSC rows, written as loops so that one call replaces some sixty small numpy calls per control step.
+
+The mathematics is documented where it is used (mpc.py: `tracking_cost`, `cbf_rows`, `FasmController.build`);
+these functions only place it into the arrays of a fixed-size QP, in the layout of `ProblemLayout`:
+columns [u_0 .. u_{N-1} (6 each), gamma (one per obstacle slot and barrier point)], rows [CBF rows ordered
+(obstacle, point, stage), joint-box rows (N x 6), acceleration rows (N x 6, optional)].
+Compiled once and cached beside this file (numba `cache=True`); the first call in a fresh checkout compiles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+N_JOINTS = 6
+
+
+@njit(cache=True, nogil=True)
+def fill_tracking(W: np.ndarray, w: np.ndarray, J_ee: np.ndarray, pose_error: np.ndarray, two_q_ts2: float,
+                  two_q_ts: float, two_r: float, H: np.ndarray, g: np.ndarray) -> None:
+    """H[:6N, :6N] = two_q_ts2 W (x) J^T J + two_r I and g[:6N] = two_q_ts w (x) J^T e (mpc.tracking_cost)."""
+    N = W.shape[0]
+    K = np.empty((N_JOINTS, N_JOINTS))
+    Je = np.empty(N_JOINTS)
+    for j in range(N_JOINTS):
+        acc_e = 0.0
+        for r in range(J_ee.shape[0]):
+            acc_e += J_ee[r, j] * pose_error[r]
+        Je[j] = acc_e
+        for k in range(N_JOINTS):
+            acc = 0.0
+            for r in range(J_ee.shape[0]):
+                acc += J_ee[r, j] * J_ee[r, k]
+            K[j, k] = acc
+    for a in range(N):
+        for j in range(N_JOINTS):
+            row = a * N_JOINTS + j
+            for b in range(N):
+                for k in range(N_JOINTS):
+                    H[row, b * N_JOINTS + k] = two_q_ts2 * (W[a, b] * K[j, k])
+            H[row, row] += two_r
+            g[row] = two_q_ts * (w[a] * Je[j])
+
+
+@njit(cache=True, nogil=True)
+def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_reference: np.ndarray,
+                  centres: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
+                  C: np.ndarray, lower: np.ndarray, H_now: np.ndarray) -> None:
+    """The flexible CBFSC rows of M obstacles (mpc.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
+    H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row]."""
+    M, P, N = centres.shape[0], points_W.shape[0], u_reference.shape[0]
+    cum_u = np.zeros((N + 1, N_JOINTS))
+    for i in range(N):
+        for j in range(N_JOINTS):
+            cum_u[i + 1, j] = cum_u[i, j] + u_reference[i, j]
+    x_ref = np.empty((N + 1, 3))
+    diff = np.empty((N + 1, 3))
+    dist = np.empty(N + 1)
+    normal = np.empty(3)
+    a = np.empty(N_JOINTS)
+    for m in range(M):
+        for p in range(P):
+            # x_ref = x_p + ts J_p S_i u_reference: the reference prediction of the point at every stage
+            for s in range(N + 1):
+                d2 = 0.0
+                for k in range(3):
+                    acc = 0.0
+                    for j in range(N_JOINTS):
+                        acc += cum_u[s, j] * J_points[p, k, j]
+                    x_ref[s, k] = points_W[p, k] + ts * acc
+                    diff[s, k] = x_ref[s, k] - centres[m, s, k]
+                    d2 += diff[s, k] * diff[s, k]
+                dist[s] = math.sqrt(d2)
+            H_now[m, p] = dist[0] - r_safe[m]
+            for i in range(N):
+                row = (m * P + p) * N + i
+                d_next = dist[i + 1]
+                if d_next <= 1e-9:  # a point at the centre itself takes the normal +z
+                    normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
+                else:
+                    for k in range(3):
+                        normal[k] = diff[i + 1, k] / d_next
+                for j in range(N_JOINTS):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += normal[k] * J_points[p, k, j]
+                    a[j] = ts * acc
+                for l in range(N):  # x_{i+1} sees u_0 .. u_i
+                    for j in range(N_JOINTS):
+                        C[row, l * N_JOINTS + j] = a[j] if l <= i else 0.0
+                H_prev = dist[i] - r_safe[m]
+                C[row, gamma_column0 + m * P + p] = H_prev
+                offset = 0.0
+                for k in range(3):
+                    offset += normal[k] * (points_W[p, k] - centres[m, i + 1, k])
+                lower[row] = (r_safe[m] + H_prev) - offset
+
+
+@njit(cache=True, nogil=True)
+def fill_bounds(q: np.ndarray, joint_min: np.ndarray, joint_max: np.ndarray, u_prev: np.ndarray, accel_step: float,
+                row0: int, N: int, has_accel_rows: bool, lower: np.ndarray, upper: np.ndarray,
+                box_lo: np.ndarray, box_hi: np.ndarray) -> None:
+    """Joint-box rows (mpc.joint_box_step, the same for every stage) and the first acceleration rows
+    (|u_0 - u_prev| <= accel_step); box_lo, box_hi receive the step's joint-box bounds [rad]."""
+    for j in range(N_JOINTS):
+        box_lo[j] = min(joint_min[j], q[j]) - q[j]
+        box_hi[j] = max(joint_max[j], q[j]) - q[j]
+    for i in range(N):
+        for j in range(N_JOINTS):
+            lower[row0 + i * N_JOINTS + j] = box_lo[j]
+            upper[row0 + i * N_JOINTS + j] = box_hi[j]
+    if has_accel_rows:
+        r1 = row0 + N * N_JOINTS
+        for j in range(N_JOINTS):
+            lower[r1 + j] = -accel_step + u_prev[j]
+            upper[r1 + j] = accel_step + u_prev[j]
+
+
+@njit(cache=True, nogil=True)
+def all_finite(x: np.ndarray) -> bool:
+    for v in x.flat:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def any_nan(x: np.ndarray) -> bool:
+    for v in x.flat:
+        if math.isnan(v):
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray,
+                     z: np.ndarray) -> float:
+    """Largest amount by which z breaks a row or a bound (0 when feasible, inf when z is not finite)."""
+    worst = 0.0
+    for v in z:
+        if not math.isfinite(v):
+            return math.inf
+    for r in range(C.shape[0]):
+        acc = 0.0
+        for c in range(C.shape[1]):
+            acc += C[r, c] * z[c]
+        worst = max(worst, l[r] - acc, acc - u[r])
+    for c in range(z.shape[0]):
+        worst = max(worst, l_box[c] - z[c], z[c] - u_box[c])
+    return worst
