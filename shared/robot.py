@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from fasm.errors import ModelError
 from fasm.rotations import quat_rate_matrix, quat_wxyz_from_xyzw, rotation_matrix_from_quat_wxyz
@@ -110,6 +111,12 @@ class RobotModel:
             self.point_frame_ids.append(self.model.addFrame(frame))
         self.data = self.model.createData()
         self.nq = self.model.nq
+        # _moved_by[p, v] = 1 when velocity v moves barrier point p (the joints between the base and its link)
+        self._moved_by = np.zeros((len(self.point_frame_ids), self.model.nv))
+        for p, fid in enumerate(self.point_frame_ids):
+            for joint in self.model.supports[self.model.frames[fid].parentJoint]:
+                if joint > 0:
+                    self._moved_by[p, self.model.joints[joint].idx_v] = 1.0
 
     @property
     def n_points(self) -> int:
@@ -127,15 +134,15 @@ class RobotModel:
         pin, model, data = self._pin, self.model, self.data
         pin.computeJointJacobians(model, data, np.asarray(q, dtype=float))
         pin.updateFramePlacements(model, data)
-        oMf, frame_ref = data.oMf, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        # One list comprehension each: the per-call cost of the bindings, not the kinematics, is what takes time here.
+        oMf = data.oMf
         points = np.array([oMf[fid].translation for fid in self.point_frame_ids])
-        J6 = np.array([pin.getFrameJacobian(model, data, fid, frame_ref) for fid in self.point_frame_ids])
         quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(oMf[self.ee_frame_id])[3:])  # (x, y, z, qx, qy, qz, qw)
+        J_points = np.empty((len(points), 3, self.nq))
         J_ee = np.empty((7, self.nq))
-        J_ee[:3] = J6[0, :3]
-        np.matmul(quat_rate_matrix(quat_wxyz), J6[0, 3:], out=J_ee[3:])
-        return Kinematics(points, np.ascontiguousarray(J6[:, :3]), points[0].copy(), quat_wxyz, J_ee)
+        # data.J holds every joint's motion in W; each point's Jacobian follows from it (what getFrameJacobian
+        # does, in one call for all points instead of one binding call each).
+        _point_jacobians(data.J, points, self._moved_by, quat_rate_matrix(quat_wxyz), J_points, J_ee)
+        return Kinematics(points, J_points, points[0].copy(), quat_wxyz, J_ee)
 
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector)."""
@@ -172,3 +179,29 @@ class RobotModel:
 def ur5(critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS) -> RobotModel:
     """A shared UR5 model for one set of critical points (built once: parsing the URDF takes milliseconds)."""
     return RobotModel(critical_points)
+
+
+@njit(cache=True, nogil=True)
+def _point_jacobians(J_W: np.ndarray, points_W: np.ndarray, moved_by: np.ndarray, G: np.ndarray,
+                     J_points: np.ndarray, J_ee: np.ndarray) -> None:
+    """J_points[p] = (v + omega x x_p) over the velocities that move point p, from the joint Jacobian J_W (6, nv:
+    linear velocity of the point at W's origin, angular velocity, both in W); J_ee = [J_points[0]; G omega_ee],
+    G (4 x 3) the quaternion rate matrix of the end effector."""
+    for p in range(points_W.shape[0]):
+        px, py, pz = points_W[p, 0], points_W[p, 1], points_W[p, 2]
+        for v in range(J_W.shape[1]):
+            if moved_by[p, v] == 0.0:
+                J_points[p, 0, v] = 0.0
+                J_points[p, 1, v] = 0.0
+                J_points[p, 2, v] = 0.0
+            else:
+                wx, wy, wz = J_W[3, v], J_W[4, v], J_W[5, v]
+                J_points[p, 0, v] = J_W[0, v] + (wy * pz - wz * py)
+                J_points[p, 1, v] = J_W[1, v] + (wz * px - wx * pz)
+                J_points[p, 2, v] = J_W[2, v] + (wx * py - wy * px)
+    for v in range(J_W.shape[1]):
+        for k in range(3):
+            J_ee[k, v] = J_points[0, k, v]
+        m = moved_by[0, v]
+        for r in range(4):
+            J_ee[3 + r, v] = G[r, 0] * (J_W[3, v] * m) + G[r, 1] * (J_W[4, v] * m) + G[r, 2] * (J_W[5, v] * m)

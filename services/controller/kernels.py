@@ -151,3 +151,23 @@ def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndar
     for c in range(z.shape[0]):
         worst = max(worst, l_box[c] - z[c], z[c] - u_box[c])
     return worst
+
+
+@njit(cache=True, nogil=True)
+def accept_solution(z: np.ndarray, N: int, box_lo: np.ndarray, box_hi: np.ndarray, ts: float, u_max: float,
+                    u_prev: np.ndarray, accel_step: float, gamma_lo: float, gamma_hi: float, u: np.ndarray,
+                    u_reference: np.ndarray, gamma: np.ndarray) -> None:
+    """From a solution z: the command u (u_0 held inside U, the joint box over one step and, unless accel_step is
+    inf, |u - u_prev| <= accel_step), the next linearisation reference (z's plan shifted by one stage, its last
+    stage repeated) and the decay rates held inside their bounds (gamma is the flat (M P) array)."""
+    for j in range(N_JOINTS):
+        lo = max(max(box_lo[j] / ts, -u_max), u_prev[j] - accel_step)
+        hi = min(min(box_hi[j] / ts, u_max), u_prev[j] + accel_step)
+        u[j] = min(max(z[j], lo), hi)
+    for i in range(N):
+        src = min(i + 1, N - 1)
+        for j in range(N_JOINTS):
+            u_reference[i, j] = z[src * N_JOINTS + j]
+    n_u = N * N_JOINTS
+    for k in range(gamma.shape[0]):
+        gamma[k] = min(max(z[n_u + k], gamma_lo), gamma_hi)

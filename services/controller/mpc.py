@@ -342,19 +342,14 @@ class FasmController:
         t_built = time.perf_counter()
         solution: QPSolution = self.solver.solve(qp)
         if solution.found:
-            u_all = solution.z[: lay.n_u].reshape(c.horizon, N_JOINTS)
-            # Within the solver's tolerance the solution may touch past a bound: hold the command inside U, the
+            # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
             # acceleration limit and the joint box.
-            lo = np.maximum(self._box_lo / c.ts_s, -c.u_max_rad_s)
-            hi = np.minimum(self._box_hi / c.ts_s, c.u_max_rad_s)
-            if c.accel_limit_rad_s2 is not None:
-                step = c.accel_limit_rad_s2 * c.ts_s
-                lo = np.maximum(lo, self.u_prev - step)
-                hi = np.minimum(hi, self.u_prev + step)
-            u = np.minimum(np.maximum(u_all[0], lo), hi)
-            self._u_reference[:-1] = u_all[1:]
-            self._u_reference[-1] = u_all[-1]
-            gamma = np.minimum(np.maximum(solution.z[lay.n_u :], self._gamma_lo), self._gamma_hi).reshape(lay.max_obstacles, lay.n_points)
+            u = np.empty(N_JOINTS)
+            gamma = np.empty(lay.n_gamma)
+            accel_step = INF if c.accel_limit_rad_s2 is None else c.accel_limit_rad_s2 * c.ts_s
+            kernels.accept_solution(solution.z, c.horizon, self._box_lo, self._box_hi, c.ts_s, c.u_max_rad_s,
+                                    self.u_prev, accel_step, self._gamma_lo, self._gamma_hi, u, self._u_reference, gamma)
+            gamma = gamma.reshape(lay.max_obstacles, lay.n_points)
         else:
             u = braking_command(c, self.u_prev)
             self._u_reference[:] = u
@@ -378,7 +373,7 @@ class FasmController:
 
 def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:
     """One step of a throwaway controller, so that the compiled kernels are built (or loaded from numba's cache)
-    before a real-time loop starts rather than in its first step."""
+    before a timed loop starts rather than in its first step (about 1 ms once they are loaded)."""
     from fasm.robot import ur5
 
     config = dataclasses.replace(config or MPCConfig(), max_obstacles=1)

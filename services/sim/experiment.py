@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from fasm.controller.mpc import FasmController, MPCConfig, Reference
+from fasm.controller.mpc import FasmController, MPCConfig, Reference, compile_kernels
 from fasm.errors import ConfigError
 from fasm.observer.gpio import GpioObserver, gpio_bound, scenario_gains
 from fasm.robot import RobotModel, ur5
@@ -96,6 +96,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     robot = robot or ur5()
     sc = scenario
     cfg = dataclasses.replace(sc.controller, max_obstacles=len(sc.obstacles))
+    compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
     gains = scenario_gains(sc)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin) for i, o in enumerate(sc.obstacles)]
