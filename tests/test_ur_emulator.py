@@ -397,10 +397,11 @@ def test_slow_and_skip_faults(emu):
     """, emu)
     assert out["normal"] > 20  # ~100 packages in 0.2 s at 500 Hz (fewer on a CPU-starved machine)
     gaps = [b - a for a, b in zip(out["slow"], out["slow"][1:])]
-    # the first value or two are packages sent before `slow` took effect; then one package every 0.05 s (a reader
-    # starved of CPU for more than 0.05 s misses one and sees a gap of 0.1 s: still none faster than the slow rate)
-    assert 4 <= len(out["slow"]) <= 10
-    assert all(g > 0.04 and abs(g / 0.05 - round(g / 0.05)) < 0.2 for g in gaps[2:]), gaps
+    # first a few 2 ms gaps (packages sent before `slow` took effect), then a partial one, then one package every
+    # 0.05 s (a reader starved of CPU for more than 0.05 s misses one and sees 0.1 s: never faster than the rate)
+    slowed = [g for g in gaps if g > 0.01][1:]
+    assert 4 <= len(out["slow"]) <= 10 and len(slowed) >= 2, gaps
+    assert all(abs(g - 0.05 * max(1, round(g / 0.05))) < 0.01 for g in slowed), gaps
     # 100 packages skipped: one gap of 0.2 s of robot time, 2 ms steps otherwise
     gaps = [b - a for a, b in zip(out["skipped"], out["skipped"][1:])]
     assert 0.199 < max(gaps) < 0.25  # (more when the emulator, starved of CPU, skips to the latest package)
