@@ -3,6 +3,7 @@ stale inputs (a silent plant in realtime, an old obstacle estimate), counted in 
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -13,7 +14,10 @@ from zenoh_fixtures import (  # noqa: F401
     Inbox, client, dropped, hard_timeout, keys, reliable_publisher, router, service, status_extra,
 )
 
-from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ServiceStatus
+from fasm.controller.mpc import FasmController, Reference
+from fasm.messages import (
+    ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose, ServiceStatus,
+)
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.sim.experiment import initial_configuration
@@ -203,4 +207,26 @@ def test_states_after_plant_time_goes_back_are_answered_or_counted(client, keys,
     assert loop.status.wait_for(lambda ms: bool(ms) and status_extra(ms[-1]).get("steps", 0) >= 2, 3.0)
     counted = sum(dropped(loop.status.messages[-1]).values())
     assert len(answered) + counted == 3, f"answered {sorted(answered)}, counted {counted} of the 3 states"
+    assert ctl.stop() == 0, ctl.log()
+
+
+def test_a_reference_pose_on_its_key_is_followed_as_a_unit_quaternion(client, keys, service, q0):
+    """A ReferencePose replaces the scenario's task; its quaternion, accepted within 10 % of unit norm, is
+    normalised: the command is the one a controller computes for the unit quaternion."""
+    ctl = service("controller", SCENARIO, "--lockstep", keys=keys, user="controller")
+    loop = Loop(client, keys, q0)
+    robot, sc = ur5(), load_scenario(SCENARIO)
+    kin = robot.kinematics(q0)
+    target = kin.ee_pos_W + np.array([0.05, -0.1, 0.05])
+    unit = kin.ee_quat_wxyz + np.array([0.0, 0.15, -0.1, 0.05])  # about 0.4 rad away from the current one
+    unit /= np.linalg.norm(unit)
+    operator = client("operator")
+    reliable_publisher(operator, keys.reference).put(ReferencePose(1, 0.0, target, 1.05 * unit).encode())
+    time.sleep(0.3)  # the reference arrives before the state
+    cmd = loop.step()
+    config = dataclasses.replace(sc.controller, max_obstacles=max(1, len(sc.obstacles)))
+    expected = FasmController(config, robot).step(q0, Reference(target, unit), [], loop.t()).u_rad_s
+    np.testing.assert_allclose(cmd.u_rad_s, expected, atol=1e-6)
+    scaled = FasmController(config, robot).step(q0, Reference(target, 1.05 * unit), [], loop.t()).u_rad_s
+    assert np.abs(scaled - expected).max() > 1e-4, "the test cannot tell a normalised quaternion from a scaled one"
     assert ctl.stop() == 0, ctl.log()

@@ -19,6 +19,7 @@ from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
 from fasm.node import ServiceNode
 from fasm.robot import ur5
+from fasm.rotations import normalized
 from fasm.scenario import Scenario
 from fasm.transport import Connection
 
@@ -121,7 +122,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             t_last_step = state.t_s
             ref_msg = latest.get("reference")
             if ref_msg is not None:
-                reference = Reference(ref_msg.position_W, ref_msg.quat_wxyz)
+                # decode() accepts a norm within 10 % of 1 (rounding by a sender); the cost needs a unit quaternion
+                reference = Reference(ref_msg.position_W, normalized(ref_msg.quat_wxyz))
             else:
                 reference = Reference(*scenario.task.target_at(state.t_s - t_first))
             # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
