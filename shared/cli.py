@@ -221,7 +221,8 @@ def cmd_observer(args: argparse.Namespace) -> int:
     from fasm.transport import connection_from_args
 
     sc = load_scenario(args.scenario)
-    return main(connection_from_args(args), _keys(args), scenario_gains(sc), sc.observer.use_margin)
+    return main(connection_from_args(args), _keys(args), scenario_gains(sc), sc.observer.use_margin,
+                start_at_rest=sc.observer.start_at_rest)
 
 
 def cmd_controller(args: argparse.Namespace) -> int:

@@ -84,6 +84,7 @@ class ObserverSettings:
     eta: float = 0.9999
     delta_cm: float = 0.8
     use_margin: bool = True  # add r_d to r_safe (the paper does); false sets r_d = 0
+    start_at_rest: bool = False  # start from the first measurement at zero velocity (not the paper's: docs/SAFETY.md)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,8 @@ from fasm.controller import kernels
 from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
+FALLBACKS = ("brake", "least-violation")
+SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
 N_JOINTS = 6
 INF = np.inf
 
@@ -55,12 +57,22 @@ class MPCConfig:
     accel_limit_rad_s2: float | None = None  # None: no limit on the change of u between steps
     d_min_m: float = 0.001
     max_obstacles: int = 1
+    # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
+    # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": solve
+    # the same rows with one slack on the barrier rows, minimised, and apply the motion that breaks the CBFSC least
+    # (it moves away from an obstacle that a stop would let in), flagged as braking in the diagnostics.
+    fallback: str = "brake"
+    # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
+    # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
+    gamma_floor_inside: float | None = None
+    # Hold still (brake) until every obstacle slot has an estimate: max_obstacles must be the number of obstacles.
+    wait_for_obstacles: bool = False
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name in ("kind", "solver") or value is None:
+            if f.name in ("kind", "solver", "fallback", "wait_for_obstacles") or value is None:
                 continue
             values = value if isinstance(value, tuple) else (value,)
             if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
@@ -81,6 +93,12 @@ class MPCConfig:
             raise ConfigError(f"gamma_min={self.gamma_min!r}: expected 0 < gamma_min <= 1")
         if not 0 < self.gamma_fixed <= 1:
             raise ConfigError(f"gamma_fixed={self.gamma_fixed!r}: expected 0 < gamma_fixed <= 1")
+        if self.fallback not in FALLBACKS:
+            raise ConfigError(f"fallback={self.fallback!r}: choose one of {', '.join(FALLBACKS)}")
+        if self.gamma_floor_inside is not None and not 0 < self.gamma_floor_inside <= 1:
+            raise ConfigError(f"gamma_floor_inside={self.gamma_floor_inside!r}: expected 0 < floor <= 1, or none")
+        if not isinstance(self.wait_for_obstacles, bool):
+            raise ConfigError(f"wait_for_obstacles={self.wait_for_obstacles!r}: expected true or false")
         if not self.d_min_m >= 0:
             raise ConfigError(f"d_min_m={self.d_min_m!r}: expected a distance >= 0 m")
         if len(self.joint_min_rad) != N_JOINTS or len(self.joint_max_rad) != N_JOINTS:
@@ -265,10 +283,33 @@ class FasmController:
         self._flip_rows = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])[:, None]
         self._rows_in_use = 0  # CBF rows filled by the last build; the rest hold zeros and -inf
         self._box_lo, self._box_hi = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+        self._rescue: ProxQPSolver | None = None  # the least-violation fallback's solver, made when first needed
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
         self.u_prev = np.zeros(N_JOINTS) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
+
+    def _least_violation(self, qp: DenseQP) -> QPSolution | None:
+        """The fallback QP: the same rows and bounds, every barrier row relaxed by one slack s >= 0, minimising
+        SLACK_WEIGHT s^2 plus a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and
+        the acceleration limit stay hard); its solution is the command that breaks the CBFSC least. None when it
+        fails too."""
+        lay = self.layout
+        n, rows = lay.n, lay.n_cbf_rows
+        if self._rescue is None:
+            self._rescue = ProxQPSolver(n + 1, lay.m, self.config.solver)
+        H = np.zeros((n + 1, n + 1))
+        H[np.arange(n), np.arange(n)] = 1e-3
+        H[n, n] = 2.0 * SLACK_WEIGHT
+        C = np.zeros((lay.m, n + 1))
+        C[:, :n] = qp.C
+        C[:rows, n] = 1.0
+        l_box = np.concatenate([qp.l_box, [0.0]])
+        u_box = np.concatenate([qp.u_box, [1e3]])
+        rescue = self._rescue.solve(DenseQP(H, np.zeros(n + 1), C, qp.l, qp.u, l_box, u_box))
+        if not rescue.found:
+            return None
+        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION")
 
     def gamma_bounds(self) -> tuple[float, float]:
         c = self.config
@@ -327,6 +368,10 @@ class FasmController:
             r_safe = np.array([c.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
             kernels.fill_cbf_rows(c.ts_s, kin.points_W, kin.J_points, self._u_reference, centres, r_safe,
                                   lay.n_u, lay.n_u, qp.C, qp.l, H_now)
+        if c.gamma_floor_inside is not None and c.kind == "fasm":
+            gamma_lo = qp.l_box[lay.n_u :]
+            gamma_lo[:] = self._gamma_lo
+            gamma_lo[(H_now < 0).reshape(-1)] = max(c.gamma_floor_inside, c.gamma_min)
         accel_step = c.accel_limit_rad_s2 * c.ts_s if lay.has_accel_rows else 0.0
         kernels.fill_bounds(q, self._joint_min, self._joint_max, self.u_prev, accel_step, lay.n_cbf_rows, N,
                             lay.has_accel_rows, qp.l, qp.u, self._box_lo, self._box_hi)
@@ -340,7 +385,12 @@ class FasmController:
         kin = self.robot.kinematics(q)
         qp, H_now = self.build(q, kin, reference, obstacles, t_s)
         t_built = time.perf_counter()
-        solution: QPSolution = self.solver.solve(qp)
+        if c.wait_for_obstacles and len(obstacles) < lay.max_obstacles:
+            solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, INF)
+        else:
+            solution = self.solver.solve(qp)
+            if not solution.found and c.fallback == "least-violation":
+                solution = self._least_violation(qp) or solution
         if solution.found:
             # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
             # acceleration limit and the joint box.
@@ -361,7 +411,7 @@ class FasmController:
             gamma=gamma,
             qp_status=solution.status,
             qp_found=solution.found,
-            braking=not solution.found,
+            braking=not solution.found or solution.status == "LEAST_VIOLATION",
             iterations=solution.iterations,
             build_time_ms=1e3 * (t_built - t0),
             solve_time_ms=solution.solve_time_ms,

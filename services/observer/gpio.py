@@ -110,9 +110,14 @@ class GpioObserver:
 
     Started from the first two measurements (position and their difference as velocity): an observer started at
     zero velocity breaks the bound's assumption ||E_0|| <= delta for a moving obstacle (SPEC decision 6).
+    `start_at_rest` starts from the first measurement alone at zero velocity instead: with sensor noise sigma per axis
+    the two-sample velocity errs by about sqrt(2) sigma / ts (0.23 m/s for 4 mm at 40 Hz), more than a slow obstacle's
+    speed, and the GPIO carries that into centimetres of position error for the first half second (docs/SAFETY.md).
     """
 
-    def __init__(self, obstacle_id: int, radius_m: float, gains: GpioGains, use_margin: bool = True) -> None:
+    def __init__(self, obstacle_id: int, radius_m: float, gains: GpioGains, use_margin: bool = True,
+                 start_at_rest: bool = False) -> None:
+        self.start_at_rest = bool(start_at_rest)
         self.obstacle_id = obstacle_id
         self.radius_m = radius_m
         self.gains = gains
@@ -148,13 +153,13 @@ class GpioObserver:
                     self._xi = self._xi + ts * np.vstack([self._xi[1:], np.zeros((1, 3))])
         self._t_last = t_meas_s
         if self._xi is None:
-            if self._first is None:
+            if self._first is None and not self.start_at_rest:
                 self._first = (t_meas_s, o)
                 return None
-            t0, o0 = self._first
             xi = np.zeros((self.gains.order, 3))
             xi[0] = o
-            if self.gains.order > 1:
+            if self.gains.order > 1 and self._first is not None:
+                t0, o0 = self._first
                 xi[1] = (o - o0) / (t_meas_s - t0)
             self._xi = xi
         self._xi = gpio_step(self._xi, o, self._alpha, ts)
@@ -162,7 +167,7 @@ class GpioObserver:
         return self.estimate()
 
     def reset(self) -> None:
-        """Forget the obstacle: the next two measurements start the observer again."""
+        """Forget the obstacle: the next two measurements (one when starting at rest) start the observer again."""
         self._xi = None
         self._first = None
         self._t_last = None

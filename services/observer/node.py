@@ -12,7 +12,8 @@ from fasm.observer.gpio import GpioGains, GpioObserver
 from fasm.transport import Connection
 
 
-def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True, max_obstacles: int = 16) -> int:
+def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True, max_obstacles: int = 16,
+         start_at_rest: bool = False) -> int:
     with ServiceNode("observer", conn, keys) as node:
         observers: dict[int, GpioObserver] = {}
         lock = threading.Lock()
@@ -31,7 +32,7 @@ def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True
                     if len(observers) >= max_obstacles:
                         node.count_drop("measurement of an obstacle beyond max_obstacles", f"id {msg.obstacle_id}")
                         return
-                    observers[msg.obstacle_id] = GpioObserver(msg.obstacle_id, msg.radius_m, gains, use_margin)
+                    observers[msg.obstacle_id] = GpioObserver(msg.obstacle_id, msg.radius_m, gains, use_margin, start_at_rest)
                     # The control path's priority: a joint state (real-time) must not overtake the estimate it
                     # follows, or a lockstep run would see the estimate of one step or the other.
                     publishers[msg.obstacle_id] = node.publisher(keys.estimate(msg.obstacle_id), realtime=True)

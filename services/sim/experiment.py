@@ -99,7 +99,8 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
     gains = scenario_gains(sc)
-    observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin) for i, o in enumerate(sc.obstacles)]
+    observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest)
+                 for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
     plant = KinematicPlant(sc.plant, initial_configuration(sc, robot))
     ts = cfg.ts_s

@@ -1,0 +1,101 @@
+"""The safety options beyond the paper (docs/SAFETY.md, "Safety options"): the observer started at rest, the
+least-violation fallback, the decay-rate floor inside the margin and the hold until every obstacle is seen. Every
+one is off by default, which is the paper's controller."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fasm.controller.mpc import FasmController, MPCConfig, Reference
+from fasm.errors import ConfigError
+from fasm.obstacle import ObstacleEstimate
+from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
+from fasm.scenario import load_scenario
+
+GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
+P0 = np.array([0.60, -0.40, 0.16])
+
+
+def estimate(centre, radius, velocity=(0.0, 0.0, 0.0)) -> ObstacleEstimate:
+    D = np.vstack([np.asarray(centre, dtype=float), np.asarray(velocity, dtype=float), np.zeros(3)])
+    return ObstacleEstimate(0, 0.0, D, 0.04, radius, gpio_bound(GAINS).r_d_m)
+
+
+@pytest.fixture
+def reference(exp1_scenario) -> Reference:
+    return Reference(*exp1_scenario.task.target_at(0.0))
+
+
+def test_an_observer_started_at_rest_estimates_from_the_first_measurement():
+    assert GpioObserver(0, 0.1, GAINS).update(0.0, P0) is None  # the paper's: two measurements first
+    obs = GpioObserver(0, 0.1, GAINS, start_at_rest=True)
+    est = obs.update(0.0, P0)
+    assert est is not None
+    np.testing.assert_allclose(est.position_W, P0)
+    assert np.linalg.norm(est.velocity_W) < 1e-12
+    obs.reset()
+    assert obs.update(1.0, P0) is not None  # and again after a reset
+
+
+def test_bad_option_values_are_refused():
+    with pytest.raises(ConfigError, match="fallback='pray': choose one of brake, least-violation"):
+        MPCConfig(fallback="pray")
+    with pytest.raises(ConfigError, match="gamma_floor_inside"):
+        MPCConfig(gamma_floor_inside=0.0)
+    with pytest.raises(ConfigError, match="wait_for_obstacles"):
+        MPCConfig(wait_for_obstacles=1)
+
+
+def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, start_q, reference):
+    kin = robot.kinematics(start_q)
+    # An obstacle just touching the wrist and rushing at it: no command keeps H from falling enough this step.
+    normal = np.array([0.0, 0.0, 1.0])
+    centre = kin.points_W[4] + 0.10 * normal
+    fast = estimate(centre, 0.05, velocity=-2.0 * normal)
+    base = dataclasses.replace(exp1_scenario.controller, max_obstacles=1)
+    braking = FasmController(base, robot).step(start_q, reference, [fast], 0.0)
+    assert braking.diagnostics.braking and not braking.diagnostics.qp_found
+    np.testing.assert_array_equal(braking.u_rad_s, np.zeros(6))
+    rescue = FasmController(dataclasses.replace(base, fallback="least-violation"), robot).step(start_q, reference, [fast], 0.0)
+    assert rescue.diagnostics.qp_status == "LEAST_VIOLATION" and rescue.diagnostics.braking  # counted as a fallback
+    assert np.max(np.abs(rescue.u_rad_s)) <= base.u_max_rad_s + 1e-9
+    away = (kin.J_points[4] @ rescue.u_rad_s) @ (kin.points_W[4] - centre)
+    assert away > 0  # the wrist moves away from the obstacle
+
+
+def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_scenario, start_q, reference):
+    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, wait_for_obstacles=True)
+    controller = FasmController(cfg, robot)
+    held = controller.step(start_q, reference, [], 0.0)
+    np.testing.assert_array_equal(held.u_rad_s, np.zeros(6))
+    assert held.diagnostics.qp_status == "WAITING_FOR_OBSTACLES"
+    far = estimate(robot.kinematics(start_q).ee_pos_W + np.array([0, 0, 2.0]), 0.05)
+    assert np.max(np.abs(controller.step(start_q, reference, [far], 0.04).u_rad_s)) > 0
+
+
+def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenario, start_q, reference):
+    kin = robot.kinematics(start_q)
+    near = estimate(kin.points_W[4] + np.array([0, 0, 0.08]), 0.05)  # inside r_safe of the wrist only
+    plain = dataclasses.replace(exp1_scenario.controller, max_obstacles=1)
+    floored = dataclasses.replace(plain, gamma_floor_inside=0.05)
+    controller = FasmController(floored, robot)
+    step = controller.step(start_q, reference, [near], 0.0)
+    H, gamma = step.diagnostics.H_m[0], step.diagnostics.gamma[0]
+    assert step.diagnostics.qp_found and np.any(H < 0)
+    assert np.all(gamma[H < 0] >= 0.05 - 1e-5)  # within the solver's tolerance
+    assert np.any(gamma[H >= 0] < 0.05)
+    paper = FasmController(plain, robot).step(start_q, reference, [near], 0.0)
+    assert np.min(paper.diagnostics.gamma[0][H < 0]) < 0.05  # the paper's bounds let it relax
+    far = estimate(kin.ee_pos_W + np.array([0, 0, 2.0]), 0.05)  # the floor leaves with the obstacle
+    np.testing.assert_array_equal(controller.build(start_q, kin, reference, [far], 0.04)[0].l_box[controller.layout.n_u :], plain.gamma_min)
+
+
+def test_the_options_scenario_differs_from_exp1_only_in_the_options():
+    a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
+    options = dict(fallback="least-violation", gamma_floor_inside=0.05, wait_for_obstacles=True)
+    assert b.controller == dataclasses.replace(a.controller, **options)
+    assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
+    assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
