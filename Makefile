@@ -37,6 +37,7 @@ reproduce: $(STAMP)
 safety: $(STAMP)
 	$(BIN)/fasm sweep safety
 	$(BIN)/fasm sweep slow
+	$(BIN)/fasm sweep slow-remedies
 	$(BIN)/fasm sweep reference
 	$(BIN)/fasm bench reference
 
