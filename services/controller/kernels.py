@@ -100,14 +100,30 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
 
 
 @njit(cache=True, nogil=True)
-def fill_bounds(q: np.ndarray, joint_min: np.ndarray, joint_max: np.ndarray, u_prev: np.ndarray, accel_step: float,
-                row0: int, N: int, has_accel_rows: bool, lower: np.ndarray, upper: np.ndarray,
-                box_lo: np.ndarray, box_hi: np.ndarray) -> None:
-    """Joint-box rows (mpc.joint_box_step, the same for every stage) and the first acceleration rows
-    (|u_0 - u_prev| <= accel_step); box_lo, box_hi receive the step's joint-box bounds [rad]."""
+def joint_box(joint_min: np.ndarray, joint_max: np.ndarray, q: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> None:
+    """Bounds on theta_{i+1} - theta_k [rad] (mpc.joint_box_step): a bound already broken only forbids moving further out."""
     for j in range(N_JOINTS):
         box_lo[j] = min(joint_min[j], q[j]) - q[j]
         box_hi[j] = max(joint_max[j], q[j]) - q[j]
+
+
+@njit(cache=True, nogil=True)
+def hold_command(u0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, ts: float, u_max: float, u_prev: np.ndarray,
+                 accel_step: float, u: np.ndarray) -> None:
+    """u = u0 held inside U, the joint box over one step and, unless accel_step is inf, |u - u_prev| <= accel_step."""
+    for j in range(N_JOINTS):
+        lo = max(max(box_lo[j] / ts, -u_max), u_prev[j] - accel_step)
+        hi = min(min(box_hi[j] / ts, u_max), u_prev[j] + accel_step)
+        u[j] = min(max(u0[j], lo), hi)
+
+
+@njit(cache=True, nogil=True)
+def fill_bounds(q: np.ndarray, joint_min: np.ndarray, joint_max: np.ndarray, u_prev: np.ndarray, accel_step: float,
+                row0: int, N: int, has_accel_rows: bool, lower: np.ndarray, upper: np.ndarray,
+                box_lo: np.ndarray, box_hi: np.ndarray) -> None:
+    """Joint-box rows (joint_box, the same for every stage) and the first acceleration rows
+    (|u_0 - u_prev| <= accel_step); box_lo, box_hi receive the step's joint-box bounds [rad]."""
+    joint_box(joint_min, joint_max, q, box_lo, box_hi)
     for i in range(N):
         for j in range(N_JOINTS):
             lower[row0 + i * N_JOINTS + j] = box_lo[j]
@@ -157,13 +173,9 @@ def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndar
 def accept_solution(z: np.ndarray, N: int, box_lo: np.ndarray, box_hi: np.ndarray, ts: float, u_max: float,
                     u_prev: np.ndarray, accel_step: float, gamma_lo: float, gamma_hi: float, u: np.ndarray,
                     u_reference: np.ndarray, gamma: np.ndarray) -> None:
-    """From a solution z: the command u (u_0 held inside U, the joint box over one step and, unless accel_step is
-    inf, |u - u_prev| <= accel_step), the next linearisation reference (z's plan shifted by one stage, its last
-    stage repeated) and the decay rates held inside their bounds (gamma is the flat (M P) array)."""
-    for j in range(N_JOINTS):
-        lo = max(max(box_lo[j] / ts, -u_max), u_prev[j] - accel_step)
-        hi = min(min(box_hi[j] / ts, u_max), u_prev[j] + accel_step)
-        u[j] = min(max(z[j], lo), hi)
+    """From a solution z: the command u (hold_command of u_0), the next linearisation reference (z's plan shifted by
+    one stage, its last stage repeated) and the decay rates held inside their bounds (gamma is the flat (M P) array)."""
+    hold_command(z, box_lo, box_hi, ts, u_max, u_prev, accel_step, u)
     for i in range(N):
         src = min(i + 1, N - 1)
         for j in range(N_JOINTS):

@@ -249,7 +249,10 @@ def cbf_rows(
 def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bounds on theta_{i+1} - theta_k [rad]; a bound already broken only forbids moving further out (SPEC
     decision 3), so the bounds always hold 0."""
-    return np.minimum(joint_min_rad, q) - q, np.maximum(joint_max_rad, q) - q
+    box_lo, box_hi = np.empty(N_JOINTS), np.empty(N_JOINTS)
+    kernels.joint_box(np.asarray(joint_min_rad, dtype=float), np.asarray(joint_max_rad, dtype=float),
+                      np.asarray(q, dtype=float), box_lo, box_hi)
+    return box_lo, box_hi
 
 
 def braking_command(config: MPCConfig, u_prev: np.ndarray) -> np.ndarray:
@@ -283,6 +286,8 @@ class FasmController:
         self._flip_rows = np.array([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])[:, None]
         self._rows_in_use = 0  # CBF rows filled by the last build; the rest hold zeros and -inf
         self._box_lo, self._box_hi = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+        # |u - u_prev| <= accel_step per step; inf without an acceleration limit (the kernels' "no bound")
+        self._accel_step = INF if config.accel_limit_rad_s2 is None else config.accel_limit_rad_s2 * config.ts_s
         self._rescue: ProxQPSolver | None = None  # the least-violation fallback's solver, made when first needed
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
@@ -372,8 +377,7 @@ class FasmController:
             gamma_lo = qp.l_box[lay.n_u :]
             gamma_lo[:] = self._gamma_lo
             gamma_lo[(H_now < 0).reshape(-1)] = max(c.gamma_floor_inside, c.gamma_min)
-        accel_step = c.accel_limit_rad_s2 * c.ts_s if lay.has_accel_rows else 0.0
-        kernels.fill_bounds(q, self._joint_min, self._joint_max, self.u_prev, accel_step, lay.n_cbf_rows, N,
+        kernels.fill_bounds(q, self._joint_min, self._joint_max, self.u_prev, self._accel_step, lay.n_cbf_rows, N,
                             lay.has_accel_rows, qp.l, qp.u, self._box_lo, self._box_hi)
         return qp, H_now
 
@@ -396,9 +400,8 @@ class FasmController:
             # acceleration limit and the joint box.
             u = np.empty(N_JOINTS)
             gamma = np.empty(lay.n_gamma)
-            accel_step = INF if c.accel_limit_rad_s2 is None else c.accel_limit_rad_s2 * c.ts_s
             kernels.accept_solution(solution.z, c.horizon, self._box_lo, self._box_hi, c.ts_s, c.u_max_rad_s,
-                                    self.u_prev, accel_step, self._gamma_lo, self._gamma_hi, u, self._u_reference, gamma)
+                                    self.u_prev, self._accel_step, self._gamma_lo, self._gamma_hi, u, self._u_reference, gamma)
             gamma = gamma.reshape(lay.max_obstacles, lay.n_points)
         else:
             u = braking_command(c, self.u_prev)

@@ -36,6 +36,7 @@ from fasm.controller.mpc import (
     decay_rate_cost,
     joint_box_step,
 )
+from fasm.controller import kernels
 from fasm.errors import ConfigError, ModelError, SolverError
 from fasm.obstacle import ObstacleEstimate, predict_positions
 from fasm.robot import RobotModel
@@ -394,13 +395,9 @@ class NonlinearReference:
         if found:
             u_all = x[: lay.n_u].reshape(c.horizon, N_JOINTS)
             # IPOPT relaxes bounds by a relative 1e-8: hold the command inside U, the acceleration limit and the box.
-            lo = np.maximum(box_lo / c.ts_s, -c.u_max_rad_s)
-            hi = np.minimum(box_hi / c.ts_s, c.u_max_rad_s)
-            if c.accel_limit_rad_s2 is not None:
-                step = c.accel_limit_rad_s2 * c.ts_s
-                lo = np.maximum(lo, self.u_prev - step)
-                hi = np.minimum(hi, self.u_prev + step)
-            u = np.minimum(np.maximum(u_all[0], lo), hi)
+            u = np.empty(N_JOINTS)
+            accel_step = np.inf if c.accel_limit_rad_s2 is None else c.accel_limit_rad_s2 * c.ts_s
+            kernels.hold_command(u_all[0], box_lo, box_hi, c.ts_s, c.u_max_rad_s, self.u_prev, accel_step, u)
             gamma_all = np.minimum(np.maximum(x[lay.n_u : lay.n_u + lay.n_gamma], self._gamma_lo), self._gamma_hi)
             gamma = gamma_all.reshape(lay.max_obstacles, lay.n_points)
             self._u_guess = _shift(u_all).reshape(c.horizon, N_JOINTS)
