@@ -176,6 +176,24 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if summary else 1
 
 
+def cmd_escape(args: argparse.Namespace) -> int:
+    from fasm.sim.escape import EscapeSettings, escape_runs
+    from fasm.sim.sweep import load_sweep
+
+    spec = load_sweep(args.sweep)
+    settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s)
+    out = Path(args.out or f"out/sweep-{spec.name}/escape.json")
+    # Results accumulate in one file, a run's newest result replacing its older one.
+    old = json.loads(out.read_text())["runs"] if out.exists() else []
+    print(f"fasm escape: {spec.name}, runs {' '.join(map(str, args.runs))}; an escape is shown only by a clean replay", flush=True)
+    new = {r.run: r.to_json(not args.no_commands) for r in escape_runs(spec, args.runs, settings, lambda r: print(r.line(), flush=True))}
+    runs = sorted([r for r in old if r["run"] not in new] + list(new.values()), key=lambda r: r["run"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"sweep": spec.name, "seed": spec.seed, "runs": runs}, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     import importlib.resources
 
@@ -486,6 +504,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
     p.add_argument("--controller", metavar="LABEL", help="with --replay: the controller label (default the first)")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",
+                       description="For each RUN of SWEEP (the row index of runs.csv), search for joint-velocity commands "
+                       "that keep every barrier point outside every obstacle's true sphere for the whole run, within "
+                       "|u| <= u_max, the joint box and the acceleration limits, knowing the obstacle paths from t = 0 "
+                       "and ignoring the task. A run is 'escape shown' only when the commands, replayed through the "
+                       "sweep's own plant and judge, collide nowhere and keep the joint box: a proof by construction. "
+                       "Otherwise it is 'undecided' (not proven either way; `inescapable_reason` proves the other way). "
+                       "Prints one line a run and writes JSON (with the commands, to replay them).")
+    p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (see `fasm sweep --list`) or a sweep .toml file")
+    p.add_argument("runs", type=int, nargs="+", metavar="RUN", help="run indices of the sweep")
+    p.add_argument("--out", metavar="FILE", help="JSON file, merged run by run (default out/sweep-NAME/escape.json)")
+    p.add_argument("--guesses", default="rest,repulse,random", metavar="LIST",
+                   help="IPOPT's initial guesses, tried in order until one escapes: rest, repulse (a potential field "
+                   "with foresight), random (default rest,repulse,random)")
+    p.add_argument("--max-cpu-s", type=float, default=300.0, metavar="S", help="IPOPT's CPU time cap per solve (default 300)")
+    p.add_argument("--no-commands", action="store_true", help="leave the command sequences out of the JSON")
+    p.set_defaults(func=cmd_escape)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
                        description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "

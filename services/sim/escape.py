@@ -1,0 +1,433 @@
+"""A constructive escapability oracle: joint-velocity commands that keep every barrier point out of every true
+obstacle sphere for a whole run, found by CasADi + IPOPT with perfect foresight and proven by replaying them.
+
+`inescapable_reason` (sweep.py) proves that no motion escapes; this module shows, when it can, that one does. The
+search is a direct transcription at the control period ts, aligned with the plant's actuation delay:
+
+    max  min(s, s_cap) - w_u sum ||u_k||^2 ts - w_du sum ||u_k - u_{k-1}||^2        (no task: clearance only)
+    s.t. ||x_p(q_j) - o_m(t_j)|| - R_o >= s       at every node and interval midpoint j, point p, obstacle m
+         q_{k+1} = q_k + A qd_k + B u_k,  qd_{k+1} = alpha qd_k + (1 - alpha) u_k   (the plant, exact: PlantModel)
+         |u_k| <= u_max,  q_j in the joint box,  |u_k - u_{k-1}| <= a ts (the controller's limit, if any)
+         |u_k - qd_k| <= a_max lag          (the plant's acceleration cap never clips, so the model stays exact)
+
+An escape counts only when `replay` drives the sweep's own KinematicPlant with the commands and `simulate` (the
+sweep's judge, with a controller that plays them back) agrees: no barrier point inside a sphere at any substep
+and the joint box kept. Then the run is escapable by construction; when no guess gives that, it is undecided.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from fasm.controller.mpc import ControlStep, MPCConfig, StepDiagnostics
+from fasm.errors import ConfigError
+from fasm.robot import RobotModel, ur5
+from fasm.scenario import PlantSettings, Scenario
+from fasm.sim.experiment import JOINT_BOX_TOL_RAD, initial_configuration, simulate
+from fasm.sim.plant import KinematicPlant
+
+ESCAPE_SHOWN = "escape shown"
+UNDECIDED = "undecided"
+GUESSES = ("rest", "repulse", "random")
+
+
+@dataclass(frozen=True)
+class EscapeSettings:
+    """How hard the oracle looks. Lengths [m], times [s]."""
+
+    clearance_cap_m: float = 0.03  # clearance beyond this earns nothing: then the cost only asks for little motion
+    box_margin_rad: float = 1e-3  # the NLP keeps this far inside the joint box (the plant's lag can carry past it)
+    w_motion: float = 1e-4  # per (rad/s)^2 s: mm of clearance are worth far more than motion
+    w_smooth: float = 1e-4  # per (rad/s)^2 of change between steps
+    max_iter: int = 1500
+    max_cpu_time_s: float = 300.0
+    guesses: tuple[str, ...] = GUESSES  # tried in this order until one replays without collision
+    seed: int = 0  # of the random guess
+
+    def __post_init__(self) -> None:
+        unknown = [g for g in self.guesses if g not in GUESSES]
+        if unknown or not self.guesses:
+            raise ConfigError(f"guesses={self.guesses!r}: choose from {', '.join(GUESSES)}")
+        if not (self.clearance_cap_m > 0 and self.box_margin_rad >= 0 and self.max_cpu_time_s > 0):
+            raise ConfigError(f"clearance_cap_m={self.clearance_cap_m}, box_margin_rad={self.box_margin_rad}, "
+                              f"max_cpu_time_s={self.max_cpu_time_s}: expected positive values")
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """KinematicPlant over one control period, as a linear map: command k acts on substeps n_delay + k n_sub ...
+    n_delay + (k + 1) n_sub - 1 (the arm rests before); over them qd' = alpha qd + (1 - alpha) u and
+    q' = q + A qd + B u (midpoint: A_mid, B_mid). Exact while |u - qd| <= accel_gap (the cap does not clip)."""
+
+    n_sub: int
+    n_delay: int
+    dt_s: float
+    alpha: float
+    A: float
+    B: float
+    A_mid: float
+    B_mid: float
+    accel_gap_rad_s: float | None  # the largest |u - qd| at which the acceleration cap stays idle
+
+    @staticmethod
+    def of(plant: PlantSettings, ts_s: float) -> "PlantModel":
+        dt = plant.substep_s
+        n_sub = max(1, int(round(ts_s / dt)))
+        # KinematicPlant activates a command due at t_s + delay on the substep whose start is within dt/2 of it.
+        n_delay = max(0, math.ceil(plant.delay_s / dt - 0.5 - 1e-9))
+        if plant.lag_s == 0 and plant.accel_limit_rad_s2 is None:  # qd = u at once, q integrates it exactly
+            return PlantModel(n_sub, n_delay, dt, 0.0, 0.0, n_sub * dt, 0.0, (n_sub // 2) * dt, None)
+        c = dt / max(plant.lag_s, dt)  # the plant's Euler step of the lag
+        # The trapezoid rule over substeps with qd_n = u + (qd_0 - u)(1 - c)^n: q moves by a(n) qd_0 + (n dt - a(n)) u.
+        decay = (1.0 - c) ** np.arange(n_sub + 1)
+        a = np.concatenate([[0.0], np.cumsum(0.5 * dt * (decay[:-1] + decay[1:]))])
+        half = n_sub // 2
+        gap = None if plant.accel_limit_rad_s2 is None else plant.accel_limit_rad_s2 * max(plant.lag_s, dt)
+        return PlantModel(n_sub, n_delay, dt, float(decay[-1]), float(a[-1]), n_sub * dt - float(a[-1]),
+                          float(a[half]), half * dt - float(a[half]), gap)
+
+
+@dataclass(frozen=True)
+class Replay:
+    """The commands driven through KinematicPlant and judged at every substep, as `simulate` judges a run."""
+
+    admissible: bool  # |u| <= u_max and the controller's acceleration limit
+    collided: bool  # a barrier point inside a sphere (distance < R_o) at some substep
+    joint_box_kept: bool
+    min_clearance_m: float  # min over substeps, points and obstacles of ||x_p - o|| - R_o
+    worst_point: int  # barrier point (0: end effector, 1..6 the critical points)
+    worst_obstacle: int
+    worst_time_s: float
+
+    @property
+    def escapes(self) -> bool:
+        return self.admissible and not self.collided and self.joint_box_kept
+
+
+@dataclass(frozen=True)
+class EscapeResult:
+    """The oracle's verdict on one run: ESCAPE_SHOWN (a replay proves it) or UNDECIDED."""
+
+    run: int | None
+    verdict: str
+    found: bool  # some IPOPT solution had model clearance s >= 0
+    verified: bool  # its replay (and `simulate`'s judge) saw no collision, the joint box kept, the commands admissible
+    min_clearance_m: float | None  # over the replay of the best candidate
+    worst_point: int | None
+    worst_obstacle: int | None
+    worst_time_s: float | None
+    guess: str | None  # the initial guess that gave the candidate
+    model_clearance_m: float | None  # s of the NLP
+    ipopt_status: str
+    solve_time_s: float
+    attempts: int
+    commands_rad_s: np.ndarray | None  # (n_steps, 6), the command issued at t = k ts
+
+    def to_json(self, with_commands: bool = True) -> dict:
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k != "commands_rad_s"}
+        if with_commands and self.commands_rad_s is not None:
+            out["commands_rad_s"] = np.round(self.commands_rad_s, 9).tolist()
+        return out
+
+    def line(self) -> str:
+        """One line for the terminal."""
+        where = "" if self.worst_point is None else (f", closest: point {self.worst_point} to obstacle {self.worst_obstacle} "
+                                                     f"at {self.worst_time_s:.2f} s")
+        clear = "-" if self.min_clearance_m is None else f"{self.min_clearance_m * 100:.2f} cm"
+        return (f"run {self.run}: {self.verdict:12s} min clearance {clear}{where}; guess {self.guess or '-'}, "
+                f"{self.attempts} solve(s), {self.solve_time_s:.1f} s, IPOPT {self.ipopt_status}")
+
+
+# -- the replay: the proof ------------------------------------------------------------------------------------
+
+def _steps(scenario: Scenario) -> tuple[int, int]:
+    ts = scenario.controller.ts_s
+    return int(round(scenario.task.duration_s / ts)), max(1, int(round(ts / scenario.plant.substep_s)))
+
+
+def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> Replay:
+    """Issue u[k] at t = k ts to the scenario's KinematicPlant from the run's start, as `simulate` does, and judge
+    every substep: a collision is a barrier point strictly inside a true obstacle sphere."""
+    robot = robot or ur5()
+    c = scenario.controller
+    n_steps, substeps = _steps(scenario)
+    u = np.asarray(u_rad_s, dtype=float)
+    if u.shape != (n_steps, robot.nq):
+        raise ConfigError(f"commands of shape {u.shape}: expected ({n_steps}, {robot.nq}), one row per control step")
+    admissible = bool(np.all(np.abs(u) <= c.u_max_rad_s + 1e-9))
+    if c.accel_limit_rad_s2 is not None:
+        steps = np.diff(np.vstack([np.zeros(robot.nq), u]), axis=0)  # the controller starts from rest
+        admissible &= bool(np.all(np.abs(steps) <= c.accel_limit_rad_s2 * c.ts_s + 1e-9))
+    plant = KinematicPlant(scenario.plant, initial_configuration(scenario, robot))
+    q = np.empty((n_steps * substeps, robot.nq))
+    t = np.empty(n_steps * substeps)
+    for k in range(n_steps):
+        plant.command(k * c.ts_s, u[k])
+        for i in range(substeps):
+            plant.substep()
+            q[k * substeps + i], t[k * substeps + i] = plant.q, plant.t_s
+    lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
+    box_kept = not bool(np.any(q < lo - JOINT_BOX_TOL_RAD) or np.any(q > hi + JOINT_BOX_TOL_RAD))
+    if not scenario.obstacles:
+        return Replay(admissible, False, box_kept, math.inf, -1, -1, math.nan)
+    points = np.stack([robot.point_positions(qi) for qi in q])  # (S, P, 3)
+    centres = np.stack([o.positions_at(t) for o in scenario.obstacles], axis=1)  # (S, M, 3)
+    radii = np.array([o.radius_m for o in scenario.obstacles])
+    clearance = np.linalg.norm(points[:, None] - centres[:, :, None], axis=-1) - radii[None, :, None]  # (S, M, P)
+    s, m, p = np.unravel_index(int(np.argmin(clearance)), clearance.shape)
+    worst = float(clearance[s, m, p])
+    return Replay(admissible, worst < 0.0, box_kept, worst, int(p), int(m), float(t[s]))
+
+
+class Playback:
+    """A 'controller' that issues a fixed command sequence, so that `simulate` (the sweep's judge) can replay it."""
+
+    def __init__(self, u_rad_s: np.ndarray, n_points: int) -> None:
+        self.u = np.asarray(u_rad_s, dtype=float)
+        self.n_points = n_points
+        self.k = 0
+
+    def step(self, q, reference, estimates, t_s: float) -> ControlStep:
+        u = self.u[min(self.k, len(self.u) - 1)]
+        self.k += 1
+        n = len(estimates)
+        d = StepDiagnostics(np.full((n, self.n_points), np.inf), np.full((n, self.n_points), np.nan), "playback",
+                            True, False, 0, 0.0, 0.0, 0.0, n)
+        return ControlStep(u.copy(), d)
+
+
+def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> tuple[bool, bool]:
+    """(collided, joint box violated) as `simulate`, hence the sweep, judges the commands played back."""
+    robot = robot or ur5()
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, rob.n_points))
+    return trace.collided, trace.joint_limits_violated
+
+
+# -- the search -----------------------------------------------------------------------------------------------
+
+def _check_times(model: PlantModel, n_intervals: int) -> tuple[np.ndarray, np.ndarray]:
+    """Times [s] of the nodes (K+1) and interval midpoints (K) of the transcription."""
+    nodes = (model.n_delay + model.n_sub * np.arange(n_intervals + 1)) * model.dt_s
+    return nodes, nodes[:-1] + (model.n_sub // 2) * model.dt_s
+
+
+def _rollout(model: PlantModel, q0: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """States q (K+1, 6) and qd (K+1, 6) at the nodes under commands u (K, 6), by the plant model."""
+    q, qd = [q0], [np.zeros_like(q0)]
+    for uk in u:
+        q.append(q[-1] + model.A * qd[-1] + model.B * uk)
+        qd.append(model.alpha * qd[-1] + (1.0 - model.alpha) * uk)
+    return np.array(q), np.array(qd)
+
+
+def _feasible_commands(model: PlantModel, config: MPCConfig, q0: np.ndarray, wish: Callable[[int, np.ndarray, np.ndarray], np.ndarray],
+                       n_intervals: int, box_margin_rad: float) -> np.ndarray:
+    """A command sequence that follows wish(k, q, qd) as closely as the NLP's constraints allow: |u| <= u_max, the
+    acceleration limits, and no joint driven out of the box (it stops on the boundary instead)."""
+    lo = np.array(config.joint_min_rad) + box_margin_rad
+    hi = np.array(config.joint_max_rad) - box_margin_rad
+    q, qd, u_prev = q0.copy(), np.zeros_like(q0), np.zeros_like(q0)
+    out = []
+    for k in range(n_intervals):
+        u = np.clip(wish(k, q, qd), -config.u_max_rad_s, config.u_max_rad_s)
+        if config.accel_limit_rad_s2 is not None:
+            u = np.clip(u, u_prev - config.accel_limit_rad_s2 * config.ts_s, u_prev + config.accel_limit_rad_s2 * config.ts_s)
+        if model.accel_gap_rad_s is not None:
+            u = np.clip(u, qd - model.accel_gap_rad_s, qd + model.accel_gap_rad_s)
+        q_next = q + model.A * qd + model.B * u
+        over = (q_next > hi) | (q_next < lo)
+        u[over] = 0.0 if model.accel_gap_rad_s is None else np.clip(0.0, qd - model.accel_gap_rad_s, qd + model.accel_gap_rad_s)[over]
+        q, qd, u_prev = q + model.A * qd + model.B * u, model.alpha * qd + (1.0 - model.alpha) * u, u
+        out.append(u)
+    return np.array(out)
+
+
+def _repulsive_wish(scenario: Scenario, robot: RobotModel, model: PlantModel, lookahead_s: float = 0.3):
+    """Joint velocities pushing every barrier point away from where each sphere will be lookahead_s later,
+    weighted by closeness (a potential field with foresight): a heuristic start for IPOPT."""
+    obstacles = scenario.obstacles
+    radii = np.array([o.radius_m for o in obstacles])
+    u_max = scenario.controller.u_max_rad_s
+
+    def wish(k: int, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        kin = robot.kinematics(q)
+        t = (model.n_delay + model.n_sub * k) * model.dt_s + lookahead_s
+        push = np.zeros(robot.nq)
+        for o, r in zip(obstacles, radii):
+            d = kin.points_W - o.position_at(t)  # (P, 3)
+            dist = np.linalg.norm(d, axis=1)
+            weight = np.exp(-np.maximum(dist - r, 0.0) / 0.05)
+            push += np.einsum("p,pi,pij->j", weight, d / np.maximum(dist, 1e-9)[:, None], kin.J_points)
+        norm = np.max(np.abs(push))
+        return np.zeros(robot.nq) if norm < 1e-6 else u_max * push / norm
+
+    return wish
+
+
+class EscapeProblem:
+    """The transcription of one run, built once (CasADi Opti) and solved from several initial guesses."""
+
+    def __init__(self, scenario: Scenario, robot: RobotModel, settings: EscapeSettings) -> None:
+        import casadi as ca
+
+        from fasm.controller.nmpc import forward_kinematics_function
+        from fasm.sim.sweep import point_speed_bounds
+
+        self.scenario, self.robot, self.settings = scenario, robot, settings
+        c = scenario.controller
+        self.config = c
+        self.q0 = initial_configuration(scenario, robot)
+        self.n_steps, _ = _steps(scenario)
+        self.model = model = PlantModel.of(scenario.plant, c.ts_s)
+        n_total = self.n_steps * model.n_sub
+        # Intervals until the run's last substep; the commands after them act only after the run ends.
+        self.K = K = max(1, min(self.n_steps, math.ceil((n_total - model.n_delay) / model.n_sub)))
+        nodes, mids = _check_times(model, K)
+        nq, P = robot.nq, robot.n_points
+
+        opti = ca.Opti()
+        U = opti.variable(nq, K)
+        Q = opti.variable(nq, K)  # q at nodes 1..K (node 0 is q0, the arm at rest until the first command acts)
+        s = opti.variable()
+        q_nodes = ca.horzcat(ca.DM(self.q0), Q)
+        if model.alpha == 0.0 and model.A == 0.0:  # ideal plant: qd = u
+            QD = None
+            opti.subject_to(Q - q_nodes[:, :-1] - model.B * U == 0)
+            q_mids = q_nodes[:, :-1] + model.B_mid * U
+        else:
+            QD = opti.variable(nq, K)  # qd at nodes 1..K
+            qd_nodes = ca.horzcat(ca.DM.zeros(nq), QD)
+            opti.subject_to(Q - q_nodes[:, :-1] - model.A * qd_nodes[:, :-1] - model.B * U == 0)
+            opti.subject_to(QD - model.alpha * qd_nodes[:, :-1] - (1.0 - model.alpha) * U == 0)
+            q_mids = q_nodes[:, :-1] + model.A_mid * qd_nodes[:, :-1] + model.B_mid * U
+            if model.accel_gap_rad_s is not None:
+                opti.subject_to(opti.bounded(-model.accel_gap_rad_s, U - qd_nodes[:, :-1], model.accel_gap_rad_s))
+        opti.subject_to(opti.bounded(-c.u_max_rad_s, ca.vec(U), c.u_max_rad_s))
+        lo = np.array(c.joint_min_rad) + settings.box_margin_rad
+        hi = np.array(c.joint_max_rad) - settings.box_margin_rad
+        for qs in (Q, q_mids[:, 1:]):  # node 0 and the first midpoint are q0 (at rest through the delay) or near it
+            opti.subject_to(opti.bounded(np.tile(lo[:, None], (1, qs.shape[1])), qs, np.tile(hi[:, None], (1, qs.shape[1]))))
+        dU = ca.horzcat(U[:, :1], U[:, 1:] - U[:, :-1])  # the controller starts from rest
+        if c.accel_limit_rad_s2 is not None:
+            step = c.accel_limit_rad_s2 * c.ts_s
+            opti.subject_to(opti.bounded(-step, ca.vec(dU), step))
+
+        # Clearance rows, only where a point could come within the cap of a sphere: its reachable ball (radius
+        # V_p t around p(0)) must reach that close, otherwise the row can never bind.
+        fk = forward_kinematics_function(robot)
+        points0 = robot.point_positions(self.q0)  # (P, 3)
+        reach = point_speed_bounds(robot, c.u_max_rad_s)  # (P,)
+        times = np.concatenate([nodes[1:], mids])  # nodes 1..K then midpoints 0..K-1
+        configs = ca.horzcat(Q, q_mids)
+        rows = []  # (column in configs, point, obstacle)
+        for m, o in enumerate(scenario.obstacles):
+            centres = o.positions_at(times)  # (T, 3)
+            gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) - o.radius_m - reach[None] * times[:, None]
+            rows += [(j, p, m) for j, p in np.argwhere(gap < settings.clearance_cap_m + 0.02)]
+        self.n_rows = len(rows)
+        if rows:
+            cols = sorted({j for j, _, _ in rows})
+            where = {j: i for i, j in enumerate(cols)}
+            pts = fk.map(len(cols))(configs[:, cols])[0]  # (3, P * len(cols)), column-major by config
+            idx = [where[j] * P + p for j, p, _ in rows]
+            centre = np.array([scenario.obstacles[m].position_at(times[j]) for j, _, m in rows]).T  # (3, L)
+            radius = np.array([scenario.obstacles[m].radius_m for _, _, m in rows])
+            diff = pts[:, idx] - ca.DM(centre)
+            dist = ca.sqrt(ca.sum1(diff * diff) + 1e-12)
+            opti.subject_to(dist.T - ca.DM(radius) >= s)
+        opti.subject_to(s <= settings.clearance_cap_m)
+        cost = -s + settings.w_motion * c.ts_s * ca.sumsqr(U) + settings.w_smooth * ca.sumsqr(dU)
+        opti.minimize(100.0 * cost)  # in cm: IPOPT's tolerances then sit well below a millimetre
+        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": settings.max_iter, "tol": 1e-6,
+                                                     "max_cpu_time": settings.max_cpu_time_s, "sb": "yes"})
+        self.opti, self.U, self.Q, self.QD, self.s = opti, U, Q, QD, s
+
+    def guess(self, name: str, rng: np.random.Generator) -> np.ndarray:
+        """Initial commands (K, 6) for IPOPT."""
+        if name == "rest":
+            return np.zeros((self.K, self.robot.nq))
+        if name == "repulse":
+            wish = _repulsive_wish(self.scenario, self.robot, self.model)
+        else:  # a random direction held, switched every second: a different basin from the two above
+            dirs = rng.uniform(-1.0, 1.0, size=(self.K // 25 + 1, self.robot.nq)) * self.config.u_max_rad_s
+
+            def wish(k, q, qd):
+                return dirs[k // 25]
+        return _feasible_commands(self.model, self.config, self.q0, wish, self.K, self.settings.box_margin_rad)
+
+    def solve(self, u_guess: np.ndarray) -> tuple[np.ndarray, float, str]:
+        """Commands (n_steps, 6) to issue, the model clearance s [m] and IPOPT's status, from the guess (K, 6)."""
+        q, qd = _rollout(self.model, self.q0, u_guess)
+        opti = self.opti
+        opti.set_initial(self.U, u_guess.T)
+        opti.set_initial(self.Q, q[1:].T)
+        if self.QD is not None:
+            opti.set_initial(self.QD, qd[1:].T)
+        opti.set_initial(self.s, -0.1)
+        try:
+            sol = opti.solve()
+            value, status = sol.value, sol.stats()["return_status"]
+        except RuntimeError:  # IPOPT stopped short (iterations, time, infeasible): its last iterate may still escape
+            value, status = opti.debug.value, opti.debug.stats()["return_status"]
+        u = np.asarray(value(self.U), dtype=float).reshape(self.robot.nq, self.K).T
+        u = np.clip(u, -self.config.u_max_rad_s, self.config.u_max_rad_s)  # IPOPT may sit a hair past a bound
+        commands = np.zeros((self.n_steps, self.robot.nq))
+        commands[: self.K] = u
+        commands[self.K:] = u[-1] if self.config.accel_limit_rad_s2 is not None else 0.0
+        return commands, float(value(self.s)), str(status)
+
+
+def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: EscapeSettings = EscapeSettings(),
+                run: int | None = None) -> EscapeResult:
+    """Search for commands that escape every obstacle of the scenario; ESCAPE_SHOWN only on a clean replay."""
+    robot = robot or ur5()
+    t0 = time.perf_counter()
+    if not scenario.obstacles:
+        raise ConfigError(f"{scenario.name}: no obstacles, nothing to escape")
+    problem = EscapeProblem(scenario, robot, settings)
+    rng = np.random.default_rng(settings.seed)
+    best: tuple | None = None  # (replay, commands, guess, s, status)
+    attempts = 0
+    found = False
+    for name in settings.guesses:
+        commands, s, status = problem.solve(problem.guess(name, rng))
+        attempts += 1
+        found |= s >= 0.0
+        result = replay(scenario, commands, robot)
+        if result.escapes:
+            collided, box_violated = judged_by_simulate(scenario, commands, robot)
+            if collided or box_violated:  # the two judges must agree; a disagreement is a bug to see, not a proof
+                raise RuntimeError(f"{scenario.name}: replay and simulate disagree on guess {name!r}")
+        if best is None or (result.escapes, result.min_clearance_m) > (best[0].escapes, best[0].min_clearance_m):
+            best = (result, commands, name, s, status)
+        if result.escapes:
+            break
+    rep, commands, name, s, status = best
+    return EscapeResult(run, ESCAPE_SHOWN if rep.escapes else UNDECIDED, found, rep.escapes, rep.min_clearance_m,
+                        rep.worst_point, rep.worst_obstacle, rep.worst_time_s, name, s, status,
+                        time.perf_counter() - t0, attempts, commands)
+
+
+def escape_runs(spec, runs: list[int], settings: EscapeSettings = EscapeSettings(),
+                on_result: Callable[[EscapeResult], None] | None = None) -> list[EscapeResult]:
+    """The oracle on runs of a sweep (SweepSpec), each scenario drawn as the sweep draws it. The controller
+    settings that bind the oracle (u_max, joint box, ts, acceleration limit) are the sweep's base controller's."""
+    from fasm.sim.sweep import draw_run, nominal_motion
+
+    robot = ur5()
+    nominal = nominal_motion(spec, robot)
+    results = []
+    for index in runs:
+        if not 0 <= index < spec.runs:
+            raise ConfigError(f"run {index} is not in sweep {spec.name} (runs 0 to {spec.runs - 1})")
+        result = find_escape(draw_run(spec, nominal, index).scenario, robot, settings, run=index)
+        results.append(result)
+        if on_result is not None:
+            on_result(result)
+    return results

@@ -1,0 +1,125 @@
+"""The escapability oracle: an escape is shown only by a clean replay through the sweep's plant and judge."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from fasm.cli import main
+from fasm.errors import ConfigError
+from fasm.robot import ur5
+from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, load_scenario
+from fasm.sim.escape import (ESCAPE_SHOWN, UNDECIDED, EscapeSettings, Playback, PlantModel, _rollout, find_escape,
+                             judged_by_simulate, replay)
+from fasm.sim.experiment import initial_configuration, simulate
+from fasm.sim.sweep import inescapable_reason, point_speed_bounds
+
+DURATION_S = 2.0
+UR_PLANT = PlantSettings(substep_s=0.002, delay_s=0.05, lag_s=0.03, accel_limit_rad_s2=4.0)
+
+
+def _scenario(obstacle_from_point, point: int, plant: PlantSettings = UR_PLANT) -> Scenario:
+    """exp1-large-fast cut to 2 s with one obstacle placed relative to barrier point `point` at the start."""
+    base = load_scenario("exp1-large-fast")
+    base = base.replace(task=base.task.cut(DURATION_S), obstacles=(), plant=plant)
+    robot = ur5()
+    p0 = robot.point_positions(initial_configuration(base, robot))[point]
+    return base.replace(obstacles=(obstacle_from_point(p0),))
+
+
+def _approaching_end_effector(p0: np.ndarray) -> ObstacleSettings:
+    """A 5 cm sphere 12 cm below the end effector (the wrist is above it), rising at 0.1 m/s: it reaches a resting
+    arm after 0.7 s."""
+    direction = np.array([0.0, 0.0, -1.0])
+    return ObstacleSettings(radius_m=0.05, position_m=tuple(p0 + 0.12 * direction), velocity_m_s=tuple(-0.1 * direction))
+
+
+def _swallowing_shoulder(p0: np.ndarray) -> ObstacleSettings:
+    """A 25 cm sphere closing on the shoulder point (on the base's axis: no joint moves it) from 5 cm off."""
+    direction = np.array([1.0, 0.0, 0.0])
+    return ObstacleSettings(radius_m=0.25, position_m=tuple(p0 + 0.30 * direction), velocity_m_s=tuple(-0.15 * direction))
+
+
+def test_plant_model_is_the_plant_it_models():
+    # The NLP's linear map over one control period equals KinematicPlant's substeps (no clipping), for the ideal and
+    # the UR-like plant, including the rest through the delay.
+    from fasm.sim.plant import KinematicPlant
+
+    rng = np.random.default_rng(3)
+    for plant in (PlantSettings(substep_s=0.002, delay_s=0.0135), UR_PLANT):
+        model = PlantModel.of(plant, 0.04)
+        q0 = rng.uniform(-1, 1, 6)
+        u = np.cumsum(rng.uniform(-0.02, 0.02, (30, 6)), axis=0)  # small steps: the acceleration cap stays idle
+        q_model, _ = _rollout(model, q0, u)
+        sim = KinematicPlant(plant, q0)
+        q_plant = []
+        for k in range(len(u) + 2):
+            sim.command(0.04 * k, u[min(k, len(u) - 1)])
+            for _ in range(20):
+                sim.substep()
+                if sim._n_substeps == model.n_delay + model.n_sub * len(q_plant):
+                    q_plant.append(sim.q.copy())
+        assert model.n_delay == (7 if plant.delay_s == 0.0135 else 25)
+        np.testing.assert_allclose(np.array(q_plant[: len(q_model)]), q_model, atol=1e-12)
+
+
+def test_slow_obstacle_at_the_end_effector_has_a_verified_escape(robot):
+    scenario = _scenario(_approaching_end_effector, 0)
+    n_steps = int(round(DURATION_S / 0.04))
+    assert replay(scenario, np.zeros((n_steps, 6)), robot).collided  # staying at rest is hit
+    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",)))
+    assert result.verdict == ESCAPE_SHOWN and result.verified and result.found
+    assert result.min_clearance_m > 0.005  # the margin the search aims for, with room to spare
+    assert np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
+    # The sweep's own judge agrees on the commands, and so does the replay's clearance with simulate's fine distance.
+    assert judged_by_simulate(scenario, result.commands_rad_s, robot) == (False, False)
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, rob.n_points))
+    assert trace.min_h_fine_m + scenario.controller.d_min_m == pytest.approx(result.min_clearance_m, abs=1e-9)
+    json.dumps(result.to_json())  # the record is plain JSON
+
+
+def test_swallowing_sphere_stays_undecided(robot):
+    scenario = _scenario(_swallowing_shoulder, 1)
+    q0 = initial_configuration(scenario, robot)
+    assert inescapable_reason(scenario, robot.point_positions(q0), point_speed_bounds(robot, 0.6)) is not None
+    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest", "repulse"), max_iter=200))
+    assert result.verdict == UNDECIDED and not result.verified
+    assert result.min_clearance_m < 0.0 and result.worst_point == 1
+
+
+def test_replay_rejects_commands_that_collide_or_break_the_limits(robot):
+    scenario = _scenario(_approaching_end_effector, 0, PlantSettings(substep_s=0.002))
+    n_steps = int(round(DURATION_S / 0.04))
+    rest = replay(scenario, np.zeros((n_steps, 6)), robot)
+    assert rest.collided and not rest.escapes and rest.worst_point == 0 and rest.min_clearance_m < 0
+    assert judged_by_simulate(scenario, np.zeros((n_steps, 6)), robot)[0]  # simulate calls it a collision too
+    too_fast = replay(scenario, np.full((n_steps, 6), 0.61), robot)
+    assert not too_fast.admissible and not too_fast.escapes
+    # Driving wrist_3 (box [-2, 0]) up at full speed leaves the joint box.
+    up = np.zeros((n_steps, 6))
+    up[:, 5] = 0.6
+    assert not replay(scenario, up, robot).joint_box_kept
+    with pytest.raises(ConfigError, match="expected \\(50, 6\\)"):
+        replay(scenario, np.zeros((3, 6)), robot)
+
+
+def test_cli_escape_prints_a_line_a_run_and_writes_json(tmp_path, capsys):
+    out = tmp_path / "escape.json"
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text('name = "tiny"\nbase = "exp1-large-fast"\nduration_s = 2.0\nruns = 2\nseed = 7\n'
+                     '[obstacles]\ncount = 1\nspeed_m_s = [0.05, 0.1]\nradius_m = [0.03, 0.05]\napproach_time_s = [1.0, 1.5]\n'
+                     '[plant]\nkinds = ["ideal"]\n[[controllers]]\nkind = "fasm"\n')
+    assert main(["escape", str(sweep), "1", "--out", str(out), "--guesses", "rest"]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("run ")]
+    record = json.loads(out.read_text())
+    assert [r["run"] for r in record["runs"]] == [1]
+    assert len(lines) == 1 and lines[0].startswith(f"run 1: {record['runs'][0]['verdict']}")
+    assert len(record["runs"][0]["commands_rad_s"]) == 50
+    assert main(["escape", str(sweep), "0", "--out", str(out), "--guesses", "rest", "--no-commands"]) == 0
+    assert [r["run"] for r in json.loads(out.read_text())["runs"]] == [0, 1]  # merged run by run
+    assert main(["escape", str(sweep), "5", "--out", str(out)]) == 2  # not a run of the sweep
+    assert main(["escape", str(sweep), "0", "--guesses", "nearest"]) == 2
