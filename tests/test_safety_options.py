@@ -95,7 +95,62 @@ def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenari
 
 def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
-    options = dict(fallback="least-violation", gamma_floor_inside=0.05, wait_for_obstacles=True)
+    options = dict(fallback="least-violation", gamma_floor_inside=0.05, wait_for_obstacles=True, joint_stop_s=0.3)
     assert b.controller == dataclasses.replace(a.controller, **options)
     assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
+
+
+def test_the_options_sweep_draws_the_slow_sweeps_runs():
+    from fasm.sim.sweep import draw_run, load_sweep, nominal_motion
+
+    slow, options = load_sweep("slow"), load_sweep("slow-remedies")
+    a, b = nominal_motion(slow), nominal_motion(options)  # the stop time never acts: the task stays off the box
+    np.testing.assert_array_equal(a.points_W, b.points_W)
+    for index in (0, 41, 999):
+        ra, rb = draw_run(slow, a, index), draw_run(options, b, index)
+        assert (ra.scenario.obstacles, ra.scenario.sensor, ra.scenario.plant) == (rb.scenario.obstacles, rb.scenario.sensor, rb.scenario.plant)
+
+
+def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
+    """Highest wrist_3 angle [rad] of the UR-like plant (80 ms delay, 30 ms lag, 4 rad/s^2) when the reference lies
+    past wrist_3's upper bound (0 rad) and the joint starts 0.6 rad below it: a full-speed run at the box."""
+    from fasm.scenario import PlantSettings
+    from fasm.sim.plant import KinematicPlant
+
+    q0 = np.array(start_q, dtype=float)
+    q0[5] = -0.6
+    goal = q0.copy()
+    goal[5] = 0.6
+    kin_goal = robot.kinematics(goal)
+    reference = Reference(kin_goal.ee_pos_W, kin_goal.ee_quat_wxyz)
+    config = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, joint_stop_s=joint_stop_s)
+    controller = FasmController(config, robot)
+    plant = KinematicPlant(PlantSettings(substep_s=0.002, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=4.0), q0)
+    peak = -np.inf
+    for k in range(75):  # 3 s
+        step = controller.step(plant.q.copy(), reference, [], plant.t_s)
+        plant.command(plant.t_s, step.u_rad_s)
+        for _ in range(20):
+            plant.substep()
+            peak = max(peak, plant.q[5])
+    return peak
+
+
+def test_the_stop_time_keeps_a_lagging_plant_inside_the_joint_box(robot, exp1_scenario, start_q):
+    upper = exp1_scenario.controller.joint_max_rad[5]
+    assert _wrist_3_peak(robot, exp1_scenario, start_q, 0.0) > upper + 0.01  # the paper's rows: carried past the box
+    assert _wrist_3_peak(robot, exp1_scenario, start_q, 0.3) <= upper + 1e-6
+
+
+def test_the_stop_time_adds_to_the_joint_box_rows_and_is_checked(robot, exp1_scenario):
+    config = dataclasses.replace(exp1_scenario.controller, horizon=3, joint_stop_s=0.3)
+    controller = FasmController(config, robot)
+    lay = controller.layout
+    rows = controller._qp.C[lay.n_cbf_rows : lay.n_cbf_rows + lay.n_u, : lay.n_u]
+    # theta_{i+1} + stop u_i = theta_k + ts (u_0 + ... + u_i) + stop u_i, for every joint
+    ts = config.ts_s
+    expected = np.kron(np.array([[ts + 0.3, 0, 0], [ts, ts + 0.3, 0], [ts, ts, ts + 0.3]]), np.eye(6))
+    np.testing.assert_allclose(rows, expected)
+    with pytest.raises(ConfigError, match="joint_stop_s"):
+        MPCConfig(joint_stop_s=-0.1)

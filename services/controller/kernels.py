@@ -108,12 +108,13 @@ def joint_box(joint_min: np.ndarray, joint_max: np.ndarray, q: np.ndarray, box_l
 
 
 @njit(cache=True, nogil=True)
-def hold_command(u0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, ts: float, u_max: float, u_prev: np.ndarray,
+def hold_command(u0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, box_time_s: float, u_max: float, u_prev: np.ndarray,
                  accel_step: float, u: np.ndarray) -> None:
-    """u = u0 held inside U, the joint box over one step and, unless accel_step is inf, |u - u_prev| <= accel_step."""
+    """u = u0 held inside U, the joint box (box_lo <= box_time_s u <= box_hi: ts, plus the stop time when the box
+    bounds the rest position) and, unless accel_step is inf, |u - u_prev| <= accel_step."""
     for j in range(N_JOINTS):
-        lo = max(max(box_lo[j] / ts, -u_max), u_prev[j] - accel_step)
-        hi = min(min(box_hi[j] / ts, u_max), u_prev[j] + accel_step)
+        lo = max(max(box_lo[j] / box_time_s, -u_max), u_prev[j] - accel_step)
+        hi = min(min(box_hi[j] / box_time_s, u_max), u_prev[j] + accel_step)
         u[j] = min(max(u0[j], lo), hi)
 
 
@@ -170,12 +171,12 @@ def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndar
 
 
 @njit(cache=True, nogil=True)
-def accept_solution(z: np.ndarray, N: int, box_lo: np.ndarray, box_hi: np.ndarray, ts: float, u_max: float,
+def accept_solution(z: np.ndarray, N: int, box_lo: np.ndarray, box_hi: np.ndarray, box_time_s: float, u_max: float,
                     u_prev: np.ndarray, accel_step: float, gamma_lo: float, gamma_hi: float, u: np.ndarray,
                     u_reference: np.ndarray, gamma: np.ndarray) -> None:
     """From a solution z: the command u (hold_command of u_0), the next linearisation reference (z's plan shifted by
     one stage, its last stage repeated) and the decay rates held inside their bounds (gamma is the flat (M P) array)."""
-    hold_command(z, box_lo, box_hi, ts, u_max, u_prev, accel_step, u)
+    hold_command(z, box_lo, box_hi, box_time_s, u_max, u_prev, accel_step, u)
     for i in range(N):
         src = min(i + 1, N - 1)
         for j in range(N_JOINTS):

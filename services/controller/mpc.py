@@ -67,6 +67,10 @@ class MPCConfig:
     gamma_floor_inside: float | None = None
     # Hold still (brake) until every obstacle slot has an estimate: max_obstacles must be the number of obstacles.
     wait_for_obstacles: bool = False
+    # How long [s] the plant may keep a joint moving after a command (actuation delay, tracking lag, braking at its
+    # acceleration cap). The joint-box rows then bound where the joint comes to rest, theta_{i+1} + stop_s u_i,
+    # instead of theta_{i+1}: a plant that lags its command cannot carry the joint past the box. 0: the paper's rows.
+    joint_stop_s: float = 0.0
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
@@ -99,6 +103,8 @@ class MPCConfig:
             raise ConfigError(f"gamma_floor_inside={self.gamma_floor_inside!r}: expected 0 < floor <= 1, or none")
         if not isinstance(self.wait_for_obstacles, bool):
             raise ConfigError(f"wait_for_obstacles={self.wait_for_obstacles!r}: expected true or false")
+        if not (np.isfinite(self.joint_stop_s) and self.joint_stop_s >= 0):
+            raise ConfigError(f"joint_stop_s={self.joint_stop_s!r}: expected a time of 0 s or more")
         if not self.d_min_m >= 0:
             raise ConfigError(f"d_min_m={self.d_min_m!r}: expected a distance >= 0 m")
         if len(self.joint_min_rad) != N_JOINTS or len(self.joint_max_rad) != N_JOINTS:
@@ -331,7 +337,7 @@ class FasmController:
         H[n_u:, n_u:] = np.diag(decay_rate_cost(c, lay))
         C = np.zeros((lay.m, lay.n))
         r0 = lay.n_cbf_rows
-        C[r0 : r0 + n_u, :n_u] = c.ts_s * np.kron(self.weights.L, np.eye(N_JOINTS))
+        C[r0 : r0 + n_u, :n_u] = c.ts_s * np.kron(self.weights.L, np.eye(N_JOINTS)) + c.joint_stop_s * np.eye(n_u)
         lower = np.full(lay.m, -INF)
         upper = np.full(lay.m, INF)
         if lay.has_accel_rows:
@@ -400,7 +406,7 @@ class FasmController:
             # acceleration limit and the joint box.
             u = np.empty(N_JOINTS)
             gamma = np.empty(lay.n_gamma)
-            kernels.accept_solution(solution.z, c.horizon, self._box_lo, self._box_hi, c.ts_s, c.u_max_rad_s,
+            kernels.accept_solution(solution.z, c.horizon, self._box_lo, self._box_hi, c.ts_s + c.joint_stop_s, c.u_max_rad_s,
                                     self.u_prev, self._accel_step, self._gamma_lo, self._gamma_hi, u, self._u_reference, gamma)
             gamma = gamma.reshape(lay.max_obstacles, lay.n_points)
         else:
