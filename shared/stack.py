@@ -165,8 +165,11 @@ def up(s: UpSettings, progress=None) -> dict:
 
 def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0) -> dict:
     """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
+    from fasm.machine import cpu_ticks, machine_report
+
     out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(out)
+    since = cpu_ticks()
     try:
         connect = ["--connect", start_router(group)]
         group.start("observer", FASM + ["observer", scenario] + connect, "observer")
@@ -176,12 +179,22 @@ def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0
         sim.wait(timeout=seconds + 120)
     finally:
         group.close()
-    lines = [l for l in (out / "sim.log").read_text().splitlines() if l.startswith("fasm sim: report ")]
-    if not lines:
+    machine = machine_report(since)
+    report = _service_report(out, "sim")
+    if report is None:
         raise FasmError(f"the sim wrote no report; see {out / 'sim.log'}")
-    report = json.loads(lines[-1][len("fasm sim: report "):])
-    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "cpus": os.cpu_count()})
+    # The controller's own share of the round trip: its state callback to its command put.
+    controller = _service_report(out, "controller") or {}
+    report["controller_arrival_to_command_ms"] = controller.get("arrival_to_command_ms")
+    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "machine": machine})
     return report
+
+
+def _service_report(out: Path, name: str) -> dict | None:
+    """The JSON a service prints as its last `fasm NAME: report {...}` line, None if it printed none."""
+    prefix = f"fasm {name}: report "
+    lines = [l for l in (out / f"{name}.log").read_text().splitlines() if l.startswith(prefix)]
+    return json.loads(lines[-1][len(prefix):]) if lines else None
 
 
 def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
@@ -196,7 +209,10 @@ def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
 
     import zenoh
 
+    from fasm.machine import cpu_ticks, machine_report
+
     keys = Keys("bench")
+    since = cpu_ticks()
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     creds = credentials()
@@ -237,4 +253,4 @@ def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
         router.wait(timeout=15)
     lat = np.array(latencies)
     return {"samples": count, "echoed": int(lat.size), "period_s": period_s, "round_trip_ms": {
-        "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}, "cpus": os.cpu_count()}
+        "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}, "machine": machine_report(since)}

@@ -9,8 +9,10 @@ counted in the diagnostics.
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -86,6 +88,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         t_last_step = -np.inf
         period = 1.0 / settings.rate_hz
         counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0}
+        # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
+        latencies_ms: deque[float] = deque(maxlen=200_000)
         node.announce()
         node.publish_status("running", force=True)
         while not node.stop.is_set():
@@ -144,6 +148,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 latency_ms = 1e3 * (time.perf_counter() - arrival.pop(state.seq, time.perf_counter()))
                 for old in [k for k in arrival if k < state.seq]:
                     del arrival[old]
+            latencies_ms.append(latency_ms)
             counts["steps"] += 1
             counts["braking"] += int(d.braking or bool(stale))
             n_obs = len(obstacles)
@@ -152,4 +157,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, bool(d.braking or stale),
                 ", ".join(stale), d.iterations, d.solve_time_ms, d.step_time_ms, latency_ms).encode())
             node.publish_status("running", state.t_s, **counts)
+        report = dict(counts)
+        if latencies_ms:
+            lat = np.array(latencies_ms)
+            report["arrival_to_command_ms"] = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                                               "max": float(lat.max()), "steps": int(lat.size)}
+        print("fasm controller: report " + json.dumps(report), flush=True)
     return 0

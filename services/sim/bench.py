@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import os
-import platform
-
 import numpy as np
 
+from fasm.machine import cpu_ticks, machine_report
 from fasm.scenario import load_scenario
 from fasm.sim.experiment import simulate, with_overrides
 
@@ -15,24 +13,10 @@ def _stats(values: np.ndarray) -> dict:
     return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)), "max": float(np.max(values))}
 
 
-def reference_loop_ms() -> float:
-    """The time of a fixed pure-Python loop (1e6 additions), best of three: the machine's speed at the time of a
-    run, so that runs on a shared machine can be compared."""
-    import time
-
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        total = 0
-        for i in range(1_000_000):
-            total += i
-        best = min(best, time.perf_counter() - t0)
-    return 1e3 * best
-
-
 def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repeat: int = 3) -> dict:
     """Timings [ms] of every controller step over `repeat` closed-loop runs of a paper scenario."""
     scenario = with_overrides(load_scenario(scenario_name), controller=kind, horizon=horizon)
+    since = cpu_ticks()
     traces = [simulate(scenario) for _ in range(max(1, repeat))]
     step = np.concatenate([t.step_time_ms for t in traces])
     solve = np.concatenate([t.solve_time_ms for t in traces])
@@ -47,6 +31,5 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
         "solve_time_ms": _stats(solve),
         "qp_iterations": {"median": float(np.median(iterations)), "max": int(iterations.max())},
         "infeasible_steps": int(sum(int(t.braking.sum()) for t in traces)),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "proxsuite": proxsuite.__version__,
-                    "reference_loop_ms": reference_loop_ms(), "load_average_1min": os.getloadavg()[0]},
+        "machine": {**machine_report(since), "proxsuite": proxsuite.__version__},
     }
