@@ -181,8 +181,9 @@ def cmd_escape(args: argparse.Namespace) -> int:
     from fasm.sim.sweep import load_sweep
 
     spec = load_sweep(args.sweep)
-    settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s)
-    out = Path(args.out or f"out/sweep-{spec.name}/escape.json")
+    settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s,
+                              hold_until_seen=args.hold_until_seen)
+    out = Path(args.out or f"out/sweep-{spec.name}/escape{'-held' if args.hold_until_seen else ''}.json")
     # Results accumulate in one file, a run's newest result replacing its older one.
     old = json.loads(out.read_text())["runs"] if out.exists() else []
     print(f"fasm escape: {spec.name}, runs {' '.join(map(str, args.runs))}; an escape is shown only by a clean replay", flush=True)
@@ -521,6 +522,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "with foresight), random (default rest,repulse,random)")
     p.add_argument("--max-cpu-s", type=float, default=300.0, metavar="S", help="IPOPT's CPU time cap per solve (default 300)")
     p.add_argument("--no-commands", action="store_true", help="leave the command sequences out of the JSON")
+    p.add_argument("--hold-until-seen", action="store_true",
+                   help="keep the arm at rest until the first obstacle measurement arrives (the sensor's latency), as a "
+                   "controller that waits for the sensor must; by default the oracle moves from t = 0 (default file "
+                   "out/sweep-NAME/escape-held.json with this flag)")
     p.set_defaults(func=cmd_escape)
 
     p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",

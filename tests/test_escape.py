@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -123,3 +124,13 @@ def test_cli_escape_prints_a_line_a_run_and_writes_json(tmp_path, capsys):
     assert [r["run"] for r in json.loads(out.read_text())["runs"]] == [0, 1]  # merged run by run
     assert main(["escape", str(sweep), "5", "--out", str(out)]) == 2  # not a run of the sweep
     assert main(["escape", str(sweep), "0", "--guesses", "nearest"]) == 2
+
+
+def test_holding_until_the_first_measurement_keeps_the_arm_at_rest_that_long(robot):
+    scenario = _scenario(_approaching_end_effector, 0)
+    scenario = scenario.replace(sensor=dataclasses.replace(scenario.sensor, latency_s=0.1))
+    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",), hold_until_seen=True))
+    assert result.held_s == pytest.approx(0.12)  # the steps at 0, 0.04 and 0.08 s come before the 0.1 s arrival
+    np.testing.assert_array_equal(result.commands_rad_s[:3], 0.0)
+    assert np.abs(result.commands_rad_s[3]).max() > 0.0
+    assert result.verdict == ESCAPE_SHOWN  # the sphere reaches a resting arm only after 0.7 s

@@ -49,6 +49,10 @@ class EscapeSettings:
     max_cpu_time_s: float = 300.0
     guesses: tuple[str, ...] = GUESSES  # tried in this order until one replays without collision
     seed: int = 0  # of the random guess
+    # Keep the arm at rest until the first measurement of the obstacles reaches the controller (the sensor's latency
+    # after its first sample at t = 0), as a controller that waits for the sensor must: the oracle then knows the
+    # obstacles' paths no earlier than such a controller could see them. Off: perfect foresight from t = 0.
+    hold_until_seen: bool = False
 
     def __post_init__(self) -> None:
         unknown = [g for g in self.guesses if g not in GUESSES]
@@ -128,6 +132,7 @@ class EscapeResult:
     solve_time_s: float
     attempts: int
     commands_rad_s: np.ndarray | None  # (n_steps, 6), the command issued at t = k ts
+    held_s: float = 0.0  # the commands before this time were zero (EscapeSettings.hold_until_seen)
 
     def to_json(self, with_commands: bool = True) -> dict:
         out = {k: v for k, v in dataclasses.asdict(self).items() if k != "commands_rad_s"}
@@ -140,7 +145,8 @@ class EscapeResult:
         where = "" if self.worst_point is None else (f", closest: point {self.worst_point} to obstacle {self.worst_obstacle} "
                                                      f"at {self.worst_time_s:.2f} s")
         clear = "-" if self.min_clearance_m is None else f"{self.min_clearance_m * 100:.2f} cm"
-        return (f"run {self.run}: {self.verdict:12s} min clearance {clear}{where}; guess {self.guess or '-'}, "
+        held = f", at rest until {self.held_s:.2f} s" if self.held_s else ""
+        return (f"run {self.run}: {self.verdict:12s} min clearance {clear}{where}{held}; guess {self.guess or '-'}, "
                 f"{self.attempts} solve(s), {self.solve_time_s:.1f} s, IPOPT {self.ipopt_status}")
 
 
@@ -207,6 +213,13 @@ def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotMode
     robot = robot or ur5()
     trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, rob.n_points))
     return trace.collided, trace.joint_limits_violated
+
+
+def hold_steps(scenario: Scenario, settings: EscapeSettings) -> int:
+    """Control steps at the start whose command is zero: those before the first measurement arrives."""
+    if not settings.hold_until_seen:
+        return 0
+    return max(0, math.ceil(scenario.sensor.latency_s / scenario.controller.ts_s - 1e-9))
 
 
 # -- the search -----------------------------------------------------------------------------------------------
@@ -309,6 +322,9 @@ class EscapeProblem:
             if model.accel_gap_rad_s is not None:
                 opti.subject_to(opti.bounded(-model.accel_gap_rad_s, U - qd_nodes[:, :-1], model.accel_gap_rad_s))
         opti.subject_to(opti.bounded(-c.u_max_rad_s, ca.vec(U), c.u_max_rad_s))
+        self.k_hold = min(hold_steps(scenario, settings), K)
+        if self.k_hold:
+            opti.subject_to(ca.vec(U[:, : self.k_hold]) == 0)
         lo = np.array(c.joint_min_rad) + settings.box_margin_rad
         hi = np.array(c.joint_max_rad) - settings.box_margin_rad
         for qs in (Q, q_mids[:, 1:]):  # node 0 and the first midpoint are q0 (at rest through the delay) or near it
@@ -359,7 +375,11 @@ class EscapeProblem:
 
             def wish(k, q, qd):
                 return dirs[k // 25]
-        return _feasible_commands(self.model, self.config, self.q0, wish, self.K, self.settings.box_margin_rad)
+
+        def held(k, q, qd):
+            return np.zeros(self.robot.nq) if k < self.k_hold else wish(k, q, qd)
+
+        return _feasible_commands(self.model, self.config, self.q0, held, self.K, self.settings.box_margin_rad)
 
     def solve(self, u_guess: np.ndarray) -> tuple[np.ndarray, float, str]:
         """Commands (n_steps, 6) to issue, the model clearance s [m] and IPOPT's status, from the guess (K, 6)."""
@@ -379,6 +399,7 @@ class EscapeProblem:
         u = np.clip(u, -self.config.u_max_rad_s, self.config.u_max_rad_s)  # IPOPT may sit a hair past a bound
         commands = np.zeros((self.n_steps, self.robot.nq))
         commands[: self.K] = u
+        commands[: self.k_hold] = 0.0  # held exactly (IPOPT meets the equality to its tolerance); the replay checks the rest
         commands[self.K:] = u[-1] if self.config.accel_limit_rad_s2 is not None else 0.0
         return commands, float(value(self.s)), str(status)
 
@@ -411,7 +432,7 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
     rep, commands, name, s, status = best
     return EscapeResult(run, ESCAPE_SHOWN if rep.escapes else UNDECIDED, found, rep.escapes, rep.min_clearance_m,
                         rep.worst_point, rep.worst_obstacle, rep.worst_time_s, name, s, status,
-                        time.perf_counter() - t0, attempts, commands)
+                        time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.controller.ts_s)
 
 
 def escape_runs(spec, runs: list[int], settings: EscapeSettings = EscapeSettings(),
