@@ -177,20 +177,29 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_escape(args: argparse.Namespace) -> int:
-    from fasm.sim.escape import EscapeSettings, escape_runs
+    from fasm.errors import ConfigError
+    from fasm.sim.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
     from fasm.sim.sweep import load_sweep
 
     spec = load_sweep(args.sweep)
+    runs = sorted(set(args.runs) | set(collided_runs(Path(args.table or f"out/sweep-{spec.name}/runs.csv"), args.collided_in)
+                                      if args.collided_in else set()))
+    if not runs:
+        raise ConfigError("no runs: give run indices, or --collided-in LABEL for the escapable runs where LABEL collided")
     settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s,
                               hold_until_seen=args.hold_until_seen)
     out = Path(args.out or f"out/sweep-{spec.name}/escape{'-held' if args.hold_until_seen else ''}.json")
     # Results accumulate in one file, a run's newest result replacing its older one.
     old = json.loads(out.read_text())["runs"] if out.exists() else []
-    print(f"fasm escape: {spec.name}, runs {' '.join(map(str, args.runs))}; an escape is shown only by a clean replay", flush=True)
-    new = {r.run: r.to_json(not args.no_commands) for r in escape_runs(spec, args.runs, settings, lambda r: print(r.line(), flush=True))}
-    runs = sorted([r for r in old if r["run"] not in new] + list(new.values()), key=lambda r: r["run"])
+    print(f"fasm escape: {spec.name}, {len(runs)} runs: {' '.join(map(str, runs))}; an escape is shown only by a clean replay", flush=True)
+    results = escape_runs(spec, runs, settings, lambda r: print(r.line(), flush=True))
+    new = {r.run: r.to_json(not args.no_commands) for r in results}
+    records = sorted([r for r in old if r["run"] not in new] + list(new.values()), key=lambda r: r["run"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"sweep": spec.name, "seed": spec.seed, "runs": runs}, indent=1) + "\n")
+    out.write_text(json.dumps({"sweep": spec.name, "seed": spec.seed, "runs": records}, indent=1) + "\n")
+    shown = [r.run for r in results if r.verdict == ESCAPE_SHOWN]
+    undecided = [r.run for r in results if r.verdict != ESCAPE_SHOWN]
+    print(f"fasm escape: escape shown in {len(shown)} of {len(results)} runs; undecided: {' '.join(map(str, undecided)) or 'none'}")
     print(f"wrote {out}")
     return 0
 
@@ -515,7 +524,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "Otherwise it is 'undecided' (not proven either way; `inescapable_reason` proves the other way). "
                        "Prints one line a run and writes JSON (with the commands, to replay them).")
     p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (see `fasm sweep --list`) or a sweep .toml file")
-    p.add_argument("runs", type=int, nargs="+", metavar="RUN", help="run indices of the sweep")
+    p.add_argument("runs", type=int, nargs="*", metavar="RUN", help="run indices of the sweep")
+    p.add_argument("--collided-in", action="append", default=[], metavar="LABEL",
+                   help="add every run not proven inescapable where controller LABEL collided (repeatable; read from "
+                   "the sweep's runs.csv)")
+    p.add_argument("--table", metavar="FILE", help="with --collided-in: the sweep's table (default out/sweep-NAME/runs.csv)")
     p.add_argument("--out", metavar="FILE", help="JSON file, merged run by run (default out/sweep-NAME/escape.json)")
     p.add_argument("--guesses", default="rest,repulse,random", metavar="LIST",
                    help="IPOPT's initial guesses, tried in order until one escapes: rest, repulse (a potential field "

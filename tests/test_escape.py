@@ -123,6 +123,13 @@ def test_cli_escape_prints_a_line_a_run_and_writes_json(tmp_path, capsys):
     assert main(["escape", str(sweep), "0", "--out", str(out), "--guesses", "rest", "--no-commands"]) == 0
     assert [r["run"] for r in json.loads(out.read_text())["runs"]] == [0, 1]  # merged run by run
     assert main(["escape", str(sweep), "5", "--out", str(out)]) == 2  # not a run of the sweep
+    assert main(["escape", str(sweep), "--out", str(out)]) == 2  # no runs at all
+    table = tmp_path / "runs.csv"
+    table.write_text("run,controller,escapable,collided\n0,fasm,1,1\n1,fasm,1,0\n0,other,1,0\n")
+    assert main(["escape", str(sweep), "--collided-in", "fasm", "--table", str(table), "--out", str(out),
+                 "--guesses", "rest", "--no-commands"]) == 0
+    assert "escape shown in" in capsys.readouterr().out
+    assert main(["escape", str(sweep), "--collided-in", "nobody", "--table", str(table)]) == 2
     assert main(["escape", str(sweep), "0", "--guesses", "nearest"]) == 2
 
 

@@ -21,6 +21,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -433,6 +434,20 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
     return EscapeResult(run, ESCAPE_SHOWN if rep.escapes else UNDECIDED, found, rep.escapes, rep.min_clearance_m,
                         rep.worst_point, rep.worst_obstacle, rep.worst_time_s, name, s, status,
                         time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.controller.ts_s)
+
+
+def collided_runs(table: Path, labels: list[str]) -> list[int]:
+    """The runs of a sweep's runs.csv that were not proven inescapable and where a controller of `labels` collided."""
+    from fasm.sim.sweep import read_csv
+
+    if not table.is_file():
+        raise ConfigError(f"{table} does not exist: run the sweep first (fasm sweep NAME)")
+    rows = read_csv(table)
+    known = {r["controller"] for r in rows}
+    unknown = [label for label in labels if label not in known]
+    if unknown:
+        raise ConfigError(f"controller {', '.join(unknown)} is not in {table}; it has: {', '.join(sorted(known))}")
+    return sorted({int(r["run"]) for r in rows if r["controller"] in labels and r["collided"] == "1" and r["escapable"] == "1"})
 
 
 def escape_runs(spec, runs: list[int], settings: EscapeSettings = EscapeSettings(),
