@@ -33,11 +33,15 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	$(BIN)/fasm reproduce --out out/paper
 
-# docs/SAFETY.md: the Monte-Carlo sweeps (safety about an hour on 2 cores, slow and reference) and the reference benchmark.
+# docs/SAFETY.md: the Monte-Carlo sweeps (safety about an hour on 2 cores, slow and reference), the escape oracle on
+# their collisions and the reference benchmark.
 safety: $(STAMP)
 	$(BIN)/fasm sweep safety
 	$(BIN)/fasm sweep slow
 	$(BIN)/fasm sweep slow-remedies
+	$(BIN)/fasm escape slow --collided-in fasm-N5-P1000 --collided-in fasm-N1-P2000 --no-commands
+	$(BIN)/fasm escape slow-remedies --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options
+	$(BIN)/fasm escape slow-remedies --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options --hold-until-seen
 	$(BIN)/fasm sweep reference
 	$(BIN)/fasm bench reference
 
