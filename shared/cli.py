@@ -521,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "|u| <= u_max, the joint box and the acceleration limits, knowing the obstacle paths from t = 0 "
                        "and ignoring the task. A run is 'escape shown' only when the commands, replayed through the "
                        "sweep's own plant and judge, collide nowhere and keep the joint box: a proof by construction. "
-                       "Otherwise it is 'undecided' (not proven either way; `inescapable_reason` proves the other way). "
+                       "Otherwise it is 'undecided' (not proven either way; the sweep's own test, the escapable column of runs.csv, "
+                       "proves the other way). "
                        "Prints one line a run and writes JSON (with the commands, to replay them).")
     p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (see `fasm sweep --list`) or a sweep .toml file")
     p.add_argument("runs", type=int, nargs="*", metavar="RUN", help="run indices of the sweep")
