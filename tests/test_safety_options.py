@@ -95,7 +95,7 @@ def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenari
 
 def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
-    options = dict(fallback="least-violation", gamma_floor_inside=0.05, wait_for_obstacles=True, joint_stop_s=0.3)
+    options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3)
     assert b.controller == dataclasses.replace(a.controller, **options)
     assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
