@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fasm.errors import ConfigError, FasmError
+from fasm.machine import cpu_ticks, machine_report
 from fasm.transport import router_config_path
 
 SERVICES = ("recorder", "observer", "controller")
@@ -165,8 +166,6 @@ def up(s: UpSettings, progress=None) -> dict:
 
 def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0) -> dict:
     """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
-    from fasm.machine import cpu_ticks, machine_report
-
     out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(out)
     since = cpu_ticks()
@@ -208,8 +207,6 @@ def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
     from fasm.transport import Connection, open_session
 
     import zenoh
-
-    from fasm.machine import cpu_ticks, machine_report
 
     keys = Keys("bench")
     since = cpu_ticks()

@@ -294,7 +294,7 @@ class FasmController:
         self._box_lo, self._box_hi = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
         # |u - u_prev| <= accel_step per step; inf without an acceleration limit (the kernels' "no bound")
         self._accel_step = INF if config.accel_limit_rad_s2 is None else config.accel_limit_rad_s2 * config.ts_s
-        self._rescue: ProxQPSolver | None = None  # the least-violation fallback's solver, made when first needed
+        self._rescue: tuple[ProxQPSolver, DenseQP] | None = None  # the least-violation fallback, made when first needed
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
@@ -305,22 +305,33 @@ class FasmController:
         SLACK_WEIGHT s^2 plus a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and
         the acceleration limit stay hard); its solution is the command that breaks the CBFSC least. None when it
         fails too."""
-        lay = self.layout
-        n, rows = lay.n, lay.n_cbf_rows
+        n = self.layout.n
         if self._rescue is None:
-            self._rescue = ProxQPSolver(n + 1, lay.m, self.config.solver)
+            self._rescue = self._rescue_parts()
+        solver, rqp = self._rescue
+        # Only the copied parts change with the step; the cost, the slack's column and its bounds stay.
+        rqp.C[:, :n] = qp.C
+        rqp.l_box[:n] = qp.l_box
+        rqp.u_box[:n] = qp.u_box
+        rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
+        if not rescue.found:
+            return None
+        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION")
+
+    def _rescue_parts(self) -> tuple[ProxQPSolver, DenseQP]:
+        """The least-violation QP's solver and arrays, made at the first failed step and kept: the variables and one
+        slack s in [0, 1e3] on every barrier row, the cost SLACK_WEIGHT s^2 plus 1e-3 on every other variable."""
+        lay = self.layout
+        n = lay.n
         H = np.zeros((n + 1, n + 1))
         H[np.arange(n), np.arange(n)] = 1e-3
         H[n, n] = 2.0 * SLACK_WEIGHT
         C = np.zeros((lay.m, n + 1))
-        C[:, :n] = qp.C
-        C[:rows, n] = 1.0
-        l_box = np.concatenate([qp.l_box, [0.0]])
-        u_box = np.concatenate([qp.u_box, [1e3]])
-        rescue = self._rescue.solve(DenseQP(H, np.zeros(n + 1), C, qp.l, qp.u, l_box, u_box))
-        if not rescue.found:
-            return None
-        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION")
+        C[: lay.n_cbf_rows, n] = 1.0
+        l_box = np.zeros(n + 1)
+        u_box = np.full(n + 1, 1e3)
+        rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
+        return ProxQPSolver(n + 1, lay.m, self.config.solver), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:
         c = self.config
