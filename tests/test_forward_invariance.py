@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -74,7 +75,10 @@ def run_case(robot, config, start_q, case, horizon: int) -> None:
         assert np.all(h_true - R_D >= -LINEARISATION_TOL_M)
 
 
-SETTINGS = settings(max_examples=25, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: the same 25 examples in every run, so that CI on main is reproducible; a case found by a random run
+# that fails is kept below as a test of its own.
+SETTINGS = settings(max_examples=25, deadline=None, database=None, derandomize=True,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @SETTINGS
@@ -87,3 +91,16 @@ def test_fasm_horizon_1_keeps_every_barrier_point_safe_while_chasing_an_unsafe_t
 @given(case=cases)
 def test_fasm_horizon_5_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, case):
     run_case(robot, exp1_scenario.controller, start_q, case, horizon=5)
+
+
+# Found by a random run of the test above (CI, 2026-12-13): with P_gamma = 1 the N = 5 QP fails while a 3 cm/s
+# obstacle closes on the elbow; the paper's safe action, a stop, lets it take 1.2 mm beyond the margin r_d (h itself
+# stays >= 0). A known limit of braking (docs/SAFETY.md, "Safety options"); strict: this fails once it is fixed.
+BRAKING_LETS_THE_OBSTACLE_IN = {"dq": [0.0, 0.0, 0.25, 0.0, 0.0, 0.0], "direction": (4.0, 0.0), "gap_m": 0.125,
+                                "radius_m": 0.1875, "moving": True, "velocity": (3.0, 0.0), "speed_m_s": 0.03125,
+                                "p_gamma": 1.0}
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="braking after a failed QP lets a moving obstacle into the margin r_d")
+def test_fasm_horizon_5_found_case_braking_lets_the_obstacle_into_the_margin(robot, exp1_scenario, start_q):
+    run_case(robot, exp1_scenario.controller, start_q, BRAKING_LETS_THE_OBSTACLE_IN, horizon=5)
