@@ -95,7 +95,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "stack":
         from fasm.stack import bench_stack
 
-        print(json.dumps(bench_stack(args.scenario, args.seconds, Path(args.out)), indent=2))
+        print(json.dumps(bench_stack(args.scenario, args.seconds, Path(args.out), rt_priority=args.stack_rt_priority), indent=2))
         return 0
     if args.target == "reference":
         from fasm.sim.reference import compare_with_reference, format_comparison
@@ -309,7 +309,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     from fasm.stack import UpSettings, up
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
-    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip)
+    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
+                          rt_priority=args.stack_rt_priority)
     tty = sys.stderr.isatty()
 
     def progress(elapsed: float) -> None:
@@ -385,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--seconds", type=float, default=60.0)
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
+    pb.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
+                    help="run router, controller and sim under SCHED_FIFO at priority P (needs root or "
+                    "CAP_SYS_NICE; default 0, the normal scheduler)")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("gateway", help="UR gateway: command arrival to the return of speedJ, against the emulator",
                               description="Start `fasm ur-emulator` on a loopback address, a router, the gateway and a "
@@ -412,12 +416,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     from fasm.transport import add_connection_args
 
+    def add_rt_priority(sp) -> None:
+        sp.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                        help="run this process under SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE), so "
+                        "the 500 Hz path preempts other work; default $FASM_RT_PRIORITY or 0, the normal scheduler")
+
     def service(name: str, help_text: str, description: str, user: str | None, scenario: bool = True):
         sp = sub.add_parser(name, help=help_text, description=description)
         if scenario:
             sp.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name or a .toml file")
         sp.add_argument("--robot", default="ur5", help="robot name in the key expressions (default ur5)")
         add_connection_args(sp, user)
+        add_rt_priority(sp)
         return sp
 
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
@@ -433,6 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
     p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
+                   help="with --realtime: router, controller and plant under SCHED_FIFO at priority P (needs root or "
+                   "CAP_SYS_NICE; default 0, the normal scheduler)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="the Zenoh router with authentication and access control",
@@ -440,6 +453,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(default: the one shipped in fasm.router, the same as docker-compose.yml mounts).")
     p.add_argument("--config", metavar="FILE", help="router JSON5 configuration")
     p.add_argument("--listen", action="append", metavar="ENDPOINT", help="override the listen endpoints")
+    add_rt_priority(p)
     p.set_defaults(func=cmd_router)
 
     p = service("observer", "the GPIO obstacle observer service", "Obstacle measurements in, one GPIO estimate per "
@@ -558,6 +572,10 @@ def main(argv: list[str] | None = None) -> int:
         return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
+        if hasattr(args, "rt_priority"):
+            from fasm.realtime import use_realtime_priority
+
+            use_realtime_priority(args.rt_priority)  # before any session opens: Zenoh's threads inherit it
         return args.func(args)
     except FasmError as e:
         print(f"fasm: error: {e}", file=sys.stderr)

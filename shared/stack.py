@@ -83,11 +83,17 @@ class ProcessGroup:
 FASM = [sys.executable, "-m", "fasm.cli"]
 
 
-def start_router(group: ProcessGroup, port: int | None = None) -> str:
+def rt_flags(priority: int) -> list[str]:
+    """The flag that puts a service on the 500 Hz path (router, controller, plant) under SCHED_FIFO."""
+    return ["--rt-priority", str(priority)] if priority else []
+
+
+def start_router(group: ProcessGroup, port: int | None = None, rt_priority: int = 0) -> str:
     """A `fasm router` in the group on a loopback port (a free one by default); its endpoint once it listens."""
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    wait_for_port(port, 20.0, group.start("router", FASM + ["router", "--listen", endpoint], None))
+    argv = FASM + ["router", "--listen", endpoint] + rt_flags(rt_priority)
+    wait_for_port(port, 20.0, group.start("router", argv, None))
     return endpoint
 
 
@@ -100,25 +106,27 @@ class UpSettings:
     robot_ip: str | None = None
     port: int | None = None
     timeout_s: float = 600.0
+    rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
 
 
 def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
     """name -> (argv, zenoh user) of every service process."""
     fasm = FASM
     connect = ["--connect", endpoint]
+    rt = rt_flags(s.rt_priority)
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
     cmds = {
         "recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder"),
         "observer": (fasm + ["observer", s.scenario] + connect, "observer"),
-        "controller": (fasm + ["controller", s.scenario] + mode + connect, "controller"),
+        "controller": (fasm + ["controller", s.scenario] + mode + connect + rt, "controller"),
     }
     if s.plant == "sim":
-        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect, "plant")
+        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect + rt, "plant")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
-        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect, "plant")
+        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect + rt, "plant")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
     return cmds
@@ -131,7 +139,7 @@ def up(s: UpSettings, progress=None) -> dict:
     procs = group.procs
     interrupted = False
     try:
-        endpoint = start_router(group, s.port)
+        endpoint = start_router(group, s.port, s.rt_priority)
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
@@ -164,17 +172,19 @@ def up(s: UpSettings, progress=None) -> dict:
     return json.loads(metrics_file.read_text())
 
 
-def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0) -> dict:
-    """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report."""
+def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0, rt_priority: int = 0) -> dict:
+    """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report.
+    With `rt_priority` the router, controller and sim run under SCHED_FIFO at that priority."""
     out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(out)
     since = cpu_ticks()
+    rt = rt_flags(rt_priority)
     try:
-        connect = ["--connect", start_router(group)]
+        connect = ["--connect", start_router(group, rt_priority=rt_priority)]
         group.start("observer", FASM + ["observer", scenario] + connect, "observer")
-        group.start("controller", FASM + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect, "controller")
+        group.start("controller", FASM + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect + rt, "controller")
         sim = group.start("sim", FASM + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
-                                         "--wait-for", "controller,observer"] + connect, "plant")
+                                         "--wait-for", "controller,observer"] + connect + rt, "plant")
         sim.wait(timeout=seconds + 120)
     finally:
         group.close()
@@ -185,7 +195,8 @@ def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0
     # The controller's own share of the round trip: its state callback to its command put.
     controller = _service_report(out, "controller") or {}
     report["controller_arrival_to_command_ms"] = controller.get("arrival_to_command_ms")
-    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "machine": machine})
+    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "rt_priority": rt_priority,
+                   "machine": machine})
     return report
 
 

@@ -28,6 +28,8 @@ from fasm.sim.obstacles import ObstacleSensor
 from fasm.transport import Connection
 
 STEP_S = 0.002  # the plant's step and the 500 Hz state rate
+# Realtime: the share of a period the sim waits for the answer to its state before it steps the plant without it
+ANSWER_WINDOW = 0.75
 
 
 @dataclass(frozen=True)
@@ -183,7 +185,14 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             else:
                 for i in range(substeps):
                     publish_measurements(plant.t_s)
-                    publish_state()
+                    state_seq = publish_state()
+                    # Like a robot's controller, which receives on its own: idle (GIL released) until this state's
+                    # command is in or most of the period is gone, and only then the MuJoCo work of the period, so
+                    # the plant's own computation never delays a command's arrival.
+                    answer_by = wall0 + plant.t_s + ANSWER_WINDOW * STEP_S
+                    with answered:
+                        answered.wait_for(lambda: last_answer["state_seq"] >= state_seq or node.stop.is_set(),
+                                          max(0.0, answer_by - time.perf_counter()))
                     if i % 5 == 0:
                         publish_truth()
                     advance()
