@@ -52,7 +52,10 @@ services:
     <<: *fasm
     profiles: ["ur"]
     command: ["ur-gateway", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}", "--dry-run"]
+    # SCHED_FIFO for the gateway's threads when FASM_RT_PRIORITY is set (1-99); the capability permits it
+    cap_add: [SYS_NICE]
     environment:
       FASM_ZENOH_CONNECT: tcp/router:7447
       FASM_ZENOH_USER: plant
       FASM_ZENOH_PASSWORD: ${FASM_PLANT_PASSWORD:-fasm-plant-secret}
+      FASM_RT_PRIORITY: ${FASM_RT_PRIORITY:-0}
