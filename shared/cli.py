@@ -156,8 +156,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     if args.fresh and out.exists():
         shutil.rmtree(out)
-    total = spec.runs * len(spec.controllers)
-    print(f"fasm sweep: {spec.name}, {spec.runs} runs x {len(spec.controllers)} controllers = {total}, seed {spec.seed}, "
+    which = " (the escapable ones only)" if spec.escapable_only else ""
+    print(f"fasm sweep: {spec.name}, {spec.runs} runs{which} x {len(spec.controllers)} controllers, seed {spec.seed}, "
           f"into {out}/", flush=True)
     try:
         outcome = run_sweep(spec, out, args.workers, print_progress)
@@ -171,7 +171,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     headline = report.split("\nBy ", 1)[0].rstrip()  # the rates; the factor tables and run lists stay in the file
     recommended = [line for line in report.splitlines() if line.startswith("Recommended")]
     print("\n".join([headline, ""] + recommended))
-    print(f"fasm sweep: {outcome.ran} runs computed in {outcome.wall_s:.0f} s ({total - outcome.ran} resumed); "
+    print(f"fasm sweep: {outcome.ran} runs computed in {outcome.wall_s:.0f} s ({len(outcome.rows) - outcome.ran} resumed); "
           f"wrote {out}/runs.csv, timing.csv, summary.md, summary.json, collision_rate.png, distributions.png")
     return 0 if summary else 1
 

@@ -271,3 +271,29 @@ def test_the_builtin_sweeps_load_and_share_the_safety_sweeps_scenarios_where_the
     assert reference.fingerprint() == safety.fingerprint()  # run i is the same scenario in both
     assert slow.speed_m_s.hi == 0.15 and slow.radius_m == safety.radius_m
     assert {c.solver for c in reference.controllers} == {"qp", "nonlinear"}
+
+
+def test_escapable_only_runs_the_escapable_runs_alone_and_draws_the_same_scenarios(small, first_run, tmp_path):
+    text = small.read_text().replace("runs = 3", "runs = 3\nescapable_only = true", 1)
+    only = tmp_path / "only.toml"
+    only.write_text(text)
+    spec = load_sweep(str(only))
+    assert spec.escapable_only and spec.fingerprint() == load_sweep(str(small)).fingerprint()
+    everything = read_csv(first_run / "runs.csv")
+    escapable = sorted({int(r["run"]) for r in everything if r["escapable"] == "1"})
+    outcome = run_sweep(spec, tmp_path / "out", workers=1)
+    assert outcome.complete and outcome.ran == 2 * len(escapable)
+    assert sorted({int(r["run"]) for r in outcome.rows}) == escapable
+    mine = {(r["run"], r["controller"]): r for r in read_csv(tmp_path / "out" / "runs.csv")}
+    for r in everything:  # the same run, the same row
+        if r["escapable"] == "1":
+            assert mine[(r["run"], r["controller"])]["min_h_m"] == r["min_h_m"]
+    only.write_text(text.replace("escapable_only = true", "escapable_only = 1"))
+    with pytest.raises(ConfigError, match="escapable_only"):
+        load_sweep(str(only))
+
+
+def test_the_n10_sweep_draws_the_slow_remedies_runs():
+    n10, remedies = load_sweep("slow-remedies-n10"), load_sweep("slow-remedies")
+    assert n10.escapable_only and n10.fingerprint() == remedies.fingerprint()
+    assert [c.horizon for c in n10.controllers] == [10]

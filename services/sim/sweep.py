@@ -91,17 +91,22 @@ class SweepSpec:
     controllers: tuple[ControllerChoice, ...]
     goal_tolerance_m: float = 0.1  # "reached the goal": the position error stays below this to the end of the run
     description: str = ""
+    # Run the controllers on the escapable runs only: the rates are taken over those anyway, and the inescapable
+    # ones (hopeless QPs, capped solver failures) are the slowest to simulate.
+    escapable_only: bool = False
 
     def fingerprint(self) -> str:
         """Changes whenever anything that decides the scenarios changes (a resumed sweep must match it). The
-        controllers are not in it: each record carries its own, and a changed or added controller is simply run."""
-        drawn = dataclasses.replace(self, runs=0, controllers=(), name="", description="")
+        controllers are not in it: each record carries its own, and a changed or added controller is simply run;
+        nor is `escapable_only`, which picks runs without changing any."""
+        drawn = dataclasses.replace(self, runs=0, controllers=(), name="", description="", escapable_only=False)
         return hashlib.sha256(repr(drawn).encode()).hexdigest()[:16]
 
 
 # -- the sweep file --------------------------------------------------------------------------------------------
 
-SWEEP_KEYS = {"name", "description", "distributions_from", "base", "duration_s", "runs", "seed", "goal_tolerance_m", "obstacles", "sensor", "plant", "controllers"}
+SWEEP_KEYS = {"name", "description", "distributions_from", "base", "duration_s", "runs", "seed", "goal_tolerance_m",
+              "escapable_only", "obstacles", "sensor", "plant", "controllers"}
 OBSTACLE_KEYS = {"count", "speed_m_s", "radius_m", "approach_time_s", "miss_distance_m"}
 SENSOR_KEYS = {"rate_hz", "noise_std_m", "latency_s"}
 PLANT_KEYS = {"delay_s", "kinds"}
@@ -189,6 +194,9 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
         if len(set(labels)) != len(labels):
             raise ConfigError(f"controller labels must differ: {labels}")
         runs, seed, duration = data.get("runs", 100), data.get("seed", 0), data.get("duration_s", 10.0)
+        escapable_only = data.get("escapable_only", False)
+        if not isinstance(escapable_only, bool):
+            raise ConfigError(f"escapable_only = {escapable_only!r}: expected true or false")
         if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
             raise ConfigError(f"runs = {runs!r}: expected a whole number >= 1")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -209,6 +217,7 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
             delay_s=_range(plant, "delay_s", "plant", 0.0, hi_limit=1.0),
             plants=tuple(kinds), controllers=tuple(controllers),
             goal_tolerance_m=_range(data, "goal_tolerance_m", "sweep", 0.1, lo_limit=1e-4, hi_limit=1.0).lo,
+            escapable_only=escapable_only,
         )
         if spec.approach_time_s.hi > spec.duration_s:
             raise ConfigError(f"obstacles.approach_time_s reaches {spec.approach_time_s.hi} s, after the run ends at {spec.duration_s} s")
@@ -469,10 +478,13 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
         run = draw_run(spec, nominal, i)
         facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
                     "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
+        if spec.escapable_only and not facts[i]["escapable"]:
+            continue
         todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
     if limit is not None:
         todo = todo[:limit]
-    total = spec.runs * len(spec.controllers)
+    included = sum(1 for f in facts.values() if f["escapable"] or not spec.escapable_only)
+    total = included * len(spec.controllers)
     t0 = time.perf_counter()
     ran = 0
     workers = max(1, workers or len(os.sched_getaffinity(0)))
@@ -508,7 +520,8 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
                     record(f)
                 raise
     order = {c.label: k for k, c in enumerate(spec.controllers)}
-    keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order),
+    keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order
+                   and (facts[r["row"]["run"]]["escapable"] or not spec.escapable_only)),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
     rows, timings = [{**r["row"], **facts[r["row"]["run"]]} for r in keep], [r["timing"] for r in keep]
     write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
