@@ -37,7 +37,7 @@ def test_priority_zero_leaves_the_scheduler_alone_and_bad_values_say_what_is_all
 
 
 @pytest.mark.skipif(not MAY_USE_FIFO, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
-def test_threads_before_and_after_get_the_policy_and_an_unprivileged_user_is_told_how_to_fix_it():
+def test_threads_started_before_and_after_get_the_policy():
     script = """
 import os, threading, time
 from fasm.realtime import use_realtime_priority
@@ -53,17 +53,16 @@ stop.set()
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True).stdout
     n_threads, n_fifo = map(int, out.split())
     assert n_threads >= 3 and n_fifo == n_threads
-    unprivileged = """
-import os
-os.setgid(65534); os.setuid(65534)  # nobody: no CAP_SYS_NICE, rtprio limit 0
-from fasm.realtime import use_realtime_priority
-try:
-    use_realtime_priority(10)
-except Exception as e:
-    print(type(e).__name__, e)
-"""
-    out = subprocess.run([sys.executable, "-c", unprivileged], capture_output=True, text=True, timeout=60).stdout
-    assert out.startswith("ConfigError") and "CAP_SYS_NICE" in out and "cap_add" in out
+
+
+def test_a_user_without_the_privilege_is_told_how_to_fix_it(monkeypatch):
+    def refused(*args):
+        raise PermissionError(1, "Operation not permitted")  # what the kernel says without CAP_SYS_NICE or rtprio
+
+    monkeypatch.setattr(os, "sched_setscheduler", refused)
+    with pytest.raises(ConfigError, match="CAP_SYS_NICE") as e:
+        use_realtime_priority(10)
+    assert "cap_add" in str(e.value) and "priority at 0" in str(e.value)
 
 
 @pytest.mark.skipif(not MAY_USE_FIFO, reason="SCHED_FIFO needs root or CAP_SYS_NICE")
