@@ -325,7 +325,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(summary_text(metrics, time.perf_counter() - t0))
     lat = metrics.get("state_to_command_latency_ms")
     if lat:
-        print(f"  state-to-command latency: median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, max {lat['max']:.3f} ms")
+        print(f"  controller latency (state arrival to command put): median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, "
+              f"max {lat['max']:.3f} ms")
     if metrics.get("min_geometry_distance_m") is not None:
         print(f"  closest approach of the real link shapes (MuJoCo): {metrics['min_geometry_distance_m'] * 100:.2f} cm")
     print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
