@@ -333,6 +333,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:
+    """--rt-priority for a command that starts the stack: it goes to the 500 Hz path's processes, not to this one."""
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
+                        help="run router, controller and plant under SCHED_FIFO at priority P (1-99; needs root or "
+                        "CAP_SYS_NICE; default 0, the normal scheduler)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fasm",
@@ -387,9 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     pb.add_argument("--seconds", type=float, default=60.0)
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
-    pb.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
-                    help="run router, controller and sim under SCHED_FIFO at priority P (needs root or "
-                    "CAP_SYS_NICE; default 0, the normal scheduler)")
+    add_stack_rt_priority(pb)
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("gateway", help="UR gateway: command arrival to the return of speedJ, against the emulator",
                               description="Start `fasm ur-emulator` on a loopback address, a router, the gateway and a "
@@ -444,9 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
     p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
-                   help="with --realtime: router, controller and plant under SCHED_FIFO at priority P (needs root or "
-                   "CAP_SYS_NICE; default 0, the normal scheduler)")
+    add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("router", help="the Zenoh router with authentication and access control",

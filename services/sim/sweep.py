@@ -474,17 +474,17 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     points0 = nominal.points_W[0]
     todo = []
     facts: dict[int, dict] = {}  # what a run's scenario alone decides, the same for every controller
+    included: set[int] = set()  # the runs the controllers run on (all, or the escapable ones)
     for i in range(spec.runs):
         run = draw_run(spec, nominal, i)
         facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
                     "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
-        if spec.escapable_only and not facts[i]["escapable"]:
-            continue
-        todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
+        if facts[i]["escapable"] or not spec.escapable_only:
+            included.add(i)
+            todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
     if limit is not None:
         todo = todo[:limit]
-    included = sum(1 for f in facts.values() if f["escapable"] or not spec.escapable_only)
-    total = included * len(spec.controllers)
+    total = len(included) * len(spec.controllers)
     t0 = time.perf_counter()
     ran = 0
     workers = max(1, workers or len(os.sched_getaffinity(0)))
@@ -520,8 +520,7 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
                     record(f)
                 raise
     order = {c.label: k for k, c in enumerate(spec.controllers)}
-    keep = sorted((r for r in done.values() if r["row"]["run"] < spec.runs and r["row"]["controller"] in order
-                   and (facts[r["row"]["run"]]["escapable"] or not spec.escapable_only)),
+    keep = sorted((r for r in done.values() if r["row"]["run"] in included and r["row"]["controller"] in order),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
     rows, timings = [{**r["row"], **facts[r["row"]["run"]]} for r in keep], [r["timing"] for r in keep]
     write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
