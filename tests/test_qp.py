@@ -11,9 +11,9 @@ from fasm.controller.qp import DenseQP, ProxQPSolver, SolverSettings
 from fasm.errors import SolverError
 
 INF = np.inf
-# Known solutions are checked to 1e-6 with a tight residual tolerance: with the default eps_abs = 1e-6 on the
-# residuals, a warm-started solve can stop up to ~1e-5 inside an active bound (ProxQP does not test complementarity).
-TIGHT = SolverSettings(eps_abs=1e-9)
+# Known solutions are checked to 1e-6 with a tight tolerance and the duality gap: on the residuals alone a solve
+# can stop up to ~1e-5 inside an active bound (ProxQP's residuals do not test complementarity).
+TIGHT = SolverSettings(eps_abs=1e-9, check_duality_gap=True)
 
 
 def distance_qp(c: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray) -> DenseQP:
@@ -157,3 +157,20 @@ def test_max_violation_measures_rows_and_box():
     assert qp.max_violation(np.zeros(3)) == 0.0
     assert qp.max_violation(np.array([1.0, 1.0, 0.0])) == pytest.approx(1.0)
     assert qp.max_violation(np.array([-1.5, 0.0, 0.0])) == pytest.approx(0.5)
+
+
+def test_a_hard_stretch_does_not_slow_every_later_solve():
+    """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
+    previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
+    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60."""
+    from fasm.robot import ur5
+    from fasm.sim.experiment import simulate
+    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
+
+    spec = load_sweep("slow-remedies")
+    robot = ur5()
+    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
+    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), 663), choice)
+    trace = simulate(scenario, robot, controller_factory=choice.factory())
+    assert len(scenario.obstacles) == 3 and not trace.collided
+    assert trace.iterations.max() < 60

@@ -81,6 +81,15 @@ class SolverSettings:
     max_iter: int = 50  # outer (proximal) iterations
     max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
     feasibility_tol: float = 1e-4
+    # Also stop on the duality gap (to eps_abs): ProxQP's residuals do not test complementarity, so without it a
+    # solve can stop up to ~1e-5 inside an active bound. Off for control, where that is far below what matters.
+    check_duality_gap: bool = False
+    # A solve that took more iterations than this starts the next one with ProxQP's proximal parameters reset
+    # (COLD_START_WITH_PREVIOUS_RESULT) instead of a plain warm start, which also keeps the previous mu: once hard
+    # steps have driven mu_in to its floor (1e-8), every later solve of a changed active set took 100-400
+    # iterations, steps of 50-300 ms with two or three obstacles at N = 5 (docs/BENCHMARKS.md, "Warm start").
+    # Always resetting costs the easy steps: near the goal it stops the tracking short (tests/test_paper.py).
+    reset_after_iterations: int = 20
 
 
 class ProxQPSolver:
@@ -119,6 +128,9 @@ class ProxQPSolver:
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()
         results = self._qp.results
+        guess = self._proxqp.InitialGuess
+        hard = results.info.iter > self.settings.reset_after_iterations
+        self._qp.settings.initial_guess = guess.COLD_START_WITH_PREVIOUS_RESULT if hard else guess.WARM_START_WITH_PREVIOUS_RESULT
         z = np.array(results.x, dtype=float)
         status = results.info.status
         solve_time_ms = 1e3 * (time.perf_counter() - t0)
@@ -139,6 +151,9 @@ class ProxQPSolver:
         s.max_iter = self.settings.max_iter
         s.max_iter_in = self.settings.max_iter_in
         s.verbose = False
+        s.check_duality_gap = self.settings.check_duality_gap
+        s.eps_duality_gap_abs = self.settings.eps_abs
+        s.eps_duality_gap_rel = 0.0
         s.initial_guess = self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         return qp
 
