@@ -33,6 +33,7 @@ from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
 FALLBACKS = ("brake", "least-violation")
+RESCUE_MAX_ITER = 50  # outer iterations of the least-violation fallback's QP
 SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
 N_JOINTS = 6
 INF = np.inf
@@ -331,7 +332,9 @@ class FasmController:
         l_box = np.zeros(n + 1)
         u_box = np.full(n + 1, 1e3)
         rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
-        return ProxQPSolver(n + 1, lay.m, self.config.solver), rqp
+        # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen).
+        settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER))
+        return ProxQPSolver(n + 1, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:
         c = self.config

@@ -78,7 +78,9 @@ class SolverSettings:
 
     eps_abs: float = 1e-5
     eps_rel: float = 0.0
-    max_iter: int = 50  # outer (proximal) iterations
+    # Outer (proximal) iterations. ProxQP does not detect our infeasible QPs: they run to the cap, 4-10 inner
+    # iterations an outer one, 20-130 ms at N = 5 with three obstacles at 50; the solved ones took at most 16.
+    max_iter: int = 20
     max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
     feasibility_tol: float = 1e-4
     # Also stop on the duality gap (to eps_abs): ProxQP's residuals do not test complementarity, so without it a
