@@ -15,7 +15,7 @@ from fasm.robot import ur5
 from fasm.scenario import ObstacleSettings
 from fasm.sim.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
                             run_sweep)
-from fasm.sim.sweep_report import band_of, summarise, wilson_interval
+from fasm.sim.sweep_report import band_of, summarise, timing_table, wilson_interval
 
 SMALL = """
 name = "small"
@@ -206,6 +206,14 @@ def test_report_arithmetic():
     assert s["recommended"]["controller"] == "f"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.05-0.10"] == "lower"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.10-0.15"] == "no runs"
+
+
+def test_the_timing_table_counts_the_runs_whose_p99_misses_the_period():
+    rows = [{"run": i, "controller": "f", "n_obstacles": n} for i, n in enumerate((1, 1, 3, 3, 3))]
+    timings = [{"run": i, "controller": "f", "step_p99_ms": p} for i, p in enumerate((1.0, 3.0, 10.0, 50.0, 90.0))]
+    lines = timing_table(rows, timings, ["f"])
+    assert "| controller | 1 obstacle | 3 obstacles |" in lines
+    assert "| f | 2.0 / 2.8 / 3.0; 0 of 2 over | 50.0 / 82.0 / 90.0; 2 of 3 over |" in lines
 
 
 def test_a_changed_controller_is_run_again_and_the_others_are_kept(small, first_run, tmp_path):

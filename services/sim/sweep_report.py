@@ -151,7 +151,34 @@ def _pct(rate: float | None) -> str:
     return "-" if rate is None else f"{100 * rate:.1f} %"
 
 
-def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict]) -> str:
+PAPER_PERIOD_MS = 40.0  # the paper's control period (ts = 0.04 s): a step longer than this misses it
+
+
+def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) -> list[str]:
+    """The step time by the number of obstacles, over every run: each run's p99 step [ms], its median, 90th
+    percentile and maximum over the runs, and how many runs' p99 is longer than the paper's control period."""
+    n_obs = {(str(r["run"]), r["controller"]): int(float(r["n_obstacles"])) for r in rows}
+    counts = sorted(set(n_obs.values()))
+    if not counts:
+        return []
+    lines = ["", f"Step time by the number of obstacles (every run; per run its p99 step [ms]): median / 90th percentile "
+             f"/ max over the runs, and the runs whose p99 is over {PAPER_PERIOD_MS:.0f} ms (the paper's period):", "",
+             "| controller | " + " | ".join(f"{k} obstacle{'s' if k > 1 else ''}" for k in counts) + " |",
+             "|---|" + "---|" * len(counts)]
+    for c in controllers:
+        cells = []
+        for k in counts:
+            p99 = np.array([_num(t["step_p99_ms"]) for t in timings
+                            if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k], dtype=float)
+            cells.append("-" if p99.size == 0 else
+                         f"{np.median(p99):.1f} / {np.percentile(p99, 90):.1f} / {p99.max():.1f}; "
+                         f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over")
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict],
+                     timings: list[dict] = ()) -> str:
     s, bands = summary["controllers"], summary["bands"]
     lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.", "",
              "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
@@ -171,6 +198,7 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, row
         cells = [f"{b['collisions']}/{b['runs']} {_pct(b['rate'])} [{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]" for b in v["bands"]]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += factor_tables(rows, list(s))
+    lines += timing_table(rows, list(timings), list(s))
     rec = summary.get("recommended")
     if rec:
         versus = ", ".join(f"{band}: {word}" for band, word in rec["versus_mpc_dc_by_band"].items())
@@ -192,7 +220,7 @@ def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings
                  command: str) -> dict:
     summary = summarise(rows, timings, controllers)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows))
+    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows, timings))
     write_figures(out, summary, rows, timings, controllers)
     return summary
 
