@@ -176,6 +176,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if summary else 1
 
 
+def cmd_sweep_diff(args: argparse.Namespace) -> int:
+    from fasm.sim.sweep_report import compare_sweeps
+
+    print(compare_sweeps(Path(args.a), Path(args.b)), end="")
+    return 0
+
+
 def cmd_escape(args: argparse.Namespace) -> int:
     from fasm.errors import ConfigError
     from fasm.sim.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
@@ -532,6 +539,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
     p.add_argument("--controller", metavar="LABEL", help="with --replay: the controller label (default the first)")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("sweep-diff", help="compare two sweep folders run for run (e.g. one sweep computed by two builds)",
+                       description="Read DIR_A and DIR_B (each written by `fasm sweep`) and print, per controller label "
+                       "in both: the runs whose collision verdict differs, how many runs' min h moved (by more than "
+                       "1 um and 1 mm) and the largest move, the escapable collisions, runs that reached the goal and "
+                       "runs that overshot the joint box in each, and each folder's step time by number of obstacles.")
+    p.add_argument("a", metavar="DIR_A")
+    p.add_argument("b", metavar="DIR_B")
+    p.set_defaults(func=cmd_sweep_diff)
 
     p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",
                        description="For each RUN of SWEEP (the row index of runs.csv), search for joint-velocity commands "

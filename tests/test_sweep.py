@@ -216,6 +216,28 @@ def test_the_timing_table_counts_the_runs_whose_p99_misses_the_period():
     assert "| f | 2.0 / 2.8 / 3.0; 0 of 2 over | 50.0 / 82.0 / 90.0; 2 of 3 over |" in lines
 
 
+def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "timing.csv").write_bytes((first_run / "timing.csv").read_bytes())
+    rows = (first_run / "runs.csv").read_text().splitlines()
+    columns = rows[0].split(",")
+    edited = []
+    for line in rows[1:]:  # run 1 of fasm-N1: a collision verdict flipped and min h moved by 2 mm
+        r = dict(zip(columns, line.split(",")))
+        if r["run"] == "1" and r["controller"] == "fasm-N1":
+            r["collided"] = str(int(r["collided"] in ("0", "False")))
+            r["min_h_m"] = repr(float(r["min_h_m"]) + 0.002)
+        edited.append(",".join(r[c] for c in columns))
+    (other / "runs.csv").write_text("\n".join([rows[0]] + edited) + "\n")
+    assert main(["sweep-diff", str(first_run), str(other)]) == 0
+    printed = capsys.readouterr().out
+    assert "| fasm-N1 | 3 | 1 (runs 1) | 1 / 1 | 2.00 |" in printed
+    assert "| dc | 3 | 0 | 0 / 0 | 0.00 |" in printed
+    assert main(["sweep-diff", str(first_run), str(tmp_path / "missing")]) != 0
+    assert "missing/runs.csv not found: give two folders written by `fasm sweep`" in capsys.readouterr().err
+
+
 def test_a_changed_controller_is_run_again_and_the_others_are_kept(small, first_run, tmp_path):
     import shutil
 

@@ -282,3 +282,40 @@ def _save(fig, path: Path, plt) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def compare_sweeps(a: Path, b: Path) -> str:
+    """Two sweep folders run for run (the same sweep computed by two builds, say): per controller label in both,
+    the collision verdicts that differ, how far min h moved, the goal and joint-box counts, and both timing tables."""
+    from fasm.errors import ConfigError
+    from fasm.sim.sweep import read_csv
+
+    tables = {}
+    for folder in (a, b):
+        for name in ("runs.csv", "timing.csv"):
+            if not (folder / name).is_file():
+                raise ConfigError(f"{folder / name} not found: give two folders written by `fasm sweep`")
+        tables[folder] = (read_csv(folder / "runs.csv"), read_csv(folder / "timing.csv"))
+    (rows_a, timing_a), (rows_b, timing_b) = tables[a], tables[b]
+    by_a = {(str(r["run"]), r["controller"]): r for r in rows_a}
+    by_b = {(str(r["run"]), r["controller"]): r for r in rows_b}
+    labels = [c for c in dict.fromkeys(r["controller"] for r in rows_a) if any(k[1] == c for k in by_b)]
+    if not labels:
+        raise ConfigError(f"{a} and {b} share no controller label: nothing to compare")
+    lines = [f"Sweep folders compared run for run: A = {a}, B = {b}.", "",
+             "| controller | runs in both | verdicts that differ | min h moved > 1 um / > 1 mm | largest move [mm] | "
+             "escapable collisions A / B | reached goal A / B | joint box overshot A / B |",
+             "|---|---|---|---|---|---|---|---|"]
+    for c in labels:
+        keys = sorted((k for k in by_a if k[1] == c and k in by_b), key=lambda k: int(k[0]))
+        flips = [k[0] for k in keys if _flag(by_a[k]["collided"]) != _flag(by_b[k]["collided"])]
+        moved = np.array([abs(float(by_a[k]["min_h_m"]) - float(by_b[k]["min_h_m"])) for k in keys])
+        esc = lambda by: sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys)
+        goal = lambda by: sum(_num(by[k]["time_to_goal_s"]) is not None for k in keys)
+        box = lambda by: sum(_flag(by[k]["joint_limits_violated"]) for k in keys)
+        lines.append(f"| {c} | {len(keys)} | {len(flips)}{' (runs ' + ', '.join(flips) + ')' if flips else ''} | "
+                     f"{int((moved > 1e-6).sum())} / {int((moved > 1e-3).sum())} | {1e3 * moved.max():.2f} | "
+                     f"{esc(by_a)} / {esc(by_b)} | {goal(by_a)} / {goal(by_b)} | {box(by_a)} / {box(by_b)} |")
+    for name, rows, timings in (("A", rows_a, timing_a), ("B", rows_b, timing_b)):
+        lines += ["", f"{name}:"] + timing_table(rows, timings, labels)
+    return "\n".join(lines) + "\n"
