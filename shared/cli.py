@@ -545,8 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "in both: the runs whose collision verdict differs, how many runs' min h moved (by more than "
                        "1 um and 1 mm) and the largest move, the escapable collisions, runs that reached the goal and "
                        "runs that overshot the joint box in each, and each folder's step time by number of obstacles.")
-    p.add_argument("a", metavar="DIR_A")
-    p.add_argument("b", metavar="DIR_B")
+    p.add_argument("a", metavar="DIR_A", help="the baseline folder (e.g. out/sweep-slow at an older commit)")
+    p.add_argument("b", metavar="DIR_B", help="the folder to compare with it (e.g. the same sweep from this build)")
     p.set_defaults(func=cmd_sweep_diff)
 
     p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",

@@ -159,6 +159,20 @@ def test_max_violation_measures_rows_and_box():
     assert qp.max_violation(np.array([-1.5, 0.0, 0.0])) == pytest.approx(0.5)
 
 
+def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_solution(rng):
+    """With the reset after every solve (threshold 0) each solve starts from the previous solution with mu reset;
+    with the duality gap checked it lands on the projection to 1e-6 (on the residuals alone it stopped up to
+    ~1e-5 short), and the restarts keep the solver usable solve after solve."""
+    n = 4
+    solver = ProxQPSolver(n, 1, SolverSettings(eps_abs=1e-9, check_duality_gap=True, reset_after_inner_iterations=0))
+    for _ in range(10):
+        a, c = rng.normal(size=n), rng.normal(size=n)
+        b = float(a @ c) + rng.uniform(0.5, 2.0)
+        sol = solver.solve(distance_qp(c, a[None, :], np.array([b]), np.array([INF]), np.full(n, -INF), np.full(n, INF)))
+        assert sol.found and sol.iterations > 0
+        np.testing.assert_allclose(sol.z, c + (b - a @ c) * a / (a @ a), atol=1e-6)
+
+
 def test_a_hard_stretch_does_not_slow_every_later_solve():
     """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
     previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -214,22 +215,28 @@ def test_the_timing_table_counts_the_runs_whose_p99_misses_the_period():
     lines = timing_table(rows, timings, ["f"])
     assert "| controller | 1 obstacle | 3 obstacles |" in lines
     assert "| f | 2.0 / 2.8 / 3.0; 0 of 2 over | 50.0 / 82.0 / 90.0; 2 of 3 over |" in lines
+    # A run without a timing, and a controller without runs, give no numbers rather than NaN.
+    timings[0]["step_p99_ms"] = ""
+    lines = timing_table(rows + [{"run": 0, "controller": "g", "n_obstacles": 1}], timings, ["f", "g"])
+    assert "| f | 3.0 / 3.0 / 3.0; 0 of 1 over | 50.0 / 82.0 / 90.0; 2 of 3 over |" in lines
+    assert "| g | - | - |" in lines
 
 
 def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys):
     other = tmp_path / "other"
     other.mkdir()
     (other / "timing.csv").write_bytes((first_run / "timing.csv").read_bytes())
-    rows = (first_run / "runs.csv").read_text().splitlines()
-    columns = rows[0].split(",")
-    edited = []
-    for line in rows[1:]:  # run 1 of fasm-N1: a collision verdict flipped and min h moved by 2 mm
-        r = dict(zip(columns, line.split(",")))
+    with open(first_run / "runs.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        columns, rows = reader.fieldnames, list(reader)
+    for r in rows:  # run 1 of fasm-N1: a collision verdict flipped and min h moved by 2 mm
         if r["run"] == "1" and r["controller"] == "fasm-N1":
             r["collided"] = str(int(r["collided"] in ("0", "False")))
             r["min_h_m"] = repr(float(r["min_h_m"]) + 0.002)
-        edited.append(",".join(r[c] for c in columns))
-    (other / "runs.csv").write_text("\n".join([rows[0]] + edited) + "\n")
+    with open(other / "runs.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
     assert main(["sweep-diff", str(first_run), str(other)]) == 0
     printed = capsys.readouterr().out
     assert "| fasm-N1 | 3 | 1 (runs 1) | 1 / 1 | 2.00 |" in printed

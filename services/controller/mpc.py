@@ -332,7 +332,8 @@ class FasmController:
         l_box = np.zeros(n + 1)
         u_box = np.full(n + 1, 1e3)
         rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
-        # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen).
+        # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen, ProxQP's
+        # info.iter_ext), so it keeps the old cap of 50 outer iterations.
         settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER))
         return ProxQPSolver(n + 1, lay.m, settings), rqp
 

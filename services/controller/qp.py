@@ -1,4 +1,5 @@
-"""The boundary to the QP solver: a validated dense problem, a solution record, and a warm-started ProxQP adapter.
+"""The boundary to the QP solver: a validated dense problem, a solution record, and a ProxQP adapter that starts
+each solve from the previous solution.
 
     minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
 
@@ -78,24 +79,27 @@ class SolverSettings:
 
     eps_abs: float = 1e-5
     eps_rel: float = 0.0
-    # Outer (proximal) iterations. ProxQP does not detect our infeasible QPs: they run to the cap, 4-10 inner
-    # iterations an outer one, 20-130 ms at N = 5 with three obstacles at 50; the solved ones took at most 16.
+    # Outer (proximal) iterations (ProxQP's info.iter_ext; 50 before 9bbb0b1). ProxQP does not detect our
+    # infeasible QPs: they run to the cap, 4-10 inner iterations an outer one, 20-130 ms at N = 5 with three
+    # obstacles at 50 outer; the solved ones took at most 16 outer.
     max_iter: int = 20
     max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
     feasibility_tol: float = 1e-4
     # Also stop on the duality gap (to eps_abs): ProxQP's residuals do not test complementarity, so without it a
     # solve can stop up to ~1e-5 inside an active bound. Off for control, where that is far below what matters.
     check_duality_gap: bool = False
-    # A solve that took more iterations than this starts the next one with ProxQP's proximal parameters reset
-    # (COLD_START_WITH_PREVIOUS_RESULT) instead of a plain warm start, which also keeps the previous mu: once hard
-    # steps have driven mu_in to its floor (1e-8), every later solve of a changed active set took 100-400
-    # iterations, steps of 50-300 ms with two or three obstacles at N = 5 (docs/BENCHMARKS.md, "Warm start").
-    # Always resetting costs the easy steps: near the goal it stops the tracking short (tests/test_paper.py).
-    reset_after_iterations: int = 20
+    # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
+    # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
+    # plain warm start, which also keeps the previous mu: once hard steps have driven mu_in to its floor (1e-8),
+    # every later solve of a changed active set took 100-400 inner iterations, steps of 50-300 ms with two or three
+    # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
+    # goal it stops the tracking short (tests/test_paper.py).
+    reset_after_inner_iterations: int = 20
 
 
 class ProxQPSolver:
-    """One dense ProxQP problem of fixed size, warm-started from the previous solution at every solve."""
+    """One dense ProxQP problem of fixed size, started from the previous solution at every solve: warm, or with the
+    proximal parameters reset after a hard solve (SolverSettings.reset_after_inner_iterations)."""
 
     def __init__(self, n: int, m: int, settings: SolverSettings = SolverSettings()) -> None:
         from proxsuite import proxqp
@@ -131,7 +135,7 @@ class ProxQPSolver:
         self._qp.solve()
         results = self._qp.results
         guess = self._proxqp.InitialGuess
-        hard = results.info.iter > self.settings.reset_after_iterations
+        hard = results.info.iter > self.settings.reset_after_inner_iterations
         self._qp.settings.initial_guess = guess.COLD_START_WITH_PREVIOUS_RESULT if hard else guess.WARM_START_WITH_PREVIOUS_RESULT
         z = np.array(results.x, dtype=float)
         status = results.info.status

@@ -168,8 +168,8 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
     for c in controllers:
         cells = []
         for k in counts:
-            p99 = np.array([_num(t["step_p99_ms"]) for t in timings
-                            if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k], dtype=float)
+            p99 = np.array([v for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k
+                            and (v := _num(t["step_p99_ms"])) is not None], dtype=float)
             cells.append("-" if p99.size == 0 else
                          f"{np.median(p99):.1f} / {np.percentile(p99, 90):.1f} / {p99.max():.1f}; "
                          f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over")
@@ -178,7 +178,7 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
 
 
 def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict],
-                     timings: list[dict] = ()) -> str:
+                     timings: list[dict] | None = None) -> str:
     s, bands = summary["controllers"], summary["bands"]
     lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.", "",
              "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
@@ -198,7 +198,7 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, row
         cells = [f"{b['collisions']}/{b['runs']} {_pct(b['rate'])} [{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]" for b in v["bands"]]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += factor_tables(rows, list(s))
-    lines += timing_table(rows, list(timings), list(s))
+    lines += timing_table(rows, timings or [], list(s))
     rec = summary.get("recommended")
     if rec:
         versus = ", ".join(f"{band}: {word}" for band, word in rec["versus_mpc_dc_by_band"].items())
@@ -299,17 +299,25 @@ def compare_sweeps(a: Path, b: Path) -> str:
     (rows_a, timing_a), (rows_b, timing_b) = tables[a], tables[b]
     by_a = {(str(r["run"]), r["controller"]): r for r in rows_a}
     by_b = {(str(r["run"]), r["controller"]): r for r in rows_b}
-    labels = [c for c in dict.fromkeys(r["controller"] for r in rows_a) if any(k[1] == c for k in by_b)]
+    labels_a = list(dict.fromkeys(r["controller"] for r in rows_a))
+    labels_b = list(dict.fromkeys(r["controller"] for r in rows_b))
+    labels = [c for c in labels_a if any(k[1] == c and k in by_b for k in by_a)]
     if not labels:
-        raise ConfigError(f"{a} and {b} share no controller label: nothing to compare")
-    lines = [f"Sweep folders compared run for run: A = {a}, B = {b}.", "",
+        raise ConfigError(f"{a} and {b} share no run of any controller label: nothing to compare")
+    lines = [f"Sweep folders compared run for run: A = {a}, B = {b}."]
+    only = [f"only in {name}: {', '.join(c for c in mine if c not in labels)}"
+            for name, mine in (("A", labels_a), ("B", labels_b)) if any(c not in labels for c in mine)]
+    if only:
+        lines.append("Controller labels without a run in both, left out: " + "; ".join(only) + ".")
+    lines += ["",
              "| controller | runs in both | verdicts that differ | min h moved > 1 um / > 1 mm | largest move [mm] | "
              "escapable collisions A / B | reached goal A / B | joint box overshot A / B |",
              "|---|---|---|---|---|---|---|---|"]
     for c in labels:
         keys = sorted((k for k in by_a if k[1] == c and k in by_b), key=lambda k: int(k[0]))
         flips = [k[0] for k in keys if _flag(by_a[k]["collided"]) != _flag(by_b[k]["collided"])]
-        moved = np.array([abs(float(by_a[k]["min_h_m"]) - float(by_b[k]["min_h_m"])) for k in keys])
+        moved = np.array([abs(ha - hb) for k in keys if (ha := _num(by_a[k]["min_h_m"])) is not None
+                          and (hb := _num(by_b[k]["min_h_m"])) is not None] or [0.0])
         esc = lambda by: sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys)
         goal = lambda by: sum(_num(by[k]["time_to_goal_s"]) is not None for k in keys)
         box = lambda by: sum(_flag(by[k]["joint_limits_violated"]) for k in keys)
