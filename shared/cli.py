@@ -179,7 +179,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def cmd_sweep_diff(args: argparse.Namespace) -> int:
     from fasm.sim.sweep_report import compare_sweeps
 
-    print(compare_sweeps(Path(args.a), Path(args.b)), end="")
+    text, differing = compare_sweeps(Path(args.a), Path(args.b))
+    print(text, end="")
+    if args.fail_on_diff and differing:
+        print(f"fasm sweep-diff: {differing} collision verdicts differ between {args.a} and {args.b}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -547,6 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "runs that overshot the joint box in each, and each folder's step time by number of obstacles.")
     p.add_argument("a", metavar="DIR_A", help="the baseline folder (e.g. out/sweep-slow at an older commit)")
     p.add_argument("b", metavar="DIR_B", help="the folder to compare with it (e.g. the same sweep from this build)")
+    p.add_argument("--fail-on-diff", action="store_true",
+                   help="exit with status 1 when any collision verdict differs (to gate a change on a sweep)")
     p.set_defaults(func=cmd_sweep_diff)
 
     p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",

@@ -241,6 +241,10 @@ def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys
     printed = capsys.readouterr().out
     assert "| fasm-N1 | 3 | 1 (runs 1) | 1 / 1 | 2.00 |" in printed
     assert "| dc | 3 | 0 | 0 / 0 | 0.00 |" in printed
+    assert main(["sweep-diff", str(first_run), str(other), "--fail-on-diff"]) == 1
+    assert "1 collision verdicts differ" in capsys.readouterr().err
+    assert main(["sweep-diff", str(first_run), str(first_run), "--fail-on-diff"]) == 0
+    capsys.readouterr()
     assert main(["sweep-diff", str(first_run), str(tmp_path / "missing")]) != 0
     assert "missing/runs.csv not found: give two folders written by `fasm sweep`" in capsys.readouterr().err
 

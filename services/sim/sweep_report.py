@@ -284,9 +284,10 @@ def _save(fig, path: Path, plt) -> Path:
     return path
 
 
-def compare_sweeps(a: Path, b: Path) -> str:
+def compare_sweeps(a: Path, b: Path) -> tuple[str, int]:
     """Two sweep folders run for run (the same sweep computed by two builds, say): per controller label in both,
-    the collision verdicts that differ, how far min h moved, the goal and joint-box counts, and both timing tables."""
+    the collision verdicts that differ, how far min h moved, the goal and joint-box counts, and both timing tables.
+    Returns the text and the number of (run, controller) pairs whose collision verdict differs."""
     from fasm.errors import ConfigError
     from fasm.sim.sweep import read_csv
 
@@ -313,9 +314,11 @@ def compare_sweeps(a: Path, b: Path) -> str:
              "| controller | runs in both | verdicts that differ | min h moved > 1 um / > 1 mm | largest move [mm] | "
              "escapable collisions A / B | reached goal A / B | joint box overshot A / B |",
              "|---|---|---|---|---|---|---|---|"]
+    differing = 0
     for c in labels:
         keys = sorted((k for k in by_a if k[1] == c and k in by_b), key=lambda k: int(k[0]))
         flips = [k[0] for k in keys if _flag(by_a[k]["collided"]) != _flag(by_b[k]["collided"])]
+        differing += len(flips)
         moved = np.array([abs(ha - hb) for k in keys if (ha := _num(by_a[k]["min_h_m"])) is not None
                           and (hb := _num(by_b[k]["min_h_m"])) is not None] or [0.0])
         esc = lambda by: sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys)
@@ -326,4 +329,4 @@ def compare_sweeps(a: Path, b: Path) -> str:
                      f"{esc(by_a)} / {esc(by_b)} | {goal(by_a)} / {goal(by_b)} | {box(by_a)} / {box(by_b)} |")
     for name, rows, timings in (("A", rows_a, timing_a), ("B", rows_b, timing_b)):
         lines += ["", f"{name}:"] + timing_table(rows, timings, labels)
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n", differing
