@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from fasm.controller.mpc import FasmController, MPCConfig, Reference
+from fasm.controller.qp import ProxQPSolver
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
@@ -64,6 +65,38 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     assert np.max(np.abs(rescue.u_rad_s)) <= base.u_max_rad_s + 1e-9
     away = (kin.J_points[4] @ rescue.u_rad_s) @ (kin.points_W[4] - centre)
     assert away > 0  # the wrist moves away from the obstacle
+
+
+def test_after_a_failed_step_the_fallback_goes_first(robot, exp1_scenario, start_q, reference):
+    """An infeasible QP runs to ProxQP's iteration cap; while the fallback's slack says the barrier rows cannot all
+    be met, the step's own QP is not tried again. Once they can, it is, and the fallback is not."""
+    kin = robot.kinematics(start_q)
+    normal = np.array([0.0, 0.0, 1.0])
+    fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
+    far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
+    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
+    controller = FasmController(cfg, robot)
+    calls = {"main": 0, "fallback": 0}
+
+    def counted(name, solve):
+        def wrapper(qp):
+            calls[name] += 1
+            return solve(qp)
+        return wrapper
+
+    controller.solver.solve = counted("main", controller.solver.solve)
+    first = controller.step(start_q, reference, [fast], 0.0)
+    assert first.diagnostics.qp_status == "LEAST_VIOLATION" and calls["main"] == 1
+    rescue_solver = controller._rescue[0]
+    rescue_solver.solve = counted("fallback", rescue_solver.solve)
+    second = controller.step(start_q, reference, [fast], 0.0)  # the same inputs again
+    assert second.diagnostics.qp_status == "LEAST_VIOLATION" and calls == {"main": 1, "fallback": 1}
+    assert not ProxQPSolver(controller.layout.n, controller.layout.m, cfg.solver).solve(controller._qp).found  # rightly skipped
+    assert np.max(np.abs(second.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
+    clear = controller.step(start_q, reference, [far], 0.08)  # feasible again: the fallback's slack is zero
+    assert clear.diagnostics.qp_status == "PROXQP_SOLVED" and calls == {"main": 2, "fallback": 2}
+    controller.step(start_q, reference, [far], 0.12)  # and from then on the step's QP alone
+    assert calls == {"main": 3, "fallback": 2}
 
 
 def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_scenario, start_q, reference):

@@ -296,9 +296,12 @@ class FasmController:
         # |u - u_prev| <= accel_step per step; inf without an acceleration limit (the kernels' "no bound")
         self._accel_step = INF if config.accel_limit_rad_s2 is None else config.accel_limit_rad_s2 * config.ts_s
         self._rescue: tuple[ProxQPSolver, DenseQP] | None = None  # the least-violation fallback, made when first needed
+        self._rescue_slack = 0.0  # the slack of the fallback's last solution
+        self._failed_last = False  # the last step's QP had no solution
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
+        self._failed_last = False
         self.u_prev = np.zeros(N_JOINTS) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
 
     def _least_violation(self, qp: DenseQP) -> QPSolution | None:
@@ -317,7 +320,27 @@ class FasmController:
         rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
         if not rescue.found:
             return None
+        self._rescue_slack = float(rescue.z[n])
         return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION")
+
+    def _solve(self, qp: DenseQP) -> QPSolution:
+        """The step's QP, and with the least-violation fallback, its QP when that fails. After a failed step the
+        fallback goes first: ProxQP does not detect an infeasible QP, which runs to the iteration cap (most of a
+        slow step: docs/BENCHMARKS.md, "Several obstacles"), and the step after a failed one is most often
+        infeasible too. The fallback's slack tells: within the feasibility tolerance every barrier row can be met,
+        and the step's own QP is solved after all; above it, that QP has no solution and is not tried."""
+        if self.config.fallback != "least-violation":
+            return self.solver.solve(qp)
+        rescue = None
+        if self._failed_last:
+            rescue = self._least_violation(qp)
+            if rescue is not None and self._rescue_slack > self.config.solver.feasibility_tol:
+                return rescue
+        solution = self.solver.solve(qp)
+        if not solution.found:
+            solution = rescue or self._least_violation(qp) or solution
+        self._failed_last = not solution.found or solution.status == "LEAST_VIOLATION"
+        return solution
 
     def _rescue_parts(self) -> tuple[ProxQPSolver, DenseQP]:
         """The least-violation QP's solver and arrays, made at the first failed step and kept: the variables and one
@@ -413,9 +436,7 @@ class FasmController:
         if c.wait_for_obstacles and len(obstacles) < lay.max_obstacles:
             solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, INF)
         else:
-            solution = self.solver.solve(qp)
-            if not solution.found and c.fallback == "least-violation":
-                solution = self._least_violation(qp) or solution
+            solution = self._solve(qp)
         if solution.found:
             # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
             # acceleration limit and the joint box.
