@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import time
 
 import numpy as np
 import pytest
 
+from fasm.controller.mpc import FasmController
 from fasm.controller.qp import DenseQP, ProxQPSolver, SolverSettings
 from fasm.errors import SolverError
 
@@ -188,3 +191,31 @@ def test_a_hard_stretch_does_not_slow_every_later_solve():
     trace = simulate(scenario, robot, controller_factory=choice.factory())
     assert len(scenario.obstacles) == 3 and not trace.collided
     assert trace.iterations.max() < 60
+
+
+def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
+    """slow-remedies run 368 (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
+    solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
+    FasmController._solve), and the least-violation QP, rescaled at every solve, solves every one of them; with the
+    scaling of its first solve its warm starts stalled in 15 of them, and each then cost a failed QP as well."""
+    from fasm.robot import ur5
+    from fasm.sim.experiment import simulate
+    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
+
+    failed = collections.Counter()
+    solve = ProxQPSolver.solve
+
+    def counted(self, qp):
+        sol = solve(self, qp)
+        failed[self.n] += not sol.found
+        return sol
+
+    monkeypatch.setattr(ProxQPSolver, "solve", counted)
+    spec = load_sweep("slow-remedies")
+    robot = ur5()
+    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
+    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), 368), choice)
+    trace = simulate(scenario, robot, controller_factory=choice.factory())
+    n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
+    assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
+    assert failed[n_main] == 1 and failed[n_main + 1] == 0  # the fallback's QP has one variable more: the slack
