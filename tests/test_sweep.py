@@ -103,6 +103,8 @@ def test_the_command_writes_table_summary_and_figures(small, tmp_path, capsys):
     assert main(["sweep", str(small), "--runs", "2", "--workers", "1", "--out", str(out)]) == 0
     for name in ("runs.csv", "timing.csv", "summary.md", "summary.json", "collision_rate.png", "distributions.png"):
         assert (out / name).stat().st_size > 0, name
+    steal = [t["cpu_steal_percent"] for t in read_csv(out / "timing.csv")]
+    assert len(steal) == len(read_csv(out / "runs.csv")) and all(v == "" or 0.0 <= float(v) <= 100.0 for v in steal)
     printed = capsys.readouterr().out
     assert "Recommended FASM configuration" in printed and "| dc |" in printed
     summary = json.loads((out / "summary.json").read_text())
@@ -220,6 +222,15 @@ def test_the_timing_table_counts_the_runs_whose_p99_misses_the_period():
     lines = timing_table(rows + [{"run": 0, "controller": "g", "n_obstacles": 1}], timings, ["f", "g"])
     assert "| f | 3.0 / 3.0 / 3.0; 0 of 1 over | 50.0 / 82.0 / 90.0; 2 of 3 over |" in lines
     assert "| g | - | - |" in lines
+    assert not any("hypervisor" in line for line in lines)  # folders of older builds have no steal column
+
+
+def test_the_timing_table_says_which_runs_the_machine_slowed():
+    rows = [{"run": i, "controller": "f", "n_obstacles": 1} for i in range(4)]
+    timings = [{"run": i, "controller": "f", "step_p99_ms": 1.0, "cpu_steal_percent": v}
+               for i, v in enumerate((0.5, 1.5, 12.0, ""))]
+    line = timing_table(rows, timings, ["f"])[-1]
+    assert "median 1.5 %, max 12.0 %, 1 of 3 runs over 5 %" in line
 
 
 def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys):

@@ -30,6 +30,7 @@ import numpy as np
 
 from fasm.controller.mpc import CONTROLLER_KINDS
 from fasm.errors import ConfigError
+from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
 from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml
 from fasm.sim.experiment import compute_metrics, simulate, with_overrides
@@ -39,7 +40,10 @@ TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_ga
                  "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
                  "escapable", "starts_inside_margin", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
                  "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
-TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "wall_s")
+# cpu_steal_percent: the machine's CPU time taken by the hypervisor during the run (all cores; empty where unknown),
+# which marks the runs a shared machine slowed down.
+TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "wall_s",
+                  "cpu_steal_percent")
 
 
 @dataclass(frozen=True)
@@ -388,9 +392,11 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
     decides: escapable, starts_inside_margin) and the timing row (measured)."""
     robot = robot or ur5()
     scenario = controller_scenario(run, choice)
+    ticks = cpu_ticks()
     t0 = time.perf_counter()
     trace = simulate(scenario, robot, controller_factory=choice.factory())
     wall = time.perf_counter() - t0
+    steal = steal_share(ticks)
     m = compute_metrics(scenario, trace, None)
     obstacles = scenario.obstacles
     row = {
@@ -408,7 +414,8 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
     }
     timing = {"run": run.index, "controller": choice.label, "solve_median_ms": m["solve_time_ms"]["median"],
               "solve_p99_ms": m["solve_time_ms"]["p99"], "step_median_ms": m["step_time_ms"]["median"],
-              "step_p99_ms": m["step_time_ms"]["p99"], "wall_s": wall}
+              "step_p99_ms": m["step_time_ms"]["p99"], "wall_s": wall,
+              "cpu_steal_percent": None if steal is None else round(100 * steal, 2)}
     return row, timing
 
 
@@ -522,7 +529,9 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     order = {c.label: k for k, c in enumerate(spec.controllers)}
     keep = sorted((r for r in done.values() if r["row"]["run"] in included and r["row"]["controller"] in order),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
-    rows, timings = [{**r["row"], **facts[r["row"]["run"]]} for r in keep], [r["timing"] for r in keep]
+    # A run resumed from the records of an older build may lack the timing columns added since (left empty).
+    rows = [{**r["row"], **facts[r["row"]["run"]]} for r in keep]
+    timings = [{**dict.fromkeys(TIMING_COLUMNS), **r["timing"]} for r in keep]
     write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
     write_csv(out / "timing.csv", timings, TIMING_COLUMNS)
     return SweepOutcome(rows, timings, ran, len(rows) == total, time.perf_counter() - t0)

@@ -152,6 +152,7 @@ def _pct(rate: float | None) -> str:
 
 
 PAPER_PERIOD_MS = 40.0  # the paper's control period (ts = 0.04 s): a step longer than this misses it
+STEAL_MARK_PERCENT = 5.0  # a run that lost more of the machine's CPU time than this to the hypervisor is flagged
 
 
 def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) -> list[str]:
@@ -174,6 +175,12 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
                          f"{np.median(p99):.1f} / {np.percentile(p99, 90):.1f} / {p99.max():.1f}; "
                          f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over")
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    steal = np.array([v for t in timings if (v := _num(t.get("cpu_steal_percent"))) is not None], dtype=float)
+    if steal.size:
+        lines += ["", f"CPU time taken by the hypervisor during a run (column cpu_steal_percent of timing.csv): median "
+                  f"{np.median(steal):.1f} %, max {steal.max():.1f} %, {int((steal > STEAL_MARK_PERCENT).sum())} of "
+                  f"{steal.size} runs over {STEAL_MARK_PERCENT:.0f} % (their times say more about the machine than about "
+                  f"the controller)."]
     return lines
 
 
