@@ -319,8 +319,10 @@ class FasmController:
         rqp.u_box[:n] = qp.u_box
         rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
         if not rescue.found:
-            # A warm start from the last fallback's solution sometimes stalls at the cap; the solver has restarted
-            # (a failed solve does not seed the next one) and a cold solve of this QP most often succeeds.
+            # Its rows change much between the steps that need it, and a warm start with the scaling of an earlier
+            # step sometimes stalls at the cap. The solver has restarted (a failed solve does not seed the next
+            # one): solved again, cold and rescaled for these rows, it most often converges (docs/BENCHMARKS.md,
+            # "Several obstacles"; rescaling at every solve instead made the common, warm solve slower).
             rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
         if not rescue.found:
             return None
@@ -360,11 +362,8 @@ class FasmController:
         u_box = np.full(n + 1, 1e3)
         rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
         # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen, ProxQP's
-        # info.iter_ext), so it keeps the old cap of 50 outer iterations. Its rows change much between the steps
-        # that need it, and with the scaling of the first one its warm starts stalled at the cap: it is rescaled
-        # at every solve (docs/BENCHMARKS.md, "Several obstacles").
-        settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER),
-                                       update_preconditioner=True)
+        # info.iter_ext), so it keeps the old cap of 50 outer iterations.
+        settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER))
         return ProxQPSolver(n + 1, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:
