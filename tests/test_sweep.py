@@ -229,8 +229,11 @@ def test_the_timing_table_says_which_runs_the_machine_slowed():
     rows = [{"run": i, "controller": "f", "n_obstacles": 1} for i in range(4)]
     timings = [{"run": i, "controller": "f", "step_p99_ms": 1.0, "cpu_steal_percent": v}
                for i, v in enumerate((0.5, 1.5, 12.0, ""))]
-    line = timing_table(rows, timings, ["f"])[-1]
-    assert "median 1.5 %, max 12.0 %, 1 of 3 runs over 5 %" in line
+    lines = timing_table(rows, timings, ["f"])
+    assert "median 1.5 %, max 12.0 %, 1 of 3 runs over 5 %" in lines[-1]
+    assert "| f | 1.0 / 1.0 / 1.0; 0 of 4 over |" in lines  # no step_max_ms column: no longest step
+    timings[2]["step_max_ms"] = 61.25
+    assert "| f | 1.0 / 1.0 / 1.0; 0 of 4 over; longest step 61.2 |" in timing_table(rows, timings, ["f"])
 
 
 def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys):

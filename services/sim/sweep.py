@@ -42,8 +42,8 @@ TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_ga
                  "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
 # cpu_steal_percent: the machine's CPU time taken by the hypervisor during the run (all cores; empty where unknown),
 # which marks the runs a shared machine slowed down.
-TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "wall_s",
-                  "cpu_steal_percent")
+TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "step_max_ms",
+                  "wall_s", "cpu_steal_percent")
 
 
 @dataclass(frozen=True)
@@ -414,7 +414,7 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
     }
     timing = {"run": run.index, "controller": choice.label, "solve_median_ms": m["solve_time_ms"]["median"],
               "solve_p99_ms": m["solve_time_ms"]["p99"], "step_median_ms": m["step_time_ms"]["median"],
-              "step_p99_ms": m["step_time_ms"]["p99"], "wall_s": wall,
+              "step_p99_ms": m["step_time_ms"]["p99"], "step_max_ms": m["step_time_ms"]["max"], "wall_s": wall,
               "cpu_steal_percent": None if steal is None else round(100 * steal, 2)}
     return row, timing
 

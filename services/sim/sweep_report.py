@@ -157,13 +157,15 @@ STEAL_MARK_PERCENT = 5.0  # a run that lost more of the machine's CPU time than 
 
 def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) -> list[str]:
     """The step time by the number of obstacles, over every run: each run's p99 step [ms], its median, 90th
-    percentile and maximum over the runs, and how many runs' p99 is longer than the paper's control period."""
+    percentile and maximum over the runs, how many runs' p99 is longer than the paper's control period, and the
+    longest single step (where timing.csv has it: sweeps before the column say nothing)."""
     n_obs = {(str(r["run"]), r["controller"]): int(float(r["n_obstacles"])) for r in rows}
     counts = sorted(set(n_obs.values()))
     if not counts:
         return []
     lines = ["", f"Step time by the number of obstacles (every run; per run its p99 step [ms]): median / 90th percentile "
-             f"/ max over the runs, and the runs whose p99 is over {PAPER_PERIOD_MS:.0f} ms (the paper's period):", "",
+             f"/ max over the runs, the runs whose p99 is over {PAPER_PERIOD_MS:.0f} ms (the paper's period), and the "
+             f"longest single step of them all:", "",
              "| controller | " + " | ".join(f"{k} obstacle{'s' if k > 1 else ''}" for k in counts) + " |",
              "|---|" + "---|" * len(counts)]
     for c in controllers:
@@ -171,9 +173,12 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
         for k in counts:
             p99 = np.array([v for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k
                             and (v := _num(t["step_p99_ms"])) is not None], dtype=float)
+            worst = [v for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k
+                     and (v := _num(t.get("step_max_ms"))) is not None]
             cells.append("-" if p99.size == 0 else
                          f"{np.median(p99):.1f} / {np.percentile(p99, 90):.1f} / {p99.max():.1f}; "
-                         f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over")
+                         f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over"
+                         + (f"; longest step {max(worst):.1f}" if worst else ""))
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     steal = np.array([v for t in timings if (v := _num(t.get("cpu_steal_percent"))) is not None], dtype=float)
     if steal.size:
