@@ -166,7 +166,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 130
     command = f"fasm sweep {args.sweep}" + (f" --runs {args.runs}" if args.runs is not None else "")
-    summary = write_report(out, spec.name, spec.seed, outcome.rows, outcome.timings, [c.label for c in spec.controllers], command)
+    summary = write_report(out, spec.name, spec.seed, outcome.rows, outcome.timings, [c.label for c in spec.controllers], command,
+                           computed=(outcome.ran, outcome.wall_s))
     report = (out / "summary.md").read_text()
     headline = report.split("\nBy ", 1)[0].rstrip()  # the rates; the factor tables and run lists stay in the file
     recommended = [line for line in report.splitlines() if line.startswith("Recommended")]

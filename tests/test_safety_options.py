@@ -77,11 +77,13 @@ def test_after_a_failed_step_the_fallback_goes_first(robot, exp1_scenario, start
     cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
     controller = FasmController(cfg, robot)
     calls = {"main": 0, "fallback": 0}
+    solved = []
 
     def counted(name, solve):
         def wrapper(qp):
             calls[name] += 1
-            return solve(qp)
+            solved.append(solve(qp))
+            return solved[-1]
         return wrapper
 
     controller.solver.solve = counted("main", controller.solver.solve)
@@ -93,8 +95,12 @@ def test_after_a_failed_step_the_fallback_goes_first(robot, exp1_scenario, start
     assert second.diagnostics.qp_status == "LEAST_VIOLATION" and calls == {"main": 1, "fallback": 1}
     assert not ProxQPSolver(controller.layout.n, controller.layout.m, cfg.solver).solve(controller._qp).found  # rightly skipped
     assert np.max(np.abs(second.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
+    solved.clear()
     clear = controller.step(start_q, reference, [far], 0.08)  # feasible again: the fallback's slack is zero
     assert clear.diagnostics.qp_status == "PROXQP_SOLVED" and calls == {"main": 2, "fallback": 2}
+    # The step's diagnostics count both solves.
+    assert len(solved) == 2 and clear.diagnostics.iterations == sum(s.iterations for s in solved)
+    assert clear.diagnostics.solve_time_ms == pytest.approx(sum(s.solve_time_ms for s in solved))
     controller.step(start_q, reference, [far], 0.12)  # and from then on the step's QP alone
     assert calls == {"main": 3, "fallback": 2}
 

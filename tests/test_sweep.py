@@ -109,6 +109,8 @@ def test_the_command_writes_table_summary_and_figures(small, tmp_path, capsys):
     assert "Recommended FASM configuration" in printed and "| dc |" in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controllers"]["dc"]["runs"] == 2
+    assert summary["computed_runs"] == 4 and summary["computed_in_s"] > 0  # 2 runs x 2 controllers, none resumed
+    assert " 4 runs computed in " in (out / "summary.md").read_text().splitlines()[0]
     assert main(["sweep", str(small), "--replay", "1", "--controller", "dc", "--out", str(out)]) == 0
     replayed = json.loads((out / "replay-1-dc" / "metrics.json").read_text())
     row = [r for r in read_csv(out / "runs.csv") if r["run"] == "1" and r["controller"] == "dc"][0]
@@ -232,8 +234,11 @@ def test_the_timing_table_says_which_runs_the_machine_slowed():
     lines = timing_table(rows, timings, ["f"])
     assert "median 1.5 %, max 12.0 %, 1 of 3 runs over 5 %" in lines[-1]
     assert "| f | 1.0 / 1.0 / 1.0; 0 of 4 over |" in lines  # no step_max_ms column: no longest step
+    assert "longest" not in lines[1]
     timings[2]["step_max_ms"] = 61.25
-    assert "| f | 1.0 / 1.0 / 1.0; 0 of 4 over; longest step 61.2 |" in timing_table(rows, timings, ["f"])
+    lines = timing_table(rows, timings, ["f"])
+    assert "| f | 1.0 / 1.0 / 1.0; 0 of 4 over; longest step 61.2 |" in lines
+    assert "(of the 1 runs whose timing.csv row has it)" in lines[1]  # a folder resumed across builds
 
 
 def test_sweep_diff_compares_two_folders_run_for_run(first_run, tmp_path, capsys):

@@ -304,11 +304,11 @@ class FasmController:
         self._failed_last = False
         self.u_prev = np.zeros(N_JOINTS) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
 
-    def _least_violation(self, qp: DenseQP) -> QPSolution | None:
+    def _least_violation(self, qp: DenseQP, solves: list[QPSolution]) -> QPSolution | None:
         """The fallback QP: the same rows and bounds, every barrier row relaxed by one slack s >= 0, minimising
         SLACK_WEIGHT s^2 plus a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and
         the acceleration limit stay hard); its solution is the command that breaks the CBFSC least. None when it
-        fails too."""
+        fails too. Every solve made is appended to `solves`."""
         n = self.layout.n
         if self._rescue is None:
             self._rescue = self._rescue_parts()
@@ -317,13 +317,17 @@ class FasmController:
         rqp.C[:, :n] = qp.C
         rqp.l_box[:n] = qp.l_box
         rqp.u_box[:n] = qp.u_box
+        warm = solver.starts_warm
         rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
-        if not rescue.found:
+        solves.append(rescue)
+        if not rescue.found and warm:
             # Its rows change much between the steps that need it, and a warm start with the scaling of an earlier
             # step sometimes stalls at the cap. The solver has restarted (a failed solve does not seed the next
             # one): solved again, cold and rescaled for these rows, it most often converges (docs/BENCHMARKS.md,
-            # "Several obstacles"; rescaling at every solve instead made the common, warm solve slower).
+            # "Several obstacles"; rescaling at every solve instead made the common, warm solve slower). A cold
+            # solve that failed would fail again.
             rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
+            solves.append(rescue)
         if not rescue.found:
             return None
         self._rescue_slack = float(rescue.z[n])
@@ -334,19 +338,24 @@ class FasmController:
         fallback goes first: ProxQP does not detect an infeasible QP, which runs to the iteration cap (most of a
         slow step: docs/BENCHMARKS.md, "Several obstacles"), and the step after a failed one is most often
         infeasible too. The fallback's slack tells: within the feasibility tolerance every barrier row can be met,
-        and the step's own QP is solved after all; above it, that QP has no solution and is not tried."""
+        and the step's own QP is solved after all; above it, that QP has no solution and is not tried. The
+        solution returned carries the iterations and the time of every solve the step made."""
         if self.config.fallback != "least-violation":
             return self.solver.solve(qp)
-        rescue = None
-        if self._failed_last:
-            rescue = self._least_violation(qp)
+        solves: list[QPSolution] = []
+        rescue, tried = None, self._failed_last
+        if tried:
+            rescue = self._least_violation(qp, solves)
             if rescue is not None and self._rescue_slack > self.config.solver.feasibility_tol:
-                return rescue
+                return _with_totals(rescue, solves)
         solution = self.solver.solve(qp)
+        solves.append(solution)
         if not solution.found:
-            solution = rescue or self._least_violation(qp) or solution
+            if not tried:
+                rescue = self._least_violation(qp, solves)
+            solution = rescue or solution
         self._failed_last = not solution.found or solution.status == "LEAST_VIOLATION"
-        return solution
+        return _with_totals(solution, solves)
 
     def _rescue_parts(self) -> tuple[ProxQPSolver, DenseQP]:
         """The least-violation QP's solver and arrays, made at the first failed step and kept: the variables and one
@@ -470,6 +479,13 @@ class FasmController:
             n_obstacles=len(obstacles),
         )
         return ControlStep(u, diagnostics)
+
+
+def _with_totals(solution: QPSolution, solves: list[QPSolution]) -> QPSolution:
+    """`solution` with the iterations and the solve time of all of a step's solves, the failed ones included."""
+    if len(solves) == 1:
+        return solution
+    return solution._replace(iterations=sum(s.iterations for s in solves), solve_time_ms=sum(s.solve_time_ms for s in solves))
 
 
 def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:

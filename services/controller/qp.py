@@ -95,8 +95,6 @@ class SolverSettings:
     # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
     # goal it stops the tracking short (tests/test_paper.py).
     reset_after_inner_iterations: int = 20
-    # Rescale the problem at every solve, not only at the first (it costs more than the solve itself at N = 10).
-    update_preconditioner: bool = False
 
 
 class ProxQPSolver:
@@ -111,6 +109,12 @@ class ProxQPSolver:
         self.n, self.m = n, m
         self._qp = self._new_qp()
         self._initialised = False
+
+    @property
+    def starts_warm(self) -> bool:
+        """The next solve starts from the previous solution (False at first and after a failed solve: a cold start
+        that also computes the problem's scaling afresh)."""
+        return self._initialised
 
     def solve(self, qp: DenseQP) -> QPSolution:
         if (qp.n, qp.m) != (self.n, self.m):
@@ -129,8 +133,9 @@ class ProxQPSolver:
                 self._qp.init(H=qp.H, g=qp.g, A=None, b=None, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
                 self._initialised = True
             else:
+                # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
                 self._qp.update(H=qp.H, g=qp.g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box,
-                                update_preconditioner=self.settings.update_preconditioner)
+                                update_preconditioner=False)
         except ValueError as e:  # proxsuite's message for arrays of the wrong size
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()

@@ -163,9 +163,11 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
     counts = sorted(set(n_obs.values()))
     if not counts:
         return []
+    with_max = sum(_num(t.get("step_max_ms")) is not None for t in timings)
+    longest = ("" if not with_max else ", and the longest single step of them all" +
+               ("" if with_max == len(timings) else f" (of the {with_max} runs whose timing.csv row has it)"))
     lines = ["", f"Step time by the number of obstacles (every run; per run its p99 step [ms]): median / 90th percentile "
-             f"/ max over the runs, the runs whose p99 is over {PAPER_PERIOD_MS:.0f} ms (the paper's period), and the "
-             f"longest single step of them all:", "",
+             f"/ max over the runs, the runs whose p99 is over {PAPER_PERIOD_MS:.0f} ms (the paper's period){longest}:", "",
              "| controller | " + " | ".join(f"{k} obstacle{'s' if k > 1 else ''}" for k in counts) + " |",
              "|---|" + "---|" * len(counts)]
     for c in controllers:
@@ -229,10 +231,17 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, row
 
 
 def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings: list[dict], controllers: list[str],
-                 command: str) -> dict:
+                 command: str, computed: tuple[int, float] | None = None) -> dict:
+    """`computed`: how many runs this call computed and in how long [s] (the rest were resumed), kept with the tables."""
     summary = summarise(rows, timings, controllers)
+    if computed is not None:
+        summary["computed_runs"], summary["computed_in_s"] = computed[0], round(computed[1], 1)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows, timings))
+    markdown = summary_markdown(spec_name, seed, summary, command, rows, timings)
+    if computed is not None:
+        first, rest = markdown.split("\n", 1)
+        markdown = f"{first} {computed[0]} runs computed in {computed[1]:.0f} s, {len(rows) - computed[0]} resumed.\n{rest}"
+    (out / "summary.md").write_text(markdown)
     write_figures(out, summary, rows, timings, controllers)
     return summary
 
