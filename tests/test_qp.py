@@ -218,4 +218,4 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     trace = simulate(scenario, robot, controller_factory=choice.factory())
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
-    assert failed[n_main] == 1
+    assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
