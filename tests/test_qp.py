@@ -176,10 +176,8 @@ def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_soluti
         np.testing.assert_allclose(sol.z, c + (b - a @ c) * a / (a @ a), atol=1e-6)
 
 
-def test_a_hard_stretch_does_not_slow_every_later_solve():
-    """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
-    previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
-    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60."""
+def replay_slow_remedies(run: int):
+    """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options: (robot, scenario, trace)."""
     from fasm.robot import ur5
     from fasm.sim.experiment import simulate
     from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
@@ -187,8 +185,15 @@ def test_a_hard_stretch_does_not_slow_every_later_solve():
     spec = load_sweep("slow-remedies")
     robot = ur5()
     choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
-    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), 663), choice)
-    trace = simulate(scenario, robot, controller_factory=choice.factory())
+    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
+    return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
+
+
+def test_a_hard_stretch_does_not_slow_every_later_solve():
+    """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
+    previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
+    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60."""
+    _, scenario, trace = replay_slow_remedies(663)
     assert len(scenario.obstacles) == 3 and not trace.collided
     assert trace.iterations.max() < 60
 
@@ -198,10 +203,6 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
     FasmController._solve, and is solved again cold where its warm start stalls); before, it failed in 16 of them,
     each time after a stalled fallback, and cost up to 140 ms."""
-    from fasm.robot import ur5
-    from fasm.sim.experiment import simulate
-    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
-
     failed = collections.Counter()
     solve = ProxQPSolver.solve
 
@@ -211,11 +212,7 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
         return sol
 
     monkeypatch.setattr(ProxQPSolver, "solve", counted)
-    spec = load_sweep("slow-remedies")
-    robot = ur5()
-    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
-    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), 368), choice)
-    trace = simulate(scenario, robot, controller_factory=choice.factory())
+    robot, scenario, trace = replay_slow_remedies(368)
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16

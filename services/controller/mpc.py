@@ -296,7 +296,6 @@ class FasmController:
         # |u - u_prev| <= accel_step per step; inf without an acceleration limit (the kernels' "no bound")
         self._accel_step = INF if config.accel_limit_rad_s2 is None else config.accel_limit_rad_s2 * config.ts_s
         self._rescue: tuple[ProxQPSolver, DenseQP] | None = None  # the least-violation fallback, made when first needed
-        self._rescue_slack = 0.0  # the slack of the fallback's last solution
         self._failed_last = False  # the last step's QP had no solution
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
@@ -308,7 +307,8 @@ class FasmController:
         """The fallback QP: the same rows and bounds, every barrier row relaxed by one slack s >= 0, minimising
         SLACK_WEIGHT s^2 plus a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and
         the acceleration limit stay hard); its solution is the command that breaks the CBFSC least. None when it
-        fails too. Every solve made is appended to `solves`."""
+        fails too. Every solve made is appended to `solves`. The solution's max_violation is the slack (or the
+        fallback's own violation, if larger): how far the step's own rows are broken by it."""
         n = self.layout.n
         if self._rescue is None:
             self._rescue = self._rescue_parts()
@@ -317,8 +317,9 @@ class FasmController:
         rqp.C[:, :n] = qp.C
         rqp.l_box[:n] = qp.l_box
         rqp.u_box[:n] = qp.u_box
+        problem = rqp._replace(l=qp.l, u=qp.u)
         warm = solver.starts_warm
-        rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
+        rescue = solver.solve(problem)
         solves.append(rescue)
         if not rescue.found and warm:
             # Its rows change much between the steps that need it, and a warm start with the scaling of an earlier
@@ -326,12 +327,11 @@ class FasmController:
             # one): solved again, cold and rescaled for these rows, it most often converges (docs/BENCHMARKS.md,
             # "Several obstacles"; rescaling at every solve instead made the common, warm solve slower). A cold
             # solve that failed would fail again.
-            rescue = solver.solve(rqp._replace(l=qp.l, u=qp.u))
+            rescue = solver.solve(problem)
             solves.append(rescue)
         if not rescue.found:
             return None
-        self._rescue_slack = float(rescue.z[n])
-        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION")
+        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION", max_violation=max(float(rescue.z[n]), rescue.max_violation))
 
     def _solve(self, qp: DenseQP) -> QPSolution:
         """The step's QP, and with the least-violation fallback, its QP when that fails. After a failed step the
@@ -346,7 +346,7 @@ class FasmController:
         rescue, tried = None, self._failed_last
         if tried:
             rescue = self._least_violation(qp, solves)
-            if rescue is not None and self._rescue_slack > self.config.solver.feasibility_tol:
+            if rescue is not None and rescue.max_violation > self.config.solver.feasibility_tol:
                 return _with_totals(rescue, solves)
         solution = self.solver.solve(qp)
         solves.append(solution)

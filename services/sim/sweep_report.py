@@ -173,10 +173,9 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
     for c in controllers:
         cells = []
         for k in counts:
-            p99 = np.array([v for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k
-                            and (v := _num(t["step_p99_ms"])) is not None], dtype=float)
-            worst = [v for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k
-                     and (v := _num(t.get("step_max_ms"))) is not None]
+            runs = [t for t in timings if t["controller"] == c and n_obs.get((str(t["run"]), c)) == k]
+            p99 = np.array([v for t in runs if (v := _num(t["step_p99_ms"])) is not None], dtype=float)
+            worst = [v for t in runs if (v := _num(t.get("step_max_ms"))) is not None]
             cells.append("-" if p99.size == 0 else
                          f"{np.median(p99):.1f} / {np.percentile(p99, 90):.1f} / {p99.max():.1f}; "
                          f"{int((p99 > PAPER_PERIOD_MS).sum())} of {p99.size} over"
@@ -192,9 +191,10 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
 
 
 def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict],
-                     timings: list[dict] | None = None) -> str:
+                     timings: list[dict] | None = None, computed: tuple[int, float] | None = None) -> str:
     s, bands = summary["controllers"], summary["bands"]
-    lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.", "",
+    wall = "" if computed is None else f" {computed[0]} runs computed in {computed[1]:.0f} s, {len(rows) - computed[0]} resumed."
+    lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.{wall}", "",
              "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
              "median min h [cm] | reached goal | median time to goal [s] | runs with braking | median solve / p99 [ms] |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -237,11 +237,7 @@ def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings
     if computed is not None:
         summary["computed_runs"], summary["computed_in_s"] = computed[0], round(computed[1], 1)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    markdown = summary_markdown(spec_name, seed, summary, command, rows, timings)
-    if computed is not None:
-        first, rest = markdown.split("\n", 1)
-        markdown = f"{first} {computed[0]} runs computed in {computed[1]:.0f} s, {len(rows) - computed[0]} resumed.\n{rest}"
-    (out / "summary.md").write_text(markdown)
+    (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows, timings, computed))
     write_figures(out, summary, rows, timings, controllers)
     return summary
 
