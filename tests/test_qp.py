@@ -176,8 +176,9 @@ def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_soluti
         np.testing.assert_allclose(sol.z, c + (b - a @ c) * a / (a @ a), atol=1e-6)
 
 
-def replay_slow_remedies(run: int):
-    """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options: (robot, scenario, trace)."""
+def replay_slow_remedies(run: int, **controller_changes):
+    """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options, the controller's settings
+    changed by `controller_changes`: (robot, scenario, trace)."""
     from fasm.robot import ur5
     from fasm.sim.experiment import simulate
     from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
@@ -186,14 +187,16 @@ def replay_slow_remedies(run: int):
     robot = ur5()
     choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
     scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
+    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, **controller_changes))
     return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
 
 
 def test_a_hard_stretch_does_not_slow_every_later_solve():
     """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
     previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
-    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60."""
-    _, scenario, trace = replay_slow_remedies(663)
+    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60. (Without the look-ahead,
+    added later, which changes these QPs.)"""
+    _, scenario, trace = replay_slow_remedies(663, obstacle_lookahead_s=0.0)
     assert len(scenario.obstacles) == 3 and not trace.collided
     assert trace.iterations.max() < 60
 
@@ -212,7 +215,7 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
         return sol
 
     monkeypatch.setattr(ProxQPSolver, "solve", counted)
-    robot, scenario, trace = replay_slow_remedies(368)
+    robot, scenario, trace = replay_slow_remedies(368, obstacle_lookahead_s=0.0)  # the QPs the counts are for
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16

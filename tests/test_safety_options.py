@@ -1,6 +1,7 @@
 """The safety options beyond the paper (docs/SAFETY.md, "Safety options"): the observer started at rest, the
-least-violation fallback, the decay-rate floor inside the margin and the hold until every obstacle is seen. Every
-one is off by default, which is the paper's controller."""
+least-violation fallback, the decay-rate floor inside the margin, the hold until every obstacle is seen, the
+joint-box stop time and the look-ahead along the obstacle's path. Every one is off by default, which is the paper's
+controller."""
 
 from __future__ import annotations
 
@@ -134,7 +135,8 @@ def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenari
 
 def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
-    options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3)
+    options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3,
+                   obstacle_lookahead_s=3.0)
     assert b.controller == dataclasses.replace(a.controller, **options)
     assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
@@ -193,3 +195,68 @@ def test_the_stop_time_adds_to_the_joint_box_rows_and_is_checked(robot, exp1_sce
     np.testing.assert_allclose(rows, expected)
     with pytest.raises(ConfigError, match="joint_stop_s"):
         MPCConfig(joint_stop_s=-0.1)
+
+
+def _distance_to_segment(x: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Distance of each row of x to the segment [a, a + d]."""
+    along = np.clip((x - a) @ d / (d @ d), 0.0, 1.0)
+    return np.linalg.norm(x - (a + along[:, None] * d), axis=1)
+
+
+def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, start_q, rng):
+    """With a look-ahead the barrier of each point is its distance to the segment the centre covers, [o, o + T v],
+    and its row the tangent of that distance: never above it (so never above the distance to o_1 either), equal to
+    it at the reference."""
+    from fasm.controller.mpc import cbf_rows
+
+    cfg = MPCConfig(horizon=1)
+    kin = robot.kinematics(start_q)
+    P = robot.n_points
+    o0 = kin.ee_pos_W + np.array([0.25, 0.05, 0.02])
+    velocity = np.array([-0.15, 0.0, 0.0])  # at the arm
+    o1 = o0 + cfg.ts_s * velocity
+    sweep = 2.0 * velocity
+    r_safe = np.array([0.05])
+    u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
+    C_u, c_gamma, lower, H_now = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+    H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
+    np.testing.assert_allclose(H_now[0], H0_path, atol=1e-12)
+    np.testing.assert_allclose(c_gamma[0, :, 0], H0_path, atol=1e-12)
+    H0_sphere = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe[0]
+    assert np.all(H0_path <= H0_sphere + 1e-12) and np.any(H0_path < H0_sphere - 0.05)  # the path ahead is nearer
+    for trial in range(6):
+        u = u_ref[0] if trial == 0 else rng.uniform(-0.6, 0.6, size=6)
+        gamma = rng.uniform(0.0, 1.0, size=P)
+        x1 = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u)
+        row_slack = C_u @ u + c_gamma[0, :, 0] * gamma - lower[0, :, 0]
+        exact_slack = _distance_to_segment(x1, o1, sweep) - r_safe[0] - (1 - gamma) * H0_path
+        assert np.all(row_slack <= exact_slack + 1e-12)
+        if trial == 0:
+            np.testing.assert_allclose(row_slack, exact_slack, atol=1e-12)
+
+
+def test_the_lookahead_is_checked_and_off_by_default():
+    assert MPCConfig().obstacle_lookahead_s == 0.0
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ConfigError, match="obstacle_lookahead_s"):
+            MPCConfig(obstacle_lookahead_s=bad)
+
+
+@pytest.mark.parametrize("run", [60, 528, 606])
+def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_corner(run):
+    """slow-remedies runs 60, 528 and 606 (FASM N = 5, the safety options; docs/SAFETY.md): with the sphere alone the
+    arm backs away in front of an obstacle until shoulder and elbow sit on their bounds, where the obstacle catches
+    the upper arm; keeping 3 s of its path clear, the arm moves out of the way and no point is touched."""
+    from fasm.robot import ur5
+    from fasm.sim.experiment import simulate
+    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
+
+    spec = load_sweep("slow-remedies")
+    robot = ur5()
+    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
+    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
+    assert scenario.controller.obstacle_lookahead_s == 3.0
+    sphere = scenario.replace(controller=dataclasses.replace(scenario.controller, obstacle_lookahead_s=0.0))
+    assert simulate(sphere, robot, controller_factory=choice.factory()).collided
+    path = simulate(scenario, robot, controller_factory=choice.factory())
+    assert not path.collided and path.min_h_fine_m > 0.005

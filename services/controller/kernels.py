@@ -47,38 +47,50 @@ def fill_tracking(W: np.ndarray, w: np.ndarray, J_ee: np.ndarray, pose_error: np
 
 @njit(cache=True, nogil=True)
 def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_reference: np.ndarray,
-                  centres: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
+                  centres: np.ndarray, sweep: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
                   C: np.ndarray, lower: np.ndarray, H_now: np.ndarray) -> None:
     """The flexible CBFSC rows of M obstacles (mpc.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
-    H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row]."""
+    H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row].
+    Each row keeps its point clear of the segment from the predicted centre o_i to o_i + sweep[m] (the nearest
+    point of it to the reference prediction in place of o_i; a zero sweep is the sphere's own row), and H_now is the
+    same barrier now."""
     M, P, N = centres.shape[0], points_W.shape[0], u_reference.shape[0]
     cum_u = np.zeros((N + 1, N_JOINTS))
     for i in range(N):
         for j in range(N_JOINTS):
             cum_u[i + 1, j] = cum_u[i, j] + u_reference[i, j]
     x_ref = np.empty((N + 1, 3))
+    nearest = np.empty((N + 1, 3))
     diff = np.empty((N + 1, 3))
     dist = np.empty(N + 1)
     normal = np.empty(3)
     a = np.empty(N_JOINTS)
     for m in range(M):
+        sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
         for p in range(P):
             # x_ref = x_p + ts J_p S_i u_reference: the reference prediction of the point at every stage
             for s in range(N + 1):
-                d2 = 0.0
                 for k in range(3):
                     acc = 0.0
                     for j in range(N_JOINTS):
                         acc += cum_u[s, j] * J_points[p, k, j]
                     x_ref[s, k] = points_W[p, k] + ts * acc
-                    diff[s, k] = x_ref[s, k] - centres[m, s, k]
+                along = 0.0  # where on the segment the nearest point lies, 0 (the centre) to 1
+                if sweep2 > 1e-12:
+                    for k in range(3):
+                        along += (x_ref[s, k] - centres[m, s, k]) * sweep[m, k]
+                    along = min(max(along / sweep2, 0.0), 1.0)
+                d2 = 0.0
+                for k in range(3):
+                    nearest[s, k] = centres[m, s, k] + along * sweep[m, k]
+                    diff[s, k] = x_ref[s, k] - nearest[s, k]
                     d2 += diff[s, k] * diff[s, k]
                 dist[s] = math.sqrt(d2)
             H_now[m, p] = dist[0] - r_safe[m]
             for i in range(N):
                 row = (m * P + p) * N + i
                 d_next = dist[i + 1]
-                if d_next <= 1e-9:  # a point at the centre itself takes the normal +z
+                if d_next <= 1e-9:  # a point on the centre (or its segment) itself takes the normal +z
                     normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
                 else:
                     for k in range(3):
@@ -95,7 +107,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
                 C[row, gamma_column0 + m * P + p] = H_prev
                 offset = 0.0
                 for k in range(3):
-                    offset += normal[k] * (points_W[p, k] - centres[m, i + 1, k])
+                    offset += normal[k] * (points_W[p, k] - nearest[i + 1, k])
                 lower[row] = (r_safe[m] + H_prev) - offset
 
 

@@ -72,6 +72,12 @@ class MPCConfig:
     # acceleration cap). The joint-box rows then bound where the joint comes to rest, theta_{i+1} + stop_s u_i,
     # instead of theta_{i+1}: a plant that lags its command cannot carry the joint past the box. 0: the paper's rows.
     joint_stop_s: float = 0.0
+    # How far ahead [s] an obstacle's path is kept clear: the barrier of a point is its distance to the segment the
+    # obstacle's predicted centre covers in this time at its estimated velocity, [o_i, o_i + T v], instead of to the
+    # centre o_i alone (H, the decay-rate floor and the diagnostics with it), so that a point in the obstacle's way
+    # moves out of its path rather than back along it, into a corner of the joint box (docs/SAFETY.md). 0: the
+    # paper's barrier.
+    obstacle_lookahead_s: float = 0.0
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
@@ -106,6 +112,8 @@ class MPCConfig:
             raise ConfigError(f"wait_for_obstacles={self.wait_for_obstacles!r}: expected true or false")
         if not (np.isfinite(self.joint_stop_s) and self.joint_stop_s >= 0):
             raise ConfigError(f"joint_stop_s={self.joint_stop_s!r}: expected a time of 0 s or more")
+        if not (np.isfinite(self.obstacle_lookahead_s) and self.obstacle_lookahead_s >= 0):
+            raise ConfigError(f"obstacle_lookahead_s={self.obstacle_lookahead_s!r}: expected a time of 0 s or more")
         if not self.d_min_m >= 0:
             raise ConfigError(f"d_min_m={self.d_min_m!r}: expected a distance >= 0 m")
         if len(self.joint_min_rad) != N_JOINTS or len(self.joint_max_rad) != N_JOINTS:
@@ -226,6 +234,7 @@ def cbf_rows(
     u_reference: np.ndarray,
     obstacle_centres: np.ndarray,
     r_safe_m: np.ndarray,
+    sweep_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Flexible CBFSC rows, ordered (obstacle, point, stage), and H(x_p, o) now.
 
@@ -237,6 +246,9 @@ def cbf_rows(
     (a tangent of the convex norm, so never above it; a point at the centre itself takes n = +z), and
         H(x_i) = ||x_ref,i - o_i|| - r_safe on the reference (exact at i = 0), c_gamma = H(x_i),
         lower = r_safe + H(x_i) - n^T (x_0 - o_{i+1}).
+    With `sweep_m` (M, 3) (MPCConfig.obstacle_lookahead_s times the estimated velocity), H is the distance to the
+    segment [o_i, o_i + sweep] and o_i in these formulas its point nearest to x_ref,i: the tangent of the distance to
+    a convex set, so still a lower bound of it (and of the distance to o_i).
     The controller writes the same rows straight into its QP (kernels.fill_cbf_rows).
     """
     N = config.horizon
@@ -245,8 +257,9 @@ def cbf_rows(
     C = np.zeros((M * P * N, n_u + M * P))
     lower = np.empty(M * P * N)
     H_now = np.empty((M, P))
+    sweep = np.zeros((M, 3)) if sweep_m is None else np.ascontiguousarray(sweep_m, dtype=float)
     kernels.fill_cbf_rows(config.ts_s, kin.points_W, kin.J_points, np.ascontiguousarray(u_reference, dtype=float),
-                          np.ascontiguousarray(obstacle_centres, dtype=float), np.asarray(r_safe_m, dtype=float),
+                          np.ascontiguousarray(obstacle_centres, dtype=float), sweep, np.asarray(r_safe_m, dtype=float),
                           n_u, n_u, C, lower, H_now)
     rows = np.arange(M * P * N)
     c_gamma = C[rows, n_u + rows // N].reshape(M, P, N)
@@ -297,6 +310,7 @@ class FasmController:
         self._accel_step = INF if config.accel_limit_rad_s2 is None else config.accel_limit_rad_s2 * config.ts_s
         self._rescue: tuple[ProxQPSolver, DenseQP] | None = None  # the least-violation fallback, made when first needed
         self._failed_last = False  # the last step's QP had no solution
+        self._no_sweep = np.zeros((self.layout.max_obstacles, 3))  # MPCConfig.obstacle_lookahead_s = 0: the spheres
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
@@ -430,7 +444,10 @@ class FasmController:
             times = t_s + c.ts_s * np.arange(N + 1)
             centres = np.stack([predict_positions(o, times) for o in obstacles])
             r_safe = np.array([c.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
-            kernels.fill_cbf_rows(c.ts_s, kin.points_W, kin.J_points, self._u_reference, centres, r_safe,
+            sweep = self._no_sweep[:M]
+            if c.obstacle_lookahead_s > 0:
+                sweep = c.obstacle_lookahead_s * np.array([o.velocity_W for o in obstacles], dtype=float)
+            kernels.fill_cbf_rows(c.ts_s, kin.points_W, kin.J_points, self._u_reference, centres, sweep, r_safe,
                                   lay.n_u, lay.n_u, qp.C, qp.l, H_now)
         if c.gamma_floor_inside is not None and c.kind == "fasm":
             gamma_lo = qp.l_box[lay.n_u :]
