@@ -235,6 +235,30 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
             np.testing.assert_allclose(row_slack, exact_slack, atol=1e-12)
 
 
+def test_a_point_inside_the_margin_keeps_the_sphere_as_its_barrier(robot, start_q, rng):
+    """With a look-ahead, a point already inside the sphere's margin gets the sphere's rows (it must get away from
+    the obstacle itself first), the others the path's."""
+    from fasm.controller.mpc import cbf_rows
+
+    cfg = MPCConfig(horizon=2)
+    kin = robot.kinematics(start_q)
+    o0 = kin.ee_pos_W + np.array([0.03, 0.0, 0.0])  # the end effector inside the margin, the other points not
+    velocity = np.array([-0.15, 0.0, 0.0])
+    centres = (o0 + cfg.ts_s * np.outer(np.arange(3), velocity))[None]
+    r_safe = np.array([0.05])
+    u_ref = rng.uniform(-0.3, 0.3, size=(2, 6))
+    sphere = cbf_rows(cfg, kin, u_ref, centres, r_safe)
+    path = cbf_rows(cfg, kin, u_ref, centres, r_safe, 3.0 * velocity[None])
+    inside = np.linalg.norm(kin.points_W - o0, axis=1) < r_safe[0]
+    assert inside[0] and not inside.all()
+    rows_inside = np.repeat(inside, cfg.horizon)
+    np.testing.assert_array_equal(path[0][rows_inside], sphere[0][rows_inside])
+    np.testing.assert_array_equal(path[2].reshape(-1)[rows_inside], sphere[2].reshape(-1)[rows_inside])
+    np.testing.assert_array_equal(path[3][0, inside], sphere[3][0, inside])
+    outside_H, sphere_H = path[3][0, ~inside], sphere[3][0, ~inside]
+    assert np.all(outside_H <= sphere_H) and np.any(outside_H < sphere_H - 0.01)  # the path ahead is nearer
+
+
 def test_the_lookahead_is_checked_and_off_by_default():
     assert MPCConfig().obstacle_lookahead_s == 0.0
     for bad in (-1.0, float("inf"), float("nan")):

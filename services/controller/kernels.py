@@ -52,8 +52,9 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
     """The flexible CBFSC rows of M obstacles (mpc.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
     H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row].
     Each row keeps its point clear of the segment from the predicted centre o_i to o_i + sweep[m] (the nearest
-    point of it to the reference prediction in place of o_i; a zero sweep is the sphere's own row), and H_now is the
-    same barrier now."""
+    point of it to the reference prediction in place of o_i; a zero sweep is the sphere's own row), except for a
+    point already inside the sphere's margin (||x_p - o_0|| < r_safe), whose rows stay the sphere's; H_now is the
+    barrier the rows use, now."""
     M, P, N = centres.shape[0], points_W.shape[0], u_reference.shape[0]
     cum_u = np.zeros((N + 1, N_JOINTS))
     for i in range(N):
@@ -68,6 +69,11 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
     for m in range(M):
         sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
         for p in range(P):
+            # A point already inside the margin of the sphere itself has the sphere as its barrier.
+            d2 = 0.0
+            for k in range(3):
+                d2 += (points_W[p, k] - centres[m, 0, k]) * (points_W[p, k] - centres[m, 0, k])
+            use_sweep = sweep2 > 1e-12 and math.sqrt(d2) >= r_safe[m]
             # x_ref = x_p + ts J_p S_i u_reference: the reference prediction of the point at every stage
             for s in range(N + 1):
                 for k in range(3):
@@ -76,7 +82,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
                         acc += cum_u[s, j] * J_points[p, k, j]
                     x_ref[s, k] = points_W[p, k] + ts * acc
                 along = 0.0  # where on the segment the nearest point lies, 0 (the centre) to 1
-                if sweep2 > 1e-12:
+                if use_sweep:
                     for k in range(3):
                         along += (x_ref[s, k] - centres[m, s, k]) * sweep[m, k]
                     along = min(max(along / sweep2, 0.0), 1.0)

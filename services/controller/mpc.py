@@ -75,8 +75,9 @@ class MPCConfig:
     # How far ahead [s] an obstacle's path is kept clear: the barrier of a point is its distance to the segment the
     # obstacle's predicted centre covers in this time at its estimated velocity, [o_i, o_i + T v], instead of to the
     # centre o_i alone (H, the decay-rate floor and the diagnostics with it), so that a point in the obstacle's way
-    # moves out of its path rather than back along it, into a corner of the joint box (docs/SAFETY.md). 0: the
-    # paper's barrier.
+    # moves out of its path rather than back along it, into a corner of the joint box (docs/SAFETY.md). A point
+    # already inside the sphere's margin keeps the sphere as its barrier: it gets away from the obstacle first.
+    # 0: the paper's barrier.
     obstacle_lookahead_s: float = 0.0
     solver: SolverSettings = field(default_factory=SolverSettings)
 
@@ -248,7 +249,8 @@ def cbf_rows(
         lower = r_safe + H(x_i) - n^T (x_0 - o_{i+1}).
     With `sweep_m` (M, 3) (MPCConfig.obstacle_lookahead_s times the estimated velocity), H is the distance to the
     segment [o_i, o_i + sweep] and o_i in these formulas its point nearest to x_ref,i: the tangent of the distance to
-    a convex set, so still a lower bound of it (and of the distance to o_i).
+    a convex set, so still a lower bound of it (and of the distance to o_i); for a point inside the sphere's margin
+    now (||x_p - o_0|| < r_safe) the rows stay the sphere's.
     The controller writes the same rows straight into its QP (kernels.fill_cbf_rows).
     """
     N = config.horizon
