@@ -195,11 +195,13 @@ def test_barrier_sign_far_from_and_inside_an_obstacle(robot, config, start_q, re
     assert np.all(np.isinf(H_none))  # empty slot
 
 
-def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robot, start_q, reference_b, rng):
+@pytest.mark.parametrize("lookahead_s", [0.0, 3.0])
+def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robot, start_q, reference_b, rng, lookahead_s):
     """build() writes into QP arrays it keeps: the result must be the pieces (tracking_cost, cbf_rows,
-    joint_box_step) at their places, whatever the previous builds left there."""
+    joint_box_step) at their places, whatever the previous builds left there; with a look-ahead, cbf_rows along
+    each obstacle's estimated velocity."""
     N, M = 3, 2
-    cfg = MPCConfig(horizon=N, max_obstacles=M, accel_limit_rad_s2=4.0)
+    cfg = MPCConfig(horizon=N, max_obstacles=M, accel_limit_rad_s2=4.0, obstacle_lookahead_s=lookahead_s)
     controller = FasmController(cfg, robot)
     kin = robot.kinematics(start_q)
     P, n_u = robot.n_points, 6 * N
@@ -221,7 +223,8 @@ def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robo
             times = 0.0 + TS * np.arange(N + 1)
             centres = np.stack([predict_positions(o, times) for o in obstacles])
             r_safe = np.array([cfg.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
-            C_u, c_gamma, low, _ = cbf_rows(cfg, kin, controller._u_reference, centres, r_safe)
+            sweep = lookahead_s * np.array([o.velocity_W for o in obstacles])
+            C_u, c_gamma, low, _ = cbf_rows(cfg, kin, controller._u_reference, centres, r_safe, sweep)
             C[:rows, :n_u] = C_u
             C[np.arange(rows), n_u + np.arange(rows) // N] = c_gamma.reshape(-1)
             lower[:rows] = low.reshape(-1)

@@ -12,6 +12,7 @@ import pytest
 from fasm.controller.mpc import FasmController
 from fasm.controller.qp import DenseQP, ProxQPSolver, SolverSettings
 from fasm.errors import SolverError
+from sweep_helpers import replay_slow_remedies
 
 INF = np.inf
 # Known solutions are checked to 1e-6 with a tight tolerance and the duality gap: on the residuals alone a solve
@@ -174,21 +175,6 @@ def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_soluti
         sol = solver.solve(distance_qp(c, a[None, :], np.array([b]), np.array([INF]), np.full(n, -INF), np.full(n, INF)))
         assert sol.found and sol.iterations > 0
         np.testing.assert_allclose(sol.z, c + (b - a @ c) * a / (a @ a), atol=1e-6)
-
-
-def replay_slow_remedies(run: int, **controller_changes):
-    """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options, the controller's settings
-    changed by `controller_changes`: (robot, scenario, trace)."""
-    from fasm.robot import ur5
-    from fasm.sim.experiment import simulate
-    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
-
-    spec = load_sweep("slow-remedies")
-    robot = ur5()
-    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
-    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
-    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, **controller_changes))
-    return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
 
 
 def test_a_hard_stretch_does_not_slow_every_later_solve():

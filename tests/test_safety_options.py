@@ -16,6 +16,7 @@ from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
 from fasm.scenario import load_scenario
+from sweep_helpers import replay_slow_remedies
 
 GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
 P0 = np.array([0.60, -0.40, 0.16])
@@ -235,6 +236,32 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
             np.testing.assert_allclose(row_slack, exact_slack, atol=1e-12)
 
 
+def test_a_point_on_the_obstacles_path_still_gets_a_lower_bound(robot, start_q, rng):
+    """The reference prediction of the end effector lies on the segment itself (distance 0, no normal from it):
+    its row takes a normal across the segment, which still bounds the distance to the segment from below."""
+    from fasm.controller.mpc import cbf_rows
+
+    cfg = MPCConfig(horizon=1)
+    kin = robot.kinematics(start_q)
+    u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
+    x1_ref = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u_ref[0])
+    r_safe = np.array([0.01])
+    for sweep in (np.array([-0.45, 0.0, 0.0]), np.array([0.0, 0.0, 0.45])):  # across it +z, and +x for a vertical one
+        o1 = x1_ref[0] - 0.5 * sweep
+        o0 = o1 + np.array([0.3, 0.0, 0.0])  # now the end effector is outside the margin
+        C_u, c_gamma, lower, _ = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+        assert np.all(np.isfinite(C_u)) and np.all(np.isfinite(lower))
+        H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
+        # The first trial moves the end effector along the segment (it stays on it); then random commands.
+        along_path = u_ref[0] + np.linalg.pinv(kin.J_points[0]) @ (0.1 * sweep / np.linalg.norm(sweep))
+        for u in [along_path] + [rng.uniform(-0.6, 0.6, size=6) for _ in range(20)]:
+            gamma = rng.uniform(0.0, 1.0, size=robot.n_points)
+            x1 = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u)
+            row_slack = C_u @ u + c_gamma[0, :, 0] * gamma - lower[0, :, 0]
+            exact_slack = _distance_to_segment(x1, o1, sweep) - r_safe[0] - (1 - gamma) * H0_path
+            assert np.all(row_slack <= exact_slack + 1e-12)
+
+
 def test_a_point_inside_the_margin_keeps_the_sphere_as_its_barrier(robot, start_q, rng):
     """With a look-ahead, a point already inside the sphere's margin gets the sphere's rows (it must get away from
     the obstacle itself first), the others the path's."""
@@ -271,16 +298,7 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     """slow-remedies runs 60, 528 and 606 (FASM N = 5, the safety options; docs/SAFETY.md): with the sphere alone the
     arm backs away in front of an obstacle until shoulder and elbow sit on their bounds, where the obstacle catches
     the upper arm; keeping 3 s of its path clear, the arm moves out of the way and no point is touched."""
-    from fasm.robot import ur5
-    from fasm.sim.experiment import simulate
-    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
-
-    spec = load_sweep("slow-remedies")
-    robot = ur5()
-    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
-    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
+    _, scenario, path = replay_slow_remedies(run)
     assert scenario.controller.obstacle_lookahead_s == 3.0
-    sphere = scenario.replace(controller=dataclasses.replace(scenario.controller, obstacle_lookahead_s=0.0))
-    assert simulate(sphere, robot, controller_factory=choice.factory()).collided
-    path = simulate(scenario, robot, controller_factory=choice.factory())
+    assert replay_slow_remedies(run, obstacle_lookahead_s=0.0)[2].collided
     assert not path.collided and path.min_h_fine_m > 0.005

@@ -46,6 +46,23 @@ def fill_tracking(W: np.ndarray, w: np.ndarray, J_ee: np.ndarray, pose_error: np
 
 
 @njit(cache=True, nogil=True)
+def _across(direction: np.ndarray, length2: float, out: np.ndarray) -> None:
+    """A unit vector perpendicular to `direction` (squared length `length2` > 0): +z with its part along `direction`
+    removed, or +x where `direction` is (nearly) vertical."""
+    for axis in (2, 0):
+        along = direction[axis] / length2
+        n2 = 0.0
+        for k in range(3):
+            out[k] = (1.0 if k == axis else 0.0) - along * direction[k]
+            n2 += out[k] * out[k]
+        if n2 > 1e-6:
+            break
+    norm = math.sqrt(n2)
+    for k in range(3):
+        out[k] /= norm
+
+
+@njit(cache=True, nogil=True)
 def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_reference: np.ndarray,
                   centres: np.ndarray, sweep: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
                   C: np.ndarray, lower: np.ndarray, H_now: np.ndarray) -> None:
@@ -96,7 +113,11 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
             for i in range(N):
                 row = (m * P + p) * N + i
                 d_next = dist[i + 1]
-                if d_next <= 1e-9:  # a point on the centre (or its segment) itself takes the normal +z
+                if d_next <= 1e-9 and use_sweep:
+                    # A point on the segment itself: any normal across the segment bounds the distance to it from
+                    # below; +z made perpendicular to the segment (or +x, for a vertical one).
+                    _across(sweep[m], sweep2, normal)
+                elif d_next <= 1e-9:  # a point at the centre itself takes the normal +z
                     normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
                 else:
                     for k in range(3):

@@ -65,6 +65,7 @@ class MPCConfig:
     fallback: str = "brake"
     # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
     # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
+    # With obstacle_lookahead_s, H is the distance to the obstacle's path: a point in the path's margin must leave it.
     gamma_floor_inside: float | None = None
     # Hold still (brake) until every obstacle slot has an estimate: max_obstacles must be the number of obstacles.
     wait_for_obstacles: bool = False
