@@ -44,6 +44,7 @@ safety: $(STAMP)
 	$(BIN)/fasm sweep slow
 	$(BIN)/fasm sweep slow-remedies
 	$(BIN)/fasm sweep slow-remedies-n10
+	$(BIN)/fasm sweep safety-remedies
 	$(BIN)/fasm escape slow --collided-in fasm-N5-P1000 --collided-in fasm-N1-P2000 --no-commands
 	$(BIN)/fasm escape slow-remedies $(FIVE_OPTION_COLLISIONS) --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options
 	$(BIN)/fasm escape slow-remedies $(FIVE_OPTION_COLLISIONS) --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options --hold-until-seen

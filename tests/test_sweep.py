@@ -357,3 +357,13 @@ def test_the_n10_sweep_draws_the_slow_remedies_runs():
     n10, remedies = load_sweep("slow-remedies-n10"), load_sweep("slow-remedies")
     assert n10.escapable_only and n10.fingerprint() == remedies.fingerprint()
     assert [c.horizon for c in n10.controllers] == [10]
+
+
+def test_the_safety_remedies_sweep_draws_the_safety_sweeps_runs():
+    safety, remedies = load_sweep("safety"), load_sweep("safety-remedies")
+    assert remedies.base == "exp1-large-fast-remedies" and remedies.runs == safety.runs and remedies.seed == safety.seed
+    a, b = nominal_motion(safety), nominal_motion(remedies)  # the options do not act without obstacles
+    np.testing.assert_array_equal(a.points_W, b.points_W)
+    for index in (0, 41, 999):
+        ra, rb = draw_run(safety, a, index), draw_run(remedies, b, index)
+        assert (ra.scenario.obstacles, ra.scenario.sensor, ra.scenario.plant) == (rb.scenario.obstacles, rb.scenario.sensor, rb.scenario.plant)
