@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 
 def replay_slow_remedies(run: int, **controller_changes):
     """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options, the controller's settings
@@ -18,3 +20,15 @@ def replay_slow_remedies(run: int, **controller_changes):
     scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
     scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, **controller_changes))
     return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
+
+
+def assert_same_draws(a, b, indices=(0, 41, 999)) -> None:
+    """Sweep specs `a` and `b` draw the same runs: the same nominal motion (options that do not act without
+    obstacles leave it), and run i's obstacles, sensor and plant the same in both."""
+    from fasm.sim.sweep import draw_run, nominal_motion
+
+    na, nb = nominal_motion(a), nominal_motion(b)
+    np.testing.assert_array_equal(na.points_W, nb.points_W)
+    for index in indices:
+        ra, rb = draw_run(a, na, index), draw_run(b, nb, index)
+        assert (ra.scenario.obstacles, ra.scenario.sensor, ra.scenario.plant) == (rb.scenario.obstacles, rb.scenario.sensor, rb.scenario.plant)

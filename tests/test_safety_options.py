@@ -10,13 +10,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fasm.controller.mpc import FasmController, MPCConfig, Reference
+from fasm.controller.mpc import FasmController, MPCConfig, Reference, cbf_rows
 from fasm.controller.qp import ProxQPSolver
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
 from fasm.scenario import load_scenario
-from sweep_helpers import replay_slow_remedies
+from sweep_helpers import assert_same_draws, replay_slow_remedies
 
 GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
 P0 = np.array([0.60, -0.40, 0.16])
@@ -144,14 +144,10 @@ def test_the_options_scenario_differs_from_exp1_only_in_the_options():
 
 
 def test_the_options_sweep_draws_the_slow_sweeps_runs():
-    from fasm.sim.sweep import draw_run, load_sweep, nominal_motion
+    from fasm.sim.sweep import load_sweep
 
-    slow, options = load_sweep("slow"), load_sweep("slow-remedies")
-    a, b = nominal_motion(slow), nominal_motion(options)  # the stop time never acts: the task stays off the box
-    np.testing.assert_array_equal(a.points_W, b.points_W)
-    for index in (0, 41, 999):
-        ra, rb = draw_run(slow, a, index), draw_run(options, b, index)
-        assert (ra.scenario.obstacles, ra.scenario.sensor, ra.scenario.plant) == (rb.scenario.obstacles, rb.scenario.sensor, rb.scenario.plant)
+    # The same nominal motion: the stop time never acts (the task stays off the box), the others need obstacles.
+    assert_same_draws(load_sweep("slow"), load_sweep("slow-remedies"))
 
 
 def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
@@ -208,8 +204,6 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
     """With a look-ahead the barrier of each point is its distance to the segment the centre covers, [o, o + T v],
     and its row the tangent of that distance: never above it (so never above the distance to o_1 either), equal to
     it at the reference."""
-    from fasm.controller.mpc import cbf_rows
-
     cfg = MPCConfig(horizon=1)
     kin = robot.kinematics(start_q)
     P = robot.n_points
@@ -239,8 +233,6 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
 def test_a_point_on_the_obstacles_path_still_gets_a_lower_bound(robot, start_q, rng):
     """The reference prediction of the end effector lies on the segment itself (distance 0, no normal from it):
     its row takes a normal across the segment, which still bounds the distance to the segment from below."""
-    from fasm.controller.mpc import cbf_rows
-
     cfg = MPCConfig(horizon=1)
     kin = robot.kinematics(start_q)
     u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
@@ -265,8 +257,6 @@ def test_a_point_on_the_obstacles_path_still_gets_a_lower_bound(robot, start_q, 
 def test_a_point_inside_the_margin_keeps_the_sphere_as_its_barrier(robot, start_q, rng):
     """With a look-ahead, a point already inside the sphere's margin gets the sphere's rows (it must get away from
     the obstacle itself first), the others the path's."""
-    from fasm.controller.mpc import cbf_rows
-
     cfg = MPCConfig(horizon=2)
     kin = robot.kinematics(start_q)
     o0 = kin.ee_pos_W + np.array([0.03, 0.0, 0.0])  # the end effector inside the margin, the other points not

@@ -17,6 +17,7 @@ from fasm.scenario import ObstacleSettings
 from fasm.sim.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
                             run_sweep)
 from fasm.sim.sweep_report import band_of, summarise, timing_table, wilson_interval
+from sweep_helpers import assert_same_draws
 
 SMALL = """
 name = "small"
@@ -362,8 +363,4 @@ def test_the_n10_sweep_draws_the_slow_remedies_runs():
 def test_the_safety_remedies_sweep_draws_the_safety_sweeps_runs():
     safety, remedies = load_sweep("safety"), load_sweep("safety-remedies")
     assert remedies.base == "exp1-large-fast-remedies" and remedies.runs == safety.runs and remedies.seed == safety.seed
-    a, b = nominal_motion(safety), nominal_motion(remedies)  # the options do not act without obstacles
-    np.testing.assert_array_equal(a.points_W, b.points_W)
-    for index in (0, 41, 999):
-        ra, rb = draw_run(safety, a, index), draw_run(remedies, b, index)
-        assert (ra.scenario.obstacles, ra.scenario.sensor, ra.scenario.plant) == (rb.scenario.obstacles, rb.scenario.sensor, rb.scenario.plant)
+    assert_same_draws(safety, remedies)

@@ -86,11 +86,12 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
     for m in range(M):
         sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
         for p in range(P):
-            # A point already inside the margin of the sphere itself has the sphere as its barrier.
-            d2 = 0.0
-            for k in range(3):
-                d2 += (points_W[p, k] - centres[m, 0, k]) * (points_W[p, k] - centres[m, 0, k])
-            use_sweep = sweep2 > 1e-12 and math.sqrt(d2) >= r_safe[m]
+            use_sweep = sweep2 > 1e-12
+            if use_sweep:  # a point already inside the margin of the sphere itself has the sphere as its barrier
+                d2 = 0.0
+                for k in range(3):
+                    d2 += (points_W[p, k] - centres[m, 0, k]) * (points_W[p, k] - centres[m, 0, k])
+                use_sweep = math.sqrt(d2) >= r_safe[m]
             # x_ref = x_p + ts J_p S_i u_reference: the reference prediction of the point at every stage
             for s in range(N + 1):
                 for k in range(3):
