@@ -479,7 +479,9 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     assert t[0] == 0.0 and q[0] == pytest.approx(q0, abs=1e-9)  # the first sample, at the start pose
     moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
     t_start = t[moving[0]] - 0.002  # the first period with a velocity: the first speedJ arrived just before
-    assert t_start < 0.1  # the controller answered the first state at once
+    # The controller answered the first states at once, not after a wait (the kernels' compile alone takes
+    # seconds). Under the suite's load the first speedJ has come as late as 0.116 s in; 0.25 s leaves room for that.
+    assert t_start < 0.25, t_start
     sim = simulate(scenario, robot)
     horizon = leg_s - 0.5
     sel = sim.t_s <= horizon
