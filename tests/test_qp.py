@@ -205,3 +205,17 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
+
+
+@pytest.mark.parametrize("scenario_name", ["exp1-large-fast", "exp1-small-fast"])
+def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
+    """FASM at N = 10 on the paper's fast obstacles: every step has a solution. With ProxQP's default penalty to
+    reset to (mu_in 0.1), each hard step of the first second, the arm accelerating at its limits, spent its outer
+    iterations driving mu_in down again, and one of them ran to the cap: a braking step with the obstacle 25 cm
+    away (SolverSettings.reset_mu_in)."""
+    from fasm.scenario import load_scenario
+    from fasm.sim.experiment import simulate, with_overrides
+
+    trace = simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10))
+    assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
+    assert set(trace.qp_status) == {"PROXQP_SOLVED"}

@@ -29,7 +29,7 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
         "steps": int(len(step)),
         "step_time_ms": _stats(step),
         "solve_time_ms": _stats(solve),
-        "qp_iterations": {"median": float(np.median(iterations)), "max": int(iterations.max())},
+        "qp_iterations": {"median": float(np.median(iterations)), "p99": float(np.percentile(iterations, 99)), "max": int(iterations.max())},
         "infeasible_steps": int(sum(int(t.braking.sum()) for t in traces)),
         "machine": {**machine_report(since), "proxsuite": proxsuite.__version__},
     }
