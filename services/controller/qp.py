@@ -95,10 +95,11 @@ class SolverSettings:
     # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
     # goal it stops the tracking short (tests/test_paper.py).
     reset_after_inner_iterations: int = 20
-    # The penalty mu_in that the first solve and every reset start from: 1e-3, not ProxQP's default 0.1. From 0.1 a
-    # hard step spent most of its outer iterations driving mu_in back down to 1e-7..1e-8, and at N = 10 the paper's
-    # runs hit the outer cap once in their first second (a braking step with the obstacle 25 cm away). 1e-4 and
-    # below made the three-obstacle runs slower (docs/BENCHMARKS.md, "The penalty a reset starts from").
+    # The penalty mu_in every reset starts from (ProxQP's default_mu_in; the first solve after init keeps ProxQP's
+    # 0.1): 1e-3, not 0.1. From 0.1 a hard step spent most of its outer iterations driving mu_in back down to
+    # 1e-7..1e-8, and at N = 10 the paper's runs hit the outer cap once in their first second (a braking step with
+    # the obstacle 25 cm away). 1e-4 made the three-obstacle runs slower (docs/BENCHMARKS.md, "The penalty a reset
+    # starts from"). The least-violation fallback's solver takes the same value.
     reset_mu_in: float = 1e-3
 
 
