@@ -200,6 +200,15 @@ def _distance_to_segment(x: np.ndarray, a: np.ndarray, d: np.ndarray) -> np.ndar
     return np.linalg.norm(x - (a + along[:, None] * d), axis=1)
 
 
+def _first_stage_slacks(cfg, kin, rows, u, gamma, o1, sweep, r_safe, H0_path):
+    """For (u, gamma): each point's slack in its first-stage row, and the exact slack of the CBFSC it linearises,
+    on the distance to the segment [o1, o1 + sweep] at the next state."""
+    C_u, c_gamma, lower = rows[:3]
+    x1 = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u)
+    row_slack = C_u @ u + c_gamma[0, :, 0] * gamma - lower[0, :, 0]
+    return row_slack, _distance_to_segment(x1, o1, sweep) - r_safe[0] - (1 - gamma) * H0_path
+
+
 def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, start_q, rng):
     """With a look-ahead the barrier of each point is its distance to the segment the centre covers, [o, o + T v],
     and its row the tangent of that distance: never above it (so never above the distance to o_1 either), equal to
@@ -213,18 +222,16 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
     sweep = 2.0 * velocity
     r_safe = np.array([0.05])
     u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
-    C_u, c_gamma, lower, H_now = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+    rows = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
     H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
-    np.testing.assert_allclose(H_now[0], H0_path, atol=1e-12)
-    np.testing.assert_allclose(c_gamma[0, :, 0], H0_path, atol=1e-12)
+    np.testing.assert_allclose(rows[3][0], H0_path, atol=1e-12)
+    np.testing.assert_allclose(rows[1][0, :, 0], H0_path, atol=1e-12)
     H0_sphere = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe[0]
     assert np.all(H0_path <= H0_sphere + 1e-12) and np.any(H0_path < H0_sphere - 0.05)  # the path ahead is nearer
     for trial in range(6):
         u = u_ref[0] if trial == 0 else rng.uniform(-0.6, 0.6, size=6)
         gamma = rng.uniform(0.0, 1.0, size=P)
-        x1 = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u)
-        row_slack = C_u @ u + c_gamma[0, :, 0] * gamma - lower[0, :, 0]
-        exact_slack = _distance_to_segment(x1, o1, sweep) - r_safe[0] - (1 - gamma) * H0_path
+        row_slack, exact_slack = _first_stage_slacks(cfg, kin, rows, u, gamma, o1, sweep, r_safe, H0_path)
         assert np.all(row_slack <= exact_slack + 1e-12)
         if trial == 0:
             np.testing.assert_allclose(row_slack, exact_slack, atol=1e-12)
@@ -241,16 +248,14 @@ def test_a_point_on_the_obstacles_path_still_gets_a_lower_bound(robot, start_q, 
     for sweep in (np.array([-0.45, 0.0, 0.0]), np.array([0.0, 0.0, 0.45])):  # across it +z, and +x for a vertical one
         o1 = x1_ref[0] - 0.5 * sweep
         o0 = o1 + np.array([0.3, 0.0, 0.0])  # now the end effector is outside the margin
-        C_u, c_gamma, lower, _ = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
-        assert np.all(np.isfinite(C_u)) and np.all(np.isfinite(lower))
+        rows = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+        assert np.all(np.isfinite(rows[0])) and np.all(np.isfinite(rows[2]))
         H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
         # The first trial moves the end effector along the segment (it stays on it); then random commands.
         along_path = u_ref[0] + np.linalg.pinv(kin.J_points[0]) @ (0.1 * sweep / np.linalg.norm(sweep))
         for u in [along_path] + [rng.uniform(-0.6, 0.6, size=6) for _ in range(20)]:
             gamma = rng.uniform(0.0, 1.0, size=robot.n_points)
-            x1 = kin.points_W + cfg.ts_s * np.einsum("pkj,j->pk", kin.J_points, u)
-            row_slack = C_u @ u + c_gamma[0, :, 0] * gamma - lower[0, :, 0]
-            exact_slack = _distance_to_segment(x1, o1, sweep) - r_safe[0] - (1 - gamma) * H0_path
+            row_slack, exact_slack = _first_stage_slacks(cfg, kin, rows, u, gamma, o1, sweep, r_safe, H0_path)
             assert np.all(row_slack <= exact_slack + 1e-12)
 
 
