@@ -40,8 +40,13 @@ def test_box_only_gives_the_clipped_point(rng):
         assert sol.iterations >= 0 and sol.solve_time_ms >= 0
 
 
-def test_default_settings_are_accurate_enough_for_control(rng):
-    """The controller's defaults (eps_abs = 1e-5, warm start): within 1e-4 of the solution, feasible to eps_abs."""
+@pytest.mark.parametrize("seed", range(30))
+def test_default_settings_are_accurate_enough_for_control(seed):
+    """The controller's defaults (eps_abs = 1e-5, warm start): within 1e-4 of the solution, feasible to eps_abs, in
+    20 warm-started solves from each of 30 seeds. Without the duality-gap check 63 of these 600 solves stopped
+    "solved" at points up to 0.22 from the solution, inside a bound that kept its previous multiplier
+    (SolverSettings.check_duality_gap)."""
+    rng = np.random.default_rng(seed)
     n, m = 5, 2
     solver = ProxQPSolver(n, m)
     for _ in range(20):
@@ -219,3 +224,42 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
     trace = simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
     assert set(trace.qp_status) == {"PROXQP_SOLVED"}
+
+
+@pytest.mark.parametrize("scenario_name", ["exp1-small-fast", "exp1-large-fast"])
+def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scenario_name):
+    """A step reported solved applies the QP's minimiser. Without the duality-gap check and the objective's
+    normalisation ProxQP stopped "solved" with multipliers of ~950 on rows 1 cm clear of their bounds, and 107 steps of
+    exp1-small-fast (one of exp1-large-fast) applied a first-stage command more than 0.01 rad/s, at worst 0.26 rad/s,
+    from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
+    from proxsuite import proxqp
+    from fasm.scenario import load_scenario
+    from fasm.sim.experiment import simulate, with_overrides
+
+    solved: list[tuple[DenseQP, np.ndarray]] = []
+
+    def recording_controller(config, robot):
+        controller = FasmController(config, robot)
+        solve = controller.solver.solve
+
+        def record(qp: DenseQP):
+            solution = solve(qp)
+            if solution.found:  # the build overwrites its arrays at the next step: keep copies
+                solved.append((DenseQP(*(np.array(a) for a in qp)), solution.z[:6].copy()))
+            return solution
+
+        controller.solver.solve = record
+        return controller
+
+    simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10), controller_factory=recording_controller)
+    assert len(solved) > 1000
+    errors = []
+    for qp, u0 in solved:
+        exact = proxqp.dense.QP(qp.n, 0, qp.m, True)
+        exact.settings.eps_abs, exact.settings.eps_rel, exact.settings.max_iter = 1e-11, 0.0, 100000
+        exact.init(qp.H, qp.g, None, None, qp.C, qp.l, qp.u, qp.l_box, qp.u_box)
+        exact.solve()
+        assert exact.results.info.status == proxqp.PROXQP_SOLVED
+        errors.append(np.abs(u0 - exact.results.x[:6]).max())
+    worst = int(np.argmax(errors))
+    assert errors[worst] < 5e-3, f"step {worst}: first-stage command {errors[worst]:.3g} rad/s from the minimiser"

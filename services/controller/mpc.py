@@ -388,8 +388,10 @@ class FasmController:
         u_box = np.full(n + 1, 1e3)
         rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
         # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen, ProxQP's
-        # info.iter_ext), so it keeps the old cap of 50 outer iterations.
-        settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER))
+        # info.iter_ext), so it keeps the old cap of 50 outer iterations. Its objective is not normalised: divided by its
+        # smallest diagonal entry, the 1e-3 on the variables, the slack's weight would become 1e9.
+        settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER),
+                                       normalise_objective=False)
         return ProxQPSolver(n + 1, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:
