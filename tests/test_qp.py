@@ -262,4 +262,5 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
         assert exact.results.info.status == proxqp.PROXQP_SOLVED
         errors.append(np.abs(u0 - exact.results.x[:6]).max())
     worst = int(np.argmax(errors))
-    assert errors[worst] < 5e-3, f"step {worst}: first-stage command {errors[worst]:.3g} rad/s from the minimiser"
+    off = int(np.sum(np.asarray(errors) > 1e-2))
+    assert errors[worst] < 5e-3, f"{off} solved steps over 0.01 rad/s from the minimiser, the worst ({worst}) {errors[worst]:.3g}"
