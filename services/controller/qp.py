@@ -111,7 +111,7 @@ class SolverSettings:
     # the dual tolerance eps_abs bounds the error of the solution at about eps_abs, as the primal one does, and the
     # multipliers are O(1-10). Unscaled, our cost's gradient is O(1e2..1e4) (Q = 2000 on metres, P_gamma = 1000) and
     # its multipliers ran to ~1e3: a row 1 cm clear of its bound kept a multiplier of ~950 (check_duality_gap above),
-    # which the duality-gap check would have taken ~95 outer iterations to clear at mu_in 1e-3. Divided by 2 R + ...
+    # and the duality-gap check alone took 33 outer iterations to clear it, over the cap of 20. Divided by 2 R + ...
     # ~ 100 in the paper's MPC.
     normalise_objective: bool = True
 
