@@ -212,6 +212,25 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
 
 
+def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
+    """slow-remedies run 522 (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
+    duality-gap check its fallback, whose multipliers are at the slack weight's scale, ran into its cap 53 times, and
+    the step's own QP 45 times after it (steps of 200 ms and more); without it each fails once."""
+    failed = collections.Counter()
+    solve = ProxQPSolver.solve
+
+    def counted(self, qp):
+        sol = solve(self, qp)
+        failed[self.n] += not sol.found
+        return sol
+
+    monkeypatch.setattr(ProxQPSolver, "solve", counted)
+    robot, scenario, trace = replay_slow_remedies(522)
+    n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=len(scenario.obstacles)), robot).layout.n
+    assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
+    assert failed[n_main + 1] <= 3 and failed[n_main] <= 3  # 1 and 1 with ProxSuite 0.8.0
+
+
 @pytest.mark.parametrize("scenario_name", ["exp1-large-fast", "exp1-small-fast"])
 def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
     """FASM at N = 10 on the paper's fast obstacles: every step has a solution. With ProxQP's default penalty to

@@ -92,7 +92,8 @@ class SolverSettings:
     # minimiser: up to 0.22 away on projections onto a box (tests/test_qp.py, 600 warm-started solves), first-stage
     # commands up to 0.26 rad/s from the optimum in 107 steps of the paper's exp1-small-fast run at N = 10. With the
     # check every step is the minimiser to ~1e-4 (in the paper's runs, 1e-3 rad/s); the objective's normalisation
-    # below keeps the multipliers small, so the extra outer iterations are few.
+    # below keeps the multipliers small, so the extra outer iterations are few. (The least-violation fallback keeps
+    # the plain test: FasmController._rescue_parts.)
     check_duality_gap: bool = True
     # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
     # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
