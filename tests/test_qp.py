@@ -15,9 +15,9 @@ from fasm.errors import SolverError
 from sweep_helpers import replay_slow_remedies
 
 INF = np.inf
-# Known solutions are checked to 1e-6 with a tight tolerance and the duality gap: on the residuals alone a solve
-# can stop up to ~1e-5 inside an active bound (ProxQP's residuals do not test complementarity).
-TIGHT = SolverSettings(eps_abs=1e-9, check_duality_gap=True)
+# Known solutions are checked to 1e-6 with a tight tolerance (and the duality gap, the default: ProxQP's residuals
+# do not test complementarity, SolverSettings.check_duality_gap).
+TIGHT = SolverSettings(eps_abs=1e-9)
 
 
 def distance_qp(c: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray) -> DenseQP:
@@ -43,9 +43,9 @@ def test_box_only_gives_the_clipped_point(rng):
 @pytest.mark.parametrize("seed", range(30))
 def test_default_settings_are_accurate_enough_for_control(seed):
     """The controller's defaults (eps_abs = 1e-5, warm start): within 1e-4 of the solution, feasible to eps_abs, in
-    20 warm-started solves from each of 30 seeds. Without the duality-gap check 63 of these 600 solves stopped
-    "solved" at points up to 0.22 from the solution, inside a bound that kept its previous multiplier
-    (SolverSettings.check_duality_gap)."""
+    20 warm-started solves from each of 30 seeds. Without the duality-gap check 44 of these 600 solves (63 with the
+    objective's normalisation alone) stopped "solved" at points up to 0.22 from the solution, inside a bound that
+    kept its previous multiplier (SolverSettings.check_duality_gap)."""
     rng = np.random.default_rng(seed)
     n, m = 5, 2
     solver = ProxQPSolver(n, m)
@@ -128,6 +128,15 @@ def test_wrong_problem_size_is_refused():
         solver.solve(qp)
 
 
+@pytest.mark.parametrize("name, value", [("g", np.zeros(1)), ("H", 2.0 * np.ones((3, 1)))])
+def test_a_cost_array_of_the_wrong_shape_is_refused_not_broadcast(name, value):
+    """The objective is normalised into the solver's own arrays; a g of shape (1,) must not be spread over all."""
+    fields = valid_qp()._asdict()
+    fields[name] = value
+    with pytest.raises(SolverError, match="do not fit"):
+        ProxQPSolver(3, 2).solve(DenseQP(**fields))
+
+
 def valid_qp() -> DenseQP:
     return distance_qp(np.zeros(3), np.ones((2, 3)), np.full(2, -1.0), np.full(2, 1.0), -np.ones(3), np.ones(3))
 
@@ -170,8 +179,8 @@ def test_max_violation_measures_rows_and_box():
 
 def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_solution(rng):
     """With the reset after every solve (threshold 0) each solve starts from the previous solution with mu reset;
-    with the duality gap checked it lands on the projection to 1e-6 (on the residuals alone it stopped up to
-    ~1e-5 short), and the restarts keep the solver usable solve after solve."""
+    with the duality gap checked it lands on the projection to 1e-6, and the restarts keep the solver usable solve
+    after solve."""
     n = 4
     solver = ProxQPSolver(n, 1, SolverSettings(eps_abs=1e-9, check_duality_gap=True, reset_after_inner_iterations=0))
     for _ in range(10):
@@ -248,9 +257,8 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
 @pytest.mark.parametrize("scenario_name", ["exp1-small-fast", "exp1-large-fast"])
 def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scenario_name):
     """A step reported solved applies the QP's minimiser. Without the duality-gap check and the objective's
-    normalisation ProxQP stopped "solved" with multipliers of ~950 on rows 1 cm clear of their bounds, and 107 steps of
-    exp1-small-fast (one of exp1-large-fast) applied a first-stage command more than 0.01 rad/s, at worst 0.26 rad/s,
-    from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
+    normalisation, 111 steps of exp1-small-fast (one of exp1-large-fast) applied a first-stage command 5e-3 rad/s or
+    more, at worst 0.26 rad/s, from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
     from proxsuite import proxqp
     from fasm.scenario import load_scenario
     from fasm.sim.experiment import simulate, with_overrides
@@ -276,10 +284,11 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
     for qp, u0 in solved:
         exact = proxqp.dense.QP(qp.n, 0, qp.m, True)
         exact.settings.eps_abs, exact.settings.eps_rel, exact.settings.max_iter = 1e-11, 0.0, 100000
+        exact.settings.check_duality_gap, exact.settings.eps_duality_gap_abs = True, 1e-9
         exact.init(qp.H, qp.g, None, None, qp.C, qp.l, qp.u, qp.l_box, qp.u_box)
         exact.solve()
         assert exact.results.info.status == proxqp.PROXQP_SOLVED
         errors.append(np.abs(u0 - exact.results.x[:6]).max())
     worst = int(np.argmax(errors))
-    off = int(np.sum(np.asarray(errors) > 1e-2))
-    assert errors[worst] < 5e-3, f"{off} solved steps over 0.01 rad/s from the minimiser, the worst ({worst}) {errors[worst]:.3g}"
+    off = int(np.sum(np.asarray(errors) >= 5e-3))
+    assert errors[worst] < 5e-3, f"{off} solved steps 5e-3 rad/s or more from the minimiser, the worst ({worst}) {errors[worst]:.3g}"

@@ -388,13 +388,12 @@ class FasmController:
         u_box = np.full(n + 1, 1e3)
         rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
         # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen, ProxQP's
-        # info.iter_ext), so it keeps the old cap of 50 outer iterations. It keeps ProxQP's plain stopping test and its
-        # objective as it is: normalised by its smallest diagonal entry, the 1e-3 on the variables, the slack's weight
-        # would become 1e9; and with its multipliers at the slack's scale (1e6) the duality-gap check ran into the cap
-        # (53 times in slow-remedies run 522, N = 5: steps of 200 ms and more, tests/test_qp.py). Its motion is an
-        # emergency's: the least violation, to the feasibility tolerance, not a tracking optimum.
+        # info.iter_ext), so it keeps the old cap of 50 outer iterations. It keeps ProxQP's plain stopping test: with its
+        # multipliers at the slack weight's scale the duality-gap check ran it into the cap (tests/test_qp.py,
+        # test_the_fallback_keeps_the_plain_stopping_test). Its motion is an emergency's: the least violation, to the
+        # feasibility tolerance, not a tracking optimum. (Its objective is left as it is: its smallest diagonal is 1e-3.)
         settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER),
-                                       check_duality_gap=False, normalise_objective=False)
+                                       check_duality_gap=False)
         return ProxQPSolver(n + 1, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:

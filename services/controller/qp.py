@@ -85,15 +85,12 @@ class SolverSettings:
     max_iter: int = 20
     max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
     feasibility_tol: float = 1e-4
-    # Also stop on the duality gap (to eps_abs, in the units of the objective ProxQP sees): ProxQP's residuals do not
-    # test complementarity. A warm start keeps the previous multipliers, its augmented Lagrangian counts a row or bound
-    # as active while its slack is under |z| mu_in, and each outer iteration shrinks such a multiplier by only
-    # slack / mu_in; the solve stopped "solved" with every residual under eps_abs at points that were not the
-    # minimiser: up to 0.22 away on projections onto a box (tests/test_qp.py, 600 warm-started solves), first-stage
-    # commands up to 0.26 rad/s from the optimum in 107 steps of the paper's exp1-small-fast run at N = 10. With the
-    # check every step is the minimiser to ~1e-4 (in the paper's runs, 1e-3 rad/s); the objective's normalisation
-    # below keeps the multipliers small, so the extra outer iterations are few. (The least-violation fallback keeps
-    # the plain test: FasmController._rescue_parts.)
+    # Also stop on the duality gap (to eps_abs, in the units of the objective ProxQP sees). ProxQP's residuals do not
+    # test complementarity: a warm start keeps the previous multipliers, its augmented Lagrangian counts a row as
+    # active while its slack is under |z| mu_in, and without the check solves stopped "solved" at points that were
+    # not the minimiser (docs/BENCHMARKS.md, "The minimiser, not a point near it"; tests/test_qp.py). The
+    # normalisation below keeps the multipliers small, so the check costs few outer iterations. The least-violation
+    # fallback keeps the plain test (FasmController._rescue_parts).
     check_duality_gap: bool = True
     # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
     # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
@@ -108,12 +105,10 @@ class SolverSettings:
     # the obstacle 25 cm away). 1e-4 made the three-obstacle runs slower (docs/BENCHMARKS.md, "The penalty a reset
     # starts from"). The least-violation fallback's solver takes the same value.
     reset_mu_in: float = 1e-3
-    # ProxQP is given the objective divided by the smallest diagonal entry of H (the minimiser is the same), so that
-    # the dual tolerance eps_abs bounds the error of the solution at about eps_abs, as the primal one does, and the
-    # multipliers are O(1-10). Unscaled, our cost's gradient is O(1e2..1e4) (Q = 2000 on metres, P_gamma = 1000) and
-    # its multipliers ran to ~1e3: a row 1 cm clear of its bound kept a multiplier of ~950 (check_duality_gap above),
-    # and the duality-gap check alone took 33 outer iterations to clear it, over the cap of 20. Divided by 2 R + ...
-    # ~ 100 in the paper's MPC.
+    # ProxQP is given the objective divided by the smallest diagonal entry of H when that is above 1 (the minimiser
+    # is the same): 2 R + ... ~ 100 in the paper's MPC, whose cost gradient is O(1e2..1e4) (Q = 2000 on metres,
+    # P_gamma = 1000) and whose multipliers, unscaled, reach ~1e3, which the duality-gap check then needs many outer
+    # iterations to clear. Never scaled up: a tiny diagonal entry must not blow the objective up.
     normalise_objective: bool = True
 
 
@@ -151,10 +146,13 @@ class ProxQPSolver:
             return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {reason}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
         try:
             H, g = qp.H, qp.g
-            smallest = float(np.diagonal(qp.H).min()) if self.settings.normalise_objective else 1.0
-            if smallest > 0.0 and smallest != 1.0:
-                H = np.multiply(qp.H, 1.0 / smallest, out=self._H_scaled)
-                g = np.multiply(qp.g, 1.0 / smallest, out=self._g_scaled)
+            if H.shape != (self.n, self.n) or g.shape != (self.n,):  # before np.multiply, which would broadcast
+                raise ValueError(f"H has shape {H.shape} and g {g.shape}")
+            if self.settings.normalise_objective:
+                smallest = float(np.diagonal(H).min())
+                if smallest > 1.0:
+                    H = np.multiply(qp.H, 1.0 / smallest, out=self._H_scaled)
+                    g = np.multiply(qp.g, 1.0 / smallest, out=self._g_scaled)
             if not self._initialised:
                 self._qp.init(H=H, g=g, A=None, b=None, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
                 self._initialised = True
@@ -162,7 +160,7 @@ class ProxQPSolver:
                 # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
                 self._qp.update(H=H, g=g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box,
                                 update_preconditioner=False)
-        except ValueError as e:  # numpy's or proxsuite's message for arrays of the wrong size
+        except ValueError as e:  # ours or proxsuite's message for arrays of the wrong size
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()
         results = self._qp.results
