@@ -128,6 +128,18 @@ def test_wrong_problem_size_is_refused():
         solver.solve(qp)
 
 
+def test_the_objective_is_normalised_by_its_smallest_diagonal_entry_and_never_scaled_up():
+    from fasm.controller.kernels import normalised_objective
+
+    H_out, g_out = np.zeros((2, 2)), np.zeros(2)
+    assert normalised_objective(np.array([[4.0, 1.0], [1.0, 2.0]]), np.array([2.0, -6.0]), H_out, g_out)
+    np.testing.assert_array_equal(H_out, [[2.0, 0.5], [0.5, 1.0]])
+    np.testing.assert_array_equal(g_out, [1.0, -3.0])
+    H_out[:] = 7.0
+    assert not normalised_objective(np.diag([1e-3, 2e6]), np.zeros(2), H_out, g_out)  # the fallback's objective
+    assert (H_out == 7.0).all()
+
+
 @pytest.mark.parametrize("name, value", [("g", np.zeros(1)), ("H", 2.0 * np.ones((3, 1)))])
 def test_a_cost_array_of_the_wrong_shape_is_refused_not_broadcast(name, value):
     """The objective is normalised into the solver's own arrays; a g of shape (1,) must not be spread over all."""

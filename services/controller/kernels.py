@@ -193,6 +193,23 @@ def any_nan(x: np.ndarray) -> bool:
 
 
 @njit(cache=True, nogil=True)
+def normalised_objective(H: np.ndarray, g: np.ndarray, H_out: np.ndarray, g_out: np.ndarray) -> bool:
+    """H_out, g_out = H / d, g / d with d the smallest diagonal entry of H, when d > 1; False (nothing written) else
+    (qp.SolverSettings.normalise_objective). One call: the numpy calls it replaces took ~12 us at N = 1."""
+    d = H[0, 0]
+    for i in range(1, H.shape[0]):
+        d = min(d, H[i, i])
+    if not d > 1.0:
+        return False
+    inv = 1.0 / d
+    for i in range(H.shape[0]):
+        for j in range(H.shape[1]):
+            H_out[i, j] = H[i, j] * inv
+        g_out[i] = g[i] * inv
+    return True
+
+
+@njit(cache=True, nogil=True)
 def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray,
                      z: np.ndarray) -> float:
     """Largest amount by which z breaks a row or a bound (0 when feasible, inf when z is not finite)."""

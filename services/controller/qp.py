@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fasm.errors import SolverError
-from fasm.controller.kernels import all_finite, any_nan, qp_max_violation
+from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation
 
 
 class DenseQP(NamedTuple):
@@ -146,13 +146,10 @@ class ProxQPSolver:
             return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {reason}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
         try:
             H, g = qp.H, qp.g
-            if H.shape != (self.n, self.n) or g.shape != (self.n,):  # before np.multiply, which would broadcast
+            if H.shape != (self.n, self.n) or g.shape != (self.n,):  # before they are normalised into our arrays
                 raise ValueError(f"H has shape {H.shape} and g {g.shape}")
-            if self.settings.normalise_objective:
-                smallest = float(np.diagonal(H).min())
-                if smallest > 1.0:
-                    H = np.multiply(qp.H, 1.0 / smallest, out=self._H_scaled)
-                    g = np.multiply(qp.g, 1.0 / smallest, out=self._g_scaled)
+            if self.settings.normalise_objective and normalised_objective(qp.H, qp.g, self._H_scaled, self._g_scaled):
+                H, g = self._H_scaled, self._g_scaled
             if not self._initialised:
                 self._qp.init(H=H, g=g, A=None, b=None, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
                 self._initialised = True
