@@ -213,11 +213,9 @@ def test_a_hard_stretch_does_not_slow_every_later_solve():
     assert trace.iterations.max() < 60
 
 
-def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
-    """slow-remedies run 368 (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
-    solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
-    FasmController._solve, and is solved again cold where its warm start stalls); before, it failed in 16 of them,
-    each time after a stalled fallback, and cost up to 140 ms."""
+def count_failed_solves(monkeypatch) -> collections.Counter:
+    """From now on, the solves without a solution, counted by the solver's number of variables (the step's own QP
+    and the least-violation fallback's, which has one more)."""
     failed = collections.Counter()
     solve = ProxQPSolver.solve
 
@@ -227,6 +225,15 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
         return sol
 
     monkeypatch.setattr(ProxQPSolver, "solve", counted)
+    return failed
+
+
+def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
+    """slow-remedies run 368 (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
+    solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
+    FasmController._solve, and is solved again cold where its warm start stalls); before, it failed in 16 of them,
+    each time after a stalled fallback, and cost up to 140 ms."""
+    failed = count_failed_solves(monkeypatch)
     robot, scenario, trace = replay_slow_remedies(368, obstacle_lookahead_s=0.0)  # the QPs the counts are for
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
@@ -237,15 +244,7 @@ def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
     """slow-remedies run 522 (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
     duality-gap check its fallback, whose multipliers are at the slack weight's scale, ran into its cap 53 times, and
     the step's own QP 45 times after it (steps of 200 ms and more); without it each fails once."""
-    failed = collections.Counter()
-    solve = ProxQPSolver.solve
-
-    def counted(self, qp):
-        sol = solve(self, qp)
-        failed[self.n] += not sol.found
-        return sol
-
-    monkeypatch.setattr(ProxQPSolver, "solve", counted)
+    failed = count_failed_solves(monkeypatch)
     robot, scenario, trace = replay_slow_remedies(522)
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=len(scenario.obstacles)), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
