@@ -222,10 +222,10 @@ def test_the_lookahead_rows_bound_the_distance_to_the_obstacles_path(robot, star
     sweep = 2.0 * velocity
     r_safe = np.array([0.05])
     u_ref = rng.uniform(-0.5, 0.5, size=(1, 6))
-    rows = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+    rows = C_u, c_gamma, lower, H_now = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
     H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
-    np.testing.assert_allclose(rows[3][0], H0_path, atol=1e-12)
-    np.testing.assert_allclose(rows[1][0, :, 0], H0_path, atol=1e-12)
+    np.testing.assert_allclose(H_now[0], H0_path, atol=1e-12)
+    np.testing.assert_allclose(c_gamma[0, :, 0], H0_path, atol=1e-12)
     H0_sphere = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe[0]
     assert np.all(H0_path <= H0_sphere + 1e-12) and np.any(H0_path < H0_sphere - 0.05)  # the path ahead is nearer
     for trial in range(6):
@@ -248,8 +248,8 @@ def test_a_point_on_the_obstacles_path_still_gets_a_lower_bound(robot, start_q, 
     for sweep in (np.array([-0.45, 0.0, 0.0]), np.array([0.0, 0.0, 0.45])):  # across it +z, and +x for a vertical one
         o1 = x1_ref[0] - 0.5 * sweep
         o0 = o1 + np.array([0.3, 0.0, 0.0])  # now the end effector is outside the margin
-        rows = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
-        assert np.all(np.isfinite(rows[0])) and np.all(np.isfinite(rows[2]))
+        rows = C_u, _, lower, _ = cbf_rows(cfg, kin, u_ref, np.stack([o0, o1])[None], r_safe, sweep[None])
+        assert np.all(np.isfinite(C_u)) and np.all(np.isfinite(lower))
         H0_path = _distance_to_segment(kin.points_W, o0, sweep) - r_safe[0]
         # The first trial moves the end effector along the segment (it stays on it); then random commands.
         along_path = u_ref[0] + np.linalg.pinv(kin.J_points[0]) @ (0.1 * sweep / np.linalg.norm(sweep))
