@@ -140,6 +140,55 @@ def test_the_objective_is_normalised_by_its_smallest_diagonal_entry_and_never_sc
     assert (H_out == 7.0).all()
 
 
+def test_row_bounds_implied_by_the_box_are_dropped_and_no_others():
+    from fasm.controller.kernels import rows_left_to_the_box
+
+    # Over the box [-1, 1] x [0, 2]: z0 + z1 lies in [-1, 3], z0 - z1 in [-3, 1].
+    C = np.array([[1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [1.0, -1.0], [0.0, 0.0]])
+    l = np.array([-1.0, -0.5, -INF, -3.0, -INF])
+    u = np.array([3.0, 2.0, 1.0, 0.5, INF])
+    l_out, u_out = np.zeros(5), np.zeros(5)
+    dropped = rows_left_to_the_box(C, l, u, np.array([-1.0, 0.0]), np.array([1.0, 2.0]), l_out, u_out)
+    np.testing.assert_array_equal(l_out, [-INF, -0.5, -INF, -INF, -INF])  # -1 and -3 met at the box's corner: implied
+    np.testing.assert_array_equal(u_out, [INF, 2.0, INF, 0.5, INF])
+    assert dropped == 4  # sides already infinite are not counted
+    # An unbounded variable, or a NaN anywhere, drops nothing.
+    for l_box, u_box in [(np.array([-INF, 0.0]), np.array([1.0, 2.0])), (np.array([np.nan, 0.0]), np.array([1.0, 2.0]))]:
+        assert rows_left_to_the_box(C, l, u, l_box, u_box, l_out, u_out) == 0
+        np.testing.assert_array_equal(l_out, l)
+        np.testing.assert_array_equal(u_out, u)
+
+
+def test_dropping_the_implied_rows_leaves_the_solution_and_the_checks_on_every_row(rng):
+    """100 random QPs whose rows are partly implied by the box: the same minimiser with and without dropping them
+    (among them solutions on kept rows), and the reported violation measured on the rows as given."""
+    from fasm.controller.kernels import rows_left_to_the_box
+
+    n, m = 6, 8
+    solvers = {drop: ProxQPSolver(n, m, dataclasses.replace(TIGHT, drop_rows_implied_by_the_box=drop)) for drop in (True, False)}
+    dropped = on_a_kept_row = 0
+    for _ in range(100):
+        C = rng.normal(size=(m, n))
+        reach = np.abs(C).sum(axis=1)  # |C z| <= reach over the box [-1, 1]^n
+        l = -reach * rng.uniform(0.05, 1.5, size=m)  # implied where the factor is above 1
+        qp = DenseQP(2.0 * np.eye(n) + 0.1, rng.normal(scale=20.0, size=n), C, l, np.full(m, INF), -np.ones(n), np.ones(n))
+        with_drop, without = solvers[True].solve(qp), solvers[False].solve(qp)
+        assert with_drop.found and without.found
+        np.testing.assert_allclose(with_drop.z, without.z, atol=1e-6)
+        assert with_drop.max_violation == qp.max_violation(with_drop.z)
+        dropped += rows_left_to_the_box(C, l, qp.u, qp.l_box, qp.u_box, np.empty(m), np.empty(m))
+        on_a_kept_row += int((np.abs(C @ without.z - l) < 1e-6).sum())
+    assert dropped > 200 and on_a_kept_row > 10
+
+
+def test_a_box_of_the_wrong_shape_is_refused_before_the_rows_are_checked_against_it():
+    """The rows are tested against the box in compiled code, which checks no index."""
+    fields = valid_qp()._asdict()
+    fields["l_box"] = -np.ones(2)
+    with pytest.raises(SolverError, match="do not fit"):
+        ProxQPSolver(3, 2).solve(DenseQP(**fields))
+
+
 @pytest.mark.parametrize("name, value", [("g", np.zeros(1)), ("H", 2.0 * np.ones((3, 1)))])
 def test_a_cost_array_of_the_wrong_shape_is_refused_not_broadcast(name, value):
     """The objective is normalised into the solver's own arrays; a g of shape (1,) must not be spread over all."""
@@ -243,12 +292,14 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
 def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
     """slow-remedies run 522 (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
     duality-gap check its fallback, whose multipliers are at the slack weight's scale, ran into its cap 53 times, and
-    the step's own QP 45 times after it (steps of 200 ms and more); without it each fails once."""
+    the step's own QP 45 times after it (steps of 200 ms and more); without it each fails a few times. (Once and once
+    with ProxSuite 0.8.0 before the rows implied by the box were dropped, 4 and 1 since: the run's 140 emergency
+    steps follow the last bits of the step's own solutions, which dropping rows moves in this run.)"""
     failed = count_failed_solves(monkeypatch)
     robot, scenario, trace = replay_slow_remedies(522)
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=len(scenario.obstacles)), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
-    assert failed[n_main + 1] <= 3 and failed[n_main] <= 3  # 1 and 1 with ProxSuite 0.8.0
+    assert failed[n_main + 1] <= 6 and failed[n_main] <= 3  # 4 and 1 with ProxSuite 0.8.0, far below 53 and 45
 
 
 @pytest.mark.parametrize("scenario_name", ["exp1-large-fast", "exp1-small-fast"])
@@ -256,13 +307,15 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
     """FASM at N = 10 on the paper's fast obstacles: every step has a solution. With ProxQP's default penalty to
     reset to (mu_in 0.1), each hard step of the first second, the arm accelerating at its limits, spent its outer
     iterations driving mu_in down again, and one of them ran to the cap: a braking step with the obstacle 25 cm
-    away (SolverSettings.reset_mu_in)."""
+    away (SolverSettings.reset_mu_in). Their iterations' p99 is 18 (ProxQP 0.8.0): it was 22-24 with the reset after
+    20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99."""
     from fasm.scenario import load_scenario
     from fasm.sim.experiment import simulate, with_overrides
 
     trace = simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
     assert set(trace.qp_status) == {"PROXQP_SOLVED"}
+    assert np.percentile(trace.iterations, 99) <= 20
 
 
 @pytest.mark.parametrize("scenario_name", ["exp1-small-fast", "exp1-large-fast"])

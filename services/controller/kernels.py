@@ -209,6 +209,38 @@ def normalised_objective(H: np.ndarray, g: np.ndarray, H_out: np.ndarray, g_out:
     return True
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})  # sums in any order: vectorised; NaN and inf kept
+def rows_left_to_the_box(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray,
+                         l_out: np.ndarray, u_out: np.ndarray) -> int:
+    """l_out, u_out = l, u with every row bound that the box alone implies replaced by -inf / +inf; returns how
+    many row sides were dropped (qp.SolverSettings.drop_rows_implied_by_the_box). Over the box, C[r] z ranges over
+    C[r] mid -+ |C[r]| rad (the box's centre and half-widths); a side is implied when that whole range meets it.
+    An unbounded variable makes its centre NaN, and a NaN range drops nothing."""
+    n = C.shape[1]
+    mid = np.empty(n)
+    rad = np.empty(n)
+    for c in range(n):
+        mid[c] = 0.5 * (l_box[c] + u_box[c])
+        rad[c] = 0.5 * (u_box[c] - l_box[c])
+    dropped = 0
+    for r in range(C.shape[0]):
+        centre = 0.0
+        spread = 0.0
+        for c in range(n):
+            a = C[r, c]
+            centre += a * mid[c]
+            spread += abs(a) * rad[c]
+        l_out[r] = l[r]
+        u_out[r] = u[r]
+        if centre - spread >= l[r] and l[r] > -math.inf:
+            l_out[r] = -math.inf
+            dropped += 1
+        if centre + spread <= u[r] and u[r] < math.inf:
+            u_out[r] = math.inf
+            dropped += 1
+    return dropped
+
+
 @njit(cache=True, nogil=True)
 def qp_max_violation(C: np.ndarray, l: np.ndarray, u: np.ndarray, l_box: np.ndarray, u_box: np.ndarray,
                      z: np.ndarray) -> float:

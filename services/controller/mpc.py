@@ -34,6 +34,7 @@ from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
 FALLBACKS = ("brake", "least-violation")
 RESCUE_MAX_ITER = 50  # outer iterations of the least-violation fallback's QP
+RESCUE_RESET_AFTER = 20  # its resets after hard solves: at 10, like the step's own QP since 2026-12-17, it failed 15 times in run 522, not 4
 SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
 N_JOINTS = 6
 INF = np.inf
@@ -393,7 +394,7 @@ class FasmController:
         # test_the_fallback_keeps_the_plain_stopping_test). Its motion is an emergency's: the least violation, to the
         # feasibility tolerance, not a tracking optimum. (Its objective is left as it is: its smallest diagonal is 1e-3.)
         settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER),
-                                       check_duality_gap=False)
+                                       check_duality_gap=False, reset_after_inner_iterations=RESCUE_RESET_AFTER)
         return ProxQPSolver(n + 1, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:

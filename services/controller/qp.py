@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from fasm.errors import SolverError
-from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation
+from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation, rows_left_to_the_box
 
 
 class DenseQP(NamedTuple):
@@ -97,8 +97,10 @@ class SolverSettings:
     # plain warm start, which also keeps the previous mu: once hard steps have driven mu_in to its floor (1e-8),
     # every later solve of a changed active set took 100-400 inner iterations, steps of 50-300 ms with two or three
     # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
-    # goal it stops the tracking short (tests/test_paper.py).
-    reset_after_inner_iterations: int = 20
+    # goal it stops the tracking short (tests/test_paper.py). 10, not 20 (before 2026-12-17): the arm's first
+    # seconds at N = 10 alternate long warm solves at the floor with resets, and 10 cuts their iterations' p99 from
+    # 22-24 to 18 (docs/BENCHMARKS.md, "The reset threshold").
+    reset_after_inner_iterations: int = 10
     # The penalty mu_in every reset starts from (ProxQP's default_mu_in; the first solve after init keeps ProxQP's
     # 0.1): 1e-3, not 0.1. From 0.1 a hard step spent most of its outer iterations driving mu_in back down to
     # 1e-7..1e-8, and at N = 10 the paper's runs hit the outer cap once in their first second (a braking step with
@@ -110,6 +112,12 @@ class SolverSettings:
     # P_gamma = 1000) and whose multipliers, unscaled, reach ~1e3, which the duality-gap check then needs many outer
     # iterations to clear. Never scaled up: a tiny diagonal entry must not blow the objective up.
     normalise_objective: bool = True
+    # ProxQP is given +-inf for every row bound that the box alone implies (the bound holds at every point of the
+    # box): the joint-box rows of a joint far from its limits, barrier rows of a point the commands cannot bring
+    # to the obstacle within the step. The minimiser is the same; ProxQP's line search and products skip the rows.
+    # In a replay of exp1-large-fast's QPs at N = 10, 70 of 130 rows, 12 % of each iteration, the same iterates.
+    # The rows stay in the QP the caller keeps, against which the solution is checked.
+    drop_rows_implied_by_the_box: bool = True
 
 
 class ProxQPSolver:
@@ -125,6 +133,7 @@ class ProxQPSolver:
         self._qp = self._new_qp()
         self._initialised = False
         self._H_scaled, self._g_scaled = np.empty((n, n)), np.empty(n)  # the objective ProxQP sees, written per solve
+        self._l_kept, self._u_kept = np.empty(m), np.empty(m)  # the row bounds ProxQP sees, written per solve
 
     @property
     def starts_warm(self) -> bool:
@@ -150,12 +159,19 @@ class ProxQPSolver:
                 raise ValueError(f"H has shape {H.shape} and g {g.shape}")
             if self.settings.normalise_objective and normalised_objective(qp.H, qp.g, self._H_scaled, self._g_scaled):
                 H, g = self._H_scaled, self._g_scaled
+            l, u = qp.l, qp.u
+            if self.settings.drop_rows_implied_by_the_box and qp.m:
+                shapes = (qp.C.shape, l.shape, u.shape, qp.l_box.shape, qp.u_box.shape)
+                if shapes != ((self.m, self.n), (self.m,), (self.m,), (self.n,), (self.n,)):  # numba checks no index
+                    raise ValueError(f"C, l, u, l_box and u_box have shapes {shapes}")
+                rows_left_to_the_box(qp.C, l, u, qp.l_box, qp.u_box, self._l_kept, self._u_kept)
+                l, u = self._l_kept, self._u_kept
             if not self._initialised:
-                self._qp.init(H=H, g=g, A=None, b=None, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box)
+                self._qp.init(H=H, g=g, A=None, b=None, C=qp.C, l=l, u=u, l_box=qp.l_box, u_box=qp.u_box)
                 self._initialised = True
             else:
                 # The scaling found at the first solve is kept: recomputing it costs more than the solve itself.
-                self._qp.update(H=H, g=g, C=qp.C, l=qp.l, u=qp.u, l_box=qp.l_box, u_box=qp.u_box,
+                self._qp.update(H=H, g=g, C=qp.C, l=l, u=u, l_box=qp.l_box, u_box=qp.u_box,
                                 update_preconditioner=False)
         except ValueError as e:  # ours or proxsuite's message for arrays of the wrong size
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
