@@ -99,7 +99,7 @@ class SolverSettings:
     # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
     # goal it stops the tracking short (tests/test_paper.py). 10, not 20 (before 2026-12-17): the arm's first
     # seconds at N = 10 alternate long warm solves at the floor with resets, and 10 cuts their iterations' p99 from
-    # 22-24 to 18 (docs/BENCHMARKS.md, "The reset threshold").
+    # 22-24 to 18 (docs/BENCHMARKS.md, "The reset threshold and the rows the box implies").
     reset_after_inner_iterations: int = 10
     # The penalty mu_in every reset starts from (ProxQP's default_mu_in; the first solve after init keeps ProxQP's
     # 0.1): 1e-3, not 0.1. From 0.1 a hard step spent most of its outer iterations driving mu_in back down to
@@ -113,9 +113,9 @@ class SolverSettings:
     # iterations to clear. Never scaled up: a tiny diagonal entry must not blow the objective up.
     normalise_objective: bool = True
     # ProxQP is given +-inf for every row bound that the box alone implies (the bound holds at every point of the
-    # box): the joint-box rows of a joint far from its limits, barrier rows of a point the commands cannot bring
-    # to the obstacle within the step. The minimiser is the same; ProxQP's line search and products skip the rows.
-    # In a replay of exp1-large-fast's QPs at N = 10, 70 of 130 rows, 12 % of each iteration, the same iterates.
+    # box): the joint-box rows of a joint far from its limits, barrier rows of points the commands hardly move.
+    # The minimiser is the same; ProxQP's line search and products skip the rows. In a replay of exp1-large-fast's
+    # QPs at N = 10: 70 of 130 rows, 12 % off each iteration, the same iterates.
     # The rows stay in the QP the caller keeps, against which the solution is checked.
     drop_rows_implied_by_the_box: bool = True
 
