@@ -154,16 +154,15 @@ class ProxQPSolver:
                 reason = str(e)
             return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {reason}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
         try:
-            H, g = qp.H, qp.g
-            if H.shape != (self.n, self.n) or g.shape != (self.n,):  # before they are normalised into our arrays
-                raise ValueError(f"H has shape {H.shape} and g {g.shape}")
+            # Before the compiled calls below write into our arrays: numba checks no index and would broadcast nothing.
+            shapes = tuple(a.shape for a in qp)
+            n, m = self.n, self.m
+            if shapes != ((n, n), (n,), (m, n), (m,), (m,), (n,), (n,)):
+                raise ValueError(f"H, g, C, l, u, l_box and u_box have shapes {shapes}")
+            H, g, l, u = qp.H, qp.g, qp.l, qp.u
             if self.settings.normalise_objective and normalised_objective(qp.H, qp.g, self._H_scaled, self._g_scaled):
                 H, g = self._H_scaled, self._g_scaled
-            l, u = qp.l, qp.u
-            if self.settings.drop_rows_implied_by_the_box and qp.m:
-                shapes = (qp.C.shape, l.shape, u.shape, qp.l_box.shape, qp.u_box.shape)
-                if shapes != ((self.m, self.n), (self.m,), (self.m,), (self.n,), (self.n,)):  # numba checks no index
-                    raise ValueError(f"C, l, u, l_box and u_box have shapes {shapes}")
+            if self.settings.drop_rows_implied_by_the_box:
                 rows_left_to_the_box(qp.C, l, u, qp.l_box, qp.u_box, self._l_kept, self._u_kept)
                 l, u = self._l_kept, self._u_kept
             if not self._initialised:
