@@ -289,6 +289,10 @@ def test_compare_with_reference_runs_both_controllers_on_the_same_steps():
     for label in ("ours", "reference"):
         assert run[label]["steps"] == 10 and run[label]["infeasible_steps"] == 0 and not run[label]["collided"]
     assert run["step_time_ratio_median"] == pytest.approx(run["reference"]["step_time_ms_median"] / run["ours"]["step_time_ms_median"])
+    # ProxQP's own share of our step, and the step a ratio of 50 would need
+    ours = run["ours"]
+    assert 0 < ours["proxqp_time_ms_median"] < ours["step_time_ms_median"] and "proxqp_time_ms_median" not in run["reference"]
+    assert run["step_time_ms_for_50x"]["p99"] == pytest.approx(run["reference"]["step_time_ms_p99"] / 50)
     table = format_comparison(result).splitlines()
     assert len(table) == 4 and table[2].startswith("| exp1-large-fast | 1 | ours |") and table[3].startswith("| exp1-large-fast | 1 | reference |")
 

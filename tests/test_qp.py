@@ -37,7 +37,7 @@ def test_box_only_gives_the_clipped_point(rng):
         assert sol.found and sol.status == "PROXQP_SOLVED"
         np.testing.assert_allclose(sol.z, np.clip(c, lo, hi), atol=1e-6)
         assert sol.max_violation <= 1e-6
-        assert sol.iterations >= 0 and sol.solve_time_ms >= 0
+        assert sol.iterations >= 0 and 0 < sol.proxqp_time_ms <= sol.solve_time_ms  # ProxQP's calls, within ours
 
 
 @pytest.mark.parametrize("seed", range(30))
@@ -287,6 +287,8 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
+    # a step's time inside ProxQP counts every solve it made, the fallback's too, and lies within its solve time
+    assert np.all(trace.proxqp_time_ms <= trace.solve_time_ms) and np.all(trace.proxqp_time_ms[trace.iterations > 0] > 0)
 
 
 def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):

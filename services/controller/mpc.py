@@ -157,6 +157,7 @@ class StepDiagnostics(NamedTuple):
     solve_time_ms: float
     step_time_ms: float
     n_obstacles: int
+    proxqp_time_ms: float = 0.0  # of solve_time_ms, inside ProxQP's own calls (QPSolution.proxqp_time_ms)
 
 
 class ControlStep(NamedTuple):
@@ -502,6 +503,7 @@ class FasmController:
             solve_time_ms=solution.solve_time_ms,
             step_time_ms=1e3 * (t_end - t0),
             n_obstacles=len(obstacles),
+            proxqp_time_ms=solution.proxqp_time_ms,
         )
         return ControlStep(u, diagnostics)
 
@@ -510,7 +512,8 @@ def _with_totals(solution: QPSolution, solves: list[QPSolution]) -> QPSolution:
     """`solution` with the iterations and the solve time of all of a step's solves, the failed ones included."""
     if len(solves) == 1:
         return solution
-    return solution._replace(iterations=sum(s.iterations for s in solves), solve_time_ms=sum(s.solve_time_ms for s in solves))
+    return solution._replace(iterations=sum(s.iterations for s in solves), solve_time_ms=sum(s.solve_time_ms for s in solves),
+                             proxqp_time_ms=sum(s.proxqp_time_ms for s in solves))
 
 
 def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:

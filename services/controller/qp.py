@@ -70,6 +70,9 @@ class QPSolution(NamedTuple):
     iterations: int
     solve_time_ms: float
     max_violation: float
+    # Of solve_time_ms, the time inside ProxQP's own calls (init or update, and solve): what no code of ours around
+    # them can take off (docs/BENCHMARKS.md, "Against the nonlinear reference").
+    proxqp_time_ms: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,7 @@ class ProxQPSolver:
             if self.settings.drop_rows_implied_by_the_box:
                 rows_left_to_the_box(qp.C, l, u, qp.l_box, qp.u_box, self._l_kept, self._u_kept)
                 l, u = self._l_kept, self._u_kept
+            t_proxqp = time.perf_counter()
             if not self._initialised:
                 self._qp.init(H=H, g=g, A=None, b=None, C=qp.C, l=l, u=u, l_box=qp.l_box, u_box=qp.u_box)
                 self._initialised = True
@@ -175,6 +179,7 @@ class ProxQPSolver:
         except ValueError as e:  # ours or proxsuite's message for arrays of the wrong size
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()
+        proxqp_time_ms = 1e3 * (time.perf_counter() - t_proxqp)
         results = self._qp.results
         guess = self._proxqp.InitialGuess
         hard = results.info.iter > self.settings.reset_after_inner_iterations
@@ -188,7 +193,7 @@ class ProxQPSolver:
             # A failed solve must not seed the next one.
             self._initialised = False
             self._qp = self._new_qp()
-        return QPSolution(z, found, _status_name(status), int(results.info.iter), solve_time_ms, violation)
+        return QPSolution(z, found, _status_name(status), int(results.info.iter), solve_time_ms, violation, proxqp_time_ms)
 
     def _new_qp(self):
         """A ProxQP object with explicit tolerances and an iteration cap (the defaults are loose and unbounded)."""

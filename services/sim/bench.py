@@ -21,6 +21,7 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
     step = np.concatenate([t.step_time_ms for t in traces])
     solve = np.concatenate([t.solve_time_ms for t in traces])
     iterations = np.concatenate([t.iterations for t in traces])
+    inside_proxqp = np.concatenate([t.proxqp_time_ms for t in traces])
     import proxsuite
 
     return {
@@ -29,6 +30,7 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
         "steps": int(len(step)),
         "step_time_ms": _stats(step),
         "solve_time_ms": _stats(solve),
+        "proxqp_time_ms": _stats(inside_proxqp),  # of the solve, the time inside ProxQP's own calls
         "qp_iterations": {"median": float(np.median(iterations)), "p99": float(np.percentile(iterations, 99)), "max": int(iterations.max())},
         "infeasible_steps": int(sum(int(t.braking.sum()) for t in traces)),
         "machine": {**machine_report(since), "proxsuite": proxsuite.__version__},

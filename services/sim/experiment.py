@@ -49,6 +49,7 @@ class Trace:
     min_h_fine_m: float  # minimum of h over every plant substep
     collided: bool
     joint_limits_violated: bool
+    proxqp_time_ms: np.ndarray | None = None  # (K,) of solve_time_ms, inside ProxQP's own calls (None: not recorded)
 
 
 @dataclass(frozen=True)
@@ -110,7 +111,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     radii = np.array([o.radius_m for o in sc.obstacles])
     lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
 
-    rec: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter", "solve", "step")}
+    rec: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter", "solve", "step", "proxqp")}
     min_h = np.inf
     collided = False
     box_violated = False
@@ -150,7 +151,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
                            ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", true_h(kin.points_W, t)), ("gamma", gamma),
                            ("obs", np.array([o.position_at(t) for o in sc.obstacles]).reshape(M, 3)), ("est", est), ("vel", vel),
                            ("brake", d.braking), ("status", d.qp_status), ("iter", d.iterations), ("solve", d.solve_time_ms),
-                           ("step", d.step_time_ms)):
+                           ("step", d.step_time_ms), ("proxqp", d.proxqp_time_ms)):
             rec[key].append(value)
         # Every substep is judged (the fine distance of the metrics), in one array operation per control step.
         for i in range(substeps):
@@ -173,7 +174,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
         obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool), qp_status=rec["status"],
         iterations=arr["iter"], solve_time_ms=arr["solve"], step_time_ms=arr["step"],
-        min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box_violated,
+        min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box_violated, proxqp_time_ms=arr["proxqp"],
     )
 
 

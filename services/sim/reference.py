@@ -41,6 +41,9 @@ def _summary(scenario: Scenario, factory: Callable, robot) -> dict:
         iterations_median=float(np.median(trace.iterations)),
         run_wall_s=wall_s,
     )
+    if trace.proxqp_time_ms is not None and np.any(trace.proxqp_time_ms > 0):  # ours: the part no code of ours can cut
+        out.update(proxqp_time_ms_median=float(np.median(trace.proxqp_time_ms)),
+                   proxqp_time_ms_p99=float(np.percentile(trace.proxqp_time_ms, 99)))
     return out
 
 
@@ -53,10 +56,11 @@ def compare_with_reference(
     """Run our controller, then the nonlinear reference, on each scenario (kind "fasm") at each horizon.
 
     Returns {"runs": [{"scenario", "horizon", "duration_s", "ours": {...}, "reference": {...}, "step_time_ratio_median",
-    "step_time_ratio_p99"}, ...]}; each controller's entry has the safety and tracking metrics of compute_metrics
-    (min_h_m, min_H_m, collided, final errors, infeasible_steps = braking steps), the statuses of the failed steps,
-    step-time median and p99 [ms], the median iteration count and the wall time of the whole run [s]. The ratios are
-    reference over ours.
+    "step_time_ratio_p99", "step_time_ms_for_50x"}, ...]}; each controller's entry has the safety and tracking
+    metrics of compute_metrics (min_h_m, min_H_m, collided, final errors, infeasible_steps = braking steps), the
+    statuses of the failed steps, step-time median and p99 [ms], the median iteration count and the wall time of the
+    whole run [s]; ours also the median and p99 of the time inside ProxQP's own calls. The ratios are reference over ours; step_time_ms_for_50x
+    is the step time of ours (median, p99) at which they would be 50.
     """
     from fasm.controller.nmpc import NonlinearReference
 
@@ -74,6 +78,8 @@ def compare_with_reference(
             ours, ref = run["ours"], run["reference"]
             run["step_time_ratio_median"] = ref["step_time_ms_median"] / ours["step_time_ms_median"]
             run["step_time_ratio_p99"] = ref["step_time_ms_p99"] / ours["step_time_ms_p99"]
+            # The step time of ours that a ratio of 50 would need, to set beside ProxQP's own share of ours.
+            run["step_time_ms_for_50x"] = {"median": ref["step_time_ms_median"] / 50, "p99": ref["step_time_ms_p99"] / 50}
             runs.append(run)
     return {"runs": runs}
 
@@ -86,13 +92,17 @@ def format_comparison(result: dict) -> str:
     """A markdown table of `compare_with_reference`'s result: one row per run and controller."""
     header = (
         "| scenario | N | controller | collided | min h [m] | min H [m] | final pos. err. [m] | final rot. err. [rad] "
-        "| failed steps | step median [ms] | step p99 [ms] | ratio median | ratio p99 | run [s] |"
+        "| failed steps | step median [ms] | step p99 [ms] | ratio median | ratio p99 "
+        "| ours: inside ProxQP, median / p99 [ms] | ours for a ratio of 50, median / p99 [ms] | run [s] |"
     )
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for run in result["runs"]:
         for label in CONTROLLERS:
             r = run[label]
             ratios = (f"{run['step_time_ratio_median']:.1f}", f"{run['step_time_ratio_p99']:.1f}") if label == "reference" else ("", "")
+            inside = f"{r['proxqp_time_ms_median']:.3f} / {r['proxqp_time_ms_p99']:.3f}" if "proxqp_time_ms_median" in r else ""
+            need = run["step_time_ms_for_50x"]
+            for_50x = f"{need['median']:.3f} / {need['p99']:.3f}" if label == "reference" else ""
             failed = f"{r['infeasible_steps']}/{r['steps']}"
             if r["failed_statuses"]:
                 failed += " (" + ", ".join(f"{s}: {n}" for s, n in sorted(r["failed_statuses"].items())) + ")"
@@ -100,6 +110,6 @@ def format_comparison(result: dict) -> str:
                 f"| {run['scenario']} | {run['horizon']} | {label} | {'yes' if r['collided'] else 'no'} "
                 f"| {_number(r['min_h_m'], 4)} | {_number(r['min_H_m'], 4)} | {r['final_position_error_m']:.2e} "
                 f"| {r['final_orientation_error_rad']:.2e} | {failed} | {r['step_time_ms_median']:.2f} "
-                f"| {r['step_time_ms_p99']:.2f} | {ratios[0]} | {ratios[1]} | {r['run_wall_s']:.1f} |"
+                f"| {r['step_time_ms_p99']:.2f} | {ratios[0]} | {ratios[1]} | {inside} | {for_50x} | {r['run_wall_s']:.1f} |"
             )
     return "\n".join(lines)
