@@ -39,7 +39,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from fasm.sim.plots import write_figures
 
     scenario = with_overrides(
-        load_scenario(args.scenario), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s
+        load_scenario(args.scenario, args.set or ()), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s
     )
     out = Path(args.out or f"out/{scenario.name}")
     out.mkdir(parents=True, exist_ok=True)
@@ -142,6 +142,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise ConfigError(f"--runs {args.runs}: expected a whole number >= 1")
         spec = dataclasses.replace(spec, runs=args.runs)
     out = Path(args.out or f"out/sweep-{spec.name}")
+    if args.export is not None:
+        from fasm.sim.sweep import export_run
+
+        label = args.controller or spec.controllers[0].label
+        text = export_run(spec, args.export, label, args.sweep)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"run-{args.export}-{label}.toml"
+        path.write_text(text)
+        print(f"wrote {path}: run it with `fasm experiment {path}`, or edit it first")
+        return 0
     if args.replay is not None:
         from fasm.sim.sweep import replay
 
@@ -369,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--horizon", type=int, metavar="N", help="prediction horizon in steps of ts")
     p.add_argument("--p-gamma", type=float, metavar="P", help="penalty P_gamma on the end-effector decay rate")
     p.add_argument("--delay-s", type=float, metavar="D", help="actuation delay of the plant [s]")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="set one key of the scenario's task, controller, observer, plant or sensor table, the value "
+                   "in TOML (e.g. --set sensor.noise_std_m=0 --set controller.fallback='\"brake\"'); repeatable")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/SCENARIO)")
     p.set_defaults(func=cmd_experiment)
 
@@ -542,7 +555,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="output folder (default out/sweep-NAME)")
     p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
     p.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
-    p.add_argument("--controller", metavar="LABEL", help="with --replay: the controller label (default the first)")
+    p.add_argument("--export", type=int, metavar="RUN", help="write one run of the sweep as a scenario file, "
+                   "DIR/run-RUN-LABEL.toml, that `fasm experiment` runs as the sweep did: to edit and rerun")
+    p.add_argument("--controller", metavar="LABEL", help="with --replay or --export: the controller label (default the first)")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("sweep-diff", help="compare two sweep folders run for run (e.g. one sweep computed by two builds)",

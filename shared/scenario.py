@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -267,7 +268,63 @@ def read_toml(name_or_path: str, folder: str = "", what: str = "scenario") -> tu
         raise ConfigError(f"{source} is not valid TOML: {e}") from e
 
 
-def load_scenario(name_or_path: str) -> Scenario:
-    """A built-in scenario by name, or a scenario file by path."""
+SETTABLE = ("task", "controller", "observer", "plant", "sensor")
+
+
+def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, Any]:
+    """`data` (a scenario's TOML table) with every "section.key=value" of `settings` set; the value is TOML
+    (0.01, true, [0.0, 0.1, 0.0], "brake"). The scenario built from the result checks keys and values as a file's."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for setting in settings:
+        key, sep, text = setting.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name or "." in name:
+            raise ConfigError(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. sensor.noise_std_m=0.002")
+        if section not in SETTABLE:
+            raise ConfigError(f"--set {setting!r}: section {section!r} cannot be set; choose one of {', '.join(SETTABLE)}"
+                              " (edit obstacles and legs in the scenario file)")
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            raise ConfigError(f"--set {setting!r}: {text.strip()!r} is not a TOML value; write a number (0.01), "
+                              'true/false, a list ([0.0, 0.1, 0.0]) or a quoted string ("brake")') from None
+        data.setdefault(section, {})[name.strip()] = value
+    return data
+
+
+def load_scenario(name_or_path: str, settings: Sequence[str] = ()) -> Scenario:
+    """A built-in scenario by name, or a scenario file by path, with `settings` ("section.key=value") applied."""
     data, source = read_toml(name_or_path)
+    if settings:
+        data, source = apply_settings(data, settings), f"{source} with --set {' '.join(settings)}"
     return scenario_from_dict(data, source)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)  # repr of a float reads back as the same double
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string: JSON's escapes are TOML's
+    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+
+
+def _toml_table(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:
+    """`key = value` lines of a settings dataclass; None (the default of every optional key) is left out."""
+    return [f"{f.name} = {_toml_value(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
+            if f.name not in skip and getattr(obj, f.name) is not None]
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """The scenario as a file `load_scenario` reads back to an equal Scenario (the controller's solver settings and
+    max_obstacles, which no file sets, excepted), every key written out, defaults included."""
+    lines = [f"name = {_toml_value(scenario.name)}", f"description = {_toml_value(scenario.description)}", "", "[task]"]
+    lines += _toml_table(scenario.task, skip=("legs",))
+    for leg in scenario.task.legs:
+        lines += ["", "[[task.legs]]"] + _toml_table(leg)
+    for section in ("controller", "observer", "plant", "sensor"):
+        lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=("solver", "max_obstacles"))
+    for obstacle in scenario.obstacles:
+        lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",))
+    return "\n".join(lines) + "\n"

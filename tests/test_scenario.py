@@ -12,7 +12,7 @@ import pytest
 
 from fasm.controller.mpc import MPCConfig
 from fasm.errors import ConfigError
-from fasm.scenario import Scenario, builtin_scenarios, load_scenario, scenario_from_dict
+from fasm.scenario import Scenario, builtin_scenarios, load_scenario, scenario_from_dict, scenario_to_toml
 
 PAPER_QUAT = (0.6902, -0.1499, 0.6914, 0.1519)
 
@@ -188,3 +188,39 @@ def test_missing_file_and_invalid_toml(tmp_path):
         load_scenario(str(tmp_path / "nope.toml"))
     with pytest.raises(ConfigError, match="is not valid TOML"):
         load_scenario(write_toml(tmp_path / "broken.toml", "[task\nstart = 1"))
+
+
+@pytest.mark.parametrize("name", builtin_scenarios())
+def test_a_scenario_written_out_reads_back_equal(name, tmp_path):
+    scenario = load_scenario(name)
+    assert load_scenario(write_toml(tmp_path / "out.toml", scenario_to_toml(scenario))) == scenario
+
+
+def test_a_written_scenario_keeps_waypoints_optional_keys_and_every_digit(tmp_path):
+    data = builtin_dict()
+    data["obstacles"] = [{"radius_m": 0.1, "waypoints": [[0.0, 0.1, 0.2, 0.3], [2.0, 1.0, 0.0, 0.0]]},
+                         {"radius_m": 0.07, "position_m": [0.1 / 3, 0.2, 0.3], "velocity_m_s": [0.0, -0.1, 0.0]}]
+    data["controller"]["gamma_floor_inside"] = 0.5
+    data["task"]["legs"].append({"position_m": [0.5, 0.0, 0.3], "duration_s": 2.0, "quat_wxyz": [1.0, 0.0, 0.0, 0.0]})
+    scenario = scenario_from_dict(data, "x.toml")
+    text = scenario_to_toml(scenario)
+    assert "p_j" not in text  # None, the default, is left out
+    assert load_scenario(write_toml(tmp_path / "out.toml", text)) == scenario
+
+
+def test_settings_set_keys_with_toml_values_and_are_checked_as_a_file_is():
+    scenario = load_scenario("exp1-large-fast", ["sensor.noise_std_m=0.002", "controller.horizon = 5",
+                                                 'controller.fallback="least-violation"', "plant.delay_s=0"])
+    assert scenario.sensor.noise_std_m == 0.002 and scenario.controller.horizon == 5
+    assert scenario.controller.fallback == "least-violation" and scenario.plant.delay_s == 0.0
+    assert load_scenario("exp1-large-fast") == load_scenario("exp1-large-fast", [])  # the built-in is untouched
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) foo in \[sensor\].*rate_hz"):
+        load_scenario("exp1-large-fast", ["sensor.foo=1"])
+    with pytest.raises(ConfigError, match="not a TOML value.*quoted string"):
+        load_scenario("exp1-large-fast", ["controller.fallback=brake"])
+    with pytest.raises(ConfigError, match="section 'obstacles' cannot be set"):
+        load_scenario("exp1-large-fast", ["obstacles.radius_m=0.1"])
+    with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
+        load_scenario("exp1-large-fast", ["noise_std_m=0"])
+    with pytest.raises(ConfigError, match="with --set sensor.rate_hz=-1.*rate_hz"):
+        load_scenario("exp1-large-fast", ["sensor.rate_hz=-1"])

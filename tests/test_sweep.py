@@ -14,6 +14,8 @@ from fasm.cli import main
 from fasm.errors import ConfigError
 from fasm.robot import ur5
 from fasm.scenario import ObstacleSettings
+from fasm.scenario import load_scenario
+from fasm.sim.experiment import compute_metrics, simulate
 from fasm.sim.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
                             run_sweep)
 from fasm.sim.sweep_report import band_of, summarise, timing_table, wilson_interval
@@ -364,3 +366,18 @@ def test_the_safety_remedies_sweep_draws_the_safety_sweeps_runs():
     safety, remedies = load_sweep("safety"), load_sweep("safety-remedies")
     assert remedies.base == "exp1-large-fast-remedies" and remedies.runs == safety.runs and remedies.seed == safety.seed
     assert_same_draws(safety, remedies)
+
+
+def test_an_exported_run_is_the_scenario_the_sweep_ran(small, first_run, tmp_path, capsys):
+    """`fasm sweep --export RUN` writes a scenario file that `fasm experiment` runs to the sweep's row."""
+    rows = {(int(r["run"]), r["controller"]): r for r in read_csv(first_run / "runs.csv")}
+    for run, label in ((0, "fasm-N1"), (2, "dc")):
+        assert main(["sweep", str(small), "--export", str(run), "--controller", label, "--out", str(tmp_path)]) == 0
+        path = tmp_path / f"run-{run}-{label}.toml"
+        assert str(path) in capsys.readouterr().out
+        scenario = load_scenario(str(path))
+        m = compute_metrics(scenario, simulate(scenario), None)
+        row = rows[(run, label)]
+        assert m["collided"] == bool(int(row["collided"])) and m["min_h_m"] == pytest.approx(float(row["min_h_m"]), abs=1e-8)
+    assert main(["sweep", str(small), "--export", "3", "--out", str(tmp_path)]) != 0
+    assert "run 3 is not in sweep small (runs 0 to 2)" in capsys.readouterr().err

@@ -32,7 +32,8 @@ from fasm.controller.mpc import CONTROLLER_KINDS
 from fasm.errors import ConfigError
 from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
-from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml
+from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml,
+                           scenario_to_toml)
 from fasm.sim.experiment import compute_metrics, simulate, with_overrides
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
@@ -558,18 +559,37 @@ def read_csv(path: Path) -> list[dict]:
     return [dict(zip(columns, line.split(","))) for line in lines[1:]]
 
 
-def replay(spec: SweepSpec, index: int, label: str):
-    """Run `index` of the sweep with controller `label`, as `fasm experiment` would (with the obstacle-free twin)."""
-    from fasm.sim.experiment import run_experiment
-
+def run_scenario(spec: SweepSpec, index: int, label: str) -> tuple[Scenario, ControllerChoice]:
+    """The scenario that run `index` of the sweep gives controller `label`, and that controller."""
     choices = {c.label: c for c in spec.controllers}
     if label not in choices:
         raise ConfigError(f"controller {label!r} is not in sweep {spec.name}; it has: {', '.join(choices)}")
     if not 0 <= index < spec.runs:
         raise ConfigError(f"run {index} is not in sweep {spec.name} (runs 0 to {spec.runs - 1})")
-    robot = ur5()
-    run = draw_run(spec, nominal_motion(spec, robot), index)
-    return run_experiment(controller_scenario(run, choices[label]))
+    run = draw_run(spec, nominal_motion(spec), index)
+    return controller_scenario(run, choices[label]), choices[label]
+
+
+def replay(spec: SweepSpec, index: int, label: str):
+    """Run `index` of the sweep with controller `label`, as `fasm experiment` would (with the obstacle-free twin)."""
+    from fasm.sim.experiment import run_experiment
+
+    scenario, _ = run_scenario(spec, index, label)
+    return run_experiment(scenario)
+
+
+def export_run(spec: SweepSpec, index: int, label: str, sweep_arg: str | None = None) -> str:
+    """Run `index` of the sweep for controller `label` as a scenario file (TOML) that `fasm experiment` runs to the
+    same trace as the sweep did, to edit and rerun: its sensor, plant, obstacles and controller drawn and set.
+    `sweep_arg` is how the command named the sweep (its name or file; default the name)."""
+    scenario, choice = run_scenario(spec, index, label)
+    if choice.solver != "qp":
+        raise ConfigError(f"controller {label!r} of sweep {spec.name} is the nonlinear reference, which `fasm experiment` "
+                          "does not run; export a QP controller's run")
+    header = (f"# Run {index} of sweep {spec.name} (seed {spec.seed}) for controller {label}, written by "
+              f"`fasm sweep {sweep_arg or spec.name} --export {index} --controller {label}`.\n"
+              f"# `fasm experiment FILE` runs it as the sweep did; edit any value (or use --set) to see what changes.\n")
+    return header + scenario_to_toml(scenario)
 
 
 def print_progress(done: int, total: int, ran: int, elapsed_s: float) -> None:
