@@ -46,7 +46,14 @@ def unit_vector(azimuth: float, elevation: float) -> np.ndarray:
     return np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
 
 
-def run_case(robot, config, start_q, case, horizon: int) -> None:
+def starts_outside(ok: bool) -> None:
+    """The precondition of a fixed case (hypothesis's `assume` serves the drawn ones): not an AssertionError, which
+    the xfail below expects from the safety check alone."""
+    if not ok:
+        raise ValueError("the case must start with every barrier point outside r_safe")
+
+
+def run_case(robot, config, start_q, case, horizon: int, precondition=assume) -> None:
     cfg = dataclasses.replace(config, horizon=horizon, p_gamma=case["p_gamma"])
     lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
     q = np.clip(np.asarray(start_q) + np.asarray(case["dq"]), lo, hi)
@@ -58,7 +65,7 @@ def run_case(robot, config, start_q, case, horizon: int) -> None:
     o0 = kin.ee_pos_W + (r_safe + case["gap_m"]) * direction
     velocity = case["speed_m_s"] * unit_vector(*case["velocity"]) if case["moving"] else np.zeros(3)
     H0 = np.linalg.norm(kin.points_W - o0, axis=1) - r_safe
-    assume(np.all(H0 >= 0.0))  # every barrier point starts outside r_safe
+    precondition(bool(np.all(H0 >= 0.0)))  # every barrier point starts outside r_safe
 
     controller = FasmController(cfg, robot)
     for k in range(STEPS):
@@ -103,4 +110,4 @@ BRAKING_LETS_THE_OBSTACLE_IN = {"dq": [0.0, 0.0, 0.25, 0.0, 0.0, 0.0], "directio
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason="braking after a failed QP lets a moving obstacle into the margin r_d")
 def test_fasm_horizon_5_found_case_braking_lets_the_obstacle_into_the_margin(robot, exp1_scenario, start_q):
-    run_case(robot, exp1_scenario.controller, start_q, BRAKING_LETS_THE_OBSTACLE_IN, horizon=5)
+    run_case(robot, exp1_scenario.controller, start_q, BRAKING_LETS_THE_OBSTACLE_IN, horizon=5, precondition=starts_outside)
