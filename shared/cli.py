@@ -554,9 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, metavar="N", help="processes (default: one per core)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/sweep-NAME)")
     p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
-    p.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
-    p.add_argument("--export", type=int, metavar="RUN", help="write one run of the sweep as a scenario file, "
-                   "DIR/run-RUN-LABEL.toml, that `fasm experiment` runs as the sweep did: to edit and rerun")
+    one_run = p.add_mutually_exclusive_group()
+    one_run.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
+    one_run.add_argument("--export", type=int, metavar="RUN", help="write one run of the sweep as a scenario file, "
+                         "DIR/run-RUN-LABEL.toml, that `fasm experiment` runs as the sweep did: to edit and rerun")
     p.add_argument("--controller", metavar="LABEL", help="with --replay or --export: the controller label (default the first)")
     p.set_defaults(func=cmd_sweep)
 

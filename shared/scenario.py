@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import json
+import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -279,15 +279,19 @@ def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, A
         key, sep, text = setting.partition("=")
         section, dot, name = key.strip().partition(".")
         if not sep or not dot or not name or "." in name:
-            raise ConfigError(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. sensor.noise_std_m=0.002")
-        if section not in SETTABLE:
-            raise ConfigError(f"--set {setting!r}: section {section!r} cannot be set; choose one of {', '.join(SETTABLE)}"
-                              " (edit obstacles and legs in the scenario file)")
+            raise ConfigError(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. sensor.noise_std_m=0.002 "
+                              "(a scenario's name, description, legs and obstacles are edited in its file)")
+        if section not in SETTABLE or (section, name.strip()) == ("task", "legs"):
+            raise ConfigError(f"--set {setting!r}: {key.strip()} cannot be set; set a key of {', '.join(SETTABLE)} "
+                              "(edit obstacles and legs in the scenario file: `fasm scenarios --show NAME > my.toml`)")
         try:
-            value = tomllib.loads(f"value = {text.strip()}")["value"]
+            parsed = tomllib.loads(f"value = {text.strip()}")
         except tomllib.TOMLDecodeError:
-            raise ConfigError(f"--set {setting!r}: {text.strip()!r} is not a TOML value; write a number (0.01), "
-                              'true/false, a list ([0.0, 0.1, 0.0]) or a quoted string ("brake")') from None
+            parsed = {}
+        if set(parsed) != {"value"}:  # not a value, or more than one line of TOML
+            raise ConfigError(f"--set {setting!r}: {text.strip()!r} is not one TOML value; write a number (0.01), "
+                              'true/false, a list ([0.0, 0.1, 0.0]) or a quoted string ("brake")')
+        value = parsed["value"]
         data.setdefault(section, {})[name.strip()] = value
     return data
 
@@ -300,14 +304,24 @@ def load_scenario(name_or_path: str, settings: Sequence[str] = ()) -> Scenario:
     return scenario_from_dict(data, source)
 
 
+def _toml_string(text: str) -> str:
+    """A TOML basic string: quote, backslash and control characters escaped, everything else as it is."""
+    escaped = (c if c not in '"\\' and c >= " " and c != "\x7f" else f"\\u{ord(c):04x}" for c in text)
+    return '"' + "".join(escaped) + '"'
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)  # repr of a float reads back as the same double
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return repr(float(value))  # repr of a float reads back as the same double
     if isinstance(value, str):
-        return json.dumps(value)  # a TOML basic string: JSON's escapes are TOML's
-    return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+        return _toml_string(value)
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"{value!r} has no TOML form here")
 
 
 def _toml_table(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:

@@ -55,12 +55,12 @@ def test_observer_bound_refuses_unstable_gains():
 def test_experiment_writes_metrics_and_figures(tmp_path):
     out = tmp_path / "run"
     r = fasm("experiment", str(short_scenario(tmp_path)), "--controller", "mpc-dc", "--horizon", "2", "--p-gamma", "150",
-             "--delay-s", "0.04", "--out", str(out))
+             "--delay-s", "0.04", "--set", "plant.lag_s=0.01", "--set", "plant.accel_limit_rad_s2 = 4", "--out", str(out))
     assert r.returncode == 0, r.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert METRIC_KEYS <= set(metrics)
     assert metrics["controller"] == {"kind": "mpc-dc", "horizon": 2, "p_gamma": 150.0}
-    assert metrics["plant"]["delay_s"] == pytest.approx(0.04)
+    assert metrics["plant"] == {"delay_s": pytest.approx(0.04), "lag_s": 0.01, "accel_limit_rad_s2": 4.0}
     assert {"median", "p99", "max"} <= set(metrics["step_time_ms"])
     assert len(list(out.glob("*.png"))) >= 6
     assert "min h" in r.stdout

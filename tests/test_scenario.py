@@ -201,6 +201,7 @@ def test_a_written_scenario_keeps_waypoints_optional_keys_and_every_digit(tmp_pa
     data["obstacles"] = [{"radius_m": 0.1, "waypoints": [[0.0, 0.1, 0.2, 0.3], [2.0, 1.0, 0.0, 0.0]]},
                          {"radius_m": 0.07, "position_m": [0.1 / 3, 0.2, 0.3], "velocity_m_s": [0.0, -0.1, 0.0]}]
     data["controller"]["gamma_floor_inside"] = 0.5
+    data["description"] = 'quotes " and \\ backslashes,\na newline, a tab\t, DEL \x7f and an emoji \U0001f600'
     data["task"]["legs"].append({"position_m": [0.5, 0.0, 0.3], "duration_s": 2.0, "quat_wxyz": [1.0, 0.0, 0.0, 0.0]})
     scenario = scenario_from_dict(data, "x.toml")
     text = scenario_to_toml(scenario)
@@ -216,11 +217,15 @@ def test_settings_set_keys_with_toml_values_and_are_checked_as_a_file_is():
     assert load_scenario("exp1-large-fast") == load_scenario("exp1-large-fast", [])  # the built-in is untouched
     with pytest.raises(ConfigError, match=r"unknown key\(s\) foo in \[sensor\].*rate_hz"):
         load_scenario("exp1-large-fast", ["sensor.foo=1"])
-    with pytest.raises(ConfigError, match="not a TOML value.*quoted string"):
+    with pytest.raises(ConfigError, match="not one TOML value.*quoted string"):
         load_scenario("exp1-large-fast", ["controller.fallback=brake"])
-    with pytest.raises(ConfigError, match="section 'obstacles' cannot be set"):
-        load_scenario("exp1-large-fast", ["obstacles.radius_m=0.1"])
-    with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
-        load_scenario("exp1-large-fast", ["noise_std_m=0"])
+    with pytest.raises(ConfigError, match="not one TOML value"):  # a second line would be dropped silently
+        load_scenario("exp1-large-fast", ["sensor.noise_std_m=0\nrate_hz = 3.0"])
+    for key in ("obstacles.radius_m=0.1", "task.legs=[]"):
+        with pytest.raises(ConfigError, match="cannot be set.*edit obstacles and legs in the scenario file"):
+            load_scenario("exp1-large-fast", [key])
+    for key in ("noise_std_m=0", "name=x"):
+        with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
+            load_scenario("exp1-large-fast", [key])
     with pytest.raises(ConfigError, match="with --set sensor.rate_hz=-1.*rate_hz"):
         load_scenario("exp1-large-fast", ["sensor.rate_hz=-1"])
