@@ -174,6 +174,14 @@ class Scenario:
     def replace(self, **sections: Any) -> "Scenario":
         return dataclasses.replace(self, **sections)
 
+    def controller_settings(self, max_obstacles: int) -> MPCConfig:
+        """[controller] as the controller runs it in this scenario: `max_obstacles` obstacle slots, and with
+        accel_limit_from_plant the plant's acceleration cap as its own (none for a plant without one)."""
+        c = dataclasses.replace(self.controller, max_obstacles=max_obstacles)
+        if c.accel_limit_from_plant:
+            c = dataclasses.replace(c, accel_limit_rad_s2=self.plant.accel_limit_rad_s2, accel_limit_from_plant=False)
+        return c
+
 
 def _check_vector(name: str, value: tuple[float, ...], size: int) -> None:
     if len(value) != size:

@@ -50,6 +50,35 @@ def test_bad_option_values_are_refused():
         MPCConfig(gamma_floor_inside=0.0)
     with pytest.raises(ConfigError, match="wait_for_obstacles"):
         MPCConfig(wait_for_obstacles=1)
+    with pytest.raises(ConfigError, match="accel_limit_from_plant = true and accel_limit_rad_s2 = 4.0: set one"):
+        MPCConfig(accel_limit_from_plant=True, accel_limit_rad_s2=4.0)
+    with pytest.raises(ConfigError, match="accel_limit_from_plant=1: expected true or false"):
+        MPCConfig(accel_limit_from_plant=1)
+
+
+def test_the_controller_takes_the_plants_acceleration_cap_when_told(robot):
+    from fasm.scenario import PlantSettings
+
+    scenario = load_scenario("exp1-large-fast-remedies")
+    assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
+    config = scenario.controller_settings(max_obstacles=2)
+    assert (config.accel_limit_rad_s2, config.accel_limit_from_plant, config.max_obstacles) == (4.0, False, 2)
+    assert FasmController(config, robot).layout.has_accel_rows
+    ideal = scenario.replace(plant=PlantSettings(delay_s=0.01))  # no cap: no rows
+    assert ideal.controller_settings(max_obstacles=1).accel_limit_rad_s2 is None
+    paper = load_scenario("exp1-large-fast")  # off by default: the paper's controller has no acceleration rows
+    assert paper.controller_settings(max_obstacles=1) == dataclasses.replace(paper.controller, max_obstacles=1)
+
+
+def test_the_plants_acceleration_cap_in_the_qp_clears_run_239():
+    """slow-remedies run 239 (N = 5, the options; docs/SAFETY.md, "Run 239"): the obstacle starts 0.7 cm from the end
+    effector of a UR-like plant (4 rad/s^2, 30 ms lag). Without the cap in its QP the controller plans a recovery of
+    its barrier the joints cannot follow, and the obstacle reaches the end effector; with it, the QP plans the motion
+    the joints can make, its barrier row fails at once and the least-violation fallback leaves at full acceleration."""
+    _, scenario, trace = replay_slow_remedies(239)
+    assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
+    assert not trace.collided
+    assert replay_slow_remedies(239, accel_limit_from_plant=False)[2].collided
 
 
 def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, start_q, reference):
@@ -137,7 +166,7 @@ def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenari
 def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
     options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3,
-                   obstacle_lookahead_s=3.0)
+                   obstacle_lookahead_s=3.0, accel_limit_from_plant=True)
     assert b.controller == dataclasses.replace(a.controller, **options)
     assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)

@@ -57,6 +57,10 @@ class MPCConfig:
     joint_min_rad: tuple[float, ...] = (-2.5, -2.5, -2.5, -2.5, -2.0, -2.0)
     joint_max_rad: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.0, 0.0)
     accel_limit_rad_s2: float | None = None  # None: no limit on the change of u between steps
+    # Take the acceleration limit from the scenario's plant (Scenario.controller_settings): the QP then plans only the
+    # motion the joints can follow, so its barrier rows do not count on a recovery the plant's acceleration cap
+    # withholds; a plant without a cap gives none. Exclusive with accel_limit_rad_s2.
+    accel_limit_from_plant: bool = False
     d_min_m: float = 0.001
     max_obstacles: int = 1
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
@@ -86,7 +90,7 @@ class MPCConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name in ("kind", "solver", "fallback", "wait_for_obstacles") or value is None:
+            if f.name in ("kind", "solver", "fallback", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
                 continue
             values = value if isinstance(value, tuple) else (value,)
             if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
@@ -113,6 +117,11 @@ class MPCConfig:
             raise ConfigError(f"gamma_floor_inside={self.gamma_floor_inside!r}: expected 0 < floor <= 1, or none")
         if not isinstance(self.wait_for_obstacles, bool):
             raise ConfigError(f"wait_for_obstacles={self.wait_for_obstacles!r}: expected true or false")
+        if not isinstance(self.accel_limit_from_plant, bool):
+            raise ConfigError(f"accel_limit_from_plant={self.accel_limit_from_plant!r}: expected true or false")
+        if self.accel_limit_from_plant and self.accel_limit_rad_s2 is not None:
+            raise ConfigError(f"accel_limit_from_plant = true and accel_limit_rad_s2 = {self.accel_limit_rad_s2}: set "
+                              "one of them (the plant's limit, or a limit of the controller's own)")
         if not (np.isfinite(self.joint_stop_s) and self.joint_stop_s >= 0):
             raise ConfigError(f"joint_stop_s={self.joint_stop_s!r}: expected a time of 0 s or more")
         if not (np.isfinite(self.obstacle_lookahead_s) and self.obstacle_lookahead_s >= 0):

@@ -36,7 +36,7 @@ class ControllerNodeSettings:
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerNodeSettings) -> int:
     robot = ur5()
-    config = dataclasses.replace(scenario.controller, max_obstacles=max(1, len(scenario.obstacles)))
+    config = scenario.controller_settings(max_obstacles=max(1, len(scenario.obstacles)))
     controller = FasmController(config, robot)
     compile_kernels(config, robot)  # not in the first step of the loop
     with ServiceNode("controller", conn, keys) as node:

@@ -96,7 +96,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     `controller_factory(config, robot)` builds the controller (anything with FasmController's `step`)."""
     robot = robot or ur5()
     sc = scenario
-    cfg = dataclasses.replace(sc.controller, max_obstacles=len(sc.obstacles))
+    cfg = sc.controller_settings(max_obstacles=len(sc.obstacles))
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
     gains = scenario_gains(sc)
