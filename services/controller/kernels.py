@@ -65,13 +65,13 @@ def _across(direction: np.ndarray, length2: float, out: np.ndarray) -> None:
 @njit(cache=True, nogil=True)
 def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_reference: np.ndarray,
                   centres: np.ndarray, sweep: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
-                  C: np.ndarray, lower: np.ndarray, H_now: np.ndarray) -> None:
+                  C: np.ndarray, lower: np.ndarray, H_now: np.ndarray, path_row: np.ndarray) -> None:
     """The flexible CBFSC rows of M obstacles (mpc.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
     H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row].
     Each row keeps its point clear of the segment from the predicted centre o_i to o_i + sweep[m] (the nearest
     point of it to the reference prediction in place of o_i; a zero sweep is the sphere's own row), except for a
     point already inside the sphere's margin (||x_p - o_0|| < r_safe), whose rows stay the sphere's; H_now is the
-    barrier the rows use, now."""
+    barrier the rows use, now. path_row[row] is 1.0 for a row of the segment, 0.0 for a row of the sphere."""
     M, P, N = centres.shape[0], points_W.shape[0], u_reference.shape[0]
     cum_u = np.zeros((N + 1, N_JOINTS))
     for i in range(N):
@@ -113,6 +113,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
             H_now[m, p] = dist[0] - r_safe[m]
             for i in range(N):
                 row = (m * P + p) * N + i
+                path_row[row] = 1.0 if use_sweep else 0.0
                 d_next = dist[i + 1]
                 if d_next <= 1e-9 and use_sweep:
                     # A point on the segment itself: any normal across the segment bounds the distance to it from

@@ -36,6 +36,9 @@ FALLBACKS = ("brake", "least-violation")
 RESCUE_MAX_ITER = 50  # outer iterations of the least-violation fallback's QP
 RESCUE_RESET_AFTER = 20  # its resets after hard solves: at 10, like the step's own QP since 2026-12-17, it failed 15 times in run 522, not 4
 SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
+# The slack of the rows of an obstacle's path (MPCConfig.obstacle_lookahead_s) costs less: the fallback breaks a
+# point's distance to where an obstacle will be before another point's distance to where it is.
+PATH_SLACK_WEIGHT = 1e4
 N_JOINTS = 6
 INF = np.inf
 
@@ -274,7 +277,7 @@ def cbf_rows(
     sweep = np.zeros((M, 3)) if sweep_m is None else np.ascontiguousarray(sweep_m, dtype=float)
     kernels.fill_cbf_rows(config.ts_s, kin.points_W, kin.J_points, np.ascontiguousarray(u_reference, dtype=float),
                           np.ascontiguousarray(obstacle_centres, dtype=float), sweep, np.asarray(r_safe_m, dtype=float),
-                          n_u, n_u, C, lower, H_now)
+                          n_u, n_u, C, lower, H_now, np.empty(M * P * N))
     rows = np.arange(M * P * N)
     c_gamma = C[rows, n_u + rows // N].reshape(M, P, N)
     return C[:, :n_u], c_gamma, lower.reshape(M, P, N), H_now
@@ -325,6 +328,7 @@ class FasmController:
         self._rescue: tuple[ProxQPSolver, DenseQP] | None = None  # the least-violation fallback, made when first needed
         self._failed_last = False  # the last step's QP had no solution
         self._no_sweep = np.zeros((self.layout.max_obstacles, 3))  # MPCConfig.obstacle_lookahead_s = 0: the spheres
+        self._path_rows = np.zeros(self.layout.n_cbf_rows)  # 1.0 for a barrier row of an obstacle's path, 0.0 a sphere's
 
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self._u_reference[:] = 0.0
@@ -341,8 +345,12 @@ class FasmController:
         if self._rescue is None:
             self._rescue = self._rescue_parts()
         solver, rqp = self._rescue
-        # Only the copied parts change with the step; the cost, the slack's column and its bounds stay.
+        # Only the copied parts change with the step, and which slack each barrier row takes; the cost and the
+        # slacks' bounds stay.
         rqp.C[:, :n] = qp.C
+        rows = self.layout.n_cbf_rows
+        np.subtract(1.0, self._path_rows, out=rqp.C[:rows, n])
+        rqp.C[:rows, n + 1] = self._path_rows
         rqp.l_box[:n] = qp.l_box
         rqp.u_box[:n] = qp.u_box
         problem = rqp._replace(l=qp.l, u=qp.u)
@@ -359,7 +367,8 @@ class FasmController:
             solves.append(rescue)
         if not rescue.found:
             return None
-        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION", max_violation=max(float(rescue.z[n]), rescue.max_violation))
+        slack = max(float(rescue.z[n]), float(rescue.z[n + 1]))
+        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION", max_violation=max(slack, rescue.max_violation))
 
     def _solve(self, qp: DenseQP) -> QPSolution:
         """The step's QP, and with the least-violation fallback, its QP when that fails. After a failed step the
@@ -390,14 +399,15 @@ class FasmController:
         slack s in [0, 1e3] on every barrier row, the cost SLACK_WEIGHT s^2 plus 1e-3 on every other variable."""
         lay = self.layout
         n = lay.n
-        H = np.zeros((n + 1, n + 1))
+        H = np.zeros((n + 2, n + 2))
         H[np.arange(n), np.arange(n)] = 1e-3
         H[n, n] = 2.0 * SLACK_WEIGHT
-        C = np.zeros((lay.m, n + 1))
+        H[n + 1, n + 1] = 2.0 * PATH_SLACK_WEIGHT
+        C = np.zeros((lay.m, n + 2))
         C[: lay.n_cbf_rows, n] = 1.0
-        l_box = np.zeros(n + 1)
-        u_box = np.full(n + 1, 1e3)
-        rqp = DenseQP(H, np.zeros(n + 1), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
+        l_box = np.zeros(n + 2)
+        u_box = np.full(n + 2, 1e3)
+        rqp = DenseQP(H, np.zeros(n + 2), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
         # The slack's QP is feasible by construction but slower to converge (up to 36 outer iterations seen, ProxQP's
         # info.iter_ext), so it keeps the old cap of 50 outer iterations. It keeps ProxQP's plain stopping test: with its
         # multipliers at the slack weight's scale the duality-gap check ran it into the cap (tests/test_qp.py,
@@ -405,7 +415,7 @@ class FasmController:
         # feasibility tolerance, not a tracking optimum. (Its objective is left as it is: its smallest diagonal is 1e-3.)
         settings = dataclasses.replace(self.config.solver, max_iter=max(self.config.solver.max_iter, RESCUE_MAX_ITER),
                                        check_duality_gap=False, reset_after_inner_iterations=RESCUE_RESET_AFTER)
-        return ProxQPSolver(n + 1, lay.m, settings), rqp
+        return ProxQPSolver(n + 2, lay.m, settings), rqp
 
     def gamma_bounds(self) -> tuple[float, float]:
         c = self.config
@@ -457,6 +467,7 @@ class FasmController:
         if rows < self._rows_in_use:  # slots emptied since the last step: their rows bind nothing again
             qp.C[rows : self._rows_in_use] = 0.0
             qp.l[rows : self._rows_in_use] = -INF
+            self._path_rows[rows : self._rows_in_use] = 0.0
         self._rows_in_use = rows
         if M:
             times = t_s + c.ts_s * np.arange(N + 1)
@@ -466,7 +477,7 @@ class FasmController:
             if c.obstacle_lookahead_s > 0:
                 sweep = c.obstacle_lookahead_s * np.array([o.velocity_W for o in obstacles], dtype=float)
             kernels.fill_cbf_rows(c.ts_s, kin.points_W, kin.J_points, self._u_reference, centres, sweep, r_safe,
-                                  lay.n_u, lay.n_u, qp.C, qp.l, H_now)
+                                  lay.n_u, lay.n_u, qp.C, qp.l, H_now, self._path_rows)
         if c.gamma_floor_inside is not None and c.kind == "fasm":
             gamma_lo = qp.l_box[lay.n_u :]
             gamma_lo[:] = self._gamma_lo
