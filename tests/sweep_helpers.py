@@ -22,6 +22,15 @@ def replay_slow_remedies(run: int, **controller_changes):
     return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
 
 
+def replay_run(sweep: str, label: str, run: int):
+    """Run `run` of a built-in sweep with its controller `label`, as the sweep does: (scenario, trace)."""
+    from fasm.sim.experiment import simulate
+    from fasm.sim.sweep import load_sweep, run_scenario
+
+    scenario, choice = run_scenario(load_sweep(sweep), run, label)
+    return scenario, simulate(scenario, controller_factory=choice.factory())
+
+
 def assert_same_draws(a, b, indices=(0, 41, 999)) -> None:
     """Sweep specs `a` and `b` draw the same runs: the same nominal motion (options that do not act without
     obstacles leave it), and run i's obstacles, sensor and plant the same in both."""

@@ -16,7 +16,7 @@ from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
 from fasm.scenario import load_scenario
-from sweep_helpers import assert_same_draws, replay_slow_remedies
+from sweep_helpers import assert_same_draws, replay_run, replay_slow_remedies
 
 GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
 P0 = np.array([0.60, -0.40, 0.16])
@@ -326,3 +326,39 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     assert scenario.controller.obstacle_lookahead_s == 3.0
     assert replay_slow_remedies(run, obstacle_lookahead_s=0.0)[2].collided
     assert not path.collided and path.min_h_fine_m > 0.005
+
+
+def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
+    """With the look-ahead, a point outside the sphere's margin has rows of the obstacle's path, and one inside it the
+    sphere's: in the least-violation QP the first take the cheap slack, the others the dear one."""
+    from fasm.controller.mpc import PATH_SLACK_WEIGHT, SLACK_WEIGHT
+
+    config = dataclasses.replace(MPCConfig(), max_obstacles=1, horizon=2, fallback="least-violation",
+                                 obstacle_lookahead_s=3.0)
+    controller = FasmController(config, robot)
+    ee = robot.kinematics(start_q).ee_pos_W
+    # the end effector inside the sphere's margin, the obstacle moving along the arm so that points are in its path
+    obstacle = estimate(ee + np.array([0.0, 0.0, 0.05]), 0.05, velocity=(0.0, 0.0, -0.3))
+    qp, H_now = controller.build(start_q, robot.kinematics(start_q), reference, [obstacle], 0.0)
+    controller._least_violation(qp, [])
+    solver, rqp = controller._rescue
+    n, rows, N = controller.layout.n, controller.layout.n_cbf_rows, config.horizon
+    assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
+    path = rqp.C[:rows, n + 1].reshape(-1, N)  # (pair, stage)
+    np.testing.assert_array_equal(rqp.C[:rows, n] + rqp.C[:rows, n + 1], 1.0)  # every barrier row takes one slack
+    assert path[0].tolist() == [0.0, 0.0]  # the end effector, inside the sphere's margin: the sphere's rows
+    assert np.any(path[1:] == 1.0)  # points outside it: the path's rows
+    assert np.all(rqp.C[rows:, n:] == 0.0)  # the joint box and the other rows stay hard
+
+
+@pytest.mark.parametrize("sweep, label, run", [("safety-remedies", "fasm-N5-P1000-options", 821),
+                                               ("slow-remedies", "fasm-N1-P2000-options", 957)])
+def test_the_fallback_keeps_the_sphere_before_the_path(sweep, label, run):
+    """Escapable runs up to 0.15 m/s where the fallback, with one slack for every barrier row, let one point's
+    distance to an obstacle's path outweigh another's distance to the obstacle: the obstacle came 2.6 cm (821) and
+    2.3 mm (957) inside a point (docs/SAFETY.md, "The fallback's two slacks"). With the path's rows on a cheaper slack
+    neither collides."""
+    scenario, trace = replay_run(sweep, label, run)
+    assert scenario.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
+                                                                 + o.velocity_m_s[2] ** 2 for o in scenario.obstacles) <= 0.15 ** 2
+    assert not trace.collided and np.any(trace.braking)  # the fallback moved the arm
