@@ -340,7 +340,8 @@ def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_
     # the end effector inside the sphere's margin, the obstacle moving along the arm so that points are in its path
     obstacle = estimate(ee + np.array([0.0, 0.0, 0.05]), 0.05, velocity=(0.0, 0.0, -0.3))
     qp, H_now = controller.build(start_q, robot.kinematics(start_q), reference, [obstacle], 0.0)
-    controller._least_violation(qp, [])
+    solves = []
+    rescue = controller._least_violation(qp, solves)
     solver, rqp = controller._rescue
     n, rows, N = controller.layout.n, controller.layout.n_cbf_rows, config.horizon
     assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
@@ -349,15 +350,21 @@ def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_
     assert path[0].tolist() == [0.0, 0.0]  # the end effector, inside the sphere's margin: the sphere's rows
     assert np.any(path[1:] == 1.0)  # points outside it: the path's rows
     assert np.all(rqp.C[rows:, n:] == 0.0)  # the joint box and the other rows stay hard
+    slacks = solves[-1].z[n:]
+    assert rescue is not None and rescue.max_violation >= slacks.max() > 0  # the larger slack tells how far it breaks
+
+
+def test_a_controller_refuses_a_plant_acceleration_it_was_not_given(robot):
+    with pytest.raises(ConfigError, match="controller_settings"):
+        FasmController(MPCConfig(accel_limit_from_plant=True), robot)
 
 
 @pytest.mark.parametrize("sweep, label, run", [("safety-remedies", "fasm-N5-P1000-options", 821),
                                                ("slow-remedies", "fasm-N1-P2000-options", 957)])
 def test_the_fallback_keeps_the_sphere_before_the_path(sweep, label, run):
-    """Escapable runs up to 0.15 m/s where the fallback, with one slack for every barrier row, let one point's
-    distance to an obstacle's path outweigh another's distance to the obstacle: the obstacle came 2.6 cm (821) and
-    2.3 mm (957) inside a point (docs/SAFETY.md, "The fallback's two slacks"). With the path's rows on a cheaper slack
-    neither collides."""
+    """Escapable runs up to 0.15 m/s that collided with one slack for every barrier row, the obstacle 2.6 cm (821)
+    and 2.3 mm (957) inside a point, and do not without the look-ahead (docs/SAFETY.md, "The fallback's two slacks").
+    With the path's rows on a cheaper slack neither collides."""
     scenario, trace = replay_run(sweep, label, run)
     assert scenario.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
                                                                  + o.velocity_m_s[2] ** 2 for o in scenario.obstacles) <= 0.15 ** 2

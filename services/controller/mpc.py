@@ -38,7 +38,7 @@ RESCUE_RESET_AFTER = 20  # its resets after hard solves: at 10, like the step's 
 SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
 # The slack of the rows of an obstacle's path (MPCConfig.obstacle_lookahead_s) costs less: the fallback breaks a
 # point's distance to where an obstacle will be before another point's distance to where it is.
-PATH_SLACK_WEIGHT = 1e4
+PATH_SLACK_WEIGHT = 1e4  # [1/m^2]
 N_JOINTS = 6
 INF = np.inf
 
@@ -68,8 +68,9 @@ class MPCConfig:
     max_obstacles: int = 1
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
     # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": solve
-    # the same rows with one slack on the barrier rows, minimised, and apply the motion that breaks the CBFSC least
-    # (it moves away from an obstacle that a stop would let in), flagged as braking in the diagnostics.
+    # the same rows with slacks on the barrier rows (one for the spheres', a cheaper one for the obstacles' paths'),
+    # minimised, and apply the motion that breaks the CBFSC least (it moves away from an obstacle that a stop would
+    # let in), flagged as braking in the diagnostics.
     fallback: str = "brake"
     # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
     # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
@@ -308,6 +309,9 @@ class FasmController:
     and bounds stay), so a step makes no large allocation and few numpy calls (docs/BENCHMARKS.md)."""
 
     def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
+        if config.accel_limit_from_plant:  # only a scenario knows its plant: Scenario.controller_settings resolves it
+            raise ConfigError("accel_limit_from_plant is set: build the controller from Scenario.controller_settings(), "
+                              "which gives it the plant's acceleration cap, or set accel_limit_rad_s2 yourself")
         self.config = config
         self.robot = robot
         self.layout = ProblemLayout(config.horizon, robot.n_points, config.max_obstacles, config.accel_limit_rad_s2 is not None)
@@ -336,11 +340,12 @@ class FasmController:
         self.u_prev = np.zeros(N_JOINTS) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
 
     def _least_violation(self, qp: DenseQP, solves: list[QPSolution]) -> QPSolution | None:
-        """The fallback QP: the same rows and bounds, every barrier row relaxed by one slack s >= 0, minimising
-        SLACK_WEIGHT s^2 plus a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and
-        the acceleration limit stay hard); its solution is the command that breaks the CBFSC least. None when it
-        fails too. Every solve made is appended to `solves`. The solution's max_violation is the slack (or the
-        fallback's own violation, if larger): how far the step's own rows are broken by it."""
+        """The fallback QP: the same rows and bounds, every barrier row of a sphere relaxed by one slack s >= 0 and
+        every row of an obstacle's path by another, t >= 0, minimising SLACK_WEIGHT s^2 + PATH_SLACK_WEIGHT t^2 plus
+        a small regularisation. Feasible whenever u = 0 keeps the other rows (the joint box and the acceleration
+        limit stay hard); its solution is the command that breaks the CBFSC least, the spheres' rows first. None
+        when it fails too. Every solve made is appended to `solves`. The solution's max_violation is the larger
+        slack (or the fallback's own violation, if larger): how far the step's own rows are broken by it."""
         n = self.layout.n
         if self._rescue is None:
             self._rescue = self._rescue_parts()
@@ -395,8 +400,10 @@ class FasmController:
         return _with_totals(solution, solves)
 
     def _rescue_parts(self) -> tuple[ProxQPSolver, DenseQP]:
-        """The least-violation QP's solver and arrays, made at the first failed step and kept: the variables and one
-        slack s in [0, 1e3] on every barrier row, the cost SLACK_WEIGHT s^2 plus 1e-3 on every other variable."""
+        """The least-violation QP's solver and arrays, made at the first failed step and kept: the variables and two
+        slacks in [0, 1e3], s on the barrier rows of the spheres and t on those of the obstacles' paths (which rows
+        take which is set at every step), the cost SLACK_WEIGHT s^2 + PATH_SLACK_WEIGHT t^2 plus 1e-3 on every
+        other variable."""
         lay = self.layout
         n = lay.n
         H = np.zeros((n + 2, n + 2))
