@@ -284,7 +284,7 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
     each time after a stalled fallback, and cost up to 140 ms."""
     failed = count_failed_solves(monkeypatch)
     robot, scenario, trace = replay_slow_remedies(368, obstacle_lookahead_s=0.0)  # the QPs the counts are for
-    n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=3), robot).layout.n
+    n_main = FasmController(scenario.controller_settings(max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
     # a step's time inside ProxQP counts every solve it made, the fallback's too, and lies within its solve time
@@ -299,7 +299,7 @@ def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
     steps follow the last bits of the step's own solutions, which dropping rows moves in this run.)"""
     failed = count_failed_solves(monkeypatch)
     robot, scenario, trace = replay_slow_remedies(522)
-    n_main = FasmController(dataclasses.replace(scenario.controller, max_obstacles=len(scenario.obstacles)), robot).layout.n
+    n_main = FasmController(scenario.controller_settings(max_obstacles=len(scenario.obstacles)), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main + 1] <= 6 and failed[n_main] <= 3  # 4 and 1 with ProxSuite 0.8.0, far below 53 and 45
 

@@ -224,7 +224,7 @@ def test_a_reference_pose_on_its_key_is_followed_as_a_unit_quaternion(client, ke
     reliable_publisher(operator, keys.reference).put(ReferencePose(1, 0.0, target, 1.05 * unit).encode())
     time.sleep(0.3)  # the reference arrives before the state
     cmd = loop.step()
-    config = dataclasses.replace(sc.controller, max_obstacles=max(1, len(sc.obstacles)))
+    config = sc.controller_settings(max_obstacles=max(1, len(sc.obstacles)))  # as the node builds it
     expected = FasmController(config, robot).step(q0, Reference(target, unit), [], loop.t()).u_rad_s
     np.testing.assert_allclose(cmd.u_rad_s, expected, atol=1e-6)
     scaled = FasmController(config, robot).step(q0, Reference(target, 1.05 * unit), [], loop.t()).u_rad_s
