@@ -3,7 +3,6 @@ stale inputs (a silent plant in realtime, an old obstacle estimate), counted in 
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 import time
 
