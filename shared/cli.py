@@ -142,10 +142,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise ConfigError(f"--runs {args.runs}: expected a whole number >= 1")
         spec = dataclasses.replace(spec, runs=args.runs)
     out = Path(args.out or f"out/sweep-{spec.name}")
+    label = args.controller or spec.controllers[0].label  # of the one run --export or --replay names
     if args.export is not None:
         from fasm.sim.sweep import export_run
 
-        label = args.controller or spec.controllers[0].label
         text = export_run(spec, args.export, label, args.sweep)
         out.mkdir(parents=True, exist_ok=True)
         path = out / f"run-{args.export}-{label}.toml"
@@ -155,7 +155,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.replay is not None:
         from fasm.sim.sweep import replay
 
-        label = args.controller or spec.controllers[0].label
         result = replay(spec, args.replay, label)
         folder = out / f"replay-{args.replay}-{label}"
         folder.mkdir(parents=True, exist_ok=True)

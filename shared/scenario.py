@@ -202,6 +202,7 @@ def _check_observer(scenario: Scenario) -> None:
 
 
 SECTIONS = ("name", "description", "task", "controller", "observer", "plant", "sensor", "obstacles")
+NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no scenario file sets: defaults, and the obstacles
 
 
 def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
@@ -229,7 +230,7 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
             name=str(data.get("name", Path(source).stem)),
             description=str(data.get("description", "")),
             task=task,
-            controller=from_table(MPCConfig, data.get("controller", {}), "controller", skip=("solver", "max_obstacles")),
+            controller=from_table(MPCConfig, data.get("controller", {}), "controller", skip=NOT_IN_FILES),
             observer=from_table(ObserverSettings, data.get("observer", {}), "observer"),
             plant=from_table(PlantSettings, data.get("plant", {}), "plant"),
             sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
@@ -285,12 +286,14 @@ def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, A
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     for setting in settings:
         key, sep, text = setting.partition("=")
-        section, dot, name = key.strip().partition(".")
+        key = key.strip()
+        section, dot, name = key.partition(".")
+        name = name.strip()
         if not sep or not dot or not name or "." in name:
             raise ConfigError(f"--set {setting!r}: expected SECTION.KEY=VALUE, e.g. sensor.noise_std_m=0.002 "
                               "(a scenario's name, description, legs and obstacles are edited in its file)")
-        if section not in SETTABLE or (section, name.strip()) == ("task", "legs"):
-            raise ConfigError(f"--set {setting!r}: {key.strip()} cannot be set; set a key of {', '.join(SETTABLE)} "
+        if section not in SETTABLE or (section, name) == ("task", "legs"):
+            raise ConfigError(f"--set {setting!r}: {key} cannot be set; set a key of {', '.join(SETTABLE)} "
                               "(edit obstacles and legs in the scenario file: `fasm scenarios --show NAME > my.toml`)")
         try:
             parsed = tomllib.loads(f"value = {text.strip()}")
@@ -299,8 +302,7 @@ def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, A
         if set(parsed) != {"value"}:  # not a value, or more than one line of TOML
             raise ConfigError(f"--set {setting!r}: {text.strip()!r} is not one TOML value; write a number (0.01), "
                               'true/false, a list ([0.0, 0.1, 0.0]) or a quoted string ("brake")')
-        value = parsed["value"]
-        data.setdefault(section, {})[name.strip()] = value
+        data.setdefault(section, {})[name] = parsed["value"]
     return data
 
 
@@ -346,7 +348,7 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for leg in scenario.task.legs:
         lines += ["", "[[task.legs]]"] + _toml_table(leg)
     for section in ("controller", "observer", "plant", "sensor"):
-        lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=("solver", "max_obstacles"))
+        lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=NOT_IN_FILES)
     for obstacle in scenario.obstacles:
         lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",))
     return "\n".join(lines) + "\n"

@@ -410,8 +410,7 @@ class FasmController:
         H[np.arange(n), np.arange(n)] = 1e-3
         H[n, n] = 2.0 * SLACK_WEIGHT
         H[n + 1, n + 1] = 2.0 * PATH_SLACK_WEIGHT
-        C = np.zeros((lay.m, n + 2))
-        C[: lay.n_cbf_rows, n] = 1.0
+        C = np.zeros((lay.m, n + 2))  # the slacks' columns are written at every step (_least_violation)
         l_box = np.zeros(n + 2)
         u_box = np.full(n + 2, 1e3)
         rqp = DenseQP(H, np.zeros(n + 2), C, np.zeros(lay.m), np.zeros(lay.m), l_box, u_box)
