@@ -269,9 +269,12 @@ def cmd_observer(args: argparse.Namespace) -> int:
     from fasm.scenario import load_scenario
     from fasm.transport import connection_from_args
 
+    from fasm.observer.tracks import PerceptionSource, Tracks
+
     sc = load_scenario(args.scenario)
-    return main(connection_from_args(args), _keys(args), scenario_gains(sc), sc.observer.use_margin,
-                start_at_rest=sc.observer.start_at_rest)
+    tracks = Tracks(scenario_gains(sc), (PerceptionSource("sim"), PerceptionSource("phantom")), clock="sim",
+                    use_margin=sc.observer.use_margin, start_at_rest=sc.observer.start_at_rest)
+    return main(connection_from_args(args), _keys(args), tracks)
 
 
 def cmd_controller(args: argparse.Namespace) -> int:

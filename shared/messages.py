@@ -9,6 +9,7 @@ layout, sizes and finiteness and raises MessageError; services drop and count su
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
@@ -16,8 +17,9 @@ import numpy as np
 
 from fasm.errors import FasmError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 N_JOINTS = 6
+NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # sensor ids and frame names
 
 
 class MessageError(FasmError, ValueError):
@@ -182,19 +184,30 @@ class ReferencePose(Message):
 
 @dataclass(frozen=True)
 class ObstacleMeasurement(Message):
-    """A sensed obstacle centre [m] in W, sampled at t_s."""
+    """A sensed obstacle centre [m] in `frame`, sampled at t_s on the sensor `sensor_id`'s clock (docs/PERCEPTION.md).
+
+    `frame` is "W" (the robot's world frame, URDF base_link) or the frame of the sensor, which the deployment
+    configuration places in W. `radius_m` 0 means the sensor gives no radius: the sensor's configured one applies.
+    """
 
     KIND: ClassVar[int] = 4
-    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "radius_m": "f64", "position_W": ("vec", 3)}
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "radius_m": "f64", "position_W": ("vec", 3),
+                            "sensor_id": "str", "frame": "str"}
     seq: int
     t_s: float
     obstacle_id: int
     radius_m: float
-    position_W: np.ndarray
+    position_W: np.ndarray  # in `frame`; named for the common case, W
+    sensor_id: str = "sim"
+    frame: str = "W"
 
     def check(self) -> None:
-        if not self.radius_m > 0:
-            raise MessageError(f"ObstacleMeasurement.radius_m = {self.radius_m}: expected a positive radius")
+        if not self.radius_m >= 0:
+            raise MessageError(f"ObstacleMeasurement.radius_m = {self.radius_m}: expected a radius > 0, or 0 for none")
+        for name in ("sensor_id", "frame"):
+            if not NAME.match(getattr(self, name)):
+                raise MessageError(f"ObstacleMeasurement.{name} = {getattr(self, name)!r}: expected 1-64 letters, "
+                                   "digits, '-', '_' or '.'")
 
 
 @dataclass(frozen=True)
@@ -233,7 +246,7 @@ class ControllerDiagnostics(Message):
     WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "state_seq": "u64", "n_obstacles": "u64", "n_points": "u64",
                             "H_m": "vec", "gamma": "vec", "u_rad_s": ("vec", N_JOINTS), "qp_status": "str",
                             "braking": "bool", "stale": "str", "iterations": "u64", "solve_time_ms": "f64",
-                            "step_time_ms": "f64", "latency_ms": "f64"}
+                            "step_time_ms": "f64", "latency_ms": "f64", "n_unconsidered": "u64"}
     seq: int
     t_s: float
     state_seq: int
@@ -249,6 +262,7 @@ class ControllerDiagnostics(Message):
     solve_time_ms: float
     step_time_ms: float
     latency_ms: float  # state arrival to command publication
+    n_unconsidered: int = 0  # obstacles known but left out of the QP's slots (the nearest take them)
 
     def check(self) -> None:
         size = self.n_obstacles * self.n_points

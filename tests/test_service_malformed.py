@@ -43,7 +43,7 @@ VALID: dict[type[Message], Message] = {
     PlantTruth: PlantTruth(7, 1.5, np.array([0.5, 0.0, 0.2]), np.array([0.1]), np.array([0.3])),
     ServiceStatus: ServiceStatus(7, 1.5, "sim", "running", '{"dropped": {}}'),
 }
-HAS_STR = {ControllerDiagnostics, ServiceStatus}  # bodies with a length-prefixed string (see the crafted-prefix test below)
+HAS_STR = {ObstacleMeasurement, ControllerDiagnostics, ServiceStatus}  # bodies with a length-prefixed string (see the crafted-prefix test below)
 
 
 def non_finite_variants(msg: Message) -> list[bytes]:
@@ -77,7 +77,8 @@ def semantic_variants(msg: Message) -> list[bytes]:
     if isinstance(msg, ReferencePose):
         out += [r(msg, quat_wxyz=np.array([2.0, 0, 0, 0])).encode(), r(msg, quat_wxyz=np.zeros(4)).encode()]
     if isinstance(msg, ObstacleMeasurement):
-        out += [r(msg, radius_m=0.0).encode(), r(msg, radius_m=-0.1).encode()]
+        out += [r(msg, radius_m=-0.1).encode(), r(msg, sensor_id="").encode(), r(msg, frame="cam 0").encode(),
+                r(msg, sensor_id="x" * 65).encode()]
     if isinstance(msg, ObstacleEstimateMessage):
         out += [r(msg, D=np.zeros(0)).encode(), r(msg, D=np.zeros(4)).encode(), r(msg, ts_s=0.0).encode(),
                 r(msg, radius_m=-1.0).encode(), r(msg, r_d_m=-0.01).encode()]

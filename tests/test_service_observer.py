@@ -18,6 +18,7 @@ TEST_TIMEOUT_S = 40.0
 SCENARIO = "exp1-small-fast"
 N_MEAS = 50  # per obstacle
 TS_S = 0.04  # the sensor period of the scenario (25 Hz), the observer's ts
+MAX_TRACKS = 64
 
 
 def gains() -> GpioGains:
@@ -88,16 +89,17 @@ def test_observer_answers_each_measurement_with_the_core_estimate(client, keys, 
             assert p_err[-1] < 0.5 * p_err[:5].max()
     assert r_d == pytest.approx(0.0426, abs=1e-4)
 
-    # Refused, not estimated, and counted: a measurement not newer than the last, and a 17th obstacle id (the
-    # observer keeps at most 16).
-    pubs[0].put(ObstacleMeasurement(seq + 1, (N_MEAS - 1) * TS_S, 0, TRUTH[0][0], measured(0, N_MEAS - 1)).encode())
-    more = [reliable_publisher(op, keys.measurement(100 + j)) for j in range(15)]  # 17 ids with 0 and 7
+    # Refused, not estimated, and counted: a measurement not newer than the last, and a 65th obstacle id (the
+    # observer keeps at most 64 tracks).
+    t_last = (N_MEAS - 1) * TS_S
+    pubs[0].put(ObstacleMeasurement(seq + 1, t_last, 0, TRUTH[0][0], measured(0, N_MEAS - 1)).encode())
+    more = [reliable_publisher(op, keys.measurement(100 + j)) for j in range(MAX_TRACKS - 1)]  # with 0 and 7
     for j, pub in enumerate(more):
-        pub.put(ObstacleMeasurement(seq + 2 + j, 0.0, 100 + j, 0.1, np.zeros(3)).encode())
-    refused = {"measurement refused by the observer": 1, "measurement of an obstacle beyond max_obstacles": 1}
+        pub.put(ObstacleMeasurement(seq + 2 + j, t_last, 100 + j, 0.1, np.zeros(3)).encode())
+    refused = {"measurement refused by the observer": 1, "measurement of an obstacle beyond the observer's tracks": 1}
     assert statuses.wait_for(lambda ms: bool(ms) and dropped(ms[-1]) == refused, 3.0), statuses.messages[-1:]
     assert len(estimates.messages) == expected, "a refused measurement gave an estimate"
-    assert status_extra(statuses.messages[-1])["obstacles"] == 16
+    assert status_extra(statuses.messages[-1])["obstacles"] == MAX_TRACKS
 
     assert obs.stop() == 0, obs.log()
     assert statuses.wait_for(lambda ms: ms[-1].state == "stopped", 3.0)

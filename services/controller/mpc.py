@@ -492,15 +492,18 @@ class FasmController:
                             lay.has_accel_rows, qp.l, qp.u, self._box_lo, self._box_hi)
         return qp, H_now
 
-    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> ControlStep:
-        """The joint velocities [rad/s] to apply now, and what led to them."""
+    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float,
+             expected_obstacles: int | None = None) -> ControlStep:
+        """The joint velocities [rad/s] to apply now, and what led to them. With wait_for_obstacles the arm holds
+        still while fewer than `expected_obstacles` (default: every slot) have an estimate."""
         c, lay = self.config, self.layout
         t0 = time.perf_counter()
         q = np.asarray(q, dtype=float)
         kin = self.robot.kinematics(q)
         qp, H_now = self.build(q, kin, reference, obstacles, t_s)
         t_built = time.perf_counter()
-        if c.wait_for_obstacles and len(obstacles) < lay.max_obstacles:
+        expected = lay.max_obstacles if expected_obstacles is None else min(expected_obstacles, lay.max_obstacles)
+        if c.wait_for_obstacles and len(obstacles) < expected:
             solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, INF)
         else:
             solution = self._solve(qp)

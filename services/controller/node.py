@@ -17,6 +17,7 @@ from collections import deque
 import numpy as np
 
 from fasm.controller.mpc import FasmController, Reference, braking_command, compile_kernels
+from fasm.controller.obstacle_slots import ObstacleBook
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
 from fasm.node import ServiceNode
@@ -41,10 +42,12 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
     compile_kernels(config, robot)  # not in the first step of the loop
     with ServiceNode("controller", conn, keys) as node:
         latest: dict[str, object] = {}
-        estimates: dict[int, ObstacleEstimateMessage] = {}
+        book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s)
+        measured_ids: set[int] = set()  # every obstacle the perception has reported: wait_for_obstacles waits for them
+        reported_stale: set[str] = set()
         new_state = threading.Event()
         arrival: dict[int, float] = {}
-        lock = threading.Lock()  # the callbacks write `estimates` and `arrival` while the loop reads them
+        lock = threading.Lock()  # the callbacks write `book` and `arrival` while the loop reads them
         read_seq = [-1]  # the joint state the loop read last
 
         def on_state(sample) -> None:
@@ -62,14 +65,23 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         held_pub = None if settings.realtime else node.publisher(keys.estimate_held, realtime=True)
 
         def on_estimate(sample) -> None:
+            if sample.kind == node.zenoh.SampleKind.DELETE:  # the observer ended the track
+                obstacle_id = str(sample.key_expr).rsplit("/", 1)[-1]
+                with lock:
+                    forgotten = obstacle_id.isdigit() and book.forget(int(obstacle_id))
+                    if forgotten:
+                        measured_ids.discard(int(obstacle_id))
+                if forgotten:
+                    counts["tracks_dropped"] += 1
+                return
             msg = node.decode(ObstacleEstimateMessage, sample)
             if msg is None:
                 return
             with lock:
-                if msg.obstacle_id not in estimates and len(estimates) >= config.max_obstacles:
-                    node.count_drop("estimate of an obstacle beyond the controller's slots", f"id {msg.obstacle_id}")
-                    return
-                estimates[msg.obstacle_id] = msg
+                refused = book.store(msg)
+            if refused:
+                node.count_drop(refused, f"id {msg.obstacle_id}")
+                return
             if held_pub is not None:  # lockstep: tell the sim this estimate is in place before its next state
                 held_pub.put(sample.payload)
 
@@ -81,13 +93,24 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         node.session.declare_subscriber(keys.joint_state, on_state)
         node.session.declare_subscriber(keys.estimate("*"), on_estimate)
         node.session.declare_subscriber(keys.reference, on_reference)
+
+        def on_measurement(sample) -> None:
+            obstacle_id = str(sample.key_expr).rsplit("/", 1)[-1]
+            if obstacle_id.isdigit() and sample.kind == node.zenoh.SampleKind.PUT:
+                with lock:
+                    measured_ids.add(int(obstacle_id))
+
+        if config.wait_for_obstacles:
+            node.session.declare_subscriber(keys.measurement("*"), on_measurement)
+        expected_from_scenario = len(scenario.obstacles)
         cmd_pub = node.publisher(keys.command, realtime=True)
         diag_pub = node.publisher(keys.diagnostics)
         seq = 0
         t_first: float | None = None
         t_last_step = -np.inf
         period = 1.0 / settings.rate_hz
-        counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0}
+        counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
+                  "tracks_dropped": 0, "unconsidered_obstacles_max": 0}
         # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
         latencies_ms: deque[float] = deque(maxlen=200_000)
         node.announce()
@@ -98,7 +121,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                 new_state.clear()  # before reading: a state arriving now sets it again and is not lost
             with lock:
                 state = latest.get("state")
-                known = dict(estimates)
+                known = book.snapshot()
+                expected = min(config.max_obstacles, max(expected_from_scenario, len(measured_ids)))
                 if state is not None:
                     read_seq[0] = state.seq
             if not fresh:
@@ -118,8 +142,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                     controller.reset()
                     t_last_step = -np.inf
                     with lock:  # the old run's estimates say nothing about the new one
-                        estimates.clear()
-                    known = {}
+                        book.clear()
+                    known = book.snapshot()
                 t_first = state.t_s
             if state.t_s - t_last_step < period - 1e-9:
                 continue
@@ -131,11 +155,15 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             else:
                 reference = Reference(*scenario.task.target_at(state.t_s - t_first))
             # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
-            stale = [f"obstacle {i}" for i, e in known.items()
-                     if not -settings.estimate_max_age_s <= state.t_s - e.t_meas_s <= settings.estimate_max_age_s]
-            obstacles = [e.to_estimate() for i, e in sorted(known.items())]
+            selection = known.select(state.t_s, lambda: robot.point_positions(state.q_rad))
+            stale, obstacles = selection.stale, selection.obstacles
+            for name in stale:
+                if name not in reported_stale:
+                    reported_stale.add(name)
+                    print(f"fasm controller: {known.clock_message(name, state.t_s)}", flush=True)
+            counts["unconsidered_obstacles_max"] = max(counts["unconsidered_obstacles_max"], selection.n_unconsidered)
             u_sent = controller.u_prev.copy()
-            step = controller.step(state.q_rad, reference, obstacles, state.t_s)
+            step = controller.step(state.q_rad, reference, obstacles, state.t_s, expected_obstacles=expected)
             d = step.diagnostics
             u = step.u_rad_s
             if stale:
@@ -155,7 +183,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             diag_pub.put(ControllerDiagnostics(
                 seq, state.t_s, state.seq, n_obs, robot.n_points, d.H_m[:n_obs].reshape(-1),
                 np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, bool(d.braking or stale),
-                ", ".join(stale), d.iterations, d.solve_time_ms, d.step_time_ms, latency_ms).encode())
+                ", ".join(stale), d.iterations, d.solve_time_ms, d.step_time_ms, latency_ms,
+                selection.n_unconsidered).encode())
             node.publish_status("running", state.t_s, **counts)
         report = dict(counts)
         if latencies_ms:

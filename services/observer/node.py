@@ -1,24 +1,38 @@
-"""`fasm observer`: obstacle measurements in, one GPIO estimate per obstacle id out."""
+"""`fasm observer`: obstacle measurements in, one GPIO estimate per obstacle id out; ended tracks deleted."""
 
 from __future__ import annotations
 
+import sys
 import threading
+import time
 
-from fasm.errors import ObserverError
 from fasm.keys import Keys
 from fasm.messages import ObstacleEstimateMessage, ObstacleMeasurement
 from fasm.node import ServiceNode
-from fasm.observer.gpio import GpioGains, GpioObserver
+from fasm.observer.tracks import ClockError, Dropped, Tracks
 from fasm.transport import Connection
 
+EXPIRE_PERIOD_S = 0.05
 
-def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True, max_obstacles: int = 16,
-         start_at_rest: bool = False) -> int:
+
+def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
+    """Run until stopped; 2 when a sensor's clock disagrees with the stack clock (the message says how to fix it)."""
     with ServiceNode("observer", conn, keys) as node:
-        observers: dict[int, GpioObserver] = {}
         lock = threading.Lock()
         publishers: dict[int, object] = {}
         seq = [0]
+        fatal: list[str] = []
+        counts = {"tracks_dropped": 0}
+
+        def drop_ended_tracks(now_s: float | None) -> None:
+            """Under `lock`. The controller forgets an obstacle when its estimate key is deleted."""
+            for i in tracks.expire(now_s):
+                counts["tracks_dropped"] += 1
+                node.count_drop("track ended: no measurement for track_timeout_s", f"obstacle {i}")
+                publisher = publishers.pop(i, None)
+                if publisher is not None:
+                    publisher.delete()
+                    publisher.undeclare()
 
         def on_measurement(sample) -> None:
             msg = node.decode(ObstacleMeasurement, sample)
@@ -28,30 +42,41 @@ def main(conn: Connection, keys: Keys, gains: GpioGains, use_margin: bool = True
                 node.count_drop("measurement whose obstacle id differs from its key", f"id {msg.obstacle_id} on {sample.key_expr}")
                 return
             with lock:
-                if msg.obstacle_id not in observers:
-                    if len(observers) >= max_obstacles:
-                        node.count_drop("measurement of an obstacle beyond max_obstacles", f"id {msg.obstacle_id}")
-                        return
-                    observers[msg.obstacle_id] = GpioObserver(msg.obstacle_id, msg.radius_m, gains, use_margin, start_at_rest)
+                try:
+                    result = tracks.measure(msg.obstacle_id, msg.sensor_id, msg.frame, msg.t_s, msg.position_W,
+                                            msg.radius_m, time.time())
+                except ClockError as e:
+                    if not fatal:
+                        fatal.append(str(e))
+                    node.stop.set()
+                    return
+                if isinstance(result, Dropped):
+                    node.count_drop(result.reason, result.detail)
+                    return
+                if msg.obstacle_id not in publishers:
                     # The control path's priority: a joint state (real-time) must not overtake the estimate it
                     # follows, or a lockstep run would see the estimate of one step or the other.
                     publishers[msg.obstacle_id] = node.publisher(keys.estimate(msg.obstacle_id), realtime=True)
-                try:
-                    estimate = observers[msg.obstacle_id].update(msg.t_s, msg.position_W)
-                except ObserverError as e:
-                    node.count_drop("measurement refused by the observer", str(e))
-                    return
-                if estimate is None:
+                if tracks.clock == "sim":
+                    drop_ended_tracks(None)
+                if result is None:
                     return
                 seq[0] += 1
-                out = ObstacleEstimateMessage(seq[0], estimate.t_s, estimate.obstacle_id, msg.t_s, estimate.ts_s,
-                                              estimate.radius_m, estimate.r_d_m, estimate.D.reshape(-1))
+                out = ObstacleEstimateMessage(seq[0], result.t_s, result.obstacle_id, tracks.stack_time(msg.sensor_id, msg.t_s),
+                                              result.ts_s, result.radius_m, result.r_d_m, result.D.reshape(-1))
                 publishers[msg.obstacle_id].put(out.encode())
-            node.publish_status("running", msg.t_s, obstacles=len(observers))
+            node.publish_status("running", msg.t_s, obstacles=len(tracks.ids), **counts)
 
         node.session.declare_subscriber(keys.measurement("*"), on_measurement)
         node.announce()
         node.publish_status("running", force=True)
-        while not node.stop.wait(0.2):
-            node.publish_status("running", obstacles=len(observers))
+        while not node.stop.wait(EXPIRE_PERIOD_S):
+            if tracks.clock == "host":
+                with lock:
+                    drop_ended_tracks(time.time())
+            node.publish_status("running", obstacles=len(tracks.ids), **counts)
+        if fatal:
+            print(f"fasm observer: {fatal[0]}", file=sys.stderr, flush=True)
+            node.publish_status("error: " + fatal[0], force=True, **counts)
+            return 2
     return 0
