@@ -302,6 +302,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return main(connection_from_args(args), _keys(args), sc, settings)
 
 
+def cmd_obstacles(args: argparse.Namespace) -> int:
+    from fasm.perception.node import PhantomSettings, main
+    from fasm.scenario import load_scenario
+    from fasm.transport import connection_from_args
+
+    settings = PhantomSettings(args.clock_offset_s, args.sensor_id, args.duration_s)
+    return main(connection_from_args(args), _keys(args), load_scenario(args.scenario), settings)
+
+
 def cmd_recorder(args: argparse.Namespace) -> int:
     from fasm.recorder.node import main
     from fasm.scenario import load_scenario
@@ -334,7 +343,10 @@ def cmd_up(args: argparse.Namespace) -> int:
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
-                          rt_priority=args.stack_rt_priority)
+                          rt_priority=args.stack_rt_priority, obstacles=args.obstacles)
+    if args.plant == "ur" and args.obstacles == "none":
+        print("fasm up: WARNING: --obstacles none: nothing senses obstacles, so the arm avoids nothing; run a tracker "
+              "that puts measurements (docs/PERCEPTION.md) or leave the default phantom obstacles", file=sys.stderr)
     tty = sys.stderr.isatty()
 
     def progress(elapsed: float) -> None:
@@ -475,6 +487,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "deterministic, faster than real time)")
     g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
     p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
+    p.add_argument("--obstacles", choices=["phantom", "none"],
+                   help="with --plant ur: phantom (default) plays the scenario's obstacles as measurements (`fasm "
+                   "obstacles`), none starts no obstacle source (a tracker of your own, or none at all: a warning)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)
@@ -514,6 +529,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
     p.add_argument("--duration-s", type=float, help="run this long instead of the scenario's task duration [s]")
     p.set_defaults(func=cmd_sim)
+
+    p = service("obstacles", "play a scenario's obstacles as phantom measurements to a real arm (perception)",
+                "Wait for the plant's first joint state, then put the scenario's moving obstacles as obstacle "
+                "measurements at its sensor's rate, stamped on this host's clock (the stack clock of a real cell), "
+                "so the real arm avoids obstacles that are not there before any real one comes near. The recorder "
+                "shows them as phantom obstacles. Measurements of a real tracker use the same key and message "
+                "(docs/PERCEPTION.md).", "perception")
+    p.add_argument("--sensor-id", default="phantom", help="the sensor id the measurements carry (default phantom; "
+                   "the cell's [[perception]] must list it)")
+    p.add_argument("--clock-offset-s", type=float, default=0.0,
+                   help="stamp every measurement this far ahead of the host clock: a sensor with an offset clock, to "
+                   "check the cell's clock_offset_s (default 0)")
+    p.add_argument("--duration-s", type=float, help="stop after this long from the first joint state (default: until stopped)")
+    p.set_defaults(func=cmd_obstacles)
 
     p = service("recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "
                 "when the sim is done, DIR/metrics.json and the figures.", "recorder")

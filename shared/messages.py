@@ -20,6 +20,7 @@ from fasm.errors import FasmError
 SCHEMA_VERSION = 2
 N_JOINTS = 6
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # sensor ids and frame names
+PHANTOM_SENSOR = "phantom"  # a sensor id starting so reports phantom obstacles (played to a real arm, not there)
 
 
 class MessageError(FasmError, ValueError):

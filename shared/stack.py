@@ -107,6 +107,7 @@ class UpSettings:
     port: int | None = None
     timeout_s: float = 600.0
     rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
+    obstacles: str | None = None  # with --plant ur: "phantom" (default) plays the scenario's obstacles, "none" nothing
 
 
 def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
@@ -127,8 +128,13 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
         cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect + rt, "plant")
+        if (s.obstacles or "phantom") == "phantom":
+            cmds["obstacles"] = (fasm + ["obstacles", s.scenario] + connect, "perception")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
+    if s.obstacles not in (None, "phantom", "none") or (s.obstacles is not None and s.plant != "ur"):
+        raise ConfigError(f"--obstacles {s.obstacles}: with --plant ur choose phantom (the scenario's obstacles played "
+                          "as measurements, the default) or none (no obstacle source); the sim senses its own obstacles")
     return cmds
 
 
@@ -148,7 +154,8 @@ def up(s: UpSettings, progress=None) -> dict:
         while procs[plant].poll() is None:
             for name, p in procs.items():
                 if name not in (plant, "recorder") and p.poll() is not None:
-                    raise FasmError(f"the {name} service exited with code {p.returncode}; see {s.out / (name + '.log')}")
+                    raise FasmError(f"the {name} service exited with code {p.returncode}{_last_words(s.out / (name + '.log'))}; "
+                                    f"see {s.out / (name + '.log')}")
             if time.monotonic() - t0 > s.timeout_s:
                 raise FasmError(f"the run did not finish within {s.timeout_s} s; see the logs in {s.out}")
             if progress is not None:
@@ -170,6 +177,15 @@ def up(s: UpSettings, progress=None) -> dict:
     if not metrics_file.is_file():
         raise FasmError(f"the recorder wrote no metrics; see {s.out / 'recorder.log'}")
     return json.loads(metrics_file.read_text())
+
+
+def _last_words(log: Path) -> str:
+    """A service's last line of output (its error message, when it failed), as ': line', or nothing."""
+    try:
+        lines = [line for line in log.read_text().splitlines() if line.strip()]
+    except OSError:
+        return ""
+    return f": {lines[-1]}" if lines else ""
 
 
 def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0, rt_priority: int = 0) -> dict:

@@ -1,4 +1,4 @@
-"""The simulated plant and sensor (services/sim/plant.py, services/sim/obstacles.py): delay, lag, caps, timing."""
+"""The simulated plant and sensor (services/sim/plant.py, shared/obstacle_sensor.py): delay, lag, caps, timing."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fasm.scenario import ObstacleSettings, PlantSettings, SensorSettings
-from fasm.sim.obstacles import ObstacleSensor
+from fasm.obstacle_sensor import ObstacleSensor
 from fasm.sim.plant import KinematicPlant
 
 DT = 0.002

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from fasm.keys import Keys
-from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, PlantTruth, ServiceStatus
+from fasm.messages import (ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement,
+                           PHANTOM_SENSOR, PlantTruth, ServiceStatus)
 from fasm.node import ServiceNode
 from fasm.obstacle import predict_positions
 from fasm.robot import ur5
@@ -71,6 +72,10 @@ class _Writer:
             times = est.t_s + sc.controller.ts_s * np.arange(sc.controller.horizon + 1)
             rec.log_obstacle(self.rel(msg.t_s), msg.obstacle_id, est.position_W, msg.radius_m,
                              predict_positions(est, times), msg.r_d_m, d_min_m=sc.controller.d_min_m)
+        elif isinstance(msg, ObstacleMeasurement):
+            if msg.frame == "W" and self.t0 is not None:  # a sensor's own frame is placed in W by the observer's cell
+                rec.log_measurement(self.rel(msg.t_s), msg.sensor_id, msg.obstacle_id, msg.position_W, msg.radius_m,
+                                    phantom=msg.sensor_id.startswith(PHANTOM_SENSOR))
         elif isinstance(msg, PlantTruth):
             self.log.truths.append(msg)
 
@@ -101,7 +106,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
 
         subs = [node.session.declare_subscriber(key, subscriber(cls)) for key, cls in (
             (keys.joint_state, JointState), (keys.command, JointVelocityCommand), (keys.diagnostics, ControllerDiagnostics),
-            (keys.estimate("*"), ObstacleEstimateMessage), (keys.truth, PlantTruth))]
+            (keys.estimate("*"), ObstacleEstimateMessage), (keys.measurement("*"), ObstacleMeasurement), (keys.truth, PlantTruth))]
         subs.append(node.session.declare_subscriber(keys.status("*"), on_status))
         node.announce()
         node.publish_status("recording", force=True)

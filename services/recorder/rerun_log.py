@@ -44,6 +44,8 @@ EE = "world/robot/ee"
 CRITICAL_POINTS = "world/robot/critical_points"
 EE_PATH = "world/ee_path"
 OBSTACLES = "world/obstacles"
+MEASUREMENTS = "world/measurements"  # what each sensor reported, by sensor id
+PHANTOMS = "world/phantom_obstacles"  # what a phantom player reported: obstacles that are not there
 PLOTS = "plots"
 
 _ROBOT_RGBA = (170, 175, 185, 255)
@@ -53,6 +55,8 @@ _PATH_RGBA = (40, 180, 90, 255)
 _OBSTACLE_RGBA = (240, 140, 20, 255)
 _SHELL_RGBA = (240, 140, 20, 60)
 _PREDICTED_RGBA = (240, 200, 40, 255)
+_MEASUREMENT_RGBA = (120, 120, 120, 255)
+_PHANTOM_RGBA = (170, 80, 230, 90)
 
 
 @dataclass(frozen=True)
@@ -343,6 +347,21 @@ class RerunRecorder:
             if predicted is not None:
                 self._stream.log(path, rr.LineStrips3D([predicted], colors=_PREDICTED_RGBA, radii=0.002))
             self._show(path, predicted is not None)
+
+    def log_measurement(self, t_s: float, sensor_id: str, obstacle_id: int, position_W: np.ndarray, radius_m: float,
+                        phantom: bool) -> None:
+        """One sensor's measured obstacle centre [m] in W at time t_s [s]: a phantom (an obstacle played to a real
+        arm that is not there) as a translucent violet sphere labelled "phantom", any other as a grey point."""
+        centre = _vector("position_W", position_W, (3,))
+        with self._lock:
+            self._set_time(t_s)
+            if phantom:
+                self._stream.log(_path(*PHANTOMS.split("/"), obstacle_id), rr.Ellipsoids3D(
+                    centers=[centre], half_sizes=[[radius_m] * 3], colors=_PHANTOM_RGBA,
+                    fill_mode=rr.components.FillMode.Solid, labels=[f"phantom {obstacle_id}"], show_labels=True))
+            else:
+                self._stream.log(_path(*MEASUREMENTS.split("/"), sensor_id, obstacle_id),
+                                 rr.Points3D([centre], colors=_MEASUREMENT_RGBA, radii=0.005))
 
     def log_command(self, t_s: float, u_rad_s: np.ndarray) -> None:
         """The joint-velocity command u [rad/s] sent at time t_s [s]."""

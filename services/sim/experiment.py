@@ -17,7 +17,7 @@ from fasm.observer.gpio import GpioObserver, gpio_bound, scenario_gains
 from fasm.robot import RobotModel, ur5
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
-from fasm.sim.obstacles import ObstacleSensor
+from fasm.obstacle_sensor import ObstacleSensor
 from fasm.sim.plant import KinematicPlant
 
 TRIGGER_RISE_M = 0.005  # SPEC decision 7

@@ -24,10 +24,11 @@ from fasm.robot import ur5
 from fasm.scenario import Scenario
 from fasm.sim.experiment import initial_configuration
 from fasm.sim.mujoco_plant import MujocoPlant
-from fasm.sim.obstacles import ObstacleSensor
+from fasm.obstacle_sensor import ObstacleSensor
 from fasm.transport import Connection
 
 STEP_S = 0.002  # the plant's step and the 500 Hz state rate
+SIM_SENSOR = "sim"  # the sensor id of the simulated obstacle sensor
 # Realtime: the share of a period the sim waits for the answer to its state before it steps the plant without it
 ANSWER_WINDOW = 0.75
 
@@ -122,7 +123,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
             for m in sensor.poll(t):
                 seq["meas"] += 1
                 meas_pubs[m.obstacle_id].put(ObstacleMeasurement(seq["meas"], m.t_meas_s, m.obstacle_id,
-                                                                 scenario.obstacles[m.obstacle_id].radius_m, m.position_W).encode())
+                                                                 scenario.obstacles[m.obstacle_id].radius_m, m.position_W,
+                                                                 SIM_SENSOR, "W").encode())
                 sent[m.obstacle_id].append(m.t_meas_s)
 
         def observer_caught_up() -> bool:

@@ -1,4 +1,5 @@
-"""Moving obstacles and the sensor that reports their positions at a rate, with noise and latency."""
+"""Moving obstacles and the sensor that reports their positions at a rate, with noise and latency (the simulator's
+sensor, and the phantom obstacles `fasm obstacles` plays to a real arm)."""
 
 from __future__ import annotations
 
@@ -28,6 +29,11 @@ class ObstacleSensor:
         self._rng = np.random.default_rng(settings.seed)
         self._next_sample = 0
         self._in_flight: deque[Measurement] = deque()
+
+    @property
+    def next_sample_s(self) -> float:
+        """When the next sample is taken [s]."""
+        return self._next_sample * self.period_s
 
     def poll(self, t_s: float) -> list[Measurement]:
         """Take the samples due by t_s and return those that have arrived by t_s, oldest first."""
