@@ -229,3 +229,75 @@ def test_a_reference_pose_on_its_key_is_followed_as_a_unit_quaternion(client, ke
     scaled = FasmController(config, robot).step(q0, Reference(target, 1.05 * unit), [], loop.t()).u_rad_s
     assert np.abs(scaled - expected).max() > 1e-4, "the test cannot tell a normalised quaternion from a scaled one"
     assert ctl.stop() == 0, ctl.log()
+
+
+def estimate_at(obstacle_id: int, t_meas_s: float, position: np.ndarray) -> ObstacleEstimateMessage:
+    D = np.concatenate([position, np.zeros(6)])  # at rest
+    return ObstacleEstimateMessage(obstacle_id, t_meas_s + TS_S, obstacle_id, t_meas_s, TS_S, 0.0866, 0.0426, D)
+
+
+def test_a_near_obstacle_arriving_after_a_far_one_takes_the_only_slot(client, keys, service, q0):
+    """exp1-small-fast has one obstacle, so one slot: the nearer of two tracks constrains the QP, re-chosen every
+    step, and the one left out is counted in the diagnostics."""
+    ctl = service("controller", SCENARIO, "--lockstep", keys=keys, user="controller")
+    loop = Loop(client, keys, q0)
+    observer = client("observer")
+    far_pub, near_pub = reliable_publisher(observer, keys.estimate(5)), reliable_publisher(observer, keys.estimate(9))
+    points = ur5().point_positions(q0)
+    far, near = points[0] + np.array([1.5, 0.0, 0.0]), points[0] + np.array([0.0, 0.0, 0.35])
+    loop.step()
+    far_pub.put(estimate_at(5, loop.t(), far).encode())
+    for _ in range(20):
+        loop.step()
+        if loop.diagnostics_for(loop.seq).n_obstacles == 1:
+            break
+    d = loop.diagnostics_for(loop.seq)
+    assert d.n_obstacles == 1 and d.n_unconsidered == 0
+    H_far = d.H_m.min()
+    near_pub.put(estimate_at(9, loop.t(), near).encode())
+    for _ in range(20):
+        loop.step()
+        if loop.diagnostics_for(loop.seq).n_unconsidered == 1:
+            break
+    d = loop.diagnostics_for(loop.seq)
+    assert d.n_obstacles == 1 and d.n_unconsidered == 1
+    r_safe = load_scenario(SCENARIO).controller.d_min_m + 0.0866 + 0.0426
+    H_near = np.linalg.norm(ur5().point_positions(loop.q) - near, axis=1).min() - r_safe
+    assert d.H_m.min() == pytest.approx(H_near, abs=0.01), "the slot holds the far obstacle, not the near one"
+    assert d.H_m.min() < H_far - 0.5
+    assert ctl.stop() == 0, ctl.log()
+
+
+def test_an_ended_track_is_forgotten_and_a_lost_observer_brakes_the_arm(client, keys, service, q0):
+    ctl = service("controller", SCENARIO, "--lockstep", keys=keys, user="controller")
+    loop = Loop(client, keys, q0)
+    observer = client("observer")
+    pub = reliable_publisher(observer, keys.estimate(3))
+    loop.step()
+    pub.put(estimate_at(3, loop.t(), np.array([2.0, 2.0, 2.0])).encode())
+    for _ in range(20):
+        loop.step()
+        if loop.diagnostics_for(loop.seq).n_obstacles == 1:
+            break
+    assert loop.diagnostics_for(loop.seq).n_obstacles == 1
+    pub.delete()  # the observer ends the track
+    for _ in range(20):
+        loop.step()
+        if loop.diagnostics_for(loop.seq).n_obstacles == 0:
+            break
+    d = loop.diagnostics_for(loop.seq)
+    assert d.n_obstacles == 0 and not d.braking
+    assert loop.status.wait_for(lambda ms: any(status_extra(m).get("tracks_dropped") == 1 for m in ms), 3.0)
+
+    obs = service("observer", SCENARIO, keys=keys, user="observer")
+    assert not loop.diagnostics_for(loop.step().state_seq).braking
+    obs.kill()  # a crashed observer: its liveliness token goes within milliseconds
+    for _ in range(20):
+        cmd = loop.step()
+        if loop.diagnostics_for(loop.seq).braking:
+            break
+    d = loop.diagnostics_for(loop.seq)
+    assert d.braking and d.stale == "observer"
+    np.testing.assert_array_equal(cmd.u_rad_s, np.zeros(6))
+    assert "the observer's liveliness token is gone" in ctl.log()
+    assert ctl.stop() == 0, ctl.log()

@@ -102,6 +102,17 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
 
         if config.wait_for_obstacles:
             node.session.declare_subscriber(keys.measurement("*"), on_measurement)
+        observer = {"seen": False, "lost": False}  # its liveliness: an observer that went away leaves estimates unknown
+
+        def on_observer_token(sample) -> None:
+            alive = sample.kind == node.zenoh.SampleKind.PUT
+            observer["seen"] |= alive
+            observer["lost"] = observer["seen"] and not alive
+            if observer["lost"]:
+                print("fasm controller: braking: the observer's liveliness token is gone (crashed, stopped or cut off); "
+                      "obstacles are unknown until it is back", flush=True)
+
+        node.session.liveliness().declare_subscriber(keys.alive("observer"), on_observer_token, history=True)
         expected_from_scenario = len(scenario.obstacles)
         cmd_pub = node.publisher(keys.command, realtime=True)
         diag_pub = node.publisher(keys.diagnostics)
@@ -110,7 +121,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
         t_last_step = -np.inf
         period = 1.0 / settings.rate_hz
         counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
-                  "tracks_dropped": 0, "unconsidered_obstacles_max": 0}
+                  "tracks_dropped": 0, "unconsidered_obstacles_max": 0, "observer_lost": 0}
         # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
         latencies_ms: deque[float] = deque(maxlen=200_000)
         node.announce()
@@ -166,6 +177,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             step = controller.step(state.q_rad, reference, obstacles, state.t_s, expected_obstacles=expected)
             d = step.diagnostics
             u = step.u_rad_s
+            if observer["lost"]:
+                stale.append("observer")
+                counts["observer_lost"] += 1
             if stale:
                 u = braking_command(config, u_sent)
                 controller.reset(u)
