@@ -228,14 +228,23 @@ def cmd_escape(args: argparse.Namespace) -> int:
 def cmd_scenarios(args: argparse.Namespace) -> int:
     import importlib.resources
 
-    from fasm.scenario import builtin_scenarios, load_scenario
+    from fasm.cell import load_cell
+    from fasm.scenario import builtin_names, builtin_scenarios, load_scenario
 
+    root = importlib.resources.files("fasm.scenarios")
     if args.show:
+        if args.show in builtin_names("cells") and args.show not in builtin_scenarios():
+            load_cell(args.show)
+            print((root / "cells" / f"{args.show}.toml").read_text(), end="")
+            return 0
         load_scenario(args.show)  # the same error for an unknown name
-        print((importlib.resources.files("fasm.scenarios") / f"{args.show}.toml").read_text(), end="")
+        print((root / f"{args.show}.toml").read_text(), end="")
         return 0
     for name in builtin_scenarios():
-        print(f"{name:18s} {load_scenario(name).description}")
+        print(f"{name:26s} {load_scenario(name).description}")
+    print("\ncells (the deployment of a real cell; `fasm controller CELL`, `cell = \"NAME\"` in a scenario):")
+    for name in builtin_names("cells"):
+        print(f"{name:26s} {load_cell(name).description}")
     return 0
 
 
@@ -598,10 +607,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "out/sweep-NAME/escape-held.json with this flag)")
     p.set_defaults(func=cmd_escape)
 
-    p = sub.add_parser("scenarios", help="list the built-in scenarios, or print one to edit",
-                       description="List the built-in scenarios; `--show NAME > my.toml` gives a file to edit and run "
-                       "with `fasm experiment my.toml`.")
-    p.add_argument("--show", metavar="NAME", help="print the TOML of a built-in scenario")
+    p = sub.add_parser("scenarios", help="list the built-in scenarios and cells, or print one to edit",
+                       description="List the built-in scenarios and cells; `--show NAME > my.toml` gives a file to "
+                       "edit and run with `fasm experiment my.toml` (a scenario) or `fasm up my.toml --plant ur` "
+                       "(a cell: the deployment configuration every service of a real cell reads).")
+    p.add_argument("--show", metavar="NAME", help="print the TOML of a built-in scenario or cell")
     p.set_defaults(func=cmd_scenarios)
     return parser
 

@@ -1,6 +1,8 @@
-"""Scenarios: the task (start pose and legs), controller, observer, plant, sensor and obstacles of one run.
+"""Scenarios: an experiment on a cell (its controller and observer) with a task, obstacles, plant and sensor.
 
-A scenario is a TOML file; the paper's experiments are built in (`fasm.scenarios`). Units are SI, frame W.
+A scenario is a TOML file; the paper's experiments are built in (`fasm.scenarios`). Its [controller] and [observer]
+form its cell (:mod:`fasm.cell`), or `cell = "NAME-OR-PATH"` takes a cell file's, which the scenario's sections
+override key by key. Units are SI, frame W.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from fasm.cell import Cap, Caps, Cell, ObserverSettings, cell_from_dict, controller_caps
 from fasm.config import coerce, from_table
 from fasm.controller.mpc import MPCConfig
 from fasm.errors import ConfigError
@@ -77,15 +80,6 @@ class Task:
         leg = self.leg_at(t_s)
         quat = np.asarray(leg.quat_wxyz if leg.quat_wxyz is not None else self.quat_wxyz, dtype=float)
         return np.asarray(leg.position_m, dtype=float), quat / np.linalg.norm(quat)
-
-
-@dataclass(frozen=True)
-class ObserverSettings:
-    alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
-    eta: float = 0.9999
-    delta_cm: float = 0.8
-    use_margin: bool = True  # add r_d to r_safe (the paper does); false sets r_d = 0
-    start_at_rest: bool = False  # start from the first measurement at zero velocity (not the paper's: docs/SAFETY.md)
 
 
 @dataclass(frozen=True)
@@ -170,17 +164,45 @@ class Scenario:
     plant: PlantSettings = field(default_factory=PlantSettings)
     sensor: SensorSettings = field(default_factory=SensorSettings)
     obstacles: tuple[ObstacleSettings, ...] = ()
+    # The cell file named by `cell = ...` ("": none) and the cell the file's sections made of it, [controller] and
+    # [observer] aside (those are the fields above). None: the scenario's own cell, one obstacle slot per obstacle.
+    cell_file: str = ""
+    cell_base: Cell | None = None
+    source: str = field(default="", compare=False)  # the file it was read from, for messages
 
     def replace(self, **sections: Any) -> "Scenario":
         return dataclasses.replace(self, **sections)
 
-    def controller_settings(self, max_obstacles: int) -> MPCConfig:
-        """[controller] as the controller runs it in this scenario: `max_obstacles` obstacle slots, and with
-        accel_limit_from_plant the plant's acceleration cap as its own (none for a plant without one)."""
-        c = dataclasses.replace(self.controller, max_obstacles=max_obstacles)
+    @property
+    def cell(self) -> Cell:
+        """The cell the experiment runs: its controller and observer, the sensor's rate, the simulation's clock."""
+        if self.cell_base is None:
+            where = self.source_name
+            return Cell(name=self.name, description=self.description, controller=self.controller,
+                        obstacle_slots=max(1, len(self.obstacles)), observer=self.observer,
+                        measurement_rate_hz=self.sensor.rate_hz, clock="sim",
+                        sources=(("controller", where), ("observer", where)))
+        return dataclasses.replace(self.cell_base, controller=self.controller, observer=self.observer,
+                                   measurement_rate_hz=self.sensor.rate_hz, clock="sim")
+
+    @property
+    def source_name(self) -> str:
+        """The scenario's file name, e.g. "exp1-large-fast.toml" (for messages)."""
+        return (self.source or f"{self.name}.toml").rsplit("/", 1)[-1]
+
+    def controller_settings(self, max_obstacles: int | None = None) -> MPCConfig:
+        """[controller] as the controller runs it in this scenario: `max_obstacles` obstacle slots (default the
+        cell's), and with accel_limit_from_plant the plant's acceleration cap as its own (none for a plant without
+        one)."""
+        slots = self.cell.obstacle_slots if max_obstacles is None else max_obstacles
+        c = dataclasses.replace(self.controller, max_obstacles=slots)
         if c.accel_limit_from_plant:
             c = dataclasses.replace(c, accel_limit_rad_s2=self.plant.accel_limit_rad_s2, accel_limit_from_plant=False)
         return c
+
+    def controller_caps(self, accel: Cap | None = None, max_speed: Cap | None = None) -> Caps:
+        """The caps the controller plans with in this scenario and where each came from (a flag's if given)."""
+        return controller_caps(self.cell, self.plant.accel_limit_rad_s2, self.source_name, accel, max_speed)
 
 
 def _check_vector(name: str, value: tuple[float, ...], size: int) -> None:
@@ -201,8 +223,42 @@ def _check_observer(scenario: Scenario) -> None:
     gpio_bound(scenario_gains(scenario))
 
 
-SECTIONS = ("name", "description", "task", "controller", "observer", "plant", "sensor", "obstacles")
+SECTIONS = ("name", "description", "cell", "task", "controller", "observer", "limits", "obstacle_slots", "plant",
+            "sensor", "obstacles")
+CELL_SECTIONS = ("controller", "observer", "limits", "obstacle_slots")  # what a scenario sets of its cell
 NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no scenario file sets: defaults, and the obstacles
+
+
+def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple[str, Cell | None]:
+    """The `cell = ...` a scenario names and the cell its sections make of it (None: its own, as ever)."""
+    cell_file = data.get("cell", "")
+    if not isinstance(cell_file, str):
+        raise ConfigError(f"cell = {cell_file!r}: expected the name of a built-in cell or the path of a cell file")
+    if not cell_file and "limits" not in data and "obstacle_slots" not in data:
+        return "", None
+    here = Path(source).name
+    if cell_file:
+        table, cell_source = read_toml(cell_file, "cells", what="cell")
+        if "task" in table:
+            raise ConfigError(f"cell = {cell_file!r} is a scenario, not a cell file (a cell file has no [task])")
+        table = {k: dict(v) if isinstance(v, dict) else v for k, v in table.items()}
+        sources = {s: Path(cell_source).name for s in ("limits", "controller", "observer", "perception")}
+    else:
+        table, cell_source = {"name": data.get("name", Path(source).stem), "obstacle_slots": max(1, n_obstacles)}, source
+        sources = {}
+    for section in CELL_SECTIONS:
+        if section not in data:
+            continue
+        if isinstance(data[section], dict) and isinstance(table.get(section), dict):
+            table[section] = {**table[section], **data[section]}
+            sources.update({f"{section}.{key}": here for key in data[section]})
+        else:
+            table[section] = data[section]
+            sources[section] = here
+    try:
+        return cell_file, cell_from_dict(table, cell_source, sources, clock="sim")
+    except ConfigError as e:
+        raise ConfigError(f"the cell of the scenario: {e}") from e
 
 
 def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
@@ -226,12 +282,21 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
                 raise ConfigError(f"obstacles[{i}].waypoints must be a list of [t_s, x, y, z] rows")
             rows = tuple(coerce(row, tuple[float, ...], f"obstacles[{i}].waypoints[{j}]") for j, row in enumerate(rows))
             obstacles.append(from_table(ObstacleSettings, table, f"obstacles[{i}]", waypoints=rows))
+        cell_file, cell_base = _scenario_cell(data, source, len(obstacles))
+        if cell_base is not None:
+            controller, observer = cell_base.controller, cell_base.observer
+        else:
+            controller = from_table(MPCConfig, data.get("controller", {}), "controller", skip=NOT_IN_FILES)
+            observer = from_table(ObserverSettings, data.get("observer", {}), "observer")
         scenario = Scenario(
             name=str(data.get("name", Path(source).stem)),
             description=str(data.get("description", "")),
             task=task,
-            controller=from_table(MPCConfig, data.get("controller", {}), "controller", skip=NOT_IN_FILES),
-            observer=from_table(ObserverSettings, data.get("observer", {}), "observer"),
+            controller=controller,
+            observer=observer,
+            cell_file=cell_file,
+            cell_base=cell_base,
+            source=source,
             plant=from_table(PlantSettings, data.get("plant", {}), "plant"),
             sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
             obstacles=tuple(obstacles),
@@ -343,8 +408,14 @@ def _toml_table(obj: Any, skip: tuple[str, ...] = ()) -> list[str]:
 def scenario_to_toml(scenario: Scenario) -> str:
     """The scenario as a file `load_scenario` reads back to an equal Scenario (the controller's solver settings and
     max_obstacles, which no file sets, excepted), every key written out, defaults included."""
-    lines = [f"name = {_toml_value(scenario.name)}", f"description = {_toml_value(scenario.description)}", "", "[task]"]
-    lines += _toml_table(scenario.task, skip=("legs",))
+    lines = [f"name = {_toml_value(scenario.name)}", f"description = {_toml_value(scenario.description)}"]
+    if scenario.cell_file:
+        lines.append(f"cell = {_toml_value(scenario.cell_file)}")
+    if scenario.cell_base is not None:
+        lines.append(f"obstacle_slots = {scenario.cell_base.obstacle_slots}")
+        limits = _toml_table(scenario.cell_base.limits)
+        lines += ["", "[limits]"] + limits if limits else []
+    lines += ["", "[task]"] + _toml_table(scenario.task, skip=("legs",))
     for leg in scenario.task.legs:
         lines += ["", "[[task.legs]]"] + _toml_table(leg)
     for section in ("controller", "observer", "plant", "sensor"):

@@ -1,0 +1,276 @@
+"""The deployment configuration of a cell: robot, limits, controller, obstacle slots, observer and perception.
+
+A cell file (TOML, `fasm.scenarios/cells` or a path) holds what a real cell has and every service of it reads; a
+scenario is an experiment on a cell (:mod:`fasm.scenario`). Units are SI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+from fasm.config import from_table
+from fasm.controller.mpc import MPCConfig
+from fasm.errors import ConfigError
+
+CLOCKS = ("host", "sim")  # the stack clock: Unix time of the cell's hosts, or the simulation's time
+# The UR gateway's caps when neither a flag nor a cell's [limits] gives one: speedJ's acceleration and the largest
+# joint speed it passes on.
+GATEWAY_DEFAULT_ACCEL_RAD_S2 = 1.4
+GATEWAY_DEFAULT_MAX_SPEED_RAD_S = 0.6
+
+
+@dataclass(frozen=True)
+class ObserverSettings:
+    alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
+    eta: float = 0.9999
+    delta_cm: float = 0.8
+    use_margin: bool = True  # add r_d to r_safe (the paper does); false sets r_d = 0
+    start_at_rest: bool = False  # start from the first measurement at zero velocity (not the paper's: docs/SAFETY.md)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The cell's caps, one value each for the controller's QP and the UR gateway's speedJ; None: not set here."""
+
+    accel_limit_rad_s2: float | None = None
+    max_speed_rad_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("accel_limit_rad_s2", "max_speed_rad_s"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}={value!r}: expected a positive finite limit, or leave it out")
+
+
+@dataclass(frozen=True)
+class PerceptionSensor:
+    """A source of obstacle measurements; clock_offset_s = its clock minus the stack clock [s]."""
+
+    sensor_id: str
+    clock_offset_s: float = 0.0
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.sensor_id or any(c in self.sensor_id for c in "/*$# "):
+            raise ConfigError(f"sensor_id={self.sensor_id!r}: expected a non-empty name without / * $ # or spaces")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """What a cell's services share. `controller` is the MPCConfig as the cell runs it: a [limits] value is its
+    accel_limit_rad_s2 and u_max_rad_s. `sources` says which file each section came from (for messages)."""
+
+    name: str
+    robot: str = "ur5"
+    description: str = ""
+    limits: Limits = field(default_factory=Limits)
+    controller: MPCConfig = field(default_factory=MPCConfig)
+    obstacle_slots: int = 1
+    observer: ObserverSettings = field(default_factory=ObserverSettings)
+    measurement_rate_hz: float = 25.0  # the rate measurements arrive at: the observer's GPIO steps at its period
+    perception: tuple[PerceptionSensor, ...] = ()
+    track_timeout_s: float = 0.5
+    clock_tolerance_s: float = 0.1
+    clock: str = "host"
+    sources: tuple[tuple[str, str], ...] = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.robot or any(c in self.robot for c in "/*$# "):
+            raise ConfigError(f"robot={self.robot!r}: expected a key namespace without / * $ # or spaces, e.g. \"ur5\"")
+        if isinstance(self.obstacle_slots, bool) or not isinstance(self.obstacle_slots, int) or self.obstacle_slots < 1:
+            raise ConfigError(f"obstacle_slots={self.obstacle_slots!r}: expected a whole number >= 1 (the QP's "
+                              "obstacle rows; the nearest obstacles take them)")
+        for name in ("measurement_rate_hz", "track_timeout_s", "clock_tolerance_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name}={value!r}: expected a positive finite number")
+        if self.clock not in CLOCKS:
+            raise ConfigError(f"clock={self.clock!r}: choose one of {', '.join(CLOCKS)}")
+        ids = [s.sensor_id for s in self.perception]
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        if twice:
+            raise ConfigError(f"perception sensor_id {', '.join(twice)} given more than once: each sensor once")
+        c, lim = self.controller, self.limits
+        if lim.accel_limit_rad_s2 is not None:
+            if c.accel_limit_from_plant:
+                raise ConfigError(f"[controller] accel_limit_from_plant = true and [limits] accel_limit_rad_s2 = "
+                                  f"{lim.accel_limit_rad_s2}: the QP plans with one cap; set "
+                                  "accel_limit_from_plant = false (a real arm's cap is the [limits] one)")
+            if c.accel_limit_rad_s2 != lim.accel_limit_rad_s2:
+                raise ConfigError(f"[controller] accel_limit_rad_s2 = {c.accel_limit_rad_s2} and [limits] "
+                                  f"accel_limit_rad_s2 = {lim.accel_limit_rad_s2} disagree: the controller and the "
+                                  "gateway share one cap; give it in [limits] only")
+        if lim.max_speed_rad_s is not None and c.u_max_rad_s != lim.max_speed_rad_s:
+            raise ConfigError(f"[controller] u_max_rad_s = {c.u_max_rad_s} and [limits] max_speed_rad_s = "
+                              f"{lim.max_speed_rad_s} disagree: the controller and the gateway share one speed cap; "
+                              "give it in [limits] only")
+
+    def where(self, section: str, key: str = "") -> str:
+        """Where a section (or one key of it) came from, e.g. "ur5-cell.toml [limits]"."""
+        sources = dict(self.sources)
+        return f"{sources.get(f'{section}.{key}', sources.get(section, self.name))} [{section}]"
+
+
+class Cap(NamedTuple):
+    """A cap [rad/s^2 or rad/s] (None: none) and where it came from."""
+
+    value: float | None
+    source: str
+
+
+class Caps(NamedTuple):
+    accel: Cap
+    max_speed: Cap
+
+    def to_json(self) -> dict[str, Any]:
+        return {"accel_limit_rad_s2": self.accel.value, "accel_limit_source": self.accel.source,
+                "max_speed_rad_s": self.max_speed.value, "max_speed_source": self.max_speed.source}
+
+    def describe(self) -> str:
+        return (f"acceleration {_cap_text(self.accel.value, 'rad/s^2')} ({self.accel.source}), "
+                f"speed {_cap_text(self.max_speed.value, 'rad/s')} ({self.max_speed.source})")
+
+
+def _cap_text(value: float | None, unit: str) -> str:
+    return "none" if value is None else f"{value:g} {unit}"
+
+
+def controller_caps(cell: Cell, plant_accel_rad_s2: float | None = None, plant_source: str = "",
+                    accel: Cap | None = None, max_speed: Cap | None = None) -> Caps:
+    """The caps the controller's QP plans with: `accel` / `max_speed` (a flag) if given, else the cell's [limits],
+    else its [controller] (accel_limit_from_plant: the simulated plant's cap, `plant_accel_rad_s2`)."""
+    c = cell.controller
+    if accel is None:
+        if cell.limits.accel_limit_rad_s2 is not None:
+            accel = Cap(cell.limits.accel_limit_rad_s2, cell.where("limits", "accel_limit_rad_s2"))
+        elif c.accel_limit_from_plant:
+            if not plant_source:
+                raise ConfigError(f"{cell.where('controller')}: accel_limit_from_plant = true, but a cell has no "
+                                  "simulated plant: set [limits] accel_limit_rad_s2 (the arm's cap) and "
+                                  "accel_limit_from_plant = false")
+            accel = Cap(plant_accel_rad_s2, f"{plant_source} [plant] via accel_limit_from_plant")
+        else:
+            accel = Cap(c.accel_limit_rad_s2, cell.where("controller", "accel_limit_rad_s2"))
+    if max_speed is None:
+        if cell.limits.max_speed_rad_s is not None:
+            max_speed = Cap(cell.limits.max_speed_rad_s, cell.where("limits", "max_speed_rad_s"))
+        else:
+            max_speed = Cap(c.u_max_rad_s, f"{cell.where('controller', 'u_max_rad_s')} u_max_rad_s")
+    return Caps(accel, max_speed)
+
+
+def gateway_caps(cell: Cell | None, accel: Cap | None = None, max_speed: Cap | None = None) -> Caps:
+    """The caps the UR gateway drives speedJ with: a flag if given, else the cell's [limits], else its defaults."""
+    lim = cell.limits if cell is not None else Limits()
+    if accel is None:
+        accel = (Cap(lim.accel_limit_rad_s2, cell.where("limits", "accel_limit_rad_s2")) if lim.accel_limit_rad_s2 is not None
+                 else Cap(GATEWAY_DEFAULT_ACCEL_RAD_S2, "the gateway's default"))
+    if max_speed is None:
+        max_speed = (Cap(lim.max_speed_rad_s, cell.where("limits", "max_speed_rad_s")) if lim.max_speed_rad_s is not None
+                     else Cap(GATEWAY_DEFAULT_MAX_SPEED_RAD_S, "the gateway's default"))
+    return Caps(accel, max_speed)
+
+
+def with_caps(config: MPCConfig, caps: Caps) -> MPCConfig:
+    """`config` planning with `caps`: its acceleration rows at caps.accel (none: no rows), |u| <= caps.max_speed."""
+    if caps.max_speed.value is None:
+        raise ConfigError(f"the controller needs a speed cap; {caps.max_speed.source} gives none")
+    return dataclasses.replace(config, accel_limit_rad_s2=caps.accel.value, accel_limit_from_plant=False,
+                               u_max_rad_s=caps.max_speed.value)
+
+
+CELL_KEYS = ("name", "robot", "description", "limits", "controller", "obstacle_slots", "observer",
+             "measurement_rate_hz", "perception", "track_timeout_s", "clock_tolerance_s")
+CONTROLLER_NOT_IN_FILES = ("solver", "max_obstacles")  # the defaults, and obstacle_slots
+
+
+def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | None = None, clock: str = "host") -> Cell:
+    """A Cell from a cell file's table; `sources` names the file of each section (default: `source`)."""
+    unknown = sorted(set(data) - set(CELL_KEYS))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; a cell has: {', '.join(CELL_KEYS)}")
+    file_name = source.rsplit("/", 1)[-1]
+    sources = {s: file_name for s in ("limits", "controller", "observer", "perception")} | dict(sources or {})
+    try:
+        limits = from_table(Limits, data.get("limits", {}), "limits")
+        table = dict(data.get("controller", {}))
+        if not isinstance(table, dict):
+            raise ConfigError(f"[controller] must be a table, got {table!r}")
+        if limits.accel_limit_rad_s2 is not None and table.get("accel_limit_rad_s2", limits.accel_limit_rad_s2) != limits.accel_limit_rad_s2:
+            raise ConfigError(f"[controller] accel_limit_rad_s2 = {table['accel_limit_rad_s2']} and [limits] "
+                              f"accel_limit_rad_s2 = {limits.accel_limit_rad_s2} disagree: the controller and the "
+                              "gateway share one cap; give it in [limits] only")
+        if limits.max_speed_rad_s is not None and table.get("u_max_rad_s", limits.max_speed_rad_s) != limits.max_speed_rad_s:
+            raise ConfigError(f"[controller] u_max_rad_s = {table['u_max_rad_s']} and [limits] max_speed_rad_s = "
+                              f"{limits.max_speed_rad_s} disagree: the controller and the gateway share one speed "
+                              "cap; give it in [limits] only")
+        if limits.accel_limit_rad_s2 is not None and not table.get("accel_limit_from_plant", False):
+            table["accel_limit_rad_s2"] = limits.accel_limit_rad_s2
+        if limits.max_speed_rad_s is not None:
+            table["u_max_rad_s"] = limits.max_speed_rad_s
+        controller = from_table(MPCConfig, table, "controller", skip=CONTROLLER_NOT_IN_FILES)
+        perception = data.get("perception", [])
+        if not isinstance(perception, list):
+            raise ConfigError("perception must be an array of tables [[perception]] with sensor_id and clock_offset_s")
+        sensors = tuple(from_table(PerceptionSensor, t, f"perception[{i}]") for i, t in enumerate(perception))
+        scalars = {k: data[k] for k in ("robot", "description", "obstacle_slots", "measurement_rate_hz",
+                                        "track_timeout_s", "clock_tolerance_s") if k in data}
+        scalars["name"] = data.get("name", file_name.removesuffix(".toml"))
+        cell = from_table(Cell, scalars, "cell", limits=limits, controller=controller, perception=sensors,
+                          observer=from_table(ObserverSettings, data.get("observer", {}), "observer"), clock=clock,
+                          sources=tuple(sorted(sources.items())))
+        check_observer(cell)
+        return cell
+    except (ConfigError, TypeError, ValueError) as e:  # ObserverError is a ValueError
+        raise ConfigError(f"{source}: {e}") from e
+
+
+def check_observer(cell: Cell) -> None:
+    """The observer's gains must give an error bound at the measurement rate (the GPIO runs at that rate)."""
+    from fasm.observer.gpio import gpio_bound
+
+    gpio_bound(observer_gains(cell))
+
+
+def observer_gains(cell: Cell):
+    """The GPIO gains of the cell's [observer] at its measurement period."""
+    from fasm.observer.gpio import GpioGains
+
+    o = cell.observer
+    return GpioGains(tuple(o.alpha), 1.0 / cell.measurement_rate_hz, o.eta, o.delta_cm)
+
+
+def is_cell_table(data: dict[str, Any]) -> bool:
+    """A cell file has no [task]; a scenario always has one."""
+    return "task" not in data
+
+
+def load_cell(name_or_path: str) -> Cell:
+    """A cell: a built-in cell (`fasm scenarios --cells`) or cell file by name or path, or the cell of a scenario
+    (built-in name or path)."""
+    from fasm.scenario import builtin_names, load_scenario, read_toml
+
+    if name_or_path in builtin_names("cells") or (name_or_path.endswith(".toml") and _is_cell_file(name_or_path)):
+        data, source = read_toml(name_or_path, "cells", what="cell")
+        return cell_from_dict(data, source)
+    return load_scenario(name_or_path).cell
+
+
+def _is_cell_file(path: str) -> bool:
+    from fasm.scenario import read_toml
+
+    data, _ = read_toml(path)
+    return is_cell_table(data)
+
+
+def load_cell_or_scenario(name_or_path: str):
+    """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names."""
+    from fasm.scenario import builtin_names, load_scenario
+
+    if name_or_path in builtin_names("cells") or (name_or_path.endswith(".toml") and _is_cell_file(name_or_path)):
+        return load_cell(name_or_path), None
+    scenario = load_scenario(name_or_path)
+    return scenario.cell, scenario

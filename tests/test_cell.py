@@ -1,0 +1,134 @@
+"""Cell files (shared/cell.py): the deployment configuration, the cell of a scenario and the caps' sources."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import subprocess
+import sys
+
+import pytest
+
+from fasm.cell import Cap, PerceptionSensor, controller_caps, gateway_caps, load_cell, load_cell_or_scenario, with_caps
+from fasm.errors import ConfigError
+from fasm.scenario import load_scenario, scenario_to_toml
+
+CELL = (importlib.resources.files("fasm.scenarios") / "cells" / "ur5-cell.toml").read_text()
+
+
+def write(path, text: str) -> str:
+    path.write_text(text)
+    return str(path)
+
+
+def test_the_shipped_cell_has_the_recommended_safety_configuration():
+    cell = load_cell("ur5-cell")
+    c = cell.controller
+    assert (cell.name, cell.robot, cell.clock, cell.obstacle_slots) == ("ur5-cell", "ur5", "host", 3)
+    assert (c.kind, c.horizon, c.p_gamma) == ("fasm", 5, 1000.0)
+    assert (c.fallback, c.gamma_floor_inside, c.joint_stop_s, c.obstacle_lookahead_s) == ("least-violation", 0.5, 0.3, 3.0)
+    assert cell.observer.start_at_rest and not c.accel_limit_from_plant
+    # the [limits] are what the QP plans with
+    assert (cell.limits.accel_limit_rad_s2, cell.limits.max_speed_rad_s) == (1.4, 0.6)
+    assert (c.accel_limit_rad_s2, c.u_max_rad_s) == (1.4, 0.6)
+    assert cell.perception == (PerceptionSensor("phantom", 0.0, cell.perception[0].description),)
+    assert (cell.track_timeout_s, cell.clock_tolerance_s) == (0.5, 0.1)
+    assert load_cell(str(importlib.resources.files("fasm.scenarios") / "cells" / "ur5-cell.toml")) == cell
+
+
+def test_a_cell_names_where_its_caps_come_from():
+    cell = load_cell("ur5-cell")
+    caps = controller_caps(cell)
+    assert caps.accel == Cap(1.4, "ur5-cell.toml [limits]") and caps.max_speed == Cap(0.6, "ur5-cell.toml [limits]")
+    assert gateway_caps(cell) == caps
+    assert gateway_caps(None).accel == Cap(1.4, "the gateway's default")
+    flag = Cap(1.0, "--accel-limit-rad-s2")
+    assert controller_caps(cell, accel=flag).accel == flag
+    assert with_caps(cell.controller, controller_caps(cell, accel=flag)).accel_limit_rad_s2 == 1.0
+    assert caps.to_json() == {"accel_limit_rad_s2": 1.4, "accel_limit_source": "ur5-cell.toml [limits]",
+                              "max_speed_rad_s": 0.6, "max_speed_source": "ur5-cell.toml [limits]"}
+
+
+@pytest.mark.parametrize("change, new, message", [
+    ("obstacle_slots = 3", "obstacle_slots = 3\nslots = 2", "unknown key(s) slots"),
+    ("max_speed_rad_s = 0.6", "max_speed_rad_s = 0.6\nmax_accel = 2.0", "unknown key(s) max_accel in [limits]"),
+    ("obstacle_slots = 3", "obstacle_slots = 0", "obstacle_slots=0: expected a whole number >= 1"),
+    ("sensor_id = \"phantom\"", "sensor_id = \"a/b\"", "sensor_id='a/b'"),
+    ("accel_limit_from_plant = false", "accel_limit_from_plant = false\naccel_limit_rad_s2 = 4.0",
+     "[controller] accel_limit_rad_s2 = 4.0 and [limits] accel_limit_rad_s2 = 1.4 disagree"),
+    ("p_gamma = 1000.0", "p_gamma = 1000.0\nu_max_rad_s = 1.0",
+     "[controller] u_max_rad_s = 1.0 and [limits] max_speed_rad_s = 0.6 disagree"),
+    ("accel_limit_from_plant = false", "accel_limit_from_plant = true",
+     "accel_limit_from_plant = true and [limits] accel_limit_rad_s2 = 1.4"),
+    ("clock_tolerance_s = 0.1", "clock_tolerance_s = 0.0", "clock_tolerance_s=0.0: expected a positive"),
+])
+def test_bad_cell_files_say_what_is_wrong(tmp_path, change, new, message):
+    assert change in CELL
+    with pytest.raises(ConfigError) as e:
+        load_cell(write(tmp_path / "bad-cell.toml", CELL.replace(change, new, 1)))
+    assert message in str(e.value) and "bad-cell.toml" in str(e.value)
+
+
+def test_two_sensors_with_one_id_are_refused(tmp_path):
+    text = CELL + '\n[[perception]]\nsensor_id = "phantom"\n'
+    with pytest.raises(ConfigError, match="perception sensor_id phantom given more than once"):
+        load_cell(write(tmp_path / "c.toml", text))
+
+
+def test_a_cell_without_a_plant_cannot_take_the_plants_cap(tmp_path):
+    text = CELL.replace("[limits]\n", "[old]\n").replace("accel_limit_from_plant = false", "accel_limit_from_plant = true")
+    text = text.replace("[old]\n", "[limits]\n").replace("accel_limit_rad_s2 = 1.4\n", "")
+    cell = load_cell(write(tmp_path / "c.toml", text))
+    with pytest.raises(ConfigError, match="a cell has no simulated plant: set \\[limits\\] accel_limit_rad_s2"):
+        controller_caps(cell)
+
+
+@pytest.mark.parametrize("name", ["exp1-large-fast", "exp1-large-fast-remedies", "exp2-small-slow"])
+def test_a_scenarios_own_cell_is_its_controller_and_observer(name):
+    sc = load_scenario(name)
+    cell = sc.cell
+    assert cell.controller is sc.controller and cell.observer is sc.observer
+    assert cell.obstacle_slots == max(1, len(sc.obstacles)) and cell.clock == "sim"
+    assert cell.limits.accel_limit_rad_s2 is None and cell.limits.max_speed_rad_s is None
+    assert sc.controller_settings() == sc.controller_settings(max_obstacles=len(sc.obstacles))
+    assert load_cell(name) == cell and load_cell_or_scenario(name) == (cell, sc)
+    assert sc.replace(obstacles=()).cell.obstacle_slots == 1
+
+
+def test_the_caps_of_a_scenario_name_the_plant_when_they_come_from_it():
+    caps = load_scenario("exp1-large-fast-remedies").controller_caps()
+    assert caps.accel == Cap(4.0, "exp1-large-fast-remedies.toml [plant] via accel_limit_from_plant")
+    assert load_scenario("exp1-large-fast").controller_caps().accel == Cap(None, "exp1-large-fast.toml [controller]")
+
+
+def test_a_scenario_on_a_cell_file_takes_it_and_overrides_it_key_by_key(tmp_path):
+    base = (importlib.resources.files("fasm.scenarios") / "exp1-large-fast.toml").read_text()
+    keep = base.split("[controller]")[0] + "[plant]" + base.split("[plant]")[1].split("[observer]")[0]
+    keep += "[[obstacles]]" + base.split("[[obstacles]]")[1]
+    text = keep.replace('description = ', 'cell = "ur5-cell"\nobstacle_slots = 2\ndescription = ', 1)
+    text += "\n[controller]\nhorizon = 3\n\n[observer]\neta = 0.999\n\n[limits]\nmax_speed_rad_s = 0.5\n"
+    sc = load_scenario(write(tmp_path / "on-cell.toml", text))
+    cell, ur5 = sc.cell, load_cell("ur5-cell")
+    assert (cell.name, cell.clock, cell.obstacle_slots, sc.cell_file) == ("ur5-cell", "sim", 2, "ur5-cell")
+    assert sc.controller == dataclasses.replace(ur5.controller, horizon=3, u_max_rad_s=0.5)
+    assert sc.observer == dataclasses.replace(ur5.observer, eta=0.999) and cell.perception == ur5.perception
+    assert sc.controller_settings().max_obstacles == 2
+    caps = sc.controller_caps()
+    assert caps.accel == Cap(1.4, "ur5-cell.toml [limits]") and caps.max_speed == Cap(0.5, "on-cell.toml [limits]")
+    again = load_scenario(write(tmp_path / "again.toml", scenario_to_toml(sc)))
+    assert again == sc and again.cell == sc.cell
+
+
+def test_a_scenario_cannot_name_a_scenario_as_its_cell(tmp_path):
+    text = (importlib.resources.files("fasm.scenarios") / "exp1-large-fast.toml").read_text()
+    text = text.replace('description = ', 'cell = "exp1-small-fast"\ndescription = ', 1)
+    with pytest.raises(ConfigError, match="no built-in cell named 'exp1-small-fast'"):
+        load_scenario(write(tmp_path / "s.toml", text))
+
+
+def test_fasm_scenarios_lists_and_shows_the_cells():
+    out = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios"], capture_output=True, text=True, check=True).stdout
+    assert "exp1-large-fast " in out and "\nur5-cell " in out.split("cells (")[1]
+    shown = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios", "--show", "ur5-cell"], capture_output=True,
+                           text=True, check=True).stdout
+    assert shown == CELL
