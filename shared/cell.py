@@ -135,7 +135,7 @@ class Caps(NamedTuple):
 
 
 def _cap_text(value: float | None, unit: str) -> str:
-    return "none" if value is None else f"{value:g} {unit}"
+    return "none" if value is None else f"{value} {unit}"
 
 
 def controller_caps(cell: Cell, plant_accel_rad_s2: float | None = None, plant_source: str = "",
@@ -167,10 +167,10 @@ def gateway_caps(cell: Cell | None, accel: Cap | None = None, max_speed: Cap | N
     lim = cell.limits if cell is not None else Limits()
     if accel is None:
         accel = (Cap(lim.accel_limit_rad_s2, cell.where("limits", "accel_limit_rad_s2")) if lim.accel_limit_rad_s2 is not None
-                 else Cap(GATEWAY_DEFAULT_ACCEL_RAD_S2, "the gateway's default"))
+                 else Cap(GATEWAY_DEFAULT_ACCEL_RAD_S2, "the UR gateway's default"))
     if max_speed is None:
         max_speed = (Cap(lim.max_speed_rad_s, cell.where("limits", "max_speed_rad_s")) if lim.max_speed_rad_s is not None
-                     else Cap(GATEWAY_DEFAULT_MAX_SPEED_RAD_S, "the gateway's default"))
+                     else Cap(GATEWAY_DEFAULT_MAX_SPEED_RAD_S, "the UR gateway's default"))
     return Caps(accel, max_speed)
 
 

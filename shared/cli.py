@@ -259,10 +259,20 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _keys(args):
+def _keys(args, cell=None):
     from fasm.keys import Keys
 
-    return Keys(args.robot)
+    return Keys(args.robot or (cell.robot if cell is not None else "ur5"))
+
+
+def _cap_flags(args, accel_flag: str):
+    """The caps given on the command line as fasm.cell.Cap (None where not given), named by their flag or by
+    --accel-source / --max-speed-source (where `fasm up` resolved them from)."""
+    from fasm.cell import Cap
+
+    accel, speed = getattr(args, accel_flag.strip("-").replace("-", "_")), args.max_speed_rad_s
+    return (None if accel is None else Cap(accel, args.accel_source or accel_flag),
+            None if speed is None else Cap(speed, args.max_speed_source or "--max-speed-rad-s"))
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -273,27 +283,37 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
-    from fasm.observer.gpio import scenario_gains
+    from fasm.cell import load_cell, observer_gains
     from fasm.observer.node import main
-    from fasm.scenario import load_scenario
     from fasm.transport import connection_from_args
 
-    sc = load_scenario(args.scenario)
-    return main(connection_from_args(args), _keys(args), scenario_gains(sc), sc.observer.use_margin,
-                start_at_rest=sc.observer.start_at_rest)
+    cell = load_cell(args.scenario)
+    return main(connection_from_args(args), _keys(args, cell), observer_gains(cell), cell.observer.use_margin,
+                start_at_rest=cell.observer.start_at_rest)
 
 
 def cmd_controller(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from fasm.cell import controller_caps, load_cell_or_scenario
     from fasm.controller.node import ControllerNodeSettings, main
-    from fasm.scenario import load_scenario
     from fasm.sim.experiment import with_overrides
     from fasm.transport import connection_from_args
 
-    sc = with_overrides(load_scenario(args.scenario), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
+    cell, sc = load_cell_or_scenario(args.scenario)
+    overrides = dict(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
+    accel, speed = _cap_flags(args, "--accel-limit-rad-s2")
+    if sc is not None:
+        sc = with_overrides(sc, **overrides)
+        cell, caps = sc.cell, sc.controller_caps(accel, speed)
+    else:
+        changes = {k: v for k, v in (("kind", args.controller), ("horizon", args.horizon), ("p_gamma", args.p_gamma)) if v is not None}
+        cell = dataclasses.replace(cell, controller=dataclasses.replace(cell.controller, **changes))
+        caps = controller_caps(cell, accel=accel, max_speed=speed)
     if not 0 < args.rate_hz <= 500:
         raise FasmError(f"--rate-hz {args.rate_hz}: expected a rate in (0, 500] Hz")
     settings = ControllerNodeSettings(args.rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
-    return main(connection_from_args(args), _keys(args), sc, settings)
+    return main(connection_from_args(args), _keys(args, cell), cell, settings, sc.task if sc is not None else None, caps)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -317,16 +337,24 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 
 
 def cmd_ur_gateway(args: argparse.Namespace) -> int:
+    from fasm.cell import gateway_caps, load_cell
     from fasm.transport import connection_from_args
     from fasm.ur_gateway.node import GatewaySettings, main
 
+    from fasm.errors import ConfigError
+
+    if args.cell and args.scenario and args.cell != args.scenario:
+        raise ConfigError(f"ur-gateway: {args.cell} and --scenario {args.scenario}: give the cell or scenario once")
+    name = args.cell or args.scenario
+    cell = load_cell(name) if name else None
+    caps = gateway_caps(cell, *_cap_flags(args, "--acceleration-rad-s2"))
     settings = GatewaySettings(
-        robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=args.acceleration_rad_s2,
-        max_speed_rad_s=args.max_speed_rad_s, command_timeout_s=args.command_timeout_s,
+        robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
+        max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
         state_timeout_s=args.state_timeout_s, frequency_hz=args.frequency_hz, duration_s=args.duration_s,
-        scenario=args.scenario,
+        scenario=name,
     )
-    return main(connection_from_args(args), _keys(args), settings)
+    return main(connection_from_args(args), _keys(args, cell), settings, caps)
 
 
 def cmd_ur_emulator(args: argparse.Namespace) -> int:
@@ -336,11 +364,14 @@ def cmd_ur_emulator(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from fasm.stack import UpSettings, up
+    from fasm.stack import UpSettings, caps_text, up
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
-                          rt_priority=args.stack_rt_priority)
+                          rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
+                          acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s)
+    for line in caps_text(settings):
+        print(f"fasm up: {line}", flush=True)
     tty = sys.stderr.isatty()
 
     def progress(elapsed: float) -> None:
@@ -352,6 +383,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     metrics = up(settings, progress)
     if tty:
         sys.stderr.write("\n")
+    if not metrics:  # a cell alone: no task to judge
+        print(f"fasm up: stopped; one log per service in {out}")
+        return 0
     print(summary_text(metrics, time.perf_counter() - t0))
     lat = metrics.get("state_to_command_latency_ms")
     if lat:
@@ -460,11 +494,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="run this process under SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE), so "
                         "the 500 Hz path preempts other work; default $FASM_RT_PRIORITY or 0, the normal scheduler")
 
-    def service(name: str, help_text: str, description: str, user: str | None, scenario: bool = True):
+    def service(name: str, help_text: str, description: str, user: str | None, scenario: bool = True,
+                cell: bool = False):
         sp = sub.add_parser(name, help=help_text, description=description)
-        if scenario:
+        if cell:
+            sp.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a built-in cell or scenario name (see `fasm "
+                            "scenarios`) or a cell or scenario .toml file")
+        elif scenario:
             sp.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name or a .toml file")
-        sp.add_argument("--robot", default="ur5", help="robot name in the key expressions (default ur5)")
+        sp.add_argument("--robot", help="robot name in the key expressions (default the cell's robot, ur5)")
         add_connection_args(sp, user)
         add_rt_priority(sp)
         return sp
@@ -473,7 +511,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Start the Zenoh router and every service as separate processes, show progress, "
                        "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
                        "(the same metrics as `fasm experiment`), the figures and one log per service.")
-    p.add_argument("scenario", metavar="SCENARIO")
+    p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
+                   "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
+                   "stop with Ctrl-C)")
     p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="MuJoCo simulator or the UR5 gateway")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", default=True,
@@ -481,6 +521,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "deterministic, faster than real time)")
     g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
     p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
+    p.add_argument("--dry-run", action="store_true", help="with --plant ur: the gateway streams state and logs the "
+                   "commands, never calls speedJ (the README's first bring-up step)")
+    p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
+                   "the gateway's speedJ and of the controller's QP [rad/s^2] (default the cell's [limits], else 1.4)")
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="with --plant ur: the joint speed cap of the "
+                   "gateway and of the controller's QP [rad/s] (default the cell's [limits], else 0.6)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)
@@ -494,11 +540,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_router)
 
     p = service("observer", "the GPIO obstacle observer service", "Obstacle measurements in, one GPIO estimate per "
-                "obstacle out (gains from the scenario's [observer]).", "observer")
+                "obstacle out (gains from the cell's or scenario's [observer]).", "observer", cell=True)
     p.set_defaults(func=cmd_observer)
 
     p = service("controller", "the FASM controller service", "Joint state, obstacle estimates and the reference in; "
-                "joint-velocity commands and per-step diagnostics out.", "controller")
+                "joint-velocity commands and per-step diagnostics out. The QP has the cell's obstacle slots and plans "
+                "with its caps (a scenario's own cell: one slot per obstacle, the [controller] caps); it follows "
+                "the reference pose, else the scenario's task, else (a cell alone) holds the pose of the first "
+                "joint state.", "controller", cell=True)
+    p.add_argument("--accel-limit-rad-s2", type=float, metavar="A",
+                   help="plan with this acceleration cap [rad/s^2] instead of the cell's (a UR: the gateway's speedJ "
+                   "acceleration, which `fasm up --plant ur` passes)")
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="plan with this joint speed cap [rad/s] instead "
+                   "of the cell's")
+    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
+    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
     p.add_argument("--controller", choices=CONTROLLERS)
     p.add_argument("--horizon", type=int, metavar="N")
     p.add_argument("--p-gamma", type=float, metavar="P")
@@ -530,11 +586,19 @@ def build_parser() -> argparse.ArgumentParser:
                 "Joint state from the robot (RTDEReceive) on the sim's keys at the robot's rate; commands applied with "
                 "speedJ after clamping and checks; speedStop on shutdown, stale commands and faults. Start with "
                 "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "plant", scenario=False)
+    p.add_argument("cell", nargs="?", metavar="CELL_OR_SCENARIO",
+                   help="the cell or scenario the stack runs: its [limits] are the caps, a scenario's start pose is "
+                   "checked and its task sets the run's length; the gateway waits for the controller and refuses one "
+                   "that plans with another acceleration cap")
     p.add_argument("--robot-ip", required=True, help="the UR controller (or `fasm ur-emulator`) address")
-    p.add_argument("--scenario", help="the scenario the stack runs (for the start pose check and the run's length)")
+    p.add_argument("--scenario", help="the same as CELL_OR_SCENARIO")
     p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
-    p.add_argument("--acceleration-rad-s2", type=float, default=1.4, help="speedJ acceleration [rad/s^2]")
-    p.add_argument("--max-speed-rad-s", type=float, default=0.6, help="clamp every joint command to this [rad/s]")
+    p.add_argument("--acceleration-rad-s2", type=float, help="speedJ acceleration [rad/s^2] (default the cell's "
+                   "[limits] accel_limit_rad_s2, else 1.4)")
+    p.add_argument("--max-speed-rad-s", type=float, help="clamp every joint command to this [rad/s] (default the "
+                   "cell's [limits] max_speed_rad_s, else 0.6)")
+    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
+    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="stop when no fresh command came this long [s]")
     p.add_argument("--state-timeout-s", type=float, default=0.05, help="stop when the robot's timestamp stands this long [s]")
     p.add_argument("--frequency-hz", type=float, default=-1.0, help="RTDE rate; -1: 500 Hz e-Series, 125 Hz CB3")

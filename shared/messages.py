@@ -277,15 +277,20 @@ class PlantTruth(Message):
 
 @dataclass(frozen=True)
 class ServiceStatus(Message):
-    """A service's health: its state and how many messages it dropped, per reason (JSON text)."""
+    """A service's health: its state and how many messages it dropped, per reason (JSON text), and the configuration
+    it runs with that others check (JSON text; "" for none). The controller's: {"accel_limit_rad_s2": ...,
+    "accel_limit_source": "...", "max_speed_rad_s": ..., "max_speed_source": "..."}, the caps its QP plans with
+    (null: none) and where each came from."""
 
     KIND: ClassVar[int] = 8
-    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "service": "str", "state": "str", "dropped_json": "str"}
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "service": "str", "state": "str", "dropped_json": "str",
+                            "config_json": "str"}
     seq: int
     t_s: float
     service: str
     state: str
     dropped_json: str
+    config_json: str = ""
 
 
 ALL_MESSAGES = (JointState, JointVelocityCommand, ReferencePose, ObstacleMeasurement, ObstacleEstimateMessage,

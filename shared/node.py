@@ -37,6 +37,7 @@ class ServiceNode:
         self._token = None
         self._status_pub = self.session.declare_publisher(keys.status(name))
         self._last_status = 0.0
+        self.config_json = ""  # sent in every status: the configuration others check (ServiceStatus.config_json)
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop.set())
@@ -86,7 +87,7 @@ class ServiceNode:
         with self._lock:
             dropped = dict(self.dropped)
         payload = json.dumps({"dropped": dropped, **extra})
-        self._status_pub.put(ServiceStatus(self._status_seq, t_s, self.name, state, payload).encode())
+        self._status_pub.put(ServiceStatus(self._status_seq, t_s, self.name, state, payload, self.config_json).encode())
 
     def close(self) -> None:
         with self._lock:

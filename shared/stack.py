@@ -107,6 +107,62 @@ class UpSettings:
     port: int | None = None
     timeout_s: float = 600.0
     rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
+    # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
+    dry_run: bool = False
+    acceleration_rad_s2: float | None = None
+    max_speed_rad_s: float | None = None
+
+
+def up_caps(s: UpSettings):
+    """With --plant ur, the caps the controller and the gateway share (fasm.cell.Caps), resolved once: the flags,
+    else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's own)."""
+    from fasm.cell import Cap, gateway_caps, load_cell
+
+    if s.plant != "ur":
+        given = [f for f, v in (("--dry-run", s.dry_run), ("--acceleration-rad-s2", s.acceleration_rad_s2),
+                                ("--max-speed-rad-s", s.max_speed_rad_s)) if v not in (None, False)]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: the UR gateway's; with --plant {s.plant} the scenario's plant "
+                              "and [controller] set the motion (use --plant ur)")
+        return None
+    accel = None if s.acceleration_rad_s2 is None else Cap(s.acceleration_rad_s2, "fasm up --acceleration-rad-s2")
+    speed = None if s.max_speed_rad_s is None else Cap(s.max_speed_rad_s, "fasm up --max-speed-rad-s")
+    return gateway_caps(load_cell(s.scenario), accel, speed)
+
+
+def _caps_flags(caps, accel_flag: str) -> list[str]:
+    return [accel_flag, repr(caps.accel.value), "--accel-source", caps.accel.source,
+            "--max-speed-rad-s", repr(caps.max_speed.value), "--max-speed-source", caps.max_speed.source]
+
+
+def caps_text(s: UpSettings) -> list[str]:
+    """What `fasm up` prints before starting: the caps in force and where each came from (none with --plant sim:
+    the scenario's own), and where the controller's plan differs from what its cell alone would give."""
+    from fasm.cell import load_cell_or_scenario
+
+    caps = up_caps(s)
+    if caps is None:
+        return []
+    lines = [f"caps in force (the controller's QP and the gateway's speedJ): {caps.describe()}"]
+    cell, scenario = load_cell_or_scenario(s.scenario)
+    own = scenario.controller_caps() if scenario is not None else None
+    if own is not None and own.accel.value != caps.accel.value:
+        plan = "no acceleration cap" if own.accel.value is None else f"{own.accel.value} rad/s^2"
+        lines.append(f"the UR's cap wins on the real arm: the scenario alone plans with {plan} ({own.accel.source}); "
+                     f"with --plant ur the controller plans with the gateway's {caps.accel.value} rad/s^2")
+    if own is not None and own.max_speed.value != caps.max_speed.value:
+        lines.append(f"the UR's speed cap wins as well: {own.max_speed.value} rad/s ({own.max_speed.source}) becomes "
+                     f"{caps.max_speed.value} rad/s")
+    if s.dry_run:
+        lines.append("dry run: the gateway streams the arm's state and logs the commands, speedJ is never called")
+    return lines
+
+
+def is_cell(name_or_path: str) -> bool:
+    """Whether `fasm up` runs a cell alone (no task, no simulated obstacles) rather than a scenario."""
+    from fasm.cell import load_cell_or_scenario
+
+    return load_cell_or_scenario(name_or_path)[1] is None
 
 
 def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
@@ -116,40 +172,51 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     rt = rt_flags(s.rt_priority)
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
-    cmds = {
-        "recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder"),
-        "observer": (fasm + ["observer", s.scenario] + connect, "observer"),
-        "controller": (fasm + ["controller", s.scenario] + mode + connect + rt, "controller"),
-    }
+    caps = up_caps(s)
+    cell_alone = is_cell(s.scenario)
+    if cell_alone and s.plant != "ur":
+        raise ConfigError(f"{s.scenario} is a cell: the simulator needs a scenario (a task and obstacles; "
+                          f'`cell = "{s.scenario}"` in one), or run the cell on a robot with --plant ur')
+    # With a UR both plan and drive with the caps resolved once: the controller's QP takes the gateway's speedJ
+    # acceleration (a scenario's simulated [plant] cap does not describe the arm).
+    cmds = {} if cell_alone else {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder")}
+    cmds["observer"] = (fasm + ["observer", s.scenario] + connect, "observer")
+    cmds["controller"] = (fasm + ["controller", s.scenario] + mode
+                          + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
     if s.plant == "sim":
         cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect + rt, "plant")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
-        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect + rt, "plant")
+        cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
+                              + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--acceleration-rad-s2")
+                              + connect + rt, "plant")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
     return cmds
 
 
 def up(s: UpSettings, progress=None) -> dict:
-    """Run the stack to the end of the scenario; return the recorder's metrics."""
+    """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
+    task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
     procs = group.procs
     interrupted = False
+    recorded = True
     try:
         endpoint = start_router(group, s.port, s.rt_priority)
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
         plant = "sim" if "sim" in commands else "ur-gateway"
+        recorded = "recorder" in commands
         t0 = time.monotonic()
         while procs[plant].poll() is None:
             for name, p in procs.items():
                 if name not in (plant, "recorder") and p.poll() is not None:
                     raise FasmError(f"the {name} service exited with code {p.returncode}; see {s.out / (name + '.log')}")
-            if time.monotonic() - t0 > s.timeout_s:
+            if recorded and time.monotonic() - t0 > s.timeout_s:
                 raise FasmError(f"the run did not finish within {s.timeout_s} s; see the logs in {s.out}")
             if progress is not None:
                 progress(time.monotonic() - t0)
@@ -157,13 +224,16 @@ def up(s: UpSettings, progress=None) -> dict:
         if procs[plant].returncode != 0:
             raise FasmError(f"the {plant} exited with code {procs[plant].returncode}; see {s.out / (plant + '.log')}")
         try:
-            procs["recorder"].wait(timeout=120)
+            if recorded:
+                procs["recorder"].wait(timeout=120)
         except subprocess.TimeoutExpired:
             pass
     except KeyboardInterrupt:
         interrupted = True
     finally:
         group.close()
+    if not recorded:
+        return {}
     if interrupted:
         raise KeyboardInterrupt
     metrics_file = s.out / "metrics.json"

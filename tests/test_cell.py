@@ -41,7 +41,7 @@ def test_a_cell_names_where_its_caps_come_from():
     caps = controller_caps(cell)
     assert caps.accel == Cap(1.4, "ur5-cell.toml [limits]") and caps.max_speed == Cap(0.6, "ur5-cell.toml [limits]")
     assert gateway_caps(cell) == caps
-    assert gateway_caps(None).accel == Cap(1.4, "the gateway's default")
+    assert gateway_caps(None).accel == Cap(1.4, "the UR gateway's default")
     flag = Cap(1.0, "--accel-limit-rad-s2")
     assert controller_caps(cell, accel=flag).accel == flag
     assert with_caps(cell.controller, controller_caps(cell, accel=flag)).accel_limit_rad_s2 == 1.0

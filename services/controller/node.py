@@ -4,6 +4,12 @@ The latest sample of each input wins. A step runs for each new joint state, at m
 plant time (up to 500 Hz, independent of the prediction step ts). A state older than `state_max_age_s` of wall time
 (realtime only) or an obstacle estimate older than `estimate_max_age_s` of plant time gives a braking command,
 counted in the diagnostics.
+
+The QP is the cell's [controller] with one obstacle row set per obstacle slot of the cell, planning with the caps
+given (a flag's) or the cell's (`fasm.cell.controller_caps`); the status's `config_json` announces them and where
+each came from, for the UR gateway to check against its own. The reference is the latest `ReferencePose`; before
+one arrives, the task's pose at the plant time since the first state, or with no task (a cell alone) the end
+effector's pose at the first joint state: the arm holds the pose it has (taken again when the plant restarts).
 """
 
 from __future__ import annotations
@@ -16,13 +22,14 @@ from collections import deque
 
 import numpy as np
 
+from fasm.cell import Caps, Cell, controller_caps, with_caps
 from fasm.controller.mpc import FasmController, Reference, braking_command, compile_kernels
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
 from fasm.node import ServiceNode
 from fasm.robot import ur5
 from fasm.rotations import normalized
-from fasm.scenario import Scenario
+from fasm.scenario import Task
 from fasm.transport import Connection
 
 
@@ -34,12 +41,18 @@ class ControllerNodeSettings:
     realtime: bool = True
 
 
-def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerNodeSettings) -> int:
+def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSettings, task: Task | None = None,
+         caps: Caps | None = None) -> int:
     robot = ur5()
-    config = scenario.controller_settings(max_obstacles=max(1, len(scenario.obstacles)))
+    caps = caps if caps is not None else controller_caps(cell)
+    config = with_caps(dataclasses.replace(cell.controller, max_obstacles=cell.obstacle_slots), caps)
     controller = FasmController(config, robot)
     compile_kernels(config, robot)  # not in the first step of the loop
+    print(f"fasm controller: {cell.name}, {config.kind} N={config.horizon}, {cell.obstacle_slots} obstacle slot(s), "
+          f"plans with {caps.describe()}", flush=True)
+    held: Reference | None = None  # with no task: the pose at the first joint state
     with ServiceNode("controller", conn, keys) as node:
+        node.config_json = json.dumps(caps.to_json())
         latest: dict[str, object] = {}
         estimates: dict[int, ObstacleEstimateMessage] = {}
         new_state = threading.Event()
@@ -121,6 +134,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                         estimates.clear()
                     known = {}
                 t_first = state.t_s
+                if task is None:
+                    kin = robot.kinematics(state.q_rad)
+                    held = Reference(kin.ee_pos_W.copy(), normalized(kin.ee_quat_wxyz))
             if state.t_s - t_last_step < period - 1e-9:
                 continue
             t_last_step = state.t_s
@@ -128,8 +144,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             if ref_msg is not None:
                 # decode() accepts a norm within 10 % of 1 (rounding by a sender); the cost needs a unit quaternion
                 reference = Reference(ref_msg.position_W, normalized(ref_msg.quat_wxyz))
+            elif task is not None:
+                reference = Reference(*task.target_at(state.t_s - t_first))
             else:
-                reference = Reference(*scenario.task.target_at(state.t_s - t_first))
+                reference = held
             # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
             stale = [f"obstacle {i}" for i, e in known.items()
                      if not -settings.estimate_max_age_s <= state.t_s - e.t_meas_s <= settings.estimate_max_age_s]

@@ -26,10 +26,13 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
   last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency from a command's arrival in
   the callback to the return of ``speedJ`` (median, p99, max).
 
-With a scenario (``fasm up --plant ur``) the gateway checks that the arm stands at the scenario's start pose (it
-never moves the arm there itself), waits for the controller (and the observer when the scenario has obstacles, and
-up to 3 s for a recorder) before it publishes the first state, so that they all share its ``t_s = 0``, and runs for
-the scenario's task duration unless ``duration_s`` is given. Commands before that are refused (``not_started``).
+With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when the
+scenario has obstacles or the cell perception sources, and up to 3 s for a recorder) before it publishes the first
+state, so that they all share its ``t_s = 0``, and refuses to start (exit 1, the arm unmoved) when the controller's
+status announces another acceleration cap than its own speedJ acceleration, naming both and where each came from.
+With a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there
+itself) and runs for the scenario's task duration unless ``duration_s`` is given. Commands before that are refused
+(``not_started``).
 
 Joint angles are frame-free; nothing Cartesian is published (UR's ``base`` frame would need
 :func:`fasm.ur_gateway.gateway.base_link_from_ur_base` to become the stack's world frame ``base_link``).
@@ -71,6 +74,7 @@ ROBOT_WATCHDOG_MARGIN_S = 0.1  # ... but later than the gateway's own command ti
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
 START_TIMEOUT_S = 60.0  # with a scenario: wait this long for the controller
 OPTIONAL_WAIT_S = 3.0  # with a scenario: then wait this long for the recorder, if there is one
+CONTROLLER_STATUS_TIMEOUT_S = 10.0  # then this long for the controller's status (twice a second) to check its caps
 START_POSE_TOLERANCE_RAD = 0.05
 STOP_TIMEOUT_S = 2.0
 HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
@@ -434,18 +438,24 @@ def _quiet_core_logging() -> None:
     core.propagate = False
 
 
-def main(conn: Connection, keys: Keys, settings: GatewaySettings) -> int:
+def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> int:
+    """`caps` (fasm.cell.Caps): the settings' speedJ acceleration and speed with where they came from, for the
+    message that refuses a controller planning with another acceleration cap."""
     _quiet_core_logging()
-    scenario = None
+    cell = scenario = None
     q_start = None
-    if settings.scenario:
+    if settings.scenario:  # a cell, or a scenario (the experiment on its cell)
+        from fasm.cell import load_cell_or_scenario
+
+        cell, scenario = load_cell_or_scenario(settings.scenario)
+    if scenario is not None:
         from fasm.robot import ur5
-        from fasm.scenario import load_scenario
         from fasm.sim.experiment import initial_configuration
 
-        scenario = load_scenario(settings.scenario)
         q_start = initial_configuration(scenario, ur5())
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
+    accel_source = caps.accel.source if caps is not None else "GatewaySettings.acceleration_rad_s2"
+    controller_config: list[dict] = []  # the caps the controller announces in its status
 
     gw_box: list[_Gateway] = []
 
@@ -502,10 +512,20 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings) -> int:
             # 2. Zenoh: commands in, liveliness of the others
             subs.append(node.session.declare_subscriber(keys.command, gw.on_command))
             subs.append(node.session.liveliness().declare_subscriber(keys.alive("*"), gw.on_token, history=True))
+
+            def on_controller_status(sample) -> None:
+                from fasm.messages import ServiceStatus
+
+                msg = node.decode(ServiceStatus, sample)
+                if msg is not None:
+                    controller_config[:] = [json.loads(msg.config_json) if msg.config_json.strip() else {}]
+
+            if cell is not None:
+                subs.append(node.session.declare_subscriber(keys.status("controller"), on_controller_status))
             node.announce()
-            # 3. with a scenario: wait for the stack, keeping the link fresh and the robot-side watchdog kicked
-            if scenario is not None:
-                needed = ["controller"] + (["observer"] if scenario.obstacles else [])
+            # 3. with a cell or scenario: wait for the stack, keeping the link fresh and the robot-side watchdog kicked
+            if cell is not None:
+                needed = ["controller"] + (["observer"] if (scenario.obstacles if scenario else cell.perception) else [])
                 say(f"waiting for {', '.join(needed)}")
                 t0 = time.monotonic()
                 while not set(needed) <= gw.alive:
@@ -518,6 +538,36 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings) -> int:
                         return 1
                     gw.poll()
                     gw.pause()
+                # the controller must plan with the acceleration speedJ drives the arm at, or its barrier rows count
+                # on a recovery the arm cannot make (or waste one it can)
+                say("waiting for the controller's status (the caps it plans with)")
+                t0 = time.monotonic()
+                while not controller_config:
+                    if node.stop.is_set():
+                        return 0
+                    if time.monotonic() - t0 > CONTROLLER_STATUS_TIMEOUT_S:
+                        say(f"error: no status from the controller within {CONTROLLER_STATUS_TIMEOUT_S:.0f} s, so "
+                            f"the caps it plans with are unknown; is it a controller of this version on {keys.status('controller')}?")
+                        gw.publish_status(force=True, state="failed")
+                        return 1
+                    gw.poll()
+                    gw.pause()
+                got = controller_config[0]
+                accel = got.get("accel_limit_rad_s2")
+                if accel is None or not math.isclose(accel, settings.acceleration_rad_s2, rel_tol=1e-9):
+                    plans = "with no acceleration cap" if accel is None else f"with {accel} rad/s^2"
+                    say(f"error: the controller plans {plans} ({got.get('accel_limit_source', 'no source announced')}) "
+                        f"but the gateway drives speedJ at {settings.acceleration_rad_s2} rad/s^2 ({accel_source}): "
+                        "give both one cap (the cell's [limits] accel_limit_rad_s2, or `fasm up --plant ur "
+                        "--acceleration-rad-s2 A`, which passes it to both); the arm was not moved")
+                    gw.publish_status(force=True, state="failed")
+                    return 1
+                speed = got.get("max_speed_rad_s")
+                if speed is not None and speed > settings.max_speed_rad_s:
+                    say(f"warning: the controller plans up to {speed:g} rad/s ({got.get('max_speed_source')}), the "
+                        f"gateway scales commands down to {settings.max_speed_rad_s:g} rad/s")
+                say(f"the controller plans with the gateway's acceleration cap, {accel} rad/s^2 "
+                    f"({got.get('accel_limit_source')})")
                 t0 = time.monotonic()
                 while "recorder" not in gw.alive and time.monotonic() - t0 < OPTIONAL_WAIT_S and not node.stop.is_set():
                     gw.poll()
