@@ -229,3 +229,23 @@ def test_a_reference_pose_on_its_key_is_followed_as_a_unit_quaternion(client, ke
     scaled = FasmController(config, robot).step(q0, Reference(target, 1.05 * unit), [], loop.t()).u_rad_s
     assert np.abs(scaled - expected).max() > 1e-4, "the test cannot tell a normalised quaternion from a scaled one"
     assert ctl.stop() == 0, ctl.log()
+
+
+def test_a_cell_alone_holds_the_pose_of_its_first_joint_state(client, keys, service, q0, tmp_path):
+    """No task and no reference pose: the reference is the end effector's pose at the first joint state, so a
+    still arm stays still and a displaced one is driven back to that pose."""
+    cell = tmp_path / "hold-cell.toml"
+    cell.write_text('name = "hold-cell"\n\n[controller]\nhorizon = 1\n')
+    ctl = service("controller", str(cell), "--lockstep", keys=keys, user="controller")
+    loop = Loop(client, keys, q0)
+    robot = ur5()
+    held = robot.kinematics(q0).ee_pos_W
+    for _ in range(3):
+        assert np.abs(loop.step().u_rad_s).max() < 1e-3, "a still arm at the held pose is not moved"
+    loop.q = q0 + np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0])
+    err0 = np.linalg.norm(robot.kinematics(loop.q).ee_pos_W - held)
+    for _ in range(40):
+        loop.step()
+    err = np.linalg.norm(robot.kinematics(loop.q).ee_pos_W - held)
+    assert err0 > 0.05 and err < 0.2 * err0, f"error to the held pose {err0:.3f} m -> {err:.3f} m"
+    assert ctl.stop() == 0, ctl.log()
