@@ -132,3 +132,13 @@ def test_fasm_scenarios_lists_and_shows_the_cells():
     shown = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios", "--show", "ur5-cell"], capture_output=True,
                            text=True, check=True).stdout
     assert shown == CELL
+
+
+def test_a_scenario_of_its_own_cell_may_set_its_limits_and_slots(tmp_path):
+    text = (importlib.resources.files("fasm.scenarios") / "exp1-large-fast.toml").read_text()
+    text = text.replace('description = ', 'obstacle_slots = 2\ndescription = ', 1) + "\n[limits]\naccel_limit_rad_s2 = 1.4\n"
+    sc = load_scenario(write(tmp_path / "own.toml", text))
+    assert sc.cell_file == "" and sc.cell.name == "exp1-large-fast" and sc.cell.obstacle_slots == 2
+    assert sc.controller.accel_limit_rad_s2 == 1.4 and sc.controller_caps().accel == Cap(1.4, "own.toml [limits]")
+    assert sc.controller_settings().accel_limit_rad_s2 == 1.4
+    assert load_scenario(write(tmp_path / "again.toml", scenario_to_toml(sc))) == sc

@@ -54,7 +54,7 @@ import numpy as np
 
 from fasm.errors import ConfigError, FasmError
 from fasm.keys import Keys
-from fasm.messages import JointState, JointVelocityCommand
+from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.node import ServiceNode
 from fasm.transport import Connection
 from fasm.ur_gateway.gateway import (
@@ -514,11 +514,16 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
             subs.append(node.session.liveliness().declare_subscriber(keys.alive("*"), gw.on_token, history=True))
 
             def on_controller_status(sample) -> None:
-                from fasm.messages import ServiceStatus
-
                 msg = node.decode(ServiceStatus, sample)
                 if msg is not None:
-                    controller_config[:] = [json.loads(msg.config_json) if msg.config_json.strip() else {}]
+                    try:
+                        config = json.loads(msg.config_json) if msg.config_json.strip() else {}
+                    except ValueError:
+                        config = None
+                    if not isinstance(config, dict):
+                        node.count_drop("controller status whose config_json is not a JSON object", msg.config_json[:80])
+                        config = {}
+                    controller_config[:] = [config]
 
             if cell is not None:
                 subs.append(node.session.declare_subscriber(keys.status("controller"), on_controller_status))
