@@ -93,25 +93,29 @@ class Cell:
         twice = sorted({i for i in ids if ids.count(i) > 1})
         if twice:
             raise ConfigError(f"perception sensor_id {', '.join(twice)} given more than once: each sensor once")
-        c, lim = self.controller, self.limits
-        if lim.accel_limit_rad_s2 is not None:
-            if c.accel_limit_from_plant:
-                raise ConfigError(f"[controller] accel_limit_from_plant = true and [limits] accel_limit_rad_s2 = "
-                                  f"{lim.accel_limit_rad_s2}: the QP plans with one cap; set "
-                                  "accel_limit_from_plant = false (a real arm's cap is the [limits] one)")
-            if c.accel_limit_rad_s2 != lim.accel_limit_rad_s2:
-                raise ConfigError(f"[controller] accel_limit_rad_s2 = {c.accel_limit_rad_s2} and [limits] "
-                                  f"accel_limit_rad_s2 = {lim.accel_limit_rad_s2} disagree: the controller and the "
-                                  "gateway share one cap; give it in [limits] only")
-        if lim.max_speed_rad_s is not None and c.u_max_rad_s != lim.max_speed_rad_s:
-            raise ConfigError(f"[controller] u_max_rad_s = {c.u_max_rad_s} and [limits] max_speed_rad_s = "
-                              f"{lim.max_speed_rad_s} disagree: the controller and the gateway share one speed cap; "
-                              "give it in [limits] only")
+        _check_limits(self.limits, vars(self.controller))
 
     def where(self, section: str, key: str = "") -> str:
         """Where a section (or one key of it) came from, e.g. "ur5-cell.toml [limits]"."""
         sources = dict(self.sources)
         return f"{sources.get(f'{section}.{key}', sources.get(section, self.name))} [{section}]"
+
+
+def _check_limits(lim: Limits, controller: dict[str, Any]) -> None:
+    """A [controller] (its keys and values) that plans with the [limits], or ConfigError naming the disagreement."""
+    if lim.accel_limit_rad_s2 is not None:
+        if controller.get("accel_limit_from_plant", False):
+            raise ConfigError(f"[controller] accel_limit_from_plant = true and [limits] accel_limit_rad_s2 = "
+                              f"{lim.accel_limit_rad_s2}: the QP plans with one cap; set accel_limit_from_plant = "
+                              "false (a real arm's cap is the [limits] one)")
+        if controller.get("accel_limit_rad_s2", lim.accel_limit_rad_s2) != lim.accel_limit_rad_s2:
+            raise ConfigError(f"[controller] accel_limit_rad_s2 = {controller['accel_limit_rad_s2']} and [limits] "
+                              f"accel_limit_rad_s2 = {lim.accel_limit_rad_s2} disagree: the controller and the "
+                              "gateway share one cap; give it in [limits] only")
+    if lim.max_speed_rad_s is not None and controller.get("u_max_rad_s", lim.max_speed_rad_s) != lim.max_speed_rad_s:
+        raise ConfigError(f"[controller] u_max_rad_s = {controller['u_max_rad_s']} and [limits] max_speed_rad_s = "
+                          f"{lim.max_speed_rad_s} disagree: the controller and the gateway share one speed cap; give "
+                          "it in [limits] only")
 
 
 class Cap(NamedTuple):
@@ -196,21 +200,12 @@ def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | 
     sources = {s: file_name for s in ("limits", "controller", "observer", "perception")} | dict(sources or {})
     try:
         limits = from_table(Limits, data.get("limits", {}), "limits")
-        table = dict(data.get("controller", {}))
+        table = data.get("controller", {})
         if not isinstance(table, dict):
             raise ConfigError(f"[controller] must be a table, got {table!r}")
-        if limits.accel_limit_rad_s2 is not None and table.get("accel_limit_rad_s2", limits.accel_limit_rad_s2) != limits.accel_limit_rad_s2:
-            raise ConfigError(f"[controller] accel_limit_rad_s2 = {table['accel_limit_rad_s2']} and [limits] "
-                              f"accel_limit_rad_s2 = {limits.accel_limit_rad_s2} disagree: the controller and the "
-                              "gateway share one cap; give it in [limits] only")
-        if limits.max_speed_rad_s is not None and table.get("u_max_rad_s", limits.max_speed_rad_s) != limits.max_speed_rad_s:
-            raise ConfigError(f"[controller] u_max_rad_s = {table['u_max_rad_s']} and [limits] max_speed_rad_s = "
-                              f"{limits.max_speed_rad_s} disagree: the controller and the gateway share one speed "
-                              "cap; give it in [limits] only")
-        if limits.accel_limit_rad_s2 is not None and not table.get("accel_limit_from_plant", False):
-            table["accel_limit_rad_s2"] = limits.accel_limit_rad_s2
-        if limits.max_speed_rad_s is not None:
-            table["u_max_rad_s"] = limits.max_speed_rad_s
+        _check_limits(limits, table)  # the keys the file gives; then the [limits] are the controller's caps
+        table = {**table, **{k: v for k, v in (("accel_limit_rad_s2", limits.accel_limit_rad_s2),
+                                               ("u_max_rad_s", limits.max_speed_rad_s)) if v is not None}}
         controller = from_table(MPCConfig, table, "controller", skip=CONTROLLER_NOT_IN_FILES)
         perception = data.get("perception", [])
         if not isinstance(perception, list):
@@ -243,34 +238,22 @@ def observer_gains(cell: Cell):
     return GpioGains(tuple(o.alpha), 1.0 / cell.measurement_rate_hz, o.eta, o.delta_cm)
 
 
-def is_cell_table(data: dict[str, Any]) -> bool:
-    """A cell file has no [task]; a scenario always has one."""
-    return "task" not in data
-
-
 def load_cell(name_or_path: str) -> Cell:
-    """A cell: a built-in cell (`fasm scenarios --cells`) or cell file by name or path, or the cell of a scenario
+    """A cell: a built-in cell (`fasm scenarios` lists them) or a cell file by path, or the cell of a scenario
     (built-in name or path)."""
-    from fasm.scenario import builtin_names, load_scenario, read_toml
-
-    if name_or_path in builtin_names("cells") or (name_or_path.endswith(".toml") and _is_cell_file(name_or_path)):
-        data, source = read_toml(name_or_path, "cells", what="cell")
-        return cell_from_dict(data, source)
-    return load_scenario(name_or_path).cell
-
-
-def _is_cell_file(path: str) -> bool:
-    from fasm.scenario import read_toml
-
-    data, _ = read_toml(path)
-    return is_cell_table(data)
+    return load_cell_or_scenario(name_or_path)[0]
 
 
 def load_cell_or_scenario(name_or_path: str):
-    """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names."""
-    from fasm.scenario import builtin_names, load_scenario
+    """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names.
+    A file is a cell file when it has no [task] (a scenario always has one)."""
+    from fasm.scenario import builtin_names, load_scenario, read_toml
 
-    if name_or_path in builtin_names("cells") or (name_or_path.endswith(".toml") and _is_cell_file(name_or_path)):
-        return load_cell(name_or_path), None
+    if name_or_path in builtin_names("cells"):
+        return cell_from_dict(*read_toml(name_or_path, "cells", what="cell")), None
+    if name_or_path.endswith(".toml"):
+        data, source = read_toml(name_or_path)
+        if "task" not in data:
+            return cell_from_dict(data, source), None
     scenario = load_scenario(name_or_path)
     return scenario.cell, scenario

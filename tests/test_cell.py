@@ -142,3 +142,14 @@ def test_a_scenario_of_its_own_cell_may_set_its_limits_and_slots(tmp_path):
     assert sc.controller.accel_limit_rad_s2 == 1.4 and sc.controller_caps().accel == Cap(1.4, "own.toml [limits]")
     assert sc.controller_settings().accel_limit_rad_s2 == 1.4
     assert load_scenario(write(tmp_path / "again.toml", scenario_to_toml(sc))) == sc
+
+
+@pytest.mark.parametrize("name", ["exp1-large-fast", "exp2-small-slow"])
+def test_the_observer_of_a_scenarios_cell_runs_at_the_sensors_rate(name):
+    from fasm.cell import observer_gains
+    from fasm.observer.gpio import scenario_gains
+
+    sc = load_scenario(name)
+    assert observer_gains(sc.cell) == scenario_gains(sc)
+    slow = sc.replace(sensor=dataclasses.replace(sc.sensor, rate_hz=10.0))
+    assert observer_gains(slow.cell).ts_s == pytest.approx(0.1)
