@@ -476,9 +476,13 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
         t_run = None
         try:
             say(f"robot {settings.robot_ip}{' (DRY RUN: speedJ is never called)' if settings.dry_run else ''}, "
-                f"max {settings.max_speed_rad_s} rad/s, acceleration {settings.acceleration_rad_s2} rad/s^2, "
-                f"command timeout {settings.command_timeout_s} s, state timeout {settings.state_timeout_s} s"
+                f"max {settings.max_speed_rad_s} rad/s{f' ({caps.max_speed.source})' if caps else ''}, acceleration "
+                f"{settings.acceleration_rad_s2} rad/s^2{f' ({accel_source})' if caps else ''}, command timeout "
+                f"{settings.command_timeout_s} s, state timeout {settings.state_timeout_s} s"
                 + (f", {duration_s:.1f} s run" if duration_s else ""))
+            if cell is None:
+                say("no cell or scenario given: the gateway neither waits for the controller nor checks the caps it "
+                    "plans with (a bench run; a cell's stack gives one: `fasm up CELL_OR_SCENARIO --plant ur`)")
             # 1. the link, off the real-time path (probe and ur_rtde constructors under timeouts)
             t0 = time.monotonic()
             while not link.connect():
