@@ -9,20 +9,21 @@ import pytest
 from fasm.controller.obstacle_slots import ObstacleBook, clearance_m
 from fasm.messages import ObstacleEstimateMessage
 from fasm.observer.gpio import GpioGains, GpioObserver
-from fasm.observer.tracks import ClockError, Dropped, PerceptionSource, Tracks
+from fasm.cell import PerceptionSensor
+from fasm.observer.tracks import ClockError, Dropped, Tracks
 
 GAINS = GpioGains((5.0, 10.0, 2.0), 0.04, 0.9999, 0.8)
 T0 = 1.8e9  # a Unix time: the host clock of a real cell
 
 
-def host_tracks(*sources: PerceptionSource, **kw) -> Tracks:
+def host_tracks(*sources: PerceptionSensor, **kw) -> Tracks:
     return Tracks(GAINS, sources, clock="host", clock_tolerance_s=0.1, track_timeout_s=0.5, **kw)
 
 
 def test_a_sensor_clock_offset_is_corrected_to_the_same_estimates_as_a_synchronised_sensor():
     offset = 3.25  # the sensor's clock runs 3.25 s ahead of the host's
-    synced = host_tracks(PerceptionSource("cam"))
-    shifted = host_tracks(PerceptionSource("cam", clock_offset_s=offset))
+    synced = host_tracks(PerceptionSensor("cam"))
+    shifted = host_tracks(PerceptionSensor("cam", clock_offset_s=offset))
     for k in range(10):
         t = T0 + 0.04 * k
         p = np.array([0.5, 0.1 * k, 0.3])
@@ -37,7 +38,7 @@ def test_a_sensor_clock_offset_is_corrected_to_the_same_estimates_as_a_synchroni
 
 
 def test_a_clock_beyond_the_tolerance_is_an_error_that_names_both_clocks():
-    tracks = host_tracks(PerceptionSource("cam"))
+    tracks = host_tracks(PerceptionSensor("cam"))
     with pytest.raises(ClockError) as e:
         tracks.measure(1, "cam", "W", T0 + 2.0, np.zeros(3), 0.1, now_s=T0)
     message = str(e.value)
@@ -50,16 +51,16 @@ def test_a_clock_beyond_the_tolerance_is_an_error_that_names_both_clocks():
 
 
 def test_the_simulated_clock_is_not_checked_against_the_host():
-    tracks = Tracks(GAINS, (PerceptionSource("sim"),), clock="sim")
+    tracks = Tracks(GAINS, (PerceptionSensor("sim"),), clock="sim")
     assert tracks.measure(0, "sim", "W", 0.0, np.zeros(3), 0.1, now_s=T0) is None
     with pytest.raises(Exception, match="clock = 'utc'"):
         Tracks(GAINS, (), clock="utc")
 
 
 def test_unknown_sensors_foreign_frames_missing_radii_and_claimed_ids_are_dropped_with_a_reason():
-    cam = PerceptionSource("cam", frame="cam0", position_W_m=(1.0, 0.0, 0.5), quat_W_wxyz=(0.0, 0.0, 0.0, 1.0),
+    cam = PerceptionSensor("cam", frame="cam0", position_W_m=(1.0, 0.0, 0.5), quat_W_wxyz=(0.0, 0.0, 0.0, 1.0),
                            default_radius_m=0.08)
-    tracks = host_tracks(cam, PerceptionSource("lidar"))
+    tracks = host_tracks(cam, PerceptionSensor("lidar"))
     drop = tracks.measure(1, "radar", "W", T0, np.zeros(3), 0.1, now_s=T0)
     assert isinstance(drop, Dropped) and "'radar'" in drop.detail and "cam, lidar" in drop.detail
     drop = tracks.measure(1, "cam", "lidar0", T0, np.zeros(3), 0.1, now_s=T0)
@@ -76,7 +77,7 @@ def test_unknown_sensors_foreign_frames_missing_radii_and_claimed_ids_are_droppe
 
 
 def test_a_track_not_updated_for_its_timeout_ends_and_a_new_one_starts_fresh():
-    tracks = host_tracks(PerceptionSource("cam"))
+    tracks = host_tracks(PerceptionSensor("cam"))
     for k in range(5):
         tracks.measure(4, "cam", "W", T0 + 0.04 * k, np.array([0.5, 0.0, 0.3]), 0.1, now_s=T0 + 0.04 * k)
     last = T0 + 0.16
@@ -87,7 +88,7 @@ def test_a_track_not_updated_for_its_timeout_ends_and_a_new_one_starts_fresh():
 
 
 def test_in_simulated_time_a_track_ends_when_the_other_tracks_have_moved_on():
-    tracks = Tracks(GAINS, (PerceptionSource("sim"),), clock="sim", track_timeout_s=0.5)
+    tracks = Tracks(GAINS, (PerceptionSensor("sim"),), clock="sim", track_timeout_s=0.5)
     for k in range(30):
         tracks.measure(0, "sim", "W", 0.04 * k, np.zeros(3), 0.1, now_s=0.0)
         if k < 5:
@@ -97,7 +98,7 @@ def test_in_simulated_time_a_track_ends_when_the_other_tracks_have_moved_on():
 
 
 def test_the_observer_core_is_the_gpio_for_a_synchronised_world_frame_sensor():
-    tracks = host_tracks(PerceptionSource("cam"))
+    tracks = host_tracks(PerceptionSensor("cam"))
     core = GpioObserver(3, 0.1, GAINS)
     for k in range(20):
         t, p = T0 + 0.04 * k, np.array([0.5, 0.01 * k, 0.3])

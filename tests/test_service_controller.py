@@ -300,4 +300,23 @@ def test_an_ended_track_is_forgotten_and_a_lost_observer_brakes_the_arm(client, 
     assert d.braking and d.stale == "observer"
     np.testing.assert_array_equal(cmd.u_rad_s, np.zeros(6))
     assert "the observer's liveliness token is gone" in ctl.log()
+
+
+def test_a_cell_alone_holds_the_pose_of_its_first_joint_state(client, keys, service, q0, tmp_path):
+    """No task and no reference pose: the reference is the end effector's pose at the first joint state, so a
+    still arm stays still and a displaced one is driven back to that pose."""
+    cell = tmp_path / "hold-cell.toml"
+    cell.write_text('name = "hold-cell"\n\n[controller]\nhorizon = 1\n')
+    ctl = service("controller", str(cell), "--lockstep", keys=keys, user="controller")
+    loop = Loop(client, keys, q0)
+    robot = ur5()
+    held = robot.kinematics(q0).ee_pos_W
+    for _ in range(3):
+        assert np.abs(loop.step().u_rad_s).max() < 1e-3, "a still arm at the held pose is not moved"
+    loop.q = q0 + np.array([0.15, 0.0, 0.0, 0.0, 0.0, 0.0])
+    err0 = np.linalg.norm(robot.kinematics(loop.q).ee_pos_W - held)
+    for _ in range(40):
+        loop.step()
+    err = np.linalg.norm(robot.kinematics(loop.q).ee_pos_W - held)
+    assert err0 > 0.05 and err < 0.2 * err0, f"error to the held pose {err0:.3f} m -> {err:.3f} m"
     assert ctl.stop() == 0, ctl.log()

@@ -76,7 +76,8 @@ class MPCConfig:
     # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
     # With obstacle_lookahead_s, H is the distance to the obstacle's path: a point in the path's margin must leave it.
     gamma_floor_inside: float | None = None
-    # Hold still (brake) until every obstacle slot has an estimate: max_obstacles must be the number of obstacles.
+    # Hold still (brake) while fewer obstacles have an estimate than are expected: every slot in the closed loop, the
+    # obstacles the perception has reported in the controller service (capped at its slots).
     wait_for_obstacles: bool = False
     # How long [s] the plant may keep a joint moving after a command (actuation delay, tracking lag, braking at its
     # acceleration cap). The joint-box rows then bound where the joint comes to rest, theta_{i+1} + stop_s u_i,

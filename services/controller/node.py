@@ -4,6 +4,12 @@ The latest sample of each input wins. A step runs for each new joint state, at m
 plant time (up to 500 Hz, independent of the prediction step ts). A state older than `state_max_age_s` of wall time
 (realtime only) or an obstacle estimate older than `estimate_max_age_s` of plant time gives a braking command,
 counted in the diagnostics.
+
+The QP is the cell's [controller] with one obstacle row set per obstacle slot of the cell, planning with the caps
+given (a flag's) or the cell's (`fasm.cell.controller_caps`); the status's `config_json` announces them and where
+each came from, for the UR gateway to check against its own. The reference is the latest `ReferencePose`; before
+one arrives, the task's pose at the plant time since the first state, or with no task (a cell alone) the end
+effector's pose at the first joint state: the arm holds the pose it has (taken again when the plant restarts).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from collections import deque
 
 import numpy as np
 
+from fasm.cell import Caps, Cell, controller_caps, with_caps
 from fasm.controller.mpc import FasmController, Reference, braking_command, compile_kernels
 from fasm.controller.obstacle_slots import ObstacleBook
 from fasm.keys import Keys
@@ -23,7 +30,7 @@ from fasm.messages import ControllerDiagnostics, JointState, JointVelocityComman
 from fasm.node import ServiceNode
 from fasm.robot import ur5
 from fasm.rotations import normalized
-from fasm.scenario import Scenario
+from fasm.scenario import Task
 from fasm.transport import Connection
 
 
@@ -35,12 +42,20 @@ class ControllerNodeSettings:
     realtime: bool = True
 
 
-def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerNodeSettings) -> int:
+def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSettings, task: Task | None = None,
+         caps: Caps | None = None, expected_obstacles: int = 0) -> int:
+    """Run until stopped. `expected_obstacles`: how many obstacles wait_for_obstacles waits for at least (a
+    scenario's); it also waits for every obstacle the perception has reported."""
     robot = ur5()
-    config = scenario.controller_settings(max_obstacles=max(1, len(scenario.obstacles)))
+    caps = caps if caps is not None else controller_caps(cell)
+    config = with_caps(dataclasses.replace(cell.controller, max_obstacles=cell.obstacle_slots), caps)
     controller = FasmController(config, robot)
     compile_kernels(config, robot)  # not in the first step of the loop
+    print(f"fasm controller: {cell.name}, {config.kind} N={config.horizon}, {cell.obstacle_slots} obstacle slot(s), "
+          f"plans with {caps.describe()}", flush=True)
+    held: Reference | None = None  # with no task: the pose at the first joint state
     with ServiceNode("controller", conn, keys) as node:
+        node.config_json = json.dumps(caps.to_json())
         latest: dict[str, object] = {}
         book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s)
         measured_ids: set[int] = set()  # every obstacle the perception has reported: wait_for_obstacles waits for them
@@ -113,7 +128,6 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                       "obstacles are unknown until it is back", flush=True)
 
         node.session.liveliness().declare_subscriber(keys.alive("observer"), on_observer_token, history=True)
-        expected_from_scenario = len(scenario.obstacles)
         cmd_pub = node.publisher(keys.command, realtime=True)
         diag_pub = node.publisher(keys.diagnostics)
         seq = 0
@@ -133,7 +147,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             with lock:
                 state = latest.get("state")
                 known = book.snapshot()
-                expected = min(config.max_obstacles, max(expected_from_scenario, len(measured_ids)))
+                expected = min(config.max_obstacles, max(expected_obstacles, len(measured_ids)))
                 if state is not None:
                     read_seq[0] = state.seq
             if not fresh:
@@ -156,6 +170,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
                         book.clear()
                     known = book.snapshot()
                 t_first = state.t_s
+                if task is None:
+                    kin = robot.kinematics(state.q_rad)
+                    held = Reference(kin.ee_pos_W.copy(), normalized(kin.ee_quat_wxyz))
             if state.t_s - t_last_step < period - 1e-9:
                 continue
             t_last_step = state.t_s
@@ -163,8 +180,10 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: ControllerN
             if ref_msg is not None:
                 # decode() accepts a norm within 10 % of 1 (rounding by a sender); the cost needs a unit quaternion
                 reference = Reference(ref_msg.position_W, normalized(ref_msg.quat_wxyz))
+            elif task is not None:
+                reference = Reference(*task.target_at(state.t_s - t_first))
             else:
-                reference = Reference(*scenario.task.target_at(state.t_s - t_first))
+                reference = held
             # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
             selection = known.select(state.t_s, lambda: robot.point_positions(state.q_rad))
             stale, obstacles = selection.stale, selection.obstacles

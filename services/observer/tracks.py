@@ -9,35 +9,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fasm.cell import PerceptionSensor
 from fasm.errors import FasmError, ObserverError
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioGains, GpioObserver
-from fasm.rotations import rotation_matrix_from_quat_wxyz
 
 
 class ClockError(FasmError):
     """A sensor's clock disagrees with the stack clock beyond the tolerance: a configuration error to fix, not a
     sample to drop (dropping would silently hide the obstacle)."""
-
-
-@dataclass(frozen=True)
-class PerceptionSource:
-    """One obstacle sensor of the cell: its id, its clock's offset from the stack clock, and where its frame is in W.
-
-    t_stack = t_sensor - clock_offset_s; a position p in `frame` is R_W_sensor p + position_W_m in W.
-    """
-
-    sensor_id: str
-    clock_offset_s: float = 0.0
-    frame: str = "W"
-    position_W_m: tuple[float, ...] = (0.0, 0.0, 0.0)
-    quat_W_wxyz: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
-    default_radius_m: float | None = None  # for measurements that carry no radius (radius_m = 0)
-
-    def to_world(self, frame: str, position: np.ndarray) -> np.ndarray:
-        if frame == "W":
-            return np.asarray(position, dtype=float)
-        return rotation_matrix_from_quat_wxyz(np.asarray(self.quat_W_wxyz)) @ np.asarray(position, dtype=float) + np.asarray(self.position_W_m)
 
 
 @dataclass(frozen=True)
@@ -61,7 +41,7 @@ class Tracks:
     corrected time is checked against `now_s`) or "sim" (simulated time, which no host clock can check)."""
 
     gains: GpioGains
-    sources: tuple[PerceptionSource, ...]
+    sources: tuple[PerceptionSensor, ...]
     clock: str = "sim"
     clock_tolerance_s: float = 0.1
     track_timeout_s: float = 0.5

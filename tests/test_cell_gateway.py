@@ -1,0 +1,200 @@
+"""The caps a cell's controller plans with against the UR gateway's: announced in the controller's status, checked
+by the gateway before any motion; `fasm up --plant ur` resolves them once for both.
+
+Processes: a router, the UR emulator, `fasm controller` and `fasm ur-gateway` (stack_helpers, loopback only)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import pytest
+
+from fasm.keys import Keys
+from fasm.messages import ServiceStatus
+from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
+
+KEYS = Keys("ur5")
+CELL_TEXT = """name = "test-cell"
+obstacle_slots = 2
+
+[limits]
+accel_limit_rad_s2 = 1.4
+max_speed_rad_s = 0.6
+
+[controller]
+horizon = 1
+"""
+
+
+@pytest.fixture(autouse=True)
+def hard_timeout():
+    with time_limit(60):
+        yield
+
+
+@pytest.fixture(scope="module")
+def endpoint(tmp_path_factory):
+    with router(tmp_path_factory.mktemp("router")) as ep:
+        yield ep
+
+
+@pytest.fixture
+def emu():
+    pytest.importorskip("rtde_receive")
+    from fasm.ur_gateway.emulator import EmulatorProcess
+
+    last = None
+    for ip in ["127.0.0.5"] + [f"127.0.0.{n}" for n in range(160 + os.getpid() % 40, 256, 11)]:
+        try:
+            e = EmulatorProcess(ip, keep_log=True).start(timeout_s=10.0)
+            break
+        except RuntimeError as err:
+            last = err
+    else:
+        raise RuntimeError(f"no loopback address for the emulator: {last}")
+    yield e
+    e.stop()
+
+
+@pytest.fixture
+def cell_file(tmp_path):
+    path = tmp_path / "test-cell.toml"
+    path.write_text(CELL_TEXT)
+    return str(path)
+
+
+def controller_status(ep: str, argv: list[str], log) -> tuple[object, dict]:
+    """Start `fasm controller ARGV`; its process and the config_json of its first status."""
+    got: list[ServiceStatus] = []
+    session = client(ep, "operator")
+    session.declare_subscriber(KEYS.status("controller"), lambda s: got.append(ServiceStatus.decode(s.payload.to_bytes())))
+    proc = spawn(FASM + ["controller"] + argv + ["--realtime", "--connect", ep], "controller", log)
+    try:
+        wait_until(lambda: bool(got) or proc.poll() is not None, 40.0, "the controller's status")
+    finally:
+        session.close()
+    assert got, log.read_text()
+    return proc, json.loads(got[-1].config_json)
+
+
+def test_the_controller_announces_the_caps_it_plans_with_and_their_sources(endpoint, cell_file, tmp_path):
+    proc, config = controller_status(endpoint, [cell_file], tmp_path / "c1.log")
+    assert stop([proc]) == [0]
+    assert config == {"accel_limit_rad_s2": 1.4, "accel_limit_source": "test-cell.toml [limits]",
+                      "max_speed_rad_s": 0.6, "max_speed_source": "test-cell.toml [limits]"}
+    assert "test-cell, fasm N=1, 2 obstacle slot(s)" in (tmp_path / "c1.log").read_text()
+    proc, config = controller_status(endpoint, ["exp1-large-fast-remedies", "--accel-limit-rad-s2", "2.0"], tmp_path / "c2.log")
+    assert stop([proc]) == [0]
+    assert config["accel_limit_rad_s2"] == 2.0 and config["accel_limit_source"] == "--accel-limit-rad-s2"
+    assert config["max_speed_source"] == "exp1-large-fast-remedies.toml [controller] u_max_rad_s"
+
+
+def test_a_cell_whose_controller_and_limits_disagree_is_refused(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(CELL_TEXT.replace("horizon = 1", "horizon = 1\naccel_limit_rad_s2 = 4.0"))
+    proc = spawn(FASM + ["controller", str(path), "--connect", "tcp/127.0.0.1:9"], "controller", tmp_path / "bad.log")
+    assert proc.wait(timeout=30) == 2
+    assert ("[controller] accel_limit_rad_s2 = 4.0 and [limits] accel_limit_rad_s2 = 1.4 disagree"
+            in (tmp_path / "bad.log").read_text())
+
+
+def test_the_gateway_refuses_a_controller_that_plans_with_another_acceleration_cap(endpoint, emu, cell_file, tmp_path):
+    ctl = spawn(FASM + ["controller", "exp1-large-fast-remedies", "--realtime", "--connect", endpoint], "controller",
+                tmp_path / "controller.log")
+    log = tmp_path / "ur-gateway.log"
+    gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint], "plant", log)
+    try:
+        assert gw.wait(timeout=45) == 1, log.read_text()
+    finally:
+        stop([gw, ctl])
+    text = log.read_text()
+    assert ("the controller plans with 4.0 rad/s^2 (exp1-large-fast-remedies.toml [plant] via accel_limit_from_plant) "
+            "but the gateway drives speedJ at 1.4 rad/s^2 (test-cell.toml [limits])") in text
+    assert emu.status()["counters"]["speedj_motion_received"] == 0
+
+
+def test_the_gateway_runs_with_a_controller_of_its_cell_that_holds_the_arms_pose(endpoint, emu, cell_file, tmp_path):
+    """Same caps: the gateway starts; with a cell alone (no task, no reference) the controller holds the pose."""
+    ctl = spawn(FASM + ["controller", cell_file, "--realtime", "--connect", endpoint], "controller",
+                tmp_path / "controller.log")
+    log = tmp_path / "ur-gateway.log"
+    gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint,
+                       "--acceleration-rad-s2", "1.4"], "plant", log)
+    try:
+        wait_until(lambda: "running: joint state out" in log.read_text() or gw.poll() is not None, 45.0, "the run")
+        q0 = emu.status()["q"]
+        time.sleep(2.0)
+        st = emu.status()
+        assert gw.poll() is None, log.read_text()
+    finally:
+        codes = stop([gw, ctl])
+    text = log.read_text()
+    assert "the controller plans with the gateway's acceleration cap, 1.4 rad/s^2 (test-cell.toml [limits])" in text
+    assert codes == [0, 0]
+    # holding its pose: commands go out and the arm stays where it was
+    assert st["counters"]["speedj_received"] > 100
+    assert max(abs(a - b) for a, b in zip(st["q"], q0)) < 1e-3
+
+
+def flag(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+def test_up_with_a_ur_passes_dry_run_caps_and_ip_through_and_gives_both_the_same_caps():
+    from fasm.stack import UpSettings, service_commands
+
+    s = UpSettings("exp1-large-fast-remedies", plant="ur", robot_ip="127.0.0.7", dry_run=True,
+                   acceleration_rad_s2=1.2, max_speed_rad_s=0.3)
+    cmds = service_commands(s, "tcp/127.0.0.1:1")
+    gw, ctl = cmds["ur-gateway"][0], cmds["controller"][0]
+    assert gw[gw.index("ur-gateway"):gw.index("--connect")] == [
+        "ur-gateway", "exp1-large-fast-remedies", "--robot-ip", "127.0.0.7", "--dry-run",
+        "--acceleration-rad-s2", "1.2", "--accel-source", "fasm up --acceleration-rad-s2",
+        "--max-speed-rad-s", "0.3", "--max-speed-source", "fasm up --max-speed-rad-s"]
+    assert (flag(ctl, "--accel-limit-rad-s2"), flag(ctl, "--max-speed-rad-s")) == ("1.2", "0.3")
+    assert flag(ctl, "--accel-source") == "fasm up --acceleration-rad-s2"
+    # without flags: the gateway's defaults for a scenario, the cell's [limits] for a cell
+    plain = service_commands(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.7"), "tcp/127.0.0.1:1")
+    assert "--dry-run" not in plain["ur-gateway"][0]
+    for argv, accel_flag in ((plain["ur-gateway"][0], "--acceleration-rad-s2"), (plain["controller"][0], "--accel-limit-rad-s2")):
+        assert (flag(argv, accel_flag), flag(argv, "--max-speed-rad-s")) == ("1.4", "0.6")
+        assert flag(argv, "--accel-source") == "the UR gateway's default"
+    cell = service_commands(UpSettings("ur5-cell", plant="ur", robot_ip="127.0.0.7", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
+    assert "recorder" not in cell and "sim" not in cell  # a cell alone: no task to record or judge
+    for argv in (cell["ur-gateway"][0], cell["controller"][0]):
+        assert flag(argv, "--accel-source") == "ur5-cell.toml [limits]" and flag(argv, "--max-speed-rad-s") == "0.5"
+
+
+def test_the_gateways_flags_are_refused_with_the_sim_and_a_cell_needs_a_robot():
+    from fasm.errors import ConfigError
+    from fasm.stack import UpSettings, service_commands
+
+    with pytest.raises(ConfigError, match="--dry-run, --acceleration-rad-s2: the UR gateway's; with --plant sim"):
+        service_commands(UpSettings("exp1-large-fast", dry_run=True, acceleration_rad_s2=1.0), "tcp/127.0.0.1:1")
+    with pytest.raises(ConfigError, match="ur5-cell is a cell: the simulator needs a scenario"):
+        service_commands(UpSettings("ur5-cell"), "tcp/127.0.0.1:1")
+
+
+def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypatch, capsys, tmp_path):
+    import fasm.stack
+    from fasm.cli import main
+
+    printed_before: list[str] = []
+
+    def fake_up(settings, progress=None):
+        printed_before.append(capsys.readouterr().out)
+        assert (settings.dry_run, settings.acceleration_rad_s2, settings.robot_ip) == (True, None, "127.0.0.7")
+        return {}
+
+    monkeypatch.setattr(fasm.stack, "up", fake_up)
+    assert main(["up", "exp1-large-fast-remedies", "--plant", "ur", "--robot-ip", "127.0.0.7", "--dry-run",
+                 "--max-speed-rad-s", "0.4", "--out", str(tmp_path)]) == 0
+    (out,) = printed_before
+    assert ("fasm up: caps in force (the controller's QP and the gateway's speedJ): acceleration 1.4 rad/s^2 "
+            "(the UR gateway's default), speed 0.4 rad/s (fasm up --max-speed-rad-s)") in out
+    assert ("the UR's cap wins on the real arm: the scenario alone plans with 4.0 rad/s^2 "
+            "(exp1-large-fast-remedies.toml [plant] via accel_limit_from_plant); with --plant ur the controller "
+            "plans with the gateway's 1.4 rad/s^2") in out
+    assert "dry run: the gateway streams the arm's state" in out
