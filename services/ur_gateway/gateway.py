@@ -265,6 +265,100 @@ class Watchdog:
         return self.last_advance_at is not None and now - self.last_advance_at <= self.state_timeout_s
 
 
+# ----------------------------------------------------------------------------------------------- resuming
+POSE_TOLERANCE_RAD = 0.05  # the arm must stand within this of the expected pose (start pose, or where the link left it)
+
+
+def drift_allowance_rad(qd_rad_s, robot_watchdog_s: float, deceleration_rad_s2: float) -> np.ndarray:
+    """How far each joint may have moved on its own after the link went down while it moved at `qd_rad_s`: it
+    coasts until the robot-side watchdog fires (`robot_watchdog_s` after the last input), then brakes at no less
+    than `deceleration_rad_s2` [rad]."""
+    qd = np.abs(np.asarray(qd_rad_s, dtype=float))
+    return qd * robot_watchdog_s + qd ** 2 / (2.0 * deceleration_rad_s2)
+
+
+@dataclass(frozen=True)
+class ResumeCheck:
+    """The verdict on resuming motion after the link came back: `reason` None when every check passed."""
+
+    reason: str | None  # no_state, state_stale, disconnected, safety_mode, robot_mode, runtime_state, pose_moved,
+    #                     controller_gone
+    message: str
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+def resume_check(state: RobotState | None, *, state_fresh: bool, expected_q_rad, tolerance_rad,
+                 require_playing: bool = True, controller_alive: bool = True) -> ResumeCheck:
+    """May motion resume after a (re)connection? Every condition of a first start, checked again on a new link:
+    the robot's clock advancing, safety mode normal, robot mode running, the control program playing (not in a dry
+    run), the arm within `tolerance_rad` (per joint, or one value) of `expected_q_rad` (where the link left it, or
+    the start pose), and the controller alive."""
+    if state is None:
+        return ResumeCheck("no_state", "no robot state on the new link yet")
+    if not state.connected:
+        return ResumeCheck("disconnected", "the new link is down again")
+    if not state_fresh:
+        return ResumeCheck("state_stale", f"the robot's clock does not advance (stuck at {state.timestamp_s:.3f} s)")
+    reason = state.motion_refusal()
+    if reason == "runtime_state" and not require_playing:
+        reason = None
+    if reason is not None:
+        return ResumeCheck(reason, f"robot not ready for motion ({state.describe()})")
+    if expected_q_rad is not None:
+        err = np.abs(np.asarray(state.q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
+        tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
+        bad = np.flatnonzero(~(err <= tol))
+        if bad.size:
+            j = int(bad[np.argmax(err[bad] - tol[bad])])
+            return ResumeCheck("pose_moved", f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, expected "
+                               f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} "
+                               f"differs by {err[j]:.3f} rad > {tol[j]:.3f} rad): was it moved while the link was "
+                               "down? Check the cell, move it back or restart the gateway")
+    if not controller_alive:
+        return ResumeCheck("controller_gone", "the controller's liveliness token is gone")
+    return ResumeCheck(None, "robot state fresh, safety mode normal, robot mode running"
+                       + (", program running" if require_playing else "") + ", pose as expected, controller alive")
+
+
+# ----------------------------------------------------------------------------------------------- the clock
+class HostClockMap:
+    """The robot's clock (``getTimestamp()``: seconds since its controller started) mapped onto the host clock.
+
+    ``t_host = t_robot + offset_s``, the offset fixed at the first sample of every link (a new `link_epoch`) and
+    when the robot's clock goes back (a restarted controller): ``offset_s = host time of that sample's arrival -
+    t_robot``. It then stays fixed for the link's life, so the published times advance exactly as the robot's
+    (freshness is judged on the robot's own timestamp, never on the mapped one). The mapped time never goes back:
+    a new offset that would put a sample at or before the last one published is raised to just after it.
+    """
+
+    MIN_STEP_S = 1e-6
+
+    def __init__(self) -> None:
+        self.offset_s: float | None = None
+        self.link_epoch: object = None
+        self.estimates = 0  # how often the offset was (re)estimated
+        self.last_robot_s: float | None = None
+        self.last_host_s: float | None = None
+
+    def map(self, t_robot_s: float, t_host_arrival_s: float, link_epoch: object = 0) -> float:
+        """The host time [s] of a robot sample taken at `t_robot_s`, which arrived at host time `t_host_arrival_s`."""
+        restarted = self.last_robot_s is not None and t_robot_s < self.last_robot_s
+        if self.offset_s is None or link_epoch != self.link_epoch or restarted:
+            offset = t_host_arrival_s - t_robot_s
+            if self.last_host_s is not None and t_robot_s + offset <= self.last_host_s:
+                offset = self.last_host_s + self.MIN_STEP_S - t_robot_s
+            self.offset_s = offset
+            self.link_epoch = link_epoch
+            self.estimates += 1
+        self.last_robot_s = t_robot_s
+        t = t_robot_s + self.offset_s
+        self.last_host_s = t
+        return t
+
+
 # ----------------------------------------------------------------------------------------------- probing
 def _recv_exact(sock: socket.socket, n: int, deadline: float) -> bytes:
     data = b""
@@ -389,6 +483,10 @@ class RtdeLink:
     says so, in `events` and the log), warns when the robot's clock stops advancing, and re-uploads the control
     script after the robot ended it (a protective stop, the robot-side watchdog) once the robot is normal again.
 
+    With `reconnect=False` a lost link is reported and left down (the gateway's link process exits then and is
+    replaced by a fresh one: ur_rtde's own ``reconnect()`` is what races its receive thread, see
+    :mod:`fasm.ur_gateway.link_process`).
+
     With `dry_run` only the receive interface is built: the state streams, commands are logged and counted, no
     speedJ is ever called. `receive_factory` / `control_factory` / `probe` replace ur_rtde and the socket probe in
     tests.
@@ -399,7 +497,7 @@ class RtdeLink:
                  watchdog_min_frequency_hz: float | None = 10.0,
                  stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2,
                  state_timeout_s: float = 0.05, auto_rearm: bool = True, hang_guard_s: float | None = 30.0,
-                 receive_variables: Sequence[str] = RECEIVE_VARIABLES,
+                 reconnect: bool = True, receive_variables: Sequence[str] = RECEIVE_VARIABLES,
                  receive_factory: Callable | None = None, control_factory: Callable | None = None,
                  probe: Callable[[str, float, bool], str | None] | None = probe_robot,
                  on_event: Callable[[LinkEvent], None] | None = None, clock: Callable[[], float] = _now) -> None:
@@ -416,6 +514,7 @@ class RtdeLink:
         self.stop_deceleration_rad_s2 = stop_deceleration_rad_s2
         self.auto_rearm = auto_rearm
         self.hang_guard_s = hang_guard_s
+        self.reconnect = reconnect  # False: a lost link stays lost (its process is replaced instead)
         self.receive_variables = tuple(receive_variables)
         self._receive_factory = receive_factory or _default_receive_factory
         self._control_factory = control_factory or _default_control_factory
@@ -806,8 +905,9 @@ class RtdeLink:
                         what.append("control")
                 except Exception:  # noqa: BLE001
                     pass
-                self._event("lost", f"{' and '.join(what) or 'link'} interface disconnected; reconnecting")
-            if self.clock() - self._last_connect_at >= self.reconnect_interval_s:
+                self._event("lost", f"{' and '.join(what) or 'link'} interface disconnected"
+                            + ("; reconnecting" if self.reconnect else ""))
+            if self.reconnect and self.clock() - self._last_connect_at >= self.reconnect_interval_s:
                 self.connect()
             return
         state = self.read_state()

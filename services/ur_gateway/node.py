@@ -56,22 +56,28 @@ from fasm.node import ServiceNode
 from fasm.transport import Connection
 from fasm.ur_gateway.gateway import (
     HARD_SPEED_LIMIT_RAD_S,
+    POSE_TOLERANCE_RAD,
+    HostClockMap,
     LinkEvent,
     RobotState,
-    RtdeLink,
     SafeCommandFilter,
     Watchdog,
+    drift_allowance_rad,
+    resume_check,
 )
+from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 
 SERVICE = "ur-gateway"
 POLL_S = 0.0005  # the state loop's poll period (the robot's is 2 ms)
-KICK_PERIOD_S = 0.05  # kick the robot-side watchdog this often while not commanding (4 x its 5 Hz)
-ROBOT_WATCHDOG_MAX_HZ = 10.0  # setWatchdog: the robot ends its control script after 1 / f s without any input
-ROBOT_WATCHDOG_MARGIN_S = 0.1  # ... but later than the gateway's own command timeout, by this margin
+KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
+# setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
+# gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
+# robot's stop: nothing the gateway sends can cross a link that is gone.
+ROBOT_WATCHDOG_S = 0.06
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
 START_TIMEOUT_S = 60.0  # with a scenario: wait this long for the controller
 OPTIONAL_WAIT_S = 3.0  # with a scenario: then wait this long for the recorder, if there is one
-START_POSE_TOLERANCE_RAD = 0.05
+START_POSE_TOLERANCE_RAD = POSE_TOLERANCE_RAD
 STOP_TIMEOUT_S = 2.0
 HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
 LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
@@ -107,10 +113,11 @@ class GatewaySettings:
             raise ConfigError(f"duration_s {self.duration_s!r}: expected a positive time [s] or none")
 
 
-def robot_watchdog_hz(command_timeout_s: float) -> float:
-    """The robot-side watchdog's minimum input frequency: the last line of defence when this process or its network
-    dies, so it must not fire before the gateway's own command timeout has stopped the arm and started kicking."""
-    return min(ROBOT_WATCHDOG_MAX_HZ, 1.0 / (command_timeout_s + ROBOT_WATCHDOG_MARGIN_S))
+def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
+    """The robot-side watchdog's minimum input frequency: the last line of defence when this process, its link
+    process or the network dies. The gateway feeds it (speedJ, its stops, kicks every KICK_PERIOD_S otherwise)
+    whether or not commands come, so it fires only when nothing reaches the robot any more."""
+    return 1.0 / robot_watchdog_s
 
 
 def latency_stats(samples_s) -> dict | None:
@@ -126,7 +133,7 @@ def latency_stats(samples_s) -> dict | None:
 class _Gateway:
     """The gateway's state between the Zenoh callbacks (commands, liveliness) and the state loop."""
 
-    def __init__(self, node: ServiceNode, link: RtdeLink, settings: GatewaySettings) -> None:
+    def __init__(self, node: ServiceNode, link: SupervisedLink, settings: GatewaySettings) -> None:
         self.node, self.link, self.settings = node, link, settings
         self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=not settings.dry_run)
         self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s)
@@ -134,7 +141,8 @@ class _Gateway:
         self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
         self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
         self.stops: Counter[str] = Counter()  # stops by reason
-        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP)
+        # command arrival -> speedJ return: measured by the link process's acks (here, in a dry run)
+        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP) if settings.dry_run else link.latencies_s
         self.events: deque[LinkEvent] = deque()
         self.alive: set[str] = set()
         self.commanding = False  # a motion command went out since the last stop
@@ -145,9 +153,15 @@ class _Gateway:
         self.fault_text = ""
         self.state_fresh = False
         self.seq = 0
-        self.t_offset: float | None = None  # t_s = robot timestamp + t_offset
+        self.clock_map = HostClockMap()  # t_s (host clock) = robot timestamp + offset fixed per link
         self.last_ts: float | None = None
         self.last_t_s = 0.0
+        # motion after a new link: only once the robot was checked again (resume_check)
+        self.checked_epoch = 0  # the link epoch whose checks passed
+        self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
+        self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
+        self.lost_state: RobotState | None = None  # last_good when the new link came
+        self.resumes: deque[dict] = deque(maxlen=100)  # per new link: when its checks passed (robot clock)
         self.last_control = -math.inf  # monotonic time of the last control input (speedJ, stop, kick)
         self.last_status = -math.inf
         self.last_seen_ts: float | None = None
@@ -177,6 +191,8 @@ class _Gateway:
             return "robot state stale"
         if self.fault is not None:
             return f"robot not ready ({self.fault})"
+        if self.resume_reason is not None:
+            return f"new link: checking the robot ({self.resume_reason})"
         if self.controller_gone:
             return "controller gone"
         if not self.publishing:
@@ -202,6 +218,8 @@ class _Gateway:
             "stops": dict(self.stops),
             "link": {k: v for k, v in link.counters.items() if k != "dry_run_commands"},
             "command_to_speedj_ms": latency_stats(lat),
+            "link_epochs": link.epoch, "resumes": list(self.resumes),
+            "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
         }
         if elapsed_s:
             r["seconds"] = round(elapsed_s, 3)
@@ -232,6 +250,8 @@ class _Gateway:
             "runtime_state": s.runtime_state if s is not None else None,
             "controller_gone": self.controller_gone, "commanding": self.commanding,
             "command_to_speedj_ms": latency_stats(recent),
+            "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
+            "link_process_pid": self.link.child_pid,
         }
         payload.update(extra)
         self.node.publish_status(state or self.state_name(), self.last_t_s, force=True, **payload)
@@ -260,6 +280,8 @@ class _Gateway:
                 why = "controller_gone"
             elif not self.watchdog.state_fresh():
                 why = "state_stale"
+            elif self.resume_reason is not None or self.link.last_state_epoch != self.checked_epoch:
+                why = "link_recheck"
             if why is not None:
                 self.refused[why] += 1
                 return
@@ -267,13 +289,14 @@ class _Gateway:
             if qd is None:
                 return
             self.watchdog.feed_command()
-            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2)
+            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2, t_arrival)
             t_done = time.perf_counter()
             if ok:
                 self.last_control = time.monotonic()
                 self.counts["commands_sent"] += 1
                 self.commanding = not self.settings.dry_run
-                self.latencies_s.append(t_done - t_arrival)
+                if self.settings.dry_run:
+                    self.latencies_s.append(t_done - t_arrival)
             else:
                 self.refused["speed_j_failed"] += 1
 
@@ -301,16 +324,51 @@ class _Gateway:
             self.node.count_drop("non-finite robot state", f"q={s.q_rad.tolist()} qd={s.qd_rad_s.tolist()}")
             return
         ts = s.timestamp_s
-        if self.t_offset is None:
-            self.t_offset = -ts
-        elif self.last_ts is not None and ts < self.last_ts:  # the controller restarted: keep t_s increasing
-            self.t_offset = self.last_t_s + 0.002 - ts
+        if self.last_ts is not None and ts < self.last_ts:
             self.say(f"the robot's clock restarted ({self.last_ts:.3f} s -> {ts:.3f} s); t_s continues")
+        estimates = self.clock_map.estimates
+        self.last_t_s = self.clock_map.map(ts, self.link.last_host_arrival_s or time.time(), self.link.last_state_epoch)
+        if self.clock_map.estimates != estimates:
+            self.say(f"host clock = robot clock + {self.clock_map.offset_s:.6f} s (fixed for this link)")
         self.last_ts = ts
-        self.last_t_s = ts + self.t_offset
         self.seq += 1
         self.state_pub.put(JointState(self.seq, self.last_t_s, s.q_rad, s.qd_rad_s).encode())
         self.counts["states_published"] += 1
+
+    def check_resume(self, s: RobotState, fresh: bool) -> bool:
+        """On a new link: hold the arm until the robot passes every check again; True when something changed."""
+        epoch = self.link.last_state_epoch
+        if self.resume_reason is None:  # the first state of this link
+            self.lost_state = self.last_good
+            with self.lock:
+                self.resume_reason = "pending"
+                self.stop("new_link")  # the new link's first input: zero velocity
+        expected = tol = None
+        if self.lost_state is not None:
+            expected = self.lost_state.q_rad
+            tol = POSE_TOLERANCE_RAD + drift_allowance_rad(self.lost_state.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S,
+                                                           self.settings.acceleration_rad_s2)
+        verdict = resume_check(s, state_fresh=fresh, expected_q_rad=expected, tolerance_rad=tol,
+                               require_playing=not self.settings.dry_run, controller_alive=not self.controller_gone)
+        if verdict.ok:
+            with self.lock:
+                self.checked_epoch = epoch
+                self.resume_reason = None
+                self.last_good = s
+            self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
+                                 "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
+            if epoch > 1 or self.lost_state is not None:
+                self.counts["resumed"] += 1
+            self.say(f"link {epoch}: {verdict.message}: commands move the arm" + (" again" if epoch > 1 else ""))
+            return True
+        if verdict.reason != self.resume_reason:
+            with self.lock:
+                self.resume_reason = verdict.reason
+            self.refused[f"link_check_{verdict.reason}"] += 1
+            if verdict.reason not in ("no_state", "state_stale"):  # the usual first moments of a link: not news
+                self.say(f"link {epoch}: motion waits: {verdict.message}")
+            return True
+        return False
 
     def pause(self) -> None:
         """Sleep until the next poll: half a robot period after a new sample (the next one cannot be there yet),
@@ -378,15 +436,22 @@ class _Gateway:
             else:
                 self.say("robot state fresh" + (" again" if self.counts["stale"] else "") + " (the robot's clock "
                          "advances)")
+        if s is not None:
+            if link.last_state_epoch != self.checked_epoch:
+                force |= self.check_resume(s, fresh)
+            elif fresh and s.connected and self.fault is None:
+                self.last_good = s
         verdict = wd.check(now)
         with self.lock:
             if self.commanding and "command_stale" in verdict.reasons:
                 self.stop("command_stale")
                 self.say(f"{verdict.describe()}: arm stopped")
                 force = True
-            # The control script reads its input registers once a robot period and the last package wins: a kick
-            # (command register 0) right after a speedJ(0) would overwrite the stop before the robot saw it.
-            if not self.commanding and fresh and now - self.last_control >= KICK_PERIOD_S:
+            # The robot-side watchdog is fed whenever nothing else went to the robot for KICK_PERIOD_S, commanding
+            # or not, so that only a dead gateway or link trips it. The control script reads its input registers
+            # once a robot period and the last package wins: a kick (command register 0) right after a speedJ(0)
+            # would overwrite the stop before the robot saw it, hence the gap (the link process enforces it too).
+            if fresh and now - self.last_control >= KICK_PERIOD_S:
                 self.last_control = now
                 link.kick_watchdog()
         if not force and now - self.last_housekeeping < HOUSEKEEPING_S:
@@ -453,10 +518,11 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings) -> int:
         if gw_box:
             gw_box[0].on_link_event(ev)
 
-    link = RtdeLink(settings.robot_ip, frequency_hz=settings.frequency_hz, dry_run=settings.dry_run,
-                    watchdog_min_frequency_hz=robot_watchdog_hz(settings.command_timeout_s),
-                    state_timeout_s=settings.state_timeout_s,
-                    on_event=on_event)
+    # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
+    link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz, dry_run=settings.dry_run,
+                                      watchdog_min_frequency_hz=robot_watchdog_hz(),
+                                      state_timeout_s=settings.state_timeout_s),
+                          on_event=on_event)
     with ServiceNode(SERVICE, conn, keys) as node:
         gw = _Gateway(node, link, settings)
         gw_box.append(gw)
@@ -485,7 +551,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings) -> int:
                     gw.publish_status(force=True, state="failed")
                     return 1
                 node.stop.wait(0.5)
-            link.start(period_s=0.1)
+            link.start(period_s=0.01)
             deadline = time.monotonic() + 2.0
             while time.monotonic() < deadline and not node.stop.is_set():
                 gw.poll()
