@@ -31,6 +31,15 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
                               running, so the control program's own watchdog still fires
   ``drop``                    close every client connection and stop listening (connects are refused) until resume
   ``disconnect``              close every client connection once, keep listening
+  ``drop-link [DURATION_S]``  a link drop (default 0.3 s): every client connection closed and connects refused
+                              for DURATION_S, then accepted again by themselves. The control program keeps
+                              running on its last inputs (as the robot's does), so the arm keeps its motion
+                              until its own watchdog fires. Each drop is measured (``link_drops`` in the status,
+                              robot time): ``drop_to_rest_s`` from the drop to the arm's command to rest (the
+                              first speedJ(0), speedStop/stopJ, or the program's end: its watchdog, a fault);
+                              ``t_reconnect`` (first RTDE connection after), ``t_script`` (first control script
+                              after), ``t_first_motion`` (first non-zero speedJ the program executed after) and
+                              ``t_first_motion_input`` (first non-zero speedJ input package after)
   ``protective_stop``         safety mode 3 (protective stop): the arm brakes, the running program ends
   ``safety_mode N``           set safety mode N (1..11); anything but 1 (normal) and 2 (reduced) acts as above
   ``robot_mode N``            set robot mode N (7 running); anything but 7 brakes the arm and ends the program
@@ -39,7 +48,7 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
   ``speed_scaling X``         the speed slider / scaling, 0..1, applied to the arm's motion
   ``set_q q0 .. q5``          teleport the arm (stopped) to these joint angles [rad]
   ``stop_program``            stop the running program (as the dashboard's stop)
-  ``resume``                  undo freeze, drop, slow and skip
+  ``resume``                  undo freeze, drop, drop-link, slow and skip
   ``clear``                   resume, and safety mode normal, robot mode running (a program ended by a fault
                               stays ended: ur_rtde re-uploads it with reuploadScript())
   ``quit``                    shut the emulator down
@@ -400,7 +409,7 @@ class ControlProgram:
                 emu.counters["watchdog_trips"] += 1
                 emu.command_log.append({"t": emu.timestamp, "event": "watchdog: no input for "
                                         f"{emu.timestamp - self.last_watchdog_input:.3f} s, program stopped"})
-                emu.stop_program()
+                emu.stop_program("robot watchdog")
                 return
         self._motion(dt)
         if self.busy is not None:
@@ -450,7 +459,12 @@ class ControlProgram:
         self.last_cmd = cmd
         if cmd == CMD_SPEEDJ:
             self.mode = "speed"
-            arm.command_speed(self.in_q(0), self.in_double(6))
+            qd = self.in_q(0)
+            arm.command_speed(qd, self.in_double(6))
+            if any(v != 0.0 for v in qd):
+                emu.note_motion("t_first_motion")
+            else:
+                emu.note_rest("speedJ(0)")
         elif cmd == CMD_SPEEDL:
             self.mode = "speed"  # no Cartesian kinematics in the emulator: speedL is accepted but holds still
             arm.command_speed([0.0] * 6, max(self.in_double(6), 1.0))
@@ -464,6 +478,7 @@ class ControlProgram:
             self.servo_target = None
             self.move_goal = None
             arm.stop(dec if dec > 0 else 10.0)
+            emu.note_rest(COMMAND_NAMES.get(cmd, f"cmd{cmd}"))
             asynchronous = cmd in (CMD_STOPJ, CMD_STOPL) and self.in_int(1) == 1
             if not asynchronous:
                 self.busy = lambda: max(abs(v) for v in arm.qd) > 1e-6
@@ -568,13 +583,16 @@ class Emulator:
         # faults
         self.frozen = False
         self.dropped = False
+        self.drop_until: float | None = None  # drop-link: monotonic time its listeners open again
+        self.link_drops: deque = deque(maxlen=200)  # drop-link measurements, the last one open
         self.slow_divisor = 1
         self._slow_slot = -1
         self.skip_until_tick = -1
         # bookkeeping
         self.counters = {"rtde_connections": 0, "dashboard_connections": 0, "script_connections": 0,
                          "scripts_received": 0, "packages_sent": 0, "packages_skipped": 0, "inputs_received": 0,
-                         "commands": 0, "watchdog_trips": 0, "speedj_received": 0, "speedj_motion_received": 0}
+                         "commands": 0, "watchdog_trips": 0, "speedj_received": 0, "speedj_motion_received": 0,
+                         "link_drops": 0}
         self.inputs_by_recipe: dict[int, int] = {}
         self.last_input_time: float | None = None
         self.command_log: deque = deque(maxlen=200)
@@ -630,6 +648,8 @@ class Emulator:
         self.conns.append(c)
         if kind != "control":
             self.counters[f"{kind}_connections"] += 1
+            if kind == "rtde":
+                self.note_motion("t_reconnect")
         self._log(f"{kind} connection from {c.peer}")
         if kind == "dashboard":
             self._send(c, b"Connected: Universal Robots Dashboard Server\n")
@@ -777,6 +797,7 @@ class Emulator:
         self.counters["speedj_received"] += 1
         if any(float(self.inputs.get(f"input_double_register_{off_d + k}", 0.0)) != 0.0 for k in range(6)):
             self.counters["speedj_motion_received"] += 1
+            self.note_motion("t_first_motion_input")
 
     def value(self, name: str):
         a = self.arm
@@ -1000,12 +1021,15 @@ class Emulator:
         self.loaded_program = name
         if name == "rtde_control":
             self.program = ControlProgram(self, program)
+            self.note_motion("t_script")
         else:
             self.program = None
             self.other_program_until = time.monotonic() + OTHER_PROGRAM_RUN_S
         self.runtime_state = RUNTIME_PLAYING
 
-    def stop_program(self) -> None:
+    def stop_program(self, why: str = "program stopped") -> None:
+        if self.program is not None or self.runtime_state == RUNTIME_PLAYING:
+            self.note_rest(why)
         self.program = None
         self.other_program_until = None
         self.runtime_state = RUNTIME_STOPPED
@@ -1036,6 +1060,11 @@ class Emulator:
                 self.close_listeners()
             elif op == "disconnect":
                 self.close_clients()
+            elif op == "drop-link":
+                duration_s = float(args[0]) if args else 0.3
+                if not (math.isfinite(duration_s) and 0 <= duration_s <= 60):
+                    raise ValueError("expected a duration in [0, 60] s")
+                self.drop_link(duration_s)
             elif op == "protective_stop":
                 self.set_safety_mode(SAFETY_MODE_PROTECTIVE_STOP)
             elif op == "safety_mode":
@@ -1076,7 +1105,46 @@ class Emulator:
             return f"error {cmd!r}: {e}"
         return f"ok {op}"
 
+    # ------------------------------------------------------------------------------------- link drops
+    def drop_link(self, duration_s: float) -> None:
+        """Close every client connection, refuse connects for `duration_s`, and measure what follows."""
+        moving = any(v != 0.0 for v in self.arm.qd) or any(v != 0.0 for v in self.arm.qd_target)
+        self.counters["link_drops"] += 1
+        self.link_drops.append({"n": self.counters["link_drops"], "t_drop": self.timestamp, "duration_s": duration_s,
+                                "moving": moving, "program": self.program is not None, "t_rest": None,
+                                "rest_by": None, "drop_to_rest_s": None, "t_back": None, "t_reconnect": None,
+                                "t_script": None, "t_first_motion": None, "t_first_motion_input": None})
+        if not moving:
+            self.note_rest("at rest")
+        self.dropped = True
+        self.close_clients()
+        self.close_listeners()
+        self.drop_until = time.monotonic() + duration_s
+
+    def note_rest(self, by: str) -> None:
+        """The arm was commanded to rest: the first time after the last drop is its measurement."""
+        d = self.link_drops[-1] if self.link_drops else None
+        if d is not None and d["t_rest"] is None:
+            d["t_rest"], d["rest_by"] = self.timestamp, by
+            d["drop_to_rest_s"] = round(self.timestamp - d["t_drop"], 6)
+
+    def note_motion(self, what: str) -> None:
+        """The first reconnection, script, motion (executed or received) after the last drop, once it is over."""
+        d = self.link_drops[-1] if self.link_drops else None
+        if d is not None and d["t_back"] is not None and d[what] is None:
+            d[what] = self.timestamp
+
+    def _end_drop(self) -> None:
+        if self.drop_until is not None and time.monotonic() >= self.drop_until:
+            self.drop_until = None
+            if self.link_drops and self.link_drops[-1]["t_back"] is None:
+                self.link_drops[-1]["t_back"] = self.timestamp
+            self.resume()
+
     def resume(self) -> None:
+        self.drop_until = None
+        if self.link_drops and self.link_drops[-1]["t_back"] is None:
+            self.link_drops[-1]["t_back"] = self.timestamp
         self.frozen = False
         self.slow_divisor = 1
         self.skip_until_tick = -1
@@ -1101,6 +1169,7 @@ class Emulator:
             "runtime_state": self.runtime_state, "program": self.loaded_program if self.program else None,
             "program_state": self.program.describe() if self.program else None,
             "frozen": self.frozen, "dropped": self.dropped, "slow_divisor": self.slow_divisor,
+            "link_drops": list(self.link_drops),
             "skip_remaining": max(0, self.skip_until_tick - self.tick),
             "clients": [{"kind": c.kind, "peer": c.peer, "started": c.started} for c in self.conns],
             "counters": dict(self.counters), "inputs_by_recipe": dict(self.inputs_by_recipe),
@@ -1121,6 +1190,7 @@ class Emulator:
         may_move = (self.robot_mode == ROBOT_MODE_RUNNING and self.safety_mode in (1, 2)
                     and self.runtime_state == RUNTIME_PLAYING)
         self.arm.step(self.dt, may_move)
+        self._end_drop()
 
     def publish(self) -> None:
         if self.frozen:

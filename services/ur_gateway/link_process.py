@@ -90,6 +90,13 @@ def child_main(sock: socket.socket, options: LinkOptions) -> None:
     from fasm.ur_gateway.gateway import RtdeLink
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop (it sends "close")
+    core = logging.getLogger("fasm.ur_gateway")  # the parent reports the link's events; errors only, on stderr
+    if not core.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter(f"fasm ur-gateway (link process {os.getpid()}): %(message)s"))
+        core.addHandler(handler)
+    core.setLevel(logging.ERROR)
+    core.propagate = False
     sock.setblocking(True)
     lock = threading.Lock()
 
@@ -254,6 +261,7 @@ class SupervisedLink:
         self._seq = 0
         self._lost_at: float | None = None
         self._failures = 0
+        self._last_failure: tuple[str, str] | None = None
         self._next_start_at = -math.inf
         self._supervisor: threading.Thread | None = None
         self._stop = threading.Event()
@@ -350,6 +358,7 @@ class SupervisedLink:
                 ch.up = True
                 self.epoch += 1
             self._failures = 0
+            self._last_failure = None
             if self._lost_at is not None:
                 self._own["reconnected"] += 1
                 self._event("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
@@ -431,7 +440,9 @@ class SupervisedLink:
         else:
             self._own[kind if kind in ("connect_failed", "connect_timeout", "child_crashed") else "connect_failed"] += 1
             self._failures += 1
-            self._event(kind, message)
+            if (kind, message) != self._last_failure:  # no event storm while the robot stays away
+                self._event(kind, message)
+            self._last_failure = (kind, message)
         delay = min(self.max_backoff_s, self.backoff_s * 2 ** max(0, self._failures - 1)) if not was_up else 0.0
         self._next_start_at = self.clock() + delay
 

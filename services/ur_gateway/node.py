@@ -165,6 +165,7 @@ class _Gateway:
         self.last_control = -math.inf  # monotonic time of the last control input (speedJ, stop, kick)
         self.last_status = -math.inf
         self.last_seen_ts: float | None = None
+        self.seen_epoch = 0
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
         self.new_sample = False
         self.last_poll: float | None = None
@@ -395,6 +396,9 @@ class _Gateway:
             s = link.read_state()
             self.last_full_read = now
             if s is not None:
+                if link.last_state_epoch != self.seen_epoch:  # a new link: its first sample follows no other
+                    self.seen_epoch = link.last_state_epoch
+                    self.last_seen_ts = None
                 if self.last_seen_ts is not None and s.timestamp_s > self.last_seen_ts:
                     delta = s.timestamp_s - self.last_seen_ts
                     self.period_s = delta if self.period_s is None else min(self.period_s, delta)
