@@ -1,8 +1,10 @@
-"""The UR gateway's pure parts: command filter, watchdog, RtdeLink over fake ur_rtde objects, base frames."""
+"""The UR gateway's core: command filter, watchdog, resume checks, the host clock, RtdeLink over fake ur_rtde objects,
+the supervised link process over a fake child, base frames."""
 
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
@@ -13,16 +15,21 @@ import pytest
 from fasm.errors import ConfigError
 from fasm.ur_gateway.gateway import (
     HARD_SPEED_LIMIT_RAD_S,
+    HostClockMap,
     RobotState,
     RtdeLink,
     SafeCommandFilter,
     T_base_link_base,
     Watchdog,
     base_link_from_ur_base,
+    drift_allowance_rad,
+    resume_check,
     rotation_matrix_from_rotvec,
     rotvec_from_rotation_matrix,
     ur_base_from_base_link,
 )
+from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
+from link_fakes import fake_child
 
 
 @pytest.fixture(autouse=True)
@@ -499,3 +506,171 @@ def test_rotvec_conversions_are_stable_at_zero_and_pi(rotvec):
 def test_frame_conversion_rejects_bad_input(p, r):
     with pytest.raises(ValueError):
         base_link_from_ur_base(p, r)
+
+
+# ----------------------------------------------------------------------------------------------- resuming
+
+
+def test_drift_allowance_is_coasting_until_the_watchdog_then_braking():
+    a = drift_allowance_rad([0.6, -0.3, 0.0, 0, 0, 0], 0.06, 1.5)
+    assert a == pytest.approx([0.6 * 0.06 + 0.36 / 3.0, 0.3 * 0.06 + 0.09 / 3.0, 0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("kw, fresh, reason", [
+    (dict(connected=False), True, "disconnected"),
+    ({}, False, "state_stale"),
+    (dict(safety_mode=3), True, "safety_mode"),
+    (dict(robot_mode=5), True, "robot_mode"),
+    (dict(runtime_state=1), True, "runtime_state"),
+    (dict(q_rad=np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])), True, "pose_moved"),
+])
+def test_resume_check_refuses_until_every_condition_holds(kw, fresh, reason):
+    v = resume_check(state(**kw), state_fresh=fresh, expected_q_rad=np.zeros(6), tolerance_rad=0.1)
+    assert not v.ok and v.reason == reason and v.message
+
+
+def test_resume_check_passes_and_names_what_it_checked():
+    v = resume_check(state(q_rad=np.full(6, 0.09)), state_fresh=True, expected_q_rad=np.zeros(6), tolerance_rad=0.1)
+    assert v.ok and "program running" in v.message and "pose as expected" in v.message
+    assert resume_check(None, state_fresh=True, expected_q_rad=None, tolerance_rad=0.1).reason == "no_state"
+    # without a pose to compare (the first link without a start pose) only the robot's own checks apply
+    assert resume_check(state(q_rad=np.full(6, 3.0)), state_fresh=True, expected_q_rad=None, tolerance_rad=None).ok
+
+
+def test_resume_check_pose_tolerance_is_per_joint_and_the_message_names_the_joint():
+    tol = np.array([0.05, 0.05, 0.05, 0.05, 0.05, 0.3])
+    assert resume_check(state(q_rad=np.array([0, 0, 0, 0, 0, 0.25])), state_fresh=True, expected_q_rad=np.zeros(6),
+                        tolerance_rad=tol).ok
+    v = resume_check(state(q_rad=np.array([0, 0, 0, 0.06, 0, 0.25])), state_fresh=True, expected_q_rad=np.zeros(6),
+                     tolerance_rad=tol)
+    assert v.reason == "pose_moved" and "joint 3 differs by 0.060 rad > 0.050 rad" in v.message
+    nan = resume_check(state(q_rad=np.array([np.nan, 0, 0, 0, 0, 0])), state_fresh=True,
+                       expected_q_rad=np.zeros(6), tolerance_rad=0.05)
+    assert nan.reason == "pose_moved"  # a pose that cannot be compared is not "within tolerance"
+
+
+def test_resume_check_dry_run_needs_no_program_and_the_controller_must_be_alive():
+    s = state(runtime_state=1)
+    assert resume_check(s, state_fresh=True, expected_q_rad=None, tolerance_rad=None, require_playing=False).ok
+    v = resume_check(state(), state_fresh=True, expected_q_rad=None, tolerance_rad=None, controller_alive=False)
+    assert v.reason == "controller_gone"
+
+
+# ----------------------------------------------------------------------------------------------- the clock
+def test_host_clock_map_fixes_the_offset_at_the_first_sample_of_a_link():
+    m = HostClockMap()
+    host0 = 1.7e9
+    assert m.map(554.0, host0, link_epoch=1) == host0
+    # later samples follow the robot's clock exactly, whatever their (jittery) arrival times
+    assert m.map(554.002, host0 + 0.009, 1) == pytest.approx(host0 + 0.002, abs=1e-6)
+    assert m.map(554.004, host0 + 0.0031, 1) == pytest.approx(host0 + 0.004, abs=1e-6)
+    assert m.offset_s == host0 - 554.0 and m.estimates == 1
+
+
+def test_host_clock_map_reestimates_on_a_new_link_and_never_goes_back():
+    m = HostClockMap()
+    m.map(100.0, 2000.0, 1)
+    t1 = m.map(100.5, 2000.6, 1)
+    assert t1 == pytest.approx(2000.5)
+    # the link drops for 2 s; the new link's first sample arrives 0.004 s after the robot took it
+    t2 = m.map(102.5, 2002.504, 2)
+    assert m.estimates == 2 and t2 == pytest.approx(2002.504) and m.offset_s == pytest.approx(1900.004)
+    # a new link whose estimate would put a sample before the last one published: just after it instead
+    t3 = m.map(102.6, 2002.0, 3)
+    assert t3 > t2 and t3 == pytest.approx(t2 + HostClockMap.MIN_STEP_S) and m.estimates == 3
+    # a restarted controller (its clock goes back) on the same link: re-estimated too, still increasing
+    t4 = m.map(0.5, 2003.7, 3)
+    assert m.estimates == 4 and t4 == pytest.approx(2003.7) and t4 > t3
+
+
+# ----------------------------------------------------------------------------------------------- the link process
+
+
+def _wait(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+
+@pytest.mark.parametrize("mode, kind, words", [
+    ("crash", "child_crashed", "signal 11 (SIGSEGV)"),
+    ("hang", "child_hung", "sent nothing for"),
+    ("lost", "lost", "fake link lost"),
+])
+def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, kind, words):
+    link = SupervisedLink(LinkOptions(mode), heartbeat_timeout_s=0.3, child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        first = link.child_pid
+        assert link.epoch == 1 and link.event_kinds() == ["connected"]
+        link.start(period_s=0.01)
+        _wait(lambda: link.epoch >= 3, 8.0, "two replacements")
+        c = link.counters
+        assert c["lost"] >= 2 and c["reconnected"] >= 2 and c["children_started"] >= 3
+        if kind != "lost":
+            assert c[kind] >= 2
+        lost = [e.message for e in link.events if e.kind == "lost"]
+        assert words in lost[0] and "a new link process follows" in lost[0]
+        assert not _pid_alive(first)  # the hung one too: killed by its pid, and reaped
+        _wait(lambda: link.read_state() is not None and link.is_connected(), 2.0, "state from the new child")
+        assert link.last_state_epoch == link.epoch and link.read_state().q_rad == pytest.approx([0.1] * 6)
+    finally:
+        link.close(1.0)
+    assert link.child_pid is None
+
+
+def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported_once():
+    link = SupervisedLink(LinkOptions("fail"), backoff_s=0.1, max_backoff_s=0.4, child_target=fake_child)
+    try:
+        assert not link.connect(timeout_s=8.0)
+        assert link.event_kinds() == ["connect_failed"] and "fake" in link.events[0].message
+        link.start(period_s=0.01)
+        t0 = time.monotonic()
+        _wait(lambda: link.counters["children_started"] >= 5, 8.0, "four retries")
+        # backoff 0.1, 0.2, 0.4, 0.4 s: the fifth child no sooner than 1.1 s after the first failure
+        assert time.monotonic() - t0 >= 1.0
+        assert link.event_kinds() == ["connect_failed"]  # the same failure is not repeated
+        assert not link.speed_j([0.1] * 6, 1.0) and link.counters["speed_j_no_link"] == 1
+        assert not link.is_connected() and link.read_state() is None
+    finally:
+        link.close(1.0)
+
+
+def test_the_link_process_acks_speedj_with_its_latency_and_refuses_bad_commands():
+    link = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        for _ in range(20):
+            assert link.speed_j([0.1, 0, 0, 0, 0, 0], 1.4, t_arrival=time.perf_counter())
+            time.sleep(0.002)
+        _wait(lambda: len(link.latencies_s) == 20, 2.0, "20 acks")
+        assert all(0 < x < 1.0 for x in link.latencies_s)
+        assert not link.speed_j([math.nan] * 6, 1.4) and not link.speed_j([4.0] * 6, 1.4)
+        assert not link.speed_j([0.1] * 5, 1.4) and link.counters["speed_j_refused"] == 3
+        assert link.speed_stop(1.0)
+    finally:
+        link.close(1.0)
+    assert "closed" in link.event_kinds() and link.counters["fake_closed"] == 1
+
+
+def test_a_dry_run_link_sends_nothing_to_its_process():
+    link = SupervisedLink(LinkOptions("ok", dry_run=True), child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        assert link.speed_j([0.1] * 6, 1.4) and link.stop() and link.kick_watchdog()
+        assert link.counters["dry_run_commands"] == 1 and len(link.dry_run_log) == 2 and link.control is None
+        assert not link.latencies_s
+    finally:
+        link.close(1.0)
