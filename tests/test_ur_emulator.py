@@ -406,3 +406,23 @@ def test_slow_and_skip_faults(emu):
     gaps = [b - a for a, b in zip(out["skipped"], out["skipped"][1:])]
     assert 0.199 < max(gaps) < 0.25  # (more when the emulator, starved of CPU, skips to the latest package)
     assert min(gaps) == pytest.approx(0.002, abs=1e-6)
+
+
+def test_drop_link_closes_refuses_then_accepts_and_measures_the_drop(emu):
+    with socket.create_connection((emu.ip, 30004), timeout=2.0) as s:
+        assert _rtde(s, "V", struct.pack(">H", 2)) == (ord("V"), b"\x01")
+        assert emu.control("drop-link 0.4") == "ok drop-link"
+        s.settimeout(1.0)
+        assert s.recv(100) == b""  # closed by the robot
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection((emu.ip, 30004), timeout=1.0).close()
+    time.sleep(0.6)
+    with socket.create_connection((emu.ip, 30004), timeout=2.0) as s:  # accepted again, by itself
+        assert _rtde(s, "V", struct.pack(">H", 2)) == (ord("V"), b"\x01")
+    st = emu.status()
+    d = st["link_drops"][-1]
+    assert st["counters"]["link_drops"] == 1 and not st["dropped"]
+    assert d["n"] == 1 and not d["moving"] and d["rest_by"] == "at rest" and d["drop_to_rest_s"] == 0.0
+    assert d["t_back"] - d["t_drop"] == pytest.approx(0.4, abs=0.05)  # robot time
+    assert d["t_reconnect"] >= d["t_back"] and d["t_script"] is None and d["t_first_motion"] is None
+    assert emu.control("drop-link -1").startswith("error") and emu.control("drop-link x").startswith("error")

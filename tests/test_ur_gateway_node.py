@@ -381,8 +381,11 @@ def test_dry_run_streams_state_and_never_commands_the_robot(endpoint, emu, liste
         _, status = wait_status(listener, lambda s, p: p["dry_run_commands"] > 200, 5.0, "commands logged")
         commander.velocity = None
         st = emu.status()
-        assert st["counters"]["scripts_received"] == 0 and st["program"] is None  # no control script at all
-        assert st["counters"]["speedj_received"] == 0 and st["q"] == q_before and st["qd"] == [0.0] * 6
+        c = st["counters"]
+        assert c["scripts_received"] == 0 and c["script_connections"] == 0 and st["program"] is None  # no script
+        assert c["speedj_received"] == 0 and st["q"] == q_before and st["qd"] == [0.0] * 6
+        assert c["input_recipes"] == 0 and c["inputs_received"] == 0  # not one RTDE input: no kick, no stop either
+        assert c["rtde_connections"] >= 1 and c["packages_sent"] > 200  # while the state streamed
         assert listener.last_state().q_rad == pytest.approx(q_before)
     rep = report_of(log)
     assert rep["dry_run"] and rep["dry_run_commands"] > 200 and rep["commands_sent"] == rep["dry_run_commands"]
@@ -449,7 +452,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     thread.start()
     try:
         assert emu.status()["q"] == pytest.approx(q0.tolist())
-        t0 = time.monotonic()
+        t0, wall_start = time.monotonic(), time.time()
         metrics = up(UpSettings(str(toml), plant="ur", lockstep=True, out=tmp_path / "up", robot_ip=emu.ip,
                                 port=port, timeout_s=75.0))
         wall = time.monotonic() - t0
@@ -476,7 +479,9 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     t = np.array([m.t_s for m in states])
     q = np.array([m.q_rad for m in states])
     qd = np.array([m.qd_rad_s for m in states])
-    assert t[0] == 0.0 and q[0] == pytest.approx(q0, abs=1e-9)  # the first sample, at the start pose
+    assert wall_start <= t[0] <= wall_start + wall  # the host clock (Unix time), not the robot's uptime
+    t = t - t[0]
+    assert q[0] == pytest.approx(q0, abs=1e-9)  # the first sample, at the start pose
     moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
     t_start = t[moving[0]] - 0.002  # the first period with a velocity: the first speedJ arrived just before
     # The controller answered the first states at once, not after a wait (the kernels' compile alone takes

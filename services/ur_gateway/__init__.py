@@ -1,8 +1,11 @@
 """The UR gateway: the sim's Zenoh keys bridged to a real UR5 over RTDE (ur_rtde).
 
-- `fasm.ur_gateway.gateway`: the pure core (no Zenoh): `SafeCommandFilter`, `Watchdog`, `RtdeLink` (builds and
-  rebuilds the ur_rtde interfaces off the real-time path, `speedJ` / `speedStop` / robot-side watchdog, dry run) and
-  the `base` <-> `base_link` frame conversion.
+- `fasm.ur_gateway.gateway`: the pure core (no Zenoh): `SafeCommandFilter`, `Watchdog`, `resume_check` (may motion
+  resume on a new link?), `HostClockMap` (the robot's clock on the host's), `RtdeLink` (builds the ur_rtde
+  interfaces off the real-time path, `speedJ` / `speedStop` / robot-side watchdog, dry run) and the `base` <->
+  `base_link` frame conversion.
+- `fasm.ur_gateway.link_process`: `RtdeLink` in a supervised child process (`SupervisedLink`), replaced when it
+  crashes, hangs or loses its link.
 - `fasm.ur_gateway.node`: `fasm ur-gateway`, the Zenoh shell (joint state out at the robot's rate, commands in
   through the filter to speedJ, stops on stale commands or state, faults, a vanished controller and shutdown,
   status with counters and the command-to-speedJ latency); `fasm.ur_gateway.bench.bench_gateway` measures that

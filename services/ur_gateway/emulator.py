@@ -25,7 +25,10 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
   ``status``                  one line of JSON: q, qd, timestamp, modes, faults, counters, command history
                               (``counters.commands`` counts command cycles of the control program, a held
                               speedJ every period; ``speedj_received`` / ``speedj_motion_received`` count the
-                              speedJ input packages that arrived, all of them / those with a non-zero velocity)
+                              speedJ input packages that arrived, all of them / those with a non-zero velocity;
+                              ``scripts_received`` the programs received on 30003, ``script_connections`` the
+                              connections to it; ``input_recipes`` / ``inputs_received`` the RTDE input recipes
+                              set up and the input packages received: all zero for a client that only reads)
   ``freeze``                  stop sending and stop reading on every client socket (sockets stay open; new TCP
                               connections complete in the kernel backlog but get no answer); the arm model keeps
                               running, so the control program's own watchdog still fires
@@ -590,7 +593,7 @@ class Emulator:
         self.skip_until_tick = -1
         # bookkeeping
         self.counters = {"rtde_connections": 0, "dashboard_connections": 0, "script_connections": 0,
-                         "scripts_received": 0, "packages_sent": 0, "packages_skipped": 0, "inputs_received": 0,
+                         "scripts_received": 0, "input_recipes": 0, "packages_sent": 0, "packages_skipped": 0, "inputs_received": 0,
                          "commands": 0, "watchdog_trips": 0, "speedj_received": 0, "speedj_motion_received": 0,
                          "link_drops": 0}
         self.inputs_by_recipe: dict[int, int] = {}
@@ -750,6 +753,7 @@ class Emulator:
             if valid:
                 c.next_input_id += 1
                 c.inputs[rid] = Recipe(rid, names, types, _recipe_struct(types))
+                self.counters["input_recipes"] += 1
             self._log(f"rtde setup inputs: {names} -> id {rid}")
             if self.dump_dir:
                 with open(self.dump_dir / "rtde_setup.txt", "a") as f:

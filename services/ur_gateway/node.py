@@ -3,10 +3,11 @@
 A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
 
 - **state out**: the robot's joint angles and velocities (RTDEReceive) as ``JointState`` on ``keys.joint_state`` at
-  the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is the robot's own clock (``getTimestamp()``) relative to
-  the first sample published, ``seq`` counts up. A sample is published only when the robot's timestamp advanced:
-  the state of a frozen robot or a dead link (ur_rtde keeps returning its cached values) is never re-published as
-  fresh.
+  the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is in the host clock (Unix time, the stack clock of a real
+  cell): the robot's own clock (``getTimestamp()``, its controller's uptime) plus an offset fixed at the first
+  sample of every link (:class:`HostClockMap`), so it advances exactly as the robot's; ``seq`` counts up. A sample
+  is published only when the robot's timestamp advanced: the state of a frozen robot or a dead link (ur_rtde keeps
+  returning its cached values) is never re-published as fresh.
 - **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), checked
   (:class:`SafeCommandFilter`: shape, finiteness, safety mode normal, robot mode running, program running; fast
   commands scaled down to ``max_speed_rad_s``), then ``speedJ(qd, acceleration_rad_s2)``. Refused as well: commands
@@ -16,11 +17,16 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
   stop for ``command_timeout_s`` (:class:`Watchdog`), when the robot's clock stops advancing for ``state_timeout_s``,
   when the robot leaves normal / running / playing (a fault), when the controller's liveliness token disappears
   (seen within milliseconds of a killed controller), on SIGINT / SIGTERM and after ``duration_s``. The robot-side
-  watchdog (``setWatchdog``: 5 Hz for the default 0.1 s command timeout, kicked while idle) stops the arm if this
-  process or the network dies.
-- **link**: :class:`RtdeLink` connects off the real-time path under timeouts and its supervisor thread reconnects a
-  dropped link, re-uploads the control script after the robot ended it, and says so: one line on stdout per event,
-  a forced status, counters.
+  watchdog (``setWatchdog``, ``ROBOT_WATCHDOG_S``; fed by every input and by a kick after ``KICK_PERIOD_S`` without
+  one) stops the arm when this process, its link process or the network dies: across a dropped link nothing the
+  gateway sends arrives, so that watchdog is the command to rest (60 ms after the last input).
+- **link**: ur_rtde runs in a supervised child process (:class:`~fasm.ur_gateway.link_process.SupervisedLink`), so
+  that its crashes and hangs never take Zenoh or the stop path with them. A child that crashes, hangs or loses its
+  link is replaced with backoff (counted, one line on stdout per event, a forced status); every new link starts
+  with speedJ(0) and commands are refused (``link_recheck``) until :func:`resume_check` passes on it: the robot's
+  clock advancing, safety mode normal, robot mode running, program playing, the arm where the link left it (within
+  ``POSE_TOLERANCE_RAD`` plus the drift the robot-side watchdog allows) and the controller alive. The status lists,
+  per link, the robot time at which its checks passed (``resumes``).
 - **status**: ``ServiceStatus`` (``node.publish_status``) twice a second and on every change, with the counters;
   after ``duration_s`` the arm is stopped and the state is ``"done"`` (the recorder ends its recording on it). The
   last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency from a command's arrival in
@@ -28,7 +34,7 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
 
 With a scenario (``fasm up --plant ur``) the gateway checks that the arm stands at the scenario's start pose (it
 never moves the arm there itself), waits for the controller (and the observer when the scenario has obstacles, and
-up to 3 s for a recorder) before it publishes the first state, so that they all share its ``t_s = 0``, and runs for
+up to 3 s for a recorder) before it publishes the first state, so that they all share its first ``t_s``, and runs for
 the scenario's task duration unless ``duration_s`` is given. Commands before that are refused (``not_started``).
 
 Joint angles are frame-free; nothing Cartesian is published (UR's ``base`` frame would need
