@@ -1,4 +1,10 @@
-"""The distributed run judged like `fasm experiment`: a Trace and the same metrics from the recorded messages."""
+"""The distributed run judged like `fasm experiment`: a Trace and the same metrics from the recorded messages.
+
+Every time of the judgement is the run's own: seconds since its first joint state. The stack clock the messages
+carry starts at 0 with the simulator but is Unix time with a real arm (about 1.7e9 s), so the task's reference, the
+scenario's obstacles, the trace and the duration are all taken relative to the first state (`t_start_s` in the
+metrics says where that was on the stack clock).
+"""
 
 from __future__ import annotations
 
@@ -23,7 +29,10 @@ class StreamLog:
 
 
 def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunResult:
-    """One Trace row per controller step (the state it answered); h and the joint box on every state sample."""
+    """One Trace row per controller step (the state it answered); h and the joint box on every state sample.
+
+    Times are relative to the first state: the scenario's obstacles and task are evaluated at ``t_s - t0``.
+    """
     c = scenario.controller
     states = sorted(log.states.values(), key=lambda s: s.seq)
     diags = sorted((d for d in log.diagnostics if d.state_seq in log.states), key=lambda d: d.seq)
@@ -41,7 +50,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     for s in states:
         box |= bool(np.any(s.q_rad < lo - JOINT_BOX_TOL_RAD) or np.any(s.q_rad > hi + JOINT_BOX_TOL_RAD))
         if M:
-            h = np.linalg.norm(robot.point_positions(s.q_rad)[None] - centres(s.t_s)[:, None], axis=-1) - radii[:, None] - c.d_min_m
+            h = np.linalg.norm(robot.point_positions(s.q_rad)[None] - centres(s.t_s - t0)[:, None], axis=-1) - radii[:, None] - c.d_min_m
             min_h = min(min_h, float(h.min()))
             collided |= bool(np.any(h + c.d_min_m < 0))
     geometry = [float(t.min_distance_m.min()) for t in log.truths if t.min_distance_m.size]
@@ -67,7 +76,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             if e.obstacle_id < M:
                 D = e.D.reshape(-1, 3)
                 est[e.obstacle_id], vel[e.obstacle_id] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
-        o = centres(s.t_s)
+        o = centres(s.t_s - t0)
         h = np.linalg.norm(kin.points_W[None] - o[:, None], axis=-1) - radii[:, None] - c.d_min_m if M else np.zeros((0, P))
         for key, value in (("t", s.t_s - t0), ("q", s.q_rad), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
                            ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", h), ("gamma", gamma), ("obs", o),
@@ -85,6 +94,11 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box,
     )
     metrics = compute_metrics(scenario, trace, None)
+    # The run lasted from its first state to its last controller step, plus that step: with a simulator (a step
+    # every ts_s from the first state) the same number as steps x ts_s, which a wall-clock run need not match
+    # (a controller that stalled, or stepped on more states than one per ts_s).
+    metrics["duration_s"] = float(trace.t_s[-1] + c.ts_s)
+    metrics["t_start_s"] = float(t0)
     metrics["min_geometry_distance_m"] = min(geometry) if geometry else None
     latencies = np.array([d.latency_ms for d in diags])
     metrics["state_to_command_latency_ms"] = {"median": float(np.median(latencies)), "p99": float(np.percentile(latencies, 99)), "max": float(latencies.max())}
