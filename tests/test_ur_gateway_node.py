@@ -219,7 +219,8 @@ def test_state_flows_at_the_robot_rate_with_the_robots_q(endpoint, emu, listener
         ts = np.array([m.t_s for m in window])
         assert all(b > a for a, b in zip(seqs, seqs[1:]))
         steps = np.diff(ts)
-        assert np.all(steps > 0) and np.median(steps) == pytest.approx(0.002, abs=1e-6)  # the robot's clock
+        assert np.all(steps > 0) and np.median(steps) == pytest.approx(0.002, abs=1e-6)  # the robot's clock ...
+        assert abs(ts[-1] - time.time()) < 0.5 and ts[0] > 1.5e9  # ... mapped onto the host's (Unix time)
         st = emu.status()
         last = listener.last_state()
         assert np.array_equal(last.q_rad, st["q"]) and last.q_rad == pytest.approx(q_set)
@@ -293,9 +294,8 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
         emu.control("resume")
         wait_until(lambda: listener.n_states() > n_frozen + 100, 5.0, "state flowing again after resume")
         wait_emulator_qd(emu, QD, 10.0, "commands moving the arm again (the control script re-armed)")
-        # drop: every connection closed, connects refused. Not while commanding at 500 Hz: a speedJ that meets the
-        # broken socket makes ur_rtde 1.6.5 reconnect inside the call, racing its own receive thread, and that
-        # crashes the process now and then (SIGSEGV; the robot-side watchdog stops the arm) -- a known limitation
+        # drop: every connection closed, connects refused (here with the arm at rest; drops while commanding, which
+        # crash ur_rtde's process now and then, are tests/test_ur_gateway_link.py's)
         commander.velocity = None
         wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped before the drop")
         emu.control("drop")
@@ -313,10 +313,13 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
         seqs = [m.seq for m in listener.states_since(0.0)]
         ts = [m.t_s for m in listener.states_since(0.0)]
         assert all(b > a for a, b in zip(seqs, seqs[1:])) and all(b > a for a, b in zip(ts, ts[1:]))
+        # t_s is the host clock on the new link too: its offset was estimated again when it came
+        assert abs(listener.last_state().t_s - time.time()) < 0.5
     text = log.read_text()
     assert "robot state stale" in text and "RTDE link lost" in text and "RTDE link reconnected" in text
     rep = report_of(log)
     assert rep["link"]["lost"] >= 1 and rep["link"]["reconnected"] >= 1
+    assert rep["clock_estimates"] >= 2 and rep["link_epochs"] >= 2 and len(rep["resumes"]) >= 2
 
 
 # ----------------------------------------------------------------------------------------------- d
