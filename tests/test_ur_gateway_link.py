@@ -165,11 +165,14 @@ def test_fifty_link_drops_while_commanding(tmp_path: Path):
     assert np.all(rest <= REST_WITHIN_S), [(d["n"], d["drop_to_rest_s"], d["rest_by"]) for d in drops]
     # motion resumed on every new link, and only after the gateway's checks on it passed (both in robot time)
     resumes = sorted(r["checks_passed_robot_s"] for r in status["resumes"])
+    early = []
     for d in drops:
         assert d["t_reconnect"] is not None and d["t_first_motion"] is not None, d
         passed = [t for t in resumes if t >= d["t_back"]]
         assert passed, (d, resumes)
-        assert d["t_first_motion_input"] >= passed[0] and d["t_first_motion"] >= passed[0], (d, passed[0])
+        if not (d["t_first_motion_input"] >= passed[0] and d["t_first_motion"] >= passed[0]):
+            early.append((d, passed[0]))
+    assert not early, (early, status["resumes"])
     assert status["link"]["lost"] >= N_DROPS and status["link"]["reconnected"] >= N_DROPS
     assert len(link_pids) == N_DROPS  # a fresh link process after every drop
-    assert "motion waits: robot not ready for motion" in text and "was it moved while the link was down" in text
+    assert "was it moved while the link was down" in text

@@ -247,6 +247,7 @@ class SupervisedLink:
         self.epoch = 0  # children that came up
         self._lock = threading.Lock()
         self._proc_lock = threading.Lock()
+        self._new_state = threading.Event()
         self._state: RobotState | None = None
         self._state_epoch = 0
         self.host_arrival_s: float | None = None  # host clock (time.time()) at the child's read of the last sample
@@ -346,6 +347,7 @@ class SupervisedLink:
                                int(runtime), float(scaling), bool(connected), self.clock())
             with self._lock:
                 self._state, self.host_arrival_s, self._state_epoch = state, float(host_s), self.epoch
+            self._new_state.set()
         elif op == "ack":
             _, seq, ok, t_done = msg
             t_arrival = self._arrivals.pop(seq, None)
@@ -519,6 +521,12 @@ class SupervisedLink:
 
     def state_fresh(self) -> bool:
         return self._freshness.state_fresh()
+
+    def wait_state(self, timeout_s: float) -> bool:
+        """Block until a sample arrived since the last call (True) or `timeout_s` passed (False)."""
+        got = self._new_state.wait(timeout_s)
+        self._new_state.clear()
+        return got
 
     def _post(self, msg: tuple, what: str) -> bool:
         ch = self._child

@@ -19,7 +19,7 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
   (seen within milliseconds of a killed controller), on SIGINT / SIGTERM and after ``duration_s``. The robot-side
   watchdog (``setWatchdog``, ``ROBOT_WATCHDOG_S``; fed by every input and by a kick after ``KICK_PERIOD_S`` without
   one) stops the arm when this process, its link process or the network dies: across a dropped link nothing the
-  gateway sends arrives, so that watchdog is the command to rest (60 ms after the last input).
+  gateway sends arrives, so that watchdog is the command to rest (80 ms after the last input).
 - **link**: ur_rtde runs in a supervised child process (:class:`~fasm.ur_gateway.link_process.SupervisedLink`), so
   that its crashes and hangs never take Zenoh or the stop path with them. A child that crashes, hangs or loses its
   link is replaced with backoff (counted, one line on stdout per event, a forced status); every new link starts
@@ -74,12 +74,13 @@ from fasm.ur_gateway.gateway import (
 from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 
 SERVICE = "ur-gateway"
-POLL_S = 0.0005  # the state loop's poll period (the robot's is 2 ms)
+POLL_S = 0.0005  # the start sequence's poll period (the robot's is 2 ms)
+PAUSE_MAX_S = 0.002  # the state loop runs at least this often (it wakes on every sample from the link process)
 KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
 # setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
 # gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
 # robot's stop: nothing the gateway sends can cross a link that is gone.
-ROBOT_WATCHDOG_S = 0.06
+ROBOT_WATCHDOG_S = 0.08
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
 START_TIMEOUT_S = 60.0  # with a scenario: wait this long for the controller
 OPTIONAL_WAIT_S = 3.0  # with a scenario: then wait this long for the recorder, if there is one
@@ -378,13 +379,10 @@ class _Gateway:
         return False
 
     def pause(self) -> None:
-        """Sleep until the next poll: half a robot period after a new sample (the next one cannot be there yet),
-        else POLL_S."""
-        if self.new_sample:
-            self.new_sample = False
-            time.sleep(max(POLL_S, 0.5 * (self.period_s or 0.0)))
-        else:
-            time.sleep(POLL_S)
+        """Wait for the link process's next sample, at most PAUSE_MAX_S (the stops and kicks need a round that
+        often even when no sample comes)."""
+        self.new_sample = False
+        self.link.wait_state(PAUSE_MAX_S)
 
     def poll(self) -> None:
         """One round of the state loop: read, publish when the robot's clock advanced, stop when need be."""
