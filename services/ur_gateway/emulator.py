@@ -41,7 +41,8 @@ emulators run at once on 127.0.0.2, 127.0.0.3, ...:
                               robot time): ``drop_to_rest_s`` from the drop to the arm's command to rest (the
                               first speedJ(0), speedStop/stopJ, or the program's end: its watchdog, a fault);
                               ``t_reconnect`` (first RTDE connection after), ``t_script`` (first control script
-                              after), ``t_first_motion`` (first non-zero speedJ the program executed after) and
+                              after), ``t_first_motion`` (first non-zero speedJ a program started after the drop
+                              executed) and
                               ``t_first_motion_input`` (first non-zero speedJ input package after)
   ``protective_stop``         safety mode 3 (protective stop): the arm brakes, the running program ends
   ``safety_mode N``           set safety mode N (1..11); anything but 1 (normal) and 2 (reduced) acts as above
@@ -362,6 +363,7 @@ class ControlProgram:
         self.keep_running = True
         self.async_op_id = 0
         self.async_wr_count = 0
+        self.before_drop = False  # started before the last drop-link (its motion then is the old link's)
         self.set_out_int(0, 1)  # signal_ready()
         self._async_finished()
 
@@ -465,7 +467,8 @@ class ControlProgram:
             qd = self.in_q(0)
             arm.command_speed(qd, self.in_double(6))
             if any(v != 0.0 for v in qd):
-                emu.note_motion("t_first_motion")
+                if not self.before_drop:  # a program left running by a drop repeats its last command
+                    emu.note_motion("t_first_motion")
             else:
                 emu.note_rest("speedJ(0)")
         elif cmd == CMD_SPEEDL:
@@ -586,7 +589,7 @@ class Emulator:
         # faults
         self.frozen = False
         self.dropped = False
-        self.drop_until: float | None = None  # drop-link: monotonic time its listeners open again
+        self.drop_until: float | None = None  # drop-link: the robot time its listeners open again
         self.link_drops: deque = deque(maxlen=200)  # drop-link measurements, the last one open
         self.slow_divisor = 1
         self._slow_slot = -1
@@ -1114,23 +1117,27 @@ class Emulator:
         """Close every client connection, refuse connects for `duration_s`, and measure what follows."""
         moving = any(v != 0.0 for v in self.arm.qd) or any(v != 0.0 for v in self.arm.qd_target)
         self.counters["link_drops"] += 1
-        self.link_drops.append({"n": self.counters["link_drops"], "t_drop": self.timestamp, "duration_s": duration_s,
+        # the drop's time by the wall clock, as the watchdog's inputs are stamped: a starved emulator that has
+        # not stepped its due periods yet must not make the drop look earlier than the last input before it
+        self.link_drops.append({"n": self.counters["link_drops"], "t_drop": self.wall_timestamp(), "duration_s": duration_s,
                                 "moving": moving, "program": self.program is not None, "t_rest": None,
                                 "rest_by": None, "drop_to_rest_s": None, "t_back": None, "t_reconnect": None,
                                 "t_script": None, "t_first_motion": None, "t_first_motion_input": None})
         if not moving:
             self.note_rest("at rest")
+        if self.program is not None:
+            self.program.before_drop = True
         self.dropped = True
         self.close_clients()
         self.close_listeners()
-        self.drop_until = time.monotonic() + duration_s
+        self.drop_until = self.timestamp + duration_s
 
     def note_rest(self, by: str) -> None:
         """The arm was commanded to rest: the first time after the last drop is its measurement."""
         d = self.link_drops[-1] if self.link_drops else None
         if d is not None and d["t_rest"] is None:
             d["t_rest"], d["rest_by"] = self.timestamp, by
-            d["drop_to_rest_s"] = round(self.timestamp - d["t_drop"], 6)
+            d["drop_to_rest_s"] = round(max(0.0, self.timestamp - d["t_drop"]), 6)
 
     def note_motion(self, what: str) -> None:
         """The first reconnection, script, motion (executed or received) after the last drop, once it is over."""
@@ -1139,7 +1146,7 @@ class Emulator:
             d[what] = self.timestamp
 
     def _end_drop(self) -> None:
-        if self.drop_until is not None and time.monotonic() >= self.drop_until:
+        if self.drop_until is not None and self.timestamp >= self.drop_until:
             self.drop_until = None
             if self.link_drops and self.link_drops[-1]["t_back"] is None:
                 self.link_drops[-1]["t_back"] = self.timestamp
