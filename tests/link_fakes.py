@@ -52,8 +52,8 @@ def fake_child(sock: socket.socket, options) -> None:
         if not data:
             os._exit(4)
         msg = pickle.loads(data)
-        if msg[0] == "j":
-            send(("ack", msg[1], True, time.perf_counter()))
+        if msg[0] == "j" and msg[2] is not None:
+            send(("lat", [time.perf_counter() - msg[2]]))
         elif msg[0] == "speed_stop":
             send(("speed_stop_done", True))
         elif msg[0] == "close":

@@ -648,14 +648,14 @@ def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported
         link.close(1.0)
 
 
-def test_the_link_process_acks_speedj_with_its_latency_and_refuses_bad_commands():
+def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reach_it():
     link = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
     try:
         assert link.connect(timeout_s=8.0)
         for _ in range(20):
             assert link.speed_j([0.1, 0, 0, 0, 0, 0], 1.4, t_arrival=time.perf_counter())
             time.sleep(0.002)
-        _wait(lambda: len(link.latencies_s) == 20, 2.0, "20 acks")
+        _wait(lambda: len(link.latencies_s) == 20, 2.0, "20 latencies")
         assert all(0 < x < 1.0 for x in link.latencies_s)
         assert not link.speed_j([math.nan] * 6, 1.4) and not link.speed_j([4.0] * 6, 1.4)
         assert not link.speed_j([0.1] * 5, 1.4) and link.counters["speed_j_refused"] == 3

@@ -9,8 +9,9 @@ the call, racing its own receive thread: SIGSEGV) and its constructors can hang 
 - parent -> child: ``("j", seq, t_arrival, qd, acceleration)`` speedJ; ``("stop", deceleration)`` speedJ(0);
   ``("kick",)`` the robot-side watchdog; ``("speed_stop", timeout_s)``; ``("close", timeout_s)``.
 - child -> parent: ``("up", info)`` once connected, or ``("fail", kind, message)`` and exit; ``("s", ...)`` every
-  new robot sample and at least every ``HOUSEKEEPING_S`` (the heartbeat); ``("ack", seq, ok, t_done)`` per speedJ;
-  ``("ev", kind, message)`` link events; ``("counters", {...})``; ``("lost", message)`` and exit when the link
+  new robot sample and at least every ``HOUSEKEEPING_S`` (the heartbeat); ``("lat", [...])`` command-to-speedJ
+  latencies and ``("counters", {...})`` every ``COUNTERS_PERIOD_S``; ``("ev", kind, message)`` link events;
+  ``("lost", message)`` and exit when the link
   drops; replies ``("speed_stop_done", ok)`` and ``("closed", counters)``.
 
 A lost link is never reconnected inside the child (``RtdeLink(reconnect=False)``): the child reports it and exits,
@@ -116,6 +117,13 @@ def child_main(sock: socket.socket, options: LinkOptions) -> None:
     _send(sock, lock, ("up", {"pid": os.getpid(), "dry_run": options.dry_run}))
     link.start(period_s=0.05)
     done = threading.Event()
+    latencies: list[float] = []  # command arrival in the parent -> speedJ return here, sent with the counters
+
+    def flush_latencies() -> None:
+        if latencies:
+            batch = latencies[:]
+            del latencies[:len(batch)]
+            _send(sock, lock, ("lat", batch))
 
     def counters() -> dict:
         return {k: v for k, v in link.counters.items() if k not in PARENT_OWNED}
@@ -144,6 +152,7 @@ def child_main(sock: socket.socket, options: LinkOptions) -> None:
             if now - last_counters >= COUNTERS_PERIOD_S:
                 last_counters = now
                 _send(sock, lock, ("counters", counters()))
+                flush_latencies()
             time.sleep(CHILD_POLL_S)
 
     threading.Thread(target=stream, name="link-stream", daemon=True).start()
@@ -159,10 +168,11 @@ def child_main(sock: socket.socket, options: LinkOptions) -> None:
         msg = pickle.loads(data)
         op = msg[0]
         if op == "j":
-            _, seq, _t_arrival, qd, acc = msg
+            _, _seq, t_arrival, qd, acc = msg
             ok = link.speed_j(qd, acc)
             last_control = time.monotonic()
-            _send(sock, lock, ("ack", seq, ok, time.perf_counter()))
+            if ok and t_arrival is not None:
+                latencies.append(time.perf_counter() - t_arrival)  # one clock (CLOCK_MONOTONIC) for both processes
         elif op == "stop":
             link.stop(msg[1])
             last_control = time.monotonic()
@@ -176,10 +186,13 @@ def child_main(sock: socket.socket, options: LinkOptions) -> None:
             else:
                 link.counters["kick_skipped"] += 1
         elif op == "speed_stop":
-            _send(sock, lock, ("speed_stop_done", link.speed_stop(msg[1])))
+            ok = link.speed_stop(msg[1])
+            flush_latencies()  # before the reply: the parent reports once it has it
+            _send(sock, lock, ("speed_stop_done", ok))
         elif op == "close":
             done.set()
             link.close(msg[1])
+            flush_latencies()
             _send(sock, lock, ("closed", counters()))
             os._exit(0)
 
@@ -248,6 +261,7 @@ class SupervisedLink:
         self._lock = threading.Lock()
         self._proc_lock = threading.Lock()
         self._new_state = threading.Event()
+        self._samples: deque[tuple[RobotState, float, int]] = deque(maxlen=1000)  # not yet taken, oldest first
         self._state: RobotState | None = None
         self._state_epoch = 0
         self.host_arrival_s: float | None = None  # host clock (time.time()) at the child's read of the last sample
@@ -258,7 +272,6 @@ class SupervisedLink:
         self.events: deque[LinkEvent] = deque(maxlen=500)
         self.dry_run_log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
-        self._arrivals: dict[int, float] = {}
         self._seq = 0
         self._lost_at: float | None = None
         self._failures = 0
@@ -346,15 +359,14 @@ class SupervisedLink:
             state = RobotState(ts, np.array(q, dtype=float), np.array(qd, dtype=float), int(safety), int(robot),
                                int(runtime), float(scaling), bool(connected), self.clock())
             with self._lock:
+                new = self._state is None or ts != self._state.timestamp_s or self._state_epoch != self.epoch
                 self._state, self.host_arrival_s, self._state_epoch = state, float(host_s), self.epoch
-            self._new_state.set()
-        elif op == "ack":
-            _, seq, ok, t_done = msg
-            t_arrival = self._arrivals.pop(seq, None)
-            if ok and t_arrival is not None:
-                self.latencies_s.append(t_done - t_arrival)
-            elif not ok:
-                self._own["speed_j_failed_in_child"] += 1
+                if new:
+                    self._samples.append((state, float(host_s), self.epoch))
+            if new:
+                self._new_state.set()
+        elif op == "lat":
+            self.latencies_s.extend(msg[1])
         elif op == "up":
             with self._lock:
                 ch.up = True
@@ -515,6 +527,14 @@ class SupervisedLink:
         self.last_state, self.last_host_arrival_s, self.last_state_epoch = s, host_s, epoch
         return s
 
+    def take_samples(self) -> list[tuple[RobotState, float, int]]:
+        """Every new robot sample since the last call, oldest first: (state, host clock at the child's read of it,
+        link epoch). A loop that ran late still gets each of them (the link process reads every one)."""
+        with self._lock:
+            out = list(self._samples)
+            self._samples.clear()
+        return out
+
     def read_timestamp(self) -> float | None:
         s = self._state
         return None if s is None else s.timestamp_s
@@ -557,7 +577,8 @@ class SupervisedLink:
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float = DEFAULT_ACCELERATION_RAD_S2,
                 t_arrival: float | None = None) -> bool:
         """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
-        `t_arrival` (``time.perf_counter()`` of the command's arrival) gives a latency sample when the child acks."""
+        With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
+        its speedJ's return and sends it back in batches (`latencies_s`)."""
         v = self._valid(qd_rad_s, acceleration_rad_s2)
         if v is None:
             self._own["speed_j_refused"] += 1
@@ -569,10 +590,6 @@ class SupervisedLink:
             self._own["dry_run_commands"] += 1
             return True
         self._seq += 1
-        if t_arrival is not None:
-            if len(self._arrivals) > 10_000:  # acks that never came (a dead child): do not grow for ever
-                self._arrivals.clear()
-            self._arrivals[self._seq] = t_arrival
         return self._post(("j", self._seq, t_arrival, v, float(acceleration_rad_s2)), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:

@@ -326,7 +326,7 @@ class _Gateway:
                          "it is back")
 
     # ------------------------------------------------------------------------------------------ state loop
-    def publish_state(self, s: RobotState) -> None:
+    def publish_state(self, s: RobotState, host_arrival_s: float, link_epoch: int) -> None:
         if not (np.all(np.isfinite(s.q_rad)) and np.all(np.isfinite(s.qd_rad_s))
                 and s.q_rad.shape == (6,) and s.qd_rad_s.shape == (6,)):
             self.node.count_drop("non-finite robot state", f"q={s.q_rad.tolist()} qd={s.qd_rad_s.tolist()}")
@@ -335,7 +335,7 @@ class _Gateway:
         if self.last_ts is not None and ts < self.last_ts:
             self.say(f"the robot's clock restarted ({self.last_ts:.3f} s -> {ts:.3f} s); t_s continues")
         estimates = self.clock_map.estimates
-        self.last_t_s = self.clock_map.map(ts, self.link.last_host_arrival_s or time.time(), self.link.last_state_epoch)
+        self.last_t_s = self.clock_map.map(ts, host_arrival_s, link_epoch)
         if self.clock_map.estimates != estimates:
             self.say(f"host clock = robot clock + {self.clock_map.offset_s:.6f} s (fixed for this link)")
         self.last_ts = ts
@@ -392,30 +392,31 @@ class _Gateway:
             self.max_loop_gap_s = max(self.max_loop_gap_s, now - self.last_poll)
         self.last_poll = now
         force = False
-        # getTimestamp() alone until the robot's clock moves (1 us, not the 17 us of a full read); a full read at
-        # least every HOUSEKEEPING_S anyway, so that a dead link ("connected" False) or a mode change is seen
-        ts = link.read_timestamp()
+        # every new sample the link process sent since the last round, oldest first (a late round publishes them
+        # all); the latest state at least every HOUSEKEEPING_S anyway, so that a dead link or a mode change is seen
+        samples = link.take_samples()
         s = None
-        if (ts is not None and ts != self.last_seen_ts) or now - self.last_full_read >= HOUSEKEEPING_S:
+        if samples or now - self.last_full_read >= HOUSEKEEPING_S:
             s = link.read_state()
             self.last_full_read = now
-            if s is not None:
-                if link.last_state_epoch != self.seen_epoch:  # a new link: its first sample follows no other
-                    self.seen_epoch = link.last_state_epoch
-                    self.last_seen_ts = None
-                if self.last_seen_ts is not None and s.timestamp_s > self.last_seen_ts:
-                    delta = s.timestamp_s - self.last_seen_ts
-                    self.period_s = delta if self.period_s is None else min(self.period_s, delta)
-                    self.new_sample = True
-                    if self.publishing:  # robot periods whose sample this loop never saw (a starved CPU)
-                        missed = int(round(delta / self.period_s)) - 1
-                        if missed > 0:
-                            self.counts["samples_missed"] += missed
-                            self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
-                self.last_seen_ts = s.timestamp_s
+        for sample, host_s, epoch in samples:
+            if epoch != self.seen_epoch:  # a new link: its first sample follows no other
+                self.seen_epoch = epoch
+                self.last_seen_ts = None
+            if self.last_seen_ts is not None and sample.timestamp_s > self.last_seen_ts:
+                delta = sample.timestamp_s - self.last_seen_ts
+                self.period_s = delta if self.period_s is None else min(self.period_s, delta)
+                self.new_sample = True
+                if self.publishing:  # robot periods whose sample never reached this process (a starved CPU)
+                    missed = int(round(delta / self.period_s)) - 1
+                    if missed > 0:
+                        self.counts["samples_missed"] += missed
+                        self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
+            self.last_seen_ts = sample.timestamp_s
+            if wd.feed_state(sample.timestamp_s, now) and self.publishing:
+                self.publish_state(sample, host_s, epoch)
         if s is not None:
-            if wd.feed_state(s.timestamp_s, now) and self.publishing:
-                self.publish_state(s)
+            wd.feed_state(s.timestamp_s, now)
             reason = s.motion_refusal()
             if reason == "runtime_state" and self.settings.dry_run:
                 reason = None
