@@ -176,3 +176,53 @@ def test_fifty_link_drops_while_commanding(tmp_path: Path):
     assert status["link"]["lost"] >= N_DROPS and status["link"]["reconnected"] >= N_DROPS
     assert len(link_pids) == N_DROPS  # a fresh link process after every drop
     assert "was it moved while the link was down" in text
+
+
+def test_a_crashed_or_hung_link_process_is_replaced_and_motion_waits_for_the_checks(tmp_path: Path):
+    """The real link process (ur_rtde inside) killed by SIGSEGV, then stopped (SIGSTOP: silent, as if hung holding
+    the GIL): the gateway replaces it each time and commands move the arm again only after the new link's checks."""
+    import signal
+
+    (tmp_path / "router").mkdir()
+    with time_limit(60), router(tmp_path / "router") as ep:
+        emu = start_emulator()
+        log = tmp_path / "ur-gateway.log"
+        gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "plant", log)
+        op = Operator(ep)
+        ctl = None
+        try:
+            wait_until(lambda: (st := op.status()) is not None and st[1].get("state_fresh"), 20.0,
+                       "the gateway streaming")
+            ctl = Controller(ep)
+            v = np.array([SPEED, 0, 0, 0, 0, 0.0])
+            for sig, kind in ((signal.SIGSEGV, "child_crashed"), (signal.SIGSTOP, "child_hung")):
+                ctl.velocity = v
+                wait_until(lambda: np.allclose(emu.status()["qd"], v, atol=1e-9), 10.0, "the arm moving")
+                _, status = op.status()
+                pid, epoch = status["link_process_pid"], status["link_epoch"]
+                t_kill = emu.status()["timestamp"]
+                os.kill(pid, sig)
+                wait_until(lambda: (st := op.status()) is not None and st[1]["link_epoch"] > epoch
+                           and not st[1]["resume_pending"] and st[1]["state_fresh"], 15.0,
+                           f"a new link after {sig.name} ({op.status()})")
+                _, status = op.status()
+                assert status["link"][kind] >= 1 and status["link_process_pid"] != pid
+                wait_until(lambda: np.allclose(emu.status()["qd"], v, atol=1e-9), 10.0, "the arm moving again")
+                # in between, the arm was commanded to rest (the robot-side watchdog, or the new link's speedJ(0)
+                # when that came sooner) before any motion
+                after = [c for c in emu.status()["commands"] if c["t"] >= t_kill]
+                first_motion = next(i for i, c in enumerate(after) if c.get("name") == "speedJ" and any(c["qd"]))
+                assert any("watchdog" in c.get("event", "") or "terminated" in c.get("event", "")
+                           or (c.get("name") == "speedJ" and not any(c["qd"])) for c in after[:first_motion]), after
+                assert gw.poll() is None
+                v = -v
+        finally:
+            if ctl is not None:
+                ctl.close()
+            op.session.close()
+            codes = stop([gw])
+            emu.stop()
+        text = log.read_text()
+        assert codes == [0], text[-3000:]
+    assert "the link process died (signal 11 (SIGSEGV))" in text and "the link process sent nothing for" in text
+    assert text.count("commands move the arm again") >= 2
