@@ -165,6 +165,7 @@ class _Gateway:
         self.last_t_s = 0.0
         # motion after a new link: only once the robot was checked again (resume_check)
         self.checked_epoch = 0  # the link epoch whose checks passed
+        self.checking_epoch = 0  # the link epoch being checked
         self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
         self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
         self.lost_state: RobotState | None = None  # last_good when the new link came
@@ -174,7 +175,6 @@ class _Gateway:
         self.last_seen_ts: float | None = None
         self.seen_epoch = 0
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
-        self.new_sample = False
         self.last_poll: float | None = None
         self.max_loop_gap_s = 0.0
         self.last_full_read = -math.inf
@@ -346,8 +346,9 @@ class _Gateway:
     def check_resume(self, s: RobotState, fresh: bool) -> bool:
         """On a new link: hold the arm until the robot passes every check again; True when something changed."""
         epoch = self.link.last_state_epoch
-        if self.resume_reason is None:  # the first state of this link
-            self.lost_state = self.last_good
+        if epoch != self.checking_epoch:  # the first state of this link (which may follow another unchecked one)
+            self.checking_epoch = epoch
+            self.lost_state = self.last_good  # the last fresh state of the last checked link
             with self.lock:
                 self.resume_reason = "pending"
                 self.stop("new_link")  # the new link's first input: zero velocity
@@ -365,9 +366,8 @@ class _Gateway:
                 self.last_good = s
             self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
                                  "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
-            if epoch > 1 or self.lost_state is not None:
-                self.counts["resumed"] += 1
-            self.say(f"link {epoch}: {verdict.message}: commands move the arm" + (" again" if epoch > 1 else ""))
+            self.say(f"link {epoch}: {verdict.message}: " + ("commands are logged (dry run)" if self.settings.dry_run
+                     else "commands move the arm" + (" again" if epoch > 1 else "")))
             return True
         if verdict.reason != self.resume_reason:
             with self.lock:
@@ -381,7 +381,6 @@ class _Gateway:
     def pause(self) -> None:
         """Wait for the link process's next sample, at most PAUSE_MAX_S (the stops and kicks need a round that
         often even when no sample comes)."""
-        self.new_sample = False
         self.link.wait_state(PAUSE_MAX_S)
 
     def poll(self) -> None:
@@ -406,7 +405,6 @@ class _Gateway:
             if self.last_seen_ts is not None and sample.timestamp_s > self.last_seen_ts:
                 delta = sample.timestamp_s - self.last_seen_ts
                 self.period_s = delta if self.period_s is None else min(self.period_s, delta)
-                self.new_sample = True
                 if self.publishing:  # robot periods whose sample never reached this process (a starved CPU)
                     missed = int(round(delta / self.period_s)) - 1
                     if missed > 0:
@@ -416,7 +414,6 @@ class _Gateway:
             if wd.feed_state(sample.timestamp_s, now) and self.publishing:
                 self.publish_state(sample, host_s, epoch)
         if s is not None:
-            wd.feed_state(s.timestamp_s, now)
             reason = s.motion_refusal()
             if reason == "runtime_state" and self.settings.dry_run:
                 reason = None
