@@ -11,13 +11,13 @@ the call, racing its own receive thread: SIGSEGV) and its constructors can hang 
 - child -> parent: ``("up", info)`` once connected, or ``("fail", kind, message)`` and exit; ``("s", ...)`` every
   new robot sample and at least every ``HOUSEKEEPING_S`` (the heartbeat); ``("lat", [...])`` command-to-speedJ
   latencies and ``("counters", {...})`` every ``COUNTERS_PERIOD_S``; ``("ev", kind, message)`` link events;
-  ``("lost", message)`` and exit when the link
-  drops; replies ``("speed_stop_done", ok)`` and ``("closed", counters)``.
+  ``("lost", message)`` and exit when the link drops; replies ``("speed_stop_done", ok)``, ``("closed", counters)``.
 
 A lost link is never reconnected inside the child (``RtdeLink(reconnect=False)``): the child reports it and exits,
 and the parent's :class:`SupervisedLink` starts a fresh one with backoff. The parent also replaces a child that
 crashed (exit code or signal) or went silent for ``heartbeat_timeout_s`` (killed by its pid). Children start from a
-forkserver that has numpy and ur_rtde loaded, so a restart costs tens of milliseconds, not an interpreter start.
+forkserver that has numpy and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole
+drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about 0.6 s).
 When the parent disappears (EOF on the socket) the child sends speedJ(0) and exits; when both are gone the
 robot-side watchdog stops the arm.
 """
