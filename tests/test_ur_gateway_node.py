@@ -219,7 +219,8 @@ def test_state_flows_at_the_robot_rate_with_the_robots_q(endpoint, emu, listener
         ts = np.array([m.t_s for m in window])
         assert all(b > a for a, b in zip(seqs, seqs[1:]))
         steps = np.diff(ts)
-        assert np.all(steps > 0) and np.median(steps) == pytest.approx(0.002, abs=1e-6)  # the robot's clock
+        assert np.all(steps > 0) and np.median(steps) == pytest.approx(0.002, abs=1e-6)  # the robot's clock ...
+        assert abs(ts[-1] - time.time()) < 0.5 and ts[0] > 1.5e9  # ... mapped onto the host's (Unix time)
         st = emu.status()
         last = listener.last_state()
         assert np.array_equal(last.q_rad, st["q"]) and last.q_rad == pytest.approx(q_set)
@@ -293,9 +294,8 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
         emu.control("resume")
         wait_until(lambda: listener.n_states() > n_frozen + 100, 5.0, "state flowing again after resume")
         wait_emulator_qd(emu, QD, 10.0, "commands moving the arm again (the control script re-armed)")
-        # drop: every connection closed, connects refused. Not while commanding at 500 Hz: a speedJ that meets the
-        # broken socket makes ur_rtde 1.6.5 reconnect inside the call, racing its own receive thread, and that
-        # crashes the process now and then (SIGSEGV; the robot-side watchdog stops the arm) -- a known limitation
+        # drop: every connection closed, connects refused (here with the arm at rest; drops while commanding, which
+        # crash ur_rtde's process now and then, are tests/test_ur_gateway_link.py's)
         commander.velocity = None
         wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped before the drop")
         emu.control("drop")
@@ -313,10 +313,13 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
         seqs = [m.seq for m in listener.states_since(0.0)]
         ts = [m.t_s for m in listener.states_since(0.0)]
         assert all(b > a for a, b in zip(seqs, seqs[1:])) and all(b > a for a, b in zip(ts, ts[1:]))
+        # t_s is the host clock on the new link too: its offset was estimated again when it came
+        assert abs(listener.last_state().t_s - time.time()) < 0.5
     text = log.read_text()
     assert "robot state stale" in text and "RTDE link lost" in text and "RTDE link reconnected" in text
     rep = report_of(log)
     assert rep["link"]["lost"] >= 1 and rep["link"]["reconnected"] >= 1
+    assert rep["clock_estimates"] >= 2 and rep["link_epochs"] >= 2 and len(rep["resumes"]) >= 2
 
 
 # ----------------------------------------------------------------------------------------------- d
@@ -381,8 +384,11 @@ def test_dry_run_streams_state_and_never_commands_the_robot(endpoint, emu, liste
         _, status = wait_status(listener, lambda s, p: p["dry_run_commands"] > 200, 5.0, "commands logged")
         commander.velocity = None
         st = emu.status()
-        assert st["counters"]["scripts_received"] == 0 and st["program"] is None  # no control script at all
-        assert st["counters"]["speedj_received"] == 0 and st["q"] == q_before and st["qd"] == [0.0] * 6
+        c = st["counters"]
+        assert c["scripts_received"] == 0 and c["script_connections"] == 0 and st["program"] is None  # no script
+        assert c["speedj_received"] == 0 and st["q"] == q_before and st["qd"] == [0.0] * 6
+        assert c["input_recipes"] == 0 and c["inputs_received"] == 0  # not one RTDE input: no kick, no stop either
+        assert c["rtde_connections"] >= 1 and c["packages_sent"] > 200  # while the state streamed
         assert listener.last_state().q_rad == pytest.approx(q_before)
     rep = report_of(log)
     assert rep["dry_run"] and rep["dry_run_commands"] > 200 and rep["commands_sent"] == rep["dry_run_commands"]
@@ -449,7 +455,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     thread.start()
     try:
         assert emu.status()["q"] == pytest.approx(q0.tolist())
-        t0 = time.monotonic()
+        t0, wall_start = time.monotonic(), time.time()
         metrics = up(UpSettings(str(toml), plant="ur", lockstep=True, out=tmp_path / "up", robot_ip=emu.ip,
                                 port=port, timeout_s=75.0))
         wall = time.monotonic() - t0
@@ -476,7 +482,9 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     t = np.array([m.t_s for m in states])
     q = np.array([m.q_rad for m in states])
     qd = np.array([m.qd_rad_s for m in states])
-    assert t[0] == 0.0 and q[0] == pytest.approx(q0, abs=1e-9)  # the first sample, at the start pose
+    assert wall_start <= t[0] <= wall_start + wall  # the host clock (Unix time), not the robot's uptime
+    t = t - t[0]
+    assert q[0] == pytest.approx(q0, abs=1e-9)  # the first sample, at the start pose
     moving = np.flatnonzero(np.any(qd != 0.0, axis=1))
     t_start = t[moving[0]] - 0.002  # the first period with a velocity: the first speedJ arrived just before
     # The controller answered the first states at once, not after a wait (the kernels' compile alone takes

@@ -3,10 +3,11 @@
 A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
 
 - **state out**: the robot's joint angles and velocities (RTDEReceive) as ``JointState`` on ``keys.joint_state`` at
-  the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is the robot's own clock (``getTimestamp()``) relative to
-  the first sample published, ``seq`` counts up. A sample is published only when the robot's timestamp advanced:
-  the state of a frozen robot or a dead link (ur_rtde keeps returning its cached values) is never re-published as
-  fresh.
+  the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is in the host clock (Unix time, the stack clock of a real
+  cell): the robot's own clock (``getTimestamp()``, its controller's uptime) plus an offset fixed at the first
+  sample of every link (:class:`HostClockMap`), so it advances exactly as the robot's; ``seq`` counts up. A sample
+  is published only when the robot's timestamp advanced: the state of a frozen robot or a dead link (ur_rtde keeps
+  returning its cached values) is never re-published as fresh.
 - **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), checked
   (:class:`SafeCommandFilter`: shape, finiteness, safety mode normal, robot mode running, program running; fast
   commands scaled down to ``max_speed_rad_s``), then ``speedJ(qd, acceleration_rad_s2)``. Refused as well: commands
@@ -16,11 +17,16 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
   stop for ``command_timeout_s`` (:class:`Watchdog`), when the robot's clock stops advancing for ``state_timeout_s``,
   when the robot leaves normal / running / playing (a fault), when the controller's liveliness token disappears
   (seen within milliseconds of a killed controller), on SIGINT / SIGTERM and after ``duration_s``. The robot-side
-  watchdog (``setWatchdog``: 5 Hz for the default 0.1 s command timeout, kicked while idle) stops the arm if this
-  process or the network dies.
-- **link**: :class:`RtdeLink` connects off the real-time path under timeouts and its supervisor thread reconnects a
-  dropped link, re-uploads the control script after the robot ended it, and says so: one line on stdout per event,
-  a forced status, counters.
+  watchdog (``setWatchdog``, ``ROBOT_WATCHDOG_S``; fed by every input and by a kick after ``KICK_PERIOD_S`` without
+  one) stops the arm when this process, its link process or the network dies: across a dropped link nothing the
+  gateway sends arrives, so that watchdog is the command to rest (80 ms after the last input).
+- **link**: ur_rtde runs in a supervised child process (:class:`~fasm.ur_gateway.link_process.SupervisedLink`), so
+  that its crashes and hangs never take Zenoh or the stop path with them. A child that crashes, hangs or loses its
+  link is replaced with backoff (counted, one line on stdout per event, a forced status); every new link starts
+  with speedJ(0) and commands are refused (``link_recheck``) until :func:`resume_check` passes on it: the robot's
+  clock advancing, safety mode normal, robot mode running, program playing, the arm where the link left it (within
+  ``POSE_TOLERANCE_RAD`` plus the drift the robot-side watchdog allows) and the controller alive. The status lists,
+  per link, the robot time at which its checks passed (``resumes``).
 - **status**: ``ServiceStatus`` (``node.publish_status``) twice a second and on every change, with the counters;
   after ``duration_s`` the arm is stopped and the state is ``"done"`` (the recorder ends its recording on it). The
   last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency from a command's arrival in
@@ -28,7 +34,7 @@ A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
 
 With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when the
 scenario has obstacles or the cell perception sources, and up to 3 s for a recorder) before it publishes the first
-state, so that they all share its ``t_s = 0``, and refuses to start (exit 1, the arm unmoved) when the controller's
+state, so that they all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved) when the controller's
 status announces another acceleration cap than its own speedJ acceleration, naming both and where each came from.
 With a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there
 itself) and runs for the scenario's task duration unless ``duration_s`` is given. Commands before that are refused
@@ -59,23 +65,30 @@ from fasm.node import ServiceNode
 from fasm.transport import Connection
 from fasm.ur_gateway.gateway import (
     HARD_SPEED_LIMIT_RAD_S,
+    POSE_TOLERANCE_RAD,
+    HostClockMap,
     LinkEvent,
     RobotState,
-    RtdeLink,
     SafeCommandFilter,
     Watchdog,
+    drift_allowance_rad,
+    resume_check,
 )
+from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 
 SERVICE = "ur-gateway"
-POLL_S = 0.0005  # the state loop's poll period (the robot's is 2 ms)
-KICK_PERIOD_S = 0.05  # kick the robot-side watchdog this often while not commanding (4 x its 5 Hz)
-ROBOT_WATCHDOG_MAX_HZ = 10.0  # setWatchdog: the robot ends its control script after 1 / f s without any input
-ROBOT_WATCHDOG_MARGIN_S = 0.1  # ... but later than the gateway's own command timeout, by this margin
+POLL_S = 0.0005  # the start sequence's poll period (the robot's is 2 ms)
+PAUSE_MAX_S = 0.002  # the state loop runs at least this often (it wakes on every sample from the link process)
+KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
+# setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
+# gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
+# robot's stop: nothing the gateway sends can cross a link that is gone.
+ROBOT_WATCHDOG_S = 0.08
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
 START_TIMEOUT_S = 60.0  # with a scenario: wait this long for the controller
 OPTIONAL_WAIT_S = 3.0  # with a scenario: then wait this long for the recorder, if there is one
 CONTROLLER_STATUS_TIMEOUT_S = 10.0  # then this long for the controller's status (twice a second) to check its caps
-START_POSE_TOLERANCE_RAD = 0.05
+START_POSE_TOLERANCE_RAD = POSE_TOLERANCE_RAD
 STOP_TIMEOUT_S = 2.0
 HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
 LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
@@ -111,10 +124,11 @@ class GatewaySettings:
             raise ConfigError(f"duration_s {self.duration_s!r}: expected a positive time [s] or none")
 
 
-def robot_watchdog_hz(command_timeout_s: float) -> float:
-    """The robot-side watchdog's minimum input frequency: the last line of defence when this process or its network
-    dies, so it must not fire before the gateway's own command timeout has stopped the arm and started kicking."""
-    return min(ROBOT_WATCHDOG_MAX_HZ, 1.0 / (command_timeout_s + ROBOT_WATCHDOG_MARGIN_S))
+def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
+    """The robot-side watchdog's minimum input frequency: the last line of defence when this process, its link
+    process or the network dies. The gateway feeds it (speedJ, its stops, kicks every KICK_PERIOD_S otherwise)
+    whether or not commands come, so it fires only when nothing reaches the robot any more."""
+    return 1.0 / robot_watchdog_s
 
 
 def latency_stats(samples_s) -> dict | None:
@@ -130,7 +144,7 @@ def latency_stats(samples_s) -> dict | None:
 class _Gateway:
     """The gateway's state between the Zenoh callbacks (commands, liveliness) and the state loop."""
 
-    def __init__(self, node: ServiceNode, link: RtdeLink, settings: GatewaySettings) -> None:
+    def __init__(self, node: ServiceNode, link: SupervisedLink, settings: GatewaySettings) -> None:
         self.node, self.link, self.settings = node, link, settings
         self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=not settings.dry_run)
         self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s)
@@ -138,7 +152,8 @@ class _Gateway:
         self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
         self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
         self.stops: Counter[str] = Counter()  # stops by reason
-        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP)
+        # command arrival -> speedJ return: measured by the link process's acks (here, in a dry run)
+        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP) if settings.dry_run else link.latencies_s
         self.events: deque[LinkEvent] = deque()
         self.alive: set[str] = set()
         self.commanding = False  # a motion command went out since the last stop
@@ -149,14 +164,21 @@ class _Gateway:
         self.fault_text = ""
         self.state_fresh = False
         self.seq = 0
-        self.t_offset: float | None = None  # t_s = robot timestamp + t_offset
+        self.clock_map = HostClockMap()  # t_s (host clock) = robot timestamp + offset fixed per link
         self.last_ts: float | None = None
         self.last_t_s = 0.0
+        # motion after a new link: only once the robot was checked again (resume_check)
+        self.checked_epoch = 0  # the link epoch whose checks passed
+        self.checking_epoch = 0  # the link epoch being checked
+        self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
+        self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
+        self.lost_state: RobotState | None = None  # last_good when the new link came
+        self.resumes: deque[dict] = deque(maxlen=100)  # per new link: when its checks passed (robot clock)
         self.last_control = -math.inf  # monotonic time of the last control input (speedJ, stop, kick)
         self.last_status = -math.inf
         self.last_seen_ts: float | None = None
+        self.seen_epoch = 0
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
-        self.new_sample = False
         self.last_poll: float | None = None
         self.max_loop_gap_s = 0.0
         self.last_full_read = -math.inf
@@ -181,6 +203,8 @@ class _Gateway:
             return "robot state stale"
         if self.fault is not None:
             return f"robot not ready ({self.fault})"
+        if self.resume_reason is not None:
+            return f"new link: checking the robot ({self.resume_reason})"
         if self.controller_gone:
             return "controller gone"
         if not self.publishing:
@@ -206,6 +230,8 @@ class _Gateway:
             "stops": dict(self.stops),
             "link": {k: v for k, v in link.counters.items() if k != "dry_run_commands"},
             "command_to_speedj_ms": latency_stats(lat),
+            "link_epochs": link.epoch, "resumes": list(self.resumes),
+            "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
         }
         if elapsed_s:
             r["seconds"] = round(elapsed_s, 3)
@@ -236,6 +262,8 @@ class _Gateway:
             "runtime_state": s.runtime_state if s is not None else None,
             "controller_gone": self.controller_gone, "commanding": self.commanding,
             "command_to_speedj_ms": latency_stats(recent),
+            "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
+            "link_process_pid": self.link.child_pid,
         }
         payload.update(extra)
         self.node.publish_status(state or self.state_name(), self.last_t_s, force=True, **payload)
@@ -264,6 +292,8 @@ class _Gateway:
                 why = "controller_gone"
             elif not self.watchdog.state_fresh():
                 why = "state_stale"
+            elif self.resume_reason is not None or self.link.last_state_epoch != self.checked_epoch:
+                why = "link_recheck"
             if why is not None:
                 self.refused[why] += 1
                 return
@@ -271,13 +301,14 @@ class _Gateway:
             if qd is None:
                 return
             self.watchdog.feed_command()
-            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2)
+            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2, t_arrival)
             t_done = time.perf_counter()
             if ok:
                 self.last_control = time.monotonic()
                 self.counts["commands_sent"] += 1
                 self.commanding = not self.settings.dry_run
-                self.latencies_s.append(t_done - t_arrival)
+                if self.settings.dry_run:
+                    self.latencies_s.append(t_done - t_arrival)
             else:
                 self.refused["speed_j_failed"] += 1
 
@@ -299,31 +330,62 @@ class _Gateway:
                          "it is back")
 
     # ------------------------------------------------------------------------------------------ state loop
-    def publish_state(self, s: RobotState) -> None:
+    def publish_state(self, s: RobotState, host_arrival_s: float, link_epoch: int) -> None:
         if not (np.all(np.isfinite(s.q_rad)) and np.all(np.isfinite(s.qd_rad_s))
                 and s.q_rad.shape == (6,) and s.qd_rad_s.shape == (6,)):
             self.node.count_drop("non-finite robot state", f"q={s.q_rad.tolist()} qd={s.qd_rad_s.tolist()}")
             return
         ts = s.timestamp_s
-        if self.t_offset is None:
-            self.t_offset = -ts
-        elif self.last_ts is not None and ts < self.last_ts:  # the controller restarted: keep t_s increasing
-            self.t_offset = self.last_t_s + 0.002 - ts
+        if self.last_ts is not None and ts < self.last_ts:
             self.say(f"the robot's clock restarted ({self.last_ts:.3f} s -> {ts:.3f} s); t_s continues")
+        estimates = self.clock_map.estimates
+        self.last_t_s = self.clock_map.map(ts, host_arrival_s, link_epoch)
+        if self.clock_map.estimates != estimates:
+            self.say(f"host clock = robot clock + {self.clock_map.offset_s:.6f} s (fixed for this link)")
         self.last_ts = ts
-        self.last_t_s = ts + self.t_offset
         self.seq += 1
         self.state_pub.put(JointState(self.seq, self.last_t_s, s.q_rad, s.qd_rad_s).encode())
         self.counts["states_published"] += 1
 
+    def check_resume(self, s: RobotState, fresh: bool) -> bool:
+        """On a new link: hold the arm until the robot passes every check again; True when something changed."""
+        epoch = self.link.last_state_epoch
+        if epoch != self.checking_epoch:  # the first state of this link (which may follow another unchecked one)
+            self.checking_epoch = epoch
+            self.lost_state = self.last_good  # the last fresh state of the last checked link
+            with self.lock:
+                self.resume_reason = "pending"
+                self.stop("new_link")  # the new link's first input: zero velocity
+        expected = tol = None
+        if self.lost_state is not None:
+            expected = self.lost_state.q_rad
+            tol = POSE_TOLERANCE_RAD + drift_allowance_rad(self.lost_state.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S,
+                                                           self.settings.acceleration_rad_s2)
+        verdict = resume_check(s, state_fresh=fresh, expected_q_rad=expected, tolerance_rad=tol,
+                               require_playing=not self.settings.dry_run, controller_alive=not self.controller_gone)
+        if verdict.ok:
+            with self.lock:
+                self.checked_epoch = epoch
+                self.resume_reason = None
+                self.last_good = s
+            self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
+                                 "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
+            self.say(f"link {epoch}: {verdict.message}: " + ("commands are logged (dry run)" if self.settings.dry_run
+                     else "commands move the arm" + (" again" if epoch > 1 else "")))
+            return True
+        if verdict.reason != self.resume_reason:
+            with self.lock:
+                self.resume_reason = verdict.reason
+            self.refused[f"link_check_{verdict.reason}"] += 1
+            if verdict.reason not in ("no_state", "state_stale"):  # the usual first moments of a link: not news
+                self.say(f"link {epoch}: motion waits: {verdict.message}")
+            return True
+        return False
+
     def pause(self) -> None:
-        """Sleep until the next poll: half a robot period after a new sample (the next one cannot be there yet),
-        else POLL_S."""
-        if self.new_sample:
-            self.new_sample = False
-            time.sleep(max(POLL_S, 0.5 * (self.period_s or 0.0)))
-        else:
-            time.sleep(POLL_S)
+        """Wait for the link process's next sample, at most PAUSE_MAX_S (the stops and kicks need a round that
+        often even when no sample comes)."""
+        self.link.wait_state(PAUSE_MAX_S)
 
     def poll(self) -> None:
         """One round of the state loop: read, publish when the robot's clock advanced, stop when need be."""
@@ -333,27 +395,29 @@ class _Gateway:
             self.max_loop_gap_s = max(self.max_loop_gap_s, now - self.last_poll)
         self.last_poll = now
         force = False
-        # getTimestamp() alone until the robot's clock moves (1 us, not the 17 us of a full read); a full read at
-        # least every HOUSEKEEPING_S anyway, so that a dead link ("connected" False) or a mode change is seen
-        ts = link.read_timestamp()
+        # every new sample the link process sent since the last round, oldest first (a late round publishes them
+        # all); the latest state at least every HOUSEKEEPING_S anyway, so that a dead link or a mode change is seen
+        samples = link.take_samples()
         s = None
-        if (ts is not None and ts != self.last_seen_ts) or now - self.last_full_read >= HOUSEKEEPING_S:
+        if samples or now - self.last_full_read >= HOUSEKEEPING_S:
             s = link.read_state()
             self.last_full_read = now
-            if s is not None:
-                if self.last_seen_ts is not None and s.timestamp_s > self.last_seen_ts:
-                    delta = s.timestamp_s - self.last_seen_ts
-                    self.period_s = delta if self.period_s is None else min(self.period_s, delta)
-                    self.new_sample = True
-                    if self.publishing:  # robot periods whose sample this loop never saw (a starved CPU)
-                        missed = int(round(delta / self.period_s)) - 1
-                        if missed > 0:
-                            self.counts["samples_missed"] += missed
-                            self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
-                self.last_seen_ts = s.timestamp_s
+        for sample, host_s, epoch in samples:
+            if epoch != self.seen_epoch:  # a new link: its first sample follows no other
+                self.seen_epoch = epoch
+                self.last_seen_ts = None
+            if self.last_seen_ts is not None and sample.timestamp_s > self.last_seen_ts:
+                delta = sample.timestamp_s - self.last_seen_ts
+                self.period_s = delta if self.period_s is None else min(self.period_s, delta)
+                if self.publishing:  # robot periods whose sample never reached this process (a starved CPU)
+                    missed = int(round(delta / self.period_s)) - 1
+                    if missed > 0:
+                        self.counts["samples_missed"] += missed
+                        self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
+            self.last_seen_ts = sample.timestamp_s
+            if wd.feed_state(sample.timestamp_s, now) and self.publishing:
+                self.publish_state(sample, host_s, epoch)
         if s is not None:
-            if wd.feed_state(s.timestamp_s, now) and self.publishing:
-                self.publish_state(s)
             reason = s.motion_refusal()
             if reason == "runtime_state" and self.settings.dry_run:
                 reason = None
@@ -382,15 +446,22 @@ class _Gateway:
             else:
                 self.say("robot state fresh" + (" again" if self.counts["stale"] else "") + " (the robot's clock "
                          "advances)")
+        if s is not None:
+            if link.last_state_epoch != self.checked_epoch:
+                force |= self.check_resume(s, fresh)
+            elif fresh and s.connected and self.fault is None:
+                self.last_good = s
         verdict = wd.check(now)
         with self.lock:
             if self.commanding and "command_stale" in verdict.reasons:
                 self.stop("command_stale")
                 self.say(f"{verdict.describe()}: arm stopped")
                 force = True
-            # The control script reads its input registers once a robot period and the last package wins: a kick
-            # (command register 0) right after a speedJ(0) would overwrite the stop before the robot saw it.
-            if not self.commanding and fresh and now - self.last_control >= KICK_PERIOD_S:
+            # The robot-side watchdog is fed whenever nothing else went to the robot for KICK_PERIOD_S, commanding
+            # or not, so that only a dead gateway or link trips it. The control script reads its input registers
+            # once a robot period and the last package wins: a kick (command register 0) right after a speedJ(0)
+            # would overwrite the stop before the robot saw it, hence the gap (the link process enforces it too).
+            if fresh and now - self.last_control >= KICK_PERIOD_S:
                 self.last_control = now
                 link.kick_watchdog()
         if not force and now - self.last_housekeeping < HOUSEKEEPING_S:
@@ -463,10 +534,11 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
         if gw_box:
             gw_box[0].on_link_event(ev)
 
-    link = RtdeLink(settings.robot_ip, frequency_hz=settings.frequency_hz, dry_run=settings.dry_run,
-                    watchdog_min_frequency_hz=robot_watchdog_hz(settings.command_timeout_s),
-                    state_timeout_s=settings.state_timeout_s,
-                    on_event=on_event)
+    # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
+    link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz, dry_run=settings.dry_run,
+                                      watchdog_min_frequency_hz=robot_watchdog_hz(),
+                                      state_timeout_s=settings.state_timeout_s),
+                          on_event=on_event)
     with ServiceNode(SERVICE, conn, keys) as node:
         gw = _Gateway(node, link, settings)
         gw_box.append(gw)
@@ -499,7 +571,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
                     gw.publish_status(force=True, state="failed")
                     return 1
                 node.stop.wait(0.5)
-            link.start(period_s=0.1)
+            link.start(period_s=0.01)
             deadline = time.monotonic() + 2.0
             while time.monotonic() < deadline and not node.stop.is_set():
                 gw.poll()
