@@ -225,9 +225,9 @@ def _check_observer(scenario: Scenario) -> None:
     gpio_bound(scenario_gains(scenario))
 
 
-SECTIONS = ("name", "description", "cell", "task", "controller", "observer", "limits", "obstacle_slots", "plant",
-            "sensor", "obstacles")
-CELL_SECTIONS = ("controller", "observer", "limits", "obstacle_slots")  # what a scenario sets of its cell
+# What a scenario sets of its cell (a cell file's sections and keys; [[perception]] replaces the cell's list).
+CELL_SECTIONS = ("controller", "observer", "limits", "obstacle_slots", "perception", "track_timeout_s", "clock_tolerance_s")
+SECTIONS = ("name", "description", "cell", "task", *CELL_SECTIONS, "plant", "sensor", "obstacles")
 NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no scenario file sets: defaults, and the obstacles
 
 
@@ -236,7 +236,7 @@ def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple
     cell_file = data.get("cell", "")
     if not isinstance(cell_file, str):
         raise ConfigError(f"cell = {cell_file!r}: expected the name of a built-in cell or the path of a cell file")
-    if not cell_file and "limits" not in data and "obstacle_slots" not in data:
+    if not cell_file and not set(CELL_SECTIONS[2:]) & set(data):  # only [controller]/[observer]: its own, as ever
         return "", None
     here = Path(source).name
     if cell_file:
@@ -414,7 +414,9 @@ def scenario_to_toml(scenario: Scenario) -> str:
     if scenario.cell_file:
         lines.append(f"cell = {_toml_value(scenario.cell_file)}")
     if scenario.cell_base is not None:
-        lines.append(f"obstacle_slots = {scenario.cell_base.obstacle_slots}")
+        cell = scenario.cell_base
+        lines += [f"obstacle_slots = {cell.obstacle_slots}", f"track_timeout_s = {_toml_value(cell.track_timeout_s)}",
+                  f"clock_tolerance_s = {_toml_value(cell.clock_tolerance_s)}"]
         limits = _toml_table(scenario.cell_base.limits)
         lines += ["", "[limits]"] + limits if limits else []
     lines += ["", "[task]"] + _toml_table(scenario.task, skip=("legs",))
@@ -424,4 +426,6 @@ def scenario_to_toml(scenario: Scenario) -> str:
         lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=NOT_IN_FILES)
     for obstacle in scenario.obstacles:
         lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",))
+    for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():
+        lines += ["", "[[perception]]"] + _toml_table(sensor)
     return "\n".join(lines) + "\n"

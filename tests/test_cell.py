@@ -155,3 +155,22 @@ def test_the_observer_of_a_scenarios_cell_runs_at_the_sensors_rate(name):
     assert observer_gains(sc.cell) == scenario_gains(sc)
     slow = sc.replace(sensor=dataclasses.replace(sc.sensor, rate_hz=10.0))
     assert observer_gains(slow.cell).ts_s == pytest.approx(0.1)
+
+
+def test_a_scenario_may_list_its_cells_sensors_and_round_trips_them(tmp_path):
+    """An experiment commissions a sensor's clock offset: its [[perception]] replaces the cell's list (the
+    simulator's sensor is added, as every scenario's cell listens to it), and its file is written back whole."""
+    import tomllib
+
+    from fasm.scenario import load_scenario, read_toml, scenario_from_dict, scenario_to_toml
+
+    data, _ = read_toml("exp1-large-fast")
+    data["perception"] = [{"sensor_id": "phantom", "clock_offset_s": 2.0, "default_radius_m": 0.1}]
+    data["track_timeout_s"] = 0.8
+    sc = scenario_from_dict(data, "offset.toml")
+    assert sc.controller == load_scenario("exp1-large-fast").controller  # the experiment's own controller still
+    cell = sc.cell
+    assert [(p.sensor_id, p.clock_offset_s) for p in cell.perception] == [("phantom", 2.0), ("sim", 0.0)]
+    assert cell.track_timeout_s == 0.8 and cell.clock == "sim" and cell.obstacle_slots == 1
+    again = scenario_from_dict(tomllib.loads(scenario_to_toml(sc)), "again.toml")
+    assert again == sc and again.cell.perception == cell.perception
