@@ -108,6 +108,7 @@ class UpSettings:
     timeout_s: float = 600.0
     rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
     obstacles: str | None = None  # with --plant ur: "phantom" (default) plays the scenario's obstacles, "none" nothing
+    phantom_clock_offset_s: float = 0.0  # the phantom player's clock runs this far ahead of the host's
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
     acceleration_rad_s2: float | None = None
@@ -197,9 +198,13 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
             if cell_alone:
                 raise ConfigError(f"--obstacles phantom: {s.scenario} is a cell, which has no obstacles to play; give a "
                                   "scenario (its obstacles become phantoms) or run your tracker with --obstacles none")
-            cmds["obstacles"] = (fasm + ["obstacles", s.scenario] + connect, "perception")
+            cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
+                                 + connect, "perception")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
+    if s.phantom_clock_offset_s and "obstacles" not in cmds:
+        raise ConfigError("--phantom-clock-offset-s: no phantom player runs (it runs with --plant ur and a scenario, "
+                          "unless --obstacles none)")
     if s.obstacles not in (None, "phantom", "none") or (s.obstacles is not None and s.plant != "ur"):
         raise ConfigError(f"--obstacles {s.obstacles}: with --plant ur choose phantom (the scenario's obstacles played "
                           "as measurements, the default) or none (no obstacle source); the sim senses its own obstacles")
