@@ -257,10 +257,14 @@ def _keys(args):
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from fasm.router.node import main
+    from fasm.router.node import RouterTls, main
     from fasm.transport import router_config_path
 
-    return main(Path(args.config) if args.config else router_config_path(), args.listen)
+    if args.config:
+        config = Path(args.config)
+    else:
+        config = router_config_path().with_name("router-tls.json5") if args.tls else router_config_path()
+    return main(config, args.listen, tls=RouterTls(args.tls_ca, args.tls_cert, args.tls_key))
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
@@ -479,8 +483,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="the Zenoh router with authentication and access control",
                        description="Open a Zenoh session in router mode from a JSON5 file that zenohd reads unchanged "
                        "(default: the one shipped in fasm.router, the same as docker-compose.yml mounts).")
-    p.add_argument("--config", metavar="FILE", help="router JSON5 configuration")
-    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="override the listen endpoints")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--config", metavar="FILE", help="router JSON5 configuration")
+    g.add_argument("--tls", action="store_true", help="the shipped router-tls.json5: mutual TLS on tls/0.0.0.0:7447, "
+                   "identities from client certificates, the same access control (give --tls-ca, --tls-cert, --tls-key)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="override the listen endpoints (the shipped "
+                   "router.json5 listens on tcp/127.0.0.1:7447 only)")
+    p.add_argument("--tls-ca", metavar="PEM", help="with a TLS configuration (router-tls.json5): the CA that signs the "
+                   "clients' certificates (overrides the file's root_ca_certificate)")
+    p.add_argument("--tls-cert", metavar="PEM", help="with a TLS configuration: the router's certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="with a TLS configuration: the router's private key")
     add_rt_priority(p)
     p.set_defaults(func=cmd_router)
 
@@ -502,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_controller)
 
     p = service("sim", "the MuJoCo UR5 plant service", "The MuJoCo UR5, the scenario's moving obstacles and the "
-                "obstacle sensor; joint state at 500 Hz.", "plant")
+                "obstacle sensor; joint state at 500 Hz.", "sim")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", help="advance only when the command for the latest state came")
     g.add_argument("--realtime", action="store_true", help="(default) run on the wall clock")
@@ -520,7 +532,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = service("ur-gateway", "the UR5 gateway over RTDE (same keys as the sim)",
                 "Joint state from the robot (RTDEReceive) on the sim's keys at the robot's rate; commands applied with "
                 "speedJ after clamping and checks; speedStop on shutdown, stale commands and faults. Start with "
-                "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "plant", scenario=False)
+                "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "gateway", scenario=False)
     p.add_argument("--robot-ip", required=True, help="the UR controller (or `fasm ur-emulator`) address")
     p.add_argument("--scenario", help="the scenario the stack runs (for the start pose check and the run's length)")
     p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")

@@ -122,11 +122,11 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         "controller": (fasm + ["controller", s.scenario] + mode + connect + rt, "controller"),
     }
     if s.plant == "sim":
-        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect + rt, "plant")
+        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect + rt, "sim")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
-        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect + rt, "plant")
+        cmds["ur-gateway"] = (fasm + ["ur-gateway", "--robot-ip", s.robot_ip, "--scenario", s.scenario] + connect + rt, "gateway")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
     return cmds
@@ -184,7 +184,7 @@ def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0
         group.start("observer", FASM + ["observer", scenario] + connect, "observer")
         group.start("controller", FASM + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect + rt, "controller")
         sim = group.start("sim", FASM + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
-                                         "--wait-for", "controller,observer"] + connect + rt, "plant")
+                                         "--wait-for", "controller,observer"] + connect + rt, "sim")
         sim.wait(timeout=seconds + 120)
     finally:
         group.close()
@@ -228,7 +228,7 @@ def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         wait_for_port(port, 20.0, router)
-        plant = open_session(Connection(connect=(endpoint,), user="plant", password=creds["plant"]))
+        plant = open_session(Connection(connect=(endpoint,), user="sim", password=creds["sim"]))
         controller = open_session(Connection(connect=(endpoint,), user="controller", password=creds["controller"]))
         qos = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME)
         state_pub = plant.declare_publisher(keys.joint_state, **qos)

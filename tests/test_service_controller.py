@@ -40,13 +40,13 @@ class Loop:
     """The test as the plant: publish a state, wait for the command answering it, integrate it over ts."""
 
     def __init__(self, client, keys, q0: np.ndarray) -> None:
-        plant = client("plant")  # only the plant may put on fasm/*/state/**
+        plant = client("sim")  # only the plant (sim or gateway) may put on fasm/*/state/**
         self.session = plant
         self.commands = Inbox(plant, keys.command, JointVelocityCommand)
         self.diagnostics = Inbox(plant, keys.diagnostics, ControllerDiagnostics)
         self.status = Inbox(plant, keys.status("controller"), ServiceStatus)
         self.state_pub = reliable_publisher(plant, keys.joint_state)
-        self.estimate_pub = reliable_publisher(plant, keys.estimate(0))
+        self.estimate_pub = reliable_publisher(client("observer"), keys.estimate(0))  # the observer's key
         self.q = q0.copy()
         self.seq = 0
 

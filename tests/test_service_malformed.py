@@ -141,15 +141,16 @@ def check_log(proc, expected: dict[str, int]) -> None:
 
 def test_observer_survives_and_counts_malformed_measurements(client, keys, service):
     op = client("operator")
+    sensor = client("perception")  # only perception identities (and the sim) may put measurements
     statuses = Inbox(op, keys.status("observer"), ServiceStatus)
     estimates = Inbox(op, keys.estimate("*"), ObstacleEstimateMessage)
     obs = service("observer", SCENARIO, keys=keys, user="observer")
-    expected = flood(op, [(keys.measurement(0), ObstacleMeasurement)])
+    expected = flood(sensor, [(keys.measurement(0), ObstacleMeasurement)])
     wait_for_drops(statuses, expected, "observer", obs)
     assert estimates.messages == [], "a malformed measurement produced an estimate"
 
     assert is_alive(op, keys, "observer")
-    pub = reliable_publisher(op, keys.measurement(3))
+    pub = reliable_publisher(sensor, keys.measurement(3))
     for k in range(2):
         pub.put(ObstacleMeasurement(k + 1, k * 0.04, 3, 0.1, np.array([0.5, 0.01 * k, 0.2])).encode())
     assert estimates.wait_count(1, 5.0), "no estimate for valid measurements after the flood"
@@ -161,12 +162,13 @@ def test_observer_survives_and_counts_malformed_measurements(client, keys, servi
 
 
 def test_controller_survives_and_counts_malformed_inputs(client, keys, service):
-    plant = client("plant")  # the plant may put on fasm/*/state/** and on the controller's other inputs
+    plant = client("sim")  # each input from the identity that may put it
     statuses = Inbox(plant, keys.status("controller"), ServiceStatus)
     commands = Inbox(plant, keys.command, JointVelocityCommand)
     ctl = service("controller", SCENARIO, "--lockstep", keys=keys, user="controller")
-    expected = flood(plant, [(keys.joint_state, JointState), (keys.estimate(0), ObstacleEstimateMessage),
-                             (keys.reference, ReferencePose)])
+    expected = flood(plant, [(keys.joint_state, JointState)])
+    expected |= flood(client("observer"), [(keys.estimate(0), ObstacleEstimateMessage)], seed=1)
+    expected |= flood(client("operator"), [(keys.reference, ReferencePose)], seed=2)
     wait_for_drops(statuses, expected, "controller", ctl)
     assert commands.messages == [], "a malformed joint state was answered"
     assert status_extra(statuses.messages[-1])["steps"] == 0
@@ -187,7 +189,7 @@ def test_sim_survives_and_counts_malformed_commands(client, keys, service):
     ctl = client("controller")  # only the controller may put on fasm/*/cmd/**
     statuses = Inbox(ctl, keys.status("sim"), ServiceStatus)
     states = Inbox(ctl, keys.joint_state, JointState)
-    sim = service("sim", SCENARIO, "--realtime", "--wait-for", "", keys=keys, user="plant")
+    sim = service("sim", SCENARIO, "--realtime", "--wait-for", "", keys=keys, user="sim")
     assert states.wait_count(1, 10.0), sim.log()
     expected = flood(ctl, [(keys.command, JointVelocityCommand)])
     wait_for_drops(statuses, expected, "sim", sim)
@@ -211,15 +213,14 @@ def test_sim_survives_and_counts_malformed_commands(client, keys, service):
 
 
 def test_recorder_survives_and_counts_malformed_messages(client, keys, service, tmp_path):
-    plant = client("plant")
+    plant = client("sim")  # each key from the identity that may put it
     ctl = client("controller")
     statuses = Inbox(plant, keys.status("recorder"), ServiceStatus)
     rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
-    expected = flood(plant, [(keys.joint_state, JointState), (keys.diagnostics, ControllerDiagnostics),
-                             (keys.estimate(0), ObstacleEstimateMessage), (keys.truth, PlantTruth),
+    expected = flood(plant, [(keys.joint_state, JointState), (keys.truth, PlantTruth),
                              (keys.status("sim"), ServiceStatus)], seed=10)
-    for reason, n in flood(ctl, [(keys.command, JointVelocityCommand)], seed=20).items():
-        expected[reason] = expected.get(reason, 0) + n
+    expected |= flood(client("observer"), [(keys.estimate(0), ObstacleEstimateMessage)], seed=15)
+    expected |= flood(ctl, [(keys.command, JointVelocityCommand), (keys.diagnostics, ControllerDiagnostics)], seed=20)
     wait_for_drops(statuses, expected, "recorder", rec)
     assert status_extra(statuses.messages[-1])["states"] == 0, "a malformed joint state was recorded"
 
@@ -230,7 +231,7 @@ def test_recorder_survives_and_counts_malformed_messages(client, keys, service, 
     n_points = ur5().n_points
     diag = ControllerDiagnostics(1, 0.0, 1, 1, n_points, np.full(n_points, 0.5), np.full(n_points, 0.1), np.zeros(6),
                                  "solved", False, "", 3, 0.1, 0.2, 0.3)
-    put_reliably(plant, keys.diagnostics, diag.encode())
+    put_reliably(ctl, keys.diagnostics, diag.encode())
     assert statuses.wait_for(lambda ms: status_extra(ms[-1])["states"] == 1, 5.0), "a valid state after the flood was not recorded"
     assert rec.stop() == 0, rec.log()
     assert (tmp_path / "rec" / "metrics.json").is_file()
@@ -256,8 +257,8 @@ def test_recorder_survives_a_string_length_prefix_larger_than_the_payload(client
     op = client("operator")
     statuses = Inbox(op, keys.status("recorder"), ServiceStatus)
     rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
-    key = keys.status("sim") if cls is ServiceStatus else keys.diagnostics
-    put_reliably(op, key, crafted_string_length(cls))
+    key, producer = (keys.status("sim"), "sim") if cls is ServiceStatus else (keys.diagnostics, "controller")
+    put_reliably(client(producer), key, crafted_string_length(cls))
     counted = lambda ms: bool(ms) and dropped(ms[-1]).get(f"bad {cls.__name__}") == 1  # noqa: E731
     deadline = time.monotonic() + 5.0
     while rec.alive() and not statuses.wait_for(counted, 0.1) and time.monotonic() < deadline:
@@ -268,13 +269,13 @@ def test_recorder_survives_a_string_length_prefix_larger_than_the_payload(client
 
 
 def test_recorder_survives_diagnostics_for_another_point_count(client, keys, service, tmp_path):
-    plant = client("plant")
-    statuses = Inbox(plant, keys.status("recorder"), ServiceStatus)
+    ctl = client("controller")
+    statuses = Inbox(ctl, keys.status("recorder"), ServiceStatus)
     rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
     odd = VALID[ControllerDiagnostics]  # n_obstacles 1, n_points 2
     assert odd.n_points != ur5().n_points
     ControllerDiagnostics.decode(odd.encode())  # valid as a message
-    put_reliably(plant, keys.diagnostics, odd.encode())
+    put_reliably(ctl, keys.diagnostics, odd.encode())
     counted = lambda ms: bool(ms) and sum(dropped(ms[-1]).values()) == 1  # noqa: E731
     deadline = time.monotonic() + 3.0
     while rec.alive() and not statuses.wait_for(counted, 0.1) and time.monotonic() < deadline:

@@ -41,12 +41,13 @@ def measured(i: int, k: int) -> np.ndarray:
 
 def test_observer_answers_each_measurement_with_the_core_estimate(client, keys, service):
     assert gains().ts_s == pytest.approx(TS_S)
-    op = client("operator")  # measurements are not access-controlled
+    op = client("operator")
+    sensor = client("perception")  # only perception identities (and the sim) may put measurements
     estimates = Inbox(op, keys.estimate("*"), ObstacleEstimateMessage)
     statuses = Inbox(op, keys.status("observer"), ServiceStatus)
     obs = service("observer", SCENARIO, keys=keys, user="observer")
 
-    pubs = {i: reliable_publisher(op, keys.measurement(i)) for i in TRUTH}
+    pubs = {i: reliable_publisher(sensor, keys.measurement(i)) for i in TRUTH}
     seq = 0
     for k in range(N_MEAS):
         for i, (radius, _, _) in TRUTH.items():
@@ -91,7 +92,7 @@ def test_observer_answers_each_measurement_with_the_core_estimate(client, keys, 
     # Refused, not estimated, and counted: a measurement not newer than the last, and a 17th obstacle id (the
     # observer keeps at most 16).
     pubs[0].put(ObstacleMeasurement(seq + 1, (N_MEAS - 1) * TS_S, 0, TRUTH[0][0], measured(0, N_MEAS - 1)).encode())
-    more = [reliable_publisher(op, keys.measurement(100 + j)) for j in range(15)]  # 17 ids with 0 and 7
+    more = [reliable_publisher(sensor, keys.measurement(100 + j)) for j in range(15)]  # 17 ids with 0 and 7
     for j, pub in enumerate(more):
         pub.put(ObstacleMeasurement(seq + 2 + j, 0.0, 100 + j, 0.1, np.zeros(3)).encode())
     refused = {"measurement refused by the observer": 1, "measurement of an obstacle beyond max_obstacles": 1}

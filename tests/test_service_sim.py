@@ -34,7 +34,7 @@ def test_realtime_sim_rates_motion_and_watchdog(client, keys, service):
     meas = Inbox(ctl, keys.measurement("*"), ObstacleMeasurement)
     truth = Inbox(ctl, keys.truth, PlantTruth)
     sim = service("sim", SCENARIO, "--realtime", "--wait-for", "", "--command-timeout-s", str(COMMAND_TIMEOUT_S),
-                  keys=keys, user="plant")
+                  keys=keys, user="sim")
     assert states.wait_count(1, 10.0), sim.log()
 
     # --- rates over one second of wall time, after a short settling ----------------------------------------

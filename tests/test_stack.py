@@ -98,7 +98,7 @@ def test_recording_holds_the_scene_and_the_series(compose_run):
 
 def test_a_client_without_the_controller_identity_cannot_move_the_arm(tmp_path):
     with router(tmp_path) as endpoint:
-        sim = spawn(FASM + ["sim", "exp1-small-fast", "--realtime", "--wait-for", "", "--connect", endpoint], "plant", tmp_path / "sim.log")
+        sim = spawn(FASM + ["sim", "exp1-small-fast", "--realtime", "--wait-for", "", "--connect", endpoint], "sim", tmp_path / "sim.log")
         watcher = client(endpoint, "operator")
         states: list[JointState] = []
         watcher.declare_subscriber(KEYS.joint_state, lambda s: states.append(JointState.decode(s.payload.to_bytes())))
@@ -124,7 +124,7 @@ def test_killing_the_controller_brings_the_arm_to_rest_within_100_ms_and_a_new_o
         common = ["--connect", endpoint]
         observer = spawn(FASM + ["observer", "exp1-large-fast"] + common, "observer", tmp_path / "observer.log")
         controller = spawn(FASM + ["controller", "exp1-large-fast", "--realtime"] + common, "controller", tmp_path / "controller.log")
-        sim = spawn(FASM + ["sim", "exp1-large-fast", "--realtime", "--wait-for", "controller,observer"] + common, "plant", tmp_path / "sim.log")
+        sim = spawn(FASM + ["sim", "exp1-large-fast", "--realtime", "--wait-for", "controller,observer"] + common, "sim", tmp_path / "sim.log")
         watcher = client(endpoint, "operator")
         states: list[tuple[float, JointState]] = []
         lock = threading.Lock()

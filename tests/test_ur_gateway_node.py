@@ -153,9 +153,9 @@ class Commander:
 
 @contextmanager
 def gateway(ep: str, emu: EmulatorProcess, tmp_path: Path, *extra: str):
-    """`fasm ur-gateway --robot-ip EMU --connect EP` as user "plant"; yields (process, log path)."""
+    """`fasm ur-gateway --robot-ip EMU --connect EP` as user "gateway"; yields (process, log path)."""
     log = tmp_path / "ur-gateway.log"
-    proc = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep, *extra], "plant", log)
+    proc = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep, *extra], "gateway", log)
     try:
         yield proc, log
     finally:
@@ -516,7 +516,7 @@ def test_up_with_a_ur_runs_the_controller_on_the_wall_clock_and_no_sim():
     from fasm.stack import UpSettings, service_commands
 
     cmds = service_commands(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.3"), "tcp/127.0.0.1:1")
-    assert "sim" not in cmds and cmds["ur-gateway"][1] == "plant"
+    assert "sim" not in cmds and cmds["ur-gateway"][1] == "gateway"
     assert "--realtime" in cmds["controller"][0] and "--lockstep" not in cmds["controller"][0]
     argv = cmds["ur-gateway"][0]
     assert argv[argv.index("--robot-ip") + 1] == "127.0.0.3" and argv[argv.index("--scenario") + 1] == "exp1-large-fast"
@@ -537,7 +537,7 @@ def test_gateway_refuses_a_start_pose_other_than_the_scenarios(endpoint, emu, tm
     """With a scenario the arm must stand at its start pose: the gateway never moves it there itself."""
     log = tmp_path / "ur-gateway.log"
     proc = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--scenario", "exp1-large-fast", "--connect", endpoint],
-                 "plant", log)
+                 "gateway", log)
     try:
         assert proc.wait(timeout=30) == 2
     finally:

@@ -2,7 +2,7 @@
 
     python -m fasm.ur_gateway.bench --seconds 10 --robot-ip 127.0.0.2 [--out DIR]
 
-Starts a UR emulator on `robot_ip` (a loopback address), a router, `fasm ur-gateway` (as user "plant") and a client
+Starts a UR emulator on `robot_ip` (a loopback address), a router, `fasm ur-gateway` (as user "gateway") and a client
 (as user "controller") that puts joint-velocity commands at 500 Hz, a slow sine of 0.1 rad/s on every joint, for as
 long as the gateway runs (`seconds`). The gateway measures, for every command that reaches speedJ, the time from the
 sample's arrival in its Zenoh callback to the return of ``speedJ`` (decode, filter, ur_rtde), and reports it in its
@@ -63,7 +63,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
         emu.start()
         endpoint = start_router(group)
         gateway = group.start("ur-gateway", FASM + ["ur-gateway", "--robot-ip", robot_ip, "--connect", endpoint,
-                                                    "--duration-s", str(seconds)], "plant")
+                                                    "--duration-s", str(seconds)], "gateway")
         session = open_session(Connection(connect=(endpoint,), user="controller", password=credentials()["controller"]))
         first_state, done = threading.Event(), threading.Event()
         session.declare_subscriber(keys.joint_state, lambda sample: first_state.set())

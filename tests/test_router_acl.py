@@ -1,0 +1,216 @@
+"""The router's default-deny access control, identity by identity and key by key of shared/keys.py, through one
+`fasm router` (fasm.router.node in a thread, the shipped router.json5) on a free loopback port.
+
+The table below is the design's: who may put on each key. The keys come from the Keys class by introspection and
+the identities from the router's files, so a key or an identity added without a rule here fails the test.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import threading
+import time
+from collections.abc import Callable
+
+import pytest
+
+from zenoh_fixtures import client, hard_timeout, keys, router, zenoh  # noqa: F401
+
+from fasm.errors import ConfigError
+from fasm.keys import Keys
+from fasm.stack import credentials
+from fasm.transport import Connection, open_session, router_config_path
+
+TEST_TIMEOUT_S = 30.0
+DELIVERY_S = 5.0
+
+# identity -> the service name it runs as (its status and liveliness keys)
+SERVICE_OF = {"controller": "controller", "sim": "sim", "gateway": "ur-gateway", "observer": "observer",
+              "perception": "obstacles", "operator": "operator", "recorder": "recorder"}
+OWN = "own"  # a key of the service itself: only the identity that runs it may put (or declare) it
+# key of Keys -> the identities that may put on it
+PUTS: dict[str, set[str] | str] = {
+    "joint_state": {"sim", "gateway"},
+    "command": {"controller"},
+    "reference": {"operator"},
+    "measurement": {"sim", "perception"},
+    "estimate": {"observer"},
+    "estimate_held": {"controller"},
+    "diagnostics": {"controller"},
+    "truth": {"sim"},
+    "status": OWN,
+    "alive": OWN,  # liveliness tokens, not puts: checked on their own below
+}
+NOBODY = {"root": set(), "everything": None}  # the namespace itself, and the wildcard every recorder subscribes to
+# A method's argument values: obstacle ids, and every service name plus one that no identity runs.
+ARGUMENTS = {"obstacle_id": (0, 7), "service": (*SERVICE_OF.values(), "intruder")}
+
+
+def key_members() -> dict[str, Callable[[Keys], list[tuple[str, object]]]]:
+    """Every key of Keys: name -> a function giving [(concrete key, argument or None)] for a robot's Keys."""
+    members = {}
+    for name, attr in vars(Keys).items():
+        if name.startswith("_"):
+            continue
+        if isinstance(attr, property):
+            members[name] = lambda k, name=name: [(getattr(k, name), None)]
+        elif inspect.isfunction(attr):
+            params = [p for p in inspect.signature(attr).parameters if p != "self"]
+            unknown = [p for p in params if p not in ARGUMENTS]
+            assert len(params) == 1 and not unknown, f"Keys.{name}{params}: give its argument values in ARGUMENTS"
+            members[name] = lambda k, name=name, p=params[0]: [(getattr(k, name)(a), a) for a in ARGUMENTS[p]]
+    return members
+
+
+def may_put(member: str, argument) -> set[str]:
+    rule = PUTS[member] if member in PUTS else NOBODY[member]
+    if rule == OWN:
+        return {ident for ident, service in SERVICE_OF.items() if service == argument}
+    return set(rule)
+
+
+def access_control(path) -> dict:
+    """The file's access_control as zenoh parsed it, the fields it leaves unset (None) left out of the subjects."""
+    acl = json.loads(zenoh.Config.from_file(str(path)).get_json("access_control"))
+    acl["subjects"] = [{k: v for k, v in s.items() if v is not None} for s in acl["subjects"]]
+    return acl
+
+
+def test_every_key_of_keys_has_a_rule():
+    members = set(key_members())
+    assert members == set(PUTS) | set(NOBODY), (
+        f"keys without a rule in this test (and in router.json5): {sorted(members - set(PUTS) - set(NOBODY))}; "
+        f"rules for keys that are gone: {sorted((set(PUTS) | set(NOBODY)) - members)}")
+
+
+def test_the_identities_are_the_same_in_the_credentials_the_router_and_the_table():
+    acl = access_control(router_config_path())
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert set(credentials()) == set(SERVICE_OF), "credentials.txt and this test's table name different identities"
+    assert set(subjects) == set(SERVICE_OF), "router.json5's subjects and this test's table name different identities"
+    for ident, s in subjects.items():
+        assert s == {"id": ident, "usernames": [ident]}, s
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+
+
+def test_the_tls_router_has_the_same_access_control_on_certificate_names():
+    plain = access_control(router_config_path())
+    tls = access_control(router_config_path().with_name("router-tls.json5"))
+    assert tls["rules"] == plain["rules"] and tls["policies"] == plain["policies"]
+    assert tls["subjects"] == [{"id": s["id"], "cert_common_names": s["usernames"]} for s in plain["subjects"]]
+    assert tls["default_permission"] == "deny" and tls["enabled"] is True
+
+
+def test_unauthenticated_wrong_password_and_unknown_users_are_refused(router):
+    for user, password in ((None, None), ("controller", "wrong"), ("controller", credentials()["sim"]),
+                           ("intruder", "fasm-intruder-secret")):
+        with pytest.raises(ConfigError, match="cannot open a zenoh client session"):
+            open_session(Connection(connect=(router.endpoint,), user=user, password=password)).close()
+
+
+class Received:
+    """(producer, key) of every sample a session hears on the robot's keys, from the payload `producer key`."""
+
+    def __init__(self, session, keys: Keys) -> None:
+        self.items: set[tuple[str, str]] = set()
+        self.cond = threading.Condition()
+        self.sub = session.declare_subscriber(keys.everything, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        producer, key = sample.payload.to_bytes().decode().split(" ", 1)
+        assert key == str(sample.key_expr)
+        with self.cond:
+            self.items.add((producer, key))
+            self.cond.notify_all()
+
+    def wait_for(self, wanted: set[tuple[str, str]], timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            while not wanted <= self.items:
+                if not self.cond.wait(max(0.0, deadline - time.monotonic())) and time.monotonic() >= deadline:
+                    return False
+            return True
+
+
+def test_only_each_keys_producers_puts_arrive(client, keys):
+    """Every identity puts on every key; every other identity's subscriber hears exactly the allowed puts (a put
+    delivered inside its own session is never checked by the router, so a session's own puts are not counted)."""
+    sessions = {ident: client(ident) for ident in SERVICE_OF}
+    inboxes = {ident: Received(s, keys) for ident, s in sessions.items()}
+    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items()}
+
+    # Warm-up: each session's subscription is known to the router once another session's put has reached it.
+    hellos = {(ident, own_status[ident]) for ident in SERVICE_OF}
+    deadline = time.monotonic() + DELIVERY_S
+    while not all(inboxes[b].wait_for(hellos - {(b, own_status[b])}, 0.05) for b in SERVICE_OF):
+        assert time.monotonic() < deadline, "the sessions did not hear each other's statuses"
+        for ident, s in sessions.items():
+            s.put(own_status[ident], f"{ident} {own_status[ident]}".encode())
+    for box in inboxes.values():
+        with box.cond:
+            box.items.clear()
+
+    targets = [(member, key, arg) for member, concrete in key_members().items() if member != "alive"
+               for key, arg in concrete(keys) if "*" not in key]
+    assert {m for m, _, _ in targets} == set(PUTS) - {"alive"} | {"root"}
+    for ident, s in sessions.items():
+        for _, key, _ in targets:
+            s.put(key, f"{ident} {key}".encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+        # Last, on a key it may put: what was allowed arrived before it (one link, one priority, in order).
+        s.put(own_status[ident], f"{ident}/done {own_status[ident]}".encode(),
+              congestion_control=zenoh.CongestionControl.BLOCK)
+
+    allowed = {(ident, key) for member, key, arg in targets for ident in may_put(member, arg)}
+    problems = []
+    for b, box in inboxes.items():
+        expected = {(a, key) for a, key in allowed if a != b}
+        done = {(f"{a}/done", own_status[a]) for a in SERVICE_OF if a != b}
+        box.wait_for(expected | done, DELIVERY_S)
+        with box.cond:
+            got = {(a, key) for a, key in box.items if a != b and not a.endswith("/done")}
+        problems += [f"{a}'s put on {key} did not reach {b}" for a, key in sorted(expected - got)]
+        problems += [f"{a}'s put on {key} reached {b}: the router should refuse it" for a, key in sorted(got - expected)]
+    assert not problems, "\n".join(problems)
+
+
+def test_each_identity_declares_a_liveliness_token_only_on_its_own_alive_key(client, keys):
+    """Identity X declares a token on every service's alive key in a robot namespace of its own; every session's
+    liveliness subscriber sees exactly one token per identity: its own service's."""
+    sessions = {ident: client(ident) for ident in SERVICE_OF}
+    spaces = {ident: Keys(f"{keys.robot}-{ident}") for ident in SERVICE_OF}
+    tokens = [sessions[ident].liveliness().declare_token(spaces[ident].alive(service))
+              for ident in SERVICE_OF for service in ARGUMENTS["service"]]
+    expected = {spaces[ident].alive(SERVICE_OF[ident]) for ident in SERVICE_OF}
+    seen: dict[str, set[str]] = {ident: set() for ident in SERVICE_OF}
+    lock = threading.Lock()
+
+    def on_token(ident: str):
+        def record(sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                with lock:
+                    seen[ident].add(str(sample.key_expr))
+        return record
+
+    subs = [s.liveliness().declare_subscriber("fasm/*/alive/*", on_token(ident), history=True)
+            for ident, s in sessions.items()]
+    deadline = time.monotonic() + DELIVERY_S
+
+    def others(b: str) -> set[str]:
+        return expected - {spaces[b].alive(SERVICE_OF[b])}
+
+    while time.monotonic() < deadline:
+        with lock:
+            if all(others(b) <= seen[b] for b in SERVICE_OF):
+                break
+        time.sleep(0.02)
+    time.sleep(0.2)  # a token the router let through late would show here
+    with lock:
+        # A session's own tokens reach its own liveliness subscriber unchecked: only the others' count.
+        views = {b: {k for k in seen[b] if not k.startswith(f"fasm/{keys.robot}-{b}/")} for b in SERVICE_OF}
+    for b in SERVICE_OF:
+        assert views[b] == others(b), (b, sorted(views[b] ^ others(b)))
+    for s in subs:
+        s.undeclare()
+    for t in tokens:
+        t.undeclare()
