@@ -1,8 +1,10 @@
 """Zenoh sessions for every FASM program: the same connection flags everywhere, loopback-safe defaults.
 
 Services run in client mode behind the router (peers get no data through a router with gossip off, and only a
-router can enforce access control). Credentials come from flags or the environment (FASM_ZENOH_USER,
-FASM_ZENOH_PASSWORD), endpoints from --connect / FASM_ZENOH_CONNECT.
+router can enforce access control). The identity is a user and password (--user/--password, FASM_ZENOH_USER,
+FASM_ZENOH_PASSWORD) on the loopback or container network, or on a cell's network a client certificate over TLS
+(--tls-ca/--tls-cert/--tls-key, FASM_ZENOH_TLS_CA/_CERT/_KEY, with a `tls/HOST:PORT` endpoint): the certificate's
+common name is then the identity and no password is sent. Endpoints come from --connect / FASM_ZENOH_CONNECT.
 """
 
 from __future__ import annotations
@@ -24,11 +26,14 @@ class Connection:
     user: str | None = None
     password: str | None = None
     config_file: str | None = None
+    tls_ca: str | None = None  # the CA that signed the router's certificate (and the clients')
+    tls_cert: str | None = None  # this client's certificate, its common name the identity
+    tls_key: str | None = None  # that certificate's private key
     extra: dict = field(default_factory=dict)  # dotted config keys -> JSON values
 
 
 def add_connection_args(parser: argparse.ArgumentParser, user: str | None = None) -> None:
-    """--mode, --connect, --listen, --config, --user, --password, as in zenoh-python's examples."""
+    """--mode, --connect, --listen, --config, --user, --password as in zenoh-python's examples, and the TLS flags."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--mode", choices=["client", "peer", "router"], default=os.environ.get("FASM_ZENOH_MODE", "client"),
                    help="session mode (default client: every service talks through the router)")
@@ -38,11 +43,32 @@ def add_connection_args(parser: argparse.ArgumentParser, user: str | None = None
     g.add_argument("--config", metavar="FILE", help="a zenoh JSON5 configuration file to start from")
     g.add_argument("--user", default=os.environ.get("FASM_ZENOH_USER", user), help="zenoh user name (default $FASM_ZENOH_USER)")
     g.add_argument("--password", default=os.environ.get("FASM_ZENOH_PASSWORD"), help="zenoh password (default $FASM_ZENOH_PASSWORD)")
+    g.add_argument("--tls-ca", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_CA"),
+                   help="TLS: the CA certificate that signed the router's (default $FASM_ZENOH_TLS_CA)")
+    g.add_argument("--tls-cert", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_CERT"),
+                   help="TLS: this service's client certificate, whose common name is its identity; no password is "
+                   "sent with it (default $FASM_ZENOH_TLS_CERT)")
+    g.add_argument("--tls-key", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_KEY"),
+                   help="TLS: the client certificate's private key (default $FASM_ZENOH_TLS_KEY)")
 
 
 def connection_from_args(args: argparse.Namespace) -> Connection:
+    from fasm.errors import ConfigError
+
     connect = args.connect or [e for e in os.environ.get("FASM_ZENOH_CONNECT", DEFAULT_ROUTER).split(",") if e]
-    return Connection(args.mode, tuple(connect), tuple(args.listen or ()), args.user, args.password, args.config)
+    tls = {"--tls-ca": args.tls_ca, "--tls-cert": args.tls_cert, "--tls-key": args.tls_key}
+    if (args.tls_cert is None) != (args.tls_key is None):
+        raise ConfigError("--tls-cert and --tls-key go together (a client certificate and its private key); "
+                          f"got only {'--tls-cert' if args.tls_cert else '--tls-key'}")
+    for flag, path in tls.items():
+        if path is not None and not Path(path).is_file():
+            raise ConfigError(f"{flag} {path}: no such file (set the flag or its FASM_ZENOH_TLS_* variable to a PEM file)")
+    if args.tls_cert is not None and not args.tls_ca:
+        raise ConfigError("--tls-cert needs --tls-ca, the CA certificate that the router's certificate is checked against")
+    # With a client certificate the certificate is the identity: the service's default user name is not sent.
+    user = args.user if args.tls_cert is None or args.password is not None else None
+    return Connection(args.mode, tuple(connect), tuple(args.listen or ()), user, args.password, args.config,
+                      args.tls_ca, args.tls_cert, args.tls_key)
 
 
 def zenoh_config(conn: Connection):
@@ -60,6 +86,13 @@ def zenoh_config(conn: Connection):
     if conn.user is not None:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(conn.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(conn.password or ""))
+    if conn.tls_ca is not None:
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(conn.tls_ca))
+    if conn.tls_cert is not None:
+        # zenoh sends a client certificate only with mTLS enabled on the connecting side too.
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(conn.tls_cert))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(conn.tls_key))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
     for key, value in conn.extra.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
@@ -74,8 +107,9 @@ def open_session(conn: Connection):
     try:
         return zenoh.open(zenoh_config(conn))
     except zenoh.ZError as e:
+        who = f"with the certificate {conn.tls_cert}" if conn.tls_cert else f"as user {conn.user!r}"
         raise ConfigError(
-            f"cannot open a zenoh {conn.mode} session to {', '.join(conn.connect)} as user {conn.user!r}: {e}; "
+            f"cannot open a zenoh {conn.mode} session to {', '.join(conn.connect)} {who}: {e}; "
             "is the router running (`fasm router`) and are the credentials right?"
         ) from e
 
