@@ -152,3 +152,14 @@ def test_the_tls_flags_fall_back_to_the_environment_and_are_checked(cell, monkey
     monkeypatch.delenv("FASM_ZENOH_TLS_CA")
     with pytest.raises(ConfigError, match="--tls-cert needs --tls-ca"):
         connection_from_args(cell.args("--tls-key", key))
+
+
+def test_fasm_router_tls_without_certificates_says_which_file_is_missing_and_how_to_give_it():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "fasm.cli", "router", "--tls", "--listen", "tls/127.0.0.1:1"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc
+    assert "router-tls.json5: transport/link/tls/root_ca_certificate = " in proc.stderr, proc.stderr
+    assert "no such file (give it with `fasm router --tls-ca/--tls-cert/--tls-key`" in proc.stderr, proc.stderr

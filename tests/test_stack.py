@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import threading
 import time
@@ -35,15 +36,18 @@ def test_compose_router_uses_the_shipped_configuration():
 
 @pytest.fixture(scope="module")
 def compose_run(tmp_path_factory):
-    """Every fasm service of docker-compose.yml, its exact command and environment, as a local process."""
+    """Every fasm service of docker-compose.yml's sim profile, its exact command and environment (variables at
+    their defaults), as a local process."""
     tmp = tmp_path_factory.mktemp("compose")
-    services = {name: s for name, s in compose_services().items() if name != "router" and "profiles" not in s}
+    services = {name: s for name, s in compose_services().items() if name != "router" and s.get("profiles") == ["sim"]}
+    assert set(services) == {"recorder", "observer", "controller", "sim"}, sorted(services)
+    default = lambda v: re.sub(r"\$\{[A-Z0-9_]+:-([^}]*)\}", r"\1", v)  # noqa: E731
     with router(tmp) as endpoint:
         procs = {}
         for name, s in services.items():
-            env = {k: (v.split(":-", 1)[1].rstrip("}") if v.startswith("${") else v) for k, v in s["environment"].items()}
+            env = {k: default(v) for k, v in s["environment"].items()}
             env["FASM_ZENOH_CONNECT"] = endpoint
-            argv = [a.replace("out/compose", str(tmp / "out")) for a in s["command"]]
+            argv = [default(a).replace("out/compose", str(tmp / "out")) for a in s["command"]]
             procs[name] = spawn(FASM + argv, None, tmp / f"{name}.log", env)
         deadline = time.monotonic() + 240
         while procs["sim"].poll() is None and time.monotonic() < deadline:
