@@ -114,13 +114,15 @@ class Received:
 
     def __init__(self, session, keys: Keys) -> None:
         self.items: set[tuple[str, str]] = set()
+        self.misdelivered: list[str] = []  # a payload on another key than it names (an error in a callback is lost)
         self.cond = threading.Condition()
         self.sub = session.declare_subscriber(keys.everything, self._on_sample)
 
     def _on_sample(self, sample) -> None:
         producer, key = sample.payload.to_bytes().decode().split(" ", 1)
-        assert key == str(sample.key_expr)
         with self.cond:
+            if key != str(sample.key_expr):
+                self.misdelivered.append(f"{producer} {key} on {sample.key_expr}")
             self.items.add((producer, key))
             self.cond.notify_all()
 
@@ -171,6 +173,7 @@ def test_only_each_keys_producers_puts_arrive(client, keys):
             got = {(a, key) for a, key in box.items if a != b and not a.endswith("/done")}
         problems += [f"{a}'s put on {key} did not reach {b}" for a, key in sorted(expected - got)]
         problems += [f"{a}'s put on {key} reached {b}: the router should refuse it" for a, key in sorted(got - expected)]
+        problems += box.misdelivered
     assert not problems, "\n".join(problems)
 
 
