@@ -104,7 +104,7 @@ def test_the_gateway_refuses_a_controller_that_plans_with_another_acceleration_c
     ctl = spawn(FASM + ["controller", "exp1-large-fast-remedies", "--realtime", "--connect", endpoint], "controller",
                 tmp_path / "controller.log")
     log = tmp_path / "ur-gateway.log"
-    gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint], "plant", log)
+    gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint], "gateway", log)
     try:
         assert gw.wait(timeout=45) == 1, log.read_text()
     finally:
@@ -121,7 +121,7 @@ def test_the_gateway_runs_with_a_controller_of_its_cell_that_holds_the_arms_pose
                 tmp_path / "controller.log")
     log = tmp_path / "ur-gateway.log"
     gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint,
-                       "--acceleration-rad-s2", "1.4"], "plant", log)
+                       "--acceleration-rad-s2", "1.4"], "gateway", log)
     try:
         wait_until(lambda: "running: joint state out" in log.read_text() or gw.poll() is not None, 45.0, "the run")
         q0 = emu.status()["q"]

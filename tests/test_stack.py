@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import threading
 import time
@@ -35,15 +36,18 @@ def test_compose_router_uses_the_shipped_configuration():
 
 @pytest.fixture(scope="module")
 def compose_run(tmp_path_factory):
-    """Every fasm service of docker-compose.yml, its exact command and environment, as a local process."""
+    """Every fasm service of docker-compose.yml's sim profile, its exact command and environment (variables at
+    their defaults), as a local process."""
     tmp = tmp_path_factory.mktemp("compose")
-    services = {name: s for name, s in compose_services().items() if name != "router" and "profiles" not in s}
+    services = {name: s for name, s in compose_services().items() if name != "router" and s.get("profiles") == ["sim"]}
+    assert set(services) == {"recorder", "observer", "controller", "sim"}, sorted(services)
+    default = lambda v: re.sub(r"\$\{[A-Z0-9_]+:-([^}]*)\}", r"\1", v)  # noqa: E731
     with router(tmp) as endpoint:
         procs = {}
         for name, s in services.items():
-            env = {k: (v.split(":-", 1)[1].rstrip("}") if v.startswith("${") else v) for k, v in s["environment"].items()}
+            env = {k: default(v) for k, v in s["environment"].items()}
             env["FASM_ZENOH_CONNECT"] = endpoint
-            argv = [a.replace("out/compose", str(tmp / "out")) for a in s["command"]]
+            argv = [default(a).replace("out/compose", str(tmp / "out")) for a in s["command"]]
             procs[name] = spawn(FASM + argv, None, tmp / f"{name}.log", env)
         deadline = time.monotonic() + 240
         while procs["sim"].poll() is None and time.monotonic() < deadline:
@@ -98,7 +102,7 @@ def test_recording_holds_the_scene_and_the_series(compose_run):
 
 def test_a_client_without_the_controller_identity_cannot_move_the_arm(tmp_path):
     with router(tmp_path) as endpoint:
-        sim = spawn(FASM + ["sim", "exp1-small-fast", "--realtime", "--wait-for", "", "--connect", endpoint], "plant", tmp_path / "sim.log")
+        sim = spawn(FASM + ["sim", "exp1-small-fast", "--realtime", "--wait-for", "", "--connect", endpoint], "sim", tmp_path / "sim.log")
         watcher = client(endpoint, "operator")
         states: list[JointState] = []
         watcher.declare_subscriber(KEYS.joint_state, lambda s: states.append(JointState.decode(s.payload.to_bytes())))
@@ -124,7 +128,7 @@ def test_killing_the_controller_brings_the_arm_to_rest_within_100_ms_and_a_new_o
         common = ["--connect", endpoint]
         observer = spawn(FASM + ["observer", "exp1-large-fast"] + common, "observer", tmp_path / "observer.log")
         controller = spawn(FASM + ["controller", "exp1-large-fast", "--realtime"] + common, "controller", tmp_path / "controller.log")
-        sim = spawn(FASM + ["sim", "exp1-large-fast", "--realtime", "--wait-for", "controller,observer"] + common, "plant", tmp_path / "sim.log")
+        sim = spawn(FASM + ["sim", "exp1-large-fast", "--realtime", "--wait-for", "controller,observer"] + common, "sim", tmp_path / "sim.log")
         watcher = client(endpoint, "operator")
         states: list[tuple[float, JointState]] = []
         lock = threading.Lock()

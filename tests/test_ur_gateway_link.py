@@ -104,7 +104,7 @@ def test_fifty_link_drops_while_commanding(tmp_path: Path):
         except OSError:
             pass
         log = tmp_path / "ur-gateway.log"
-        gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "plant", log)
+        gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "gateway", log)
         op = Operator(ep)
         ctl = None
         t_start = time.monotonic()
@@ -187,7 +187,7 @@ def test_a_crashed_or_hung_link_process_is_replaced_and_motion_waits_for_the_che
     with time_limit(60), router(tmp_path / "router") as ep:
         emu = start_emulator()
         log = tmp_path / "ur-gateway.log"
-        gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "plant", log)
+        gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "gateway", log)
         op = Operator(ep)
         ctl = None
         try:
