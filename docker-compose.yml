@@ -16,7 +16,7 @@
 # the host's loopback only. The ur profile is a cell: mutual TLS, each service's identity the common name of its
 # client certificate, no passwords; put the cell's certificates in ./certs first (README, "TLS on the cell
 # network"): ca.pem, router.pem (with the name cell-router and the host's own), router-key.pem, and NAME.pem,
-# NAME-key.pem for recorder, observer, controller and gateway.
+# NAME-key.pem for recorder, observer, controller, gateway and perception.
 # FASM_SCENARIO chooses the scenario (default exp1-large-fast); outputs land in ./out/compose.
 x-fasm: &fasm
   build: .
@@ -102,7 +102,8 @@ services:
 
   cell-observer:
     <<: [*ur, *fasm]
-    command: ["observer", "${FASM_SCENARIO:-exp1-large-fast}"]
+    # A real arm runs on the host clock: the observer checks each sensor's clock against its own.
+    command: ["observer", "${FASM_SCENARIO:-exp1-large-fast}", "--clock", "host"]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
       FASM_ZENOH_TLS_CA: /certs/ca.pem
@@ -112,7 +113,12 @@ services:
   cell-controller:
     <<: [*ur, *fasm]
     # A robot cannot wait for the controller: with the UR the controller runs on the wall clock.
-    command: ["controller", "${FASM_SCENARIO:-exp1-large-fast}", "--realtime"]
+    # The QP plans with the acceleration and speed the gateway drives speedJ with: one value for both
+    # (FASM_ACCEL_LIMIT_RAD_S2, FASM_MAX_SPEED_RAD_S), as `fasm up --plant ur` passes them; the gateway refuses a
+    # controller whose cap differs.
+    command: ["controller", "${FASM_SCENARIO:-exp1-large-fast}", "--realtime",
+              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
+              "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}"]
     cap_add: [SYS_NICE]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
@@ -124,7 +130,9 @@ services:
   ur-gateway:
     <<: [*ur, *fasm]
     # --dry-run last, as the README's bring-up starts: remove it to let the controller move the arm.
-    command: ["ur-gateway", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}", "--scenario", "${FASM_SCENARIO:-exp1-large-fast}",
+    command: ["ur-gateway", "${FASM_SCENARIO:-exp1-large-fast}", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}",
+              "--acceleration-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
+              "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
               "--dry-run"]
     # SCHED_FIFO for the gateway's threads when FASM_RT_PRIORITY is set (1-99); the capability permits it
     cap_add: [SYS_NICE]
@@ -134,3 +142,14 @@ services:
       FASM_ZENOH_TLS_CERT: /certs/gateway.pem
       FASM_ZENOH_TLS_KEY: /certs/gateway-key.pem
       FASM_RT_PRIORITY: ${FASM_RT_PRIORITY:-0}
+
+  cell-obstacles:
+    <<: [*ur, *fasm]
+    # Phantom obstacles: the scenario's obstacles played as measurements on the host clock (docs/PERCEPTION.md).
+    # Remove this service when a tracker of your own (identity perception) puts the measurements.
+    command: ["obstacles", "${FASM_SCENARIO:-exp1-large-fast}", "--clock-offset-s", "0.0"]
+    environment:
+      FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_TLS_CA: /certs/ca.pem
+      FASM_ZENOH_TLS_CERT: /certs/perception.pem
+      FASM_ZENOH_TLS_KEY: /certs/perception-key.pem

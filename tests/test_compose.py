@@ -70,7 +70,8 @@ def test_each_profile_starts_the_sim_or_the_gateway_never_both(compose):
     services = compose["services"]
     assert started(services, set()) == set(), "plain `docker compose up` must choose no plant"
     assert started(services, {"sim"}) == {"router", "recorder", "observer", "controller", "sim"}
-    assert started(services, {"ur"}) == {"cell-router", "cell-recorder", "cell-observer", "cell-controller", "ur-gateway"}
+    assert started(services, {"ur"}) == {"cell-router", "cell-recorder", "cell-observer", "cell-controller", "ur-gateway",
+                                         "cell-obstacles"}
     for name, s in services.items():
         assert len(s.get("profiles", [])) == 1, f"{name}: in exactly one profile, so no profile starts another's plant"
     header = COMPOSE.read_text().split("\nx-fasm")[0]
