@@ -45,9 +45,12 @@ def test_a_clock_beyond_the_tolerance_is_an_error_that_names_both_clocks():
     assert "sensor 'cam'" in message and "sensor's clock" in message and "host" in message
     assert "+2.000 s apart" in message and "clock_offset_s" in message
     assert tracks.ids == []  # nothing tracked from it
-    # Within the tolerance it is accepted.
+    with pytest.raises(ClockError, match="-0.700 s apart"):  # behind by more than the tolerance and a track's life
+        tracks.measure(1, "cam", "W", T0 - 0.7, np.zeros(3), 0.1, now_s=T0)
+    # Within the tolerance ahead, or late by less than that and a track's life, it is accepted.
     assert tracks.measure(1, "cam", "W", T0 + 0.05, np.zeros(3), 0.1, now_s=T0) is None
-    assert tracks.ids == [1]
+    assert tracks.measure(2, "cam", "W", T0 - 0.55, np.zeros(3), 0.1, now_s=T0) is None
+    assert tracks.ids == [1, 2]
 
 
 def test_the_simulated_clock_is_not_checked_against_the_host():

@@ -76,7 +76,8 @@ def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
                     drop_ended_tracks(time.time())
             node.publish_status("running", obstacles=len(tracks.ids), **counts)
         if fatal:
-            print(f"fasm observer: {fatal[0]}", file=sys.stderr, flush=True)
             node.publish_status("error: " + fatal[0], force=True, **counts)
-            return 2
+    if fatal:  # after the node's own closing line, so that it is the last word a supervisor shows
+        print(f"fasm observer: {fatal[0]}", file=sys.stderr, flush=True)
+        return 2
     return 0

@@ -81,12 +81,15 @@ class Tracks:
             return Dropped("measurement with no radius from a sensor with no default_radius_m",
                            f"sensor {sensor_id!r}, obstacle {obstacle_id}")
         t_stack = self.stack_time(sensor_id, t_s)
-        if self.clock == "host" and abs(t_stack - now_s) > self.clock_tolerance_s:
+        # Ahead of the host beyond the tolerance: the clocks disagree. Behind it by a little more than the
+        # tolerance may be a late sample (the controller judges its estimate's age); by more than a track's
+        # lifetime it is a clock again.
+        if self.clock == "host" and not -(self.clock_tolerance_s + self.track_timeout_s) <= t_stack - now_s <= self.clock_tolerance_s:
             raise ClockError(
                 f"sensor {sensor_id!r}: a measurement stamped {t_s:.3f} s on the sensor's clock is {t_stack:.3f} s on "
                 f"the stack clock (the host's Unix time, clock_offset_s = {source.clock_offset_s} s) but arrived at "
                 f"{now_s:.3f} s host time: {t_stack - now_s:+.3f} s apart, beyond clock_tolerance_s = "
-                f"{self.clock_tolerance_s} s. Synchronise the sensor's host with NTP or PTP, or set its clock_offset_s "
+                f"{self.clock_tolerance_s} s ahead or that plus track_timeout_s = {self.track_timeout_s} s behind. Synchronise the sensor's host with NTP or PTP, or set its clock_offset_s "
                 "in the cell's [[perception]] to the sensor clock minus the host clock.")
         track = self._tracks.get(obstacle_id)
         if track is not None and track.sensor_id != sensor_id:

@@ -1,0 +1,110 @@
+"""A real cell, through the project's UR emulator: `fasm up SCENARIO --plant ur` with the phantom player as its
+perception keeps the arm clear of the scenario's obstacle while the controller plans with the gateway's
+acceleration cap; a sensor clock offset that the cell states is corrected, and one it does not is refused with
+a message naming both clocks."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+from fasm.errors import FasmError
+from fasm.robot import ur5
+from fasm.scenario import load_scenario, read_toml
+from fasm.sim.experiment import initial_configuration
+from fasm.stack import UpSettings, up
+from fasm.ur_gateway.emulator import EmulatorProcess
+from stack_helpers import time_limit
+
+TEST_TIMEOUT_S = 150
+OFFSET_S = 2.0  # the phantom player's clock runs this far ahead of the host's
+
+
+@pytest.fixture(autouse=True)
+def hard_timeout():
+    with time_limit(TEST_TIMEOUT_S):
+        yield
+
+
+def emulator_at_start_pose(scenario: str) -> EmulatorProcess:
+    q0 = initial_configuration(load_scenario(scenario), ur5())
+    last = None
+    for n in range(120 + os.getpid() % 50, 250, 3):  # not the other tests' emulators
+        try:
+            emu = EmulatorProcess(f"127.0.0.{n}", extra_args=("--q0", *map(repr, q0.tolist())), keep_log=True)
+            emu.start(timeout_s=10.0)
+        except Exception as e:  # noqa: BLE001 - that address is taken: try the next
+            last = e
+            continue
+        try:  # it stands in for a robot's real-time controller: let it win the CPU against the stack's processes
+            os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)
+        except OSError:
+            pass
+        return emu
+    raise RuntimeError(f"no loopback address for the emulator: {last}")
+
+
+def run(scenario: str, out: Path, final: dict | None = None, **settings) -> tuple[dict, dict[str, str], dict]:
+    """The stack's metrics, the services' logs, and the emulator's last status (also in `final`, when given, if
+    the run raises)."""
+    final = {} if final is None else final
+    emu = emulator_at_start_pose(str(scenario))
+    try:
+        metrics = up(UpSettings(str(scenario), plant="ur", out=out, robot_ip=emu.ip, timeout_s=120.0, **settings))
+    finally:
+        final.update(emu.status())
+        emu.stop()
+    return metrics, {p.stem: p.read_text() for p in out.glob("*.log")}, final
+
+
+def assert_clear_and_on_target(metrics: dict, logs: dict[str, str], final: dict) -> None:
+    summary = {k: metrics[k] for k in ("collided", "min_h_m", "final_position_error_m", "duration_s")}
+    assert not metrics["collided"] and metrics["min_h_m"] >= 0.02, summary
+    assert metrics["final_position_error_m"] <= 0.005, summary
+    assert 40.0 < metrics["duration_s"] < 50.0, summary  # the run's own time base: a 45 s task
+    assert final["qd"] == [0.0] * 6  # the arm at rest at the end
+    assert "the controller plans with the gateway's acceleration cap, 1.4 rad/s^2" in logs["ur-gateway"]
+    assert "playing 1 phantom obstacle(s)" in logs["obstacles"]
+    observer = next(ln for ln in reversed(logs["observer"].splitlines()) if "stopped; dropped" in ln)
+    assert observer.endswith("dropped nothing"), observer  # every phantom measurement was used
+
+
+def offset_scenario(name: str, folder: Path) -> Path:
+    """The built-in scenario with its phantom sensor's clock offset stated in its cell's [[perception]]."""
+    from fasm.scenario import scenario_from_dict, scenario_to_toml
+
+    data, _ = read_toml(name)
+    data["perception"] = [{"sensor_id": "phantom", "clock_offset_s": OFFSET_S}]
+    path = folder / f"{name}-offset.toml"
+    path.write_text(scenario_to_toml(scenario_from_dict(data, path.name)))
+    return path
+
+
+# Both scenarios, one of them with the phantom player's clock OFFSET_S ahead of the host's and the offset stated in
+# the cell, which the observer corrects (two full 45 s runs rather than four keep the suite's time).
+@pytest.mark.parametrize("scenario, offset_s", [("exp1-large-fast", 0.0), ("exp1-small-fast", OFFSET_S)])
+def test_the_real_arm_avoids_the_phantom_obstacle_with_the_gateways_cap(scenario, offset_s, tmp_path):
+    path = offset_scenario(scenario, tmp_path) if offset_s else scenario
+    metrics, logs, final = run(path, tmp_path / "up", phantom_clock_offset_s=offset_s)
+    print(f"{scenario}, phantom clock {offset_s:+} s: min h {metrics['min_h_m'] * 100:.2f} cm, final error "
+          f"{metrics['final_position_error_m'] * 1e3:.2f} mm, {metrics['duration_s']:.1f} s")
+    assert f"clock offset {offset_s} s" in logs["obstacles"]
+    assert_clear_and_on_target(metrics, logs, final)
+    assert (tmp_path / "up" / "recording.rrd").stat().st_size > 0
+
+
+def test_a_sensor_clock_beyond_the_tolerance_stops_the_stack_naming_both_clocks(tmp_path):
+    final: dict = {}
+    with pytest.raises(FasmError) as e:
+        run("exp1-large-fast", tmp_path / "up", final, phantom_clock_offset_s=OFFSET_S)
+    message = str(e.value)
+    assert "the observer service exited with code 2" in message, message
+    assert "sensor 'phantom'" in message and "sensor's clock" in message and "host" in message, message
+    apart = float(re.search(r"([+-][0-9.]+) s apart", message).group(1))
+    assert OFFSET_S - 0.1 < apart <= OFFSET_S, message  # ahead by the offset, less the phantom's latency
+    assert final["qd"] == [0.0] * 6  # the stack stopped the arm
+    controller = (tmp_path / "up" / "controller.log").read_text()
+    assert "braking: the observer's liveliness token is gone" in controller  # and braked it while it went down
