@@ -388,7 +388,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
-                          obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s)
+                          obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
+                          duration_s=args.duration_s)
     for line in caps_text(settings):
         print(f"fasm up: {line}", flush=True)
     if args.plant == "ur" and (args.obstacles == "none" or (args.obstacles is None and is_cell(args.scenario))):
@@ -552,6 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the gateway's speedJ and of the controller's QP [rad/s^2] (default the cell's [limits], else 1.4)")
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="with --plant ur: the joint speed cap of the "
                    "gateway and of the controller's QP [rad/s] (default the cell's [limits], else 0.6)")
+    p.add_argument("--duration-s", type=float, metavar="S", help="run the plant this long instead of the task's "
+                   "duration (default the task's; a cell alone runs until Ctrl-C)")
     p.add_argument("--phantom-clock-offset-s", type=float, default=0.0, metavar="S",
                    help="with --plant ur: stamp the phantom measurements S seconds ahead of the host clock, as a sensor "
                    "with an offset clock would, to commission the cell's [[perception]] clock_offset_s (default 0)")

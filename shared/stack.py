@@ -109,6 +109,7 @@ class UpSettings:
     rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
     obstacles: str | None = None  # with --plant ur: "phantom" (default) plays the scenario's obstacles, "none" nothing
     phantom_clock_offset_s: float = 0.0  # the phantom player's clock runs this far ahead of the host's
+    duration_s: float | None = None  # run the plant this long instead of the task's duration
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
     acceleration_rad_s2: float | None = None
@@ -172,6 +173,7 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     fasm = FASM
     connect = ["--connect", endpoint]
     rt = rt_flags(s.rt_priority)
+    duration = ["--duration-s", repr(s.duration_s)] if s.duration_s is not None else []
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
     caps = up_caps(s)
@@ -187,13 +189,14 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     cmds["controller"] = (fasm + ["controller", s.scenario] + mode
                           + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
     if s.plant == "sim":
-        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + connect + rt, "sim")
+        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + duration
+                       + connect + rt, "sim")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
         cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
                               + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--acceleration-rad-s2")
-                              + connect + rt, "gateway")
+                              + duration + connect + rt, "gateway")
         if (s.obstacles or ("none" if cell_alone else "phantom")) == "phantom":
             if cell_alone:
                 raise ConfigError(f"--obstacles phantom: {s.scenario} is a cell, which has no obstacles to play; give a "

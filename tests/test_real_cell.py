@@ -108,3 +108,24 @@ def test_a_sensor_clock_beyond_the_tolerance_stops_the_stack_naming_both_clocks(
     assert final["qd"] == [0.0] * 6  # the stack stopped the arm
     controller = (tmp_path / "up" / "controller.log").read_text()
     assert "braking: the observer's liveliness token is gone" in controller  # and braked it while it went down
+
+
+def test_a_dry_run_of_the_stack_sends_no_speedj_and_no_script_to_the_robot(tmp_path):
+    """`fasm up exp1-large-fast --plant ur --dry-run`: the controller plans and the gateway logs its commands, and
+    the robot receives neither a control script nor a speedJ, nor any other RTDE input."""
+    emu = emulator_at_start_pose("exp1-large-fast")
+    try:
+        q_before = emu.status()["q"]
+        up(UpSettings("exp1-large-fast", plant="ur", out=tmp_path / "up", robot_ip=emu.ip, timeout_s=60.0,
+                      dry_run=True, duration_s=6.0))
+        st = emu.status()
+    finally:
+        emu.stop()
+    c = st["counters"]
+    assert c["scripts_received"] == 0 and c["script_connections"] == 0 and st["program"] is None, c
+    assert c["speedj_received"] == 0 and c["input_recipes"] == 0 and c["inputs_received"] == 0, c
+    assert st["q"] == q_before and c["packages_sent"] > 1000  # the state streamed, nothing moved
+    gateway = (tmp_path / "up" / "ur-gateway.log").read_text()
+    report = next(ln for ln in gateway.splitlines() if ln.startswith("fasm ur-gateway: report "))
+    assert '"dry_run": true' in report and "DRY RUN" in gateway
+    assert int(re.search(r'"dry_run_commands": (\d+)', report).group(1)) > 100  # the controller did command
