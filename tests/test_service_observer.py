@@ -105,3 +105,33 @@ def test_observer_answers_each_measurement_with_the_core_estimate(client, keys, 
     assert obs.stop() == 0, obs.log()
     assert statuses.wait_for(lambda ms: ms[-1].state == "stopped", 3.0)
     assert dropped(statuses.messages[-1]) == refused
+
+
+def test_a_track_whose_measurements_stop_ends_after_its_timeout_and_is_counted(client, keys, service, tmp_path):
+    """On the host clock: measurements of obstacle 3 stop; track_timeout_s later the observer deletes its estimate
+    key (the controller forgets it) and counts the ended track, while obstacle 4, still measured, goes on."""
+    import time
+
+    import zenoh
+
+    cell = tmp_path / "cell.toml"
+    cell.write_text(f'name = "c"\nrobot = "{keys.robot}"\ntrack_timeout_s = 0.3\n[[perception]]\nsensor_id = "cam"\n')
+    obs = service("observer", str(cell), keys=keys, user="observer")
+    sensor, listener = client("perception"), client("recorder")
+    deleted: list[tuple[str, float]] = []
+    listener.declare_subscriber(keys.estimate("*"), lambda s: deleted.append((str(s.key_expr), time.monotonic()))
+                                if s.kind == zenoh.SampleKind.DELETE else None)
+    statuses = Inbox(listener, keys.status("observer"), ServiceStatus)
+    pubs = {i: reliable_publisher(sensor, keys.measurement(i)) for i in (3, 4)}
+    t_last_3 = 0.0
+    for k in range(60):  # 2.4 s at 25 Hz; obstacle 3 only for the first 0.8 s
+        for i, pub in pubs.items():
+            if i == 4 or k < 20:
+                pub.put(ObstacleMeasurement(k + 1, time.time(), i, 0.1, np.array([0.5, 0.01 * i, 0.3]), "cam", "W").encode())
+                t_last_3 = time.monotonic() if i == 3 else t_last_3
+        time.sleep(0.04)
+    assert [key for key, _ in deleted] == [keys.estimate(3)], deleted
+    assert 0.3 < deleted[0][1] - t_last_3 < 0.6, deleted[0][1] - t_last_3  # its timeout, checked every 50 ms
+    assert statuses.wait_for(lambda ms: bool(ms) and status_extra(ms[-1]).get("tracks_dropped") == 1
+                             and status_extra(ms[-1]).get("obstacles") == 1, 3.0), statuses.messages[-1:]
+    assert obs.stop() == 0, obs.log()
