@@ -7,9 +7,9 @@
 #
 # Plain `docker compose up` selects no service (Compose stops with "no service selected"): the file never guesses
 # between a simulated and a real arm. Setting COMPOSE_PROFILES=sim (or ur) in the environment chooses as well.
-# Each profile has its own router and services, so even both profiles at once would not mix a simulated and a real
-# arm's keys; tests/test_compose.py checks that, the file against the Compose Specification's schema, and that the
-# commands are the ones `fasm up` runs.
+# Each profile has its own router and services, and only one runs at a time (both routers publish port 7447);
+# tests/test_compose.py checks that, the file against the Compose Specification's schema, and that the commands are
+# the ones `fasm up` runs.
 #
 # The routers are zenohd with the JSON5 files `fasm router` reads. The sim profile logs every service in with its
 # own user and password (services/router/credentials.txt) on the containers' network, and publishes the router on
@@ -113,9 +113,10 @@ services:
   cell-controller:
     <<: [*ur, *fasm]
     # A robot cannot wait for the controller: with the UR the controller runs on the wall clock.
-    # The QP plans with the acceleration and speed the gateway drives speedJ with: one value for both
-    # (FASM_ACCEL_LIMIT_RAD_S2, FASM_MAX_SPEED_RAD_S), as `fasm up --plant ur` passes them; the gateway refuses a
-    # controller whose cap differs.
+    # The QP plans with the acceleration and speed the gateway drives speedJ with: one variable each for both
+    # (FASM_ACCEL_LIMIT_RAD_S2, FASM_MAX_SPEED_RAD_S; the defaults are the gateway's, set them to your cell's
+    # [limits] and FASM_CAPS_SOURCE to say where they came from), as `fasm up --plant ur` passes one value to both;
+    # the gateway refuses a controller whose caps differ from its own.
     command: ["controller", "${FASM_SCENARIO:-exp1-large-fast}", "--realtime",
               "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
               "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}"]

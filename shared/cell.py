@@ -16,7 +16,7 @@ import numpy as np
 from fasm.config import from_table
 from fasm.controller.mpc import MPCConfig
 from fasm.errors import ConfigError
-from fasm.messages import NAME
+from fasm.messages import NAME, PHANTOM_SENSOR
 
 CLOCKS = ("host", "sim")  # the stack clock: Unix time of the cell's hosts, or the simulation's time
 # The UR gateway's caps when neither a flag nor a cell's [limits] gives one: speedJ's acceleration and the largest
@@ -87,7 +87,7 @@ class PerceptionSensor:
 
 # The simulator's obstacle sensor and the phantom player (`fasm obstacles`): what a scenario's cell listens to.
 SCENARIO_SENSORS = (PerceptionSensor("sim", description="the simulator's obstacle sensor"),
-                    PerceptionSensor("phantom", description="fasm obstacles: the scenario's obstacles played as measurements"))
+                    PerceptionSensor(PHANTOM_SENSOR, description="fasm obstacles: the scenario's obstacles played as measurements"))
 
 
 @dataclass(frozen=True)
@@ -220,7 +220,7 @@ def with_caps(config: MPCConfig, caps: Caps) -> MPCConfig:
 
 CELL_KEYS = ("name", "robot", "description", "limits", "controller", "obstacle_slots", "observer",
              "measurement_rate_hz", "perception", "track_timeout_s", "clock_tolerance_s")
-CONTROLLER_NOT_IN_FILES = ("solver", "max_obstacles")  # the defaults, and obstacle_slots
+CONTROLLER_NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no file sets: defaults, and the slots
 
 
 def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | None = None, clock: str = "host") -> Cell:

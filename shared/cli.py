@@ -428,6 +428,8 @@ def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from fasm.messages import PHANTOM_SENSOR
+
     parser = argparse.ArgumentParser(
         prog="fasm",
         description="FASM: flexible active safety motion control of a UR5 among moving obstacles, a CBF-guided MPC "
@@ -626,7 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
                 "so the real arm avoids obstacles that are not there before any real one comes near. The recorder "
                 "shows them as phantom obstacles. Measurements of a real tracker use the same key and message "
                 "(docs/PERCEPTION.md).", "perception")
-    p.add_argument("--sensor-id", default="phantom", help="the sensor id the measurements carry (default phantom; "
+    p.add_argument("--sensor-id", default=PHANTOM_SENSOR, help="the sensor id the measurements carry (default phantom; "
                    "the cell's [[perception]] must list it)")
     p.add_argument("--clock-offset-s", type=float, default=0.0,
                    help="stamp every measurement this far ahead of the host clock: a sensor with an offset clock, to "

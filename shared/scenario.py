@@ -17,7 +17,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from fasm.cell import SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings, cell_from_dict, controller_caps
+from fasm.cell import CONTROLLER_NOT_IN_FILES as NOT_IN_FILES, SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings, cell_from_dict, controller_caps
 from fasm.config import coerce, from_table
 from fasm.controller.mpc import MPCConfig
 from fasm.errors import ConfigError
@@ -228,15 +228,15 @@ def _check_observer(scenario: Scenario) -> None:
 # What a scenario sets of its cell (a cell file's sections and keys; [[perception]] replaces the cell's list).
 CELL_SECTIONS = ("controller", "observer", "limits", "obstacle_slots", "perception", "track_timeout_s", "clock_tolerance_s")
 SECTIONS = ("name", "description", "cell", "task", *CELL_SECTIONS, "plant", "sensor", "obstacles")
-NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no scenario file sets: defaults, and the obstacles
 
 
 def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple[str, Cell | None]:
-    """The `cell = ...` a scenario names and the cell its sections make of it (None: its own, as ever)."""
+    """The `cell = ...` a scenario names and the cell its sections make of it (None: a scenario with only
+    [controller] and [observer] of the cell's sections, whose cell is made of them)."""
     cell_file = data.get("cell", "")
     if not isinstance(cell_file, str):
         raise ConfigError(f"cell = {cell_file!r}: expected the name of a built-in cell or the path of a cell file")
-    if not cell_file and not set(CELL_SECTIONS[2:]) & set(data):  # only [controller]/[observer]: its own, as ever
+    if not cell_file and not (set(CELL_SECTIONS) - {"controller", "observer"}) & set(data):
         return "", None
     here = Path(source).name
     if cell_file:

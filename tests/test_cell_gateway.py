@@ -198,3 +198,21 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
             "(exp1-large-fast-remedies.toml [plant] via accel_limit_from_plant); with --plant ur the controller "
             "plans with the gateway's 1.4 rad/s^2") in out
     assert "dry run: the gateway streams the arm's state" in out
+
+
+def test_the_gateway_refuses_a_controller_planning_another_acceleration_or_speed_cap():
+    """caps_refusal, which the gateway applies at start and to every controller status while it runs (a
+    controller that comes back must plan with the same caps)."""
+    from fasm.ur_gateway.node import GatewaySettings, caps_refusal
+
+    settings = GatewaySettings(robot_ip="127.0.0.1", acceleration_rad_s2=1.4, max_speed_rad_s=0.6)
+    same = {"accel_limit_rad_s2": 1.4, "accel_limit_source": "cell.toml [limits]", "max_speed_rad_s": 0.6,
+            "max_speed_source": "cell.toml [limits]"}
+    assert caps_refusal(same, settings, "a", "b") is None
+    faster = dict(same, max_speed_rad_s=1.0, max_speed_source="exp.toml [controller]")
+    assert caps_refusal(faster, settings, "gw accel", "gw speed") == (
+        "the controller plans with 1.0 rad/s (exp.toml [controller]) but the gateway drives speedJ at 0.6 rad/s "
+        "(gw speed): give both one speed cap (the cell's [limits], or `fasm up --plant ur --max-speed-rad-s V`, "
+        "which passes it to both)")
+    for bad in ({**same, "accel_limit_rad_s2": None}, {**same, "accel_limit_rad_s2": "1.4"}, {}):
+        assert "acceleration" in caps_refusal(bad, settings, "a", "b")

@@ -162,3 +162,19 @@ def test_the_book_refuses_tracks_beyond_its_size():
     assert book.store(estimate(1, [1, 0, 0])) is None and book.store(estimate(2, [1, 0, 0])) is None
     assert "beyond" in book.store(estimate(3, [1, 0, 0]))
     assert book.store(estimate(2, [1, 1, 0])) is None  # an update of a known one is always kept
+
+
+def test_an_obstacle_heading_for_the_arm_ranks_by_its_path_over_the_lookahead():
+    """Far but fast towards the arm beats near but still, once its path over the look-ahead reaches the arm."""
+    still = estimate(1, [0.5, 0.5, 0.4])  # 0.5 m beside the end effector, at rest
+    coming = estimate(2, [2.0, 0.0, 0.4], velocity=(-1.0, 0.0, 0.0))  # 1.5 m away, 1 m/s straight at it
+    at_now = ObstacleBook(slots=1, estimate_max_age_s=0.25)
+    path = ObstacleBook(slots=1, estimate_max_age_s=0.25, lookahead_s=3.0)
+    for book in (at_now, path):
+        book.store(still)
+        book.store(coming)
+    assert [o.obstacle_id for o in at_now.select(10.04, lambda: POINTS_W).obstacles] == [1]
+    assert [o.obstacle_id for o in path.select(10.04, lambda: POINTS_W).obstacles] == [2]
+    # The swept distance is the exact one to the segment: a point beside the path's middle.
+    e = estimate(3, [0.0, 1.0, 0.0], velocity=(1.0, 0.0, 0.0), radius=0.1).to_estimate()
+    assert clearance_m(e, np.array([[0.5, 0.0, 0.0]]), 10.04, lookahead_s=1.0) == pytest.approx(1.0 - 0.1 - 0.02, abs=1e-12)

@@ -217,3 +217,45 @@ def test_each_identity_declares_a_liveliness_token_only_on_its_own_alive_key(cli
         s.undeclare()
     for t in tokens:
         t.undeclare()
+
+
+def test_only_each_keys_producers_deletes_arrive(client, keys):
+    """A delete is a write too: the observer's delete of an estimate key ends that obstacle's track in the
+    controller, so nobody else may. Every identity deletes every key (its name in the attachment); every other
+    identity hears exactly the deletes of the key's producers."""
+    sessions = {ident: client(ident) for ident in SERVICE_OF}
+    heard: dict[str, set[tuple[str, str]]] = {ident: set() for ident in SERVICE_OF}
+    cond = threading.Condition()
+
+    def listener(ident: str):
+        def on_sample(sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE and sample.attachment is not None:
+                with cond:
+                    heard[ident].add((sample.attachment.to_bytes().decode(), str(sample.key_expr)))
+                    cond.notify_all()
+        return on_sample
+
+    subs = [s.declare_subscriber(keys.everything, listener(ident)) for ident, s in sessions.items()]
+    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items()}
+    targets = [(member, key, arg) for member, concrete in key_members().items() if member != "alive"
+               for key, arg in concrete(keys) if "*" not in key]
+    time.sleep(0.5)  # the subscriptions reach the router
+    for ident, s in sessions.items():
+        for _, key, _ in targets:
+            s.delete(key, attachment=ident.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+        s.delete(own_status[ident], attachment=f"{ident}/done".encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+    allowed = {(ident, key) for member, key, arg in targets for ident in may_put(member, arg)}
+    problems = []
+    for b in SERVICE_OF:
+        expected = {(a, key) for a, key in allowed if a != b}
+        done = {(f"{a}/done", own_status[a]) for a in SERVICE_OF if a != b}
+        deadline = time.monotonic() + DELIVERY_S
+        with cond:
+            while not (expected | done) <= heard[b] and time.monotonic() < deadline:
+                cond.wait(0.05)
+            got = {(a, key) for a, key in heard[b] if a != b and not a.endswith("/done")}
+        problems += [f"{a}'s delete of {key} did not reach {b}" for a, key in sorted(expected - got)]
+        problems += [f"{a}'s delete of {key} reached {b}: the router should refuse it" for a, key in sorted(got - expected)]
+    for sub in subs:
+        sub.undeclare()
+    assert not problems, "\n".join(problems)

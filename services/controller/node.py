@@ -57,7 +57,8 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
     with ServiceNode("controller", conn, keys) as node:
         node.config_json = json.dumps(caps.to_json())
         latest: dict[str, object] = {}
-        book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s)
+        book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s,
+                            lookahead_s=max(config.horizon * config.ts_s, config.obstacle_lookahead_s))
         measured_ids: set[int] = set()  # every obstacle the perception has reported: wait_for_obstacles waits for them
         reported_stale: set[str] = set()
         new_state = threading.Event()
@@ -126,6 +127,9 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
             if observer["lost"]:
                 print("fasm controller: braking: the observer's liveliness token is gone (crashed, stopped or cut off); "
                       "obstacles are unknown until it is back", flush=True)
+                with lock:  # its estimates end with it: an observer that comes back sends its own (and no deletes)
+                    book.clear()
+                    measured_ids.clear()
 
         node.session.liveliness().declare_subscriber(keys.alive("observer"), on_observer_token, history=True)
         cmd_pub = node.publisher(keys.command, realtime=True)
@@ -189,8 +193,8 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
             stale, obstacles = selection.stale, selection.obstacles
             for name in stale:
                 if name not in reported_stale:
-                    reported_stale.add(name)
                     print(f"fasm controller: {known.clock_message(name, state.t_s)}", flush=True)
+            reported_stale = set(stale)  # an obstacle fresh again is reported again when it goes stale
             counts["unconsidered_obstacles_max"] = max(counts["unconsidered_obstacles_max"], selection.n_unconsidered)
             u_sent = controller.u_prev.copy()
             step = controller.step(state.q_rad, reference, obstacles, state.t_s, expected_obstacles=expected)

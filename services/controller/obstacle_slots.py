@@ -25,26 +25,31 @@ class Selection:
     n_unconsidered: int
 
 
-def clearance_m(estimate: ObstacleEstimate, points_W: np.ndarray, t_s: float) -> float:
-    """The smallest distance [m] from the obstacle's predicted sphere (grown by r_d) at t_s to a barrier point."""
+def clearance_m(estimate: ObstacleEstimate, points_W: np.ndarray, t_s: float, lookahead_s: float = 0.0) -> float:
+    """The smallest distance [m] from a barrier point to the obstacle's sphere (grown by r_d) anywhere on its path
+    over the next `lookahead_s`: the predicted centre at t_s swept along its velocity, as the QP's path rows see it."""
     centre = predict_positions(estimate, np.array([t_s]))[0]
-    return float(np.min(np.linalg.norm(points_W - centre, axis=1))) - estimate.radius_m - estimate.r_d_m
+    sweep = lookahead_s * estimate.velocity_W
+    along = np.clip((points_W - centre) @ sweep / max(float(sweep @ sweep), 1e-12), 0.0, 1.0)
+    nearest = centre + along[:, None] * sweep
+    return float(np.min(np.linalg.norm(points_W - nearest, axis=1))) - estimate.radius_m - estimate.r_d_m
 
 
 class ObstacleBook:
     """Every obstacle estimate the controller has, by id; `slots` of them, the nearest to the arm, go to the QP."""
 
-    def __init__(self, slots: int, estimate_max_age_s: float, max_tracks: int = 64) -> None:
+    def __init__(self, slots: int, estimate_max_age_s: float, max_tracks: int = 64, lookahead_s: float = 0.0) -> None:
         self.slots = slots
         self.estimate_max_age_s = estimate_max_age_s
         self.max_tracks = max_tracks
+        self.lookahead_s = lookahead_s  # how far along its path an obstacle counts as near (the QP's horizon or more)
         self._estimates: dict[int, ObstacleEstimateMessage] = {}
 
     def __len__(self) -> int:
         return len(self._estimates)
 
     def store(self, msg: ObstacleEstimateMessage) -> str | None:
-        """Keep the newest estimate of its obstacle; the reason when it is refused."""
+        """Keep the estimate as its obstacle's latest; the reason when it is refused."""
         if msg.obstacle_id not in self._estimates and len(self._estimates) >= self.max_tracks:
             return "estimate of an obstacle beyond the controller's tracks"
         self._estimates[msg.obstacle_id] = msg
@@ -58,13 +63,13 @@ class ObstacleBook:
         self._estimates.clear()
 
     def snapshot(self) -> "ObstacleBook":
-        copy = ObstacleBook(self.slots, self.estimate_max_age_s, self.max_tracks)
+        copy = ObstacleBook(self.slots, self.estimate_max_age_s, self.max_tracks, self.lookahead_s)
         copy._estimates = dict(self._estimates)
         return copy
 
     def select(self, t_s: float, points_W: Callable[[], np.ndarray]) -> Selection:
         """The estimates for a step at stack time t_s. With more obstacles than slots the nearest to the arm's
-        barrier points (`points_W()`, computed only then) take them. Every known estimate, considered or not, is
+        barrier points (`points_W()`, computed only then) over their path's next `lookahead_s` take them. Every known estimate, considered or not, is
         checked for age: one too old (or from the future of this clock) says the perception is not to be trusted."""
         known = sorted(self._estimates.items())
         stale = [f"obstacle {i}" for i, e in known if not abs(t_s - e.t_meas_s) <= self.estimate_max_age_s]
@@ -72,7 +77,8 @@ class ObstacleBook:
         if len(estimates) <= self.slots:
             return Selection(estimates, stale, 0)
         points = points_W()
-        nearest = sorted(range(len(estimates)), key=lambda k: (clearance_m(estimates[k], points, t_s), estimates[k].obstacle_id))
+        nearest = sorted(range(len(estimates)),
+                         key=lambda k: (clearance_m(estimates[k], points, t_s, self.lookahead_s), estimates[k].obstacle_id))
         chosen = sorted(nearest[: self.slots])
         return Selection([estimates[k] for k in chosen], stale, len(estimates) - self.slots)
 

@@ -509,6 +509,23 @@ def _quiet_core_logging() -> None:
     core.propagate = False
 
 
+def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, speed_source: str) -> str | None:
+    """Why the gateway must not drive the arm for a controller that announced `announced` (its status's
+    config_json), or None: the controller's QP must plan with the acceleration and the speed speedJ drives the arm
+    at, or its barrier rows count on motion the arm does not make."""
+    for key, unit, mine, source in (("accel_limit_rad_s2", "rad/s^2", settings.acceleration_rad_s2, accel_source),
+                                    ("max_speed_rad_s", "rad/s", settings.max_speed_rad_s, speed_source)):
+        value = announced.get(key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isclose(value, mine, rel_tol=1e-9):
+            what = "acceleration" if key.startswith("accel") else "speed"
+            plans = f"with no {what} cap" if value is None else f"with {value} {unit}"
+            where = announced.get(key.replace("_rad_s2", "_source").replace("_rad_s", "_source"), "no source announced")
+            flag = "--acceleration-rad-s2 A" if what == "acceleration" else "--max-speed-rad-s V"
+            return (f"the controller plans {plans} ({where}) but the gateway drives speedJ at {mine} {unit} ({source}): "
+                    f"give both one {what} cap (the cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
+    return None
+
+
 def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> int:
     """`caps` (fasm.cell.Caps): the settings' speedJ acceleration and speed with where they came from, for the
     message that refuses a controller planning with another acceleration cap."""
@@ -526,6 +543,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
         q_start = initial_configuration(scenario, ur5())
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
     accel_source = caps.accel.source if caps is not None else "GatewaySettings.acceleration_rad_s2"
+    speed_source = caps.max_speed.source if caps is not None else "GatewaySettings.max_speed_rad_s"
     controller_config: list[dict] = []  # the caps the controller announces in its status
 
     gw_box: list[_Gateway] = []
@@ -634,21 +652,13 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
                     gw.poll()
                     gw.pause()
                 got = controller_config[0]
-                accel = got.get("accel_limit_rad_s2")
-                if accel is None or not math.isclose(accel, settings.acceleration_rad_s2, rel_tol=1e-9):
-                    plans = "with no acceleration cap" if accel is None else f"with {accel} rad/s^2"
-                    say(f"error: the controller plans {plans} ({got.get('accel_limit_source', 'no source announced')}) "
-                        f"but the gateway drives speedJ at {settings.acceleration_rad_s2} rad/s^2 ({accel_source}): "
-                        "give both one cap (the cell's [limits] accel_limit_rad_s2, or `fasm up --plant ur "
-                        "--acceleration-rad-s2 A`, which passes it to both); the arm was not moved")
+                refusal = caps_refusal(got, settings, accel_source, speed_source)
+                if refusal:
+                    say(f"error: {refusal}; the arm was not moved")
                     gw.publish_status(force=True, state="failed")
                     return 1
-                speed = got.get("max_speed_rad_s")
-                if speed is not None and speed > settings.max_speed_rad_s:
-                    say(f"warning: the controller plans up to {speed:g} rad/s ({got.get('max_speed_source')}), the "
-                        f"gateway scales commands down to {settings.max_speed_rad_s:g} rad/s")
-                say(f"the controller plans with the gateway's acceleration cap, {accel} rad/s^2 "
-                    f"({got.get('accel_limit_source')})")
+                say(f"the controller plans with the gateway's acceleration cap, {got['accel_limit_rad_s2']} rad/s^2 "
+                    f"({got.get('accel_limit_source')}), and its speed cap, {got['max_speed_rad_s']} rad/s")
                 t0 = time.monotonic()
                 while "recorder" not in gw.alive and time.monotonic() - t0 < OPTIONAL_WAIT_S and not node.stop.is_set():
                     gw.poll()
@@ -660,10 +670,19 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
             end = t_run + duration_s if duration_s else math.inf
             say("running: joint state out, commands in" + (f" for {duration_s:.1f} s" if duration_s else ""))
             gw.publish_status(force=True)
+            checked = controller_config[0] if controller_config else None
             while not node.stop.is_set():
                 if time.monotonic() >= end:
                     finished = True
                     break
+                if cell is not None and controller_config and controller_config[0] is not checked:
+                    # a controller that came back (or changed) must plan with the same caps as the one checked
+                    checked = controller_config[0]
+                    refusal = caps_refusal(checked, settings, accel_source, speed_source)
+                    if refusal:
+                        say(f"error: {refusal}; the arm was stopped")
+                        gw.publish_status(force=True, state="failed")
+                        return 1
                 gw.poll()
                 gw.pause()
             return 0
