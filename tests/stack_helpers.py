@@ -78,3 +78,19 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
             return
         time.sleep(0.01)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def start_emulator(extra_args: tuple[str, ...] = (), preferred: tuple[str, ...] = (), first_octet: int = 40):
+    """A UR emulator (fasm.ur_gateway.emulator.EmulatorProcess) on a free loopback address: the `preferred` ones
+    first, then 127.0.0.N from about `first_octet` on. Its ports are fixed, so test files that may run at once start
+    from different octets."""
+    from fasm.ur_gateway.emulator import EmulatorProcess
+
+    candidates = list(preferred) + [f"127.0.0.{n}" for n in range(first_octet + os.getpid() % 20, 256, 11)]
+    last = None
+    for ip in candidates:
+        try:
+            return EmulatorProcess(ip, extra_args=extra_args, keep_log=True).start(timeout_s=10.0)
+        except RuntimeError as e:
+            last = e
+    raise RuntimeError(f"no loopback address to run the emulator on: {last}")

@@ -6,14 +6,13 @@ Processes: a router, the UR emulator, `fasm controller` and `fasm ur-gateway` (s
 from __future__ import annotations
 
 import json
-import os
 import time
 
 import pytest
 
 from fasm.keys import Keys
 from fasm.messages import ServiceStatus
-from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
+from stack_helpers import FASM, client, router, spawn, start_emulator, stop, time_limit, wait_until
 
 KEYS = Keys("ur5")
 CELL_TEXT = """name = "test-cell"
@@ -42,18 +41,7 @@ def endpoint(tmp_path_factory):
 
 @pytest.fixture
 def emu():
-    pytest.importorskip("rtde_receive")
-    from fasm.ur_gateway.emulator import EmulatorProcess
-
-    last = None
-    for ip in ["127.0.0.5"] + [f"127.0.0.{n}" for n in range(160 + os.getpid() % 40, 256, 11)]:
-        try:
-            e = EmulatorProcess(ip, keep_log=True).start(timeout_s=10.0)
-            break
-        except RuntimeError as err:
-            last = err
-    else:
-        raise RuntimeError(f"no loopback address for the emulator: {last}")
+    e = start_emulator(preferred=("127.0.0.5",), first_octet=160)
     yield e
     e.stop()
 

@@ -17,7 +17,7 @@ from fasm.scenario import load_scenario, read_toml
 from fasm.sim.experiment import initial_configuration
 from fasm.stack import UpSettings, up
 from fasm.ur_gateway.emulator import EmulatorProcess
-from stack_helpers import time_limit
+from stack_helpers import start_emulator, time_limit
 
 TEST_TIMEOUT_S = 150
 OFFSET_S = 2.0  # the phantom player's clock runs this far ahead of the host's
@@ -31,20 +31,12 @@ def hard_timeout():
 
 def emulator_at_start_pose(scenario: str) -> EmulatorProcess:
     q0 = initial_configuration(load_scenario(scenario), ur5())
-    last = None
-    for n in range(120 + os.getpid() % 50, 250, 3):  # not the other tests' emulators
-        try:
-            emu = EmulatorProcess(f"127.0.0.{n}", extra_args=("--q0", *map(repr, q0.tolist())), keep_log=True)
-            emu.start(timeout_s=10.0)
-        except Exception as e:  # noqa: BLE001 - that address is taken: try the next
-            last = e
-            continue
-        try:  # it stands in for a robot's real-time controller: let it win the CPU against the stack's processes
-            os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)
-        except OSError:
-            pass
-        return emu
-    raise RuntimeError(f"no loopback address for the emulator: {last}")
+    emu = start_emulator(("--q0", *map(repr, q0.tolist())), first_octet=120)
+    try:  # it stands in for a robot's real-time controller: let it win the CPU against the stack's processes
+        os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)
+    except OSError:
+        pass
+    return emu
 
 
 def run(scenario: str, out: Path, final: dict | None = None, **settings) -> tuple[dict, dict[str, str], dict]:

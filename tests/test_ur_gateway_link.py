@@ -19,11 +19,8 @@ import pytest
 
 from fasm.keys import Keys
 from fasm.messages import JointVelocityCommand, ServiceStatus
-from fasm.ur_gateway.emulator import EmulatorProcess
-from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
+from stack_helpers import FASM, client, router, spawn, start_emulator, stop, time_limit, wait_until
 
-pytest.importorskip("rtde_receive")
-pytest.importorskip("rtde_control")
 
 KEYS = Keys("ur5")
 N_DROPS = 50
@@ -84,21 +81,10 @@ class Controller:
         self.session.close()
 
 
-def start_emulator() -> EmulatorProcess:
-    candidates = [f"127.0.0.{n}" for n in range(40 + os.getpid() % 20, 256, 11)]
-    last = None
-    for ip in candidates:
-        try:
-            return EmulatorProcess(ip, keep_log=True).start(timeout_s=10.0)
-        except RuntimeError as e:
-            last = e
-    raise RuntimeError(f"no loopback address to run the emulator on: {last}")
-
-
 def test_fifty_link_drops_while_commanding(tmp_path: Path):
     (tmp_path / "router").mkdir()
     with time_limit(150), router(tmp_path / "router") as ep:
-        emu = start_emulator()
+        emu = start_emulator(first_octet=40)
         try:
             os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)  # it stands in for a real-time controller
         except OSError:
@@ -185,7 +171,7 @@ def test_a_crashed_or_hung_link_process_is_replaced_and_motion_waits_for_the_che
 
     (tmp_path / "router").mkdir()
     with time_limit(60), router(tmp_path / "router") as ep:
-        emu = start_emulator()
+        emu = start_emulator(first_octet=40)
         log = tmp_path / "ur-gateway.log"
         gw = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--connect", ep], "gateway", log)
         op = Operator(ep)

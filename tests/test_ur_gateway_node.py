@@ -20,10 +20,8 @@ import pytest
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.ur_gateway.emulator import EmulatorProcess
+import stack_helpers
 from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
-
-pytest.importorskip("rtde_receive")
-pytest.importorskip("rtde_control")
 
 KEYS = Keys("ur5")
 TEST_TIMEOUT_S = 40
@@ -40,14 +38,7 @@ def hard_timeout(request):
 
 def start_emulator(extra_args: tuple[str, ...] = ()) -> EmulatorProcess:
     """An emulator on 127.0.0.3 (or .2, or another 127.0.0.x when those are taken by a parallel run)."""
-    candidates = list(PREFERRED_IPS) + [f"127.0.0.{n}" for n in range(150 + os.getpid() % 40, 256, 13)]
-    last = None
-    for ip in candidates:
-        try:
-            return EmulatorProcess(ip, extra_args=extra_args, keep_log=True).start(timeout_s=10.0)
-        except RuntimeError as e:
-            last = e
-    raise RuntimeError(f"no loopback address to run the emulator on: {last}")
+    return stack_helpers.start_emulator(extra_args, PREFERRED_IPS, first_octet=150)
 
 
 @pytest.fixture(scope="module")
