@@ -308,3 +308,32 @@ def test_bad_shapes_and_a_closed_recorder_raise(tmp_path: Path, robot: RobotMode
     with pytest.raises(FasmError, match="is closed: create a new RerunRecorder"):
         rec.log_command(0.0, np.zeros(6))
     assert Readback(tmp_path / "bad.rrd").recordings
+
+
+def test_measurements_are_logged_on_the_stack_clock_and_phantoms_as_such(robot: RobotModel):
+    """A sensor's timestamp minus its cell's clock offset, relative to the run's first state; a phantom sensor's
+    measurements as phantom obstacles."""
+    from fasm.messages import JointState, ObstacleMeasurement
+    from fasm.recorder.node import _Writer
+    from fasm.recorder.stream_metrics import StreamLog
+    from fasm.scenario import read_toml, scenario_from_dict
+
+    data, _ = read_toml("exp1-large-fast")
+    data["perception"] = [{"sensor_id": "phantom", "clock_offset_s": 2.0}]
+    scenario = scenario_from_dict(data, "offset.toml")
+    calls = []
+
+    class Rec:
+        def log_joint_state(self, *args) -> None:
+            pass
+
+        def log_measurement(self, *args, **kwargs) -> None:
+            calls.append((args, kwargs))
+
+    writer = _Writer(scenario, robot, Rec(), StreamLog())
+    writer.handle(JointState(1, 1000.0, np.zeros(6), np.zeros(6)))
+    writer.handle(ObstacleMeasurement(1, 1002.5, 0, 0.2, np.array([0.6, 0.0, 0.2]), "phantom", "W"))
+    writer.handle(ObstacleMeasurement(2, 1000.25, 0, 0.2, np.array([0.6, 0.0, 0.2]), "sim", "W"))
+    writer.handle(ObstacleMeasurement(3, 1000.3, 0, 0.2, np.array([0.6, 0.0, 0.2]), "sim", "cam0"))  # not in W
+    assert [(a[0], a[1], k["phantom"]) for a, k in calls] == [(pytest.approx(0.5), "phantom", True),
+                                                            (pytest.approx(0.25), "sim", False)]

@@ -34,6 +34,8 @@ class _Writer:
         self.scenario, self.robot, self.rec, self.log = scenario, robot, rec, log
         self.t0: float | None = None
         self.t_last_state = -np.inf
+        # a sensor's timestamps are on its own clock: its cell's clock offset maps them to the stack clock
+        self.clock_offset_s = {p.sensor_id: p.clock_offset_s for p in scenario.cell.perception}
 
     def rel(self, t: float) -> float:
         return t - (self.t0 if self.t0 is not None else t)
@@ -74,7 +76,8 @@ class _Writer:
                              predict_positions(est, times), msg.r_d_m, d_min_m=sc.controller.d_min_m)
         elif isinstance(msg, ObstacleMeasurement):
             if msg.frame == "W" and self.t0 is not None:  # a sensor's own frame is placed in W by the observer's cell
-                rec.log_measurement(self.rel(msg.t_s), msg.sensor_id, msg.obstacle_id, msg.position_W, msg.radius_m,
+                t_stack = msg.t_s - self.clock_offset_s.get(msg.sensor_id, 0.0)
+                rec.log_measurement(self.rel(t_stack), msg.sensor_id, msg.obstacle_id, msg.position_W, msg.radius_m,
                                     phantom=msg.sensor_id.startswith(PHANTOM_SENSOR))
         elif isinstance(msg, PlantTruth):
             self.log.truths.append(msg)
