@@ -382,7 +382,7 @@ def cmd_ur_emulator(args: argparse.Namespace) -> int:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from fasm.stack import UpSettings, caps_text, is_cell, up
+    from fasm.stack import UpSettings, caps_text, plays_phantoms, up
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
@@ -392,9 +392,10 @@ def cmd_up(args: argparse.Namespace) -> int:
                           duration_s=args.duration_s)
     for line in caps_text(settings):
         print(f"fasm up: {line}", flush=True)
-    if args.plant == "ur" and (args.obstacles == "none" or (args.obstacles is None and is_cell(args.scenario))):
-        print("fasm up: WARNING: --obstacles none: nothing senses obstacles, so the arm avoids nothing; run a tracker "
-              "that puts measurements (docs/PERCEPTION.md) or leave the default phantom obstacles", file=sys.stderr)
+    if args.plant == "ur" and not plays_phantoms(settings):
+        print("fasm up: WARNING: no phantom obstacles (--obstacles none, or nothing to play): unless a tracker of yours "
+              "puts measurements (docs/PERCEPTION.md), nothing senses obstacles and the arm avoids nothing",
+              file=sys.stderr)
     tty = sys.stderr.isatty()
 
     def progress(elapsed: float) -> None:

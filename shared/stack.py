@@ -161,6 +161,22 @@ def caps_text(s: UpSettings) -> list[str]:
     return lines
 
 
+def plays_phantoms(s: UpSettings) -> bool:
+    """Whether `fasm up --plant ur` starts the phantom player: by default when the scenario has obstacles to play;
+    --obstacles phantom insists (an error without any), --obstacles none never."""
+    from fasm.cell import load_cell_or_scenario
+
+    if s.plant != "ur" or s.obstacles == "none":
+        return False
+    scenario = load_cell_or_scenario(s.scenario)[1]
+    if scenario is None or not scenario.obstacles:
+        if s.obstacles == "phantom":
+            raise ConfigError(f"--obstacles phantom: {s.scenario} has no obstacles to play; give a scenario with "
+                              "obstacles (they become phantoms) or run your tracker with --obstacles none")
+        return False
+    return True
+
+
 def is_cell(name_or_path: str) -> bool:
     """Whether `fasm up` runs a cell alone (no task, no simulated obstacles) rather than a scenario."""
     from fasm.cell import load_cell_or_scenario
@@ -197,10 +213,7 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
                               + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--acceleration-rad-s2")
                               + duration + connect + rt, "gateway")
-        if (s.obstacles or ("none" if cell_alone else "phantom")) == "phantom":
-            if cell_alone:
-                raise ConfigError(f"--obstacles phantom: {s.scenario} is a cell, which has no obstacles to play; give a "
-                                  "scenario (its obstacles become phantoms) or run your tracker with --obstacles none")
+        if plays_phantoms(s):
             cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
                                  + connect, "perception")
     else:
