@@ -52,4 +52,5 @@ def test_the_readmes_publisher_feeds_the_observer_of_a_cell_that_lists_it(router
     assert e.obstacle_id == 1 and e.radius_m == 0.1, out
     assert abs(e.D.reshape(-1, 3)[0] - [0.6, 0.0, 0.4]).max() < 1e-9  # the tracker's (still) obstacle
     assert obs.stop() == 0
-    assert "dropped nothing" in obs.log()
+    dropped = next(ln for ln in reversed(obs.log().splitlines()) if "stopped; dropped" in ln).split("dropped ", 1)[1]
+    assert dropped in ("nothing", "1 track ended: no measurement for track_timeout_s"), dropped  # the publisher went first

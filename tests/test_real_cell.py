@@ -61,7 +61,8 @@ def assert_clear_and_on_target(metrics: dict, logs: dict[str, str], final: dict)
     assert "the controller plans with the gateway's acceleration cap, 1.4 rad/s^2" in logs["ur-gateway"]
     assert "playing 1 phantom obstacle(s)" in logs["obstacles"]
     observer = next(ln for ln in reversed(logs["observer"].splitlines()) if "stopped; dropped" in ln)
-    assert observer.endswith("dropped nothing"), observer  # every phantom measurement was used
+    # Every phantom measurement was used; the one track may end at the stop, when the player stops first.
+    assert observer.split("dropped ", 1)[1] in ("nothing", "1 track ended: no measurement for track_timeout_s"), observer
 
 
 def offset_scenario(name: str, folder: Path) -> Path:
