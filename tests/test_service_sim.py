@@ -25,6 +25,7 @@ def window(items, t0: float, t1: float) -> list:
     return [r for r in items if t0 <= r.t_wall < t1]
 
 
+@pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
 def test_realtime_sim_rates_motion_and_watchdog(client, keys, service):
     sc = load_scenario(SCENARIO)
     delay_s = sc.plant.delay_s

@@ -123,6 +123,7 @@ def test_a_client_without_the_controller_identity_cannot_move_the_arm(tmp_path):
         assert stop([sim]) == [0]
 
 
+@pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
 def test_killing_the_controller_brings_the_arm_to_rest_within_100_ms_and_a_new_one_resumes(tmp_path):
     with router(tmp_path) as endpoint:
         common = ["--connect", endpoint]

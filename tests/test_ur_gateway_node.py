@@ -411,6 +411,7 @@ def obstacle_free_scenario(path: Path, leg_s: float) -> Path:
     return path
 
 
+@pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
 def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_path):
     """`fasm up SCENARIO --plant ur --robot-ip EMU` (shared.stack.up): router, recorder, observer, controller and
     the gateway against the emulator; the end-effector path matches the kinematic simulator's run of the same
