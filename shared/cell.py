@@ -14,7 +14,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from fasm.config import from_table
-from fasm.controller.mpc import MPCConfig
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.messages import NAME, PHANTOM_SENSOR
 
@@ -257,14 +257,14 @@ def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | 
 
 def check_observer(cell: Cell) -> None:
     """The observer's gains must give an error bound at the measurement rate (the GPIO runs at that rate)."""
-    from fasm.observer.gpio import gpio_bound
+    from fasm.gpio_bound import gpio_bound
 
     gpio_bound(observer_gains(cell))
 
 
 def observer_gains(cell: Cell):
     """The GPIO gains of the cell's [observer] at its measurement period."""
-    from fasm.observer.gpio import GpioGains
+    from fasm.gpio_bound import GpioGains
 
     o = cell.observer
     return GpioGains(tuple(o.alpha), 1.0 / cell.measurement_rate_hz, o.eta, o.delta_cm)

@@ -10,7 +10,7 @@ layout, sizes and finiteness and raises MessageError; services drop and count su
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np

@@ -13,14 +13,17 @@ import numbers
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from fasm.cell import CONTROLLER_NOT_IN_FILES as NOT_IN_FILES, SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings, cell_from_dict, controller_caps
 from fasm.config import coerce, from_table
-from fasm.controller.mpc import MPCConfig
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
+
+if TYPE_CHECKING:
+    from fasm.robot import RobotModel
 
 
 @dataclass(frozen=True)
@@ -220,7 +223,7 @@ def _check_quat(value: tuple[float, ...]) -> None:
 
 def _check_observer(scenario: Scenario) -> None:
     """The observer's gains must give an error bound at the sensor's rate (the GPIO runs at that rate)."""
-    from fasm.observer.gpio import gpio_bound, scenario_gains
+    from fasm.gpio_bound import gpio_bound, scenario_gains
 
     gpio_bound(scenario_gains(scenario))
 
@@ -429,3 +432,16 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():
         lines += ["", "[[perception]]"] + _toml_table(sensor)
     return "\n".join(lines) + "\n"
+
+
+def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
+    """The joint angles [rad] of the task's start pose, on the inverse-kinematics branch that ik_seed_rad picks."""
+    task = scenario.task
+    q0 = robot.inverse_kinematics(np.array(task.start_position_m), np.array(task.quat_wxyz) / np.linalg.norm(task.quat_wxyz), np.array(task.ik_seed_rad))
+    lo, hi = np.array(scenario.controller.joint_min_rad), np.array(scenario.controller.joint_max_rad)
+    if np.any(q0 < lo) or np.any(q0 > hi):
+        raise ConfigError(
+            f"{scenario.name}: the start pose's inverse kinematics from ik_seed_rad gives q={np.round(q0, 3).tolist()}, "
+            "outside the joint box; change ik_seed_rad to pick another branch"
+        )
+    return q0

@@ -15,6 +15,7 @@ from pathlib import Path
 from fasm.errors import ConfigError, FasmError
 from fasm.machine import cpu_ticks, machine_report
 from fasm.transport import router_config_path
+from fasm.statistics import median_p99_max
 
 SERVICES = ("recorder", "observer", "controller")
 
@@ -371,5 +372,5 @@ def bench_transport(count: int = 2000, period_s: float = 0.002) -> dict:
         router.send_signal(signal.SIGINT)
         router.wait(timeout=15)
     lat = np.array(latencies)
-    return {"samples": count, "echoed": int(lat.size), "period_s": period_s, "round_trip_ms": {
-        "median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}, "machine": machine_report(since)}
+    return {"samples": count, "echoed": int(lat.size), "period_s": period_s, "round_trip_ms": median_p99_max(lat),
+        "machine": machine_report(since)}

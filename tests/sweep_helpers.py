@@ -11,8 +11,8 @@ def replay_slow_remedies(run: int, **controller_changes):
     """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options, the controller's settings
     changed by `controller_changes`: (robot, scenario, trace)."""
     from fasm.robot import ur5
-    from fasm.sim.experiment import simulate
-    from fasm.sim.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
+    from fasm.evaluation.experiment import simulate
+    from fasm.evaluation.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
 
     spec = load_sweep("slow-remedies")
     robot = ur5()
@@ -24,8 +24,8 @@ def replay_slow_remedies(run: int, **controller_changes):
 
 def replay_run(sweep: str, label: str, run: int):
     """Run `run` of a built-in sweep with its controller `label`, as the sweep does: (scenario, trace)."""
-    from fasm.sim.experiment import simulate
-    from fasm.sim.sweep import load_sweep, run_scenario
+    from fasm.evaluation.experiment import simulate
+    from fasm.evaluation.sweep import load_sweep, run_scenario
 
     scenario, choice = run_scenario(load_sweep(sweep), run, label)
     return scenario, simulate(scenario, controller_factory=choice.factory())
@@ -34,7 +34,7 @@ def replay_run(sweep: str, label: str, run: int):
 def assert_same_draws(a, b, indices=(0, 41, 999)) -> None:
     """Sweep specs `a` and `b` draw the same runs: the same nominal motion (options that do not act without
     obstacles leave it), and run i's obstacles, sensor and plant the same in both."""
-    from fasm.sim.sweep import draw_run, nominal_motion
+    from fasm.evaluation.sweep import draw_run, nominal_motion
 
     na, nb = nominal_motion(a), nominal_motion(b)
     np.testing.assert_array_equal(na.points_W, nb.points_W)

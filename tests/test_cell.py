@@ -149,7 +149,7 @@ def test_a_scenario_of_its_own_cell_may_set_its_limits_and_slots(tmp_path):
 @pytest.mark.parametrize("name", ["exp1-large-fast", "exp2-small-slow"])
 def test_the_observer_of_a_scenarios_cell_runs_at_the_sensors_rate(name):
     from fasm.cell import observer_gains
-    from fasm.observer.gpio import scenario_gains
+    from fasm.gpio_bound import scenario_gains
 
     sc = load_scenario(name)
     assert observer_gains(sc.cell) == scenario_gains(sc)

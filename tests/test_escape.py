@@ -14,10 +14,11 @@ from fasm.cli import main
 from fasm.errors import ConfigError
 from fasm.robot import ur5
 from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, load_scenario
-from fasm.sim.escape import (ESCAPE_SHOWN, UNDECIDED, EscapeSettings, Playback, PlantModel, _rollout, find_escape,
+from fasm.evaluation.escape import (ESCAPE_SHOWN, UNDECIDED, EscapeSettings, Playback, PlantModel, _rollout, find_escape,
                              judged_by_simulate, replay)
-from fasm.sim.experiment import initial_configuration, simulate
-from fasm.sim.sweep import inescapable_reason, point_speed_bounds
+from fasm.evaluation.experiment import simulate
+from fasm.scenario import initial_configuration
+from fasm.evaluation.sweep import inescapable_reason, point_speed_bounds
 
 DURATION_S = 2.0
 UR_PLANT = PlantSettings(substep_s=0.002, delay_s=0.05, lag_s=0.03, accel_limit_rad_s2=4.0)
@@ -48,7 +49,7 @@ def _swallowing_shoulder(p0: np.ndarray) -> ObstacleSettings:
 def test_plant_model_is_the_plant_it_models():
     # The NLP's linear map over one control period equals KinematicPlant's substeps (no clipping), for the ideal and
     # the UR-like plant, including the rest through the delay.
-    from fasm.sim.plant import KinematicPlant
+    from fasm.evaluation.plant import KinematicPlant
 
     rng = np.random.default_rng(3)
     for plant in (PlantSettings(substep_s=0.002, delay_s=0.0135), UR_PLANT):

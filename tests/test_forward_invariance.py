@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from fasm.controller.mpc import FasmController, Reference
 from fasm.obstacle import ObstacleEstimate
-from fasm.observer.gpio import GpioGains, gpio_bound
+from fasm.gpio_bound import GpioGains, gpio_bound
 
 TS = 0.04
 STEPS = 150

@@ -7,19 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fasm.controller.mpc import (
-    FasmController,
-    MPCConfig,
-    Reference,
-    braking_command,
-    cbf_rows,
-    joint_box_step,
-    stage_weights,
-    tracking_cost,
-)
+from fasm.controller.mpc import FasmController, Reference, braking_command, cbf_rows, joint_box_step, stage_weights, tracking_cost
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate, predict_positions
-from fasm.observer.gpio import GpioGains, gpio_bound
+from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.rotations import rotation_angle_between, same_hemisphere
 
 TS = 0.04

@@ -9,15 +9,16 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from fasm.controller.mpc import FasmController, MPCConfig, Reference, braking_command
-from fasm.controller.nmpc import IpoptSettings, NonlinearReference, forward_kinematics_function
+from fasm.controller.mpc import FasmController, Reference, braking_command
+from fasm.controller_config import MPCConfig
+from fasm.evaluation.nmpc import IpoptSettings, NonlinearReference, forward_kinematics_function
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
-from fasm.observer.gpio import GpioGains, gpio_bound
+from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.robot import CriticalPoint, DEFAULT_CRITICAL_POINTS, ur5
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import simulate
-from fasm.sim.reference import compare_with_reference, format_comparison, shortened
+from fasm.evaluation.experiment import simulate
+from fasm.evaluation.reference import compare_with_reference, format_comparison, shortened
 
 TS = 0.04
 U_MAX = 0.6

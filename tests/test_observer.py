@@ -7,7 +7,8 @@ import pytest
 
 from fasm.errors import ObserverError
 from fasm.obstacle import ObstacleEstimate, predict_positions
-from fasm.observer.gpio import GpioGains, GpioObserver, error_matrix, gpio_bound, gpio_step
+from fasm.gpio_bound import GpioGains, error_matrix, gpio_bound
+from fasm.observer.gpio import GpioObserver, gpio_step
 
 PAPER_GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
 

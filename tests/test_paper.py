@@ -2,7 +2,7 @@
 
 import pytest
 
-from fasm.sim.paper import RUNS, run_many
+from fasm.evaluation.paper import RUNS, run_many
 
 
 @pytest.fixture(scope="module")

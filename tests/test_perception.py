@@ -8,7 +8,8 @@ import pytest
 
 from fasm.controller.obstacle_slots import ObstacleBook, clearance_m
 from fasm.messages import ObstacleEstimateMessage
-from fasm.observer.gpio import GpioGains, GpioObserver
+from fasm.gpio_bound import GpioGains
+from fasm.observer.gpio import GpioObserver
 from fasm.cell import PerceptionSensor
 from fasm.observer.tracks import ClockError, Dropped, Tracks
 

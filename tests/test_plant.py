@@ -7,7 +7,7 @@ import pytest
 
 from fasm.scenario import ObstacleSettings, PlantSettings, SensorSettings
 from fasm.obstacle_sensor import ObstacleSensor
-from fasm.sim.plant import KinematicPlant
+from fasm.evaluation.plant import KinematicPlant
 
 DT = 0.002
 

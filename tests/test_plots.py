@@ -8,8 +8,8 @@ import matplotlib
 import pytest
 
 from fasm.scenario import ObstacleSettings, load_scenario
-from fasm.sim.experiment import run_experiment
-from fasm.sim.plots import write_figures
+from fasm.evaluation.experiment import run_experiment
+from fasm.recorder.figures import write_figures
 
 FIGURES = ("safety_H.png", "decay_rates.png", "obstacle_velocity.png", "tracking_errors.png", "joint_velocities.png",
            "trajectory.png")

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from fasm.controller.mpc import FasmController
-from fasm.controller.qp import DenseQP, ProxQPSolver, SolverSettings
+from fasm.controller.qp import DenseQP, ProxQPSolver
+from fasm.controller_config import SolverSettings
 from fasm.errors import SolverError
 from sweep_helpers import replay_slow_remedies
 
@@ -312,7 +313,7 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
     away (SolverSettings.reset_mu_in). Their iterations' p99 is 18 (ProxQP 0.8.0): it was 22-24 with the reset after
     20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99."""
     from fasm.scenario import load_scenario
-    from fasm.sim.experiment import simulate, with_overrides
+    from fasm.evaluation.experiment import simulate, with_overrides
 
     trace = simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
@@ -327,7 +328,7 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
     more, at worst 0.26 rad/s, from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
     from proxsuite import proxqp
     from fasm.scenario import load_scenario
-    from fasm.sim.experiment import simulate, with_overrides
+    from fasm.evaluation.experiment import simulate, with_overrides
 
     solved: list[tuple[DenseQP, np.ndarray]] = []
 

@@ -10,11 +10,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fasm.controller.mpc import FasmController, MPCConfig, Reference, cbf_rows
+from fasm.controller.mpc import FasmController, Reference, cbf_rows
+from fasm.controller_config import MPCConfig
 from fasm.controller.qp import ProxQPSolver
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
-from fasm.observer.gpio import GpioGains, GpioObserver, gpio_bound
+from fasm.gpio_bound import GpioGains, gpio_bound
+from fasm.observer.gpio import GpioObserver
 from fasm.scenario import load_scenario
 from sweep_helpers import assert_same_draws, replay_run, replay_slow_remedies
 
@@ -173,7 +175,7 @@ def test_the_options_scenario_differs_from_exp1_only_in_the_options():
 
 
 def test_the_options_sweep_draws_the_slow_sweeps_runs():
-    from fasm.sim.sweep import load_sweep
+    from fasm.evaluation.sweep import load_sweep
 
     # The same nominal motion: the stop time never acts (the task stays off the box), the others need obstacles.
     assert_same_draws(load_sweep("slow"), load_sweep("slow-remedies"))
@@ -183,7 +185,7 @@ def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
     """Highest wrist_3 angle [rad] of the UR-like plant (80 ms delay, 30 ms lag, 4 rad/s^2) when the reference lies
     past wrist_3's upper bound (0 rad) and the joint starts 0.6 rad below it: a full-speed run at the box."""
     from fasm.scenario import PlantSettings
-    from fasm.sim.plant import KinematicPlant
+    from fasm.evaluation.plant import KinematicPlant
 
     q0 = np.array(start_q, dtype=float)
     q0[5] = -0.6

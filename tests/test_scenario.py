@@ -10,7 +10,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from fasm.controller.mpc import MPCConfig
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.scenario import Scenario, builtin_scenarios, load_scenario, scenario_from_dict, scenario_to_toml
 

@@ -25,7 +25,7 @@ from fasm.messages import (
 )
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import initial_configuration
+from fasm.scenario import initial_configuration
 
 TEST_TIMEOUT_S = 45.0
 SCENARIO = "exp1-small-fast"

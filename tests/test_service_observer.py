@@ -11,7 +11,8 @@ from zenoh_fixtures import (  # noqa: F401
 )
 
 from fasm.messages import ObstacleEstimateMessage, ObstacleMeasurement, ServiceStatus
-from fasm.observer.gpio import GpioGains, GpioObserver
+from fasm.gpio_bound import GpioGains
+from fasm.observer.gpio import GpioObserver
 from fasm.scenario import load_scenario
 
 TEST_TIMEOUT_S = 40.0

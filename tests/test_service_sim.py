@@ -13,7 +13,7 @@ from zenoh_fixtures import Inbox, client, hard_timeout, keys, reliable_publisher
 from fasm.messages import JointState, JointVelocityCommand, ObstacleMeasurement, PlantTruth
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import initial_configuration
+from fasm.scenario import initial_configuration
 
 TEST_TIMEOUT_S = 40.0
 SCENARIO = "exp1-small-fast"

@@ -16,7 +16,7 @@ import yaml
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import run_experiment
+from fasm.evaluation.experiment import run_experiment
 from stack_helpers import FASM, client, router, spawn, stop, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent

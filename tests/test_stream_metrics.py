@@ -13,7 +13,7 @@ from fasm.messages import ControllerDiagnostics, JointState
 from fasm.recorder.stream_metrics import StreamLog, build_result
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import initial_configuration
+from fasm.scenario import initial_configuration
 
 RATE_HZ = 500.0
 RUN_S = 3.0

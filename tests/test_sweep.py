@@ -15,10 +15,11 @@ from fasm.errors import ConfigError
 from fasm.robot import ur5
 from fasm.scenario import ObstacleSettings
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import compute_metrics, simulate
-from fasm.sim.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
+from fasm.metrics import compute_metrics
+from fasm.evaluation.experiment import simulate
+from fasm.evaluation.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
                             run_sweep)
-from fasm.sim.sweep_report import band_of, summarise, timing_table, wilson_interval
+from fasm.evaluation.sweep_report import band_of, summarise, timing_table, wilson_interval
 from sweep_helpers import assert_same_draws
 
 SMALL = """
@@ -326,7 +327,7 @@ def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
 
 
 def test_the_builtin_sweeps_load_and_share_the_safety_sweeps_scenarios_where_they_say_so():
-    from fasm.sim.sweep import builtin_sweeps
+    from fasm.evaluation.sweep import builtin_sweeps
 
     assert {"safety", "slow", "reference"} <= set(builtin_sweeps())
     safety, slow, reference = (load_sweep(n) for n in ("safety", "slow", "reference"))

@@ -19,7 +19,7 @@ import pytest
 
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
-from fasm.ur_gateway.emulator import EmulatorProcess
+from fasm.ur_emulator.emulator import EmulatorProcess
 import stack_helpers
 from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
 
@@ -418,7 +418,8 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     obstacle-free scenario within a few cm."""
     from fasm.robot import ur5
     from fasm.scenario import load_scenario
-    from fasm.sim.experiment import initial_configuration, simulate
+    from fasm.evaluation.experiment import simulate
+    from fasm.scenario import initial_configuration
     from fasm.stack import UpSettings, free_port, up
 
     leg_s = 7.0
@@ -526,7 +527,7 @@ def test_up_with_a_ur_runs_the_controller_on_the_wall_clock_and_no_sim():
 
 
 def test_bench_gateway_reports_the_command_to_speedj_latency(tmp_path):
-    from fasm.ur_gateway.node import bench_gateway
+    from fasm.evaluation.gateway_bench import bench_gateway
 
     ip = next(f"127.0.0.{n}" for n in range(60 + os.getpid() % 40, 250, 7))  # not the other tests' emulators
     rep = bench_gateway(2.0, ip, tmp_path / "bench")

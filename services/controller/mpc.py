@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple, Sequence
 
 import numpy as np
@@ -29,120 +29,16 @@ from fasm.obstacle import ObstacleEstimate, predict_positions
 from fasm.robot import Kinematics, RobotModel
 from fasm.rotations import same_hemisphere
 from fasm.controller import kernels
-from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution, SolverSettings
+from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution
+from fasm.controller_config import N_JOINTS, MPCConfig
 
-CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
-FALLBACKS = ("brake", "least-violation")
 RESCUE_MAX_ITER = 50  # outer iterations of the least-violation fallback's QP
 RESCUE_RESET_AFTER = 20  # its resets after hard solves: at 10, like the step's own QP since 2026-12-17, it failed 15 times in run 522, not 4
 SLACK_WEIGHT = 1e6  # the least-violation fallback: the cost of the slack [1/m^2] against 1e-3 on every other variable
 # The slack of the rows of an obstacle's path (MPCConfig.obstacle_lookahead_s) costs less: the fallback breaks a
 # point's distance to where an obstacle will be before another point's distance to where it is.
 PATH_SLACK_WEIGHT = 1e4  # [1/m^2]
-N_JOINTS = 6
 INF = np.inf
-
-
-@dataclass(frozen=True)
-class MPCConfig:
-    """Controller parameters, SI units. Defaults are the paper's (section "Experimental Studies")."""
-
-    kind: str = "fasm"
-    horizon: int = 1
-    ts_s: float = 0.04
-    Q: float = 2000.0
-    R: float = 50.0
-    p_gamma: float = 1000.0
-    p_j: float | None = None  # None: the same as p_gamma (the paper gives no value)
-    gamma_min: float = 1e-6  # the paper's open bound 0 < gamma
-    gamma_fixed: float = 0.2  # the decay rate of the fixed-gamma CBF MPC
-    u_max_rad_s: float = 0.6
-    joint_min_rad: tuple[float, ...] = (-2.5, -2.5, -2.5, -2.5, -2.0, -2.0)
-    joint_max_rad: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.0, 0.0)
-    accel_limit_rad_s2: float | None = None  # None: no limit on the change of u between steps
-    # Take the acceleration limit from the scenario's plant (Scenario.controller_settings): the QP then plans only the
-    # motion the joints can follow, so its barrier rows do not count on a recovery the plant's acceleration cap
-    # withholds; a plant without a cap gives none. Exclusive with accel_limit_rad_s2.
-    accel_limit_from_plant: bool = False
-    d_min_m: float = 0.001
-    max_obstacles: int = 1
-    # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
-    # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": solve
-    # the same rows with slacks on the barrier rows (one for the spheres', a cheaper one for the obstacles' paths'),
-    # minimised, and apply the motion that breaks the CBFSC least (it moves away from an obstacle that a stop would
-    # let in), flagged as braking in the diagnostics.
-    fallback: str = "brake"
-    # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
-    # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
-    # With obstacle_lookahead_s, H is the distance to the obstacle's path: a point in the path's margin must leave it.
-    gamma_floor_inside: float | None = None
-    # Hold still (brake) while fewer obstacles have an estimate than are expected: every slot in the closed loop, the
-    # obstacles the perception has reported in the controller service (capped at its slots).
-    wait_for_obstacles: bool = False
-    # How long [s] the plant may keep a joint moving after a command (actuation delay, tracking lag, braking at its
-    # acceleration cap). The joint-box rows then bound where the joint comes to rest, theta_{i+1} + stop_s u_i,
-    # instead of theta_{i+1}: a plant that lags its command cannot carry the joint past the box. 0: the paper's rows.
-    joint_stop_s: float = 0.0
-    # How far ahead [s] an obstacle's path is kept clear: the barrier of a point is its distance to the segment the
-    # obstacle's predicted centre covers in this time at its estimated velocity, [o_i, o_i + T v], instead of to the
-    # centre o_i alone (H, the decay-rate floor and the diagnostics with it), so that a point in the obstacle's way
-    # moves out of its path rather than back along it, into a corner of the joint box (docs/SAFETY.md). A point
-    # already inside the sphere's margin keeps the sphere as its barrier: it gets away from the obstacle first.
-    # 0: the paper's barrier.
-    obstacle_lookahead_s: float = 0.0
-    solver: SolverSettings = field(default_factory=SolverSettings)
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("kind", "solver", "fallback", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
-                continue
-            values = value if isinstance(value, tuple) else (value,)
-            if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
-                raise ConfigError(f"{f.name}={value!r}: expected {'numbers' if isinstance(value, tuple) else 'a number'}")
-        if self.kind not in CONTROLLER_KINDS:
-            raise ConfigError(f"controller kind {self.kind!r} is unknown; choose one of {', '.join(CONTROLLER_KINDS)}")
-        if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 50):
-            raise ConfigError(f"horizon={self.horizon!r}: expected a whole number of steps from 1 to 50")
-        positive = {"ts_s": self.ts_s, "Q": self.Q, "R": self.R, "p_gamma": self.p_gamma, "u_max_rad_s": self.u_max_rad_s}
-        if self.p_j is not None:
-            positive["p_j"] = self.p_j
-        if self.accel_limit_rad_s2 is not None:
-            positive["accel_limit_rad_s2"] = self.accel_limit_rad_s2
-        for name, value in positive.items():
-            if not (np.isfinite(value) and value > 0):
-                raise ConfigError(f"{name}={value!r}: expected a positive finite number")
-        if not 0 < self.gamma_min <= 1:
-            raise ConfigError(f"gamma_min={self.gamma_min!r}: expected 0 < gamma_min <= 1")
-        if not 0 < self.gamma_fixed <= 1:
-            raise ConfigError(f"gamma_fixed={self.gamma_fixed!r}: expected 0 < gamma_fixed <= 1")
-        if self.fallback not in FALLBACKS:
-            raise ConfigError(f"fallback={self.fallback!r}: choose one of {', '.join(FALLBACKS)}")
-        if self.gamma_floor_inside is not None and not 0 < self.gamma_floor_inside <= 1:
-            raise ConfigError(f"gamma_floor_inside={self.gamma_floor_inside!r}: expected 0 < floor <= 1, or none")
-        if not isinstance(self.wait_for_obstacles, bool):
-            raise ConfigError(f"wait_for_obstacles={self.wait_for_obstacles!r}: expected true or false")
-        if not isinstance(self.accel_limit_from_plant, bool):
-            raise ConfigError(f"accel_limit_from_plant={self.accel_limit_from_plant!r}: expected true or false")
-        if self.accel_limit_from_plant and self.accel_limit_rad_s2 is not None:
-            raise ConfigError(f"accel_limit_from_plant = true and accel_limit_rad_s2 = {self.accel_limit_rad_s2}: set "
-                              "one of them (the plant's limit, or a limit of the controller's own)")
-        if not (np.isfinite(self.joint_stop_s) and self.joint_stop_s >= 0):
-            raise ConfigError(f"joint_stop_s={self.joint_stop_s!r}: expected a time of 0 s or more")
-        if not (np.isfinite(self.obstacle_lookahead_s) and self.obstacle_lookahead_s >= 0):
-            raise ConfigError(f"obstacle_lookahead_s={self.obstacle_lookahead_s!r}: expected a time of 0 s or more")
-        if not self.d_min_m >= 0:
-            raise ConfigError(f"d_min_m={self.d_min_m!r}: expected a distance >= 0 m")
-        if len(self.joint_min_rad) != N_JOINTS or len(self.joint_max_rad) != N_JOINTS:
-            raise ConfigError(f"joint_min_rad and joint_max_rad need {N_JOINTS} values each")
-        if any(lo >= hi for lo, hi in zip(self.joint_min_rad, self.joint_max_rad)):
-            raise ConfigError(f"joint box {self.joint_min_rad} .. {self.joint_max_rad}: every minimum must be below its maximum")
-        if not (isinstance(self.max_obstacles, int) and self.max_obstacles >= 0):
-            raise ConfigError(f"max_obstacles={self.max_obstacles!r}: expected a whole number >= 0")
-
-    @property
-    def p_j_effective(self) -> float:
-        return self.p_gamma if self.p_j is None else self.p_j
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from fasm.robot import ur5
 from fasm.rotations import normalized
 from fasm.scenario import Task
 from fasm.transport import Connection
+from fasm.statistics import median_p99_max
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,8 +226,6 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
             node.publish_status("running", state.t_s, **counts)
         report = dict(counts)
         if latencies_ms:
-            lat = np.array(latencies_ms)
-            report["arrival_to_command_ms"] = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
-                                               "max": float(lat.max()), "steps": int(lat.size)}
+            report["arrival_to_command_ms"] = {**median_p99_max(latencies_ms), "steps": len(latencies_ms)}
         print("fasm controller: report " + json.dumps(report), flush=True)
     return 0

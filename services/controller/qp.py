@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from fasm.errors import SolverError
+from fasm.controller_config import SolverSettings
 from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation, rows_left_to_the_box
 
 
@@ -73,54 +73,6 @@ class QPSolution(NamedTuple):
     # Of solve_time_ms, the time inside ProxQP's own calls (init or update, and solve): what no code of ours around
     # them can take off (docs/BENCHMARKS.md, "Against the nonlinear reference").
     proxqp_time_ms: float = 0.0
-
-
-@dataclass(frozen=True)
-class SolverSettings:
-    """ProxQP tolerances. 1e-5 (10 um, 1e-5 rad/s) halves the worst solve times against 1e-6 at N = 10 (see
-    docs/BENCHMARKS.md); a solution is used only if no row is broken by more than `feasibility_tol`."""
-
-    eps_abs: float = 1e-5
-    eps_rel: float = 0.0
-    # Outer (proximal) iterations (ProxQP's info.iter_ext; 50 before 9bbb0b1). ProxQP does not detect our
-    # infeasible QPs: they run to the cap, 4-10 inner iterations an outer one, 20-130 ms at N = 5 with three
-    # obstacles at 50 outer; the solved ones took at most 16 outer.
-    max_iter: int = 20
-    max_iter_in: int = 20  # inner iterations per outer one; ProxQP's default, 1500, let a hopeless QP run for seconds
-    feasibility_tol: float = 1e-4
-    # Also stop on the duality gap (to eps_abs, in the units of the objective ProxQP sees). ProxQP's residuals do not
-    # test complementarity: a warm start keeps the previous multipliers, its augmented Lagrangian counts a row as
-    # active while its slack is under |z| mu_in, and without the check solves stopped "solved" at points that were
-    # not the minimiser (docs/BENCHMARKS.md, "The minimiser, not a point near it"; tests/test_qp.py). The
-    # normalisation below keeps the multipliers small, so the check costs few outer iterations. The least-violation
-    # fallback keeps the plain test (FasmController._rescue_parts).
-    check_duality_gap: bool = True
-    # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
-    # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
-    # plain warm start, which also keeps the previous mu: once hard steps have driven mu_in to its floor (1e-8),
-    # every later solve of a changed active set took 100-400 inner iterations, steps of 50-300 ms with two or three
-    # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
-    # goal it stops the tracking short (tests/test_paper.py). 10, not 20 (before 2026-12-17): the arm's first
-    # seconds at N = 10 alternate long warm solves at the floor with resets, and 10 cuts their iterations' p99 from
-    # 22-24 to 18 (docs/BENCHMARKS.md, "The reset threshold and the rows the box implies").
-    reset_after_inner_iterations: int = 10
-    # The penalty mu_in every reset starts from (ProxQP's default_mu_in; the first solve after init keeps ProxQP's
-    # 0.1): 1e-3, not 0.1. From 0.1 a hard step spent most of its outer iterations driving mu_in back down to
-    # 1e-7..1e-8, and at N = 10 the paper's runs hit the outer cap once in their first second (a braking step with
-    # the obstacle 25 cm away). 1e-4 made the three-obstacle runs slower (docs/BENCHMARKS.md, "The penalty a reset
-    # starts from"). The least-violation fallback's solver takes the same value.
-    reset_mu_in: float = 1e-3
-    # ProxQP is given the objective divided by the smallest diagonal entry of H when that is above 1 (the minimiser
-    # is the same): 2 R + ... ~ 100 in the paper's MPC, whose cost gradient is O(1e2..1e4) (Q = 2000 on metres,
-    # P_gamma = 1000) and whose multipliers, unscaled, reach ~1e3, which the duality-gap check then needs many outer
-    # iterations to clear. Never scaled up: a tiny diagonal entry must not blow the objective up.
-    normalise_objective: bool = True
-    # ProxQP is given +-inf for every row bound that the box alone implies (the bound holds at every point of the
-    # box): the joint-box rows of a joint far from its limits, barrier rows of points the commands hardly move.
-    # The minimiser is the same; ProxQP's line search and products skip the rows. In a replay of exp1-large-fast's
-    # QPs at N = 10: 70 of 130 rows, 12 % off each iteration, the same iterates.
-    # The rows stay in the QP the caller keeps, against which the solution is checked.
-    drop_rows_implied_by_the_box: bool = True
 
 
 class ProxQPSolver:

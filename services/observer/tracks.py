@@ -12,7 +12,8 @@ import numpy as np
 from fasm.cell import PerceptionSensor
 from fasm.errors import FasmError, ObserverError
 from fasm.obstacle import ObstacleEstimate
-from fasm.observer.gpio import GpioGains, GpioObserver
+from fasm.gpio_bound import GpioGains
+from fasm.observer.gpio import GpioObserver
 
 
 class ClockError(FasmError):

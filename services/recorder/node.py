@@ -144,7 +144,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
             print(f"fasm recorder: {e}", flush=True)
             return 1 if done.is_set() else 0
         (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
-        from fasm.sim.plots import write_figures
+        from fasm.recorder.figures import write_figures
 
         write_figures(result, out)
         print(f"fasm recorder: wrote {out / 'recording.rrd'}, {out / 'metrics.json'} and figures", flush=True)

@@ -15,7 +15,8 @@ import numpy as np
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
 from fasm.robot import RobotModel
 from fasm.scenario import Scenario
-from fasm.sim.experiment import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+from fasm.statistics import median_p99_max
 
 
 @dataclass
@@ -100,7 +101,6 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     metrics["duration_s"] = float(trace.t_s[-1] + c.ts_s)
     metrics["t_start_s"] = float(t0)
     metrics["min_geometry_distance_m"] = min(geometry) if geometry else None
-    latencies = np.array([d.latency_ms for d in diags])
-    metrics["state_to_command_latency_ms"] = {"median": float(np.median(latencies)), "p99": float(np.percentile(latencies, 99)), "max": float(latencies.max())}
+    metrics["state_to_command_latency_ms"] = median_p99_max([d.latency_ms for d in diags])
     metrics["states"] = len(states)
     return RunResult(scenario, trace, metrics, None)

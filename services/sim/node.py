@@ -22,10 +22,11 @@ from fasm.messages import JointState, JointVelocityCommand, ObstacleEstimateMess
 from fasm.node import ServiceNode, wait_for_services
 from fasm.robot import ur5
 from fasm.scenario import Scenario
-from fasm.sim.experiment import initial_configuration
+from fasm.scenario import initial_configuration
 from fasm.sim.mujoco_plant import MujocoPlant
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.transport import Connection
+from fasm.statistics import median_p99_max
 
 STEP_S = 0.002  # the plant's step and the 500 Hz state rate
 SIM_SENSOR = "sim"  # the sensor id of the simulated obstacle sensor
@@ -206,8 +207,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
         publish_state()
         report = {"states": seq["state"], "commands_matched": len(latencies_ms), "missed_deadlines": missed["deadlines"]}
         if latencies_ms:
-            lat = np.array(latencies_ms)
-            report["state_to_command_ms"] = {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+            report["state_to_command_ms"] = median_p99_max(latencies_ms)
         node.publish_status("done", plant.t_s, force=True, progress=1.0, wall_s=time.perf_counter() - wall0, **report)
         print(f"fasm sim: done, {plant.t_s:.2f} s simulated in {time.perf_counter() - wall0:.1f} s", flush=True)
         print("fasm sim: report " + json.dumps(report), flush=True)

@@ -8,9 +8,9 @@
   crashes, hangs or loses its link.
 - `fasm.ur_gateway.node`: `fasm ur-gateway`, the Zenoh shell (joint state out at the robot's rate, commands in
   through the filter to speedJ, stops on stale commands or state, faults, a vanished controller and shutdown,
-  status with counters and the command-to-speedJ latency); `fasm.ur_gateway.bench.bench_gateway` measures that
+  status with counters and the command-to-speedJ latency); `fasm.evaluation.gateway_bench.bench_gateway` measures that
   latency against the emulator.
-- `fasm.ur_gateway.emulator`: a wire-level UR e-Series emulator (RTDE 30004, dashboard 29999, script 30003, and a
-  fault-injection port) for the unmodified ur_rtde, run as its own process: `python -m fasm.ur_gateway.emulator
+- `fasm.ur_emulator.emulator`: a wire-level UR e-Series emulator (RTDE 30004, dashboard 29999, script 30003, and a
+  fault-injection port) for the unmodified ur_rtde, run as its own process: `python -m fasm.ur_emulator.emulator
   --ip 127.0.0.2` (`fasm ur-emulator`).
 """

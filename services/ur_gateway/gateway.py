@@ -12,7 +12,7 @@
 - :func:`base_link_from_ur_base` / :func:`ur_base_from_base_link`: UR's Cartesian ``base`` frame is the URDF
   ``base_link`` rotated by pi about z (joint angles are frame-free).
 
-What ur_rtde 1.6.5 does under faults, measured against ``fasm.ur_gateway.emulator`` (and why RtdeLink is built so):
+What ur_rtde 1.6.5 does under faults, measured against ``fasm.ur_emulator.emulator`` (and why RtdeLink is built so):
 
 - a constructor (or ``reconnect()``) talking to a peer that accepts and never answers hangs for ever **holding the
   GIL**: not even ``Thread.join(timeout)`` in another thread returns. RtdeLink therefore first probes the robot with

@@ -54,7 +54,6 @@ import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -75,6 +74,7 @@ from fasm.ur_gateway.gateway import (
     resume_check,
 )
 from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
+from fasm.statistics import median_p99_max
 
 SERVICE = "ur-gateway"
 POLL_S = 0.0005  # the start sequence's poll period (the robot's is 2 ms)
@@ -136,9 +136,7 @@ def latency_stats(samples_s) -> dict | None:
     a = np.asarray(samples_s, dtype=float)
     if a.size == 0:
         return None
-    ms = 1e3 * a
-    return {"median": round(float(np.median(ms)), 4), "p99": round(float(np.percentile(ms, 99)), 4),
-            "max": round(float(ms.max()), 4), "n": int(a.size)}
+    return {**median_p99_max(1e3 * a, digits=4), "n": int(a.size)}
 
 
 class _Gateway:
@@ -538,7 +536,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
         cell, scenario = load_cell_or_scenario(settings.scenario)
     if scenario is not None:
         from fasm.robot import ur5
-        from fasm.sim.experiment import initial_configuration
+        from fasm.scenario import initial_configuration
 
         q_start = initial_configuration(scenario, ur5())
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
@@ -708,9 +706,3 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> 
                 say(f"RTDE link {ev.kind}: {ev.message}")
             say("report " + json.dumps(report))
 
-
-def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: Path | str | None = None) -> dict:
-    """Command arrival -> speedJ return latency of the gateway against the emulator (see fasm.ur_gateway.bench)."""
-    from fasm.ur_gateway.bench import bench_gateway as run
-
-    return run(seconds, robot_ip, out_dir)

@@ -306,7 +306,7 @@ def compare_sweeps(a: Path, b: Path) -> tuple[str, int]:
     the collision verdicts that differ, how far min h moved, the goal and joint-box counts, and both timing tables.
     Returns the text and the number of (run, controller) pairs whose collision verdict differs."""
     from fasm.errors import ConfigError
-    from fasm.sim.sweep import read_csv
+    from fasm.evaluation.sweep import read_csv
 
     tables = {}
     for folder in (a, b):

@@ -13,7 +13,7 @@ from typing import Iterator
 import numpy as np
 
 from fasm.robot import DEFAULT_CRITICAL_POINTS, JOINT_NAMES
-from fasm.sim.experiment import RunResult, Trace
+from fasm.metrics import RunResult, Trace
 
 DPI = 120
 WIDE = (9.0, 5.0)

@@ -1,6 +1,6 @@
 """The gateway's latency from a command's arrival to the return of speedJ, against the emulator.
 
-    python -m fasm.ur_gateway.bench --seconds 10 --robot-ip 127.0.0.2 [--out DIR]
+    python -m fasm.evaluation.gateway_bench --seconds 10 --robot-ip 127.0.0.2 [--out DIR]
 
 Starts a UR emulator on `robot_ip` (a loopback address), a router, `fasm ur-gateway` (as user "gateway") and a client
 (as user "controller") that puts joint-velocity commands at 500 Hz, a slow sine of 0.1 rad/s on every joint, for as
@@ -47,7 +47,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     from fasm.messages import JointVelocityCommand, ServiceStatus
     from fasm.stack import FASM, ProcessGroup, credentials, start_router
     from fasm.transport import Connection, open_session
-    from fasm.ur_gateway.emulator import EmulatorProcess
+    from fasm.ur_emulator.emulator import EmulatorProcess
 
     _check_loopback(robot_ip)
     if not (math.isfinite(seconds) and seconds > 0):
@@ -113,7 +113,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m fasm.ur_gateway.bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m fasm.evaluation.gateway_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0, help="how long the gateway runs (default 10)")
     p.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (default 127.0.0.2)")
     p.add_argument("--out", help="folder for the processes' logs (default a temporary folder)")

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable
 
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import run_experiment, with_overrides
+from fasm.evaluation.experiment import run_experiment, with_overrides
 
 # (experiment, scenario, controller, horizon, p_gamma or None for the scenario's)
 RUNS = {
@@ -33,7 +33,7 @@ def run_one(job: tuple[str, str, int, float | None, str | None]) -> dict:
     scenario = with_overrides(load_scenario(scenario_name), controller=kind, horizon=horizon, p_gamma=p_gamma)
     result = run_experiment(scenario)
     if out is not None:
-        from fasm.sim.plots import write_figures
+        from fasm.recorder.figures import write_figures
 
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)

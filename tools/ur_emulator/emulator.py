@@ -2,7 +2,7 @@
 
 Run it as its own process (the ur_rtde constructors hold the GIL, so never in the process that uses ur_rtde)::
 
-    python -m fasm.ur_gateway.emulator --ip 127.0.0.2 [--frequency 500] [--control-port 29990]
+    python -m fasm.ur_emulator.emulator --ip 127.0.0.2 [--frequency 500] [--control-port 29990]
 
 It listens on the fixed UR ports of ``--ip`` (only loopback addresses, 127.0.0.0/8, are accepted), so several
 emulators run at once on 127.0.0.2, 127.0.0.3, ...:
@@ -1306,7 +1306,7 @@ class EmulatorProcess:
                  extra_args: tuple[str, ...] = (), python: str = sys.executable, keep_log: bool = False) -> None:
         self.ip, self.frequency, self.control_port = ip, frequency, control_port
         self.keep_log = keep_log  # keep the emulator's stderr file (`stderr_path`) after stop()
-        self.args = [python, "-m", "fasm.ur_gateway.emulator", "--ip", ip, "--frequency", str(frequency),
+        self.args = [python, "-m", "fasm.ur_emulator.emulator", "--ip", ip, "--frequency", str(frequency),
                      "--control-port", str(control_port), *extra_args]
         self.proc = None
         self.stderr_path: Path | None = None

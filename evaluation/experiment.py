@@ -6,59 +6,20 @@ Deterministic for a given scenario (the sensor noise is seeded) and as fast as t
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from fasm.controller.mpc import FasmController, MPCConfig, Reference, compile_kernels
+from fasm.controller.mpc import FasmController, Reference, compile_kernels
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
-from fasm.observer.gpio import GpioObserver, gpio_bound, scenario_gains
+from fasm.gpio_bound import scenario_gains
+from fasm.observer.gpio import GpioObserver
 from fasm.robot import RobotModel, ur5
-from fasm.rotations import rotation_angle_between
-from fasm.scenario import Scenario
+from fasm.scenario import Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
-from fasm.sim.plant import KinematicPlant
-
-TRIGGER_RISE_M = 0.005  # SPEC decision 7
-JOINT_BOX_TOL_RAD = 1e-6
-
-
-@dataclass
-class Trace:
-    """Time series of one run; control-step arrays have one row per step k at t[k]."""
-
-    t_s: np.ndarray
-    q_rad: np.ndarray  # (K, 6) measured at the step
-    u_rad_s: np.ndarray  # (K, 6) commanded
-    ee_pos_W: np.ndarray  # (K, 3)
-    ee_quat_wxyz: np.ndarray  # (K, 4)
-    ref_pos_W: np.ndarray  # (K, 3)
-    ref_quat_wxyz: np.ndarray  # (K, 4)
-    H_m: np.ndarray  # (K, M, P) controller's H (with r_safe)
-    h_true_m: np.ndarray  # (K, M, P) true ||x - o|| - R_o - d_min
-    gamma: np.ndarray  # (K, M, P)
-    obstacle_W: np.ndarray  # (K, M, 3) true centres
-    obstacle_est_W: np.ndarray  # (K, M, 3) estimated centres at the step (NaN before the observer starts)
-    obstacle_vel_est: np.ndarray  # (K, M, 3)
-    braking: np.ndarray  # (K,) bool
-    qp_status: list[str]
-    iterations: np.ndarray
-    solve_time_ms: np.ndarray
-    step_time_ms: np.ndarray
-    min_h_fine_m: float  # minimum of h over every plant substep
-    collided: bool
-    joint_limits_violated: bool
-    proxqp_time_ms: np.ndarray | None = None  # (K,) of solve_time_ms, inside ProxQP's own calls (None: not recorded)
-
-
-@dataclass(frozen=True)
-class RunResult:
-    scenario: Scenario
-    trace: Trace
-    metrics: dict
-    baseline: Trace | None = None  # the obstacle-free run of the same controller, for the trigger moment
-
+from fasm.evaluation.plant import KinematicPlant
+from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
 
 def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon: int | None = None,
                    p_gamma: float | None = None, delay_s: float | None = None) -> Scenario:
@@ -76,18 +37,6 @@ def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon
             raise ConfigError(f"--delay-s {delay_s}: expected a delay >= 0 s")
         out = out.replace(plant=dataclasses.replace(out.plant, delay_s=delay_s))
     return out
-
-
-def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
-    task = scenario.task
-    q0 = robot.inverse_kinematics(np.array(task.start_position_m), np.array(task.quat_wxyz) / np.linalg.norm(task.quat_wxyz), np.array(task.ik_seed_rad))
-    lo, hi = np.array(scenario.controller.joint_min_rad), np.array(scenario.controller.joint_max_rad)
-    if np.any(q0 < lo) or np.any(q0 > hi):
-        raise ConfigError(
-            f"{scenario.name}: the start pose's inverse kinematics from ik_seed_rad gives q={np.round(q0, 3).tolist()}, "
-            "outside the joint box; change ik_seed_rad to pick another branch"
-        )
-    return q0
 
 
 def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,
@@ -176,48 +125,6 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         iterations=arr["iter"], solve_time_ms=arr["solve"], step_time_ms=arr["step"],
         min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box_violated, proxqp_time_ms=arr["proxqp"],
     )
-
-
-def _stats(values_ms: np.ndarray) -> dict:
-    return {"median": float(np.median(values_ms)), "p99": float(np.percentile(values_ms, 99)), "max": float(np.max(values_ms))}
-
-
-def trigger_time(trace: Trace, baseline: Trace) -> float | None:
-    """First time the end-effector altitude exceeds the obstacle-free run's by 5 mm (SPEC decision 7)."""
-    rise = trace.ee_pos_W[:, 2] - baseline.ee_pos_W[: len(trace.t_s), 2]
-    above = np.nonzero(rise > TRIGGER_RISE_M)[0]
-    return float(trace.t_s[above[0]]) if len(above) else None
-
-
-def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) -> dict:
-    """The run's summary, SI units (see docs/RESULTS.md for each definition)."""
-    c = scenario.controller
-    gamma_e = trace.gamma[:, :, 0] if trace.gamma.shape[1] else np.full((len(trace.t_s), 1), np.nan)
-    final_pos_err = float(np.linalg.norm(trace.ee_pos_W[-1] - trace.ref_pos_W[-1]))
-    final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])
-    finite_gamma = gamma_e[np.isfinite(gamma_e)]
-    r_d = gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
-    return {
-        "scenario": scenario.name,
-        "controller": {"kind": c.kind, "horizon": c.horizon, "p_gamma": c.p_gamma},
-        "plant": {"delay_s": scenario.plant.delay_s, "lag_s": scenario.plant.lag_s, "accel_limit_rad_s2": scenario.plant.accel_limit_rad_s2},
-        "duration_s": float(len(trace.t_s) * c.ts_s),
-        "collided": bool(trace.collided),
-        "min_h_m": float(trace.min_h_fine_m) if np.isfinite(trace.min_h_fine_m) else None,
-        # The same distance less the observer margin r_d: below 0 the safety criterion H >= 0 was broken.
-        "min_H_m": float(trace.min_h_fine_m - r_d) if np.isfinite(trace.min_h_fine_m) else None,
-        "max_ee_altitude_m": float(trace.ee_pos_W[:, 2].max()),
-        "trigger_time_s": trigger_time(trace, baseline) if baseline is not None and scenario.obstacles else None,
-        "max_gamma_e": float(finite_gamma.max()) if len(finite_gamma) else None,
-        "final_position_error_m": final_pos_err,
-        "final_orientation_error_rad": final_rot_err,
-        "max_abs_joint_velocity": float(np.abs(trace.u_rad_s).max()),
-        "joint_limits_violated": bool(trace.joint_limits_violated),
-        "infeasible_steps": int(trace.braking.sum()),
-        "steps": int(len(trace.t_s)),
-        "solve_time_ms": _stats(trace.solve_time_ms),
-        "step_time_ms": _stats(trace.step_time_ms),
-    }
 
 
 def run_experiment(scenario: Scenario, with_baseline: bool = True, progress: Callable[[int, int], None] | None = None) -> RunResult:

@@ -6,11 +6,8 @@ import numpy as np
 
 from fasm.machine import cpu_ticks, machine_report
 from fasm.scenario import load_scenario
-from fasm.sim.experiment import simulate, with_overrides
-
-
-def _stats(values: np.ndarray) -> dict:
-    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)), "max": float(np.max(values))}
+from fasm.evaluation.experiment import simulate, with_overrides
+from fasm.statistics import median_p99_max
 
 
 def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repeat: int = 3) -> dict:
@@ -28,10 +25,10 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
         "scenario": scenario.name,
         "controller": {"kind": kind, "horizon": horizon, "p_gamma": scenario.controller.p_gamma},
         "steps": int(len(step)),
-        "step_time_ms": _stats(step),
-        "solve_time_ms": _stats(solve),
-        "proxqp_time_ms": _stats(inside_proxqp),  # of the solve, the time inside ProxQP's own calls
-        "qp_iterations": {"median": float(np.median(iterations)), "p99": float(np.percentile(iterations, 99)), "max": int(iterations.max())},
+        "step_time_ms": median_p99_max(step),
+        "solve_time_ms": median_p99_max(solve),
+        "proxqp_time_ms": median_p99_max(inside_proxqp),  # of the solve, the time inside ProxQP's own calls
+        "qp_iterations": median_p99_max(iterations),
         "infeasible_steps": int(sum(int(t.braking.sum()) for t in traces)),
         "machine": {**machine_report(since), "proxsuite": proxsuite.__version__},
     }

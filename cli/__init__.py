@@ -35,8 +35,8 @@ def _progress(label: str):
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from fasm.scenario import load_scenario
-    from fasm.sim.experiment import run_experiment, with_overrides
-    from fasm.sim.plots import write_figures
+    from fasm.evaluation.experiment import run_experiment, with_overrides
+    from fasm.recorder.figures import write_figures
 
     scenario = with_overrides(
         load_scenario(args.scenario, args.set or ()), controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s
@@ -70,7 +70,7 @@ def summary_text(m: dict, wall_s: float | None = None) -> str:
 
 
 def cmd_observer_bound(args: argparse.Namespace) -> int:
-    from fasm.observer.gpio import GpioGains, gpio_bound
+    from fasm.gpio_bound import GpioGains, gpio_bound
 
     bound = gpio_bound(GpioGains(tuple(args.alpha), args.ts, args.eta, args.delta))
     print(json.dumps({
@@ -83,7 +83,7 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "gateway":
-        from fasm.ur_gateway.bench import bench_gateway
+        from fasm.evaluation.gateway_bench import bench_gateway
 
         print(json.dumps(bench_gateway(args.seconds, args.robot_ip, Path(args.out)), indent=2))
         return 0
@@ -98,7 +98,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(bench_stack(args.scenario, args.seconds, Path(args.out), rt_priority=args.stack_rt_priority), indent=2))
         return 0
     if args.target == "reference":
-        from fasm.sim.reference import compare_with_reference, format_comparison
+        from fasm.evaluation.reference import compare_with_reference, format_comparison
 
         result = compare_with_reference(tuple(args.scenario or ("exp1-large-fast", "exp1-small-fast")),
                                         tuple(args.horizon or (1, 5, 10)), args.duration_s,
@@ -110,7 +110,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(format_comparison(result))
         print(f"wrote {out}/reference.json and reference.md")
         return 0
-    from fasm.sim.bench import bench_controller
+    from fasm.evaluation.controller_bench import bench_controller
 
     print(json.dumps(bench_controller(args.scenario, args.horizon, args.controller, args.repeat), indent=2))
     return 0
@@ -122,9 +122,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import shutil
 
     from fasm.errors import ConfigError
-    from fasm.sim.plots import write_figures
-    from fasm.sim.sweep import builtin_sweeps, load_sweep, print_progress, run_sweep
-    from fasm.sim.sweep_report import write_report
+    from fasm.recorder.figures import write_figures
+    from fasm.evaluation.sweep import builtin_sweeps, load_sweep, print_progress, run_sweep
+    from fasm.evaluation.sweep_report import write_report
 
     if args.list:
         for name in builtin_sweeps():
@@ -144,7 +144,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out or f"out/sweep-{spec.name}")
     label = args.controller or spec.controllers[0].label  # of the one run --export or --replay names
     if args.export is not None:
-        from fasm.sim.sweep import export_run
+        from fasm.evaluation.sweep import export_run
 
         text = export_run(spec, args.export, label, args.sweep)
         out.mkdir(parents=True, exist_ok=True)
@@ -153,7 +153,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"wrote {path}: run it with `fasm experiment {path}`, or edit it first")
         return 0
     if args.replay is not None:
-        from fasm.sim.sweep import replay
+        from fasm.evaluation.sweep import replay
 
         result = replay(spec, args.replay, label)
         folder = out / f"replay-{args.replay}-{label}"
@@ -187,7 +187,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep_diff(args: argparse.Namespace) -> int:
-    from fasm.sim.sweep_report import compare_sweeps
+    from fasm.evaluation.sweep_report import compare_sweeps
 
     text, differing = compare_sweeps(Path(args.a), Path(args.b))
     print(text, end="")
@@ -199,8 +199,8 @@ def cmd_sweep_diff(args: argparse.Namespace) -> int:
 
 def cmd_escape(args: argparse.Namespace) -> int:
     from fasm.errors import ConfigError
-    from fasm.sim.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
-    from fasm.sim.sweep import load_sweep
+    from fasm.evaluation.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
+    from fasm.evaluation.sweep import load_sweep
 
     spec = load_sweep(args.sweep)
     runs = sorted(set(args.runs) | set(collided_runs(Path(args.table or f"out/sweep-{spec.name}/runs.csv"), args.collided_in)
@@ -250,7 +250,7 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from fasm.errors import ConfigError
-    from fasm.sim.paper import RUNS, reproduce
+    from fasm.evaluation.paper import RUNS, reproduce
 
     unknown = [w for w in args.which if w not in RUNS]
     if unknown:
@@ -305,7 +305,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
 
     from fasm.cell import controller_caps, load_cell_or_scenario
     from fasm.controller.node import ControllerNodeSettings, main
-    from fasm.sim.experiment import with_overrides
+    from fasm.evaluation.experiment import with_overrides
     from fasm.transport import connection_from_args
 
     cell, sc = load_cell_or_scenario(args.scenario)
@@ -328,7 +328,7 @@ def cmd_controller(args: argparse.Namespace) -> int:
 def cmd_sim(args: argparse.Namespace) -> int:
     from fasm.scenario import load_scenario
     from fasm.sim.node import SimSettings, main
-    from fasm.sim.experiment import with_overrides
+    from fasm.evaluation.experiment import with_overrides
     from fasm.transport import connection_from_args
 
     sc = with_overrides(load_scenario(args.scenario), delay_s=args.delay_s)
@@ -376,7 +376,7 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_ur_emulator(args: argparse.Namespace) -> int:
-    from fasm.ur_gateway.emulator import main
+    from fasm.ur_emulator.emulator import main
 
     return main(args.emulator_args)
 
@@ -743,7 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ur-emulator"]:  # its options are the emulator's own, --help included
-        from fasm.ur_gateway.emulator import main as emulator_main
+        from fasm.ur_emulator.emulator import main as emulator_main
 
         return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)
@@ -760,6 +760,3 @@ def main(argv: list[str] | None = None) -> int:
         print("fasm: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -26,12 +26,15 @@ from typing import Callable
 
 import numpy as np
 
-from fasm.controller.mpc import ControlStep, MPCConfig, StepDiagnostics
+from fasm.controller.mpc import ControlStep, StepDiagnostics
+from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.robot import RobotModel, ur5
 from fasm.scenario import PlantSettings, Scenario
-from fasm.sim.experiment import JOINT_BOX_TOL_RAD, initial_configuration, simulate
-from fasm.sim.plant import KinematicPlant
+from fasm.metrics import JOINT_BOX_TOL_RAD
+from fasm.scenario import initial_configuration
+from fasm.evaluation.experiment import simulate
+from fasm.evaluation.plant import KinematicPlant
 
 ESCAPE_SHOWN = "escape shown"
 UNDECIDED = "undecided"
@@ -290,8 +293,8 @@ class EscapeProblem:
     def __init__(self, scenario: Scenario, robot: RobotModel, settings: EscapeSettings) -> None:
         import casadi as ca
 
-        from fasm.controller.nmpc import forward_kinematics_function
-        from fasm.sim.sweep import point_speed_bounds
+        from fasm.evaluation.nmpc import forward_kinematics_function
+        from fasm.evaluation.sweep import point_speed_bounds
 
         self.scenario, self.robot, self.settings = scenario, robot, settings
         c = scenario.controller
@@ -438,7 +441,7 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
 
 def collided_runs(table: Path, labels: list[str]) -> list[int]:
     """The runs of a sweep's runs.csv that were not proven inescapable and where a controller of `labels` collided."""
-    from fasm.sim.sweep import read_csv
+    from fasm.evaluation.sweep import read_csv
 
     if not table.is_file():
         raise ConfigError(f"{table} does not exist: run the sweep first (fasm sweep NAME)")
@@ -454,7 +457,7 @@ def escape_runs(spec, runs: list[int], settings: EscapeSettings = EscapeSettings
                 on_result: Callable[[EscapeResult], None] | None = None) -> list[EscapeResult]:
     """The oracle on runs of a sweep (SweepSpec), each scenario drawn as the sweep draws it. The controller
     settings that bind the oracle (u_max, joint box, ts, acceleration limit) are the sweep's base controller's."""
-    from fasm.sim.sweep import draw_run, nominal_motion
+    from fasm.evaluation.sweep import draw_run, nominal_motion
 
     robot = ur5()
     nominal = nominal_motion(spec, robot)

@@ -28,13 +28,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fasm.controller.mpc import CONTROLLER_KINDS
+from fasm.controller_config import CONTROLLER_KINDS
 from fasm.errors import ConfigError
 from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
 from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml,
                            scenario_to_toml)
-from fasm.sim.experiment import compute_metrics, simulate, with_overrides
+from fasm.metrics import compute_metrics
+from fasm.evaluation.experiment import simulate, with_overrides
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
@@ -68,7 +69,7 @@ class ControllerChoice:
 
     def factory(self):
         if self.solver == "nonlinear":
-            from fasm.controller.nmpc import NonlinearReference
+            from fasm.evaluation.nmpc import NonlinearReference
 
             return NonlinearReference
         from fasm.controller.mpc import FasmController
@@ -236,7 +237,7 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
 
 
 def _check_observer(scenario: Scenario) -> None:
-    from fasm.observer.gpio import gpio_bound, scenario_gains
+    from fasm.gpio_bound import gpio_bound, scenario_gains
 
     gpio_bound(scenario_gains(scenario))
 
@@ -367,7 +368,7 @@ def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m
 def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
     """Whether an obstacle starts closer to a barrier point than the controller's safe radius less R_o (the
     observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
-    from fasm.observer.gpio import gpio_bound, scenario_gains
+    from fasm.gpio_bound import gpio_bound, scenario_gains
 
     margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
     return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
@@ -572,7 +573,7 @@ def run_scenario(spec: SweepSpec, index: int, label: str) -> tuple[Scenario, Con
 
 def replay(spec: SweepSpec, index: int, label: str):
     """Run `index` of the sweep with controller `label`, as `fasm experiment` would (with the obstacle-free twin)."""
-    from fasm.sim.experiment import run_experiment
+    from fasm.evaluation.experiment import run_experiment
 
     scenario, _ = run_scenario(spec, index, label)
     return run_experiment(scenario)

@@ -12,7 +12,8 @@ from fasm.controller.mpc import FasmController
 from fasm.errors import ConfigError
 from fasm.robot import ur5
 from fasm.scenario import Scenario, load_scenario
-from fasm.sim.experiment import compute_metrics, simulate, with_overrides
+from fasm.metrics import compute_metrics
+from fasm.evaluation.experiment import simulate, with_overrides
 
 CONTROLLERS = ("ours", "reference")
 RUN_KEYS = ("collided", "min_h_m", "min_H_m", "final_position_error_m", "final_orientation_error_rad", "max_gamma_e", "infeasible_steps", "steps")
@@ -62,7 +63,7 @@ def compare_with_reference(
     whole run [s]; ours also the median and p99 of the time inside ProxQP's own calls. The ratios are reference over ours; step_time_ms_for_50x
     is the step time of ours (median, p99) at which they would be 50.
     """
-    from fasm.controller.nmpc import NonlinearReference
+    from fasm.evaluation.nmpc import NonlinearReference
 
     robot = ur5()
     runs = []

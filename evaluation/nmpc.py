@@ -24,18 +24,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from fasm.controller.mpc import (
-    N_JOINTS,
-    ControlStep,
-    FasmController,
-    MPCConfig,
-    ProblemLayout,
-    Reference,
-    StepDiagnostics,
-    braking_command,
-    decay_rate_cost,
-    joint_box_step,
-)
+from fasm.controller_config import N_JOINTS, MPCConfig
+from fasm.controller.mpc import ControlStep, FasmController, ProblemLayout, Reference, StepDiagnostics, braking_command, decay_rate_cost, joint_box_step
 from fasm.controller import kernels
 from fasm.errors import ConfigError, ModelError, SolverError
 from fasm.obstacle import ObstacleEstimate, predict_positions
