@@ -27,6 +27,8 @@ GATEWAY_DEFAULT_MAX_SPEED_RAD_S = 0.6
 
 @dataclass(frozen=True)
 class ObserverSettings:
+    """The GPIO's gains of a cell's [observer]: alpha_1..alpha_m [1/s^i], eta, delta [cm] and whether r_d is added."""
+
     alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
     eta: float = 0.9999
     delta_cm: float = 0.8
@@ -158,6 +160,8 @@ class Cap(NamedTuple):
 
 
 class Caps(NamedTuple):
+    """The limits the controller plans with: its acceleration cap [rad/s^2] and its top joint speed [rad/s]."""
+
     accel: Cap
     max_speed: Cap
 
@@ -202,10 +206,12 @@ def gateway_caps(cell: Cell | None, accel: Cap | None = None, max_speed: Cap | N
     """The caps the UR gateway drives speedJ with: a flag if given, else the cell's [limits], else its defaults."""
     lim = cell.limits if cell is not None else Limits()
     if accel is None:
-        accel = (Cap(lim.accel_limit_rad_s2, cell.where("limits", "accel_limit_rad_s2")) if lim.accel_limit_rad_s2 is not None
+        accel = (Cap(lim.accel_limit_rad_s2, cell.where("limits", "accel_limit_rad_s2"))
+                 if cell is not None and lim.accel_limit_rad_s2 is not None
                  else Cap(GATEWAY_DEFAULT_ACCEL_RAD_S2, "the UR gateway's default"))
     if max_speed is None:
-        max_speed = (Cap(lim.max_speed_rad_s, cell.where("limits", "max_speed_rad_s")) if lim.max_speed_rad_s is not None
+        max_speed = (Cap(lim.max_speed_rad_s, cell.where("limits", "max_speed_rad_s"))
+                     if cell is not None and lim.max_speed_rad_s is not None
                      else Cap(GATEWAY_DEFAULT_MAX_SPEED_RAD_S, "the UR gateway's default"))
     return Caps(accel, max_speed)
 
@@ -243,7 +249,7 @@ def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | 
         if not isinstance(perception, list):
             raise ConfigError("perception must be an array of tables [[perception]] with sensor_id and clock_offset_s")
         sensors = tuple(from_table(PerceptionSensor, t, f"perception[{i}]") for i, t in enumerate(perception))
-        scalars = {k: data[k] for k in ("robot", "description", "obstacle_slots", "measurement_rate_hz",
+        scalars: dict[str, Any] = {k: data[k] for k in ("robot", "description", "obstacle_slots", "measurement_rate_hz",
                                         "track_timeout_s", "clock_tolerance_s") if k in data}
         scalars["name"] = data.get("name", file_name.removesuffix(".toml"))
         cell = from_table(Cell, scalars, "cell", limits=limits, controller=controller, perception=sensors,

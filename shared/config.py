@@ -58,7 +58,7 @@ def from_table(cls: type[T], table: dict[str, Any], where: str, skip: tuple[str,
     if not isinstance(table, dict):
         raise ConfigError(f"[{where}] must be a table, got {table!r}")
     hints = typing.get_type_hints(cls)
-    fields = [f.name for f in dataclasses.fields(cls) if f.name not in skip and f.name not in parsed and f.init]
+    fields = [f.name for f in dataclasses.fields(typing.cast(Any, cls)) if f.name not in skip and f.name not in parsed and f.init]
     unknown = sorted(set(table) - set(fields))
     if unknown:
         raise ConfigError(f"unknown key(s) {', '.join(unknown)} in [{where}]; valid keys are: {', '.join(fields)}")

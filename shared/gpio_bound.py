@@ -1,7 +1,7 @@
 """The GPIO's error bound (paper, eqs. `obser_error2`, `ineq`): its gains, its error matrix and the radius r_d that
 the observer adds to every obstacle's margin.
 
-    E_{k+1} = Phi E_k,   rho(Phi) < eta < 1,   (Phi/eta)^T W (Phi/eta) - W = -I   (docs/DECISIONS.md, "The GPIO's bound")
+    E_{k+1} = Phi E_k,   rho(Phi) < eta < 1,   (Phi/eta)^T W (Phi/eta) - W = -I   (docs/DECISIONS.md, "The GPIO's Lyapunov matrix W")
     c1 = lambda_min(W), c2 = lambda_max(W), phi_0 = sqrt(c2/c1), r_d = delta phi_0
 
 A cell or scenario file is checked against it when read, so it lives below the observer service.
@@ -15,7 +15,7 @@ import numpy as np
 
 from fasm.errors import ObserverError
 
-CM = 0.01  # the paper gives delta and r_d in centimetres (SPEC decision 2)
+CM = 0.01  # the paper gives delta and r_d in centimetres (docs/DECISIONS.md, "Units: r_d in metres")
 
 
 @dataclass(frozen=True)

@@ -1,15 +1,15 @@
 """Every Zenoh key expression of FASM, namespaced by robot so that several arms can share one router.
 
-    fasm/<robot>/state/joints                    JointState               plant -> all
-    fasm/<robot>/cmd/joint_velocity              JointVelocityCommand     controller -> plant
-    fasm/<robot>/reference/pose                  ReferencePose            task -> controller
-    fasm/<robot>/obstacles/measurement/<id>      ObstacleMeasurement      sensor -> observer
-    fasm/<robot>/obstacles/estimate/<id>         ObstacleEstimateMessage  observer -> controller
-    fasm/<robot>/lockstep/estimate_held          ObstacleEstimateMessage  controller -> sim (lockstep only)
-    fasm/<robot>/diagnostics/controller          ControllerDiagnostics    controller -> recorder
-    fasm/<robot>/sim/truth                       PlantTruth               sim -> recorder
-    fasm/<robot>/status/<service>                ServiceStatus            every service
-    fasm/<robot>/alive/<service>                 liveliness token         every service
+fasm/<robot>/state/joints                    JointState               plant -> all
+fasm/<robot>/cmd/joint_velocity              JointVelocityCommand     controller -> plant
+fasm/<robot>/reference/pose                  ReferencePose            task -> controller
+fasm/<robot>/obstacles/measurement/<id>      ObstacleMeasurement      sensor -> observer
+fasm/<robot>/obstacles/estimate/<id>         ObstacleEstimateMessage  observer -> controller
+fasm/<robot>/lockstep/estimate_held          ObstacleEstimateMessage  controller -> sim (lockstep only)
+fasm/<robot>/diagnostics/controller          ControllerDiagnostics    controller -> recorder
+fasm/<robot>/sim/truth                       PlantTruth               sim -> recorder
+fasm/<robot>/status/<service>                ServiceStatus            every service
+fasm/<robot>/alive/<service>                 liveliness token         every service
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ ROBOT_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
 
 @dataclass(frozen=True)
 class Keys:
+    """The key expressions of one robot's stack (`robot` names the arm; a letter, then letters, digits, - or _)."""
+
     robot: str = "ur5"
 
     def __post_init__(self) -> None:

@@ -15,7 +15,7 @@ from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
 from fasm.statistics import median_p99_max
 
-TRIGGER_RISE_M = 0.005  # SPEC decision 7
+TRIGGER_RISE_M = 0.005  # docs/DECISIONS.md, "The trigger moment"
 JOINT_BOX_TOL_RAD = 1e-6
 
 
@@ -49,6 +49,8 @@ class Trace:
 
 @dataclass(frozen=True)
 class RunResult:
+    """One run: its scenario, its trace, its metrics, and the obstacle-free twin's trace for the trigger moment."""
+
     scenario: Scenario
     trace: Trace
     metrics: dict
@@ -56,7 +58,8 @@ class RunResult:
 
 
 def trigger_time(trace: Trace, baseline: Trace) -> float | None:
-    """First time the end-effector altitude exceeds the obstacle-free run's by 5 mm (SPEC decision 7)."""
+    """First time the end-effector altitude exceeds the obstacle-free run's by 5 mm (docs/DECISIONS.md,
+    "The trigger moment")."""
     rise = trace.ee_pos_W[:, 2] - baseline.ee_pos_W[: len(trace.t_s), 2]
     above = np.nonzero(rise > TRIGGER_RISE_M)[0]
     return float(trace.t_s[above[0]]) if len(above) else None

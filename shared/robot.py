@@ -1,7 +1,7 @@
 """The UR5 of example-robot-data, loaded with pinocchio: critical points, end-effector pose and their Jacobians.
 
-World frame W is the URDF's `base_link` (SPEC decision 3). Joint order is the URDF's: shoulder_pan, shoulder_lift,
-elbow, wrist_1, wrist_2, wrist_3.
+World frame W is the URDF's `base_link` (docs/DECISIONS.md, "The joint box and the world frame").
+Joint order is the URDF's: shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3.
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def example_robot_data_dir() -> Path:
         ) from e
     for file in dist.files or ():
         if str(file).endswith(URDF_IN_WHEEL):
-            urdf = Path(dist.locate_file(file))
+            urdf = Path(str(dist.locate_file(file)))
             if urdf.is_file():
                 return urdf.parents[2]
     raise ModelError(

@@ -75,5 +75,5 @@ def quat_wxyz_from_rotation_matrix(rotation: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = normalized(np.array(q))
-    return -q if q[0] < 0 else q
+    unit = normalized(np.array(q))
+    return -unit if unit[0] < 0 else unit

@@ -44,6 +44,8 @@ class Leg:
 
 @dataclass(frozen=True)
 class Task:
+    """The task: the start pose (position [m], orientation) in frame W and the legs of poses to track in turn."""
+
     start_position_m: tuple[float, ...]
     quat_wxyz: tuple[float, ...]
     ik_seed_rad: tuple[float, ...]  # picks the inverse-kinematics branch of the start pose (elbow up)
@@ -159,6 +161,8 @@ class ObstacleSettings:
 
 @dataclass(frozen=True)
 class Scenario:
+    """An experiment: a cell (controller, observer, limits, perception) with a task, obstacles, a plant and a sensor."""
+
     name: str
     task: Task
     description: str = ""
@@ -267,6 +271,7 @@ def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple
 
 
 def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
+    """The scenario of a TOML table read from `source` (named in every error); unknown sections are refused."""
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; a scenario has: {', '.join(SECTIONS)}")

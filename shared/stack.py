@@ -21,19 +21,21 @@ SERVICES = ("recorder", "observer", "controller")
 
 
 def credentials() -> dict[str, str]:
-    """user -> password from the router's dictionary file (the demo identities; change them for a real cell)."""
+    """User -> password from the router's dictionary file (the demo identities; change them for a real cell)."""
     path = router_config_path().parent / "credentials.txt"
     pairs = (line.split(":", 1) for line in path.read_text().split() if ":" in line)
     return {user: password for user, password in pairs}
 
 
 def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
+    """Wait until something listens on the port; raise if `proc` (the router) exits or timeout_s passes first."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -100,6 +102,8 @@ def start_router(group: ProcessGroup, port: int | None = None, rt_priority: int 
 
 @dataclass(frozen=True)
 class UpSettings:
+    """What `fasm up` runs: the scenario or cell, the plant (sim or ur) and the options of its services."""
+
     scenario: str
     plant: str = "sim"
     lockstep: bool = True
@@ -186,7 +190,7 @@ def is_cell(name_or_path: str) -> bool:
 
 
 def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
-    """name -> (argv, zenoh user) of every service process."""
+    """Name -> (argv, zenoh user) of every service process."""
     fasm = FASM
     connect = ["--connect", endpoint]
     rt = rt_flags(s.rt_priority)

@@ -20,6 +20,8 @@ DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
 @dataclass(frozen=True)
 class Connection:
+    """How a service reaches the Zenoh network: its mode, the router endpoints, its identity (user or certificate)."""
+
     mode: str = "client"
     connect: tuple[str, ...] = (DEFAULT_ROUTER,)
     listen: tuple[str, ...] = ()
@@ -53,6 +55,7 @@ def add_connection_args(parser: argparse.ArgumentParser, user: str | None = None
 
 
 def connection_from_args(args: argparse.Namespace) -> Connection:
+    """The Connection that a service's --connect, --mode, --user/--password and TLS options describe."""
     from fasm.errors import ConfigError
 
     connect = args.connect or [e for e in os.environ.get("FASM_ZENOH_CONNECT", DEFAULT_ROUTER).split(",") if e]
@@ -72,6 +75,7 @@ def connection_from_args(args: argparse.Namespace) -> Connection:
 
 
 def zenoh_config(conn: Connection):
+    """The zenoh.Config of a Connection (client or peer, endpoints, credentials, TLS, no multicast scouting)."""
     import zenoh
 
     conf = zenoh.Config.from_file(conn.config_file) if conn.config_file else zenoh.Config()

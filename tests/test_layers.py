@@ -6,28 +6,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
-
-
-def assemble(tmp: Path) -> Path:
-    """The `fasm` package as an installed wheel lays it out (package-dir), with links to the source folders:
-    import-linter walks one folder per package, and an editable install maps them elsewhere."""
-    package_dir = PYPROJECT["tool"]["setuptools"]["package-dir"]
-    fasm = tmp / "fasm"
-    fasm.mkdir()
-    for entry in (ROOT / package_dir["fasm"]).iterdir():
-        if entry.name != "__pycache__":
-            (fasm / entry.name).symlink_to(entry)
-    for package, folder in package_dir.items():
-        if package != "fasm":
-            (fasm / package.removeprefix("fasm.")).symlink_to(ROOT / folder)
-    return tmp
+from source_tree import PACKAGE_DIR, PYPROJECT, ROOT, assemble
 
 
 def lint(tree: Path) -> subprocess.CompletedProcess:
@@ -45,7 +28,7 @@ def test_the_contracts_hold_on_the_source_tree(tmp_path):
 
 def test_the_shared_contract_names_every_module_of_shared():
     contract = next(c for c in PYPROJECT["tool"]["importlinter"]["contracts"] if c["id"] == "shared")
-    shared = ROOT / PYPROJECT["tool"]["setuptools"]["package-dir"]["fasm"]
+    shared = ROOT / PACKAGE_DIR["fasm"]
     modules = {f"fasm.{p.stem}" for p in shared.glob("*.py") if p.stem != "__init__"}
     modules |= {f"fasm.{p.name}" for p in shared.iterdir() if (p / "__init__.py").exists()}
     assert set(contract["source_modules"]) == modules

@@ -34,10 +34,10 @@ def test_paper_constants(bound):
     assert bound.rho < 1.0
     assert bound.rho < bound.eta
     assert bound.c1 == pytest.approx(3.23, abs=0.01)
-    assert bound.c2 == pytest.approx(91.66, abs=0.05)  # the paper prints 91.68 (SPEC decision 1)
+    assert bound.c2 == pytest.approx(91.66, abs=0.05)  # the paper prints 91.68 (docs/DECISIONS.md, "The GPIO's Lyapunov matrix W")
     assert bound.phi_0 == pytest.approx(5.33, abs=0.005)
     assert bound.phi_0 == pytest.approx(np.sqrt(bound.c2 / bound.c1), rel=1e-12)
-    # r_d = delta phi_0 = 4.26 cm, in metres (SPEC decision 2)
+    # r_d = delta phi_0 = 4.26 cm, in metres (docs/DECISIONS.md, "Units: r_d in metres")
     assert bound.r_d_m == pytest.approx(0.0426, abs=1e-4)
     assert bound.r_d_m == pytest.approx(0.008 * bound.phi_0, rel=1e-12)
 

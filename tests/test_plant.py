@@ -91,7 +91,7 @@ def test_without_lag_or_cap_the_velocity_is_the_delayed_command():
 
 
 def test_without_lag_or_cap_the_plant_integrates_exactly():
-    """The ideal plant of SPEC decision 8: theta_{k+1} = theta_k + ts u_k at every control step."""
+    """The ideal plant of docs/DECISIONS.md, "A plant with delay and lag": theta_{k+1} = theta_k + ts u_k at every control step."""
     q0 = np.zeros(6)
     plant = KinematicPlant(PlantSettings(substep_s=DT), q0)
     q_ideal = q0.copy()

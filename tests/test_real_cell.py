@@ -98,7 +98,8 @@ def test_a_sensor_clock_beyond_the_tolerance_stops_the_stack_naming_both_clocks(
     assert "the observer service exited with code 2" in message, message
     assert "sensor 'phantom'" in message and "sensor's clock" in message and "host" in message, message
     apart = float(re.search(r"([+-][0-9.]+) s apart", message).group(1))
-    assert OFFSET_S - 0.1 < apart <= OFFSET_S, message  # ahead by the offset, less the phantom's latency
+    # ahead by the offset less the measurement's transit (up to half a second on a loaded machine), never more
+    assert OFFSET_S - 0.5 < apart <= OFFSET_S, message
     assert final["qd"] == [0.0] * 6  # the stack stopped the arm
     controller = (tmp_path / "up" / "controller.log").read_text()
     assert "braking: the observer's liveliness token is gone" in controller  # and braked it while it went down

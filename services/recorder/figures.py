@@ -122,7 +122,7 @@ def _draw_safety(fig, result: RunResult) -> None:
 
 
 def _draw_decay_rates(fig, result: RunResult) -> None:
-    """gamma of every barrier point, for the obstacle that is closest to it."""
+    """Gamma of every barrier point, for the obstacle that is closest to it."""
     tr = result.trace
     ax = fig.add_subplot()
     _time_axis(ax, tr.t_s)
@@ -277,6 +277,7 @@ def _circle(centre_yz: np.ndarray, radius: float, label: str):
 def _draw_altitude(fig, result: RunResult) -> None:
     """End-effector altitude with and without the obstacle, and the trigger moment."""
     tr, base = result.trace, result.baseline
+    assert base is not None, "the altitude figure needs the obstacle-free baseline run"
     ax = fig.add_subplot()
     ax.plot(tr.t_s, tr.ee_pos_W[:, 2], lw=2.0, label="with obstacle")
     ax.plot(base.t_s, base.ee_pos_W[:, 2], ls="--", lw=1.5, label="without obstacle (baseline)")
