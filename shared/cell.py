@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -27,6 +27,8 @@ GATEWAY_DEFAULT_MAX_SPEED_RAD_S = 0.6
 
 @dataclass(frozen=True)
 class ObserverSettings:
+    """The GPIO observer's gains alpha, decay bound eta, initial error bound delta [cm] and its options."""
+
     alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
     eta: float = 0.9999
     delta_cm: float = 0.8
@@ -158,6 +160,8 @@ class Cap(NamedTuple):
 
 
 class Caps(NamedTuple):
+    """The acceleration and speed caps the controller plans with (or the gateway applies), each with its source."""
+
     accel: Cap
     max_speed: Cap
 
@@ -276,16 +280,25 @@ def load_cell(name_or_path: str) -> Cell:
     return load_cell_or_scenario(name_or_path)[0]
 
 
-def load_cell_or_scenario(name_or_path: str):
-    """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names.
-    A file is a cell file when it has no [task] (a scenario always has one)."""
-    from fasm.scenario import builtin_names, load_scenario, read_toml
+def load_cell_or_scenario(name_or_path: str, settings: Sequence[str] = ()):
+    """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names,
+    with `settings` ("section.key=value", as `--set` takes them) applied to its file. A file is a cell file when it
+    has no [task] (a scenario always has one)."""
+    from fasm.scenario import apply_settings, builtin_names, load_scenario, read_toml
+
+    def cell(data: dict[str, Any], source: str) -> Cell:
+        if not settings:
+            return cell_from_dict(data, source)
+        try:
+            return cell_from_dict(apply_settings(data, settings), source)
+        except ConfigError as e:
+            raise ConfigError(f"{e} (with --set {' '.join(settings)})") from e
 
     if name_or_path in builtin_names("cells"):
-        return cell_from_dict(*read_toml(name_or_path, "cells", what="cell")), None
+        return cell(*read_toml(name_or_path, "cells", what="cell")), None
     if name_or_path.endswith(".toml"):
         data, source = read_toml(name_or_path)
         if "task" not in data:
-            return cell_from_dict(data, source), None
-    scenario = load_scenario(name_or_path)
+            return cell(data, source), None
+    scenario = load_scenario(name_or_path, settings)
     return scenario.cell, scenario

@@ -44,6 +44,8 @@ class Leg:
 
 @dataclass(frozen=True)
 class Task:
+    """Start at a pose (position, orientation, the IK branch its seed picks), then track each leg's pose in turn."""
+
     start_position_m: tuple[float, ...]
     quat_wxyz: tuple[float, ...]
     ik_seed_rad: tuple[float, ...]  # picks the inverse-kinematics branch of the start pose (elbow up)
@@ -159,6 +161,8 @@ class ObstacleSettings:
 
 @dataclass(frozen=True)
 class Scenario:
+    """An experiment: the task, the cell's controller and observer, the plant, the sensor and the obstacles."""
+
     name: str
     task: Task
     description: str = ""
@@ -267,6 +271,7 @@ def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple
 
 
 def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
+    """The scenario of a scenario file's table; every problem is a ConfigError naming `source`."""
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; a scenario has: {', '.join(SECTIONS)}")
@@ -376,11 +381,25 @@ def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, A
     return data
 
 
+def flag_settings(*, controller: str | None = None, horizon: int | None = None, p_gamma: float | None = None,
+                  delay_s: float | None = None) -> tuple[str, ...]:
+    """The settings ("section.key=value", as `--set` takes them) that the command line's flags --controller,
+    --horizon, --p-gamma and --delay-s stand for; a flag not given (None) sets nothing."""
+    if delay_s is not None and delay_s < 0:
+        raise ConfigError(f"--delay-s {delay_s}: expected a delay >= 0 s")
+    values = (("controller.kind", controller), ("controller.horizon", horizon),
+              ("controller.p_gamma", None if p_gamma is None else float(p_gamma)),
+              ("plant.delay_s", None if delay_s is None else float(delay_s)))
+    return tuple(f"{key}={_toml_value(value)}" for key, value in values if value is not None)
+
+
 def load_scenario(name_or_path: str, settings: Sequence[str] = ()) -> Scenario:
     """A built-in scenario by name, or a scenario file by path, with `settings` ("section.key=value") applied."""
     data, source = read_toml(name_or_path)
     if settings:
-        data, source = apply_settings(data, settings), f"{source} with --set {' '.join(settings)}"
+        # the name stays the file's: the source named below is not a file
+        data = {"name": Path(source).stem} | apply_settings(data, settings)
+        source = f"{source} with --set {' '.join(settings)}"
     return scenario_from_dict(data, source)
 
 
