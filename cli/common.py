@@ -1,0 +1,88 @@
+"""What the command groups share: progress on stderr, the run summary, the robot's keys and the caps flags."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    from fasm.cell import Cap, Cell
+    from fasm.keys import Keys
+
+
+def controller_kinds() -> tuple[str, ...]:
+    """The controller kinds a --controller flag takes (fasm.controller_config's)."""
+    from fasm.controller_config import CONTROLLER_KINDS
+
+    return tuple(CONTROLLER_KINDS)
+
+
+def progress(label: str) -> Callable[[int, int], None]:
+    """A progress callback printing to stderr: a live bar on a terminal, a line every 25 % otherwise."""
+    tty = sys.stderr.isatty()
+    state = {"last": -1}
+
+    def report(done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if tty:
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{label} [{bar:<25}] {pct:3d}%")
+            if done >= total:
+                sys.stderr.write("\n")
+        elif pct // 25 != state["last"] // 25 or done >= total:
+            sys.stderr.write(f"{label}: {pct}%\n")
+        state["last"] = pct
+        sys.stderr.flush()
+
+    return report
+
+
+def summary_text(m: dict[str, Any], wall_s: float | None = None) -> str:
+    """The few lines a run's metrics (`fasm experiment`'s metrics.json) are summed up in."""
+    c = m["controller"]
+    trig = "-" if m["trigger_time_s"] is None else f"{m['trigger_time_s']:.2f} s"
+    gmax = "-" if m["max_gamma_e"] is None else f"{m['max_gamma_e']:.4f}"
+    min_h = "-" if m["min_h_m"] is None else f"{m['min_h_m'] * 100:.2f} cm"
+    step = m["step_time_ms"]
+    lines = [
+        f"{m['scenario']}: {c['kind']} N={c['horizon']} P_gamma={c['p_gamma']:g}, plant delay {m['plant']['delay_s'] * 1e3:.0f} ms"
+        + (f", {m['steps']} steps in {wall_s:.1f} s" if wall_s is not None else ""),
+        f"  collision: {'YES' if m['collided'] else 'no'}   min h: {min_h}   infeasible steps: {m['infeasible_steps']}",
+        f"  highest end-effector altitude: {m['max_ee_altitude_m']:.4f} m   trigger: {trig}   max gamma_e: {gmax}",
+        f"  final error: {m['final_position_error_m'] * 1e3:.2f} mm, {m['final_orientation_error_rad']:.4f} rad   "
+        f"max |u|: {m['max_abs_joint_velocity']:.3f} rad/s   joint box violated: {'YES' if m['joint_limits_violated'] else 'no'}",
+        f"  controller step: median {step['median']:.3f} ms, p99 {step['p99']:.3f} ms, max {step['max']:.3f} ms",
+    ]
+    return "\n".join(lines)
+
+
+def keys(args: argparse.Namespace, cell: Cell | None = None) -> Keys:
+    """The key expressions of the robot --robot names (default the cell's robot, ur5)."""
+    from fasm.keys import Keys
+
+    return Keys(args.robot or (cell.robot if cell is not None else "ur5"))
+
+
+def cap_flags(args: argparse.Namespace, accel_flag: str) -> tuple[Cap | None, Cap | None]:
+    """The caps given on the command line as fasm.cell.Cap (None where not given), named by their flag or by
+    --accel-source / --max-speed-source (where `fasm up` resolved them from)."""
+    from fasm.cell import Cap
+
+    accel, speed = getattr(args, accel_flag.strip("-").replace("-", "_")), args.max_speed_rad_s
+    return (None if accel is None else Cap(accel, args.accel_source or accel_flag),
+            None if speed is None else Cap(speed, args.max_speed_source or "--max-speed-rad-s"))
+
+
+def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:
+    """--rt-priority for a command that starts the stack: it goes to the 500 Hz path's processes, not to this one."""
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
+                        help="run router, controller and plant under SCHED_FIFO at priority P (1-99; needs root or "
+                        "CAP_SYS_NICE; default 0, the normal scheduler)")
+
+
+def add_rt_priority(parser: argparse.ArgumentParser) -> None:
+    """--rt-priority for a process on the 500 Hz path: this process itself."""
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
+                        help="run this process under SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE), so "
+                        "the 500 Hz path preempts other work; default $FASM_RT_PRIORITY or 0, the normal scheduler")

@@ -1,0 +1,102 @@
+"""`fasm experiment`, `fasm reproduce` and `fasm scenarios`: runs of the deterministic simulator and its scenarios."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from fasm.cli.common import controller_kinds, progress, summary_text
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """Run one scenario closed loop and write its metrics and figures."""
+    from fasm.evaluation.experiment import run_experiment
+    from fasm.recorder.figures import write_figures
+    from fasm.scenario import flag_settings, load_scenario
+
+    flags = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s)
+    scenario = load_scenario(args.scenario, (*(args.set or ()), *flags))
+    out = Path(args.out or f"out/{scenario.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = run_experiment(scenario, progress=progress(f"{scenario.name} ({scenario.controller.kind}, N={scenario.controller.horizon})"))
+    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+    figures = write_figures(result, out)
+    print(summary_text(result.metrics, time.perf_counter() - t0))
+    print(f"wrote {out / 'metrics.json'} and {len(figures)} figures in {out}/")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Run the paper's experiments and write their tables."""
+    from fasm.errors import ConfigError
+    from fasm.evaluation.paper import RUNS, reproduce
+
+    unknown = [w for w in args.which if w not in RUNS]
+    if unknown:
+        raise ConfigError(f"unknown experiment(s) {', '.join(unknown)}; choose from {', '.join(RUNS)}")
+    reproduce(Path(args.out), args.which, progress_factory=progress)
+    return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    """List the built-in scenarios and cells, or print one."""
+    import importlib.resources
+
+    from fasm.cell import load_cell
+    from fasm.scenario import builtin_names, builtin_scenarios, load_scenario
+
+    root = importlib.resources.files("fasm.scenarios")
+    if args.show:
+        if args.show in builtin_names("cells") and args.show not in builtin_scenarios():
+            load_cell(args.show)
+            print((root / "cells" / f"{args.show}.toml").read_text(), end="")
+            return 0
+        load_scenario(args.show)  # the same error for an unknown name
+        print((root / f"{args.show}.toml").read_text(), end="")
+        return 0
+    for name in builtin_scenarios():
+        print(f"{name:26s} {load_scenario(name).description}")
+    print("\ncells (the deployment of a real cell; `fasm controller CELL`, `cell = \"NAME\"` in a scenario):")
+    for name in builtin_names("cells"):
+        print(f"{name:26s} {load_cell(name).description}")
+    return 0
+
+
+def add_experiment(sub: Any) -> None:
+    """`fasm experiment` and `fasm reproduce`."""
+    p = sub.add_parser("experiment", help="run one scenario in the simulator; write metrics.json and figures",
+                       description="Run one scenario closed loop in the deterministic kinematic simulator, with an "
+                       "obstacle-free twin run for the trigger moment, and write DIR/metrics.json and PNG figures.")
+    p.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name (see `fasm scenarios`) or a .toml file")
+    p.add_argument("--controller", choices=controller_kinds(), help="override the scenario's controller: fasm (flexible "
+                   "decay rates), mpc-dc (distance constraint H >= 0), cbf-fixed (CBF with a fixed decay rate)")
+    p.add_argument("--horizon", type=int, metavar="N", help="prediction horizon in steps of ts")
+    p.add_argument("--p-gamma", type=float, metavar="P", help="penalty P_gamma on the end-effector decay rate")
+    p.add_argument("--delay-s", type=float, metavar="D", help="actuation delay of the plant [s]")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="set one key of the scenario's task, controller, observer, plant or sensor table, the value "
+                   "in TOML (e.g. --set sensor.noise_std_m=0 --set controller.fallback='\"brake\"'); repeatable")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/SCENARIO)")
+    p.set_defaults(func=cmd_experiment)
+
+    p = sub.add_parser("reproduce", help="run the paper's experiments and write the comparison tables",
+                       description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json and "
+                       "summary.md in DIR, with one sub-folder of metrics and figures per run.")
+    p.add_argument("which", nargs="*", default=[], metavar="EXP",
+                   help="which experiments: exp1, exp2, exp3 (default all)")
+    p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder (default out/paper)")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def add_scenarios(sub: Any) -> None:
+    """`fasm scenarios`."""
+    p = sub.add_parser("scenarios", help="list the built-in scenarios and cells, or print one to edit",
+                       description="List the built-in scenarios and cells; `--show NAME > my.toml` gives a file to "
+                       "edit and run with `fasm experiment my.toml` (a scenario) or `fasm up my.toml --plant ur` "
+                       "(a cell: the deployment configuration every service of a real cell reads).")
+    p.add_argument("--show", metavar="NAME", help="print the TOML of a built-in scenario or cell")
+    p.set_defaults(func=cmd_scenarios)

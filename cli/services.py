@@ -1,0 +1,242 @@
+"""The services, one process each: `fasm router`, `observer`, `controller`, `sim`, `obstacles`, `recorder`,
+`ur-gateway`. Each command reads its cell or scenario, builds the service's settings and runs its node."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from fasm.cli.common import add_rt_priority, cap_flags, controller_kinds, keys
+from fasm.errors import FasmError
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """The Zenoh router from its JSON5 configuration."""
+    from fasm.router.node import RouterTls, main
+    from fasm.transport import router_config_path
+
+    if args.config:
+        config = Path(args.config)
+    else:
+        config = router_config_path().with_name("router-tls.json5") if args.tls else router_config_path()
+    return main(config, args.listen, tls=RouterTls(args.tls_ca, args.tls_cert, args.tls_key))
+
+
+def cmd_observer(args: argparse.Namespace) -> int:
+    """The GPIO observer with the cell's gains and sensors."""
+    from fasm.cell import load_cell, observer_gains
+    from fasm.observer.node import main
+    from fasm.observer.tracks import Tracks
+    from fasm.transport import connection_from_args
+
+    cell = load_cell(args.scenario)
+    tracks = Tracks(observer_gains(cell), cell.perception, clock=args.clock or cell.clock,
+                    clock_tolerance_s=cell.clock_tolerance_s, track_timeout_s=cell.track_timeout_s,
+                    use_margin=cell.observer.use_margin, start_at_rest=cell.observer.start_at_rest)
+    return main(connection_from_args(args), keys(args, cell), tracks)
+
+
+def cmd_controller(args: argparse.Namespace) -> int:
+    """The controller on the cell or scenario, its caps from the flags where given."""
+    from fasm.cell import controller_caps, load_cell_or_scenario
+    from fasm.controller.node import ControllerNodeSettings, main
+    from fasm.scenario import flag_settings
+    from fasm.transport import connection_from_args
+
+    settings = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
+    cell, sc = load_cell_or_scenario(args.scenario, settings)
+    accel, speed = cap_flags(args, "--accel-limit-rad-s2")
+    caps = sc.controller_caps(accel, speed) if sc is not None else controller_caps(cell, accel=accel, max_speed=speed)
+    if not 0 < args.rate_hz <= 500:
+        raise FasmError(f"--rate-hz {args.rate_hz}: expected a rate in (0, 500] Hz")
+    node = ControllerNodeSettings(args.rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
+    return main(connection_from_args(args), keys(args, cell), cell, node, sc.task if sc is not None else None, caps,
+                len(sc.obstacles) if sc is not None else 0)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """The MuJoCo plant of the scenario."""
+    from fasm.scenario import flag_settings, load_scenario
+    from fasm.sim.node import SimSettings, main
+    from fasm.transport import connection_from_args
+
+    sc = load_scenario(args.scenario, flag_settings(delay_s=args.delay_s))
+    wait_for = tuple(n for n in args.wait_for.split(",") if n)
+    settings = SimSettings(args.lockstep, args.command_timeout_s, wait_for, duration_s=args.duration_s)
+    return main(connection_from_args(args), keys(args), sc, settings)
+
+
+def cmd_obstacles(args: argparse.Namespace) -> int:
+    """The scenario's obstacles played as phantom measurements."""
+    from fasm.perception.node import PhantomSettings, main
+    from fasm.scenario import load_scenario
+    from fasm.transport import connection_from_args
+
+    settings = PhantomSettings(args.clock_offset_s, args.sensor_id, args.duration_s)
+    return main(connection_from_args(args), keys(args), load_scenario(args.scenario), settings)
+
+
+def cmd_recorder(args: argparse.Namespace) -> int:
+    """The rerun recorder of the scenario's run."""
+    from fasm.recorder.node import main
+    from fasm.scenario import load_scenario
+    from fasm.transport import connection_from_args
+
+    return main(connection_from_args(args), keys(args), load_scenario(args.scenario), Path(args.out))
+
+
+def cmd_ur_gateway(args: argparse.Namespace) -> int:
+    """The UR gateway with the cell's caps, the flags' where given."""
+    from fasm.cell import gateway_caps, load_cell
+    from fasm.errors import ConfigError
+    from fasm.transport import connection_from_args
+    from fasm.ur_gateway.node import GatewaySettings, main
+
+    if args.cell and args.scenario and args.cell != args.scenario:
+        raise ConfigError(f"ur-gateway: {args.cell} and --scenario {args.scenario}: give the cell or scenario once")
+    name = args.cell or args.scenario
+    cell = load_cell(name) if name else None
+    caps = gateway_caps(cell, *cap_flags(args, "--acceleration-rad-s2"))
+    settings = GatewaySettings(
+        robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
+        max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
+        state_timeout_s=args.state_timeout_s, frequency_hz=args.frequency_hz, duration_s=args.duration_s,
+        scenario=name,
+    )
+    return main(connection_from_args(args), keys(args, cell), settings, caps)
+
+
+def _service(sub: Any, name: str, help_text: str, description: str, user: str | None, scenario: bool = True,
+             cell: bool = False) -> argparse.ArgumentParser:
+    """A service's sub-parser: its cell or scenario argument, --robot, the connection flags and --rt-priority."""
+    from fasm.transport import add_connection_args
+
+    sp = sub.add_parser(name, help=help_text, description=description)
+    if cell:
+        sp.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a built-in cell or scenario name (see `fasm "
+                        "scenarios`) or a cell or scenario .toml file")
+    elif scenario:
+        sp.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name or a .toml file")
+    sp.add_argument("--robot", help="robot name in the key expressions (default the cell's robot, ur5)")
+    add_connection_args(sp, user)
+    add_rt_priority(sp)
+    return sp
+
+
+def _add_router_and_observer(sub: Any) -> None:
+    p = sub.add_parser("router", help="the Zenoh router with authentication and access control",
+                       description="Open a Zenoh session in router mode from a JSON5 file that zenohd reads unchanged "
+                       "(default: the one shipped in fasm.router, the same as docker-compose.yml mounts).")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--config", metavar="FILE", help="router JSON5 configuration")
+    g.add_argument("--tls", action="store_true", help="the shipped router-tls.json5: mutual TLS on tls/0.0.0.0:7447, "
+                   "identities from client certificates, the same access control (give --tls-ca, --tls-cert, --tls-key)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="override the listen endpoints (the shipped "
+                   "router.json5 listens on tcp/127.0.0.1:7447 only)")
+    p.add_argument("--tls-ca", metavar="PEM", help="with a TLS configuration (router-tls.json5): the CA that signs the "
+                   "clients' certificates (overrides the file's root_ca_certificate)")
+    p.add_argument("--tls-cert", metavar="PEM", help="with a TLS configuration: the router's certificate")
+    p.add_argument("--tls-key", metavar="PEM", help="with a TLS configuration: the router's private key")
+    add_rt_priority(p)
+    p.set_defaults(func=cmd_router)
+
+    p = _service(sub, "observer", "the GPIO obstacle observer service", "Obstacle measurements in, one GPIO estimate per "
+                 "obstacle out (gains from the cell's or scenario's [observer]); the sensors and their clocks from "
+                 "its [[perception]] (docs/PERCEPTION.md).", "observer", cell=True)
+    p.add_argument("--clock", choices=["host", "sim"],
+                   help="the stack clock: host (Unix time, checked against each sensor's; a real cell) or sim (the "
+                   "simulation's time, not checked); default the cell's (a cell file: host, a scenario: sim)")
+    p.set_defaults(func=cmd_observer)
+
+
+def _add_controller(sub: Any) -> None:
+    p = _service(sub, "controller", "the FASM controller service", "Joint state, obstacle estimates and the reference in; "
+                 "joint-velocity commands and per-step diagnostics out. The QP has the cell's obstacle slots and plans "
+                 "with its caps (a scenario's own cell: one slot per obstacle, the [controller] caps); it follows "
+                 "the reference pose, else the scenario's task, else (a cell alone) holds the pose of the first "
+                 "joint state.", "controller", cell=True)
+    p.add_argument("--accel-limit-rad-s2", type=float, metavar="A",
+                   help="plan with this acceleration cap [rad/s^2] instead of the cell's (a UR: the gateway's speedJ "
+                   "acceleration, which `fasm up --plant ur` passes)")
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="plan with this joint speed cap [rad/s] instead "
+                   "of the cell's")
+    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
+    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
+    p.add_argument("--controller", choices=controller_kinds())
+    p.add_argument("--horizon", type=int, metavar="N")
+    p.add_argument("--p-gamma", type=float, metavar="P")
+    p.add_argument("--rate-hz", type=float, default=500.0, help="most control steps per second of plant time (<= 500)")
+    p.add_argument("--state-max-age-s", type=float, default=0.05, help="brake when no joint state came for this long [s]")
+    p.add_argument("--estimate-max-age-s", type=float, default=0.25, help="brake when an obstacle estimate is older [s]")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="plant time only: no wall-clock staleness check of the state")
+    g.add_argument("--realtime", action="store_true", help="(default)")
+    p.set_defaults(func=cmd_controller)
+
+
+def _add_sim_obstacles_recorder(sub: Any) -> None:
+    from fasm.messages import PHANTOM_SENSOR
+
+    p = _service(sub, "sim", "the MuJoCo UR5 plant service", "The MuJoCo UR5, the scenario's moving obstacles and the "
+                 "obstacle sensor; joint state at 500 Hz.", "sim")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", help="advance only when the command for the latest state came")
+    g.add_argument("--realtime", action="store_true", help="(default) run on the wall clock")
+    p.add_argument("--delay-s", type=float, help="override the scenario's actuation delay [s]")
+    p.add_argument("--command-timeout-s", type=float, default=0.1, help="brake to rest without commands this long [s]")
+    p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
+    p.add_argument("--duration-s", type=float, help="run this long instead of the scenario's task duration [s]")
+    p.set_defaults(func=cmd_sim)
+
+    p = _service(sub, "obstacles", "play a scenario's obstacles as phantom measurements to a real arm (perception)",
+                 "Wait for the plant's first joint state, then put the scenario's moving obstacles as obstacle "
+                 "measurements at its sensor's rate, stamped on this host's clock (the stack clock of a real cell), "
+                 "so the real arm avoids obstacles that are not there before any real one comes near. The recorder "
+                 "shows them as phantom obstacles. Measurements of a real tracker use the same key and message "
+                 "(docs/PERCEPTION.md).", "perception")
+    p.add_argument("--sensor-id", default=PHANTOM_SENSOR, help="the sensor id the measurements carry (default phantom; "
+                   "the cell's [[perception]] must list it)")
+    p.add_argument("--clock-offset-s", type=float, default=0.0,
+                   help="stamp every measurement this far ahead of the host clock: a sensor with an offset clock, to "
+                   "check the cell's clock_offset_s (default 0)")
+    p.add_argument("--duration-s", type=float, help="stop after this long from the first joint state (default: until stopped)")
+    p.set_defaults(func=cmd_obstacles)
+
+    p = _service(sub, "recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "
+                 "when the sim is done, DIR/metrics.json and the figures.", "recorder")
+    p.add_argument("--out", default="out/recording", metavar="DIR")
+    p.set_defaults(func=cmd_recorder)
+
+
+def _add_ur_gateway(sub: Any) -> None:
+    p = _service(sub, "ur-gateway", "the UR5 gateway over RTDE (same keys as the sim)",
+                 "Joint state from the robot (RTDEReceive) on the sim's keys at the robot's rate; commands applied with "
+                 "speedJ after clamping and checks; speedStop on shutdown, stale commands and faults. Start with "
+                 "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "gateway", scenario=False)
+    p.add_argument("cell", nargs="?", metavar="CELL_OR_SCENARIO",
+                   help="the cell or scenario the stack runs: its [limits] are the caps, a scenario's start pose is "
+                   "checked and its task sets the run's length; the gateway waits for the controller and refuses one "
+                   "that plans with another acceleration cap")
+    p.add_argument("--robot-ip", required=True, help="the UR controller (or `fasm ur-emulator`) address")
+    p.add_argument("--scenario", help="the same as CELL_OR_SCENARIO")
+    p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
+    p.add_argument("--acceleration-rad-s2", type=float, help="speedJ acceleration [rad/s^2] (default the cell's "
+                   "[limits] accel_limit_rad_s2, else 1.4)")
+    p.add_argument("--max-speed-rad-s", type=float, help="clamp every joint command to this [rad/s] (default the "
+                   "cell's [limits] max_speed_rad_s, else 0.6)")
+    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
+    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
+    p.add_argument("--command-timeout-s", type=float, default=0.1, help="stop when no fresh command came this long [s]")
+    p.add_argument("--state-timeout-s", type=float, default=0.05, help="stop when the robot's timestamp stands this long [s]")
+    p.add_argument("--frequency-hz", type=float, default=-1.0, help="RTDE rate; -1: 500 Hz e-Series, 125 Hz CB3")
+    p.add_argument("--duration-s", type=float, help="stop the arm and finish after this long (used by fasm up)")
+    p.set_defaults(func=cmd_ur_gateway)
+
+
+def add_services(sub: Any) -> None:
+    """Every service's sub-parser, in the order `fasm --help` lists them."""
+    _add_router_and_observer(sub)
+    _add_controller(sub)
+    _add_sim_obstacles_recorder(sub)
+    _add_ur_gateway(sub)

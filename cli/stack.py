@@ -1,0 +1,92 @@
+"""`fasm up`: the whole distributed stack, router and services as processes, on the sim or a UR."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from fasm.cli.common import add_stack_rt_priority, summary_text
+
+
+def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
+    """The run's summary, the controller's latency and the closest approach of the real link shapes."""
+    print(summary_text(metrics, wall_s))
+    lat = metrics.get("state_to_command_latency_ms")
+    if lat:
+        print(f"  controller latency (state arrival to command put): median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, "
+              f"max {lat['max']:.3f} ms")
+    if metrics.get("min_geometry_distance_m") is not None:
+        print(f"  closest approach of the real link shapes (MuJoCo): {metrics['min_geometry_distance_m'] * 100:.2f} cm")
+    print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    """Start the stack, show its progress, stop it and summarise the run."""
+    from fasm.stack import UpSettings, caps_text, plays_phantoms, up
+
+    out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
+    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
+                          rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
+                          acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
+                          obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
+                          duration_s=args.duration_s)
+    for line in caps_text(settings):
+        print(f"fasm up: {line}", flush=True)
+    if args.plant == "ur" and not plays_phantoms(settings):
+        print("fasm up: WARNING: no phantom obstacles (--obstacles none, or nothing to play): unless a tracker of yours "
+              "puts measurements (docs/PERCEPTION.md), nothing senses obstacles and the arm avoids nothing",
+              file=sys.stderr)
+    tty = sys.stderr.isatty()
+
+    def progress(elapsed: float) -> None:
+        line = f"fasm up: running {args.scenario} ({'realtime' if args.realtime else 'lockstep'}), {elapsed:5.1f} s"
+        sys.stderr.write(("\r" + line) if tty else "")
+        sys.stderr.flush()
+
+    t0 = time.perf_counter()
+    metrics = up(settings, progress)
+    if tty:
+        sys.stderr.write("\n")
+    if not metrics:  # a cell alone: no task to judge
+        print(f"fasm up: stopped; one log per service in {out}")
+        return 0
+    _print_metrics(metrics, time.perf_counter() - t0, out)
+    return 0
+
+
+def add_up(sub: Any) -> None:
+    """`fasm up`."""
+    p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
+                       description="Start the Zenoh router and every service as separate processes, show progress, "
+                       "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
+                       "(the same metrics as `fasm experiment`), the figures and one log per service.")
+    p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
+                   "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
+                   "stop with Ctrl-C)")
+    p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="MuJoCo simulator or the UR5 gateway")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lockstep", action="store_true", default=True,
+                   help="the sim advances only when the command for its latest state has arrived (default: "
+                   "deterministic, faster than real time)")
+    g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
+    p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
+    p.add_argument("--obstacles", choices=["phantom", "none"],
+                   help="with --plant ur: phantom (default) plays the scenario's obstacles as measurements (`fasm "
+                   "obstacles`), none starts no obstacle source (a tracker of your own, or none at all: a warning)")
+    p.add_argument("--dry-run", action="store_true", help="with --plant ur: the gateway streams state and logs the "
+                   "commands, never calls speedJ (the README's first bring-up step)")
+    p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
+                   "the gateway's speedJ and of the controller's QP [rad/s^2] (default the cell's [limits], else 1.4)")
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="with --plant ur: the joint speed cap of the "
+                   "gateway and of the controller's QP [rad/s] (default the cell's [limits], else 0.6)")
+    p.add_argument("--duration-s", type=float, metavar="S", help="run the plant this long instead of the task's "
+                   "duration (default the task's; a cell alone runs until Ctrl-C)")
+    p.add_argument("--phantom-clock-offset-s", type=float, default=0.0, metavar="S",
+                   help="with --plant ur: stamp the phantom measurements S seconds ahead of the host clock, as a sensor "
+                   "with an offset clock would, to commission the cell's [[perception]] clock_offset_s (default 0)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
+    add_stack_rt_priority(p)
+    p.set_defaults(func=cmd_up)

@@ -1,0 +1,210 @@
+"""`fasm sweep`, `fasm sweep-diff` and `fasm escape`: the Monte-Carlo sweeps, their comparison and the escape oracle."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from fasm.cli.common import summary_text
+
+if TYPE_CHECKING:
+    from fasm.evaluation.sweep import SweepSpec
+
+
+def _list_or_show(args: argparse.Namespace) -> None:
+    """--list: the built-in sweeps, one line each; --show: the named built-in sweep's TOML."""
+    import importlib.resources
+
+    from fasm.evaluation.sweep import builtin_sweeps, load_sweep
+
+    if args.list:
+        for name in builtin_sweeps():
+            print(f"{name:12s} {' '.join(load_sweep(name).description.split())}")
+        return
+    load_sweep(args.sweep)  # the same error for an unknown name
+    print((importlib.resources.files("fasm.scenarios") / "sweeps" / f"{args.sweep}.toml").read_text(), end="")
+
+
+def _export_or_replay(args: argparse.Namespace, spec: SweepSpec, out: Path) -> None:
+    """--export RUN: the run as a scenario file; --replay RUN: the run rerun with its figures."""
+    from fasm.evaluation.sweep import export_run, replay
+    from fasm.recorder.figures import write_figures
+
+    label = args.controller or spec.controllers[0].label  # of the one run --export or --replay names
+    if args.export is not None:
+        text = export_run(spec, args.export, label, args.sweep)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / f"run-{args.export}-{label}.toml"
+        path.write_text(text)
+        print(f"wrote {path}: run it with `fasm experiment {path}`, or edit it first")
+        return
+    result = replay(spec, args.replay, label)
+    folder = out / f"replay-{args.replay}-{label}"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+    figures = write_figures(result, folder)
+    print(summary_text(result.metrics))
+    print(f"wrote {folder / 'metrics.json'} and {len(figures)} figures in {folder}/")
+
+
+def _run(args: argparse.Namespace, spec: SweepSpec, out: Path) -> int:
+    """The whole sweep into `out` (resumed from what it holds unless --fresh), then its report."""
+    import shutil
+
+    from fasm.evaluation.sweep import print_progress, run_sweep
+    from fasm.evaluation.sweep_report import write_report
+
+    if args.fresh and out.exists():
+        shutil.rmtree(out)
+    which = " (the escapable ones only)" if spec.escapable_only else ""
+    print(f"fasm sweep: {spec.name}, {spec.runs} runs{which} x {len(spec.controllers)} controllers, seed {spec.seed}, "
+          f"into {out}/", flush=True)
+    try:
+        outcome = run_sweep(spec, out, args.workers, print_progress)
+    except KeyboardInterrupt:
+        print(f"fasm sweep: stopped; the finished runs are kept in {out}/records.jsonl; run the same command to resume",
+              file=sys.stderr)
+        return 130
+    command = f"fasm sweep {args.sweep}" + (f" --runs {args.runs}" if args.runs is not None else "")
+    summary = write_report(out, spec.name, spec.seed, outcome.rows, outcome.timings, [c.label for c in spec.controllers], command,
+                           computed=(outcome.ran, outcome.wall_s))
+    report = (out / "summary.md").read_text()
+    headline = report.split("\nBy ", 1)[0].rstrip()  # the rates; the factor tables and run lists stay in the file
+    recommended = [line for line in report.splitlines() if line.startswith("Recommended")]
+    print("\n".join([headline, ""] + recommended))
+    print(f"fasm sweep: {outcome.ran} runs computed in {outcome.wall_s:.0f} s ({len(outcome.rows) - outcome.ran} resumed); "
+          f"wrote {out}/runs.csv, timing.csv, summary.md, summary.json, collision_rate.png, distributions.png")
+    return 0 if summary else 1
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """List, show, export or replay a sweep's run, or run the sweep."""
+    import dataclasses
+
+    from fasm.errors import ConfigError
+    from fasm.evaluation.sweep import load_sweep
+
+    if args.list or (args.show and args.sweep is not None):
+        _list_or_show(args)
+        return 0
+    if args.sweep is None:
+        raise ConfigError("name a sweep: a built-in one (`fasm sweep --list`) or a .toml file")
+    spec = load_sweep(args.sweep)
+    if args.runs is not None:
+        if args.runs < 1:
+            raise ConfigError(f"--runs {args.runs}: expected a whole number >= 1")
+        spec = dataclasses.replace(spec, runs=args.runs)
+    out = Path(args.out or f"out/sweep-{spec.name}")
+    if args.export is not None or args.replay is not None:
+        _export_or_replay(args, spec, out)
+        return 0
+    return _run(args, spec, out)
+
+
+def cmd_sweep_diff(args: argparse.Namespace) -> int:
+    """Compare two sweep folders run for run."""
+    from fasm.evaluation.sweep_report import compare_sweeps
+
+    text, differing = compare_sweeps(Path(args.a), Path(args.b))
+    print(text, end="")
+    if args.fail_on_diff and differing:
+        print(f"fasm sweep-diff: {differing} collision verdicts differ between {args.a} and {args.b}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_escape(args: argparse.Namespace) -> int:
+    """Search escapes for sweep runs and merge the results into the JSON file."""
+    from fasm.errors import ConfigError
+    from fasm.evaluation.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
+    from fasm.evaluation.sweep import load_sweep
+
+    spec = load_sweep(args.sweep)
+    runs = sorted(set(args.runs) | set(collided_runs(Path(args.table or f"out/sweep-{spec.name}/runs.csv"), args.collided_in)
+                                      if args.collided_in else set()))
+    if not runs:
+        raise ConfigError("no runs: give run indices, or --collided-in LABEL for the escapable runs where LABEL collided")
+    settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s,
+                              hold_until_seen=args.hold_until_seen)
+    out = Path(args.out or f"out/sweep-{spec.name}/escape{'-held' if args.hold_until_seen else ''}.json")
+    # Results accumulate in one file, a run's newest result replacing its older one.
+    old = json.loads(out.read_text())["runs"] if out.exists() else []
+    print(f"fasm escape: {spec.name}, {len(runs)} runs: {' '.join(map(str, runs))}; an escape is shown only by a clean replay", flush=True)
+    results = escape_runs(spec, runs, settings, lambda r: print(r.line(), flush=True))
+    new = {r.run: r.to_json(not args.no_commands) for r in results}
+    records = sorted([r for r in old if r["run"] not in new] + list(new.values()), key=lambda r: r["run"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"sweep": spec.name, "seed": spec.seed, "runs": records}, indent=1) + "\n")
+    shown = [r.run for r in results if r.verdict == ESCAPE_SHOWN]
+    undecided = [r.run for r in results if r.verdict != ESCAPE_SHOWN]
+    print(f"fasm escape: escape shown in {len(shown)} of {len(results)} runs; undecided: {' '.join(map(str, undecided)) or 'none'}")
+    print(f"wrote {out}")
+    return 0
+
+
+def add_sweep(sub: Any) -> None:
+    """`fasm sweep` and `fasm sweep-diff`."""
+    p = sub.add_parser("sweep", help="Monte-Carlo safety sweep: many random scenarios, every controller on each",
+                       description="Run a sweep file's randomised scenarios (obstacle speed, direction, size, number, "
+                       "timing, sensor rate/noise/latency, actuation delay, plant) with every controller it names, in "
+                       "parallel, and write DIR/runs.csv (one row a run; the same seed gives the same table), "
+                       "timing.csv, summary.md/json (collision rate by obstacle-speed band with 95 % intervals, the "
+                       "recommended FASM configuration, the runs that collided) and figures. Stopped (Ctrl-C), it "
+                       "resumes from DIR on the same command.")
+    p.add_argument("sweep", nargs="?", metavar="SWEEP", help="a built-in sweep (see --list) or a sweep .toml file")
+    p.add_argument("--list", action="store_true", help="list the built-in sweeps")
+    p.add_argument("--show", action="store_true", help="print the built-in sweep's TOML (to copy and edit)")
+    p.add_argument("--runs", type=int, metavar="N", help="override the number of runs")
+    p.add_argument("--workers", type=int, metavar="N", help="processes (default: one per core)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/sweep-NAME)")
+    p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
+    one_run = p.add_mutually_exclusive_group()
+    one_run.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
+    one_run.add_argument("--export", type=int, metavar="RUN", help="write one run of the sweep as a scenario file, "
+                         "DIR/run-RUN-LABEL.toml, that `fasm experiment` runs as the sweep did: to edit and rerun")
+    p.add_argument("--controller", metavar="LABEL", help="with --replay or --export: the controller label (default the first)")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("sweep-diff", help="compare two sweep folders run for run (e.g. one sweep computed by two builds)",
+                       description="Read DIR_A and DIR_B (each written by `fasm sweep`) and print, per controller label "
+                       "in both: the runs whose collision verdict differs, how many runs' min h moved (by more than "
+                       "1 um and 1 mm) and the largest move, the escapable collisions, runs that reached the goal and "
+                       "runs that overshot the joint box in each, and each folder's step time by number of obstacles.")
+    p.add_argument("a", metavar="DIR_A", help="the baseline folder (e.g. out/sweep-slow at an older commit)")
+    p.add_argument("b", metavar="DIR_B", help="the folder to compare with it (e.g. the same sweep from this build)")
+    p.add_argument("--fail-on-diff", action="store_true",
+                   help="exit with status 1 when any collision verdict differs (to gate a change on a sweep)")
+    p.set_defaults(func=cmd_sweep_diff)
+
+
+def add_escape(sub: Any) -> None:
+    """`fasm escape`."""
+    p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",
+                       description="For each RUN of SWEEP (the row index of runs.csv), search for joint-velocity commands "
+                       "that keep every barrier point outside every obstacle's true sphere for the whole run, within "
+                       "|u| <= u_max, the joint box and the acceleration limits, knowing the obstacle paths from t = 0 "
+                       "and ignoring the task. A run is 'escape shown' only when the commands, replayed through the "
+                       "sweep's own plant and judge, collide nowhere and keep the joint box: a proof by construction. "
+                       "Otherwise it is 'undecided' (not proven either way; the sweep's own test, the escapable column of runs.csv, "
+                       "proves the other way). "
+                       "Prints one line a run and writes JSON (with the commands, to replay them).")
+    p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (see `fasm sweep --list`) or a sweep .toml file")
+    p.add_argument("runs", type=int, nargs="*", metavar="RUN", help="run indices of the sweep")
+    p.add_argument("--collided-in", action="append", default=[], metavar="LABEL",
+                   help="add every run not proven inescapable where controller LABEL collided (repeatable; read from "
+                   "the sweep's runs.csv)")
+    p.add_argument("--table", metavar="FILE", help="with --collided-in: the sweep's table (default out/sweep-NAME/runs.csv)")
+    p.add_argument("--out", metavar="FILE", help="JSON file, merged run by run (default out/sweep-NAME/escape.json)")
+    p.add_argument("--guesses", default="rest,repulse,random", metavar="LIST",
+                   help="IPOPT's initial guesses, tried in order until one escapes: rest, repulse (a potential field "
+                   "with foresight), random (default rest,repulse,random)")
+    p.add_argument("--max-cpu-s", type=float, default=300.0, metavar="S", help="IPOPT's CPU time cap per solve (default 300)")
+    p.add_argument("--no-commands", action="store_true", help="leave the command sequences out of the JSON")
+    p.add_argument("--hold-until-seen", action="store_true",
+                   help="keep the arm at rest until the first obstacle measurement arrives (the sensor's latency), as a "
+                   "controller that waits for the sensor must; by default the oracle moves from t = 0 (default file "
+                   "out/sweep-NAME/escape-held.json with this flag)")
+    p.set_defaults(func=cmd_escape)
