@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 
 from fasm.machine import cpu_ticks, machine_report
-from fasm.scenario import load_scenario
-from fasm.evaluation.experiment import simulate, with_overrides
+from fasm.scenario import flag_settings, load_scenario
+from fasm.evaluation.experiment import simulate
 from fasm.statistics import median_p99_max
 
 
 def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repeat: int = 3) -> dict:
     """Timings [ms] of every controller step over `repeat` closed-loop runs of a paper scenario."""
-    scenario = with_overrides(load_scenario(scenario_name), controller=kind, horizon=horizon)
+    scenario = load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon))
     since = cpu_ticks()
     traces = [simulate(scenario) for _ in range(max(1, repeat))]
     step = np.concatenate([t.step_time_ms for t in traces])

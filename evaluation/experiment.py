@@ -5,14 +5,12 @@ Deterministic for a given scenario (the sensor noise is seeded) and as fast as t
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Callable
 
 import numpy as np
 
 from fasm.controller.mpc import FasmController, Reference, compile_kernels
 from fasm.controller_config import MPCConfig
-from fasm.errors import ConfigError
 from fasm.gpio_bound import scenario_gains
 from fasm.observer.gpio import GpioObserver
 from fasm.robot import RobotModel, ur5
@@ -20,23 +18,6 @@ from fasm.scenario import Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.evaluation.plant import KinematicPlant
 from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
-
-def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon: int | None = None,
-                   p_gamma: float | None = None, delay_s: float | None = None) -> Scenario:
-    """The scenario with command-line overrides applied."""
-    changes = {}
-    if controller is not None:
-        changes["kind"] = controller
-    if horizon is not None:
-        changes["horizon"] = horizon
-    if p_gamma is not None:
-        changes["p_gamma"] = p_gamma
-    out = scenario.replace(controller=dataclasses.replace(scenario.controller, **changes)) if changes else scenario
-    if delay_s is not None:
-        if delay_s < 0:
-            raise ConfigError(f"--delay-s {delay_s}: expected a delay >= 0 s")
-        out = out.replace(plant=dataclasses.replace(out.plant, delay_s=delay_s))
-    return out
 
 
 def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,

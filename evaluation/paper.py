@@ -8,8 +8,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable
 
-from fasm.scenario import load_scenario
-from fasm.evaluation.experiment import run_experiment, with_overrides
+from fasm.scenario import flag_settings, load_scenario
+from fasm.evaluation.experiment import run_experiment
 
 # (experiment, scenario, controller, horizon, p_gamma or None for the scenario's)
 RUNS = {
@@ -24,13 +24,14 @@ RUNS = {
 
 
 def run_name(scenario: str, kind: str, horizon: int, p_gamma: float | None) -> str:
+    """The folder name of one run, e.g. exp2-small-slow_fasm_N1_P150."""
     return f"{scenario}_{kind}_N{horizon}" + (f"_P{p_gamma:g}" if p_gamma is not None else "")
 
 
 def run_one(job: tuple[str, str, int, float | None, str | None]) -> dict:
     """Metrics of one run; with an output folder, also its metrics.json and figures there."""
     scenario_name, kind, horizon, p_gamma, out = job
-    scenario = with_overrides(load_scenario(scenario_name), controller=kind, horizon=horizon, p_gamma=p_gamma)
+    scenario = load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon, p_gamma=p_gamma))
     result = run_experiment(scenario)
     if out is not None:
         from fasm.recorder.figures import write_figures
@@ -59,6 +60,7 @@ def _fmt(value, spec: str) -> str:
 
 
 def summary_markdown(results: dict[str, list[dict]]) -> str:
+    """The tables of docs/RESULTS.md from each experiment's runs' metrics."""
     lines = []
     if "exp1" in results:
         lines += ["## Experiment 1", "", "| scenario | controller | N | collided | min h [cm] | min H [cm] | infeasible steps | final error [mm] |",

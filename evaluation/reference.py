@@ -11,9 +11,10 @@ import numpy as np
 from fasm.controller.mpc import FasmController
 from fasm.errors import ConfigError
 from fasm.robot import ur5
-from fasm.scenario import Scenario, load_scenario
+from fasm.scenario import Scenario, flag_settings, load_scenario
 from fasm.metrics import compute_metrics
-from fasm.evaluation.experiment import simulate, with_overrides
+from fasm.evaluation.experiment import simulate
+from fasm.statistics import median_p99_max
 
 CONTROLLERS = ("ours", "reference")
 RUN_KEYS = ("collided", "min_h_m", "min_H_m", "final_position_error_m", "final_orientation_error_rad", "max_gamma_e", "infeasible_steps", "steps")
@@ -35,16 +36,17 @@ def _summary(scenario: Scenario, factory: Callable, robot) -> dict:
     metrics = compute_metrics(scenario, trace, None)
     statuses = collections.Counter(s for s, braking in zip(trace.qp_status, trace.braking) if braking)
     out = {key: metrics[key] for key in RUN_KEYS}
+    step = median_p99_max(trace.step_time_ms)
     out.update(
         failed_statuses=dict(statuses),
-        step_time_ms_median=float(np.median(trace.step_time_ms)),
-        step_time_ms_p99=float(np.percentile(trace.step_time_ms, 99)),
-        iterations_median=float(np.median(trace.iterations)),
+        step_time_ms_median=step["median"],
+        step_time_ms_p99=step["p99"],
+        iterations_median=median_p99_max(trace.iterations)["median"],
         run_wall_s=wall_s,
     )
     if trace.proxqp_time_ms is not None and np.any(trace.proxqp_time_ms > 0):  # ours: the part no code of ours can cut
-        out.update(proxqp_time_ms_median=float(np.median(trace.proxqp_time_ms)),
-                   proxqp_time_ms_p99=float(np.percentile(trace.proxqp_time_ms, 99)))
+        inside = median_p99_max(trace.proxqp_time_ms)
+        out.update(proxqp_time_ms_median=inside["median"], proxqp_time_ms_p99=inside["p99"])
     return out
 
 
@@ -68,9 +70,8 @@ def compare_with_reference(
     robot = ur5()
     runs = []
     for name in scenario_names:
-        base = shortened(load_scenario(name), duration_s)
         for horizon in horizons:
-            scenario = with_overrides(base, controller="fasm", horizon=horizon)
+            scenario = shortened(load_scenario(name, flag_settings(controller="fasm", horizon=horizon)), duration_s)
             run = {"scenario": name, "horizon": horizon, "duration_s": scenario.task.duration_s}
             for label, factory in zip(CONTROLLERS, (FasmController, NonlinearReference)):
                 if progress is not None:

@@ -35,7 +35,7 @@ from fasm.robot import RobotModel, ur5
 from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml,
                            scenario_to_toml)
 from fasm.metrics import compute_metrics
-from fasm.evaluation.experiment import simulate, with_overrides
+from fasm.evaluation.experiment import simulate
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
@@ -317,7 +317,10 @@ def draw_run(spec: SweepSpec, nominal: Nominal, index: int) -> RunSpec:
 
 
 def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
-    return with_overrides(run.scenario, controller=choice.kind, horizon=choice.horizon, p_gamma=choice.p_gamma)
+    """The run's scenario with the controller `choice` runs: its kind and horizon, and its P_gamma if it has one."""
+    p_gamma = {} if choice.p_gamma is None else {"p_gamma": choice.p_gamma}
+    controller = dataclasses.replace(run.scenario.controller, kind=choice.kind, horizon=choice.horizon, **p_gamma)
+    return run.scenario.replace(controller=controller)
 
 
 # -- escapability -----------------------------------------------------------------------------------------------

@@ -312,10 +312,10 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
     iterations driving mu_in down again, and one of them ran to the cap: a braking step with the obstacle 25 cm
     away (SolverSettings.reset_mu_in). Their iterations' p99 is 18 (ProxQP 0.8.0): it was 22-24 with the reset after
     20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99."""
-    from fasm.scenario import load_scenario
-    from fasm.evaluation.experiment import simulate, with_overrides
+    from fasm.scenario import flag_settings, load_scenario
+    from fasm.evaluation.experiment import simulate
 
-    trace = simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10))
+    trace = simulate(load_scenario(scenario_name, flag_settings(controller="fasm", horizon=10)))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
     assert set(trace.qp_status) == {"PROXQP_SOLVED"}
     assert np.percentile(trace.iterations, 99) <= 20
@@ -327,8 +327,8 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
     normalisation, 111 steps of exp1-small-fast (one of exp1-large-fast) applied a first-stage command 5e-3 rad/s or
     more, at worst 0.26 rad/s, from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
     from proxsuite import proxqp
-    from fasm.scenario import load_scenario
-    from fasm.evaluation.experiment import simulate, with_overrides
+    from fasm.scenario import flag_settings, load_scenario
+    from fasm.evaluation.experiment import simulate
 
     solved: list[tuple[DenseQP, np.ndarray]] = []
 
@@ -345,7 +345,7 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
         controller.solver.solve = record
         return controller
 
-    simulate(with_overrides(load_scenario(scenario_name), controller="fasm", horizon=10), controller_factory=recording_controller)
+    simulate(load_scenario(scenario_name, flag_settings(controller="fasm", horizon=10)), controller_factory=recording_controller)
     assert len(solved) > 1000
     errors = []
     for qp, u0 in solved:
