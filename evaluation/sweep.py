@@ -35,6 +35,7 @@ from fasm.robot import RobotModel, ur5
 from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml,
                            scenario_to_toml)
 from fasm.metrics import compute_metrics
+from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds, starts_inside_margin
 from fasm.evaluation.experiment import simulate
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
@@ -61,6 +62,8 @@ class Range:
 
 @dataclass(frozen=True)
 class ControllerChoice:
+    """One controller a sweep runs: its label in the table, kind, horizon, P_gamma and solver."""
+
     label: str
     kind: str
     horizon: int = 1
@@ -79,6 +82,8 @@ class ControllerChoice:
 
 @dataclass(frozen=True)
 class SweepSpec:
+    """A sweep file: the base scenario, the distributions the runs are drawn from and the controllers."""
+
     name: str
     base: str
     duration_s: float
@@ -121,6 +126,7 @@ SOLVERS = ("qp", "nonlinear")
 
 
 def builtin_sweeps() -> list[str]:
+    """Names of the sweeps shipped with FASM."""
     return builtin_names("sweeps")
 
 
@@ -163,6 +169,7 @@ def _range(table: dict, key: str, where: str, default: float | list, lo_limit: f
 
 
 def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
+    """The sweep of a sweep file's table; every problem is a ConfigError naming `source` and what to fix."""
     try:
         _unknown(data, SWEEP_KEYS, "sweep")
         obstacles, sensor, plant = data.get("obstacles", {}), data.get("sensor", {}), data.get("plant", {})
@@ -254,6 +261,8 @@ class Nominal:
 
 @dataclass(frozen=True)
 class RunSpec:
+    """One drawn run of a sweep: its index, its scenario and the kind of plant drawn."""
+
     index: int
     scenario: Scenario  # obstacles, sensor and plant drawn; the controller still the base's
     plant: str
@@ -261,6 +270,7 @@ class RunSpec:
 
 @functools.lru_cache(maxsize=8)
 def base_scenario(spec: SweepSpec) -> Scenario:
+    """The sweep's base scenario without obstacles, its task cut or stretched to the sweep's run length."""
     base = load_scenario(spec.base)
     task = base.task.cut(spec.duration_s)
     short = spec.duration_s - task.duration_s
@@ -271,6 +281,7 @@ def base_scenario(spec: SweepSpec) -> Scenario:
 
 
 def nominal_motion(spec: SweepSpec, robot: RobotModel | None = None) -> Nominal:
+    """The base task run on the ideal plant without obstacles, which the obstacles are aimed at."""
     robot = robot or ur5()
     base = base_scenario(spec)
     ideal = base.replace(plant=PlantSettings(substep_s=base.plant.substep_s))
@@ -321,61 +332,6 @@ def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
     p_gamma = {} if choice.p_gamma is None else {"p_gamma": choice.p_gamma}
     controller = dataclasses.replace(run.scenario.controller, kind=choice.kind, horizon=choice.horizon, **p_gamma)
     return run.scenario.replace(controller=controller)
-
-
-# -- escapability -----------------------------------------------------------------------------------------------
-
-def point_speed_bounds(robot: RobotModel, u_max_rad_s: float) -> np.ndarray:
-    """An upper bound (P,) [m/s] on each barrier point's speed in every configuration when every |qd_j| <= u_max:
-    the point moves at most |qd_i| r_i for joint i, and r_i, its distance from joint i's axis, is at most the
-    length of the kinematic chain from joint i's origin to the point (fixed link lengths, whatever q is)."""
-    model = robot.model
-    bounds = []
-    for fid in robot.point_frame_ids:
-        frame = model.frames[fid]
-        chain = []  # the joints from the point's parent joint back to the base
-        j = frame.parentJoint
-        while j > 0:
-            chain.append(j)
-            j = model.parents[j]
-        reach = float(np.linalg.norm(frame.placement.translation))  # from the parent joint's origin to the point
-        total = 0.0
-        for j in chain:  # chain[0] is the parent joint; reach grows by each link on the way back to the base
-            total += reach
-            reach += float(np.linalg.norm(model.jointPlacements[j].translation))
-        bounds.append(u_max_rad_s * total)
-    return np.array(bounds)
-
-
-def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m_s: np.ndarray, dt_s: float = 0.01) -> str | None:
-    """Why no controller could keep clear, or None when nothing proves it.
-
-    Barrier point p starts at p(0) and moves at most V_p (point_speed_bounds), so at time t it lies in the ball of
-    radius V_p t around p(0). If an obstacle contains that whole ball at some t, every motion of the arm collides
-    there (a collision is a barrier point inside a sphere, as `fasm experiment` judges): ||p(0) - o(t)|| + V_p t <=
-    R_o. The test proves inescapability; it does not
-    prove the converse (the arm is one rigid chain, and the bound ignores the reaction delay), so runs counted
-    escapable include some that no controller could save: the rates of docs/SAFETY.md err against us."""
-    points0 = points0_W
-    times = np.arange(0.0, scenario.task.duration_s + 1e-9, dt_s)
-    for j, obstacle in enumerate(scenario.obstacles):
-        centres = obstacle.positions_at(times)  # (T, 3)
-        gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) + speed_bounds_m_s[None] * times[:, None]
-        hit = np.argwhere(gap < obstacle.radius_m)
-        if len(hit):
-            k, p = hit[0]
-            return f"obstacle {j} contains all that barrier point {p} can reach by t = {times[k]:.2f} s"
-    return None
-
-
-def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
-    """Whether an obstacle starts closer to a barrier point than the controller's safe radius less R_o (the
-    observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
-    from fasm.gpio_bound import gpio_bound, scenario_gains
-
-    margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
-    return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
-               for o in scenario.obstacles)
 
 
 # -- one run ----------------------------------------------------------------------------------------------------
@@ -438,6 +394,8 @@ def _worker(task: tuple[RunSpec, ControllerChoice, int, float]) -> tuple[dict, d
 
 @dataclass
 class SweepOutcome:
+    """What `run_sweep` wrote: the table's rows, the timing rows, and how much this call computed."""
+
     rows: list[dict]
     timings: list[dict]
     ran: int  # runs computed by this call (the rest were resumed from the folder)
@@ -456,6 +414,63 @@ def _read_jsonl(path: Path) -> list[dict]:
         except json.JSONDecodeError:
             break
     return records
+
+
+def _draw_runs(spec: SweepSpec, done: dict) -> tuple[list, dict[int, dict], set[int]]:
+    """Every run drawn: the (run, controller) pairs still to compute (not in `done`), what each run's scenario alone
+    decides (the same for every controller) and the runs the controllers run on (all, or the escapable ones)."""
+    robot = ur5()
+    nominal = nominal_motion(spec, robot)
+    bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
+    points0 = nominal.points_W[0]
+    todo = []
+    facts: dict[int, dict] = {}
+    included: set[int] = set()
+    for i in range(spec.runs):
+        run = draw_run(spec, nominal, i)
+        facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
+                    "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
+        if facts[i]["escapable"] or not spec.escapable_only:
+            included.add(i)
+            todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
+    return todo, facts, included
+
+
+def _run_pairs(todo: list, workers: int, records_path: Path, choices: dict[str, dict], done: dict,
+               recorded: Callable[[int], None]) -> int:
+    """The pairs of `todo` judged in `workers` processes, each appended to `records_path` and entered in `done` as it
+    comes (`recorded(ran)` told after each); how many ran. Ctrl-C: the pairs in progress are kept, then it re-raises."""
+    ran = 0
+    with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                                                             initializer=_ignore_sigint) as pool:
+        def record(f) -> None:
+            nonlocal ran
+            row, timing = f.result()
+            entry = {"row": row, "timing": timing, "choice": choices[row["controller"]]}
+            sink.write(json.dumps(entry) + "\n")
+            sink.flush()
+            done[(row["run"], row["controller"])] = entry
+            ran += 1
+            recorded(ran)
+
+        queue = iter(todo)
+        pending = {pool.submit(_worker, task) for _, task in zip(range(4 * workers), queue)}  # a bounded number in flight
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    record(f)
+                    nxt = next(queue, None)
+                    if nxt is not None:
+                        pending.add(pool.submit(_worker, nxt))
+        except KeyboardInterrupt:
+            # Ctrl-C: the workers ignore it and finish the runs they hold, which are kept; the rest never start.
+            running = [f for f in pending if not f.cancel()]
+            sys.stderr.write(f"\nfasm sweep: stopping after the {len(running)} runs in progress\n")
+            for f in running:
+                record(f)
+            raise
+    return ran
 
 
 def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
@@ -480,61 +495,22 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     done = {(r["row"]["run"], r["row"]["controller"]): r for r in records
             if choices.get(r["row"]["controller"]) == r.get("choice")}
 
-    robot = ur5()
-    nominal = nominal_motion(spec, robot)
-    bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
-    points0 = nominal.points_W[0]
-    todo = []
-    facts: dict[int, dict] = {}  # what a run's scenario alone decides, the same for every controller
-    included: set[int] = set()  # the runs the controllers run on (all, or the escapable ones)
-    for i in range(spec.runs):
-        run = draw_run(spec, nominal, i)
-        facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
-                    "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
-        if facts[i]["escapable"] or not spec.escapable_only:
-            included.add(i)
-            todo += [(run, c, spec.seed, spec.goal_tolerance_m) for c in spec.controllers if (i, c.label) not in done]
+    todo, facts, included = _draw_runs(spec, done)
     if limit is not None:
         todo = todo[:limit]
     total = len(included) * len(spec.controllers)
     t0 = time.perf_counter()
-    ran = 0
     workers = max(1, workers or len(os.sched_getaffinity(0)))
-    if todo:
-        with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                                                                 initializer=_ignore_sigint) as pool:
-            def record(f) -> None:
-                nonlocal ran
-                row, timing = f.result()
-                entry = {"row": row, "timing": timing, "choice": choices[row["controller"]]}
-                sink.write(json.dumps(entry) + "\n")
-                sink.flush()
-                done[(row["run"], row["controller"])] = entry
-                ran += 1
-                if progress is not None:
-                    progress(len(done), total, ran, time.perf_counter() - t0)
 
-            queue = iter(todo)
-            pending = {pool.submit(_worker, task) for _, task in zip(range(4 * workers), queue)}  # a bounded number in flight
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for f in finished:
-                        record(f)
-                        nxt = next(queue, None)
-                        if nxt is not None:
-                            pending.add(pool.submit(_worker, nxt))
-            except KeyboardInterrupt:
-                # Ctrl-C: the workers ignore it and finish the runs they hold, which are kept; the rest never start.
-                running = [f for f in pending if not f.cancel()]
-                sys.stderr.write(f"\nfasm sweep: stopping after the {len(running)} runs in progress\n")
-                for f in running:
-                    record(f)
-                raise
+    def recorded(ran: int) -> None:
+        if progress is not None:
+            progress(len(done), total, ran, time.perf_counter() - t0)
+
+    ran = _run_pairs(todo, workers, records_path, choices, done, recorded) if todo else 0
     order = {c.label: k for k, c in enumerate(spec.controllers)}
     keep = sorted((r for r in done.values() if r["row"]["run"] in included and r["row"]["controller"] in order),
                   key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
-    # A run resumed from the records of an older build may lack the timing columns added since (left empty).
+    # Timing columns a record lacks are left empty.
     rows = [{**r["row"], **facts[r["row"]["run"]]} for r in keep]
     timings = [{**dict.fromkeys(TIMING_COLUMNS), **r["timing"]} for r in keep]
     write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
@@ -553,11 +529,13 @@ def _cell(value: Any) -> str:
 
 
 def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...]) -> None:
+    """The rows as CSV with `columns`: floats to 9 decimals, booleans as 1/0, None empty."""
     lines = [",".join(columns)] + [",".join(_cell(r[c]) for c in columns) for r in rows]
     path.write_text("\n".join(lines) + "\n")
 
 
 def read_csv(path: Path) -> list[dict]:
+    """The rows of a table `write_csv` wrote, every value a string."""
     lines = path.read_text().splitlines()
     columns = lines[0].split(",")
     return [dict(zip(columns, line.split(","))) for line in lines[1:]]

@@ -1,0 +1,66 @@
+"""Escapability of a sweep's run: what proves that no motion of the arm keeps clear of its obstacles.
+
+A barrier point moves at most as fast as the bound `point_speed_bounds` gives; an obstacle that contains all the
+point can reach is met by every motion (`inescapable_reason`). `fasm.evaluation.escape` shows the converse where it
+can, by construction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fasm.robot import RobotModel
+from fasm.scenario import Scenario
+
+
+def point_speed_bounds(robot: RobotModel, u_max_rad_s: float) -> np.ndarray:
+    """An upper bound (P,) [m/s] on each barrier point's speed in every configuration when every |qd_j| <= u_max:
+    the point moves at most |qd_i| r_i for joint i, and r_i, its distance from joint i's axis, is at most the
+    length of the kinematic chain from joint i's origin to the point (fixed link lengths, whatever q is)."""
+    model = robot.model
+    bounds = []
+    for fid in robot.point_frame_ids:
+        frame = model.frames[fid]
+        chain = []  # the joints from the point's parent joint back to the base
+        j = frame.parentJoint
+        while j > 0:
+            chain.append(j)
+            j = model.parents[j]
+        reach = float(np.linalg.norm(frame.placement.translation))  # from the parent joint's origin to the point
+        total = 0.0
+        for j in chain:  # chain[0] is the parent joint; reach grows by each link on the way back to the base
+            total += reach
+            reach += float(np.linalg.norm(model.jointPlacements[j].translation))
+        bounds.append(u_max_rad_s * total)
+    return np.array(bounds)
+
+
+def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m_s: np.ndarray, dt_s: float = 0.01) -> str | None:
+    """Why no controller could keep clear, or None when nothing proves it.
+
+    Barrier point p starts at p(0) and moves at most V_p (point_speed_bounds), so at time t it lies in the ball of
+    radius V_p t around p(0). If an obstacle contains that whole ball at some t, every motion of the arm collides
+    there (a collision is a barrier point inside a sphere, as `fasm experiment` judges): ||p(0) - o(t)|| + V_p t <=
+    R_o. The test proves inescapability; it does not
+    prove the converse (the arm is one rigid chain, and the bound ignores the reaction delay), so runs counted
+    escapable include some that no controller could save: the rates of docs/SAFETY.md err against us."""
+    points0 = points0_W
+    times = np.arange(0.0, scenario.task.duration_s + 1e-9, dt_s)
+    for j, obstacle in enumerate(scenario.obstacles):
+        centres = obstacle.positions_at(times)  # (T, 3)
+        gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) + speed_bounds_m_s[None] * times[:, None]
+        hit = np.argwhere(gap < obstacle.radius_m)
+        if len(hit):
+            k, p = hit[0]
+            return f"obstacle {j} contains all that barrier point {p} can reach by t = {times[k]:.2f} s"
+    return None
+
+
+def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
+    """Whether an obstacle starts closer to a barrier point than the controller's safe radius less R_o (the
+    observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
+    from fasm.gpio_bound import gpio_bound, scenario_gains
+
+    margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
+    return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
+               for o in scenario.obstacles)
