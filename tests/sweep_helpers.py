@@ -1,34 +1,29 @@
-"""Replays of single sweep runs for the tests that pin a known case."""
+"""The cases the tests pin (scenario files in tests/cases/, exported from sweep runs) and a check of sweep draws."""
 
 from __future__ import annotations
 
-import dataclasses
+from pathlib import Path
 
 import numpy as np
 
+CASES = Path(__file__).parent / "cases"
 
-def replay_slow_remedies(run: int, **controller_changes):
-    """Run `run` of the slow-remedies sweep with FASM N = 5 and the safety options, the controller's settings
-    changed by `controller_changes`: (robot, scenario, trace)."""
+
+def load_case(name: str, *settings: str):
+    """The scenario of tests/cases/NAME.toml with `settings` ("section.key=value", as `--set` takes them)."""
+    from fasm.scenario import load_scenario
+
+    return load_scenario(str(CASES / f"{name}.toml"), settings)
+
+
+def run_case(name: str, *settings: str):
+    """The case run closed loop as the sweep runs it, `settings` applied: (robot, scenario, trace)."""
     from fasm.robot import ur5
     from fasm.evaluation.experiment import simulate
-    from fasm.evaluation.sweep import controller_scenario, draw_run, load_sweep, nominal_motion
 
-    spec = load_sweep("slow-remedies")
     robot = ur5()
-    choice = next(c for c in spec.controllers if c.label == "fasm-N5-P1000-options")
-    scenario = controller_scenario(draw_run(spec, nominal_motion(spec, robot), run), choice)
-    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, **controller_changes))
-    return robot, scenario, simulate(scenario, robot, controller_factory=choice.factory())
-
-
-def replay_run(sweep: str, label: str, run: int):
-    """Run `run` of a built-in sweep with its controller `label`, as the sweep does: (scenario, trace)."""
-    from fasm.evaluation.experiment import simulate
-    from fasm.evaluation.sweep import load_sweep, run_scenario
-
-    scenario, choice = run_scenario(load_sweep(sweep), run, label)
-    return scenario, simulate(scenario, controller_factory=choice.factory())
+    scenario = load_case(name, *settings)
+    return robot, scenario, simulate(scenario, robot)
 
 
 def assert_same_draws(a, b, indices=(0, 41, 999)) -> None:

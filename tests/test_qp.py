@@ -13,7 +13,7 @@ from fasm.controller.mpc import FasmController
 from fasm.controller.qp import DenseQP, ProxQPSolver
 from fasm.controller_config import SolverSettings
 from fasm.errors import SolverError
-from sweep_helpers import replay_slow_remedies
+from sweep_helpers import run_case
 
 INF = np.inf
 # Known solutions are checked to 1e-6 with a tight tolerance (and the duality gap, the default: ProxQP's residuals
@@ -254,11 +254,11 @@ def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_soluti
 
 
 def test_a_hard_stretch_does_not_slow_every_later_solve():
-    """slow-remedies run 663 (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
+    """tests/cases/three-obstacles-hard-stretch.toml (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
     previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
     308 iterations (60 ms); resetting them after a hard solve keeps every step under 60. (Without the look-ahead,
     added later, which changes these QPs.)"""
-    _, scenario, trace = replay_slow_remedies(663, obstacle_lookahead_s=0.0)
+    _, scenario, trace = run_case("three-obstacles-hard-stretch", "controller.obstacle_lookahead_s=0.0")
     assert len(scenario.obstacles) == 3 and not trace.collided
     assert trace.iterations.max() < 60
 
@@ -279,12 +279,12 @@ def count_failed_solves(monkeypatch) -> collections.Counter:
 
 
 def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
-    """slow-remedies run 368 (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
+    """tests/cases/three-obstacles-infeasible-stretch.toml (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
     solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
     FasmController._solve, and is solved again cold where its warm start stalls); before, it failed in 16 of them,
     each time after a stalled fallback, and cost up to 140 ms."""
     failed = count_failed_solves(monkeypatch)
-    robot, scenario, trace = replay_slow_remedies(368, obstacle_lookahead_s=0.0)  # the QPs the counts are for
+    robot, scenario, trace = run_case("three-obstacles-infeasible-stretch", "controller.obstacle_lookahead_s=0.0")  # the QPs the counts are for
     n_main = FasmController(scenario.controller_settings(max_obstacles=3), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
@@ -293,13 +293,13 @@ def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
 
 
 def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
-    """slow-remedies run 522 (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
+    """tests/cases/long-fallback-stretch.toml (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
     duality-gap check its fallback, whose multipliers are at the slack weight's scale, ran into its cap 53 times, and
     the step's own QP 45 times after it (steps of 200 ms and more); without it each fails a few times. (Once and once
     with ProxSuite 0.8.0 before the rows implied by the box were dropped, 4 and 1 since: the run's 140 emergency
     steps follow the last bits of the step's own solutions, which dropping rows moves in this run.)"""
     failed = count_failed_solves(monkeypatch)
-    robot, scenario, trace = replay_slow_remedies(522)
+    robot, scenario, trace = run_case("long-fallback-stretch")
     n_main = FasmController(scenario.controller_settings(max_obstacles=len(scenario.obstacles)), robot).layout.n
     assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
     assert failed[n_main + 1] <= 6 and failed[n_main] <= 3  # 4 and 1 with ProxSuite 0.8.0, far below 53 and 45

@@ -18,7 +18,7 @@ from fasm.obstacle import ObstacleEstimate
 from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.observer.gpio import GpioObserver
 from fasm.scenario import load_scenario
-from sweep_helpers import assert_same_draws, replay_run, replay_slow_remedies
+from sweep_helpers import assert_same_draws, run_case
 
 GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
 P0 = np.array([0.60, -0.40, 0.16])
@@ -72,15 +72,15 @@ def test_the_controller_takes_the_plants_acceleration_cap_when_told(robot):
     assert paper.controller_settings(max_obstacles=1) == dataclasses.replace(paper.controller, max_obstacles=1)
 
 
-def test_the_plants_acceleration_cap_in_the_qp_clears_run_239():
-    """slow-remedies run 239 (N = 5, the options; docs/SAFETY.md, "Run 239"): the obstacle starts 0.7 cm from the end
+def test_the_plants_acceleration_cap_in_the_qp_clears_an_obstacle_at_the_hand():
+    """tests/cases/obstacle-at-the-hand-of-a-ur-plant.toml (N = 5, the options; docs/SAFETY.md, "Run 239"): the obstacle starts 0.7 cm from the end
     effector of a UR-like plant (4 rad/s^2, 30 ms lag). Without the cap in its QP the controller plans a recovery of
     its barrier the joints cannot follow, and the obstacle reaches the end effector; with it, the QP plans the motion
     the joints can make, its barrier row fails at once and the least-violation fallback leaves at full acceleration."""
-    _, scenario, trace = replay_slow_remedies(239)
+    _, scenario, trace = run_case("obstacle-at-the-hand-of-a-ur-plant")
     assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
     assert not trace.collided
-    assert replay_slow_remedies(239, accel_limit_from_plant=False)[2].collided
+    assert run_case("obstacle-at-the-hand-of-a-ur-plant", "controller.accel_limit_from_plant=false")[2].collided
 
 
 def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, start_q, reference):
@@ -319,14 +319,14 @@ def test_the_lookahead_is_checked_and_off_by_default():
             MPCConfig(obstacle_lookahead_s=bad)
 
 
-@pytest.mark.parametrize("run", [60, 528, 606])
-def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_corner(run):
-    """slow-remedies runs 60, 528 and 606 (FASM N = 5, the safety options; docs/SAFETY.md): with the sphere alone the
+@pytest.mark.parametrize("case", ["joint-box-corner-1", "joint-box-corner-2", "joint-box-corner-3"])
+def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_corner(case):
+    """tests/cases/joint-box-corner-*.toml (FASM N = 5, the safety options; docs/SAFETY.md): with the sphere alone the
     arm backs away in front of an obstacle until shoulder and elbow sit on their bounds, where the obstacle catches
     the upper arm; keeping 3 s of its path clear, the arm moves out of the way and no point is touched."""
-    _, scenario, path = replay_slow_remedies(run)
+    _, scenario, path = run_case(case)
     assert scenario.controller.obstacle_lookahead_s == 3.0
-    assert replay_slow_remedies(run, obstacle_lookahead_s=0.0)[2].collided
+    assert run_case(case, "controller.obstacle_lookahead_s=0.0")[2].collided
     assert not path.collided and path.min_h_fine_m > 0.005
 
 
@@ -361,13 +361,12 @@ def test_a_controller_refuses_a_plant_acceleration_it_was_not_given(robot):
         FasmController(MPCConfig(accel_limit_from_plant=True), robot)
 
 
-@pytest.mark.parametrize("sweep, label, run", [("safety-remedies", "fasm-N5-P1000-options", 821),
-                                               ("slow-remedies", "fasm-N1-P2000-options", 957)])
-def test_the_fallback_keeps_the_sphere_before_the_path(sweep, label, run):
-    """Escapable runs up to 0.15 m/s that collided with one slack for every barrier row, the obstacle 2.6 cm (821)
-    and 2.3 mm (957) inside a point, and do not without the look-ahead (docs/SAFETY.md, "The fallback's two slacks").
-    With the path's rows on a cheaper slack neither collides."""
-    scenario, trace = replay_run(sweep, label, run)
+@pytest.mark.parametrize("case", ["fallback-keeps-the-sphere-n5", "fallback-keeps-the-sphere-n1"])
+def test_the_fallback_keeps_the_sphere_before_the_path(case):
+    """Escapable runs up to 0.15 m/s that collided with one slack for every barrier row, the obstacle 2.6 cm (N = 5)
+    and 2.3 mm (N = 1) inside a point, and do not without the look-ahead (docs/SAFETY.md, "The fallback's two
+    slacks"). With the path's rows on a cheaper slack neither collides."""
+    _, scenario, trace = run_case(case)
     assert scenario.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
                                                                  + o.velocity_m_s[2] ** 2 for o in scenario.obstacles) <= 0.15 ** 2
     assert not trace.collided and np.any(trace.braking)  # the fallback moved the arm

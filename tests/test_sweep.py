@@ -17,10 +17,10 @@ from fasm.scenario import ObstacleSettings
 from fasm.scenario import load_scenario
 from fasm.metrics import compute_metrics
 from fasm.evaluation.experiment import simulate
-from fasm.evaluation.sweep import (draw_run, inescapable_reason, load_sweep, nominal_motion, point_speed_bounds, read_csv,
-                            run_sweep)
+from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds
+from fasm.evaluation.sweep import controller_scenario, draw_run, load_sweep, nominal_motion, read_csv, run_sweep
 from fasm.evaluation.sweep_report import band_of, summarise, timing_table, wilson_interval
-from sweep_helpers import assert_same_draws
+from sweep_helpers import CASES, assert_same_draws, load_case
 
 SMALL = """
 name = "small"
@@ -382,3 +382,40 @@ def test_an_exported_run_is_the_scenario_the_sweep_ran(small, first_run, tmp_pat
         assert m["collided"] == bool(int(row["collided"])) and m["min_h_m"] == pytest.approx(float(row["min_h_m"]), abs=1e-8)
     assert main(["sweep", str(small), "--export", "3", "--out", str(tmp_path)]) != 0
     assert "run 3 is not in sweep small (runs 0 to 2)" in capsys.readouterr().err
+
+
+# The cases of tests/cases/ and the built-in sweep runs they were exported from: (case, sweep, controller label, run).
+DRAWN_CASES = {
+    "slow-remedies": [("obstacle-at-the-hand-of-a-ur-plant", "fasm-N5-P1000-options", 239),
+                      ("joint-box-corner-1", "fasm-N5-P1000-options", 60),
+                      ("joint-box-corner-2", "fasm-N5-P1000-options", 528),
+                      ("joint-box-corner-3", "fasm-N5-P1000-options", 606),
+                      ("three-obstacles-hard-stretch", "fasm-N5-P1000-options", 663),
+                      ("three-obstacles-infeasible-stretch", "fasm-N5-P1000-options", 368),
+                      ("long-fallback-stretch", "fasm-N5-P1000-options", 522),
+                      ("fallback-keeps-the-sphere-n1", "fasm-N1-P2000-options", 957)],
+    "safety-remedies": [("fallback-keeps-the-sphere-n5", "fasm-N5-P1000-options", 821)],
+}
+
+
+@pytest.mark.parametrize("sweep", sorted(DRAWN_CASES))
+def test_the_sweeps_still_draw_the_cases_the_tests_pin(sweep):
+    """Each case file is the scenario its sweep run gives its controller (name and description aside): a change to
+    the draws shows here, while the tests of the cases keep their case."""
+    spec = load_sweep(sweep)
+    nominal = nominal_motion(spec)
+    choices = {c.label: c for c in spec.controllers}
+    for case, label, run in DRAWN_CASES[sweep]:
+        pinned = load_case(case)
+        drawn = controller_scenario(draw_run(spec, nominal, run), choices[label])
+        assert drawn.replace(name=pinned.name, description=pinned.description) == pinned, case
+
+
+def test_every_case_file_has_a_header_and_a_draw():
+    files = {p.stem for p in CASES.glob("*.toml")}
+    drawn = {case for cases in DRAWN_CASES.values() for case, _, _ in cases}
+    assert drawn <= files
+    for name in drawn:
+        text = (CASES / f"{name}.toml").read_text()
+        assert text.startswith("# ") and f'name = "{name}"' in text
+
