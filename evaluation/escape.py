@@ -1,7 +1,7 @@
 """A constructive escapability oracle: joint-velocity commands that keep every barrier point out of every true
 obstacle sphere for a whole run, found by CasADi + IPOPT with perfect foresight and proven by replaying them.
 
-`inescapable_reason` (sweep.py) proves that no motion escapes; this module shows, when it can, that one does. The
+`inescapable_reason` (escapability.py) proves that no motion escapes; this module shows, when it can, that one does. The
 search is a direct transcription at the control period ts, aligned with the plant's actuation delay:
 
     max  min(s, s_cap) - w_u sum ||u_k||^2 ts - w_du sum ||u_k - u_{k-1}||^2        (no task: clearance only)
@@ -294,7 +294,7 @@ class EscapeProblem:
         import casadi as ca
 
         from fasm.evaluation.nmpc import forward_kinematics_function
-        from fasm.evaluation.sweep import point_speed_bounds
+        from fasm.evaluation.escapability import point_speed_bounds
 
         self.scenario, self.robot, self.settings = scenario, robot, settings
         c = scenario.controller

@@ -14,6 +14,7 @@ TARGET_SPEED_M_S = 0.15  # the paper's fast case: the recommended FASM must not 
 
 
 def band_labels() -> list[str]:
+    """The obstacle-speed bands as text, e.g. "0.00-0.05" [m/s]."""
     e = SPEED_BANDS_M_S
     return [f"{e[k]:.2f}-{e[k + 1]:.2f}" for k in range(len(e) - 1)]
 
@@ -96,7 +97,7 @@ def factor_tables(rows: list[dict], controllers: list[str]) -> list[str]:
     for key, title, scale in FACTORS:
         if scale is None:
             bins = sorted({str(r[key]) for r in esc})
-            member = [lambda r, v=v: str(r[key]) == v for v in bins]
+            member = [lambda r, v=v, key=key: str(r[key]) == v for v in bins]
             names = bins
         else:
             values = sorted({float(r[key]) for r in esc})
@@ -107,7 +108,7 @@ def factor_tables(rows: list[dict], controllers: list[str]) -> list[str]:
             else:
                 lo, hi = values[0], values[-1]
                 edges = list(np.linspace(lo, hi + 1e-12, 4)) if hi > lo else [lo, hi + 1e-12]
-            member = [lambda r, a=a, b=b: a <= float(r[key]) < b for a, b in zip(edges[:-1], edges[1:])]
+            member = [lambda r, a=a, b=b, key=key: a <= float(r[key]) < b for a, b in zip(edges[:-1], edges[1:])]
             names = ([f"{int(round(a + 0.5))}" for a in edges[:-1]] if key == "n_obstacles" else
                      [f"{a * scale:.1f}-{b * scale:.1f}" for a, b in zip(edges[:-1], edges[1:])])
         lines += ["", f"By {title} (escapable runs, collisions / runs):", "",
@@ -158,7 +159,7 @@ STEAL_MARK_PERCENT = 5.0  # a run that lost more of the machine's CPU time than 
 def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) -> list[str]:
     """The step time by the number of obstacles, over every run: each run's p99 step [ms], its median, 90th
     percentile and maximum over the runs, how many runs' p99 is longer than the paper's control period, and the
-    longest single step (where timing.csv has it: sweeps before the column say nothing)."""
+    longest single step (where timing.csv has its column; a table without it says nothing of it)."""
     n_obs = {(str(r["run"]), r["controller"]): int(float(r["n_obstacles"])) for r in rows}
     counts = sorted(set(n_obs.values()))
     if not counts:
@@ -192,6 +193,7 @@ def timing_table(rows: list[dict], timings: list[dict], controllers: list[str]) 
 
 def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, rows: list[dict],
                      timings: list[dict] | None = None, computed: tuple[int, float] | None = None) -> str:
+    """summary.md: the collision rates by speed band, the recommendation, the factor tables and the run lists."""
     s, bands = summary["controllers"], summary["bands"]
     wall = "" if computed is None else f" {computed[0]} runs computed in {computed[1]:.0f} s, {len(rows) - computed[0]} resumed."
     lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.{wall}", "",
@@ -243,6 +245,7 @@ def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings
 
 
 def write_figures(out: Path, summary: dict, rows: list[dict], timings: list[dict], controllers: list[str]) -> list[Path]:
+    """collision_rate.png and distributions.png in `out`; their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -338,12 +341,13 @@ def compare_sweeps(a: Path, b: Path) -> tuple[str, int]:
         differing += len(flips)
         moved = np.array([abs(ha - hb) for k in keys if (ha := _num(by_a[k]["min_h_m"])) is not None
                           and (hb := _num(by_b[k]["min_h_m"])) is not None] or [0.0])
-        esc = lambda by: sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys)
-        goal = lambda by: sum(_num(by[k]["time_to_goal_s"]) is not None for k in keys)
-        box = lambda by: sum(_flag(by[k]["joint_limits_violated"]) for k in keys)
+        counts = {side: (sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys),
+                         sum(_num(by[k]["time_to_goal_s"]) is not None for k in keys),
+                         sum(_flag(by[k]["joint_limits_violated"]) for k in keys)) for side, by in (("a", by_a), ("b", by_b))}
+        (esc_a, goal_a, box_a), (esc_b, goal_b, box_b) = counts["a"], counts["b"]
         lines.append(f"| {c} | {len(keys)} | {len(flips)}{' (runs ' + ', '.join(flips) + ')' if flips else ''} | "
                      f"{int((moved > 1e-6).sum())} / {int((moved > 1e-3).sum())} | {1e3 * moved.max():.2f} | "
-                     f"{esc(by_a)} / {esc(by_b)} | {goal(by_a)} / {goal(by_b)} | {box(by_a)} / {box(by_b)} |")
+                     f"{esc_a} / {esc_b} | {goal_a} / {goal_b} | {box_a} / {box_b} |")
     for name, rows, timings in (("A", rows_a, timing_a), ("B", rows_b, timing_b)):
         lines += ["", f"{name}:"] + timing_table(rows, timings, labels)
     return "\n".join(lines) + "\n", differing

@@ -18,7 +18,7 @@ from fasm.evaluation.escape import (ESCAPE_SHOWN, UNDECIDED, EscapeSettings, Pla
                              judged_by_simulate, replay)
 from fasm.evaluation.experiment import simulate
 from fasm.scenario import initial_configuration
-from fasm.evaluation.sweep import inescapable_reason, point_speed_bounds
+from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds
 
 DURATION_S = 2.0
 UR_PLANT = PlantSettings(substep_s=0.002, delay_s=0.05, lag_s=0.03, accel_limit_rad_s2=4.0)
