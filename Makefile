@@ -33,12 +33,9 @@ bench: $(STAMP)
 reproduce: $(STAMP)
 	$(BIN)/fasm reproduce --out out/paper
 
-# The escapable collisions of the slow-remedies sweep with five options and the decay-rate floor's first value
-# (docs/SAFETY.md, "Safety options"), which the escape oracle checks beside the current collisions.
-FIVE_OPTION_COLLISIONS := 39 41 60 214 528 606 822
-
 # docs/SAFETY.md: the Monte-Carlo sweeps (safety about an hour on 2 cores, slow and reference), the escape oracle on
-# their collisions and the reference benchmark.
+# the escapable runs where a controller collided (`--collided-in LABEL` reads them from the sweep's runs.csv) and the
+# reference benchmark.
 safety: $(STAMP)
 	$(BIN)/fasm sweep safety
 	$(BIN)/fasm sweep slow
@@ -46,8 +43,8 @@ safety: $(STAMP)
 	$(BIN)/fasm sweep slow-remedies-n10
 	$(BIN)/fasm sweep safety-remedies
 	$(BIN)/fasm escape slow --collided-in fasm-N5-P1000 --collided-in fasm-N1-P2000 --no-commands
-	$(BIN)/fasm escape slow-remedies $(FIVE_OPTION_COLLISIONS) --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options
-	$(BIN)/fasm escape slow-remedies $(FIVE_OPTION_COLLISIONS) --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options --hold-until-seen
+	$(BIN)/fasm escape slow-remedies --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options
+	$(BIN)/fasm escape slow-remedies --collided-in fasm-N5-P1000-options --collided-in fasm-N1-P2000-options --hold-until-seen
 	$(BIN)/fasm sweep reference
 	$(BIN)/fasm bench reference
 
