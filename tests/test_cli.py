@@ -97,3 +97,67 @@ def test_bench_reference_runs_both_controllers_side_by_side(tmp_path, capsys):
     assert run["horizon"] == 1 and run["ours"]["steps"] == run["reference"]["steps"] == 25
     assert run["step_time_ratio_median"] > 1.0  # IPOPT's interior point is slower than one warm-started QP
     assert "| exp1-large-fast | 1 | reference |" in capsys.readouterr().out
+
+
+def test_the_convenience_flags_are_settings_applied_after_set():
+    """--controller, --horizon, --p-gamma and --delay-s stand for --set settings, applied after the --set ones (so a
+    flag wins over a --set of the same key), and change the scenario exactly as those settings do."""
+    import dataclasses
+
+    from fasm.errors import ConfigError
+    from fasm.scenario import flag_settings, load_scenario
+
+    flags = flag_settings(controller="mpc-dc", horizon=3, p_gamma=150, delay_s=0.04)
+    assert flags == ('controller.kind="mpc-dc"', "controller.horizon=3", "controller.p_gamma=150.0", "plant.delay_s=0.04")
+    assert flag_settings() == () and flag_settings(horizon=2) == ("controller.horizon=2",)
+    base = load_scenario("exp1-large-fast")
+    changed = load_scenario("exp1-large-fast", ("controller.horizon=7", *flags))
+    assert changed.name == base.name == "exp1-large-fast"
+    assert changed.controller == dataclasses.replace(base.controller, kind="mpc-dc", horizon=3, p_gamma=150.0)
+    assert changed.plant == dataclasses.replace(base.plant, delay_s=0.04)
+    with pytest.raises(ConfigError, match=r"--delay-s -0.1: expected a delay >= 0 s"):
+        flag_settings(delay_s=-0.1)
+
+
+def test_a_file_without_a_name_keeps_its_own_with_settings(tmp_path):
+    path = short_scenario(tmp_path)
+    path.write_text("\n".join(line for line in path.read_text().splitlines() if not line.startswith("name =")) + "\n")
+    from fasm.scenario import load_scenario
+
+    assert load_scenario(str(path), ("controller.horizon=2",)).name == "short"
+
+
+def test_a_cells_controller_takes_the_same_settings():
+    from fasm.cell import load_cell_or_scenario
+    from fasm.errors import ConfigError
+
+    cell, scenario = load_cell_or_scenario("ur5-cell", ('controller.kind="cbf-fixed"', "controller.horizon=4"))
+    plain, _ = load_cell_or_scenario("ur5-cell")
+    assert scenario is None and (cell.controller.kind, cell.controller.horizon) == ("cbf-fixed", 4)
+    assert cell.name == plain.name and cell.limits == plain.limits
+    with pytest.raises(ConfigError, match=r"horizn.*\(with --set controller.horizn=4\)"):
+        load_cell_or_scenario("ur5-cell", ("controller.horizn=4",))
+
+
+def test_the_controller_flag_offers_the_controller_kinds():
+    from fasm.cli import build_parser
+    from fasm.controller_config import CONTROLLER_KINDS
+
+    parser = build_parser()
+    for argv in (["experiment", "exp1-large-fast"], ["bench", "controller"], ["controller", "ur5-cell"]):
+        for kind in CONTROLLER_KINDS:
+            assert parser.parse_args([*argv, "--controller", kind]).controller == kind
+        with pytest.raises(SystemExit):
+            parser.parse_args([*argv, "--controller", "pid"])
+
+
+def test_no_function_of_the_command_line_is_over_80_lines():
+    import ast
+
+    import fasm.cli
+
+    folder = Path(fasm.cli.__file__).parent
+    long = [f"{path.name}:{node.name} ({node.end_lineno - node.lineno + 1} lines)" for path in sorted(folder.glob("*.py"))
+            for node in ast.walk(ast.parse(path.read_text())) if isinstance(node, ast.FunctionDef)
+            and node.end_lineno - node.lineno + 1 > 80]
+    assert not long
