@@ -242,7 +242,8 @@ def test_speedj_moves_the_arm_and_speedstop_stops_it(emu):
 def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
     out = run_child("""
         import rtde_control
-        from fasm.ur_gateway.gateway import RtdeLink, SafeCommandFilter
+        from fasm.ur_gateway.command_filter import SafeCommandFilter
+        from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(IP, watchdog_min_frequency_hz=None, hang_guard_s=None)
         assert link.connect()
         f = SafeCommandFilter()
@@ -271,7 +272,7 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
 def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(emu):
     out = run_child("""
         import rtde_receive
-        from fasm.ur_gateway.gateway import Watchdog
+        from fasm.ur_gateway.watchdog import Watchdog
         r = rtde_receive.RTDEReceiveInterface(IP)
         wd = Watchdog(command_timeout_s=10.0, state_timeout_s=0.05)
         wd.feed_command()
@@ -304,7 +305,7 @@ def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(em
 
 def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
     out = run_child("""
-        from fasm.ur_gateway.gateway import RtdeLink
+        from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(IP, watchdog_min_frequency_hz=20.0, hang_guard_s=15.0)
         assert link.connect()
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
@@ -346,7 +347,7 @@ def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
 def test_connecting_to_a_frozen_robot_times_out_without_calling_ur_rtde(emu):
     emu.control("freeze")
     out = run_child("""
-        from fasm.ur_gateway.gateway import RtdeLink
+        from fasm.ur_gateway.rtde_link import RtdeLink
         calls = []
         def receive_factory(*a):
             calls.append("receive"); raise AssertionError("ur_rtde must not be called")

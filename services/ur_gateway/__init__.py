@@ -1,16 +1,28 @@
 """The UR gateway: the sim's Zenoh keys bridged to a real UR5 over RTDE (ur_rtde).
 
-- `fasm.ur_gateway.gateway`: the pure core (no Zenoh): `SafeCommandFilter`, `Watchdog`, `resume_check` (may motion
-  resume on a new link?), `HostClockMap` (the robot's clock on the host's), `RtdeLink` (builds the ur_rtde
-  interfaces off the real-time path, `speedJ` / `speedStop` / robot-side watchdog, dry run) and the `base` <->
-  `base_link` frame conversion.
-- `fasm.ur_gateway.link_process`: `RtdeLink` in a supervised child process (`SupervisedLink`), replaced when it
+The core, without Zenoh:
+
+- `robot`: `RobotState` (one snapshot), the UR5's joint count and hard limits, `speedj_arguments` (the last check
+  before any speedJ); `protocol`: the UR's ports and mode numbers (shared with the emulator).
+- `command_filter`: `SafeCommandFilter` (shape, finiteness, robot modes; fast commands scaled to the cap).
+- `watchdog`: `Watchdog` (commands stopped, or the robot's clock stopped advancing).
+- `resume`: `resume_check` (may motion resume on a new link?) and the drift the robot-side watchdog allows.
+- `clock`: `HostClockMap` (the robot's clock on the host's).
+- `frames`: the `base` <-> `base_link` frame conversion and UR's rotation vectors.
+
+The link to the robot:
+
+- `probe`: does the robot answer (plain sockets under a timeout, before ur_rtde is called)?
+- `supervision`: a link's event log, its supervisor thread, blocking calls under a timeout.
+- `rtde_link`: `RtdeLink`, the ur_rtde interfaces built off the real-time path (`speedJ` / `speedStop` / robot-side
+  watchdog, dry run).
+- `link_child` / `link_process`: `RtdeLink` in a supervised child process (`SupervisedLink`), replaced when it
   crashes, hangs or loses its link.
-- `fasm.ur_gateway.node`: `fasm ur-gateway`, the Zenoh shell (joint state out at the robot's rate, commands in
-  through the filter to speedJ, stops on stale commands or state, faults, a vanished controller and shutdown,
-  status with counters and the command-to-speedJ latency); `fasm.evaluation.gateway_bench.bench_gateway` measures that
-  latency against the emulator.
-- `fasm.ur_emulator.emulator`: a wire-level UR e-Series emulator (RTDE 30004, dashboard 29999, script 30003, and a
-  fault-injection port) for the unmodified ur_rtde, run as its own process: `python -m fasm.ur_emulator.emulator
-  --ip 127.0.0.2` (`fasm ur-emulator`).
+
+The service:
+
+- `node`: `fasm ur-gateway`, the Zenoh shell (joint state out at the robot's rate, commands in through the filter
+  to speedJ, stops on stale commands or state, faults, a vanished controller and shutdown, status with counters
+  and the command-to-speedJ latency); `fasm.evaluation.gateway_bench.bench_gateway` measures
+  that latency against the UR emulator (`fasm.ur_emulator`, a commissioning tool of its own).
 """

@@ -2,9 +2,10 @@
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
 the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL. So the gateway
-(:mod:`fasm.ur_gateway.node`: Zenoh, the command policy, the stop path) never loads it: a child process owns the
-:class:`~fasm.ur_gateway.gateway.RtdeLink` and talks to the parent over one Unix ``SOCK_SEQPACKET`` socket pair
-(whole messages, so a non-blocking send either goes out entire or not at all):
+(:mod:`fasm.ur_gateway.node`: Zenoh, the command policy, the stop path) never loads it: a child process
+(:mod:`fasm.ur_gateway.link_child`) owns the :class:`~fasm.ur_gateway.rtde_link.RtdeLink` and talks to the parent
+over one Unix ``SOCK_SEQPACKET`` socket pair (whole messages, so a non-blocking send either goes out entire or not at
+all):
 
 - parent -> child: ``("j", seq, t_arrival, qd, acceleration)`` speedJ; ``("stop", deceleration)`` speedJ(0);
   ``("kick",)`` the robot-side watchdog; ``("speed_stop", timeout_s)``; ``("close", timeout_s)``.
@@ -42,159 +43,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from fasm.errors import ConfigError
-from fasm.ur_gateway.gateway import (
-    DEFAULT_ACCELERATION_RAD_S2,
-    DEFAULT_STOP_DECELERATION_RAD_S2,
-    HARD_SPEED_LIMIT_RAD_S,
-    N_JOINTS,
-    LinkEvent,
-    RobotState,
-    Watchdog,
+from fasm.ur_gateway.link_child import MAX_MESSAGE, PARENT_OWNED, LinkOptions, child_main
+from fasm.ur_gateway.robot import (
+    DEFAULT_ACCELERATION_RAD_S2, HARD_SPEED_LIMIT_RAD_S, N_JOINTS, RobotState, speedj_arguments,
 )
+from fasm.ur_gateway.supervision import EventLog, LinkEvent, Supervisor
+from fasm.ur_gateway.watchdog import Watchdog
 
 log = logging.getLogger("fasm.ur_gateway")
 
-HOUSEKEEPING_S = 0.01  # the child sends a full state at least this often (the parent's heartbeat)
-CHILD_POLL_S = 0.0005
-COUNTERS_PERIOD_S = 0.2
-MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick
-MAX_MESSAGE = 65536
-PARENT_OWNED = ("lost", "reconnected", "connect_failed", "connect_timeout")  # counted by the parent, not the child
-PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.gateway", "fasm.ur_gateway.link_process"]
-
-
-@dataclass(frozen=True)
-class LinkOptions:
-    """What the child needs to build its RtdeLink (picklable)."""
-
-    host: str
-    frequency_hz: float = -1.0
-    dry_run: bool = False
-    connect_timeout_s: float = 5.0
-    watchdog_min_frequency_hz: float | None = 10.0
-    stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
-    state_timeout_s: float = 0.05
-
-
-# ----------------------------------------------------------------------------------------------- the child
-def _send(sock: socket.socket, lock: threading.Lock, msg: tuple) -> bool:
-    try:
-        with lock:
-            sock.send(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
-        return True
-    except OSError:
-        return False
-
-
-def child_main(sock: socket.socket, options: LinkOptions) -> None:
-    """The child process: connect, stream the state, execute the parent's commands; exit when the link is lost."""
-    from fasm.ur_gateway.gateway import RtdeLink
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop (it sends "close")
-    core = logging.getLogger("fasm.ur_gateway")  # the parent reports the link's events; errors only, on stderr
-    if not core.handlers:
-        handler = logging.StreamHandler()
-        handler.setFormatter(logging.Formatter(f"fasm ur-gateway (link process {os.getpid()}): %(message)s"))
-        core.addHandler(handler)
-    core.setLevel(logging.ERROR)
-    core.propagate = False
-    sock.setblocking(True)
-    lock = threading.Lock()
-
-    def on_event(ev: LinkEvent) -> None:
-        if ev.kind not in ("connected", "reconnected", "lost", "closed"):  # those the parent says itself
-            _send(sock, lock, ("ev", ev.kind, ev.message))
-
-    link = RtdeLink(options.host, frequency_hz=options.frequency_hz, dry_run=options.dry_run,
-                    connect_timeout_s=options.connect_timeout_s,
-                    watchdog_min_frequency_hz=options.watchdog_min_frequency_hz,
-                    stop_deceleration_rad_s2=options.stop_deceleration_rad_s2, state_timeout_s=options.state_timeout_s,
-                    hang_guard_s=options.connect_timeout_s + 5.0, reconnect=False, on_event=on_event)
-    if not link.connect():
-        last = link.events[-1] if link.events else None
-        _send(sock, lock, ("fail", last.kind if last else "connect_failed", last.message if last else "no answer"))
-        os._exit(2)
-    _send(sock, lock, ("up", {"pid": os.getpid(), "dry_run": options.dry_run}))
-    link.start(period_s=0.05)
-    done = threading.Event()
-    latencies: list[float] = []  # command arrival in the parent -> speedJ return here, sent with the counters
-
-    def flush_latencies() -> None:
-        if latencies:
-            batch = latencies[:]
-            del latencies[:len(batch)]
-            _send(sock, lock, ("lat", batch))
-
-    def counters() -> dict:
-        return {k: v for k, v in link.counters.items() if k not in PARENT_OWNED}
-
-    def stream() -> None:
-        last_ts = None
-        last_full = last_counters = -math.inf
-        while not done.is_set():
-            now = time.monotonic()
-            ts = link.read_timestamp()
-            if (ts is not None and ts != last_ts) or now - last_full >= HOUSEKEEPING_S:
-                s = link.read_state()
-                last_full = now
-                if s is not None:
-                    last_ts = s.timestamp_s
-                    if not _send(sock, lock, ("s", s.timestamp_s, tuple(s.q_rad), tuple(s.qd_rad_s), s.safety_mode,
-                                              s.robot_mode, s.runtime_state, s.speed_scaling, s.connected,
-                                              time.time())):
-                        break
-                if not link.is_connected() and not done.is_set():
-                    kinds = link.event_kinds()
-                    _send(sock, lock, ("counters", counters()))
-                    _send(sock, lock, ("lost", link.events[-1].message if kinds and kinds[-1] == "lost"
-                                       else "ur_rtde reports the link disconnected"))
-                    os._exit(3)  # no destructors: they hold the GIL and touch the dead sockets
-            if now - last_counters >= COUNTERS_PERIOD_S:
-                last_counters = now
-                _send(sock, lock, ("counters", counters()))
-                flush_latencies()
-            time.sleep(CHILD_POLL_S)
-
-    threading.Thread(target=stream, name="link-stream", daemon=True).start()
-    last_control = -math.inf
-    while True:
-        try:
-            data = sock.recv(MAX_MESSAGE)
-        except OSError:
-            data = b""
-        if not data:  # the parent is gone: brake now; the robot-side watchdog covers the rest
-            link.stop()
-            os._exit(4)
-        msg = pickle.loads(data)
-        op = msg[0]
-        if op == "j":
-            _, _seq, t_arrival, qd, acc = msg
-            ok = link.speed_j(qd, acc)
-            last_control = time.monotonic()
-            if ok and t_arrival is not None:
-                latencies.append(time.perf_counter() - t_arrival)  # one clock (CLOCK_MONOTONIC) for both processes
-        elif op == "stop":
-            link.stop(msg[1])
-            last_control = time.monotonic()
-        elif op == "kick":
-            # The robot reads its registers once a period and the last package wins: a kick arriving right behind a
-            # command (both delayed, then read here back to back) would overwrite it. Skip it: the command fed the
-            # watchdog anyway.
-            if time.monotonic() - last_control >= MIN_KICK_GAP_S:
-                link.kick_watchdog()
-                last_control = time.monotonic()
-            else:
-                link.counters["kick_skipped"] += 1
-        elif op == "speed_stop":
-            ok = link.speed_stop(msg[1])
-            flush_latencies()  # before the reply: the parent reports once it has it
-            _send(sock, lock, ("speed_stop_done", ok))
-        elif op == "close":
-            done.set()
-            link.close(msg[1])
-            flush_latencies()
-            _send(sock, lock, ("closed", counters()))
-            os._exit(0)
+PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_child"]
 
 
 # ----------------------------------------------------------------------------------------------- the parent
@@ -249,7 +107,6 @@ class SupervisedLink:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.backoff_s = backoff_s
         self.max_backoff_s = max_backoff_s
-        self._on_event = on_event
         self._target = child_target
         self.clock = clock
         self._own: Counter[str] = Counter()  # the parent's counters
@@ -269,7 +126,8 @@ class SupervisedLink:
         self.last_host_arrival_s: float | None = None  # the host clock at the child's read of that sample
         self.last_state_epoch = 0  # the link (child) that sent it
         self._freshness = Watchdog(command_timeout_s=1.0, state_timeout_s=options.state_timeout_s, clock=clock)
-        self.events: deque[LinkEvent] = deque(maxlen=500)
+        self._events = EventLog(options.host, clock, on_event)
+        self.events = self._events.events
         self.dry_run_log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._seq = 0
@@ -277,25 +135,16 @@ class SupervisedLink:
         self._failures = 0
         self._last_failure: tuple[str, str] | None = None
         self._next_start_at = -math.inf
-        self._supervisor: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._supervisor = Supervisor(self.supervise_once, f"ur-link-supervisor-{options.host}", "link supervisor")
         self._closed = False
         self.connected_once = False
 
     # -------------------------------------------------------------------------------------------- events
     def _event(self, kind: str, message: str) -> None:
-        ev = LinkEvent(self.clock(), kind, message)
-        self.events.append(ev)
-        level = logging.INFO if kind in ("connected", "reconnected", "fresh", "rearmed", "closed") else logging.WARNING
-        log.log(level, "RTDE link %s: %s: %s", self.host, kind, message)
-        if self._on_event is not None:
-            try:
-                self._on_event(ev)
-            except Exception:  # noqa: BLE001 - a listener must not break the link
-                log.exception("on_event listener failed")
+        self._events.emit(kind, message)
 
     def event_kinds(self) -> list[str]:
-        return [e.kind for e in self.events]
+        return self._events.kinds()
 
     @property
     def counters(self) -> Counter:
@@ -496,20 +345,8 @@ class SupervisedLink:
             self._child = self._spawn()
 
     def start(self, period_s: float = 0.01) -> None:
-        if self._supervisor is not None:
-            return
-        self._stop.clear()
-
-        def loop():
-            while not self._stop.is_set():
-                try:
-                    self.supervise_once()
-                except Exception:  # noqa: BLE001 - the supervisor must keep running
-                    log.exception("link supervisor round failed")
-                self._stop.wait(period_s)
-
-        self._supervisor = threading.Thread(target=loop, name=f"ur-link-supervisor-{self.host}", daemon=True)
-        self._supervisor.start()
+        """Run the supervisor in a daemon thread."""
+        self._supervisor.start(period_s)
 
     # ------------------------------------------------------------------------------------------ real time
     def is_connected(self) -> bool:
@@ -562,24 +399,12 @@ class SupervisedLink:
             self._own[f"{what}_no_link"] += 1
         return False
 
-    @staticmethod
-    def _valid(qd, acceleration: float) -> tuple[float, ...] | None:
-        try:
-            v = tuple(float(x) for x in qd)
-        except (TypeError, ValueError):
-            return None
-        if len(v) != N_JOINTS or not all(math.isfinite(x) and abs(x) <= HARD_SPEED_LIMIT_RAD_S for x in v):
-            return None
-        if not (math.isfinite(acceleration) and 0 < acceleration <= 40.0):
-            return None
-        return v
-
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float = DEFAULT_ACCELERATION_RAD_S2,
                 t_arrival: float | None = None) -> bool:
         """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
         With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
         its speedJ's return and sends it back in batches (`latencies_s`)."""
-        v = self._valid(qd_rad_s, acceleration_rad_s2)
+        v = speedj_arguments(qd_rad_s, acceleration_rad_s2)
         if v is None:
             self._own["speed_j_refused"] += 1
             log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
@@ -628,10 +453,7 @@ class SupervisedLink:
         if self._closed:
             return
         self._closed = True
-        self._stop.set()
-        if self._supervisor is not None:
-            self._supervisor.join(timeout_s)
-            self._supervisor = None
+        self._supervisor.stop(timeout_s)
         ch = self._child
         if ch is not None:
             if ch.up:

@@ -1,6 +1,6 @@
 """`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys.
 
-A thin Zenoh shell around the core of :mod:`fasm.ur_gateway.gateway`:
+A thin Zenoh shell around the gateway's core (:mod:`fasm.ur_gateway`):
 
 - **state out**: the robot's joint angles and velocities (RTDEReceive) as ``JointState`` on ``keys.joint_state`` at
   the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is in the host clock (Unix time, the stack clock of a real
@@ -41,7 +41,7 @@ itself) and runs for the scenario's task duration unless ``duration_s`` is given
 (``not_started``).
 
 Joint angles are frame-free; nothing Cartesian is published (UR's ``base`` frame would need
-:func:`fasm.ur_gateway.gateway.base_link_from_ur_base` to become the stack's world frame ``base_link``).
+:func:`fasm.ur_gateway.frames.base_link_from_ur_base` to become the stack's world frame ``base_link``).
 """
 
 from __future__ import annotations
@@ -62,19 +62,14 @@ from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.node import ServiceNode
 from fasm.transport import Connection
-from fasm.ur_gateway.gateway import (
-    HARD_SPEED_LIMIT_RAD_S,
-    POSE_TOLERANCE_RAD,
-    HostClockMap,
-    LinkEvent,
-    RobotState,
-    SafeCommandFilter,
-    Watchdog,
-    drift_allowance_rad,
-    resume_check,
-)
-from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 from fasm.statistics import median_p99_max
+from fasm.ur_gateway.clock import HostClockMap
+from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
+from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD, drift_allowance_rad, resume_check
+from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, RobotState
+from fasm.ur_gateway.supervision import LinkEvent
+from fasm.ur_gateway.watchdog import Watchdog
 
 SERVICE = "ur-gateway"
 POLL_S = 0.0005  # the start sequence's poll period (the robot's is 2 ms)

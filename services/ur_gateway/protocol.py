@@ -1,5 +1,9 @@
-"""UR controller numbering shared by the gateway and the emulator: robot modes, safety modes, runtime states (the
-RTDE guide's numbers, with the dashboard server's names)."""
+"""UR controller numbering shared by the gateway and the emulator: the ports, robot modes, safety modes, runtime
+states (the RTDE guide's numbers, with the dashboard server's names)."""
+
+RTDE_PORT = 30004
+DASHBOARD_PORT = 29999
+SCRIPT_PORT = 30003
 
 ROBOT_MODE_POWER_OFF = 3
 ROBOT_MODE_IDLE = 5

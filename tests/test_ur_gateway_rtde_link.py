@@ -1,0 +1,434 @@
+"""The UR gateway's link to the robot without a robot: RtdeLink over fake ur_rtde objects, the supervised link
+process over a fake child."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from fasm.errors import ConfigError
+from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, RobotState
+from fasm.ur_gateway.rtde_link import RtdeLink
+from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
+from link_fakes import fake_child
+
+
+@pytest.fixture(autouse=True)
+def hard_timeout():
+    def on_alarm(signum, frame):
+        raise TimeoutError("test exceeded its hard timeout of 10 s")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.alarm(10)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+def state(**kw) -> RobotState:
+    base = dict(timestamp_s=10.0, q_rad=np.zeros(6), qd_rad_s=np.zeros(6), safety_mode=1, robot_mode=7,
+                runtime_state=2)
+    base.update(kw)
+    return RobotState(**base)
+
+# ----------------------------------------------------------------------------------------------- fake ur_rtde
+class FakeReceive:
+    def __init__(self, *args):
+        self.args = args
+        self.connected = True
+        self.t = 100.0
+        self.advance = True
+        self.q = [0.0] * 6
+        self.safety_mode, self.robot_mode, self.runtime_state = 1, 7, 2
+        self.reconnects = 0
+        self.disconnects = 0
+
+    def getTimestamp(self):
+        if self.advance:
+            self.t += 0.002
+        return self.t
+
+    def getActualQ(self):
+        return list(self.q)
+
+    def getActualQd(self):
+        return [0.0] * 6
+
+    def getSafetyMode(self):
+        return self.safety_mode
+
+    def getRobotMode(self):
+        return self.robot_mode
+
+    def getRuntimeState(self):
+        return self.runtime_state
+
+    def getSpeedScaling(self):
+        return 1.0
+
+    def isConnected(self):
+        return self.connected
+
+    def reconnect(self):
+        self.reconnects += 1
+        self.connected = True
+        return True
+
+    def disconnect(self):
+        self.disconnects += 1
+        self.connected = False
+
+
+class FakeControl:
+    def __init__(self, *args):
+        self.args = args
+        self.connected = True
+        self.running = True
+        self.speedj_calls: list[tuple[list[float], float]] = []
+        self.speedstop_calls: list[float] = []
+        self.watchdog_calls: list[float] = []
+        self.kicks = 0
+        self.uploads = 0
+        self.reconnects = 0
+        self.disconnects = 0
+        self.reconnect_error: Exception | None = None
+
+    def speedJ(self, qd, acceleration, time_s):
+        assert all(math.isfinite(v) for v in qd), "a non-finite command reached speedJ"
+        self.speedj_calls.append((list(qd), acceleration))
+        return True
+
+    def speedStop(self, a):
+        self.speedstop_calls.append(a)
+        return True
+
+    def setWatchdog(self, f):
+        self.watchdog_calls.append(f)
+        return True
+
+    def kickWatchdog(self):
+        self.kicks += 1
+        return True
+
+    def isProgramRunning(self):
+        return self.running
+
+    def reuploadScript(self):
+        self.uploads += 1
+        self.running = True
+        return True
+
+    def isConnected(self):
+        return self.connected
+
+    def reconnect(self):
+        self.reconnects += 1
+        if self.reconnect_error is not None:
+            raise self.reconnect_error
+        self.connected = True
+        return True
+
+    def disconnect(self):
+        self.disconnects += 1
+        self.connected = False
+
+
+class Fakes:
+    def __init__(self):
+        self.receives: list[FakeReceive] = []
+        self.controls: list[FakeControl] = []
+
+    def receive(self, *args):
+        self.receives.append(FakeReceive(*args))
+        return self.receives[-1]
+
+    def control(self, *args):
+        self.controls.append(FakeControl(*args))
+        return self.controls[-1]
+
+
+def make_link(fakes: Fakes, **kw) -> RtdeLink:
+    kw.setdefault("probe", None)
+    kw.setdefault("hang_guard_s", None)
+    return RtdeLink("robot.invalid", receive_factory=fakes.receive, control_factory=fakes.control, **kw)
+
+
+# ----------------------------------------------------------------------------------------------- RtdeLink
+def test_nan_and_out_of_limit_commands_never_reach_speedj():
+    fakes = Fakes()
+    link = make_link(fakes)
+    assert link.connect()
+    control = fakes.controls[0]
+    f = SafeCommandFilter(max_speed_rad_s=1.0)
+    commands = [[math.nan, 0, 0, 0, 0, 0], [0, -math.inf, 0, 0, 0, 0], [0.1] * 5, [10.0, 0, 0, 0, 0, -5.0],
+                [0.5, 0, 0, 0, 0, 0], [1e308, 1e308, 0, 0, 0, 0]]
+    for cmd in commands:
+        out = f.filter(cmd, link.read_state())
+        if out is not None:
+            assert link.speed_j(out, 1.4)
+    sent = [qd for qd, _ in control.speedj_calls]
+    assert sent == [pytest.approx([1.0, 0, 0, 0, 0, -0.5]), [0.5, 0, 0, 0, 0, 0],
+                    pytest.approx([1.0, 1.0, 0, 0, 0, 0])]
+    assert f.rejected["non_finite"] == 2 and f.rejected["shape"] == 1 and f.limited == 2
+    # RtdeLink checks again, whatever reaches it directly
+    for bad in ([math.nan] * 6, [0.1] * 7, [HARD_SPEED_LIMIT_RAD_S + 0.1] + [0.0] * 5, "x"):
+        assert link.speed_j(bad, 1.4) is False
+    assert link.speed_j([0.1] * 6, math.nan) is False and link.speed_j([0.1] * 6, 0.0) is False
+    assert len(control.speedj_calls) == 3 and link.counters["speed_j_refused"] == 6
+
+
+def test_connect_builds_receive_then_control_and_arms_the_robot_watchdog():
+    fakes = Fakes()
+    link = make_link(fakes, watchdog_min_frequency_hz=25.0)
+    assert link.connect()
+    assert fakes.receives[0].args[0] == "robot.invalid" and "actual_q" in fakes.receives[0].args[2]
+    assert fakes.controls[0].watchdog_calls == [25.0]
+    assert link.event_kinds() == ["connected"]
+    s = link.read_state()
+    assert s.safety_mode == 1 and s.q_rad.shape == (6,) and link.state_fresh()
+    assert link.kick_watchdog() and fakes.controls[0].kicks == 1
+
+
+def test_dry_run_streams_state_and_logs_commands_without_speedj():
+    fakes = Fakes()
+    link = make_link(fakes, dry_run=True)
+    assert link.connect()
+    assert fakes.controls == []  # no control interface at all: speedJ cannot be called
+    assert link.read_state() is not None
+    assert link.speed_j([0.2, 0, 0, 0, 0, 0], 1.0) and link.stop() and link.speed_stop()
+    assert [cmd for _, cmd, _ in link.dry_run_log] == [(0.2, 0, 0, 0, 0, 0), (0.0,) * 6, (0.0,) * 6]
+    assert link.counters["dry_run_commands"] == 1 and "dry run" in link.events[0].message
+
+
+def test_a_silent_robot_is_reported_and_ur_rtde_is_not_called():
+    fakes = Fakes()
+    link = make_link(fakes, probe=lambda host, timeout, control: "RTDE robot.invalid:30004: TimeoutError")
+    assert link.connect() is False and link.connect() is False
+    assert fakes.receives == [] and fakes.controls == []
+    assert link.event_kinds() == ["connect_failed"]  # reported once, counted twice
+    assert link.counters["connect_failed"] == 2 and "not called" in link.events[0].message
+    assert link.read_state() is None and link.speed_j([0.0] * 6) is False
+
+
+def test_a_hanging_constructor_times_out_and_is_reported():
+    release = threading.Event()
+    fakes = Fakes()
+
+    def slow_receive(*args):
+        release.wait(5.0)  # a constructor stuck on a socket (with the GIL released)
+        return fakes.receive(*args)
+
+    link = RtdeLink("robot.invalid", receive_factory=slow_receive, control_factory=fakes.control, probe=None,
+                    hang_guard_s=None)
+    t = time.monotonic()
+    assert link.connect(timeout_s=0.2) is False
+    assert time.monotonic() - t < 1.0
+    assert link.event_kinds() == ["connect_timeout"]
+    assert link.connect(timeout_s=0.2) is False and "still running" in link.events[-1].message
+    release.set()
+    deadline = time.monotonic() + 2.0
+    while link.receive is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert link.connect(timeout_s=1.0)  # the late build is used, then control is built
+
+
+def test_a_lost_link_is_reported_and_reconnected():
+    fakes = Fakes()
+    link = make_link(fakes, watchdog_min_frequency_hz=10.0)
+    assert link.connect()
+    r, c = fakes.receives[0], fakes.controls[0]
+    r.connected = c.connected = False
+    assert link.speed_j([0.1] * 6) is False and c.speedj_calls == []  # no speedJ into a dead link
+    link.supervise_once()
+    assert link.event_kinds() == ["connected", "lost", "reconnected"]
+    assert "receive and control" in link.events[1].message
+    assert r.reconnects == 1 and c.reconnects == 1 and c.watchdog_calls == [10.0, 10.0]
+    assert len(fakes.receives) == 1 and len(fakes.controls) == 1  # reused, not rebuilt
+    assert link.speed_j([0.1] * 6) and len(c.speedj_calls) == 1
+
+
+def test_a_control_interface_that_cannot_reconnect_is_replaced_and_kept():
+    fakes = Fakes()
+    link = make_link(fakes)
+    assert link.connect()
+    old = fakes.controls[0]
+    old.connected = False
+    old.reconnect_error = RuntimeError("Failed to execute: stop")
+    link.supervise_once()
+    assert len(fakes.controls) == 2 and link.control is fakes.controls[1]
+    assert old.disconnects == 1 and old in link._graveyard  # its destructor would hold the GIL for 0.5 s
+    assert "reconnected" in link.event_kinds()
+
+
+def test_speed_stop_on_a_stale_link_only_sends_speedj_zero():
+    now = [0.0]
+    fakes = Fakes()
+    link = make_link(fakes, clock=lambda: now[0], state_timeout_s=0.05)
+    assert link.connect()
+    r, c = fakes.receives[0], fakes.controls[0]
+    link.read_state()
+    r.advance = False  # frozen controller: ur_rtde still says connected
+    now[0] = 1.0
+    assert link.speed_stop(timeout_s=0.5) is False
+    assert c.speedstop_calls == [] and c.speedj_calls == [([0.0] * 6, 10.0)]
+    assert link.event_kinds()[-1] == "speed_stop_skipped"
+    r.advance = True
+    now[0] = 1.01
+    assert link.speed_stop(timeout_s=0.5) and c.speedstop_calls == [10.0]
+
+
+def test_supervisor_reports_a_stuck_clock_and_rearms_a_stopped_program():
+    now = [0.0]
+    fakes = Fakes()
+    link = make_link(fakes, clock=lambda: now[0], watchdog_min_frequency_hz=10.0)
+    assert link.connect()
+    r, c = fakes.receives[0], fakes.controls[0]
+    link.supervise_once()
+    r.advance = False
+    now[0] = 0.5
+    link.supervise_once()
+    link.supervise_once()
+    assert link.event_kinds() == ["connected", "stale"]
+    r.advance = True
+    # a protective stop ended the control script: nothing is re-uploaded while the robot is not normal
+    r.safety_mode, r.runtime_state, c.running = 3, 1, False
+    now[0] = 3.0
+    link.supervise_once()
+    assert link.event_kinds() == ["connected", "stale", "fresh"] and c.uploads == 0
+    r.safety_mode = 1  # the operator unlocked the protective stop
+    link.supervise_once()
+    assert c.uploads == 1 and link.event_kinds()[-1] == "rearmed" and c.watchdog_calls == [10.0, 10.0]
+
+
+def test_close_stops_the_arm_and_disconnects():
+    fakes = Fakes()
+    link = make_link(fakes)
+    assert link.connect()
+    link.read_state()
+    link.close()
+    r, c = fakes.receives[0], fakes.controls[0]
+    assert c.speedstop_calls == [10.0] and r.disconnects == 1 and c.disconnects == 1
+    assert link.event_kinds()[-1] == "closed"
+
+
+def test_supervisor_thread_reconnects_in_the_background():
+    fakes = Fakes()
+    link = make_link(fakes)
+    link.start(period_s=0.01)
+    try:
+        deadline = time.monotonic() + 2.0
+        while "connected" not in link.event_kinds() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        fakes.receives[0].connected = False
+        while "reconnected" not in link.event_kinds() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.event_kinds()[:3] == ["connected", "lost", "reconnected"]
+    finally:
+        link.close()
+
+
+@pytest.mark.parametrize("kw", [dict(watchdog_min_frequency_hz=0.0), dict(stop_deceleration_rad_s2=-1.0)])
+def test_rtdelink_rejects_bad_settings(kw):
+    with pytest.raises(ConfigError):
+        RtdeLink("robot.invalid", **kw)
+
+
+
+# ----------------------------------------------------------------------------------------------- the link process
+
+
+def _wait(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+
+@pytest.mark.parametrize("mode, kind, words", [
+    ("crash", "child_crashed", "signal 11 (SIGSEGV)"),
+    ("hang", "child_hung", "sent nothing for"),
+    ("lost", "lost", "fake link lost"),
+])
+def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, kind, words):
+    link = SupervisedLink(LinkOptions(mode), heartbeat_timeout_s=0.3, child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        first = link.child_pid
+        assert link.epoch == 1 and link.event_kinds() == ["connected"]
+        link.start(period_s=0.01)
+        _wait(lambda: link.epoch >= 3, 8.0, "two replacements")
+        c = link.counters
+        assert c["lost"] >= 2 and c["reconnected"] >= 2 and c["children_started"] >= 3
+        if kind != "lost":
+            assert c[kind] >= 2
+        lost = [e.message for e in link.events if e.kind == "lost"]
+        assert words in lost[0] and "a new link process follows" in lost[0]
+        assert not _pid_alive(first)  # the hung one too: killed by its pid, and reaped
+        _wait(lambda: link.read_state() is not None and link.is_connected(), 2.0, "state from the new child")
+        assert link.last_state_epoch == link.epoch and link.read_state().q_rad == pytest.approx([0.1] * 6)
+    finally:
+        link.close(1.0)
+    assert link.child_pid is None
+
+
+def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported_once():
+    link = SupervisedLink(LinkOptions("fail"), backoff_s=0.1, max_backoff_s=0.4, child_target=fake_child)
+    try:
+        assert not link.connect(timeout_s=8.0)
+        assert link.event_kinds() == ["connect_failed"] and "fake" in link.events[0].message
+        link.start(period_s=0.01)
+        t0 = time.monotonic()
+        _wait(lambda: link.counters["children_started"] >= 5, 8.0, "four retries")
+        # backoff 0.1, 0.2, 0.4, 0.4 s: the fifth child no sooner than 1.1 s after the first failure
+        assert time.monotonic() - t0 >= 1.0
+        assert link.event_kinds() == ["connect_failed"]  # the same failure is not repeated
+        assert not link.speed_j([0.1] * 6, 1.0) and link.counters["speed_j_no_link"] == 1
+        assert not link.is_connected() and link.read_state() is None
+    finally:
+        link.close(1.0)
+
+
+def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reach_it():
+    link = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        for _ in range(20):
+            assert link.speed_j([0.1, 0, 0, 0, 0, 0], 1.4, t_arrival=time.perf_counter())
+            time.sleep(0.002)
+        _wait(lambda: len(link.latencies_s) == 20, 2.0, "20 latencies")
+        assert all(0 < x < 1.0 for x in link.latencies_s)
+        assert not link.speed_j([math.nan] * 6, 1.4) and not link.speed_j([4.0] * 6, 1.4)
+        assert not link.speed_j([0.1] * 5, 1.4) and link.counters["speed_j_refused"] == 3
+        assert link.speed_stop(1.0)
+    finally:
+        link.close(1.0)
+    assert "closed" in link.event_kinds() and link.counters["fake_closed"] == 1
+
+
+def test_a_dry_run_link_sends_nothing_to_its_process():
+    link = SupervisedLink(LinkOptions("ok", dry_run=True), child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        assert link.speed_j([0.1] * 6, 1.4) and link.stop() and link.kick_watchdog()
+        assert link.counters["dry_run_commands"] == 1 and len(link.dry_run_log) == 2 and link.control is None
+        assert not link.latencies_s
+    finally:
+        link.close(1.0)
