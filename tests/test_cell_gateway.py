@@ -191,7 +191,7 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
 def test_the_gateway_refuses_a_controller_planning_another_acceleration_or_speed_cap():
     """caps_refusal, which the gateway applies at start and to every controller status while it runs (a
     controller that comes back must plan with the same caps)."""
-    from fasm.ur_gateway.node import GatewaySettings, caps_refusal
+    from fasm.ur_gateway.startup import GatewaySettings, caps_refusal
 
     settings = GatewaySettings(robot_ip="127.0.0.1", acceleration_rad_s2=1.4, max_speed_rad_s=0.6)
     same = {"accel_limit_rad_s2": 1.4, "accel_limit_source": "cell.toml [limits]", "max_speed_rad_s": 0.6,

@@ -9,6 +9,9 @@ The core, without Zenoh:
 - `resume`: `resume_check` (may motion resume on a new link?) and the drift the robot-side watchdog allows.
 - `clock`: `HostClockMap` (the robot's clock on the host's).
 - `frames`: the `base` <-> `base_link` frame conversion and UR's rotation vectors.
+- `startup`: `GatewaySettings` and the start-up checks (the services awaited, the start pose, the controller's caps).
+- `command_path`: `CommandPath`, the gateway's policy: commands through the filter to speedJ, the state loop that
+  publishes the robot's samples and decides every stop, the robot-side watchdog's kicks, the report.
 
 The link to the robot:
 
@@ -21,8 +24,7 @@ The link to the robot:
 
 The service:
 
-- `node`: `fasm ur-gateway`, the Zenoh shell (joint state out at the robot's rate, commands in through the filter
-  to speedJ, stops on stale commands or state, faults, a vanished controller and shutdown, status with counters
-  and the command-to-speedJ latency); `fasm.evaluation.gateway_bench.bench_gateway` measures
+- `node`: `fasm ur-gateway`, the Zenoh shell around `CommandPath` (joint state out at the robot's rate, commands in,
+  status with counters and the command-to-speedJ latency); `fasm.evaluation.gateway_bench.bench_gateway` measures
   that latency against the UR emulator (`fasm.ur_emulator`, a commissioning tool of its own).
 """

@@ -1,0 +1,477 @@
+"""The gateway's command path without Zenoh: commands in -> the gate of the run's state -> :class:`SafeCommandFilter`
+-> ``speedJ``, and the state loop that publishes the robot's samples and decides every stop.
+
+:class:`CommandPath` holds the policy between the callbacks (a command, a liveliness change) and the state loop
+(:meth:`CommandPath.poll`). It drives a link (:class:`Link`: the supervised link process, or a fake in tests) and
+speaks through :class:`Outputs` (the Zenoh shell of :mod:`fasm.ur_gateway.node`, or a recorder in tests):
+
+- a command is refused while the run has not started (``not_started``), during shutdown, after the controller's
+  liveliness token went away (until it is back), while the robot's state is stale, and on a new link until the
+  robot passed :func:`resume_check` on it (``link_recheck``); else the filter decides, and speedJ goes out;
+- a stop (``speedJ(0)`` at the link's stop deceleration) goes out when commands stop for ``command_timeout_s``, when
+  the robot's clock stops advancing for ``state_timeout_s``, when the robot leaves normal / running / playing (a
+  fault), when the controller goes, on every new link, and at shutdown;
+- the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+from fasm.messages import JointState
+from fasm.statistics import median_p99_max
+from fasm.ur_gateway.clock import HostClockMap
+from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD, drift_allowance_rad, resume_check
+from fasm.ur_gateway.robot import RobotState
+from fasm.ur_gateway.startup import GatewaySettings
+from fasm.ur_gateway.supervision import LinkEvent
+from fasm.ur_gateway.watchdog import Watchdog
+
+KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
+# setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
+# gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
+# robot's stop: nothing the gateway sends can cross a link that is gone.
+ROBOT_WATCHDOG_S = 0.08
+HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
+LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
+STATUS_LATENCY_WINDOW = 2000
+
+
+def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
+    """The robot-side watchdog's minimum input frequency: the last line of defence when this process, its link
+    process or the network dies. The gateway feeds it (speedJ, its stops, kicks every KICK_PERIOD_S otherwise)
+    whether or not commands come, so it fires only when nothing reaches the robot any more."""
+    return 1.0 / robot_watchdog_s
+
+
+def latency_stats(samples_s) -> dict | None:
+    """median, p99, max [ms] and the count of latency samples given in seconds (None without samples)."""
+    a = np.asarray(samples_s, dtype=float)
+    if a.size == 0:
+        return None
+    return {**median_p99_max(1e3 * a, digits=4), "n": int(a.size)}
+
+
+class Link(Protocol):
+    """What the command path needs of a link (:class:`~fasm.ur_gateway.link_process.SupervisedLink`)."""
+
+    epoch: int
+    last_state: RobotState | None
+    last_state_epoch: int
+    latencies_s: deque[float]
+    dry_run_log: deque
+    child_pid: int | None
+
+    @property
+    def counters(self) -> Counter: ...
+    def is_connected(self) -> bool: ...
+    def read_state(self) -> RobotState | None: ...
+    def take_samples(self) -> list[tuple[RobotState, float, int]]: ...
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool: ...
+    def stop(self, deceleration_rad_s2: float | None = None) -> bool: ...
+    def kick_watchdog(self) -> bool: ...
+
+
+class Outputs(Protocol):
+    """Where the command path speaks: a line for the operator, a joint state, a dropped sample, a status."""
+
+    def say(self, text: str) -> None: ...
+    def publish_state(self, msg: JointState) -> None: ...
+    def drop(self, reason: str, detail: str) -> None: ...
+    def status(self, force: bool) -> None: ...
+
+
+class CommandPath:
+    """The gateway's state between the callbacks (commands, liveliness) and the state loop; no Zenoh.
+
+    `lock` serialises every control call (speedJ, stops, kicks) of the process; :meth:`command` and :meth:`token`
+    may come from other threads than :meth:`poll`. `events` is the queue the link's supervisor thread appends its
+    events to (:meth:`on_link_event` does it too). `clock` is monotonic seconds.
+    """
+
+    def __init__(self, link: Link, settings: GatewaySettings, out: Outputs, *,
+                 events: deque[LinkEvent] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+        self.link, self.settings, self.out, self.clock = link, settings, out, clock
+        self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=not settings.dry_run)
+        self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s, clock=clock)
+        self.lock = threading.Lock()
+        self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
+        self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
+        self.stops: Counter[str] = Counter()  # stops by reason
+        # command arrival -> speedJ return: measured by the link process's acks (here, in a dry run)
+        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP) if settings.dry_run else link.latencies_s
+        self.events: deque[LinkEvent] = deque() if events is None else events  # link events, said by poll()
+        self.alive: set[str] = set()
+        self.commanding = False  # a motion command went out since the last stop
+        self.publishing = False  # the run started: state out, commands in
+        self.closing = False
+        self.controller_gone = False
+        self.fault: str | None = None  # the robot's motion refusal reason, or None
+        self.fault_text = ""
+        self.state_fresh = False
+        self.seq = 0
+        self.clock_map = HostClockMap()  # t_s (host clock) = robot timestamp + offset fixed per link
+        self.last_ts: float | None = None
+        self.last_t_s = 0.0
+        # motion after a new link: only once the robot was checked again (resume_check)
+        self.checked_epoch = 0  # the link epoch whose checks passed
+        self.checking_epoch = 0  # the link epoch being checked
+        self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
+        self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
+        self.lost_state: RobotState | None = None  # last_good when the new link came
+        self.resumes: deque[dict] = deque(maxlen=100)  # per new link: when its checks passed (robot clock)
+        self.last_control = -math.inf  # monotonic time of the last control input (speedJ, stop, kick)
+        self.last_seen_ts: float | None = None
+        self.seen_epoch = 0
+        self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
+        self.last_poll: float | None = None
+        self.max_loop_gap_s = 0.0
+        self.last_full_read = -math.inf
+        self.last_housekeeping = -math.inf
+        self.last_dry_print = 0.0
+        self.dry_printed = 0
+
+    # ------------------------------------------------------------------------------------------ the run
+    def on_link_event(self, ev: LinkEvent) -> None:
+        """A link event (from the supervisor's thread): queued for the state loop to say."""
+        self.events.append(ev)
+
+    def say_events(self) -> bool:
+        """Say every queued link event; True when there was one."""
+        said = False
+        while self.events:
+            ev = self.events.popleft()
+            said = True
+            self.out.say(f"RTDE link {ev.kind}: {ev.message}")
+        return said
+
+    def start_run(self) -> None:
+        """The run starts: state out, commands in."""
+        with self.lock:
+            self.publishing = True
+
+    def shutdown(self, reason: str) -> None:
+        """The run ends (`reason` "done" or "shutdown"): stop the arm, refuse every command from now on."""
+        with self.lock:
+            self.closing = True
+            self.stop(reason)
+
+    def state_name(self) -> str:
+        """The gateway's state in words, for its status."""
+        if self.closing:
+            return "stopping"
+        if not self.link.is_connected():
+            return "link down"
+        if not self.state_fresh:
+            return "robot state stale"
+        if self.fault is not None:
+            return f"robot not ready ({self.fault})"
+        if self.resume_reason is not None:
+            return f"new link: checking the robot ({self.resume_reason})"
+        if self.controller_gone:
+            return "controller gone"
+        if not self.publishing:
+            return "waiting for the controller"
+        if self.settings.dry_run:
+            return "dry run"
+        return "commanding" if self.commanding else "holding"
+
+    # ------------------------------------------------------------------------------------------ reporting
+    def _counts(self) -> dict:
+        """The counters that the report and the status share."""
+        return {
+            "states_published": self.counts["states_published"],
+            "samples_missed": self.counts["samples_missed"], "max_gap_ms": self.counts["max_gap_ms"],
+            "commands_received": self.counts["commands_received"], "commands_sent": self.counts["commands_sent"],
+            "dry_run_commands": self.link.counters["dry_run_commands"], "limited": self.filter.limited,
+            "refused": {**{k: v for k, v in self.filter.counts().items() if k not in ("passed", "limited") and v},
+                        **{k: v for k, v in self.refused.items() if v}},
+            "stops": dict(self.stops),
+        }
+
+    def report(self, elapsed_s: float | None = None) -> dict:
+        """The run's counters and command-to-speedJ latency, for the last line of the gateway's output."""
+        link = self.link
+        with self.lock:
+            lat = list(self.latencies_s)
+        c = self._counts()
+        r = {
+            "robot_ip": self.settings.robot_ip, "dry_run": self.settings.dry_run,
+            "states_published": c["states_published"],
+            "samples_missed": c["samples_missed"], "max_gap_ms": c["max_gap_ms"],
+            "robot_period_ms": round(1e3 * self.period_s, 3) if self.period_s else None,
+            "max_loop_gap_ms": round(1e3 * self.max_loop_gap_s, 1),
+            "commands_received": c["commands_received"], "commands_sent": c["commands_sent"],
+            "dry_run_commands": c["dry_run_commands"], "limited": c["limited"], "refused": c["refused"],
+            "stops": c["stops"],
+            "link": {k: v for k, v in link.counters.items() if k != "dry_run_commands"},
+            "command_to_speedj_ms": latency_stats(lat),
+            "link_epochs": link.epoch, "resumes": list(self.resumes),
+            "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
+        }
+        if elapsed_s:
+            r["seconds"] = round(elapsed_s, 3)
+            r["state_rate_hz"] = round(self.counts["states_published"] / elapsed_s, 1)
+        return r
+
+    def status_payload(self) -> dict:
+        """The gateway's status fields: counters, the robot's modes, the link, the recent latency."""
+        s = self.link.last_state
+        with self.lock:
+            n = len(self.latencies_s)
+            recent = [self.latencies_s[i] for i in range(max(0, n - STATUS_LATENCY_WINDOW), n)]
+        c = self._counts()
+        return {
+            "states_published": c["states_published"], "seq": self.seq,
+            "samples_missed": c["samples_missed"], "max_gap_ms": c["max_gap_ms"],
+            "commands_received": c["commands_received"], "commands_sent": c["commands_sent"],
+            "dry_run_commands": c["dry_run_commands"], "limited": c["limited"], "refused": c["refused"],
+            "stops": c["stops"], "link": dict(self.link.counters),
+            "connected": self.link.is_connected(), "state_fresh": self.state_fresh, "fault": self.fault,
+            "robot": s.describe() if s is not None else None,
+            "safety_mode": s.safety_mode if s is not None else None,
+            "robot_mode": s.robot_mode if s is not None else None,
+            "runtime_state": s.runtime_state if s is not None else None,
+            "controller_gone": self.controller_gone, "commanding": self.commanding,
+            "command_to_speedj_ms": latency_stats(recent),
+            "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
+            "link_process_pid": self.link.child_pid,
+        }
+
+    # ------------------------------------------------------------------------------------------ motion
+    def stop(self, reason: str) -> None:
+        """Brake now (speedJ(0) at the link's stop deceleration, never blocks); call with self.lock held."""
+        self.link.stop()
+        self.last_control = self.clock()
+        self.stops[reason] += 1
+        self.commanding = False
+
+    def _gate(self) -> str | None:
+        """Why no command may reach the filter now (a refusal reason), or None."""
+        if self.closing:
+            return "shutdown"
+        if not self.publishing:
+            return "not_started"
+        if self.controller_gone:
+            return "controller_gone"
+        if not self.watchdog.state_fresh():
+            return "state_stale"
+        if self.resume_reason is not None or self.link.last_state_epoch != self.checked_epoch:
+            return "link_recheck"
+        return None
+
+    def command(self, u_rad_s, t_arrival: float) -> bool:
+        """One decoded command (joint velocities [rad/s], arrived at ``time.perf_counter()`` `t_arrival`): through
+        the gate and the filter to speedJ. True when speedJ was handed to the link."""
+        with self.lock:
+            self.counts["commands_received"] += 1
+            why = self._gate()
+            if why is not None:
+                self.refused[why] += 1
+                return False
+            qd = self.filter.filter(u_rad_s, self.link.last_state)
+            if qd is None:
+                return False
+            self.watchdog.feed_command()
+            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2, t_arrival)
+            t_done = time.perf_counter()
+            if not ok:
+                self.refused["speed_j_failed"] += 1
+                return False
+            self.last_control = self.clock()
+            self.counts["commands_sent"] += 1
+            self.commanding = not self.settings.dry_run
+            if self.settings.dry_run:
+                self.latencies_s.append(t_done - t_arrival)
+            return True
+
+    def token(self, name: str, alive: bool) -> None:
+        """A service's liveliness token came (`alive`) or went; the controller's going stops the arm."""
+        if alive:
+            self.alive.add(name)
+            if name == "controller" and self.controller_gone:
+                with self.lock:
+                    self.controller_gone = False
+                self.out.say("the controller is back: its commands move the arm again")
+            return
+        self.alive.discard(name)
+        if name == "controller":
+            with self.lock:
+                self.controller_gone = True
+                self.stop("controller_gone")
+            self.out.say(f"the controller is gone at t={self.last_t_s:.3f} s: arm stopped, commands refused until "
+                         "it is back")
+
+    # ------------------------------------------------------------------------------------------ state loop
+    def publish_state(self, s: RobotState, host_arrival_s: float, link_epoch: int) -> None:
+        """Publish one robot sample, its time mapped onto the host clock."""
+        if not (np.all(np.isfinite(s.q_rad)) and np.all(np.isfinite(s.qd_rad_s))
+                and s.q_rad.shape == (6,) and s.qd_rad_s.shape == (6,)):
+            self.out.drop("non-finite robot state", f"q={s.q_rad.tolist()} qd={s.qd_rad_s.tolist()}")
+            return
+        ts = s.timestamp_s
+        if self.last_ts is not None and ts < self.last_ts:
+            self.out.say(f"the robot's clock restarted ({self.last_ts:.3f} s -> {ts:.3f} s); t_s continues")
+        estimates = self.clock_map.estimates
+        self.last_t_s = self.clock_map.map(ts, host_arrival_s, link_epoch)
+        if self.clock_map.estimates != estimates:
+            self.out.say(f"host clock = robot clock + {self.clock_map.offset_s:.6f} s (fixed for this link)")
+        self.last_ts = ts
+        self.seq += 1
+        self.out.publish_state(JointState(self.seq, self.last_t_s, s.q_rad, s.qd_rad_s))
+        self.counts["states_published"] += 1
+
+    def check_resume(self, s: RobotState, fresh: bool) -> bool:
+        """On a new link: hold the arm until the robot passes every check again; True when something changed."""
+        epoch = self.link.last_state_epoch
+        if epoch != self.checking_epoch:  # the first state of this link (which may follow another unchecked one)
+            self.checking_epoch = epoch
+            self.lost_state = self.last_good  # the last fresh state of the last checked link
+            with self.lock:
+                self.resume_reason = "pending"
+                self.stop("new_link")  # the new link's first input: zero velocity
+        expected = tol = None
+        if self.lost_state is not None:
+            expected = self.lost_state.q_rad
+            tol = POSE_TOLERANCE_RAD + drift_allowance_rad(self.lost_state.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S,
+                                                           self.settings.acceleration_rad_s2)
+        verdict = resume_check(s, state_fresh=fresh, expected_q_rad=expected, tolerance_rad=tol,
+                               require_playing=not self.settings.dry_run, controller_alive=not self.controller_gone)
+        if verdict.ok:
+            with self.lock:
+                self.checked_epoch = epoch
+                self.resume_reason = None
+                self.last_good = s
+            self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
+                                 "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
+            self.out.say(f"link {epoch}: {verdict.message}: " + ("commands are logged (dry run)"
+                         if self.settings.dry_run else "commands move the arm" + (" again" if epoch > 1 else "")))
+            return True
+        if verdict.reason != self.resume_reason:
+            with self.lock:
+                self.resume_reason = verdict.reason
+            self.refused[f"link_check_{verdict.reason}"] += 1
+            if verdict.reason not in ("no_state", "state_stale"):  # the usual first moments of a link: not news
+                self.out.say(f"link {epoch}: motion waits: {verdict.message}")
+            return True
+        return False
+
+    def poll(self) -> None:
+        """One round of the state loop: read, publish when the robot's clock advanced, stop when need be."""
+        now = self.clock()
+        if self.publishing and self.last_poll is not None:  # a late round: this process did not get the CPU
+            self.max_loop_gap_s = max(self.max_loop_gap_s, now - self.last_poll)
+        self.last_poll = now
+        # every new sample the link process sent since the last round, oldest first (a late round publishes them
+        # all); the latest state at least every HOUSEKEEPING_S anyway, so that a dead link or a mode change is seen
+        samples = self.link.take_samples()
+        s = None
+        if samples or now - self.last_full_read >= HOUSEKEEPING_S:
+            s = self.link.read_state()
+            self.last_full_read = now
+        self._take(samples, now)
+        force = self._check_fault(s) if s is not None else False
+        fresh = self.watchdog.state_fresh(now)
+        force |= self._check_freshness(fresh, now)
+        if s is not None:
+            if self.link.last_state_epoch != self.checked_epoch:
+                force |= self.check_resume(s, fresh)
+            elif fresh and s.connected and self.fault is None:
+                self.last_good = s
+        force |= self._check_commands(fresh, now)
+        if not force and now - self.last_housekeeping < HOUSEKEEPING_S:
+            return
+        self.last_housekeeping = now
+        force |= self.say_events()
+        if self.settings.dry_run:
+            self._say_dry_run(now)
+        self.out.status(force)
+
+    def _take(self, samples: list[tuple[RobotState, float, int]], now: float) -> None:
+        """Feed the watchdog every sample, count the robot periods that never arrived, publish the new ones."""
+        for sample, host_s, epoch in samples:
+            if epoch != self.seen_epoch:  # a new link: its first sample follows no other
+                self.seen_epoch = epoch
+                self.last_seen_ts = None
+            if self.last_seen_ts is not None and sample.timestamp_s > self.last_seen_ts:
+                delta = sample.timestamp_s - self.last_seen_ts
+                self.period_s = delta if self.period_s is None else min(self.period_s, delta)
+                if self.publishing:  # robot periods whose sample never reached this process (a starved CPU)
+                    missed = int(round(delta / self.period_s)) - 1
+                    if missed > 0:
+                        self.counts["samples_missed"] += missed
+                        self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
+            self.last_seen_ts = sample.timestamp_s
+            if self.watchdog.feed_state(sample.timestamp_s, now) and self.publishing:
+                self.publish_state(sample, host_s, epoch)
+
+    def _check_fault(self, s: RobotState) -> bool:
+        """Stop when the robot leaves normal / running / playing; True when its readiness changed."""
+        reason = s.motion_refusal()
+        if reason == "runtime_state" and self.settings.dry_run:
+            reason = None
+        if reason == self.fault:
+            return False
+        with self.lock:
+            self.fault = reason
+            if reason is not None:
+                self.stop("fault")
+        if reason is not None:
+            self.fault_text = s.describe()
+            self.counts["faults"] += 1
+            self.out.say(f"robot not ready for motion: {self.fault_text}; arm stopped, commands refused")
+        else:
+            self.out.say(f"robot ready for motion again ({s.describe()})")
+        return True
+
+    def _check_freshness(self, fresh: bool, now: float) -> bool:
+        """Stop when the robot's clock stopped advancing; True when the freshness changed."""
+        if fresh == self.state_fresh:
+            return False
+        self.state_fresh = fresh
+        if not fresh:
+            with self.lock:
+                self.stop("state_stale")
+            self.counts["stale"] += 1
+            self.out.say(f"robot state stale ({self.watchdog.check(now).describe()}): arm stopped, no state "
+                         "published, commands refused")
+        else:
+            self.out.say("robot state fresh" + (" again" if self.counts["stale"] else "") + " (the robot's clock "
+                         "advances)")
+        return True
+
+    def _check_commands(self, fresh: bool, now: float) -> bool:
+        """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog."""
+        verdict = self.watchdog.check(now)
+        stopped = False
+        with self.lock:
+            if self.commanding and "command_stale" in verdict.reasons:
+                self.stop("command_stale")
+                self.out.say(f"{verdict.describe()}: arm stopped")
+                stopped = True
+            # The robot-side watchdog is fed whenever nothing else went to the robot for KICK_PERIOD_S, commanding
+            # or not, so that only a dead gateway or link trips it. The control script reads its input registers
+            # once a robot period and the last package wins: a kick (command register 0) right after a speedJ(0)
+            # would overwrite the stop before the robot saw it, hence the gap (the link process enforces it too).
+            if fresh and now - self.last_control >= KICK_PERIOD_S:
+                self.last_control = now
+                self.link.kick_watchdog()
+        return stopped
+
+    def _say_dry_run(self, now: float) -> None:
+        """In a dry run: say how many commands were logged instead of sent, every 2 s at most."""
+        link = self.link
+        n = link.counters["dry_run_commands"]
+        if n > self.dry_printed and (self.dry_printed == 0 or now - self.last_dry_print > 2.0):
+            last = link.dry_run_log[-1] if link.dry_run_log else None
+            self.out.say(f"dry run: {n} commands logged, none sent; last speedJ({list(last[1]) if last else '?'}, "
+                         f"{last[2] if last else '?'}) not called")
+            self.dry_printed, self.last_dry_print = n, now

@@ -1,0 +1,271 @@
+"""The gateway's command path without Zenoh or a robot: a fake link, a recorder for its outputs, a hand-set clock.
+Which commands reach speedJ, when the arm is stopped and why, what is published, and the start-up checks."""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fasm.errors import FasmError
+from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
+from fasm.ur_gateway.robot import RobotState
+from fasm.ur_gateway.startup import START_POSE_TOLERANCE_RAD, GatewaySettings, check_start_pose, needed_services
+
+Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
+
+
+class FakeLink:
+    """The link process as the command path sees it: samples queued by the test, every control call recorded."""
+
+    def __init__(self) -> None:
+        self.epoch = 1
+        self.last_state: RobotState | None = None
+        self.last_state_epoch = 0
+        self.latencies_s: deque[float] = deque()
+        self.dry_run_log: deque = deque()
+        self.child_pid = None
+        self.counters: Counter = Counter()
+        self.calls: list[tuple] = []
+        self._state: RobotState | None = None
+        self._state_epoch = 0
+        self._pending: list = []
+
+    def sample(self, t_robot_s: float, q=Q0, epoch: int = 1, **modes) -> None:
+        kw = dict(safety_mode=1, robot_mode=7, runtime_state=2)
+        kw.update(modes)
+        s = RobotState(t_robot_s, np.array(q, dtype=float), np.zeros(6), **kw)
+        self._state, self._state_epoch = s, epoch
+        self._pending.append((s, 5000.0 + t_robot_s, epoch))
+
+    def is_connected(self) -> bool:
+        return self._state is not None
+
+    def read_state(self) -> RobotState | None:
+        self.last_state, self.last_state_epoch = self._state, self._state_epoch
+        return self._state
+
+    def take_samples(self) -> list:
+        out, self._pending = self._pending, []
+        return out
+
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool:
+        self.calls.append(("speed_j", tuple(float(x) for x in qd_rad_s), acceleration_rad_s2))
+        return True
+
+    def stop(self, deceleration_rad_s2: float | None = None) -> bool:
+        self.calls.append(("stop",))
+        return True
+
+    def kick_watchdog(self) -> bool:
+        self.calls.append(("kick",))
+        return True
+
+    def kinds(self) -> list[str]:
+        return [c[0] for c in self.calls]
+
+
+class Recorder:
+    """The command path's outputs, kept."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.states: list = []
+        self.drops: list[tuple[str, str]] = []
+        self.statuses: list[bool] = []
+
+    def say(self, text: str) -> None:
+        self.lines.append(text)
+
+    def publish_state(self, msg) -> None:
+        self.states.append(msg)
+
+    def drop(self, reason: str, detail: str) -> None:
+        self.drops.append((reason, detail))
+
+    def status(self, force: bool) -> None:
+        self.statuses.append(force)
+
+
+class Cell:
+    """A command path on a fake link with its clock in the test's hands; `t` is local time, `t_robot` the robot's."""
+
+    def __init__(self, **settings) -> None:
+        self.t = 100.0
+        self.t_robot = 10.0
+        self.link = FakeLink()
+        self.out = Recorder()
+        self.path = CommandPath(self.link, GatewaySettings("127.0.0.9", **settings), self.out, clock=lambda: self.t)
+
+    def tick(self, dt: float = 0.002, advance: bool = True, **sample) -> None:
+        """One robot period: the clock moves on, a sample comes (its timestamp advanced unless not `advance`)."""
+        self.t += dt
+        if advance:
+            self.t_robot += dt
+        self.link.sample(self.t_robot, **sample)
+        self.path.poll()
+
+    def command(self, u=(0.1,) * 6) -> bool:
+        return self.path.command(np.array(u, dtype=float), t_arrival=0.0)
+
+
+def running(**settings) -> Cell:
+    """A cell whose first link passed its checks and whose run started."""
+    c = Cell(**settings)
+    c.tick()
+    c.path.start_run()
+    c.link.calls.clear()
+    return c
+
+
+def test_commands_wait_for_the_run_and_the_checked_link_then_reach_speedj_with_the_acceleration_cap():
+    c = Cell(acceleration_rad_s2=2.0)
+    assert not c.command()
+    assert c.path.refused["not_started"] == 1
+    c.path.start_run()
+    assert not c.command()  # no robot state yet: the robot's clock is not known to advance
+    assert c.path.refused["state_stale"] == 1
+    c.tick()  # the first sample of link 1: speedJ(0) first, then the checks pass
+    assert c.link.kinds()[0] == "stop" and c.path.stops["new_link"] == 1
+    assert any(line.startswith("link 1: ") and "commands move the arm" in line for line in c.out.lines)
+    c.link.calls.clear()
+    assert c.command((0.1, -0.2, 0.0, 0.3, 0.0, 0.05))
+    assert c.link.calls == [("speed_j", (0.1, -0.2, 0.0, 0.3, 0.0, 0.05), 2.0)]
+    assert c.path.counts["commands_sent"] == 1 and c.path.commanding
+    assert c.path.state_name() == "commanding"
+
+
+def test_a_fast_command_is_scaled_to_the_speed_cap_and_a_nan_one_never_reaches_speedj():
+    c = running(max_speed_rad_s=0.6)
+    assert c.command((1.2, -0.6, 0, 0, 0, 0))
+    assert c.link.calls == [("speed_j", (0.6, -0.3, 0.0, 0.0, 0.0, 0.0), 1.4)]
+    c.link.calls.clear()
+    assert not c.command((float("nan"), 0, 0, 0, 0, 0))
+    assert c.link.calls == [] and c.path.filter.counts()["non_finite"] == 1
+
+
+def test_commands_that_stop_coming_stop_the_arm_once():
+    c = running(command_timeout_s=0.1)
+    assert c.command()
+    for _ in range(49):  # 98 ms: within the timeout
+        c.tick()
+    assert "stop" not in c.link.kinds()
+    for _ in range(5):
+        c.tick()
+    assert c.link.kinds().count("stop") == 1 and c.path.stops["command_stale"] == 1
+    assert not c.path.commanding
+    assert any(line.startswith("no command for 0.10") and line.endswith("arm stopped") for line in c.out.lines)
+
+
+def test_a_robot_clock_that_stops_advancing_stops_the_arm_and_nothing_is_published():
+    c = running(state_timeout_s=0.05)
+    assert c.command()
+    published = len(c.out.states)
+    for _ in range(30):  # 60 ms of samples whose timestamp does not advance
+        c.tick(advance=False)
+    assert c.path.stops["state_stale"] == 1 and not c.path.state_fresh
+    assert len(c.out.states) == published
+    assert not c.command() and c.path.refused["state_stale"] == 1
+    c.tick()
+    assert c.path.state_fresh and len(c.out.states) == published + 1
+
+
+def test_states_are_published_once_per_robot_period_on_the_host_clock():
+    c = running()
+    n = len(c.out.states)
+    c.tick()
+    c.tick(advance=False)  # the same robot timestamp again: not news
+    c.tick()
+    msgs = c.out.states[n:]
+    assert len(msgs) == 2 and msgs[1].seq == msgs[0].seq + 1
+    offset = c.path.clock_map.offset_s
+    assert msgs[1].t_s == pytest.approx(c.t_robot + offset, abs=1e-9)
+    assert msgs[1].t_s - msgs[0].t_s == pytest.approx(0.002, abs=1e-9)  # exactly the robot's own step
+
+
+def test_a_fault_stops_the_arm_and_the_filter_refuses_motion_until_the_robot_is_ready():
+    c = running()
+    assert c.command()
+    c.tick(safety_mode=3)
+    assert c.path.fault == "safety_mode" and c.path.stops["fault"] == 1
+    assert c.path.state_name() == "robot not ready (safety_mode)"
+    assert not c.command() and c.path.filter.counts()["safety_mode"] == 1
+    c.tick()
+    assert c.path.fault is None and c.command()
+
+
+def test_a_new_link_stops_the_arm_and_motion_waits_until_the_arm_is_where_the_old_link_left_it():
+    c = running()
+    c.tick(q=Q0, epoch=2)  # link 2, the arm where it was
+    assert c.path.stops["new_link"] == 2 and c.path.checked_epoch == 2
+    moved = (Q0[0] + 0.2,) + Q0[1:]
+    c.tick(q=moved, epoch=3)  # link 3: joint 0 moved by 0.2 rad while the link was down
+    assert c.path.resume_reason == "pose_moved" and c.path.refused["link_check_pose_moved"] == 1
+    assert any("link 3: motion waits: the arm is at" in line and "joint 0 differs" in line for line in c.out.lines)
+    assert not c.command() and c.path.refused["link_recheck"] == 1
+    c.tick(q=Q0, epoch=3)  # moved back
+    assert c.path.resume_reason is None and c.path.checked_epoch == 3 and c.command()
+    assert [r["epoch"] for r in c.path.resumes] == [1, 2, 3]
+
+
+def test_the_controller_going_stops_the_arm_and_its_return_lets_its_commands_through():
+    c = running()
+    c.path.token("controller", alive=True)
+    assert c.command()
+    c.path.token("controller", alive=False)
+    assert c.link.kinds()[-1] == "stop" and c.path.stops["controller_gone"] == 1
+    assert not c.command() and c.path.refused["controller_gone"] == 1
+    c.path.token("controller", alive=True)
+    assert c.command() and "controller" in c.path.alive
+
+
+def test_the_robot_side_watchdog_is_kicked_after_a_kick_period_without_other_input():
+    c = running()
+    assert c.command()
+    c.link.calls.clear()
+    c.tick(dt=KICK_PERIOD_S / 2)
+    assert "kick" not in c.link.kinds()
+    c.tick(dt=KICK_PERIOD_S / 2 + 1e-6)
+    assert c.link.kinds() == ["kick"]
+
+
+def test_shutdown_stops_the_arm_and_refuses_every_command_after():
+    c = running()
+    assert c.command()
+    c.path.shutdown("done")
+    assert c.link.kinds()[-1] == "stop" and c.path.stops["done"] == 1 and c.path.state_name() == "stopping"
+    assert not c.command() and c.path.refused["shutdown"] == 1
+    report = c.path.report(elapsed_s=1.0)
+    assert report["commands_received"] == 2 and report["commands_sent"] == 1
+    assert report["refused"] == {"shutdown": 1} and report["stops"] == {"new_link": 1, "done": 1}
+
+
+def test_a_dry_run_needs_no_playing_program_and_measures_its_own_latency():
+    c = Cell(dry_run=True)
+    c.tick(runtime_state=1)  # no control script plays in a dry run
+    c.path.start_run()
+    assert c.path.fault is None and c.path.checked_epoch == 1
+    assert c.command() and not c.path.commanding and len(c.path.latencies_s) == 1
+    assert c.path.state_name() == "dry run"
+
+
+# ----------------------------------------------------------------------------------------------- start-up checks
+def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
+    q_start = np.array(Q0)
+    at = RobotState(1.0, q_start + 0.01, np.zeros(6), 1, 7, 2)
+    assert check_start_pose(q_start, at, dry_run=False) == (
+        "the arm stands at the scenario's start pose (largest difference 0.0100 rad)")
+    off = RobotState(1.0, q_start + np.array([0, 0, 0.2, 0, 0, 0]), np.zeros(6), 1, 7, 2)
+    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.05 rad\): move the arm to the start pose"):
+        check_start_pose(q_start, off, dry_run=False)
+    assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
+    assert START_POSE_TOLERANCE_RAD == 0.05
+
+
+def test_needed_services_are_the_controller_and_the_observer_when_there_are_obstacles():
+    assert needed_services(SimpleNamespace(obstacles=[]), SimpleNamespace(perception=["camera"])) == ["controller"]
+    assert needed_services(SimpleNamespace(obstacles=["sphere"]), None) == ["controller", "observer"]
+    assert needed_services(None, SimpleNamespace(perception=["camera"])) == ["controller", "observer"]
+    assert needed_services(None, SimpleNamespace(perception=[])) == ["controller"]
