@@ -376,7 +376,7 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_ur_emulator(args: argparse.Namespace) -> int:
-    from fasm.ur_emulator.emulator import main
+    from fasm.ur_emulator.process import main
 
     return main(args.emulator_args)
 
@@ -743,7 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ur-emulator"]:  # its options are the emulator's own, --help included
-        from fasm.ur_emulator.emulator import main as emulator_main
+        from fasm.ur_emulator.process import main as emulator_main
 
         return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)

@@ -47,7 +47,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     from fasm.messages import JointVelocityCommand, ServiceStatus
     from fasm.stack import FASM, ProcessGroup, credentials, start_router
     from fasm.transport import Connection, open_session
-    from fasm.ur_emulator.emulator import EmulatorProcess
+    from fasm.ur_emulator.process import EmulatorProcess
 
     _check_loopback(robot_ip)
     if not (math.isfinite(seconds) and seconds > 0):
@@ -113,6 +113,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m fasm.evaluation.gateway_bench`: run the benchmark, print its report as JSON."""
     p = argparse.ArgumentParser(prog="python -m fasm.evaluation.gateway_bench", description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0, help="how long the gateway runs (default 10)")
     p.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (default 127.0.0.2)")

@@ -81,10 +81,10 @@ def wait_until(predicate, timeout_s: float, what: str) -> None:
 
 
 def start_emulator(extra_args: tuple[str, ...] = (), preferred: tuple[str, ...] = (), first_octet: int = 40):
-    """A UR emulator (fasm.ur_emulator.emulator.EmulatorProcess) on a free loopback address: the `preferred` ones
+    """A UR emulator (fasm.ur_emulator.process.EmulatorProcess) on a free loopback address: the `preferred` ones
     first, then 127.0.0.N from about `first_octet` on. Its ports are fixed, so test files that may run at once start
     from different octets."""
-    from fasm.ur_emulator.emulator import EmulatorProcess
+    from fasm.ur_emulator.process import EmulatorProcess
 
     candidates = list(preferred) + [f"127.0.0.{n}" for n in range(first_octet + os.getpid() % 20, 256, 11)]
     last = None

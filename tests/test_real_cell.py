@@ -16,7 +16,7 @@ from fasm.robot import ur5
 from fasm.scenario import load_scenario, read_toml
 from fasm.scenario import initial_configuration
 from fasm.stack import UpSettings, up
-from fasm.ur_emulator.emulator import EmulatorProcess
+from fasm.ur_emulator.process import EmulatorProcess
 from stack_helpers import start_emulator, time_limit
 
 TEST_TIMEOUT_S = 150

@@ -18,7 +18,7 @@ import time
 
 import pytest
 
-from fasm.ur_emulator.emulator import EmulatorProcess, main as emulator_main, send_control
+from fasm.ur_emulator.process import EmulatorProcess, main as emulator_main, send_control
 from stack_helpers import time_limit
 
 pytest.importorskip("rtde_receive")
@@ -58,7 +58,7 @@ def run_child(code: str, emu: EmulatorProcess, timeout_s: float = 20.0) -> dict:
     """Run `code` in a fresh interpreter (ur_rtde lives there); it must print one JSON object as its last line."""
     prelude = textwrap.dedent(f"""
         import json, math, sys, time
-        from fasm.ur_emulator.emulator import send_control
+        from fasm.ur_emulator.process import send_control
         IP = {emu.ip!r}
         def ctl(cmd):
             return send_control(IP, cmd, {emu.control_port})

@@ -19,7 +19,7 @@ import pytest
 
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
-from fasm.ur_emulator.emulator import EmulatorProcess
+from fasm.ur_emulator.process import EmulatorProcess
 import stack_helpers
 from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
 
