@@ -432,3 +432,48 @@ def test_a_dry_run_link_sends_nothing_to_its_process():
         assert not link.latencies_s
     finally:
         link.close(1.0)
+
+
+# ----------------------------------------------------------------------------------------------- supervision
+def test_a_supervisor_keeps_running_after_a_failing_round_and_stops_when_asked():
+    from fasm.ur_gateway.supervision import Supervisor
+
+    rounds = []
+
+    def round_fn():
+        rounds.append(time.monotonic())
+        if len(rounds) == 2:
+            raise RuntimeError("a bad round")
+
+    sup = Supervisor(round_fn, "test-supervisor", "test supervisor")
+    sup.start(0.005)
+    sup.start(0.005)  # a second start leaves the running thread alone
+    _wait(lambda: len(rounds) >= 5, 2.0, "five supervisor rounds")
+    sup.stop(1.0)
+    n = len(rounds)
+    time.sleep(0.05)
+    assert len(rounds) == n
+    assert [t.name for t in threading.enumerate()].count("test-supervisor") == 0
+
+
+def test_the_event_log_keeps_logs_and_passes_on_events_and_survives_a_failing_listener():
+    from fasm.ur_gateway.supervision import EventLog
+
+    seen = []
+    log = EventLog("127.0.0.9", clock=lambda: 7.0, on_event=seen.append, maxlen=2)
+    log.emit("connected", "up")
+    log.on_event = lambda ev: 1 / 0
+    log.emit("lost", "gone")
+    log.emit("reconnected", "back")
+    assert [e.kind for e in seen] == ["connected"] and seen[0].at_s == 7.0
+    assert log.kinds() == ["lost", "reconnected"]  # the last maxlen kept
+
+
+def test_speedj_arguments_are_six_finite_velocities_within_the_hard_limit_and_a_sane_acceleration():
+    from fasm.ur_gateway.robot import speedj_arguments
+
+    assert speedj_arguments(np.full(6, 0.5), 1.4) == (0.5,) * 6
+    assert speedj_arguments([HARD_SPEED_LIMIT_RAD_S] * 6, 40.0) == (HARD_SPEED_LIMIT_RAD_S,) * 6
+    for qd, acc in (([0.1] * 5, 1.4), ([math.nan] + [0.0] * 5, 1.4), ([HARD_SPEED_LIMIT_RAD_S + 0.01] + [0.0] * 5, 1.4),
+                    ([0.0] * 6, 0.0), ([0.0] * 6, 40.1), ([0.0] * 6, math.inf), ("abcdef", 1.4), (None, 1.4)):
+        assert speedj_arguments(qd, acc) is None, (qd, acc)

@@ -61,11 +61,6 @@ class Supervisor:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
 
-    @property
-    def running(self) -> bool:
-        """The thread was started and not stopped since."""
-        return self._thread is not None
-
     def start(self, period_s: float) -> None:
         """Start the thread (once: a running supervisor is left as it is)."""
         if self._thread is not None:
