@@ -266,6 +266,7 @@ def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
 
 def test_needed_services_are_the_controller_and_the_observer_when_there_are_obstacles():
     assert needed_services(SimpleNamespace(obstacles=[]), SimpleNamespace(perception=["camera"])) == ["controller"]
-    assert needed_services(SimpleNamespace(obstacles=["sphere"]), None) == ["controller", "observer"]
+    assert needed_services(SimpleNamespace(obstacles=["sphere"]), SimpleNamespace(perception=[])) == [
+        "controller", "observer"]
     assert needed_services(None, SimpleNamespace(perception=["camera"])) == ["controller", "observer"]
     assert needed_services(None, SimpleNamespace(perception=[])) == ["controller"]

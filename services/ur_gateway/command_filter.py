@@ -57,29 +57,33 @@ class SafeCommandFilter:
             log.warning("command refused: %s", message)
         self.last_reason = reason
         self.last_message = message
-        return None
 
     def filter(self, qd_rad_s, state: RobotState | None) -> np.ndarray | None:
         """The command to send, limited, or None (refused: see ``last_reason`` / ``rejected``)."""
         try:
             qd = np.asarray(qd_rad_s, dtype=float)
         except (TypeError, ValueError):
-            return self._refuse("shape", f"command {qd_rad_s!r} is not numeric: expected {self.n_joints} joint "
-                                "velocities [rad/s]")
+            self._refuse("shape", f"command {qd_rad_s!r} is not numeric: expected {self.n_joints} joint "
+                         "velocities [rad/s]")
+            return None
         if qd.shape != (self.n_joints,):
-            return self._refuse("shape", f"command of shape {qd.shape}: expected ({self.n_joints},) joint "
-                                "velocities [rad/s]")
+            self._refuse("shape", f"command of shape {qd.shape}: expected ({self.n_joints},) joint "
+                         "velocities [rad/s]")
+            return None
         if not np.all(np.isfinite(qd)):
-            return self._refuse("non_finite", f"command {qd.tolist()} is not finite: expected finite joint "
-                                "velocities [rad/s]")
+            self._refuse("non_finite", f"command {qd.tolist()} is not finite: expected finite joint "
+                         "velocities [rad/s]")
+            return None
         if state is None:
-            return self._refuse("no_state", "no robot state yet: motion needs a known safety and robot mode")
+            self._refuse("no_state", "no robot state yet: motion needs a known safety and robot mode")
+            return None
         reason = state.motion_refusal()
         if reason == "runtime_state" and not self.require_playing:
             reason = None
         if reason is not None:
-            return self._refuse(reason, f"robot not ready for motion ({state.describe()}); expected safety mode 1 "
-                                "(normal), robot mode 7 (running), runtime state 2 (playing)")
+            self._refuse(reason, f"robot not ready for motion ({state.describe()}); expected safety mode 1 "
+                         "(normal), robot mode 7 (running), runtime state 2 (playing)")
+            return None
         ratio = float(np.max(np.abs(qd) / self.limits_rad_s))
         if ratio > 1.0:
             self.limited += 1

@@ -12,9 +12,13 @@ import socket
 import threading
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from fasm.ur_gateway.robot import DEFAULT_STOP_DECELERATION_RAD_S2
 from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
+
+if TYPE_CHECKING:
+    from fasm.ur_gateway.rtde_link import RtdeLink
 
 HOUSEKEEPING_S = 0.01  # the child sends a full state at least this often (the parent's heartbeat)
 CHILD_POLL_S = 0.0005
@@ -51,7 +55,7 @@ def send_message(sock: socket.socket, lock: threading.Lock, msg: tuple) -> bool:
 class _LinkServer:
     """The child's link between its socket and its RtdeLink: the state stream (a thread) and the command loop."""
 
-    def __init__(self, sock: socket.socket, link, lock: threading.Lock) -> None:
+    def __init__(self, sock: socket.socket, link: RtdeLink, lock: threading.Lock) -> None:
         self.sock, self.link, self.lock = sock, link, lock  # the lock serialises every send of this process
         self.done = threading.Event()
         self.latencies: list[float] = []  # command arrival in the parent -> speedJ return here, sent in batches

@@ -51,6 +51,8 @@ import json
 import math
 import time
 from collections import deque
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -62,6 +64,10 @@ from fasm.ur_gateway.command_path import CommandPath, robot_watchdog_hz
 from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_pose, needed_services
 from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
+
+if TYPE_CHECKING:
+    from fasm.cell import Caps, Cell
+    from fasm.scenario import Scenario
 
 __all__ = ["GatewaySettings", "caps_refusal", "main"]
 
@@ -79,7 +85,7 @@ class _Gateway:
     """The Zenoh shell: the command path's outputs on the node's keys, its inputs from the node's subscriptions,
     and the start sequence, the run and the shutdown around its state loop."""
 
-    def __init__(self, node: ServiceNode, settings: GatewaySettings, caps=None) -> None:
+    def __init__(self, node: ServiceNode, settings: GatewaySettings, caps: Caps | None = None) -> None:
         self.node, self.settings = node, settings
         self.accel_source = caps.accel.source if caps is not None else "GatewaySettings.acceleration_rad_s2"
         self.speed_source = caps.max_speed.source if caps is not None else "GatewaySettings.max_speed_rad_s"
@@ -157,7 +163,8 @@ class _Gateway:
         often even when no sample comes)."""
         self.link.wait_state(PAUSE_MAX_S)
 
-    def wait(self, until, timeout_s: float, failure=None) -> int | None:
+    def wait(self, until: Callable[[], bool], timeout_s: float,
+             failure: Callable[[], str] | None = None) -> int | None:
         """Run the state loop (the link fresh, the robot-side watchdog kicked) until `until()` holds: None then.
         0 when the node was asked to stop. At `timeout_s`: 1 after failing with `failure()`, or None when the wait
         was optional (no `failure`)."""
@@ -216,7 +223,7 @@ class _Gateway:
             f"are unknown; is it a controller of this version on {self.node.keys.status('controller')}?"))
         if code is not None:
             return code
-        got = self.controller_config
+        got = self.controller_config or {}
         refusal = caps_refusal(got, self.settings, self.accel_source, self.speed_source)
         if refusal:
             return self.fail(f"{refusal}; the arm was not moved")
@@ -268,7 +275,7 @@ class _Failed(Exception):
     """The run cannot go on: the message says why."""
 
 
-def _load(settings: GatewaySettings):
+def _load(settings: GatewaySettings) -> tuple[Cell | None, Scenario | None, np.ndarray | None]:
     """The cell and scenario of `settings.scenario` (each None when not given) and the scenario's start pose."""
     cell = scenario = q_start = None
     if settings.scenario:  # a cell, or a scenario (the experiment on its cell)
@@ -283,7 +290,8 @@ def _load(settings: GatewaySettings):
     return cell, scenario, q_start
 
 
-def _say_settings(gw: _Gateway, settings: GatewaySettings, caps, duration_s: float | None, with_cell: bool) -> None:
+def _say_settings(gw: _Gateway, settings: GatewaySettings, caps: Caps | None, duration_s: float | None,
+                  with_cell: bool) -> None:
     gw.say(f"robot {settings.robot_ip}{' (DRY RUN: speedJ is never called)' if settings.dry_run else ''}, "
            f"max {settings.max_speed_rad_s} rad/s{f' ({caps.max_speed.source})' if caps else ''}, acceleration "
            f"{settings.acceleration_rad_s2} rad/s^2{f' ({gw.accel_source})' if caps else ''}, command timeout "
@@ -294,7 +302,7 @@ def _say_settings(gw: _Gateway, settings: GatewaySettings, caps, duration_s: flo
                "plans with (a bench run; a cell's stack gives one: `fasm up CELL_OR_SCENARIO --plant ur`)")
 
 
-def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps=None) -> int:
+def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | None = None) -> int:
     """`fasm ur-gateway`. `caps` (fasm.cell.Caps): the settings' speedJ acceleration and speed with where they came
     from, for the message that refuses a controller planning with another acceleration cap."""
     quiet_core_logging(f"fasm {SERVICE}")

@@ -209,7 +209,7 @@ class RtdeLink:
             return False
         try:
             self._last_connect_at = self.clock()
-            was_lost = self._lost_at is not None
+            lost_at = self._lost_at  # None on a first connect
             if self._builder is not None and not self._builder.done.is_set():
                 return self._fail("connect_timeout", "the previous ur_rtde connect is still running")
             if self._probe is not None:
@@ -223,8 +223,8 @@ class RtdeLink:
             if call.error is not None:
                 return self._fail("connect_failed", f"{type(call.error).__name__}: {call.error}")
             self._last_failure = None
-            if was_lost:
-                down = self.clock() - self._lost_at
+            if lost_at is not None:
+                down = self.clock() - lost_at
                 self.counters["reconnected"] += 1
                 self._event("reconnected", f"link back after {down:.2f} s"
                             f"{' (dry run)' if self.dry_run else ''}")

@@ -5,12 +5,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fasm.errors import ConfigError, FasmError
 from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, RobotState
+
+if TYPE_CHECKING:
+    from fasm.cell import Cell
+    from fasm.scenario import Scenario
 
 START_POSE_TOLERANCE_RAD = POSE_TOLERANCE_RAD
 
@@ -47,7 +52,7 @@ class GatewaySettings:
             raise ConfigError(f"duration_s {self.duration_s!r}: expected a positive time [s] or none")
 
 
-def needed_services(scenario, cell) -> list[str]:
+def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
     """The services the gateway waits for before its first state: the controller, and the observer when the
     scenario has obstacles (or, without a scenario, the cell has perception sources)."""
     has_obstacles = scenario.obstacles if scenario is not None else cell.perception
