@@ -7,7 +7,6 @@ subprocess timeout; the tests themselves sit under `signal.alarm`. Every test ge
 from __future__ import annotations
 
 import json
-import math
 import os
 import socket
 import struct
@@ -161,6 +160,32 @@ def test_dashboard_answers(emu):
         assert _dashboard(f, "power off") == "Powering off"
         assert _dashboard(f, "robotmode") == "Robotmode: POWER_OFF"
         assert _dashboard(f, "frobnicate").startswith("could not understand")
+
+
+def test_dashboard_commands_change_the_emulated_robot_as_polyscope_does():
+    """In process, no sockets: the answers and what each command does to the modes and the program."""
+    from fasm.ur_emulator.emulator import Emulator
+
+    e = Emulator("127.0.0.9")
+    assert e._dashboard_answer("PLAY") == "Failed to execute: play"  # no program, whatever the case
+    e._start_script("def rtde_control():\nend\n")
+    assert e._dashboard_answer("programState") == "PLAYING rtde_control"
+    assert e._dashboard_answer("pause") == "Pausing program" and e.runtime_state == 4
+    assert e._dashboard_answer("pause") == "Failed to execute: pause"
+    assert e._dashboard_answer("play") == "Starting program" and e.runtime_state == 2
+    assert e._dashboard_answer("running") == "Program running: true"
+    assert e._dashboard_answer("power off") == "Powering off" and e.program is None and e.robot_mode == 3
+    assert e._dashboard_answer("play") == "Failed to execute: play"
+    assert e._dashboard_answer("power on") == "Powering on" and e.robot_mode == 5
+    assert e._dashboard_answer("brake release") == "Brake releasing" and e.robot_mode == 7
+    assert e._dashboard_answer("load /programs/a b.urp") == "Loading program: /programs/a b.urp"
+    assert e._dashboard_answer("get loaded program") == "Loaded program: /programs/a b.urp"
+    assert e._dashboard_answer("popup anything") == "showing popup"
+    assert e._dashboard_answer("addToLog x") == "Added log message"
+    e.set_safety_mode(3)
+    assert e._dashboard_answer("restart safety") == "Restarting safety" and (e.safety_mode, e.robot_mode) == (1, 3)
+    assert e._dashboard_answer("version") == "5.11.1.108318"
+    assert e._dashboard_answer("frobnicate") == "could not understand: 'frobnicate'"
 
 
 def test_two_emulators_at_once(emu):

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from fasm.keys import Keys
 from fasm.messages import JointVelocityCommand, ServiceStatus
