@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command `argv` names (default the process's arguments); its exit status."""
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["ur-emulator"]:  # its options are the emulator's own, --help included
-        from fasm.ur_emulator.emulator import main as emulator_main
+        from fasm.ur_emulator.process import main as emulator_main
 
         return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)

@@ -22,7 +22,7 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
 
 def cmd_ur_emulator(args: argparse.Namespace) -> int:
     """Run the UR controller emulator with its own options."""
-    from fasm.ur_emulator.emulator import main
+    from fasm.ur_emulator.process import main
 
     return main(args.emulator_args)
 

@@ -7,7 +7,6 @@ subprocess timeout; the tests themselves sit under `signal.alarm`. Every test ge
 from __future__ import annotations
 
 import json
-import math
 import os
 import socket
 import struct
@@ -18,7 +17,7 @@ import time
 
 import pytest
 
-from fasm.ur_emulator.emulator import EmulatorProcess, main as emulator_main, send_control
+from fasm.ur_emulator.process import EmulatorProcess, main as emulator_main, send_control
 from stack_helpers import time_limit
 
 pytest.importorskip("rtde_receive")
@@ -58,7 +57,7 @@ def run_child(code: str, emu: EmulatorProcess, timeout_s: float = 20.0) -> dict:
     """Run `code` in a fresh interpreter (ur_rtde lives there); it must print one JSON object as its last line."""
     prelude = textwrap.dedent(f"""
         import json, math, sys, time
-        from fasm.ur_emulator.emulator import send_control
+        from fasm.ur_emulator.process import send_control
         IP = {emu.ip!r}
         def ctl(cmd):
             return send_control(IP, cmd, {emu.control_port})
@@ -163,6 +162,32 @@ def test_dashboard_answers(emu):
         assert _dashboard(f, "frobnicate").startswith("could not understand")
 
 
+def test_dashboard_commands_change_the_emulated_robot_as_polyscope_does():
+    """In process, no sockets: the answers and what each command does to the modes and the program."""
+    from fasm.ur_emulator.emulator import Emulator
+
+    e = Emulator("127.0.0.9")
+    assert e._dashboard_answer("PLAY") == "Failed to execute: play"  # no program, whatever the case
+    e._start_script("def rtde_control():\nend\n")
+    assert e._dashboard_answer("programState") == "PLAYING rtde_control"
+    assert e._dashboard_answer("pause") == "Pausing program" and e.runtime_state == 4
+    assert e._dashboard_answer("pause") == "Failed to execute: pause"
+    assert e._dashboard_answer("play") == "Starting program" and e.runtime_state == 2
+    assert e._dashboard_answer("running") == "Program running: true"
+    assert e._dashboard_answer("power off") == "Powering off" and e.program is None and e.robot_mode == 3
+    assert e._dashboard_answer("play") == "Failed to execute: play"
+    assert e._dashboard_answer("power on") == "Powering on" and e.robot_mode == 5
+    assert e._dashboard_answer("brake release") == "Brake releasing" and e.robot_mode == 7
+    assert e._dashboard_answer("load /programs/a b.urp") == "Loading program: /programs/a b.urp"
+    assert e._dashboard_answer("get loaded program") == "Loaded program: /programs/a b.urp"
+    assert e._dashboard_answer("popup anything") == "showing popup"
+    assert e._dashboard_answer("addToLog x") == "Added log message"
+    e.set_safety_mode(3)
+    assert e._dashboard_answer("restart safety") == "Restarting safety" and (e.safety_mode, e.robot_mode) == (1, 3)
+    assert e._dashboard_answer("version") == "5.11.1.108318"
+    assert e._dashboard_answer("frobnicate") == "could not understand: 'frobnicate'"
+
+
 def test_two_emulators_at_once(emu):
     other_ip = "127.0.0.3" if emu.ip != "127.0.0.3" else "127.0.0.4"
     other = _start_emulator(other_ip)
@@ -242,7 +267,8 @@ def test_speedj_moves_the_arm_and_speedstop_stops_it(emu):
 def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
     out = run_child("""
         import rtde_control
-        from fasm.ur_gateway.gateway import RtdeLink, SafeCommandFilter
+        from fasm.ur_gateway.command_filter import SafeCommandFilter
+        from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(IP, watchdog_min_frequency_hz=None, hang_guard_s=None)
         assert link.connect()
         f = SafeCommandFilter()
@@ -271,7 +297,7 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
 def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(emu):
     out = run_child("""
         import rtde_receive
-        from fasm.ur_gateway.gateway import Watchdog
+        from fasm.ur_gateway.watchdog import Watchdog
         r = rtde_receive.RTDEReceiveInterface(IP)
         wd = Watchdog(command_timeout_s=10.0, state_timeout_s=0.05)
         wd.feed_command()
@@ -304,7 +330,7 @@ def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(em
 
 def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
     out = run_child("""
-        from fasm.ur_gateway.gateway import RtdeLink
+        from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(IP, watchdog_min_frequency_hz=20.0, hang_guard_s=15.0)
         assert link.connect()
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
@@ -346,7 +372,7 @@ def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
 def test_connecting_to_a_frozen_robot_times_out_without_calling_ur_rtde(emu):
     emu.control("freeze")
     out = run_child("""
-        from fasm.ur_gateway.gateway import RtdeLink
+        from fasm.ur_gateway.rtde_link import RtdeLink
         calls = []
         def receive_factory(*a):
             calls.append("receive"); raise AssertionError("ur_rtde must not be called")
