@@ -1,0 +1,260 @@
+"""The controller service's supervision without Zenoh: which inputs a step may trust, when to brake, what to publish.
+
+The latest sample of each input wins. A step runs for each new joint state, at most `rate_hz` times a second of
+plant time (up to 500 Hz, independent of the prediction step ts). A state older than `state_max_age_s` of wall time
+(realtime only) or an obstacle estimate older than `estimate_max_age_s` of plant time gives a braking command,
+counted in the diagnostics; so does an observer whose liveliness token went away (its obstacles are unknown). A
+plant whose time goes back has restarted: the task starts over and the old run's estimates are forgotten.
+
+The reference is the latest `ReferencePose`; before one arrives, the task's pose at the plant time since the first
+state, or with no task (a cell alone) the end effector's pose at the first joint state: the arm holds the pose it
+has (taken again when the plant restarts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from fasm.controller.mpc import FasmController, Reference, braking_command
+from fasm.controller.obstacle_slots import ObstacleBook
+from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
+from fasm.robot import RobotModel
+from fasm.rotations import normalized
+from fasm.scenario import Task
+from fasm.statistics import median_p99_max
+
+LOCKSTEP_WAIT_S = 0.2  # lockstep: how long the loop waits for a state before it publishes its status again
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerNodeSettings:
+    """How the controller service supervises its inputs."""
+
+    rate_hz: float = 500.0  # the most steps per second of plant time
+    state_max_age_s: float = 0.05  # realtime: wall time without a new joint state before each braking command
+    estimate_max_age_s: float = 0.25  # plant time an obstacle estimate is trusted for, either side of the state's
+    realtime: bool = True  # False: lockstep, one step per joint state and no stale-state braking
+
+
+@dataclasses.dataclass
+class Tick:
+    """What one pass of the node's loop publishes: a command (a step's or a brake's), lines to log, the status.
+
+    `diagnostics` is a step's, its `latency_ms` filled in by `ControllerSupervisor.answered` once the command is
+    out; `status` is None for a state the rate skips (no status then)."""
+
+    command: JointVelocityCommand | None = None
+    diagnostics: ControllerDiagnostics | None = None
+    status: str | None = None
+    t_s: float = 0.0
+    log: list[str] = dataclasses.field(default_factory=list)
+
+
+class ControllerSupervisor:
+    """The controller's inputs and the policy of its loop; the node only subscribes, waits and publishes.
+
+    The input methods (`joint_state`, `estimate`, `track_ended`, `measured`, `reference`, `observer`) may be called
+    from the transport's threads while one loop calls `wait_for_state`, `tick` and `answered`: they share a lock,
+    and the QP step runs outside it. `clock` is the monotonic clock [s] of the latency measurements."""
+
+    def __init__(self, controller: FasmController, robot: RobotModel, settings: ControllerNodeSettings,
+                 task: Task | None = None, expected_obstacles: int = 0,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        config = controller.config
+        self.controller, self.config, self.robot, self.settings, self.task = controller, config, robot, settings, task
+        self.expected_obstacles = expected_obstacles  # wait_for_obstacles waits for at least these (a scenario's)
+        self.period_s = 1.0 / settings.rate_hz
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._new_state = threading.Event()
+        self._book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s,
+                                  lookahead_s=max(config.horizon * config.ts_s, config.obstacle_lookahead_s))
+        self._state: JointState | None = None
+        self._read_seq = -1  # the joint state the loop read last
+        self._arrival: dict[int, float] = {}  # state seq -> clock() at its arrival
+        self._reference: ReferencePose | None = None
+        self._measured: set[int] = set()  # every obstacle the perception has reported: wait_for_obstacles waits for them
+        self._observer_seen = False
+        self.observer_lost = False  # its liveliness token went away: obstacles are unknown until it is back
+        self._seq = 0
+        self._t_first: float | None = None  # the plant time of the task's start
+        self._t_last_step = -np.inf
+        self._held: Reference | None = None  # with no task: the pose at the first joint state
+        self._reported_stale: set[str] = set()
+        self.counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
+                       "tracks_dropped": 0, "unconsidered_obstacles_max": 0, "observer_lost": 0}
+        # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
+        self._latencies_ms: deque[float] = deque(maxlen=200_000)
+
+    # --- inputs ------------------------------------------------------------------------------------------------
+
+    def joint_state(self, msg: JointState) -> bool:
+        """Take the newest joint state; True when it replaces one that no step read (counted as a drop)."""
+        with self._lock:
+            waiting = self._state
+            superseded = waiting is not None and waiting.seq != self._read_seq
+            self._arrival[msg.seq] = self._clock()
+            self._state = msg
+        self._new_state.set()
+        return superseded
+
+    def reference(self, msg: ReferencePose) -> None:
+        """A reference pose: it replaces the task's (or the held) pose from the next step on."""
+        self._reference = msg
+
+    def estimate(self, msg: ObstacleEstimateMessage) -> str | None:
+        """Keep the estimate as its obstacle's latest; the reason when it is refused."""
+        with self._lock:
+            return self._book.store(msg)
+
+    def track_ended(self, obstacle_id: int) -> bool:
+        """The observer ended this obstacle's track: forget it; whether it was known (then counted)."""
+        with self._lock:
+            forgotten = self._book.forget(obstacle_id)
+            if forgotten:
+                self._measured.discard(obstacle_id)
+        if forgotten:
+            self.counts["tracks_dropped"] += 1
+        return forgotten
+
+    def measured(self, obstacle_id: int) -> None:
+        """The perception reported this obstacle: wait_for_obstacles waits for its estimate too."""
+        with self._lock:
+            self._measured.add(obstacle_id)
+
+    def observer(self, alive: bool) -> str | None:
+        """The observer's liveliness token came (alive) or went; the message to log when it is lost."""
+        self._observer_seen |= alive
+        self.observer_lost = self._observer_seen and not alive
+        if not self.observer_lost:
+            return None
+        with self._lock:  # its estimates end with it: an observer that comes back sends its own (and no deletes)
+            self._book.clear()
+            self._measured.clear()
+        return ("braking: the observer's liveliness token is gone (crashed, stopped or cut off); "
+                "obstacles are unknown until it is back")
+
+    # --- the loop ----------------------------------------------------------------------------------------------
+
+    def wait_for_state(self) -> bool:
+        """Wait for a joint state newer than the last pass's; False after state_max_age_s (realtime) without one."""
+        fresh = self._new_state.wait(self.settings.state_max_age_s if self.settings.realtime else LOCKSTEP_WAIT_S)
+        if fresh:
+            self._new_state.clear()  # before reading: a state arriving now sets it again and is not lost
+        return fresh
+
+    def tick(self, fresh: bool) -> Tick:
+        """One pass of the loop, `fresh` when a joint state arrived since the last one (`wait_for_state`)."""
+        with self._lock:
+            state = self._state
+            known = self._book.snapshot()
+            expected = min(self.config.max_obstacles, max(self.expected_obstacles, len(self._measured)))
+            if state is not None:
+                self._read_seq = state.seq
+        if not fresh or state is None:
+            return self._without_fresh_state(state)
+        tick = Tick()
+        if self._t_first is None or state.t_s < self._t_last_step:
+            if self._t_first is not None:  # the plant's clock went back: a restarted plant; start the task over
+                tick.log.append(f"plant time went back to {state.t_s} s from {self._t_last_step} s; starting over")
+                known = self._restart()
+            self._start(state)
+        if state.t_s - self._t_last_step < self.period_s - 1e-9:
+            return tick
+        self._t_last_step = state.t_s
+        return self._step(state, known, expected, tick)
+
+    def answered(self, tick: Tick) -> ControllerDiagnostics:
+        """The step's diagnostics once its command is out, with the latency from its state's arrival."""
+        if tick.diagnostics is None:
+            raise ValueError("answered(): this tick made no step (its diagnostics is None)")
+        state_seq = tick.diagnostics.state_seq
+        now = self._clock()
+        with self._lock:
+            latency_ms = 1e3 * (now - self._arrival.pop(state_seq, now))
+            for old in [k for k in self._arrival if k < state_seq]:
+                del self._arrival[old]
+        self._latencies_ms.append(latency_ms)
+        return dataclasses.replace(tick.diagnostics, latency_ms=latency_ms)
+
+    def report(self) -> dict:
+        """The counts, and the latency from a state's arrival to its command [ms] over the last steps."""
+        report: dict = dict(self.counts)
+        if self._latencies_ms:
+            report["arrival_to_command_ms"] = {**median_p99_max(self._latencies_ms), "steps": len(self._latencies_ms)}
+        return report
+
+    def _without_fresh_state(self, state: JointState | None) -> Tick:
+        """No new state: in realtime, once there was one, brake on what was sent last (no diagnostics)."""
+        tick = Tick(status="waiting for joint state")
+        if self.settings.realtime and state is not None:
+            u = braking_command(self.config, self.controller.u_prev)
+            self.controller.reset(u)
+            self._seq += 1
+            self.counts["stale_state"] += 1
+            tick.command = JointVelocityCommand(self._seq, state.t_s, state.seq, u)
+        return tick
+
+    def _restart(self) -> ObstacleBook:
+        self.counts["plant_restarts"] += 1
+        self.controller.reset()
+        self._t_last_step = -np.inf
+        with self._lock:  # the old run's estimates say nothing about the new one
+            self._book.clear()
+            return self._book.snapshot()
+
+    def _start(self, state: JointState) -> None:
+        self._t_first = state.t_s
+        if self.task is None:
+            kin = self.robot.kinematics(state.q_rad)
+            self._held = Reference(kin.ee_pos_W.copy(), normalized(kin.ee_quat_wxyz))
+
+    def reference_at(self, state: JointState) -> Reference:
+        """The pose a step at this state tracks: the latest reference pose, else the task's, else the held one."""
+        msg = self._reference
+        if msg is not None:
+            # decode() accepts a norm within 10 % of 1 (rounding by a sender); the cost needs a unit quaternion
+            return Reference(msg.position_W, normalized(msg.quat_wxyz))
+        if self.task is not None and self._t_first is not None:
+            return Reference(*self.task.target_at(state.t_s - self._t_first))
+        if self._held is None:
+            raise ValueError("reference_at(): no task, no reference pose and no first joint state yet")
+        return self._held
+
+    def _step(self, state: JointState, known: ObstacleBook, expected: int, tick: Tick) -> Tick:
+        """The QP's step on this state; a braking command instead when an input is not to be trusted."""
+        reference = self.reference_at(state)
+        # Too old, or from the future of this plant clock (a previous run): either way not to be trusted.
+        selection = known.select(state.t_s, lambda: self.robot.point_positions(state.q_rad))
+        stale, obstacles = list(selection.stale), selection.obstacles
+        tick.log += [known.clock_message(name, state.t_s) for name in stale if name not in self._reported_stale]
+        self._reported_stale = set(stale)  # an obstacle fresh again is reported again when it goes stale
+        self.counts["unconsidered_obstacles_max"] = max(self.counts["unconsidered_obstacles_max"], selection.n_unconsidered)
+        u_sent = self.controller.u_prev.copy()
+        step = self.controller.step(state.q_rad, reference, obstacles, state.t_s, expected_obstacles=expected)
+        d, u = step.diagnostics, step.u_rad_s
+        if self.observer_lost:
+            stale.append("observer")
+            self.counts["observer_lost"] += 1
+        if stale:
+            u = braking_command(self.config, u_sent)
+            self.controller.reset(u)
+            self.counts["stale_estimate"] += 1
+        braking = bool(d.braking or stale)
+        self._seq += 1
+        self.counts["steps"] += 1
+        self.counts["braking"] += int(braking)
+        n_obs = len(obstacles)
+        tick.command = JointVelocityCommand(self._seq, state.t_s, state.seq, u)
+        tick.diagnostics = ControllerDiagnostics(
+            self._seq, state.t_s, state.seq, n_obs, self.robot.n_points, d.H_m[:n_obs].reshape(-1),
+            np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, braking, ", ".join(stale),
+            d.iterations, d.solve_time_ms, d.step_time_ms, 0.0, selection.n_unconsidered)
+        tick.status, tick.t_s = "running", state.t_s
+        return tick
