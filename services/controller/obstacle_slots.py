@@ -1,7 +1,8 @@
 """The obstacles the controller knows and the ones its QP considers: a fixed number of slots, the nearest first.
 
-Pure: no Zenoh. The controller node stores each estimate as it arrives, forgets an obstacle when the observer ends
-its track, and at every step asks `ObstacleBook.select` which estimates take the QP's slots.
+Pure: no Zenoh. The controller's supervisor (`fasm.controller.supervisor`) stores each estimate as it arrives,
+forgets an obstacle when the observer ends its track, and at every step asks `ObstacleBook.select` which estimates
+take the QP's slots.
 """
 
 from __future__ import annotations
@@ -60,17 +61,20 @@ class ObstacleBook:
         return self._estimates.pop(obstacle_id, None) is not None
 
     def clear(self) -> None:
+        """Forget every estimate (the observer is gone, or the plant restarted)."""
         self._estimates.clear()
 
     def snapshot(self) -> "ObstacleBook":
+        """A copy to select from while new estimates go on arriving."""
         copy = ObstacleBook(self.slots, self.estimate_max_age_s, self.max_tracks, self.lookahead_s)
         copy._estimates = dict(self._estimates)
         return copy
 
     def select(self, t_s: float, points_W: Callable[[], np.ndarray]) -> Selection:
         """The estimates for a step at stack time t_s. With more obstacles than slots the nearest to the arm's
-        barrier points (`points_W()`, computed only then) over their path's next `lookahead_s` take them. Every known estimate, considered or not, is
-        checked for age: one too old (or from the future of this clock) says the perception is not to be trusted."""
+        barrier points (`points_W()`, computed only then) over their path's next `lookahead_s` take them. Every
+        known estimate, considered or not, is checked for age: one too old (or from the future of this clock) says
+        the perception is not to be trusted."""
         known = sorted(self._estimates.items())
         stale = [f"obstacle {i}" for i, e in known if not abs(t_s - e.t_meas_s) <= self.estimate_max_age_s]
         estimates = [e.to_estimate() for _, e in known]

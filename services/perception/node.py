@@ -21,6 +21,8 @@ from fasm.transport import Connection
 
 @dataclass(frozen=True)
 class PhantomSettings:
+    """How the phantoms are played: their sensor's id and clock offset, for how long, how long to wait to start."""
+
     clock_offset_s: float = 0.0  # added to every timestamp: a sensor whose clock runs this far ahead of the host's
     sensor_id: str = PHANTOM_SENSOR
     duration_s: float | None = None  # None: until stopped
@@ -28,6 +30,7 @@ class PhantomSettings:
 
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSettings) -> int:
+    """Play until stopped or `duration_s`; 1 when no joint state came within `start_timeout_s`."""
     with ServiceNode("obstacles", conn, keys) as node:
         first_state: list[float] = []
         started = threading.Event()

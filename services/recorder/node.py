@@ -84,6 +84,7 @@ class _Writer:
 
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
+    """Record until a plant says "done" or the recorder is stopped; 1 when a finished run recorded no step."""
     from fasm.recorder.rerun_log import RerunRecorder
     from fasm.recorder.stream_metrics import StreamLog, build_result
 

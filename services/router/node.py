@@ -58,6 +58,7 @@ def router_config(config_file: Path, listen: list[str] | None = None, tls: Route
 
 def main(config_file: Path, listen: list[str] | None = None, ready: threading.Event | None = None,
          stop: threading.Event | None = None, tls: RouterTls | None = None) -> int:
+    """Route until `stop` (or SIGINT, SIGTERM); `ready` is set once it listens."""
     import zenoh
 
     conf = router_config(config_file, listen, tls)
