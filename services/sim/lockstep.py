@@ -145,7 +145,10 @@ class Lockstep:
 
     def period(self) -> str | None:
         """Run one control period; the reason to stop the run, if there is one."""
-        return self._lockstep_period() if self.settings.lockstep else self._realtime_period()
+        if self.settings.lockstep:
+            return self._lockstep_period()
+        self._realtime_period()  # realtime never stops for want of a command: the plant's watchdog brakes
+        return None
 
     def finish(self) -> dict:
         """The last truth and state out; the report: states, commands matched to a state, missed deadlines and
@@ -204,7 +207,6 @@ class Lockstep:
             lag = self._wall0 + self.plant.t_s - self._clock()
             if lag > 0:
                 self._sleep(lag)
-        return None
 
     def _obstacle_centres(self, t_s: float) -> np.ndarray:
         return np.array([o.position_at(t_s) for o in self.scenario.obstacles]).reshape(-1, 3)
