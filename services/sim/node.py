@@ -55,7 +55,7 @@ def _subscribe(node: ServiceNode, keys: Keys, sim: Lockstep) -> None:
     if sim.settings.lockstep and sim.scenario.obstacles:
         # Not the observer's estimates themselves: the controller's echo of each one it has stored. Waiting on
         # those makes the controller hold the estimate before the next state reaches it, whatever the router's
-        # order of forwarding (seen under load: a state overtaking an estimate changed the run).
+        # order of forwarding (under load a state can overtake an estimate, and that changes the run).
         node.session.declare_subscriber(keys.estimate_held, on_estimate)
 
 
