@@ -9,7 +9,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from fasm.keys import Keys
 from fasm.messages import Message, MessageError, ServiceStatus
@@ -78,7 +78,7 @@ class ServiceNode:
         if first:
             print(f"fasm {self.name}: dropped {reason}{': ' + detail if detail else ''} (counted in its status)", file=sys.stderr, flush=True)
 
-    def publish_status(self, state: str, t_s: float = 0.0, force: bool = False, **extra) -> None:
+    def publish_status(self, state: str, t_s: float = 0.0, force: bool = False, **extra: Any) -> None:
         now = time.monotonic()
         if not force and now - self._last_status < self.STATUS_PERIOD_S:
             return

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import threading
 import time
+from typing import Any
 
 from fasm.keys import Keys
 from fasm.messages import ObstacleEstimateMessage, ObstacleMeasurement
@@ -19,10 +20,10 @@ def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
     """Run until stopped; 2 when a sensor's clock disagrees with the stack clock (the message says how to fix it)."""
     with ServiceNode("observer", conn, keys) as node:
         lock = threading.Lock()
-        publishers: dict[int, object] = {}
+        publishers: dict[int, Any] = {}  # obstacle id -> its estimate key's zenoh publisher
         seq = [0]
         fatal: list[str] = []
-        counts = {"tracks_dropped": 0}
+        counts: dict[str, Any] = {"tracks_dropped": 0}
 
         def drop_ended_tracks(now_s: float | None) -> None:
             """Under `lock`. The controller forgets an obstacle when its estimate key is deleted."""

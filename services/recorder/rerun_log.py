@@ -76,7 +76,7 @@ def _floats(text: str | None, default: tuple[float, float, float]) -> tuple[floa
     values = tuple(float(v) for v in text.split())
     if len(values) != 3:
         raise ModelError(f"URDF attribute {text!r} has {len(values)} numbers, expected 3")
-    return values  # type: ignore[return-value]
+    return values[0], values[1], values[2]
 
 
 def _resolve_mesh(filename: str, urdf_path: Path, package_root: Path) -> Path:

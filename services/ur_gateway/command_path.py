@@ -68,7 +68,9 @@ class Link(Protocol):
     last_state_epoch: int
     latencies_s: deque[float]
     dry_run_log: deque
-    child_pid: int | None
+
+    @property
+    def child_pid(self) -> int | None: ...
 
     @property
     def counters(self) -> Counter: ...

@@ -252,7 +252,7 @@ class SupervisedLink:
 
     def _retire(self, ch: _Child, kill: bool) -> None:
         """Forget a child: kill it (by its pid) if asked, reap it, keep its counters."""
-        if kill and self._alive(ch):
+        if kill and self._alive(ch) and ch.proc.pid is not None:
             try:
                 os.kill(ch.proc.pid, signal.SIGKILL)
             except OSError:

@@ -242,7 +242,7 @@ class _Gateway:
         while not self.node.stop.is_set():
             if time.monotonic() >= end:
                 return True
-            if with_cell and self.controller_config is not checked:
+            if with_cell and self.controller_config is not None and self.controller_config is not checked:
                 checked = self.controller_config
                 refusal = caps_refusal(checked, self.settings, self.accel_source, self.speed_source)
                 if refusal:
@@ -318,6 +318,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | N
             if code is not None:
                 return code
             s = gw.link.last_state
+            assert s is not None, "connect() returns None only once the link has a fresh state"
             gw.say(f"robot state: {s.describe()}, q={np.round(s.q_rad, 4).tolist()}")
             if q_start is not None:
                 gw.say(check_start_pose(q_start, s, settings.dry_run))
