@@ -25,7 +25,7 @@ class SolverSettings:
 
     eps_abs: float = 1e-5
     eps_rel: float = 0.0
-    # Outer (proximal) iterations (ProxQP's info.iter_ext; 50 before 9bbb0b1). ProxQP does not detect our
+    # Outer (proximal) iterations (ProxQP's info.iter_ext). ProxQP does not detect our
     # infeasible QPs: they run to the cap, 4-10 inner iterations an outer one, 20-130 ms at N = 5 with three
     # obstacles at 50 outer; the solved ones took at most 16 outer.
     max_iter: int = 20
@@ -36,14 +36,14 @@ class SolverSettings:
     # active while its slack is under |z| mu_in, and without the check solves stopped "solved" at points that were
     # not the minimiser (docs/BENCHMARKS.md, "The minimiser, not a point near it"; tests/test_qp.py). The
     # normalisation below keeps the multipliers small, so the check costs few outer iterations. The least-violation
-    # fallback keeps the plain test (FasmController._rescue_parts).
+    # fallback keeps the plain test (fallbacks.LeastViolation._rescue_parts).
     check_duality_gap: bool = True
     # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
     # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
     # plain warm start, which also keeps the previous mu: once hard steps have driven mu_in to its floor (1e-8),
     # every later solve of a changed active set took 100-400 inner iterations, steps of 50-300 ms with two or three
     # obstacles at N = 5 (docs/BENCHMARKS.md, "Several obstacles"). Always resetting costs the easy steps: near the
-    # goal it stops the tracking short (tests/test_paper.py). 10, not 20 (before 2026-12-17): the arm's first
+    # goal it stops the tracking short (tests/test_paper.py). 10, not 20: the arm's first
     # seconds at N = 10 alternate long warm solves at the floor with resets, and 10 cuts their iterations' p99 from
     # 22-24 to 18 (docs/BENCHMARKS.md, "The reset threshold and the rows the box implies").
     reset_after_inner_iterations: int = 10

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fasm.controller.mpc import FasmController, Reference, braking_command, cbf_rows, joint_box_step, stage_weights, tracking_cost
+from fasm.controller.linearisation import Linearisation
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate, predict_positions
@@ -54,7 +55,7 @@ def closed_loop(controller: FasmController, q0: np.ndarray, reference: Reference
 def test_defaults_are_the_papers():
     c = MPCConfig()
     assert (c.kind, c.horizon, c.ts_s, c.Q, c.R, c.u_max_rad_s) == ("fasm", 1, 0.04, 2000.0, 50.0, 0.6)
-    assert c.joint_max_rad[5] == 0.0 and c.joint_min_rad[4] == -2.0  # SPEC decision 3
+    assert c.joint_max_rad[5] == 0.0 and c.joint_min_rad[4] == -2.0  # docs/DECISIONS.md, "The joint box and the world frame"
     assert c.p_j_effective == c.p_gamma
 
 
@@ -197,8 +198,7 @@ def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robo
     controller = FasmController(cfg, robot)
     kin = robot.kinematics(start_q)
     P, n_u = robot.n_points, 6 * N
-    controller._u_reference[:] = rng.uniform(-0.3, 0.3, size=(N, 6))
-    controller.u_prev = rng.uniform(-0.3, 0.3, size=6)
+    controller.memory = Linearisation(rng.uniform(-0.3, 0.3, size=(N, 6)), rng.uniform(-0.3, 0.3, size=6))
     a = static_estimate(kin.ee_pos_W + [0.0, -0.3, 0.05], velocity=(0.0, 0.1, 0.0))
     b = static_estimate(kin.points_W[3] + [0.2, 0.1, 0.0], velocity=(-0.05, 0.0, 0.0))
 
@@ -216,7 +216,7 @@ def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robo
             centres = np.stack([predict_positions(o, times) for o in obstacles])
             r_safe = np.array([cfg.d_min_m + o.radius_m + o.r_d_m for o in obstacles])
             sweep = lookahead_s * np.array([o.velocity_W for o in obstacles])
-            C_u, c_gamma, low, _ = cbf_rows(cfg, kin, controller._u_reference, centres, r_safe, sweep)
+            C_u, c_gamma, low, _ = cbf_rows(cfg, kin, controller.memory.u_reference, centres, r_safe, sweep)
             C[:rows, :n_u] = C_u
             C[np.arange(rows), n_u + np.arange(rows) // N] = c_gamma.reshape(-1)
             lower[:rows] = low.reshape(-1)
@@ -389,7 +389,7 @@ def test_a_joint_outside_its_bound_stays_feasible_and_does_not_move_further_out(
 
 
 def test_reference_quaternion_sign_does_not_change_the_command(robot, config, start_q, reference_b):
-    """SPEC decision 9: s and -s are the same orientation."""
+    """docs/DECISIONS.md, "The quaternion's sign": s and -s are the same orientation."""
     flipped = Reference(reference_b.position_W, -reference_b.quat_wxyz)
     a, b = FasmController(config, robot), FasmController(config, robot)
     q_a = np.array(start_q)

@@ -122,11 +122,11 @@ def test_after_a_failed_step_the_fallback_goes_first(robot, exp1_scenario, start
     controller.solver.solve = counted("main", controller.solver.solve)
     first = controller.step(start_q, reference, [fast], 0.0)
     assert first.diagnostics.qp_status == "LEAST_VIOLATION" and calls["main"] == 1
-    rescue_solver = controller._rescue[0]
+    rescue_solver = controller.fallback.rescue[0]
     rescue_solver.solve = counted("fallback", rescue_solver.solve)
     second = controller.step(start_q, reference, [fast], 0.0)  # the same inputs again
     assert second.diagnostics.qp_status == "LEAST_VIOLATION" and calls == {"main": 1, "fallback": 1}
-    assert not ProxQPSolver(controller.layout.n, controller.layout.m, cfg.solver).solve(controller._qp).found  # rightly skipped
+    assert not ProxQPSolver(controller.layout.n, controller.layout.m, cfg.solver).solve(controller.workspace.qp).found  # rightly skipped
     assert np.max(np.abs(second.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
     solved.clear()
     clear = controller.step(start_q, reference, [far], 0.08)  # feasible again: the fallback's slack is zero
@@ -216,7 +216,7 @@ def test_the_stop_time_adds_to_the_joint_box_rows_and_is_checked(robot, exp1_sce
     config = dataclasses.replace(exp1_scenario.controller, horizon=3, joint_stop_s=0.3)
     controller = FasmController(config, robot)
     lay = controller.layout
-    rows = controller._qp.C[lay.n_cbf_rows : lay.n_cbf_rows + lay.n_u, : lay.n_u]
+    rows = controller.workspace.qp.C[lay.n_cbf_rows : lay.n_cbf_rows + lay.n_u, : lay.n_u]
     # theta_{i+1} + stop u_i = theta_k + ts (u_0 + ... + u_i) + stop u_i, for every joint
     ts = config.ts_s
     expected = np.kron(np.array([[ts + 0.3, 0, 0], [ts, ts + 0.3, 0], [ts, ts, ts + 0.3]]), np.eye(6))
@@ -343,8 +343,8 @@ def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_
     obstacle = estimate(ee + np.array([0.0, 0.0, 0.05]), 0.05, velocity=(0.0, 0.0, -0.3))
     qp, H_now = controller.build(start_q, robot.kinematics(start_q), reference, [obstacle], 0.0)
     solves = []
-    rescue = controller._least_violation(qp, solves)
-    solver, rqp = controller._rescue
+    rescue = controller.fallback.least_violation(qp, controller.workspace.path_rows, solves)
+    solver, rqp = controller.fallback.rescue
     n, rows, N = controller.layout.n, controller.layout.n_cbf_rows, config.horizon
     assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
     path = rqp.C[:rows, n + 1].reshape(-1, N)  # (pair, stage)

@@ -1,10 +1,9 @@
-"""Compiled loops that fill the condensed QP in place (numba): the arithmetic of mpc.py's tracking cost and flexible
-CBFSC rows, written as loops so that one call replaces some sixty small numpy calls per control step.
+"""Compiled loops that fill the condensed QP in place (numba): the arithmetic of the controller's parts (the tracking
+cost, the barrier rows, the limits' bounds), written as loops so that one call replaces some sixty small numpy calls
+per control step.
 
-The mathematics is documented where it is used (mpc.py: `tracking_cost`, `cbf_rows`, `FasmController.build`);
-these functions only place it into the arrays of a fixed-size QP, in the layout of `ProblemLayout`:
-columns [u_0 .. u_{N-1} (6 each), gamma (one per obstacle slot and barrier point)], rows [CBF rows ordered
-(obstacle, point, stage), joint-box rows (N x 6), acceleration rows (N x 6, optional)].
+The mathematics is documented in the parts that call them (costs.PoseTracking, barriers, limits); these functions
+only place it into the arrays of a fixed-size QP, in the layout of `layout.ProblemLayout`.
 Compiled once and cached beside this file (numba `cache=True`); the first call in a fresh checkout compiles.
 """
 
@@ -21,7 +20,7 @@ N_JOINTS = 6
 @njit(cache=True, nogil=True)
 def fill_tracking(W: np.ndarray, w: np.ndarray, J_ee: np.ndarray, pose_error: np.ndarray, two_q_ts2: float,
                   two_q_ts: float, two_r: float, H: np.ndarray, g: np.ndarray) -> None:
-    """H[:6N, :6N] = two_q_ts2 W (x) J^T J + two_r I and g[:6N] = two_q_ts w (x) J^T e (mpc.tracking_cost)."""
+    """H[:6N, :6N] = two_q_ts2 W (x) J^T J + two_r I and g[:6N] = two_q_ts w (x) J^T e (costs.PoseTracking)."""
     N = W.shape[0]
     K = np.empty((N_JOINTS, N_JOINTS))
     Je = np.empty(N_JOINTS)
@@ -65,13 +64,15 @@ def _across(direction: np.ndarray, length2: float, out: np.ndarray) -> None:
 @njit(cache=True, nogil=True)
 def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_reference: np.ndarray,
                   centres: np.ndarray, sweep: np.ndarray, r_safe: np.ndarray, n_u: int, gamma_column0: int,
-                  C: np.ndarray, lower: np.ndarray, H_now: np.ndarray, path_row: np.ndarray) -> None:
-    """The flexible CBFSC rows of M obstacles (mpc.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
+                  C: np.ndarray, lower: np.ndarray, H_now: np.ndarray, path_row: np.ndarray,
+                  sphere_inside: bool = True, segment_row: float = 1.0) -> None:
+    """The flexible CBFSC rows of M obstacles (barriers.cbf_rows) into rows 0 .. M P N - 1 of C and lower, and
     H(x_p, o) now into H_now[:M]. Row (m, p, i): C[row, :n_u] @ u + C[row, gamma] * gamma[m, p] >= lower[row].
-    Each row keeps its point clear of the segment from the predicted centre o_i to o_i + sweep[m] (the nearest
-    point of it to the reference prediction in place of o_i; a zero sweep is the sphere's own row), except for a
-    point already inside the sphere's margin (||x_p - o_0|| < r_safe), whose rows stay the sphere's; H_now is the
-    barrier the rows use, now. path_row[row] is 1.0 for a row of the segment, 0.0 for a row of the sphere."""
+    Each row keeps its point clear of the segment from centres[m, i] to centres[m, i] + sweep[m] (the nearest
+    point of it to the reference prediction in place of the centre; a zero sweep is the sphere's own row). With
+    `sphere_inside`, a point already inside the margin of the sphere at the segment's start (||x_p - o_0|| <
+    r_safe) keeps the sphere's rows. H_now is the barrier the rows use, now. path_row[row] is `segment_row` for a
+    row of a segment, 0.0 for a row of a sphere."""
     M, P, N = centres.shape[0], points_W.shape[0], u_reference.shape[0]
     cum_u = np.zeros((N + 1, N_JOINTS))
     for i in range(N):
@@ -87,7 +88,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
         sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
         for p in range(P):
             use_sweep = sweep2 > 1e-12
-            if use_sweep:  # a point already inside the margin of the sphere itself has the sphere as its barrier
+            if use_sweep and sphere_inside:  # a point inside the margin of the sphere itself has the sphere as its barrier
                 d2 = 0.0
                 for k in range(3):
                     d2 += (points_W[p, k] - centres[m, 0, k]) * (points_W[p, k] - centres[m, 0, k])
@@ -113,7 +114,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
             H_now[m, p] = dist[0] - r_safe[m]
             for i in range(N):
                 row = (m * P + p) * N + i
-                path_row[row] = 1.0 if use_sweep else 0.0
+                path_row[row] = segment_row if use_sweep else 0.0
                 d_next = dist[i + 1]
                 if d_next <= 1e-9 and use_sweep:
                     # A point on the segment itself: any normal across the segment bounds the distance to it from
@@ -142,7 +143,7 @@ def fill_cbf_rows(ts: float, points_W: np.ndarray, J_points: np.ndarray, u_refer
 
 @njit(cache=True, nogil=True)
 def joint_box(joint_min: np.ndarray, joint_max: np.ndarray, q: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> None:
-    """Bounds on theta_{i+1} - theta_k [rad] (mpc.joint_box_step): a bound already broken only forbids moving further out."""
+    """Bounds on theta_{i+1} - theta_k [rad] (limits.joint_box_step): a bound already broken only forbids moving further out."""
     for j in range(N_JOINTS):
         box_lo[j] = min(joint_min[j], q[j]) - q[j]
         box_hi[j] = max(joint_max[j], q[j]) - q[j]
@@ -151,7 +152,7 @@ def joint_box(joint_min: np.ndarray, joint_max: np.ndarray, q: np.ndarray, box_l
 @njit(cache=True, nogil=True)
 def hold_command(u0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, box_time_s: float, u_max: float, u_prev: np.ndarray,
                  accel_step: float, u: np.ndarray) -> None:
-    """u = u0 held inside U, the joint box (box_lo <= box_time_s u <= box_hi: ts, plus the stop time when the box
+    """The command u = u0 held inside U, the joint box (box_lo <= box_time_s u <= box_hi: ts, plus the stop time when the box
     bounds the rest position) and, unless accel_step is inf, |u - u_prev| <= accel_step."""
     for j in range(N_JOINTS):
         lo = max(max(box_lo[j] / box_time_s, -u_max), u_prev[j] - accel_step)
@@ -160,25 +161,28 @@ def hold_command(u0: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, box_tim
 
 
 @njit(cache=True, nogil=True)
-def fill_bounds(q: np.ndarray, joint_min: np.ndarray, joint_max: np.ndarray, u_prev: np.ndarray, accel_step: float,
-                row0: int, N: int, has_accel_rows: bool, lower: np.ndarray, upper: np.ndarray,
-                box_lo: np.ndarray, box_hi: np.ndarray) -> None:
-    """Joint-box rows (joint_box, the same for every stage) and the first acceleration rows
-    (|u_0 - u_prev| <= accel_step); box_lo, box_hi receive the step's joint-box bounds [rad]."""
+def fill_joint_box_rows(q: np.ndarray, joint_min: np.ndarray, joint_max: np.ndarray, row0: int, N: int,
+                        lower: np.ndarray, upper: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> None:
+    """The joint-box rows' bounds (joint_box, the same for every stage) from row0; box_lo, box_hi receive the
+    step's joint-box bounds [rad]."""
     joint_box(joint_min, joint_max, q, box_lo, box_hi)
     for i in range(N):
         for j in range(N_JOINTS):
             lower[row0 + i * N_JOINTS + j] = box_lo[j]
             upper[row0 + i * N_JOINTS + j] = box_hi[j]
-    if has_accel_rows:
-        r1 = row0 + N * N_JOINTS
-        for j in range(N_JOINTS):
-            lower[r1 + j] = -accel_step + u_prev[j]
-            upper[r1 + j] = accel_step + u_prev[j]
+
+
+@njit(cache=True, nogil=True)
+def fill_first_accel_rows(u_prev: np.ndarray, accel_step: float, row0: int, lower: np.ndarray, upper: np.ndarray) -> None:
+    """The bounds of the first acceleration rows from row0: |u_0 - u_prev| <= accel_step."""
+    for j in range(N_JOINTS):
+        lower[row0 + j] = -accel_step + u_prev[j]
+        upper[row0 + j] = accel_step + u_prev[j]
 
 
 @njit(cache=True, nogil=True)
 def all_finite(x: np.ndarray) -> bool:
+    """No NaN and no infinity in x."""
     for v in x.flat:
         if not math.isfinite(v):
             return False
@@ -187,6 +191,7 @@ def all_finite(x: np.ndarray) -> bool:
 
 @njit(cache=True, nogil=True)
 def any_nan(x: np.ndarray) -> bool:
+    """A NaN somewhere in x."""
     for v in x.flat:
         if math.isnan(v):
             return True

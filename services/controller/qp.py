@@ -64,6 +64,8 @@ class DenseQP(NamedTuple):
 
 
 class QPSolution(NamedTuple):
+    """A solve's outcome: the point z, whether it counts as solved, ProxQP's status and its cost."""
+
     z: np.ndarray
     found: bool  # solved to tolerance and checked feasible
     status: str
@@ -79,11 +81,11 @@ class ProxQPSolver:
     """One dense ProxQP problem of fixed size, started from the previous solution at every solve: warm, or with the
     proximal parameters reset after a hard solve (SolverSettings.reset_after_inner_iterations)."""
 
-    def __init__(self, n: int, m: int, settings: SolverSettings = SolverSettings()) -> None:
+    def __init__(self, n: int, m: int, settings: SolverSettings | None = None) -> None:
         from proxsuite import proxqp
 
         self._proxqp = proxqp
-        self.settings = settings
+        self.settings = SolverSettings() if settings is None else settings
         self.n, self.m = n, m
         self._qp = self._new_qp()
         self._initialised = False

@@ -1,0 +1,165 @@
+"""The FASM controller: one condensed QP per control step (paper, eqs. `CBF`, `CBF2`, `sc`, `op`), composed of parts.
+
+Decision variables z = [u_0, ..., u_{N-1}, gamma], u_i in R^6 [rad/s], and one decay rate per barrier point and
+obstacle, gamma[m, p] (p = 0 is the end effector, penalised by P_gamma; p >= 1 the critical points, by P_j).
+
+    min  sum_{i=0}^{N-1} Q ||x_e,i+1 - s||^2 + R ||u_i||^2 + P_gamma gamma_e^2 + P_j sum_j gamma_j^2   (costs)
+    s.t. x_{i+1} = x_0 + ts J(theta_k) (u_0 + ... + u_i)                    (Jacobians frozen at theta_k)
+         H(x_{p,i+1}, o_{i+1}) >= (1 - gamma[m, p]) H(x_{p,i}, o_i)         (barriers, every p, m, i)
+         |u_i| <= u_max,  theta_k + ts (u_0 + ... + u_i) in Theta,  gamma_min <= gamma <= 1   (limits)
+
+MPC-DC is the same problem with gamma fixed to 1 (H(x_{i+1}) >= 0); the fixed-gamma CBF MPC fixes gamma to a
+constant. The parts are chosen once, at construction (`parts.compose`); a step assembles the QP (`assemble`),
+solves it (its fallback), and advances the linearisation memory from the solution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from fasm.controller import kernels
+from fasm.controller.assemble import Assembly, Workspace, assemble
+from fasm.controller.costs import Reference
+from fasm.controller.layout import ProblemLayout
+from fasm.controller.limits import decay_rate_bounds
+from fasm.controller.linearisation import Linearisation, after_braking, at_rest
+from fasm.controller.parts import Parts, compose, compose_fallback
+from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution
+from fasm.controller_config import N_JOINTS, MPCConfig
+from fasm.obstacle import ObstacleEstimate
+from fasm.robot import Kinematics, RobotModel
+
+
+class StepDiagnostics(NamedTuple):
+    """What one control step saw and decided. Arrays are indexed [obstacle slot, barrier point].
+    (NamedTuples, not frozen dataclasses, for the values made every step: 10 times cheaper to build.)"""
+
+    H_m: np.ndarray  # H(x_p, o) with r_safe = d_min + R_o + r_d [m]; +inf for an empty slot
+    gamma: np.ndarray  # decay rates chosen (or fixed)
+    qp_status: str
+    qp_found: bool
+    braking: bool
+    iterations: int
+    build_time_ms: float
+    solve_time_ms: float
+    step_time_ms: float
+    n_obstacles: int
+    proxqp_time_ms: float = 0.0  # of solve_time_ms, inside ProxQP's own calls (QPSolution.proxqp_time_ms)
+
+
+class ControlStep(NamedTuple):
+    """The command of one step [rad/s] and its diagnostics."""
+
+    u_rad_s: np.ndarray
+    diagnostics: StepDiagnostics
+
+
+class FasmController:
+    """Composes the parts of its configuration, owns the solver, the QP's workspace and the linearisation memory.
+
+    The QP lives in arrays allocated once (`Workspace`): every step writes the parts that change into them, so a
+    step makes no large allocation and few numpy calls (docs/BENCHMARKS.md)."""
+
+    def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
+        self.config = config
+        self.robot = robot
+        self.parts: Parts = compose(config, robot.n_points)
+        self.layout: ProblemLayout = self.parts.layout
+        self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
+        self.fallback = compose_fallback(config, self.layout)
+        self.workspace = Workspace(self.parts)
+        self.memory: Linearisation = at_rest(config.horizon)
+
+    @property
+    def u_prev(self) -> np.ndarray:
+        """The command applied last [rad/s]."""
+        return self.memory.u_prev
+
+    @u_prev.setter
+    def u_prev(self, u: np.ndarray) -> None:
+        self.memory = self.memory._replace(u_prev=np.array(u, dtype=float))
+
+    def reset(self, u_prev: np.ndarray | None = None) -> None:
+        """Start over: a plan at rest, `u_prev` (default zero) as the previous command, no failed step before."""
+        self.memory = at_rest(self.config.horizon, u_prev)
+        self.fallback.reset()
+
+    def gamma_bounds(self) -> tuple[float, float]:
+        """(gamma_lo, gamma_hi) of the controller's kind (limits.decay_rate_bounds)."""
+        return decay_rate_bounds(self.config)
+
+    def build(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate],
+              t_s: float) -> tuple[DenseQP, np.ndarray]:
+        """The QP of this step (in the controller's workspace, overwritten by the next build) and H of every
+        (obstacle slot, point) now."""
+        assembly = self._assemble(np.asarray(q, dtype=float), kin, reference, obstacles, t_s)
+        return assembly.qp, assembly.H_now
+
+    def _assemble(self, q: np.ndarray, kin: Kinematics, reference: Reference, obstacles: Sequence[ObstacleEstimate],
+                  t_s: float) -> Assembly:
+        assembly, self.memory = assemble(self.parts, q, kin, reference, obstacles, t_s, self.memory, self.workspace)
+        return assembly
+
+    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float,
+             expected_obstacles: int | None = None) -> ControlStep:
+        """The joint velocities [rad/s] to apply now, and what led to them. With wait_for_obstacles the arm holds
+        still while fewer than `expected_obstacles` (default: every slot) have an estimate."""
+        lay, parts = self.layout, self.parts
+        t0 = time.perf_counter()
+        q = np.asarray(q, dtype=float)
+        kin = self.robot.kinematics(q)
+        assembly = self._assemble(q, kin, reference, obstacles, t_s)
+        t_built = time.perf_counter()
+        expected = lay.max_obstacles if expected_obstacles is None else min(expected_obstacles, lay.max_obstacles)
+        if parts.wait_for_obstacles and len(obstacles) < expected:
+            solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, np.inf)
+        else:
+            solution = self.fallback.solve(self.solver, assembly.qp, assembly.path_rows)
+        u_prev = self.memory.u_prev
+        if solution.found:
+            # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
+            # acceleration limit and the joint box.
+            u, gamma = np.empty(N_JOINTS), np.empty(lay.n_gamma)
+            u_reference = np.empty((lay.horizon, N_JOINTS))
+            box = parts.decay_rate_box
+            kernels.accept_solution(solution.z, lay.horizon, assembly.box_lo, assembly.box_hi,
+                                    parts.joint_box.box_time_s, parts.velocity_box.u_max_rad_s, u_prev,
+                                    parts.accel_step_rad_s, box.lo, box.hi, u, u_reference, gamma)
+            gamma = gamma.reshape(lay.max_obstacles, lay.n_points)
+            self.memory = Linearisation(u_reference, u)
+        else:
+            u = parts.braking.command(u_prev)
+            self.memory = after_braking(self.memory, u)
+            gamma = np.full((lay.max_obstacles, lay.n_points), np.nan)
+        t_end = time.perf_counter()
+        diagnostics = StepDiagnostics(
+            H_m=assembly.H_now,
+            gamma=gamma,
+            qp_status=solution.status,
+            qp_found=solution.found,
+            braking=not solution.found or solution.status == "LEAST_VIOLATION",
+            iterations=solution.iterations,
+            build_time_ms=1e3 * (t_built - t0),
+            solve_time_ms=solution.solve_time_ms,
+            step_time_ms=1e3 * (t_end - t0),
+            n_obstacles=len(obstacles),
+            proxqp_time_ms=solution.proxqp_time_ms,
+        )
+        return ControlStep(u, diagnostics)
+
+
+def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:
+    """One step of a throwaway controller, so that the compiled kernels are built (or loaded from numba's cache)
+    before a timed loop starts rather than in its first step (about 1 ms once they are loaded)."""
+    from fasm.robot import ur5
+
+    config = dataclasses.replace(config or MPCConfig(), max_obstacles=1)
+    robot = robot or ur5()
+    q = 0.5 * (np.asarray(config.joint_min_rad) + np.asarray(config.joint_max_rad))
+    kin = robot.kinematics(q)
+    far = ObstacleEstimate(0, 0.0, np.vstack([kin.ee_pos_W + 1.0, np.zeros((2, 3))]), config.ts_s, 0.1, 0.01)
+    FasmController(config, robot).step(q, Reference(kin.ee_pos_W, kin.ee_quat_wxyz), [far], 0.0)

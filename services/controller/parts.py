@@ -1,0 +1,102 @@
+"""The controller's parts, chosen once from its configuration: a safety option is which parts are composed.
+
+    costs       PoseTracking, DecayRateCost
+    barriers    by obstacle shape: "sphere" -> SphereBarrier, or PathBarrier with obstacle_lookahead_s > 0;
+                "capsule" -> CapsuleBarrier
+    limits      JointBox (joint_stop_s), VelocityBox, AccelerationBox (with an acceleration limit),
+                DecayRateBox (the kind's bounds; gamma_floor_inside)
+    fallback    Brake, or LeastViolation (fallback = "least-violation")
+    gate        wait_for_obstacles: hold still while obstacles lack an estimate
+
+The fallback holds a solver of its own and is made per controller (`compose_fallback`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from fasm.controller.barriers import Barrier, CapsuleBarrier, PathBarrier, SphereBarrier
+from fasm.controller.costs import DecayRateCost, PoseTracking
+from fasm.controller.fallbacks import Brake, Braking, Fallback, LeastViolation
+from fasm.controller.layout import ProblemLayout
+from fasm.controller.limits import AccelerationBox, DecayRateBox, JointBox, VelocityBox
+from fasm.controller.qp import DenseQP
+from fasm.controller_config import MPCConfig
+from fasm.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Parts:
+    """Everything a step's QP is made of, and what the step does without a solution."""
+
+    layout: ProblemLayout
+    ts_s: float
+    d_min_m: float
+    tracking: PoseTracking
+    decay_rates: DecayRateCost
+    barriers: Mapping[str, Barrier]
+    joint_box: JointBox
+    velocity_box: VelocityBox
+    acceleration: AccelerationBox | None
+    decay_rate_box: DecayRateBox
+    braking: Braking
+    wait_for_obstacles: bool
+
+    @property
+    def accel_step_rad_s(self) -> float:
+        """The largest change of a command per step [rad/s]; inf without an acceleration limit."""
+        return np.inf if self.acceleration is None else self.acceleration.step_rad_s
+
+    def barrier(self, shape: str) -> Barrier:
+        """The barrier of an obstacle shape."""
+        try:
+            return self.barriers[shape]
+        except KeyError:
+            raise ConfigError(f"obstacle shape {shape!r} has no barrier; the shapes are {', '.join(self.barriers)}") from None
+
+    def template(self) -> DenseQP:
+        """New QP arrays with the rows and bounds that do not change from step to step written in; the barrier rows
+        bind nothing (zeros, -inf) until a step writes them."""
+        lay = self.layout
+        H = np.zeros((lay.n, lay.n))
+        H[lay.n_u :, lay.n_u :] = np.diag(self.decay_rates.diagonal(lay))
+        qp = DenseQP(H, np.zeros(lay.n), np.zeros((lay.m, lay.n)), np.full(lay.m, -np.inf), np.full(lay.m, np.inf),
+                     np.empty(lay.n), np.empty(lay.n))
+        self.joint_box.constant(lay, qp)
+        if self.acceleration is not None:
+            self.acceleration.constant(lay, qp)
+        self.velocity_box.constant(lay, qp)
+        self.decay_rate_box.constant(lay, qp)
+        return qp
+
+
+def compose(config: MPCConfig, n_points: int) -> Parts:
+    """The parts of a controller of this configuration for a robot of `n_points` barrier points."""
+    if config.accel_limit_from_plant:  # only a scenario knows its plant: Scenario.controller_settings resolves it
+        raise ConfigError("accel_limit_from_plant is set: build the controller from Scenario.controller_settings(), "
+                          "which gives it the plant's acceleration cap, or set accel_limit_rad_s2 yourself")
+    accel = config.accel_limit_rad_s2
+    layout = ProblemLayout(config.horizon, n_points, config.max_obstacles, accel is not None)
+    sphere = PathBarrier(config.obstacle_lookahead_s) if config.obstacle_lookahead_s > 0 else SphereBarrier()
+    return Parts(
+        layout=layout,
+        ts_s=config.ts_s,
+        d_min_m=config.d_min_m,
+        tracking=PoseTracking.from_config(config),
+        decay_rates=DecayRateCost.from_config(config),
+        barriers={"sphere": sphere, "capsule": CapsuleBarrier()},
+        joint_box=JointBox.from_config(config),
+        velocity_box=VelocityBox(config.u_max_rad_s),
+        acceleration=None if accel is None else AccelerationBox(accel * config.ts_s),
+        decay_rate_box=DecayRateBox.from_config(config),
+        braking=Braking(accel, config.ts_s, config.u_max_rad_s),
+        wait_for_obstacles=config.wait_for_obstacles,
+    )
+
+
+def compose_fallback(config: MPCConfig, layout: ProblemLayout) -> Fallback:
+    """The fallback of the configuration: Brake, or LeastViolation with its own solver (made when first needed)."""
+    return LeastViolation(layout, config.solver) if config.fallback == "least-violation" else Brake()
