@@ -6,20 +6,25 @@ Deterministic for a given scenario (the sensor noise is seeded) and as fast as t
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-from fasm.controller.mpc import FasmController, Reference, compile_kernels
+from fasm.controller.mpc import ControlStep, FasmController, Reference, compile_kernels
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.gpio_bound import scenario_gains
+from fasm.obstacle import ObstacleEstimate, obstacle_distance
 from fasm.observer.gpio import GpioObserver
 from fasm.robot import RobotModel, ur5
-from fasm.scenario import Scenario, initial_configuration
+from fasm.scenario import ObstacleSettings, Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.evaluation.plant import KinematicPlant
 from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+
+RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
+            "solve", "step", "proxqp")
+
 
 def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon: int | None = None,
                    p_gamma: float | None = None, delay_s: float | None = None) -> Scenario:
@@ -39,6 +44,71 @@ def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon
     return out
 
 
+def true_clearance(points_W: np.ndarray, centres_W: np.ndarray, obstacles: Sequence[ObstacleSettings],
+                   d_min_m: float) -> np.ndarray:
+    """The true clearance h (..., M, P) [m]: the distance of points (..., P, 3) to each obstacle's surface less d_min, the obstacles'
+    centres (..., M, 3) (a sphere's centre, a capsule's axis, ObstacleSettings.shape)."""
+    h = np.empty(points_W.shape[:-2] + (len(obstacles), points_W.shape[-2]))
+    for m, o in enumerate(obstacles):
+        h[..., m, :] = obstacle_distance(points_W, centres_W[..., m, None, :], o.half_axis_W) - o.radius_m - d_min_m
+    return h
+
+
+class _Record:
+    """The control steps' series and the substeps' verdicts of one run."""
+
+    def __init__(self) -> None:
+        self.series: dict[str, list] = {k: [] for k in RECORDED}
+        self.min_h = np.inf
+        self.collided = False
+        self.box_violated = False
+
+    def step(self, sc: Scenario, cfg: MPCConfig, t: float, q: np.ndarray, kin, ref: tuple[np.ndarray, np.ndarray],
+             step: ControlStep, estimates: Sequence[ObstacleEstimate], P: int) -> None:
+        """One control step's values."""
+        M = len(sc.obstacles)
+        d = step.diagnostics
+        H, gamma = np.full((M, P), np.inf), np.full((M, P), np.nan)
+        est, vel = np.full((M, 3), np.nan), np.full((M, 3), np.nan)
+        for slot, e in enumerate(estimates):
+            H[e.obstacle_id], gamma[e.obstacle_id] = d.H_m[slot], d.gamma[slot]
+            est[e.obstacle_id] = e.position_W + (t - e.t_s) * e.velocity_W
+            vel[e.obstacle_id] = e.velocity_W
+        centres = np.array([o.position_at(t) for o in sc.obstacles]).reshape(M, 3)
+        h = true_clearance(kin.points_W, centres, sc.obstacles, cfg.d_min_m)
+        for key, value in (("t", t), ("q", q), ("u", step.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
+                           ("ref", ref[0]), ("refq", ref[1]), ("H", H), ("h", h), ("gamma", gamma), ("obs", centres),
+                           ("est", est), ("vel", vel), ("brake", d.braking), ("status", d.qp_status),
+                           ("iter", d.iterations), ("solve", d.solve_time_ms), ("step", d.step_time_ms),
+                           ("proxqp", d.proxqp_time_ms)):
+            self.series[key].append(value)
+
+    def substeps(self, sc: Scenario, cfg: MPCConfig, robot: RobotModel, q_sub: np.ndarray, t_sub: np.ndarray) -> None:
+        """Judge every plant substep of a control step (the fine distance of the metrics), in one array operation."""
+        lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
+        self.box_violated |= bool(np.any(q_sub < lo - JOINT_BOX_TOL_RAD) or np.any(q_sub > hi + JOINT_BOX_TOL_RAD))
+        if sc.obstacles:
+            points = np.stack([robot.point_positions(qi) for qi in q_sub])  # (substeps, P, 3)
+            centres = np.stack([o.positions_at(t_sub) for o in sc.obstacles], axis=1)  # (substeps, M, 3)
+            h = true_clearance(points, centres, sc.obstacles, cfg.d_min_m)
+            self.min_h = min(self.min_h, float(h.min()))
+            self.collided |= bool(np.any(h + cfg.d_min_m < 0.0))
+
+    def trace(self, n_steps: int, M: int, P: int) -> Trace:
+        """The run's Trace."""
+        arr = {k: np.asarray(v) for k, v in self.series.items() if k != "status"}
+        return Trace(
+            t_s=arr["t"], q_rad=arr["q"], u_rad_s=arr["u"], ee_pos_W=arr["ee"], ee_quat_wxyz=arr["quat"],
+            ref_pos_W=arr["ref"], ref_quat_wxyz=arr["refq"], H_m=arr["H"].reshape(n_steps, M, P),
+            h_true_m=arr["h"].reshape(n_steps, M, P), gamma=arr["gamma"].reshape(n_steps, M, P),
+            obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
+            obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool),
+            qp_status=self.series["status"], iterations=arr["iter"], solve_time_ms=arr["solve"],
+            step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided=self.collided,
+            joint_limits_violated=self.box_violated, proxqp_time_ms=arr["proxqp"],
+        )
+
+
 def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,
              controller_factory: Callable[[MPCConfig, RobotModel], FasmController] = FasmController) -> Trace:
     """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps.
@@ -49,29 +119,14 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
     gains = scenario_gains(sc)
-    observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest)
+    observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest, o.half_axis_W)
                  for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
     plant = KinematicPlant(sc.plant, initial_configuration(sc, robot))
     ts = cfg.ts_s
     n_steps = int(round(sc.task.duration_s / ts))
     substeps = max(1, int(round(ts / sc.plant.substep_s)))
-    M, P = len(sc.obstacles), robot.n_points
-    radii = np.array([o.radius_m for o in sc.obstacles])
-    lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
-
-    rec: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter", "solve", "step", "proxqp")}
-    min_h = np.inf
-    collided = False
-    box_violated = False
-
-    def true_h(points_W: np.ndarray, t: float) -> np.ndarray:
-        if M == 0:
-            return np.zeros((0, P))
-        centres = np.stack([o.position_at(t) for o in sc.obstacles])
-        dist = np.linalg.norm(points_W[None] - centres[:, None], axis=-1)
-        return dist - radii[:, None] - cfg.d_min_m
-
+    record = _Record()
     report_every = max(1, n_steps // 20)
     q_sub = np.empty((substeps, len(plant.q)))
     t_sub = np.empty(substeps)
@@ -86,45 +141,14 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         q = plant.q.copy()
         step = controller.step(q, Reference(ref_pos, ref_quat), estimates, t)
         plant.command(t, step.u_rad_s)
-        kin = robot.kinematics(q)
-        d = step.diagnostics
-        H = np.full((M, P), np.inf)
-        gamma = np.full((M, P), np.nan)
-        est = np.full((M, 3), np.nan)
-        vel = np.full((M, 3), np.nan)
-        for slot, e in enumerate(estimates):
-            H[e.obstacle_id], gamma[e.obstacle_id] = d.H_m[slot], d.gamma[slot]
-            est[e.obstacle_id] = e.position_W + (t - e.t_s) * e.velocity_W
-            vel[e.obstacle_id] = e.velocity_W
-        for key, value in (("t", t), ("q", q), ("u", step.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
-                           ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", true_h(kin.points_W, t)), ("gamma", gamma),
-                           ("obs", np.array([o.position_at(t) for o in sc.obstacles]).reshape(M, 3)), ("est", est), ("vel", vel),
-                           ("brake", d.braking), ("status", d.qp_status), ("iter", d.iterations), ("solve", d.solve_time_ms),
-                           ("step", d.step_time_ms), ("proxqp", d.proxqp_time_ms)):
-            rec[key].append(value)
-        # Every substep is judged (the fine distance of the metrics), in one array operation per control step.
+        record.step(sc, cfg, t, q, robot.kinematics(q), (ref_pos, ref_quat), step, estimates, robot.n_points)
         for i in range(substeps):
             plant.substep()
             q_sub[i], t_sub[i] = plant.q, plant.t_s
-        box_violated |= bool(np.any(q_sub < lo - JOINT_BOX_TOL_RAD) or np.any(q_sub > hi + JOINT_BOX_TOL_RAD))
-        if M:
-            points = np.stack([robot.point_positions(qi) for qi in q_sub])  # (substeps, P, 3)
-            centres = np.stack([o.positions_at(t_sub) for o in sc.obstacles], axis=1)  # (substeps, M, 3)
-            h = np.linalg.norm(points[:, None] - centres[:, :, None], axis=-1) - radii[None, :, None] - cfg.d_min_m
-            min_h = min(min_h, float(h.min()))
-            collided |= bool(np.any(h + cfg.d_min_m < 0.0))
+        record.substeps(sc, cfg, robot, q_sub, t_sub)
     if progress is not None:
         progress(n_steps, n_steps)
-    arr = {k: np.asarray(v) for k, v in rec.items() if k != "status"}
-    return Trace(
-        t_s=arr["t"], q_rad=arr["q"], u_rad_s=arr["u"], ee_pos_W=arr["ee"], ee_quat_wxyz=arr["quat"],
-        ref_pos_W=arr["ref"], ref_quat_wxyz=arr["refq"], H_m=arr["H"].reshape(n_steps, M, P),
-        h_true_m=arr["h"].reshape(n_steps, M, P), gamma=arr["gamma"].reshape(n_steps, M, P),
-        obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
-        obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool), qp_status=rec["status"],
-        iterations=arr["iter"], solve_time_ms=arr["solve"], step_time_ms=arr["step"],
-        min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box_violated, proxqp_time_ms=arr["proxqp"],
-    )
+    return record.trace(n_steps, len(sc.obstacles), robot.n_points)
 
 
 def run_experiment(scenario: Scenario, with_baseline: bool = True, progress: Callable[[int, int], None] | None = None) -> RunResult:

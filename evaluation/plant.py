@@ -1,5 +1,5 @@
 """A kinematic joint-velocity plant: the command acts after a delay, the joints follow it with a first-order lag
-and an acceleration cap, and the angles integrate the joint velocities (SPEC decision 8)."""
+and an acceleration cap, and the angles integrate the joint velocities (docs/DECISIONS.md, "A plant with delay and lag")."""
 
 from __future__ import annotations
 

@@ -1,5 +1,6 @@
 """Moving obstacles and the sensor that reports their positions at a rate, with noise and latency (the simulator's
-sensor, and the phantom obstacles `fasm obstacles` plays to a real arm)."""
+sensor, and the phantom obstacles `fasm obstacles` plays to a real arm). A sample is the obstacle's centre; a
+capsule's sample carries its half-axis, which the sensor reports exactly (its orientation is constant)."""
 
 from __future__ import annotations
 
@@ -13,10 +14,13 @@ from fasm.scenario import ObstacleSettings, SensorSettings
 
 @dataclass(frozen=True)
 class Measurement:
+    """One sample of an obstacle's centre, and its shape."""
+
     obstacle_id: int
     t_meas_s: float  # when the position was sampled
     t_avail_s: float  # when the sample reaches the observer
     position_W: np.ndarray
+    half_axis_W: np.ndarray | None = None  # a capsule's half-axis [m] (ObstacleSettings.half_axis_W); None: a sphere
 
 
 class ObstacleSensor:
@@ -42,7 +46,8 @@ class ObstacleSensor:
             for i, obstacle in enumerate(self.obstacles):
                 noise = self._rng.normal(0.0, self.settings.noise_std_m, 3) if self.settings.noise_std_m > 0 else 0.0
                 position = obstacle.position_at(t_meas) + noise
-                self._in_flight.append(Measurement(i, t_meas, t_meas + self.settings.latency_s, position))
+                self._in_flight.append(Measurement(i, t_meas, t_meas + self.settings.latency_s, position,
+                                                   obstacle.half_axis_W))
             self._next_sample += 1
         arrived = []
         while self._in_flight and self._in_flight[0].t_avail_s <= t_s + 1e-9:

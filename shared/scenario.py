@@ -44,6 +44,8 @@ class Leg:
 
 @dataclass(frozen=True)
 class Task:
+    """The end effector's start pose and the legs of its reference."""
+
     start_position_m: tuple[float, ...]
     quat_wxyz: tuple[float, ...]
     ik_seed_rad: tuple[float, ...]  # picks the inverse-kinematics branch of the start pose (elbow up)
@@ -119,19 +121,34 @@ class SensorSettings:
             raise ConfigError(f"noise_std_m={self.noise_std_m}, latency_s={self.latency_s}: expected values >= 0")
 
 
+OBSTACLE_SHAPES = ("sphere", "capsule")
+
+
 @dataclass(frozen=True)
 class ObstacleSettings:
-    """A sphere of radius_m moving at constant velocity from position_m, or along waypoints [[t_s, x, y, z], ...]
-    (linear between them, at rest after the last)."""
+    """An obstacle moving at constant velocity from position_m, or along waypoints [[t_s, x, y, z], ...] (linear
+    between them, at rest after the last): a sphere of radius_m around that centre, or with shape = "capsule" the
+    points within radius_m of the segment [centre - a, centre + a], a = half_axis_m in W (it translates, it does
+    not turn)."""
 
     radius_m: float
     position_m: tuple[float, ...] = ()
     velocity_m_s: tuple[float, ...] = (0.0, 0.0, 0.0)
     waypoints: tuple[tuple[float, ...], ...] = ()
+    shape: str = "sphere"
+    half_axis_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.radius_m > 0:
             raise ConfigError(f"radius_m={self.radius_m}: expected a positive radius [m]")
+        if self.shape not in OBSTACLE_SHAPES:
+            raise ConfigError(f"shape={self.shape!r}: choose one of {', '.join(OBSTACLE_SHAPES)}")
+        if self.shape == "capsule":
+            _check_vector("half_axis_m", self.half_axis_m, 3)
+            if not np.isfinite(self.half_axis_m).all():
+                raise ConfigError(f"half_axis_m={list(self.half_axis_m)}: expected finite numbers [m]")
+        elif self.half_axis_m:
+            raise ConfigError(f"half_axis_m={self.half_axis_m}: only a capsule has an axis (set shape = \"capsule\")")
         if self.waypoints:
             if self.position_m:
                 raise ConfigError("give an obstacle either position_m (with velocity_m_s) or waypoints, not both")
@@ -142,7 +159,13 @@ class ObstacleSettings:
             _check_vector("position_m", self.position_m, 3)
             _check_vector("velocity_m_s", self.velocity_m_s, 3)
 
+    @property
+    def half_axis_W(self) -> np.ndarray | None:
+        """The capsule's half-axis a (3,) [m] in W; None for a sphere."""
+        return np.asarray(self.half_axis_m, dtype=float) if self.shape == "capsule" else None
+
     def position_at(self, t_s: float) -> np.ndarray:
+        """The centre (3,) [m] at time t_s."""
         if self.waypoints:
             w = np.asarray(self.waypoints)
             return np.array([np.interp(t_s, w[:, 0], w[:, i]) for i in (1, 2, 3)])
@@ -159,6 +182,8 @@ class ObstacleSettings:
 
 @dataclass(frozen=True)
 class Scenario:
+    """An experiment: a cell's controller and observer, a task, a plant, a sensor and obstacles."""
+
     name: str
     task: Task
     description: str = ""
@@ -267,6 +292,7 @@ def _scenario_cell(data: dict[str, Any], source: str, n_obstacles: int) -> tuple
 
 
 def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
+    """The scenario of a parsed file's table; `source` names the file in messages."""
     unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; a scenario has: {', '.join(SECTIONS)}")
@@ -428,7 +454,9 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for section in ("controller", "observer", "plant", "sensor"):
         lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=NOT_IN_FILES)
     for obstacle in scenario.obstacles:
-        lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",))
+        skip = ("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",)
+        skip += ("shape", "half_axis_m") if obstacle.shape == "sphere" else ()
+        lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=skip)
     for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():
         lines += ["", "[[perception]]"] + _toml_table(sensor)
     return "\n".join(lines) + "\n"

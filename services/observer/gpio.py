@@ -26,16 +26,20 @@ def gpio_step(xi: np.ndarray, o_meas: np.ndarray, alpha: np.ndarray, ts_s: float
 class GpioObserver:
     """Estimates one obstacle's position, velocity and higher differences from position measurements.
 
+    The GPIO estimates the centre. A capsule's half-axis (`half_axis_W`, constant: the capsule translates) is
+    carried to the estimates as it was measured.
+
     Started from the first two measurements (position and their difference as velocity): an observer started at
-    zero velocity breaks the bound's assumption ||E_0|| <= delta for a moving obstacle (SPEC decision 6).
+    zero velocity breaks the bound's assumption ||E_0|| <= delta for a moving obstacle (docs/DECISIONS.md, "The observer's start").
     `start_at_rest` starts from the first measurement alone at zero velocity instead: with sensor noise sigma per axis
     the two-sample velocity errs by about sqrt(2) sigma / ts (0.23 m/s for 4 mm at 40 Hz), more than a slow obstacle's
     speed, and the GPIO carries that into centimetres of position error for the first half second (docs/SAFETY.md).
     """
 
     def __init__(self, obstacle_id: int, radius_m: float, gains: GpioGains, use_margin: bool = True,
-                 start_at_rest: bool = False) -> None:
+                 start_at_rest: bool = False, half_axis_W: np.ndarray | None = None) -> None:
         self.start_at_rest = bool(start_at_rest)
+        self.half_axis_W = None if half_axis_W is None else np.array(half_axis_W, dtype=float)
         self.obstacle_id = obstacle_id
         self.radius_m = radius_m
         self.gains = gains
@@ -94,4 +98,5 @@ class GpioObserver:
     def estimate(self) -> ObstacleEstimate | None:
         if self._xi is None or self.t_valid_s is None:
             return None
-        return ObstacleEstimate(self.obstacle_id, self.t_valid_s, self._xi.copy(), self.gains.ts_s, self.radius_m, self.r_d_m)
+        return ObstacleEstimate(self.obstacle_id, self.t_valid_s, self._xi.copy(), self.gains.ts_s, self.radius_m, self.r_d_m,
+                                self.half_axis_W)
