@@ -17,7 +17,7 @@ import numpy as np
 
 from fasm.errors import FasmError
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 N_JOINTS = 6
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # sensor ids and frame names
 PHANTOM_SENSOR = "phantom"  # a sensor id starting so reports phantom obstacles (played to a real arm, not there)
@@ -25,6 +25,21 @@ PHANTOM_SENSOR = "phantom"  # a sensor id starting so reports phantom obstacles 
 
 class MessageError(FasmError, ValueError):
     """A payload that is not a valid message of the expected kind and version."""
+
+
+def _shape_axis(half_axis_W) -> np.ndarray | None:
+    """A shape field as ObstacleEstimate.half_axis_W: None for a sphere (empty)."""
+    a = np.asarray(half_axis_W, dtype=float)
+    return a if a.size else None
+
+
+def _half_axis(name: str, half_axis_W) -> None:
+    """A shape field: empty (a sphere) or a capsule's half-axis, a finite 3-vector [m]."""
+    a = np.asarray(half_axis_W, dtype=float)
+    if a.size not in (0, 3) or a.ndim != 1:
+        raise MessageError(f"{name} has {a.size} values, expected 3 (a capsule's half-axis [m]) or none (a sphere)")
+    if not np.isfinite(a).all():
+        raise MessageError(f"{name} holds a non-finite value: {a.tolist()}")
 
 
 def _vector(name: str, values, size: int | None) -> np.ndarray:
@@ -72,6 +87,8 @@ _FIXED_SIZES: dict = {}  # message class -> encoded size, for classes whose ever
 
 @dataclass(frozen=True)
 class Message:
+    """The base of every message: its kind, its wire layout, and the encoding and decoding they define."""
+
     KIND: ClassVar[int] = 0
     # field name -> wire type: "u64", "f64", "str", "bool", "vec", or ("vec", size)
     WIRE: ClassVar[dict] = {}
@@ -189,11 +206,13 @@ class ObstacleMeasurement(Message):
 
     `frame` is "W" (the robot's world frame, URDF base_link) or the frame of the sensor, which the deployment
     configuration places in W. `radius_m` 0 means the sensor gives no radius: the sensor's configured one applies.
+    `half_axis_W` is a capsule's half-axis a [m] in W (the segment [o - a, o + a] of radius radius_m), or empty for a
+    sphere.
     """
 
     KIND: ClassVar[int] = 4
     WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "radius_m": "f64", "position_W": ("vec", 3),
-                            "sensor_id": "str", "frame": "str"}
+                            "sensor_id": "str", "frame": "str", "half_axis_W": "vec"}
     seq: int
     t_s: float
     obstacle_id: int
@@ -201,8 +220,15 @@ class ObstacleMeasurement(Message):
     position_W: np.ndarray  # in `frame`; named for the common case, W
     sensor_id: str = "sim"
     frame: str = "W"
+    half_axis_W: np.ndarray | tuple = ()  # (3,) in W for a capsule, empty for a sphere
+
+    @property
+    def half_axis(self) -> np.ndarray | None:
+        """The capsule's half-axis (3,) [m] in W, or None for a sphere."""
+        return _shape_axis(self.half_axis_W)
 
     def check(self) -> None:
+        _half_axis("ObstacleMeasurement.half_axis_W", self.half_axis_W)
         if not self.radius_m >= 0:
             raise MessageError(f"ObstacleMeasurement.radius_m = {self.radius_m}: expected a radius > 0, or 0 for none")
         for name in ("sensor_id", "frame"):
@@ -213,11 +239,12 @@ class ObstacleMeasurement(Message):
 
 @dataclass(frozen=True)
 class ObstacleEstimateMessage(Message):
-    """The GPIO estimate D = [o, l_1, ..] (m x 3, row-major) valid at t_s, with the error bound r_d [m]."""
+    """The GPIO estimate D = [o, l_1, ..] (m x 3, row-major) valid at t_s, with the error bound r_d [m], and the
+    shape: a capsule's half-axis [m] in W, or empty for a sphere."""
 
     KIND: ClassVar[int] = 5
     WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacle_id": "u64", "t_meas_s": "f64", "ts_s": "f64",
-                            "radius_m": "f64", "r_d_m": "f64", "D": "vec"}
+                            "radius_m": "f64", "r_d_m": "f64", "D": "vec", "half_axis_W": "vec"}
     seq: int
     t_s: float
     obstacle_id: int
@@ -226,8 +253,10 @@ class ObstacleEstimateMessage(Message):
     radius_m: float
     r_d_m: float
     D: np.ndarray
+    half_axis_W: np.ndarray | tuple = ()  # (3,) in W for a capsule, empty for a sphere
 
     def check(self) -> None:
+        _half_axis("ObstacleEstimateMessage.half_axis_W", self.half_axis_W)
         if self.D.size == 0 or self.D.size % 3:
             raise MessageError(f"ObstacleEstimateMessage.D has {self.D.size} values, expected a multiple of 3")
         if not (self.ts_s > 0 and self.radius_m > 0 and self.r_d_m >= 0):
@@ -236,7 +265,8 @@ class ObstacleEstimateMessage(Message):
     def to_estimate(self):
         from fasm.obstacle import ObstacleEstimate
 
-        return ObstacleEstimate(self.obstacle_id, self.t_s, self.D.reshape(-1, 3), self.ts_s, self.radius_m, self.r_d_m)
+        return ObstacleEstimate(self.obstacle_id, self.t_s, self.D.reshape(-1, 3), self.ts_s, self.radius_m, self.r_d_m,
+                                _shape_axis(self.half_axis_W))
 
 
 @dataclass(frozen=True)

@@ -158,3 +158,61 @@ def test_fasm_n1_avoids_a_moving_forearm_capsule(robot):
     assert not trace.joint_limits_violated
     sphere_only = simulate(sc, robot, controller_factory=_SphereOnly)
     assert sphere_only.min_h_fine_m < trace.min_h_fine_m - 0.03
+
+
+def test_the_obstacle_messages_carry_and_check_the_half_axis():
+    from fasm.messages import ObstacleEstimateMessage, ObstacleMeasurement, MessageError
+
+    a = np.array([0.0, 0.05, 0.14])
+    meas = ObstacleMeasurement.decode(ObstacleMeasurement(3, 1.5, 0, 0.05, np.array([0.5, 0.0, 0.2]), "sim", "W", a).encode())
+    np.testing.assert_array_equal(meas.half_axis, a)
+    sphere = ObstacleMeasurement.decode(ObstacleMeasurement(3, 1.5, 0, 0.05, np.array([0.5, 0.0, 0.2])).encode())
+    assert sphere.half_axis is None
+    est = ObstacleEstimateMessage(7, 1.54, 0, 1.5, 0.04, 0.05, 0.0426, np.arange(9.0), a)
+    back = ObstacleEstimateMessage.decode(est.encode()).to_estimate()
+    assert back.shape == "capsule"
+    np.testing.assert_array_equal(back.half_axis_W, a)
+    plain = ObstacleEstimateMessage.decode(ObstacleEstimateMessage(7, 1.54, 0, 1.5, 0.04, 0.05, 0.0426, np.arange(9.0)).encode())
+    assert plain.to_estimate().shape == "sphere"
+    for bad, match in ((np.array([0.0, 0.1]), "expected 3"), (np.zeros(4), "expected 3"),
+                       (np.array([0.0, np.nan, 0.1]), "non-finite"), (np.array([np.inf, 0.0, 0.1]), "non-finite")):
+        with pytest.raises(MessageError, match=match):
+            ObstacleEstimateMessage.decode(dataclasses.replace(est, half_axis_W=bad).encode())
+        with pytest.raises(MessageError, match=match):
+            ObstacleMeasurement.decode(dataclasses.replace(meas, half_axis_W=bad).encode())
+
+
+def test_the_observer_carries_the_half_axis_to_its_estimates():
+    from fasm.cell import PerceptionSensor
+    from fasm.gpio_bound import GpioGains
+    from fasm.observer.tracks import Tracks
+
+    tracks = Tracks(GpioGains((5.0, 10.0, 2.0), 0.04, 0.9999, 0.8), (PerceptionSensor("sim"),), clock="sim")
+    a = np.array([0.0, 0.0, 0.15])
+    assert tracks.measure(0, "sim", "W", 0.0, np.array([0.5, 0.0, 0.2]), 0.05, 0.0, a) is None  # starts from two
+    estimate = tracks.measure(0, "sim", "W", 0.04, np.array([0.5, 0.004, 0.2]), 0.05, 0.0, a)
+    assert estimate.shape == "capsule" and estimate.radius_m == 0.05
+    np.testing.assert_array_equal(estimate.half_axis_W, a)
+    np.testing.assert_allclose(estimate.velocity_W, [0.0, 0.1, 0.0], atol=1e-9)  # the centre, estimated as a sphere's
+    assert tracks.measure(1, "sim", "W", 0.0, np.zeros(3), 0.05, 0.0) is None
+    assert tracks.measure(1, "sim", "W", 0.04, np.zeros(3), 0.05, 0.0).shape == "sphere"
+
+
+def test_the_mujoco_plant_has_a_capsule_geom(start_q):
+    import mujoco
+
+    from fasm.sim.mujoco_plant import MujocoPlant
+
+    a = np.array([0.1, 0.0, 0.1])
+    plant = MujocoPlant(start_q, [0.05, 0.05], obstacle_half_axes_m=((), tuple(a)))
+    geoms = [plant.model.geom(f"obstacle_{i}") for i in range(2)]
+    assert geoms[0].type[0] == mujoco.mjtGeom.mjGEOM_SPHERE and geoms[1].type[0] == mujoco.mjtGeom.mjGEOM_CAPSULE
+    np.testing.assert_allclose(geoms[1].size[:2], [0.05, np.linalg.norm(a)])
+    centre = plant.data.xpos[plant.model.body("forearm_link").id].copy()
+    plant.set_obstacles(np.array([centre + [0.0, 0.3, 0.0], centre + [0.0, 0.3, 0.0]]))
+    axis_z = plant.data.geom_xmat[geoms[1].id].reshape(3, 3)[:, 2]
+    np.testing.assert_allclose(abs(axis_z @ a) / np.linalg.norm(a), 1.0, atol=1e-12)  # along a, whatever the sign
+    sphere_d, capsule_d = plant.min_distances()
+    assert capsule_d <= sphere_d  # the capsule holds the sphere of its radius around its centre
+    with pytest.raises(ConfigError, match="obstacle_half_axes_m"):
+        MujocoPlant(start_q, [0.05], obstacle_half_axes_m=((0.0, 0.1),))

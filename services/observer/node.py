@@ -44,7 +44,7 @@ def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
             with lock:
                 try:
                     result = tracks.measure(msg.obstacle_id, msg.sensor_id, msg.frame, msg.t_s, msg.position_W,
-                                            msg.radius_m, time.time())
+                                            msg.radius_m, time.time(), msg.half_axis)
                 except ClockError as e:
                     if not fatal:
                         fatal.append(str(e))
@@ -63,7 +63,8 @@ def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
                     return
                 seq[0] += 1
                 out = ObstacleEstimateMessage(seq[0], result.t_s, result.obstacle_id, tracks.stack_time(msg.sensor_id, msg.t_s),
-                                              result.ts_s, result.radius_m, result.r_d_m, result.D.reshape(-1))
+                                              result.ts_s, result.radius_m, result.r_d_m, result.D.reshape(-1),
+                                              () if result.half_axis_W is None else result.half_axis_W)
                 publishers[msg.obstacle_id].put(out.encode())
             node.publish_status("running", msg.t_s, obstacles=len(tracks.ids), **counts)
 

@@ -66,9 +66,10 @@ class Tracks:
         return t_s - self._by_id[sensor_id].clock_offset_s
 
     def measure(self, obstacle_id: int, sensor_id: str, frame: str, t_s: float, position: np.ndarray,
-                radius_m: float, now_s: float) -> ObstacleEstimate | Dropped | None:
+                radius_m: float, now_s: float, half_axis_W: np.ndarray | None = None) -> ObstacleEstimate | Dropped | None:
         """Feed one measurement; the new estimate, a Dropped saying why it was not used, or None while the GPIO
-        starts. `now_s` is the host clock at arrival (used with clock "host"). Raises ClockError."""
+        starts. `now_s` is the host clock at arrival (used with clock "host"). A capsule's half-axis [m] is given
+        in W whatever the position's frame; the track's estimates carry the newest one. Raises ClockError."""
         source = self._by_id.get(sensor_id)
         if source is None:
             known = ", ".join(sorted(self._by_id)) or "none"
@@ -103,6 +104,7 @@ class Tracks:
             track = _Track(sensor_id, GpioObserver(obstacle_id, radius, self.gains, self.use_margin, self.start_at_rest),
                            t_stack)
             self._tracks[obstacle_id] = track
+        track.observer.half_axis_W = None if half_axis_W is None else np.array(half_axis_W, dtype=float)
         try:
             estimate = track.observer.update(t_stack, source.to_world(frame, position))
         except ObserverError as e:

@@ -1,5 +1,6 @@
 """A MuJoCo plant of the example-robot-data UR5, velocity-driven like a UR's `speedj`, with a command watchdog and
-the signed distances between its collision geometry and obstacle spheres (the core of the sim service; no Zenoh).
+the signed distances between its collision geometry and obstacles, spheres or capsules of constant orientation
+(the core of the sim service; no Zenoh).
 
 The MJCF is compiled from `ur5_robot.urdf` in the installed wheel: MuJoCo cannot resolve `package://` URIs nor read
 the `.dae` visual meshes, so the URDF text is rewritten in memory (visuals dropped, the `.stl` collision meshes give
@@ -46,38 +47,51 @@ def _mujoco_urdf_text() -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def ur5_spec(obstacle_radii_m: tuple[float, ...]) -> mujoco.MjSpec:
-    """The UR5 as an MjSpec: no gravity, no contacts, one mocap sphere `obstacle_<i>` per radius [m]."""
+def _obstacle_geom(radius_m: float, half_axis_m: tuple[float, ...]) -> dict:
+    """The geom of a sphere (no half-axis) or of a capsule around [-a, a] in its body's frame: MuJoCo's capsule lies
+    along its local z, turned onto a."""
+    a = np.asarray(half_axis_m, dtype=float)
+    length = float(np.linalg.norm(a)) if a.size else 0.0
+    if length <= 1e-9:
+        return {"type": mujoco.mjtGeom.mjGEOM_SPHERE, "size": [float(radius_m), 0.0, 0.0]}
+    quat = np.zeros(4)
+    mujoco.mju_quatZ2Vec(quat, a / length)
+    return {"type": mujoco.mjtGeom.mjGEOM_CAPSULE, "size": [float(radius_m), length, 0.0], "quat": quat.tolist()}
+
+
+def ur5_spec(obstacle_radii_m: tuple[float, ...], obstacle_half_axes_m: tuple[tuple[float, ...], ...] = ()) -> mujoco.MjSpec:
+    """The UR5 as an MjSpec: no gravity, no contacts, one mocap obstacle `obstacle_<i>` per radius [m]: a sphere, or
+    a capsule of constant half-axis a [m] in W where `obstacle_half_axes_m[i]` is not empty."""
     spec = mujoco.MjSpec.from_string(_mujoco_urdf_text())
     spec.modelname = "fasm_ur5"
     spec.option.gravity = [0.0, 0.0, 0.0]
     spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)  # we measure distances, nothing touches
     for i, radius in enumerate(obstacle_radii_m):
         body = spec.worldbody.add_body(name=f"obstacle_{i}", mocap=True, pos=list(OBSTACLE_PARK_W))
+        half_axis = obstacle_half_axes_m[i] if i < len(obstacle_half_axes_m) else ()
         body.add_geom(
             name=f"obstacle_{i}",
-            type=mujoco.mjtGeom.mjGEOM_SPHERE,
-            size=[float(radius), 0.0, 0.0],
             contype=0,
             conaffinity=0,  # obstacles never push the robot
             rgba=[0.9, 0.2, 0.2, 0.5],
+            **_obstacle_geom(radius, half_axis),
         )
     return spec
 
 
 @functools.lru_cache(maxsize=16)
-def ur5_model(obstacle_radii_m: tuple[float, ...]) -> mujoco.MjModel:
-    """The compiled UR5 + obstacle model, cached per tuple of radii [m] (treat it as read-only)."""
-    model = ur5_spec(obstacle_radii_m).compile()
+def ur5_model(obstacle_radii_m: tuple[float, ...], obstacle_half_axes_m: tuple[tuple[float, ...], ...] = ()) -> mujoco.MjModel:
+    """The compiled UR5 + obstacle model, cached per tuple of radii [m] and of half-axes (treat it as read-only)."""
+    model = ur5_spec(obstacle_radii_m, obstacle_half_axes_m).compile()
     names = tuple(model.joint(j).name for j in range(model.njnt))
     if names != JOINT_NAMES or model.nq != len(JOINT_NAMES):
         raise ModelError(f"MuJoCo imported the joints {names} from {ur5_urdf_path()}, expected {JOINT_NAMES}")
     return model
 
 
-def ur5_mjcf_xml(obstacle_radii_m: tuple[float, ...]) -> str:
+def ur5_mjcf_xml(obstacle_radii_m: tuple[float, ...], obstacle_half_axes_m: tuple[tuple[float, ...], ...] = ()) -> str:
     """The MJCF text of the model (for viewers and recorders; its mesh paths are absolute, valid on this host)."""
-    spec = ur5_spec(obstacle_radii_m)
+    spec = ur5_spec(obstacle_radii_m, obstacle_half_axes_m)
     spec.compile()
     return spec.to_xml()
 
@@ -112,6 +126,7 @@ class MujocoPlant:
         brake_decel_rad_s2: float = DEFAULT_BRAKE_DECEL_RAD_S2,
         timestep_s: float = 0.002,
         distmax_m: float = DEFAULT_DISTMAX_M,
+        obstacle_half_axes_m: tuple[tuple[float, ...], ...] = (),
     ) -> None:
         n_joints = len(JOINT_NAMES)
         q0 = np.asarray(q0_rad, dtype=float)
@@ -126,8 +141,13 @@ class MujocoPlant:
         self.timestep_s = _check_positive("timestep_s", timestep_s)
         self.distmax_m = _check_positive("distmax_m", distmax_m)
         self.obstacle_radii_m = radii
+        half_axes = tuple(tuple(float(x) for x in a) for a in obstacle_half_axes_m)
+        if len(half_axes) > len(radii) or any(len(a) not in (0, 3) or not np.all(np.isfinite(a)) for a in half_axes):
+            raise ConfigError(f"obstacle_half_axes_m must give each obstacle () (a sphere) or a finite 3-vector [m] "
+                              f"(a capsule's half-axis in W), at most one per radius, got {list(half_axes)}")
+        self.obstacle_half_axes_m = half_axes
 
-        self.model = ur5_model(radii)
+        self.model = ur5_model(radii, half_axes)
         self.data = mujoco.MjData(self.model)
         self._robot_geoms = np.flatnonzero(self.model.body_mocapid[self.model.geom_bodyid] < 0)
         self._obstacle_geoms = np.array([self.model.geom(f"obstacle_{i}").id for i in range(len(radii))], dtype=int)
@@ -198,7 +218,7 @@ class MujocoPlant:
         self._sync()
 
     def set_obstacles(self, centres_W: np.ndarray) -> None:
-        """Move the obstacle spheres to centres [m] in W, shape (n_obstacles, 3)."""
+        """Move the obstacles to centres [m] in W, shape (n_obstacles, 3) (a capsule keeps its orientation)."""
         centres = np.asarray(centres_W, dtype=float)
         n = len(self.obstacle_radii_m)
         if centres.shape != (n, 3) or not np.all(np.isfinite(centres)):
@@ -231,7 +251,7 @@ class MujocoPlant:
 
     # --- distances -------------------------------------------------------------------------------------------
     def min_distances(self) -> np.ndarray:
-        """Per obstacle, the signed minimum distance [m] between any robot geom and its sphere (negative when
+        """Per obstacle, the signed minimum distance [m] between any robot geom and it (negative when
         penetrating). Robot meshes count as their convex hulls (MuJoCo's collision geometry); values are capped at
         `distmax_m`."""
         out = np.full(len(self._obstacle_geoms), self.distmax_m)

@@ -51,7 +51,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                         accel_limit_rad_s2=scenario.plant.accel_limit_rad_s2 or 1e6,
                         # In lockstep the sim waits for every command, so its watchdog would only see plant time stand still.
                         command_timeout_s=1e9 if settings.lockstep else settings.command_timeout_s,
-                        timestep_s=STEP_S)
+                        timestep_s=STEP_S,
+                        obstacle_half_axes_m=tuple(tuple(o.half_axis_m) for o in scenario.obstacles))
     sensor = ObstacleSensor(scenario.sensor, scenario.obstacles)
     delay_s = scenario.plant.delay_s
     ts = scenario.controller.ts_s
@@ -125,7 +126,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                 seq["meas"] += 1
                 meas_pubs[m.obstacle_id].put(ObstacleMeasurement(seq["meas"], m.t_meas_s, m.obstacle_id,
                                                                  scenario.obstacles[m.obstacle_id].radius_m, m.position_W,
-                                                                 SIM_SENSOR, "W").encode())
+                                                                 SIM_SENSOR, "W",
+                                                                 () if m.half_axis_W is None else m.half_axis_W).encode())
                 sent[m.obstacle_id].append(m.t_meas_s)
 
         def observer_caught_up() -> bool:
