@@ -415,6 +415,8 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
     t0 = time.perf_counter()
     if not scenario.obstacles:
         raise ConfigError(f"{scenario.name}: no obstacles, nothing to escape")
+    if any(o.shape != "sphere" for o in scenario.obstacles):
+        raise ConfigError(f"{scenario.name}: the escape oracle knows spheres only; this scenario has a capsule")
     problem = EscapeProblem(scenario, robot, settings)
     rng = np.random.default_rng(settings.seed)
     best: tuple | None = None  # (replay, commands, guess, s, status)

@@ -309,6 +309,8 @@ class NonlinearReference:
         c, lay = self.config, self.layout
         if len(obstacles) > lay.max_obstacles:
             raise ConfigError(f"{len(obstacles)} obstacles given to a controller built for at most {lay.max_obstacles}")
+        if any(o.shape != "sphere" for o in obstacles):
+            raise ConfigError("the nonlinear reference knows spheres only: a capsule obstacle was given; use the QP controller")
         N, M, P = c.horizon, lay.max_obstacles, lay.n_points
         points_now, quat_now = (v.full() for v in self._fk(q))
         quat_ref = np.asarray(reference.quat_wxyz, dtype=float)

@@ -216,3 +216,10 @@ def test_the_mujoco_plant_has_a_capsule_geom(start_q):
     assert capsule_d <= sphere_d  # the capsule holds the sphere of its radius around its centre
     with pytest.raises(ConfigError, match="obstacle_half_axes_m"):
         MujocoPlant(start_q, [0.05], obstacle_half_axes_m=((0.0, 0.1),))
+
+
+def test_the_escape_oracle_refuses_a_capsule():
+    from fasm.evaluation.escape import find_escape
+
+    with pytest.raises(ConfigError, match="spheres only"):
+        find_escape(load_scenario(str(CASES / "capsule-forearm.toml")))

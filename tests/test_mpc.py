@@ -1,4 +1,4 @@
-"""The FASM controller (services/controller/mpc.py): cost and barrier rows, closed loop, limits, braking."""
+"""The FASM controller (services/controller/, through fasm.controller.mpc): cost and barrier rows, closed loop, limits, braking."""
 
 from __future__ import annotations
 
