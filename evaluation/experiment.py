@@ -16,7 +16,7 @@ from fasm.errors import ConfigError
 from fasm.gpio_bound import scenario_gains
 from fasm.obstacle import ObstacleEstimate, obstacle_distance
 from fasm.observer.gpio import GpioObserver
-from fasm.robot import RobotModel, ur5
+from fasm.robot import Kinematics, RobotModel, ur5
 from fasm.scenario import ObstacleSettings, Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.evaluation.plant import KinematicPlant
@@ -63,7 +63,7 @@ class _Record:
         self.collided = False
         self.box_violated = False
 
-    def step(self, sc: Scenario, cfg: MPCConfig, t: float, q: np.ndarray, kin, ref: tuple[np.ndarray, np.ndarray],
+    def step(self, sc: Scenario, cfg: MPCConfig, t: float, q: np.ndarray, kin: Kinematics, ref: tuple[np.ndarray, np.ndarray],
              step: ControlStep, estimates: Sequence[ObstacleEstimate], P: int) -> None:
         """One control step's values."""
         M = len(sc.obstacles)

@@ -36,6 +36,8 @@ ANSWER_WINDOW = 0.75
 
 @dataclass(frozen=True)
 class SimSettings:
+    """How the sim service runs: lockstep or real time, its watchdog, whom it waits for, how long."""
+
     lockstep: bool = False
     command_timeout_s: float = 0.1
     wait_for: tuple[str, ...] = ("controller", "observer")
@@ -45,6 +47,7 @@ class SimSettings:
 
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings) -> int:
+    """Run the scenario's plant, sensor and obstacles on the stack until its duration ends; the exit status."""
     radii = tuple(o.radius_m for o in scenario.obstacles)
     plant = MujocoPlant(initial_configuration(scenario, ur5()), radii,
                         # speedj always has an acceleration; "no limit" in a scenario becomes a very high one
@@ -182,7 +185,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                 publish_truth()
                 state_seq = publish_state()
                 with answered:
-                    if not answered.wait_for(lambda: last_answer["state_seq"] >= state_seq or node.stop.is_set(), settings.command_wait_s):
+                    if not answered.wait_for(lambda seq=state_seq: last_answer["state_seq"] >= seq or node.stop.is_set(), settings.command_wait_s):
                         print(f"fasm sim: no command for state {state_seq} within {settings.command_wait_s} s; stopping", flush=True)
                         return 1
                 for _ in range(substeps):
@@ -196,7 +199,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
                     # the plant's own computation never delays a command's arrival.
                     answer_by = wall0 + plant.t_s + ANSWER_WINDOW * STEP_S
                     with answered:
-                        answered.wait_for(lambda: last_answer["state_seq"] >= state_seq or node.stop.is_set(),
+                        answered.wait_for(lambda seq=state_seq: last_answer["state_seq"] >= seq or node.stop.is_set(),
                                           max(0.0, answer_by - time.perf_counter()))
                     if i % 5 == 0:
                         publish_truth()
