@@ -14,13 +14,13 @@ from fasm.controller.mpc import ControlStep, FasmController, Reference, compile_
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
 from fasm.gpio_bound import scenario_gains
-from fasm.obstacle import ObstacleEstimate, obstacle_distance
+from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioObserver
 from fasm.robot import Kinematics, RobotModel, ur5
-from fasm.scenario import ObstacleSettings, Scenario, initial_configuration
+from fasm.scenario import Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.evaluation.plant import KinematicPlant
-from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, true_clearance
 
 RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
             "solve", "step", "proxqp")
@@ -42,16 +42,6 @@ def with_overrides(scenario: Scenario, *, controller: str | None = None, horizon
             raise ConfigError(f"--delay-s {delay_s}: expected a delay >= 0 s")
         out = out.replace(plant=dataclasses.replace(out.plant, delay_s=delay_s))
     return out
-
-
-def true_clearance(points_W: np.ndarray, centres_W: np.ndarray, obstacles: Sequence[ObstacleSettings],
-                   d_min_m: float) -> np.ndarray:
-    """The true clearance h (..., M, P) [m]: the distance of points (..., P, 3) to each obstacle's surface less d_min, the obstacles'
-    centres (..., M, 3) (a sphere's centre, a capsule's axis, ObstacleSettings.shape)."""
-    h = np.empty(points_W.shape[:-2] + (len(obstacles), points_W.shape[-2]))
-    for m, o in enumerate(obstacles):
-        h[..., m, :] = obstacle_distance(points_W, centres_W[..., m, None, :], o.half_axis_W) - o.radius_m - d_min_m
-    return h
 
 
 class _Record:

@@ -7,16 +7,28 @@ The closed loop (:mod:`fasm.evaluation.experiment`) and the recorder of the dist
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from fasm.gpio_bound import gpio_bound, scenario_gains
+from fasm.obstacle import obstacle_distance
 from fasm.rotations import rotation_angle_between
-from fasm.scenario import Scenario
+from fasm.scenario import ObstacleSettings, Scenario
 from fasm.statistics import median_p99_max
 
-TRIGGER_RISE_M = 0.005  # SPEC decision 7
+TRIGGER_RISE_M = 0.005  # docs/DECISIONS.md, "The trigger moment"
 JOINT_BOX_TOL_RAD = 1e-6
+
+
+def true_clearance(points_W: np.ndarray, centres_W: np.ndarray, obstacles: Sequence[ObstacleSettings],
+                   d_min_m: float) -> np.ndarray:
+    """The true clearance h (..., M, P) [m]: the distance of points (..., P, 3) to each obstacle's surface less
+    d_min, the obstacles' centres (..., M, 3) (a sphere's centre, a capsule's axis: ObstacleSettings.shape)."""
+    h = np.empty(points_W.shape[:-2] + (len(obstacles), points_W.shape[-2]))
+    for m, o in enumerate(obstacles):
+        h[..., m, :] = obstacle_distance(points_W, centres_W[..., m, None, :], o.half_axis_W) - o.radius_m - d_min_m
+    return h
 
 
 @dataclass
@@ -49,6 +61,8 @@ class Trace:
 
 @dataclass(frozen=True)
 class RunResult:
+    """A run: its scenario, its trace, its metrics and the obstacle-free twin's trace, if run."""
+
     scenario: Scenario
     trace: Trace
     metrics: dict
@@ -56,7 +70,7 @@ class RunResult:
 
 
 def trigger_time(trace: Trace, baseline: Trace) -> float | None:
-    """First time the end-effector altitude exceeds the obstacle-free run's by 5 mm (SPEC decision 7)."""
+    """First time the end-effector altitude exceeds the obstacle-free run's by 5 mm (docs/DECISIONS.md, "The trigger moment")."""
     rise = trace.ee_pos_W[:, 2] - baseline.ee_pos_W[: len(trace.t_s), 2]
     above = np.nonzero(rise > TRIGGER_RISE_M)[0]
     return float(trace.t_s[above[0]]) if len(above) else None

@@ -15,7 +15,8 @@ from fasm.controller.mpc import FasmController, Reference
 from fasm.controller.parts import compose
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
-from fasm.evaluation.experiment import run_experiment, simulate, true_clearance
+from fasm.evaluation.experiment import run_experiment, simulate
+from fasm.metrics import true_clearance
 from fasm.obstacle import ObstacleEstimate, obstacle_distance, segment_distance, segment_distance_gradient
 from fasm.scenario import ObstacleSettings, load_scenario, scenario_from_dict, scenario_to_toml
 

@@ -15,7 +15,7 @@ import numpy as np
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
 from fasm.robot import RobotModel
 from fasm.scenario import Scenario
-from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics
+from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, true_clearance
 from fasm.statistics import median_p99_max
 
 
@@ -41,7 +41,6 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
     t0 = states[0].t_s
     M, P = len(scenario.obstacles), robot.n_points
-    radii = np.array([o.radius_m for o in scenario.obstacles])
     lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
 
     def centres(t: float) -> np.ndarray:
@@ -51,7 +50,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     for s in states:
         box |= bool(np.any(s.q_rad < lo - JOINT_BOX_TOL_RAD) or np.any(s.q_rad > hi + JOINT_BOX_TOL_RAD))
         if M:
-            h = np.linalg.norm(robot.point_positions(s.q_rad)[None] - centres(s.t_s - t0)[:, None], axis=-1) - radii[:, None] - c.d_min_m
+            h = true_clearance(robot.point_positions(s.q_rad), centres(s.t_s - t0), scenario.obstacles, c.d_min_m)
             min_h = min(min_h, float(h.min()))
             collided |= bool(np.any(h + c.d_min_m < 0))
     geometry = [float(t.min_distance_m.min()) for t in log.truths if t.min_distance_m.size]
@@ -78,7 +77,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
                 D = e.D.reshape(-1, 3)
                 est[e.obstacle_id], vel[e.obstacle_id] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
         o = centres(s.t_s - t0)
-        h = np.linalg.norm(kin.points_W[None] - o[:, None], axis=-1) - radii[:, None] - c.d_min_m if M else np.zeros((0, P))
+        h = true_clearance(kin.points_W, o, scenario.obstacles, c.d_min_m)
         for key, value in (("t", s.t_s - t0), ("q", s.q_rad), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
                            ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", h), ("gamma", gamma), ("obs", o),
                            ("est", est), ("vel", vel)):
