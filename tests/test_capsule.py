@@ -76,8 +76,9 @@ def test_the_capsule_barrier_gradient_by_finite_differences(rng):
 
 
 def test_the_capsule_rows_are_the_tangent_of_its_distance(robot, start_q, exp1_scenario):
-    """N = 1: the row of point p is H(x_p) + ts n^T J_p u >= -(1 - gamma) H... read as C_u = ts n^T J_p, the gamma
-    column H now, with n the distance's gradient; a look-ahead leaves a capsule's rows as they are."""
+    """N = 1: the row of point p is C_u = ts n^T J_p on the commands and H now on its gamma, with n the capsule
+    distance's gradient at the predicted axis, and at u = 0 it reads H(x_1) >= (1 - gamma) H(x_0); a look-ahead
+    leaves a capsule's rows as they are."""
     kin = robot.kinematics(start_q)
     pos, quat = exp1_scenario.task.target_at(1.0)
     o, a = kin.points_W[4] + np.array([0.0, 0.12, 0.02]), np.array([0.0, 0.0, 0.15])
