@@ -1,17 +1,18 @@
 """A nonlinear reference for the FASM controller: the same optimal control problem without linearisation (CasADi + IPOPT).
 
-Decision variables and cost are FasmController's (services/controller/mpc.py); only the prediction is exact:
+Decision variables and cost are FasmController's (services/controller/, fasm.controller.mpc); only the prediction is exact:
 
     min  sum_{i=0}^{N-1} Q ||x_e(theta_{i+1}) - s||^2 + R ||u_i||^2 + N sum_m (P_gamma gamma[m, 0]^2 + P_j sum_j gamma[m, j]^2)
     s.t. theta_{i+1} = theta_i + ts u_i,  theta_0 = theta_k                        (exact forward kinematics x_p(theta))
          H(x_p(theta_{i+1}), o_{i+1}) >= (1 - gamma[m, p]) H(x_p(theta_i), o_i)    (flexible CBFSC, every p, m, i)
          H(x, o) = ||x - o|| - (d_min + R_o + r_d),  o_i = C A^i D_hat            (GPIO prediction, as parameters)
-         |u_i| <= u_max,  theta_{i+1} in Theta (SPEC decision 3),  |u_i - u_{i-1}| <= a ts (if configured)
+         |u_i| <= u_max,  theta_{i+1} in Theta,  |u_i - u_{i-1}| <= a ts (if configured)
          gamma_min <= gamma <= 1  (fixed to 1 for "mpc-dc", to gamma_fixed for "cbf-fixed")
 
-The bilinear term gamma H(x_i) is kept as it is (no reference prediction, SPEC decision 5 does not apply). The NLP is
-built once per controller with fixed size; every step sets its parameters and bounds and warm-starts IPOPT from the
-previous solution shifted by one stage. Empty obstacle slots get rows with infinite bounds (and a far-away centre).
+Theta is the joint box of docs/DECISIONS.md, "The joint box and the world frame". The bilinear term gamma H(x_i) is
+kept as it is (no reference prediction: docs/DECISIONS.md, "The bilinear term: one linearised QP a step", does not
+apply). Obstacles are spheres: a capsule is refused. The NLP is built once per controller with fixed size; every
+step sets its parameters and bounds and warm-starts IPOPT from the previous solution shifted by one stage. Empty obstacle slots get rows with infinite bounds (and a far-away centre).
 By default the states theta_1..theta_N are variables tied by equality rows (lifted): the same problem as the condensed
 one, with a sparse Hessian, 1.7 times faster at N = 10 (IpoptSettings.lifted=False gives the condensed form).
 """
