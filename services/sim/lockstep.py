@@ -68,7 +68,8 @@ def make_plant(scenario: Scenario, settings: SimSettings) -> MujocoPlant:
                        accel_limit_rad_s2=scenario.plant.accel_limit_rad_s2 or 1e6,
                        # In lockstep the sim waits for every command, so its watchdog would only see plant time stand still.
                        command_timeout_s=1e9 if settings.lockstep else settings.command_timeout_s,
-                       timestep_s=STEP_S)
+                       timestep_s=STEP_S,
+                       obstacle_half_axes_m=tuple(tuple(o.half_axis_m) for o in scenario.obstacles))
 
 
 class Lockstep:
@@ -219,7 +220,8 @@ class Lockstep:
                 self._sent[m.obstacle_id] = (n + 1, m.t_meas_s)
             self.outbox.measurement(ObstacleMeasurement(self._seq["meas"], m.t_meas_s, m.obstacle_id,
                                                         self.scenario.obstacles[m.obstacle_id].radius_m, m.position_W,
-                                                        SIM_SENSOR, "W"))
+                                                        SIM_SENSOR, "W",
+                                                        () if m.half_axis_W is None else m.half_axis_W))
 
     def _publish_state(self) -> int:
         plant = self.plant
