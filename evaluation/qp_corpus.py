@@ -6,7 +6,9 @@ Recording is by composition: `RecordingController` wraps a `FasmController`, put
 its solver (and of its least-violation fallback's), a `RecordingFallback` in front of its fallback and a
 `TimedRobot` in front of its kinematics; the controller's code is not changed. Two reads go past a public interface,
 for want of a hook: the warm start ProxQPSolver will use (its ProxQP object's results and initial guess), and the
-fallback's solver, made ahead of its first use with LeastViolation._rescue_parts(). The corpus file (.npz, `write_corpus`) holds, for each solve, the DenseQP
+fallback's solver, made ahead of its first use with LeastViolation._rescue_parts().
+
+The corpus file (.npz, `write_corpus`) holds, for each solve, the DenseQP
     minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
 as the controller gave it (ProxQPSolver's own normalisation and dropped rows are redone from the settings), the
 warm start ProxQP had (its previous x, the duals y of the rows and z_box of the bounds in the units of the objective
@@ -124,7 +126,8 @@ def _warm_start_of(solver: ProxQPSolver) -> tuple[str, WarmStart]:
     z = np.array(results.z, dtype=float)
     reset = proxqp.settings.initial_guess == solver._proxqp.InitialGuess.COLD_START_WITH_PREVIOUS_RESULT
     mu_in = solver.settings.reset_mu_in if reset else float(results.info.mu_in)
-    return ("warm-reset" if reset else "warm"), WarmStart(np.array(results.x, dtype=float), z[:m].copy(), z[m:m + n].copy(), mu_in)
+    warm = WarmStart(np.array(results.x, dtype=float), z[:m].copy(), z[m:m + n].copy(), mu_in)
+    return ("warm-reset" if reset else "warm"), warm
 
 
 def _copy(qp: DenseQP) -> DenseQP:
@@ -254,7 +257,8 @@ def record_scenario(scenario, name: str, corpus: Corpus, robot: RobotModel | Non
     from fasm.evaluation.experiment import simulate
 
     run = len(corpus.runs)
-    info: dict[str, Any] = {"name": name, "n_obstacles": len(scenario.obstacles), "horizon": scenario.controller.horizon}
+    info: dict[str, Any] = {"name": name, "n_obstacles": len(scenario.obstacles),
+                            "horizon": scenario.controller.horizon}
 
     def factory(config: MPCConfig, robot_model: RobotModel) -> RecordingController:
         recorder = RecordingController(FasmController(config, robot_model), run, corpus)
@@ -403,6 +407,9 @@ def _ragged_value(r: SolveRecord, name: str) -> np.ndarray:
 
 def read_corpus(path: Path) -> Corpus:
     """The corpus `write_corpus` wrote."""
+    if not Path(path).is_file():
+        raise ConfigError(f"corpus file {path} not found: `fasm corpus --out DIR` writes DIR/hard.npz, and "
+                          "tests/corpus/hard.npz holds the hard steps of the default runs")
     with np.load(Path(path), allow_pickle=False) as data:
         meta = json.loads(str(data["meta"]))
         if meta.get("format") != FORMAT:
@@ -438,8 +445,9 @@ def _scalar(value: np.generic) -> Any:
 # -- what a corpus holds -----------------------------------------------------------------------------------------
 
 def summarise(corpus: Corpus) -> dict[str, Any]:
-    """Per run: its steps and solves, the steps whose own QP had no solution, the fallback's and the braking steps,
-    and the time split of the steps (median, p99, max [ms]) and of the solves' iterations."""
+    """Per run: its steps and solves made, the step's own QPs solved without a solution and not tried (the
+    fallback found them infeasible first), the fallback's and the braking steps, the time split of the steps
+    (median, p99, max [ms]) and the solves' iterations."""
     from fasm.statistics import median_p99_max
 
     out: dict[str, Any] = {}
@@ -450,11 +458,13 @@ def summarise(corpus: Corpus) -> dict[str, Any]:
             continue
         split = {name: median_p99_max([getattr(s, name) for s in steps], 3)
                  for name in ("kinematics_ms", "assembly_ms", "main_solve_ms", "fallback_solve_ms", "step_ms")}
-        iterations = {role: median_p99_max([r.solution.iterations for r in solves if r.role == role], 1)
-                      for role in ROLES if any(r.role == role for r in solves)}
+        made = [r for r in solves if r.solution.status != NOT_TRIED]
+        iterations = {role: median_p99_max([r.solution.iterations for r in made if r.role == role], 1)
+                      for role in ROLES if any(r.role == role for r in made)}
         out[run["name"]] = {
-            "steps": len(steps), "solves": len(solves),
-            "main_failed": sum(1 for r in solves if r.role == "main" and not r.solution.found),
+            "steps": len(steps), "solves": len(made),
+            "main_failed": sum(1 for r in made if r.role == "main" and not r.solution.found),
+            "main_not_tried": sum(1 for r in solves if r.solution.status == NOT_TRIED),
             "fallback_steps": sum(1 for s in steps if s.fallback_used),
             "braking_steps": sum(1 for s in steps if s.braking),
             "time_split_ms": split, "iterations": iterations,
@@ -464,15 +474,18 @@ def summarise(corpus: Corpus) -> dict[str, Any]:
 
 def build_corpus(out: Path, runs: Sequence[SweepRun] = DEFAULT_RUNS, selection: HardSelection = HardSelection(),
                  progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Record the runs into OUT/corpus.npz (every step), keep their hard steps in OUT/hard.npz, and write
-    OUT/summary.json; returns the summary (paths, counts, time split, which steps were kept and why)."""
-    out = Path(out)
-    corpus = record_sweep_runs(runs, progress=progress)
+    """Record the runs, and write the corpus folder (`write_corpus_folder`); returns its summary."""
+    return write_corpus_folder(Path(out), record_sweep_runs(runs, progress=progress), selection)
+
+
+def write_corpus_folder(out: Path, corpus: Corpus, selection: HardSelection = HardSelection()) -> dict[str, Any]:
+    """OUT/corpus.npz (every step), OUT/hard.npz (the hard steps) and OUT/summary.json (the QPs, the runs'
+    counts and time split, which steps were kept and why); returns the summary."""
     hard = hard_steps(corpus, selection)
     full_path, hard_path = write_corpus(out / "corpus.npz", corpus), write_corpus(out / "hard.npz", hard)
-    summary = {"corpus": str(full_path), "hard": str(hard_path), "solves": len(corpus.solves),
-               "hard_steps": len(hard.steps), "hard_solves": len(hard.solves),
-               "hard_bytes": hard_path.stat().st_size, "runs": summarise(corpus),
+    summary = {"corpus": str(full_path), "hard": str(hard_path), "qps": len(corpus.solves),
+               "hard_steps": len(hard.steps), "hard_qps": len(hard.solves), "hard_bytes": hard_path.stat().st_size,
+               "selection": dataclasses.asdict(selection), "runs": summarise(corpus),
                "kept": {r["name"]: r["kept_steps"] for r in hard.runs}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
