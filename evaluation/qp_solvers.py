@@ -219,7 +219,8 @@ class OsqpAdapter:
         status = str(result.info.status)
         verdict = {"solved": SOLVED, "primal infeasible": INFEASIBLE}.get(status, FAILED)
         x = np.array(result.x, dtype=float) if result.x is not None else np.full(qp.n, np.nan)
-        return Outcome(x, f"OSQP_{status.upper().replace(' ', '_')}", verdict, int(result.info.iter), setup_ms, solve_ms)
+        name = f"OSQP_{status.upper().replace(' ', '_')}"
+        return Outcome(x, name, verdict, int(result.info.iter), setup_ms, solve_ms)
 
 
 def default_adapters(settings: SolverSettings | None = None) -> list[QPAdapter]:
@@ -229,10 +230,11 @@ def default_adapters(settings: SolverSettings | None = None) -> list[QPAdapter]:
     s = settings or SolverSettings()
     return [
         ProxQPAdapter("proxqp-fasm", s),
-        # ProxQP's defaults but its outer cap (10000, with 1500 inner iterations each): with it, one infeasible QP
-        # of the corpus ran for more than five minutes.
-        ProxQPAdapter("proxqp-default", overrides={"max_iter": 100}),
-        DaqpAdapter(),
+        # ProxQP's defaults but its caps (10000 outer iterations of up to 1500 inner ones): with them, infeasible
+        # QPs of the corpus ran for 3 to 28 s, one for more than five minutes.
+        ProxQPAdapter("proxqp-default", overrides={"max_iter": 100, "max_iter_in": 100}),
+        DaqpAdapter(),  # its default primal tolerance, 1e-6: within FASM's feasibility_tol, 1e-4
+        DaqpAdapter("daqp-tight", settings={"primal_tol": 1e-9}),
         PiqpAdapter(settings={"eps_abs": s.eps_abs, "eps_rel": 0.0}),
         OsqpAdapter(settings={"eps_abs": s.eps_abs, "eps_rel": 0.0, "polishing": True}),
     ]

@@ -2,11 +2,12 @@
 how far its answer is from a high-accuracy reference (objective, constraint violation, and whether it finds the
 infeasible QPs infeasible).
 
-The reference of a QP is ProxQP at a tolerance of 1e-9, cold, with caps far above any solve's need; PIQP at the
-same tolerance is solved beside it, and their distance is reported as the reference's own uncertainty. Whether a
-QP is feasible is decided apart, by its least violation: the smallest, over the box, of the largest amount by which
-a row is broken (`least_violation`, a QP in (z, t) solved by ProxQP to 1e-10); above INFEASIBLE_ABOVE the QP counts
-as infeasible.
+The reference of a QP is PIQP (an interior-point method) at a tolerance of 1e-10, cold; DAQP (an active-set
+method) at a primal tolerance of 1e-9 is solved beside it, and their difference in the objective is reported as the
+reference's own uncertainty. ProxQP at such a tolerance took up to a minute on some corpus QPs. Whether a QP is
+feasible is decided apart, by its least violation: the smallest, over the box, of the largest amount by which a row
+is broken (`least_violation`, a QP in (z, t) solved by PIQP to 1e-10); above INFEASIBLE_ABOVE the QP counts as
+infeasible.
 """
 
 from __future__ import annotations
@@ -19,15 +20,15 @@ import numpy as np
 from fasm.controller.qp import DenseQP
 from fasm.controller_config import SolverSettings
 from fasm.evaluation.qp_corpus import Corpus, SolveRecord, objective_scale, read_corpus
-from fasm.evaluation.qp_solvers import (INFEASIBLE, SOLVED, Outcome, PiqpAdapter, ProxQPAdapter, QPAdapter, Start,
+from fasm.evaluation.qp_solvers import (INFEASIBLE, SOLVED, DaqpAdapter, Outcome, PiqpAdapter, QPAdapter, Start,
                                         default_adapters)
 from fasm.statistics import median_p99_max
 
 INFEASIBLE_ABOVE = 1e-6  # [the rows' units: m, rad] a least violation above this makes a QP infeasible
-REFERENCE_EPS = 1e-9
-# Caps far above what any corpus QP needs (its solves take at most a few hundred inner iterations).
-REFERENCE_OVERRIDES = {"eps_abs": REFERENCE_EPS, "eps_rel": 0.0, "max_iter": 10_000, "max_iter_in": 1500,
-                       "check_duality_gap": True, "eps_duality_gap_abs": REFERENCE_EPS, "eps_duality_gap_rel": 0.0}
+REFERENCE_SETTINGS = {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 500}  # PIQP's, for the reference
+# DAQP's default primal tolerance, 1e-6, lets a row be broken by that much, which moved corpus minimisers by up to
+# 1.4e-3 (a relative 2e-6 in the objective); at 1e-9 it meets PIQP's to 1e-8.
+DAQP_REFERENCE_SETTINGS = {"primal_tol": 1e-9}
 AGREE_OBJECTIVE = 1e-4  # a solution agrees with the reference within this relative objective difference ...
 AGREE_VIOLATION = SolverSettings().feasibility_tol  # ... and this violation (the controller's acceptance test)
 
@@ -40,32 +41,28 @@ def objective(qp: DenseQP, x: np.ndarray) -> float:
 def least_violation(qp: DenseQP) -> float:
     """The least violation: the smallest, over l_box <= z <= u_box, of max_r max(l_r - C_r z, C_r z - u_r, 0), as
     the QP in (z, t): minimise 1/2 t^2 s.t. C z - t <= u, C z + t >= l (the bounded sides), t >= 0."""
-    from proxsuite import proxqp
-
     n, m = qp.n, qp.m
     upper, lower = np.flatnonzero(np.isfinite(qp.u)), np.flatnonzero(np.isfinite(qp.l))
+    if m == 0 or upper.size + lower.size == 0:
+        return 0.0
     C = np.zeros((upper.size + lower.size, n + 1))
     C[:upper.size, :n], C[:upper.size, n] = qp.C[upper], -1.0
     C[upper.size:, :n], C[upper.size:, n] = qp.C[lower], 1.0
     lo = np.concatenate([np.full(upper.size, -np.inf), qp.l[lower]])
     hi = np.concatenate([qp.u[upper], np.full(lower.size, np.inf)])
-    if m == 0 or C.shape[0] == 0:
-        return 0.0
     H = np.zeros((n + 1, n + 1))
     H[n, n] = 1.0
-    solver = proxqp.dense.QP(n + 1, 0, C.shape[0], True)
-    solver.settings.eps_abs, solver.settings.eps_rel, solver.settings.verbose = 1e-10, 0.0, False
-    solver.init(H=H, g=np.zeros(n + 1), A=None, b=None, C=C, l=lo, u=hi,
-                l_box=np.append(qp.l_box, 0.0), u_box=np.append(qp.u_box, np.inf))
-    solver.solve()
-    z = np.array(solver.results.x[:n], dtype=float)
+    phase_one = DenseQP(H, np.zeros(n + 1), C, lo, hi, np.append(qp.l_box, 0.0), np.append(qp.u_box, np.inf))
+    out = PiqpAdapter("least-violation", settings=REFERENCE_SETTINGS).solve(phase_one)
     # The violation of the point found, measured, not the solver's t: the two agree to its tolerance.
-    return float(qp.max_violation(np.clip(z, qp.l_box, qp.u_box)))
+    return float(qp.max_violation(np.clip(out.x[:n], qp.l_box, qp.u_box)))
 
 
 class Reference(NamedTuple):
     """A QP's reference: feasible or not (by its least violation), the minimiser (NaN when infeasible), its
-    objective, and the distance between the two high-accuracy solvers' minimisers (inf-norm)."""
+    objective, and the two high-accuracy solvers' relative difference in the objective (inf if one failed). Their
+    minimisers can differ more: the least-violation QP's variables other than the slacks cost only 1e-3, and its
+    minimiser is nearly flat along them."""
 
     feasible: bool
     least_violation: float
@@ -80,11 +77,13 @@ def reference_solution(qp: DenseQP) -> Reference:
     nan = np.full(qp.n, np.nan)
     if violation > INFEASIBLE_ABOVE:
         return Reference(False, violation, nan, float("nan"), float("nan"))
-    tight = ProxQPAdapter("reference", overrides=REFERENCE_OVERRIDES).solve(qp)
-    other = PiqpAdapter("reference-piqp", settings={"eps_abs": REFERENCE_EPS, "eps_rel": 0.0}).solve(qp)
+    tight = PiqpAdapter("reference", settings=REFERENCE_SETTINGS).solve(qp)
+    other = DaqpAdapter("reference-daqp", settings=DAQP_REFERENCE_SETTINGS).solve(qp)
     x = tight.x if tight.verdict == SOLVED else other.x if other.verdict == SOLVED else nan
-    uncertainty = float(np.max(np.abs(tight.x - other.x))) if SOLVED == tight.verdict == other.verdict else float("inf")
-    return Reference(True, violation, x, objective(qp, x) if np.isfinite(x).all() else float("nan"), uncertainty)
+    f = objective(qp, x) if np.isfinite(x).all() else float("nan")
+    uncertainty = (abs(objective(qp, other.x) - f) / max(1.0, abs(f)) if SOLVED == tight.verdict == other.verdict
+                   else float("inf"))
+    return Reference(True, violation, x, f, uncertainty)
 
 
 class Agreement(NamedTuple):

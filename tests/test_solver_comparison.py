@@ -24,7 +24,8 @@ INFEASIBLE_QP = DenseQP(np.eye(3), -TARGET, np.array([[1.0, 1.0, 0.0], [1.0, 1.0
 ADAPTERS = {a.name: a for a in default_adapters()}
 # ProxQP does not detect these infeasible QPs: it runs to its iteration cap (docs/BENCHMARKS.md, "Several
 # obstacles"); DAQP, PIQP and OSQP say so.
-DETECTS_INFEASIBLE = {"proxqp-fasm": False, "proxqp-default": False, "daqp": True, "piqp": True, "osqp": True}
+DETECTS_INFEASIBLE = {"proxqp-fasm": False, "proxqp-default": False, "daqp": True, "daqp-tight": True, "piqp": True,
+                      "osqp": True}
 
 
 @pytest.mark.parametrize("name", ADAPTERS)
@@ -40,7 +41,7 @@ def test_each_adapter_solves_a_known_qp_to_its_minimiser(name, start):
 def test_each_adapter_reports_an_infeasible_qp(name):
     adapter = ADAPTERS[name]
     if name == "proxqp-default":  # its default caps let it spin for seconds on an infeasible QP
-        adapter = type(adapter)(name, overrides={"max_iter": 200, "max_iter_in": 50})
+        adapter = type(adapter)(name, overrides={"max_iter": 30, "max_iter_in": 30})
     out = adapter.solve(INFEASIBLE_QP)
     assert out.verdict == (INFEASIBLE if DETECTS_INFEASIBLE[name] else FAILED), out.status
 
@@ -55,7 +56,7 @@ def test_the_least_violation_and_the_reference():
     assert least_violation(KNOWN) < 1e-9
     ref = reference_solution(KNOWN)
     assert ref.feasible and np.max(np.abs(ref.x - MINIMISER)) < 1e-8
-    assert ref.objective == pytest.approx(objective(KNOWN, MINIMISER), abs=1e-10) and ref.uncertainty < 1e-6
+    assert ref.objective == pytest.approx(objective(KNOWN, MINIMISER), abs=1e-8) and ref.uncertainty < 1e-6
     bad = reference_solution(INFEASIBLE_QP)
     assert not bad.feasible and bad.least_violation == pytest.approx(0.5, abs=1e-7) and np.isnan(bad.x).all()
 
@@ -66,11 +67,11 @@ def test_the_agreement_metric_on_a_constructed_case():
     f_ref = 0.5 * (1.0 + 0.0 + 0.0625) - (2.0 + 0.0 + 0.125)  # -1.59375
     f_x = 0.5 * (1.21 + 0.0 + 0.04) - (2.2 + 0.0 + 0.1)  # -1.675
     got = agreement(KNOWN, x, ref)
-    assert got.objective_gap == pytest.approx((f_x - f_ref) / abs(f_ref), rel=1e-9)
+    assert got.objective_gap == pytest.approx((f_x - f_ref) / abs(f_ref), rel=1e-7)  # the reference to 1e-9
     assert got.max_violation == pytest.approx(0.1, abs=1e-12)
     assert got.distance == pytest.approx(0.1, abs=1e-8)  # the reference to its tolerance
     exact = agreement(KNOWN, MINIMISER, ref)
-    assert abs(exact.objective_gap) < 1e-9 and exact.max_violation == 0.0
+    assert abs(exact.objective_gap) < 1e-8 and exact.max_violation == 0.0
     nothing = agreement(INFEASIBLE_QP, x, reference_solution(INFEASIBLE_QP))
     assert np.isnan(nothing.objective_gap) and nothing.max_violation == pytest.approx(0.9)
 
