@@ -132,7 +132,8 @@ DAQP_VERDICT = {1: SOLVED, 2: SOLVED, -1: INFEASIBLE}
 class DaqpAdapter:
     """DAQP, a dual active-set solver: the bounds as its simple bounds, the rows as its general constraints. Its warm
     start is an active set, taken from the signs of the duals (`dual_start`); duals under `dual_floor` times the
-    largest count as zero, so that a nearly inactive row does not enter the working set."""
+    largest count as zero, so that a nearly inactive row does not enter the working set, and so do duals of a side
+    without a bound."""
 
     name: str = "daqp"
     settings: dict[str, Any] = field(default_factory=dict)
@@ -148,8 +149,11 @@ class DaqpAdapter:
         kwargs = dict(self.settings)
         if start is not None:
             duals = np.concatenate([start.z_box, start.y])
-            duals = np.where(np.abs(duals) > self.dual_floor * max(1.0, float(np.max(np.abs(duals)))), duals, 0.0)
-            kwargs["dual_start"] = duals
+            large = np.abs(duals) > self.dual_floor * max(1.0, float(np.max(np.abs(duals))))
+            # A side without a bound cannot be active: DAQP would put it at its infinity and answer "optimal" with
+            # a point of infinities (it did on 12 corpus QPs).
+            bounded = np.where(duals > 0, np.isfinite(upper), np.isfinite(lower))
+            kwargs["dual_start"] = np.where(large & bounded, duals, 0.0)
         setup_ms = _ms(t0)
         t1 = time.perf_counter()
         x, _, exitflag, info = daqp.solve(qp.H, qp.g, qp.C, upper, lower, np.zeros(upper.size, dtype=np.int32),

@@ -6,8 +6,8 @@ The reference of a QP is PIQP (an interior-point method) at a tolerance of 1e-10
 method) at a primal tolerance of 1e-9 is solved beside it, and their difference in the objective is reported as the
 reference's own uncertainty. ProxQP at such a tolerance took up to a minute on some corpus QPs. Whether a QP is
 feasible is decided apart, by its least violation: the smallest, over the box, of the largest amount by which a row
-is broken (`least_violation`, a QP in (z, t) solved by PIQP to 1e-10); above INFEASIBLE_ABOVE the QP counts as
-infeasible.
+is broken (`least_violation`, an LP in (z, t) solved by PIQP and by DAQP); above INFEASIBLE_ABOVE the QP counts
+as infeasible.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def objective(qp: DenseQP, x: np.ndarray) -> float:
 
 def least_violation(qp: DenseQP) -> float:
     """The least violation: the smallest, over l_box <= z <= u_box, of max_r max(l_r - C_r z, C_r z - u_r, 0), as
-    the QP in (z, t): minimise 1/2 t^2 s.t. C z - t <= u, C z + t >= l (the bounded sides), t >= 0."""
+    the LP in (z, t): minimise t s.t. C z - t <= u, C z + t >= l (the bounded sides), t >= 0. (Minimising t^2
+    instead, the solvers stopped at t ~ 1e-5, where t^2 is below their tolerance.)"""
     n, m = qp.n, qp.m
     upper, lower = np.flatnonzero(np.isfinite(qp.u)), np.flatnonzero(np.isfinite(qp.l))
     if m == 0 or upper.size + lower.size == 0:
@@ -50,12 +51,14 @@ def least_violation(qp: DenseQP) -> float:
     C[upper.size:, :n], C[upper.size:, n] = qp.C[lower], 1.0
     lo = np.concatenate([np.full(upper.size, -np.inf), qp.l[lower]])
     hi = np.concatenate([qp.u[upper], np.full(lower.size, np.inf)])
-    H = np.zeros((n + 1, n + 1))
-    H[n, n] = 1.0
-    phase_one = DenseQP(H, np.zeros(n + 1), C, lo, hi, np.append(qp.l_box, 0.0), np.append(qp.u_box, np.inf))
-    out = PiqpAdapter("least-violation", settings=REFERENCE_SETTINGS).solve(phase_one)
-    # The violation of the point found, measured, not the solver's t: the two agree to its tolerance.
-    return float(qp.max_violation(np.clip(out.x[:n], qp.l_box, qp.u_box)))
+    g = np.zeros(n + 1)
+    g[n] = 1.0
+    phase_one = DenseQP(np.zeros((n + 1, n + 1)), g, C, lo, hi, np.append(qp.l_box, 0.0), np.append(qp.u_box, np.inf))
+    # Any point of the box bounds the least violation from above: of the points PIQP and DAQP (which regularises the
+    # zero Hessian itself) find, the better one, measured rather than the solvers' t.
+    found = [PiqpAdapter("least-violation", settings=REFERENCE_SETTINGS).solve(phase_one).x[:n],
+             DaqpAdapter("least-violation", settings=DAQP_REFERENCE_SETTINGS).solve(phase_one).x[:n]]
+    return min(float(qp.max_violation(np.clip(x, qp.l_box, qp.u_box))) for x in found)
 
 
 class Reference(NamedTuple):
