@@ -75,7 +75,7 @@ class ProxQPAdapter:
     name: str
     settings: SolverSettings | None = None
     overrides: dict[str, Any] = field(default_factory=dict)
-    warm_start: str = "x, the rows' duals (and mu_in with FASM's settings)"
+    warm_start: str = "x, the rows' and the bounds' duals (and mu_in with FASM's settings)"
 
     def solve(self, qp: DenseQP, start: Start | None = None) -> Outcome:
         from proxsuite import proxqp

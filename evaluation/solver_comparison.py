@@ -180,11 +180,16 @@ def summarise_trials(references: Sequence[Reference], trials: Sequence[Trial]) -
 def compare_solvers(corpus_path: Path, adapters: Sequence[QPAdapter] | None = None, repeat: int = 3,
                     progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """The comparison of `adapters` (default: `qp_solvers.default_adapters`) on the corpus file: per solver
-    `summarise_trials`, and the corpus's counts and the reference's uncertainty."""
+    `summarise_trials`, the time by the QPs' size (n x m), and the corpus's counts and the reference's
+    uncertainty."""
     corpus = read_corpus(corpus_path)
     adapters = list(adapters) if adapters is not None else default_adapters()
     references, trials = run_trials(corpus, adapters, repeat, progress)
     uncertainty = [r.uncertainty for r in references if r.feasible]
+    sizes = sorted({(r.qp.n, r.qp.m) for r in corpus.solves})
+    by_size = {f"{n}x{m}": {name: median_p99_max([tr.setup_ms + tr.solve_ms for tr, r in zip(t, corpus.solves)
+                                                  if (r.qp.n, r.qp.m) == (n, m)], 4) for name, t in trials.items()}
+               for n, m in sizes}
     return {
         "corpus": str(corpus_path),
         "qps": len(corpus.solves),
@@ -193,6 +198,7 @@ def compare_solvers(corpus_path: Path, adapters: Sequence[QPAdapter] | None = No
         "repeat": repeat,
         "warm_start": {a.name: a.warm_start for a in adapters},
         "solvers": {name: summarise_trials(references, t) for name, t in trials.items()},
+        "time_ms_by_size": by_size,  # "n x m": solver -> median, p99, max of set-up + solve [ms]
     }
 
 
@@ -211,4 +217,12 @@ def format_comparison(result: dict[str, Any]) -> str:
                      f"| {it['median']:g} / {it['max']:g} | {s['solved']} ({s['agree']}) of {s['feasible']} | {gap} "
                      f"| {violation} | {s['found_infeasible']} ({s['claimed_solved_when_infeasible']}) of "
                      f"{s['infeasible']} |")
+    sizes = result.get("time_ms_by_size", {})
+    if sizes:
+        names = list(result["solvers"])
+        lines += ["", "Time by QP size n x m, median / p99 / max [ms]:", "",
+                  "| n x m | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for size, per in sizes.items():
+            cells = [f"{per[k]['median']:.3f} / {per[k]['p99']:.3f} / {per[k]['max']:.3f}" for k in names]
+            lines.append(f"| {size} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
