@@ -88,3 +88,22 @@ def test_the_summary_counts_agreement_and_infeasibility():
     assert (s["feasible"], s["solved"], s["agree"]) == (2, 2, 1)
     assert (s["infeasible"], s["found_infeasible"], s["claimed_solved_when_infeasible"]) == (2, 1, 1)
     assert s["time_ms"]["max"] == pytest.approx(0.5) and s["iterations"]["median"] == pytest.approx(3.0)
+
+
+def test_bench_solvers_writes_the_table_of_a_corpus(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from fasm.cli.qp_corpus import main
+    from fasm.evaluation.qp_corpus import Corpus, read_corpus, write_corpus
+
+    corpus = read_corpus(Path(__file__).parent / "corpus" / "hard.npz")
+    infeasible = next(r for r in corpus.solves if r.solution.status == "NOT_TRIED")
+    small = write_corpus(tmp_path / "small.npz", Corpus(corpus.runs, [corpus.solves[0], infeasible], []))
+    assert main(["bench-solvers", str(small), "--solver", "daqp", "--repeat", "1", "--out", str(tmp_path)]) == 0
+    result = json.loads((tmp_path / "solvers.json").read_text())
+    daqp = result["solvers"]["daqp"]
+    assert (result["qps"], result["feasible"], daqp["found_infeasible"], daqp["agree"]) == (2, 1, 1, 1)
+    assert "| daqp |" in capsys.readouterr().out
+    assert main(["bench-solvers", str(small), "--solver", "gurobi"]) == 2
+    assert "--solver gurobi: unknown; choose from proxqp-fasm" in capsys.readouterr().err
