@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -127,12 +127,13 @@ class Message:
         layout = _LAYOUTS.get(cls)
         if layout is None:
             types = {"u64": UInt64, "f64": float, "str": str, "bool": bool}
-            layout = _LAYOUTS[cls] = tuple[tuple(list[float] if isinstance(w, tuple) else types.get(w, list[float]) for w in cls.WIRE.values())]
+            fields = tuple(list[float] if isinstance(w, tuple) else types.get(w, list[float]) for w in cls.WIRE.values())
+            layout = _LAYOUTS[cls] = tuple[fields]  # type: ignore[valid-type]  # built at run time from WIRE
         try:
             body = z_deserialize(layout, ZBytes(bytes(payload[2:])))
         except (ZDeserializeError, ValueError, TypeError) as e:
             raise MessageError(f"{cls.__name__}: malformed body ({e})") from e
-        values = {}
+        values: dict[str, Any] = {}
         for (name, wire), value in zip(cls.WIRE.items(), body):
             if wire == "vec" or isinstance(wire, tuple):
                 values[name] = _vector(f"{cls.__name__}.{name}", value, wire[1] if isinstance(wire, tuple) else None)

@@ -468,7 +468,7 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for section in ("controller", "observer", "plant", "sensor"):
         lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=NOT_IN_FILES)
     for obstacle in scenario.obstacles:
-        skip = ("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",)
+        skip: tuple[str, ...] = ("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",)
         skip += ("shape", "half_axis_m") if obstacle.shape == "sphere" else ()
         lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=skip)
     for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():

@@ -123,13 +123,13 @@ class FasmController:
         if solution.found:
             # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
             # acceleration limit and the joint box.
-            u, gamma = np.empty(N_JOINTS), np.empty(lay.n_gamma)
+            u, gamma_flat = np.empty(N_JOINTS), np.empty(lay.n_gamma)
             u_reference = np.empty((lay.horizon, N_JOINTS))
             box = parts.decay_rate_box
             kernels.accept_solution(solution.z, lay.horizon, assembly.box_lo, assembly.box_hi,
                                     parts.joint_box.box_time_s, parts.velocity_box.u_max_rad_s, u_prev,
-                                    parts.accel_step_rad_s, box.lo, box.hi, u, u_reference, gamma)
-            gamma = gamma.reshape(lay.max_obstacles, lay.n_points)
+                                    parts.accel_step_rad_s, box.lo, box.hi, u, u_reference, gamma_flat)
+            gamma = gamma_flat.reshape(lay.max_obstacles, lay.n_points)
             self.memory = Linearisation(u_reference, u)
         else:
             u = parts.braking.command(u_prev)

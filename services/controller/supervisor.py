@@ -18,6 +18,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ class ControllerSupervisor:
         self._t_last_step = -np.inf
         self._held: Reference | None = None  # with no task: the pose at the first joint state
         self._reported_stale: set[str] = set()
-        self.counts = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
+        self.counts: dict[str, Any] = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
                        "tracks_dropped": 0, "unconsidered_obstacles_max": 0, "observer_lost": 0}
         # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
         self._latencies_ms: deque[float] = deque(maxlen=200_000)
