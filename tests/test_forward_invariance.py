@@ -100,7 +100,7 @@ def test_fasm_horizon_5_keeps_every_barrier_point_safe_while_chasing_an_unsafe_t
     run_case(robot, exp1_scenario.controller, start_q, case, horizon=5)
 
 
-# Found by a random run of the test above (CI, 2026-12-13): with P_gamma = 1 the N = 5 QP fails while a 3 cm/s
+# Found by a random run of the test above: with P_gamma = 1 the N = 5 QP fails while a 3 cm/s
 # obstacle closes on the elbow; the paper's safe action, a stop, lets it take 1.2 mm beyond the margin r_d (h itself
 # stays >= 0). A known limit of braking (docs/SAFETY.md, "Safety options"); strict: this fails once it is fixed.
 BRAKING_LETS_THE_OBSTACLE_IN = {"dq": [0.0, 0.0, 0.25, 0.0, 0.0, 0.0], "direction": (4.0, 0.0), "gap_m": 0.125,

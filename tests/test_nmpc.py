@@ -66,7 +66,7 @@ def test_symbolic_forward_kinematics_equals_pinocchio(points, rng):
         np.testing.assert_allclose(points_W.T, robot.point_positions(q), atol=1e-9, rtol=0)
         np.testing.assert_allclose(points_W.T, kin.points_W, atol=1e-9, rtol=0)
         quat = quat.reshape(4)
-        sign = np.sign(np.dot(quat, kin.ee_quat_wxyz))  # one rotation, either sign (SPEC decision 9)
+        sign = np.sign(np.dot(quat, kin.ee_quat_wxyz))  # one rotation, either sign (docs/DECISIONS.md, "The quaternion's sign")
         np.testing.assert_allclose(sign * quat, kin.ee_quat_wxyz, atol=1e-9, rtol=0)
 
 

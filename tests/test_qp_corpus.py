@@ -15,7 +15,7 @@ from fasm.evaluation.qp_corpus import (DEFAULT_RUNS, NOT_TRIED, Corpus, HardSele
                                        StepRecord, WarmStart, hard_steps, read_corpus, write_corpus)
 from fasm.evaluation.qp_solvers import SOLVED, ProxQPAdapter
 from fasm.evaluation.solver_comparison import objective, start_of
-from fasm.evaluation.sweep import load_sweep, run_scenario
+from sweep_helpers import load_case
 from fasm.robot import ur5
 
 CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
@@ -23,9 +23,9 @@ CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 
 @pytest.fixture(scope="module")
 def recorded():
-    """The first 0.8 s of run 528 of slow-remedies (three obstacles, N = 5, the safety options): its steps 15 to 19
-    have no QP solution, so the least-violation fallback runs. Plain and recorded."""
-    scenario, _ = run_scenario(load_sweep("slow-remedies"), 528, "fasm-N5-P1000-options")
+    """The first 0.8 s of tests/cases/joint-box-corner-2.toml (three obstacles, N = 5, the safety options): its steps
+    15 to 19 have no QP solution, so the least-violation fallback runs. Plain and recorded."""
+    scenario = load_case("joint-box-corner-2")
     scenario = scenario.replace(task=scenario.task.cut(0.8))
     robot = ur5()
     corpus = Corpus([{"name": "528", "settings": {}}], [], [])
