@@ -1,7 +1,8 @@
 """The `fasm` command: one sub-module per command group, each adding its own sub-commands.
 
 experiments (experiment, reproduce, scenarios), tools (observer-bound, ur-emulator), bench, stack (up), services
-(router, observer, controller, sim, obstacles, recorder, ur-gateway) and sweeps (sweep, sweep-diff, escape).
+(router, observer, controller, sim, obstacles, recorder, ur-gateway), sweeps (sweep, sweep-diff, escape) and the QP
+corpus (corpus, bench solvers).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from fasm.errors import FasmError
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every command, in the order `fasm --help` lists them."""
-    from fasm.cli import bench, experiments, services, stack, sweeps, tools
+    from fasm.cli import bench, experiments, qp_corpus, services, stack, sweeps, tools
 
     parser = argparse.ArgumentParser(
         prog="fasm",
@@ -30,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     tools.add_ur_emulator(sub)
     sweeps.add_sweep(sub)
     sweeps.add_escape(sub)
+    qp_corpus.add_corpus_parser(sub)
     experiments.add_scenarios(sub)
     return parser
 

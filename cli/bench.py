@@ -104,3 +104,6 @@ def add_bench(sub: Any) -> None:
     bench_sub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
     _add_controller_and_stack(bench_sub)
     _add_gateway_reference_transport(bench_sub)
+    from fasm.cli.qp_corpus import add_bench_solvers_parser
+
+    add_bench_solvers_parser(bench_sub)
