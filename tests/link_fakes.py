@@ -14,6 +14,11 @@ import socket
 import threading
 import time
 
+import numpy as np
+import pytest
+
+from fasm.ur_gateway.robot import RobotState
+
 
 def fake_child(sock: socket.socket, options) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -59,3 +64,24 @@ def fake_child(sock: socket.socket, options) -> None:
         elif msg[0] == "close":
             send(("closed", {"fake_closed": 1}))
             os._exit(0)
+
+
+@pytest.fixture(autouse=True)
+def hard_timeout():
+    """Every test of a module that imports this fixture fails after 10 s instead of hanging the suite."""
+    def on_alarm(signum, frame):
+        raise TimeoutError("test exceeded its hard timeout of 10 s")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.alarm(10)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+
+
+def state(**kw) -> RobotState:
+    """A robot state at rest, in remote control with the program playing; `kw` overrides any field."""
+    base = dict(timestamp_s=10.0, q_rad=np.zeros(6), qd_rad_s=np.zeros(6), safety_mode=1, robot_mode=7,
+                runtime_state=2)
+    base.update(kw)
+    return RobotState(**base)

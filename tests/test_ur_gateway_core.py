@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import signal
 
 import numpy as np
 import pytest
@@ -16,27 +15,10 @@ from fasm.ur_gateway.frames import (
     ur_base_from_base_link,
 )
 from fasm.ur_gateway.resume import drift_allowance_rad, resume_check
-from fasm.ur_gateway.robot import RobotState
 from fasm.ur_gateway.watchdog import Watchdog
+from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
 
 
-@pytest.fixture(autouse=True)
-def hard_timeout():
-    def on_alarm(signum, frame):
-        raise TimeoutError("test exceeded its hard timeout of 10 s")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    signal.alarm(10)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, previous)
-
-
-def state(**kw) -> RobotState:
-    base = dict(timestamp_s=10.0, q_rad=np.zeros(6), qd_rad_s=np.zeros(6), safety_mode=1, robot_mode=7,
-                runtime_state=2)
-    base.update(kw)
-    return RobotState(**base)
 
 
 # ----------------------------------------------------------------------------------------------- the filter

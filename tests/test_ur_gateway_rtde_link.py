@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import threading
 import time
 
@@ -14,29 +13,13 @@ import pytest
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway.command_filter import SafeCommandFilter
-from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, RobotState
+from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S
 from fasm.ur_gateway.rtde_link import RtdeLink
 from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 from link_fakes import fake_child
+from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
 
 
-@pytest.fixture(autouse=True)
-def hard_timeout():
-    def on_alarm(signum, frame):
-        raise TimeoutError("test exceeded its hard timeout of 10 s")
-
-    previous = signal.signal(signal.SIGALRM, on_alarm)
-    signal.alarm(10)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, previous)
-
-
-def state(**kw) -> RobotState:
-    base = dict(timestamp_s=10.0, q_rad=np.zeros(6), qd_rad_s=np.zeros(6), safety_mode=1, robot_mode=7,
-                runtime_state=2)
-    base.update(kw)
-    return RobotState(**base)
 
 # ----------------------------------------------------------------------------------------------- fake ur_rtde
 class FakeReceive:
