@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
 
 from fasm.cli.common import controller_kinds, progress, summary_text
+from fasm.provenance import write_metrics
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -23,7 +23,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = run_experiment(scenario, progress=progress(f"{scenario.name} ({scenario.controller.kind}, N={scenario.controller.horizon})"))
-    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+    write_metrics(out / "metrics.json", result.metrics, scenario)
     figures = write_figures(result, out)
     print(summary_text(result.metrics, time.perf_counter() - t0))
     print(f"wrote {out / 'metrics.json'} and {len(figures)} figures in {out}/")

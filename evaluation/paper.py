@@ -10,6 +10,7 @@ from typing import Callable
 
 from fasm.scenario import flag_settings, load_scenario
 from fasm.evaluation.experiment import run_experiment
+from fasm.provenance import write_metrics
 
 # (experiment, scenario, controller, horizon, p_gamma or None for the scenario's)
 RUNS = {
@@ -38,7 +39,7 @@ def run_one(job: tuple[str, str, int, float | None, str | None]) -> dict:
 
         folder = Path(out)
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        write_metrics(folder / "metrics.json", result.metrics, result.scenario)
         write_figures(result, folder)
     return result.metrics
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fasm.provenance import provenance
+
 SPEED_BANDS_M_S = (0.0, 0.05, 0.10, 0.15, 0.25, 0.35, 0.50)  # band k: (edge k, edge k+1]; the first includes 0
 TARGET_SPEED_M_S = 0.15  # the paper's fast case: the recommended FASM must not collide in escapable runs up to it
 
@@ -238,7 +240,9 @@ def write_report(out: Path, spec_name: str, seed: int, rows: list[dict], timings
     summary = summarise(rows, timings, controllers)
     if computed is not None:
         summary["computed_runs"], summary["computed_in_s"] = computed[0], round(computed[1], 1)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    meta = out / "sweep.json"  # the resolved sweep: its spec, seed and controllers
+    stamped = {**summary, "provenance": provenance(meta.read_text() if meta.is_file() else None)}
+    (out / "summary.json").write_text(json.dumps(stamped, indent=2) + "\n")
     (out / "summary.md").write_text(summary_markdown(spec_name, seed, summary, command, rows, timings, computed))
     write_figures(out, summary, rows, timings, controllers)
     return summary

@@ -76,3 +76,12 @@ def provenance(config_text: str | None = None) -> dict[str, Any]:
     """The provenance block of an output: version, commit, configuration hash (None without a configuration), machine."""
     return {"fasm_version": fasm_version(), "git_commit": git_commit(),
             "config_sha256": None if config_text is None else config_hash(config_text), "machine": machine_line()}
+
+
+def write_metrics(path: Path, metrics: dict[str, Any], scenario: Any) -> None:
+    """Write a run's metrics.json with the provenance of the run's scenario (its resolved TOML hashed)."""
+    import json
+
+    from fasm.scenario import scenario_to_toml
+
+    path.write_text(json.dumps({**metrics, "provenance": provenance(scenario_to_toml(scenario))}, indent=2) + "\n")

@@ -62,6 +62,8 @@ def test_experiment_writes_metrics_and_figures(tmp_path):
     assert metrics["controller"] == {"kind": "mpc-dc", "horizon": 2, "p_gamma": 150.0}
     assert metrics["plant"] == {"delay_s": pytest.approx(0.04), "lag_s": 0.01, "accel_limit_rad_s2": 4.0}
     assert {"median", "p99", "max"} <= set(metrics["step_time_ms"])
+    assert set(metrics["provenance"]) == {"fasm_version", "git_commit", "config_sha256", "machine"}
+    assert metrics["provenance"]["config_sha256"]  # the run's resolved scenario, hashed
     assert len(list(out.glob("*.png"))) >= 6
     assert "min h" in r.stdout
 

@@ -113,6 +113,7 @@ def test_the_command_writes_table_summary_and_figures(small, tmp_path, capsys):
     assert "Recommended FASM configuration" in printed and "| dc |" in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["controllers"]["dc"]["runs"] == 2
+    assert summary["provenance"]["config_sha256"] and summary["provenance"]["git_commit"]
     assert summary["computed_runs"] == 4 and summary["computed_in_s"] > 0  # 2 runs x 2 controllers, none resumed
     assert " 4 runs computed in " in (out / "summary.md").read_text().splitlines()[0]
     assert main(["sweep", str(small), "--replay", "1", "--controller", "dc", "--out", str(out)]) == 0

@@ -6,7 +6,6 @@ writes the recording, so nothing heard is lost.
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 from pathlib import Path
@@ -22,6 +21,7 @@ from fasm.robot import ur5
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
 from fasm.transport import Connection
+from fasm.provenance import write_metrics
 
 PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
@@ -144,7 +144,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
             # a recorder stopped on purpose is not.
             print(f"fasm recorder: {e}", flush=True)
             return 1 if done.is_set() else 0
-        (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+        write_metrics(out / "metrics.json", result.metrics, scenario)
         from fasm.recorder.figures import write_figures
 
         write_figures(result, out)
