@@ -15,12 +15,13 @@ from fasm.errors import ConfigError
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
 FALLBACKS = ("brake", "least-violation")
+QP_SOLVERS = ("daqp", "proxqp")  # the QP backends (fasm.controller.qp.make_solver); the first is the default
 N_JOINTS = 6
 
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """ProxQP tolerances. 1e-5 (10 um, 1e-5 rad/s) halves the worst solve times against 1e-6 at N = 10 (see
+    """The QP backends' settings: DAQP's (daqp_*) and ProxQP's (the rest). ProxQP's tolerances: 1e-5 (10 um, 1e-5 rad/s) halves the worst solve times against 1e-6 at N = 10 (see
     docs/BENCHMARKS.md); a solution is used only if no row is broken by more than `feasibility_tol`."""
 
     eps_abs: float = 1e-5
@@ -36,7 +37,7 @@ class SolverSettings:
     # active while its slack is under |z| mu_in, and without the check solves stopped "solved" at points that were
     # not the minimiser (docs/BENCHMARKS.md, "The minimiser, not a point near it"; tests/test_qp.py). The
     # normalisation below keeps the multipliers small, so the check costs few outer iterations. The least-violation
-    # fallback keeps the plain test (fallbacks.LeastViolation._rescue_parts).
+    # (ProxQP only.)
     check_duality_gap: bool = True
     # A solve that took more inner iterations in all than this (ProxQP's info.iter, the count QPSolution reports)
     # starts the next one with ProxQP's proximal parameters reset (COLD_START_WITH_PREVIOUS_RESULT) instead of a
@@ -64,6 +65,11 @@ class SolverSettings:
     # QPs at N = 10: 70 of 130 rows, 12 % off each iteration, the same iterates.
     # The rows stay in the QP the caller keeps, against which the solution is checked.
     drop_rows_implied_by_the_box: bool = True
+    # DAQP's cap on its active-set iterations (each adds or drops one row of the working set): the step's
+    # deterministic budget. The hardest corpus steps take under 100 from a cold start; the cap stops a cycling solve.
+    daqp_iter_limit: int = 1000
+    # DAQP's primal feasibility tolerance [m, rad]: its default, well inside feasibility_tol.
+    daqp_primal_tol: float = 1e-6
 
 
 @dataclass(frozen=True)
@@ -90,10 +96,11 @@ class MPCConfig:
     d_min_m: float = 0.001
     max_obstacles: int = 1
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
-    # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": solve
-    # the same rows with slacks on the barrier rows (one for the spheres', a cheaper one for the obstacles' paths'),
-    # minimised, and apply the motion that breaks the CBFSC least (it moves away from an obstacle that a stop would
-    # let in), flagged as braking in the diagnostics.
+    # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": the
+    # barrier rows are soft in the step's one QP (priced slacks, one for the spheres' rows, a cheaper one for the
+    # obstacles' paths'; an exact penalty, so a feasible QP keeps its minimiser), and a step whose rows cannot all be
+    # kept applies the motion that breaks the CBFSC least (it moves away from an obstacle that a stop would let in),
+    # flagged as braking in the diagnostics (fallbacks.SoftBarriers).
     fallback: str = "brake"
     # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
     # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.
@@ -113,12 +120,20 @@ class MPCConfig:
     # already inside the sphere's margin keeps the sphere as its barrier: it gets away from the obstacle first.
     # 0: the paper's barrier.
     obstacle_lookahead_s: float = 0.0
+    # The QP backend: "daqp" (a dual active-set solver, the default by measurement: docs/BENCHMARKS.md, "QP solvers
+    # on the hard steps") or "proxqp" (ProxSuite's dense ProxQP).
+    qp_solver: str = "daqp"
+    # The time a step's solve may take [ms]. A solve stopped at it (or at SolverSettings.daqp_iter_limit) applies the
+    # previous plan's next command if that still keeps every row of this step's QP, else the braking command, and is
+    # flagged (StepDiagnostics.over_budget). Half the paper's 40 ms period: the rest is the step's kinematics,
+    # assembly and messages. None: no time budget (ProxQP has none of its own; its iteration caps bound it).
+    solve_budget_ms: float | None = 20.0
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name in ("kind", "solver", "fallback", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
+            if f.name in ("kind", "solver", "fallback", "qp_solver", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
                 continue
             values = value if isinstance(value, tuple) else (value,)
             if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
@@ -139,6 +154,10 @@ class MPCConfig:
             raise ConfigError(f"gamma_min={self.gamma_min!r}: expected 0 < gamma_min <= 1")
         if not 0 < self.gamma_fixed <= 1:
             raise ConfigError(f"gamma_fixed={self.gamma_fixed!r}: expected 0 < gamma_fixed <= 1")
+        if self.qp_solver not in QP_SOLVERS:
+            raise ConfigError(f"qp_solver={self.qp_solver!r}: choose one of {', '.join(QP_SOLVERS)}")
+        if self.solve_budget_ms is not None and not (np.isfinite(self.solve_budget_ms) and self.solve_budget_ms > 0):
+            raise ConfigError(f"solve_budget_ms={self.solve_budget_ms!r}: expected a positive time in ms, or none")
         if self.fallback not in FALLBACKS:
             raise ConfigError(f"fallback={self.fallback!r}: choose one of {', '.join(FALLBACKS)}")
         if self.gamma_floor_inside is not None and not 0 < self.gamma_floor_inside <= 1:

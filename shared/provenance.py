@@ -15,7 +15,7 @@ from typing import Any
 
 NOT_A_CHECKOUT = "not a git checkout"
 # The libraries a result depends on, by distribution name.
-LIBRARIES = ("numpy", "pin", "proxsuite", "numba", "mujoco", "eclipse-zenoh", "rerun-sdk", "ur-rtde")
+LIBRARIES = ("numpy", "pin", "daqp", "proxsuite", "numba", "mujoco", "eclipse-zenoh", "rerun-sdk", "ur-rtde")
 
 
 def config_hash(text: str) -> str:

@@ -1,21 +1,24 @@
-"""The boundary to the QP solver: a validated dense problem, a solution record, and a ProxQP adapter that starts
-each solve from the previous solution.
+"""The boundary to the QP solver: a validated dense problem, a solution record, and two backends that start each
+solve from the previous one: DAQP (the default, a dual active-set solver) and ProxQP (ProxSuite's dense solver).
 
     minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
 
-Rows without a bound carry +-inf, so the problem keeps one size and one ProxQP object lives for the whole run.
+Rows without a bound carry +-inf, so the problem keeps one size and one solver object lives for the whole run.
+DAQP is the default because on the corpus of the hardest steps (docs/BENCHMARKS.md, "QP solvers on the hard steps")
+it finds the same minimisers 25 times faster at the median and 200 times at the maximum, and it detects an
+infeasible QP where ProxQP runs to its iteration cap. `make_solver` picks the backend (MPCConfig.qp_solver).
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from fasm.errors import SolverError
-from fasm.controller_config import SolverSettings
+from fasm.controller_config import QP_SOLVERS, SolverSettings
 from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation, rows_left_to_the_box
 
 
@@ -72,9 +75,132 @@ class QPSolution(NamedTuple):
     iterations: int
     solve_time_ms: float
     max_violation: float
-    # Of solve_time_ms, the time inside ProxQP's own calls (init or update, and solve): what no code of ours around
-    # them can take off (docs/BENCHMARKS.md, "Against the nonlinear reference").
-    proxqp_time_ms: float = 0.0
+    # Of solve_time_ms, the time inside the solver library's own calls (set-up or update, and solve): what no code
+    # of ours around them can take off (docs/BENCHMARKS.md, "Against the nonlinear reference").
+    library_time_ms: float = 0.0
+    # The solve stopped at its budget (time or iterations) without an answer: the step applies a safe command
+    # (FasmController.step), not the braking of an infeasible QP.
+    over_budget: bool = False
+
+
+class QPSolver(Protocol):
+    """What the controller needs of a backend: one problem size, `solve`, and whether the next solve starts warm."""
+
+    n: int
+    m: int
+
+    @property
+    def starts_warm(self) -> bool:
+        """The next solve starts from the previous one."""
+        ...
+
+    def solve(self, qp: DenseQP) -> QPSolution:
+        """The minimiser of `qp` (found) or the reason there is none."""
+        ...
+
+
+def make_solver(backend: str, n: int, m: int, settings: SolverSettings | None = None,
+                time_budget_ms: float | None = None) -> QPSolver:
+    """The backend of MPCConfig.qp_solver for problems of n variables and m rows; DAQP stops a solve at
+    `time_budget_ms` (ProxQP has no time limit of its own: its iteration caps bound it)."""
+    if backend == "daqp":
+        return DaqpSolver(n, m, settings, time_budget_ms)
+    if backend == "proxqp":
+        return ProxQPSolver(n, m, settings)
+    raise SolverError(f"QP solver {backend!r} is unknown; choose one of {', '.join(QP_SOLVERS)}")
+
+
+# DAQP's exit flags (its documentation's "exitflag" table); 1 and 2 are solutions.
+DAQP_EXIT = {1: "OPTIMAL", 2: "SOFT_OPTIMAL", -1: "INFEASIBLE", -2: "CYCLING", -3: "UNBOUNDED", -4: "ITERLIMIT",
+             -5: "NONCONVEX", -6: "OVERDETERMINED_INITIAL", -7: "TIME_LIMIT"}
+DAQP_OVER_BUDGET = (-4, -7)
+
+
+class DaqpSolver:
+    """One DAQP workspace of fixed size (daqp.Model): set up at the first solve, updated at every later one, which
+    starts from the previous solve's working set (its active rows) -- a warm start that costs nothing. After a failed
+    solve the next one starts from an empty working set. The bounds are DAQP's simple bounds, the rows its general
+    constraints; a side at +-inf binds nothing."""
+
+    def __init__(self, n: int, m: int, settings: SolverSettings | None = None,
+                 time_budget_ms: float | None = None) -> None:
+        import daqp
+
+        self._daqp = daqp
+        self.settings = SolverSettings() if settings is None else settings
+        self.n, self.m = n, m
+        self.time_budget_ms = time_budget_ms
+        self._model = self._new_model()
+        self._initialised = False
+        self._upper, self._lower = np.empty(n + m), np.empty(n + m)
+        self._cold_sense = np.zeros(n + m, dtype=np.int32)
+
+    @property
+    def starts_warm(self) -> bool:
+        """The next solve starts from the previous solve's working set."""
+        return self._initialised
+
+    def solve(self, qp: DenseQP) -> QPSolution:
+        t0 = time.perf_counter()
+        invalid = _invalid(qp, self.n, self.m, t0)
+        if invalid is not None:
+            return invalid
+        n = self.n
+        self._upper[:n], self._upper[n:] = qp.u_box, qp.u
+        self._lower[:n], self._lower[n:] = qp.l_box, qp.l
+        t_library = time.perf_counter()
+        if not self._initialised:
+            flag = self._model.setup(qp.H, qp.g, qp.C, self._upper, self._lower, self._cold_sense)
+            flag = flag[0] if isinstance(flag, tuple) else flag
+            if flag < 0:  # the problem itself was refused (H not positive definite)
+                self._model = self._new_model()
+                return QPSolution(np.zeros(n), False, f"DAQP_SETUP_{flag}", 0, _ms(t0), float("inf"))
+            self._initialised = True
+        else:
+            self._model.update(H=qp.H, f=qp.g, A=qp.C, bupper=self._upper, blower=self._lower)
+        x, _, exitflag, info = self._model.solve()
+        library_time_ms = _ms(t_library)
+        flag = int(exitflag)
+        z = np.array(x, dtype=float) if x is not None else np.full(n, np.nan)
+        violation = qp.max_violation(z)
+        found = flag in (1, 2) and violation <= self.settings.feasibility_tol
+        if not found:
+            # A failed solve's working set must not seed the next one.
+            self._initialised = False
+            self._model = self._new_model()
+        return QPSolution(z, found, f"DAQP_{DAQP_EXIT.get(flag, flag)}", int(info.get("iterations", 0)), _ms(t0),
+                          violation, library_time_ms, flag in DAQP_OVER_BUDGET)
+
+    def _new_model(self):
+        """A DAQP workspace with the iteration cap and the time budget (0: none, DAQP's convention)."""
+        model = self._daqp.Model()
+        budget_s = 0.0 if self.time_budget_ms is None else 1e-3 * self.time_budget_ms
+        model.settings = {"iter_limit": self.settings.daqp_iter_limit, "primal_tol": self.settings.daqp_primal_tol,
+                          "time_limit": budget_s}
+        return model
+
+
+def _ms(t0: float) -> float:
+    return 1e3 * (time.perf_counter() - t0)
+
+
+def _invalid(qp: DenseQP, n: int, m: int, t0: float) -> QPSolution | None:
+    """None for a problem of the solver's size with finite numbers; a failed solution for bad numbers (a NaN state
+    or estimate is a failed step, not a crash: the caller brakes); SolverError for the wrong size."""
+    if (qp.n, qp.m) != (n, m):
+        raise SolverError(f"QP of size n={qp.n}, m={qp.m} given to a solver built for n={n}, m={m}")
+    shapes = tuple(a.shape for a in qp)
+    if shapes != ((n, n), (n,), (m, n), (m,), (m,), (n,), (n,)):
+        raise SolverError(f"QP arrays do not fit the solver built for n={n}, m={m}: H, g, C, l, u, l_box and u_box "
+                          f"have shapes {shapes}")
+    if qp.is_finite():
+        return None
+    try:
+        qp.validate()
+        reason = "non-finite bounds"
+    except SolverError as e:
+        reason = str(e)
+    return QPSolution(np.zeros(n), False, f"INVALID_INPUT: {reason}", 0, _ms(t0), float("inf"))
 
 
 class ProxQPSolver:
@@ -133,7 +259,7 @@ class ProxQPSolver:
         except ValueError as e:  # ours or proxsuite's message for arrays of the wrong size
             raise SolverError(f"QP arrays do not fit the solver built for n={self.n}, m={self.m}: {e}") from e
         self._qp.solve()
-        proxqp_time_ms = 1e3 * (time.perf_counter() - t_proxqp)
+        library_time_ms = 1e3 * (time.perf_counter() - t_proxqp)
         results = self._qp.results
         guess = self._proxqp.InitialGuess
         hard = results.info.iter > self.settings.reset_after_inner_iterations
@@ -147,7 +273,7 @@ class ProxQPSolver:
             # A failed solve must not seed the next one.
             self._initialised = False
             self._qp = self._new_qp()
-        return QPSolution(z, found, _status_name(status), int(results.info.iter), solve_time_ms, violation, proxqp_time_ms)
+        return QPSolution(z, found, _status_name(status), int(results.info.iter), solve_time_ms, violation, library_time_ms)
 
     def _new_qp(self):
         """A ProxQP object with explicit tolerances and an iteration cap (the defaults are loose and unbounded)."""
