@@ -21,7 +21,7 @@ from fasm.evaluation.plant import KinematicPlant
 from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, true_clearance
 
 RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
-            "solve", "step", "proxqp")
+            "solve", "step", "library")
 
 
 
@@ -51,7 +51,7 @@ class _Record:
                            ("ref", ref[0]), ("refq", ref[1]), ("H", H), ("h", h), ("gamma", gamma), ("obs", centres),
                            ("est", est), ("vel", vel), ("brake", d.braking), ("status", d.qp_status),
                            ("iter", d.iterations), ("solve", d.solve_time_ms), ("step", d.step_time_ms),
-                           ("proxqp", d.proxqp_time_ms)):
+                           ("library", d.library_time_ms)):
             self.series[key].append(value)
 
     def substeps(self, sc: Scenario, cfg: MPCConfig, robot: RobotModel, q_sub: np.ndarray, t_sub: np.ndarray) -> None:
@@ -76,7 +76,7 @@ class _Record:
             obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool),
             qp_status=self.series["status"], iterations=arr["iter"], solve_time_ms=arr["solve"],
             step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided=self.collided,
-            joint_limits_violated=self.box_violated, proxqp_time_ms=arr["proxqp"],
+            joint_limits_violated=self.box_violated, library_time_ms=arr["library"],
         )
 
 

@@ -56,7 +56,7 @@ class Trace:
     min_h_fine_m: float  # minimum of h over every plant substep
     collided: bool
     joint_limits_violated: bool
-    proxqp_time_ms: np.ndarray | None = None  # (K,) of solve_time_ms, inside ProxQP's own calls (None: not recorded)
+    library_time_ms: np.ndarray | None = None  # (K,) of solve_time_ms, inside the solver library (None: not recorded)
 
 
 @dataclass(frozen=True)
@@ -102,6 +102,8 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
         "max_abs_joint_velocity": float(np.abs(trace.u_rad_s).max()),
         "joint_limits_violated": bool(trace.joint_limits_violated),
         "infeasible_steps": int(trace.braking.sum()),
+        # Steps whose solve stopped at its budget (the previous plan's next command, or braking).
+        "over_budget_steps": sum(status.startswith("BUDGET_") for status in trace.qp_status),
         "steps": int(len(trace.t_s)),
         "solve_time_ms": median_p99_max(trace.solve_time_ms),
         "step_time_ms": median_p99_max(trace.step_time_ms),

@@ -10,12 +10,12 @@ import pytest
 
 from fasm.controller.assemble import Workspace, assemble
 from fasm.controller.barriers import CapsuleBarrier, PathBarrier, SphereBarrier
-from fasm.controller.fallbacks import Brake, LeastViolation
+from fasm.controller.fallbacks import SoftBarriers
 from fasm.controller.layout import ProblemLayout
 from fasm.controller.limits import AccelerationBox, DecayRateBox, JointBox, VelocityBox
 from fasm.controller.linearisation import Linearisation, after_braking, at_rest
 from fasm.controller.mpc import FasmController, Reference
-from fasm.controller.parts import compose, compose_fallback
+from fasm.controller.parts import compose
 from fasm.controller.qp import DenseQP
 from fasm.controller_config import MPCConfig
 from fasm.obstacle import ObstacleEstimate
@@ -40,14 +40,14 @@ def test_the_parts_follow_the_configuration(robot):
     assert isinstance(plain.barriers["capsule"], CapsuleBarrier)
     assert plain.acceleration is None and plain.decay_rate_box == DecayRateBox(1e-6, 1.0, None)
     assert plain.joint_box.stop_s == 0.0 and not plain.wait_for_obstacles
-    assert isinstance(compose_fallback(MPCConfig(), plain.layout), Brake)
+    assert plain.soft_barriers is None and plain.layout.n_slack == 0
 
     cfg = MPCConfig(obstacle_lookahead_s=3.0, fallback="least-violation", gamma_floor_inside=0.5, joint_stop_s=0.3,
                     accel_limit_rad_s2=4.0, wait_for_obstacles=True)
     parts = compose(cfg, robot.n_points)
     assert parts.barriers["sphere"] == PathBarrier(3.0)
     assert isinstance(parts.barriers["capsule"], CapsuleBarrier)  # a capsule keeps its own barrier (see its docstring)
-    assert isinstance(compose_fallback(cfg, parts.layout), LeastViolation)
+    assert parts.soft_barriers == SoftBarriers() and parts.layout.n_slack == 2
     assert parts.decay_rate_box.floor_inside == 0.5
     assert parts.joint_box.stop_s == 0.3 and parts.joint_box.box_time_s == pytest.approx(TS + 0.3)
     assert parts.acceleration == AccelerationBox(4.0 * TS) and parts.layout.has_accel_rows

@@ -38,7 +38,7 @@ def test_box_only_gives_the_clipped_point(rng):
         assert sol.found and sol.status == "PROXQP_SOLVED"
         np.testing.assert_allclose(sol.z, np.clip(c, lo, hi), atol=1e-6)
         assert sol.max_violation <= 1e-6
-        assert sol.iterations >= 0 and 0 < sol.proxqp_time_ms <= sol.solve_time_ms  # ProxQP's calls, within ours
+        assert sol.iterations >= 0 and 0 < sol.library_time_ms <= sol.solve_time_ms  # ProxQP's calls, within ours
 
 
 @pytest.mark.parametrize("seed", range(30))
@@ -256,73 +256,37 @@ def test_a_solve_restarted_with_reset_proximal_parameters_still_finds_the_soluti
 def test_a_hard_stretch_does_not_slow_every_later_solve():
     """tests/cases/three-obstacles-hard-stretch.toml (three obstacles, N = 5, the safety options): with a plain warm start, which keeps the
     previous proximal parameters, mu_in sat at its floor after the first hard steps and later solves took up to
-    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60. (Without the look-ahead,
-    added later, which changes these QPs.)"""
-    _, scenario, trace = run_case("three-obstacles-hard-stretch", "controller.obstacle_lookahead_s=0.0")
+    308 iterations (60 ms); resetting them after a hard solve keeps every step under 60. (ProxQP on the hard QPs:
+    without the look-ahead, which changes these QPs, and without the soft barrier rows.)"""
+    _, scenario, trace = run_case("three-obstacles-hard-stretch", "controller.obstacle_lookahead_s=0.0",
+                                  'controller.qp_solver="proxqp"', 'controller.fallback="brake"')
     assert len(scenario.obstacles) == 3 and not trace.collided
     assert trace.iterations.max() < 60
 
 
-def count_failed_solves(monkeypatch) -> collections.Counter:
-    """From now on, the solves without a solution, counted by the solver's number of variables (the step's own QP
-    and the least-violation fallback's, which has one more)."""
-    failed = collections.Counter()
-    solve = ProxQPSolver.solve
-
-    def counted(self, qp):
-        sol = solve(self, qp)
-        failed[self.n] += not sol.found
-        return sol
-
-    monkeypatch.setattr(ProxQPSolver, "solve", counted)
-    return failed
-
-
-def test_an_infeasible_stretch_costs_one_failed_qp(monkeypatch):
-    """tests/cases/three-obstacles-infeasible-stretch.toml (three obstacles closing on the arm, N = 5, the safety options): 108 steps have no
-    solution. The step's own QP runs to the iteration cap only at the first of them (then the fallback goes first,
-    FasmController._solve, and is solved again cold where its warm start stalls); before, it failed in 16 of them,
-    each time after a stalled fallback, and cost up to 140 ms."""
-    failed = count_failed_solves(monkeypatch)
-    robot, scenario, trace = run_case("three-obstacles-infeasible-stretch", "controller.obstacle_lookahead_s=0.0")  # the QPs the counts are for
-    n_main = FasmController(scenario.controller_settings(max_obstacles=3), robot).layout.n
-    assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
-    assert failed[n_main] <= 3  # 1 with ProxSuite 0.8.0; a margin for other builds' rounding, far below the old 16
-    # a step's time inside ProxQP counts every solve it made, the fallback's too, and lies within its solve time
-    assert np.all(trace.proxqp_time_ms <= trace.solve_time_ms) and np.all(trace.proxqp_time_ms[trace.iterations > 0] > 0)
-
-
-def test_the_fallback_keeps_the_plain_stopping_test(monkeypatch):
-    """tests/cases/long-fallback-stretch.toml (N = 5, the safety options): 141 steps brake or take the least-violation motion. With the
-    duality-gap check its fallback, whose multipliers are at the slack weight's scale, ran into its cap 53 times, and
-    the step's own QP 45 times after it (steps of 200 ms and more); without it each fails a few times. (Once and once
-    with ProxSuite 0.8.0 before the rows implied by the box were dropped, 4 and 1 since: the run's 140 emergency
-    steps follow the last bits of the step's own solutions, which dropping rows moves in this run.)"""
-    failed = count_failed_solves(monkeypatch)
-    robot, scenario, trace = run_case("long-fallback-stretch")
-    n_main = FasmController(scenario.controller_settings(max_obstacles=len(scenario.obstacles)), robot).layout.n
-    assert sum(s == "LEAST_VIOLATION" for s in trace.qp_status) > 100
-    assert failed[n_main + 1] <= 6 and failed[n_main] <= 3  # 4 and 1 with ProxSuite 0.8.0, far below 53 and 45
-
-
 @pytest.mark.parametrize("scenario_name", ["exp1-large-fast", "exp1-small-fast"])
-def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name):
+@pytest.mark.parametrize("backend", ["proxqp", "daqp"])
+def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name, backend):
     """FASM at N = 10 on the paper's fast obstacles: every step has a solution. With ProxQP's default penalty to
     reset to (mu_in 0.1), each hard step of the first second, the arm accelerating at its limits, spent its outer
     iterations driving mu_in down again, and one of them ran to the cap: a braking step with the obstacle 25 cm
     away (SolverSettings.reset_mu_in). Their iterations' p99 is 18 (ProxQP 0.8.0): it was 22-24 with the reset after
-    20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99."""
+    20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99.
+    DAQP, an active-set solver, finds each step's minimiser from the previous working set."""
     from fasm.scenario import flag_settings, load_scenario
     from fasm.evaluation.experiment import simulate
 
-    trace = simulate(load_scenario(scenario_name, flag_settings(controller="fasm", horizon=10)))
+    settings = [*flag_settings(controller="fasm", horizon=10), f'controller.qp_solver="{backend}"']
+    trace = simulate(load_scenario(scenario_name, settings))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
-    assert set(trace.qp_status) == {"PROXQP_SOLVED"}
-    assert np.percentile(trace.iterations, 99) <= 20
+    assert set(trace.qp_status) == {"PROXQP_SOLVED" if backend == "proxqp" else "DAQP_OPTIMAL"}
+    if backend == "proxqp":
+        assert np.percentile(trace.iterations, 99) <= 20
 
 
-@pytest.mark.parametrize("scenario_name", ["exp1-small-fast", "exp1-large-fast"])
-def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scenario_name):
+@pytest.mark.parametrize("scenario_name, backend", [("exp1-small-fast", "proxqp"), ("exp1-large-fast", "proxqp"),
+                                                    ("exp1-small-fast", "daqp"), ("exp1-large-fast", "daqp")])
+def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scenario_name, backend):
     """A step reported solved applies the QP's minimiser. Without the duality-gap check and the objective's
     normalisation, 111 steps of exp1-small-fast (one of exp1-large-fast) applied a first-stage command 5e-3 rad/s or
     more, at worst 0.26 rad/s, from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
@@ -345,7 +309,8 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
         controller.solver.solve = record
         return controller
 
-    simulate(load_scenario(scenario_name, flag_settings(controller="fasm", horizon=10)), controller_factory=recording_controller)
+    settings = [*flag_settings(controller="fasm", horizon=10), f'controller.qp_solver="{backend}"']
+    simulate(load_scenario(scenario_name, settings), controller_factory=recording_controller)
     assert len(solved) > 1000
     errors = []
     for qp, u0 in solved:

@@ -12,7 +12,6 @@ import pytest
 
 from fasm.controller.mpc import FasmController, Reference, cbf_rows
 from fasm.controller_config import MPCConfig
-from fasm.controller.qp import ProxQPSolver
 from fasm.errors import ConfigError
 from fasm.obstacle import ObstacleEstimate
 from fasm.gpio_bound import GpioGains, gpio_bound
@@ -100,42 +99,31 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     assert away > 0  # the wrist moves away from the obstacle
 
 
-def test_after_a_failed_step_the_fallback_goes_first(robot, exp1_scenario, start_q, reference):
-    """An infeasible QP runs to ProxQP's iteration cap; while the fallback's slack says the barrier rows cannot all
-    be met, the step's own QP is not tried again. Once they can, it is, and the fallback is not."""
+def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, start_q, reference):
+    """The least-violation fallback is the step's own QP with slacks: one solve a step, flagged LEAST_VIOLATION
+    while the barrier rows cannot all be kept, an ordinary solution with both slacks zero once they can; the hard QP
+    of the same step is infeasible then."""
     kin = robot.kinematics(start_q)
     normal = np.array([0.0, 0.0, 1.0])
     fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
     far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
     cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
     controller = FasmController(cfg, robot)
-    calls = {"main": 0, "fallback": 0}
-    solved = []
+    hard = FasmController(dataclasses.replace(cfg, fallback="brake"), robot)
+    calls, solutions = [], []
+    solve = controller.solver.solve
+    controller.solver.solve = lambda qp: calls.append(1) or solutions.append(solve(qp)) or solutions[-1]
 
-    def counted(name, solve):
-        def wrapper(qp):
-            calls[name] += 1
-            solved.append(solve(qp))
-            return solved[-1]
-        return wrapper
-
-    controller.solver.solve = counted("main", controller.solver.solve)
-    first = controller.step(start_q, reference, [fast], 0.0)
-    assert first.diagnostics.qp_status == "LEAST_VIOLATION" and calls["main"] == 1
-    rescue_solver = controller.fallback.rescue[0]
-    rescue_solver.solve = counted("fallback", rescue_solver.solve)
-    second = controller.step(start_q, reference, [fast], 0.0)  # the same inputs again
-    assert second.diagnostics.qp_status == "LEAST_VIOLATION" and calls == {"main": 1, "fallback": 1}
-    assert not ProxQPSolver(controller.layout.n, controller.layout.m, cfg.solver).solve(controller.workspace.qp).found  # rightly skipped
-    assert np.max(np.abs(second.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
-    solved.clear()
-    clear = controller.step(start_q, reference, [far], 0.08)  # feasible again: the fallback's slack is zero
-    assert clear.diagnostics.qp_status == "PROXQP_SOLVED" and calls == {"main": 2, "fallback": 2}
-    # The step's diagnostics count both solves.
-    assert len(solved) == 2 and clear.diagnostics.iterations == sum(s.iterations for s in solved)
-    assert clear.diagnostics.solve_time_ms == pytest.approx(sum(s.solve_time_ms for s in solved))
-    controller.step(start_q, reference, [far], 0.12)  # and from then on the step's QP alone
-    assert calls == {"main": 3, "fallback": 2}
+    def clear_slacks(c):
+        return solutions[-1].z[c.layout.slack0:]
+    for step in range(2):
+        out = controller.step(start_q, reference, [fast], 0.0)
+        assert out.diagnostics.qp_status == "LEAST_VIOLATION" and len(calls) == step + 1
+        assert np.max(np.abs(out.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
+        assert not hard.step(start_q, reference, [fast], 0.0).diagnostics.qp_found
+    clear = controller.step(start_q, reference, [far], 0.08)
+    assert clear.diagnostics.qp_found and clear.diagnostics.qp_status == "DAQP_OPTIMAL" and len(calls) == 3
+    assert not clear.diagnostics.braking and np.all(np.abs(clear_slacks(controller)) < 1e-12)
 
 
 def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_scenario, start_q, reference):
@@ -332,8 +320,8 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
 
 def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
     """With the look-ahead, a point outside the sphere's margin has rows of the obstacle's path, and one inside it the
-    sphere's: in the least-violation QP the first take the cheap slack, the others the dear one."""
-    from fasm.controller.mpc import PATH_SLACK_WEIGHT, SLACK_WEIGHT
+    sphere's: in the soft QP the first take the cheap slack, the others the dear one."""
+    from fasm.controller.fallbacks import PATH_SLACK_PRICE, PATH_SLACK_WEIGHT, SPHERE_SLACK_PRICE, SPHERE_SLACK_WEIGHT
 
     config = dataclasses.replace(MPCConfig(), max_obstacles=1, horizon=2, fallback="least-violation",
                                  obstacle_lookahead_s=3.0)
@@ -342,18 +330,15 @@ def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_
     # the end effector inside the sphere's margin, the obstacle moving along the arm so that points are in its path
     obstacle = estimate(ee + np.array([0.0, 0.0, 0.05]), 0.05, velocity=(0.0, 0.0, -0.3))
     qp, H_now = controller.build(start_q, robot.kinematics(start_q), reference, [obstacle], 0.0)
-    solves = []
-    rescue = controller.fallback.least_violation(qp, controller.workspace.path_rows, solves)
-    solver, rqp = controller.fallback.rescue
-    n, rows, N = controller.layout.n, controller.layout.n_cbf_rows, config.horizon
-    assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
-    path = rqp.C[:rows, n + 1].reshape(-1, N)  # (pair, stage)
-    np.testing.assert_array_equal(rqp.C[:rows, n] + rqp.C[:rows, n + 1], 1.0)  # every barrier row takes one slack
+    s, rows, N = controller.layout.slack0, controller.layout.n_cbf_rows, config.horizon
+    assert qp.g[s] == SPHERE_SLACK_PRICE > qp.g[s + 1] == PATH_SLACK_PRICE
+    assert qp.H[s, s] == SPHERE_SLACK_WEIGHT > qp.H[s + 1, s + 1] == PATH_SLACK_WEIGHT
+    path = qp.C[:rows, s + 1].reshape(-1, N)  # (pair, stage)
+    np.testing.assert_array_equal(qp.C[:rows, s] + qp.C[:rows, s + 1], 1.0)  # every barrier row takes one slack
     assert path[0].tolist() == [0.0, 0.0]  # the end effector, inside the sphere's margin: the sphere's rows
     assert np.any(path[1:] == 1.0)  # points outside it: the path's rows
-    assert np.all(rqp.C[rows:, n:] == 0.0)  # the joint box and the other rows stay hard
-    slacks = solves[-1].z[n:]
-    assert rescue is not None and rescue.max_violation >= slacks.max() > 0  # the larger slack tells how far it breaks
+    assert np.all(qp.C[rows:, s:] == 0.0)  # the joint box and the other rows stay hard
+    assert (qp.l_box[s:] == 0.0).all()
 
 
 def test_a_controller_refuses_a_plant_acceleration_it_was_not_given(robot):

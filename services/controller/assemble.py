@@ -76,6 +76,8 @@ def assemble(parts: Parts, q: np.ndarray, kin: Kinematics, reference: Reference,
             rows = slot_rows(lay, slot, qp.C, qp.l, H_now, ws.path_rows)
             parts.barrier(estimate.shape).write(parts.ts_s, kin, memory.u_reference, estimate, centres, r_safe,
                                                 lay.n_u, rows)
+    if parts.soft_barriers is not None:
+        parts.soft_barriers.update(lay, ws.path_rows, qp)
     parts.decay_rate_box.update(lay, H_now, qp)
     box_lo, box_hi = parts.joint_box.update(lay, q, qp)
     if parts.acceleration is not None:

@@ -10,7 +10,9 @@ obstacle, gamma[m, p] (p = 0 is the end effector, penalised by P_gamma; p >= 1 t
 
 MPC-DC is the same problem with gamma fixed to 1 (H(x_{i+1}) >= 0); the fixed-gamma CBF MPC fixes gamma to a
 constant. The parts are chosen once, at construction (`parts.compose`); a step assembles the QP (`assemble`),
-solves it (its fallback), and advances the linearisation memory from the solution.
+solves it once, and advances the linearisation memory from the solution. Without a solution it brakes; a solve
+stopped at its budget (MPCConfig.solve_budget_ms, SolverSettings.daqp_iter_limit) applies the previous plan's next
+command if that still keeps every row of this step's QP, and brakes otherwise.
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ from fasm.controller.costs import Reference
 from fasm.controller.layout import ProblemLayout
 from fasm.controller.limits import decay_rate_bounds
 from fasm.controller.linearisation import Linearisation, after_braking, at_rest
-from fasm.controller.parts import Parts, compose, compose_fallback
-from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution
+from fasm.controller.fallbacks import SoftBarriers
+from fasm.controller.parts import Parts, compose
+from fasm.controller.qp import DenseQP, QPSolution, make_solver
 from fasm.controller_config import N_JOINTS, MPCConfig
 from fasm.obstacle import ObstacleEstimate
 from fasm.robot import Kinematics, RobotModel
@@ -48,7 +51,10 @@ class StepDiagnostics(NamedTuple):
     solve_time_ms: float
     step_time_ms: float
     n_obstacles: int
-    proxqp_time_ms: float = 0.0  # of solve_time_ms, inside ProxQP's own calls (QPSolution.proxqp_time_ms)
+    library_time_ms: float = 0.0  # of solve_time_ms, inside the solver library's calls (QPSolution.library_time_ms)
+    # The solve stopped at its budget: the command is the previous plan's next one (qp_status "BUDGET_PLAN") or the
+    # braking command ("BUDGET_BRAKE").
+    over_budget: bool = False
 
 
 class ControlStep(NamedTuple):
@@ -69,8 +75,7 @@ class FasmController:
         self.robot = robot
         self.parts: Parts = compose(config, robot.n_points)
         self.layout: ProblemLayout = self.parts.layout
-        self.solver = ProxQPSolver(self.layout.n, self.layout.m, config.solver)
-        self.fallback = compose_fallback(config, self.layout)
+        self.solver = make_solver(config.qp_solver, self.layout.n, self.layout.m, config.solver, config.solve_budget_ms)
         self.workspace = Workspace(self.parts)
         self.memory: Linearisation = at_rest(config.horizon)
 
@@ -86,7 +91,6 @@ class FasmController:
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         """Start over: a plan at rest, `u_prev` (default zero) as the previous command, no failed step before."""
         self.memory = at_rest(self.config.horizon, u_prev)
-        self.fallback.reset()
 
     def gamma_bounds(self) -> tuple[float, float]:
         """(gamma_lo, gamma_hi) of the controller's kind (limits.decay_rate_bounds)."""
@@ -118,23 +122,16 @@ class FasmController:
         if parts.wait_for_obstacles and len(obstacles) < expected:
             solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, np.inf)
         else:
-            solution = self.fallback.solve(self.solver, assembly.qp, assembly.path_rows)
-        u_prev = self.memory.u_prev
-        if solution.found:
-            # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
-            # acceleration limit and the joint box.
-            u, gamma_flat = np.empty(N_JOINTS), np.empty(lay.n_gamma)
-            u_reference = np.empty((lay.horizon, N_JOINTS))
-            box = parts.decay_rate_box
-            kernels.accept_solution(solution.z, lay.horizon, assembly.box_lo, assembly.box_hi,
-                                    parts.joint_box.box_time_s, parts.velocity_box.u_max_rad_s, u_prev,
-                                    parts.accel_step_rad_s, box.lo, box.hi, u, u_reference, gamma_flat)
-            gamma = gamma_flat.reshape(lay.max_obstacles, lay.n_points)
-            self.memory = Linearisation(u_reference, u)
-        else:
-            u = parts.braking.command(u_prev)
-            self.memory = after_braking(self.memory, u)
-            gamma = np.full((lay.max_obstacles, lay.n_points), np.nan)
+            solution = self.solver.solve(assembly.qp)
+        if solution.found and parts.soft_barriers is not None:
+            slack = SoftBarriers.slack(lay, solution.z)
+            if slack > self.config.solver.feasibility_tol:  # the barrier rows could not all be kept
+                solution = solution._replace(status="LEAST_VIOLATION", max_violation=slack)
+        if solution.over_budget:
+            plan = self._plan_within_rows(assembly)
+            solution = solution._replace(z=solution.z if plan is None else plan, found=plan is not None,
+                                         status="BUDGET_BRAKE" if plan is None else "BUDGET_PLAN")
+        u, gamma = self._command(solution, assembly)
         t_end = time.perf_counter()
         diagnostics = StepDiagnostics(
             H_m=assembly.H_now,
@@ -147,9 +144,43 @@ class FasmController:
             solve_time_ms=solution.solve_time_ms,
             step_time_ms=1e3 * (t_end - t0),
             n_obstacles=len(obstacles),
-            proxqp_time_ms=solution.proxqp_time_ms,
+            library_time_ms=solution.library_time_ms,
+            over_budget=solution.over_budget,
         )
         return ControlStep(u, diagnostics)
+
+    def _command(self, solution: QPSolution, assembly: Assembly) -> tuple[np.ndarray, np.ndarray]:
+        """The command of a solution and its decay rates (the braking command and NaN without one); advances the
+        linearisation memory."""
+        lay, parts = self.layout, self.parts
+        u_prev = self.memory.u_prev
+        if not solution.found:
+            u = parts.braking.command(u_prev)
+            self.memory = after_braking(self.memory, u)
+            return u, np.full((lay.max_obstacles, lay.n_points), np.nan)
+        # Within the solver's tolerance the solution may touch past a bound: the command is held inside U, the
+        # acceleration limit and the joint box.
+        u, gamma_flat = np.empty(N_JOINTS), np.empty(lay.n_gamma)
+        u_reference = np.empty((lay.horizon, N_JOINTS))
+        box = parts.decay_rate_box
+        kernels.accept_solution(solution.z, lay.horizon, assembly.box_lo, assembly.box_hi,
+                                parts.joint_box.box_time_s, parts.velocity_box.u_max_rad_s, u_prev,
+                                parts.accel_step_rad_s, box.lo, box.hi, u, u_reference, gamma_flat)
+        self.memory = Linearisation(u_reference, u)
+        return u, gamma_flat.reshape(lay.max_obstacles, lay.n_points)
+
+    def _plan_within_rows(self, assembly: Assembly) -> np.ndarray | None:
+        """The previous plan shifted by one stage (the memory's linearisation reference) as a point of this step's
+        QP, with every decay rate at its upper or at its lower bound and no slack, if one of the two keeps every row
+        and bound to the feasibility tolerance; else None."""
+        lay, qp = self.layout, assembly.qp
+        z = np.zeros(lay.n)
+        z[: lay.n_u] = self.memory.u_reference.reshape(-1)
+        for bound in (qp.u_box, qp.l_box):
+            z[lay.n_u : lay.slack0] = bound[lay.n_u : lay.slack0]
+            if qp.max_violation(z) <= self.config.solver.feasibility_tol:
+                return z
+        return None
 
 
 def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:

@@ -14,7 +14,8 @@ from fasm.controller_config import N_JOINTS
 class ProblemLayout:
     """Sizes of the condensed QP and where each part's rows and columns lie.
 
-    Columns: [u_0 .. u_{N-1} (6 each), gamma (one per obstacle slot and barrier point, ordered (slot, point))].
+    Columns: [u_0 .. u_{N-1} (6 each), gamma (one per obstacle slot and barrier point, ordered (slot, point)),
+    slacks (with soft barrier rows: one for the rows of where the obstacles are, one for the rows of their paths)].
     Rows: [barrier rows ordered (slot, point, stage), joint-box rows (N x 6), acceleration rows (N x 6, optional)].
     """
 
@@ -22,6 +23,7 @@ class ProblemLayout:
     n_points: int
     max_obstacles: int
     has_accel_rows: bool
+    n_slack: int = 0  # 2 with soft barrier rows (fallbacks.SoftBarriers), else 0
 
     @property
     def n_u(self) -> int:
@@ -34,9 +36,14 @@ class ProblemLayout:
         return self.n_points * self.max_obstacles
 
     @property
+    def slack0(self) -> int:
+        """Column of the first slack (when n_slack), after the decay rates."""
+        return self.n_u + self.n_gamma
+
+    @property
     def n(self) -> int:
         """Number of variables."""
-        return self.n_u + self.n_gamma
+        return self.n_u + self.n_gamma + self.n_slack
 
     @property
     def rows_per_slot(self) -> int:

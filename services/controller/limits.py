@@ -115,14 +115,14 @@ class DecayRateBox:
 
     def constant(self, layout: ProblemLayout, qp: DenseQP) -> None:
         """The decay rates' variable bounds."""
-        qp.l_box[layout.n_u :] = self.lo
-        qp.u_box[layout.n_u :] = self.hi
+        qp.l_box[layout.n_u : layout.slack0] = self.lo
+        qp.u_box[layout.n_u : layout.slack0] = self.hi
 
     def update(self, layout: ProblemLayout, H_now: np.ndarray, qp: DenseQP) -> None:
         """With a floor: the lower bounds of this step's pairs."""
         if self.floor_inside is None:
             return
-        gamma_lo = qp.l_box[layout.n_u :]
+        gamma_lo = qp.l_box[layout.n_u : layout.slack0]
         gamma_lo[:] = self.lo
         gamma_lo[(H_now < 0).reshape(-1)] = self.floor_inside
 

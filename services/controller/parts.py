@@ -5,10 +5,9 @@
                 "capsule" -> CapsuleBarrier
     limits      JointBox (joint_stop_s), VelocityBox, AccelerationBox (with an acceleration limit),
                 DecayRateBox (the kind's bounds; gamma_floor_inside)
-    fallback    Brake, or LeastViolation (fallback = "least-violation")
+    fallback    braking (the paper's), and with fallback = "least-violation" SoftBarriers: the barrier rows
+                take priced slacks, so the step's one QP is feasible and its minimiser breaks them least
     gate        wait_for_obstacles: hold still while obstacles lack an estimate
-
-The fallback holds a solver of its own and is made per controller (`compose_fallback`).
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ import numpy as np
 
 from fasm.controller.barriers import Barrier, CapsuleBarrier, PathBarrier, SphereBarrier
 from fasm.controller.costs import DecayRateCost, PoseTracking
-from fasm.controller.fallbacks import Brake, Braking, Fallback, LeastViolation
+from fasm.controller.fallbacks import Braking, SoftBarriers
 from fasm.controller.layout import ProblemLayout
 from fasm.controller.limits import AccelerationBox, DecayRateBox, JointBox, VelocityBox
 from fasm.controller.qp import DenseQP
@@ -44,6 +43,7 @@ class Parts:
     decay_rate_box: DecayRateBox
     braking: Braking
     wait_for_obstacles: bool
+    soft_barriers: SoftBarriers | None  # fallback = "least-violation": the barrier rows take slacks
 
     @property
     def accel_step_rad_s(self) -> float:
@@ -62,7 +62,8 @@ class Parts:
         bind nothing (zeros, -inf) until a step writes them."""
         lay = self.layout
         H = np.zeros((lay.n, lay.n))
-        H[lay.n_u :, lay.n_u :] = np.diag(self.decay_rates.diagonal(lay))
+        gammas = slice(lay.n_u, lay.slack0)
+        H[gammas, gammas] = np.diag(self.decay_rates.diagonal(lay))
         qp = DenseQP(H, np.zeros(lay.n), np.zeros((lay.m, lay.n)), np.full(lay.m, -np.inf), np.full(lay.m, np.inf),
                      np.empty(lay.n), np.empty(lay.n))
         self.joint_box.constant(lay, qp)
@@ -70,6 +71,8 @@ class Parts:
             self.acceleration.constant(lay, qp)
         self.velocity_box.constant(lay, qp)
         self.decay_rate_box.constant(lay, qp)
+        if self.soft_barriers is not None:
+            self.soft_barriers.constant(lay, qp)
         return qp
 
 
@@ -79,7 +82,9 @@ def compose(config: MPCConfig, n_points: int) -> Parts:
         raise ConfigError("accel_limit_from_plant is set: build the controller from Scenario.controller_settings(), "
                           "which gives it the plant's acceleration cap, or set accel_limit_rad_s2 yourself")
     accel = config.accel_limit_rad_s2
-    layout = ProblemLayout(config.horizon, n_points, config.max_obstacles, accel is not None)
+    soft = SoftBarriers() if config.fallback == "least-violation" else None
+    layout = ProblemLayout(config.horizon, n_points, config.max_obstacles, accel is not None,
+                           0 if soft is None else SoftBarriers.n_slack)
     sphere = PathBarrier(config.obstacle_lookahead_s) if config.obstacle_lookahead_s > 0 else SphereBarrier()
     return Parts(
         layout=layout,
@@ -94,9 +99,6 @@ def compose(config: MPCConfig, n_points: int) -> Parts:
         decay_rate_box=DecayRateBox.from_config(config),
         braking=Braking(accel, config.ts_s, config.u_max_rad_s),
         wait_for_obstacles=config.wait_for_obstacles,
+        soft_barriers=soft,
     )
 
-
-def compose_fallback(config: MPCConfig, layout: ProblemLayout) -> Fallback:
-    """The fallback of the configuration: Brake, or LeastViolation with its own solver (made when first needed)."""
-    return LeastViolation(layout, config.solver) if config.fallback == "least-violation" else Brake()
