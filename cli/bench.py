@@ -16,8 +16,9 @@ def _bench_reference(args: argparse.Namespace) -> dict[str, Any]:
     from fasm.evaluation.reference import compare_with_reference, format_comparison
 
     result = compare_with_reference(tuple(args.scenario or ("exp1-large-fast", "exp1-small-fast")),
-                                    tuple(args.horizon or (1, 5, 10)), args.duration_s,
-                                    progress=lambda what: print(f"fasm bench reference: running {what}", file=sys.stderr, flush=True))
+                                    tuple(args.horizon or ((1, 5, 10) if args.obstacles == 1 else (5, 10))), args.duration_s,
+                                    progress=lambda what: print(f"fasm bench reference: running {what}", file=sys.stderr, flush=True),
+                                    obstacles=args.obstacles)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "reference.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -47,17 +48,23 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from fasm.evaluation.controller_bench import bench_controller
 
-        result = bench_controller(args.scenario, args.horizon, args.controller, args.repeat)
+        result = bench_controller(args.scenario, args.horizon, args.controller, args.repeat, args.obstacles)
     print(json.dumps(result, indent=2))
     return 0
 
 
 def _add_controller_and_stack(bench_sub: Any) -> None:
-    pb = bench_sub.add_parser("controller", help="time FasmController.step")
+    pb = bench_sub.add_parser("controller", help="time FasmController.step",
+                              description="The controller step timed in closed loop: on a paper scenario (one "
+                              "obstacle), or with --obstacles 3 on the hard three-obstacle runs the QP corpus comes "
+                              "from (horizon 5 or 10, the recommended safety options); median, p99 and max step, and "
+                              "the braking, least-violation and over-budget steps.")
     pb.add_argument("--horizon", type=int, default=1, metavar="N")
     pb.add_argument("--controller", choices=controller_kinds(), default="fasm")
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
+    pb.add_argument("--obstacles", type=int, choices=(1, 3), default=1,
+                    help="1: the paper's scenario; 3: the hard three-obstacle runs (default 1)")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("stack", help="the realtime stack at 500 Hz: state-to-command latency, missed deadlines",
                               description="Router, observer, controller and the MuJoCo sim as processes, the sim on the "
@@ -87,6 +94,8 @@ def _add_gateway_reference_transport(bench_sub: Any) -> None:
     pb.add_argument("--scenario", action="append", metavar="SCENARIO", help="repeatable (default exp1-large-fast, exp1-small-fast)")
     pb.add_argument("--horizon", action="append", type=int, metavar="N", help="repeatable (default 1, 5, 10)")
     pb.add_argument("--duration-s", type=float, metavar="S", help="cut each scenario to its first S seconds")
+    pb.add_argument("--obstacles", type=int, choices=(1, 3), default=1,
+                    help="1: the paper's scenarios; 3: the hard three-obstacle runs at N = 5 and 10 (default 1)")
     pb.add_argument("--out", default="out/bench-reference", metavar="DIR", help="where reference.json and reference.md go")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("transport", help="the floor: a round trip through the router with no computation",

@@ -3,10 +3,10 @@ settings, what the step did with it and where the step's time went), and the har
 formulations are compared offline on exactly these problems (`fasm.evaluation.solver_comparison`).
 
 Recording is by composition: `RecordingController` wraps a `FasmController`, puts a `RecordingSolver` in front of
-its solver (and of its least-violation fallback's), a `RecordingFallback` in front of its fallback and a
-`TimedRobot` in front of its kinematics; the controller's code is not changed. Two reads go past a public interface,
-for want of a hook: the warm start ProxQPSolver will use (its ProxQP object's results and initial guess), and the
-fallback's solver, made ahead of its first use with LeastViolation._rescue_parts().
+its solver and a `TimedRobot` in front of its kinematics; the controller's code is not changed. One read goes past
+a public interface, for want of a hook: the warm start ProxQPSolver will use (its ProxQP object's results and
+initial guess). The checked-in corpus (tests/corpus/hard.npz) was recorded with ProxQP and the two-solve
+least-violation fallback of earlier builds: its "fallback" QPs carry the two slack columns.
 
 The corpus file (.npz, `write_corpus`) holds, for each solve, the DenseQP
     minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
@@ -26,7 +26,6 @@ from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from fasm.controller.fallbacks import LeastViolation
 from fasm.controller.mpc import ControlStep, FasmController, Reference
 from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution
 from fasm.controller_config import MPCConfig, SolverSettings
@@ -114,11 +113,15 @@ def objective_scale(H: np.ndarray, settings: SolverSettings) -> float:
     return d if settings.normalise_objective and d > 1.0 else 1.0
 
 
-def _warm_start_of(solver: ProxQPSolver) -> tuple[str, WarmStart]:
-    """How the ProxQP object behind `solver` will start its next solve. Reads the adapter's ProxQP object (private):
-    ProxQPSolver has no public view of its warm start."""
+def _warm_start_of(solver: Any) -> tuple[str, WarmStart]:
+    """How the solver will start its next solve. For ProxQP its starting point, read from the adapter's ProxQP object
+    (private: ProxQPSolver has no public view of its warm start); DAQP starts from its previous working set, recorded
+    as "warm" without a point (NaN)."""
     n, m = solver.n, solver.m
-    if not solver.starts_warm:
+    if not solver.starts_warm or not isinstance(solver, ProxQPSolver):
+        if solver.starts_warm:
+            nan = np.full(n, np.nan)
+            return "warm", WarmStart(nan, np.full(m, np.nan), nan.copy(), float("nan"))
         nan = np.full(n, np.nan)
         return "cold", WarmStart(nan, np.full(m, np.nan), nan.copy(), float("nan"))
     proxqp = solver._qp  # the hook ProxQPSolver lacks (the module's docstring)
@@ -138,7 +141,7 @@ class RecordingSolver:
     """A ProxQPSolver's interface (`solve`, `starts_warm`, `settings`, `n`, `m`) that records every solve into
     `sink` (a list of (role, qp, guess, warm, solution)) before returning the inner solver's solution unchanged."""
 
-    def __init__(self, inner: ProxQPSolver, role: str, sink: list) -> None:
+    def __init__(self, inner: Any, role: str, sink: list) -> None:
         self.inner, self.role, self.sink = inner, role, sink
 
     @property
@@ -165,33 +168,9 @@ class RecordingSolver:
         return solution
 
 
-NOT_TRIED = "NOT_TRIED"  # the status of a step's own QP that the fallback judged infeasible before any solve of it
-
-
-class RecordingFallback:
-    """A controller's fallback (`solve(solver, qp, path_rows)`, `reset`) that also records the step's own QP when
-    no solve of it was made: after a failed step the least-violation QP goes first, and when its slack shows the
-    step's QP infeasible that QP is not solved. It joins `sink` with status NOT_TRIED and the warm start the main
-    solver had, so that every step's own QP is in the corpus."""
-
-    def __init__(self, inner: Any, main: RecordingSolver, sink: list) -> None:
-        self.inner, self.main, self.sink = inner, main, sink
-
-    def solve(self, solver: Any, qp: DenseQP, path_rows: np.ndarray) -> QPSolution:
-        guess, warm = _warm_start_of(self.main.inner)
-        problem = _copy(qp)
-        before = len(self.sink)
-        solution = self.inner.solve(solver, qp, path_rows)
-        if not any(role == "main" for role, *_ in self.sink[before:]):
-            untried = QPSolution(np.full(qp.n, np.nan), False, NOT_TRIED, 0, 0.0, float("inf"))
-            self.sink.insert(before, ("main", problem, guess, warm, untried))
-        return solution
-
-    def reset(self) -> None:
-        self.inner.reset()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
+# The status of a step's own QP that the two-solve fallback of earlier builds judged infeasible before any solve of
+# it (the checked-in corpus holds such QPs); a step now makes one solve.
+NOT_TRIED = "NOT_TRIED"
 
 
 class TimedRobot:
@@ -219,13 +198,6 @@ class RecordingController:
         self.controller, self.run, self.corpus = controller, run, corpus
         self._sink: list = []
         controller.solver = RecordingSolver(controller.solver, "main", self._sink)
-        self.fallback_settings: SolverSettings | None = None
-        if isinstance(controller.fallback, LeastViolation):
-            # The fallback makes its solver at the first failed step; made here, it is wrapped before its first use.
-            solver, rqp = controller.fallback._rescue_parts()  # LeastViolation has no public hook
-            controller.fallback.rescue = (RecordingSolver(solver, "fallback", self._sink), rqp)
-            self.fallback_settings = solver.settings
-        controller.fallback = RecordingFallback(controller.fallback, controller.solver, self._sink)
         self.robot = TimedRobot(controller.robot)
         controller.robot = self.robot
         self._k = 0
@@ -262,9 +234,9 @@ def record_scenario(scenario, name: str, corpus: Corpus, robot: RobotModel | Non
 
     def factory(config: MPCConfig, robot_model: RobotModel) -> RecordingController:
         recorder = RecordingController(FasmController(config, robot_model), run, corpus)
-        fallback = recorder.fallback_settings or config.solver
-        info["settings"] = {"main": dataclasses.asdict(config.solver), "fallback": dataclasses.asdict(fallback)}
+        info["settings"] = {"main": dataclasses.asdict(config.solver), "fallback": dataclasses.asdict(config.solver)}
         info["fallback"] = config.fallback
+        info["qp_solver"] = config.qp_solver
         return recorder
 
     corpus.runs.append(info)
@@ -385,7 +357,7 @@ def write_corpus(path: Path, corpus: Corpus) -> Path:
     for r in corpus.solves:
         s = r.solution
         rows.append((r.run, r.step, ROLES.index(r.role), r.qp.n, r.qp.m, GUESSES.index(r.guess), r.warm.mu_in,
-                     s.found, s.status, s.iterations, s.solve_time_ms, s.proxqp_time_ms, s.max_violation))
+                     s.found, s.status, s.iterations, s.solve_time_ms, s.library_time_ms, s.max_violation))
     for j, name in enumerate(SOLVE_COLUMNS):
         out[f"solve_{name}"] = np.array([row[j] for row in rows]) if rows else np.empty(0)
     for name in RAGGED:

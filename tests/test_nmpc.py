@@ -292,10 +292,21 @@ def test_compare_with_reference_runs_both_controllers_on_the_same_steps():
     assert run["step_time_ratio_median"] == pytest.approx(run["reference"]["step_time_ms_median"] / run["ours"]["step_time_ms_median"])
     # ProxQP's own share of our step, and the step a ratio of 50 would need
     ours = run["ours"]
-    assert 0 < ours["proxqp_time_ms_median"] < ours["step_time_ms_median"] and "proxqp_time_ms_median" not in run["reference"]
+    assert 0 < ours["library_time_ms_median"] < ours["step_time_ms_median"] and "library_time_ms_median" not in run["reference"]
     assert run["step_time_ms_for_50x"]["p99"] == pytest.approx(run["reference"]["step_time_ms_p99"] / 50)
     table = format_comparison(result).splitlines()
     assert len(table) == 4 and table[2].startswith("| exp1-large-fast | 1 | ours |") and table[3].startswith("| exp1-large-fast | 1 | reference |")
+
+
+def test_compare_with_reference_on_the_hard_three_obstacle_runs():
+    result = compare_with_reference((), (1, 5), duration_s=0.3, obstacles=3)
+    runs = result["runs"]
+    assert [r["horizon"] for r in runs] == [5, 5, 5] and [r["obstacles"] for r in runs] == [3, 3, 2]
+    for run in runs:
+        assert run["ours"]["steps"] == run["reference"]["steps"] > 0
+        assert run["step_time_ratio_max"] == pytest.approx(run["reference"]["step_time_ms_max"] / run["ours"]["step_time_ms_max"])
+    with pytest.raises(ConfigError, match="horizons 5, 10"):
+        compare_with_reference((), (1,), obstacles=3)
 
 
 def test_lifted_and_condensed_forms_solve_the_same_problem(robot, config, start_q, exp1_scenario):
