@@ -1,13 +1,13 @@
 """The controller's parts, chosen once from its configuration: a safety option is which parts are composed.
 
-    costs       PoseTracking, DecayRateCost
-    barriers    by obstacle shape: "sphere" -> SphereBarrier, or PathBarrier with obstacle_lookahead_s > 0;
-                "capsule" -> CapsuleBarrier
-    limits      JointBox (joint_stop_s), VelocityBox, AccelerationBox (with an acceleration limit),
-                DecayRateBox (the kind's bounds; gamma_floor_inside)
-    fallback    braking (the paper's), and with fallback = "least-violation" SoftBarriers: the barrier rows
-                take priced slacks, so the step's one QP is feasible and its minimiser breaks them least
-    gate        wait_for_obstacles: hold still while obstacles lack an estimate
+costs       PoseTracking, DecayRateCost
+barriers    by obstacle shape: "sphere" -> SphereBarrier, or PathBarrier with obstacle_lookahead_s > 0;
+"capsule" -> CapsuleBarrier
+limits      JointBox (joint_stop_s), VelocityBox, AccelerationBox (with an acceleration limit),
+DecayRateBox (the kind's bounds; gamma_floor_inside)
+fallback    braking (the paper's), and with fallback = "least-violation" SoftBarriers: the barrier rows
+take priced slacks, so the step's one QP is feasible and its minimiser breaks them least
+gate        wait_for_obstacles: hold still while obstacles lack an estimate
 """
 
 from __future__ import annotations
