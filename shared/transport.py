@@ -38,20 +38,22 @@ def add_connection_args(parser: argparse.ArgumentParser, user: str | None = None
     """--mode, --connect, --listen, --config, --user, --password as in zenoh-python's examples, and the TLS flags."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--mode", choices=["client", "peer", "router"], default=os.environ.get("FASM_ZENOH_MODE", "client"),
-                   help="session mode (default client: every service talks through the router)")
+                   help="session mode; a client talks through the router ($FASM_ZENOH_MODE sets the default)")
     g.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help=f"endpoint to connect to, repeatable (default $FASM_ZENOH_CONNECT or {DEFAULT_ROUTER})")
+                   help=f"endpoint to connect to, repeatable (default: $FASM_ZENOH_CONNECT or {DEFAULT_ROUTER})")
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
     g.add_argument("--config", metavar="FILE", help="a zenoh JSON5 configuration file to start from")
-    g.add_argument("--user", default=os.environ.get("FASM_ZENOH_USER", user), help="zenoh user name (default $FASM_ZENOH_USER)")
-    g.add_argument("--password", default=os.environ.get("FASM_ZENOH_PASSWORD"), help="zenoh password (default $FASM_ZENOH_PASSWORD)")
+    g.add_argument("--user", default=os.environ.get("FASM_ZENOH_USER", user),
+                   help="zenoh user name ($FASM_ZENOH_USER sets the default)")
+    # The password's default is read when the connection is made, so that --help never prints it.
+    g.add_argument("--password", help="zenoh password (default: $FASM_ZENOH_PASSWORD)")
     g.add_argument("--tls-ca", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_CA"),
-                   help="TLS: the CA certificate that signed the router's (default $FASM_ZENOH_TLS_CA)")
+                   help="TLS: the CA certificate that signed the router's (default: $FASM_ZENOH_TLS_CA)")
     g.add_argument("--tls-cert", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_CERT"),
                    help="TLS: this service's client certificate, whose common name is its identity; no password is "
-                   "sent with it (default $FASM_ZENOH_TLS_CERT)")
+                   "sent with it (default: $FASM_ZENOH_TLS_CERT)")
     g.add_argument("--tls-key", metavar="PEM", default=os.environ.get("FASM_ZENOH_TLS_KEY"),
-                   help="TLS: the client certificate's private key (default $FASM_ZENOH_TLS_KEY)")
+                   help="TLS: the client certificate's private key (default: $FASM_ZENOH_TLS_KEY)")
 
 
 def connection_from_args(args: argparse.Namespace) -> Connection:
@@ -69,8 +71,9 @@ def connection_from_args(args: argparse.Namespace) -> Connection:
     if args.tls_cert is not None and not args.tls_ca:
         raise ConfigError("--tls-cert needs --tls-ca, the CA certificate that the router's certificate is checked against")
     # With a client certificate the certificate is the identity: the service's default user name is not sent.
-    user = args.user if args.tls_cert is None or args.password is not None else None
-    return Connection(args.mode, tuple(connect), tuple(args.listen or ()), user, args.password, args.config,
+    password = args.password if args.password is not None else os.environ.get("FASM_ZENOH_PASSWORD")
+    user = args.user if args.tls_cert is None or password is not None else None
+    return Connection(args.mode, tuple(connect), tuple(args.listen or ()), user, password, args.config,
                       args.tls_ca, args.tls_cert, args.tls_key)
 
 
