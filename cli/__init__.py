@@ -1,8 +1,9 @@
 """The `fasm` command: one sub-module per command group, each adding its own sub-commands.
 
 experiments (experiment, reproduce, scenarios), tools (observer-bound, ur-emulator), bench, stack (up), services
-(router, observer, controller, sim, obstacles, recorder, ur-gateway), sweeps (sweep, sweep-diff, escape) and the QP
-corpus (corpus, bench solvers).
+(router, observer, controller, sim, obstacles, recorder, ur-gateway), sweeps (sweep, sweeps, sweep-diff, escape) and
+the QP corpus (corpus, bench solvers). Every parser follows one convention (fasm.command_line): units in the names
+of numeric options, defaults in the help, old spellings kept for one release with a deprecation message.
 """
 
 from __future__ import annotations
@@ -16,12 +17,16 @@ from fasm.errors import FasmError
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every command, in the order `fasm --help` lists them."""
     from fasm.cli import bench, experiments, qp_corpus, services, stack, sweeps, tools
+    from fasm.cli.common import VersionAction
+    from fasm.command_line import Parser
 
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="fasm",
         description="FASM: flexible active safety motion control of a UR5 among moving obstacles, a CBF-guided MPC "
         "(decay rates optimised online, GPIO obstacle observer, ProxQP). SI units; world frame = URDF base_link.",
     )
+    parser.add_argument("--version", action=VersionAction, help="print the FASM version, the git commit of the "
+                        "source and the machine (the provenance every output carries), and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     experiments.add_experiment(sub)
     tools.add_observer_bound(sub)
@@ -33,16 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     sweeps.add_escape(sub)
     qp_corpus.add_corpus_parser(sub)
     experiments.add_scenarios(sub)
+    sweeps.add_sweeps(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command `argv` names (default the process's arguments); its exit status."""
     argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ["ur-emulator"]:  # its options are the emulator's own, --help included
-        from fasm.ur_emulator.process import main as emulator_main
-
-        return emulator_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         if hasattr(args, "rt_priority"):

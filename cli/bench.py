@@ -8,14 +8,17 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import add_stack_rt_priority, controller_kinds
+from fasm.cli.common import add_stack_rt_priority, controller_kinds, deprecated, scenario_argument
+
+REFERENCE_SCENARIOS = ("exp1-large-fast", "exp1-small-fast")  # `fasm bench reference` without SCENARIO
+TRANSPORT_PERIOD_S = 0.002  # `fasm bench transport` sends one sample every 2 ms, as the sim its joint state
 
 
 def _bench_reference(args: argparse.Namespace) -> dict[str, Any]:
     """Our controller beside the nonlinear reference; reference.json and reference.md written, the table printed."""
     from fasm.evaluation.reference import compare_with_reference, format_comparison
 
-    result = compare_with_reference(tuple(args.scenario or ("exp1-large-fast", "exp1-small-fast")),
+    result = compare_with_reference(tuple(args.scenario or REFERENCE_SCENARIOS),
                                     tuple(args.horizon or (1, 5, 10)), args.duration_s,
                                     progress=lambda what: print(f"fasm bench reference: running {what}", file=sys.stderr, flush=True))
     out = Path(args.out)
@@ -35,36 +38,40 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.target == "gateway":
         from fasm.evaluation.gateway_bench import bench_gateway
 
-        result = bench_gateway(args.seconds, args.robot_ip, Path(args.out))
+        result = bench_gateway(args.duration_s, args.robot_ip, Path(args.out))
     elif args.target == "transport":
         from fasm.stack import bench_transport
 
-        result = bench_transport(args.count)
+        result = bench_transport(max(1, round(args.duration_s / TRANSPORT_PERIOD_S)), TRANSPORT_PERIOD_S)
     elif args.target == "stack":
         from fasm.stack import bench_stack
 
-        result = bench_stack(args.scenario, args.seconds, Path(args.out), rt_priority=args.stack_rt_priority)
+        result = bench_stack(args.scenario, args.duration_s, Path(args.out), rt_priority=args.stack_rt_priority)
     else:
         from fasm.evaluation.controller_bench import bench_controller
 
-        result = bench_controller(args.scenario, args.horizon, args.controller, args.repeat)
+        result = bench_controller(args.scenario, args.horizon, args.controller, args.runs)
     print(json.dumps(result, indent=2))
     return 0
 
 
 def _add_controller_and_stack(bench_sub: Any) -> None:
-    pb = bench_sub.add_parser("controller", help="time FasmController.step")
-    pb.add_argument("--horizon", type=int, default=1, metavar="N")
-    pb.add_argument("--controller", choices=controller_kinds(), default="fasm")
-    pb.add_argument("--scenario", default="exp1-large-fast")
-    pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
+    pb = bench_sub.add_parser("controller", help="time FasmController.step",
+                              description="Time the full controller step (kinematics, QP build, ProxQP solve) over "
+                              "every step of closed-loop runs of a scenario.")
+    scenario_argument(pb, "a built-in scenario or a .toml file", default="exp1-large-fast")
+    pb.add_argument("--horizon", type=int, default=1, metavar="N", help="prediction horizon, in steps of ts")
+    pb.add_argument("--controller", choices=controller_kinds(), default="fasm", help="the controller kind to time")
+    pb.add_argument("--runs", type=int, default=3, metavar="N", help="closed-loop runs to time")
+    deprecated(pb, "--repeat", "--runs", "runs", type=int)
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("stack", help="the realtime stack at 500 Hz: state-to-command latency, missed deadlines",
                               description="Router, observer, controller and the MuJoCo sim as processes, the sim on the "
                               "wall clock publishing joint state at 500 Hz; the sim times each state to the command "
                               "that answers it and counts states left unanswered when the next one is due.")
-    pb.add_argument("--seconds", type=float, default=60.0)
-    pb.add_argument("--scenario", default="exp1-large-fast")
+    scenario_argument(pb, "a built-in scenario or a .toml file", default="exp1-large-fast")
+    pb.add_argument("--duration-s", type=float, default=60.0, metavar="S", help="how long the sim runs [s]")
+    deprecated(pb, "--seconds", "--duration-s", "duration_s", type=float)
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
     add_stack_rt_priority(pb)
     pb.set_defaults(func=cmd_bench)
@@ -75,8 +82,11 @@ def _add_gateway_reference_transport(bench_sub: Any) -> None:
                               description="Start `fasm ur-emulator` on a loopback address, a router, the gateway and a "
                               "client sending joint-velocity commands at 500 Hz; the gateway times each command from "
                               "its arrival to the return of speedJ.")
-    pb.add_argument("--seconds", type=float, default=30.0)
-    pb.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (127.0.0.0/8 only)")
+    pb.add_argument("--duration-s", type=float, default=30.0, metavar="S", help="how long the gateway runs [s]")
+    deprecated(pb, "--seconds", "--duration-s", "duration_s", type=float)
+    pb.add_argument("--robot-ip", default="127.0.0.2", metavar="IP",
+                    help="the emulated robot's address: the bench starts `fasm ur-emulator --robot-ip` there and "
+                    "points the gateway at it (loopback only, 127.0.0.0/8; the bench never drives a real robot)")
     pb.add_argument("--out", default="out/bench-gateway", metavar="DIR", help="folder for the processes' logs")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("reference", help="our controller against the nonlinear CasADi/IPOPT reference, same runs",
@@ -84,23 +94,27 @@ def _add_gateway_reference_transport(bench_sub: Any) -> None:
                               "then with the nonlinear reference (the same problem with exact kinematics and distances, "
                               "CasADi + IPOPT), at each horizon; print safety, tracking and step times side by side "
                               "and the step-time ratio (reference over ours).")
-    pb.add_argument("--scenario", action="append", metavar="SCENARIO", help="repeatable (default exp1-large-fast, exp1-small-fast)")
-    pb.add_argument("--horizon", action="append", type=int, metavar="N", help="repeatable (default 1, 5, 10)")
-    pb.add_argument("--duration-s", type=float, metavar="S", help="cut each scenario to its first S seconds")
+    scenario_argument(pb, "built-in scenarios or .toml files", default=" ".join(REFERENCE_SCENARIOS), many=True)
+    pb.add_argument("--horizon", action="append", type=int, metavar="N",
+                    help="a prediction horizon, in steps of ts (repeatable; default: 1, 5 and 10)")
+    pb.add_argument("--duration-s", type=float, metavar="S", help="cut each scenario to its first S seconds [s]")
     pb.add_argument("--out", default="out/bench-reference", metavar="DIR", help="where reference.json and reference.md go")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("transport", help="the floor: a round trip through the router with no computation",
                               description="Joint-state-sized samples every 2 ms from a plant client to an echoing "
                               "controller client and back, through a `fasm router` process.")
-    pb.add_argument("--count", type=int, default=2000)
+    pb.add_argument("--duration-s", type=float, default=4.0, metavar="S",
+                    help=f"how long to send, one sample every {TRANSPORT_PERIOD_S * 1e3:g} ms [s]")
+    deprecated(pb, "--count", "--duration-s", "duration_s", type=int, convert=lambda n: n * TRANSPORT_PERIOD_S,
+               hint=f"; --count N is --duration-s N*{TRANSPORT_PERIOD_S:g}")
     pb.set_defaults(func=cmd_bench)
 
 
 def add_bench(sub: Any) -> None:
     """`fasm bench` and its targets."""
-    p = sub.add_parser("bench", help="benchmark the controller step; print JSON timings",
-                       description="Time the full controller step (kinematics, QP build, ProxQP solve) over every "
-                       "step of a closed-loop paper scenario.")
+    p = sub.add_parser("bench", help="benchmarks: the controller step, the stack, the gateway, the transport, ...",
+                       description="Time a part of FASM and print the result as JSON (the reference and the solvers: "
+                       "as a table); docs/BENCHMARKS.md reports them.")
     bench_sub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
     _add_controller_and_stack(bench_sub)
     _add_gateway_reference_transport(bench_sub)

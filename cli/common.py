@@ -1,4 +1,5 @@
-"""What the command groups share: progress on stderr, the run summary, the robot's keys and the caps flags."""
+"""What the command groups share: progress on stderr, the run summary, the robot's keys, the caps flags, `fasm
+--version`, and the command-line convention's helpers (fasm.command_line: deprecated spellings, SCENARIO)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,33 @@ import argparse
 import sys
 from typing import TYPE_CHECKING, Any, Callable
 
+from fasm.command_line import deprecated, scenario_argument, warn_deprecated
+
 if TYPE_CHECKING:
     from fasm.cell import Cap, Cell
     from fasm.keys import Keys
+
+__all__ = ["VersionAction", "add_rt_priority", "add_stack_rt_priority", "cap_flags", "controller_kinds", "deprecated",
+           "keys", "progress", "scenario_argument", "summary_text", "version_text", "warn_deprecated"]
+
+
+def version_text() -> str:
+    """`fasm --version`: the version, then the provenance line (the git commit of the source and the machine)."""
+    from fasm.provenance import fasm_version, git_commit, machine_line
+
+    return f"fasm {fasm_version()}\ncommit {git_commit()}; {machine_line()}"
+
+
+class VersionAction(argparse.Action):
+    """--version: print version_text() and exit; the commit is looked up only when asked for."""
+
+    def __init__(self, option_strings: list[str], dest: str = argparse.SUPPRESS, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        print(version_text())
+        parser.exit()
 
 
 def controller_kinds() -> tuple[str, ...]:
@@ -78,11 +103,11 @@ def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:
     """--rt-priority for a command that starts the stack: it goes to the 500 Hz path's processes, not to this one."""
     parser.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
                         help="run router, controller and plant under SCHED_FIFO at priority P (1-99; needs root or "
-                        "CAP_SYS_NICE; default 0, the normal scheduler)")
+                        "CAP_SYS_NICE; 0: the normal scheduler)")
 
 
 def add_rt_priority(parser: argparse.ArgumentParser) -> None:
     """--rt-priority for a process on the 500 Hz path: this process itself."""
     parser.add_argument("--rt-priority", type=int, default=None, metavar="P",
                         help="run this process under SCHED_FIFO at priority P (1-99; needs root or CAP_SYS_NICE), so "
-                        "the 500 Hz path preempts other work; default $FASM_RT_PRIORITY or 0, the normal scheduler")
+                        "the 500 Hz path preempts other work (default: $FASM_RT_PRIORITY, else 0, the normal scheduler)")

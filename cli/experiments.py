@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import controller_kinds, progress, summary_text
+from fasm.cli.common import controller_kinds, deprecated, progress, summary_text, warn_deprecated
 from fasm.provenance import write_metrics
 
 
@@ -43,21 +43,24 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_scenarios(args: argparse.Namespace) -> int:
-    """List the built-in scenarios and cells, or print one."""
+    """`fasm scenarios list`: the built-in scenarios and cells; `fasm scenarios show NAME`: one's TOML."""
     import importlib.resources
 
     from fasm.cell import load_cell
     from fasm.scenario import builtin_names, builtin_scenarios, load_scenario
 
     root = importlib.resources.files("fasm.scenarios")
-    if args.show:
-        if args.show in builtin_names("cells") and args.show not in builtin_scenarios():
-            load_cell(args.show)
-            print((root / "cells" / f"{args.show}.toml").read_text(), end="")
+    name = getattr(args, "name", None)  # `show NAME`, or the deprecated --show NAME
+    if name is not None:
+        if name in builtin_names("cells") and name not in builtin_scenarios():
+            load_cell(name)
+            print((root / "cells" / f"{name}.toml").read_text(), end="")
             return 0
-        load_scenario(args.show)  # the same error for an unknown name
-        print((root / f"{args.show}.toml").read_text(), end="")
+        load_scenario(name)  # the same error for an unknown name
+        print((root / f"{name}.toml").read_text(), end="")
         return 0
+    if args.action is None:
+        warn_deprecated("`fasm scenarios` alone", "`fasm scenarios list`")
     for name in builtin_scenarios():
         print(f"{name:26s} {load_scenario(name).description}")
     print("\ncells (the deployment of a real cell; `fasm controller CELL`, `cell = \"NAME\"` in a scenario):")
@@ -71,32 +74,38 @@ def add_experiment(sub: Any) -> None:
     p = sub.add_parser("experiment", help="run one scenario in the simulator; write metrics.json and figures",
                        description="Run one scenario closed loop in the deterministic kinematic simulator, with an "
                        "obstacle-free twin run for the trigger moment, and write DIR/metrics.json and PNG figures.")
-    p.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name (see `fasm scenarios`) or a .toml file")
+    p.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario (`fasm scenarios list`) or a .toml file")
     p.add_argument("--controller", choices=controller_kinds(), help="override the scenario's controller: fasm (flexible "
                    "decay rates), mpc-dc (distance constraint H >= 0), cbf-fixed (CBF with a fixed decay rate)")
-    p.add_argument("--horizon", type=int, metavar="N", help="prediction horizon in steps of ts")
-    p.add_argument("--p-gamma", type=float, metavar="P", help="penalty P_gamma on the end-effector decay rate")
-    p.add_argument("--delay-s", type=float, metavar="D", help="actuation delay of the plant [s]")
+    p.add_argument("--horizon", type=int, metavar="N", help="override the prediction horizon, in steps of ts")
+    p.add_argument("--p-gamma", type=float, metavar="P", help="override the penalty P_gamma on the end-effector decay rate")
+    p.add_argument("--delay-s", type=float, metavar="S", help="override the plant's actuation delay [s]")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="set one key of the scenario's task, controller, observer, plant or sensor table, the value "
                    "in TOML (e.g. --set sensor.noise_std_m=0 --set controller.fallback='\"brake\"'); repeatable")
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/SCENARIO)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/SCENARIO)")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("reproduce", help="run the paper's experiments and write the comparison tables",
                        description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json and "
                        "summary.md in DIR, with one sub-folder of metrics and figures per run.")
     p.add_argument("which", nargs="*", default=[], metavar="EXP",
-                   help="which experiments: exp1, exp2, exp3 (default all)")
-    p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder (default out/paper)")
+                   help="which experiments: exp1, exp2, exp3 (default: all)")
+    p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_reproduce)
 
 
 def add_scenarios(sub: Any) -> None:
-    """`fasm scenarios`."""
+    """`fasm scenarios list` and `fasm scenarios show NAME` (bare and with --show NAME: deprecated)."""
     p = sub.add_parser("scenarios", help="list the built-in scenarios and cells, or print one to edit",
-                       description="List the built-in scenarios and cells; `--show NAME > my.toml` gives a file to "
-                       "edit and run with `fasm experiment my.toml` (a scenario) or `fasm up my.toml --plant ur` "
-                       "(a cell: the deployment configuration every service of a real cell reads).")
-    p.add_argument("--show", metavar="NAME", help="print the TOML of a built-in scenario or cell")
+                       description="List the built-in scenarios and cells; `fasm scenarios show NAME > my.toml` gives "
+                       "a file to edit and run with `fasm experiment my.toml` (a scenario) or `fasm up my.toml "
+                       "--plant ur` (a cell: the deployment configuration every service of a real cell reads).")
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
+    actions.add_parser("list", help="the built-in scenarios and cells, one line each",
+                       description="The built-in scenarios and cells, one line each.")
+    show = actions.add_parser("show", help="print a built-in scenario's or cell's TOML",
+                              description="Print a built-in scenario's or cell's TOML.")
+    show.add_argument("name", metavar="NAME", help="a built-in scenario or cell (`fasm scenarios list`)")
+    deprecated(p, "--show", "fasm scenarios show NAME", "name", metavar="NAME")
     p.set_defaults(func=cmd_scenarios)

@@ -9,6 +9,7 @@ import json
 import sys
 from pathlib import Path
 
+from fasm.command_line import Parser, deprecated
 from fasm.errors import FasmError
 
 DEFAULT_CORPUS = "tests/corpus/hard.npz"
@@ -26,10 +27,9 @@ def add_corpus_parser(sub: argparse._SubParsersAction, name: str = "corpus") -> 
     p.add_argument("--run", action="append", metavar="SWEEP:INDEX:LABEL",
                    help="a sweep run, as `fasm sweep SWEEP --export INDEX --controller LABEL` names it (repeatable; "
                    f"default: {' '.join(str(r) for r in DEFAULT_RUNS)})")
-    p.add_argument("--out", default="out/corpus", help="the folder to write (default out/corpus)")
+    p.add_argument("--out", default="out/corpus", metavar="DIR", help="the folder to write")
     p.add_argument("--keep", type=int, default=12, metavar="K",
-                   help="steps of each run kept per reason: slowest, most iterations, infeasible, ordinary "
-                   "(default 12)")
+                   help="steps of each run kept per reason: slowest, most iterations, infeasible, ordinary")
     p.set_defaults(func=cmd_corpus)
 
 
@@ -40,12 +40,12 @@ def add_bench_solvers_parser(bench_sub: argparse._SubParsersAction, name: str = 
                              "start the controller had, and compare with a high-accuracy reference: time (median, p99, "
                              "max), iterations, objective gap, violation, infeasible QPs found infeasible. Needs the "
                              "optional extra `solvers` (pip install -e '.[solvers]').")
-    p.add_argument("corpus", nargs="?", default=DEFAULT_CORPUS, help=f"the corpus file (default {DEFAULT_CORPUS})")
+    p.add_argument("corpus", nargs="?", default=DEFAULT_CORPUS, metavar="CORPUS", help="the corpus file")
     p.add_argument("--solver", action="append", metavar="NAME",
-                   help="a solver to compare (repeatable; default all: proxqp-fasm proxqp-default daqp piqp osqp)")
-    p.add_argument("--repeat", type=int, default=3,
-                   help="solves of each QP by each solver, the fastest kept (default 3)")
-    p.add_argument("--out", default="out/bench-solvers", help="where solvers.json and solvers.md go")
+                   help="a solver to compare (repeatable; default: all, proxqp-fasm proxqp-default daqp piqp osqp)")
+    p.add_argument("--runs", type=int, default=3, metavar="N", help="solves of each QP by each solver, the fastest kept")
+    deprecated(p, "--repeat", "--runs", "runs", type=int)
+    p.add_argument("--out", default="out/bench-solvers", metavar="DIR", help="where solvers.json and solvers.md go")
     p.set_defaults(func=cmd_bench_solvers)
 
 
@@ -79,7 +79,7 @@ def cmd_bench_solvers(args: argparse.Namespace) -> int:
         if done % 20 == 0:
             print(f"fasm bench solvers: {done}/{total} QPs", file=sys.stderr, flush=True)
 
-    result = compare_solvers(Path(args.corpus), adapters, args.repeat, progress)
+    result = compare_solvers(Path(args.corpus), adapters, args.runs, progress)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "solvers.json").write_text(json.dumps(result, indent=2) + "\n")
@@ -92,7 +92,7 @@ def cmd_bench_solvers(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m fasm.cli.qp_corpus corpus ...` or `... bench-solvers ...`."""
-    parser = argparse.ArgumentParser(prog="python -m fasm.cli.qp_corpus", description=__doc__.split("\n\n")[0])
+    parser = Parser(prog="python -m fasm.cli.qp_corpus", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_corpus_parser(sub)
     add_bench_solvers_parser(sub, "bench-solvers")

@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import add_rt_priority, cap_flags, controller_kinds, keys
+from fasm.cli.common import add_rt_priority, cap_flags, controller_kinds, deprecated, keys, scenario_argument
 from fasm.errors import FasmError
 
 
@@ -89,19 +89,16 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 def cmd_ur_gateway(args: argparse.Namespace) -> int:
     """The UR gateway with the cell's caps, the flags' where given."""
     from fasm.cell import gateway_caps, load_cell
-    from fasm.errors import ConfigError
     from fasm.transport import connection_from_args
     from fasm.ur_gateway.node import GatewaySettings, main
 
-    if args.cell and args.scenario and args.cell != args.scenario:
-        raise ConfigError(f"ur-gateway: {args.cell} and --scenario {args.scenario}: give the cell or scenario once")
-    name = args.cell or args.scenario
+    name = args.scenario
     cell = load_cell(name) if name else None
     caps = gateway_caps(cell, *cap_flags(args, "--acceleration-rad-s2"))
     settings = GatewaySettings(
         robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
         max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
-        state_timeout_s=args.state_timeout_s, frequency_hz=args.frequency_hz, duration_s=args.duration_s,
+        state_timeout_s=args.state_timeout_s, frequency_hz=args.rate_hz, duration_s=args.duration_s,
         scenario=name,
     )
     return main(connection_from_args(args), keys(args, cell), settings, caps)
@@ -114,11 +111,11 @@ def _service(sub: Any, name: str, help_text: str, description: str, user: str | 
 
     sp = sub.add_parser(name, help=help_text, description=description)
     if cell:
-        sp.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a built-in cell or scenario name (see `fasm "
-                        "scenarios`) or a cell or scenario .toml file")
+        sp.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a built-in cell or scenario (`fasm scenarios "
+                        "list`) or a cell or scenario .toml file")
     elif scenario:
         sp.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario name or a .toml file")
-    sp.add_argument("--robot", help="robot name in the key expressions (default the cell's robot, ur5)")
+    sp.add_argument("--robot", help="robot name in the key expressions (default: the cell's robot, ur5)")
     add_connection_args(sp, user)
     add_rt_priority(sp)
     return sp
@@ -146,7 +143,7 @@ def _add_router_and_observer(sub: Any) -> None:
                  "its [[perception]] (docs/PERCEPTION.md).", "observer", cell=True)
     p.add_argument("--clock", choices=["host", "sim"],
                    help="the stack clock: host (Unix time, checked against each sensor's; a real cell) or sim (the "
-                   "simulation's time, not checked); default the cell's (a cell file: host, a scenario: sim)")
+                   "simulation's time, not checked) (default: the cell's; a cell file: host, a scenario: sim)")
     p.set_defaults(func=cmd_observer)
 
 
@@ -163,15 +160,20 @@ def _add_controller(sub: Any) -> None:
                    "of the cell's")
     p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
     p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
-    p.add_argument("--controller", choices=controller_kinds())
-    p.add_argument("--horizon", type=int, metavar="N")
-    p.add_argument("--p-gamma", type=float, metavar="P")
-    p.add_argument("--rate-hz", type=float, default=500.0, help="most control steps per second of plant time (<= 500)")
-    p.add_argument("--state-max-age-s", type=float, default=0.05, help="brake when no joint state came for this long [s]")
-    p.add_argument("--estimate-max-age-s", type=float, default=0.25, help="brake when an obstacle estimate is older [s]")
+    p.add_argument("--controller", choices=controller_kinds(), help="override the cell's or scenario's controller kind")
+    p.add_argument("--horizon", type=int, metavar="N", help="override the prediction horizon, in steps of ts")
+    p.add_argument("--p-gamma", type=float, metavar="P", help="override the penalty P_gamma on the end-effector "
+                   "decay rate")
+    p.add_argument("--rate-hz", type=float, default=500.0, metavar="HZ",
+                   help="most control steps per second of plant time (<= 500) [Hz]")
+    p.add_argument("--state-max-age-s", type=float, default=0.05, metavar="S",
+                   help="brake when no joint state came for this long (realtime) [s]")
+    p.add_argument("--estimate-max-age-s", type=float, default=0.25, metavar="S",
+                   help="brake when an obstacle estimate is older [s]")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", help="plant time only: no wall-clock staleness check of the state")
-    g.add_argument("--realtime", action="store_true", help="(default)")
+    g.add_argument("--realtime", action="store_true", help="the plant's state is also checked against the wall clock "
+                   "(the default)")
     p.set_defaults(func=cmd_controller)
 
 
@@ -183,10 +185,13 @@ def _add_sim_obstacles_recorder(sub: Any) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", help="advance only when the command for the latest state came")
     g.add_argument("--realtime", action="store_true", help="(default) run on the wall clock")
-    p.add_argument("--delay-s", type=float, help="override the scenario's actuation delay [s]")
-    p.add_argument("--command-timeout-s", type=float, default=0.1, help="brake to rest without commands this long [s]")
-    p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
-    p.add_argument("--duration-s", type=float, help="run this long instead of the scenario's task duration [s]")
+    p.add_argument("--delay-s", type=float, metavar="S", help="override the scenario's actuation delay [s]")
+    p.add_argument("--command-timeout-s", type=float, default=0.1, metavar="S",
+                   help="brake to rest without commands this long [s]")
+    p.add_argument("--wait-for", default="controller,observer", metavar="LIST",
+                   help="services to wait for before starting, comma-separated")
+    p.add_argument("--duration-s", type=float, metavar="S", help="run this long instead of the scenario's task "
+                   "duration [s]")
     p.set_defaults(func=cmd_sim)
 
     p = _service(sub, "obstacles", "play a scenario's obstacles as phantom measurements to a real arm (perception)",
@@ -195,42 +200,49 @@ def _add_sim_obstacles_recorder(sub: Any) -> None:
                  "so the real arm avoids obstacles that are not there before any real one comes near. The recorder "
                  "shows them as phantom obstacles. Measurements of a real tracker use the same key and message "
                  "(docs/PERCEPTION.md).", "perception")
-    p.add_argument("--sensor-id", default=PHANTOM_SENSOR, help="the sensor id the measurements carry (default phantom; "
-                   "the cell's [[perception]] must list it)")
-    p.add_argument("--clock-offset-s", type=float, default=0.0,
+    p.add_argument("--sensor-id", default=PHANTOM_SENSOR, metavar="ID", help="the sensor id the measurements carry (the "
+                   "cell's [[perception]] must list it)")
+    p.add_argument("--clock-offset-s", type=float, default=0.0, metavar="S",
                    help="stamp every measurement this far ahead of the host clock: a sensor with an offset clock, to "
-                   "check the cell's clock_offset_s (default 0)")
-    p.add_argument("--duration-s", type=float, help="stop after this long from the first joint state (default: until stopped)")
+                   "check the cell's clock_offset_s [s]")
+    p.add_argument("--duration-s", type=float, metavar="S", help="stop after this long from the first joint state "
+                   "(default: until stopped) [s]")
     p.set_defaults(func=cmd_obstacles)
 
     p = _service(sub, "recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "
                  "when the sim is done, DIR/metrics.json and the figures.", "recorder")
-    p.add_argument("--out", default="out/recording", metavar="DIR")
+    p.add_argument("--out", default="out/recording", metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_recorder)
 
 
 def _add_ur_gateway(sub: Any) -> None:
+    from fasm.cell import GATEWAY_DEFAULT_ACCEL_RAD_S2, GATEWAY_DEFAULT_MAX_SPEED_RAD_S
+
     p = _service(sub, "ur-gateway", "the UR5 gateway over RTDE (same keys as the sim)",
                  "Joint state from the robot (RTDEReceive) on the sim's keys at the robot's rate; commands applied with "
                  "speedJ after clamping and checks; speedStop on shutdown, stale commands and faults. Start with "
                  "--dry-run on a real robot: state streams, commands are logged, nothing moves.", "gateway", scenario=False)
-    p.add_argument("cell", nargs="?", metavar="CELL_OR_SCENARIO",
-                   help="the cell or scenario the stack runs: its [limits] are the caps, a scenario's start pose is "
-                   "checked and its task sets the run's length; the gateway waits for the controller and refuses one "
-                   "that plans with another acceleration cap")
-    p.add_argument("--robot-ip", required=True, help="the UR controller (or `fasm ur-emulator`) address")
-    p.add_argument("--scenario", help="the same as CELL_OR_SCENARIO")
+    scenario_argument(p, "the cell or scenario the stack runs: its [limits] are the caps, a scenario's start pose is "
+                      "checked and its task sets the run's length; the gateway waits for the controller and refuses "
+                      "one that plans with another acceleration cap", metavar="CELL_OR_SCENARIO")
+    p.add_argument("--robot-ip", required=True, metavar="IP",
+                   help="the robot's address: the UR controller (or `fasm ur-emulator`)")
     p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
-    p.add_argument("--acceleration-rad-s2", type=float, help="speedJ acceleration [rad/s^2] (default the cell's "
-                   "[limits] accel_limit_rad_s2, else 1.4)")
-    p.add_argument("--max-speed-rad-s", type=float, help="clamp every joint command to this [rad/s] (default the "
-                   "cell's [limits] max_speed_rad_s, else 0.6)")
+    p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="speedJ acceleration [rad/s^2] (default: "
+                   f"the cell's [limits] accel_limit_rad_s2, else {GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="clamp every joint command to this [rad/s] "
+                   f"(default: the cell's [limits] max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
     p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
     p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
-    p.add_argument("--command-timeout-s", type=float, default=0.1, help="stop when no fresh command came this long [s]")
-    p.add_argument("--state-timeout-s", type=float, default=0.05, help="stop when the robot's timestamp stands this long [s]")
-    p.add_argument("--frequency-hz", type=float, default=-1.0, help="RTDE rate; -1: 500 Hz e-Series, 125 Hz CB3")
-    p.add_argument("--duration-s", type=float, help="stop the arm and finish after this long (used by fasm up)")
+    p.add_argument("--command-timeout-s", type=float, default=0.1, metavar="S",
+                   help="stop the arm when no fresh command came this long [s]")
+    p.add_argument("--state-timeout-s", type=float, default=0.05, metavar="S",
+                   help="stop the arm when the robot's timestamp stands this long [s]")
+    p.add_argument("--rate-hz", type=float, default=-1.0, metavar="HZ",
+                   help="the RTDE rate [Hz]; -1: the robot's own, 500 Hz on an e-Series, 125 Hz on a CB3")
+    deprecated(p, "--frequency-hz", "--rate-hz", "rate_hz", type=float)
+    p.add_argument("--duration-s", type=float, metavar="S", help="stop the arm and finish after this long (`fasm up` "
+                   "gives it) [s]")
     p.set_defaults(func=cmd_ur_gateway)
 
 

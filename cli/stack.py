@@ -59,6 +59,8 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def add_up(sub: Any) -> None:
     """`fasm up`."""
+    from fasm.cell import GATEWAY_DEFAULT_ACCEL_RAD_S2, GATEWAY_DEFAULT_MAX_SPEED_RAD_S
+
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
                        description="Start the Zenoh router and every service as separate processes, show progress, "
                        "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
@@ -66,27 +68,30 @@ def add_up(sub: Any) -> None:
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
                    "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
                    "stop with Ctrl-C)")
-    p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="MuJoCo simulator or the UR5 gateway")
+    p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="the MuJoCo simulator or the UR5 gateway")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", default=True,
                    help="the sim advances only when the command for its latest state has arrived (default: "
                    "deterministic, faster than real time)")
     g.add_argument("--realtime", action="store_true", help="the sim runs on the wall clock at 500 Hz")
-    p.add_argument("--robot-ip", help="with --plant ur: the robot's (or emulator's) address")
+    p.add_argument("--robot-ip", metavar="IP",
+                   help="with --plant ur: the robot's address (a UR controller, or `fasm ur-emulator`)")
     p.add_argument("--obstacles", choices=["phantom", "none"],
                    help="with --plant ur: phantom (default) plays the scenario's obstacles as measurements (`fasm "
                    "obstacles`), none starts no obstacle source (a tracker of your own, or none at all: a warning)")
     p.add_argument("--dry-run", action="store_true", help="with --plant ur: the gateway streams state and logs the "
                    "commands, never calls speedJ (the README's first bring-up step)")
     p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
-                   "the gateway's speedJ and of the controller's QP [rad/s^2] (default the cell's [limits], else 1.4)")
+                   "the gateway's speedJ and of the controller's QP [rad/s^2] (default: the cell's [limits], else "
+                   f"{GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="with --plant ur: the joint speed cap of the "
-                   "gateway and of the controller's QP [rad/s] (default the cell's [limits], else 0.6)")
+                   "gateway and of the controller's QP [rad/s] (default: the cell's [limits], else "
+                   f"{GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
     p.add_argument("--duration-s", type=float, metavar="S", help="run the plant this long instead of the task's "
-                   "duration (default the task's; a cell alone runs until Ctrl-C)")
+                   "duration [s] (default: the task's; a cell alone runs until Ctrl-C)")
     p.add_argument("--phantom-clock-offset-s", type=float, default=0.0, metavar="S",
                    help="with --plant ur: stamp the phantom measurements S seconds ahead of the host clock, as a sensor "
-                   "with an offset clock would, to commission the cell's [[perception]] clock_offset_s (default 0)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
+                   "with an offset clock would, to commission the cell's [[perception]] clock_offset_s [s]")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/up-SCENARIO)")
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)

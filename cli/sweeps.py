@@ -8,24 +8,25 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fasm.cli.common import summary_text
+from fasm.cli.common import deprecated, summary_text, warn_deprecated
 
 if TYPE_CHECKING:
     from fasm.evaluation.sweep import SweepSpec
 
 
-def _list_or_show(args: argparse.Namespace) -> None:
-    """--list: the built-in sweeps, one line each; --show: the named built-in sweep's TOML."""
+def cmd_sweeps(args: argparse.Namespace) -> int:
+    """`fasm sweeps list`: the built-in sweeps, one line each; `fasm sweeps show NAME`: that sweep's TOML."""
     import importlib.resources
 
     from fasm.evaluation.sweep import builtin_sweeps, load_sweep
 
-    if args.list:
+    if args.action == "list":
         for name in builtin_sweeps():
             print(f"{name:12s} {' '.join(load_sweep(name).description.split())}")
-        return
-    load_sweep(args.sweep)  # the same error for an unknown name
-    print((importlib.resources.files("fasm.scenarios") / "sweeps" / f"{args.sweep}.toml").read_text(), end="")
+        return 0
+    load_sweep(args.name)  # the same error for an unknown name
+    print((importlib.resources.files("fasm.scenarios") / "sweeps" / f"{args.name}.toml").read_text(), end="")
+    return 0
 
 
 def _export_or_replay(args: argparse.Namespace, spec: SweepSpec, out: Path) -> None:
@@ -87,11 +88,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from fasm.errors import ConfigError
     from fasm.evaluation.sweep import load_sweep
 
-    if args.list or (args.show and args.sweep is not None):
-        _list_or_show(args)
-        return 0
+    if args.list or (args.show and args.sweep is not None):  # the deprecated --list and NAME --show
+        return cmd_sweeps(argparse.Namespace(action="list" if args.list else "show", name=args.sweep))
     if args.sweep is None:
-        raise ConfigError("name a sweep: a built-in one (`fasm sweep --list`) or a .toml file")
+        raise ConfigError("name a sweep: a built-in one (`fasm sweeps list`) or a .toml file")
     spec = load_sweep(args.sweep)
     if args.runs is not None:
         if args.runs < 1:
@@ -116,6 +116,18 @@ def cmd_sweep_diff(args: argparse.Namespace) -> int:
     return 0
 
 
+def _escape_file(args: argparse.Namespace, sweep: str) -> Path:
+    """The JSON file `fasm escape` merges into: escape.json (escape-held.json with --hold-until-seen) in --out DIR,
+    or the file --out names (the old spelling, deprecated)."""
+    name = f"escape{'-held' if args.hold_until_seen else ''}.json"
+    if args.out is None:
+        return Path(f"out/sweep-{sweep}") / name
+    if args.out.endswith(".json"):
+        warn_deprecated("--out FILE.json", f"--out DIR (the file is DIR/{name})")
+        return Path(args.out)
+    return Path(args.out) / name
+
+
 def cmd_escape(args: argparse.Namespace) -> int:
     """Search escapes for sweep runs and merge the results into the JSON file."""
     from fasm.errors import ConfigError
@@ -129,7 +141,7 @@ def cmd_escape(args: argparse.Namespace) -> int:
         raise ConfigError("no runs: give run indices, or --collided-in LABEL for the escapable runs where LABEL collided")
     settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s,
                               hold_until_seen=args.hold_until_seen)
-    out = Path(args.out or f"out/sweep-{spec.name}/escape{'-held' if args.hold_until_seen else ''}.json")
+    out = _escape_file(args, spec.name)
     # Results accumulate in one file, a run's newest result replacing its older one.
     old = json.loads(out.read_text())["runs"] if out.exists() else []
     print(f"fasm escape: {spec.name}, {len(runs)} runs: {' '.join(map(str, runs))}; an escape is shown only by a clean replay", flush=True)
@@ -154,19 +166,19 @@ def add_sweep(sub: Any) -> None:
                        "timing.csv, summary.md/json (collision rate by obstacle-speed band with 95 % intervals, the "
                        "recommended FASM configuration, the runs that collided) and figures. Stopped (Ctrl-C), it "
                        "resumes from DIR on the same command.")
-    p.add_argument("sweep", nargs="?", metavar="SWEEP", help="a built-in sweep (see --list) or a sweep .toml file")
-    p.add_argument("--list", action="store_true", help="list the built-in sweeps")
-    p.add_argument("--show", action="store_true", help="print the built-in sweep's TOML (to copy and edit)")
-    p.add_argument("--runs", type=int, metavar="N", help="override the number of runs")
+    p.add_argument("sweep", nargs="?", metavar="SWEEP", help="a built-in sweep (`fasm sweeps list`) or a sweep .toml file")
+    deprecated(p, "--list", "fasm sweeps list", "list", nargs=0, const=True)
+    deprecated(p, "--show", "fasm sweeps show NAME", "show", nargs=0, const=True)
+    p.add_argument("--runs", type=int, metavar="N", help="override the sweep file's number of runs")
     p.add_argument("--workers", type=int, metavar="N", help="processes (default: one per core)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/sweep-NAME)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/sweep-NAME)")
     p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
     one_run = p.add_mutually_exclusive_group()
     one_run.add_argument("--replay", type=int, metavar="RUN", help="rerun one run of the sweep with figures, as `fasm experiment` does")
     one_run.add_argument("--export", type=int, metavar="RUN", help="write one run of the sweep as a scenario file, "
                          "DIR/run-RUN-LABEL.toml, that `fasm experiment` runs as the sweep did: to edit and rerun")
-    p.add_argument("--controller", metavar="LABEL", help="with --replay or --export: the controller label (default the first)")
-    p.set_defaults(func=cmd_sweep)
+    p.add_argument("--controller", metavar="LABEL", help="with --replay or --export: the controller label (default: the first)")
+    p.set_defaults(func=cmd_sweep, list=False, show=False)
 
     p = sub.add_parser("sweep-diff", help="compare two sweep folders run for run (e.g. one sweep computed by two builds)",
                        description="Read DIR_A and DIR_B (each written by `fasm sweep`) and print, per controller label "
@@ -180,6 +192,18 @@ def add_sweep(sub: Any) -> None:
     p.set_defaults(func=cmd_sweep_diff)
 
 
+def add_sweeps(sub: Any) -> None:
+    """`fasm sweeps list` and `fasm sweeps show NAME`."""
+    p = sub.add_parser("sweeps", help="list the built-in sweeps, or print one to edit",
+                       description="List the built-in sweeps; `fasm sweeps show NAME > my-sweep.toml` gives a sweep "
+                       "file to edit (distributions, controllers, runs, seed) and run with `fasm sweep my-sweep.toml`.")
+    actions = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    actions.add_parser("list", help="the built-in sweeps, one line each", description="The built-in sweeps, one line each.")
+    show = actions.add_parser("show", help="print a built-in sweep's TOML", description="Print a built-in sweep's TOML.")
+    show.add_argument("name", metavar="NAME", help="a built-in sweep (`fasm sweeps list`)")
+    p.set_defaults(func=cmd_sweeps)
+
+
 def add_escape(sub: Any) -> None:
     """`fasm escape`."""
     p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",
@@ -191,20 +215,20 @@ def add_escape(sub: Any) -> None:
                        "Otherwise it is 'undecided' (not proven either way; the sweep's own test, the escapable column of runs.csv, "
                        "proves the other way). "
                        "Prints one line a run and writes JSON (with the commands, to replay them).")
-    p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (see `fasm sweep --list`) or a sweep .toml file")
+    p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (`fasm sweeps list`) or a sweep .toml file")
     p.add_argument("runs", type=int, nargs="*", metavar="RUN", help="run indices of the sweep")
     p.add_argument("--collided-in", action="append", default=[], metavar="LABEL",
                    help="add every run not proven inescapable where controller LABEL collided (repeatable; read from "
                    "the sweep's runs.csv)")
-    p.add_argument("--table", metavar="FILE", help="with --collided-in: the sweep's table (default out/sweep-NAME/runs.csv)")
-    p.add_argument("--out", metavar="FILE", help="JSON file, merged run by run (default out/sweep-NAME/escape.json)")
+    p.add_argument("--table", metavar="FILE", help="with --collided-in: the sweep's table (default: out/sweep-NAME/runs.csv)")
+    p.add_argument("--out", metavar="DIR", help="the folder of the JSON file, escape.json (escape-held.json with "
+                   "--hold-until-seen), merged run by run (default: out/sweep-NAME)")
     p.add_argument("--guesses", default="rest,repulse,random", metavar="LIST",
                    help="IPOPT's initial guesses, tried in order until one escapes: rest, repulse (a potential field "
-                   "with foresight), random (default rest,repulse,random)")
-    p.add_argument("--max-cpu-s", type=float, default=300.0, metavar="S", help="IPOPT's CPU time cap per solve (default 300)")
+                   "with foresight), random")
+    p.add_argument("--max-cpu-s", type=float, default=300.0, metavar="S", help="IPOPT's CPU time cap per solve [s]")
     p.add_argument("--no-commands", action="store_true", help="leave the command sequences out of the JSON")
     p.add_argument("--hold-until-seen", action="store_true",
                    help="keep the arm at rest until the first obstacle measurement arrives (the sensor's latency), as a "
-                   "controller that waits for the sensor must; by default the oracle moves from t = 0 (default file "
-                   "out/sweep-NAME/escape-held.json with this flag)")
+                   "controller that waits for the sensor must; without it the oracle moves from t = 0")
     p.set_defaults(func=cmd_escape)

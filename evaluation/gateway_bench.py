@@ -1,6 +1,6 @@
 """The gateway's latency from a command's arrival to the return of speedJ, against the emulator.
 
-    python -m fasm.evaluation.gateway_bench --seconds 10 --robot-ip 127.0.0.2 [--out DIR]
+    python -m fasm.evaluation.gateway_bench --duration-s 10 --robot-ip 127.0.0.2 [--out DIR]
 
 Starts a UR emulator on `robot_ip` (a loopback address), a router, `fasm ur-gateway` (as user "gateway") and a client
 (as user "controller") that puts joint-velocity commands at 500 Hz, a slow sine of 0.1 rad/s on every joint, for as
@@ -112,14 +112,23 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     return report
 
 
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of `python -m fasm.evaluation.gateway_bench`."""
+    from fasm.command_line import Parser, deprecated
+
+    p = Parser(prog="python -m fasm.evaluation.gateway_bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--duration-s", type=float, default=10.0, metavar="S", help="how long the gateway runs [s]")
+    deprecated(p, "--seconds", "--duration-s", "duration_s", type=float)
+    p.add_argument("--robot-ip", default="127.0.0.2", metavar="IP",
+                   help="the emulated robot's address (loopback only, 127.0.0.0/8)")
+    p.add_argument("--out", metavar="DIR", help="folder for the processes' logs (default: a temporary folder)")
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m fasm.evaluation.gateway_bench`: run the benchmark, print its report as JSON."""
-    p = argparse.ArgumentParser(prog="python -m fasm.evaluation.gateway_bench", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seconds", type=float, default=10.0, help="how long the gateway runs (default 10)")
-    p.add_argument("--robot-ip", default="127.0.0.2", help="loopback address for the emulator (default 127.0.0.2)")
-    p.add_argument("--out", help="folder for the processes' logs (default a temporary folder)")
-    args = p.parse_args(argv)
-    print(json.dumps(bench_gateway(args.seconds, args.robot_ip, args.out), indent=2))
+    args = build_parser().parse_args(argv)
+    print(json.dumps(bench_gateway(args.duration_s, args.robot_ip, args.out), indent=2))
     return 0
 
 

@@ -131,7 +131,7 @@ def test_a_scenario_cannot_name_a_scenario_as_its_cell(tmp_path):
 def test_fasm_scenarios_lists_and_shows_the_cells():
     out = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios"], capture_output=True, text=True, check=True).stdout
     assert "exp1-large-fast " in out and "\nur5-cell " in out.split("cells (")[1]
-    shown = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios", "--show", "ur5-cell"], capture_output=True,
+    shown = subprocess.run([sys.executable, "-m", "fasm.cli", "scenarios", "show", "ur5-cell"], capture_output=True,
                            text=True, check=True).stdout
     assert shown == CELL
 

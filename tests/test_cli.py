@@ -21,7 +21,7 @@ def fasm(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
 
 
 def short_scenario(tmp_path: Path, duration_s: float = 3.0) -> Path:
-    text = fasm("scenarios", "--show", "exp1-small-fast").stdout
+    text = fasm("scenarios", "show", "exp1-small-fast").stdout
     text = text.replace("duration_s = 45.0", f"duration_s = {duration_s}")
     path = tmp_path / "short.toml"
     path.write_text(text)
@@ -84,7 +84,7 @@ def test_unknown_builtin_scenario_lists_the_builtins(tmp_path):
 
 
 def test_scenarios_lists_the_paper_experiments():
-    out = fasm("scenarios").stdout
+    out = fasm("scenarios", "list").stdout
     for name in ("exp1-small-fast", "exp1-large-fast", "exp2-small-slow", "exp3-large-fast"):
         assert name in out
 
@@ -93,7 +93,7 @@ def test_bench_reference_runs_both_controllers_side_by_side(tmp_path, capsys):
     from fasm.cli import main
 
     out = tmp_path / "ref"
-    assert main(["bench", "reference", "--scenario", "exp1-large-fast", "--horizon", "1", "--duration-s", "1.0", "--out", str(out)]) == 0
+    assert main(["bench", "reference", "exp1-large-fast", "--horizon", "1", "--duration-s", "1.0", "--out", str(out)]) == 0
     result = json.loads((out / "reference.json").read_text())
     (run,) = result["runs"]
     assert run["horizon"] == 1 and run["ours"]["steps"] == run["reference"]["steps"] == 25

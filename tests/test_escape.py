@@ -115,19 +115,21 @@ def test_cli_escape_prints_a_line_a_run_and_writes_json(tmp_path, capsys):
     sweep.write_text('name = "tiny"\nbase = "exp1-large-fast"\nduration_s = 2.0\nruns = 2\nseed = 7\n'
                      '[obstacles]\ncount = 1\nspeed_m_s = [0.05, 0.1]\nradius_m = [0.03, 0.05]\napproach_time_s = [1.0, 1.5]\n'
                      '[plant]\nkinds = ["ideal"]\n[[controllers]]\nkind = "fasm"\n')
-    assert main(["escape", str(sweep), "1", "--out", str(out), "--guesses", "rest"]) == 0
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("run ")]
+    assert main(["escape", str(sweep), "1", "--out", str(out), "--guesses", "rest"]) == 0  # the old --out FILE
+    printed = capsys.readouterr()
+    assert "fasm: --out FILE.json is deprecated, use --out DIR (the file is DIR/escape.json)" in printed.err
+    lines = [line for line in printed.out.splitlines() if line.startswith("run ")]
     record = json.loads(out.read_text())
     assert [r["run"] for r in record["runs"]] == [1]
     assert len(lines) == 1 and lines[0].startswith(f"run 1: {record['runs'][0]['verdict']}")
     assert len(record["runs"][0]["commands_rad_s"]) == 50
-    assert main(["escape", str(sweep), "0", "--out", str(out), "--guesses", "rest", "--no-commands"]) == 0
-    assert [r["run"] for r in json.loads(out.read_text())["runs"]] == [0, 1]  # merged run by run
-    assert main(["escape", str(sweep), "5", "--out", str(out)]) == 2  # not a run of the sweep
-    assert main(["escape", str(sweep), "--out", str(out)]) == 2  # no runs at all
+    assert main(["escape", str(sweep), "0", "--out", str(tmp_path), "--guesses", "rest", "--no-commands"]) == 0
+    assert [r["run"] for r in json.loads(out.read_text())["runs"]] == [0, 1]  # merged run by run, in DIR/escape.json
+    assert main(["escape", str(sweep), "5", "--out", str(tmp_path)]) == 2  # not a run of the sweep
+    assert main(["escape", str(sweep), "--out", str(tmp_path)]) == 2  # no runs at all
     table = tmp_path / "runs.csv"
     table.write_text("run,controller,escapable,collided\n0,fasm,1,1\n1,fasm,1,0\n0,other,1,0\n")
-    assert main(["escape", str(sweep), "--collided-in", "fasm", "--table", str(table), "--out", str(out),
+    assert main(["escape", str(sweep), "--collided-in", "fasm", "--table", str(table), "--out", str(tmp_path),
                  "--guesses", "rest", "--no-commands"]) == 0
     assert "escape shown in" in capsys.readouterr().out
     assert main(["escape", str(sweep), "--collided-in", "nobody", "--table", str(table)]) == 2

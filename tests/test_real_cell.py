@@ -31,7 +31,7 @@ def hard_timeout():
 
 def emulator_at_start_pose(scenario: str) -> EmulatorProcess:
     q0 = initial_configuration(load_scenario(scenario), ur5())
-    emu = start_emulator(("--q0", *map(repr, q0.tolist())), first_octet=120)
+    emu = start_emulator(("--q0-rad", *map(repr, q0.tolist())), first_octet=120)
     try:  # it stands in for a robot's real-time controller: let it win the CPU against the stack's processes
         os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)
     except OSError:

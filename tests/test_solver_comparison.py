@@ -100,7 +100,7 @@ def test_bench_solvers_writes_the_table_of_a_corpus(tmp_path, capsys):
     corpus = read_corpus(Path(__file__).parent / "corpus" / "hard.npz")
     infeasible = next(r for r in corpus.solves if r.solution.status == "NOT_TRIED")
     small = write_corpus(tmp_path / "small.npz", Corpus(corpus.runs, [corpus.solves[0], infeasible], []))
-    assert main(["bench-solvers", str(small), "--solver", "daqp", "--repeat", "1", "--out", str(tmp_path)]) == 0
+    assert main(["bench-solvers", str(small), "--solver", "daqp", "--runs", "1", "--out", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "solvers.json").read_text())
     daqp = result["solvers"]["daqp"]
     assert (result["qps"], result["feasible"], daqp["found_infeasible"], daqp["agree"]) == (2, 1, 1, 1)

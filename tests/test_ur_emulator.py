@@ -200,7 +200,7 @@ def test_two_emulators_at_once(emu):
 
 
 def test_emulator_refuses_non_loopback_addresses(capsys):
-    assert emulator_main(["--ip", "10.1.2.3"]) == 2
+    assert emulator_main(["--robot-ip", "10.1.2.3"]) == 2
     assert "127.0.0.0/8" in capsys.readouterr().err
 
 

@@ -439,7 +439,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
             except Exception:  # noqa: BLE001 - the router is not up yet
                 time.sleep(0.05)
 
-    emu = start_emulator(("--q0", *map(repr, q0.tolist())))
+    emu = start_emulator(("--q0-rad", *map(repr, q0.tolist())))
     try:  # the emulator stands in for a real-time controller: let it win the CPU against the six stack processes
         os.setpriority(os.PRIO_PROCESS, emu.proc.pid, -10)
     except OSError:
@@ -540,7 +540,7 @@ def test_bench_gateway_reports_the_command_to_speedj_latency(tmp_path):
 def test_gateway_refuses_a_start_pose_other_than_the_scenarios(endpoint, emu, tmp_path):
     """With a scenario the arm must stand at its start pose: the gateway never moves it there itself."""
     log = tmp_path / "ur-gateway.log"
-    proc = spawn(FASM + ["ur-gateway", "--robot-ip", emu.ip, "--scenario", "exp1-large-fast", "--connect", endpoint],
+    proc = spawn(FASM + ["ur-gateway", "exp1-large-fast", "--robot-ip", emu.ip, "--connect", endpoint],
                  "gateway", log)
     try:
         assert proc.wait(timeout=30) == 2

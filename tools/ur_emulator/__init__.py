@@ -1,7 +1,7 @@
 """The UR emulator: a commissioning and test tool that speaks RTDE, the Dashboard and the script port as a UR
 controller does (like URSim for UR's own drivers), so the gateway can be exercised without an arm.
 
-Run it with ``python -m fasm.ur_emulator --ip 127.0.0.2`` (or ``fasm ur-emulator``). Its modules:
+Run it with ``python -m fasm.ur_emulator --robot-ip 127.0.0.2`` (or ``fasm ur-emulator``). Its modules:
 
 - `emulator`: `Emulator`, one controller: its state, its sockets, its select loop at the robot rate.
 - `rtde`: the RTDE server (30004): recipes, output and input data packages, the variable tables.

@@ -1,4 +1,4 @@
-"""``python -m fasm.ur_emulator --ip 127.0.0.2 ...``: one emulated UR controller (see :mod:`fasm.ur_emulator`)."""
+"""``python -m fasm.ur_emulator --robot-ip 127.0.0.2 ...``: one emulated UR controller (see :mod:`fasm.ur_emulator`)."""
 
 import sys
 

@@ -2,9 +2,9 @@
 
 Run it as its own process (the ur_rtde constructors hold the GIL, so never in the process that uses ur_rtde)::
 
-    python -m fasm.ur_emulator --ip 127.0.0.2 [--frequency 500] [--control-port 29990]
+    python -m fasm.ur_emulator --robot-ip 127.0.0.2 [--rate-hz 500] [--control-port 29990]
 
-It listens on the fixed UR ports of ``--ip`` (only loopback addresses, 127.0.0.0/8, are accepted), so several
+It listens on the fixed UR ports of ``--robot-ip`` (only loopback addresses, 127.0.0.0/8, are accepted), so several
 emulators run at once on 127.0.0.2, 127.0.0.3, ...: RTDE on 30004 (:mod:`fasm.ur_emulator.rtde`), the dashboard on
 29999 (:mod:`fasm.ur_emulator.dashboard`), URScript on 30003 (:mod:`fasm.ur_emulator.script`), and a fault-injection
 control port, 29990 by default (:mod:`fasm.ur_emulator.faults`). :class:`Emulator` is the one object behind them:
@@ -77,10 +77,10 @@ class Emulator(RtdeServer, DashboardServer, ScriptServer, FaultInjection):
                  q0=DEFAULT_Q, dump_dir: Path | None = None, use_stdin: bool = False, verbose: bool = False) -> None:
         addr = ipaddress.ip_address(ip)
         if not (addr.version == 4 and addr in ipaddress.ip_network("127.0.0.0/8")):
-            raise ValueError(f"--ip {ip!r}: expected a loopback address in 127.0.0.0/8 (the emulator never serves "
+            raise ValueError(f"--robot-ip {ip!r}: expected a loopback address in 127.0.0.0/8 (the emulator never serves "
                              "other networks)")
         if not (1.0 <= frequency <= 2000.0):
-            raise ValueError(f"--frequency {frequency}: expected 1..2000 Hz (an e-Series runs at 500 Hz)")
+            raise ValueError(f"--rate-hz {frequency}: expected 1..2000 Hz (an e-Series runs at 500 Hz)")
         self.ip = ip
         self.frequency = float(frequency)
         self.dt = 1.0 / self.frequency

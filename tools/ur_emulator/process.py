@@ -1,5 +1,5 @@
-"""Running the emulator: its command line (:func:`main`, behind ``python -m fasm.ur_emulator`` and ``fasm
-ur-emulator``), :class:`EmulatorProcess` to start it as a child process from tests and demos, and
+"""Running the emulator: its command line (:func:`main` behind ``python -m fasm.ur_emulator``, :func:`run` behind
+``fasm ur-emulator``), :class:`EmulatorProcess` to start it as a child process from tests and demos, and
 :func:`send_control` to drive its fault-injection port."""
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class EmulatorProcess:
                  extra_args: tuple[str, ...] = (), python: str = sys.executable, keep_log: bool = False) -> None:
         self.ip, self.frequency, self.control_port = ip, frequency, control_port
         self.keep_log = keep_log  # keep the emulator's stderr file (`stderr_path`) after stop()
-        self.args = [python, "-m", "fasm.ur_emulator", "--ip", ip, "--frequency", str(frequency),
+        self.args = [python, "-m", "fasm.ur_emulator", "--robot-ip", ip, "--rate-hz", str(frequency),
                      "--control-port", str(control_port), *extra_args]
         self.proc = None
         self.stderr_path: Path | None = None
@@ -96,25 +96,45 @@ class EmulatorProcess:
         self.stop()
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The emulator's command line (`fasm ur-emulator`, `python -m fasm.ur_emulator`)."""
-    p = argparse.ArgumentParser(prog="fasm ur-emulator", description=emulator_doc.split("\n\n")[0])
-    p.add_argument("--ip", default="127.0.0.2", help="loopback address to serve (127.0.0.0/8; default 127.0.0.2)")
-    p.add_argument("--frequency", type=float, default=500.0, help="robot rate [Hz] (default 500, an e-Series)")
-    p.add_argument("--control-port", type=int, default=DEFAULT_CONTROL_PORT,
-                   help=f"TCP port of the fault-injection channel on --ip (default {DEFAULT_CONTROL_PORT})")
-    p.add_argument("--q0", type=float, nargs=6, default=list(DEFAULT_Q), metavar="Q", help="start joint angles [rad]")
+def add_emulator_args(p: argparse.ArgumentParser) -> None:
+    """The emulator's options (and their spellings before the command-line convention, deprecated)."""
+    from fasm.command_line import deprecated
+
+    p.add_argument("--robot-ip", default="127.0.0.2", metavar="IP", help="the emulated robot's address, which "
+                   "`fasm ur-gateway --robot-ip` connects to (loopback only, 127.0.0.0/8)")
+    p.add_argument("--rate-hz", type=float, default=500.0, metavar="HZ",
+                   help="the robot's rate [Hz]: an e-Series runs at 500, a CB3 at 125")
+    p.add_argument("--control-port", type=int, default=DEFAULT_CONTROL_PORT, metavar="PORT",
+                   help="TCP port of the fault-injection channel on --robot-ip")
+    p.add_argument("--q0-rad", type=float, nargs=6, default=list(DEFAULT_Q), metavar="Q",
+                   help="start joint angles [rad]")
     p.add_argument("--stdin", action="store_true", help="also read fault-injection commands from stdin")
-    p.add_argument("--dump-dir", type=Path, help="write received scripts and RTDE recipes to this folder")
+    p.add_argument("--dump-dir", type=Path, metavar="DIR",
+                   help="write received scripts and RTDE recipes to this folder")
     p.add_argument("--verbose", "-v", action="store_true", help="log connections and commands to stderr")
+    deprecated(p, "--ip", "--robot-ip", "robot_ip")
+    deprecated(p, "--frequency", "--rate-hz", "rate_hz", type=float)
+    deprecated(p, "--q0", "--q0-rad", "q0_rad", type=float, nargs=6)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The emulator's command line (`python -m fasm.ur_emulator`; `fasm ur-emulator` adds the same options)."""
+    from fasm.command_line import Parser
+
+    p = Parser(prog="python -m fasm.ur_emulator", description=emulator_doc.split("\n\n")[0])
+    add_emulator_args(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m fasm.ur_emulator`: parse the options and run()."""
+    return run(build_parser().parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
     """Serve one emulator until it is told to quit: 0, 1 when it cannot serve its address, 2 on bad arguments."""
-    args = build_parser().parse_args(argv)
     try:
-        emu = Emulator(args.ip, args.frequency, args.control_port, q0=args.q0, dump_dir=args.dump_dir,
+        emu = Emulator(args.robot_ip, args.rate_hz, args.control_port, q0=args.q0_rad, dump_dir=args.dump_dir,
                        use_stdin=args.stdin, verbose=args.verbose)
         if args.dump_dir:
             args.dump_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fasm ur-emulator: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
-        print(f"fasm ur-emulator: error: cannot serve {args.ip}: {e}", file=sys.stderr)
+        print(f"fasm ur-emulator: error: cannot serve {args.robot_ip}: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
