@@ -27,7 +27,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/fasm bench controller --horizon 1
 	$(BIN)/fasm bench controller --horizon 10
-	$(BIN)/fasm bench stack --seconds 60
+	$(BIN)/fasm bench stack --duration-s 60
 
 # Every table of docs/RESULTS.md.
 reproduce: $(STAMP)

@@ -277,7 +277,7 @@ def observer_gains(cell: Cell):
 
 
 def load_cell(name_or_path: str) -> Cell:
-    """A cell: a built-in cell (`fasm scenarios` lists them) or a cell file by path, or the cell of a scenario
+    """A cell: a built-in cell (`fasm scenarios list` lists them) or a cell file by path, or the cell of a scenario
     (built-in name or path)."""
     return load_cell_or_scenario(name_or_path)[0]
 

@@ -390,7 +390,7 @@ def apply_settings(data: dict[str, Any], settings: Sequence[str]) -> dict[str, A
                               "(a scenario's name, description, legs and obstacles are edited in its file)")
         if section not in SETTABLE or (section, name) == ("task", "legs"):
             raise ConfigError(f"--set {setting!r}: {key} cannot be set; set a key of {', '.join(SETTABLE)} "
-                              "(edit obstacles and legs in the scenario file: `fasm scenarios --show NAME > my.toml`)")
+                              "(edit obstacles and legs in the scenario file: `fasm scenarios show NAME > my.toml`)")
         try:
             parsed = tomllib.loads(f"value = {text.strip()}")
         except tomllib.TOMLDecodeError:

@@ -36,7 +36,7 @@ def test_help_explains_every_subcommand():
 
 
 def test_observer_bound_prints_the_paper_constants():
-    r = fasm("observer-bound", "--alpha", "5", "10", "2", "--ts", "0.04", "--eta", "0.9999", "--delta", "0.8")
+    r = fasm("observer-bound", "--alpha", "5", "10", "2", "--ts-s", "0.04", "--eta", "0.9999", "--delta-cm", "0.8")
     assert r.returncode == 0, r.stderr
     bound = json.loads(r.stdout)
     assert bound["rho"] < 1

@@ -265,3 +265,45 @@ def test_help_shows_no_password_and_the_environment_still_gives_it(monkeypatch):
     assert connection_from_args(parser.parse_args(["observer", "ur5-cell"])).password == "s3cret-from-env"
     given = parser.parse_args(["observer", "ur5-cell", "--password", "typed"])
     assert connection_from_args(given).password == "typed"
+
+
+def documented_commands() -> Iterator[tuple[str, list[str]]]:
+    """Every `fasm ...` line of the shell blocks of README.md and docs/*.md and of the Makefile: where, and its
+    arguments up to a pipe, a redirection or a comment (an optional `[--flag]` taken as given)."""
+    import re
+    import shlex
+
+    from source_tree import ROOT
+
+    lines = []
+    for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        block = False
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if line.startswith("```"):
+                block = not block and line.strip() in ("```sh", "```bash")
+            elif block:
+                lines.append((f"{path.name}:{n}", line))
+    lines += [(f"Makefile:{n}", line.replace("$(BIN)/", "")) for n, line in
+              enumerate((ROOT / "Makefile").read_text().splitlines(), 1)]
+    for where, line in lines:
+        found = re.match(r"\s*(?:\.venv/bin/)?fasm\s+(.*)", line)
+        if found:
+            text = re.split(r"\s[|>]", found.group(1).split(" #")[0])[0]
+            yield where, [a.strip("[]") for a in shlex.split(text)]
+
+
+def test_the_documented_commands_parse_in_the_new_spellings(capsys):
+    commands = list(documented_commands())
+    assert len(commands) > 30
+    wrong = []
+    for where, argv in commands:
+        try:
+            fasm_parser().parse_args(argv)
+        except SystemExit as stop:
+            if stop.code != 0:  # --help and --version exit 0
+                wrong.append(f"{where}: fasm {' '.join(argv)}: {capsys.readouterr().err.strip().splitlines()[-1]}")
+                continue
+        err = capsys.readouterr().err
+        if "deprecated" in err:
+            wrong.append(f"{where}: fasm {' '.join(argv)}: {err.strip()}")
+    assert not wrong, "\n".join(wrong)
