@@ -280,11 +280,19 @@ def base_scenario(spec: SweepSpec) -> Scenario:
     return base.replace(name=spec.name, task=task, obstacles=())
 
 
+NOMINAL_QP_SOLVER = "proxqp"  # the solver the sweeps' runs were first drawn with
+
+
 def nominal_motion(spec: SweepSpec, robot: RobotModel | None = None) -> Nominal:
-    """The base task run on the ideal plant without obstacles, which the obstacles are aimed at."""
+    """The base task run on the ideal plant without obstacles, which the obstacles are aimed at. It is run with one
+    fixed QP solver, NOMINAL_QP_SOLVER, and the hard barrier rows (without obstacles the fallback never acts): two
+    solvers or formulations agree to their tolerances (~1e-5), which moves the drawn positions in their last digits,
+    and a sweep keeps its runs, run for run, whatever solver its controllers use."""
     robot = robot or ur5()
     base = base_scenario(spec)
-    ideal = base.replace(plant=PlantSettings(substep_s=base.plant.substep_s))
+    ideal = base.replace(plant=PlantSettings(substep_s=base.plant.substep_s),
+                         controller=dataclasses.replace(base.controller, qp_solver=NOMINAL_QP_SOLVER,
+                                                        fallback="brake"))
     trace = simulate(ideal, robot)
     return Nominal(trace.t_s, np.stack([robot.point_positions(q) for q in trace.q_rad]))
 
