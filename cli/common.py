@@ -79,6 +79,8 @@ def summary_text(m: dict[str, Any], wall_s: float | None = None) -> str:
         f"max |u|: {m['max_abs_joint_velocity']:.3f} rad/s   joint box violated: {'YES' if m['joint_limits_violated'] else 'no'}",
         f"  controller step: median {step['median']:.3f} ms, p99 {step['p99']:.3f} ms, max {step['max']:.3f} ms",
     ]
+    if m["trigger_time_s"] is None and m.get("trigger_time_note"):
+        lines.insert(3, f"  no trigger moment: {m['trigger_time_note']}")
     return "\n".join(lines)
 
 

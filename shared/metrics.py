@@ -77,6 +77,18 @@ def trigger_time(trace: Trace, baseline: Trace) -> float | None:
     return float(trace.t_s[above[0]]) if len(above) else None
 
 
+def trigger_note(scenario: Scenario, baseline: Trace | None, trigger_s: float | None) -> str | None:
+    """Why a run has no trigger moment (None when it has one)."""
+    if trigger_s is not None:
+        return None
+    if not scenario.obstacles:
+        return "no obstacle in the scenario"
+    if baseline is None:
+        return ("no obstacle-free twin run to compare the altitude with: the distributed stack runs the scenario "
+                "once (`fasm experiment` runs the twin too)")
+    return f"the end effector never rose {TRIGGER_RISE_M * 1e3:g} mm above the obstacle-free run's altitude"
+
+
 def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) -> dict:
     """The run's summary, SI units (see docs/RESULTS.md for each definition)."""
     c = scenario.controller
@@ -85,6 +97,7 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
     final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])
     finite_gamma = gamma_e[np.isfinite(gamma_e)]
     r_d = gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
+    trigger = trigger_time(trace, baseline) if baseline is not None and scenario.obstacles else None
     return {
         "scenario": scenario.name,
         "controller": {"kind": c.kind, "horizon": c.horizon, "p_gamma": c.p_gamma},
@@ -95,7 +108,8 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
         # The same distance less the observer margin r_d: below 0 the safety criterion H >= 0 was broken.
         "min_H_m": float(trace.min_h_fine_m - r_d) if np.isfinite(trace.min_h_fine_m) else None,
         "max_ee_altitude_m": float(trace.ee_pos_W[:, 2].max()),
-        "trigger_time_s": trigger_time(trace, baseline) if baseline is not None and scenario.obstacles else None,
+        "trigger_time_s": trigger,
+        "trigger_time_note": trigger_note(scenario, baseline, trigger),
         "max_gamma_e": float(finite_gamma.max()) if len(finite_gamma) else None,
         "final_position_error_m": final_pos_err,
         "final_orientation_error_rad": final_rot_err,

@@ -1,29 +1,36 @@
 """Figures of one experiment run, like the paper's: safety functions, decay rates, obstacle velocity estimate,
-tracking errors, joint velocities, the end-effector path and (with a baseline run) the altitude.
+tracking errors, joint velocities, the end-effector path and the altitude (against the obstacle-free run's when
+there is one).
 
-Everything is drawn with matplotlib's non-interactive Agg backend into PNG files; SI units, world frame W.
+A figure's data comes from a pure function of the run (`safety_series`, `tracking_series`, `altitude_series`: the
+plotted arrays and axis limits), so tests compare what is drawn with the metrics; the drawers only draw it. Drawn
+with matplotlib's non-interactive Agg backend into PNG files; SI units unless an axis says cm, world frame W.
 """
 
 from __future__ import annotations
 
 import contextlib
 import pathlib
+from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
 
 from fasm.robot import DEFAULT_CRITICAL_POINTS, JOINT_NAMES
 from fasm.metrics import RunResult, Trace
+from fasm.rotations import rotation_angle_between
 
 DPI = 120
 WIDE = (9.0, 5.0)
 TALL = (9.0, 7.0)
 AXES = ("x", "y", "z")
-QUAT_AXES = ("w", "x", "y", "z")
 NO_OBSTACLE_NOTE = "no obstacle in this scenario"
 MIN_VELOCITY_SPAN_M_S = 0.1  # the velocity panels span at least this much
 MIN_GAMMA_SPAN = 0.05  # and the decay-rate panel at least this much
 VIEW_MARGIN_M = 0.15  # the trajectory views show the obstacle's path only this close to the arm's region
+ZOOM_RISE_CM = 20.0  # the encounter: the steps around the closest approach where h is within this of its minimum
+ZOOM_PAD_S = 1.0  # and this long before and after
+CM = 100.0  # [cm/m]
 
 
 def write_figures(result: RunResult, out_dir: pathlib.Path) -> list[pathlib.Path]:
@@ -43,9 +50,8 @@ def write_figures(result: RunResult, out_dir: pathlib.Path) -> list[pathlib.Path
         ("tracking_errors.png", TALL, _draw_tracking_errors),
         ("joint_velocities.png", WIDE, _draw_joint_velocities),
         ("trajectory.png", (13.0, 5.5), _draw_trajectory),
+        ("altitude.png", WIDE, _draw_altitude),
     ]
-    if result.baseline is not None:
-        drawers.append(("altitude.png", WIDE, _draw_altitude))
     written = []
     for name, size, draw in drawers:
         path = out_dir / name
@@ -99,26 +105,84 @@ def _closest_obstacle(trace: Trace) -> np.ndarray:
     return np.argmin(H, axis=1)
 
 
+@dataclass(frozen=True)
+class SafetySeries:
+    """What safety_H.png draws [cm]: at each control step the true h and the controller's H, each the minimum over
+    the barrier points and obstacles, the run's minima and the encounter (the window the lower panel zooms on)."""
+
+    t_s: np.ndarray  # (K,) [s]
+    h_cm: np.ndarray  # (K,) true h = ||x - o|| - R_o - d_min
+    H_cm: np.ndarray  # (K,) the controller's H (from the GPIO's estimate, less r_d); NaN before an estimate
+    r_d_cm: float  # the observer margin: h = r_d is H = 0
+    min_h_cm: float  # the metrics' min h, over every plant step (so at most min(h_cm))
+    min_H_cm: float  # the metrics' min H = min h - r_d
+    t_min_s: float  # the control step where h_cm is smallest
+    closest: str  # the barrier point that came closest
+    window_s: tuple[float, float]  # the zoom's time range [s]
+    ylim_cm: tuple[float, float]  # the zoom's h range [cm]
+
+
+def encounter_window(t_s: np.ndarray, h: np.ndarray, k: int, rise: float, pad_s: float) -> tuple[float, float]:
+    """The time range [s] of the steps around step k where h stays within `rise` of h[k], padded by pad_s."""
+    outside = np.nonzero(h > h[k] + rise)[0]
+    before, after = outside[outside < k], outside[outside > k]
+    a = int(before.max()) + 1 if len(before) else 0
+    b = int(after.min()) - 1 if len(after) else len(t_s) - 1
+    return max(float(t_s[0]), float(t_s[a]) - pad_s), min(float(t_s[-1]), float(t_s[b]) + pad_s)
+
+
+def safety_series(result: RunResult) -> SafetySeries | None:
+    """The safety figure's data, or None for a run without obstacles."""
+    tr, m = result.trace, result.metrics
+    if tr.h_true_m.shape[1] == 0 or m.get("min_h_m") is None:
+        return None
+    h_points = tr.h_true_m.min(axis=1)  # (K, P)
+    h_cm = h_points.min(axis=1) * CM
+    H = tr.H_m.min(axis=(1, 2))
+    H_cm = np.where(np.isfinite(H), H * CM, np.nan)
+    k = int(np.argmin(h_cm))
+    min_h_cm, min_H_cm = m["min_h_m"] * CM, m["min_H_m"] * CM
+    window = encounter_window(tr.t_s, h_cm, k, ZOOM_RISE_CM, ZOOM_PAD_S)
+    inside = (tr.t_s >= window[0]) & (tr.t_s <= window[1])
+    H_inside = H_cm[inside & np.isfinite(H_cm)]
+    lo = min(min_H_cm, 0.0, float(H_inside.min()) if len(H_inside) else 0.0)
+    hi = max(min_h_cm + ZOOM_RISE_CM, min_h_cm - min_H_cm)
+    pad = 0.08 * (hi - lo)
+    return SafetySeries(tr.t_s, h_cm, H_cm, min_h_cm - min_H_cm, min_h_cm, min_H_cm, float(tr.t_s[k]),
+                        _point_names(h_points.shape[1])[int(np.argmin(h_points[k]))], window, (lo - pad, hi + pad))
+
+
 def _draw_safety(fig, result: RunResult) -> None:
-    """H of every barrier point (min over obstacles) and the true h of the point that came closest."""
-    tr = result.trace
-    ax = fig.add_subplot()
-    _time_axis(ax, tr.t_s)
-    ax.set_ylabel("safety function H [m]")
-    ax.axhline(0.0, color="k", ls="--", lw=1.0, label="H = 0")
-    if tr.H_m.shape[1] == 0:
+    """The whole run's h above (the encounter shaded), the encounter below in cm: h, H, min h, min H and r_d."""
+    s = safety_series(result)
+    if s is None:
+        ax = fig.add_subplot()
+        _time_axis(ax, result.trace.t_s)
         ax.set_ylim(-0.1, 1.0)
+        ax.set_ylabel("safety distance h [m]")
         _note(ax)
         return
-    H = tr.H_m.min(axis=1)
-    H = np.where(np.isfinite(H), H, np.nan)  # +inf before the observer has an estimate
-    names = _point_names(H.shape[1])
-    for p, name in enumerate(names):
-        ax.plot(tr.t_s, H[:, p], lw=2.0 if p == 0 else 1.2, label=f"H, {name}")
-    h = tr.h_true_m.min(axis=1)
-    closest = int(np.argmin(h.min(axis=0)))
-    ax.plot(tr.t_s, h[:, closest], color="k", lw=0.7, label=f"true h, {names[closest]} (closest)")
-    ax.legend(fontsize=8, ncol=2, loc="best")
+    whole, zoom = fig.subplots(2, 1, height_ratios=(1.0, 2.4))
+    whole.plot(s.t_s, s.h_cm / CM, color="k", lw=1.2)
+    whole.axhline(0.0, color="tab:red", lw=0.8)
+    whole.axvspan(*s.window_s, color="tab:blue", alpha=0.12, lw=0, label="the encounter (below)")
+    _time_axis(whole, s.t_s)
+    whole.set_ylabel("h [m], whole run")
+    whole.legend(fontsize=8, loc="best")
+    zoom.axhspan(s.ylim_cm[0], 0.0, color="0.5", alpha=0.15, lw=0, label="h < 0: collision")
+    zoom.axhline(0.0, color="tab:red", lw=1.0, label="h = 0: the obstacle's surface + $d_{min}$")
+    zoom.axhline(s.r_d_cm, color="tab:green", ls="--", lw=1.0, label=f"h = $r_d$ = {s.r_d_cm:.2f} cm: H = 0")
+    zoom.plot(s.t_s, s.h_cm, color="k", lw=2.0, label="true h, closest point")
+    zoom.plot(s.t_s, s.H_cm, color="tab:blue", lw=1.2, label="controller's H (GPIO estimate, less $r_d$)")
+    zoom.scatter([s.t_min_s], [s.min_h_cm], color="k", marker="v", s=50, zorder=4,
+                 label=f"min h = {s.min_h_cm:.2f} cm ({s.closest}, t = {s.t_min_s:.2f} s)")
+    zoom.scatter([s.t_min_s], [s.min_H_cm], color="tab:blue", marker="v", s=50, zorder=4,
+                 label=f"min H = min h - $r_d$ = {s.min_H_cm:.2f} cm")
+    for n, (a, b) in enumerate(_spans(s.t_s, result.trace.braking)):
+        zoom.axvspan(a, b, color="tab:red", alpha=0.15, lw=0, label="braking (QP infeasible)" if n == 0 else None)
+    zoom.grid(alpha=0.3)
+    zoom.set(xlim=s.window_s, ylim=s.ylim_cm, xlabel="time t [s]", ylabel="h, H [cm] (the encounter)")
+    zoom.legend(fontsize=8, loc="best")
 
 
 def _draw_decay_rates(fig, result: RunResult) -> None:
@@ -169,19 +233,39 @@ def _min_span(ax, span: float) -> None:
         ax.set_ylim(mid - span / 2.0, mid + span / 2.0)
 
 
-def _draw_tracking_errors(fig, result: RunResult) -> None:
-    """Position and quaternion error components of the end effector against the reference."""
+@dataclass(frozen=True)
+class TrackingSeries:
+    """What tracking_errors.png draws: the end effector's position error and its orientation error as an angle."""
+
+    t_s: np.ndarray  # (K,) [s]
+    position_error_m: np.ndarray  # (K, 3) p - p_ref [m] (W)
+    position_error_norm_m: np.ndarray  # (K,) ||p - p_ref|| [m]
+    orientation_error_rad: np.ndarray  # (K,) angle of the rotation from the reference to the end effector [rad]
+
+
+def tracking_series(result: RunResult) -> TrackingSeries:
+    """The tracking figure's data; its last values are the metrics' final errors."""
     tr = result.trace
-    quat = tr.ee_quat_wxyz * np.where(np.sum(tr.ee_quat_wxyz * tr.ref_quat_wxyz, axis=1) < 0, -1.0, 1.0)[:, None]
-    pos_ax, quat_ax = fig.subplots(2, 1, sharex=True)
+    error = tr.ee_pos_W - tr.ref_pos_W
+    angle = np.array([rotation_angle_between(q, r) for q, r in zip(tr.ee_quat_wxyz, tr.ref_quat_wxyz)])
+    return TrackingSeries(tr.t_s, error, np.linalg.norm(error, axis=1), angle)
+
+
+def _draw_tracking_errors(fig, result: RunResult) -> None:
+    """Position error components and norm, and the orientation error angle, with their final values."""
+    s = tracking_series(result)
+    pos_ax, rot_ax = fig.subplots(2, 1, sharex=True)
     for i, name in enumerate(AXES):
-        pos_ax.plot(tr.t_s, tr.ee_pos_W[:, i] - tr.ref_pos_W[:, i], label=f"$e_{name}$")
-    for i, name in enumerate(QUAT_AXES):
-        quat_ax.plot(tr.t_s, quat[:, i] - tr.ref_quat_wxyz[:, i], label=f"$e_{{q,{name}}}$")
+        pos_ax.plot(s.t_s, s.position_error_m[:, i], lw=1.2, label=f"$e_{name}$")
+    pos_ax.plot(s.t_s, s.position_error_norm_m, color="k", lw=1.8,
+                label=f"$\\|e\\|$, final {s.position_error_norm_m[-1] * 1e3:.2f} mm")
+    rot_ax.plot(s.t_s, s.orientation_error_rad, color="tab:purple", lw=1.8,
+                label=f"angle, final {s.orientation_error_rad[-1]:.4f} rad")
     pos_ax.set_ylabel("position error $p - p_{ref}$ [m] (W)")
-    quat_ax.set_ylabel("quaternion error $q - q_{ref}$ [-]")
-    for ax in (pos_ax, quat_ax):
-        _time_axis(ax, tr.t_s, label=ax is quat_ax)
+    rot_ax.set_ylabel("orientation error [rad]")
+    rot_ax.set_ylim(bottom=0.0)
+    for ax in (pos_ax, rot_ax):
+        _time_axis(ax, s.t_s, label=ax is rot_ax)
         ax.axhline(0.0, color="k", lw=0.5)
         ax.legend(fontsize=8, loc="best")
 
@@ -274,16 +358,42 @@ def _circle(centre_yz: np.ndarray, radius: float, label: str):
     return Circle(tuple(centre_yz), radius, fill=True, facecolor="tab:orange", edgecolor="tab:orange", alpha=0.3, label=label)
 
 
+@dataclass(frozen=True)
+class AltitudeSeries:
+    """What altitude.png draws: the end effector's altitude, the obstacle-free run's when there is one (else the
+    reference's), the trigger moment or why there is none."""
+
+    t_s: np.ndarray  # (K,) [s]
+    altitude_m: np.ndarray  # (K,) end-effector z [m] (W)
+    reference_altitude_m: np.ndarray  # (K,) the reference's z [m]
+    baseline_t_s: np.ndarray | None  # the obstacle-free twin run's times [s]
+    baseline_altitude_m: np.ndarray | None  # and its end-effector z [m]
+    trigger_time_s: float | None
+    trigger_note: str | None  # why there is no trigger moment
+
+
+def altitude_series(result: RunResult) -> AltitudeSeries:
+    """The altitude figure's data; its maximum is the metrics' highest altitude, its trigger theirs."""
+    tr, base, m = result.trace, result.baseline, result.metrics
+    return AltitudeSeries(tr.t_s, tr.ee_pos_W[:, 2], tr.ref_pos_W[:, 2], None if base is None else base.t_s,
+                          None if base is None else base.ee_pos_W[:, 2], m.get("trigger_time_s"),
+                          m.get("trigger_time_note"))
+
+
 def _draw_altitude(fig, result: RunResult) -> None:
-    """End-effector altitude with and without the obstacle, and the trigger moment."""
-    tr, base = result.trace, result.baseline
-    assert base is not None, "the altitude figure needs the obstacle-free baseline run"
+    """End-effector altitude with and without the obstacle (or the reference's), and the trigger moment."""
+    s = altitude_series(result)
     ax = fig.add_subplot()
-    ax.plot(tr.t_s, tr.ee_pos_W[:, 2], lw=2.0, label="with obstacle")
-    ax.plot(base.t_s, base.ee_pos_W[:, 2], ls="--", lw=1.5, label="without obstacle (baseline)")
-    trigger = result.metrics.get("trigger_time_s")
-    if trigger is not None:
-        ax.axvline(trigger, color="tab:red", ls=":", lw=1.5, label=f"trigger, t = {trigger:.2f} s")
-    _time_axis(ax, tr.t_s)
+    ax.plot(s.t_s, s.altitude_m, lw=2.0, label=f"end effector, highest {s.altitude_m.max():.4f} m")
+    if s.baseline_t_s is not None and s.baseline_altitude_m is not None:
+        ax.plot(s.baseline_t_s, s.baseline_altitude_m, ls="--", lw=1.5, label="without obstacle (baseline run)")
+    else:
+        ax.plot(s.t_s, s.reference_altitude_m, color="0.5", ls=":", lw=1.2, label="reference")
+    if s.trigger_time_s is not None:
+        ax.axvline(s.trigger_time_s, color="tab:red", ls=":", lw=1.5, label=f"trigger, t = {s.trigger_time_s:.2f} s")
+    elif s.trigger_note:
+        ax.text(0.01, 0.02, f"no trigger moment: {s.trigger_note}", transform=ax.transAxes, fontsize=8,
+                color="0.35", va="bottom", wrap=True)
+    _time_axis(ax, s.t_s)
     ax.set_ylabel("end-effector altitude z [m] (W)")
     ax.legend(fontsize=9, loc="best")
