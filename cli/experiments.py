@@ -87,8 +87,10 @@ def add_experiment(sub: Any) -> None:
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("reproduce", help="run the paper's experiments and write the comparison tables",
-                       description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json and "
-                       "summary.md in DIR, with one sub-folder of metrics and figures per run.")
+                       description="Run Experiments 1-3 as docs/RESULTS.md reports them and write summary.json (with "
+                       "its provenance), summary.md and the paper's figures side by side (exp1_h.png, "
+                       "exp2_altitude_gamma.png, exp3_altitude_gamma.png) in DIR, with one sub-folder of metrics and "
+                       "figures per run.")
     p.add_argument("which", nargs="*", default=[], metavar="EXP",
                    help="which experiments: exp1, exp2, exp3 (default: all)")
     p.add_argument("--out", default="out/paper", metavar="DIR", help="output folder")

@@ -1,4 +1,5 @@
-"""`fasm reproduce`: the paper's Experiments 1-3 in the simulator, written as tables for docs/RESULTS.md."""
+"""`fasm reproduce`: the paper's Experiments 1-3 in the simulator, written as tables for docs/RESULTS.md and as the
+paper's figures side by side (fasm.evaluation.paper_figures)."""
 
 from __future__ import annotations
 
@@ -6,14 +7,16 @@ import json
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
-from fasm.scenario import flag_settings, load_scenario
+from fasm.metrics import RunResult
+from fasm.scenario import Scenario, flag_settings, load_scenario, scenario_to_toml
 from fasm.evaluation.experiment import run_experiment
-from fasm.provenance import write_metrics
+from fasm.evaluation.paper_figures import RunSeries, draw_exp1, draw_p_gamma, run_series
+from fasm.provenance import provenance, write_metrics
 
 # (experiment, scenario, controller, horizon, p_gamma or None for the scenario's)
-RUNS = {
+RUNS: dict[str, list[tuple[str, str, int, float | None]]] = {
     "exp1": [
         (scenario, kind, horizon, None)
         for scenario in ("exp1-small-fast", "exp1-large-fast")
@@ -29,25 +32,48 @@ def run_name(scenario: str, kind: str, horizon: int, p_gamma: float | None) -> s
     return f"{scenario}_{kind}_N{horizon}" + (f"_P{p_gamma:g}" if p_gamma is not None else "")
 
 
-def run_one(job: tuple[str, str, int, float | None, str | None]) -> dict:
-    """Metrics of one run; with an output folder, also its metrics.json and figures there."""
-    scenario_name, kind, horizon, p_gamma, out = job
-    scenario = load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon, p_gamma=p_gamma))
-    result = run_experiment(scenario)
-    if out is not None:
+Job = tuple[str, str, int, float | None, str | None]
+# The side-by-side figures reproduce writes in its folder, by experiment.
+FIGURES = {"exp1": "exp1_h.png", "exp2": "exp2_altitude_gamma.png", "exp3": "exp3_altitude_gamma.png"}
+TITLES = {"exp2": "Experiment 2: FASM, N = 1, slow small obstacle, three $P_\\gamma$",
+          "exp3": "Experiment 3: FASM, N = 1, fast large obstacle, three $P_\\gamma$"}
+
+
+def job_scenario(job: Job) -> Scenario:
+    """The resolved scenario of one run."""
+    scenario_name, kind, horizon, p_gamma, _ = job
+    return load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon, p_gamma=p_gamma))
+
+
+def _run(job: Job) -> RunResult:
+    """One run; with an output folder, also its metrics.json and figures there."""
+    result = run_experiment(job_scenario(job))
+    if job[4] is not None:
         from fasm.recorder.figures import write_figures
 
-        folder = Path(out)
+        folder = Path(job[4])
         folder.mkdir(parents=True, exist_ok=True)
         write_metrics(folder / "metrics.json", result.metrics, result.scenario)
         write_figures(result, folder)
-    return result.metrics
+    return result
 
 
-def run_many(jobs: list[tuple[str, str, int, float | None, str | None]], progress: Callable[[int, int], None] | None = None) -> list[dict]:
-    """`run_one` over every core, results in the order of `jobs`."""
+def run_one(job: Job) -> dict:
+    """Metrics of one run; with an output folder, also its metrics.json and figures there."""
+    return _run(job).metrics
+
+
+def run_with_series(job: Job) -> tuple[dict, RunSeries]:
+    """`run_one`, and the run's curves for the side-by-side figures."""
+    result = _run(job)
+    return result.metrics, run_series(result)
+
+
+def run_many(jobs: list[Job], progress: Callable[[int, int], None] | None = None,
+             worker: Callable[[Job], Any] = run_one) -> list:
+    """`worker` (default `run_one`) over every core, results in the order of `jobs`."""
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        futures = [pool.submit(run_one, job) for job in jobs]
+        futures = [pool.submit(worker, job) for job in jobs]
         results = []
         for done, future in enumerate(futures, start=1):
             results.append(future.result())
@@ -78,7 +104,7 @@ def summary_markdown(results: dict[str, list[dict]]) -> str:
         lines += [f"## Experiment {exp[-1]} ({runs[0]['scenario']})", "",
                   "| | " + " | ".join(f"P_gamma = {m['controller']['p_gamma']:g}" for m in runs) + " |",
                   "|---|" + "---|" * len(runs)]
-        rows = [("highest altitude [m]", "max_ee_altitude_m", ".4f"), ("trigger moment [s]", "trigger_time_s", ".2f"),
+        rows: list[tuple[str, str, str | None]] = [("highest altitude [m]", "max_ee_altitude_m", ".4f"), ("trigger moment [s]", "trigger_time_s", ".2f"),
                 ("maximum gamma_e", "max_gamma_e", ".4f"), ("min h [cm]", "min_h_m", None),
                 ("collided", "collided", None), ("final error [mm]", "final_position_error_m", None),
                 ("final orientation error [rad]", "final_orientation_error_rad", ".4f"), ("max abs u [rad/s]", "max_abs_joint_velocity", ".3f")]
@@ -93,24 +119,48 @@ def summary_markdown(results: dict[str, list[dict]]) -> str:
                 elif key == "collided":
                     cells.append("yes" if v else "no")
                 else:
-                    cells.append(_fmt(v, spec))
+                    cells.append(_fmt(v, spec or ""))
             lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 
 
+def summary_json(results: dict[str, list[dict]], scenarios: list[Scenario]) -> dict[str, Any]:
+    """summary.json: the provenance of the runs (their resolved scenarios, in order, hashed together) and each
+    experiment's runs' metrics under "experiments"."""
+    config = "\n".join(scenario_to_toml(s) for s in scenarios)
+    return {"provenance": provenance(config), "experiments": results}
+
+
+def write_figures(out: Path, series: dict[str, list[RunSeries]]) -> list[Path]:
+    """The side-by-side figures of the experiments run (FIGURES names them) into out."""
+    paths = []
+    for exp, runs in series.items():
+        path = out / FIGURES[exp]
+        paths.append(draw_exp1(runs, path) if exp == "exp1" else draw_p_gamma(runs, TITLES[exp], path))
+    return paths
+
+
 def reproduce(out: Path, which: list[str], progress_factory: Callable | None = None) -> dict[str, list[dict]]:
-    """Run the chosen experiments over all cores; write per-run folders, summary.json and summary.md."""
+    """Run the chosen experiments over all cores; write per-run folders, the side-by-side figures, summary.json
+    and summary.md."""
     which = which or list(RUNS)
-    jobs = [(exp, (s, k, n, p, str(out / exp / run_name(s, k, n, p)))) for exp in which for (s, k, n, p) in RUNS[exp]]
-    metrics = run_many([job for _, job in jobs], progress_factory("reproduce") if progress_factory else None)
+    jobs: list[tuple[str, Job]] = [(exp, (s, k, n, p, str(out / exp / run_name(s, k, n, p))))
+                                   for exp in which for (s, k, n, p) in RUNS[exp]]
+    done = run_many([job for _, job in jobs], progress_factory("reproduce") if progress_factory else None,
+                    worker=run_with_series)
     results: dict[str, list[dict]] = {exp: [] for exp in which}
-    for (exp, _), m in zip(jobs, metrics):
+    series: dict[str, list[RunSeries]] = {exp: [] for exp in which}
+    for (exp, _), (m, s) in zip(jobs, done):
         results[exp].append(m)
+        series[exp].append(s)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(results, indent=2) + "\n")
+    summary = summary_json(results, [job_scenario(job) for _, job in jobs])
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     text = summary_markdown(results)
     (out / "summary.md").write_text(text + "\n")
+    figures = write_figures(out, series)
     print(text)
-    print(f"wrote {out / 'summary.json'}, {out / 'summary.md'} and one folder per run in {out}/")
+    print(f"wrote {out / 'summary.json'}, {out / 'summary.md'}, {', '.join(p.name for p in figures)} and one folder "
+          f"per run in {out}/")
     return results
