@@ -228,9 +228,13 @@ def record_scenario(scenario, name: str, corpus: Corpus, robot: RobotModel | Non
     `corpus` as run `name`."""
     from fasm.evaluation.experiment import simulate
 
+    from fasm.provenance import config_hash
+    from fasm.scenario import scenario_to_toml
+
     run = len(corpus.runs)
     info: dict[str, Any] = {"name": name, "n_obstacles": len(scenario.obstacles),
-                            "horizon": scenario.controller.horizon}
+                            "horizon": scenario.controller.horizon,
+                            "scenario_sha256": config_hash(scenario_to_toml(scenario))}
 
     def factory(config: MPCConfig, robot_model: RobotModel) -> RecordingController:
         recorder = RecordingController(FasmController(config, robot_model), run, corpus)
@@ -452,12 +456,17 @@ def build_corpus(out: Path, runs: Sequence[SweepRun] = DEFAULT_RUNS, selection: 
 
 def write_corpus_folder(out: Path, corpus: Corpus, selection: HardSelection = HardSelection()) -> dict[str, Any]:
     """OUT/corpus.npz (every step), OUT/hard.npz (the hard steps) and OUT/summary.json (the QPs, the runs'
-    counts and time split, which steps were kept and why); returns the summary."""
+    counts and time split, which steps were kept and why, and the provenance: its configuration is the runs'
+    resolved scenarios, by their hashes, and the selection); returns the summary."""
+    from fasm.provenance import provenance
+
     hard = hard_steps(corpus, selection)
+    config = json.dumps({"runs": [{"name": r["name"], "scenario_sha256": r.get("scenario_sha256")} for r in corpus.runs],
+                         "selection": dataclasses.asdict(selection)}, sort_keys=True)
     full_path, hard_path = write_corpus(out / "corpus.npz", corpus), write_corpus(out / "hard.npz", hard)
     summary = {"corpus": str(full_path), "hard": str(hard_path), "qps": len(corpus.solves),
                "hard_steps": len(hard.steps), "hard_qps": len(hard.solves), "hard_bytes": hard_path.stat().st_size,
                "selection": dataclasses.asdict(selection), "runs": summarise(corpus),
-               "kept": {r["name"]: r["kept_steps"] for r in hard.runs}}
+               "kept": {r["name"]: r["kept_steps"] for r in hard.runs}, "provenance": provenance(config)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary

@@ -12,11 +12,14 @@ from fasm.controller.mpc import FasmController
 from fasm.controller.qp import DenseQP, QPSolution
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.qp_corpus import (DEFAULT_RUNS, NOT_TRIED, Corpus, HardSelection, RecordingController, SolveRecord,
-                                       StepRecord, WarmStart, hard_steps, read_corpus, write_corpus)
+                                       StepRecord, WarmStart, hard_steps, read_corpus, record_scenario, write_corpus,
+                                       write_corpus_folder)
 from fasm.evaluation.qp_solvers import SOLVED, ProxQPAdapter
 from fasm.evaluation.solver_comparison import objective, start_of
 from sweep_helpers import load_case
+from fasm.provenance import config_hash
 from fasm.robot import ur5
+from fasm.scenario import scenario_to_toml
 
 CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 
@@ -115,3 +118,21 @@ def test_a_recorded_qp_solved_again_from_its_warm_start_gives_the_recorded_solut
         assert abs(f - f_recorded) <= 1e-3 * max(1.0, abs(f_recorded)), where
         if r.role == "main":
             assert np.max(np.abs(out.x - r.solution.z)) <= 1e-2, where
+
+
+def test_the_corpus_summary_names_its_provenance_and_each_runs_scenario(tmp_path):
+    import json
+
+    scenario = load_case("joint-box-corner-2")
+    scenario = scenario.replace(task=scenario.task.cut(0.2))
+    corpus = Corpus([], [], [])
+    record_scenario(scenario, "short", corpus)
+    assert corpus.runs[0]["scenario_sha256"] == config_hash(scenario_to_toml(scenario))
+    write_corpus_folder(tmp_path, corpus, HardSelection(1, 1, 1, 1))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    block = summary["provenance"]
+    assert set(block) == {"fasm_version", "git_commit", "config_sha256", "machine"} and block["config_sha256"]
+    write_corpus_folder(tmp_path / "other", corpus, HardSelection(2, 2, 2, 2))
+    other = json.loads((tmp_path / "other" / "summary.json").read_text())["provenance"]
+    assert other["config_sha256"] != block["config_sha256"]  # the selection is part of the configuration
+    assert read_corpus(tmp_path / "hard.npz").runs[0]["scenario_sha256"] == corpus.runs[0]["scenario_sha256"]
