@@ -337,3 +337,20 @@ def test_measurements_are_logged_on_the_stack_clock_and_phantoms_as_such(robot: 
     writer.handle(ObstacleMeasurement(3, 1000.3, 0, 0.2, np.array([0.6, 0.0, 0.2]), "sim", "cam0"))  # not in W
     assert [(a[0], a[1], k["phantom"]) for a, k in calls] == [(pytest.approx(0.5), "phantom", True),
                                                             (pytest.approx(0.25), "sim", False)]
+
+
+def test_the_provenance_is_a_static_property_of_the_recording(tmp_path: Path, robot: RobotModel):
+    from fasm.provenance import provenance
+
+    block = provenance("some configuration")
+    with RerunRecorder(tmp_path / "prov.rrd", robot) as rec:
+        rec.log_provenance({**block, "config_sha256": None})
+        rec.log_provenance(block)  # static: the last one stands
+    back = Readback(tmp_path / "prov.rrd")
+    assert "__properties/provenance" not in back.temporal
+    batches = back.static["__properties/provenance"]
+    assert [v for b in batches for v in b.column("config_sha256").to_pylist()] == [["none"], [block["config_sha256"]]]
+    for key in ("fasm_version", "git_commit", "machine"):
+        assert back.static_value("__properties/provenance", key) == [block[key]]
+    with pytest.raises(FasmError, match="is closed"):
+        rec.log_provenance(block)

@@ -95,9 +95,15 @@ def test_recording_holds_the_scene_and_the_series(compose_run):
                 "/plots/latency/state_to_command", "/plots/errors/position_m"}
     missing = {e for e in expected if e not in entities and e.lstrip("/") not in entities}
     assert not missing, sorted(entities)
-    steps = json.loads((compose_run["out"] / "metrics.json").read_text())["steps"]
+    metrics = json.loads((compose_run["out"] / "metrics.json").read_text())
     solve_rows = rows.get("/plots/timing/solve_ms", rows.get("plots/timing/solve_ms"))
-    assert solve_rows == steps
+    assert solve_rows == metrics["steps"]
+    # The recording names the build and the configuration as metrics.json does.
+    (store,) = reader.recordings()
+    batches = [chunk.to_record_batch() for chunk in reader.stream(store=store).to_chunks()
+               if chunk.entity_path.lstrip("/") == "__properties/provenance"]
+    assert batches, sorted(entities)
+    assert {key: batches[-1].column(key).to_pylist()[0][0] for key in metrics["provenance"]} == metrics["provenance"]
 
 
 def test_a_client_without_the_controller_identity_cannot_move_the_arm(tmp_path):

@@ -19,9 +19,9 @@ from fasm.node import ServiceNode
 from fasm.obstacle import predict_positions
 from fasm.robot import ur5
 from fasm.rotations import rotation_angle_between
-from fasm.scenario import Scenario
+from fasm.scenario import Scenario, scenario_to_toml
 from fasm.transport import Connection
-from fasm.provenance import write_metrics
+from fasm.provenance import provenance, write_metrics
 
 PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
@@ -94,6 +94,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
     inbox: queue.Queue = queue.Queue()
     done = threading.Event()
     with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot) as rec:
+        rec.log_provenance(provenance(scenario_to_toml(scenario)))  # the same block as metrics.json's
         writer = _Writer(scenario, robot, rec, log)
 
         def subscriber(cls):

@@ -17,6 +17,7 @@ Entity tree (timeline `sim_time`, a duration in seconds; rerun adds the wall clo
     plots/errors/position_m|orientation_rad
     plots/qp/braking                    1 while the controller brakes, else 0
     plots/qp/status                     text log: a line whenever the QP status or braking changes
+    __properties/provenance             the run's provenance (fasm.provenance): a recording property, static
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ OBSTACLES = "world/obstacles"
 MEASUREMENTS = "world/measurements"  # what each sensor reported, by sensor id
 PHANTOMS = "world/phantom_obstacles"  # what a phantom player reported: obstacles that are not there
 PLOTS = "plots"
+PROVENANCE = "provenance"  # the recording property (entity __properties/provenance)
 
 _ROBOT_RGBA = (170, 175, 185, 255)
 _EE_RGBA = (230, 40, 40, 255)
@@ -416,6 +418,17 @@ class RerunRecorder:
                 text = f"QP {qp_status}" + (": braking" if braking else "")
                 level = rr.TextLogLevel.WARN if braking else rr.TextLogLevel.INFO
                 self._stream.log(f"{PLOTS}/qp/status", rr.TextLog(text, level=level))
+
+    def log_provenance(self, block: dict[str, Any]) -> None:
+        """The run's provenance block (fasm.provenance: version, commit, configuration hash, machine) as the
+        recording's property `provenance`, each value a string ("none" where the block holds None)."""
+        values = rr.AnyValues()
+        for key, value in block.items():
+            values = values.with_component_from_data(str(key), "none" if value is None else str(value))
+        with self._lock:
+            if self._closed:
+                raise FasmError(f"the recorder writing {self.path} is closed: create a new RerunRecorder to log more")
+            self._stream.send_property(PROVENANCE, values)
 
     def log_latency(self, t_s: float, key: str, latency_ms: float) -> None:
         """Latency [ms] of the message stream `key` at time t_s [s]; a Zenoh key `a/b` becomes `plots/latency/a/b`."""
