@@ -8,6 +8,7 @@ time for the three P_gamma.
 
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 from fasm.metrics import RunResult
 from fasm.recorder.figures import CM, AltitudeSeries, SafetySeries, altitude_series, safety_series
 
-DPI = 100
+DPI = 110
 EXP1_KINDS = ("fasm", "mpc-dc")  # the paper's comparison (cbf-fixed is ours; its run keeps its own figures)
 LABELS = {"fasm": "FASM", "mpc-dc": "MPC-DC", "cbf-fixed": "CBF, fixed gamma"}
 P_GAMMA_PAD_S = 2.0  # the P_gamma figures run this long past the last encounter
@@ -97,6 +98,18 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    """The figure as a 256-colour PNG: line plots lose nothing visible and the file a third of its size."""
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=DPI, format="png")
+    buffer.seek(0)
+    with Image.open(buffer) as image:
+        image.convert("RGB").quantize(256).save(path, optimize=True)
+    return path
+
+
 def draw_exp1(series: list[RunSeries], path: Path) -> Path:
     """exp1_h.png: h(t) [cm] of FASM and MPC-DC at the encounter, one panel per obstacle, min h marked."""
     plt = _pyplot()
@@ -119,7 +132,7 @@ def draw_exp1(series: list[RunSeries], path: Path) -> Path:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="upper right")
         fig.suptitle("Experiment 1: FASM against MPC-DC, the closest point's h at the encounter")
-        fig.savefig(path, dpi=DPI)
+        _save(fig, path)
     finally:
         plt.close(fig)
     return path
@@ -160,8 +173,9 @@ def draw_p_gamma(series: list[RunSeries], title: str, path: Path) -> Path:
         for ax in (alt, H_ax, g_ax):
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
-        fig.suptitle(title)
-        fig.savefig(path, dpi=DPI)
+        t_end = max(float(run.altitude.t_s[-1]) for run in series)
+        fig.suptitle(f"{title} (the first {view[1]:.0f} s of {t_end:.0f} s)")
+        _save(fig, path)
     finally:
         plt.close(fig)
     return path
