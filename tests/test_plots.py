@@ -8,6 +8,7 @@ import matplotlib
 import numpy as np
 import pytest
 
+from fasm.cli.common import summary_text
 from fasm.gpio_bound import gpio_bound, scenario_gains
 from fasm.metrics import compute_metrics
 from fasm.scenario import ObstacleSettings, load_scenario
@@ -125,3 +126,5 @@ def test_without_a_twin_run_the_altitude_figure_and_the_metrics_say_why_there_is
     s = altitude_series(alone)
     assert s.baseline_altitude_m is None and s.trigger_note == metrics["trigger_time_note"]
     assert "altitude.png" in [p.name for p in write_figures(alone, tmp_path)]
+    assert f"no trigger moment: {metrics['trigger_time_note']}" in summary_text(metrics)  # what `fasm up` prints
+    assert "no trigger moment" not in summary_text(encounter.metrics)
