@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import pathlib
+import textwrap
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -392,8 +393,7 @@ def _draw_altitude(fig, result: RunResult) -> None:
     if s.trigger_time_s is not None:
         ax.axvline(s.trigger_time_s, color="tab:red", ls=":", lw=1.5, label=f"trigger, t = {s.trigger_time_s:.2f} s")
     elif s.trigger_note:
-        ax.text(0.01, 0.02, f"no trigger moment: {s.trigger_note}", transform=ax.transAxes, fontsize=8,
-                color="0.35", va="bottom", wrap=True)
+        ax.set_title(textwrap.fill(f"no trigger moment: {s.trigger_note}", 110), fontsize=8, color="0.35")
     _time_axis(ax, s.t_s)
     ax.set_ylabel("end-effector altitude z [m] (W)")
     ax.legend(fontsize=9, loc="best")
