@@ -3,10 +3,11 @@ settings, what the step did with it and where the step's time went), and the har
 formulations are compared offline on exactly these problems (`fasm.evaluation.solver_comparison`).
 
 Recording is by composition: `RecordingController` wraps a `FasmController`, puts a `RecordingSolver` in front of
-its solver and a `TimedRobot` in front of its kinematics; the controller's code is not changed. One read goes past
+its solver (and of its least-violation fallback's) and a `TimedRobot` in front of its kinematics; the controller's
+code is not changed. One read goes past
 a public interface, for want of a hook: the warm start ProxQPSolver will use (its ProxQP object's results and
-initial guess). The checked-in corpus (tests/corpus/hard.npz) was recorded with ProxQP and the two-solve
-least-violation fallback of earlier builds: its "fallback" QPs carry the two slack columns.
+initial guess). The checked-in corpus (tests/corpus/hard.npz) was recorded with ProxQP; its "fallback" QPs are the
+least-violation QPs, with the two slack columns.
 
 The corpus file (.npz, `write_corpus`) holds, for each solve, the DenseQP
     minimise 1/2 z^T H z + g^T z   subject to   l <= C z <= u,   l_box <= z <= u_box
@@ -157,6 +158,14 @@ class RecordingSolver:
         return self.inner.n
 
     @property
+    def time_budget_ms(self) -> float | None:
+        return self.inner.time_budget_ms
+
+    @time_budget_ms.setter
+    def time_budget_ms(self, value: float | None) -> None:
+        self.inner.time_budget_ms = value
+
+    @property
     def m(self) -> int:
         return self.inner.m
 
@@ -198,6 +207,9 @@ class RecordingController:
         self.controller, self.run, self.corpus = controller, run, corpus
         self._sink: list = []
         controller.solver = RecordingSolver(controller.solver, "main", self._sink)
+        if controller.least_violation is not None:
+            solver, rqp = controller.least_violation.prepare()
+            controller.least_violation.rescue = (RecordingSolver(solver, "fallback", self._sink), rqp)
         self.robot = TimedRobot(controller.robot)
         controller.robot = self.robot
         self._k = 0

@@ -14,7 +14,7 @@ import numpy as np
 from fasm.errors import ConfigError
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
-FALLBACKS = ("brake", "least-violation")
+FALLBACKS = ("brake", "least-violation", "soft-barriers")
 QP_SOLVERS = ("daqp", "proxqp")  # the QP backends (fasm.controller.qp.make_solver); the first is the default
 N_JOINTS = 6
 
@@ -96,11 +96,11 @@ class MPCConfig:
     d_min_m: float = 0.001
     max_obstacles: int = 1
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
-    # What a step does when its QP has no solution: "brake" (the paper's safe action), or "least-violation": the
-    # barrier rows are soft in the step's one QP (priced slacks, one for the spheres' rows, a cheaper one for the
-    # obstacles' paths'; an exact penalty, so a feasible QP keeps its minimiser), and a step whose rows cannot all be
-    # kept applies the motion that breaks the CBFSC least (it moves away from an obstacle that a stop would let in),
-    # flagged as braking in the diagnostics (fallbacks.SoftBarriers).
+    # What a step does when its QP has no solution: "brake" (the paper's safe action); "least-violation": solve a
+    # second QP, the same rows with slacks on the barrier rows (one for the spheres', a cheaper one for the obstacles'
+    # paths'), and apply the smallest motion that breaks the CBFSC least (it moves away from an obstacle that a stop
+    # would let in), flagged as braking in the diagnostics (fallbacks.LeastViolation); "soft-barriers": the same
+    # slacks priced in the step's one QP (an exact penalty; fallbacks.SoftBarriers), one solve a step.
     fallback: str = "brake"
     # A floor on the decay rate of a (point, obstacle) pair already inside the margin (H < 0): None relaxes it to
     # gamma_min as the paper's bounds allow; a floor g demands H_{k+1} >= (1 - g) H_k, a recovery of g |H| a step.

@@ -47,7 +47,9 @@ def test_the_parts_follow_the_configuration(robot):
     parts = compose(cfg, robot.n_points)
     assert parts.barriers["sphere"] == PathBarrier(3.0)
     assert isinstance(parts.barriers["capsule"], CapsuleBarrier)  # a capsule keeps its own barrier (see its docstring)
-    assert parts.soft_barriers == SoftBarriers() and parts.layout.n_slack == 2
+    assert parts.soft_barriers is None and parts.layout.n_slack == 0  # a second QP, not a wider one
+    soft = compose(dataclasses.replace(cfg, fallback="soft-barriers"), robot.n_points)
+    assert soft.soft_barriers == SoftBarriers() and soft.layout.n_slack == 2
     assert parts.decay_rate_box.floor_inside == 0.5
     assert parts.joint_box.stop_s == 0.3 and parts.joint_box.box_time_s == pytest.approx(TS + 0.3)
     assert parts.acceleration == AccelerationBox(4.0 * TS) and parts.layout.has_accel_rows

@@ -27,7 +27,7 @@ CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 @pytest.fixture(scope="module")
 def recorded():
     """The first 0.8 s of tests/cases/joint-box-corner-2.toml (three obstacles, N = 5, the safety options): its steps
-    15 to 19 cannot keep every barrier row, so the soft QP breaks them least. Plain and recorded."""
+    15 to 19 have no QP solution, so the least-violation fallback runs. Plain and recorded."""
     scenario = load_case("joint-box-corner-2")
     scenario = scenario.replace(task=scenario.task.cut(0.8))
     robot = ur5()
@@ -49,8 +49,8 @@ def test_every_step_keeps_its_own_qp_and_its_time_split(recorded):
     mains = [r for r in corpus.solves if r.role == "main"]
     waiting = [s.step for s in corpus.steps if s.status == "WAITING_FOR_OBSTACLES"]
     assert waiting == [0]  # the start hold: the first estimates come with the first measurements
-    assert [r.step for r in mains] == list(range(1, 20))  # one solve a step, the soft barrier rows included
-    assert all(r.role == "main" for r in corpus.solves)
+    assert [r.step for r in mains] == list(range(1, 20))  # the step's own QP, every step
+    assert any(r.role == "fallback" for r in corpus.solves) and any(s.fallback_used for s in corpus.steps)
     assert any(s.status == "LEAST_VIOLATION" for s in corpus.steps)
     for s in corpus.steps:
         assert s.main_solve_ms + s.fallback_solve_ms == pytest.approx(s.solve_ms, rel=1e-9, abs=1e-9)

@@ -99,15 +99,43 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     assert away > 0  # the wrist moves away from the obstacle
 
 
+def test_the_least_violation_fallback_solves_a_second_qp_only_without_a_solution(robot, exp1_scenario, start_q,
+                                                                                 reference):
+    """An infeasible step (DAQP proves it) solves the least-violation QP, whose slacks say how far it breaks the
+    rows; a feasible step makes one solve. The step's time and iterations count both solves."""
+    from fasm.controller.fallbacks import PATH_SLACK_WEIGHT, SLACK_WEIGHT
+
+    kin = robot.kinematics(start_q)
+    normal = np.array([0.0, 0.0, 1.0])
+    fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
+    far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
+    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
+    controller = FasmController(cfg, robot)
+    out = controller.step(start_q, reference, [fast], 0.0)
+    assert out.diagnostics.qp_status == "LEAST_VIOLATION" and out.diagnostics.braking
+    solver, rqp = controller.least_violation.rescue
+    n = controller.layout.n
+    assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
+    calls = []
+    rescue_solve = solver.solve
+    solver.solve = lambda qp: calls.append(1) or rescue_solve(qp)
+    clear = controller.step(start_q, reference, [far], 0.08)
+    assert clear.diagnostics.qp_status == "DAQP_OPTIMAL" and calls == []
+    controller.reset()
+    again = controller.step(start_q, reference, [fast], 0.0)
+    assert again.diagnostics.qp_status == "LEAST_VIOLATION" and calls == [1]
+    assert np.max(np.abs(again.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
+
+
 def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, start_q, reference):
-    """The least-violation fallback is the step's own QP with slacks: one solve a step, flagged LEAST_VIOLATION
+    """The soft-barriers fallback is the step's own QP with slacks: one solve a step, flagged LEAST_VIOLATION
     while the barrier rows cannot all be kept, an ordinary solution with both slacks zero once they can; the hard QP
     of the same step is infeasible then."""
     kin = robot.kinematics(start_q)
     normal = np.array([0.0, 0.0, 1.0])
     fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
     far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
-    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
+    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="soft-barriers")
     controller = FasmController(cfg, robot)
     hard = FasmController(dataclasses.replace(cfg, fallback="brake"), robot)
     calls, solutions = [], []
@@ -318,12 +346,13 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     assert not path.collided and path.min_h_fine_m > 0.005
 
 
-def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
+def test_the_soft_rows_give_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
     """With the look-ahead, a point outside the sphere's margin has rows of the obstacle's path, and one inside it the
     sphere's: in the soft QP the first take the cheap slack, the others the dear one."""
-    from fasm.controller.fallbacks import PATH_SLACK_PRICE, PATH_SLACK_WEIGHT, SPHERE_SLACK_PRICE, SPHERE_SLACK_WEIGHT
+    from fasm.controller.fallbacks import (PATH_SLACK_PRICE, SOFT_PATH_SLACK_WEIGHT, SOFT_SPHERE_SLACK_WEIGHT,
+                                           SPHERE_SLACK_PRICE)
 
-    config = dataclasses.replace(MPCConfig(), max_obstacles=1, horizon=2, fallback="least-violation",
+    config = dataclasses.replace(MPCConfig(), max_obstacles=1, horizon=2, fallback="soft-barriers",
                                  obstacle_lookahead_s=3.0)
     controller = FasmController(config, robot)
     ee = robot.kinematics(start_q).ee_pos_W
@@ -332,7 +361,7 @@ def test_the_fallback_gives_each_barrier_row_the_slack_of_its_kind(robot, start_
     qp, H_now = controller.build(start_q, robot.kinematics(start_q), reference, [obstacle], 0.0)
     s, rows, N = controller.layout.slack0, controller.layout.n_cbf_rows, config.horizon
     assert qp.g[s] == SPHERE_SLACK_PRICE > qp.g[s + 1] == PATH_SLACK_PRICE
-    assert qp.H[s, s] == SPHERE_SLACK_WEIGHT > qp.H[s + 1, s + 1] == PATH_SLACK_WEIGHT
+    assert qp.H[s, s] == SOFT_SPHERE_SLACK_WEIGHT > qp.H[s + 1, s + 1] == SOFT_PATH_SLACK_WEIGHT
     path = qp.C[:rows, s + 1].reshape(-1, N)  # (pair, stage)
     np.testing.assert_array_equal(qp.C[:rows, s] + qp.C[:rows, s + 1], 1.0)  # every barrier row takes one slack
     assert path[0].tolist() == [0.0, 0.0]  # the end effector, inside the sphere's margin: the sphere's rows

@@ -29,7 +29,7 @@ from fasm.controller.costs import Reference
 from fasm.controller.layout import ProblemLayout
 from fasm.controller.limits import decay_rate_bounds
 from fasm.controller.linearisation import Linearisation, after_braking, at_rest
-from fasm.controller.fallbacks import SoftBarriers
+from fasm.controller.fallbacks import LeastViolation, SoftBarriers
 from fasm.controller.parts import Parts, compose
 from fasm.controller.qp import DenseQP, QPSolution, make_solver
 from fasm.controller_config import N_JOINTS, MPCConfig
@@ -76,6 +76,7 @@ class FasmController:
         self.parts: Parts = compose(config, robot.n_points)
         self.layout: ProblemLayout = self.parts.layout
         self.solver = make_solver(config.qp_solver, self.layout.n, self.layout.m, config.solver, config.solve_budget_ms)
+        self.least_violation = LeastViolation(config, self.layout) if config.fallback == "least-violation" else None
         self.workspace = Workspace(self.parts)
         self.memory: Linearisation = at_rest(config.horizon)
 
@@ -122,7 +123,7 @@ class FasmController:
         if parts.wait_for_obstacles and len(obstacles) < expected:
             solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, np.inf)
         else:
-            solution = self.solver.solve(assembly.qp)
+            solution = self._solve(assembly)
         if solution.found and parts.soft_barriers is not None:
             slack = SoftBarriers.slack(lay, solution.z)
             if slack > self.config.solver.feasibility_tol:  # the barrier rows could not all be kept
@@ -148,6 +149,21 @@ class FasmController:
             over_budget=solution.over_budget,
         )
         return ControlStep(u, diagnostics)
+
+    def _solve(self, assembly: Assembly) -> QPSolution:
+        """The step's QP solved; with the least-violation fallback, when it has no solution (and its solve did not
+        stop at the budget), the least-violation QP within what is left of the budget. The solution carries the
+        iterations and times of both solves."""
+        solution = self.solver.solve(assembly.qp)
+        if solution.found or solution.over_budget or self.least_violation is None:
+            return solution
+        budget = self.config.solve_budget_ms
+        left = None if budget is None else max(budget - solution.solve_time_ms, 1e-3)
+        rescue = self.least_violation.solve(assembly.qp, assembly.path_rows, left)
+        return rescue._replace(iterations=solution.iterations + rescue.iterations,
+                               solve_time_ms=solution.solve_time_ms + rescue.solve_time_ms,
+                               library_time_ms=solution.library_time_ms + rescue.library_time_ms,
+                               status=rescue.status if rescue.found or rescue.over_budget else solution.status)
 
     def _command(self, solution: QPSolution, assembly: Assembly) -> tuple[np.ndarray, np.ndarray]:
         """The command of a solution and its decay rates (the braking command and NaN without one); advances the

@@ -43,7 +43,7 @@ class Parts:
     decay_rate_box: DecayRateBox
     braking: Braking
     wait_for_obstacles: bool
-    soft_barriers: SoftBarriers | None  # fallback = "least-violation": the barrier rows take slacks
+    soft_barriers: SoftBarriers | None  # fallback = "soft-barriers": the barrier rows take slacks
 
     @property
     def accel_step_rad_s(self) -> float:
@@ -82,7 +82,7 @@ def compose(config: MPCConfig, n_points: int) -> Parts:
         raise ConfigError("accel_limit_from_plant is set: build the controller from Scenario.controller_settings(), "
                           "which gives it the plant's acceleration cap, or set accel_limit_rad_s2 yourself")
     accel = config.accel_limit_rad_s2
-    soft = SoftBarriers() if config.fallback == "least-violation" else None
+    soft = SoftBarriers() if config.fallback == "soft-barriers" else None
     layout = ProblemLayout(config.horizon, n_points, config.max_obstacles, accel is not None,
                            0 if soft is None else SoftBarriers.n_slack)
     sphere = PathBarrier(config.obstacle_lookahead_s) if config.obstacle_lookahead_s > 0 else SphereBarrier()

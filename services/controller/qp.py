@@ -84,10 +84,12 @@ class QPSolution(NamedTuple):
 
 
 class QPSolver(Protocol):
-    """What the controller needs of a backend: one problem size, `solve`, and whether the next solve starts warm."""
+    """What the controller needs of a backend: one problem size, `solve`, whether the next solve starts warm, and
+    the time a solve may take [ms] (None: none)."""
 
     n: int
     m: int
+    time_budget_ms: float | None
 
     @property
     def starts_warm(self) -> bool:
@@ -131,6 +133,7 @@ class DaqpSolver:
         self.n, self.m = n, m
         self.time_budget_ms = time_budget_ms
         self._model = self._new_model()
+        self._model_budget_ms = time_budget_ms
         self._initialised = False
         self._upper, self._lower = np.empty(n + m), np.empty(n + m)
         self._cold_sense = np.zeros(n + m, dtype=np.int32)
@@ -148,6 +151,9 @@ class DaqpSolver:
         n = self.n
         self._upper[:n], self._upper[n:] = qp.u_box, qp.u
         self._lower[:n], self._lower[n:] = qp.l_box, qp.l
+        if self.time_budget_ms != self._model_budget_ms:  # the caller moved the budget (what a step has left)
+            self._model.settings = {"time_limit": 0.0 if self.time_budget_ms is None else 1e-3 * self.time_budget_ms}
+            self._model_budget_ms = self.time_budget_ms
         t_library = time.perf_counter()
         if not self._initialised:
             flag = self._model.setup(qp.H, qp.g, qp.C, self._upper, self._lower, self._cold_sense)
@@ -168,6 +174,7 @@ class DaqpSolver:
             # A failed solve's working set must not seed the next one.
             self._initialised = False
             self._model = self._new_model()
+            self._model_budget_ms = self.time_budget_ms
         return QPSolution(z, found, f"DAQP_{DAQP_EXIT.get(flag, flag)}", int(info.get("iterations", 0)), _ms(t0),
                           violation, library_time_ms, flag in DAQP_OVER_BUDGET)
 
@@ -213,6 +220,7 @@ class ProxQPSolver:
         self._proxqp = proxqp
         self.settings = SolverSettings() if settings is None else settings
         self.n, self.m = n, m
+        self.time_budget_ms: float | None = None  # ProxQP has no time limit: its iteration caps bound a solve
         self._qp = self._new_qp()
         self._initialised = False
         self._H_scaled, self._g_scaled = np.empty((n, n)), np.empty(n)  # the objective ProxQP sees, written per solve
