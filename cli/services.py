@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from fasm.cli.common import add_rt_priority, cap_flags, controller_kinds, keys
-from fasm.errors import FasmError
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -39,7 +38,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
 
 def cmd_controller(args: argparse.Namespace) -> int:
     """The controller on the cell or scenario, its caps from the flags where given."""
-    from fasm.cell import controller_caps, load_cell_or_scenario
+    from fasm.cell import control_rate_hz, controller_caps, load_cell_or_scenario
     from fasm.controller.node import ControllerNodeSettings, main
     from fasm.scenario import flag_settings
     from fasm.transport import connection_from_args
@@ -48,22 +47,25 @@ def cmd_controller(args: argparse.Namespace) -> int:
     cell, sc = load_cell_or_scenario(args.scenario, settings)
     accel, speed = cap_flags(args, "--accel-limit-rad-s2")
     caps = sc.controller_caps(accel, speed) if sc is not None else controller_caps(cell, accel=accel, max_speed=speed)
-    if not 0 < args.rate_hz <= 500:
-        raise FasmError(f"--rate-hz {args.rate_hz}: expected a rate in (0, 500] Hz")
-    node = ControllerNodeSettings(args.rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
+    rate_hz = control_rate_hz(args.rate_hz, cell.controller.ts_s)
+    node = ControllerNodeSettings(rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
     return main(connection_from_args(args), keys(args, cell), cell, node, sc.task if sc is not None else None, caps,
                 len(sc.obstacles) if sc is not None else 0)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """The MuJoCo plant of the scenario."""
+    from fasm.cell import control_rate_hz
     from fasm.scenario import flag_settings, load_scenario
     from fasm.sim.node import SimSettings, main
     from fasm.transport import connection_from_args
 
     sc = load_scenario(args.scenario, flag_settings(delay_s=args.delay_s))
     wait_for = tuple(n for n in args.wait_for.split(",") if n)
-    settings = SimSettings(args.lockstep, args.command_timeout_s, wait_for, duration_s=args.duration_s)
+    if args.control_rate_hz is not None:
+        control_rate_hz(args.control_rate_hz, sc.controller.ts_s)  # the controller's own check
+    settings = SimSettings(args.lockstep, args.command_timeout_s, wait_for, duration_s=args.duration_s,
+                           control_rate_hz=args.control_rate_hz)
     return main(connection_from_args(args), keys(args), sc, settings)
 
 
@@ -166,8 +168,10 @@ def _add_controller(sub: Any) -> None:
     p.add_argument("--controller", choices=controller_kinds())
     p.add_argument("--horizon", type=int, metavar="N")
     p.add_argument("--p-gamma", type=float, metavar="P")
-    p.add_argument("--rate-hz", type=float, default=500.0, help="most control steps per second of plant time (<= 500)")
-    p.add_argument("--state-max-age-s", type=float, default=0.05, help="brake when no joint state came for this long [s]")
+    p.add_argument("--rate-hz", type=float, default=None, metavar="HZ", help="control steps a second (realtime: of the "
+                   "wall clock, each on the newest joint state); from 1 / ts_s, the default, to the plant's 500 Hz")
+    p.add_argument("--state-max-age-s", type=float, default=0.05, help="brake when the newest joint state is older than "
+                   "this at planning [s] (its age from its own timestamp, not the wait since the last step)")
     p.add_argument("--estimate-max-age-s", type=float, default=0.25, help="brake when an obstacle estimate is older [s]")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", help="plant time only: no wall-clock staleness check of the state")
@@ -187,6 +191,8 @@ def _add_sim_obstacles_recorder(sub: Any) -> None:
     p.add_argument("--command-timeout-s", type=float, default=0.1, help="brake to rest without commands this long [s]")
     p.add_argument("--wait-for", default="controller,observer", help="services to wait for before starting")
     p.add_argument("--duration-s", type=float, help="run this long instead of the scenario's task duration [s]")
+    p.add_argument("--control-rate-hz", type=float, metavar="HZ", help="realtime: the controller's rate (its --rate-hz), "
+                   "whose periods are the deadlines the sim counts (default 1 / ts_s, the controller's default)")
     p.set_defaults(func=cmd_sim)
 
     p = _service(sub, "obstacles", "play a scenario's obstacles as phantom measurements to a real arm (perception)",

@@ -304,3 +304,19 @@ def load_cell_or_scenario(name_or_path: str, settings: Sequence[str] = ()):
             return cell(data, source), None
     scenario = load_scenario(name_or_path, settings)
     return scenario.cell, scenario
+
+
+MAX_CONTROL_RATE_HZ = 500.0  # the plant's joint state rate (the sim's, a UR e-Series's): no faster plan is news
+
+
+def control_rate_hz(rate_hz: float | None, ts_s: float) -> float:
+    """The controller's planning rate [Hz]: `rate_hz`, or by default 1 / ts_s (one MPC step per prediction step, the
+    paper's 25 Hz at ts_s = 0.04); from 1 / ts_s (a slower plan would hold each command longer than the model's
+    step, and a lockstep sim waits for every step) to the plant's 500 Hz."""
+    floor = 1.0 / ts_s
+    if rate_hz is None:
+        return floor
+    if not (math.isfinite(rate_hz) and floor - 1e-9 <= rate_hz <= MAX_CONTROL_RATE_HZ):
+        raise ConfigError(f"--rate-hz {rate_hz}: expected a control rate from 1 / ts_s = {floor:g} Hz (ts_s = {ts_s} s) "
+                          f"to the plant's {MAX_CONTROL_RATE_HZ:g} Hz")
+    return float(rate_hz)

@@ -115,14 +115,18 @@ def test_answered_needs_a_step(scenario, robot):
         sup.answered(sup.tick(fresh=False))
 
 
-def test_realtime_without_a_fresh_state_brakes_on_what_was_sent_last(scenario, robot, q0):
+def test_realtime_brakes_on_what_was_sent_last_once_the_newest_state_is_too_old(scenario, robot, q0):
     limit = 2.0  # [rad/s^2]: braking steps u_prev towards zero by limit * ts
-    sup, ctl, _ = make(scenario, robot, config_changes={"accel_limit_rad_s2": limit}, realtime=True)
+    sup, ctl, clock = make(scenario, robot, config_changes={"accel_limit_rad_s2": limit}, realtime=True)
     tick = sup.tick(fresh=False)
     assert tick.command is None and tick.status == "waiting for joint state"  # no state yet: nothing to brake from
     sup.joint_state(state(1, 0.5, q0))
     step = sup.tick(fresh=True)
     sent = step.command.u_rad_s
+    clock.t += 0.04  # a period without a new state, the last one 40 ms old: no command, the plant goes on
+    quiet = sup.tick(fresh=False)
+    assert quiet.command is None and quiet.status is None and sup.counts["periods_without_state"] == 1
+    clock.t += 0.04  # 80 ms old, beyond state_max_age_s = 50 ms
     brake = sup.tick(fresh=False)
     expected = braking_command(ctl.config, sent)
     assert np.abs(expected).max() > 0 and np.abs(expected).max() < np.abs(sent).max()
@@ -130,9 +134,59 @@ def test_realtime_without_a_fresh_state_brakes_on_what_was_sent_last(scenario, r
     assert (brake.command.seq, brake.command.t_s, brake.command.state_seq) == (2, 0.5, 1)
     assert brake.diagnostics is None and brake.status == "waiting for joint state" and brake.t_s == 0.0
     np.testing.assert_allclose(ctl.resets[-1], expected)  # the next brake goes on from this one
+    clock.t += 0.04
     again = sup.tick(fresh=False)
     np.testing.assert_allclose(again.command.u_rad_s, braking_command(ctl.config, expected))
     assert again.command.seq == 3 and sup.counts["stale_state"] == 2 and sup.counts["steps"] == 1
+
+
+def test_a_late_loop_with_a_fresh_state_in_hand_steps_without_braking(scenario, robot, q0):
+    sup, ctl, clock = make(scenario, robot, realtime=True)
+    sup.joint_state(state(1, 0.0, q0))
+    sup.tick(fresh=True)
+    for k in range(2, 101):  # the loop overran by 200 ms while the plant went on publishing at 500 Hz
+        clock.t += 0.002
+        sup.joint_state(state(k, (k - 1) * 0.002, q0))
+    tick = sup.tick(fresh=True)
+    assert tick.command.state_seq == 100 and tick.diagnostics is not None  # a step on the newest state, not a brake
+    assert sup.counts["stale_state"] == 0 and sup.counts["states_superseded"] == 98
+
+
+def test_a_state_delivered_late_is_stale_against_its_own_timestamp(scenario, robot, q0):
+    sup, ctl, clock = make(scenario, robot, realtime=True)
+    sup.joint_state(state(1, 0.0, q0))
+    assert sup.tick(fresh=True).diagnostics is not None
+    clock.t += 0.1  # the link held the next states back: this one arrives 100 ms after the plant took it
+    sup.joint_state(state(2, 0.002, q0))
+    assert sup.state_age_s(sup._state) == pytest.approx(0.098)
+    tick = sup.tick(fresh=True)
+    assert tick.diagnostics is None and tick.command.state_seq == 2 and sup.counts["stale_state"] == 1
+    clock.t += 0.002
+    sup.joint_state(state(3, 0.104, q0))  # the link caught up: fresh again
+    assert sup.tick(fresh=True).diagnostics is not None and sup.counts["stale_state"] == 1
+
+
+def test_a_restarted_plants_clock_is_measured_afresh(scenario, robot, q0):
+    sup, _, clock = make(scenario, robot, realtime=True)
+    sup.joint_state(state(1, 50.0, q0))
+    sup.tick(fresh=True)
+    clock.t += 0.04
+    sup.joint_state(state(1, 0.0, q0))  # a new plant, its clock from 0
+    assert sup.state_age_s(sup._state) == 0.0
+    assert sup.tick(fresh=True).diagnostics is not None and sup.counts["stale_state"] == 0
+
+
+def test_next_period_keeps_the_grid_and_counts_the_periods_a_late_loop_skips(scenario, robot):
+    sup, _, _ = make(scenario, robot, rate_hz=50.0)
+    assert sup.next_period(1.0, 1.005) == pytest.approx(1.02)
+    assert sup.counts["periods_overrun"] == 0
+    assert sup.next_period(1.0, 1.065) == pytest.approx(1.08)  # 1.02, 1.04 and 1.06 went by: three skipped
+    assert sup.counts["periods_overrun"] == 3
+
+
+def test_the_default_rate_is_one_step_per_prediction_step(scenario, robot):
+    sup, _, _ = make(scenario, robot)
+    assert sup.period_s == scenario.controller.ts_s
 
 
 def test_lockstep_never_brakes_for_want_of_a_state(scenario, robot, q0):
@@ -153,14 +207,17 @@ def test_wait_for_state_is_true_once_per_new_state(scenario, robot, q0):
     assert not sup.wait_for_state()
 
 
-def test_a_state_replacing_one_no_step_read_is_reported_superseded(scenario, robot, q0):
-    sup, _, _ = make(scenario, robot)
-    assert not sup.joint_state(state(1, 0.0, q0))
-    assert sup.joint_state(state(2, 0.002, q0))  # 1 was never read
+def test_states_no_step_read_are_counted_superseded(scenario, robot, q0):
+    sup, _, _ = make(scenario, robot, rate_hz=500.0)
+    sup.joint_state(state(1, 0.0, q0))
     sup.tick(fresh=True)
-    assert not sup.joint_state(state(3, 0.004, q0))  # 2 was read
-    sup.tick(fresh=True)  # read, even though the rate skips it
-    assert not sup.joint_state(state(4, 0.006, q0))
+    sup.joint_state(state(2, 0.002, q0))
+    sup.joint_state(state(3, 0.004, q0))
+    sup.tick(fresh=True)  # 3 replaced 2 before a step read it
+    assert sup.counts["states_superseded"] == 1
+    sup.joint_state(state(7, 0.012, q0))  # 4, 5 and 6 never reached the loop (a ring of one keeps the newest)
+    sup.tick(fresh=True)
+    assert sup.counts["states_superseded"] == 4
 
 
 def test_the_rate_caps_steps_per_second_of_plant_time(scenario, robot, q0):

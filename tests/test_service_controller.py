@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from zenoh_fixtures import (  # noqa: F401
-    Inbox, client, dropped, hard_timeout, keys, reliable_publisher, router, service, status_extra,
+    Inbox, client, hard_timeout, keys, reliable_publisher, router, service, status_extra,
 )
 
 from fasm.controller.mpc import FasmController, Reference
@@ -172,7 +172,7 @@ def test_realtime_brakes_when_the_states_stop(client, keys, service, q0):
         np.testing.assert_array_equal(r.msg.u_rad_s, diags[r.msg.seq].u_rad_s)
         assert r.msg.state_seq == diags[r.msg.seq].state_seq
     assert all(np.abs(r.msg.u_rad_s).max() > 0.05 for r in steps[-5:]), "the arm was not driven before the stop"
-    assert len(steps) >= 20, f"{len(steps)} steps for {last} states"  # the latest state wins: some may be skipped
+    assert len(steps) >= 8, f"{len(steps)} steps for {last} states"  # 0.4 s at 25 Hz, each on the newest state
     for r in braking:
         np.testing.assert_array_equal(r.msg.u_rad_s, np.zeros(6))  # no acceleration limit: a full stop at once
     after_stop = [r for r in braking if r.msg.state_seq == last]
@@ -204,7 +204,7 @@ def test_states_after_plant_time_goes_back_are_answered_or_counted(client, keys,
     loop.commands.wait_count(5, 2.0)
     answered = {c.state_seq for c in loop.commands.messages} & {3, 4, 5}
     assert loop.status.wait_for(lambda ms: bool(ms) and status_extra(ms[-1]).get("steps", 0) >= 2, 3.0)
-    counted = sum(dropped(loop.status.messages[-1]).values())
+    counted = status_extra(loop.status.messages[-1]).get("states_superseded", 0)  # replaced before a step read it
     assert len(answered) + counted == 3, f"answered {sorted(answered)}, counted {counted} of the 3 states"
     assert ctl.stop() == 0, ctl.log()
 

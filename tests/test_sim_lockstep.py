@@ -167,21 +167,38 @@ def test_a_gone_controller_brakes_the_arm_until_its_next_command_acts(scenario):
     np.testing.assert_allclose(sim.plant.qd, U, atol=1e-12)
 
 
-def test_realtime_counts_missed_deadlines_and_reports_the_latency(scenario):
+def test_realtime_deadlines_are_the_controllers_periods(scenario):
     clock = Clock()
-    stack = Stack(answer=lambda seq: seq % 2 == 1, latency_s=0.0003, clock=clock)
-    sim = make(scenario, stack, clock, lockstep=False)
+    stack = Stack(answer=lambda seq: seq in (1, 21, 61), latency_s=0.0003, clock=clock)
+    sim = make(scenario, stack, clock, lockstep=False)  # the controller's rate by default 1 / ts_s: 25 Hz
+    assert sim.control_period_s == scenario.controller.ts_s
     assert sim.period() is None  # one control period: 20 plant steps, one state each
     assert [s.seq for s in stack.states] == list(range(1, 21))
     assert [s.t_s for s in stack.states] == pytest.approx([k * STEP_S for k in range(20)])
     assert [tr.t_s for tr in stack.truths] == pytest.approx([0.0, 0.01, 0.02, 0.03])  # 100 Hz
-    assert sim.missed_deadlines == 9  # states 2, 4, ..., 18, each seen unanswered when the next one went out
-    assert clock.t == pytest.approx(50.0 + 0.04)  # paced to the wall clock
+    assert clock.t == pytest.approx(50.0 + 0.04)  # paced to the wall clock, never waiting for an answer
+    for _ in range(3):
+        sim.period()
+    clock.t += 0.05  # the answer to the last state (80, at 0.158 s) comes a period and more after it
+    sim.command(JointVelocityCommand(4, 0.158, 80, U))
     report = sim.finish()
-    # the last state (21) is answered: 11 commands matched; 20 was not: 10 missed
-    assert report["states"] == 21 and report["missed_deadlines"] == 10 and report["commands_matched"] == 11
+    # periods at 0, 0.04, 0.08, 0.12 s: the third had no command (41 unanswered), the fourth's came late
+    assert report["control_periods"] == 4 and report["control_rate_hz"] == pytest.approx(25.0)
+    assert (report["skipped_periods"], report["late_commands"], report["missed_deadlines"]) == (1, 1, 2)
+    assert report["missed_share"] == pytest.approx(0.5)
+    assert report["states"] == 81 and report["commands_matched"] == 4
     assert report["state_to_command_ms"]["median"] == pytest.approx(0.3)
-    assert report["state_to_command_ms"]["max"] == pytest.approx(0.3)
+    assert report["state_to_command_ms"]["max"] == pytest.approx(52.0)  # sent 2 ms before the period ended
+
+
+def test_a_controller_at_the_plants_rate_owes_a_command_every_state(scenario):
+    clock = Clock()
+    stack = Stack(answer=lambda seq: seq % 2 == 1, latency_s=0.0003, clock=clock)
+    sim = make(scenario, stack, clock, lockstep=False, control_rate_hz=500.0)
+    sim.period()
+    report = sim.finish()
+    # states 1, 3, ..., 21 answered, 2, 4, ..., 20 not: ten of the 20 periods missed
+    assert report["control_periods"] == 20 and report["missed_deadlines"] == 10 and report["commands_matched"] == 11
 
 
 def test_lockstep_disables_the_plants_watchdog_and_realtime_keeps_it(scenario):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 
 from fasm.cell import Caps, Cell, controller_caps, with_caps
 from fasm.controller.mpc import FasmController, compile_kernels
@@ -29,15 +30,17 @@ def _key_id(sample) -> str:
     return str(sample.key_expr).rsplit("/", 1)[-1]
 
 
-def _subscribe(node: ServiceNode, keys: Keys, sup: ControllerSupervisor, lockstep: bool) -> None:
-    """The supervisor's inputs on their keys; in lockstep each stored estimate is echoed for the sim."""
+def _subscribe(node: ServiceNode, keys: Keys, sup: ControllerSupervisor, lockstep: bool):
+    """The supervisor's inputs on their keys; in lockstep each stored estimate is echoed for the sim. In realtime
+    the joint state goes to a ring of one (latest value, kept by Zenoh without the interpreter: no callback per
+    500 Hz state), which the loop empties each period; the subscriber is returned for it, else None."""
     held_pub = node.publisher(keys.estimate_held, realtime=True) if lockstep else None
     put, delete = node.zenoh.SampleKind.PUT, node.zenoh.SampleKind.DELETE
 
     def on_state(sample) -> None:
         msg = node.decode(JointState, sample)
-        if msg is not None and sup.joint_state(msg):  # latest wins: the state that waited was never read
-            node.count_drop("joint state superseded before a step used it")
+        if msg is not None:
+            sup.joint_state(msg)
 
     def on_estimate(sample) -> None:
         if sample.kind == delete:  # the observer ended the track
@@ -67,12 +70,29 @@ def _subscribe(node: ServiceNode, keys: Keys, sup: ControllerSupervisor, lockste
         if message:
             print(f"fasm controller: {message}", flush=True)
 
-    node.session.declare_subscriber(keys.joint_state, on_state)
+    ring = None
+    if lockstep:
+        node.session.declare_subscriber(keys.joint_state, on_state)
+    else:
+        ring = node.session.declare_subscriber(keys.joint_state, node.zenoh.handlers.RingChannel(1))
     node.session.declare_subscriber(keys.estimate("*"), on_estimate)
     node.session.declare_subscriber(keys.reference, on_reference)
     if sup.config.wait_for_obstacles:
         node.session.declare_subscriber(keys.measurement("*"), on_measurement)
     node.session.liveliness().declare_subscriber(keys.alive("observer"), on_observer_token, history=True)
+    return ring
+
+
+def _take_newest_state(node: ServiceNode, ring, sup: ControllerSupervisor) -> bool:
+    """Hand the newest joint state in the ring to the supervisor; whether there was one."""
+    sample = ring.try_recv()
+    if sample is None:
+        return False
+    msg = node.decode(JointState, sample)
+    if msg is None:
+        return False
+    sup.joint_state(msg)
+    return True
 
 
 def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSettings, task: Task | None = None,
@@ -89,13 +109,19 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
     sup = ControllerSupervisor(controller, robot, settings, task, expected_obstacles)
     with ServiceNode("controller", conn, keys) as node:
         node.config_json = json.dumps(caps.to_json())
-        _subscribe(node, keys, sup, lockstep=not settings.realtime)
+        ring = _subscribe(node, keys, sup, lockstep=not settings.realtime)
         cmd_pub = node.publisher(keys.command, realtime=True)
         diag_pub = node.publisher(keys.diagnostics)
         node.announce()
         node.publish_status("running", force=True)
+        due = time.perf_counter()
         while not node.stop.is_set():
-            tick = sup.tick(sup.wait_for_state())
+            if ring is None:  # lockstep: one step per state, when it comes
+                fresh = sup.wait_for_state()
+            else:  # realtime: one step per period of the wall clock, on the newest state
+                node.stop.wait(max(0.0, due - time.perf_counter()))
+                fresh = _take_newest_state(node, ring, sup)
+            tick = sup.tick(fresh)
             for line in tick.log:
                 print(f"fasm controller: {line}", flush=True)
             if tick.command is not None:
@@ -104,5 +130,7 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
                 diag_pub.put(sup.answered(tick).encode())
             if tick.status is not None:
                 node.publish_status(tick.status, tick.t_s, **sup.counts)
+            if ring is not None:
+                due = sup.next_period(due, time.perf_counter())
         print("fasm controller: report " + json.dumps(sup.report()), flush=True)
     return 0

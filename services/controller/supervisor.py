@@ -1,9 +1,16 @@
 """The controller service's supervision without Zenoh: which inputs a step may trust, when to brake, what to publish.
 
-The latest sample of each input wins. A step runs for each new joint state, at most `rate_hz` times a second of
-plant time (up to 500 Hz, independent of the prediction step ts). A state older than `state_max_age_s` of wall time
-(realtime only) or an obstacle estimate older than `estimate_max_age_s` of plant time gives a braking command,
-counted in the diagnostics; so does an observer whose liveliness token went away (its obstacles are unknown). A
+The latest sample of each input wins. The controller plans at its own rate, `rate_hz` (default 1 / ts_s, the
+paper's one MPC step per prediction step; at most the plant's 500 Hz): in realtime on the wall clock, each period
+taking the newest joint state (`next_period` keeps the grid and counts the periods a late loop skipped); in lockstep
+on plant time, one step per state. The plant applies the newest command every cycle of its own rate.
+
+A joint state is stale when it is old, not when the loop was late: its age at planning is the time since the plant
+took it, `now - t_s - lag_floor`, against the smallest arrival lag (`arrival - t_s`) seen on this plant's clock, so a
+loop that wakes late with a fresh state in hand steps on it. A state older than `state_max_age_s` (realtime only),
+or an obstacle estimate older than `estimate_max_age_s` of plant time, gives a braking command, counted in the
+diagnostics; so does an observer whose liveliness token went away (its obstacles are unknown). Newer states that
+replaced one before any step read it are counted (`states_superseded`), by design at a rate below the plant's. A
 plant whose time goes back has restarted: the task starts over and the old run's estimates are forgotten.
 
 The reference is the latest `ReferencePose`; before one arrives, the task's pose at the plant time since the first
@@ -37,8 +44,8 @@ LOCKSTEP_WAIT_S = 0.2  # lockstep: how long the loop waits for a state before it
 class ControllerNodeSettings:
     """How the controller service supervises its inputs."""
 
-    rate_hz: float = 500.0  # the most steps per second of plant time
-    state_max_age_s: float = 0.05  # realtime: wall time without a new joint state before each braking command
+    rate_hz: float | None = None  # planning steps per second; None: 1 / ts_s of the controller (the paper's 25 Hz)
+    state_max_age_s: float = 0.05  # realtime: the age of the newest joint state at planning beyond which it brakes
     estimate_max_age_s: float = 0.25  # plant time an obstacle estimate is trusted for, either side of the state's
     realtime: bool = True  # False: lockstep, one step per joint state and no stale-state braking
 
@@ -70,7 +77,7 @@ class ControllerSupervisor:
         config = controller.config
         self.controller, self.config, self.robot, self.settings, self.task = controller, config, robot, settings, task
         self.expected_obstacles = expected_obstacles  # wait_for_obstacles waits for at least these (a scenario's)
-        self.period_s = 1.0 / settings.rate_hz
+        self.period_s = 1.0 / settings.rate_hz if settings.rate_hz else config.ts_s
         self._clock = clock
         self._lock = threading.Lock()
         self._new_state = threading.Event()
@@ -79,6 +86,7 @@ class ControllerSupervisor:
         self._state: JointState | None = None
         self._read_seq = -1  # the joint state the loop read last
         self._arrival: dict[int, float] = {}  # state seq -> clock() at its arrival
+        self._lag_floor = np.inf  # the smallest arrival - t_s seen on this plant's clock [s]
         self._reference: ReferencePose | None = None
         self._measured: set[int] = set()  # every obstacle the perception has reported: wait_for_obstacles waits for them
         self._observer_seen = False
@@ -89,21 +97,39 @@ class ControllerSupervisor:
         self._held: Reference | None = None  # with no task: the pose at the first joint state
         self._reported_stale: set[str] = set()
         self.counts: dict[str, Any] = {"steps": 0, "braking": 0, "stale_state": 0, "stale_estimate": 0, "plant_restarts": 0,
-                       "tracks_dropped": 0, "unconsidered_obstacles_max": 0, "observer_lost": 0}
+                       "tracks_dropped": 0, "unconsidered_obstacles_max": 0, "observer_lost": 0,
+                       "states_superseded": 0, "periods_overrun": 0, "periods_without_state": 0}
         # State arrival to command put [ms] over the last steps, for the report at the end (bounded: runs are long)
         self._latencies_ms: deque[float] = deque(maxlen=200_000)
 
     # --- inputs ------------------------------------------------------------------------------------------------
 
-    def joint_state(self, msg: JointState) -> bool:
-        """Take the newest joint state; True when it replaces one that no step read (counted as a drop)."""
+    def joint_state(self, msg: JointState) -> None:
+        """Take the newest joint state (it replaces any a step has not read: counted when a step reads it)."""
+        now = self._clock()
         with self._lock:
-            waiting = self._state
-            superseded = waiting is not None and waiting.seq != self._read_seq
-            self._arrival[msg.seq] = self._clock()
+            if self._state is not None and msg.t_s < self._state.t_s:
+                self._lag_floor = np.inf  # a restarted plant: its clock is a new one
+            self._lag_floor = min(self._lag_floor, now - msg.t_s)
+            self._arrival[msg.seq] = now
             self._state = msg
         self._new_state.set()
-        return superseded
+
+    def state_age_s(self, state: JointState, now: float | None = None) -> float:
+        """How long ago the plant took this state [s]: now - t_s beyond the smallest arrival lag seen (the
+        transport's floor), 0 for the freshest state the link has delivered."""
+        now = self._clock() if now is None else now
+        return max(0.0, now - state.t_s - self._lag_floor)
+
+    def next_period(self, due: float, now: float) -> float:
+        """The next planning time after the period due at `due` (clock [s]); a loop that is late by whole periods
+        skips them (counted: `periods_overrun`) rather than stepping them in a burst."""
+        nxt = due + self.period_s
+        if now >= nxt:
+            skipped = int((now - due) // self.period_s)
+            self.counts["periods_overrun"] += skipped
+            nxt = due + (skipped + 1) * self.period_s
+        return nxt
 
     def reference(self, msg: ReferencePose) -> None:
         """A reference pose: it replaces the task's (or the held) pose from the next step on."""
@@ -151,15 +177,27 @@ class ControllerSupervisor:
         return fresh
 
     def tick(self, fresh: bool) -> Tick:
-        """One pass of the loop, `fresh` when a joint state arrived since the last one (`wait_for_state`)."""
+        """One pass of the loop, `fresh` when a joint state arrived since the last one (`wait_for_state`, or in
+        realtime the newest state the loop took this period). Realtime: a state older than state_max_age_s
+        brakes, fresh or not; no new state but a recent one: no command this period (counted)."""
         with self._lock:
             state = self._state
             known = self._book.snapshot()
             expected = min(self.config.max_obstacles, max(self.expected_obstacles, len(self._measured)))
+            read = self._read_seq
             if state is not None:
                 self._read_seq = state.seq
-        if not fresh or state is None:
-            return self._without_fresh_state(state)
+        if state is not None and fresh and state.seq > read + 1 and read >= 0:
+            self.counts["states_superseded"] += state.seq - read - 1
+        if state is None:
+            return Tick(status="waiting for joint state")
+        if self.settings.realtime and self.state_age_s(state) > self.settings.state_max_age_s:
+            return self._brake_on_stale_state(state)
+        if not fresh:
+            if self.settings.realtime:  # the state is recent: the plant goes on applying the last command
+                self.counts["periods_without_state"] += 1
+                return Tick()
+            return Tick(status="waiting for joint state")
         tick = Tick()
         if self._t_first is None or state.t_s < self._t_last_step:
             if self._t_first is not None:  # the plant's clock went back: a restarted plant; start the task over
@@ -191,16 +229,13 @@ class ControllerSupervisor:
             report["arrival_to_command_ms"] = {**median_p99_max(self._latencies_ms), "steps": len(self._latencies_ms)}
         return report
 
-    def _without_fresh_state(self, state: JointState | None) -> Tick:
-        """No new state: in realtime, once there was one, brake on what was sent last (no diagnostics)."""
-        tick = Tick(status="waiting for joint state")
-        if self.settings.realtime and state is not None:
-            u = braking_command(self.config, self.controller.u_prev)
-            self.controller.reset(u)
-            self._seq += 1
-            self.counts["stale_state"] += 1
-            tick.command = JointVelocityCommand(self._seq, state.t_s, state.seq, u)
-        return tick
+    def _brake_on_stale_state(self, state: JointState) -> Tick:
+        """Realtime, the newest state older than state_max_age_s: brake on what was sent last (no diagnostics)."""
+        u = braking_command(self.config, self.controller.u_prev)
+        self.controller.reset(u)
+        self._seq += 1
+        self.counts["stale_state"] += 1
+        return Tick(JointVelocityCommand(self._seq, state.t_s, state.seq, u), status="waiting for joint state")
 
     def _restart(self) -> ObstacleBook:
         self.counts["plant_restarts"] += 1

@@ -7,9 +7,14 @@ its noise and latency, and the truth (obstacle centres, MuJoCo's minimum distanc
 A lockstep period: the measurements due; a wait until the controller holds the estimate of every obstacle's newest
 measurement; the truth and the joint state; a wait for the command answering that state; then the plant steps
 through the period. The run is deterministic and faster than real time. A realtime period: every STEP_S of wall
-time the measurements and the state, a wait of at most ANSWER_WINDOW of a step for its command, the plant's step;
-a state that no command answered before the next one is a missed deadline. Without commands for
-`command_timeout_s` the arm brakes to rest (realtime only: in lockstep plant time stands still without them).
+time the measurements and the state, then the plant's step with the newest command, as a robot's speedJ applies
+it every cycle (a controller planning at the plant's own rate is waited for up to ANSWER_WINDOW of the step).
+
+The deadlines are the controller's, one per period of its rate (`control_rate_hz`, default 1 / ts_s): a command
+meets its period's when it arrives within one control period of the state it answers; a period missed is a command
+that came later, or a period with no command at all (the state it answers is a whole period or more after the
+previous answered one's). Without commands for `command_timeout_s` the arm brakes to rest (realtime only: in
+lockstep plant time stands still without them).
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ class SimSettings:
     start_timeout_s: float = 30.0
     command_wait_s: float = 10.0  # lockstep: give up when the controller is silent that long
     duration_s: float | None = None  # None: the scenario's task duration
+    control_rate_hz: float | None = None  # realtime: the controller's rate, whose periods are the deadlines; None: 1 / ts_s
 
 
 class Outbox(Protocol):
@@ -92,15 +98,18 @@ class Lockstep:
         self.substeps = max(1, int(round(ts / STEP_S)))  # plant steps per control period
         self.duration_s = settings.duration_s or scenario.task.duration_s
         self.n_periods = int(round(self.duration_s / ts))
+        self.control_period_s = 1.0 / settings.control_rate_hz if settings.control_rate_hz else ts
         self._answered = threading.Condition()
         self._pending: deque[tuple[float, np.ndarray]] = deque()  # (plant time it acts, u) in arrival order
         self._last_answer = -1  # the newest state seq a command answered
         self._hold = False  # the controller is gone: brake at the next step
         self._estimated: dict[int, float] = {}  # obstacle id -> newest measurement time the controller holds an estimate of
         self._sent: dict[int, tuple[int, float]] = {}  # obstacle id -> (measurements sent, the newest one's time)
-        self._sent_at: dict[int, float] = {}  # state seq -> clock() when it went out
+        self._sent_at: dict[int, tuple[float, float]] = {}  # state seq -> (clock() when it went out, its plant time)
         self._latencies_ms: list[float] = []
-        self.missed_deadlines = 0
+        self._t_answered: float | None = None  # realtime: the plant time of the newest state a command answered
+        self.late_commands = 0  # realtime: commands that came more than a control period after their state
+        self.skipped_periods = 0  # realtime: control periods without a command
         self._seq = {"state": 0, "meas": 0, "truth": 0}
         self._wall0 = self._clock()
         if scenario.obstacles:
@@ -111,9 +120,12 @@ class Lockstep:
     def command(self, msg: JointVelocityCommand) -> None:
         """A command: it acts delay_s of plant time from now; it answers its state (timed when that is known)."""
         with self._answered:
-            t_sent = self._sent_at.pop(msg.state_seq, None)
-        if t_sent is not None:
-            self._latencies_ms.append(1e3 * (self._clock() - t_sent))
+            sent = self._sent_at.pop(msg.state_seq, None)
+        if sent is not None:
+            latency_s = self._clock() - sent[0]
+            self._latencies_ms.append(1e3 * latency_s)
+            if not self.settings.lockstep:
+                self._deadline(latency_s, sent[1])
         with self._answered:
             self._pending.append((self.plant.t_s + self.delay_s, msg.u_rad_s))
             self._last_answer = max(self._last_answer, msg.state_seq)
@@ -132,6 +144,19 @@ class Lockstep:
             self._pending.clear()
             self._hold = True
         return f"the controller is gone at t={self.plant.t_s:.3f} s; braking"
+
+    def _deadline(self, latency_s: float, t_state: float) -> None:
+        """Realtime: judge the first command answering a state against the controller's period."""
+        period = self.control_period_s
+        self.late_commands += int(latency_s > period)
+        previous = 0.0 if self._t_answered is None else self._t_answered
+        self.skipped_periods += max(0, int(round((t_state - previous) / period)) - (self._t_answered is not None))
+        self._t_answered = max(t_state, previous)
+
+    @property
+    def missed_deadlines(self) -> int:
+        """Realtime: control periods whose command came late or not at all."""
+        return self.late_commands + self.skipped_periods
 
     # --- the loop ----------------------------------------------------------------------------------------------
 
@@ -156,8 +181,19 @@ class Lockstep:
         the state-to-command latency [ms]."""
         self._publish_truth()
         self._publish_state()
-        report: dict = {"states": self._seq["state"], "commands_matched": len(self._latencies_ms),
-                        "missed_deadlines": self.missed_deadlines}
+        report: dict = {"states": self._seq["state"], "commands_matched": len(self._latencies_ms)}
+        if self.settings.lockstep:
+            report["missed_deadlines"] = 0  # the plant waits for every command
+        else:
+            periods = int(round(self.plant.t_s / self.control_period_s))
+            if self._t_answered is None:  # no command at all
+                self.skipped_periods = periods
+            else:  # the periods after the last answer
+                self.skipped_periods += max(0, int(round((self.plant.t_s - self._t_answered) / self.control_period_s)) - 1)
+            report.update({"control_rate_hz": 1.0 / self.control_period_s, "control_periods": periods,
+                           "missed_deadlines": self.missed_deadlines, "late_commands": self.late_commands,
+                           "skipped_periods": self.skipped_periods,
+                           "missed_share": self.missed_deadlines / periods if periods else 0.0})
         if self._latencies_ms:
             report["state_to_command_ms"] = median_p99_max(self._latencies_ms)
         return report
@@ -196,12 +232,14 @@ class Lockstep:
         for i in range(self.substeps):
             self._publish_measurements()
             state_seq = self._publish_state()
-            # Like a robot's controller, which receives on its own: idle (GIL released) until this state's
-            # command is in or most of the period is gone, and only then the MuJoCo work of the period, so
-            # the plant's own computation never delays a command's arrival.
-            answer_by = self._wall0 + self.plant.t_s + ANSWER_WINDOW * STEP_S
-            with self._answered:
-                self._answered.wait_for(partial(self._answered_or_stopped, state_seq), max(0.0, answer_by - self._clock()))
+            if self.control_period_s <= STEP_S + 1e-12:
+                # A controller at the plant's rate: like a robot's controller, which receives on its own, idle (GIL
+                # released) until this state's command is in or most of the step is gone, and only then the
+                # MuJoCo work, so the plant's own computation never delays a command's arrival.
+                answer_by = self._wall0 + self.plant.t_s + ANSWER_WINDOW * STEP_S
+                with self._answered:
+                    self._answered.wait_for(partial(self._answered_or_stopped, state_seq),
+                                            max(0.0, answer_by - self._clock()))
             if i % TRUTH_EVERY == 0:
                 self._publish_truth()
             self._advance()
@@ -225,12 +263,10 @@ class Lockstep:
 
     def _publish_state(self) -> int:
         plant = self.plant
-        if not self.settings.lockstep and self._seq["state"] and self._last_answer < self._seq["state"]:
-            self.missed_deadlines += 1  # the previous state got no command before this one
         self._seq["state"] += 1
         seq = self._seq["state"]
         with self._answered:
-            self._sent_at[seq] = self._clock()
+            self._sent_at[seq] = (self._clock(), plant.t_s)
             self._sent_at.pop(seq - TIMED_STATES, None)
         self.outbox.state(JointState(seq, plant.t_s, plant.q, plant.qd))
         return seq
