@@ -43,7 +43,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.target == "stack":
         from fasm.stack import bench_stack
 
-        result = bench_stack(args.scenario, args.seconds, Path(args.out), rt_priority=args.stack_rt_priority)
+        def progress(row: dict) -> None:
+            print(f"fasm bench stack: run {row['run']} of {args.runs}: {row.get('missed_deadlines')} of "
+                  f"{row.get('control_periods')} deadlines missed, {row['controller'].get('stale_state')} stale-state "
+                  f"brakes, load average {row['load_average_before'][0]:.2f}", file=sys.stderr, flush=True)
+
+        result = bench_stack(args.scenario, args.seconds, Path(args.out), rate_hz=args.rate_hz,
+                             rt_priority=args.stack_rt_priority, recorder=args.recorder, runs=args.runs,
+                             progress=progress)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "runs.json").write_text(json.dumps(result, indent=2) + "\n")
+        (Path(args.out) / "runs.md").write_text(result["table"] + "\n")
+        print(json.dumps({k: v for k, v in result.items() if k != "table"}, indent=2))
+        print(result["table"])
+        return 0
     else:
         from fasm.evaluation.controller_bench import bench_controller
 
@@ -59,12 +72,19 @@ def _add_controller_and_stack(bench_sub: Any) -> None:
     pb.add_argument("--scenario", default="exp1-large-fast")
     pb.add_argument("--repeat", type=int, default=3, help="closed-loop runs to time (default 3)")
     pb.set_defaults(func=cmd_bench)
-    pb = bench_sub.add_parser("stack", help="the realtime stack at 500 Hz: state-to-command latency, missed deadlines",
-                              description="Router, observer, controller and the MuJoCo sim as processes, the sim on the "
-                              "wall clock publishing joint state at 500 Hz; the sim times each state to the command "
-                              "that answers it and counts states left unanswered when the next one is due.")
+    pb = bench_sub.add_parser("stack", help="the realtime stack as `fasm up --realtime` runs it: missed deadlines, latency",
+                              description="The stack `fasm up SCENARIO --realtime` starts (router, observer, controller, "
+                              "the MuJoCo sim publishing joint state at 500 Hz and, unless --no-recorder, the "
+                              "recorder), as processes on the wall clock. The controller plans at its rate; the sim "
+                              "times each state to the command that answers it and counts the control periods whose "
+                              "command came more than a period after its state, or not at all (missed deadlines). "
+                              "Writes DIR/runs.json and DIR/runs.md (one row a run, the load average beside it).")
     pb.add_argument("--seconds", type=float, default=60.0)
     pb.add_argument("--scenario", default="exp1-large-fast")
+    pb.add_argument("--rate-hz", type=float, metavar="HZ", help="the controller's rate (default 1 / ts_s: 25 Hz)")
+    pb.add_argument("--recorder", action=argparse.BooleanOptionalAction, default=True,
+                    help="run the recorder, as `fasm up` does (default); --no-recorder leaves it out")
+    pb.add_argument("--runs", type=int, default=1, metavar="N", help="runs one after the other, DIR/run-K each (default 1)")
     pb.add_argument("--out", default="out/bench-stack", metavar="DIR", help="folder for the services' logs")
     add_stack_rt_priority(pb)
     pb.set_defaults(func=cmd_bench)

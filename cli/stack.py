@@ -12,12 +12,25 @@ from fasm.cli.common import add_stack_rt_priority, summary_text
 
 
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
-    """The run's summary, the controller's latency and the closest approach of the real link shapes."""
+    """The run's summary, the controller's latency, the deadlines (realtime) and the closest approach of the real
+    link shapes."""
+    from fasm.stack import stack_reports
+
     print(summary_text(metrics, wall_s))
     lat = metrics.get("state_to_command_latency_ms")
     if lat:
-        print(f"  controller latency (state arrival to command put): median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, "
+        print(f"  controller latency (state taken to command put): median {lat['median']:.3f} ms, p99 {lat['p99']:.3f} ms, "
               f"max {lat['max']:.3f} ms")
+    sim = stack_reports(out).get("sim") or {}
+    if "control_periods" in sim:  # realtime: the deadlines of the controller's rate, as the plant saw them
+        rt = sim.get("state_to_command_ms") or {}
+        print(f"  deadlines at {sim['control_rate_hz']:g} Hz: {sim['missed_deadlines']} of {sim['control_periods']} missed "
+              f"({100 * sim['missed_share']:.2f} %: {sim['late_commands']} late, {sim['skipped_periods']} without a "
+              f"command); state to command at the plant: median {rt.get('median', float('nan')):.2f} ms, "
+              f"p99 {rt.get('p99', float('nan')):.2f} ms")
+    controller = stack_reports(out).get("controller") or {}
+    if controller.get("stale_state"):
+        print(f"  the controller braked {controller['stale_state']} times on a joint state older than its limit")
     if metrics.get("min_geometry_distance_m") is not None:
         print(f"  closest approach of the real link shapes (MuJoCo): {metrics['min_geometry_distance_m'] * 100:.2f} cm")
     print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
@@ -32,7 +45,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
-                          duration_s=args.duration_s)
+                          duration_s=args.duration_s, rate_hz=args.rate_hz)
     for line in caps_text(settings):
         print(f"fasm up: {line}", flush=True)
     if args.plant == "ur" and not plays_phantoms(settings):
@@ -87,6 +100,8 @@ def add_up(sub: Any) -> None:
     p.add_argument("--phantom-clock-offset-s", type=float, default=0.0, metavar="S",
                    help="with --plant ur: stamp the phantom measurements S seconds ahead of the host clock, as a sensor "
                    "with an offset clock would, to commission the cell's [[perception]] clock_offset_s (default 0)")
+    p.add_argument("--rate-hz", type=float, metavar="HZ", help="the controller's planning rate, from 1 / ts_s (the "
+                   "default: 25 Hz at ts_s = 0.04) to the plant's 500 Hz; in realtime its periods are the deadlines")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-SCENARIO)")
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)

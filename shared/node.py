@@ -71,10 +71,11 @@ class ServiceNode:
             self.count_drop(f"bad {cls.__name__}", f"on {sample.key_expr}: {e}")
             return None
 
-    def count_drop(self, reason: str, detail: str = "") -> None:
+    def count_drop(self, reason: str, detail: str = "", n: int = 1) -> None:
+        """Count `n` messages dropped for `reason`; the first of each reason is logged."""
         with self._lock:
-            self.dropped[reason] += 1
-            first = self.dropped[reason] == 1
+            first = self.dropped[reason] == 0
+            self.dropped[reason] += n
         if first:
             print(f"fasm {self.name}: dropped {reason}{': ' + detail if detail else ''} (counted in its status)", file=sys.stderr, flush=True)
 

@@ -1,4 +1,5 @@
-"""Real-time scheduling for the processes on the 500 Hz path (router, controller, plant).
+"""Real-time scheduling for the processes on the 500 Hz path (router, controller, plant), and a lower priority for
+the work beside it (the recorder).
 
 Under the default time-sharing scheduler a state waits behind whatever else the two cores run (the sim's MuJoCo
 work, the recorder, a build); with SCHED_FIFO the path's threads preempt them. Zenoh's runtime threads inherit
@@ -46,3 +47,21 @@ def use_realtime_priority(priority: int | None) -> None:
             "CAP_SYS_NICE (`setcap cap_sys_nice+ep`), raise the rtprio limit (`ulimit -r`, limits.conf), or in "
             "docker compose add `cap_add: [SYS_NICE]`; or leave the priority at 0"
         ) from None
+
+
+def lower_priority(nice: int) -> None:
+    """Raise the nice value of every thread of this process, and of the threads it starts later, by `nice` (Linux
+    keeps a nice value per thread; a new thread takes its creator's). Best effort: a platform without per-thread
+    priorities keeps the process-wide one."""
+    if nice <= 0:
+        return
+    try:
+        tids = sorted(int(t) for t in os.listdir("/proc/self/task"))
+    except OSError:
+        os.nice(nice)
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+        except ProcessLookupError:  # a thread that ended meanwhile
+            pass

@@ -69,6 +69,20 @@ class ProcessGroup:
         self.procs[name] = proc
         return proc
 
+    def stop(self, names: list[str]) -> None:
+        """SIGINT to the named processes still running, in reverse start order; wait for each (a kill after
+        `timeout_s`)."""
+        procs = [self.procs[n] for n in reversed(list(self.procs)) if n in names]
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in procs:
+            try:
+                proc.wait(timeout=self.timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
     def close(self) -> None:
         for proc in reversed(list(self.procs.values())):
             if proc.poll() is None:
@@ -115,6 +129,8 @@ class UpSettings:
     obstacles: str | None = None  # with --plant ur: "phantom" (default) plays the scenario's obstacles, "none" nothing
     phantom_clock_offset_s: float = 0.0  # the phantom player's clock runs this far ahead of the host's
     duration_s: float | None = None  # run the plant this long instead of the task's duration
+    rate_hz: float | None = None  # the controller's planning rate (and the sim's deadlines); None: 1 / ts_s
+    recorder: bool = True  # False: no recorder (no recording, metrics or figures; `fasm bench stack --no-recorder`)
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
     acceleration_rad_s2: float | None = None
@@ -204,14 +220,21 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
                           f'`cell = "{s.scenario}"` in one), or run the cell on a robot with --plant ur')
     # With a UR both plan and drive with the caps resolved once: the controller's QP takes the gateway's speedJ
     # acceleration (a scenario's simulated [plant] cap does not describe the arm).
-    cmds = {} if cell_alone else {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder")}
+    if s.rate_hz is not None:  # checked here rather than as a controller that exits at once
+        from fasm.cell import control_rate_hz, load_cell
+
+        control_rate_hz(s.rate_hz, load_cell(s.scenario).controller.ts_s)
+    recorded = s.recorder and not cell_alone
+    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder")} if recorded else {}
+    rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.
     cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant == "ur" else []) + connect, "observer")
-    cmds["controller"] = (fasm + ["controller", s.scenario] + mode
+    cmds["controller"] = (fasm + ["controller", s.scenario] + mode + rate
                           + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
     if s.plant == "sim":
-        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", "controller,observer,recorder"] + duration
-                       + connect + rt, "sim")
+        wait_for = "controller,observer" + (",recorder" if recorded else "")
+        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", wait_for] + duration
+                       + (["--control-rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []) + connect + rt, "sim")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
@@ -260,6 +283,8 @@ def up(s: UpSettings, progress=None) -> dict:
             time.sleep(0.2)
         if procs[plant].returncode != 0:
             raise FasmError(f"the {plant} exited with code {procs[plant].returncode}; see {s.out / (plant + '.log')}")
+        # The plant is done: the control path stops now (its counts end with the run), the recorder finishes.
+        group.stop([name for name in procs if name not in ("router", "recorder")])
         try:
             if recorded:
                 procs["recorder"].wait(timeout=120)
@@ -288,32 +313,66 @@ def _last_words(log: Path) -> str:
     return f": {lines[-1]}" if lines else ""
 
 
-def bench_stack(scenario: str, seconds: float, out: Path, rate_hz: float = 500.0, rt_priority: int = 0) -> dict:
-    """Run router, observer, controller (500 Hz) and sim (realtime) for `seconds`; the sim's latency report.
+def stack_reports(out: Path) -> dict:
+    """What the plant and the controller reported at the end of a run (`fasm NAME: report {...}` in their logs):
+    the sim's deadlines and state-to-command latency, the controller's counts; {} for a service that printed none."""
+    reports = {}
+    for name in ("sim", "ur-gateway", "controller"):
+        if (out / f"{name}.log").is_file():
+            reports[name] = _service_report(out, name) or {}
+    return reports
+
+
+def bench_stack(scenario: str, seconds: float | None, out: Path, rate_hz: float | None = None, rt_priority: int = 0,
+                recorder: bool = True, runs: int = 1, progress=None) -> dict:
+    """`runs` realtime runs of the stack `fasm up SCENARIO --realtime` starts (router, observer, controller, sim and,
+    unless `recorder` is False, the recorder), each `seconds` long (None: the task's duration), one folder each;
+    per run the sim's deadlines and latency, the controller's counts and the load average before and after.
     With `rt_priority` the router, controller and sim run under SCHED_FIFO at that priority."""
-    out.mkdir(parents=True, exist_ok=True)
-    group = ProcessGroup(out)
-    since = cpu_ticks()
-    rt = rt_flags(rt_priority)
-    try:
-        connect = ["--connect", start_router(group, rt_priority=rt_priority)]
-        group.start("observer", FASM + ["observer", scenario] + connect, "observer")
-        group.start("controller", FASM + ["controller", scenario, "--realtime", "--rate-hz", str(rate_hz)] + connect + rt, "controller")
-        sim = group.start("sim", FASM + ["sim", scenario, "--realtime", "--duration-s", str(seconds),
-                                         "--wait-for", "controller,observer"] + connect + rt, "sim")
-        sim.wait(timeout=seconds + 120)
-    finally:
-        group.close()
-    machine = machine_report(since)
-    report = _service_report(out, "sim")
-    if report is None:
-        raise FasmError(f"the sim wrote no report; see {out / 'sim.log'}")
-    # The controller's own share of the round trip: its state callback to its command put.
-    controller = _service_report(out, "controller") or {}
-    report["controller_arrival_to_command_ms"] = controller.get("arrival_to_command_ms")
-    report.update({"scenario": scenario, "seconds": seconds, "state_rate_hz": 500, "rt_priority": rt_priority,
-                   "machine": machine})
-    return report
+    rows = []
+    for k in range(1, runs + 1):
+        run_out = out / f"run-{k}" if runs > 1 else out
+        load_before = os.getloadavg()
+        since = cpu_ticks()
+        t0 = time.time()
+        settings = UpSettings(scenario, lockstep=False, out=run_out, rt_priority=rt_priority, duration_s=seconds,
+                              rate_hz=rate_hz, recorder=recorder)
+        metrics = up(settings)
+        reports = stack_reports(run_out)
+        sim, controller = reports.get("sim") or {}, reports.get("controller") or {}
+        if not sim:
+            raise FasmError(f"the sim wrote no report; see {run_out / 'sim.log'}")
+        row = {"run": k, "start_utc": time.strftime("%H:%M:%S", time.gmtime(t0)), "out": str(run_out), **sim,
+               # the controller's own share of the round trip: from taking the state to the command's put
+               "controller_arrival_to_command_ms": controller.get("arrival_to_command_ms"),
+               "controller": {key: controller.get(key) for key in ("steps", "braking", "stale_state", "stale_estimate",
+                                                                   "states_superseded", "periods_overrun",
+                                                                   "periods_without_state")},
+               "collided": metrics.get("collided"), "min_h_m": metrics.get("min_h_m"),
+               "load_average_before": [round(v, 2) for v in load_before], "machine": machine_report(since)}
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+    return {"scenario": scenario, "seconds": seconds, "rate_hz": rows[0].get("control_rate_hz"), "state_rate_hz": 500,
+            "recorder": recorder, "rt_priority": rt_priority, "runs": rows, "table": runs_table(rows)}
+
+
+def runs_table(rows: list[dict]) -> str:
+    """The runs of `bench_stack` as a Markdown table, the load average beside each."""
+    lines = ["| run | start (UTC) | control periods | missed deadlines | state-to-command median | p99 | max | "
+             "stale-state brakes | periods overrun | load average before (1, 5, 15 min) | after (1 min) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lat = r.get("state_to_command_ms") or {}
+        c = r.get("controller") or {}
+        missed, periods = r.get("missed_deadlines", 0), r.get("control_periods", 0)
+        share = 100.0 * missed / periods if periods else float("nan")
+        lines.append(f"| {r['run']} | {r['start_utc']} | {periods} | {missed} ({share:.2f} %) | "
+                     f"{lat.get('median', float('nan')):.2f} ms | {lat.get('p99', float('nan')):.2f} ms | "
+                     f"{lat.get('max', float('nan')):.1f} ms | {c.get('stale_state')} | {c.get('periods_overrun')} | "
+                     f"{', '.join(f'{v:.2f}' for v in r['load_average_before'])} | "
+                     f"{r['machine']['load_average_1min']:.2f} |")
+    return "\n".join(lines)
 
 
 def _service_report(out: Path, name: str) -> dict | None:

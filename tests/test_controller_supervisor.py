@@ -176,6 +176,15 @@ def test_a_restarted_plants_clock_is_measured_afresh(scenario, robot, q0):
     assert sup.tick(fresh=True).diagnostics is not None and sup.counts["stale_state"] == 0
 
 
+def test_in_realtime_every_period_steps_on_the_newest_state_however_little_plant_time_passed(scenario, robot, q0):
+    sup, ctl, clock = make(scenario, robot, realtime=True)
+    for k in range(3):  # a plant that lags the wall clock: 40 ms periods, its states only 30 ms apart
+        clock.t += 0.04
+        sup.joint_state(state(k + 1, k * 0.03, q0))
+        assert sup.tick(fresh=True).diagnostics is not None
+    assert len(ctl.steps) == 3
+
+
 def test_next_period_keeps_the_grid_and_counts_the_periods_a_late_loop_skips(scenario, robot):
     sup, _, _ = make(scenario, robot, rate_hz=50.0)
     assert sup.next_period(1.0, 1.005) == pytest.approx(1.02)
@@ -220,8 +229,8 @@ def test_states_no_step_read_are_counted_superseded(scenario, robot, q0):
     assert sup.counts["states_superseded"] == 4
 
 
-def test_the_rate_caps_steps_per_second_of_plant_time(scenario, robot, q0):
-    sup, ctl, _ = make(scenario, robot, rate_hz=25.0)
+def test_in_lockstep_the_rate_caps_steps_per_second_of_plant_time(scenario, robot, q0):
+    sup, ctl, _ = make(scenario, robot, rate_hz=25.0, realtime=False)
     stepped = []
     for k in range(41):  # 500 Hz states over 80 ms of plant time
         sup.joint_state(state(k + 1, k * 0.002, q0))

@@ -84,3 +84,23 @@ def test_up_puts_only_the_500_hz_path_under_fifo():
     assert with_flag == {"controller", "sim"}  # the router gets it in start_router
     plain = service_commands(UpSettings("exp1-large-fast"), "tcp/127.0.0.1:7447")
     assert not any("--rt-priority" in argv for argv, _ in plain.values())
+
+
+def test_lower_priority_nices_the_threads_started_before_and_after():
+    script = """
+import os, threading, time
+from fasm.realtime import lower_priority
+stop = threading.Event()
+before = threading.Thread(target=stop.wait); before.start()
+base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+lower_priority(10)
+after = threading.Thread(target=stop.wait); after.start()
+time.sleep(0.1)
+tids = [int(t) for t in os.listdir('/proc/self/task')]
+print(len(tids), sum(os.getpriority(os.PRIO_PROCESS, t) == min(19, base + 10) for t in tids))
+stop.set()
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True).stdout
+    n_threads, n_niced = map(int, out.split())
+    assert n_threads >= 3 and n_niced == n_threads
+

@@ -337,3 +337,13 @@ def test_measurements_are_logged_on_the_stack_clock_and_phantoms_as_such(robot: 
     writer.handle(ObstacleMeasurement(3, 1000.3, 0, 0.2, np.array([0.6, 0.0, 0.2]), "sim", "cam0"))  # not in W
     assert [(a[0], a[1], k["phantom"]) for a, k in calls] == [(pytest.approx(0.5), "phantom", True),
                                                             (pytest.approx(0.25), "sim", False)]
+
+
+def test_sequence_gaps_count_the_messages_lost_on_the_way():
+    from fasm.recorder.node import SequenceGaps
+
+    gaps = SequenceGaps()
+    assert [gaps.seen("joint state", s) for s in (1, 2, 5, 6, 9)] == [0, 0, 2, 0, 2]
+    assert gaps.seen("truth", 7) == 0  # each stream its own sequence
+    assert gaps.seen("joint state", 1) == 0  # a restarted sender starts over: no gap
+    assert gaps.seen("joint state", 3) == 1

@@ -204,8 +204,8 @@ class ControllerSupervisor:
                 tick.log.append(f"plant time went back to {state.t_s} s from {self._t_last_step} s; starting over")
                 known = self._restart()
             self._start(state)
-        if state.t_s - self._t_last_step < self.period_s - 1e-9:
-            return tick
+        if not self.settings.realtime and state.t_s - self._t_last_step < self.period_s - 1e-9:
+            return tick  # lockstep: the rate on plant time (realtime: the loop's period on the wall clock is the rate)
         self._t_last_step = state.t_s
         return self._step(state, known, expected, tick)
 

@@ -1,12 +1,14 @@
 """`fasm recorder`: subscribes to everything; writes the rerun recording, and at the end metrics.json and figures.
 
-Zenoh callbacks only decode and queue (a slow callback would make the router drop samples); one worker thread
-writes the recording, so nothing heard is lost.
+The recorder never takes the control path's CPU: it runs niced (`RECORDER_NICE`, every thread, Zenoh's and
+rerun's included), its samples wait in Zenoh's own rings (no interpreter work in the transport's threads), and one
+loop decodes and writes them in batches every BATCH_PERIOD_S. Nothing is lost silently: a ring that overflows
+drops its oldest samples, and every message lost on the way (a gap in a stream's sequence numbers: joint states,
+commands, truth) is counted with the drops the recorder prints when it stops.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
 from pathlib import Path
 
@@ -22,9 +24,28 @@ from fasm.rotations import rotation_angle_between
 from fasm.scenario import Scenario
 from fasm.transport import Connection
 from fasm.provenance import write_metrics
+from fasm.realtime import lower_priority
 
 PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
+RECORDER_NICE = 10  # the recorder's nice value: the control path's processes (nice 0) take the CPU first
+BATCH_PERIOD_S = 0.05  # the recorder decodes and writes what arrived every 50 ms
+RING_CAPACITY = 20_000  # samples a subscription holds between batches (40 s of 500 Hz joint state)
+SEQUENCED = {JointState: "joint state", JointVelocityCommand: "command", PlantTruth: "truth"}  # one sequence each
+
+
+class SequenceGaps:
+    """Messages lost on the way, from the gaps in each stream's sequence numbers (a sequence that goes back is a
+    restarted sender: no gap)."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, int] = {}
+
+    def seen(self, stream: str, seq: int) -> int:
+        """The messages of `stream` missing between the last one seen and `seq`."""
+        last = self._last.get(stream)
+        self._last[stream] = seq
+        return seq - last - 1 if last is not None and seq > last + 1 else 0
 
 
 class _Writer:
@@ -88,55 +109,54 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
     from fasm.recorder.rerun_log import RerunRecorder
     from fasm.recorder.stream_metrics import StreamLog, build_result
 
+    lower_priority(RECORDER_NICE)  # before the session and the recording start their threads: they inherit it
     robot = ur5()
     out.mkdir(parents=True, exist_ok=True)
     log = StreamLog()
-    inbox: queue.Queue = queue.Queue()
     done = threading.Event()
+    gaps = SequenceGaps()
     with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot) as rec:
         writer = _Writer(scenario, robot, rec, log)
-
-        def subscriber(cls):
-            def on_sample(sample) -> None:
-                msg = node.decode(cls, sample)
-                if msg is not None:
-                    inbox.put(msg)
-            return on_sample
 
         def on_status(sample) -> None:
             st = node.decode(ServiceStatus, sample)
             if st is not None and st.service in PLANTS and st.state == "done":
                 done.set()
 
-        subs = [node.session.declare_subscriber(key, subscriber(cls)) for key, cls in (
+        ring = node.zenoh.handlers.RingChannel
+        subs = [(cls, node.session.declare_subscriber(key, ring(RING_CAPACITY))) for key, cls in (
             (keys.joint_state, JointState), (keys.command, JointVelocityCommand), (keys.diagnostics, ControllerDiagnostics),
             (keys.estimate("*"), ObstacleEstimateMessage), (keys.measurement("*"), ObstacleMeasurement), (keys.truth, PlantTruth))]
-        subs.append(node.session.declare_subscriber(keys.status("*"), on_status))
+        status_sub = node.session.declare_subscriber(keys.status("*"), on_status)
         node.announce()
         node.publish_status("recording", force=True)
 
-        def drain(block_s: float) -> None:
-            try:
-                msg = inbox.get(timeout=block_s)
-            except queue.Empty:
-                return
-            while True:
-                try:
-                    writer.handle(msg)
-                except (ValueError, IndexError) as e:  # a message valid alone but not with the rest (its shapes)
-                    node.count_drop(f"inconsistent {type(msg).__name__}", str(e))
-                try:
-                    msg = inbox.get_nowait()
-                except queue.Empty:
-                    return
+        def drain() -> int:
+            """Decode and write everything the rings hold; how many samples that was."""
+            n = 0
+            for cls, sub in subs:
+                while (sample := sub.try_recv()) is not None:
+                    n += 1
+                    msg = node.decode(cls, sample)
+                    if msg is None:
+                        continue
+                    if cls in SEQUENCED and (lost := gaps.seen(SEQUENCED[cls], msg.seq)):
+                        node.count_drop(f"{SEQUENCED[cls]} lost before the recorder (sequence gap)", n=lost)
+                    try:
+                        writer.handle(msg)
+                    except (ValueError, IndexError) as e:  # a message valid alone but not with the rest (its shapes)
+                        node.count_drop(f"inconsistent {type(msg).__name__}", str(e))
+            return n
 
         while not node.stop.is_set() and not done.is_set():
-            drain(0.1)
-            node.publish_status("recording", states=len(log.states), backlog=inbox.qsize())
+            batch = drain()
+            node.publish_status("recording", states=len(log.states), batch=batch)
+            node.stop.wait(BATCH_PERIOD_S)
         done.wait(0.5)  # the last messages sent after "done"
-        for sub in subs:
+        drain()
+        status_sub.undeclare()
+        for _, sub in subs:
             sub.undeclare()
-        drain(0.0)
         try:
             result = build_result(scenario, robot, log)
         except ValueError as e:

@@ -41,6 +41,7 @@ SIM_SENSOR = "sim"  # the sensor id of the simulated obstacle sensor
 # Realtime: the share of a period the sim waits for the answer to its state before it steps the plant without it
 ANSWER_WINDOW = 0.75
 TRUTH_EVERY = 5  # realtime: the truth every fifth plant step (100 Hz)
+LATE_STEP_S = 0.01  # realtime: a plant step ending this far behind the wall clock is counted late
 TIMED_STATES = 1000  # a state unanswered for this many newer ones (2 s in realtime) is no longer timed
 
 
@@ -110,6 +111,8 @@ class Lockstep:
         self._t_answered: float | None = None  # realtime: the plant time of the newest state a command answered
         self.late_commands = 0  # realtime: commands that came more than a control period after their state
         self.skipped_periods = 0  # realtime: control periods without a command
+        self.late_steps = 0  # realtime: plant steps that ended more than LATE_STEP_S behind the wall clock
+        self.max_behind_s = 0.0  # realtime: the furthest the plant fell behind the wall clock [s]
         self._seq = {"state": 0, "meas": 0, "truth": 0}
         self._wall0 = self._clock()
         if scenario.obstacles:
@@ -192,7 +195,8 @@ class Lockstep:
                 self.skipped_periods += max(0, int(round((self.plant.t_s - self._t_answered) / self.control_period_s)) - 1)
             report.update({"control_rate_hz": 1.0 / self.control_period_s, "control_periods": periods,
                            "missed_deadlines": self.missed_deadlines, "late_commands": self.late_commands,
-                           "skipped_periods": self.skipped_periods,
+                           "skipped_periods": self.skipped_periods, "plant_late_steps": self.late_steps,
+                           "plant_max_behind_ms": 1e3 * self.max_behind_s,
                            "missed_share": self.missed_deadlines / periods if periods else 0.0})
         if self._latencies_ms:
             report["state_to_command_ms"] = median_p99_max(self._latencies_ms)
@@ -246,6 +250,9 @@ class Lockstep:
             lag = self._wall0 + self.plant.t_s - self._clock()
             if lag > 0:
                 self._sleep(lag)
+            else:  # behind the wall clock: the plant's own loop is late (its state is, then, really old)
+                self.late_steps += int(-lag > LATE_STEP_S)
+                self.max_behind_s = max(self.max_behind_s, -lag)
 
     def _obstacle_centres(self, t_s: float) -> np.ndarray:
         return np.array([o.position_at(t_s) for o in self.scenario.obstacles]).reshape(-1, 3)
