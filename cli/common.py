@@ -77,7 +77,7 @@ def cap_flags(args: argparse.Namespace, accel_flag: str) -> tuple[Cap | None, Ca
 def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:
     """--rt-priority for a command that starts the stack: it goes to the 500 Hz path's processes, not to this one."""
     parser.add_argument("--rt-priority", type=int, default=0, metavar="P", dest="stack_rt_priority",
-                        help="run router, controller and plant under SCHED_FIFO at priority P (1-99; needs root or "
+                        help="run router, observer, controller and plant under SCHED_FIFO at priority P (1-99; needs root or "
                         "CAP_SYS_NICE; default 0, the normal scheduler)")
 
 

@@ -101,7 +101,7 @@ FASM = [sys.executable, "-m", "fasm.cli"]
 
 
 def rt_flags(priority: int) -> list[str]:
-    """The flag that puts a service on the 500 Hz path (router, controller, plant) under SCHED_FIFO."""
+    """The flag that puts a service on the control path (router, observer, controller, plant) under SCHED_FIFO."""
     return ["--rt-priority", str(priority)] if priority else []
 
 
@@ -228,7 +228,9 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder")} if recorded else {}
     rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.
-    cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant == "ur" else []) + connect, "observer")
+    # The observer is on the control path too: its estimates go stale for the controller when it is starved.
+    cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant == "ur" else []) + connect + rt,
+                        "observer")
     cmds["controller"] = (fasm + ["controller", s.scenario] + mode + rate
                           + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
     if s.plant == "sim":

@@ -78,10 +78,10 @@ def test_a_router_started_with_a_priority_runs_every_thread_under_fifo(tmp_path)
         assert stop([proc]) == [0]
 
 
-def test_up_puts_only_the_500_hz_path_under_fifo():
+def test_up_puts_only_the_control_path_under_fifo():
     commands = service_commands(UpSettings("exp1-large-fast", lockstep=False, rt_priority=40), "tcp/127.0.0.1:7447")
     with_flag = {name for name, (argv, _) in commands.items() if "--rt-priority" in argv}
-    assert with_flag == {"controller", "sim"}  # the router gets it in start_router
+    assert with_flag == {"observer", "controller", "sim"}  # the router gets it in start_router; the recorder never
     plain = service_commands(UpSettings("exp1-large-fast"), "tcp/127.0.0.1:7447")
     assert not any("--rt-priority" in argv for argv, _ in plain.values())
 
