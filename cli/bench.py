@@ -45,8 +45,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         def progress(row: dict) -> None:
             print(f"fasm bench stack: run {row['run']} of {args.runs}: {row.get('missed_deadlines')} of "
-                  f"{row.get('control_periods')} deadlines missed, {row['controller'].get('stale_state')} stale-state "
-                  f"brakes, load average {row['load_average_before'][0]:.2f}", file=sys.stderr, flush=True)
+                  f"{row.get('control_periods')} deadlines missed, {row.get('repeat_answers')} stale-state brakes in the "
+                  f"run, load average {row['load_average_before'][0]:.2f}", file=sys.stderr, flush=True)
 
         result = bench_stack(args.scenario, args.seconds, Path(args.out), rate_hz=args.rate_hz,
                              rt_priority=args.stack_rt_priority, recorder=args.recorder, runs=args.runs,

@@ -362,7 +362,7 @@ def bench_stack(scenario: str, seconds: float | None, out: Path, rate_hz: float 
 def runs_table(rows: list[dict]) -> str:
     """The runs of `bench_stack` as a Markdown table, the load average beside each."""
     lines = ["| run | start (UTC) | control periods | missed deadlines | state-to-command median | p99 | max | "
-             "stale-state brakes | periods overrun | load average before (1, 5, 15 min) | after (1 min) |",
+             "stale-state brakes in the run | periods overrun | load average before (1, 5, 15 min) | after (1 min) |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lat = r.get("state_to_command_ms") or {}
@@ -371,7 +371,7 @@ def runs_table(rows: list[dict]) -> str:
         share = 100.0 * missed / periods if periods else float("nan")
         lines.append(f"| {r['run']} | {r['start_utc']} | {periods} | {missed} ({share:.2f} %) | "
                      f"{lat.get('median', float('nan')):.2f} ms | {lat.get('p99', float('nan')):.2f} ms | "
-                     f"{lat.get('max', float('nan')):.1f} ms | {c.get('stale_state')} | {c.get('periods_overrun')} | "
+                     f"{lat.get('max', float('nan')):.1f} ms | {r.get('repeat_answers')} | {c.get('periods_overrun')} | "
                      f"{', '.join(f'{v:.2f}' for v in r['load_average_before'])} | "
                      f"{r['machine']['load_average_1min']:.2f} |")
     return "\n".join(lines)

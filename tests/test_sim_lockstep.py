@@ -181,11 +181,12 @@ def test_realtime_deadlines_are_the_controllers_periods(scenario):
         sim.period()
     clock.t += 0.05  # the answer to the last state (80, at 0.158 s) comes a period and more after it
     sim.command(JointVelocityCommand(4, 0.158, 80, U))
+    sim.command(JointVelocityCommand(5, 0.158, 80, np.zeros(6)))  # a brake on that state, gone stale
     report = sim.finish()
     # periods at 0, 0.04, 0.08, 0.12 s: the third had no command (41 unanswered), the fourth's came late
     assert report["control_periods"] == 4 and report["control_rate_hz"] == pytest.approx(25.0)
     assert (report["skipped_periods"], report["late_commands"], report["missed_deadlines"]) == (1, 1, 2)
-    assert report["missed_share"] == pytest.approx(0.5)
+    assert report["missed_share"] == pytest.approx(0.5) and report["repeat_answers"] == 1
     assert report["states"] == 81 and report["commands_matched"] == 4
     assert report["state_to_command_ms"]["median"] == pytest.approx(0.3)
     assert report["state_to_command_ms"]["max"] == pytest.approx(52.0)  # sent 2 ms before the period ended

@@ -43,7 +43,7 @@ def test_the_default_rate_is_one_step_per_prediction_step_and_the_range_is_check
 
 
 def test_the_runs_table_has_the_load_beside_each_run():
-    row = {"run": 1, "start_utc": "01:02:03", "control_periods": 1125, "missed_deadlines": 9,
+    row = {"run": 1, "start_utc": "01:02:03", "control_periods": 1125, "missed_deadlines": 9, "repeat_answers": 0,
            "state_to_command_ms": {"median": 1.5, "p99": 4.25, "max": 12.0},
            "controller": {"stale_state": 0, "periods_overrun": 2},
            "load_average_before": [0.31, 0.52, 0.9], "machine": {"load_average_1min": 1.25}}

@@ -111,6 +111,7 @@ class Lockstep:
         self._t_answered: float | None = None  # realtime: the plant time of the newest state a command answered
         self.late_commands = 0  # realtime: commands that came more than a control period after their state
         self.skipped_periods = 0  # realtime: control periods without a command
+        self.repeat_answers = 0  # commands answering a state already answered: brakes on a state gone stale
         self.late_steps = 0  # realtime: plant steps that ended more than LATE_STEP_S behind the wall clock
         self.max_behind_s = 0.0  # realtime: the furthest the plant fell behind the wall clock [s]
         self._seq = {"state": 0, "meas": 0, "truth": 0}
@@ -130,6 +131,7 @@ class Lockstep:
             if not self.settings.lockstep:
                 self._deadline(latency_s, sent[1])
         with self._answered:
+            self.repeat_answers += int(msg.state_seq <= self._last_answer)
             self._pending.append((self.plant.t_s + self.delay_s, msg.u_rad_s))
             self._last_answer = max(self._last_answer, msg.state_seq)
             self._answered.notify_all()
@@ -195,7 +197,8 @@ class Lockstep:
                 self.skipped_periods += max(0, int(round((self.plant.t_s - self._t_answered) / self.control_period_s)) - 1)
             report.update({"control_rate_hz": 1.0 / self.control_period_s, "control_periods": periods,
                            "missed_deadlines": self.missed_deadlines, "late_commands": self.late_commands,
-                           "skipped_periods": self.skipped_periods, "plant_late_steps": self.late_steps,
+                           "skipped_periods": self.skipped_periods, "repeat_answers": self.repeat_answers,
+                           "plant_late_steps": self.late_steps,
                            "plant_max_behind_ms": 1e3 * self.max_behind_s,
                            "missed_share": self.missed_deadlines / periods if periods else 0.0})
         if self._latencies_ms:
