@@ -140,8 +140,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
                     msg = node.decode(cls, sample)
                     if msg is None:
                         continue
-                    if cls in SEQUENCED and (lost := gaps.seen(SEQUENCED[cls], msg.seq)):
-                        node.count_drop(f"{SEQUENCED[cls]} lost before the recorder (sequence gap)", n=lost)
+                    if isinstance(msg, (JointState, JointVelocityCommand, PlantTruth)) and \
+                            (lost := gaps.seen(SEQUENCED[type(msg)], msg.seq)):
+                        node.count_drop(f"{SEQUENCED[type(msg)]} lost before the recorder (sequence gap)", n=lost)
                     try:
                         writer.handle(msg)
                     except (ValueError, IndexError) as e:  # a message valid alone but not with the rest (its shapes)
