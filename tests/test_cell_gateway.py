@@ -122,7 +122,7 @@ def test_the_gateway_runs_with_a_controller_of_its_cell_that_holds_the_arms_pose
     assert "the controller plans with the gateway's acceleration cap, 1.4 rad/s^2 (test-cell.toml [limits])" in text
     assert codes == [0, 0]
     # holding its pose: commands go out and the arm stays where it was
-    assert st["counters"]["speedj_received"] > 100
+    assert st["counters"]["speedj_received"] >= 40  # at the controller's rate, 1 / ts_s = 25 Hz, for 2 s
     assert max(abs(a - b) for a, b in zip(st["q"], q0)) < 1e-3
 
 
