@@ -469,10 +469,10 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     # the recorder judged the run like `fasm experiment`
     assert metrics["states"] > 0.5 * 500 * leg_s, (metrics["states"], gw_log)
     assert metrics["infeasible_steps"] == 0 and metrics["max_abs_joint_velocity"] <= 0.6 + 1e-9
-    # The controller answers states at up to 500 Hz; on a loaded 2-core machine it falls behind (and a stall past
-    # the robot-side watchdog costs a script re-upload), so the count says more about the machine than the gateway.
-    # At least 75 Hz on average, three times the control period's 25 Hz: the path below is what the test is about.
-    assert rep["commands_sent"] > 0.15 * 500 * leg_s, rep
+    # The controller plans at its rate, 1 / ts_s = 25 Hz; on a loaded 2-core machine some periods are lost (and a
+    # stall past the robot-side watchdog costs a script re-upload), so the count says more about the machine than the
+    # gateway. At least three quarters of the periods' commands: the path below is what the test is about.
+    assert rep["commands_sent"] > 0.75 * 25 * leg_s, rep
     assert final_emu["qd"] == [0.0] * 6  # stopped at the end of the run
     # the arm followed the controller: its end-effector path against the kinematic simulator's run
     t = np.array([m.t_s for m in states])
