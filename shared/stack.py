@@ -125,7 +125,7 @@ class UpSettings:
     robot_ip: str | None = None
     port: int | None = None
     timeout_s: float = 600.0
-    rt_priority: int = 0  # SCHED_FIFO for router, controller and plant; 0: the normal scheduler
+    rt_priority: int = 0  # SCHED_FIFO for router, observer, controller and plant; 0: the normal scheduler
     obstacles: str | None = None  # with --plant ur: "phantom" (default) plays the scenario's obstacles, "none" nothing
     phantom_clock_offset_s: float = 0.0  # the phantom player's clock runs this far ahead of the host's
     duration_s: float | None = None  # run the plant this long instead of the task's duration
@@ -330,7 +330,7 @@ def bench_stack(scenario: str, seconds: float | None, out: Path, rate_hz: float 
     """`runs` realtime runs of the stack `fasm up SCENARIO --realtime` starts (router, observer, controller, sim and,
     unless `recorder` is False, the recorder), each `seconds` long (None: the task's duration), one folder each;
     per run the sim's deadlines and latency, the controller's counts and the load average before and after.
-    With `rt_priority` the router, controller and sim run under SCHED_FIFO at that priority."""
+    With `rt_priority` the router, observer, controller and sim run under SCHED_FIFO at that priority."""
     rows = []
     for k in range(1, runs + 1):
         run_out = out / f"run-{k}" if runs > 1 else out

@@ -347,3 +347,20 @@ def test_sequence_gaps_count_the_messages_lost_on_the_way():
     assert gaps.seen("truth", 7) == 0  # each stream its own sequence
     assert gaps.seen("joint state", 1) == 0  # a restarted sender starts over: no gap
     assert gaps.seen("joint state", 3) == 1
+
+
+def test_the_provenance_is_a_static_property_of_the_recording(tmp_path: Path, robot: RobotModel):
+    from fasm.provenance import provenance
+
+    block = provenance("some configuration")
+    with RerunRecorder(tmp_path / "prov.rrd", robot) as rec:
+        rec.log_provenance({**block, "config_sha256": None})
+        rec.log_provenance(block)  # static: the last one stands
+    back = Readback(tmp_path / "prov.rrd")
+    assert "__properties/provenance" not in back.temporal
+    batches = back.static["__properties/provenance"]
+    assert [v for b in batches for v in b.column("config_sha256").to_pylist()] == [["none"], [block["config_sha256"]]]
+    for key in ("fasm_version", "git_commit", "machine"):
+        assert back.static_value("__properties/provenance", key) == [block[key]]
+    with pytest.raises(FasmError, match="is closed"):
+        rec.log_provenance(block)

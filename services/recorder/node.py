@@ -21,9 +21,9 @@ from fasm.node import ServiceNode
 from fasm.obstacle import predict_positions
 from fasm.robot import ur5
 from fasm.rotations import rotation_angle_between
-from fasm.scenario import Scenario
+from fasm.scenario import Scenario, scenario_to_toml
 from fasm.transport import Connection
-from fasm.provenance import write_metrics
+from fasm.provenance import provenance, write_metrics
 from fasm.realtime import lower_priority
 
 PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
@@ -116,6 +116,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
     done = threading.Event()
     gaps = SequenceGaps()
     with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot) as rec:
+        rec.log_provenance(provenance(scenario_to_toml(scenario)))  # the same block as metrics.json's
         writer = _Writer(scenario, robot, rec, log)
 
         def on_status(sample) -> None:
