@@ -99,16 +99,21 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     assert away > 0  # the wrist moves away from the obstacle
 
 
+def closing_and_far(robot, start_q):
+    """An obstacle 10 cm above the wrist closing at 2 m/s (no QP keeps its rows), and one 2 m above the hand."""
+    kin = robot.kinematics(start_q)
+    normal = np.array([0.0, 0.0, 1.0])
+    return (estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal),
+            estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05))
+
+
 def test_the_least_violation_fallback_solves_a_second_qp_only_without_a_solution(robot, exp1_scenario, start_q,
                                                                                  reference):
     """An infeasible step (DAQP proves it) solves the least-violation QP, whose slacks say how far it breaks the
     rows; a feasible step makes one solve. The step's time and iterations count both solves."""
     from fasm.controller.fallbacks import PATH_SLACK_WEIGHT, SLACK_WEIGHT
 
-    kin = robot.kinematics(start_q)
-    normal = np.array([0.0, 0.0, 1.0])
-    fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
-    far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
+    fast, far = closing_and_far(robot, start_q)
     cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
     controller = FasmController(cfg, robot)
     out = controller.step(start_q, reference, [fast], 0.0)
@@ -131,10 +136,7 @@ def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, sta
     """The soft-barriers fallback is the step's own QP with slacks: one solve a step, flagged LEAST_VIOLATION
     while the barrier rows cannot all be kept, an ordinary solution with both slacks zero once they can; the hard QP
     of the same step is infeasible then."""
-    kin = robot.kinematics(start_q)
-    normal = np.array([0.0, 0.0, 1.0])
-    fast = estimate(kin.points_W[4] + 0.10 * normal, 0.05, velocity=-2.0 * normal)
-    far = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 2.0]), 0.05)
+    fast, far = closing_and_far(robot, start_q)
     cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="soft-barriers")
     controller = FasmController(cfg, robot)
     hard = FasmController(dataclasses.replace(cfg, fallback="brake"), robot)
