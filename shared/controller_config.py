@@ -15,6 +15,7 @@ from fasm.errors import ConfigError
 
 CONTROLLER_KINDS = ("fasm", "mpc-dc", "cbf-fixed")
 FALLBACKS = ("brake", "least-violation", "soft-barriers")
+ROBOT_MODELS = ("points", "body")  # what the barriers keep clear (fasm.body); the first is the paper's
 QP_SOLVERS = ("daqp", "proxqp")  # the QP backends (fasm.controller.qp.make_solver); the first is the default
 N_JOINTS = 6
 
@@ -128,12 +129,20 @@ class MPCConfig:
     # flagged (StepDiagnostics.over_budget). Half the paper's 40 ms period: the rest is the step's kinematics,
     # assembly and messages. None: no time budget (ProxQP has none of its own; its iteration caps bound it).
     solve_budget_ms: float | None = 20.0
+    # What the barriers keep clear: "points", the paper's end-effector origin and one point on each link; "body",
+    # every moving link's capsule (fasm.body: fitted to the URDF's collision meshes, each vertex inside) and the tool's,
+    # one barrier per capsule and obstacle, its decay rate gamma_e the end effector's capsule's.
+    robot_model: str = "points"
+    # A tool or gripper at the flange (tool0): a capsule from the flange along tool0's z, of this length and radius
+    # [m]; 0 length and 0 radius: no tool (the body model's end element is then the wrist_3 link).
+    tool_length_m: float = 0.0
+    tool_radius_m: float = 0.0
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name in ("kind", "solver", "fallback", "qp_solver", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
+            if f.name in ("kind", "solver", "fallback", "qp_solver", "robot_model", "wait_for_obstacles", "accel_limit_from_plant") or value is None:
                 continue
             values = value if isinstance(value, tuple) else (value,)
             if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
@@ -158,6 +167,13 @@ class MPCConfig:
             raise ConfigError(f"qp_solver={self.qp_solver!r}: choose one of {', '.join(QP_SOLVERS)}")
         if self.solve_budget_ms is not None and not (np.isfinite(self.solve_budget_ms) and self.solve_budget_ms > 0):
             raise ConfigError(f"solve_budget_ms={self.solve_budget_ms!r}: expected a positive time in ms, or none")
+        if self.robot_model not in ROBOT_MODELS:
+            raise ConfigError(f"robot_model={self.robot_model!r}: choose one of {', '.join(ROBOT_MODELS)} (the paper's "
+                              "seven barrier points, or the link capsules of the whole arm)")
+        if not (np.isfinite(self.tool_length_m) and self.tool_length_m >= 0
+                and np.isfinite(self.tool_radius_m) and self.tool_radius_m >= 0):
+            raise ConfigError(f"tool_length_m={self.tool_length_m!r}, tool_radius_m={self.tool_radius_m!r}: expected "
+                              "lengths of 0 m or more (0 and 0: no tool)")
         if self.fallback not in FALLBACKS:
             raise ConfigError(f"fallback={self.fallback!r}: choose one of {', '.join(FALLBACKS)}")
         if self.gamma_floor_inside is not None and not 0 < self.gamma_floor_inside <= 1:

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from fasm.body import LinkCapsule, body_capsules
 from fasm.errors import ModelError
 from fasm.rotations import quat_rate_matrix, quat_wxyz_from_xyzw, rotation_matrix_from_quat_wxyz
 
@@ -54,6 +55,8 @@ class Kinematics(NamedTuple):
 
     `points_W` (P+1, 3) and `J_points` (P+1, 3, 6) hold the barrier points: row 0 is the end-effector origin, rows
     1..P the critical points. `J_ee` (7, 6) maps joint velocities [rad/s] to d/dt (position [m], quat_wxyz).
+    `segments_W` (K, 2, 3) and `J_segments` (K, 2, 3, 6) hold the ends of the body model's capsule axes
+    (RobotModel.capsules, their radii in `capsule_radii_m` (K,)).
     """
 
     points_W: np.ndarray
@@ -61,6 +64,9 @@ class Kinematics(NamedTuple):
     ee_pos_W: np.ndarray
     ee_quat_wxyz: np.ndarray
     J_ee: np.ndarray
+    segments_W: np.ndarray
+    J_segments: np.ndarray
+    capsule_radii_m: np.ndarray
 
 
 def example_robot_data_dir() -> Path:
@@ -89,12 +95,13 @@ def ur5_urdf_path() -> Path:
 
 
 class RobotModel:
-    """UR5 kinematics for a fixed set of critical points.
+    """UR5 kinematics for a fixed set of critical points and body capsules (fasm.body).
 
     Holds a pinocchio model and its `Data` workspace; `kinematics(q)` is a function of q alone.
     """
 
-    def __init__(self, critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS) -> None:
+    def __init__(self, critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS,
+                 capsules: tuple[LinkCapsule, ...] | None = None) -> None:
         import pinocchio as pin
 
         self._pin = pin
@@ -109,14 +116,29 @@ class RobotModel:
             placement = parent.placement * pin.SE3(np.eye(3), np.asarray(point.offset_m, dtype=float))
             frame = pin.Frame(f"fasm_critical_point_{i}", parent.parentJoint, placement, pin.FrameType.OP_FRAME)
             self.point_frame_ids.append(self.model.addFrame(frame))
+        self.capsules = body_capsules() if capsules is None else tuple(capsules)
+        self._end_frame_ids = []  # the capsules' segment ends, (start, end) of each in turn
+        for i, capsule in enumerate(self.capsules):
+            parent = self.model.frames[self._frame_id(capsule.link)]
+            for e, end in enumerate((capsule.start_m, capsule.end_m)):
+                placement = parent.placement * pin.SE3(np.eye(3), np.asarray(end, dtype=float))
+                frame = pin.Frame(f"fasm_capsule_{i}_{e}", parent.parentJoint, placement, pin.FrameType.OP_FRAME)
+                self._end_frame_ids.append(self.model.addFrame(frame))
+        self.capsule_radii_m = np.array([c.radius_m for c in self.capsules])
+        self._all_frame_ids = self.point_frame_ids + self._end_frame_ids
         self.data = self.model.createData()
         self.nq = self.model.nq
-        # _moved_by[p, v] = 1 when velocity v moves barrier point p (the joints between the base and its link)
-        self._moved_by = np.zeros((len(self.point_frame_ids), self.model.nv))
-        for p, fid in enumerate(self.point_frame_ids):
+        # _moved_by[p, v] = 1 when velocity v moves point p (the joints between the base and its link)
+        self._moved_by = np.zeros((len(self._all_frame_ids), self.model.nv))
+        for p, fid in enumerate(self._all_frame_ids):
             for joint in self.model.supports[self.model.frames[fid].parentJoint]:
                 if joint > 0:
                     self._moved_by[p, self.model.joints[joint].idx_v] = 1.0
+
+    @property
+    def n_capsules(self) -> int:
+        """Number of body capsules."""
+        return len(self.capsules)
 
     @property
     def n_points(self) -> int:
@@ -135,14 +157,17 @@ class RobotModel:
         pin.computeJointJacobians(model, data, np.asarray(q, dtype=float))
         pin.updateFramePlacements(model, data)
         oMf = data.oMf
-        points = np.array([oMf[fid].translation for fid in self.point_frame_ids])
+        every = np.array([oMf[fid].translation for fid in self._all_frame_ids])
         quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(oMf[self.ee_frame_id])[3:])  # (x, y, z, qx, qy, qz, qw)
-        J_points = np.empty((len(points), 3, self.nq))
+        J_every = np.empty((len(every), 3, self.nq))
         J_ee = np.empty((7, self.nq))
         # data.J holds every joint's motion in W; each point's Jacobian follows from it (what getFrameJacobian
         # does, in one call for all points instead of one binding call each).
-        _point_jacobians(data.J, points, self._moved_by, quat_rate_matrix(quat_wxyz), J_points, J_ee)
-        return Kinematics(points, J_points, points[0].copy(), quat_wxyz, J_ee)
+        _point_jacobians(data.J, every, self._moved_by, quat_rate_matrix(quat_wxyz), J_every, J_ee)
+        P, K = len(self.point_frame_ids), len(self.capsules)
+        points, J_points = every[:P], J_every[:P]
+        return Kinematics(points, J_points, points[0].copy(), quat_wxyz, J_ee, every[P:].reshape(K, 2, 3),
+                          J_every[P:].reshape(K, 2, 3, self.nq), self.capsule_radii_m)
 
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector)."""
@@ -175,10 +200,12 @@ class RobotModel:
         )
 
 
-@functools.lru_cache(maxsize=4)
-def ur5(critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS) -> RobotModel:
-    """A shared UR5 model for one set of critical points (built once: parsing the URDF takes milliseconds)."""
-    return RobotModel(critical_points)
+@functools.lru_cache(maxsize=8)
+def ur5(critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS,
+        capsules: tuple[LinkCapsule, ...] | None = None) -> RobotModel:
+    """A shared UR5 model for one set of critical points and body capsules (default: the links', no tool), built
+    once: parsing the URDF takes milliseconds."""
+    return RobotModel(critical_points, capsules)
 
 
 @njit(cache=True, nogil=True)

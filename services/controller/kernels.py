@@ -279,3 +279,125 @@ def accept_solution(z: np.ndarray, N: int, box_lo: np.ndarray, box_hi: np.ndarra
     n_u = N * N_JOINTS
     for k in range(gamma.shape[0]):
         gamma[k] = min(max(z[n_u + k], gamma_lo), gamma_hi)
+
+
+@njit(cache=True, nogil=True)
+def closest_on_segments(p0: np.ndarray, d0: np.ndarray, p1: np.ndarray, d1: np.ndarray) -> tuple[float, float]:
+    """Parameters (s, t) in [0, 1]^2 of a pair of closest points p0 + s d0 and p1 + t d1 of two segments (either may
+    be a point: d = 0), by the clamped minimisation of Ericson's "Real-Time Collision Detection", 5.1.9; for parallel
+    segments the pair with s at its clamped projection of p1."""
+    a = d0[0] * d0[0] + d0[1] * d0[1] + d0[2] * d0[2]
+    e = d1[0] * d1[0] + d1[1] * d1[1] + d1[2] * d1[2]
+    rx, ry, rz = p0[0] - p1[0], p0[1] - p1[1], p0[2] - p1[2]
+    f = d1[0] * rx + d1[1] * ry + d1[2] * rz
+    eps = 1e-18
+    if a <= eps and e <= eps:
+        return 0.0, 0.0
+    if a <= eps:
+        return 0.0, min(max(f / e, 0.0), 1.0)
+    c = d0[0] * rx + d0[1] * ry + d0[2] * rz
+    if e <= eps:
+        return min(max(-c / a, 0.0), 1.0), 0.0
+    b = d0[0] * d1[0] + d0[1] * d1[1] + d0[2] * d1[2]
+    denom = a * e - b * b
+    s = min(max((b * f - c * e) / denom, 0.0), 1.0) if denom > 1e-12 * a * e else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        t = 0.0
+        s = min(max(-c / a, 0.0), 1.0)
+    elif t > 1.0:
+        t = 1.0
+        s = min(max((b - c) / a, 0.0), 1.0)
+    return s, t
+
+
+@njit(cache=True, nogil=True)
+def fill_body_rows(ts: float, segments_W: np.ndarray, J_segments: np.ndarray, radii: np.ndarray,
+                   u_reference: np.ndarray, centres: np.ndarray, sweep: np.ndarray, r_safe: np.ndarray, n_u: int,
+                   gamma_column0: int, C: np.ndarray, lower: np.ndarray, H_now: np.ndarray, path_row: np.ndarray,
+                   sphere_inside: bool = True, segment_row: float = 1.0) -> None:
+    """The flexible CBFSC rows of M obstacles for P link capsules (barriers.BodyBarrier) into rows 0 .. M P N - 1:
+    capsule p is the segment segments_W[p, 0] -> segments_W[p, 1] (ends fixed on one link, Jacobians J_segments[p, e])
+    of radius radii[p]. Row (m, p, i) keeps the capsule clear of the obstacle's segment centres[m, i] ->
+    centres[m, i] + sweep[m] at stage i + 1, linearised at the pair of closest points of the two segments on the
+    reference prediction: the link's point x = (1 - t) a + t b moves with J = (1 - t) J_a + t J_b (exact for a point
+    fixed on a rigid link). H = dist - (r_safe[m] + radii[p]); the rest is fill_cbf_rows' arithmetic."""
+    M, P, N = centres.shape[0], segments_W.shape[0], u_reference.shape[0]
+    cum_u = np.zeros((N + 1, N_JOINTS))
+    for i in range(N):
+        for j in range(N_JOINTS):
+            cum_u[i + 1, j] = cum_u[i, j] + u_reference[i, j]
+    ends = np.empty((N + 1, 2, 3))
+    link_t = np.empty(N + 1)
+    nearest = np.empty((N + 1, 3))
+    diff = np.empty((N + 1, 3))
+    dist = np.empty(N + 1)
+    normal = np.empty(3)
+    a = np.empty(N_JOINTS)
+    d_link = np.empty(3)
+    start = np.empty(3)
+    no_sweep = np.zeros(3)
+    for m in range(M):
+        sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
+        for p in range(P):
+            r_total = r_safe[m] + radii[p]
+            use_sweep = sweep2 > 1e-12
+            if use_sweep and sphere_inside:  # a capsule inside the margin of the sphere itself keeps the sphere's rows
+                for k in range(3):
+                    d_link[k] = segments_W[p, 1, k] - segments_W[p, 0, k]
+                    start[k] = centres[m, 0, k]
+                s0, _ = closest_on_segments(segments_W[p, 0], d_link, start, no_sweep)
+                d2 = 0.0
+                for k in range(3):
+                    x = segments_W[p, 0, k] + s0 * d_link[k] - centres[m, 0, k]
+                    d2 += x * x
+                use_sweep = math.sqrt(d2) >= r_total
+            for s in range(N + 1):
+                for e in range(2):
+                    for k in range(3):
+                        acc = 0.0
+                        for j in range(N_JOINTS):
+                            acc += cum_u[s, j] * J_segments[p, e, k, j]
+                        ends[s, e, k] = segments_W[p, e, k] + ts * acc
+                for k in range(3):
+                    d_link[k] = ends[s, 1, k] - ends[s, 0, k]
+                    start[k] = centres[m, s, k]
+                if use_sweep:
+                    t_link, along = closest_on_segments(ends[s, 0], d_link, start, sweep[m])
+                else:
+                    t_link, along = closest_on_segments(ends[s, 0], d_link, start, no_sweep)
+                link_t[s] = t_link
+                d2 = 0.0
+                for k in range(3):
+                    nearest[s, k] = centres[m, s, k] + along * sweep[m, k]
+                    diff[s, k] = ends[s, 0, k] + t_link * d_link[k] - nearest[s, k]
+                    d2 += diff[s, k] * diff[s, k]
+                dist[s] = math.sqrt(d2)
+            H_now[m, p] = dist[0] - r_total
+            for i in range(N):
+                row = (m * P + p) * N + i
+                path_row[row] = segment_row if use_sweep else 0.0
+                d_next = dist[i + 1]
+                t_link = link_t[i + 1]
+                if d_next <= 1e-9 and use_sweep:
+                    _across(sweep[m], sweep2, normal)
+                elif d_next <= 1e-9:
+                    normal[0], normal[1], normal[2] = 0.0, 0.0, 1.0
+                else:
+                    for k in range(3):
+                        normal[k] = diff[i + 1, k] / d_next
+                for j in range(N_JOINTS):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += normal[k] * ((1.0 - t_link) * J_segments[p, 0, k, j] + t_link * J_segments[p, 1, k, j])
+                    a[j] = ts * acc
+                for l in range(N):
+                    for j in range(N_JOINTS):
+                        C[row, l * N_JOINTS + j] = a[j] if l <= i else 0.0
+                H_prev = dist[i] - r_total
+                C[row, gamma_column0 + m * P + p] = H_prev
+                offset = 0.0
+                for k in range(3):
+                    x_now = (1.0 - t_link) * segments_W[p, 0, k] + t_link * segments_W[p, 1, k]
+                    offset += normal[k] * (x_now - nearest[i + 1, k])
+                lower[row] = (r_total + H_prev) - offset
