@@ -10,7 +10,7 @@ search is a direct transcription at the control period ts, aligned with the plan
          |u_k| <= u_max,  q_j in the joint box,  |u_k - u_{k-1}| <= a ts (the controller's limit, if any)
          |u_k - qd_k| <= a_max lag          (the plant's acceleration cap never clips, so the model stays exact)
 
-An escape counts only when `replay` drives the sweep's own KinematicPlant with the commands and `simulate` (the
+An escape counts only when `replay` drives the sweep's own plant (`fasm.plant`) with the commands and `simulate` (the
 sweep's judge, with a controller that plays them back) agrees: no barrier point inside a sphere at any substep
 and the joint box kept. Then the run is escapable by construction; when no guess gives that, it is undecided.
 """
@@ -34,7 +34,7 @@ from fasm.scenario import PlantSettings, Scenario
 from fasm.metrics import JOINT_BOX_TOL_RAD
 from fasm.scenario import initial_configuration
 from fasm.evaluation.experiment import simulate
-from fasm.evaluation.plant import KinematicPlant
+from fasm.plant import JointVelocityPlant
 
 ESCAPE_SHOWN = "escape shown"
 UNDECIDED = "undecided"
@@ -69,7 +69,7 @@ class EscapeSettings:
 
 @dataclass(frozen=True)
 class PlantModel:
-    """KinematicPlant over one control period, as a linear map: command k acts on substeps n_delay + k n_sub ...
+    """The plant (`fasm.plant.JointVelocityPlant`) over one control period, as a linear map: command k acts on substeps n_delay + k n_sub ...
     n_delay + (k + 1) n_sub - 1 (the arm rests before); over them qd' = alpha qd + (1 - alpha) u and
     q' = q + A qd + B u (midpoint: A_mid, B_mid). Exact while |u - qd| <= accel_gap (the cap does not clip)."""
 
@@ -87,7 +87,7 @@ class PlantModel:
     def of(plant: PlantSettings, ts_s: float) -> "PlantModel":
         dt = plant.substep_s
         n_sub = max(1, int(round(ts_s / dt)))
-        # KinematicPlant activates a command due at t_s + delay on the substep whose start is within dt/2 of it.
+        # The plant activates a command due at t_s + delay on the substep whose start is within dt/2 of it.
         n_delay = max(0, math.ceil(plant.delay_s / dt - 0.5 - 1e-9))
         if plant.lag_s == 0 and plant.accel_limit_rad_s2 is None:  # qd = u at once, q integrates it exactly
             return PlantModel(n_sub, n_delay, dt, 0.0, 0.0, n_sub * dt, 0.0, (n_sub // 2) * dt, None)
@@ -103,7 +103,7 @@ class PlantModel:
 
 @dataclass(frozen=True)
 class Replay:
-    """The commands driven through KinematicPlant and judged at every substep, as `simulate` judges a run."""
+    """The commands driven through the plant and judged at every substep, as `simulate` judges a run."""
 
     admissible: bool  # |u| <= u_max and the controller's acceleration limit
     collided: bool  # a barrier point inside a sphere (distance < R_o) at some substep
@@ -162,7 +162,7 @@ def _steps(scenario: Scenario) -> tuple[int, int]:
 
 
 def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> Replay:
-    """Issue u[k] at t = k ts to the scenario's KinematicPlant from the run's start, as `simulate` does, and judge
+    """Issue u[k] at t = k ts to the scenario's plant from the run's start, as `simulate` does, and judge
     every substep: a collision is a barrier point strictly inside a true obstacle sphere."""
     robot = robot or ur5()
     c = scenario.controller
@@ -174,7 +174,7 @@ def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = N
     if c.accel_limit_rad_s2 is not None:
         steps = np.diff(np.vstack([np.zeros(robot.nq), u]), axis=0)  # the controller starts from rest
         admissible &= bool(np.all(np.abs(steps) <= c.accel_limit_rad_s2 * c.ts_s + 1e-9))
-    plant = KinematicPlant(scenario.plant, initial_configuration(scenario, robot))
+    plant = JointVelocityPlant(scenario.plant, initial_configuration(scenario, robot))
     q = np.empty((n_steps * substeps, robot.nq))
     t = np.empty(n_steps * substeps)
     for k in range(n_steps):
@@ -196,16 +196,23 @@ def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = N
 
 
 class Playback:
-    """A 'controller' that issues a fixed command sequence, so that `simulate` (the sweep's judge) can replay it."""
+    """A 'controller' that issues a fixed command sequence, so that `simulate` (the sweep's judge) can replay it
+    through the supervisor."""
 
-    def __init__(self, u_rad_s: np.ndarray, n_points: int) -> None:
+    def __init__(self, u_rad_s: np.ndarray, config: MPCConfig, n_points: int) -> None:
         self.u = np.asarray(u_rad_s, dtype=float)
+        self.config = config
         self.n_points = n_points
         self.k = 0
+        self.u_prev = np.zeros(self.u.shape[1])
 
-    def step(self, q, reference, estimates, t_s: float) -> ControlStep:
+    def reset(self, u_prev: np.ndarray | None = None) -> None:
+        self.u_prev = np.zeros_like(self.u_prev) if u_prev is None else np.asarray(u_prev, dtype=float).copy()
+
+    def step(self, q, reference, estimates, t_s: float, expected_obstacles: int | None = None) -> ControlStep:
         u = self.u[min(self.k, len(self.u) - 1)]
         self.k += 1
+        self.u_prev = u.copy()
         n = len(estimates)
         d = StepDiagnostics(np.full((n, self.n_points), np.inf), np.full((n, self.n_points), np.nan), "playback",
                             True, False, 0, 0.0, 0.0, 0.0, n)
@@ -215,7 +222,7 @@ class Playback:
 def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> tuple[bool, bool]:
     """(collided, joint box violated) as `simulate`, hence the sweep, judges the commands played back."""
     robot = robot or ur5()
-    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, rob.n_points))
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, cfg, rob.n_points))
     return trace.collided, trace.joint_limits_violated
 
 

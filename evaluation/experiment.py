@@ -1,6 +1,9 @@
 """One closed-loop run of a scenario: plant, moving obstacles, sensor, GPIO observers and the controller.
 
-Deterministic for a given scenario (the sensor noise is seeded) and as fast as the CPU allows.
+The system the stack runs, on a simulated clock: the controller service's `ControllerSupervisor` (stale inputs,
+obstacle slots, rate, reference) in lockstep, fed the JointState, ObstacleEstimateMessage and observer liveliness
+the node hands it, and the joints moved by `fasm.plant.JointVelocityPlant` as in the MuJoCo sim. Deterministic for
+a given scenario (the sensor noise is seeded) and as fast as the CPU allows.
 """
 
 from __future__ import annotations
@@ -9,15 +12,17 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from fasm.controller.mpc import ControlStep, FasmController, Reference, compile_kernels
+from fasm.controller.mpc import FasmController, compile_kernels
+from fasm.controller.supervisor import ControllerNodeSettings, ControllerSupervisor, Tick
 from fasm.controller_config import MPCConfig
 from fasm.gpio_bound import scenario_gains
+from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioObserver
+from fasm.plant import JointVelocityPlant
 from fasm.robot import Kinematics, RobotModel, ur5
 from fasm.scenario import Scenario, initial_configuration
 from fasm.obstacle_sensor import ObstacleSensor
-from fasm.evaluation.plant import KinematicPlant
 from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, true_clearance
 
 RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
@@ -35,23 +40,26 @@ class _Record:
         self.box_violated = False
 
     def step(self, sc: Scenario, cfg: MPCConfig, t: float, q: np.ndarray, kin: Kinematics, ref: tuple[np.ndarray, np.ndarray],
-             step: ControlStep, estimates: Sequence[ObstacleEstimate], P: int) -> None:
-        """One control step's values."""
+             tick: Tick, slots: Sequence[ObstacleEstimate], P: int) -> None:
+        """One control step's values, from the supervisor's tick: its diagnostics are per obstacle slot, `slots`
+        the estimates in them (the supervisor's book in id order: every obstacle fits a slot)."""
         M = len(sc.obstacles)
-        d = step.diagnostics
+        d: ControllerDiagnostics = tick.diagnostics
         H, gamma = np.full((M, P), np.inf), np.full((M, P), np.nan)
         est, vel = np.full((M, 3), np.nan), np.full((M, 3), np.nan)
-        for slot, e in enumerate(estimates):
-            H[e.obstacle_id], gamma[e.obstacle_id] = d.H_m[slot], d.gamma[slot]
+        H_slots, g_slots = d.H_m.reshape(d.n_obstacles, P), d.gamma.reshape(d.n_obstacles, P)
+        for slot, e in enumerate(slots):
+            H[e.obstacle_id] = H_slots[slot]
+            gamma[e.obstacle_id] = np.where(g_slots[slot] < 0, np.nan, g_slots[slot])  # the wire's -1: none
             est[e.obstacle_id] = e.position_W + (t - e.t_s) * e.velocity_W
             vel[e.obstacle_id] = e.velocity_W
         centres = np.array([o.position_at(t) for o in sc.obstacles]).reshape(M, 3)
         h = true_clearance(kin.points_W, centres, sc.obstacles, cfg.d_min_m)
-        for key, value in (("t", t), ("q", q), ("u", step.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
+        for key, value in (("t", t), ("q", q), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
                            ("ref", ref[0]), ("refq", ref[1]), ("H", H), ("h", h), ("gamma", gamma), ("obs", centres),
                            ("est", est), ("vel", vel), ("brake", d.braking), ("status", d.qp_status),
                            ("iter", d.iterations), ("solve", d.solve_time_ms), ("step", d.step_time_ms),
-                           ("library", d.library_time_ms)):
+                           ("library", tick.library_time_ms)):
             self.series[key].append(value)
 
     def substeps(self, sc: Scenario, cfg: MPCConfig, robot: RobotModel, q_sub: np.ndarray, t_sub: np.ndarray) -> None:
@@ -80,20 +88,34 @@ class _Record:
         )
 
 
+def _estimate_message(seq: int, t_meas_s: float, e: ObstacleEstimate) -> ObstacleEstimateMessage:
+    """The observer service's message of an estimate (fasm.observer.node)."""
+    return ObstacleEstimateMessage(seq, e.t_s, e.obstacle_id, t_meas_s, e.ts_s, e.radius_m, e.r_d_m, e.D.reshape(-1),
+                                   () if e.half_axis_W is None else e.half_axis_W)
+
+
 def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,
              controller_factory: Callable[[MPCConfig, RobotModel], FasmController] = FasmController) -> Trace:
     """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps.
-    `controller_factory(config, robot)` builds the controller (anything with FasmController's `step`)."""
+    `controller_factory(config, robot)` builds the controller the supervisor drives (anything with
+    FasmController's `config`, `u_prev`, `reset` and `step`).
+
+    Each control period, as a lockstep period of the stack: the sensor's measurements due go through the GPIO
+    observers and their estimates into the supervisor, then the joint state at t = k ts; the supervisor's command
+    is issued to the plant at t, which then runs the period's substeps."""
     robot = robot or ur5()
     sc = scenario
     cfg = sc.controller_settings(max_obstacles=len(sc.obstacles))
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
+    plant = JointVelocityPlant(sc.plant, initial_configuration(sc, robot))
+    supervisor = ControllerSupervisor(controller, robot, ControllerNodeSettings(realtime=False), sc.task,
+                                      expected_obstacles=len(sc.obstacles), clock=lambda: plant.t_s)
+    supervisor.observer(True)  # the observer's liveliness token
     gains = scenario_gains(sc)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest, o.half_axis_W)
                  for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
-    plant = KinematicPlant(sc.plant, initial_configuration(sc, robot))
     ts = cfg.ts_s
     n_steps = int(round(sc.task.duration_s / ts))
     substeps = max(1, int(round(ts / sc.plant.substep_s)))
@@ -101,18 +123,29 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     report_every = max(1, n_steps // 20)
     q_sub = np.empty((substeps, len(plant.q)))
     t_sub = np.empty(substeps)
+    held: dict[int, ObstacleEstimate] = {}  # the estimates the supervisor holds, by obstacle id
+    n_estimates = 0
     for k in range(n_steps):
         t = k * ts
         if progress is not None and k % report_every == 0:
             progress(k, n_steps)
         for meas in sensor.poll(t):
-            observers[meas.obstacle_id].update(meas.t_meas_s, meas.position_W)
-        estimates = [e for e in (obs.estimate() for obs in observers) if e is not None]
-        ref_pos, ref_quat = sc.task.target_at(t)
-        q = plant.q.copy()
-        step = controller.step(q, Reference(ref_pos, ref_quat), estimates, t)
-        plant.command(t, step.u_rad_s)
-        record.step(sc, cfg, t, q, robot.kinematics(q), (ref_pos, ref_quat), step, estimates, robot.n_points)
+            estimate = observers[meas.obstacle_id].update(meas.t_meas_s, meas.position_W)
+            if estimate is not None:
+                n_estimates += 1
+                if supervisor.estimate(_estimate_message(n_estimates, meas.t_meas_s, estimate)) is None:
+                    held[meas.obstacle_id] = estimate
+        q = plant.q
+        state = JointState(k + 1, t, q, plant.qd)
+        supervisor.joint_state(state)
+        tick = supervisor.tick(fresh=True)
+        if tick.command is None or tick.diagnostics is None:
+            raise RuntimeError(f"{sc.name}: the supervisor made no step at t = {t} s ({tick.status}): the loop steps "
+                               f"once per state at the controller's own period")
+        plant.command(t, tick.command.u_rad_s)
+        reference = supervisor.reference_at(state)
+        record.step(sc, cfg, t, q, robot.kinematics(q), (reference.position_W, reference.quat_wxyz), tick,
+                    [held[i] for i in sorted(held)], robot.n_points)
         for i in range(substeps):
             plant.substep()
             q_sub[i], t_sub[i] = plant.q, plant.t_s

@@ -360,8 +360,10 @@ class NonlinearReference:
             x0 = np.concatenate([x0, (q + self.config.ts_s * np.cumsum(self._u_guess, axis=0)).reshape(-1)])
         return np.minimum(np.maximum(x0, lbx), ubx)
 
-    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float) -> ControlStep:
-        """The joint velocities [rad/s] to apply now, and what led to them."""
+    def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float,
+             expected_obstacles: int | None = None) -> ControlStep:
+        """The joint velocities [rad/s] to apply now, and what led to them (`expected_obstacles` is FasmController's
+        wait_for_obstacles count; the reference plans with the obstacles it is given)."""
         c, lay = self.config, self.layout
         t0 = time.perf_counter()
         q = np.asarray(q, dtype=float)

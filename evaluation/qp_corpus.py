@@ -214,6 +214,17 @@ class RecordingController:
         controller.robot = self.robot
         self._k = 0
 
+    @property
+    def config(self):
+        return self.controller.config
+
+    @property
+    def u_prev(self) -> np.ndarray:
+        return self.controller.u_prev
+
+    def reset(self, u_prev: np.ndarray | None = None) -> None:
+        self.controller.reset(u_prev)
+
     def step(self, q: np.ndarray, reference: Reference, obstacles: Sequence[ObstacleEstimate], t_s: float,
              expected_obstacles: int | None = None) -> ControlStep:
         self._sink.clear()

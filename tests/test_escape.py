@@ -47,9 +47,9 @@ def _swallowing_shoulder(p0: np.ndarray) -> ObstacleSettings:
 
 
 def test_plant_model_is_the_plant_it_models():
-    # The NLP's linear map over one control period equals KinematicPlant's substeps (no clipping), for the ideal and
+    # The NLP's linear map over one control period equals JointVelocityPlant's substeps (no clipping), for the ideal and
     # the UR-like plant, including the rest through the delay.
-    from fasm.evaluation.plant import KinematicPlant
+    from fasm.plant import JointVelocityPlant
 
     rng = np.random.default_rng(3)
     for plant in (PlantSettings(substep_s=0.002, delay_s=0.0135), UR_PLANT):
@@ -57,7 +57,7 @@ def test_plant_model_is_the_plant_it_models():
         q0 = rng.uniform(-1, 1, 6)
         u = np.cumsum(rng.uniform(-0.02, 0.02, (30, 6)), axis=0)  # small steps: the acceleration cap stays idle
         q_model, _ = _rollout(model, q0, u)
-        sim = KinematicPlant(plant, q0)
+        sim = JointVelocityPlant(plant, q0)
         q_plant = []
         for k in range(len(u) + 2):
             sim.command(0.04 * k, u[min(k, len(u) - 1)])
@@ -79,7 +79,7 @@ def test_slow_obstacle_at_the_end_effector_has_a_verified_escape(robot):
     assert np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
     # The sweep's own judge agrees on the commands, and so does the replay's clearance with simulate's fine distance.
     assert judged_by_simulate(scenario, result.commands_rad_s, robot) == (False, False)
-    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, rob.n_points))
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points))
     assert trace.min_h_fine_m + scenario.controller.d_min_m == pytest.approx(result.min_clearance_m, abs=1e-9)
     json.dumps(result.to_json())  # the record is plain JSON
 

@@ -10,6 +10,7 @@ pytest.importorskip("mujoco")
 
 from fasm.errors import ConfigError  # noqa: E402
 from fasm.robot import JOINT_NAMES, RobotModel, example_robot_data_dir  # noqa: E402
+from fasm.scenario import PlantSettings  # noqa: E402
 from fasm.sim.mujoco_plant import (  # noqa: E402
     DEFAULT_BRAKE_DECEL_RAD_S2,
     VELOCITY_LIMIT_RAD_S,
@@ -81,7 +82,7 @@ def test_world_frame_links_and_end_effector_agree_with_pinocchio(robot: RobotMod
 # --- speedj tracking -----------------------------------------------------------------------------------------
 def test_velocity_ramps_at_the_acceleration_limit_and_reaches_the_command():
     q0 = np.linspace(-1.0, 1.0, 6)
-    plant = MujocoPlant(q0, [], accel_limit_rad_s2=ACCEL, timestep_s=DT)
+    plant = MujocoPlant(q0, [], settings=PlantSettings(substep_s=DT, accel_limit_rad_s2=ACCEL))
     u = np.array([0.6, -0.3, 0.0, 0.15, 0.0, 0.0])
     qs, qds = run(plant, 100, u)
     ramp_steps = round(0.6 / ACCEL / DT)  # 75 steps = 0.15 s on the leading axis
@@ -96,7 +97,7 @@ def test_velocity_ramps_at_the_acceleration_limit_and_reaches_the_command():
 
 
 def test_commands_are_clamped_to_the_velocity_limit():
-    plant = MujocoPlant(np.zeros(6), [], accel_limit_rad_s2=40.0)
+    plant = MujocoPlant(np.zeros(6), [], settings=PlantSettings(substep_s=DT, accel_limit_rad_s2=40.0))
     _, qds = run(plant, 100, np.array([10.0, -10.0, 1.0, 0.0, 0.0, 0.0]))
     np.testing.assert_allclose(qds[-1], [VELOCITY_LIMIT_RAD_S, -VELOCITY_LIMIT_RAD_S, 1.0, 0.0, 0.0, 0.0])
 

@@ -1,4 +1,4 @@
-"""The simulated plant and sensor (services/sim/plant.py, shared/obstacle_sensor.py): delay, lag, caps, timing."""
+"""The joint-velocity plant and the sensor (shared/plant.py, shared/obstacle_sensor.py): delay, lag, caps, watchdog, timing."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import pytest
 
 from fasm.scenario import ObstacleSettings, PlantSettings, SensorSettings
 from fasm.obstacle_sensor import ObstacleSensor
-from fasm.evaluation.plant import KinematicPlant
+from fasm.plant import JointVelocityPlant
 
 DT = 0.002
 
 
-def run(plant: KinematicPlant, substeps: int) -> tuple[np.ndarray, np.ndarray]:
+def run(plant: JointVelocityPlant, substeps: int) -> tuple[np.ndarray, np.ndarray]:
     """Advance; return the (substeps + 1, 6) joint angles and velocities, the initial ones first."""
     qs, qds = [plant.q.copy()], [plant.qd.copy()]
     for _ in range(substeps):
@@ -24,7 +24,7 @@ def run(plant: KinematicPlant, substeps: int) -> tuple[np.ndarray, np.ndarray]:
 
 def test_delay_leaves_the_arm_at_rest_until_the_command_takes_effect():
     q0 = np.linspace(-1.0, 1.0, 6)
-    plant = KinematicPlant(PlantSettings(substep_s=DT, delay_s=0.08), q0)
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=0.08), q0)
     u = np.array([0.5, -0.5, 0.1, 0.0, 0.3, -0.6])
     plant.command(0.0, u)
     qs, qds = run(plant, 60)
@@ -38,7 +38,7 @@ def test_delay_leaves_the_arm_at_rest_until_the_command_takes_effect():
 
 
 def test_commands_take_effect_in_order_each_after_the_delay():
-    plant = KinematicPlant(PlantSettings(substep_s=DT, delay_s=0.04), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=0.04), np.zeros(6))
     plant.command(0.0, np.full(6, 0.2))
     plant.command(0.02, np.full(6, -0.4))
     _, qds = run(plant, 40)
@@ -49,7 +49,7 @@ def test_commands_take_effect_in_order_each_after_the_delay():
 
 def test_acceleration_limit_bounds_every_change_of_velocity(rng):
     accel = 4.0
-    plant = KinematicPlant(PlantSettings(substep_s=DT, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=accel), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=accel), np.zeros(6))
     all_qd = [plant.qd.copy()]
     for k in range(25):  # a new random command every 40 ms, often far from the current velocity
         plant.command(k * 0.04, rng.uniform(-0.6, 0.6, size=6))
@@ -63,7 +63,7 @@ def test_acceleration_limit_bounds_every_change_of_velocity(rng):
 def test_acceleration_limited_ramp_integrates_exactly():
     """From rest to u = 0.4 rad/s at a = 4 rad/s^2: qd = a t up to 0.1 s, q = a t^2 / 2 then u^2 / 2a + u (t - u/a)."""
     a, u = 4.0, 0.4
-    plant = KinematicPlant(PlantSettings(substep_s=DT, accel_limit_rad_s2=a), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, accel_limit_rad_s2=a), np.zeros(6))
     plant.command(0.0, np.full(6, u))
     qs, qds = run(plant, 100)
     t = DT * np.arange(101)
@@ -74,7 +74,7 @@ def test_acceleration_limited_ramp_integrates_exactly():
 
 def test_first_order_lag_approaches_the_command_like_an_exponential():
     lag = 0.03
-    plant = KinematicPlant(PlantSettings(substep_s=DT, lag_s=lag), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, lag_s=lag), np.zeros(6))
     plant.command(0.0, np.full(6, 1.0))
     _, qds = run(plant, 150)
     t = DT * np.arange(151)
@@ -83,7 +83,7 @@ def test_first_order_lag_approaches_the_command_like_an_exponential():
 
 
 def test_without_lag_or_cap_the_velocity_is_the_delayed_command():
-    plant = KinematicPlant(PlantSettings(substep_s=DT), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT), np.zeros(6))
     for k, value in enumerate([0.3, -0.6, 0.0, 0.45]):
         plant.command(k * 0.04, np.full(6, value))
         _, qds = run(plant, 20)
@@ -93,7 +93,7 @@ def test_without_lag_or_cap_the_velocity_is_the_delayed_command():
 def test_without_lag_or_cap_the_plant_integrates_exactly():
     """The ideal plant of docs/DECISIONS.md, "A plant with delay and lag": theta_{k+1} = theta_k + ts u_k at every control step."""
     q0 = np.zeros(6)
-    plant = KinematicPlant(PlantSettings(substep_s=DT), q0)
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT), q0)
     q_ideal = q0.copy()
     for k, value in enumerate([0.5, -0.6, 0.2, 0.2]):
         u = np.full(6, value)
@@ -105,7 +105,7 @@ def test_without_lag_or_cap_the_plant_integrates_exactly():
 
 def test_without_lag_or_cap_the_integration_error_stays_below_half_a_substep():
     """Whatever the fix of the test above, the error must not accumulate: |q - q_ideal| <= 0.5 dt |u|."""
-    plant = KinematicPlant(PlantSettings(substep_s=DT), np.zeros(6))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT), np.zeros(6))
     q_ideal = np.zeros(6)
     for k, value in enumerate([0.5, -0.6, 0.2, 0.2, 0.6, -0.3, 0.0]):
         plant.command(k * 0.04, np.full(6, value))
@@ -118,7 +118,7 @@ def test_without_lag_or_cap_the_integration_error_stays_below_half_a_substep():
 def test_commands_take_effect_on_time_over_a_long_run(delay_s):
     """Over 50 s (Experiments 2 and 3 run A -> B -> A) every command acts from the substep starting at t + delay."""
     ts, per_step = 0.04, 20
-    plant = KinematicPlant(PlantSettings(substep_s=DT, delay_s=delay_s), np.zeros(1))
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=delay_s), np.zeros(1), velocity_limit_rad_s=None)
     velocities = []
     steps = 1250
     for k in range(steps):

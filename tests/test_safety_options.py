@@ -203,7 +203,7 @@ def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
     """Highest wrist_3 angle [rad] of the UR-like plant (80 ms delay, 30 ms lag, 4 rad/s^2) when the reference lies
     past wrist_3's upper bound (0 rad) and the joint starts 0.6 rad below it: a full-speed run at the box."""
     from fasm.scenario import PlantSettings
-    from fasm.evaluation.plant import KinematicPlant
+    from fasm.plant import JointVelocityPlant
 
     q0 = np.array(start_q, dtype=float)
     q0[5] = -0.6
@@ -213,7 +213,7 @@ def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
     reference = Reference(kin_goal.ee_pos_W, kin_goal.ee_quat_wxyz)
     config = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, joint_stop_s=joint_stop_s)
     controller = FasmController(config, robot)
-    plant = KinematicPlant(PlantSettings(substep_s=0.002, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=4.0), q0)
+    plant = JointVelocityPlant(PlantSettings(substep_s=0.002, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=4.0), q0)
     peak = -np.inf
     for k in range(75):  # 3 s
         step = controller.step(plant.q.copy(), reference, [], plant.t_s)

@@ -55,10 +55,12 @@ class Tick:
     """What one pass of the node's loop publishes: a command (a step's or a brake's), lines to log, the status.
 
     `diagnostics` is a step's, its `latency_ms` filled in by `ControllerSupervisor.answered` once the command is
-    out; `status` is None for a state the rate skips (no status then)."""
+    out; `status` is None for a state the rate skips (no status then). `library_time_ms` is the step's time inside
+    the solver library (not on the wire: the evaluation loop records it)."""
 
     command: JointVelocityCommand | None = None
     diagnostics: ControllerDiagnostics | None = None
+    library_time_ms: float = 0.0
     status: str | None = None
     t_s: float = 0.0
     log: list[str] = dataclasses.field(default_factory=list)
@@ -292,5 +294,5 @@ class ControllerSupervisor:
             self._seq, state.t_s, state.seq, n_obs, self.robot.n_points, d.H_m[:n_obs].reshape(-1),
             np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, braking, ", ".join(stale),
             d.iterations, d.solve_time_ms, d.step_time_ms, 0.0, selection.n_unconsidered)
-        tick.status, tick.t_s = "running", state.t_s
+        tick.status, tick.t_s, tick.library_time_ms = "running", state.t_s, d.library_time_ms
         return tick

@@ -1,7 +1,7 @@
 """The simulated plant's side of the control loop without Zenoh: when the plant steps and what it sends.
 
-Joint state out at 500 Hz (realtime) or once per control period (lockstep), commands in (speedj-like, after the
-scenario's actuation delay), the scenario's obstacles moving, their sensed positions out at the sensor's rate with
+Joint state out at 500 Hz (realtime) or once per control period (lockstep), commands in (to the scenario's [plant]:
+its delay, lag and acceleration cap, `fasm.plant`), the scenario's obstacles moving, their sensed positions out at the sensor's rate with
 its noise and latency, and the truth (obstacle centres, MuJoCo's minimum distances to the real link shapes).
 
 A lockstep period: the measurements due; a wait until the controller holds the estimate of every obstacle's newest
@@ -19,6 +19,7 @@ lockstep plant time stands still without them).
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
@@ -69,13 +70,12 @@ class Outbox(Protocol):
 
 
 def make_plant(scenario: Scenario, settings: SimSettings) -> MujocoPlant:
-    """The scenario's MuJoCo UR5 at its start configuration, with a 2 ms step."""
+    """The scenario's MuJoCo UR5 at its start configuration, its joints moved by the scenario's [plant] (delay, lag,
+    acceleration cap: the model `fasm experiment` runs) with a 2 ms step."""
     return MujocoPlant(initial_configuration(scenario, ur5()), tuple(o.radius_m for o in scenario.obstacles),
-                       # speedj always has an acceleration; "no limit" in a scenario becomes a very high one
-                       accel_limit_rad_s2=scenario.plant.accel_limit_rad_s2 or 1e6,
+                       settings=dataclasses.replace(scenario.plant, substep_s=STEP_S),
                        # In lockstep the sim waits for every command, so its watchdog would only see plant time stand still.
-                       command_timeout_s=1e9 if settings.lockstep else settings.command_timeout_s,
-                       timestep_s=STEP_S,
+                       command_timeout_s=None if settings.lockstep else settings.command_timeout_s,
                        obstacle_half_axes_m=tuple(tuple(o.half_axis_m) for o in scenario.obstacles))
 
 
@@ -94,14 +94,13 @@ class Lockstep:
         self._clock, self._sleep = clock, sleep
         self.sensor = ObstacleSensor(scenario.sensor, scenario.obstacles)
         self.radii_m = np.array([o.radius_m for o in scenario.obstacles])
-        self.delay_s = scenario.plant.delay_s
         ts = scenario.controller.ts_s
         self.substeps = max(1, int(round(ts / STEP_S)))  # plant steps per control period
         self.duration_s = settings.duration_s or scenario.task.duration_s
         self.n_periods = int(round(self.duration_s / ts))
         self.control_period_s = 1.0 / settings.control_rate_hz if settings.control_rate_hz else ts
         self._answered = threading.Condition()
-        self._pending: deque[tuple[float, np.ndarray]] = deque()  # (plant time it acts, u) in arrival order
+        self._pending: deque[tuple[float, np.ndarray]] = deque()  # (plant time it came, u) in arrival order
         self._last_answer = -1  # the newest state seq a command answered
         self._hold = False  # the controller is gone: brake at the next step
         self._estimated: dict[int, float] = {}  # obstacle id -> newest measurement time the controller holds an estimate of
@@ -122,7 +121,8 @@ class Lockstep:
     # --- inputs ------------------------------------------------------------------------------------------------
 
     def command(self, msg: JointVelocityCommand) -> None:
-        """A command: it acts delay_s of plant time from now; it answers its state (timed when that is known)."""
+        """A command, issued now on plant time (the plant adds its delay); it answers its state (timed when that is
+        known)."""
         with self._answered:
             sent = self._sent_at.pop(msg.state_seq, None)
         if sent is not None:
@@ -132,7 +132,7 @@ class Lockstep:
                 self._deadline(latency_s, sent[1])
         with self._answered:
             self.repeat_answers += int(msg.state_seq <= self._last_answer)
-            self._pending.append((self.plant.t_s + self.delay_s, msg.u_rad_s))
+            self._pending.append((self.plant.t_s, msg.u_rad_s))
             self._last_answer = max(self._last_answer, msg.state_seq)
             self._answered.notify_all()
 
@@ -294,8 +294,8 @@ class Lockstep:
             if self._hold:
                 self._hold = False
                 plant.hold()
-            while self._pending and self._pending[0][0] <= plant.t_s + 0.5 * STEP_S:
-                plant.command(plant.t_s, self._pending.popleft()[1])
+            while self._pending:
+                plant.command(*self._pending.popleft())
         plant.step()
         if self.scenario.obstacles:
             plant.set_obstacles(self._obstacle_centres(plant.t_s))

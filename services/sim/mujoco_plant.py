@@ -1,6 +1,6 @@
-"""A MuJoCo plant of the example-robot-data UR5, velocity-driven like a UR's `speedj`, with a command watchdog and
-the signed distances between its collision geometry and obstacles, spheres or capsules of constant orientation
-(the core of the sim service; no Zenoh).
+"""A MuJoCo plant of the example-robot-data UR5 whose joints move by `fasm.plant.JointVelocityPlant` (the scenario's
+delay, lag and speedj-like acceleration cap, and the command watchdog), with the signed distances between its
+collision geometry and obstacles, spheres or capsules of constant orientation (the core of the sim service; no Zenoh).
 
 The MJCF is compiled from `ur5_robot.urdf` in the installed wheel: MuJoCo cannot resolve `package://` URIs nor read
 the `.dae` visual meshes, so the URDF text is rewritten in memory (visuals dropped, the `.stl` collision meshes give
@@ -17,13 +17,15 @@ import mujoco
 import numpy as np
 
 from fasm.errors import ConfigError, ModelError
+from fasm.plant import DEFAULT_BRAKE_DECEL_RAD_S2, VELOCITY_LIMIT_RAD_S, JointVelocityPlant
 from fasm.robot import END_EFFECTOR_FRAME, JOINT_NAMES, example_robot_data_dir, ur5_urdf_path
+from fasm.scenario import PlantSettings
+
+__all__ = ["DEFAULT_BRAKE_DECEL_RAD_S2", "SPEEDJ_PLANT", "VELOCITY_LIMIT_RAD_S", "MujocoPlant", "ur5_mjcf_xml",
+           "ur5_model", "ur5_spec"]
 
 PACKAGE_PREFIX = "package://example-robot-data/robots/"
-VELOCITY_LIMIT_RAD_S = 3.15  # |u| cap of a UR5 joint (the URDF's limit of the three big joints)
-# Braking when commands go stale: 10 rad/s^2 is ur_rtde's speedStop default; it stops 0.6 rad/s in 60 ms and the
-# velocity limit 3.15 rad/s in 315 ms.
-DEFAULT_BRAKE_DECEL_RAD_S2 = 10.0
+SPEEDJ_PLANT = PlantSettings(substep_s=0.002, accel_limit_rad_s2=4.0)  # a bare speedj: no delay, no lag, 4 rad/s^2
 DEFAULT_DISTMAX_M = 1.0
 OBSTACLE_PARK_W = (0.0, 0.0, -100.0)  # where obstacle spheres wait before the first set_obstacles [m]
 
@@ -104,16 +106,13 @@ def _check_positive(name: str, value: float) -> float:
 
 
 class MujocoPlant:
-    """The UR5 in MuJoCo, driven kinematically by speedj-like joint-velocity commands.
-
-    Each step the joint velocity moves towards the target at most `accel_limit_rad_s2 * dt`, measured on the leading
-    axis (UR speedj semantics: the velocity vector moves along a straight line, the joint with the largest change
-    at the limit). The angles integrate by the trapezoid rule (exact for these ramps). A target older than
-    `command_timeout_s` (or none yet) is replaced by zero, approached at `brake_decel_rad_s2`: `braking` is true then.
+    """The UR5 in MuJoCo, its joints moved by a `JointVelocityPlant` of the given [plant] settings (a speedj-like
+    cap on the leading axis after the delay and the lag; the watchdog brakes at `brake_decel_rad_s2` when the
+    active command is older than `command_timeout_s`, None: never).
 
     qpos/qvel are written directly and `mj_kinematics` places the bodies, rather than a velocity actuator: the
-    speedj profile is reproduced exactly, no inertia, gains or contacts enter, and equal commands give bit-equal
-    states.
+    joint motion is the shared model's exactly, no inertia, gains or contacts enter, and equal commands give
+    bit-equal states.
     """
 
     def __init__(
@@ -121,10 +120,9 @@ class MujocoPlant:
         q0_rad: np.ndarray,
         obstacle_radii_m: tuple[float, ...] | list[float] | np.ndarray,
         *,
-        accel_limit_rad_s2: float = 4.0,
-        command_timeout_s: float = 0.1,
+        settings: PlantSettings = SPEEDJ_PLANT,
+        command_timeout_s: float | None = 0.1,
         brake_decel_rad_s2: float = DEFAULT_BRAKE_DECEL_RAD_S2,
-        timestep_s: float = 0.002,
         distmax_m: float = DEFAULT_DISTMAX_M,
         obstacle_half_axes_m: tuple[tuple[float, ...], ...] = (),
     ) -> None:
@@ -135,10 +133,8 @@ class MujocoPlant:
         radii = tuple(float(r) for r in np.asarray(obstacle_radii_m, dtype=float).reshape(-1))
         if any(not np.isfinite(r) or r <= 0.0 for r in radii):
             raise ConfigError(f"obstacle_radii_m must be positive finite radii [m], got {list(radii)}")
-        self.accel_limit_rad_s2 = _check_positive("accel_limit_rad_s2", accel_limit_rad_s2)
-        self.command_timeout_s = _check_positive("command_timeout_s", command_timeout_s)
-        self.brake_decel_rad_s2 = _check_positive("brake_decel_rad_s2", brake_decel_rad_s2)
-        self.timestep_s = _check_positive("timestep_s", timestep_s)
+        self.motion = JointVelocityPlant(settings, q0, command_timeout_s=command_timeout_s,
+                                         brake_decel_rad_s2=brake_decel_rad_s2)
         self.distmax_m = _check_positive("distmax_m", distmax_m)
         self.obstacle_radii_m = radii
         half_axes = tuple(tuple(float(x) for x in a) for a in obstacle_half_axes_m)
@@ -152,34 +148,38 @@ class MujocoPlant:
         self._robot_geoms = np.flatnonzero(self.model.body_mocapid[self.model.geom_bodyid] < 0)
         self._obstacle_geoms = np.array([self.model.geom(f"obstacle_{i}").id for i in range(len(radii))], dtype=int)
         self._ee_body = self.model.body(END_EFFECTOR_FRAME).id
-
-        self._n_steps = 0  # time counts whole steps, so it does not drift over long runs
-        self._q = q0.copy()
-        self._qd = np.zeros(n_joints)
-        self._u = np.zeros(n_joints)
-        self._t_command_s: float | None = None
         self._sync()
 
     # --- state -----------------------------------------------------------------------------------------------
     @property
+    def timestep_s(self) -> float:
+        """The plant's step [s] (the [plant] substep)."""
+        return self.motion.settings.substep_s
+
+    @property
+    def command_timeout_s(self) -> float | None:
+        """The watchdog's timeout [s]; None: it never fires."""
+        return self.motion.command_timeout_s
+
+    @property
     def t_s(self) -> float:
         """Plant time [s]."""
-        return self._n_steps * self.timestep_s
+        return self.motion.t_s
 
     @property
     def q(self) -> np.ndarray:
         """Joint angles [rad], in JOINT_NAMES order (a copy)."""
-        return self._q.copy()
+        return self.motion.q
 
     @property
     def qd(self) -> np.ndarray:
         """Joint velocities [rad/s] (a copy)."""
-        return self._qd.copy()
+        return self.motion.qd
 
     @property
     def braking(self) -> bool:
-        """True while the watchdog holds the arm: no command yet, or the last one is older than the timeout."""
-        return self._t_command_s is None or self.t_s - self._t_command_s > self.command_timeout_s + 1e-9
+        """True while the watchdog holds the arm: no command yet, or the active one older than the timeout."""
+        return self.motion.braking
 
     @property
     def ee_pos_W(self) -> np.ndarray:
@@ -188,33 +188,17 @@ class MujocoPlant:
 
     # --- inputs ----------------------------------------------------------------------------------------------
     def command(self, t_s: float, u_rad_s: np.ndarray) -> bool:
-        """A speedj-like target joint velocity [rad/s] issued at plant time t_s [s]; each |u_i| is clamped to
-        3.15 rad/s. The watchdog counts from t_s. A command older than the last accepted one is ignored (False)."""
-        u = np.asarray(u_rad_s, dtype=float)
-        if u.shape != self._q.shape or not np.all(np.isfinite(u)):
-            raise ConfigError(f"u_rad_s must be {len(JOINT_NAMES)} finite joint velocities [rad/s], got {u_rad_s!r}")
-        t = float(t_s)
-        if not np.isfinite(t):
-            raise ConfigError(f"t_s must be a finite time [s], got {t_s!r}")
-        if self._t_command_s is not None and t < self._t_command_s:
-            return False
-        self._u = np.clip(u, -VELOCITY_LIMIT_RAD_S, VELOCITY_LIMIT_RAD_S)
-        self._t_command_s = t
-        return True
+        """A target joint velocity [rad/s] issued at plant time t_s [s], acting after the [plant] delay (each |u_i|
+        clamped to 3.15 rad/s). A command issued before the last accepted one is ignored (False)."""
+        return self.motion.command(t_s, u_rad_s)
 
     def hold(self) -> None:
         """Brake to rest now, as when the watchdog fires (the controller is gone); a fresh command lifts it."""
-        self._t_command_s = None
+        self.motion.hold()
 
     def reset(self, q_rad: np.ndarray) -> None:
-        """Place the arm at rest at q_rad [rad] and forget the command (the watchdog holds it); time goes on."""
-        q = np.asarray(q_rad, dtype=float)
-        if q.shape != self._q.shape or not np.all(np.isfinite(q)):
-            raise ConfigError(f"q_rad must be {len(JOINT_NAMES)} finite joint angles [rad], got {q_rad!r}")
-        self._q = q.copy()
-        self._qd = np.zeros_like(q)
-        self._u = np.zeros_like(q)
-        self._t_command_s = None
+        """Place the arm at rest at q_rad [rad] and forget the commands (the watchdog holds it); time goes on."""
+        self.motion.reset(q_rad)
         self._sync()
 
     def set_obstacles(self, centres_W: np.ndarray) -> None:
@@ -229,23 +213,13 @@ class MujocoPlant:
 
     # --- dynamics --------------------------------------------------------------------------------------------
     def step(self) -> None:
-        """Advance one timestep: velocity towards the (watchdog-checked) target, angles integrate."""
-        if self.braking:
-            target, accel = np.zeros_like(self._u), self.brake_decel_rad_s2
-        else:
-            target, accel = self._u, self.accel_limit_rad_s2
-        change = target - self._qd
-        lead = float(np.max(np.abs(change)))
-        max_change = accel * self.timestep_s
-        qd_next = target.copy() if lead <= max_change else self._qd + change * (max_change / lead)
-        self._q = self._q + 0.5 * self.timestep_s * (self._qd + qd_next)
-        self._qd = qd_next
-        self._n_steps += 1
+        """Advance one timestep of the shared joint model and place the bodies."""
+        self.motion.substep()
         self._sync()
 
     def _sync(self) -> None:
-        self.data.qpos[:] = self._q
-        self.data.qvel[:] = self._qd
+        self.data.qpos[:] = self.motion.q
+        self.data.qvel[:] = self.motion.qd
         self.data.time = self.t_s
         mujoco.mj_kinematics(self.model, self.data)
 
