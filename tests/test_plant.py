@@ -133,6 +133,66 @@ def test_commands_take_effect_on_time_over_a_long_run(delay_s):
     assert late.size == 0, f"{late.size} substeps run the wrong command, the first at t = {late[0] * DT:.3f} s"
 
 
+def test_lag_and_cap_keep_the_velocity_on_the_straight_line_to_the_target():
+    """speedj's semantics under the lag: the lag's acceleration scaled as a whole, the leading axis at the cap, so
+    qd stays a multiple of the target until the lag alone is within the cap."""
+    a, lag = 4.0, 0.03
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, lag_s=lag, accel_limit_rad_s2=a), np.zeros(6))
+    u = np.array([0.6, -0.3, 0.15, 0.0, 0.45, -0.06])
+    plant.command(0.0, u)
+    _, qds = run(plant, 200)
+    np.testing.assert_allclose(qds, np.outer(qds[:, 0] / u[0], u), atol=1e-12)  # on the line 0 -> u
+    jumps = np.abs(np.diff(qds, axis=0))
+    assert np.max(jumps) <= a * DT * (1 + 1e-12)
+    # capped while the lag asks more than a (|u - qd| > a lag on the leading axis), then the lag's exponential
+    capped = np.abs(u[0] - qds[:-1, 0]) > a * lag
+    np.testing.assert_allclose(jumps[capped, 0], a * DT, atol=1e-15)
+    free = ~capped
+    np.testing.assert_allclose(jumps[free, 0], (u[0] - qds[:-1, 0])[free] * DT / lag, atol=1e-15)
+    assert qds[-1, 0] == pytest.approx(u[0], abs=1e-3)
+
+
+def test_the_watchdog_brakes_at_its_rate_without_the_lag_and_a_fresh_command_lifts_it():
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=4.0),
+                               np.zeros(6), command_timeout_s=0.1, brake_decel_rad_s2=10.0)
+    assert plant.braking  # no command yet
+    u = np.array([0.6, -0.3, 0.2, 0.0, 0.1, 0.0])
+    for k in range(25):  # 1 s of commands every 40 ms: the watchdog counts from each one's due time t + delay
+        plant.command(k * 0.04, u)
+        run(plant, 20)
+        assert k < 2 or not plant.braking
+    qd_cruise = plant.qd
+    # the last command (issued at 0.96 s) was due at 1.04 s: held until 1.14 s, then braked at 10 rad/s^2
+    _, qds = run(plant, 40)  # to 1.08 s
+    assert not plant.braking
+    _, qds = run(plant, 30)  # to 1.14 s, the timeout's end
+    assert not plant.braking
+    run(plant, 1)
+    assert plant.braking
+    _, qds = run(plant, 100)
+    jumps = np.abs(np.diff(qds, axis=0))
+    assert np.max(jumps) == pytest.approx(10.0 * DT)  # the brake's rate, not the lag's
+    np.testing.assert_array_equal(qds[-1], 0.0)
+    assert np.all(qds * np.sign(qd_cruise) >= -1e-15)  # slows down, never reverses
+    assert not plant.command(plant.t_s - 1.0, u)  # issued before the last one: ignored
+    plant.command(plant.t_s - 0.2, u)  # due 0.12 s ago: already stale, the arm stays held
+    run(plant, 1)
+    assert plant.braking
+    plant.command(plant.t_s, u)
+    run(plant, 41)
+    assert not plant.braking and np.max(np.abs(plant.qd)) > 0
+
+
+def test_hold_drops_the_commands_on_their_way():
+    plant = JointVelocityPlant(PlantSettings(substep_s=DT, delay_s=0.08), np.zeros(6))
+    plant.command(0.0, np.full(6, 0.5))
+    run(plant, 10)
+    plant.hold()
+    qs, qds = run(plant, 60)  # the command would have acted from 0.08 s
+    np.testing.assert_array_equal(qds, 0.0)
+    assert plant.braking
+
+
 # ---- sensor ----
 
 

@@ -97,9 +97,14 @@ def test_a_lockstep_period_sends_measurements_truth_and_state_then_steps_the_pla
     assert stack.sent[-2:] == [("truth", pytest.approx(0.12)), ("state", pytest.approx(0.12))]
 
 
+def without_lag(scenario):
+    """The scenario with its [plant] delay and cap but no lag: a command is reached within one period."""
+    return scenario.replace(plant=dataclasses.replace(scenario.plant, lag_s=0.0))
+
+
 def test_a_command_acts_the_actuation_delay_after_its_state(scenario):
     stack = Stack()
-    sim = make(scenario, stack)
+    sim = make(without_lag(scenario), stack)
     assert scenario.plant.delay_s == 0.08
     for _ in range(5):
         sim.period()
@@ -154,7 +159,7 @@ def test_lockstep_waits_until_the_controller_holds_the_newest_measurements_estim
 
 def test_a_gone_controller_brakes_the_arm_until_its_next_command_acts(scenario):
     stack = Stack()
-    sim = make(scenario, stack)
+    sim = make(without_lag(scenario), stack)
     for _ in range(5):
         sim.period()
     np.testing.assert_allclose(sim.plant.qd, U, atol=1e-12)
@@ -203,6 +208,29 @@ def test_a_controller_at_the_plants_rate_owes_a_command_every_state(scenario):
 
 
 def test_lockstep_disables_the_plants_watchdog_and_realtime_keeps_it(scenario):
-    assert make_plant(scenario, SimSettings(lockstep=True)).command_timeout_s == 1e9
+    assert make_plant(scenario, SimSettings(lockstep=True)).command_timeout_s is None
     assert make_plant(scenario, SimSettings(lockstep=False, command_timeout_s=0.1)).command_timeout_s == 0.1
     assert make_plant(scenario, dataclasses.replace(SimSettings(), lockstep=False)).timestep_s == STEP_S
+
+
+def test_the_sim_moves_the_joints_by_the_scenarios_plant(scenario):
+    """The MuJoCo plant's joints are the evaluation loop's: the scenario's delay, lag and cap, substep by substep."""
+    from fasm.plant import JointVelocityPlant
+    from fasm.robot import ur5
+    from fasm.scenario import initial_configuration
+
+    assert scenario.plant.delay_s > 0 and scenario.plant.lag_s > 0 and scenario.plant.accel_limit_rad_s2 is not None
+    sim = make_plant(scenario, SimSettings(lockstep=True))
+    model = JointVelocityPlant(scenario.plant, initial_configuration(scenario, ur5()))
+    u = np.array([0.6, -0.3, 0.2, 0.0, 0.4, -0.5])
+    fastest = 0.0
+    for k in range(10):
+        sim.command(sim.t_s, (-1) ** (k // 3) * u)
+        model.command(model.t_s, (-1) ** (k // 3) * u)
+        for _ in range(20):
+            sim.step()
+            model.substep()
+            np.testing.assert_array_equal(sim.q, model.q)
+            np.testing.assert_array_equal(sim.qd, model.qd)
+            fastest = max(fastest, float(np.max(np.abs(sim.qd))))
+    assert fastest > 0.3  # it moved

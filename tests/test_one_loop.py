@@ -1,0 +1,57 @@
+"""`fasm experiment S` and `fasm up S` (lockstep) run one system: the same supervisor, controller and joint model
+(fasm.plant), so a paper scenario gives the same clearance both ways."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from fasm.scenario import load_scenario
+from fasm.evaluation.experiment import simulate
+from stack_helpers import FASM, time_limit
+
+pytest.importorskip("mujoco")
+pytest.importorskip("zenoh")
+
+DURATION_S = 3.0  # the obstacle's closest approach to the forearm comes within the first 3 s of exp1-large-fast
+
+
+@pytest.fixture(scope="module")
+def both_ways(tmp_path_factory):
+    """exp1-large-fast cut to DURATION_S, by `fasm up` (router, observer, controller, MuJoCo sim, recorder as
+    processes, lockstep) and by the evaluation loop."""
+    out = tmp_path_factory.mktemp("up")
+    with time_limit(150):
+        done = subprocess.run(FASM + ["up", "exp1-large-fast", "--duration-s", str(DURATION_S), "--out", str(out)],
+                              capture_output=True, text=True, timeout=140)
+    assert done.returncode == 0, done.stdout + done.stderr
+    scenario = load_scenario("exp1-large-fast")
+    trace = simulate(scenario.replace(task=scenario.task.cut(DURATION_S)))
+    return json.loads((out / "metrics.json").read_text()), trace, scenario
+
+
+def test_the_stack_and_the_loop_agree_on_min_h_within_a_millimetre(both_ways):
+    stack, trace, _ = both_ways
+    assert stack["steps"] == len(trace.t_s) + 1  # the sim's last state is answered too
+    # The recorder judges h on the joint states (one per control period in lockstep), the loop's trace on the
+    # same instants; the loop's fine minimum (every 2 ms substep) may lie just below both.
+    assert stack["min_h_m"] == pytest.approx(float(trace.h_true_m.min()), abs=1e-3)
+    assert stack["min_h_m"] == pytest.approx(trace.min_h_fine_m, abs=1e-3)
+    assert stack["min_h_m"] < 0.1  # the obstacle does come close: the comparison is not of two idle arms
+    assert not stack["collided"] and not trace.collided
+
+
+def test_mujoco_link_shapes_on_the_loops_joint_angles_match_the_stacks_within_2_mm(both_ways):
+    from fasm.sim.mujoco_plant import MujocoPlant
+
+    stack, trace, scenario = both_ways
+    plant = MujocoPlant(trace.q_rad[0], [o.radius_m for o in scenario.obstacles])
+    closest = np.inf
+    for t, q in zip(trace.t_s, trace.q_rad):
+        plant.reset(q)
+        plant.set_obstacles(np.array([o.position_at(t) for o in scenario.obstacles]))
+        closest = min(closest, float(plant.min_distances().min()))
+    assert stack["min_geometry_distance_m"] == pytest.approx(closest, abs=2e-3)
