@@ -39,7 +39,7 @@ class FakeController:
         H = np.arange(slots * points, dtype=float).reshape(slots, points)
         gamma = np.full((slots, points), np.nan)
         d = SimpleNamespace(H_m=H, gamma=gamma, qp_status="SOLVED", braking=self.braking, iterations=4,
-                            solve_time_ms=0.1, step_time_ms=0.2)
+                            solve_time_ms=0.1, step_time_ms=0.2, library_time_ms=0.05)
         return SimpleNamespace(u_rad_s=U.copy(), diagnostics=d)
 
     def reset(self, u_prev=None) -> None:
@@ -149,6 +149,7 @@ def test_a_late_loop_with_a_fresh_state_in_hand_steps_without_braking(scenario, 
         sup.joint_state(state(k, (k - 1) * 0.002, q0))
     tick = sup.tick(fresh=True)
     assert tick.command.state_seq == 100 and tick.diagnostics is not None  # a step on the newest state, not a brake
+    assert tick.library_time_ms == 0.05  # the step's time inside the solver library, for the evaluation loop
     assert sup.counts["stale_state"] == 0 and sup.counts["states_superseded"] == 98
 
 

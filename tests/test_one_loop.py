@@ -55,3 +55,38 @@ def test_mujoco_link_shapes_on_the_loops_joint_angles_match_the_stacks_within_2_
         plant.set_obstacles(np.array([o.position_at(t) for o in scenario.obstacles]))
         closest = min(closest, float(plant.min_distances().min()))
     assert stack["min_geometry_distance_m"] == pytest.approx(closest, abs=2e-3)
+
+
+def test_the_joint_box_is_judged_on_every_substep_of_the_shared_plant(robot):
+    """A joint that reverses under the lag peaks between two control instants: the loop's verdict sees the peak
+    the trace's control-step samples miss, on the substeps of fasm.plant."""
+    import dataclasses
+
+    from fasm.evaluation.escape import Playback
+    from fasm.metrics import JOINT_BOX_TOL_RAD
+    from fasm.plant import JointVelocityPlant
+    from fasm.scenario import initial_configuration
+
+    base = load_scenario("exp1-large-fast")
+    scenario = base.replace(obstacles=(), task=base.task.cut(0.4))
+    ts, n_sub = scenario.controller.ts_s, int(round(scenario.controller.ts_s / scenario.plant.substep_s))
+    n_steps = int(round(0.4 / ts))
+    u = np.zeros((n_steps, 6))
+    u[:1, 0], u[1:, 0] = 0.1, -0.1  # joint 0 out, then back: the lag (not the cap) shapes the turn
+    q0 = initial_configuration(scenario, robot)
+    plant = JointVelocityPlant(scenario.plant, q0)
+    sampled, fine = [], []
+    for k in range(n_steps):
+        sampled.append(plant.q[0])
+        plant.command(k * ts, u[k])
+        for _ in range(n_sub):
+            plant.substep()
+            fine.append(plant.q[0])
+    assert max(fine) - max(sampled) > 10 * JOINT_BOX_TOL_RAD  # the peak lies between control instants
+    upper = 0.5 * (max(fine) + max(sampled))
+    box = list(scenario.controller.joint_max_rad)
+    box[0] = upper
+    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, joint_max_rad=tuple(box)))
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u, cfg, rob.n_points))
+    np.testing.assert_array_equal(trace.q_rad[:, 0], sampled)  # the loop's plant is the one above
+    assert trace.q_rad[:, 0].max() < upper and trace.joint_limits_violated
