@@ -61,10 +61,11 @@ def _run(args: argparse.Namespace, spec: SweepSpec, out: Path) -> int:
     if args.fresh and out.exists():
         shutil.rmtree(out)
     which = " (the escapable ones only)" if spec.escapable_only else ""
+    where = f" on the Dask cluster at {args.scheduler}" if args.scheduler else ""
     print(f"fasm sweep: {spec.name}, {spec.runs} runs{which} x {len(spec.controllers)} controllers, seed {spec.seed}, "
-          f"into {out}/", flush=True)
+          f"into {out}/{where}", flush=True)
     try:
-        outcome = run_sweep(spec, out, args.workers, print_progress)
+        outcome = run_sweep(spec, out, args.workers, print_progress, scheduler=args.scheduler)
     except KeyboardInterrupt:
         print(f"fasm sweep: stopped; the finished runs are kept in {out}/records.jsonl; run the same command to resume",
               file=sys.stderr)
@@ -165,12 +166,19 @@ def add_sweep(sub: Any) -> None:
                        "parallel, and write DIR/runs.csv (one row a run; the same seed gives the same table), "
                        "timing.csv, summary.md/json (collision rate by obstacle-speed band with 95 % intervals, the "
                        "recommended FASM configuration, the runs that collided) and figures. Stopped (Ctrl-C), it "
-                       "resumes from DIR on the same command.")
+                       "resumes from DIR on the same command. With --scheduler the runs are computed on a Dask "
+                       "cluster (`dask scheduler` on one machine, `dask worker tcp://HOST:8786` on each; every "
+                       "worker must have the same FASM installed, which the sweep checks before it starts).")
     p.add_argument("sweep", nargs="?", metavar="SWEEP", help="a built-in sweep (`fasm sweeps list`) or a sweep .toml file")
     deprecated(p, "--list", "fasm sweeps list", "list", nargs=0, const=True)
     deprecated(p, "--show", "fasm sweeps show NAME", "show", nargs=0, const=True)
     p.add_argument("--runs", type=int, metavar="N", help="override the sweep file's number of runs")
-    p.add_argument("--workers", type=int, metavar="N", help="processes (default: one per core)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N", help="local processes (default: one per core)")
+    where.add_argument("--scheduler", metavar="ADDRESS", help="compute the runs on the Dask cluster whose scheduler is "
+                       "at ADDRESS (tcp://HOST:8786) instead of local processes; its workers must run the same FASM "
+                       "(version, source and libraries; install it there with the cluster extra, "
+                       "`pip install -e '.[cluster]'`)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/sweep-NAME)")
     p.add_argument("--fresh", action="store_true", help="discard what DIR holds instead of resuming")
     one_run = p.add_mutually_exclusive_group()

@@ -12,6 +12,7 @@ and classified escapable or not (see `inescapable_reason`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -37,6 +38,7 @@ from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSett
 from fasm.metrics import compute_metrics
 from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds, starts_inside_margin
 from fasm.evaluation.experiment import simulate
+from fasm.evaluation.sweep_cluster import cluster_client
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
@@ -394,10 +396,6 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _worker(task: tuple[RunSpec, ControllerChoice, int, float]) -> tuple[dict, dict]:
-    return judge(*task)
-
-
 # -- the sweep --------------------------------------------------------------------------------------------------
 
 @dataclass
@@ -445,12 +443,14 @@ def _draw_runs(spec: SweepSpec, done: dict) -> tuple[list, dict[int, dict], set[
 
 
 def _run_pairs(todo: list, workers: int, records_path: Path, choices: dict[str, dict], done: dict,
-               recorded: Callable[[int], None]) -> int:
-    """The pairs of `todo` judged in `workers` processes, each appended to `records_path` and entered in `done` as it
-    comes (`recorded(ran)` told after each); how many ran. Ctrl-C: the pairs in progress are kept, then it re-raises."""
+               recorded: Callable[[int], None], client: Any = None) -> int:
+    """The pairs of `todo` judged in `workers` processes or on the Dask cluster of `client` (distributed.Client), each
+    appended to `records_path` and entered in `done` as it comes (`recorded(ran)` told after each); how many ran.
+    Ctrl-C: the finished pairs are kept (and local ones in progress, which finish), the rest cancelled; it re-raises."""
     ran = 0
-    with records_path.open("a") as sink, ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                                                             initializer=_ignore_sigint) as pool:
+    pool = (ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_ignore_sigint) if client is None
+            else client.get_executor(pure=False))  # pure=False: every submission is computed
+    with records_path.open("a") as sink, pool:
         def record(f) -> None:
             nonlocal ran
             row, timing = f.result()
@@ -462,7 +462,7 @@ def _run_pairs(todo: list, workers: int, records_path: Path, choices: dict[str, 
             recorded(ran)
 
         queue = iter(todo)
-        pending = {pool.submit(_worker, task) for _, task in zip(range(4 * workers), queue)}  # a bounded number in flight
+        pending = {pool.submit(judge, *task) for _, task in zip(range(4 * workers), queue)}  # a bounded number in flight
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -470,11 +470,11 @@ def _run_pairs(todo: list, workers: int, records_path: Path, choices: dict[str, 
                     record(f)
                     nxt = next(queue, None)
                     if nxt is not None:
-                        pending.add(pool.submit(_worker, nxt))
+                        pending.add(pool.submit(judge, *nxt))
         except KeyboardInterrupt:
-            # Ctrl-C: the workers ignore it and finish the runs they hold, which are kept; the rest never start.
+            # Ctrl-C: local workers ignore it and finish the runs they hold; a cluster's run is cancelled unless done.
             running = [f for f in pending if not f.cancel()]
-            sys.stderr.write(f"\nfasm sweep: stopping after the {len(running)} runs in progress\n")
+            sys.stderr.write(f"\nfasm sweep: stopping; keeping the {len(running)} runs finished or in progress\n")
             for f in running:
                 record(f)
             raise
@@ -482,10 +482,12 @@ def _run_pairs(todo: list, workers: int, records_path: Path, choices: dict[str, 
 
 
 def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
-              progress: Callable[[int, int, int, float], None] | None = None, limit: int | None = None) -> SweepOutcome:
-    """Every (run, controller) pair not yet in `out`, in parallel; finished pairs are appended to
-    `out/records.jsonl` as they come, so a stopped sweep resumes where it was. `limit` stops after that many new
-    pairs (tests). Writes `out/runs.csv` (deterministic) and `out/timing.csv` (measured) at the end."""
+              progress: Callable[[int, int, int, float], None] | None = None, limit: int | None = None,
+              scheduler: str | None = None) -> SweepOutcome:
+    """Every (run, controller) pair not yet in `out`, in parallel here or on the Dask cluster of `scheduler`'s
+    address (`cluster_client`); finished pairs are appended to `out/records.jsonl` as they come, so a stopped sweep
+    resumes where it was. `limit` stops after that many new pairs (tests). Writes `out/runs.csv` (deterministic)
+    and `out/timing.csv` (measured) at the end."""
     out.mkdir(parents=True, exist_ok=True)
     meta_path, records_path = out / "sweep.json", out / "records.jsonl"
     meta = {"name": spec.name, "fingerprint": spec.fingerprint(), "seed": spec.seed}
@@ -495,35 +497,36 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
             raise ConfigError(f"{out} holds runs of a different sweep ({old.get('name')}, fingerprint {old.get('fingerprint')}); "
                               "give another --out, or --fresh to discard them")
     meta_path.write_text(json.dumps(meta, indent=2) + "\n")
-    choices = {c.label: dataclasses.asdict(c) for c in spec.controllers}
-    records = _read_jsonl(records_path)
-    records_path.write_text("".join(json.dumps(r) + "\n" for r in records))  # drop a cut-short last line
-    # A record counts only for the controller it was made with: a label given a new definition is run again (the
-    # old record stays in the file).
-    done = {(r["row"]["run"], r["row"]["controller"]): r for r in records
-            if choices.get(r["row"]["controller"]) == r.get("choice")}
+    with cluster_client(scheduler) if scheduler else contextlib.nullcontext() as client:  # a bad address fails first
+        choices = {c.label: dataclasses.asdict(c) for c in spec.controllers}
+        records = _read_jsonl(records_path)
+        records_path.write_text("".join(json.dumps(r) + "\n" for r in records))  # drop a cut-short last line
+        # A record counts only for the controller it was made with: a label given a new definition is run again (the
+        # old record stays in the file).
+        done = {(r["row"]["run"], r["row"]["controller"]): r for r in records
+                if choices.get(r["row"]["controller"]) == r.get("choice")}
 
-    todo, facts, included = _draw_runs(spec, done)
-    if limit is not None:
-        todo = todo[:limit]
-    total = len(included) * len(spec.controllers)
-    t0 = time.perf_counter()
-    workers = max(1, workers or len(os.sched_getaffinity(0)))
+        todo, facts, included = _draw_runs(spec, done)
+        if limit is not None:
+            todo = todo[:limit]
+        total = len(included) * len(spec.controllers)
+        t0 = time.perf_counter()
+        workers = max(1, sum(client.nthreads().values()) if client else workers or len(os.sched_getaffinity(0)))
 
-    def recorded(ran: int) -> None:
-        if progress is not None:
-            progress(len(done), total, ran, time.perf_counter() - t0)
+        def recorded(ran: int) -> None:
+            if progress is not None:
+                progress(len(done), total, ran, time.perf_counter() - t0)
 
-    ran = _run_pairs(todo, workers, records_path, choices, done, recorded) if todo else 0
-    order = {c.label: k for k, c in enumerate(spec.controllers)}
-    keep = sorted((r for r in done.values() if r["row"]["run"] in included and r["row"]["controller"] in order),
-                  key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
-    # Timing columns a record lacks are left empty.
-    rows = [{**r["row"], **facts[r["row"]["run"]]} for r in keep]
-    timings = [{**dict.fromkeys(TIMING_COLUMNS), **r["timing"]} for r in keep]
-    write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
-    write_csv(out / "timing.csv", timings, TIMING_COLUMNS)
-    return SweepOutcome(rows, timings, ran, len(rows) == total, time.perf_counter() - t0)
+        ran = _run_pairs(todo, workers, records_path, choices, done, recorded, client) if todo else 0
+        order = {c.label: k for k, c in enumerate(spec.controllers)}
+        keep = sorted((r for r in done.values() if r["row"]["run"] in included and r["row"]["controller"] in order),
+                      key=lambda r: (r["row"]["run"], order[r["row"]["controller"]]))
+        # Timing columns a record lacks are left empty.
+        rows = [{**r["row"], **facts[r["row"]["run"]]} for r in keep]
+        timings = [{**dict.fromkeys(TIMING_COLUMNS), **r["timing"]} for r in keep]
+        write_csv(out / "runs.csv", rows, TABLE_COLUMNS)
+        write_csv(out / "timing.csv", timings, TIMING_COLUMNS)
+        return SweepOutcome(rows, timings, ran, len(rows) == total, time.perf_counter() - t0)
 
 
 def _cell(value: Any) -> str:
