@@ -1,0 +1,129 @@
+"""The body-clearance meter (services/sim/body_clearance.py): the pruned minimum equals brute force over every geom
+and substep, its link is the brute force's, and it sees an obstacle the barrier points clear."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from fasm.errors import ConfigError  # noqa: E402
+from fasm.metrics import true_clearance  # noqa: E402
+from fasm.scenario import ObstacleSettings  # noqa: E402
+from fasm.sim.body_clearance import FIXED_LINKS, BodyClearanceMeter  # noqa: E402
+from fasm.sim.mujoco_plant import MujocoPlant  # noqa: E402
+
+RADII = (0.05, 0.12, 0.08)
+HALF_AXES = ((), (0.0, 0.1, 0.05), ())  # a sphere, a capsule, a sphere
+
+
+def brute_force(meter: BodyClearanceMeter, q: np.ndarray, centres: np.ndarray, links=None):
+    """Every robot geom against every obstacle at every substep, on MuJoCo's own kinematics."""
+    model = meter.model
+    data = mujoco.MjData(model)
+    best = np.full(len(meter.radii_m), np.inf)
+    names = [""] * len(best)
+    for s in range(len(q)):
+        data.qpos[:] = q[s]
+        data.mocap_pos[:] = centres[s]
+        mujoco.mj_kinematics(model, data)
+        for g, link in zip(meter.robot_geoms, meter.geom_links):
+            if links is not None and link not in links:
+                continue
+            for i, o in enumerate(meter.obstacle_geoms):
+                d = mujoco.mj_geomDistance(model, data, int(g), int(o), 1e6, None)
+                if d < best[i]:
+                    best[i], names[i] = d, link
+    return best, names
+
+
+def forearm_obstacle(robot, q: np.ndarray, radius_m: float = 0.04, side_m: float = 0.06) -> ObstacleSettings:
+    """A sphere side_m from the forearm's axis, three quarters of the way from the elbow to wrist_1: between the
+    forearm's barrier point (its middle, row 3) and wrist_1's (row 4), far from both."""
+    points = robot.point_positions(q)
+    middle, wrist_1 = points[3], points[4]
+    along = (wrist_1 - middle) / np.linalg.norm(wrist_1 - middle)
+    side = np.cross(along, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    return ObstacleSettings(radius_m=radius_m, position_m=tuple(0.5 * (middle + wrist_1) + side_m * side))
+
+
+def near_the_arm(robot, q: np.ndarray, rng: np.random.Generator, n: int, scale_m: float) -> np.ndarray:
+    """n centres scattered around random barrier points of configuration q."""
+    return robot.point_positions(q)[rng.choice(robot.n_points, n)] + rng.normal(scale=scale_m, size=(n, 3))
+
+
+@pytest.mark.parametrize("scale_m", [0.05, 0.3])
+def test_the_pruned_minimum_equals_brute_force(robot, rng, scale_m):
+    meter = BodyClearanceMeter(RADII, HALF_AXES)
+    for _ in range(12):
+        S = int(rng.integers(1, 21))
+        q0 = rng.uniform(-np.pi, np.pi, size=6)
+        q = q0 + np.cumsum(rng.normal(scale=0.02, size=(S, 6)), axis=0)
+        centres = near_the_arm(robot, q0, rng, len(RADII), scale_m)[None] + np.cumsum(
+            rng.normal(scale=0.005, size=(S, len(RADII), 3)), axis=0)
+        got = meter.measure(q, centres)
+        want, names = brute_force(meter, q, centres)
+        np.testing.assert_allclose(got.distance_m, want, rtol=0, atol=1e-9)
+        assert list(got.link) == names
+        # the substep it names is where that minimum is
+        for i in range(len(RADII)):
+            one = meter.measure(q[got.substep[i]], centres[got.substep[i]])
+            assert one.distance_m[i] == pytest.approx(got.distance_m[i], abs=1e-9)
+
+
+def test_a_link_subset_is_the_minimum_over_its_geoms(robot, rng):
+    meter = BodyClearanceMeter(RADII, HALF_AXES)
+    for _ in range(6):
+        q = rng.uniform(-np.pi, np.pi, size=(4, 6))
+        centres = np.stack([near_the_arm(robot, qi, rng, len(RADII), 0.1) for qi in q])
+        got = meter.measure(q, centres, FIXED_LINKS)
+        want, names = brute_force(meter, q, centres, FIXED_LINKS)
+        np.testing.assert_allclose(got.distance_m, want, rtol=0, atol=1e-9)
+        assert list(got.link) == names and set(got.link) <= set(FIXED_LINKS)
+        assert np.all(got.distance_m >= meter.measure(q, centres).distance_m - 1e-12)
+
+
+def test_the_lower_bounds_hold(robot, rng):
+    meter = BodyClearanceMeter(RADII, HALF_AXES)
+    q = rng.uniform(-np.pi, np.pi, size=(5, 6))
+    centres = np.stack([near_the_arm(robot, qi, rng, len(RADII), 0.1) for qi in q])
+    poses = meter.poses(q, centres)
+    lb = meter.lower_bounds(poses)
+    for s in range(len(q)):
+        for i in range(len(RADII)):
+            for j in range(len(meter.robot_geoms)):
+                assert lb[s, i, j] <= meter.distance(poses, s, i, j) + 1e-9
+
+
+def test_it_agrees_with_the_plant(robot, start_q):
+    centres = np.array([robot.kinematics(start_q).ee_pos_W + [0.0, 0.0, 0.2], robot.point_positions(start_q)[2] + [0.1, 0.0, 0.0]])
+    plant = MujocoPlant(start_q, [0.05, 0.05])
+    plant.set_obstacles(centres)
+    meter = BodyClearanceMeter((0.05, 0.05))
+    np.testing.assert_allclose(meter.measure(start_q, centres).distance_m, plant.min_distances(), atol=1e-9)
+
+
+def test_the_body_hits_where_the_points_clear(robot, start_q):
+    """A sphere against the forearm's side, half-way between the forearm point (its middle) and wrist_1's."""
+    obstacle = forearm_obstacle(robot, start_q)
+    meter = BodyClearanceMeter.for_obstacles([obstacle])
+    centre = np.asarray(obstacle.position_m)[None]
+    body = meter.measure(start_q, centre)
+    h_points = true_clearance(robot.point_positions(start_q), centre, [obstacle], 0.0)
+    assert h_points.min() > 0.05  # every barrier point is more than 5 cm outside the sphere
+    assert body.distance_m[0] < -0.005 and body.link == ("forearm_link",)
+
+
+def test_shapes_and_links_are_checked():
+    meter = BodyClearanceMeter((0.05,))
+    with pytest.raises(ConfigError, match=r"q_rad must be \(S, 6\) joint angles and centres_W \(S, 1, 3\)"):
+        meter.measure(np.zeros((3, 6)), np.zeros((2, 1, 3)))
+    with pytest.raises(ConfigError, match=r"unknown links \['elbow'\]"):
+        meter.measure(np.zeros(6), np.zeros((1, 3)), ("elbow",))
+    with pytest.raises(ConfigError, match="positive finite radii"):
+        BodyClearanceMeter((0.0,))
+    empty = BodyClearanceMeter(())
+    assert empty.measure(np.zeros((2, 6)), np.zeros((2, 0, 3))).distance_m.shape == (0,)
