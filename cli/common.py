@@ -69,11 +69,15 @@ def summary_text(m: dict[str, Any], wall_s: float | None = None) -> str:
     trig = "-" if m["trigger_time_s"] is None else f"{m['trigger_time_s']:.2f} s"
     gmax = "-" if m["max_gamma_e"] is None else f"{m['max_gamma_e']:.4f}"
     min_h = "-" if m["min_h_m"] is None else f"{m['min_h_m'] * 100:.2f} cm"
+    body = "-" if m.get("min_body_clearance_m") is None else f"{m['min_body_clearance_m'] * 100:.2f} cm ({m['closest_link']})"
+    verdict = {True: "YES", False: "no", None: "not measured"}[m["collided"]]
+    fixed = " (on the fixed " + str(m.get("fixed_link")) + ": no joint moves it away)" if m.get("collided_fixed_link") else ""
     step = m["step_time_ms"]
     lines = [
         f"{m['scenario']}: {c['kind']} N={c['horizon']} P_gamma={c['p_gamma']:g}, plant delay {m['plant']['delay_s'] * 1e3:.0f} ms"
         + (f", {m['steps']} steps in {wall_s:.1f} s" if wall_s is not None else ""),
-        f"  collision: {'YES' if m['collided'] else 'no'}   min h: {min_h}   infeasible steps: {m['infeasible_steps']}",
+        f"  collision of the body: {verdict}{fixed}   body clearance: {body}   infeasible steps: {m['infeasible_steps']}",
+        f"  barrier points: collision {'YES' if m['collided_points'] else 'no'}   min h: {min_h}",
         f"  highest end-effector altitude: {m['max_ee_altitude_m']:.4f} m   trigger: {trig}   max gamma_e: {gmax}",
         f"  final error: {m['final_position_error_m'] * 1e3:.2f} mm, {m['final_orientation_error_rad']:.4f} rad   "
         f"max |u|: {m['max_abs_joint_velocity']:.3f} rad/s   joint box violated: {'YES' if m['joint_limits_violated'] else 'no'}",

@@ -12,8 +12,8 @@ from fasm.cli.common import add_stack_rt_priority, summary_text
 
 
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
-    """The run's summary, the controller's latency, the deadlines (realtime) and the closest approach of the real
-    link shapes."""
+    """The run's summary (the body's clearance with its link, the points' min h), the controller's latency and the
+    deadlines (realtime)."""
     from fasm.stack import stack_reports
 
     print(summary_text(metrics, wall_s))
@@ -31,8 +31,6 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
     controller = stack_reports(out).get("controller") or {}
     if controller.get("stale_state"):
         print(f"  the controller braked {controller['stale_state']} times on a joint state older than its limit")
-    if metrics.get("min_geometry_distance_m") is not None:
-        print(f"  closest approach of the real link shapes (MuJoCo): {metrics['min_geometry_distance_m'] * 100:.2f} cm")
     print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
 
 

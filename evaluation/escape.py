@@ -213,10 +213,12 @@ class Playback:
 
 
 def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> tuple[bool, bool]:
-    """(collided, joint box violated) as `simulate`, hence the sweep, judges the commands played back."""
+    """(a barrier point collided, joint box violated) as `simulate`, hence the sweep, judges the commands played
+    back: the points' verdict, the one the replay's is checked against."""
     robot = robot or ur5()
-    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, rob.n_points))
-    return trace.collided, trace.joint_limits_violated
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, rob.n_points),
+                     measure_body=False)
+    return trace.collided_points, trace.joint_limits_violated
 
 
 def hold_steps(scenario: Scenario, settings: EscapeSettings) -> int:

@@ -5,7 +5,7 @@ Deterministic for a given scenario (the sensor noise is seeded) and as fast as t
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -20,19 +20,28 @@ from fasm.obstacle_sensor import ObstacleSensor
 from fasm.evaluation.plant import KinematicPlant
 from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, true_clearance
 
+if TYPE_CHECKING:
+    from fasm.sim.body_clearance import BodyClearanceMeter
+
 RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
             "solve", "step", "library")
 
 
 
 class _Record:
-    """The control steps' series and the substeps' verdicts of one run."""
+    """The control steps' series and the substeps' verdicts of one run; `body` measures the link shapes (None: not
+    measured)."""
 
-    def __init__(self) -> None:
+    def __init__(self, body: BodyClearanceMeter | None = None) -> None:
         self.series: dict[str, list] = {k: [] for k in RECORDED}
         self.min_h = np.inf
         self.collided = False
         self.box_violated = False
+        self.body = body
+        self.body_series: list[np.ndarray] = []
+        self.body_links: list[tuple[str, ...]] = []
+        self.fixed_min = 0.0  # the deepest penetration of a fixed link, and that link ("": none)
+        self.fixed_link = ""
 
     def step(self, sc: Scenario, cfg: MPCConfig, t: float, q: np.ndarray, kin: Kinematics, ref: tuple[np.ndarray, np.ndarray],
              step: ControlStep, estimates: Sequence[ObstacleEstimate], P: int) -> None:
@@ -64,6 +73,18 @@ class _Record:
             h = true_clearance(points, centres, sc.obstacles, cfg.d_min_m)
             self.min_h = min(self.min_h, float(h.min()))
             self.collided |= bool(np.any(h + cfg.d_min_m < 0.0))
+            if self.body is not None:
+                poses = self.body.poses(q_sub, centres)
+                body = self.body.clearance(poses)
+                fixed = self.body.clearance(poses, self.body.fixed_links, distmax_m=0.0)  # only a penetration counts
+                self.body_series.append(body.distance_m)
+                self.body_links.append(body.link)
+                i = int(np.argmin(fixed.distance_m))
+                if fixed.distance_m[i] < self.fixed_min:
+                    self.fixed_min, self.fixed_link = float(fixed.distance_m[i]), fixed.link[i]
+        elif self.body is not None:
+            self.body_series.append(np.zeros(0))
+            self.body_links.append(())
 
     def trace(self, n_steps: int, M: int, P: int) -> Trace:
         """The run's Trace."""
@@ -75,15 +96,21 @@ class _Record:
             obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
             obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool),
             qp_status=self.series["status"], iterations=arr["iter"], solve_time_ms=arr["solve"],
-            step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided=self.collided,
+            step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided_points=self.collided,
             joint_limits_violated=self.box_violated, library_time_ms=arr["library"],
+            body_clearance_m=None if self.body is None else np.array(self.body_series).reshape(n_steps, M),
+            body_link=None if self.body is None else np.array(self.body_links, dtype=object).reshape(n_steps, M),
+            fixed_link_hit=None if self.body is None else self.fixed_link,
         )
 
 
 def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Callable[[int, int], None] | None = None,
-             controller_factory: Callable[[MPCConfig, RobotModel], FasmController] = FasmController) -> Trace:
+             controller_factory: Callable[[MPCConfig, RobotModel], FasmController] = FasmController,
+             measure_body: bool = True) -> Trace:
     """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps.
-    `controller_factory(config, robot)` builds the controller (anything with FasmController's `step`)."""
+    `controller_factory(config, robot)` builds the controller (anything with FasmController's `step`).
+    `measure_body`: judge every substep by the robot's link shapes too (MuJoCo's BodyClearanceMeter), as
+    `compute_metrics`' `collided` does; without it the trace holds the barrier points' verdict alone."""
     robot = robot or ur5()
     sc = scenario
     cfg = sc.controller_settings(max_obstacles=len(sc.obstacles))
@@ -97,7 +124,12 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     ts = cfg.ts_s
     n_steps = int(round(sc.task.duration_s / ts))
     substeps = max(1, int(round(ts / sc.plant.substep_s)))
-    record = _Record()
+    if measure_body:
+        from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is measured
+
+        record = _Record(BodyClearanceMeter.for_obstacles(sc.obstacles))
+    else:
+        record = _Record()
     report_every = max(1, n_steps // 20)
     q_sub = np.empty((substeps, len(plant.q)))
     t_sub = np.empty(substeps)

@@ -41,8 +41,12 @@ from fasm.evaluation.experiment import simulate
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
                  "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
-                 "escapable", "starts_inside_margin", "collided", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
-                 "time_to_goal_s", "max_abs_joint_velocity", "joint_limits_violated")
+                 "escapable", "starts_inside_margin", "collided", "min_body_clearance_m", "closest_link", "collided_fixed_link",
+                 "collided_points", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
+                 "time_to_goal_s", "max_abs_joint_velocity", "joint_box_overshoot")
+# collided: the body (the link shapes, MuJoCo) entered an obstacle; collided_points: a barrier point did (min_h_m's
+# verdict); collided_fixed_link: the base or the shoulder did, which no joint moves away; joint_box_overshoot: the
+# arm left the controller's joint box.
 # cpu_steal_percent: the machine's CPU time taken by the hypervisor during the run (all cores; empty where unknown),
 # which marks the runs a shared machine slowed down.
 TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "step_max_ms",
@@ -376,10 +380,12 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
         "max_radius_m": max(o.radius_m for o in obstacles),
         "sensor_rate_hz": scenario.sensor.rate_hz, "sensor_noise_m": scenario.sensor.noise_std_m,
         "sensor_latency_s": scenario.sensor.latency_s, "delay_s": scenario.plant.delay_s, "plant": run.plant,
-        "collided": m["collided"], "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
+        "collided": m["collided"], "min_body_clearance_m": m["min_body_clearance_m"], "closest_link": m["closest_link"],
+        "collided_fixed_link": m["collided_fixed_link"], "collided_points": m["collided_points"],
+        "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
         "infeasible_steps": m["infeasible_steps"], "final_position_error_m": m["final_position_error_m"],
         "time_to_goal_s": time_to_goal(trace, goal_tolerance_m), "max_abs_joint_velocity": m["max_abs_joint_velocity"],
-        "joint_limits_violated": m["joint_limits_violated"],
+        "joint_box_overshoot": m["joint_limits_violated"],
     }
     timing = {"run": run.index, "controller": choice.label, "solve_median_ms": m["solve_time_ms"]["median"],
               "solve_p99_ms": m["solve_time_ms"]["p99"], "step_median_ms": m["step_time_ms"]["median"],
@@ -500,8 +506,9 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None,
     records_path.write_text("".join(json.dumps(r) + "\n" for r in records))  # drop a cut-short last line
     # A record counts only for the controller it was made with: a label given a new definition is run again (the
     # old record stays in the file).
+    # A record without the body's verdict was judged by the barrier points alone: it is run again too.
     done = {(r["row"]["run"], r["row"]["controller"]): r for r in records
-            if choices.get(r["row"]["controller"]) == r.get("choice")}
+            if choices.get(r["row"]["controller"]) == r.get("choice") and "collided_points" in r["row"]}
 
     todo, facts, included = _draw_runs(spec, done)
     if limit is not None:

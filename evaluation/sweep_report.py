@@ -47,6 +47,11 @@ def _num(v) -> float | None:
     return float(v)
 
 
+def _overshoot(row: dict) -> bool:
+    """The run left the joint box (the column's name before it was joint_box_overshoot: joint_limits_violated)."""
+    return _flag(row.get("joint_box_overshoot", row.get("joint_limits_violated")))
+
+
 def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> dict:
     """Per controller: the whole picture, and per speed band the collision rate in escapable runs."""
     nb = len(SPEED_BANDS_M_S) - 1
@@ -63,9 +68,15 @@ def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> 
         for b in range(nb):
             inb = [r for r in esc if band_of(float(r["max_speed_m_s"])) == b]
             k = sum(_flag(r["collided"]) for r in inb)
+            kp = sum(_flag(r.get("collided_points")) for r in inb)
             lo, hi = wilson_interval(k, len(inb))
-            bands.append({"runs": len(inb), "collisions": k, "rate": k / len(inb) if inb else None, "ci95": [lo, hi]})
+            plo, phi = wilson_interval(kp, len(inb))
+            bands.append({"runs": len(inb), "collisions": k, "rate": k / len(inb) if inb else None, "ci95": [lo, hi],
+                          "collisions_points": kp, "rate_points": kp / len(inb) if inb else None,
+                          "ci95_points": [plo, phi]})
         min_h = [float(r["min_h_m"]) for r in esc if r["min_h_m"] not in (None, "")]
+        body = [v for r in esc if (v := _num(r.get("min_body_clearance_m"))) is not None]
+        hit_points = [r for r in esc if _flag(r.get("collided_points"))]
         goal = [_num(r["time_to_goal_s"]) for r in esc]
         reached = [g for g in goal if g is not None]
         lo, hi = wilson_interval(len(hit), len(esc))
@@ -75,7 +86,12 @@ def summarise(rows: list[dict], timings: list[dict], controllers: list[str]) -> 
             "collisions_all": sum(_flag(r["collided"]) for r in mine),
             "collision_runs_escapable": sorted(int(r["run"]) for r in hit),
             "collision_runs_inescapable": sorted(int(r["run"]) for r in mine if _flag(r["collided"]) and not _flag(r["escapable"])),
+            "collisions_points_escapable": len(hit_points),
+            "rate_points_escapable": len(hit_points) / len(esc) if esc else None,
+            "collisions_fixed_link": sum(_flag(r.get("collided_fixed_link")) for r in mine),
+            "joint_box_overshoots": sum(_overshoot(r) for r in mine),
             "median_min_h_m": float(np.median(min_h)) if min_h else None,
+            "median_min_body_clearance_m": float(np.median(body)) if body else None,
             "reached_goal": len(reached), "median_time_to_goal_s": float(np.median(reached)) if reached else None,
             "runs_with_braking": sum(int(r["infeasible_steps"]) > 0 for r in mine),
             "median_solve_ms": float(np.median([s[0] for s in solve[c]])) if solve[c] else None,
@@ -199,22 +215,30 @@ def summary_markdown(spec_name: str, seed: int, summary: dict, command: str, row
     s, bands = summary["controllers"], summary["bands"]
     wall = "" if computed is None else f" {computed[0]} runs computed in {computed[1]:.0f} s, {len(rows) - computed[0]} resumed."
     lines = [f"Sweep `{spec_name}` (seed {seed}), written by `{command}`.{wall}", "",
+             "A collision is the body's: a link shape of the robot (its collision mesh, MuJoCo) inside an obstacle; the "
+             "barrier points' (min h < 0) are counted beside it. A fixed-link collision is one of the base or the "
+             "shoulder, which no joint moves away.", "",
              "| controller | runs | escapable | collisions (escapable) | rate [95 % CI] | collisions (all) | "
+             "point collisions (escapable) | fixed-link collisions | joint box overshoots | median min body clearance [cm] | "
              "median min h [cm] | reached goal | median time to goal [s] | runs with braking | median solve / p99 [ms] |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c, v in s.items():
         ci = f"{_pct(v['rate_escapable'])} [{100 * v['ci95'][0]:.1f}, {100 * v['ci95'][1]:.1f}]"
         mh = "-" if v["median_min_h_m"] is None else f"{100 * v['median_min_h_m']:.2f}"
         tg = "-" if v["median_time_to_goal_s"] is None else f"{v['median_time_to_goal_s']:.2f}"
         so = "-" if v["median_solve_ms"] is None else f"{v['median_solve_ms']:.3f} / {v['median_solve_p99_ms']:.2f}"
+        mb = "-" if v["median_min_body_clearance_m"] is None else f"{100 * v['median_min_body_clearance_m']:.2f}"
         lines.append(f"| {c} | {v['runs']} | {v['escapable']} | {v['collisions_escapable']} | {ci} | {v['collisions_all']} | "
+                     f"{v['collisions_points_escapable']} | {v['collisions_fixed_link']} | {v['joint_box_overshoots']} | {mb} | "
                      f"{mh} | {v['reached_goal']} | {tg} | {v['runs_with_braking']} | {so} |")
-    lines += ["", "Collision rate in escapable runs by the fastest obstacle's speed [m/s]: collisions / runs, rate "
-              "[95 % Wilson interval].", "", "| controller | " + " | ".join(bands) + " |",
-              "|---|" + "---|" * len(bands)]
-    for c, v in s.items():
-        cells = [f"{b['collisions']}/{b['runs']} {_pct(b['rate'])} [{100 * b['ci95'][0]:.1f}, {100 * b['ci95'][1]:.1f}]" for b in v["bands"]]
-        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    for title, key in (("the body's", ""), ("the barrier points'", "_points")):
+        lines += ["", f"Collision rate in escapable runs by the fastest obstacle's speed [m/s], {title} verdict: "
+                  "collisions / runs, rate [95 % Wilson interval].", "", "| controller | " + " | ".join(bands) + " |",
+                  "|---|" + "---|" * len(bands)]
+        for c, v in s.items():
+            cells = [f"{b['collisions' + key]}/{b['runs']} {_pct(b['rate' + key])} [{100 * b['ci95' + key][0]:.1f}, "
+                     f"{100 * b['ci95' + key][1]:.1f}]" for b in v["bands"]]
+            lines.append(f"| {c} | " + " | ".join(cells) + " |")
     lines += factor_tables(rows, list(s))
     lines += timing_table(rows, timings or [], list(s))
     rec = summary.get("recommended")
@@ -347,7 +371,7 @@ def compare_sweeps(a: Path, b: Path) -> tuple[str, int]:
                           and (hb := _num(by_b[k]["min_h_m"])) is not None] or [0.0])
         counts = {side: (sum(_flag(by[k]["collided"]) and _flag(by[k]["escapable"]) for k in keys),
                          sum(_num(by[k]["time_to_goal_s"]) is not None for k in keys),
-                         sum(_flag(by[k]["joint_limits_violated"]) for k in keys)) for side, by in (("a", by_a), ("b", by_b))}
+                         sum(_overshoot(by[k]) for k in keys)) for side, by in (("a", by_a), ("b", by_b))}
         (esc_a, goal_a, box_a), (esc_b, goal_b, box_b) = counts["a"], counts["b"]
         lines.append(f"| {c} | {len(keys)} | {len(flips)}{' (runs ' + ', '.join(flips) + ')' if flips else ''} | "
                      f"{int((moved > 1e-6).sum())} / {int((moved > 1e-3).sum())} | {1e3 * moved.max():.2f} | "

@@ -17,7 +17,7 @@ import numpy as np
 
 from fasm.errors import FasmError
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 N_JOINTS = 6
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # sensor ids and frame names
 PHANTOM_SENSOR = "phantom"  # a sensor id starting so reports phantom obstacles (played to a real arm, not there)
@@ -304,21 +304,45 @@ class ControllerDiagnostics(Message):
 
 @dataclass(frozen=True)
 class PlantTruth(Message):
-    """What only the simulator knows: true obstacle centres (M x 3) and the true minimum distances [m] between the
-    robot's collision geometry and each obstacle."""
+    """What only the simulator knows: true obstacle centres (M x 3) and, per obstacle, the true minimum distance [m]
+    between the robot's collision geometry and it (negative: penetration), the link of that minimum
+    (`closest_links`: M link names joined by commas) and the minimum over the links no joint moves away (the base
+    and the shoulder: `fixed_min_distance_m`, its link in `fixed_links`)."""
 
     KIND: ClassVar[int] = 7
-    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacles_W": "vec", "radii_m": "vec", "min_distance_m": "vec"}
+    WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "obstacles_W": "vec", "radii_m": "vec", "min_distance_m": "vec",
+                            "closest_links": "str", "fixed_min_distance_m": "vec", "fixed_links": "str"}
     seq: int
     t_s: float
     obstacles_W: np.ndarray
     radii_m: np.ndarray
     min_distance_m: np.ndarray
+    closest_links: str
+    fixed_min_distance_m: np.ndarray
+    fixed_links: str
+
+    @staticmethod
+    def _names(joined: str) -> tuple[str, ...]:
+        return tuple(joined.split(",")) if joined else ()
+
+    @property
+    def links(self) -> tuple[str, ...]:
+        """The closest link of each obstacle."""
+        return self._names(self.closest_links)
+
+    @property
+    def fixed_link_names(self) -> tuple[str, ...]:
+        """The closest of the fixed links to each obstacle."""
+        return self._names(self.fixed_links)
 
     def check(self) -> None:
         m = self.radii_m.size
-        if self.obstacles_W.size != 3 * m or self.min_distance_m.size != m:
-            raise MessageError(f"PlantTruth: {m} radii need {3 * m} centre values and {m} distances")
+        if self.obstacles_W.size != 3 * m or self.min_distance_m.size != m or self.fixed_min_distance_m.size != m:
+            raise MessageError(f"PlantTruth: {m} radii need {3 * m} centre values, {m} distances and {m} fixed-link "
+                               "distances")
+        for name, links in (("closest_links", self.links), ("fixed_links", self.fixed_link_names)):
+            if len(links) != m or not all(NAME.match(link) for link in links):
+                raise MessageError(f"PlantTruth: {name} {getattr(self, name)!r} must be {m} link names joined by commas")
 
 
 @dataclass(frozen=True)

@@ -54,9 +54,45 @@ class Trace:
     solve_time_ms: np.ndarray
     step_time_ms: np.ndarray
     min_h_fine_m: float  # minimum of h over every plant substep
-    collided: bool
+    collided_points: bool  # a barrier point entered an obstacle (h + d_min < 0) at some plant substep
     joint_limits_violated: bool
     library_time_ms: np.ndarray | None = None  # (K,) of solve_time_ms, inside the solver library (None: not recorded)
+    # The body: the signed distance [m] between the robot's link shapes and each obstacle (negative: penetration),
+    # the minimum over the plant substeps each row covers, and the link of it; None: the body was not measured.
+    body_clearance_m: np.ndarray | None = None  # (K, M)
+    body_link: np.ndarray | None = None  # (K, M) link names
+    # The deepest of the links no joint moves away (the base, the shoulder) that entered an obstacle: "" none did,
+    # None: not measured.
+    fixed_link_hit: str | None = None
+
+    @property
+    def min_body_clearance_m(self) -> float | None:
+        """The run's smallest body clearance [m] (None: not measured, or no obstacle); NaN rows hold no
+        measurement."""
+        if self.body_clearance_m is None or not np.isfinite(self.body_clearance_m).any():
+            return None
+        return float(np.nanmin(self.body_clearance_m))
+
+    @property
+    def closest_link(self) -> str | None:
+        """The link of the run's smallest body clearance."""
+        if self.min_body_clearance_m is None or self.body_link is None:
+            return None
+        return str(self.body_link.reshape(-1)[int(np.nanargmin(self.body_clearance_m))])
+
+    @property
+    def collided(self) -> bool | None:
+        """The body entered an obstacle (None: the body was not measured while there were obstacles)."""
+        if self.min_body_clearance_m is None:
+            return None if self.h_true_m.shape[1] else False
+        return self.min_body_clearance_m < 0.0
+
+    @property
+    def collided_fixed_link(self) -> bool | None:
+        """A link no joint can move away (the base, the shoulder) entered an obstacle (None: not measured)."""
+        if self.fixed_link_hit is None:
+            return None if self.collided is None else False
+        return bool(self.fixed_link_hit)
 
 
 @dataclass(frozen=True)
@@ -103,7 +139,13 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
         "controller": {"kind": c.kind, "horizon": c.horizon, "p_gamma": c.p_gamma},
         "plant": {"delay_s": scenario.plant.delay_s, "lag_s": scenario.plant.lag_s, "accel_limit_rad_s2": scenario.plant.accel_limit_rad_s2},
         "duration_s": float(len(trace.t_s) * c.ts_s),
-        "collided": bool(trace.collided),
+        # The body's verdict (the robot's link shapes, measured by MuJoCo) and the barrier points' beside it.
+        "collided": trace.collided,
+        "min_body_clearance_m": trace.min_body_clearance_m,
+        "closest_link": trace.closest_link,
+        "collided_fixed_link": trace.collided_fixed_link,
+        "fixed_link": trace.fixed_link_hit or None,
+        "collided_points": bool(trace.collided_points),
         "min_h_m": float(trace.min_h_fine_m) if np.isfinite(trace.min_h_fine_m) else None,
         # The same distance less the observer margin r_d: below 0 the safety criterion H >= 0 was broken.
         "min_H_m": float(trace.min_h_fine_m - r_d) if np.isfinite(trace.min_h_fine_m) else None,

@@ -350,7 +350,8 @@ def bench_stack(scenario: str, seconds: float | None, out: Path, rate_hz: float 
                "controller": {key: controller.get(key) for key in ("steps", "braking", "stale_state", "stale_estimate",
                                                                    "states_superseded", "periods_overrun",
                                                                    "periods_without_state")},
-               "collided": metrics.get("collided"), "min_h_m": metrics.get("min_h_m"),
+               "collided": metrics.get("collided"), "min_body_clearance_m": metrics.get("min_body_clearance_m"),
+               "collided_points": metrics.get("collided_points"), "min_h_m": metrics.get("min_h_m"),
                "load_average_before": [round(v, 2) for v in load_before], "machine": machine_report(since)}
         rows.append(row)
         if progress is not None:

@@ -79,11 +79,15 @@ def test_a_link_subset_is_the_minimum_over_its_geoms(robot, rng):
     for _ in range(6):
         q = rng.uniform(-np.pi, np.pi, size=(4, 6))
         centres = np.stack([near_the_arm(robot, qi, rng, len(RADII), 0.1) for qi in q])
+        centres[:, 0] = [0.05, 0.0, 0.1]  # against the base and the shoulder
         got = meter.measure(q, centres, FIXED_LINKS)
         want, names = brute_force(meter, q, centres, FIXED_LINKS)
         np.testing.assert_allclose(got.distance_m, want, rtol=0, atol=1e-9)
         assert list(got.link) == names and set(got.link) <= set(FIXED_LINKS)
         assert np.all(got.distance_m >= meter.measure(q, centres).distance_m - 1e-12)
+        capped = meter.measure(q, centres, FIXED_LINKS, distmax_m=0.0)  # the verdict alone: only a penetration
+        np.testing.assert_allclose(capped.distance_m, np.minimum(want, 0.0), rtol=0, atol=1e-9)
+        assert list(capped.link) == [name if d < 0.0 else "" for d, name in zip(want, names)]
 
 
 def test_the_lower_bounds_hold(robot, rng):

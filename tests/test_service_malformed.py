@@ -40,10 +40,11 @@ VALID: dict[type[Message], Message] = {
     ObstacleEstimateMessage: ObstacleEstimateMessage(7, 1.54, 0, 1.5, 0.04, 0.1, 0.0426, np.arange(9.0)),
     ControllerDiagnostics: ControllerDiagnostics(7, 1.5, 7, 1, 2, np.ones(2), np.ones(2), np.zeros(6), "solved", False,
                                                  "", 3, 0.1, 0.2, 0.3),
-    PlantTruth: PlantTruth(7, 1.5, np.array([0.5, 0.0, 0.2]), np.array([0.1]), np.array([0.3])),
+    PlantTruth: PlantTruth(7, 1.5, np.array([0.5, 0.0, 0.2]), np.array([0.1]), np.array([0.3]), "forearm_link",
+                           np.array([0.4]), "shoulder_link"),
     ServiceStatus: ServiceStatus(7, 1.5, "sim", "running", '{"dropped": {}}'),
 }
-HAS_STR = {ObstacleMeasurement, ControllerDiagnostics, ServiceStatus}  # bodies with a length-prefixed string (see the crafted-prefix test below)
+HAS_STR = {ObstacleMeasurement, ControllerDiagnostics, PlantTruth, ServiceStatus}  # bodies with a length-prefixed string (see the crafted-prefix test below)
 
 
 def non_finite_variants(msg: Message) -> list[bytes]:
@@ -85,7 +86,9 @@ def semantic_variants(msg: Message) -> list[bytes]:
     if isinstance(msg, ControllerDiagnostics):
         out += [r(msg, n_obstacles=2).encode(), r(msg, H_m=np.ones(3)).encode()]
     if isinstance(msg, PlantTruth):
-        out += [r(msg, radii_m=np.array([0.1, 0.2])).encode(), r(msg, min_distance_m=np.zeros(0)).encode()]
+        out += [r(msg, radii_m=np.array([0.1, 0.2])).encode(), r(msg, min_distance_m=np.zeros(0)).encode(),
+                r(msg, fixed_min_distance_m=np.zeros(2)).encode(), r(msg, closest_links="").encode(),
+                r(msg, closest_links="forearm_link,base_link").encode(), r(msg, fixed_links="base link").encode()]
     return out
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fasm.messages import ControllerDiagnostics, JointState
+from fasm.messages import ControllerDiagnostics, JointState, PlantTruth
 from fasm.recorder.stream_metrics import StreamLog, build_result
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
@@ -71,3 +71,31 @@ def test_duration_is_the_runs_span_not_steps_times_ts(judged):
     # a step every ts_s: the span is the same number as steps x ts_s, as `fasm experiment` says it
     assert every_ts.metrics["duration_s"] == pytest.approx(every_ts.metrics["steps"] * ts_s, abs=1e-6)
     assert every_ts.metrics["duration_s"] == pytest.approx(RUN_S, abs=ts_s)
+
+
+def test_the_body_verdict_comes_from_the_sims_truth():
+    """Without PlantTruth (a real arm) the body is not measured; with it, `collided` is the body's and the points'
+    verdict stays apart."""
+    scenario = load_scenario("exp1-large-fast")
+    robot = ur5()
+    unmeasured = build_result(scenario, robot, stream(0.0, 20)).metrics
+    assert unmeasured["collided"] is None and unmeasured["min_body_clearance_m"] is None
+    assert unmeasured["closest_link"] is None and unmeasured["collided_fixed_link"] is None
+    assert unmeasured["collided_points"] is False
+    log = stream(0.0, 20)
+    for k, (d, link, fixed) in enumerate([(0.05, "wrist_1_link", 0.3), (-0.01, "forearm_link", 0.2), (0.02, "forearm_link", 0.25)]):
+        log.truths.append(PlantTruth(k + 1, 0.5 + k * 0.002, np.zeros(3), np.array([0.1]), np.array([d]), link,
+                                     np.array([fixed]), "shoulder_link"))
+    result = build_result(scenario, robot, log)
+    m = result.metrics
+    assert m["collided"] is True and m["min_body_clearance_m"] == pytest.approx(-0.01)
+    assert m["closest_link"] == "forearm_link" and m["collided_fixed_link"] is False and m["fixed_link"] is None
+    assert m["collided_points"] is False and m["min_h_m"] > 0.0
+    # the three truths fall in the row of the step at 0.48 s (a step every 20 states: 0.04 s); the others hold none
+    body = result.trace.body_clearance_m
+    row = int(np.flatnonzero(np.isfinite(body[:, 0]))[0])
+    assert np.isfinite(body[:, 0]).sum() == 1 and result.trace.t_s[row] == pytest.approx(0.48)
+    log.truths.append(PlantTruth(9, 1.0, np.zeros(3), np.array([0.1]), np.array([0.1]), "upper_arm_link",
+                                 np.array([-0.002]), "base_link"))
+    m = build_result(scenario, robot, log).metrics
+    assert m["collided_fixed_link"] is True and m["fixed_link"] == "base_link"

@@ -19,7 +19,7 @@ from fasm.metrics import compute_metrics
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds
 from fasm.evaluation.sweep import controller_scenario, draw_run, load_sweep, nominal_motion, read_csv, run_sweep
-from fasm.evaluation.sweep_report import band_of, summarise, timing_table, wilson_interval
+from fasm.evaluation.sweep_report import band_of, summarise, summary_markdown, timing_table, wilson_interval
 from sweep_helpers import CASES, assert_same_draws, load_case
 
 SMALL = """
@@ -205,14 +205,30 @@ def test_report_arithmetic():
     lo, hi = wilson_interval(50, 100)
     assert (lo, hi) == pytest.approx((0.404, 0.596), abs=1e-3)
     assert [band_of(v) for v in (0.0, 0.05, 0.0501, 0.15, 0.151, 0.5, 0.9)] == [0, 0, 1, 2, 3, 5, 5]
+    # The body collides where the points do, and d's body also in run 2 where its points clear; f's base is hit in
+    # run 3 (inescapable), and d overshoots the joint box in run 0.
     rows = [{"run": i, "controller": c, "kind": k, "escapable": i != 3, "collided": hit, "max_speed_m_s": v,
+             "collided_points": hit and i != 2, "collided_fixed_link": c == "f" and i == 3,
+             "joint_box_overshoot": c == "d" and i == 0, "min_body_clearance_m": -0.005 if hit else 0.03,
              "min_h_m": -0.01 if hit else 0.05, "time_to_goal_s": None if hit else 5.0, "infeasible_steps": 0}
             for i, v in enumerate((0.1, 0.1, 0.3, 0.3))
             for c, k, hit in (("f", "fasm", i == 3), ("d", "mpc-dc", i in (1, 2)))]
     s = summarise(rows, [], ["f", "d"])
     assert s["controllers"]["f"]["collisions_escapable"] == 0 and s["controllers"]["f"]["collision_runs_inescapable"] == [3]
     assert s["controllers"]["d"]["collision_runs_escapable"] == [1, 2]
-    assert s["controllers"]["d"]["bands"][1] == {"runs": 2, "collisions": 1, "rate": 0.5, "ci95": list(wilson_interval(1, 2))}
+    assert s["controllers"]["d"]["bands"][1] == {"runs": 2, "collisions": 1, "rate": 0.5, "ci95": list(wilson_interval(1, 2)),
+                                                 "collisions_points": 1, "rate_points": 0.5,
+                                                 "ci95_points": list(wilson_interval(1, 2))}
+    assert s["controllers"]["d"]["bands"][4]["collisions"] == 1 and s["controllers"]["d"]["bands"][4]["collisions_points"] == 0
+    assert s["controllers"]["d"]["collisions_points_escapable"] == 1 and s["controllers"]["d"]["collisions_escapable"] == 2
+    assert s["controllers"]["f"]["collisions_fixed_link"] == 1 and s["controllers"]["d"]["collisions_fixed_link"] == 0
+    assert s["controllers"]["d"]["joint_box_overshoots"] == 1 and s["controllers"]["f"]["joint_box_overshoots"] == 0
+    assert s["controllers"]["d"]["median_min_body_clearance_m"] == pytest.approx(-0.005)
+    factors = {"sensor_noise_m": 0.0, "delay_s": 0.0, "sensor_rate_hz": 25.0, "sensor_latency_s": 0.0, "n_obstacles": 1,
+               "plant": "ideal", "starts_inside_margin": False}
+    text = summary_markdown("t", 0, s, "fasm sweep t", [{**r, **factors} for r in rows])
+    assert "| d | 4 | 3 | 2 | 66.7 % [20.8, 93.9] | 2 | 1 | 0 | 1 | -0.50 |" in text
+    assert "the barrier points' verdict" in text
     assert s["recommended"]["controller"] == "f"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.05-0.10"] == "lower"
     assert s["recommended"]["versus_mpc_dc_by_band"]["0.10-0.15"] == "no runs"

@@ -29,8 +29,32 @@ class StreamLog:
     estimates: list[ObstacleEstimateMessage] = field(default_factory=list)
 
 
+def _body_rows(t_rows_s: np.ndarray, truths: list[PlantTruth], M: int
+               ) -> tuple[np.ndarray | None, np.ndarray | None, str | None]:
+    """The sim's body clearances as Trace rows: row k holds the minimum per obstacle over the truths from its state's
+    time to the next row's (the first row also those before it; NaN where none came), and the run's minimum over
+    the deepest fixed link that entered an obstacle ("": none). All None without truths (a real arm: nothing measures
+    its body)."""
+    if not truths:
+        return None, None, None
+    K = len(t_rows_s)
+    body = np.full((K, M), np.nan)
+    link = np.full((K, M), "", dtype=object)
+    fixed, fixed_link = 0.0, ""
+    rows = np.clip(np.searchsorted(t_rows_s, [t.t_s for t in truths], side="right") - 1, 0, K - 1)
+    for k, t in zip(rows, truths):
+        for i, (d, name) in enumerate(zip(t.min_distance_m, t.links)):
+            if not d >= body[k, i]:  # NaN (nothing yet) or a smaller distance
+                body[k, i], link[k, i] = float(d), name
+        if M and float(t.fixed_min_distance_m.min()) < fixed:
+            i = int(np.argmin(t.fixed_min_distance_m))
+            fixed, fixed_link = float(t.fixed_min_distance_m[i]), t.fixed_link_names[i]
+    return body, link, fixed_link
+
+
 def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunResult:
-    """One Trace row per controller step (the state it answered); h and the joint box on every state sample.
+    """One Trace row per controller step (the state it answered); h and the joint box on every state sample, the
+    body's clearance on every PlantTruth (the sim's MuJoCo measure of the link shapes).
 
     Times are relative to the first state: the scenario's obstacles and task are evaluated at ``t_s - t0``.
     """
@@ -53,8 +77,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             h = true_clearance(robot.point_positions(s.q_rad), centres(s.t_s - t0), scenario.obstacles, c.d_min_m)
             min_h = min(min_h, float(h.min()))
             collided |= bool(np.any(h + c.d_min_m < 0))
-    geometry = [float(t.min_distance_m.min()) for t in log.truths if t.min_distance_m.size]
-    collided |= bool(geometry and min(geometry) < 0)
+    truths = sorted((t for t in log.truths if t.min_distance_m.size == M), key=lambda t: t.t_s)
 
     estimates = sorted(log.estimates, key=lambda e: e.t_s)
     rows: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel")}
@@ -84,6 +107,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             rows[key].append(value)
     a = {k: np.asarray(v) for k, v in rows.items()}
     K = len(diags)
+    body, link, fixed_link = _body_rows(a["t"] + t0, truths, M)
     trace = Trace(
         t_s=a["t"], q_rad=a["q"], u_rad_s=a["u"], ee_pos_W=a["ee"], ee_quat_wxyz=a["quat"], ref_pos_W=a["ref"],
         ref_quat_wxyz=a["refq"], H_m=a["H"].reshape(K, M, P), h_true_m=a["h"].reshape(K, M, P),
@@ -91,7 +115,8 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         obstacle_vel_est=a["vel"].reshape(K, M, 3), braking=np.array([d.braking for d in diags]),
         qp_status=[d.qp_status for d in diags], iterations=np.array([d.iterations for d in diags]),
         solve_time_ms=np.array([d.solve_time_ms for d in diags]), step_time_ms=np.array([d.step_time_ms for d in diags]),
-        min_h_fine_m=float(min_h), collided=collided, joint_limits_violated=box,
+        min_h_fine_m=float(min_h), collided_points=collided, joint_limits_violated=box,
+        body_clearance_m=body, body_link=link, fixed_link_hit=fixed_link,
     )
     metrics = compute_metrics(scenario, trace, None)
     # The run lasted from its first state to its last controller step, plus that step: with a simulator (a step
@@ -99,7 +124,6 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     # (a controller that stalled, or stepped on more states than one per ts_s).
     metrics["duration_s"] = float(trace.t_s[-1] + c.ts_s)
     metrics["t_start_s"] = float(t0)
-    metrics["min_geometry_distance_m"] = min(geometry) if geometry else None
     metrics["state_to_command_latency_ms"] = median_p99_max([d.latency_ms for d in diags])
     metrics["states"] = len(states)
     return RunResult(scenario, trace, metrics, None)

@@ -23,7 +23,7 @@ from fasm.scenario import ObstacleSettings
 from fasm.sim.mujoco_plant import ur5_model
 
 FIXED_LINKS = ("base_link", "shoulder_link")  # links no joint can move away: the base, and the shoulder spins in place
-_FAR_M = 1e6  # mj_geomDistance's cutoff before any distance is known [m]
+_FAR_M = 1e6  # mj_geomDistance's cutoff [m]: none, every distance is measured
 
 
 class Poses(NamedTuple):
@@ -65,6 +65,8 @@ class BodyClearanceMeter:
             else None for i in range(len(radii)))
         self.model = ur5_model(radii, half_axes)
         self._data = mujoco.MjData(self.model)
+        d = self._data  # views into its buffers, taken once (each attribute access builds a new array)
+        self._qpos, self._mocap_pos, self._xpos, self._xmat = d.qpos, d.mocap_pos, d.geom_xpos, d.geom_xmat
         m = self.model
         self.robot_geoms = np.flatnonzero(m.body_mocapid[m.geom_bodyid] < 0)
         self.obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(len(radii))], dtype=int)
@@ -91,16 +93,16 @@ class BodyClearanceMeter:
         if not (np.isfinite(q).all() and np.isfinite(c).all()):
             raise ConfigError("q_rad and centres_W must be finite")
         m, d = self.model, self._data
-        S, G = len(q), len(self.robot_geoms)
-        out = Poses(np.empty((S, G, 3)), np.empty((S, G, 9)), np.empty((S, M, 3)), np.empty((S, M, 9)))
+        S = len(q)
+        xpos, xmat = np.empty((S, m.ngeom, 3)), np.empty((S, m.ngeom, 9))
         for s in range(S):
-            d.qpos[:] = q[s]
+            self._qpos[:] = q[s]
             if M:
-                d.mocap_pos[:] = c[s]
+                self._mocap_pos[:] = c[s]
             mujoco.mj_kinematics(m, d)
-            out.robot_pos_W[s], out.robot_mat_W[s] = d.geom_xpos[self.robot_geoms], d.geom_xmat[self.robot_geoms]
-            out.obstacle_pos_W[s], out.obstacle_mat_W[s] = d.geom_xpos[self.obstacle_geoms], d.geom_xmat[self.obstacle_geoms]
-        return out
+            xpos[s], xmat[s] = self._xpos, self._xmat
+        r, o = self.robot_geoms, self.obstacle_geoms
+        return Poses(xpos[:, r], xmat[:, r], xpos[:, o], xmat[:, o])
 
     def lower_bounds(self, poses: Poses) -> np.ndarray:
         """The bounding-sphere lower bound (S, M, G) [m] of every (substep, obstacle, robot geom) distance."""
@@ -110,16 +112,32 @@ class BodyClearanceMeter:
             lb[:, i] = obstacle_distance(poses.robot_pos_W, poses.obstacle_pos_W[:, i, None, :], axis) - self._rbound_m - radius
         return lb
 
-    def distance(self, poses: Poses, substep: int, obstacle: int, geom_index: int, distmax_m: float = _FAR_M) -> float:
-        """mj_geomDistance [m] of robot geom `geom_index` (into robot_geoms) and an obstacle at one substep,
-        capped at distmax_m."""
-        d, g, o = self._data, int(self.robot_geoms[geom_index]), int(self.obstacle_geoms[obstacle])
-        d.geom_xpos[g], d.geom_xmat[g] = poses.robot_pos_W[substep, geom_index], poses.robot_mat_W[substep, geom_index]
-        d.geom_xpos[o], d.geom_xmat[o] = poses.obstacle_pos_W[substep, obstacle], poses.obstacle_mat_W[substep, obstacle]
-        return float(mujoco.mj_geomDistance(self.model, d, g, o, distmax_m, None))
+    def distance(self, poses: Poses, substep: int, obstacle: int, geom_index: int) -> float:
+        """mj_geomDistance [m] of robot geom `geom_index` (into robot_geoms) and an obstacle at one substep."""
+        g, o = int(self.robot_geoms[geom_index]), int(self.obstacle_geoms[obstacle])
+        self._xpos[g], self._xmat[g] = poses.robot_pos_W[substep, geom_index], poses.robot_mat_W[substep, geom_index]
+        self._xpos[o], self._xmat[o] = poses.obstacle_pos_W[substep, obstacle], poses.obstacle_mat_W[substep, obstacle]
+        return float(mujoco.mj_geomDistance(self.model, self._data, g, o, _FAR_M, None))
 
-    def clearance(self, poses: Poses, links: Sequence[str] | None = None) -> BodyClearance:
-        """The batch's minimum per obstacle over the geoms of `links` (None: every link), pruned by the bounds."""
+    def _paths(self, poses: Poses) -> tuple[np.ndarray, np.ndarray]:
+        """How far, at most, any point of each robot geom's bounding sphere (S, G) and each obstacle (S, M) [m] has
+        moved from substep 0, along the batch: the sum of the centre's shifts and rbound times the rotations'
+        (a Frobenius norm bounds the spectral one). Two substeps' difference bounds the motion between them."""
+        shift = np.linalg.norm(np.diff(poses.robot_pos_W, axis=0), axis=-1)
+        turn = np.linalg.norm(np.diff(poses.robot_mat_W, axis=0), axis=-1) * self._rbound_m
+        robot = np.concatenate([np.zeros((1, shift.shape[1])), np.cumsum(shift + turn, axis=0)])
+        moves = np.linalg.norm(np.diff(poses.obstacle_pos_W, axis=0), axis=-1)
+        return robot, np.concatenate([np.zeros((1, moves.shape[1])), np.cumsum(moves, axis=0)])
+
+    def clearance(self, poses: Poses, links: Sequence[str] | None = None, distmax_m: float = np.inf) -> BodyClearance:
+        """The batch's minimum per obstacle over the geoms of `links` (None: every link), pruned by the bounds; where
+        every distance is at least `distmax_m`, distmax_m and no link ("") (a verdict that needs only the sign, as
+        distmax_m = 0, then costs no measurement unless a bound is below it).
+
+        The pair of smallest bound is measured next, until no bound is below the smallest distance found. A
+        distance d measured at substep s also bounds the same geom at every substep s': d(s') >= d(s) - (how far
+        any point of its bounding sphere and the obstacle moved between them, `_paths`), which prunes most
+        substeps of a batch (nearly the same pose) after a few measurements."""
         if links is None:
             geoms = np.arange(len(self.robot_geoms))
         else:
@@ -127,20 +145,31 @@ class BodyClearanceMeter:
             if unknown:
                 raise ConfigError(f"unknown links {unknown}: the UR5's links with collision geometry are {list(self.links)}")
             geoms = np.array([i for i, name in enumerate(self.geom_links) if name in links], dtype=int)
-        lb = self.lower_bounds(poses)[:, :, geoms]  # (S, M, g)
         M = len(self.radii_m)
-        dist, sub, names = np.full(M, np.inf), np.zeros(M, dtype=int), [""] * M
+        dist, sub, names = np.full(M, float(distmax_m)), np.zeros(M, dtype=int), [""] * M
+        if not M or not len(geoms):
+            return BodyClearance(dist, tuple(names), sub)
+        lb = self.lower_bounds(poses)[:, :, geoms]  # (S, M, g)
+        robot_path, obstacle_path = self._paths(poses)
+        n = len(geoms)
         for i in range(M):
-            flat = lb[:, i].reshape(-1)
-            for k in np.argsort(flat, kind="stable"):
-                if flat[k] >= dist[i]:
+            bound = lb[:, i].reshape(-1)  # (S * g,), a copy; +inf once measured
+            while True:
+                k = int(np.argmin(bound))
+                if bound[k] >= dist[i]:
                     break
-                s, j = divmod(int(k), len(geoms))
-                value = self.distance(poses, s, i, int(geoms[j]), dist[i] if np.isfinite(dist[i]) else _FAR_M)
+                s, j = divmod(k, n)
+                g = int(geoms[j])
+                value = self.distance(poses, s, i, g)  # uncapped: it bounds the other substeps
+                moved = np.abs(robot_path[:, g] - robot_path[s, g]) + np.abs(obstacle_path[:, i] - obstacle_path[s, i])
+                column = bound[j::n]
+                np.maximum(column, value - moved, out=column)
+                bound[k] = np.inf
                 if value < dist[i]:
-                    dist[i], sub[i], names[i] = value, s, self.geom_links[int(geoms[j])]
+                    dist[i], sub[i], names[i] = value, s, self.geom_links[g]
         return BodyClearance(dist, tuple(names), sub)
 
-    def measure(self, q_rad: np.ndarray, centres_W: np.ndarray, links: Sequence[str] | None = None) -> BodyClearance:
+    def measure(self, q_rad: np.ndarray, centres_W: np.ndarray, links: Sequence[str] | None = None,
+                distmax_m: float = np.inf) -> BodyClearance:
         """The minimum over a batch of joint angles (S, 6) and obstacle centres (S, M, 3) (or a single (6,), (M, 3))."""
-        return self.clearance(self.poses(q_rad, centres_W), links)
+        return self.clearance(self.poses(q_rad, centres_W), links, distmax_m)

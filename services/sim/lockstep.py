@@ -33,6 +33,7 @@ from fasm.messages import JointState, JointVelocityCommand, ObstacleEstimateMess
 from fasm.obstacle_sensor import ObstacleSensor
 from fasm.robot import ur5
 from fasm.scenario import Scenario, initial_configuration
+from fasm.sim.body_clearance import BodyClearanceMeter
 from fasm.sim.mujoco_plant import MujocoPlant
 from fasm.statistics import median_p99_max
 
@@ -94,6 +95,7 @@ class Lockstep:
         self._clock, self._sleep = clock, sleep
         self.sensor = ObstacleSensor(scenario.sensor, scenario.obstacles)
         self.radii_m = np.array([o.radius_m for o in scenario.obstacles])
+        self.body = BodyClearanceMeter.for_obstacles(scenario.obstacles)  # the plant's link shapes, as `simulate` judges
         self.delay_s = scenario.plant.delay_s
         ts = scenario.controller.ts_s
         self.substeps = max(1, int(round(ts / STEP_S)))  # plant steps per control period
@@ -284,9 +286,11 @@ class Lockstep:
     def _publish_truth(self) -> None:
         plant = self.plant
         self._seq["truth"] += 1
-        distances = plant.min_distances() if len(self.radii_m) else np.zeros(0)
-        self.outbox.truth(PlantTruth(self._seq["truth"], plant.t_s, self._obstacle_centres(plant.t_s).reshape(-1),
-                                     self.radii_m.copy(), distances))
+        centres = self._obstacle_centres(plant.t_s)
+        poses = self.body.poses(plant.q, centres)
+        body, fixed = self.body.clearance(poses), self.body.clearance(poses, self.body.fixed_links)
+        self.outbox.truth(PlantTruth(self._seq["truth"], plant.t_s, centres.reshape(-1), self.radii_m.copy(),
+                                     body.distance_m, ",".join(body.link), fixed.distance_m, ",".join(fixed.link)))
 
     def _advance(self) -> None:
         plant = self.plant
