@@ -44,9 +44,8 @@ TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_ga
                  "escapable", "starts_inside_margin", "collided", "min_body_clearance_m", "closest_link", "collided_fixed_link",
                  "collided_points", "min_h_m", "min_H_m", "infeasible_steps", "final_position_error_m",
                  "time_to_goal_s", "max_abs_joint_velocity", "joint_box_overshoot")
-# collided: the body (the link shapes, MuJoCo) entered an obstacle; collided_points: a barrier point did (min_h_m's
-# verdict); collided_fixed_link: the base or the shoulder did, which no joint moves away; joint_box_overshoot: the
-# arm left the controller's joint box.
+# collided: a link shape entered an obstacle; collided_points: a barrier point did (min_h_m's verdict);
+# collided_fixed_link: the base or the shoulder did; joint_box_overshoot: the arm left the joint box.
 # cpu_steal_percent: the machine's CPU time taken by the hypervisor during the run (all cores; empty where unknown),
 # which marks the runs a shared machine slowed down.
 TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "step_max_ms",
@@ -380,9 +379,8 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
         "max_radius_m": max(o.radius_m for o in obstacles),
         "sensor_rate_hz": scenario.sensor.rate_hz, "sensor_noise_m": scenario.sensor.noise_std_m,
         "sensor_latency_s": scenario.sensor.latency_s, "delay_s": scenario.plant.delay_s, "plant": run.plant,
-        "collided": m["collided"], "min_body_clearance_m": m["min_body_clearance_m"], "closest_link": m["closest_link"],
-        "collided_fixed_link": m["collided_fixed_link"], "collided_points": m["collided_points"],
-        "min_h_m": m["min_h_m"], "min_H_m": m["min_H_m"],
+        **{k: m[k] for k in ("collided", "min_body_clearance_m", "closest_link", "collided_fixed_link", "collided_points",
+                             "min_h_m", "min_H_m")},
         "infeasible_steps": m["infeasible_steps"], "final_position_error_m": m["final_position_error_m"],
         "time_to_goal_s": time_to_goal(trace, goal_tolerance_m), "max_abs_joint_velocity": m["max_abs_joint_velocity"],
         "joint_box_overshoot": m["joint_limits_violated"],

@@ -76,9 +76,10 @@ class Trace:
     @property
     def closest_link(self) -> str | None:
         """The link of the run's smallest body clearance."""
-        if self.min_body_clearance_m is None or self.body_link is None:
+        d, links = self.body_clearance_m, self.body_link
+        if d is None or links is None or not np.isfinite(d).any():
             return None
-        return str(self.body_link.reshape(-1)[int(np.nanargmin(self.body_clearance_m))])
+        return str(links.reshape(-1)[int(np.nanargmin(d))])
 
     @property
     def collided(self) -> bool | None:

@@ -131,3 +131,40 @@ def test_shapes_and_links_are_checked():
         BodyClearanceMeter((0.0,))
     empty = BodyClearanceMeter(())
     assert empty.measure(np.zeros((2, 6)), np.zeros((2, 0, 3))).distance_m.shape == (0,)
+
+
+def test_the_closed_loop_judges_the_body_where_the_points_clear(robot, exp1_scenario, start_q):
+    """`simulate` and `compute_metrics` with a sphere against the forearm from the start: the body collides, the
+    points do not; without the body measured, only the points' verdict is there."""
+    from fasm.evaluation.experiment import simulate
+    from fasm.metrics import compute_metrics
+
+    obstacle = forearm_obstacle(robot, start_q)
+    scenario = exp1_scenario.replace(obstacles=(obstacle,), task=exp1_scenario.task.cut(0.2))
+    trace = simulate(scenario, robot)
+    m = compute_metrics(scenario, trace, None)
+    assert m["collided"] is True and m["collided_points"] is False and m["min_h_m"] > 0.0
+    assert m["min_body_clearance_m"] < -0.005 and m["closest_link"] == "forearm_link"
+    assert m["collided_fixed_link"] is False and m["fixed_link"] is None
+    K = len(trace.t_s)
+    assert trace.body_clearance_m.shape == (K, 1) and trace.body_link.shape == (K, 1)
+    # row 0 is the minimum over the first control step's substeps: the meter's value at those substeps
+    assert trace.body_clearance_m[0, 0] <= BodyClearanceMeter.for_obstacles([obstacle]).measure(
+        trace.q_rad[1], np.asarray(obstacle.position_m)[None]).distance_m[0] + 1e-9
+    points_only = compute_metrics(scenario, simulate(scenario, robot, measure_body=False), None)
+    assert points_only["collided"] is None and points_only["min_body_clearance_m"] is None
+    assert points_only["collided_points"] is False
+
+
+def test_an_obstacle_on_the_base_is_a_fixed_link_collision(robot, exp1_scenario):
+    obstacle = ObstacleSettings(radius_m=0.05, position_m=(0.0, 0.0, 0.05))
+    scenario = exp1_scenario.replace(obstacles=(obstacle,), task=exp1_scenario.task.cut(0.12))
+    m = compute_metrics_of(scenario, robot)
+    assert m["collided"] is True and m["collided_fixed_link"] is True and m["fixed_link"] in FIXED_LINKS
+
+
+def compute_metrics_of(scenario, robot) -> dict:
+    from fasm.evaluation.experiment import simulate
+    from fasm.metrics import compute_metrics
+
+    return compute_metrics(scenario, simulate(scenario, robot), None)

@@ -80,6 +80,7 @@ def run(tmp_path_factory: pytest.TempPathFactory, robot: RobotModel) -> Run:
                 result.obstacle_centres.append(centre)
             if k % 5 == 0:
                 rec.log_latency(t[k], "fasm/joint_state", 2.0 + k)
+                rec.log_body_clearance(t[k], [0.2 - 0.004 * k], ["forearm_link" if k < 25 else "wrist_1_link"])
     rr.set_strict_mode(previous)
     return result
 
@@ -165,6 +166,11 @@ def test_scalar_values_round_trip(back: Readback, run: Run):
     np.testing.assert_array_equal(q[:, 0], run.q[:, 0])
     _, braking = back.scalars("plots/qp/braking")
     np.testing.assert_array_equal(braking[:, 0], [1.0 if 30 <= k < 40 else 0.0 for k in range(K)])
+    times, body = back.scalars("plots/body_clearance_m/0")
+    np.testing.assert_array_equal(times, ns(run.t_s[::5]))
+    np.testing.assert_allclose(body[:, 0], 0.2 - 0.004 * np.arange(0, K, 5))
+    times, text = back.rows("plots/body_clearance_m/0/link", "TextLog:text")
+    assert text == [["closest link forearm_link"], ["closest link wrist_1_link"]] and list(times) == list(ns(run.t_s[[0, 25]]))
     times, latency = back.scalars("plots/latency/fasm/joint_state")
     np.testing.assert_array_equal(times, ns(run.t_s[::5]))
     np.testing.assert_array_equal(latency[:, 0], 2.0 + np.arange(0, K, 5))

@@ -102,6 +102,8 @@ class _Writer:
                                     phantom=msg.sensor_id.startswith(PHANTOM_SENSOR))
         elif isinstance(msg, PlantTruth):
             self.log.truths.append(msg)
+            if msg.min_distance_m.size:
+                rec.log_body_clearance(self.rel(msg.t_s), msg.min_distance_m, msg.links)
 
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:

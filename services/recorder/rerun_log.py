@@ -28,7 +28,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import rerun as rr
@@ -217,6 +217,7 @@ class RerunRecorder:
         self._ee_path_min_step_m = float(ee_path_min_step_m)
         self._ee_path: list[np.ndarray] = []
         self._shown: set[str] = set()  # optional entities (predictions, shells) currently holding data
+        self._closest_links: dict[int, str] = {}  # obstacle -> the closest link last logged
         self._series_slots: dict[str, int] = {}  # H/gamma entity -> number of obstacle slots its series names cover
         self._last_status: tuple[str, bool] | None = None
         self._lock = threading.Lock()
@@ -418,6 +419,20 @@ class RerunRecorder:
                 text = f"QP {qp_status}" + (": braking" if braking else "")
                 level = rr.TextLogLevel.WARN if braking else rr.TextLogLevel.INFO
                 self._stream.log(f"{PLOTS}/qp/status", rr.TextLog(text, level=level))
+
+    def log_body_clearance(self, t_s: float, distance_m: np.ndarray, links: Sequence[str]) -> None:
+        """The signed distance [m] between the robot's link shapes and each obstacle (the sim's truth) at t_s [s], one
+        series per obstacle (`plots/body_clearance_m/<i>`), and its closest link as a text line when it changes."""
+        d = np.asarray(distance_m, dtype=float).reshape(-1)
+        if len(links) != d.size:
+            raise ConfigError(f"{d.size} body clearances need as many links, got {list(links)}")
+        with self._lock:
+            self._set_time(t_s)
+            for i, (value, link) in enumerate(zip(d, links)):
+                self._stream.log(_path(PLOTS, "body_clearance_m", str(i)), rr.Scalars(float(value)))
+                if self._closest_links.get(i) != link:
+                    self._closest_links[i] = link
+                    self._stream.log(_path(PLOTS, "body_clearance_m", str(i), "link"), rr.TextLog(f"closest link {link}"))
 
     def log_provenance(self, block: dict[str, Any]) -> None:
         """The run's provenance block (fasm.provenance: version, commit, configuration hash, machine) as the
