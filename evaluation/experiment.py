@@ -100,7 +100,7 @@ class _Record:
         return Trace(
             t_s=arr["t"], q_rad=arr["q"], u_rad_s=arr["u"], ee_pos_W=arr["ee"], ee_quat_wxyz=arr["quat"],
             ref_pos_W=arr["ref"], ref_quat_wxyz=arr["refq"], H_m=arr["H"].reshape(n_steps, M, P),
-            h_true_m=arr["h"].reshape(n_steps, M, P), gamma=arr["gamma"].reshape(n_steps, M, P),
+            h_true_m=arr["h"].reshape(n_steps, M, -1 if M else 0), gamma=arr["gamma"].reshape(n_steps, M, P),
             obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
             obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool),
             qp_status=self.series["status"], iterations=arr["iter"], solve_time_ms=arr["solve"],
@@ -135,6 +135,8 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     cfg = sc.controller_settings(max_obstacles=len(sc.obstacles))
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
+    # H and gamma per barrier element (the points, or the body's capsules); h_true_m per point, the paper's quantity
+    n_barriers = getattr(controller, "n_barriers", robot.n_points)
     plant = JointVelocityPlant(sc.plant, initial_configuration(sc, robot))
     supervisor = ControllerSupervisor(controller, robot, ControllerNodeSettings(realtime=False), sc.task,
                                       expected_obstacles=len(sc.obstacles), clock=lambda: plant.t_s)
@@ -177,14 +179,14 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         plant.command(t, tick.command.u_rad_s)
         reference = supervisor.reference_at(state)
         record.step(sc, cfg, t, q, robot.kinematics(q), (reference.position_W, reference.quat_wxyz), tick,
-                    [held[i] for i in sorted(held)], robot.n_points)
+                    [held[i] for i in sorted(held)], n_barriers)
         for i in range(substeps):
             plant.substep()
             q_sub[i], t_sub[i] = plant.q, plant.t_s
         record.substeps(sc, cfg, robot, q_sub, t_sub)
     if progress is not None:
         progress(n_steps, n_steps)
-    return record.trace(n_steps, len(sc.obstacles), robot.n_points)
+    return record.trace(n_steps, len(sc.obstacles), n_barriers)
 
 
 def run_experiment(scenario: Scenario, with_baseline: bool = True, progress: Callable[[int, int], None] | None = None) -> RunResult:

@@ -44,17 +44,13 @@ def test_the_stack_and_the_loop_agree_on_min_h_within_a_millimetre(both_ways):
     assert not stack["collided"] and not trace.collided
 
 
-def test_mujoco_link_shapes_on_the_loops_joint_angles_match_the_stacks_within_2_mm(both_ways):
-    from fasm.sim.mujoco_plant import MujocoPlant
-
-    stack, trace, scenario = both_ways
-    plant = MujocoPlant(trace.q_rad[0], [o.radius_m for o in scenario.obstacles])
-    closest = np.inf
-    for t, q in zip(trace.t_s, trace.q_rad):
-        plant.reset(q)
-        plant.set_obstacles(np.array([o.position_at(t) for o in scenario.obstacles]))
-        closest = min(closest, float(plant.min_distances().min()))
-    assert stack["min_geometry_distance_m"] == pytest.approx(closest, abs=2e-3)
+def test_the_stack_and_the_loop_agree_on_the_body_clearance_within_2_mm(both_ways):
+    """The link shapes (MuJoCo on the collision meshes): the stack's sim measures them at its states, the loop at
+    every substep; the same motion gives the same clearance to 2 mm."""
+    stack, trace, _ = both_ways
+    assert stack["min_body_clearance_m"] == pytest.approx(trace.min_body_clearance_m, abs=2e-3)
+    assert stack["closest_link"] == trace.closest_link
+    assert stack["min_body_clearance_m"] < stack["min_h_m"]  # the links come nearer than the points
 
 
 def test_the_joint_box_is_judged_on_every_substep_of_the_shared_plant(robot):

@@ -14,14 +14,19 @@ reference (docs/DECISIONS.md, "The bilinear term: one linearised QP a step"). A 
 across the segment (+z, or +x for a vertical one), any of which bounds the distance from below.
 
 A barrier supplies only O: the segment [start_i, start_i + axis] at every stage, for the predicted centres o_i
-(`predict_positions`). The rows are written by one compiled kernel (kernels.fill_cbf_rows):
+(`predict_positions`). On the body (MPCConfig.robot_model = "body") the barrier "points" are the link capsules
+(fasm.body): H = dist(axis segment of the capsule, O) - r_safe - r_capsule, linearised at the pair of closest points of
+the two segments on the reference prediction, the link's point moving with the Jacobian of that point
+(kernels.fill_body_rows). The distance between a segment moving with the joints and O is not convex in u, so this
+tangent is a first-order model, exact at the reference, and the rows are written anew from the new closest points
+at every step. The rows are written by one compiled kernel (kernels.fill_cbf_rows):
     C[row, :6N] @ u + C[row, gamma[m, p]] * gamma[m, p] >= lower[row],   row = (m P + p) N + i,
     C[row, gamma] = H(x_i),  lower = r_safe + H(x_i) - n^T (x_p - y_{i+1}).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -68,6 +73,7 @@ class SegmentBarrier:
 
     sphere_inside = True
     path_slack = 0.0
+    on_body: bool = field(default=False, kw_only=True)  # the link capsules' rows, not the points'
 
     def segment(self, estimate: ObstacleEstimate, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The sphere's centres and no axis."""
@@ -77,6 +83,11 @@ class SegmentBarrier:
               centres: np.ndarray, r_safe_m: float, n_u: int, rows: BarrierRows) -> None:
         """The slot's rows into `rows` (kernels.fill_cbf_rows for one obstacle)."""
         start, axis = self.segment(estimate, centres)
+        if self.on_body:
+            kernels.fill_body_rows(ts_s, kin.segments_W, kin.J_segments, kin.capsule_radii_m, u_reference, start[None],
+                                   axis[None], np.array([r_safe_m]), n_u, rows.gamma_column0, rows.C, rows.lower,
+                                   rows.H_now, rows.path_rows, self.sphere_inside, self.path_slack)
+            return
         kernels.fill_cbf_rows(ts_s, kin.points_W, kin.J_points, u_reference, start[None], axis[None],
                               np.array([r_safe_m]), n_u, rows.gamma_column0, rows.C, rows.lower, rows.H_now,
                               rows.path_rows, self.sphere_inside, self.path_slack)

@@ -34,7 +34,8 @@ from fasm.controller.parts import Parts, compose
 from fasm.controller.qp import DenseQP, QPSolution, make_solver
 from fasm.controller_config import N_JOINTS, MPCConfig
 from fasm.obstacle import ObstacleEstimate
-from fasm.robot import Kinematics, RobotModel
+from fasm.body import body_capsules
+from fasm.robot import Kinematics, RobotModel, ur5
 
 
 class StepDiagnostics(NamedTuple):
@@ -72,13 +73,22 @@ class FasmController:
 
     def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
         self.config = config
+        if config.robot_model == "body":  # the links' capsules and the configured tool's
+            capsules = body_capsules(config.tool_length_m, config.tool_radius_m)
+            if capsules != robot.capsules:
+                robot = ur5(robot.critical_points, capsules)
         self.robot = robot
-        self.parts: Parts = compose(config, robot.n_points)
+        self.parts: Parts = compose(config, self.n_barriers)
         self.layout: ProblemLayout = self.parts.layout
         self.solver = make_solver(config.qp_solver, self.layout.n, self.layout.m, config.solver, config.solve_budget_ms)
         self.least_violation = LeastViolation(config, self.layout) if config.fallback == "least-violation" else None
         self.workspace = Workspace(self.parts)
         self.memory: Linearisation = at_rest(config.horizon)
+
+    @property
+    def n_barriers(self) -> int:
+        """The barrier elements per obstacle: the robot's points, or its capsules with robot_model = "body"."""
+        return self.robot.n_capsules if self.config.robot_model == "body" else self.robot.n_points
 
     @property
     def u_prev(self) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 costs       PoseTracking, DecayRateCost
 barriers    by obstacle shape: "sphere" -> SphereBarrier, or PathBarrier with obstacle_lookahead_s > 0;
-"capsule" -> CapsuleBarrier
+"capsule" -> CapsuleBarrier; each on the barrier points or, robot_model = "body", on the link capsules
 limits      JointBox (joint_stop_s), VelocityBox, AccelerationBox (with an acceleration limit),
 DecayRateBox (the kind's bounds; gamma_floor_inside)
 fallback    braking (the paper's), and with fallback = "least-violation" SoftBarriers: the barrier rows
@@ -77,7 +77,8 @@ class Parts:
 
 
 def compose(config: MPCConfig, n_points: int) -> Parts:
-    """The parts of a controller of this configuration for a robot of `n_points` barrier points."""
+    """The parts of a controller of this configuration for a robot of `n_points` barrier elements: its points, or
+    with robot_model = "body" its capsules."""
     if config.accel_limit_from_plant:  # only a scenario knows its plant: Scenario.controller_settings resolves it
         raise ConfigError("accel_limit_from_plant is set: build the controller from Scenario.controller_settings(), "
                           "which gives it the plant's acceleration cap, or set accel_limit_rad_s2 yourself")
@@ -85,14 +86,16 @@ def compose(config: MPCConfig, n_points: int) -> Parts:
     soft = SoftBarriers() if config.fallback == "soft-barriers" else None
     layout = ProblemLayout(config.horizon, n_points, config.max_obstacles, accel is not None,
                            0 if soft is None else SoftBarriers.n_slack)
-    sphere = PathBarrier(config.obstacle_lookahead_s) if config.obstacle_lookahead_s > 0 else SphereBarrier()
+    body = config.robot_model == "body"
+    sphere = (PathBarrier(config.obstacle_lookahead_s, on_body=body) if config.obstacle_lookahead_s > 0
+              else SphereBarrier(on_body=body))
     return Parts(
         layout=layout,
         ts_s=config.ts_s,
         d_min_m=config.d_min_m,
         tracking=PoseTracking.from_config(config),
         decay_rates=DecayRateCost.from_config(config),
-        barriers={"sphere": sphere, "capsule": CapsuleBarrier()},
+        barriers={"sphere": sphere, "capsule": CapsuleBarrier(on_body=body)},
         joint_box=JointBox.from_config(config),
         velocity_box=VelocityBox(config.u_max_rad_s),
         acceleration=None if accel is None else AccelerationBox(accel * config.ts_s),
