@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -55,7 +56,7 @@ def _run(args: argparse.Namespace, spec: SweepSpec, out: Path) -> int:
     """The whole sweep into `out` (resumed from what it holds unless --fresh), then its report."""
     import shutil
 
-    from fasm.evaluation.sweep import print_progress, run_sweep
+    from fasm.evaluation.sweep import run_sweep
     from fasm.evaluation.sweep_report import write_report
 
     if args.fresh and out.exists():
@@ -240,3 +241,16 @@ def add_escape(sub: Any) -> None:
                    help="keep the arm at rest until the first obstacle measurement arrives (the sensor's latency), as a "
                    "controller that waits for the sensor must; without it the oracle moves from t = 0")
     p.set_defaults(func=cmd_escape)
+
+
+def print_progress(done: int, total: int, ran: int, elapsed_s: float) -> None:
+    """One line of progress: on a terminal rewritten in place, in a log every 2 %."""
+    rate = ran / elapsed_s if elapsed_s > 0 else 0.0
+    left = (total - done) / rate if rate > 0 else math.inf
+    eta = "?" if not math.isfinite(left) else (f"{left / 60:.0f} min" if left > 90 else f"{left:.0f} s")
+    line = f"fasm sweep: {done}/{total} runs ({100 * done / total:.1f} %), {rate:.2f} runs/s, about {eta} left"
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line.ljust(80) + ("\n" if done == total else ""))
+    elif done == total or done % max(1, total // 50) == 0:
+        sys.stderr.write(line + "\n")
+    sys.stderr.flush()

@@ -29,7 +29,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fasm.controller_config import CONTROLLER_KINDS
+from fasm.controller_config import CONTROLLER_KINDS, ROBOT_MODELS
 from fasm.errors import ConfigError
 from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
@@ -73,7 +73,8 @@ class ControllerChoice:
     kind: str
     horizon: int = 1
     p_gamma: float | None = None  # None: the base scenario's
-    solver: str = "qp"  # "qp": FasmController (one ProxQP per step); "nonlinear": the CasADi/IPOPT reference
+    solver: str = "qp"  # "qp": FasmController (one QP per step); "nonlinear": the CasADi/IPOPT reference
+    robot_model: str | None = None  # "points" or "body" (MPCConfig.robot_model); None: the base scenario's
 
     def factory(self):
         if self.solver == "nonlinear":
@@ -126,7 +127,7 @@ SWEEP_KEYS = {"name", "description", "distributions_from", "base", "duration_s",
 OBSTACLE_KEYS = {"count", "speed_m_s", "radius_m", "approach_time_s", "miss_distance_m"}
 SENSOR_KEYS = {"rate_hz", "noise_std_m", "latency_s"}
 PLANT_KEYS = {"delay_s", "kinds"}
-CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma", "solver"}
+CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma", "solver", "robot_model"}
 SOLVERS = ("qp", "nonlinear")
 
 
@@ -203,9 +204,14 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
             solver = table.get("solver", "qp")
             if solver not in SOLVERS:
                 raise ConfigError(f"controllers[{i}].solver = {solver!r}: choose one of {', '.join(SOLVERS)}")
+            robot_model = table.get("robot_model")
+            if robot_model is not None and robot_model not in ROBOT_MODELS:
+                raise ConfigError(f"controllers[{i}].robot_model = {robot_model!r}: choose one of {', '.join(ROBOT_MODELS)}")
             label = table.get("label") or (f"{kind}-N{horizon}" + (f"-P{p_gamma:g}" if p_gamma is not None else "")
-                                           + ("-nonlinear" if solver == "nonlinear" else ""))
-            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma), solver))
+                                           + ("-nonlinear" if solver == "nonlinear" else "")
+                                           + (f"-{robot_model}" if robot_model else ""))
+            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma),
+                                                solver, robot_model))
         if not controllers:
             raise ConfigError("no [[controllers]]: name at least one controller to run (kind, horizon, p_gamma)")
         labels = [c.label for c in controllers]
@@ -341,9 +347,10 @@ def draw_run(spec: SweepSpec, nominal: Nominal, index: int) -> RunSpec:
 
 
 def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
-    """The run's scenario with the controller `choice` runs: its kind and horizon, and its P_gamma if it has one."""
-    p_gamma = {} if choice.p_gamma is None else {"p_gamma": choice.p_gamma}
-    controller = dataclasses.replace(run.scenario.controller, kind=choice.kind, horizon=choice.horizon, **p_gamma)
+    """The run's scenario with the controller `choice` runs: its kind and horizon, and its P_gamma and robot model if
+    it has them."""
+    own = {k: v for k, v in (("p_gamma", choice.p_gamma), ("robot_model", choice.robot_model)) if v is not None}
+    controller = dataclasses.replace(run.scenario.controller, kind=choice.kind, horizon=choice.horizon, **own)
     return run.scenario.replace(controller=controller)
 
 
@@ -588,16 +595,3 @@ def export_run(spec: SweepSpec, index: int, label: str, sweep_arg: str | None = 
               f"`fasm sweep {sweep_arg or spec.name} --export {index} --controller {label}`.\n"
               f"# `fasm experiment FILE` runs it as the sweep did; edit any value (or use --set) to see what changes.\n")
     return header + scenario_to_toml(scenario)
-
-
-def print_progress(done: int, total: int, ran: int, elapsed_s: float) -> None:
-    """One line of progress: on a terminal rewritten in place, in a log every 2 %."""
-    rate = ran / elapsed_s if elapsed_s > 0 else 0.0
-    left = (total - done) / rate if rate > 0 else math.inf
-    eta = "?" if not math.isfinite(left) else (f"{left / 60:.0f} min" if left > 90 else f"{left:.0f} s")
-    line = f"fasm sweep: {done}/{total} runs ({100 * done / total:.1f} %), {rate:.2f} runs/s, about {eta} left"
-    if sys.stderr.isatty():
-        sys.stderr.write("\r" + line.ljust(80) + ("\n" if done == total else ""))
-    elif done == total or done % max(1, total // 50) == 0:
-        sys.stderr.write(line + "\n")
-    sys.stderr.flush()
