@@ -30,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     experiments.add_experiment(sub)
     tools.add_observer_bound(sub)
+    tools.add_body(sub)
     bench.add_bench(sub)
     stack.add_up(sub)
     services.add_services(sub)

@@ -64,7 +64,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         from fasm.evaluation.controller_bench import bench_controller
 
-        result = bench_controller(args.scenario, args.horizon, args.controller, args.runs, args.obstacles)
+        result = bench_controller(args.scenario, args.horizon, args.controller, args.runs, args.obstacles,
+                                  args.robot_model)
     print(json.dumps(result, indent=2))
     return 0
 
@@ -82,6 +83,9 @@ def _add_controller_and_stack(bench_sub: Any) -> None:
     deprecated(pb, "--repeat", "--runs", "runs", type=int)
     pb.add_argument("--obstacles", type=int, choices=(1, 3), default=1,
                     help="1: the scenario; 3: the hard multi-obstacle runs (their own scenarios and controller)")
+    pb.add_argument("--robot-model", choices=("points", "body"),
+                    help="what the barriers keep clear: the paper's seven points or the link capsules (default: the "
+                    "scenario's; the hard runs' is the body)")
     pb.set_defaults(func=cmd_bench)
     pb = bench_sub.add_parser("stack", help="the realtime stack as `fasm up --realtime` runs it: missed deadlines, latency",
                               description="The stack `fasm up SCENARIO --realtime` starts (router, observer, controller, "

@@ -1,4 +1,5 @@
-"""`fasm observer-bound` and `fasm ur-emulator`: the GPIO's error bound and the UR controller emulator."""
+"""`fasm observer-bound`, `fasm body` and `fasm ur-emulator`: the GPIO's error bound, the body model's capsules and
+the UR controller emulator."""
 
 from __future__ import annotations
 
@@ -20,6 +21,55 @@ def cmd_observer_bound(args: argparse.Namespace) -> int:
         "units": {"r_d": "m", "delta_cm": "cm", "ts_s": "s"},
     }, indent=2))
     return 0
+
+
+def cmd_body(args: argparse.Namespace) -> int:
+    """Print the body model's capsules against the collision meshes (and, with --fit, fitted anew)."""
+    from fasm.body import body_capsules
+    from fasm.evaluation.body_fit import check_capsules, fit_ur5
+
+    capsules = fit_ur5() if args.fit else None
+    fits = check_capsules(capsules) if capsules is not None else check_capsules()
+    print("link               segment in the link's frame [m]                          radius [m]  capsule [L]  "
+          "mesh hull [L]  overhead  farthest vertex inside [mm]")
+    for f in fits:
+        c = f.capsule
+        print(f"{c.link:18s} {str(c.start_m):>24s} -> {str(c.end_m):<28s} {c.radius_m:8.4f}  {c.volume_m3 * 1e3:11.3f}  "
+              f"{f.hull_volume_m3 * 1e3:13.3f}  {100 * f.overhead:7.0f} %  {-1e3 * f.max_vertex_distance_m:12.2f}")
+    total = sum(f.capsule.volume_m3 for f in fits)
+    hull = sum(f.hull_volume_m3 for f in fits)
+    print(f"all moving links: capsules {total * 1e3:.2f} L against the meshes' hulls {hull * 1e3:.2f} L "
+          f"(+{100 * (total / hull - 1):.0f} %); every mesh vertex inside: {all(f.max_vertex_distance_m <= 0 for f in fits)}")
+    tool = body_capsules(args.tool_length_m, args.tool_radius_m)[0]
+    if tool.link == "tool0":
+        print(f"tool: {tool.length_m:.3f} m along tool0's z, radius {tool.radius_m:.3f} m ({tool.volume_m3 * 1e3:.3f} L)")
+    if args.fit:
+        print("fitted anew from the meshes; shared/body.py's UR5_LINK_CAPSULES holds the table the controller uses")
+    if args.spheres:
+        from fasm.evaluation.body_fit import compare_sphere_sets
+
+        print("\nthe capsules against sphere sets that hold them (N = 5, three obstacles, the recommended options):")
+        print("body                    elements  barrier rows  variables  volume [L]  step median / p99 [ms]")
+        for row in compare_sphere_sets():
+            print(f"{row['body']:22s}  {row['elements']:8d}  {row['barrier_rows']:12d}  {row['variables']:9d}  "
+                  f"{row['volume_l']:10.2f}  {row['step_median_ms']:.3f} / {row['step_p99_ms']:.3f}")
+    return 0
+
+
+def add_body(sub: Any) -> None:
+    """`fasm body`."""
+    p = sub.add_parser("body", help="the body model's link capsules against the UR5's collision meshes",
+                       description="Each moving link of the UR5 as the capsule the barriers keep clear with "
+                       "robot_model = \"body\" (fasm.body): its segment in the link's frame, its radius, its volume "
+                       "against the convex hull of the link's collision mesh in the example-robot-data wheel (what MuJoCo "
+                       "measures), and how far inside the surface the farthest mesh vertex lies.")
+    p.add_argument("--fit", action="store_true", help="fit the capsules anew from the meshes (about 10 s) and show those")
+    p.add_argument("--spheres", action="store_true",
+                   help="also compare sphere sets (cuRobo's body model) that hold the capsules: rows, volume, step time")
+    p.add_argument("--tool-length-m", type=float, default=0.0, metavar="M",
+                   help="a tool's capsule along tool0's z to show with them [m] (the controller's tool_length_m)")
+    p.add_argument("--tool-radius-m", type=float, default=0.0, metavar="M", help="its radius [m] (tool_radius_m)")
+    p.set_defaults(func=cmd_body)
 
 
 def cmd_ur_emulator(args: argparse.Namespace) -> int:

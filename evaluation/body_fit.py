@@ -128,3 +128,73 @@ def check_capsules(capsules: tuple[LinkCapsule, ...] = UR5_LINK_CAPSULES) -> lis
 def fit_ur5() -> tuple[LinkCapsule, ...]:
     """The capsules of every moving link, fitted anew from the meshes."""
     return tuple(fit_capsule(c.link, mesh_vertices(c.link)) for c in UR5_LINK_CAPSULES)
+
+
+def sphere_set(capsules: tuple[LinkCapsule, ...], grow: float) -> tuple[LinkCapsule, ...]:
+    """The sphere set (cuRobo's body model) that holds each capsule: spheres of radius grow r centred along its
+    axis, spaced 2 r sqrt(grow^2 - 1) so that their union holds the capsule, each a capsule of zero length."""
+    out = []
+    for c in capsules:
+        a, b = np.asarray(c.start_m), np.asarray(c.end_m)
+        spacing = 2.0 * c.radius_m * np.sqrt(grow * grow - 1.0)
+        count = int(np.ceil(float(np.linalg.norm(b - a)) / spacing)) + 1
+        for t in np.linspace(0.0, 1.0, count):
+            centre = tuple(float(v) for v in a + t * (b - a))
+            out.append(LinkCapsule(c.link, centre, centre, c.radius_m * grow))  # type: ignore[arg-type]
+    return tuple(out)
+
+
+def union_volume_m3(shapes: tuple[LinkCapsule, ...], samples: int = 200_000, seed: int = 0) -> float:
+    """The volume [m^3] of the union of the capsules of each link, summed over the links (Monte Carlo in each
+    link's bounding box, `samples` points a link; 1 % of the volume at the default)."""
+    rng = np.random.default_rng(seed)
+    total = 0.0
+    for link in dict.fromkeys(c.link for c in shapes):
+        own = [c for c in shapes if c.link == link]
+        lo = np.min([np.minimum(c.start_m, c.end_m) - c.radius_m for c in own], axis=0)
+        hi = np.max([np.maximum(c.start_m, c.end_m) + c.radius_m for c in own], axis=0)
+        points = rng.uniform(lo, hi, (samples, 3))
+        inside = np.zeros(samples, dtype=bool)
+        for c in own:
+            inside |= capsule_distance(points, c) <= 0.0
+        total += float(inside.mean() * np.prod(hi - lo))
+    return total
+
+
+def compare_sphere_sets(grows: tuple[float, ...] = (1.05, 1.1, 1.2), steps: int = 300) -> list[dict]:
+    """The capsules against sphere sets that hold them: elements, barrier rows and variables of the N = 5 QP with
+    three obstacles, the union's volume, and the controller step [ms] (median, p99) on one state with three
+    obstacles near the forearm, wrist_1 and wrist_3, the recommended options on."""
+    import time
+
+    from fasm.body import body_capsules
+    from fasm.controller.mpc import FasmController, Reference
+    from fasm.controller_config import MPCConfig
+    from fasm.obstacle import ObstacleEstimate
+    from fasm.robot import ur5
+
+    config = MPCConfig(horizon=5, max_obstacles=3, robot_model="body", fallback="least-violation",
+                       accel_limit_rad_s2=4.0, gamma_floor_inside=0.5, obstacle_lookahead_s=3.0)
+    q = np.array([0.0, -1.2, 1.5, -1.9, -1.57, -1.0])
+    capsules = body_capsules()
+    rows = []
+    for name, shapes in [("capsules", capsules)] + [(f"spheres, radius x {g:g}", sphere_set(capsules, g)) for g in grows]:
+        robot = ur5(capsules=shapes)
+        controller = FasmController(config, robot)
+        kin = ur5().kinematics(q)
+        obstacles = [ObstacleEstimate(i, 0.0, np.vstack([kin.segments_W[k].mean(axis=0) + (0.18, 0.05 * i, 0.0),
+                                                         (-0.1, 0.0, 0.0), np.zeros(3)]), 0.04, 0.08, 0.04)
+                     for i, k in enumerate((3, 4, 0))]
+        reference = Reference(kin.ee_pos_W + (0.1, 0.1, 0.0), kin.ee_quat_wxyz)
+        for _ in range(30):  # warm: the kernels compiled, the solver's working set settled
+            controller.step(q, reference, obstacles, 0.0)
+        times = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            controller.step(q, reference, obstacles, 0.0)
+            times.append(1e3 * (time.perf_counter() - t0))
+        layout = controller.layout
+        rows.append({"body": name, "elements": len(shapes), "barrier_rows": layout.n_cbf_rows, "variables": layout.n,
+                     "volume_l": 1e3 * union_volume_m3(shapes), "step_median_ms": float(np.median(times)),
+                     "step_p99_ms": float(np.percentile(times, 99))})
+    return rows

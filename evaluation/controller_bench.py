@@ -3,6 +3,7 @@ paper scenario (one obstacle) or on the hard three-obstacle runs of the QP corpu
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Sequence
 
 import numpy as np
@@ -37,9 +38,10 @@ def hard_run_scenarios(horizon: int) -> list[tuple[str, Scenario]]:
 
 
 def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repeat: int = 3,
-                     obstacles: int = 1) -> dict:
+                     obstacles: int = 1, robot_model: str | None = None) -> dict:
     """Timings [ms] of every controller step over `repeat` closed-loop runs: of a paper scenario (one obstacle), or
-    with `obstacles` = 3 of each hard run (HARD_RUNS, the scenario and kind then the runs' own)."""
+    with `obstacles` = 3 of each hard run (HARD_RUNS, the scenario and kind then the runs' own); `robot_model`
+    (None: each scenario's) what the barriers keep clear."""
     if obstacles == 1:
         scenario = load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon))
         runs = [(scenario.name, scenario)]
@@ -47,13 +49,17 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
         runs = hard_run_scenarios(horizon)
     else:
         raise ConfigError(f"--obstacles {obstacles}: choose 1 (the paper's scenarios) or 3 (the hard runs)")
+    if robot_model is not None:
+        runs = [(name, sc.replace(controller=dataclasses.replace(sc.controller, robot_model=robot_model)))
+                for name, sc in runs]
     since = cpu_ticks()
     traces = {name: [simulate(scenario) for _ in range(max(1, repeat))] for name, scenario in runs}
     first = runs[0][1].controller
     result = {
         "scenario": scenario_name if obstacles == 1 else "hard three-obstacle runs",
         "obstacles": obstacles,
-        "controller": {"kind": first.kind, "horizon": horizon, "p_gamma": first.p_gamma, "qp_solver": first.qp_solver,
+        "controller": {"kind": first.kind, "horizon": horizon, "p_gamma": first.p_gamma, "robot_model": first.robot_model,
+                       "qp_solver": first.qp_solver,
                        "fallback": first.fallback, "solve_budget_ms": first.solve_budget_ms},
         **step_summary([t for ts in traces.values() for t in ts]),
     }

@@ -73,10 +73,9 @@ class FasmController:
 
     def __init__(self, config: MPCConfig, robot: RobotModel) -> None:
         self.config = config
-        if config.robot_model == "body":  # the links' capsules and the configured tool's
-            capsules = body_capsules(config.tool_length_m, config.tool_radius_m)
-            if capsules != robot.capsules:
-                robot = ur5(robot.critical_points, capsules)
+        if config.robot_model == "body" and (config.tool_length_m or config.tool_radius_m):
+            # the robot's capsules (the links', by default) and the configured tool's
+            robot = ur5(robot.critical_points, body_capsules(config.tool_length_m, config.tool_radius_m))
         self.robot = robot
         self.parts: Parts = compose(config, self.n_barriers)
         self.layout: ProblemLayout = self.parts.layout
