@@ -90,12 +90,15 @@ def summary_markdown(results: dict[str, list[dict]]) -> str:
     """The tables of docs/RESULTS.md from each experiment's runs' metrics."""
     lines = []
     if "exp1" in results:
-        lines += ["## Experiment 1", "", "| scenario | controller | N | collided | min h [cm] | min H [cm] | infeasible steps | final error [mm] |",
-                  "|---|---|---|---|---|---|---|---|"]
+        # The paper's verdict is its points' (min h < 0); the body's clearance (the link shapes, MuJoCo) beside it.
+        lines += ["## Experiment 1", "", "| scenario | controller | N | collided (points) | min h [cm] | min H [cm] | "
+                  "body clearance [cm] | infeasible steps | final error [mm] |", "|---|---|---|---|---|---|---|---|---|"]
         for m in results["exp1"]:
             c = m["controller"]
-            lines.append(f"| {m['scenario']} | {c['kind']} | {c['horizon']} | {'yes' if m['collided'] else 'no'} | "
-                         f"{m['min_h_m'] * 100:.2f} | {m['min_H_m'] * 100:.2f} | {m['infeasible_steps']} | {m['final_position_error_m'] * 1e3:.2f} |")
+            body = m.get("min_body_clearance_m")
+            lines.append(f"| {m['scenario']} | {c['kind']} | {c['horizon']} | {'yes' if m['collided_points'] else 'no'} | "
+                         f"{m['min_h_m'] * 100:.2f} | {m['min_H_m'] * 100:.2f} | {_fmt(None if body is None else body * 100, '.2f')} | "
+                         f"{m['infeasible_steps']} | {m['final_position_error_m'] * 1e3:.2f} |")
         lines.append("")
     for exp in ("exp2", "exp3"):
         if exp not in results:
@@ -106,17 +109,18 @@ def summary_markdown(results: dict[str, list[dict]]) -> str:
                   "|---|" + "---|" * len(runs)]
         rows: list[tuple[str, str, str | None]] = [("highest altitude [m]", "max_ee_altitude_m", ".4f"), ("trigger moment [s]", "trigger_time_s", ".2f"),
                 ("maximum gamma_e", "max_gamma_e", ".4f"), ("min h [cm]", "min_h_m", None),
-                ("collided", "collided", None), ("final error [mm]", "final_position_error_m", None),
+                ("collided (points)", "collided_points", None), ("body clearance [cm]", "min_body_clearance_m", None),
+                ("final error [mm]", "final_position_error_m", None),
                 ("final orientation error [rad]", "final_orientation_error_rad", ".4f"), ("max abs u [rad/s]", "max_abs_joint_velocity", ".3f")]
         for label, key, spec in rows:
             cells = []
             for m in runs:
                 v = m[key]
-                if key == "min_h_m":
-                    cells.append(f"{v * 100:.2f}")
+                if key in ("min_h_m", "min_body_clearance_m"):
+                    cells.append(_fmt(None if v is None else v * 100, ".2f"))
                 elif key == "final_position_error_m":
                     cells.append(f"{v * 1e3:.2f}")
-                elif key == "collided":
+                elif key == "collided_points":
                     cells.append("yes" if v else "no")
                 else:
                     cells.append(_fmt(v, spec or ""))
