@@ -327,15 +327,12 @@ def fill_body_rows(ts: float, segments_W: np.ndarray, J_segments: np.ndarray, ra
     for i in range(N):
         for j in range(N_JOINTS):
             cum_u[i + 1, j] = cum_u[i, j] + u_reference[i, j]
-    ends = np.empty((N + 1, 2, 3))
     link_t = np.empty(N + 1)
     nearest = np.empty((N + 1, 3))
     diff = np.empty((N + 1, 3))
     dist = np.empty(N + 1)
     normal = np.empty(3)
     a = np.empty(N_JOINTS)
-    d_link = np.empty(3)
-    start = np.empty(3)
     no_sweep = np.zeros(3)
     for m in range(M):
         sweep2 = sweep[m, 0] * sweep[m, 0] + sweep[m, 1] * sweep[m, 1] + sweep[m, 2] * sweep[m, 2]
@@ -343,36 +340,9 @@ def fill_body_rows(ts: float, segments_W: np.ndarray, J_segments: np.ndarray, ra
             r_total = r_safe[m] + radii[p]
             use_sweep = sweep2 > 1e-12
             if use_sweep and sphere_inside:  # a capsule inside the margin of the sphere itself keeps the sphere's rows
-                for k in range(3):
-                    d_link[k] = segments_W[p, 1, k] - segments_W[p, 0, k]
-                    start[k] = centres[m, 0, k]
-                s0, _ = closest_on_segments(segments_W[p, 0], d_link, start, no_sweep)
-                d2 = 0.0
-                for k in range(3):
-                    x = segments_W[p, 0, k] + s0 * d_link[k] - centres[m, 0, k]
-                    d2 += x * x
-                use_sweep = math.sqrt(d2) >= r_total
-            for s in range(N + 1):
-                for e in range(2):
-                    for k in range(3):
-                        acc = 0.0
-                        for j in range(N_JOINTS):
-                            acc += cum_u[s, j] * J_segments[p, e, k, j]
-                        ends[s, e, k] = segments_W[p, e, k] + ts * acc
-                for k in range(3):
-                    d_link[k] = ends[s, 1, k] - ends[s, 0, k]
-                    start[k] = centres[m, s, k]
-                if use_sweep:
-                    t_link, along = closest_on_segments(ends[s, 0], d_link, start, sweep[m])
-                else:
-                    t_link, along = closest_on_segments(ends[s, 0], d_link, start, no_sweep)
-                link_t[s] = t_link
-                d2 = 0.0
-                for k in range(3):
-                    nearest[s, k] = centres[m, s, k] + along * sweep[m, k]
-                    diff[s, k] = ends[s, 0, k] + t_link * d_link[k] - nearest[s, k]
-                    d2 += diff[s, k] * diff[s, k]
-                dist[s] = math.sqrt(d2)
+                use_sweep = _segment_to_point(segments_W[p, 0], segments_W[p, 1], centres[m, 0]) >= r_total
+            _closest_on_reference(ts, segments_W[p], J_segments[p], cum_u, centres[m], sweep[m] if use_sweep else no_sweep,
+                                  link_t, nearest, diff, dist)
             H_now[m, p] = dist[0] - r_total
             for i in range(N):
                 row = (m * P + p) * N + i
@@ -401,3 +371,39 @@ def fill_body_rows(ts: float, segments_W: np.ndarray, J_segments: np.ndarray, ra
                     x_now = (1.0 - t_link) * segments_W[p, 0, k] + t_link * segments_W[p, 1, k]
                     offset += normal[k] * (x_now - nearest[i + 1, k])
                 lower[row] = (r_total + H_prev) - offset
+
+
+@njit(cache=True, nogil=True)
+def _segment_to_point(a: np.ndarray, b: np.ndarray, x: np.ndarray) -> float:
+    """The distance [m] of point x to the segment [a, b]."""
+    d, r = b - a, a - x
+    s, _ = closest_on_segments(a, d, x, np.zeros(3))
+    return math.sqrt((r[0] + s * d[0]) ** 2 + (r[1] + s * d[1]) ** 2 + (r[2] + s * d[2]) ** 2)
+
+
+@njit(cache=True, nogil=True)
+def _closest_on_reference(ts: float, segment_W: np.ndarray, J_segment: np.ndarray, cum_u: np.ndarray,
+                          centres: np.ndarray, sweep: np.ndarray, link_t: np.ndarray, nearest: np.ndarray,
+                          diff: np.ndarray, dist: np.ndarray) -> None:
+    """At every stage s of the reference prediction (the capsule's ends moved by ts J cum_u[s]), the closest pair
+    of the capsule's axis and the obstacle's segment [centres[s], centres[s] + sweep]: the link's parameter
+    link_t[s], the obstacle's point nearest[s], the vector between them diff[s] (link minus obstacle), its length."""
+    ends = np.empty((2, 3))
+    d_link = np.empty(3)
+    for s in range(cum_u.shape[0]):
+        for e in range(2):
+            for k in range(3):
+                acc = 0.0
+                for j in range(N_JOINTS):
+                    acc += cum_u[s, j] * J_segment[e, k, j]
+                ends[e, k] = segment_W[e, k] + ts * acc
+        for k in range(3):
+            d_link[k] = ends[1, k] - ends[0, k]
+        t_link, along = closest_on_segments(ends[0], d_link, centres[s], sweep)
+        link_t[s] = t_link
+        d2 = 0.0
+        for k in range(3):
+            nearest[s, k] = centres[s, k] + along * sweep[k]
+            diff[s, k] = ends[0, k] + t_link * d_link[k] - nearest[s, k]
+            d2 += diff[s, k] * diff[s, k]
+        dist[s] = math.sqrt(d2)
