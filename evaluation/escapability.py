@@ -1,14 +1,16 @@
 """Escapability of a sweep's run: what proves that no motion of the arm keeps clear of its obstacles.
 
 A barrier point moves at most as fast as the bound `point_speed_bounds` gives; an obstacle that contains all the
-point can reach is met by every motion (`inescapable_reason`). `fasm.evaluation.escape` shows the converse where it
-can, by construction.
+point can reach is met by every motion (`inescapable_reason`). A link that no joint moves is met by an obstacle that
+enters it whatever the arm does (`fixed_link_reason`). `fasm.evaluation.escape` shows the converse where it can, by
+construction.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from fasm.body import FIXED_LINKS
 from fasm.robot import RobotModel
 from fasm.scenario import Scenario
 
@@ -64,3 +66,27 @@ def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
     margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
     return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
                for o in scenario.obstacles)
+
+
+def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
+    """Why no motion keeps the body clear, when an obstacle enters a link no joint moves (fasm.body.FIXED_LINKS: the
+    base), judged on its collision mesh at every plant substep as the sweep judges the body (MuJoCo); None when none
+    does. The joint angles only place the moving links: the fixed ones are where they are for every q."""
+    from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is judged
+
+    if not scenario.obstacles:
+        return None
+    ts, dt = scenario.controller.ts_s, scenario.plant.substep_s
+    n = int(round(scenario.task.duration_s / ts)) * max(1, int(round(ts / dt)))
+    times = dt * np.arange(1, n + 1)  # the substeps the judge sees, t = dt, 2 dt, ...
+    meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
+    links = [link for link in FIXED_LINKS if link in meter.links]
+    if not links:
+        return None
+    centres = np.stack([o.positions_at(times) for o in scenario.obstacles], axis=1)  # (S, M, 3)
+    hit = meter.measure(np.tile(np.asarray(q0_rad, dtype=float), (n, 1)), centres, links, distmax_m=0.0)
+    m = int(np.argmin(hit.distance_m))
+    if hit.distance_m[m] >= 0.0:
+        return None
+    return (f"obstacle {m} enters the fixed {hit.link[m]}, which no motion moves away ({-hit.distance_m[m] * 1000:.1f} mm "
+            f"deep at t = {times[hit.substep[m]]:.3f} s)")
