@@ -118,9 +118,10 @@ def cmd_sweep_diff(args: argparse.Namespace) -> int:
 
 
 def _escape_file(args: argparse.Namespace, sweep: str) -> Path:
-    """The JSON file `fasm escape` merges into: escape.json (escape-held.json with --hold-until-seen) in --out DIR,
+    """The JSON file `fasm escape` merges into: escape.json (escape-points.json with --robot-model points,
+    -held before .json with --hold-until-seen) in --out DIR,
     or the file --out names (the old spelling, deprecated)."""
-    name = f"escape{'-held' if args.hold_until_seen else ''}.json"
+    name = f"escape{'-points' if args.robot_model == 'points' else ''}{'-held' if args.hold_until_seen else ''}.json"
     if args.out is None:
         return Path(f"out/sweep-{sweep}") / name
     if args.out.endswith(".json"):
@@ -132,16 +133,16 @@ def _escape_file(args: argparse.Namespace, sweep: str) -> Path:
 def cmd_escape(args: argparse.Namespace) -> int:
     """Search escapes for sweep runs and merge the results into the JSON file."""
     from fasm.errors import ConfigError
-    from fasm.evaluation.escape import ESCAPE_SHOWN, EscapeSettings, collided_runs, escape_runs
+    from fasm.evaluation.escape import ESCAPE_SHOWN, NOT_ESCAPABLE, UNDECIDED, EscapeSettings, collided_runs, escape_runs
     from fasm.evaluation.sweep import load_sweep
 
     spec = load_sweep(args.sweep)
-    runs = sorted(set(args.runs) | set(collided_runs(Path(args.table or f"out/sweep-{spec.name}/runs.csv"), args.collided_in)
-                                      if args.collided_in else set()))
+    table = Path(args.table or f"out/sweep-{spec.name}/runs.csv")
+    runs = sorted(set(args.runs) | set(collided_runs(table, args.collided_in, args.robot_model) if args.collided_in else set()))
     if not runs:
         raise ConfigError("no runs: give run indices, or --collided-in LABEL for the escapable runs where LABEL collided")
     settings = EscapeSettings(guesses=tuple(args.guesses.split(",")), max_cpu_time_s=args.max_cpu_s,
-                              hold_until_seen=args.hold_until_seen)
+                              hold_until_seen=args.hold_until_seen, robot_model=args.robot_model)
     out = _escape_file(args, spec.name)
     # Results accumulate in one file, a run's newest result replacing its older one.
     old = json.loads(out.read_text())["runs"] if out.exists() else []
@@ -152,8 +153,10 @@ def cmd_escape(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"sweep": spec.name, "seed": spec.seed, "runs": records}, indent=1) + "\n")
     shown = [r.run for r in results if r.verdict == ESCAPE_SHOWN]
-    undecided = [r.run for r in results if r.verdict != ESCAPE_SHOWN]
-    print(f"fasm escape: escape shown in {len(shown)} of {len(results)} runs; undecided: {' '.join(map(str, undecided)) or 'none'}")
+    undecided = [r.run for r in results if r.verdict == UNDECIDED]
+    fixed = [r.run for r in results if r.verdict == NOT_ESCAPABLE]
+    print(f"fasm escape: escape shown in {len(shown)} of {len(results)} runs; undecided: {' '.join(map(str, undecided)) or 'none'}"
+          + (f"; not escapable (a fixed link is hit): {' '.join(map(str, fixed))}" if fixed else ""))
     print(f"wrote {out}")
     return 0
 
@@ -216,12 +219,14 @@ def add_escape(sub: Any) -> None:
     """`fasm escape`."""
     p = sub.add_parser("escape", help="show by construction that sweep runs are escapable (CasADi/IPOPT, perfect foresight)",
                        description="For each RUN of SWEEP (the row index of runs.csv), search for joint-velocity commands "
-                       "that keep every barrier point outside every obstacle's true sphere for the whole run, within "
-                       "|u| <= u_max, the joint box and the acceleration limits, knowing the obstacle paths from t = 0 "
-                       "and ignoring the task. A run is 'escape shown' only when the commands, replayed through the "
-                       "sweep's own plant and judge, collide nowhere and keep the joint box: a proof by construction. "
-                       "Otherwise it is 'undecided' (not proven either way; the sweep's own test, the escapable column of runs.csv, "
-                       "proves the other way). "
+                       "that keep the arm's body (every moving link's capsule) clear of every obstacle for the whole run, "
+                       "within |u| <= u_max, the joint box and the acceleration limits, knowing the obstacle paths from "
+                       "t = 0 and ignoring the task. A run is 'escape shown' only when the commands, replayed through the "
+                       "sweep's own plant and judge, keep every link's collision mesh clear and the joint box: a proof by "
+                       "construction. An obstacle that enters the base, which no joint moves, makes the run 'not "
+                       "escapable'. Otherwise it is 'undecided' (not proven either way; the sweep's own test, the "
+                       "escapable column of runs.csv, proves the other way). --robot-model points keeps and judges the "
+                       "paper's seven barrier points instead. "
                        "Prints one line a run and writes JSON (with the commands, to replay them).")
     p.add_argument("sweep", metavar="SWEEP", help="a built-in sweep (`fasm sweeps list`) or a sweep .toml file")
     p.add_argument("runs", type=int, nargs="*", metavar="RUN", help="run indices of the sweep")
@@ -239,4 +244,10 @@ def add_escape(sub: Any) -> None:
     p.add_argument("--hold-until-seen", action="store_true",
                    help="keep the arm at rest until the first obstacle measurement arrives (the sensor's latency), as a "
                    "controller that waits for the sensor must; without it the oracle moves from t = 0")
+    from fasm.controller_config import ROBOT_MODELS
+
+    p.add_argument("--robot-model", choices=ROBOT_MODELS, default="body",
+                   help="what is kept clear and judged: body (the link capsules, judged on the collision meshes; "
+                   "default) or points (the paper's barrier points, spheres only; written to escape-points.json, and "
+                   "--collided-in reads collided_points)")
     p.set_defaults(func=cmd_escape)

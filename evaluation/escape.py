@@ -1,18 +1,29 @@
-"""A constructive escapability oracle: joint-velocity commands that keep every barrier point out of every true
-obstacle sphere for a whole run, found by CasADi + IPOPT with perfect foresight and proven by replaying them.
+"""A constructive escapability oracle: joint-velocity commands that keep the arm clear of every true obstacle for a
+whole run, found by CasADi + IPOPT with perfect foresight and proven by replaying them.
 
-`inescapable_reason` (escapability.py) proves that no motion escapes; this module shows, when it can, that one does. The
+`inescapable_reason` and `fixed_link_reason` (escapability.py) prove that no motion escapes; this module shows, when
+it can, that one does. What is kept clear is the body (`robot_model = "body"`: every capsule of the robot's body
+model, fasm.body, each holding its link's collision mesh) or the paper's seven barrier points ("points"). The
 search is a direct transcription at the control period ts, aligned with the plant's actuation delay:
 
     max  min(s, s_cap) - w_u sum ||u_k||^2 ts - w_du sum ||u_k - u_{k-1}||^2        (no task: clearance only)
-    s.t. ||x_p(q_j) - o_m(t_j)|| - R_o >= s       at every node and interval midpoint j, point p, obstacle m
+    s.t. d(e(q_j), o_m(t_j)) - R_o - r_e - margin >= s    at every node and interval midpoint j, element e, obstacle m
          q_{k+1} = q_k + A qd_k + B u_k,  qd_{k+1} = alpha qd_k + (1 - alpha) u_k   (the plant, exact: PlantModel)
          |u_k| <= u_max,  q_j in the joint box,  |u_k - u_{k-1}| <= a ts (the controller's limit, if any)
          |u_k - qd_k| <= a_max lag          (the plant's acceleration cap never clips, so the model stays exact)
 
+A body element is a capsule's axis segment [a(q), b(q)] of radius r_e; its distance to an obstacle centre o is
+exact, |a + t* (b - a) - o| with t* = clamp(<o - a, b - a> / |b - a|^2, 0, 1): the distance to a convex set is C^1
+in both, so IPOPT sees a smooth gradient (only the Hessian jumps where t* reaches 0 or 1), at one row per (element,
+obstacle, time), and the margin is d_min. A capsule obstacle is a row of spheres along its axis that holds it
+(`obstacle_spheres`: each at most `EscapeSettings.sphere_excess_m` larger). A barrier point is an element of zero
+length and radius, with no margin (the paper's rows).
+
 An escape counts only when `replay` drives the sweep's own plant (`fasm.plant`) with the commands and `simulate` (the
-sweep's judge, with a controller that plays them back) agrees: no barrier point inside a sphere at any substep
-and the joint box kept. Then the run is escapable by construction; when no guess gives that, it is undecided.
+sweep's judge, with a controller that plays them back) agrees: for the body, no link's collision mesh within an
+obstacle at any substep (MuJoCo, `fasm.sim.body_clearance`), for the points none inside a sphere, and the joint box
+kept. Then the run is escapable by construction; an obstacle that enters a fixed link (the base) makes it not
+escapable, proven before any search; otherwise it is undecided.
 """
 
 from __future__ import annotations
@@ -22,22 +33,25 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
+from fasm.body import LinkCapsule
 from fasm.controller.mpc import ControlStep, StepDiagnostics
-from fasm.controller_config import MPCConfig
+from fasm.controller_config import ROBOT_MODELS, MPCConfig
 from fasm.errors import ConfigError
-from fasm.robot import RobotModel, ur5
-from fasm.scenario import PlantSettings, Scenario
+from fasm.robot import CriticalPoint, RobotModel, ur5
+from fasm.scenario import ObstacleSettings, PlantSettings, Scenario
 from fasm.metrics import JOINT_BOX_TOL_RAD
+from fasm.obstacle import segment_distance
 from fasm.scenario import initial_configuration
 from fasm.evaluation.experiment import simulate
 from fasm.plant import JointVelocityPlant
 
 ESCAPE_SHOWN = "escape shown"
 UNDECIDED = "undecided"
+NOT_ESCAPABLE = "not escapable"
 GUESSES = ("rest", "repulse", "random")
 
 
@@ -57,14 +71,22 @@ class EscapeSettings:
     # after its first sample at t = 0), as a controller that waits for the sensor must: the oracle then knows the
     # obstacles' paths no earlier than such a controller could see them. Off: perfect foresight from t = 0.
     hold_until_seen: bool = False
+    # What is kept clear and judged: "body", the link capsules in the search and the collision meshes in the replay;
+    # "points", the paper's seven barrier points in both (spheres only).
+    robot_model: str = "body"
+    sphere_excess_m: float = 0.0005  # how far the spheres standing in for a capsule obstacle may reach beyond it
 
     def __post_init__(self) -> None:
         unknown = [g for g in self.guesses if g not in GUESSES]
         if unknown or not self.guesses:
             raise ConfigError(f"guesses={self.guesses!r}: choose from {', '.join(GUESSES)}")
-        if not (self.clearance_cap_m > 0 and self.box_margin_rad >= 0 and self.max_cpu_time_s > 0):
+        if self.robot_model not in ROBOT_MODELS:
+            raise ConfigError(f"robot_model={self.robot_model!r}: choose one of {', '.join(ROBOT_MODELS)}")
+        if not (self.clearance_cap_m > 0 and self.box_margin_rad >= 0 and self.max_cpu_time_s > 0
+                and self.sphere_excess_m > 0):
             raise ConfigError(f"clearance_cap_m={self.clearance_cap_m}, box_margin_rad={self.box_margin_rad}, "
-                              f"max_cpu_time_s={self.max_cpu_time_s}: expected positive values")
+                              f"max_cpu_time_s={self.max_cpu_time_s}, sphere_excess_m={self.sphere_excess_m}: "
+                              "expected positive values")
 
 
 @dataclass(frozen=True)
@@ -106,10 +128,10 @@ class Replay:
     """The commands driven through the plant and judged at every substep, as `simulate` judges a run."""
 
     admissible: bool  # |u| <= u_max and the controller's acceleration limit
-    collided: bool  # a barrier point inside a sphere (distance < R_o) at some substep
+    collided: bool  # a link's mesh (body) or a barrier point (points) within an obstacle at some substep
     joint_box_kept: bool
-    min_clearance_m: float  # min over substeps, points and obstacles of ||x_p - o|| - R_o
-    worst_point: int  # barrier point (0: end effector, 1..6 the critical points)
+    min_clearance_m: float  # min over substeps, links (or points) and obstacles of the signed distance
+    worst_part: str  # the link of that minimum, or "point p" (0: end effector, 1..6 the critical points)
     worst_obstacle: int
     worst_time_s: float
 
@@ -120,14 +142,15 @@ class Replay:
 
 @dataclass(frozen=True)
 class EscapeResult:
-    """The oracle's verdict on one run: ESCAPE_SHOWN (a replay proves it) or UNDECIDED."""
+    """The oracle's verdict on one run: ESCAPE_SHOWN (a replay proves it), NOT_ESCAPABLE (an obstacle enters a
+    fixed link: `reason`) or UNDECIDED."""
 
     run: int | None
     verdict: str
     found: bool  # some IPOPT solution had model clearance s >= 0
     verified: bool  # its replay (and `simulate`'s judge) saw no collision, the joint box kept, the commands admissible
     min_clearance_m: float | None  # over the replay of the best candidate
-    worst_point: int | None
+    worst_part: str | None
     worst_obstacle: int | None
     worst_time_s: float | None
     guess: str | None  # the initial guess that gave the candidate
@@ -137,6 +160,8 @@ class EscapeResult:
     attempts: int
     commands_rad_s: np.ndarray | None  # (n_steps, 6), the command issued at t = k ts
     held_s: float = 0.0  # the commands before this time were zero (EscapeSettings.hold_until_seen)
+    robot_model: str = "body"  # what was kept clear and judged (EscapeSettings.robot_model)
+    reason: str | None = None  # why it is not escapable
 
     def to_json(self, with_commands: bool = True) -> dict:
         out = {k: v for k, v in dataclasses.asdict(self).items() if k != "commands_rad_s"}
@@ -146,12 +171,14 @@ class EscapeResult:
 
     def line(self) -> str:
         """One line for the terminal."""
-        where = "" if self.worst_point is None else (f", closest: point {self.worst_point} to obstacle {self.worst_obstacle} "
-                                                     f"at {self.worst_time_s:.2f} s")
+        if self.verdict == NOT_ESCAPABLE:
+            return f"run {self.run}: {self.verdict:12s} {self.reason}; {self.solve_time_s:.1f} s"
+        where = "" if self.worst_part is None else (f", closest: {self.worst_part} to obstacle {self.worst_obstacle} "
+                                                    f"at {self.worst_time_s:.2f} s")
         clear = "-" if self.min_clearance_m is None else f"{self.min_clearance_m * 100:.2f} cm"
         held = f", at rest until {self.held_s:.2f} s" if self.held_s else ""
-        return (f"run {self.run}: {self.verdict:12s} min clearance {clear}{where}{held}; guess {self.guess or '-'}, "
-                f"{self.attempts} solve(s), {self.solve_time_s:.1f} s, IPOPT {self.ipopt_status}")
+        return (f"run {self.run}: {self.verdict:12s} min clearance {clear} ({self.robot_model}){where}{held}; guess "
+                f"{self.guess or '-'}, {self.attempts} solve(s), {self.solve_time_s:.1f} s, IPOPT {self.ipopt_status}")
 
 
 # -- the replay: the proof ------------------------------------------------------------------------------------
@@ -161,9 +188,10 @@ def _steps(scenario: Scenario) -> tuple[int, int]:
     return int(round(scenario.task.duration_s / ts)), max(1, int(round(ts / scenario.plant.substep_s)))
 
 
-def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> Replay:
+def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None, robot_model: str = "body") -> Replay:
     """Issue u[k] at t = k ts to the scenario's plant from the run's start, as `simulate` does, and judge
-    every substep: a collision is a barrier point strictly inside a true obstacle sphere."""
+    every substep: a collision is a link's collision mesh within an obstacle (body, MuJoCo's distance, as the
+    sweep's `collided`) or a barrier point strictly inside a true obstacle sphere (points)."""
     robot = robot or ur5()
     c = scenario.controller
     n_steps, substeps = _steps(scenario)
@@ -185,14 +213,21 @@ def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = N
     lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
     box_kept = not bool(np.any(q < lo - JOINT_BOX_TOL_RAD) or np.any(q > hi + JOINT_BOX_TOL_RAD))
     if not scenario.obstacles:
-        return Replay(admissible, False, box_kept, math.inf, -1, -1, math.nan)
-    points = np.stack([robot.point_positions(qi) for qi in q])  # (S, P, 3)
+        return Replay(admissible, False, box_kept, math.inf, "", -1, math.nan)
     centres = np.stack([o.positions_at(t) for o in scenario.obstacles], axis=1)  # (S, M, 3)
+    if robot_model == "body":
+        from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is judged
+
+        body = BodyClearanceMeter.for_obstacles(scenario.obstacles).measure(q, centres)
+        m = int(np.argmin(body.distance_m))
+        worst = float(body.distance_m[m])
+        return Replay(admissible, worst < 0.0, box_kept, worst, body.link[m], m, float(t[body.substep[m]]))
+    points = np.stack([robot.point_positions(qi) for qi in q])  # (S, P, 3)
     radii = np.array([o.radius_m for o in scenario.obstacles])
     clearance = np.linalg.norm(points[:, None] - centres[:, :, None], axis=-1) - radii[None, :, None]  # (S, M, P)
     s, m, p = np.unravel_index(int(np.argmin(clearance)), clearance.shape)
     worst = float(clearance[s, m, p])
-    return Replay(admissible, worst < 0.0, box_kept, worst, int(p), int(m), float(t[s]))
+    return Replay(admissible, worst < 0.0, box_kept, worst, f"point {p}", int(m), float(t[s]))
 
 
 class Playback:
@@ -219,13 +254,16 @@ class Playback:
         return ControlStep(u.copy(), d)
 
 
-def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None) -> tuple[bool, bool]:
-    """(a barrier point collided, joint box violated) as `simulate`, hence the sweep, judges the commands played
-    back: the points' verdict, the one the replay's is checked against."""
+def judged_by_simulate(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = None,
+                       robot_model: str = "body") -> tuple[bool, bool]:
+    """(collided, joint box violated) as `simulate`, hence the sweep, judges the commands played back: the body's
+    verdict (`collided`, on the collision meshes) or the points' (`collided_points`), the one the replay's is
+    checked against."""
     robot = robot or ur5()
+    body = robot_model == "body"
     trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u_rad_s, cfg, rob.n_points),
-                     measure_body=False)
-    return trace.collided_points, trace.joint_limits_violated
+                     measure_body=body)
+    return bool(trace.collided if body else trace.collided_points), trace.joint_limits_violated
 
 
 def hold_steps(scenario: Scenario, settings: EscapeSettings) -> int:
@@ -274,22 +312,87 @@ def _feasible_commands(model: PlantModel, config: MPCConfig, q0: np.ndarray, wis
     return np.array(out)
 
 
-def _repulsive_wish(scenario: Scenario, robot: RobotModel, model: PlantModel, lookahead_s: float = 0.3):
-    """Joint velocities pushing every barrier point away from where each sphere will be lookahead_s later,
-    weighted by closeness (a potential field with foresight): a heuristic start for IPOPT."""
-    obstacles = scenario.obstacles
-    radii = np.array([o.radius_m for o in obstacles])
+def capsule_end_points(capsules: tuple[LinkCapsule, ...]) -> tuple[CriticalPoint, ...]:
+    """The ends of the capsules' axes as points on their links, start then end of each in turn."""
+    return tuple(CriticalPoint(c.link, tuple(end)) for c in capsules for end in (c.start_m, c.end_m))
+
+
+class Elements(NamedTuple):
+    """What the search keeps clear: element e is the segment from barrier point start[e] to end[e] of `robot` (the
+    same point for the paper's points) thickened by radius_m[e], kept margin_m further from every obstacle."""
+
+    robot: RobotModel
+    start: np.ndarray  # (E,) indices into robot's barrier points
+    end: np.ndarray
+    radius_m: np.ndarray
+    margin_m: float
+
+
+def search_elements(robot: RobotModel, robot_model: str, d_min_m: float) -> Elements:
+    """The body's capsules (each an axis between two points of a model whose barrier points are the capsules' ends,
+    with d_min as margin) or the paper's barrier points (no margin: its rows)."""
+    if robot_model == "points":
+        index = np.arange(robot.n_points)
+        return Elements(robot, index, index, np.zeros(robot.n_points), 0.0)
+    ends = ur5(capsule_end_points(robot.capsules))
+    k = np.arange(robot.n_capsules)
+    return Elements(ends, 1 + 2 * k, 2 + 2 * k, np.asarray(robot.capsule_radii_m, dtype=float), float(d_min_m))
+
+
+def obstacle_spheres(obstacle: ObstacleSettings, excess_m: float) -> tuple[np.ndarray, float]:
+    """Offsets (n, 3) [m] from the obstacle's centre and a radius [m] of spheres whose union holds the obstacle: the
+    sphere itself, or for a capsule of radius R spheres of radius R + e centred along its axis at most
+    2 sqrt((R + e)^2 - R^2) apart, both ends included. A point of the capsule lies within R of an axis point p, and
+    p within half that spacing of a centre c (across the axis from it), so |x - c|^2 <= R^2 + spacing^2 / 4."""
+    if obstacle.half_axis_W is None:
+        return np.zeros((1, 3)), obstacle.radius_m
+    a = obstacle.half_axis_W
+    r = obstacle.radius_m + excess_m
+    spacing = 2.0 * math.sqrt(r * r - obstacle.radius_m ** 2)
+    n = max(2, math.ceil(2.0 * float(np.linalg.norm(a)) / spacing) + 1)
+    return np.linspace(-1.0, 1.0, n)[:, None] * a[None], r
+
+
+def segment_point_distance(A, B, C, inv_length2: np.ndarray):
+    """Distances (1, L) between the points C (3, L) and the segments [A, B] (3, L), CasADi expressions: the
+    nearest point is A + t* (B - A), t* = clamp(<C - A, B - A> inv_length2, 0, 1), inv_length2 (L,) the
+    segments' constant 1 / |B - A|^2 (0 for a point). The distance is C^1 in A, B and C wherever it is positive."""
+    import casadi as ca
+
+    if not np.any(inv_length2):  # points only: their own distance
+        diff = A - C
+        return ca.sqrt(ca.sum1(diff * diff) + 1e-12)
+    D = B - A
+    t = ca.fmin(ca.fmax(ca.sum1((C - A) * D) * ca.DM(inv_length2).T, 0.0), 1.0)
+    diff = A + ca.repmat(t, 3, 1) * D - C
+    return ca.sqrt(ca.sum1(diff * diff) + 1e-12)
+
+
+def _repulsive_wish(scenario: Scenario, elements: Elements, model: PlantModel, excess_m: float, lookahead_s: float = 0.3):
+    """Joint velocities pushing every element away from where each obstacle (its spheres) will be lookahead_s
+    later, weighted by closeness (a potential field with foresight): a heuristic start for IPOPT."""
+    spheres = [obstacle_spheres(o, excess_m) for o in scenario.obstacles]
     u_max = scenario.controller.u_max_rad_s
+    robot, start, end = elements.robot, elements.start, elements.end
 
     def wish(k: int, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         kin = robot.kinematics(q)
+        a, b = kin.points_W[start], kin.points_W[end]  # (E, 3)
+        Ja, Jb = kin.J_points[start], kin.J_points[end]  # (E, 3, 6)
         t = (model.n_delay + model.n_sub * k) * model.dt_s + lookahead_s
         push = np.zeros(robot.nq)
-        for o, r in zip(obstacles, radii):
-            d = kin.points_W - o.position_at(t)  # (P, 3)
-            dist = np.linalg.norm(d, axis=1)
-            weight = np.exp(-np.maximum(dist - r, 0.0) / 0.05)
-            push += np.einsum("p,pi,pij->j", weight, d / np.maximum(dist, 1e-9)[:, None], kin.J_points)
+        for o, (offsets, r) in zip(scenario.obstacles, spheres):
+            for centre in o.position_at(t) + offsets:
+                axis = b - a
+                length2 = np.sum(axis * axis, axis=1)
+                along = np.clip(np.sum((centre - a) * axis, axis=1) / np.maximum(length2, 1e-12), 0.0, 1.0)
+                along[length2 <= 1e-12] = 0.0
+                nearest = a + along[:, None] * axis
+                J = (1.0 - along)[:, None, None] * Ja + along[:, None, None] * Jb
+                d = nearest - centre
+                dist = np.linalg.norm(d, axis=1)
+                weight = np.exp(-np.maximum(dist - r - elements.radius_m, 0.0) / 0.05)
+                push += np.einsum("p,pi,pij->j", weight, d / np.maximum(dist, 1e-9)[:, None], J)
         norm = np.max(np.abs(push))
         return np.zeros(robot.nq) if norm < 1e-6 else u_max * push / norm
 
@@ -315,7 +418,7 @@ class EscapeProblem:
         # Intervals until the run's last substep; the commands after them act only after the run ends.
         self.K = K = max(1, min(self.n_steps, math.ceil((n_total - model.n_delay) / model.n_sub)))
         nodes, mids = _check_times(model, K)
-        nq, P = robot.nq, robot.n_points
+        nq = robot.nq
 
         opti = ca.Opti()
         U = opti.variable(nq, K)
@@ -347,29 +450,36 @@ class EscapeProblem:
             step = c.accel_limit_rad_s2 * c.ts_s
             opti.subject_to(opti.bounded(-step, ca.vec(dU), step))
 
-        # Clearance rows, only where a point could come within the cap of a sphere: its reachable ball (radius
-        # V_p t around p(0)) must reach that close, otherwise the row can never bind.
-        fk = forward_kinematics_function(robot)
-        points0 = robot.point_positions(self.q0)  # (P, 3)
-        reach = point_speed_bounds(robot, c.u_max_rad_s)  # (P,)
+        # Clearance rows, only where an element could come within the cap of an obstacle: every point of it moves
+        # at most V_e t (its ends' speed bound) from where it starts, so the row can bind only where that reaches.
+        self.elements = el = search_elements(robot, settings.robot_model, c.d_min_m)
+        fk = forward_kinematics_function(el.robot)
+        P = el.robot.n_points
+        points0 = el.robot.point_positions(self.q0)  # (P, 3)
+        a0, b0 = points0[el.start], points0[el.end]  # (E, 3)
+        bounds = point_speed_bounds(el.robot, c.u_max_rad_s)  # (P,)
+        reach = np.maximum(bounds[el.start], bounds[el.end])  # (E,)
+        length2 = np.sum((b0 - a0) ** 2, axis=1)
+        inv_length2 = np.where(length2 > 1e-12, 1.0 / np.maximum(length2, 1e-12), 0.0)
         times = np.concatenate([nodes[1:], mids])  # nodes 1..K then midpoints 0..K-1
         configs = ca.horzcat(Q, q_mids)
-        rows = []  # (column in configs, point, obstacle)
-        for m, o in enumerate(scenario.obstacles):
-            centres = o.positions_at(times)  # (T, 3)
-            gap = np.linalg.norm(points0[None] - centres[:, None], axis=-1) - o.radius_m - reach[None] * times[:, None]
-            rows += [(j, p, m) for j, p in np.argwhere(gap < settings.clearance_cap_m + 0.02)]
+        rows = []  # (column in configs, element, centre (3,), obstacle sphere radius + element radius + margin)
+        for o in scenario.obstacles:
+            offsets, radius = obstacle_spheres(o, settings.sphere_excess_m)
+            centres = o.positions_at(times)[:, None] + offsets[None]  # (T, n, 3)
+            reached = radius + el.radius_m + el.margin_m  # (E,)
+            gap = segment_distance(centres[:, :, None], a0, b0) - reached - reach * times[:, None, None]  # (T, n, E)
+            rows += [(j, e, centres[j, i], reached[e]) for j, i, e in np.argwhere(gap < settings.clearance_cap_m + 0.02)]
         self.n_rows = len(rows)
         if rows:
-            cols = sorted({j for j, _, _ in rows})
+            cols = sorted({j for j, _, _, _ in rows})
             where = {j: i for i, j in enumerate(cols)}
             pts = fk.map(len(cols))(configs[:, cols])[0]  # (3, P * len(cols)), column-major by config
-            idx = [where[j] * P + p for j, p, _ in rows]
-            centre = np.array([scenario.obstacles[m].position_at(times[j]) for j, _, m in rows]).T  # (3, L)
-            radius = np.array([scenario.obstacles[m].radius_m for _, _, m in rows])
-            diff = pts[:, idx] - ca.DM(centre)
-            dist = ca.sqrt(ca.sum1(diff * diff) + 1e-12)
-            opti.subject_to(dist.T - ca.DM(radius) >= s)
+            A = pts[:, [where[j] * P + el.start[e] for j, e, _, _ in rows]]
+            B = pts[:, [where[j] * P + el.end[e] for j, e, _, _ in rows]]
+            centre = np.array([x for _, _, x, _ in rows]).T  # (3, L)
+            dist = segment_point_distance(A, B, ca.DM(centre), inv_length2[[e for _, e, _, _ in rows]])
+            opti.subject_to(dist.T - ca.DM([r for _, _, _, r in rows]) >= s)
         opti.subject_to(s <= settings.clearance_cap_m)
         cost = -s + settings.w_motion * c.ts_s * ca.sumsqr(U) + settings.w_smooth * ca.sumsqr(dU)
         opti.minimize(100.0 * cost)  # in cm: IPOPT's tolerances then sit well below a millimetre
@@ -382,7 +492,7 @@ class EscapeProblem:
         if name == "rest":
             return np.zeros((self.K, self.robot.nq))
         if name == "repulse":
-            wish = _repulsive_wish(self.scenario, self.robot, self.model)
+            wish = _repulsive_wish(self.scenario, self.elements, self.model, self.settings.sphere_excess_m)
         else:  # a random direction held, switched every second: a different basin from the two above
             dirs = rng.uniform(-1.0, 1.0, size=(self.K // 25 + 1, self.robot.nq)) * self.config.u_max_rad_s
 
@@ -419,13 +529,23 @@ class EscapeProblem:
 
 def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: EscapeSettings = EscapeSettings(),
                 run: int | None = None) -> EscapeResult:
-    """Search for commands that escape every obstacle of the scenario; ESCAPE_SHOWN only on a clean replay."""
+    """Search for commands that escape every obstacle of the scenario; ESCAPE_SHOWN only on a clean replay,
+    NOT_ESCAPABLE (body only) when an obstacle enters a fixed link, which no command moves."""
+    from fasm.evaluation.escapability import fixed_link_reason
+
     robot = robot or ur5()
     t0 = time.perf_counter()
+    kind = settings.robot_model
     if not scenario.obstacles:
         raise ConfigError(f"{scenario.name}: no obstacles, nothing to escape")
-    if any(o.shape != "sphere" for o in scenario.obstacles):
-        raise ConfigError(f"{scenario.name}: the escape oracle knows spheres only; this scenario has a capsule")
+    if kind == "points" and any(o.shape != "sphere" for o in scenario.obstacles):
+        raise ConfigError(f"{scenario.name}: the points' escape oracle knows spheres only; this scenario has a capsule "
+                          "(the body's, robot_model = \"body\", knows both)")
+    if kind == "body":
+        reason = fixed_link_reason(scenario, initial_configuration(scenario, robot))
+        if reason is not None:
+            return EscapeResult(run, NOT_ESCAPABLE, False, False, None, None, None, None, None, None, "not run",
+                                time.perf_counter() - t0, 0, None, 0.0, kind, reason)
     problem = EscapeProblem(scenario, robot, settings)
     rng = np.random.default_rng(settings.seed)
     best: tuple | None = None  # (replay, commands, guess, s, status)
@@ -435,9 +555,9 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
         commands, s, status = problem.solve(problem.guess(name, rng))
         attempts += 1
         found |= s >= 0.0
-        result = replay(scenario, commands, robot)
+        result = replay(scenario, commands, robot, kind)
         if result.escapes:
-            collided, box_violated = judged_by_simulate(scenario, commands, robot)
+            collided, box_violated = judged_by_simulate(scenario, commands, robot, kind)
             if collided or box_violated:  # the two judges must agree; a disagreement is a bug to see, not a proof
                 raise RuntimeError(f"{scenario.name}: replay and simulate disagree on guess {name!r}")
         if best is None or (result.escapes, result.min_clearance_m) > (best[0].escapes, best[0].min_clearance_m):
@@ -446,12 +566,14 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
             break
     rep, commands, name, s, status = best
     return EscapeResult(run, ESCAPE_SHOWN if rep.escapes else UNDECIDED, found, rep.escapes, rep.min_clearance_m,
-                        rep.worst_point, rep.worst_obstacle, rep.worst_time_s, name, s, status,
-                        time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.controller.ts_s)
+                        rep.worst_part, rep.worst_obstacle, rep.worst_time_s, name, s, status,
+                        time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.controller.ts_s, kind)
 
 
-def collided_runs(table: Path, labels: list[str]) -> list[int]:
-    """The runs of a sweep's runs.csv that were not proven inescapable and where a controller of `labels` collided."""
+def collided_runs(table: Path, labels: list[str], robot_model: str = "body") -> list[int]:
+    """The runs of a sweep's runs.csv that were not proven inescapable and where a controller of `labels` collided:
+    its body (column collided), or with robot_model "points" a barrier point (collided_points; a table without it
+    holds the points' verdict in collided)."""
     from fasm.evaluation.sweep import read_csv
 
     if not table.is_file():
@@ -461,7 +583,8 @@ def collided_runs(table: Path, labels: list[str]) -> list[int]:
     unknown = [label for label in labels if label not in known]
     if unknown:
         raise ConfigError(f"controller {', '.join(unknown)} is not in {table}; it has: {', '.join(sorted(known))}")
-    return sorted({int(r["run"]) for r in rows if r["controller"] in labels and r["collided"] == "1" and r["escapable"] == "1"})
+    column = "collided_points" if robot_model == "points" and "collided_points" in rows[0] else "collided"
+    return sorted({int(r["run"]) for r in rows if r["controller"] in labels and r[column] == "1" and r["escapable"] == "1"})
 
 
 def escape_runs(spec, runs: list[int], settings: EscapeSettings = EscapeSettings(),

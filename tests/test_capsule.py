@@ -220,8 +220,8 @@ def test_the_mujoco_plant_has_a_capsule_geom(start_q):
         MujocoPlant(start_q, [0.05], obstacle_half_axes_m=((0.0, 0.1),))
 
 
-def test_the_escape_oracle_refuses_a_capsule():
-    from fasm.evaluation.escape import find_escape
+def test_the_points_escape_oracle_refuses_a_capsule():
+    from fasm.evaluation.escape import EscapeSettings, find_escape
 
-    with pytest.raises(ConfigError, match="spheres only"):
-        find_escape(load_scenario(str(CASES / "capsule-forearm.toml")))
+    with pytest.raises(ConfigError, match="spheres only"):  # the body's oracle covers the capsule with spheres
+        find_escape(load_scenario(str(CASES / "capsule-forearm.toml")), settings=EscapeSettings(robot_model="points"))
