@@ -16,8 +16,8 @@ from fasm.errors import ConfigError
 from fasm.robot import ur5
 from fasm.scenario import ObstacleSettings, PlantSettings, Scenario, load_scenario
 from fasm.evaluation.escape import (ESCAPE_SHOWN, NOT_ESCAPABLE, UNDECIDED, EscapeSettings, Playback, PlantModel, _rollout,
-                                    capsule_end_points, collided_runs, find_escape, judged_by_simulate, obstacle_spheres, replay,
-                                    segment_point_distance)
+                                    collided_runs, find_escape, judged_by_simulate, replay)
+from fasm.evaluation.escape_body import capsule_end_points, obstacle_spheres, segment_point_distance
 from fasm.evaluation.experiment import simulate
 from fasm.scenario import initial_configuration
 from fasm.evaluation.escapability import fixed_link_reason, inescapable_reason, point_speed_bounds
