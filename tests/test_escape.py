@@ -85,19 +85,19 @@ def test_plant_model_is_the_plant_it_models():
         np.testing.assert_allclose(np.array(q_plant[: len(q_model)]), q_model, atol=1e-12)
 
 
-def test_slow_obstacle_at_the_end_effector_has_a_verified_escape(robot):
+def test_slow_obstacle_at_the_end_effector_has_a_verified_escape_for_the_points(robot):
     scenario = _scenario(_approaching_end_effector, 0)
     n_steps = int(round(DURATION_S / 0.04))
-    assert replay(scenario, np.zeros((n_steps, 6)), robot).collided  # staying at rest is hit
-    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",)))
-    assert result.verdict == ESCAPE_SHOWN and result.verified and result.found and result.robot_model == "body"
+    assert replay(scenario, np.zeros((n_steps, 6)), robot, "points").collided  # staying at rest is hit
+    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",), robot_model="points"))
+    assert result.verdict == ESCAPE_SHOWN and result.verified and result.found and result.robot_model == "points"
     assert result.min_clearance_m > 0.005  # the margin the search aims for, with room to spare
     assert np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
-    # The sweep's own judge agrees on the commands, and so does the replay's clearance with simulate's, on the meshes.
-    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points))
-    assert not trace.collided and not trace.joint_limits_violated
-    assert trace.min_body_clearance_m == pytest.approx(result.min_clearance_m, abs=1e-9)
-    assert trace.closest_link == result.worst_part
+    # The sweep's own judge agrees on the commands, and so does the replay's clearance with simulate's fine distance.
+    assert judged_by_simulate(scenario, result.commands_rad_s, robot, "points") == (False, False)
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points),
+                     measure_body=False)
+    assert trace.min_h_fine_m + scenario.controller.d_min_m == pytest.approx(result.min_clearance_m, abs=1e-9)
     json.dumps(result.to_json())  # the record is plain JSON
 
 
@@ -110,8 +110,13 @@ def test_an_arm_hit_between_its_points_escapes_on_the_body(robot):
     assert held.collided and held.worst_part == "forearm_link" and held.min_clearance_m < -0.05
     assert fixed_link_reason(scenario, initial_configuration(scenario, robot)) is None
     result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",)))
-    assert result.verdict == ESCAPE_SHOWN and result.min_clearance_m > 0.005
-    assert judged_by_simulate(scenario, result.commands_rad_s, robot, "points") == (False, False)  # the points too
+    assert result.verdict == ESCAPE_SHOWN and result.verified and result.robot_model == "body"
+    assert result.min_clearance_m > 0.005 and np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
+    # simulate's judge on the meshes agrees with the replay to the distance and the link, and the points stay clear.
+    trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points))
+    assert not trace.collided and not trace.collided_points and not trace.joint_limits_violated
+    assert trace.min_body_clearance_m == pytest.approx(result.min_clearance_m, abs=1e-9)
+    assert trace.closest_link == result.worst_part
 
 
 def test_swallowing_sphere_is_not_escapable_on_the_base_and_undecided_for_the_points(robot):
@@ -210,7 +215,7 @@ def test_cli_escape_prints_a_line_a_run_and_writes_json(tmp_path, capsys):
 def test_holding_until_the_first_measurement_keeps_the_arm_at_rest_that_long(robot):
     scenario = _scenario(_approaching_end_effector, 0)
     scenario = scenario.replace(sensor=dataclasses.replace(scenario.sensor, latency_s=0.1))
-    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",), hold_until_seen=True))
+    result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",), hold_until_seen=True, robot_model="points"))
     assert result.held_s == pytest.approx(0.12)  # the steps at 0, 0.04 and 0.08 s come before the 0.1 s arrival
     np.testing.assert_array_equal(result.commands_rad_s[:3], 0.0)
     assert np.abs(result.commands_rad_s[3]).max() > 0.0
