@@ -79,6 +79,8 @@ def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
     ts, dt = scenario.controller.ts_s, scenario.plant.substep_s
     n = int(round(scenario.task.duration_s / ts)) * max(1, int(round(ts / dt)))
     times = dt * np.arange(1, n + 1)  # the substeps the judge sees, t = dt, 2 dt, ...
+    if all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):
+        return None
     meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
     links = [link for link in FIXED_LINKS if link in meter.links]
     if not links:
@@ -90,3 +92,18 @@ def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
         return None
     return (f"obstacle {m} enters the fixed {hit.link[m]}, which no motion moves away ({-hit.distance_m[m] * 1000:.1f} mm "
             f"deep at t = {times[hit.substep[m]]:.3f} s)")
+
+
+# Every vertex of the base's collision mesh lies within this distance of base_link's origin (its mesh's farthest,
+# 0.1105 m; fasm.evaluation.body_fit.mesh_vertices).
+FIXED_LINKS_REACH_M = 0.111
+
+
+def _misses_the_fixed_links(obstacle, times: np.ndarray) -> bool:
+    """Whether the obstacle stays out of the ball about W's origin that holds the fixed links' meshes: then it
+    enters none of them (a cheap test before MuJoCo's)."""
+    from fasm.obstacle import obstacle_distance
+
+    centres = obstacle.positions_at(times)
+    return bool(np.all(obstacle_distance(np.zeros((1, 3)), centres[:, None, :], obstacle.half_axis_W)[:, 0]
+                       - obstacle.radius_m > FIXED_LINKS_REACH_M))

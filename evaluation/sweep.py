@@ -33,10 +33,10 @@ from fasm.controller_config import CONTROLLER_KINDS, ROBOT_MODELS
 from fasm.errors import ConfigError
 from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
-from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, load_scenario, read_toml,
+from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, initial_configuration, load_scenario, read_toml,
                            scenario_to_toml)
 from fasm.metrics import compute_metrics
-from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds, starts_inside_margin
+from fasm.evaluation.escapability import fixed_link_reason, inescapable_reason, point_speed_bounds, starts_inside_margin
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.sweep_cluster import cluster_client
 
@@ -440,12 +440,15 @@ def _draw_runs(spec: SweepSpec, done: dict) -> tuple[list, dict[int, dict], set[
     nominal = nominal_motion(spec, robot)
     bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
     points0 = nominal.points_W[0]
+    q0 = initial_configuration(load_scenario(spec.base), robot)
     todo = []
     facts: dict[int, dict] = {}
     included: set[int] = set()
     for i in range(spec.runs):
         run = draw_run(spec, nominal, i)
-        facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None,
+        # inescapable: an obstacle that swallows all a barrier point can reach, or enters the base (the body's verdict)
+        facts[i] = {"escapable": inescapable_reason(run.scenario, points0, bounds) is None
+                    and fixed_link_reason(run.scenario, q0) is None,
                     "starts_inside_margin": starts_inside_margin(run.scenario, points0)}
         if facts[i]["escapable"] or not spec.escapable_only:
             included.add(i)
