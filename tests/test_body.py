@@ -204,3 +204,30 @@ def test_the_body_model_keeps_the_forearm_clear_where_the_points_let_it_in(robot
     assert results["points"].min_body_clearance_m < 0.0  # a link went in with the points clear
     assert results["points"].collided_points is False
     assert results["body"].min_body_clearance_m > 0.0
+
+
+def test_the_path_look_ahead_acts_on_the_body_rows():
+    """PathBarrier on the body: a capsule outside the sphere's margin keeps clear of the obstacle's path (its rows
+    the fallback's cheaper path slack), one inside the margin keeps the sphere's rows."""
+    from fasm.controller.barriers import PathBarrier
+
+    robot = ur5()
+    q = np.array([0.3, -1.0, 1.2, -0.5, 1.0, 0.0])
+    k = [c.link for c in robot.capsules].index("forearm_link")
+    a0, a1 = robot.kinematics(q).segments_W[k]
+    side = np.cross(a1 - a0, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    for offset, path_row in ((0.5, 1.0), (0.05, 0.0)):  # r_safe 0.01 m (R_o in it) + the forearm capsule's 6.45 cm
+        centre = 0.5 * (a0 + a1) + offset * side
+        estimate = ObstacleEstimate(0, 0.0, np.vstack([centre, -0.2 * side, np.zeros(3)]), TS, 0.05, 0.0)
+        barrier = PathBarrier(3.0, on_body=True)
+        P = robot.n_capsules
+        layout = ProblemLayout(1, P, 1, False)
+        C, lower = np.zeros((layout.m, layout.n)), np.full(layout.m, -np.inf)
+        H_now, path = np.full((1, P), np.inf), np.zeros(layout.n_cbf_rows)
+        centres = np.vstack([centre, centre - 0.2 * side * TS])
+        barrier.write(TS, robot.kinematics(q), np.zeros((1, 6)), estimate, centres, 0.01, layout.n_u,
+                      slot_rows(layout, 0, C, lower, H_now, path))
+        assert path[k] == path_row
+        if path_row:  # the path [o, o + 3 s v] runs through the forearm's axis: H is below the sphere's
+            assert H_now[0, k] == pytest.approx(-0.01 - robot.capsule_radii_m[k], abs=1e-9)
