@@ -79,6 +79,9 @@ def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
     ts, dt = scenario.controller.ts_s, scenario.plant.substep_s
     n = int(round(scenario.task.duration_s / ts)) * max(1, int(round(ts / dt)))
     times = dt * np.arange(1, n + 1)  # the substeps the judge sees, t = dt, 2 dt, ...
+    core = shoulder_core_reason(scenario, times)
+    if core is not None:
+        return core
     if all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):
         return None
     meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
@@ -107,3 +110,30 @@ def _misses_the_fixed_links(obstacle, times: np.ndarray) -> bool:
     centres = obstacle.positions_at(times)
     return bool(np.all(obstacle_distance(np.zeros((1, 3)), centres[:, None, :], obstacle.half_axis_W)[:, 0]
                        - obstacle.radius_m > FIXED_LINKS_REACH_M))
+
+
+# The part of the shoulder's collision mesh that every angle of the shoulder pan joint keeps in place: a cylinder
+# about the joint's axis, radius 5.6 cm, from 6.4 cm below to 4.2 cm above its origin (inside the mesh's convex hull
+# at every angle: tests/test_body.py). An obstacle that enters it meets every motion.
+SHOULDER_CORE_RADIUS_M = 0.056
+SHOULDER_CORE_Z_M = (-0.064, 0.042)
+
+
+def shoulder_core_reason(scenario: Scenario, times: np.ndarray) -> str | None:
+    """Why no motion keeps the shoulder clear: a sphere obstacle entering the shoulder's core (SHOULDER_CORE_*)
+    at one of `times` [s]; None when none does (capsule obstacles are not judged here)."""
+    from fasm.robot import ur5
+
+    origin_z = float(ur5().model.jointPlacements[1].translation[2])  # the pan joint's origin above base_link
+    lo, hi = origin_z + SHOULDER_CORE_Z_M[0], origin_z + SHOULDER_CORE_Z_M[1]
+    for m, o in enumerate(scenario.obstacles):
+        if o.half_axis_W is not None:
+            continue
+        c = o.positions_at(times)
+        dz = np.maximum(np.maximum(lo - c[:, 2], c[:, 2] - hi), 0.0)
+        dr = np.maximum(np.hypot(c[:, 0], c[:, 1]) - SHOULDER_CORE_RADIUS_M, 0.0)
+        inside = np.flatnonzero(np.hypot(dz, dr) < o.radius_m)
+        if len(inside):
+            return (f"obstacle {m} enters the shoulder's core, which no motion moves away (at t = "
+                    f"{times[inside[0]]:.3f} s)")
+    return None

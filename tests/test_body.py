@@ -231,3 +231,18 @@ def test_the_path_look_ahead_acts_on_the_body_rows():
         assert path[k] == path_row
         if path_row:  # the path [o, o + 3 s v] runs through the forearm's axis: H is below the sphere's
             assert H_now[0, k] == pytest.approx(-0.01 - robot.capsule_radii_m[k], abs=1e-9)
+
+
+def test_the_shoulders_core_is_inside_its_mesh_at_every_pan_angle():
+    """The cylinder escapability counts as fixed lies inside the shoulder mesh's convex hull (what the judge
+    measures) for every rotation about the pan axis: an obstacle in it meets every motion."""
+    from scipy.spatial import ConvexHull
+
+    from fasm.evaluation.escapability import SHOULDER_CORE_RADIUS_M, SHOULDER_CORE_Z_M
+
+    hull = ConvexHull(mesh_vertices("shoulder_link"))
+    angle = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    for z in np.linspace(*SHOULDER_CORE_Z_M, 23):
+        ring = np.stack([SHOULDER_CORE_RADIUS_M * np.cos(angle), SHOULDER_CORE_RADIUS_M * np.sin(angle),
+                         np.full_like(angle, z)], axis=1)
+        assert np.all(ring @ hull.equations[:, :3].T + hull.equations[:, 3] <= 0.0)
