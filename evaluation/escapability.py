@@ -82,6 +82,9 @@ def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
     core = shoulder_core_reason(scenario, times)
     if core is not None:
         return core
+    start = starts_in_body_reason(scenario, q0_rad)
+    if start is not None:
+        return start
     if all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):
         return None
     meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
@@ -136,4 +139,31 @@ def shoulder_core_reason(scenario: Scenario, times: np.ndarray) -> str | None:
         if len(inside):
             return (f"obstacle {m} enters the shoulder's core, which no motion moves away (at t = "
                     f"{times[inside[0]]:.3f} s)")
+    return None
+
+
+# An upper bound on the speed [m/s] of any point of the arm's link shapes when every |qd| <= 0.6 rad/s: each joint
+# turns a point at most 0.6 rad/s times its distance from the axis, at most the 1.3 m of the UR5's chain from the
+# shoulder to the flange plus the widest capsule's 8.4 cm, summed over the six joints.
+LINK_SPEED_BOUND_M_S = 6 * 0.6 * (1.3 + 0.084)
+
+
+def starts_in_body_reason(scenario: Scenario, q0_rad: np.ndarray, window_s: float = 0.1) -> str | None:
+    """Why no motion keeps the body clear: at a substep t the judge sees, an obstacle is deeper in a link at the
+    start configuration than any point of the arm can have moved by then. The plant holds the start until the
+    first command acts, `delay_s` after t = 0, and then moves no point faster than LINK_SPEED_BOUND_M_S, so that
+    depth is V max(0, t - delay); t runs to delay + `window_s`. None when no obstacle is that deep."""
+    from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is judged
+
+    if not scenario.obstacles:
+        return None
+    dt, delay = scenario.plant.substep_s, scenario.plant.delay_s
+    meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
+    q0 = np.asarray(q0_rad, dtype=float)
+    for t in dt * np.arange(1, int(round((delay + window_s) / dt)) + 1):
+        hit = meter.measure(q0, np.array([o.position_at(t) for o in scenario.obstacles]))
+        m = int(np.argmin(hit.distance_m))
+        if hit.distance_m[m] < -LINK_SPEED_BOUND_M_S * max(0.0, t - delay):
+            return (f"obstacle {m} is {-hit.distance_m[m] * 1000:.1f} mm deep in {hit.link[m]} at t = {t:.3f} s, "
+                    "deeper than any point of the arm can have moved by then")
     return None
