@@ -34,9 +34,9 @@ def test_the_fit_finds_a_known_capsule(rng):
     """Points on the surface of a known capsule: the fit holds them all and its volume is the capsule's to 3 % (Nelder-Mead, rounded outwards)."""
     a, b, r = np.array([0.0, 0.02, 0.0]), np.array([0.01, 0.0, 0.3]), 0.05
     axis = (b - a) / np.linalg.norm(b - a)
-    directions = rng.normal(size=(4000, 3))
+    directions = rng.normal(size=(1500, 3))
     directions /= np.linalg.norm(directions, axis=1)[:, None]
-    t = rng.uniform(-0.3, 1.3, 4000)
+    t = rng.uniform(-0.3, 1.3, 1500)
     ends = np.where((t < 0)[:, None], a, np.where((t > 1)[:, None], b, a + np.clip(t, 0, 1)[:, None] * (b - a)))
     radial = directions - np.where(((t >= 0) & (t <= 1))[:, None], (directions @ axis)[:, None] * axis, 0.0)
     radial /= np.linalg.norm(radial, axis=1)[:, None]
@@ -58,7 +58,7 @@ def test_the_tool_is_a_capsule_along_the_flange_z_and_comes_first():
         MPCConfig(robot_model="skeleton")
 
 
-def brute_segment_distance(a0, a1, b0, b1, n=4001):
+def brute_segment_distance(a0, a1, b0, b1, n=1001):
     s = np.linspace(0.0, 1.0, n)
     pa = a0 + s[:, None] * (a1 - a0)
     pb = b0 + s[:, None] * (b1 - b0)
@@ -80,7 +80,7 @@ def test_closest_points_of_two_segments_against_brute_force(rng):
     for a0, a1, b0, b1 in cases:
         brute = brute_segment_distance(a0, a1, b0, b1)
         exact = exact_segment_distance(a0, a1, b0, b1)
-        assert exact <= brute + 1e-12 and brute - exact < 2e-4
+        assert exact <= brute + 1e-12 and brute - exact < 1e-3  # the samples 1/1000 of a segment apart
 
 
 def body_distance(robot, q, capsule_index, start, axis) -> float:

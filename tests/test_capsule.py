@@ -156,7 +156,7 @@ def test_fasm_n1_avoids_a_moving_forearm_capsule(robot):
     assert true_clearance(points, o.positions_at(blind.t_s)[:, None], sc.obstacles, 0.001).min() < 0.0  # a threat
 
     trace = run_experiment(sc, with_baseline=False).trace
-    assert not trace.collided and trace.min_h_fine_m > 0.0 and np.min(trace.h_true_m) > 0.0
+    assert not trace.collided_points and trace.min_h_fine_m > 0.0 and np.min(trace.h_true_m) > 0.0
     assert not trace.joint_limits_violated
     sphere_only = simulate(sc, robot, controller_factory=_SphereOnly)
     assert sphere_only.min_h_fine_m < trace.min_h_fine_m - 0.03

@@ -15,7 +15,7 @@ def paper_runs() -> dict[tuple[str, str, int, float | None], dict]:
 def test_exp1_fasm_avoids_both_fast_obstacles_with_horizon_1(paper_runs):
     for scenario in ("exp1-small-fast", "exp1-large-fast"):
         m = paper_runs[(scenario, "fasm", 1, None)]
-        assert not m["collided"]
+        assert not m["collided_points"]
         assert m["min_h_m"] > 0.0
         assert m["min_H_m"] > 0.0  # the safety criterion H >= 0 itself holds
         assert m["infeasible_steps"] == 0
@@ -25,7 +25,7 @@ def test_exp1_mpc_dc_horizon_1_breaks_safety_under_the_realistic_delay(paper_run
     small = paper_runs[("exp1-small-fast", "mpc-dc", 1, None)]
     large = paper_runs[("exp1-large-fast", "mpc-dc", 1, None)]
     assert small["plant"]["delay_s"] == pytest.approx(0.08) and large["plant"]["delay_s"] == pytest.approx(0.08)
-    assert large["collided"] and large["min_h_m"] < 0.0
+    assert large["collided_points"] and large["min_h_m"] < 0.0
     # Against the small obstacle it enters the r_safe boundary, only the observer margin r_d keeps h > 0.
     assert small["min_H_m"] < 0.0
     for scenario in ("exp1-small-fast", "exp1-large-fast"):
@@ -40,13 +40,13 @@ def test_exp2_larger_p_gamma_lifts_higher_earlier_with_smaller_gamma(paper_runs)
     assert altitude[0] < altitude[1] < altitude[2]
     assert None not in trigger and trigger[0] > trigger[1] > trigger[2]
     assert gamma[0] > gamma[1] > gamma[2]
-    assert not any(m["collided"] for m in runs)
+    assert not any(m["collided_points"] for m in runs)
 
 
 def test_exp3_fasm_avoids_the_fast_large_obstacle_for_every_p_gamma(paper_runs):
     for p in (200.0, 1000.0, 2000.0):
         m = paper_runs[("exp3-large-fast", "fasm", 1, p)]
-        assert not m["collided"] and m["min_h_m"] > 0.0
+        assert not m["collided_points"] and m["min_h_m"] > 0.0
 
 
 def test_every_fasm_run_respects_limits_and_converges(paper_runs):

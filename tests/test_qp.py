@@ -259,7 +259,7 @@ def test_a_hard_stretch_does_not_slow_every_later_solve():
     without the look-ahead, which changes these QPs, and without the soft barrier rows.)"""
     _, scenario, trace = run_case("three-obstacles-hard-stretch", "controller.obstacle_lookahead_s=0.0",
                                   'controller.qp_solver="proxqp"', 'controller.fallback="brake"')
-    assert len(scenario.obstacles) == 3 and not trace.collided
+    assert len(scenario.obstacles) == 3 and not trace.collided_points
     assert trace.iterations.max() < 60
 
 

@@ -78,8 +78,8 @@ def test_the_plants_acceleration_cap_in_the_qp_clears_an_obstacle_at_the_hand():
     the joints can make, its barrier row fails at once and the least-violation fallback leaves at full acceleration."""
     _, scenario, trace = run_case("obstacle-at-the-hand-of-a-ur-plant")
     assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
-    assert not trace.collided
-    assert run_case("obstacle-at-the-hand-of-a-ur-plant", "controller.accel_limit_from_plant=false")[2].collided
+    assert not trace.collided_points
+    assert run_case("obstacle-at-the-hand-of-a-ur-plant", "controller.accel_limit_from_plant=false")[2].collided_points
 
 
 def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, start_q, reference):
@@ -186,7 +186,7 @@ def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenari
 def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
     options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3,
-                   obstacle_lookahead_s=3.0, accel_limit_from_plant=True)
+                   obstacle_lookahead_s=3.0, accel_limit_from_plant=True, robot_model="body")
     assert b.controller == dataclasses.replace(a.controller, **options)
     assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
@@ -344,8 +344,8 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     the upper arm; keeping 3 s of its path clear, the arm moves out of the way and no point is touched."""
     _, scenario, path = run_case(case)
     assert scenario.controller.obstacle_lookahead_s == 3.0
-    assert run_case(case, "controller.obstacle_lookahead_s=0.0")[2].collided
-    assert not path.collided and path.min_h_fine_m > 0.005
+    assert run_case(case, "controller.obstacle_lookahead_s=0.0")[2].collided_points
+    assert not path.collided_points and path.min_h_fine_m > 0.005
 
 
 def test_the_soft_rows_give_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
@@ -385,4 +385,4 @@ def test_the_fallback_keeps_the_sphere_before_the_path(case):
     _, scenario, trace = run_case(case)
     assert scenario.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
                                                                  + o.velocity_m_s[2] ** 2 for o in scenario.obstacles) <= 0.15 ** 2
-    assert not trace.collided and np.any(trace.braking)  # the fallback moved the arm
+    assert not trace.collided_points and np.any(trace.braking)  # the fallback moved the arm

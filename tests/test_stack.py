@@ -74,7 +74,7 @@ def test_lockstep_distributed_run_matches_the_simulator_run(compose_run):
     core = run_experiment(load_scenario("exp1-large-fast"), with_baseline=False).metrics
     assert not distributed["collided"] and not core["collided"]
     assert distributed["min_h_m"] == pytest.approx(core["min_h_m"], abs=0.005)
-    assert distributed["min_geometry_distance_m"] > 0.0  # the real link shapes keep clear too
+    assert distributed["min_body_clearance_m"] > 0.0  # the real link shapes keep clear too
     assert distributed["infeasible_steps"] == 0
     assert distributed["final_position_error_m"] <= 0.005
     assert distributed["max_abs_joint_velocity"] <= 0.6 + 1e-9

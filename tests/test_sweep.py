@@ -418,13 +418,15 @@ DRAWN_CASES = {
 @pytest.mark.parametrize("sweep", sorted(DRAWN_CASES))
 def test_the_sweeps_still_draw_the_cases_the_tests_pin(sweep):
     """Each case file is the scenario its sweep run gives its controller (name and description aside): a change to
-    the draws shows here, while the tests of the cases keep their case."""
+    the draws shows here, while the tests of the cases keep their case. The cases keep the barrier points (the
+    options' tests are of the points' barriers), whatever robot model the sweep's controller has."""
     spec = load_sweep(sweep)
     nominal = nominal_motion(spec)
     choices = {c.label: c for c in spec.controllers}
     for case, label, run in DRAWN_CASES[sweep]:
         pinned = load_case(case)
         drawn = controller_scenario(draw_run(spec, nominal, run), choices[label])
+        drawn = drawn.replace(controller=dataclasses.replace(drawn.controller, robot_model=pinned.controller.robot_model))
         assert drawn.replace(name=pinned.name, description=pinned.description) == pinned, case
 
 
