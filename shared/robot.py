@@ -126,6 +126,13 @@ class RobotModel:
                 self._end_frame_ids.append(self.model.addFrame(frame))
         self.capsule_radii_m = np.array([c.radius_m for c in self.capsules])
         self._all_frame_ids = self.point_frame_ids + self._end_frame_ids
+        # each point as its parent joint and its position in that joint's frame: kinematics places them all from
+        # the six joint placements in one array operation (faster than a binding call for each frame)
+        frames = [self.model.frames[fid] for fid in self._all_frame_ids]
+        self._parent = np.array([f.parentJoint for f in frames])
+        self._local = np.array([f.placement.translation for f in frames])
+        self._ee_joint = self.model.frames[self.ee_frame_id].parentJoint
+        self._ee_placement = self.model.frames[self.ee_frame_id].placement
         self.data = self.model.createData()
         self.nq = self.model.nq
         # _moved_by[p, v] = 1 when velocity v moves point p (the joints between the base and its link)
@@ -155,10 +162,13 @@ class RobotModel:
         """Positions and Jacobians of every barrier point and the end-effector pose at joint angles q [rad]."""
         pin, model, data = self._pin, self.model, self.data
         pin.computeJointJacobians(model, data, np.asarray(q, dtype=float))
-        pin.updateFramePlacements(model, data)
-        oMf = data.oMf
-        every = np.array([oMf[fid].translation for fid in self._all_frame_ids])
-        quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(oMf[self.ee_frame_id])[3:])  # (x, y, z, qx, qy, qz, qw)
+        pin.updateFramePlacements(model, data)  # data.oMf stays valid for callers that read it
+        oMi = data.oMi
+        placements = np.array([M.homogeneous for M in oMi])  # (joints, 4, 4), W from each joint's frame
+        every = np.empty((len(self._parent), 3))
+        _place_points(placements, self._parent, self._local, every)
+        ee = oMi[self._ee_joint] * self._ee_placement
+        quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(ee)[3:])  # (x, y, z, qx, qy, qz, qw)
         J_every = np.empty((len(every), 3, self.nq))
         J_ee = np.empty((7, self.nq))
         # data.J holds every joint's motion in W; each point's Jacobian follows from it (what getFrameJacobian
@@ -232,3 +242,13 @@ def _point_jacobians(J_W: np.ndarray, points_W: np.ndarray, moved_by: np.ndarray
         m = moved_by[0, v]
         for r in range(4):
             J_ee[3 + r, v] = G[r, 0] * (J_W[3, v] * m) + G[r, 1] * (J_W[4, v] * m) + G[r, 2] * (J_W[5, v] * m)
+
+
+@njit(cache=True, nogil=True)
+def _place_points(placements: np.ndarray, parent: np.ndarray, local: np.ndarray, out: np.ndarray) -> None:
+    """out[p] = R t + o of point p: its position local[p] in its parent joint's frame, placed by that joint's
+    homogeneous placement in W (placements[parent[p]])."""
+    for p in range(local.shape[0]):
+        M = placements[parent[p]]
+        for k in range(3):
+            out[p, k] = M[k, 0] * local[p, 0] + M[k, 1] * local[p, 1] + M[k, 2] * local[p, 2] + M[k, 3]
