@@ -64,7 +64,8 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     if not states or not diags:
         raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
     t0 = states[0].t_s
-    M, P = len(scenario.obstacles), robot.n_points
+    # H and gamma per barrier element of the controller (its points, or the body's capsules), h per point
+    M, P = len(scenario.obstacles), diags[0].n_points
     lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
 
     def centres(t: float) -> np.ndarray:
@@ -110,7 +111,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     body, link, fixed_link = _body_rows(a["t"] + t0, truths, M)
     trace = Trace(
         t_s=a["t"], q_rad=a["q"], u_rad_s=a["u"], ee_pos_W=a["ee"], ee_quat_wxyz=a["quat"], ref_pos_W=a["ref"],
-        ref_quat_wxyz=a["refq"], H_m=a["H"].reshape(K, M, P), h_true_m=a["h"].reshape(K, M, P),
+        ref_quat_wxyz=a["refq"], H_m=a["H"].reshape(K, M, P), h_true_m=a["h"].reshape(K, M, -1 if M else 0),
         gamma=a["gamma"].reshape(K, M, P), obstacle_W=a["obs"].reshape(K, M, 3), obstacle_est_W=a["est"].reshape(K, M, 3),
         obstacle_vel_est=a["vel"].reshape(K, M, 3), braking=np.array([d.braking for d in diags]),
         qp_status=[d.qp_status for d in diags], iterations=np.array([d.iterations for d in diags]),
