@@ -69,24 +69,28 @@ def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
 
 
 def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
-    """Why no motion keeps the body clear, when an obstacle enters a link no joint moves (fasm.body.FIXED_LINKS: the
-    base), judged on its collision mesh at every plant substep as the sweep judges the body (MuJoCo); None when none
-    does. The joint angles only place the moving links: the fixed ones are where they are for every q."""
-    from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is judged
-
+    """Why no motion keeps the body clear, or None when nothing here proves it: an obstacle enters a link no joint
+    moves (fasm.body.FIXED_LINKS: the base), judged on its collision mesh at every plant substep as the sweep judges
+    the body (MuJoCo), or the shoulder's core (shoulder_core_reason), or a link before the arm can move out of its
+    way (starts_in_body_reason). The joint angles only place the moving links: the fixed ones are where they are
+    for every q."""
     if not scenario.obstacles:
         return None
     ts, dt = scenario.controller.ts_s, scenario.plant.substep_s
     n = int(round(scenario.task.duration_s / ts)) * max(1, int(round(ts / dt)))
     times = dt * np.arange(1, n + 1)  # the substeps the judge sees, t = dt, 2 dt, ...
-    core = shoulder_core_reason(scenario, times)
-    if core is not None:
-        return core
-    start = starts_in_body_reason(scenario, q0_rad)
-    if start is not None:
-        return start
-    if all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):
-        return None
+    if not all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):
+        base = _base_reason(scenario, q0_rad, times)
+        if base is not None:
+            return base
+    return shoulder_core_reason(scenario, times) or starts_in_body_reason(scenario, q0_rad)
+
+
+def _base_reason(scenario: Scenario, q0_rad: np.ndarray, times: np.ndarray) -> str | None:
+    """An obstacle entering the base's mesh at one of `times` [s] (MuJoCo), or None."""
+    from fasm.sim.body_clearance import BodyClearanceMeter  # MuJoCo, only where the body is judged
+
+    n = len(times)
     meter = BodyClearanceMeter.for_obstacles(scenario.obstacles)
     links = [link for link in FIXED_LINKS if link in meter.links]
     if not links:

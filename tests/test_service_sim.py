@@ -95,7 +95,8 @@ def test_realtime_sim_rates_motion_and_watchdog(client, keys, service):
         t_last_cmd = latest.t_s  # plant time no later than the sim's when it hears this command
         time.sleep(0.02)
     moving = [r.msg for r in states.snapshot()]
-    assert moving[-1].qd_rad_s == pytest.approx(u, abs=1e-9), "the joints did not reach the commanded velocity"
+    # the plant's 30 ms lag approaches u exponentially: after the 0.6 s of commands it is within 1e-6 rad/s
+    assert moving[-1].qd_rad_s == pytest.approx(u, abs=1e-6), "the joints did not reach the commanded velocity"
     dq = moving[-1].q_rad - q_before
     assert dq[0] > 0.1 and dq[5] < -0.06 and np.abs(dq[1:5]).max() < 1e-12, dq
 
@@ -104,7 +105,7 @@ def test_realtime_sim_rates_motion_and_watchdog(client, keys, service):
     assert states.wait_for(lambda ms: ms[-1].t_s > brake_from + 0.3, 5.0)
     after = [s for s in states.messages if s.t_s > t_last_cmd]
     still = [s for s in after if s.t_s < brake_from - 0.005]
-    assert still and all(s.qd_rad_s == pytest.approx(u, abs=1e-9) for s in still), "braked before the timeout"
+    assert still and all(s.qd_rad_s == pytest.approx(u, abs=1e-6) for s in still), "braked before the timeout"
     at_rest = [s for s in after if not s.qd_rad_s.any()]
     assert at_rest, "the arm never came to rest"
     t_rest = at_rest[0].t_s
