@@ -81,7 +81,7 @@ class _Writer:
                 ref_pos, ref_quat = sc.task.target_at(self.rel(s.t_s))
                 pos_err = float(np.linalg.norm(kin.ee_pos_W - ref_pos))
                 rot_err = rotation_angle_between(kin.ee_quat_wxyz, ref_quat)
-            P = msg.n_points  # the controller's barrier elements: its points, or the body's capsules
+            P = msg.n_points or self.robot.n_points  # the controller's barrier elements: points, or body capsules
             if msg.n_obstacles:
                 H = msg.H_m.reshape(msg.n_obstacles, P)
                 g = np.where(msg.gamma < 0, np.nan, msg.gamma).reshape(msg.n_obstacles, P)

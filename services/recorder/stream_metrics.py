@@ -65,7 +65,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
     t0 = states[0].t_s
     # H and gamma per barrier element of the controller (its points, or the body's capsules), h per point
-    M, P = len(scenario.obstacles), diags[0].n_points
+    M, P = len(scenario.obstacles), diags[0].n_points or robot.n_points
     lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
 
     def centres(t: float) -> np.ndarray:
