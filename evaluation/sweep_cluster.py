@@ -7,12 +7,15 @@ import hashlib
 import importlib
 import importlib.metadata
 import platform
+from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FuturesTimeout
 from pathlib import Path
 from typing import Any, Iterator
 
 from fasm.errors import ConfigError
 
 CONNECT_TIMEOUT_S = 5.0  # how long the scheduler, and then a first worker, may take to answer
+BUILD_CHECK_TIMEOUT_S = 60.0  # how long the workers may take to say their build (a fresh worker imports FASM first)
 # The packages whose source decides a sweep's rows, and the libraries whose versions do (casadi: the reference).
 SWEEP_PACKAGES = ("fasm", "fasm.controller", "fasm.observer", "fasm.evaluation")
 SWEEP_LIBRARIES = ("numpy", "pin", "proxsuite", "daqp", "numba", "casadi")
@@ -56,6 +59,20 @@ def build_mismatch(address: str, here: dict[str, str], workers: dict[str, Any]) 
             f"with the same Python and libraries ({INSTALL}), so that a row is the same whichever machine computes it")
 
 
+def _worker_builds(client: Any, address: str, timeout_s: float) -> dict[str, Any]:
+    """Every worker's `sweep_build()` (or the exception it raised), asked out of band; a ConfigError when the workers
+    do not all answer within `timeout_s` (a worker whose event loop is blocked answers nothing: `Client.run` alone
+    would wait for ever)."""
+    asking = ThreadPoolExecutor(1, thread_name_prefix="fasm-build-check")
+    try:
+        return asking.submit(client.run, sweep_build, on_error="return").result(timeout=timeout_s)
+    except FuturesTimeout as e:
+        raise ConfigError(f"--scheduler {address}: the workers did not say which build they run within {timeout_s:g} s; "
+                          f"a worker may be stuck: restart the workers (`dask worker {address}`) and try again") from e
+    finally:
+        asking.shutdown(wait=False)
+
+
 @contextlib.contextmanager
 def cluster_client(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[Any]:
     """A `distributed.Client` of the Dask scheduler at `address` (tcp://HOST:PORT), once it has a worker and every
@@ -81,7 +98,7 @@ def cluster_client(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterat
             raise ConfigError(f"--scheduler {address}: the scheduler has no worker after {timeout_s:g} s; start "
                               f"workers with `dask worker {address}` on each machine, each with this FASM installed "
                               f"({INSTALL})") from e
-        mismatch = build_mismatch(address, sweep_build(), client.run(sweep_build, on_error="return"))
+        mismatch = build_mismatch(address, sweep_build(), _worker_builds(client, address, BUILD_CHECK_TIMEOUT_S))
         if mismatch:
             raise ConfigError(mismatch)
         yield client

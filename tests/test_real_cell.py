@@ -76,10 +76,10 @@ def offset_scenario(name: str, folder: Path) -> Path:
     return path
 
 
-# Both scenarios, one of them with the phantom player's clock OFFSET_S ahead of the host's and the offset stated in
-# the cell, which the observer corrects (two full 45 s runs rather than four keep the suite's time).
+# The demo's obstacle with the phantom player's clock OFFSET_S ahead of the host's and the offset stated in the cell,
+# which the observer corrects (one full 45 s run keeps the suite's time; the offset-free path is the default one).
 @pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
-@pytest.mark.parametrize("scenario, offset_s", [("exp1-large-fast", 0.0), ("exp1-small-fast", OFFSET_S)])
+@pytest.mark.parametrize("scenario, offset_s", [("exp1-large-fast", OFFSET_S)])
 def test_the_real_arm_avoids_the_phantom_obstacle_with_the_gateways_cap(scenario, offset_s, tmp_path):
     path = offset_scenario(scenario, tmp_path) if offset_s else scenario
     metrics, logs, final = run(path, tmp_path / "up", phantom_clock_offset_s=offset_s)

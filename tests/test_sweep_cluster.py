@@ -16,7 +16,7 @@ import pytest
 from fasm.cli import main
 from fasm.errors import ConfigError
 from fasm.evaluation.sweep import load_sweep, read_csv, run_sweep
-from fasm.evaluation.sweep_cluster import build_mismatch, cluster_client, sweep_build
+from fasm.evaluation.sweep_cluster import _worker_builds, build_mismatch, cluster_client, sweep_build
 from fasm.stack import free_port
 from test_sweep import SMALL
 
@@ -41,6 +41,28 @@ def scheduler() -> str:
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
         yield cluster.scheduler_address
+
+
+# Before the Ctrl-C test: the build check needs workers that hold no task.
+def test_a_cluster_of_another_build_is_refused(scheduler, monkeypatch):
+    import platform
+
+    there = platform.python_version()
+    monkeypatch.setattr(platform, "python_version", lambda: "3.0.0")  # this process's build; the workers' stays
+    with pytest.raises(ConfigError) as refused:
+        with cluster_client(scheduler):
+            pass
+    assert f"runs another build (python 3.0.0 here, {there} there)" in str(refused.value)
+
+
+def test_workers_that_do_not_answer_the_build_check_are_a_clear_error():
+    class StuckClient:  # a worker whose event loop is blocked answers nothing
+        def run(self, *args, **kwargs):
+            time.sleep(2.0)
+
+    with pytest.raises(ConfigError, match=r"--scheduler tcp://h:1: the workers did not say which build they run within "
+                                          r"0.2 s; a worker may be stuck"):
+        _worker_builds(StuckClient(), "tcp://h:1", 0.2)
 
 
 def test_a_sweep_stopped_on_the_cluster_keeps_what_finished_and_resumes_to_the_local_table(small, local_table, scheduler,
@@ -112,14 +134,3 @@ def test_the_build_changes_with_the_source(tmp_path, monkeypatch):
     after = sweep_build()
     assert after["fasm source"] != before["fasm source"] and {k: v for k, v in after.items() if k != "fasm source"} == \
         {k: v for k, v in before.items() if k != "fasm source"}
-
-
-def test_a_cluster_of_another_build_is_refused(scheduler, monkeypatch):
-    import platform
-
-    there = platform.python_version()
-    monkeypatch.setattr(platform, "python_version", lambda: "3.0.0")  # this process's build; the workers' stays
-    with pytest.raises(ConfigError) as refused:
-        with cluster_client(scheduler):
-            pass
-    assert f"runs another build (python 3.0.0 here, {there} there)" in str(refused.value)
