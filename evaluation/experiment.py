@@ -76,7 +76,7 @@ class _Record:
         lo, hi = np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad)
         self.box_violated |= bool(np.any(q_sub < lo - JOINT_BOX_TOL_RAD) or np.any(q_sub > hi + JOINT_BOX_TOL_RAD))
         if sc.obstacles:
-            points = np.stack([robot.point_positions(qi) for qi in q_sub])  # (substeps, P, 3)
+            points = robot.point_positions(q_sub)  # (substeps, P, 3)
             centres = np.stack([o.positions_at(t_sub) for o in sc.obstacles], axis=1)  # (substeps, M, 3)
             h = true_clearance(points, centres, sc.obstacles, cfg.d_min_m)
             self.min_h = min(self.min_h, float(h.min()))

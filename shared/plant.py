@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from numba import njit
 
 from fasm.errors import ConfigError
 from fasm.scenario import PlantSettings
@@ -40,15 +41,20 @@ def _check_positive(name: str, value: float) -> float:
     return value
 
 
-def capped_step(qd: np.ndarray, target: np.ndarray, lag_s: float, accel_rad_s2: float | None, dt_s: float) -> np.ndarray:
-    """The joint velocity one substep later [rad/s]: the lag's acceleration towards `target`, scaled down as a whole
-    so that its leading axis stays within `accel_rad_s2` (None: no cap)."""
-    accel = (target - qd) / max(lag_s, dt_s)
-    if accel_rad_s2 is not None:
-        lead = float(np.max(np.abs(accel))) if accel.size else 0.0
+@njit(cache=True, nogil=True)
+def _capped_substep(q: np.ndarray, qd: np.ndarray, target: np.ndarray, lag_s: float, accel_rad_s2: float,
+                    dt_s: float) -> None:
+    """One substep of the module docstring's equations, in place: the lag's acceleration towards `target`, scaled
+    down as a whole so that its leading axis stays within `accel_rad_s2` (negative: no cap), then the trapezoid rule."""
+    tau = max(lag_s, dt_s)
+    accel = (target - qd) / tau
+    if accel_rad_s2 >= 0.0 and accel.size:
+        lead = np.max(np.abs(accel))
         if lead > accel_rad_s2:
             accel = accel * (accel_rad_s2 / lead)
-    return qd + dt_s * accel
+    qd_next = qd + dt_s * accel
+    q += 0.5 * dt_s * (qd + qd_next)
+    qd[:] = qd_next
 
 
 class JointVelocityPlant:
@@ -135,14 +141,11 @@ class JointVelocityPlant:
         while self._pending and self._pending[0][0] <= self.t_s + 0.5 * dt:
             self._t_active_s, self._target = self._pending.popleft()
         if self.braking:
-            qd_next = capped_step(self._qd, np.zeros_like(self._qd), 0.0, self.brake_decel_rad_s2, dt)
+            _capped_substep(self._q, self._qd, np.zeros_like(self._qd), 0.0, self.brake_decel_rad_s2, dt)
         elif s.lag_s == 0 and s.accel_limit_rad_s2 is None:
             self._qd = self._target.copy()
             self._q = self._q + dt * self._qd
-            self._n_substeps += 1
-            return
         else:
-            qd_next = capped_step(self._qd, self._target, s.lag_s, s.accel_limit_rad_s2, dt)
-        self._q = self._q + 0.5 * dt * (self._qd + qd_next)
-        self._qd = qd_next
+            cap = -1.0 if s.accel_limit_rad_s2 is None else s.accel_limit_rad_s2
+            _capped_substep(self._q, self._qd, self._target, s.lag_s, cap, dt)
         self._n_substeps += 1

@@ -17,7 +17,7 @@ from numba import njit
 
 from fasm.body import LinkCapsule, body_capsules
 from fasm.errors import ModelError
-from fasm.rotations import quat_rate_matrix, quat_wxyz_from_xyzw, rotation_matrix_from_quat_wxyz
+from fasm.rotations import rotation_matrix_from_quat_wxyz
 
 URDF_IN_WHEEL = "ur_description/urdf/ur5_robot.urdf"
 END_EFFECTOR_FRAME = "ee_link"
@@ -132,9 +132,10 @@ class RobotModel:
         self._parent = np.array([f.parentJoint for f in frames])
         self._local = np.array([f.placement.translation for f in frames])
         self._ee_joint = self.model.frames[self.ee_frame_id].parentJoint
-        self._ee_placement = self.model.frames[self.ee_frame_id].placement
+        self._ee_placement = self.model.frames[self.ee_frame_id].placement.homogeneous.copy()
         self.data = self.model.createData()
         self.nq = self.model.nq
+        self._joint_placements, self._joint_axes = _revolute_chain(pin, self.model)
         # _moved_by[p, v] = 1 when velocity v moves point p (the joints between the base and its link)
         self._moved_by = np.zeros((len(self._all_frame_ids), self.model.nv))
         for p, fid in enumerate(self._all_frame_ids):
@@ -159,31 +160,29 @@ class RobotModel:
         return self.model.getFrameId(name)
 
     def kinematics(self, q: np.ndarray) -> Kinematics:
-        """Positions and Jacobians of every barrier point and the end-effector pose at joint angles q [rad]."""
-        pin, model, data = self._pin, self.model, self.data
-        pin.computeJointJacobians(model, data, np.asarray(q, dtype=float))
-        pin.updateFramePlacements(model, data)  # data.oMf stays valid for callers that read it
-        oMi = data.oMi
-        placements = np.array([M.homogeneous for M in oMi])  # (joints, 4, 4), W from each joint's frame
-        every = np.empty((len(self._parent), 3))
-        _place_points(placements, self._parent, self._local, every)
-        ee = oMi[self._ee_joint] * self._ee_placement
-        quat_wxyz = quat_wxyz_from_xyzw(pin.SE3ToXYZQUAT(ee)[3:])  # (x, y, z, qx, qy, qz, qw)
-        J_every = np.empty((len(every), 3, self.nq))
-        J_ee = np.empty((7, self.nq))
-        # data.J holds every joint's motion in W; each point's Jacobian follows from it (what getFrameJacobian
-        # does, in one call for all points instead of one binding call each).
-        _point_jacobians(data.J, every, self._moved_by, quat_rate_matrix(quat_wxyz), J_every, J_ee)
+        """Positions and Jacobians of every barrier point and capsule end, and the end-effector pose, at joint angles
+        q [rad]: the chain's forward kinematics in one compiled kernel (`_chain_kinematics`; tests/test_robot.py
+        holds it to pinocchio's frames and Jacobians)."""
+        q = np.asarray(q, dtype=float)
+        n = len(self._parent)
+        every, J_every = np.empty((n, 3)), np.empty((n, 3, self.nq))
+        J_ee, quat_wxyz = np.empty((7, self.nq)), np.empty(4)
+        _chain_kinematics(q, self._joint_placements, self._joint_axes, self._parent, self._local, self._moved_by,
+                          self._ee_joint, self._ee_placement, every, J_every, J_ee, quat_wxyz)
         P, K = len(self.point_frame_ids), len(self.capsules)
-        points, J_points = every[:P], J_every[:P]
-        return Kinematics(points, J_points, points[0].copy(), quat_wxyz, J_ee, every[P:].reshape(K, 2, 3),
+        points = every[:P]
+        return Kinematics(points, J_every[:P], points[0].copy(), quat_wxyz, J_ee, every[P:].reshape(K, 2, 3),
                           J_every[P:].reshape(K, 2, 3, self.nq), self.capsule_radii_m)
 
     def point_positions(self, q: np.ndarray) -> np.ndarray:
-        """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector)."""
-        pin = self._pin
-        pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
-        return np.array([pin.updateFramePlacement(self.model, self.data, fid).translation for fid in self.point_frame_ids])
+        """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector); q of shape
+        (S, 6) gives them at each of S configurations, (S, P+1, 3)."""
+        q = np.asarray(q, dtype=float)
+        P = len(self.point_frame_ids)
+        many = q.reshape(-1, self.nq)
+        out = np.empty((len(many), P, 3))
+        _chain_points(many, self._joint_placements, self._joint_axes, self._parent[:P], self._local[:P], out)
+        return out.reshape(*q.shape[:-1], P, 3)
 
     def inverse_kinematics(
         self,
@@ -216,6 +215,106 @@ def ur5(critical_points: tuple[CriticalPoint, ...] = DEFAULT_CRITICAL_POINTS,
     """A shared UR5 model for one set of critical points and body capsules (default: the links', no tool), built
     once: parsing the URDF takes milliseconds."""
     return RobotModel(critical_points, capsules)
+
+
+def _revolute_chain(pin, model) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's placement in its parent's frame (homogeneous, (nj, 4, 4)) and its rotation axis in its own frame
+    ((nj, 3)), for a serial chain of revolute joints (joint j's parent is j - 1; index 0 is the universe)."""
+    nj = model.njoints
+    if any(model.parents[j] != j - 1 for j in range(1, nj)) or model.nq != nj - 1 or model.nv != nj - 1:
+        raise ModelError(f"{ur5_urdf_path()}: the kinematics expect a serial chain of one-axis revolute joints")
+    data = model.createData()
+    pin.computeJointJacobians(model, data, pin.neutral(model))  # data.J[3:, j] = R_j axis_j
+    placements = np.zeros((nj, 4, 4))
+    axes = np.zeros((nj, 3))
+    placements[0] = np.eye(4)
+    for j in range(1, nj):
+        placements[j] = model.jointPlacements[j].homogeneous
+        axes[j] = data.oMi[j].rotation.T @ data.J[3:, model.joints[j].idx_v]
+        if not np.isclose(np.linalg.norm(axes[j]), 1.0):
+            raise ModelError(f"{ur5_urdf_path()}: joint {model.names[j]} is not a revolute joint about one axis")
+    return placements, axes
+
+
+@njit(cache=True, nogil=True)
+def _joint_frames(q: np.ndarray, placements: np.ndarray, axes: np.ndarray, oMi: np.ndarray) -> None:
+    """oMi[j] = oMi[j - 1] placements[j] Rot(axes[j], q[j - 1]): every joint's frame in W (oMi[0] the universe)."""
+    oMi[0] = placements[0]
+    local = np.empty((4, 4))
+    for j in range(1, placements.shape[0]):
+        ax, ay, az = axes[j, 0], axes[j, 1], axes[j, 2]
+        c, s = np.cos(q[j - 1]), np.sin(q[j - 1])
+        v = 1.0 - c
+        rot = np.array([[c + ax * ax * v, ax * ay * v - az * s, ax * az * v + ay * s],
+                        [ay * ax * v + az * s, c + ay * ay * v, ay * az * v - ax * s],
+                        [az * ax * v - ay * s, az * ay * v + ax * s, c + az * az * v]])
+        P = placements[j]
+        for r in range(3):  # local = placements[j] [rot 0; 0 1]
+            for k in range(3):
+                local[r, k] = P[r, 0] * rot[0, k] + P[r, 1] * rot[1, k] + P[r, 2] * rot[2, k]
+            local[r, 3] = P[r, 3]
+        local[3, 0], local[3, 1], local[3, 2], local[3, 3] = 0.0, 0.0, 0.0, 1.0
+        oMi[j] = oMi[j - 1] @ local
+
+
+@njit(cache=True, nogil=True)
+def _chain_points(q: np.ndarray, placements: np.ndarray, axes: np.ndarray, parent: np.ndarray, local: np.ndarray,
+                  out: np.ndarray) -> None:
+    """out[s, p]: point p (local[p] in joint parent[p]'s frame) in W at each configuration q[s]."""
+    oMi = np.empty((placements.shape[0], 4, 4))
+    for i in range(q.shape[0]):
+        _joint_frames(q[i], placements, axes, oMi)
+        _place_points(oMi, parent, local, out[i])
+
+
+@njit(cache=True, nogil=True)
+def _quat_wxyz_from_rotation(R: np.ndarray, out: np.ndarray) -> None:
+    """The unit quaternion (w, x, y, z) of rotation R, by Eigen's branch rule (pinocchio's: the same sign)."""
+    t = R[0, 0] + R[1, 1] + R[2, 2]
+    if t > 0.0:
+        t = np.sqrt(t + 1.0)
+        out[0] = 0.5 * t
+        t = 0.5 / t
+        out[1], out[2], out[3] = (R[2, 1] - R[1, 2]) * t, (R[0, 2] - R[2, 0]) * t, (R[1, 0] - R[0, 1]) * t
+    else:
+        i = 0
+        if R[1, 1] > R[0, 0]:
+            i = 1
+        if R[2, 2] > R[i, i]:
+            i = 2
+        j, k = (i + 1) % 3, (i + 2) % 3
+        t = np.sqrt(R[i, i] - R[j, j] - R[k, k] + 1.0)
+        out[1 + i] = 0.5 * t
+        t = 0.5 / t
+        out[0] = (R[k, j] - R[j, k]) * t
+        out[1 + j] = (R[j, i] + R[i, j]) * t
+        out[1 + k] = (R[k, i] + R[i, k]) * t
+
+
+@njit(cache=True, nogil=True)
+def _chain_kinematics(q: np.ndarray, placements: np.ndarray, axes: np.ndarray, parent: np.ndarray, local: np.ndarray,
+                      moved_by: np.ndarray, ee_joint: int, ee_placement: np.ndarray, every: np.ndarray,
+                      J_every: np.ndarray, J_ee: np.ndarray, quat_wxyz: np.ndarray) -> None:
+    """Every point in W (`every`) with its Jacobian (`J_every`), the end effector's quaternion and J_ee (see
+    `_point_jacobians`), from the joint frames at q."""
+    nj = placements.shape[0]
+    oMi = np.empty((nj, 4, 4))
+    _joint_frames(q, placements, axes, oMi)
+    _place_points(oMi, parent, local, every)
+    J_W = np.empty((6, nj - 1))  # joint j's motion: linear velocity of W's origin p_j x w_j, angular w_j, in W
+    for j in range(1, nj):
+        R = oMi[j]
+        w = np.array([R[0, 0] * axes[j, 0] + R[0, 1] * axes[j, 1] + R[0, 2] * axes[j, 2],
+                      R[1, 0] * axes[j, 0] + R[1, 1] * axes[j, 1] + R[1, 2] * axes[j, 2],
+                      R[2, 0] * axes[j, 0] + R[2, 1] * axes[j, 1] + R[2, 2] * axes[j, 2]])
+        px, py, pz = R[0, 3], R[1, 3], R[2, 3]
+        J_W[0, j - 1], J_W[1, j - 1], J_W[2, j - 1] = py * w[2] - pz * w[1], pz * w[0] - px * w[2], px * w[1] - py * w[0]
+        J_W[3, j - 1], J_W[4, j - 1], J_W[5, j - 1] = w[0], w[1], w[2]
+    ee = oMi[ee_joint] @ ee_placement
+    _quat_wxyz_from_rotation(ee[:3, :3], quat_wxyz)
+    w, x, y, z = quat_wxyz[0], quat_wxyz[1], quat_wxyz[2], quat_wxyz[3]
+    G = 0.5 * np.array([[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]])  # fasm.rotations.quat_rate_matrix
+    _point_jacobians(J_W, every, moved_by, G, J_every, J_ee)
 
 
 @njit(cache=True, nogil=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from fasm.errors import ModelError
@@ -30,6 +31,32 @@ def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
     k = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
     K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def pinocchio_frames(robot: RobotModel, q: np.ndarray):
+    """Every frame's placement in W at q, by pinocchio (the oracle of the compiled chain kinematics)."""
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    return data.oMf
+
+
+def test_the_compiled_kinematics_is_pinocchios(robot, rng):
+    """Points, capsule ends, their Jacobians and the end effector's pose as pinocchio computes them on the URDF."""
+    model, data = robot.model, robot.model.createData()
+    P = robot.n_points
+    for q in random_configurations(rng, 50):
+        kin = robot.kinematics(q)
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        frames = robot.point_frame_ids + [model.getFrameId(f"fasm_capsule_{k}_{e}") for k in range(robot.n_capsules)
+                                          for e in (0, 1)]
+        where = np.array([data.oMf[f].translation for f in frames])
+        J = np.array([pin.getFrameJacobian(model, data, f, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)[:3] for f in frames])
+        np.testing.assert_allclose(np.vstack([kin.points_W, kin.segments_W.reshape(-1, 3)]), where, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.vstack([kin.J_points, kin.J_segments.reshape(-1, 3, 6)]), J, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(robot.point_positions(q), where[:P], rtol=0, atol=1e-12)
+        xyz_quat = pin.SE3ToXYZQUAT(data.oMf[robot.ee_frame_id])
+        np.testing.assert_allclose(kin.ee_quat_wxyz, quat_wxyz_from_xyzw(xyz_quat[3:]), rtol=0, atol=1e-12)  # same sign
 
 
 def test_shapes(robot, start_q):
@@ -73,8 +100,7 @@ def test_end_effector_quaternion_is_unit_and_matches_the_rotation(robot, rng):
     for q in random_configurations(rng, 10):
         quat = robot.kinematics(q).ee_quat_wxyz
         assert np.linalg.norm(quat) == pytest.approx(1.0, abs=1e-12)
-        robot.kinematics(q)
-        rotation = robot.data.oMf[robot.ee_frame_id].rotation
+        rotation = pinocchio_frames(robot, q)[robot.ee_frame_id].rotation
         np.testing.assert_allclose(rotation_matrix_from_quat_wxyz(quat), rotation, atol=1e-12)
 
 
@@ -123,8 +149,7 @@ def test_critical_point_offset_is_expressed_in_its_link_frame(robot, rng):
     offset = np.array([0.01, -0.02, 0.05])
     moved = RobotModel((CriticalPoint("forearm_link", tuple(offset)),))
     for q in random_configurations(rng, 3):
-        robot.kinematics(q)
-        link = robot.data.oMf[robot.model.getFrameId("forearm_link")]
+        link = pinocchio_frames(robot, q)[robot.model.getFrameId("forearm_link")]
         np.testing.assert_allclose(moved.kinematics(q).points_W[1], link.translation + link.rotation @ offset, atol=1e-12)
 
 
