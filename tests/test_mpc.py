@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from fasm.controller.mpc import FasmController, Reference, braking_command, cbf_rows, joint_box_step, stage_weights, tracking_cost
+from fasm.controller.limits import JOINT_BOX_MARGIN_RAD
 from fasm.controller.linearisation import Linearisation
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
@@ -232,7 +233,8 @@ def test_build_places_the_rows_in_the_qp_layout_and_clears_slots_that_empty(robo
         np.testing.assert_allclose(qp.l[:rows], low_rows, atol=1e-12)
         cbf_end = controller.layout.n_cbf_rows
         assert np.all(qp.C[rows:cbf_end] == 0.0) and np.all(qp.l[rows:cbf_end] == -np.inf)  # empty slots bind nothing
-        box_lo, box_hi = joint_box_step(np.array(cfg.joint_min_rad), np.array(cfg.joint_max_rad), start_q)
+        box_lo, box_hi = joint_box_step(np.array(cfg.joint_min_rad) + JOINT_BOX_MARGIN_RAD,
+                                        np.array(cfg.joint_max_rad) - JOINT_BOX_MARGIN_RAD, start_q)
         np.testing.assert_array_equal(qp.l[cbf_end : cbf_end + n_u], np.tile(box_lo, N))
         np.testing.assert_array_equal(qp.u[cbf_end : cbf_end + n_u], np.tile(box_hi, N))
         step = cfg.accel_limit_rad_s2 * TS

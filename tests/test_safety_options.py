@@ -348,6 +348,17 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     assert not path.collided_points and path.min_h_fine_m > 0.005
 
 
+def test_the_joints_stay_inside_the_box_where_the_plant_carries_them_past_the_qps_stop(monkeypatch):
+    """tests/cases/joint-box-carried-past.toml (the recommended configuration, body model): the plant's lag and
+    speedj's cap carry wrist_3 past the bound where the QP stops it; the rows' margin keeps it inside."""
+    import fasm.controller.limits as limits
+
+    _, _, kept = run_case("joint-box-carried-past")
+    assert not kept.joint_limits_violated
+    monkeypatch.setattr(limits, "JOINT_BOX_MARGIN_RAD", 0.0)
+    assert run_case("joint-box-carried-past")[2].joint_limits_violated  # without it the joint leaves the box
+
+
 def test_the_soft_rows_give_each_barrier_row_the_slack_of_its_kind(robot, start_q, reference):
     """With the look-ahead, a point outside the sphere's margin has rows of the obstacle's path, and one inside it the
     sphere's: in the soft QP the first take the cheap slack, the others the dear one."""

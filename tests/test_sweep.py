@@ -407,6 +407,7 @@ DRAWN_CASES = {
                       ("joint-box-corner-1", "fasm-N5-P1000-options", 60),
                       ("joint-box-corner-2", "fasm-N5-P1000-options", 528),
                       ("joint-box-corner-3", "fasm-N5-P1000-options", 606),
+                      ("joint-box-carried-past", "fasm-N5-P1000-options", 407),
                       ("three-obstacles-hard-stretch", "fasm-N5-P1000-options", 663),
                       ("three-obstacles-infeasible-stretch", "fasm-N5-P1000-options", 368),
                       ("long-fallback-stretch", "fasm-N5-P1000-options", 522),

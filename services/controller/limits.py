@@ -21,6 +21,12 @@ from fasm.controller.qp import DenseQP
 from fasm.controller_config import N_JOINTS, MPCConfig
 
 
+# The rows keep the predicted joints this far inside the configured box: the plant does not stop exactly where the
+# QP plans (its lag, and speedj's cap scaling every joint's acceleration by the leading one, carried joints of the
+# recommended configuration up to 10 urad past a bound in the option sweeps).
+JOINT_BOX_MARGIN_RAD = 1e-4
+
+
 def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bounds on theta_{i+1} - theta_k [rad]; a bound already broken only forbids moving further out
     (docs/DECISIONS.md, "The joint box and the world frame"), so the bounds always hold 0."""
@@ -42,9 +48,9 @@ class JointBox:
 
     @classmethod
     def from_config(cls, config: MPCConfig) -> "JointBox":
-        """The configuration's box."""
-        return cls(np.asarray(config.joint_min_rad, dtype=float), np.asarray(config.joint_max_rad, dtype=float),
-                   config.ts_s, config.joint_stop_s)
+        """The configuration's box, JOINT_BOX_MARGIN_RAD inside on every side."""
+        return cls(np.asarray(config.joint_min_rad, dtype=float) + JOINT_BOX_MARGIN_RAD,
+                   np.asarray(config.joint_max_rad, dtype=float) - JOINT_BOX_MARGIN_RAD, config.ts_s, config.joint_stop_s)
 
     @property
     def box_time_s(self) -> float:
