@@ -234,10 +234,10 @@ class Playback:
     """A 'controller' that issues a fixed command sequence, so that `simulate` (the sweep's judge) can replay it
     through the supervisor."""
 
-    def __init__(self, u_rad_s: np.ndarray, config: MPCConfig, n_points: int) -> None:
+    def __init__(self, u_rad_s: np.ndarray, config: MPCConfig, n_barriers: int) -> None:
         self.u = np.asarray(u_rad_s, dtype=float)
         self.config = config
-        self.n_points = n_points
+        self.n_barriers = n_barriers  # the diagnostics' width: the robot's barrier points
         self.k = 0
         self.u_prev = np.zeros(self.u.shape[1])
 
@@ -249,7 +249,7 @@ class Playback:
         self.k += 1
         self.u_prev = u.copy()
         n = len(estimates)
-        d = StepDiagnostics(np.full((n, self.n_points), np.inf), np.full((n, self.n_points), np.nan), "playback",
+        d = StepDiagnostics(np.full((n, self.n_barriers), np.inf), np.full((n, self.n_barriers), np.nan), "playback",
                             True, False, 0, 0.0, 0.0, 0.0, n)
         return ControlStep(u.copy(), d)
 

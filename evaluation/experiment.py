@@ -123,7 +123,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
              measure_body: bool = True) -> Trace:
     """Run the scenario once and record everything; `progress(done, total)` is told every 5 % of the steps.
     `controller_factory(config, robot)` builds the controller the supervisor drives (anything with
-    FasmController's `config`, `u_prev`, `reset` and `step`).
+    FasmController's `config`, `u_prev`, `n_barriers`, `reset` and `step`).
 
     Each control period, as a lockstep period of the stack: the sensor's measurements due go through the GPIO
     observers and their estimates into the supervisor, then the joint state at t = k ts; the supervisor's command
@@ -136,7 +136,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     compile_kernels(cfg, robot)  # so that no step of the run times numba's compilation or cache load
     controller = controller_factory(cfg, robot)
     # H and gamma per barrier element (the points, or the body's capsules); h_true_m per point, the paper's quantity
-    n_barriers = getattr(controller, "n_barriers", robot.n_points)
+    n_barriers = controller.n_barriers
     plant = JointVelocityPlant(sc.plant, initial_configuration(sc, robot))
     supervisor = ControllerSupervisor(controller, robot, ControllerNodeSettings(realtime=False), sc.task,
                                       expected_obstacles=len(sc.obstacles), clock=lambda: plant.t_s)

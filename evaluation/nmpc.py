@@ -212,6 +212,7 @@ class NonlinearReference:
         self._fk = forward_kinematics_function(robot)
         self._solver = self._build_solver()
         self.u_prev = np.zeros(N_JOINTS)
+        self.n_barriers = robot.n_points  # the NLP keeps the barrier points
         self.reset()
         self.nlp_build_time_s = time.perf_counter() - t0
 

@@ -222,6 +222,10 @@ class RecordingController:
     def u_prev(self) -> np.ndarray:
         return self.controller.u_prev
 
+    @property
+    def n_barriers(self) -> int:
+        return self.controller.n_barriers
+
     def reset(self, u_prev: np.ndarray | None = None) -> None:
         self.controller.reset(u_prev)
 

@@ -50,7 +50,10 @@ UR5_LINK_CAPSULES = (
     LinkCapsule("wrist_3_link", (-0.0003, 0.0619, 0.0032), (0.0, 0.0610, -0.0002), 0.0401),
 )
 END_LINK = "wrist_3_link"  # the end effector's link: its capsule is the end element without a tool
-FIXED_LINKS = ("base_link",)  # links no joint moves: a collision with them is reported, not avoided
+FIXED_LINKS = ("base_link",)  # links no joint moves
+# Links no motion moves out of an obstacle's way: the base, and the shoulder, which only spins about the pan axis. A
+# collision with one of them is reported as such (the metrics' collided_fixed_link).
+IN_PLACE_LINKS = (*FIXED_LINKS, "shoulder_link")
 
 
 def tool_capsule(length_m: float, radius_m: float) -> LinkCapsule | None:

@@ -7,13 +7,12 @@ import mujoco
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
-from fasm.errors import ConfigError  # noqa: E402
-from fasm.metrics import true_clearance  # noqa: E402
-from fasm.scenario import ObstacleSettings  # noqa: E402
-from fasm.sim.body_clearance import FIXED_LINKS, BodyClearanceMeter  # noqa: E402
-from fasm.sim.mujoco_plant import MujocoPlant  # noqa: E402
+from fasm.body import IN_PLACE_LINKS
+from fasm.errors import ConfigError
+from fasm.metrics import true_clearance
+from fasm.scenario import ObstacleSettings
+from fasm.sim.body_clearance import BodyClearanceMeter
+from fasm.sim.mujoco_plant import MujocoPlant
 
 RADII = (0.05, 0.12, 0.08)
 HALF_AXES = ((), (0.0, 0.1, 0.05), ())  # a sphere, a capsule, a sphere
@@ -80,12 +79,12 @@ def test_a_link_subset_is_the_minimum_over_its_geoms(robot, rng):
         q = rng.uniform(-np.pi, np.pi, size=(4, 6))
         centres = np.stack([near_the_arm(robot, qi, rng, len(RADII), 0.1) for qi in q])
         centres[:, 0] = [0.05, 0.0, 0.1]  # against the base and the shoulder
-        got = meter.measure(q, centres, FIXED_LINKS)
-        want, names = brute_force(meter, q, centres, FIXED_LINKS)
+        got = meter.measure(q, centres, IN_PLACE_LINKS)
+        want, names = brute_force(meter, q, centres, IN_PLACE_LINKS)
         np.testing.assert_allclose(got.distance_m, want, rtol=0, atol=1e-9)
-        assert list(got.link) == names and set(got.link) <= set(FIXED_LINKS)
+        assert list(got.link) == names and set(got.link) <= set(IN_PLACE_LINKS)
         assert np.all(got.distance_m >= meter.measure(q, centres).distance_m - 1e-12)
-        capped = meter.measure(q, centres, FIXED_LINKS, distmax_m=0.0)  # the verdict alone: only a penetration
+        capped = meter.measure(q, centres, IN_PLACE_LINKS, distmax_m=0.0)  # the verdict alone: only a penetration
         np.testing.assert_allclose(capped.distance_m, np.minimum(want, 0.0), rtol=0, atol=1e-9)
         assert list(capped.link) == [name if d < 0.0 else "" for d, name in zip(want, names)]
 
@@ -160,7 +159,7 @@ def test_an_obstacle_on_the_base_is_a_fixed_link_collision(robot, exp1_scenario)
     obstacle = ObstacleSettings(radius_m=0.05, position_m=(0.0, 0.0, 0.05))
     scenario = exp1_scenario.replace(obstacles=(obstacle,), task=exp1_scenario.task.cut(0.12))
     m = compute_metrics_of(scenario, robot)
-    assert m["collided"] is True and m["collided_fixed_link"] is True and m["fixed_link"] in FIXED_LINKS
+    assert m["collided"] is True and m["collided_fixed_link"] is True and m["fixed_link"] in IN_PLACE_LINKS
 
 
 def compute_metrics_of(scenario, robot) -> dict:

@@ -9,7 +9,6 @@ import json
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi")
 
 from fasm.cli import main
 from fasm.errors import ConfigError

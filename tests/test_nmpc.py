@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-pytest.importorskip("casadi")
 
 from fasm.controller.mpc import FasmController, Reference, braking_command
 from fasm.controller_config import MPCConfig

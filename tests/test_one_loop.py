@@ -13,8 +13,6 @@ from fasm.scenario import load_scenario
 from fasm.evaluation.experiment import simulate
 from stack_helpers import FASM, time_limit
 
-pytest.importorskip("mujoco")
-pytest.importorskip("zenoh")
 
 DURATION_S = 3.0  # the obstacle's closest approach to the forearm comes within the first 3 s of exp1-large-fast
 

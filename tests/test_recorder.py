@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rr = pytest.importorskip("rerun")  # the recorder's dependency is in the `stack` extra
-pa = pytest.importorskip("pyarrow")
-from rerun.chunk import RrdReader  # noqa: E402
+import rerun as rr  # the recorder's dependency is in the `stack` extra
+import pyarrow as pa
+from rerun.chunk import RrdReader
 
-from fasm.errors import ConfigError, FasmError  # noqa: E402
-from fasm.recorder.rerun_log import RerunRecorder, link_meshes, point_names  # noqa: E402
-from fasm.robot import JOINT_NAMES, RobotModel  # noqa: E402
+from fasm.errors import ConfigError, FasmError
+from fasm.recorder.rerun_log import RerunRecorder, link_meshes, point_names
+from fasm.robot import JOINT_NAMES, RobotModel
 
 K = 50  # joint states, commands and controller steps
 DT_S = 0.01

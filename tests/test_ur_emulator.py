@@ -20,8 +20,6 @@ import pytest
 from fasm.ur_emulator.process import EmulatorProcess, main as emulator_main, send_control
 from stack_helpers import time_limit
 
-pytest.importorskip("rtde_receive")
-pytest.importorskip("rtde_control")
 
 TEST_TIMEOUT_S = 30
 PREFERRED_IP = "127.0.0.2"

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from fasm.keys import Keys  # noqa: E402
 from fasm.messages import Message, MessageError, ServiceStatus  # noqa: E402

@@ -16,13 +16,13 @@ from typing import NamedTuple, Sequence
 import mujoco
 import numpy as np
 
+from fasm.body import IN_PLACE_LINKS
 from fasm.errors import ConfigError
 from fasm.obstacle import obstacle_distance
 from fasm.robot import JOINT_NAMES
 from fasm.scenario import ObstacleSettings
 from fasm.sim.mujoco_plant import ur5_model
 
-FIXED_LINKS = ("base_link", "shoulder_link")  # links no joint can move away: the base, and the shoulder spins in place
 _FAR_M = 1e6  # mj_geomDistance's cutoff [m]: none, every distance is measured
 
 
@@ -72,7 +72,7 @@ class BodyClearanceMeter:
         self.obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(len(radii))], dtype=int)
         self.geom_links = tuple(m.body(int(m.geom_bodyid[g])).name for g in self.robot_geoms)
         self.links = tuple(dict.fromkeys(self.geom_links))
-        self.fixed_links = tuple(link for link in FIXED_LINKS if link in self.links)
+        self.fixed_links = tuple(link for link in IN_PLACE_LINKS if link in self.links)
         self._rbound_m = m.geom_rbound[self.robot_geoms].copy()
 
     @classmethod
