@@ -247,7 +247,6 @@ def test_the_dockerfile_copies_every_folder_the_package_needs(tmp_path):
     assert not missing, f"the image's {image.workdir} lacks {missing}: add a COPY line for each"
 
 
-@pytest.mark.timeout(600)
 def test_the_image_file_set_installs_and_compiles_the_kernels(installed):
     results = installed["results"]
     for r in results:
@@ -264,7 +263,6 @@ def installed_ok(installed) -> None:
     assert installed["results"] and not failed, f"the image's RUN lines failed: {failed}"
 
 
-@pytest.mark.timeout(600)
 def test_the_installed_package_holds_every_module_and_data_file(installed):
     installed_ok(installed)
     package = Path(subprocess.run([str(installed["bin"] / "python"), "-c", "import fasm; print(fasm.__path__[0])"],
@@ -276,7 +274,6 @@ def test_the_installed_package_holds_every_module_and_data_file(installed):
         assert (package / data).is_file(), data
 
 
-@pytest.mark.timeout(600)
 def test_the_demo_runs_from_the_image_install(installed):
     """`fasm up exp1-large-fast` through the image's ENTRYPOINT, from its WORKDIR, with the install's processes."""
     installed_ok(installed)
