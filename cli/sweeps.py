@@ -12,14 +12,14 @@ from typing import TYPE_CHECKING, Any
 from fasm.cli.common import deprecated, summary_text, warn_deprecated
 
 if TYPE_CHECKING:
-    from fasm.evaluation.sweep import SweepSpec
+    from fasm.evaluation.sweep_file import SweepSpec
 
 
 def cmd_sweeps(args: argparse.Namespace) -> int:
     """`fasm sweeps list`: the built-in sweeps, one line each; `fasm sweeps show NAME`: that sweep's TOML."""
     import importlib.resources
 
-    from fasm.evaluation.sweep import builtin_sweeps, load_sweep
+    from fasm.evaluation.sweep_file import builtin_sweeps, load_sweep
 
     if args.action == "list":
         for name in builtin_sweeps():
@@ -88,7 +88,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     import dataclasses
 
     from fasm.errors import ConfigError
-    from fasm.evaluation.sweep import load_sweep
+    from fasm.evaluation.sweep_file import load_sweep
 
     if args.list or (args.show and args.sweep is not None):  # the deprecated --list and NAME --show
         return cmd_sweeps(argparse.Namespace(action="list" if args.list else "show", name=args.sweep))
@@ -135,7 +135,7 @@ def cmd_escape(args: argparse.Namespace) -> int:
     """Search escapes for sweep runs and merge the results into the JSON file."""
     from fasm.errors import ConfigError
     from fasm.evaluation.escape import ESCAPE_SHOWN, NOT_ESCAPABLE, UNDECIDED, EscapeSettings, collided_runs, escape_runs
-    from fasm.evaluation.sweep import load_sweep
+    from fasm.evaluation.sweep_file import load_sweep
 
     spec = load_sweep(args.sweep)
     table = Path(args.table or f"out/sweep-{spec.name}/runs.csv")

@@ -28,7 +28,8 @@ HARD_RUNS = {
 
 def hard_run_scenarios(horizon: int) -> list[tuple[str, Scenario]]:
     """The hard three-obstacle runs at this horizon, as their sweep runs them."""
-    from fasm.evaluation.sweep import load_sweep, run_scenario
+    from fasm.evaluation.sweep import run_scenario
+    from fasm.evaluation.sweep_file import load_sweep
 
     if horizon not in HARD_RUNS:
         raise ConfigError(f"--obstacles 3 replays the hard runs at horizon {' or '.join(map(str, HARD_RUNS))}, "

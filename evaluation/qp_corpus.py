@@ -305,7 +305,8 @@ DEFAULT_RUNS = (SweepRun("slow-remedies", 289, "fasm-N5-P1000-options"),
 def record_sweep_runs(runs: Sequence[SweepRun], robot: RobotModel | None = None,
                       progress: Callable[[str], None] | None = None) -> Corpus:
     """The sweep runs recorded in closed loop, each as its sweep runs it."""
-    from fasm.evaluation.sweep import load_sweep, run_scenario
+    from fasm.evaluation.sweep import run_scenario
+    from fasm.evaluation.sweep_file import load_sweep
 
     corpus = Corpus([], [], [])
     for run in runs:

@@ -1,8 +1,7 @@
 """Monte-Carlo sweeps: many randomised scenarios from one seed, every controller on every scenario.
 
-A sweep file (TOML, built-in ones in `fasm.scenarios/sweeps`) names a base scenario (task, observer, controller
-defaults), a run length, the number of runs, a seed, the distributions of the obstacles, sensor and plant, and
-the controllers to compare. Run i draws its scenario from `numpy.random.default_rng([seed, i])` alone, so any run
+A sweep file (`fasm.evaluation.sweep_file`) names a base scenario, the distributions of the runs and the
+controllers to compare. Run i draws its scenario from `numpy.random.default_rng([seed, i])` alone, so any run
 is reproduced from (seed, i) whatever the order, the number of workers or the runs before it.
 
 Each obstacle is aimed: it crosses the nominal (obstacle-free) path of a barrier point drawn at random, at a
@@ -15,9 +14,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -29,18 +26,16 @@ from typing import Any, Callable
 
 import numpy as np
 
-from fasm.controller_config import CONTROLLER_KINDS, ROBOT_MODELS
 from fasm.errors import ConfigError
 from fasm.machine import cpu_ticks, steal_share
 from fasm.robot import RobotModel, ur5
-from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, builtin_names, initial_configuration, load_scenario, read_toml,
-                           scenario_to_toml)
+from fasm.scenario import (ObstacleSettings, PlantSettings, Scenario, SensorSettings, initial_configuration, load_scenario, scenario_to_toml)
 from fasm.metrics import compute_metrics
 from fasm.evaluation.escapability import fixed_link_reason, inescapable_reason, point_speed_bounds, starts_inside_margin
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.sweep_cluster import cluster_client
+from fasm.evaluation.sweep_file import ControllerChoice, SweepSpec
 
-PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_gamma", "n_obstacles", "max_speed_m_s",
                  "max_radius_m", "sensor_rate_hz", "sensor_noise_m", "sensor_latency_s", "delay_s", "plant",
                  "escapable", "starts_inside_margin", "collided", "min_body_clearance_m", "closest_link", "collided_fixed_link",
@@ -52,212 +47,6 @@ TABLE_COLUMNS = ("run", "seed", "controller", "kind", "solver", "horizon", "p_ga
 # which marks the runs a shared machine slowed down.
 TIMING_COLUMNS = ("run", "controller", "solve_median_ms", "solve_p99_ms", "step_median_ms", "step_p99_ms", "step_max_ms",
                   "wall_s", "cpu_steal_percent")
-
-
-@dataclass(frozen=True)
-class Range:
-    """A uniform distribution on [lo, hi]; lo == hi is a fixed value."""
-
-    lo: float
-    hi: float
-
-    def draw(self, rng: np.random.Generator) -> float:
-        return float(rng.uniform(self.lo, self.hi))
-
-
-@dataclass(frozen=True)
-class ControllerChoice:
-    """One controller a sweep runs: its label in the table, kind, horizon, P_gamma and solver."""
-
-    label: str
-    kind: str
-    horizon: int = 1
-    p_gamma: float | None = None  # None: the base scenario's
-    solver: str = "qp"  # "qp": FasmController (one QP per step); "nonlinear": the CasADi/IPOPT reference
-    robot_model: str | None = None  # "points" or "body" (MPCConfig.robot_model); None: the base scenario's
-
-    def factory(self):
-        if self.solver == "nonlinear":
-            from fasm.evaluation.nmpc import NonlinearReference
-
-            return NonlinearReference
-        from fasm.controller.mpc import FasmController
-
-        return FasmController
-
-
-@dataclass(frozen=True)
-class SweepSpec:
-    """A sweep file: the base scenario, the distributions the runs are drawn from and the controllers."""
-
-    name: str
-    base: str
-    duration_s: float
-    runs: int
-    seed: int
-    obstacle_count: tuple[int, int]
-    speed_m_s: Range
-    radius_m: Range
-    approach_time_s: Range
-    miss_distance_m: Range
-    sensor_rate_hz: Range
-    sensor_noise_m: Range
-    sensor_latency_s: Range
-    delay_s: Range
-    plants: tuple[str, ...]
-    controllers: tuple[ControllerChoice, ...]
-    goal_tolerance_m: float = 0.1  # "reached the goal": the position error stays below this to the end of the run
-    description: str = ""
-    # Run the controllers on the escapable runs only: the rates are taken over those anyway, and the inescapable
-    # ones (hopeless QPs, capped solver failures) are the slowest to simulate.
-    escapable_only: bool = False
-
-    def fingerprint(self) -> str:
-        """Changes whenever anything that decides the scenarios changes (a resumed sweep must match it). The
-        controllers are not in it: each record carries its own, and a changed or added controller is simply run;
-        nor is `escapable_only`, which picks runs without changing any."""
-        drawn = dataclasses.replace(self, runs=0, controllers=(), name="", description="", escapable_only=False)
-        return hashlib.sha256(repr(drawn).encode()).hexdigest()[:16]
-
-
-# -- the sweep file --------------------------------------------------------------------------------------------
-
-SWEEP_KEYS = {"name", "description", "distributions_from", "base", "duration_s", "runs", "seed", "goal_tolerance_m",
-              "escapable_only", "obstacles", "sensor", "plant", "controllers"}
-OBSTACLE_KEYS = {"count", "speed_m_s", "radius_m", "approach_time_s", "miss_distance_m"}
-SENSOR_KEYS = {"rate_hz", "noise_std_m", "latency_s"}
-PLANT_KEYS = {"delay_s", "kinds"}
-CONTROLLER_KEYS = {"label", "kind", "horizon", "p_gamma", "solver", "robot_model"}
-SOLVERS = ("qp", "nonlinear")
-
-
-def builtin_sweeps() -> list[str]:
-    """Names of the sweeps shipped with FASM."""
-    return builtin_names("sweeps")
-
-
-def load_sweep(name_or_path: str) -> SweepSpec:
-    """A built-in sweep by name, or a sweep file by path; every problem is a ConfigError that says what to fix."""
-    data, source = read_toml(name_or_path, "sweeps", "sweep")
-    if "distributions_from" in data:
-        # Another sweep's scenarios (base, duration, seed, distributions) with this file's runs and controllers:
-        # run i is then the same scenario in both, and the two tables pair up row by row.
-        other = str(data.pop("distributions_from"))
-        beside = Path(name_or_path).parent / other
-        try:
-            parent, _ = read_toml(str(beside) if beside.suffix == ".toml" and beside.is_file() else other, "sweeps", "sweep")
-        except ConfigError as e:
-            raise ConfigError(f"{source}: distributions_from = {other!r}: {e}") from e
-        inherited = {k: v for k, v in parent.items() if k not in ("name", "description", "runs", "controllers")}
-        data = {**inherited, **{k: ({**inherited[k], **v} if isinstance(v, dict) and isinstance(inherited.get(k), dict) else v)
-                                for k, v in data.items()}}  # a table given here changes only the keys it names
-    return sweep_from_dict(data, source)
-
-
-def _unknown(table: dict, allowed: set[str], where: str) -> None:
-    if not isinstance(table, dict):
-        raise ConfigError(f"[{where}] must be a table")
-    extra = sorted(set(table) - allowed)
-    if extra:
-        raise ConfigError(f"[{where}]: unknown key(s) {', '.join(extra)}; allowed: {', '.join(sorted(allowed))}")
-
-
-def _range(table: dict, key: str, where: str, default: float | list, lo_limit: float = 0.0, hi_limit: float = math.inf) -> Range:
-    value = table.get(key, default)
-    values = value if isinstance(value, list) else [value]
-    if len(values) not in (1, 2) or any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values):
-        raise ConfigError(f"{where}.{key} = {value!r}: expected a number or a range [low, high]")
-    lo, hi = float(values[0]), float(values[-1])
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo_limit <= lo <= hi <= hi_limit):
-        raise ConfigError(f"{where}.{key} = {value!r}: expected {lo_limit:g} <= low <= high"
-                          + ("" if hi_limit == math.inf else f" <= {hi_limit:g}"))
-    return Range(lo, hi)
-
-
-def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
-    """The sweep of a sweep file's table; every problem is a ConfigError naming `source` and what to fix."""
-    try:
-        _unknown(data, SWEEP_KEYS, "sweep")
-        obstacles, sensor, plant = data.get("obstacles", {}), data.get("sensor", {}), data.get("plant", {})
-        _unknown(obstacles, OBSTACLE_KEYS, "obstacles")
-        _unknown(sensor, SENSOR_KEYS, "sensor")
-        _unknown(plant, PLANT_KEYS, "plant")
-        count = obstacles.get("count", [1, 3])
-        count = count if isinstance(count, list) else [count]
-        if len(count) not in (1, 2) or any(isinstance(c, bool) or not isinstance(c, int) for c in count) or not 1 <= count[0] <= count[-1] <= 8:
-            raise ConfigError(f"obstacles.count = {obstacles.get('count')!r}: expected a whole number or a range [low, high] within 1..8")
-        kinds = plant.get("kinds", list(PLANT_KINDS))
-        if not isinstance(kinds, list) or not kinds or any(k not in PLANT_KINDS for k in kinds):
-            raise ConfigError(f"plant.kinds = {kinds!r}: expected a list of {', '.join(PLANT_KINDS)}")
-        controllers = []
-        for i, table in enumerate(data.get("controllers", [])):
-            _unknown(table, CONTROLLER_KEYS, f"controllers[{i}]")
-            kind = table.get("kind", "fasm")
-            if kind not in CONTROLLER_KINDS:
-                raise ConfigError(f"controllers[{i}].kind = {kind!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
-            horizon = table.get("horizon", 1)
-            if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= 50:
-                raise ConfigError(f"controllers[{i}].horizon = {horizon!r}: expected a whole number from 1 to 50")
-            p_gamma = table.get("p_gamma")
-            if p_gamma is not None and (isinstance(p_gamma, bool) or not isinstance(p_gamma, (int, float)) or not p_gamma > 0):
-                raise ConfigError(f"controllers[{i}].p_gamma = {p_gamma!r}: expected a positive number")
-            solver = table.get("solver", "qp")
-            if solver not in SOLVERS:
-                raise ConfigError(f"controllers[{i}].solver = {solver!r}: choose one of {', '.join(SOLVERS)}")
-            robot_model = table.get("robot_model")
-            if robot_model is not None and robot_model not in ROBOT_MODELS:
-                raise ConfigError(f"controllers[{i}].robot_model = {robot_model!r}: choose one of {', '.join(ROBOT_MODELS)}")
-            label = table.get("label") or (f"{kind}-N{horizon}" + (f"-P{p_gamma:g}" if p_gamma is not None else "")
-                                           + ("-nonlinear" if solver == "nonlinear" else "")
-                                           + (f"-{robot_model}" if robot_model else ""))
-            controllers.append(ControllerChoice(str(label), kind, horizon, None if p_gamma is None else float(p_gamma),
-                                                solver, robot_model))
-        if not controllers:
-            raise ConfigError("no [[controllers]]: name at least one controller to run (kind, horizon, p_gamma)")
-        labels = [c.label for c in controllers]
-        if len(set(labels)) != len(labels):
-            raise ConfigError(f"controller labels must differ: {labels}")
-        runs, seed, duration = data.get("runs", 100), data.get("seed", 0), data.get("duration_s", 10.0)
-        escapable_only = data.get("escapable_only", False)
-        if not isinstance(escapable_only, bool):
-            raise ConfigError(f"escapable_only = {escapable_only!r}: expected true or false")
-        if isinstance(runs, bool) or not isinstance(runs, int) or runs < 1:
-            raise ConfigError(f"runs = {runs!r}: expected a whole number >= 1")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ConfigError(f"seed = {seed!r}: expected a whole number >= 0")
-        if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not duration > 0:
-            raise ConfigError(f"duration_s = {duration!r}: expected a positive time [s]")
-        spec = SweepSpec(
-            name=str(data.get("name", Path(source).stem)), description=str(data.get("description", "")),
-            base=str(data.get("base", "exp1-large-fast")), duration_s=float(duration), runs=runs, seed=seed,
-            obstacle_count=(count[0], count[-1]),
-            speed_m_s=_range(obstacles, "speed_m_s", "obstacles", [0.0, 0.5], hi_limit=5.0),
-            radius_m=_range(obstacles, "radius_m", "obstacles", [0.03, 0.2], lo_limit=1e-3, hi_limit=1.0),
-            approach_time_s=_range(obstacles, "approach_time_s", "obstacles", [1.0, 6.0]),
-            miss_distance_m=_range(obstacles, "miss_distance_m", "obstacles", [0.0, 0.1]),
-            sensor_rate_hz=_range(sensor, "rate_hz", "sensor", 25.0, lo_limit=1.0, hi_limit=1000.0),
-            sensor_noise_m=_range(sensor, "noise_std_m", "sensor", 0.0, hi_limit=0.1),
-            sensor_latency_s=_range(sensor, "latency_s", "sensor", 0.0, hi_limit=1.0),
-            delay_s=_range(plant, "delay_s", "plant", 0.0, hi_limit=1.0),
-            plants=tuple(kinds), controllers=tuple(controllers),
-            goal_tolerance_m=_range(data, "goal_tolerance_m", "sweep", 0.1, lo_limit=1e-4, hi_limit=1.0).lo,
-            escapable_only=escapable_only,
-        )
-        if spec.approach_time_s.hi > spec.duration_s:
-            raise ConfigError(f"obstacles.approach_time_s reaches {spec.approach_time_s.hi} s, after the run ends at {spec.duration_s} s")
-        base = load_scenario(spec.base)
-        # The GPIO must have an error bound at every sensor rate the sweep can draw.
-        for rate in (spec.sensor_rate_hz.lo, spec.sensor_rate_hz.hi):
-            _check_observer(base.replace(sensor=dataclasses.replace(base.sensor, rate_hz=rate)))
-        return spec
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from e
-
-
-def _check_observer(scenario: Scenario) -> None:
-    from fasm.gpio_bound import gpio_bound, scenario_gains
-
-    gpio_bound(scenario_gains(scenario))
 
 
 # -- drawing the runs -------------------------------------------------------------------------------------------

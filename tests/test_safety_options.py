@@ -193,7 +193,7 @@ def test_the_options_scenario_differs_from_exp1_only_in_the_options():
 
 
 def test_the_options_sweep_draws_the_slow_sweeps_runs():
-    from fasm.evaluation.sweep import load_sweep
+    from fasm.evaluation.sweep_file import load_sweep
 
     # The same nominal motion: the stop time never acts (the task stays off the box), the others need obstacles.
     assert_same_draws(load_sweep("slow"), load_sweep("slow-remedies"))

@@ -18,7 +18,8 @@ from fasm.scenario import load_scenario
 from fasm.metrics import compute_metrics
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds
-from fasm.evaluation.sweep import controller_scenario, draw_run, load_sweep, nominal_motion, read_csv, run_sweep
+from fasm.evaluation.sweep import controller_scenario, draw_run, nominal_motion, read_csv, run_sweep
+from fasm.evaluation.sweep_file import load_sweep
 from fasm.evaluation.sweep_report import band_of, summarise, summary_markdown, timing_table, wilson_interval
 from sweep_helpers import CASES, assert_same_draws, load_case
 
@@ -344,7 +345,7 @@ def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
 
 
 def test_the_builtin_sweeps_load_and_share_the_safety_sweeps_scenarios_where_they_say_so():
-    from fasm.evaluation.sweep import builtin_sweeps
+    from fasm.evaluation.sweep_file import builtin_sweeps
 
     assert {"safety", "slow", "reference"} <= set(builtin_sweeps())
     safety, slow, reference = (load_sweep(n) for n in ("safety", "slow", "reference"))
