@@ -2,7 +2,7 @@
 
 experiments (experiment, reproduce, scenarios), tools (observer-bound, ur-emulator), bench, stack (up), services
 (router, observer, controller, sim, obstacles, recorder, ur-gateway), sweeps (sweep, sweeps, sweep-diff, escape) and
-the QP corpus (corpus, bench solvers). Every parser follows one convention (fasm.command_line): units in the names
+the QP corpus (corpus, bench solvers) and docs (docs configuration). Every parser follows one convention (fasm.command_line): units in the names
 of numeric options, defaults in the help, old spellings kept for one release with a deprecation message.
 """
 
@@ -16,14 +16,15 @@ from fasm.errors import FasmError
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every command, in the order `fasm --help` lists them."""
-    from fasm.cli import bench, experiments, qp_corpus, services, stack, sweeps, tools
+    from fasm.cli import bench, docs, experiments, qp_corpus, services, stack, sweeps, tools
     from fasm.cli.common import VersionAction
     from fasm.command_line import Parser
 
     parser = Parser(
         prog="fasm",
         description="FASM: flexible active safety motion control of a UR5 among moving obstacles, a CBF-guided MPC "
-        "(decay rates optimised online, GPIO obstacle observer, ProxQP). SI units; world frame = URDF base_link.",
+        "(decay rates optimised online, GPIO obstacle observer, one QP a step: DAQP by default, ProxQP selectable). SI "
+        "units; world frame = URDF base_link.",
     )
     parser.add_argument("--version", action=VersionAction, help="print the FASM version, the git commit of the "
                         "source and the machine (the provenance every output carries), and exit")
@@ -40,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     qp_corpus.add_corpus_parser(sub)
     experiments.add_scenarios(sub)
     sweeps.add_sweeps(sub)
+    docs.add_docs(sub)
     return parser
 
 

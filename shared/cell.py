@@ -29,19 +29,19 @@ GATEWAY_DEFAULT_MAX_SPEED_RAD_S = 0.6
 class ObserverSettings:
     """The GPIO observer's gains alpha, decay bound eta, initial error bound delta [cm] and its options."""
 
-    alpha: tuple[float, ...] = (5.0, 10.0, 2.0)
-    eta: float = 0.9999
-    delta_cm: float = 0.8
+    alpha: tuple[float, ...] = (5.0, 10.0, 2.0)  # the GPIO's gains (alpha_1, alpha_2, alpha_3), per sample
+    eta: float = 0.9999  # the bound on the spectral radius of the error matrix that the error bound uses
+    delta_cm: float = 0.8  # the bound on the initial estimation error, in the paper's cm
     use_margin: bool = True  # add r_d to r_safe (the paper does); false sets r_d = 0
     start_at_rest: bool = False  # start from the first measurement at zero velocity (not the paper's: docs/SAFETY.md)
 
 
 @dataclass(frozen=True)
 class Limits:
-    """The cell's caps, one value each for the controller's QP and the UR gateway's speedJ; None: not set here."""
+    """The cell's caps, one value each for the controller's QP and the UR gateway's speedJ (None: not set here)."""
 
-    accel_limit_rad_s2: float | None = None
-    max_speed_rad_s: float | None = None
+    accel_limit_rad_s2: float | None = None  # the joints' acceleration cap: the QP's rows and speedJ's acceleration
+    max_speed_rad_s: float | None = None  # the joint speed cap: the QP's |u| bound and the gateway's largest speed
 
     def __post_init__(self) -> None:
         for name in ("accel_limit_rad_s2", "max_speed_rad_s"):
@@ -58,12 +58,12 @@ class PerceptionSensor:
     t_stack = t_sensor - clock_offset_s; a position p in `frame` is R(quat_W_wxyz) p + position_W_m in W.
     """
 
-    sensor_id: str
-    clock_offset_s: float = 0.0
-    description: str = ""
-    frame: str = "W"
-    position_W_m: tuple[float, ...] = (0.0, 0.0, 0.0)
-    quat_W_wxyz: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)
+    sensor_id: str  # the id its measurements carry
+    clock_offset_s: float = 0.0  # its clock minus the stack clock: t_stack = t_sensor - clock_offset_s
+    description: str = ""  # what the sensor is
+    frame: str = "W"  # the frame it reports in: "W", or a frame of its own placed in W below
+    position_W_m: tuple[float, ...] = (0.0, 0.0, 0.0)  # the origin of its frame in W
+    quat_W_wxyz: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0)  # the orientation of its frame in W (w, x, y, z)
     default_radius_m: float | None = None  # for measurements that carry no radius (radius_m = 0)
 
     def __post_init__(self) -> None:
@@ -97,16 +97,18 @@ class Cell:
     """What a cell's services share. `controller` is the MPCConfig as the cell runs it: a [limits] value is its
     accel_limit_rad_s2 and u_max_rad_s. `sources` says which file each section came from (for messages)."""
 
-    name: str
-    robot: str = "ur5"
-    description: str = ""
+    name: str  # the cell's name (default: the file's name without .toml)
+    robot: str = "ur5"  # the robot's key namespace: its keys are fasm/<robot>/...
+    description: str = ""  # what the cell is
     limits: Limits = field(default_factory=Limits)
     controller: MPCConfig = field(default_factory=MPCConfig)
-    obstacle_slots: int = 1
+    obstacle_slots: int = 1  # the QP's obstacle rows: the obstacles nearest the arm take them, re-chosen every step
     observer: ObserverSettings = field(default_factory=ObserverSettings)
     measurement_rate_hz: float = 25.0  # the rate measurements arrive at: the observer's GPIO steps at its period
     perception: tuple[PerceptionSensor, ...] = ()
-    track_timeout_s: float = 0.5
+    track_timeout_s: float = 0.5  # a track without a measurement for this long ends
+    # How far ahead of the host clock a sensor's measurements may come (or that plus track_timeout_s behind)
+    # before the observer refuses the sensor.
     clock_tolerance_s: float = 0.1
     clock: str = "host"
     sources: tuple[tuple[str, str], ...] = field(default=(), compare=False, repr=False)

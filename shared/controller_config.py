@@ -77,26 +77,27 @@ class SolverSettings:
 class MPCConfig:
     """Controller parameters, SI units. Defaults are the paper's (section "Experimental Studies")."""
 
-    kind: str = "fasm"
-    horizon: int = 1
-    ts_s: float = 0.04
-    Q: float = 2000.0
-    R: float = 50.0
-    p_gamma: float = 1000.0
-    p_j: float | None = None  # None: the same as p_gamma (the paper gives no value)
+    kind: str = "fasm"  # the paper's controller; "mpc-dc": H >= 0 on the predicted states; "cbf-fixed": one fixed gamma
+    horizon: int = 1  # N: the number of inputs u_0..u_{N-1} the QP plans
+    ts_s: float = 0.04  # the prediction step, and by default the control period
+    Q: float = 2000.0  # the weight of the end effector's position error [per m^2] in the cost
+    R: float = 50.0  # the weight of the joint velocities [per (rad/s)^2] in the cost
+    p_gamma: float = 1000.0  # P_gamma: the cost P ||gamma||^2 of the end effector's decay rates
+    p_j: float | None = None  # P_j: that of the critical points' decay rates; not set: p_gamma (the paper gives none)
     gamma_min: float = 1e-6  # the paper's open bound 0 < gamma
     gamma_fixed: float = 0.2  # the decay rate of the fixed-gamma CBF MPC
-    u_max_rad_s: float = 0.6
-    joint_min_rad: tuple[float, ...] = (-2.5, -2.5, -2.5, -2.5, -2.0, -2.0)
-    joint_max_rad: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.0, 0.0)
-    accel_limit_rad_s2: float | None = None  # None: no limit on the change of u between steps
+    u_max_rad_s: float = 0.6  # |u| <= this for every joint (a cell's [limits] max_speed_rad_s sets it)
+    joint_min_rad: tuple[float, ...] = (-2.5, -2.5, -2.5, -2.5, -2.0, -2.0)  # the joint box's lower corner, 6 joints
+    joint_max_rad: tuple[float, ...] = (2.5, 2.5, 2.5, 2.5, 2.0, 0.0)  # the joint box's upper corner
+    accel_limit_rad_s2: float | None = None  # the cap on the change of u between steps / ts_s; not set: none
     # Take the acceleration limit from the scenario's plant (Scenario.controller_settings): the QP then plans only the
     # motion the joints can follow, so its barrier rows do not count on a recovery the plant's acceleration cap
     # withholds; a plant without a cap gives none. Exclusive with accel_limit_rad_s2.
     accel_limit_from_plant: bool = False
-    d_min_m: float = 0.001
-    max_obstacles: int = 1
+    d_min_m: float = 0.001  # the smallest distance the barrier divides by (a point at an obstacle's centre)
+    max_obstacles: int = 1  # the QP's obstacle slots, set from the cell's obstacle_slots
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
+
     # What a step does when its QP has no solution: "brake" (the paper's safe action); "least-violation": solve a
     # second QP, the same rows with slacks on the barrier rows (one for the spheres', a cheaper one for the obstacles'
     # paths'), and apply the smallest motion that breaks the CBFSC least (it moves away from an obstacle that a stop
@@ -136,7 +137,7 @@ class MPCConfig:
     # A tool or gripper at the flange (tool0): a capsule from the flange along tool0's z, of this length and radius
     # [m]; 0 length and 0 radius: no tool (the body model's end element is then the wrist_3 link).
     tool_length_m: float = 0.0
-    tool_radius_m: float = 0.0
+    tool_radius_m: float = 0.0  # the tool capsule's radius (see tool_length_m)
     solver: SolverSettings = field(default_factory=SolverSettings)
 
     def __post_init__(self) -> None:

@@ -30,9 +30,9 @@ if TYPE_CHECKING:
 class Leg:
     """Track the pose (position_m, quat_wxyz) for duration_s seconds; quat_wxyz defaults to the task's."""
 
-    position_m: tuple[float, ...]
-    duration_s: float
-    quat_wxyz: tuple[float, ...] | None = None
+    position_m: tuple[float, ...]  # the end effector's reference position in W
+    duration_s: float  # how long the leg's pose is the reference
+    quat_wxyz: tuple[float, ...] | None = None  # its orientation, a unit quaternion (w, x, y, z); none: the task's
 
     def __post_init__(self) -> None:
         _check_vector("position_m", self.position_m, 3)
@@ -46,10 +46,10 @@ class Leg:
 class Task:
     """Start at a pose (position, orientation, the IK branch its seed picks), then track each leg's pose in turn."""
 
-    start_position_m: tuple[float, ...]
-    quat_wxyz: tuple[float, ...]
+    start_position_m: tuple[float, ...]  # the end effector's start position in W
+    quat_wxyz: tuple[float, ...]  # the start orientation and every leg's by default, a unit quaternion (w, x, y, z)
     ik_seed_rad: tuple[float, ...]  # picks the inverse-kinematics branch of the start pose (elbow up)
-    legs: tuple[Leg, ...] = ()
+    legs: tuple[Leg, ...] = ()  # [[task.legs]]: the poses tracked in turn, at least one
 
     def __post_init__(self) -> None:
         _check_vector("start_position_m", self.start_position_m, 3)
@@ -91,10 +91,10 @@ class Task:
 class PlantSettings:
     """Kinematic plant: joint velocities track the command with a delay, a first-order lag and an acceleration cap."""
 
-    substep_s: float = 0.002
-    delay_s: float = 0.0
-    lag_s: float = 0.0
-    accel_limit_rad_s2: float | None = None
+    substep_s: float = 0.002  # the plant's integration step
+    delay_s: float = 0.0  # the actuation delay before a command acts
+    lag_s: float = 0.0  # the time constant of the first-order lag of the joint velocities behind the command
+    accel_limit_rad_s2: float | None = None  # the joints' acceleration cap; none: no cap
 
     def __post_init__(self) -> None:
         if not self.substep_s > 0:
@@ -109,10 +109,10 @@ class PlantSettings:
 class SensorSettings:
     """Obstacle position sensor: sample rate, Gaussian noise per axis, and the latency until a sample is seen."""
 
-    rate_hz: float = 25.0
-    noise_std_m: float = 0.0
-    latency_s: float = 0.0
-    seed: int = 0
+    rate_hz: float = 25.0  # the sample rate (the observer's GPIO steps at its period)
+    noise_std_m: float = 0.0  # the standard deviation of the Gaussian noise on each axis of a sample
+    latency_s: float = 0.0  # the time from a sample to its arrival
+    seed: int = 0  # the noise's random seed
 
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
@@ -131,12 +131,12 @@ class ObstacleSettings:
     points within radius_m of the segment [centre - a, centre + a], a = half_axis_m in W (it translates, it does
     not turn)."""
 
-    radius_m: float
-    position_m: tuple[float, ...] = ()
-    velocity_m_s: tuple[float, ...] = (0.0, 0.0, 0.0)
-    waypoints: tuple[tuple[float, ...], ...] = ()
-    shape: str = "sphere"
-    half_axis_m: tuple[float, ...] = ()
+    radius_m: float  # the sphere's radius, or the capsule's around its segment
+    position_m: tuple[float, ...] = ()  # the centre at t = 0 in W (with velocity_m_s; or give waypoints)
+    velocity_m_s: tuple[float, ...] = (0.0, 0.0, 0.0)  # the constant velocity of the centre in W
+    waypoints: tuple[tuple[float, ...], ...] = ()  # rows [t_s, x, y, z] [s, m] with rising times, instead of position_m
+    shape: str = "sphere"  # "capsule": the points within radius_m of a segment (half_axis_m)
+    half_axis_m: tuple[float, ...] = ()  # a capsule's half-axis a in W: the segment [centre - a, centre + a]
 
     def __post_init__(self) -> None:
         if not self.radius_m > 0:
@@ -184,9 +184,9 @@ class ObstacleSettings:
 class Scenario:
     """An experiment: the task, the cell's controller and observer, the plant, the sensor and the obstacles."""
 
-    name: str
+    name: str  # the scenario's name (default: the file's name without .toml)
     task: Task
-    description: str = ""
+    description: str = ""  # what the scenario is, one line
     controller: MPCConfig = field(default_factory=MPCConfig)  # max_obstacles follows the obstacles
     observer: ObserverSettings = field(default_factory=ObserverSettings)
     plant: PlantSettings = field(default_factory=PlantSettings)
