@@ -132,7 +132,7 @@ services:
     <<: [*ur, *fasm]
     # --dry-run last, as the README's bring-up starts: remove it to let the controller move the arm.
     command: ["ur-gateway", "${FASM_SCENARIO:-exp1-large-fast}", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}",
-              "--acceleration-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
+              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
               "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
               "--dry-run"]
     # SCHED_FIFO for the gateway's threads when FASM_RT_PRIORITY is set (1-99); the capability permits it

@@ -96,7 +96,7 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
 
     name = args.scenario
     cell = load_cell(name) if name else None
-    caps = gateway_caps(cell, *cap_flags(args, "--acceleration-rad-s2"))
+    caps = gateway_caps(cell, *cap_flags(args, "--accel-limit-rad-s2"))
     settings = GatewaySettings(
         robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
         max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
@@ -233,8 +233,9 @@ def _add_ur_gateway(sub: Any) -> None:
     p.add_argument("--robot-ip", required=True, metavar="IP",
                    help="the robot's address: the UR controller (or `fasm ur-emulator`)")
     p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
-    p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="speedJ acceleration [rad/s^2] (default: "
+    p.add_argument("--accel-limit-rad-s2", type=float, metavar="A", help="speedJ acceleration [rad/s^2] (default: "
                    f"the cell's [limits] accel_limit_rad_s2, else {GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
+    deprecated(p, "--acceleration-rad-s2", "--accel-limit-rad-s2", "accel_limit_rad_s2", type=float)
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="clamp every joint command to this [rad/s] "
                    f"(default: the cell's [limits] max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
     p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from

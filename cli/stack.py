@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import add_stack_rt_priority, summary_text
+from fasm.cli.common import add_stack_rt_priority, deprecated, summary_text
 
 
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
@@ -41,7 +41,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
-                          acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
+                          accel_limit_rad_s2=args.accel_limit_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
                           duration_s=args.duration_s, rate_hz=args.rate_hz)
     for line in caps_text(settings):
@@ -92,9 +92,10 @@ def add_up(sub: Any) -> None:
                    "obstacles`), none starts no obstacle source (a tracker of your own, or none at all: a warning)")
     p.add_argument("--dry-run", action="store_true", help="with --plant ur: the gateway streams state and logs the "
                    "commands, never calls speedJ (the README's first bring-up step)")
-    p.add_argument("--acceleration-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
+    p.add_argument("--accel-limit-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
                    "the gateway's speedJ and of the controller's QP [rad/s^2] (default: the cell's [limits], else "
                    f"{GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
+    deprecated(p, "--acceleration-rad-s2", "--accel-limit-rad-s2", "accel_limit_rad_s2", type=float)
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="with --plant ur: the joint speed cap of the "
                    "gateway and of the controller's QP [rad/s] (default: the cell's [limits], else "
                    f"{GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")

@@ -133,7 +133,7 @@ class UpSettings:
     recorder: bool = True  # False: no recorder (no recording, metrics or figures; `fasm bench stack --no-recorder`)
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
-    acceleration_rad_s2: float | None = None
+    accel_limit_rad_s2: float | None = None
     max_speed_rad_s: float | None = None
 
 
@@ -143,13 +143,13 @@ def up_caps(s: UpSettings):
     from fasm.cell import Cap, gateway_caps, load_cell
 
     if s.plant != "ur":
-        given = [f for f, v in (("--dry-run", s.dry_run), ("--acceleration-rad-s2", s.acceleration_rad_s2),
+        given = [f for f, v in (("--dry-run", s.dry_run), ("--accel-limit-rad-s2", s.accel_limit_rad_s2),
                                 ("--max-speed-rad-s", s.max_speed_rad_s)) if v not in (None, False)]
         if given:
             raise ConfigError(f"{', '.join(given)}: the UR gateway's; with --plant {s.plant} the scenario's plant "
                               "and [controller] set the motion (use --plant ur)")
         return None
-    accel = None if s.acceleration_rad_s2 is None else Cap(s.acceleration_rad_s2, "fasm up --acceleration-rad-s2")
+    accel = None if s.accel_limit_rad_s2 is None else Cap(s.accel_limit_rad_s2, "fasm up --accel-limit-rad-s2")
     speed = None if s.max_speed_rad_s is None else Cap(s.max_speed_rad_s, "fasm up --max-speed-rad-s")
     return gateway_caps(load_cell(s.scenario), accel, speed)
 
@@ -241,7 +241,7 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
         cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
-                              + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--acceleration-rad-s2")
+                              + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--accel-limit-rad-s2")
                               + duration + connect + rt, "gateway")
         if plays_phantoms(s):
             cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]

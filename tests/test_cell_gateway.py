@@ -109,7 +109,7 @@ def test_the_gateway_runs_with_a_controller_of_its_cell_that_holds_the_arms_pose
                 tmp_path / "controller.log")
     log = tmp_path / "ur-gateway.log"
     gw = spawn(FASM + ["ur-gateway", cell_file, "--robot-ip", emu.ip, "--connect", endpoint,
-                       "--acceleration-rad-s2", "1.4"], "gateway", log)
+                       "--accel-limit-rad-s2", "1.4"], "gateway", log)
     try:
         wait_until(lambda: "running: joint state out" in log.read_text() or gw.poll() is not None, 45.0, "the run")
         q0 = emu.status()["q"]
@@ -134,19 +134,19 @@ def test_up_with_a_ur_passes_dry_run_caps_and_ip_through_and_gives_both_the_same
     from fasm.stack import UpSettings, service_commands
 
     s = UpSettings("exp1-large-fast-remedies", plant="ur", robot_ip="127.0.0.7", dry_run=True,
-                   acceleration_rad_s2=1.2, max_speed_rad_s=0.3)
+                   accel_limit_rad_s2=1.2, max_speed_rad_s=0.3)
     cmds = service_commands(s, "tcp/127.0.0.1:1")
     gw, ctl = cmds["ur-gateway"][0], cmds["controller"][0]
     assert gw[gw.index("ur-gateway"):gw.index("--connect")] == [
         "ur-gateway", "exp1-large-fast-remedies", "--robot-ip", "127.0.0.7", "--dry-run",
-        "--acceleration-rad-s2", "1.2", "--accel-source", "fasm up --acceleration-rad-s2",
+        "--accel-limit-rad-s2", "1.2", "--accel-source", "fasm up --accel-limit-rad-s2",
         "--max-speed-rad-s", "0.3", "--max-speed-source", "fasm up --max-speed-rad-s"]
     assert (flag(ctl, "--accel-limit-rad-s2"), flag(ctl, "--max-speed-rad-s")) == ("1.2", "0.3")
-    assert flag(ctl, "--accel-source") == "fasm up --acceleration-rad-s2"
+    assert flag(ctl, "--accel-source") == "fasm up --accel-limit-rad-s2"
     # without flags: the gateway's defaults for a scenario, the cell's [limits] for a cell
     plain = service_commands(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.7"), "tcp/127.0.0.1:1")
     assert "--dry-run" not in plain["ur-gateway"][0]
-    for argv, accel_flag in ((plain["ur-gateway"][0], "--acceleration-rad-s2"), (plain["controller"][0], "--accel-limit-rad-s2")):
+    for argv, accel_flag in ((plain["ur-gateway"][0], "--accel-limit-rad-s2"), (plain["controller"][0], "--accel-limit-rad-s2")):
         assert (flag(argv, accel_flag), flag(argv, "--max-speed-rad-s")) == ("1.4", "0.6")
         assert flag(argv, "--accel-source") == "the UR gateway's default"
     cell = service_commands(UpSettings("ur5-cell", plant="ur", robot_ip="127.0.0.7", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
@@ -159,8 +159,8 @@ def test_the_gateways_flags_are_refused_with_the_sim_and_a_cell_needs_a_robot():
     from fasm.errors import ConfigError
     from fasm.stack import UpSettings, service_commands
 
-    with pytest.raises(ConfigError, match="--dry-run, --acceleration-rad-s2: the UR gateway's; with --plant sim"):
-        service_commands(UpSettings("exp1-large-fast", dry_run=True, acceleration_rad_s2=1.0), "tcp/127.0.0.1:1")
+    with pytest.raises(ConfigError, match="--dry-run, --accel-limit-rad-s2: the UR gateway's; with --plant sim"):
+        service_commands(UpSettings("exp1-large-fast", dry_run=True, accel_limit_rad_s2=1.0), "tcp/127.0.0.1:1")
     with pytest.raises(ConfigError, match="ur5-cell is a cell: the simulator needs a scenario"):
         service_commands(UpSettings("ur5-cell"), "tcp/127.0.0.1:1")
 
@@ -173,7 +173,7 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
 
     def fake_up(settings, progress=None):
         printed_before.append(capsys.readouterr().out)
-        assert (settings.dry_run, settings.acceleration_rad_s2, settings.robot_ip) == (True, None, "127.0.0.7")
+        assert (settings.dry_run, settings.accel_limit_rad_s2, settings.robot_ip) == (True, None, "127.0.0.7")
         return {}
 
     monkeypatch.setattr(fasm.stack, "up", fake_up)
