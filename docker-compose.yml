@@ -14,8 +14,8 @@
 # The routers are zenohd with the JSON5 files `fasm router` reads. The sim profile logs every service in with its
 # own user and password (services/router/credentials.txt) on the containers' network, and publishes the router on
 # the host's loopback only. The ur profile is a cell: mutual TLS, each service's identity the common name of its
-# client certificate, no passwords; put the cell's certificates in ./certs first (README, "TLS on the cell
-# network"): ca.pem, router.pem (with the name cell-router and the host's own), router-key.pem, and NAME.pem,
+# client certificate, no passwords; put the cell's certificates in ./certs first (docs/SECURITY.md, "TLS on the
+# cell network"): ca.pem, router.pem (with the name cell-router and the host's own), router-key.pem, and NAME.pem,
 # NAME-key.pem for recorder, observer, controller, gateway and perception.
 # FASM_SCENARIO chooses the scenario (default exp1-large-fast); outputs land in ./out/compose.
 x-fasm: &fasm
@@ -130,7 +130,7 @@ services:
 
   ur-gateway:
     <<: [*ur, *fasm]
-    # --dry-run last, as the README's bring-up starts: remove it to let the controller move the arm.
+    # --dry-run last, as the bring-up of docs/REAL_CELL.md starts: remove it to let the controller move the arm.
     command: ["ur-gateway", "${FASM_SCENARIO:-exp1-large-fast}", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}",
               "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
               "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",

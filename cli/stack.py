@@ -91,7 +91,7 @@ def add_up(sub: Any) -> None:
                    help="with --plant ur: phantom (default) plays the scenario's obstacles as measurements (`fasm "
                    "obstacles`), none starts no obstacle source (a tracker of your own, or none at all: a warning)")
     p.add_argument("--dry-run", action="store_true", help="with --plant ur: the gateway streams state and logs the "
-                   "commands, never calls speedJ (the README's first bring-up step)")
+                   "commands, never calls speedJ (the first bring-up step of docs/REAL_CELL.md)")
     p.add_argument("--accel-limit-rad-s2", type=float, metavar="A", help="with --plant ur: the acceleration cap of "
                    "the gateway's speedJ and of the controller's QP [rad/s^2] (default: the cell's [limits], else "
                    f"{GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")

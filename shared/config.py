@@ -120,7 +120,8 @@ def field_docs(cls: type) -> dict[str, str]:
     for node in typing.cast(ast.ClassDef, ast.parse(source).body[0]).body:
         if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
             continue
-        above, n = [], node.lineno - 1
+        above: list[str] = []
+        n = node.lineno - 1
         while n >= 1 and n in comments and lines[n - 1].lstrip().startswith("#"):
             above.insert(0, comments[n])
             n -= 1

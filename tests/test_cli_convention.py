@@ -36,7 +36,7 @@ INTERNAL = {
 }
 # Spellings the convention replaced: only deprecated aliases may still carry them.
 OLD = {"--seconds", "--frequency", "--frequency-hz", "--ip", "--count", "--repeat", "--scenario", "--ts", "--delta",
-       "--q0"}
+       "--q0", "--acceleration-rad-s2"}
 
 
 def fasm_parser() -> argparse.ArgumentParser:
@@ -139,6 +139,8 @@ ALIASES = [
     (["bench", "solvers", "--repeat", "1"], "runs", 1),
     (["ur-gateway", "--robot-ip", "127.0.0.2", "--scenario", "ur5-cell"], "scenario", "ur5-cell"),
     (["ur-gateway", "--robot-ip", "127.0.0.2", "--frequency-hz", "125"], "rate_hz", 125.0),
+    (["ur-gateway", "--robot-ip", "127.0.0.2", "--acceleration-rad-s2", "0.5"], "accel_limit_rad_s2", 0.5),
+    (["up", "ur5-cell", "--plant", "ur", "--acceleration-rad-s2", "0.5"], "accel_limit_rad_s2", 0.5),
     (["ur-emulator", "--ip", "127.0.0.9"], "robot_ip", "127.0.0.9"),
     (["ur-emulator", "--frequency", "125"], "rate_hz", 125.0),
     (["ur-emulator", "--q0", "0", "1", "2", "3", "4", "5"], "q0_rad", [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]),
@@ -267,43 +269,94 @@ def test_help_shows_no_password_and_the_environment_still_gives_it(monkeypatch):
     assert connection_from_args(given).password == "typed"
 
 
-def documented_commands() -> Iterator[tuple[str, list[str]]]:
-    """Every `fasm ...` line of the shell blocks of README.md and docs/*.md and of the Makefile: where, and its
-    arguments up to a pipe, a redirection or a comment (an optional `[--flag]` taken as given)."""
+def documented_lines() -> Iterator[tuple[str, str, bool]]:
+    """Every line of the shell blocks of README.md and docs/*.md and of the Makefile, and every inline `code` span
+    of those documents outside the blocks (its words joined onto one line): where, the text, and whether it is an
+    inline span (a mention, which may leave out a command's required arguments)."""
     import re
-    import shlex
 
     from source_tree import ROOT
 
-    lines = []
     for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
-        block = False
+        state, prose = "prose", []  # prose, a shell block ("sh") or a block in another language ("other")
         for n, line in enumerate(path.read_text().splitlines(), 1):
             if line.startswith("```"):
-                block = not block and line.strip() in ("```sh", "```bash")
-            elif block:
-                lines.append((f"{path.name}:{n}", line))
-    lines += [(f"Makefile:{n}", line.replace("$(BIN)/", "")) for n, line in
-              enumerate((ROOT / "Makefile").read_text().splitlines(), 1)]
-    for where, line in lines:
+                opens = state == "prose"
+                state = ("sh" if line.strip() in ("```sh", "```bash") else "other") if opens else "prose"
+            elif state == "sh":
+                yield f"{path.name}:{n}", line, False
+            prose.append(line if state == "prose" and not line.startswith("```") else "")
+        text = "\n".join(prose)
+        for span in re.finditer(r"`([^`]+)`", text):
+            words = " ".join(span.group(1).split())
+            if words.startswith("fasm "):
+                yield f"{path.name}:{text.count(chr(10), 0, span.start()) + 1}", words, True
+    for n, line in enumerate((ROOT / "Makefile").read_text().splitlines(), 1):
+        yield f"Makefile:{n}", line.replace("$(BIN)/", ""), False
+
+
+def documented_commands() -> Iterator[tuple[str, list[str], bool]]:
+    """Every `fasm ...` command of documented_lines(): where, its arguments up to a pipe, a redirection or a comment
+    (an optional `[--flag]` taken as given), and whether it is an inline mention."""
+    import re
+    import shlex
+
+    for where, line, inline in documented_lines():
         found = re.match(r"\s*(?:\.venv/bin/)?fasm\s+(.*)", line)
         if found:
             text = re.split(r"\s[|>]", found.group(1).split(" #")[0])[0]
-            yield where, [a.strip("[]") for a in shlex.split(text)]
+            yield where, [a.strip("[]") for a in shlex.split(text)], inline
 
 
-def test_the_documented_commands_parse_in_the_new_spellings(capsys):
-    commands = list(documented_commands())
-    assert len(commands) > 30
+# What an inline mention may leave out or write as a placeholder: a command's required arguments, and a value
+# written as its metavar (`--horizon N`, `--controller KIND`, `RUN...`).
+PLACEHOLDER = r"'[A-Z][A-Z0-9_]*(?:\.\.\.)?'"
+MENTION_ERRORS = (r"the following arguments are required", rf"invalid \w+ value: {PLACEHOLDER}",
+                  rf"invalid choice: {PLACEHOLDER}")
+
+
+def command_errors(commands: list[tuple[str, list[str], bool]], capsys) -> list[str]:
+    """What is wrong with each documented command: a parse error (an inline mention's missing arguments and
+    placeholders aside) or a deprecated spelling."""
+    import re
+
     wrong = []
-    for where, argv in commands:
+    for where, argv, inline in commands:
         try:
             fasm_parser().parse_args(argv)
         except SystemExit as stop:
             if stop.code != 0:  # --help and --version exit 0
-                wrong.append(f"{where}: fasm {' '.join(argv)}: {capsys.readouterr().err.strip().splitlines()[-1]}")
+                error = capsys.readouterr().err.strip().splitlines()[-1]
+                if not (inline and any(re.search(allowed, error) for allowed in MENTION_ERRORS)):
+                    wrong.append(f"{where}: fasm {' '.join(argv)}: {error}")
                 continue
         err = capsys.readouterr().err
         if "deprecated" in err:
-            wrong.append(f"{where}: fasm {' '.join(argv)}: {err.strip()}")
+            wrong.append(f"{where}: fasm {' '.join(argv)}: {' '.join(err.split())}")
+    return wrong
+
+
+def test_the_documented_commands_parse_in_the_new_spellings(capsys):
+    commands = list(documented_commands())
+    assert len([c for c in commands if not c[2]]) > 20 and len([c for c in commands if c[2]]) > 50
+    wrong = command_errors(commands, capsys)
     assert not wrong, "\n".join(wrong)
+
+
+def test_an_inline_command_with_an_old_or_unknown_flag_is_caught(tmp_path, monkeypatch, capsys):
+    import source_tree
+
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "README.md").write_text("Run `fasm observer-bound --ts 0.02` or\n`fasm up exp1-large-fast\n--no-such-flag`"
+                                        ", `fasm escape SWEEP RUN...` or `fasm experiment`.\n"
+                                        "```python\nx = '`fasm up --bogus`'\n```\n")
+    (tmp_path / "Makefile").write_text("")
+    monkeypatch.setattr(source_tree, "ROOT", tmp_path)
+    found = list(documented_commands())
+    assert found == [("README.md:1", ["observer-bound", "--ts", "0.02"], True),
+                     ("README.md:2", ["up", "exp1-large-fast", "--no-such-flag"], True),
+                     ("README.md:3", ["escape", "SWEEP", "RUN..."], True), ("README.md:3", ["experiment"], True)]
+    assert command_errors(found, capsys) == [
+        "README.md:1: fasm observer-bound --ts 0.02: fasm: --ts is deprecated, use --ts-s (it will be removed in "
+        "the next release)",
+        "README.md:2: fasm up exp1-large-fast --no-such-flag: fasm: error: unrecognized arguments: --no-such-flag"]

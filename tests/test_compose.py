@@ -102,7 +102,7 @@ def test_the_services_run_the_commands_of_fasm_up(compose, profile):
         assert argv[: len(FASM)] == FASM and argv[-2:] == ["--connect", ENDPOINT], argv
         argv = argv[len(FASM):-2]
         if name == "ur-gateway" and "--dry-run" not in argv:
-            argv = argv + ["--dry-run"]  # compose starts a real arm dry, as the README's bring-up does
+            argv = argv + ["--dry-run"]  # compose starts a real arm dry, as docs/REAL_CELL.md's bring-up does
         assert services[compose_name]["command"] == argv, compose_name
 
 

@@ -50,7 +50,7 @@ def router_config(config_file: Path, listen: list[str] | None = None, tls: Route
         if not Path(path).is_file():
             raise ConfigError(f"router configuration {config_file}: {key} = {path}: no such file"
                               + (" (give it with `fasm router --tls-ca/--tls-cert/--tls-key`; making the cell's certificates: "
-                                 "README, \"TLS on the cell network\")" if "/tls/" in key else ""))
+                                 "docs/SECURITY.md, \"TLS on the cell network\")" if "/tls/" in key else ""))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     return conf

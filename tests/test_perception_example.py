@@ -1,4 +1,4 @@
-"""The README's minimal tracker publisher, run as it is written (its endpoint and password set to this test's
+"""docs/PERCEPTION.md's minimal tracker publisher, run as it is written (its endpoint and password set to this test's
 router), against a `fasm observer` whose cell lists its sensor: its measurements become estimates."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from fasm.keys import Keys
 from fasm.messages import ObstacleEstimateMessage
 
 TEST_TIMEOUT_S = 40.0
-README = Path(__file__).resolve().parents[1] / "README.md"
-CELL = """name = "readme-cell"
+PERCEPTION = Path(__file__).resolve().parents[1] / "docs" / "PERCEPTION.md"
+CELL = """name = "perception-example-cell"
 robot = "ur5"
 [controller]
 horizon = 1
@@ -24,19 +24,19 @@ sensor_id = "cam0"
 """
 
 
-def readme_publisher() -> str:
-    text = README.read_text()
+def documented_publisher() -> str:
+    text = PERCEPTION.read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
     [block] = [b for b in blocks if "ObstacleMeasurement(" in b and "sensor_id=\"cam0\"" in b]
     return block
 
 
-def test_the_readmes_publisher_feeds_the_observer_of_a_cell_that_lists_it(router, client, service, tmp_path):
-    code = readme_publisher()
+def test_the_documented_publisher_feeds_the_observer_of_a_cell_that_lists_it(router, client, service, tmp_path):
+    code = documented_publisher()
     assert len([ln for ln in code.splitlines() if ln.strip()]) <= 16, "no longer a dozen lines"
     code = code.replace('"tcp/127.0.0.1:7447"', repr(router.endpoint))
-    assert f'password="{credentials()["perception"]}"' in code  # the shipped demo password, as the README says
-    cell = tmp_path / "readme-cell.toml"
+    assert f'password="{credentials()["perception"]}"' in code  # the shipped demo password, as docs/SECURITY.md says
+    cell = tmp_path / "perception-example-cell.toml"
     cell.write_text(CELL)
     keys = Keys("ur5")
     listener = client("recorder")
