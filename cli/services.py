@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fasm.cli.common import add_rt_priority, cap_flags, controller_kinds, deprecated, keys, scenario_argument
+
+if TYPE_CHECKING:
+    from fasm.recorder.live_view import LiveView
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -79,13 +82,33 @@ def cmd_obstacles(args: argparse.Namespace) -> int:
     return main(connection_from_args(args), keys(args), load_scenario(args.scenario), settings)
 
 
+def live_view(value: str | None) -> LiveView | None:
+    """`--view`'s value as a fasm.recorder.live_view.LiveView (None without the flag); the flag alone serves the
+    live view on a free loopback port."""
+    from fasm.recorder.live_view import LiveView
+    from fasm.stack import free_port
+
+    if value is None:
+        return None
+    return LiveView(port=free_port()) if value == "" else LiveView.parse(value)
+
+
+def add_view_flag(parser: argparse.ArgumentParser) -> None:
+    """`--view [PORT|URL]`, the same on `fasm recorder` and `fasm up`."""
+    parser.add_argument("--view", nargs="?", const="", metavar="PORT|URL", help="also stream the recording to a rerun "
+                        "viewer while it runs: alone or with a PORT, serve it on 127.0.0.1 (a free port, or PORT) for "
+                        "`rerun --connect rerun+http://127.0.0.1:PORT/relay`; with a URL, connect to the viewer there "
+                        "(`rerun` listens on rerun+http://127.0.0.1:9876/proxy); the .rrd is written all the same")
+
+
 def cmd_recorder(args: argparse.Namespace) -> int:
     """The rerun recorder of the scenario's run."""
     from fasm.recorder.node import main
     from fasm.scenario import load_scenario
     from fasm.transport import connection_from_args
 
-    return main(connection_from_args(args), keys(args), load_scenario(args.scenario), Path(args.out))
+    return main(connection_from_args(args), keys(args), load_scenario(args.scenario), Path(args.out),
+                live_view(args.view))
 
 
 def cmd_ur_gateway(args: argparse.Namespace) -> int:
@@ -217,6 +240,7 @@ def _add_sim_obstacles_recorder(sub: Any) -> None:
     p = _service(sub, "recorder", "the rerun recorder service", "Subscribe to everything; write DIR/recording.rrd and, "
                  "when the sim is done, DIR/metrics.json and the figures.", "recorder")
     p.add_argument("--out", default="out/recording", metavar="DIR", help="output folder")
+    add_view_flag(p)
     p.set_defaults(func=cmd_recorder)
 
 

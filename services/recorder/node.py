@@ -18,6 +18,7 @@ from fasm.keys import Keys
 from fasm.messages import (ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement,
                            PHANTOM_SENSOR, PlantTruth, ServiceStatus)
 from fasm.node import ServiceNode
+from fasm.recorder.live_view import LiveView
 from fasm.obstacle import predict_positions
 from fasm.robot import ur5
 from fasm.rotations import rotation_angle_between
@@ -106,8 +107,9 @@ class _Writer:
                 rec.log_body_clearance(self.rel(msg.t_s), msg.min_distance_m, msg.links)
 
 
-def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
-    """Record until a plant says "done" or the recorder is stopped; 1 when a finished run recorded no step."""
+def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: LiveView | None = None) -> int:
+    """Record until a plant says "done" or the recorder is stopped; 1 when a finished run recorded no step.
+    With `view` the recording also streams to a live viewer while it runs (fasm.recorder.live_view)."""
     from fasm.recorder.rerun_log import RerunRecorder
     from fasm.recorder.stream_metrics import StreamLog, build_result
 
@@ -117,7 +119,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
     log = StreamLog()
     done = threading.Event()
     gaps = SequenceGaps()
-    with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot) as rec:
+    with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot, view=view) as rec:
+        if view is not None:
+            print(f"fasm recorder: {view.describe()}", flush=True)
         rec.log_provenance(provenance(scenario_to_toml(scenario)))  # the same block as metrics.json's
         writer = _Writer(scenario, robot, rec, log)
 
@@ -161,16 +165,21 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path) -> int:
         status_sub.undeclare()
         for _, sub in subs:
             sub.undeclare()
+        code = 0
         try:
             result = build_result(scenario, robot, log)
         except ValueError as e:
             # Stopped before any controller step: a finished plant run with nothing recorded is a failure,
             # a recorder stopped on purpose is not.
             print(f"fasm recorder: {e}", flush=True)
-            return 1 if done.is_set() else 0
-        write_metrics(out / "metrics.json", result.metrics, scenario)
-        from fasm.recorder.figures import write_figures
+            code = 1 if done.is_set() else 0
+        else:
+            write_metrics(out / "metrics.json", result.metrics, scenario)
+            from fasm.recorder.figures import write_figures
 
-        write_figures(result, out)
-        print(f"fasm recorder: wrote {out / 'recording.rrd'}, {out / 'metrics.json'} and figures", flush=True)
-    return 0
+            write_figures(result, out)
+            print(f"fasm recorder: wrote {out / 'recording.rrd'}, {out / 'metrics.json'} and figures", flush=True)
+    if view is not None and rec.view_error is not None:
+        print(f"fasm recorder: the live view at {view.viewer_url} did not get the whole run: {rec.view_error}",
+              flush=True)
+    return code

@@ -35,6 +35,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from fasm.errors import ConfigError, FasmError, ModelError
+from fasm.recorder.live_view import LOOPBACK, LiveView
 from fasm.robot import RobotModel, example_robot_data_dir, ur5_urdf_path
 from fasm.rotations import quat_wxyz_from_rotation_matrix, quat_xyzw_from_wxyz
 
@@ -182,7 +183,8 @@ def _vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class RerunRecorder:
-    """Writes one FASM run to an `.rrd` file through its own `rr.RecordingStream`.
+    """Writes one FASM run to an `.rrd` file through its own `rr.RecordingStream` and, with `view`, streams the same
+    data (blueprint included) to a live viewer while it runs (fasm.recorder.live_view).
 
     Every `log_*` call stamps its data at `t_s` [s] on the `sim_time` timeline. Methods may be called from several
     threads (a lock serialises them); `close()` finishes the file, after which logging raises `FasmError`.
@@ -199,6 +201,7 @@ class RerunRecorder:
         *,
         point_radius_m: float = 0.02,
         ee_path_min_step_m: float = 0.005,
+        view: LiveView | None = None,
     ) -> None:
         import pinocchio as pin
 
@@ -241,7 +244,17 @@ class RerunRecorder:
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = rr.RecordingStream(application_id)
-        self._stream.save(self.path)
+        self.view = view
+        self.view_error: str | None = None
+        sinks: list[Any] = [rr.FileSink(self.path)]
+        if view is not None:  # the same stream, blueprint first, to the file and the live view
+            port = view.port
+            sinks.append(rr.GrpcSink(view.viewer_url) if port is None else rr.RelayServerSink(LOOPBACK, port))
+        try:
+            self._stream.set_sinks(*sinks)
+        except RuntimeError as e:  # the relay's port is taken
+            raise FasmError(f"cannot serve the live view on {LOOPBACK}:{view and view.port}: {e}; give a free port "
+                            "or a viewer's URL to --view") from e
         self._stream.send_blueprint(blueprint(), make_active=True, make_default=True)
         self._stream.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for mesh in meshes:
@@ -452,12 +465,18 @@ class RerunRecorder:
             self._stream.log(_path(PLOTS, "latency", *str(key).split("/")), rr.Scalars(float(latency_ms)))
 
     def close(self) -> None:
-        """Flush every pending row and close the file (idempotent)."""
+        """Flush every pending row and close the file (idempotent). A live viewer that cannot be reached does not
+        fail the file: rerun gives up on it after some seconds, and `view_error` then says why."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._stream.flush()
+            try:
+                self._stream.flush()
+            except RuntimeError as e:  # only the gRPC sink fails a flush; the file sink still holds every row
+                if self.view is None:
+                    raise
+                self.view_error = str(e)
             self._stream.disconnect()
 
     # -- helpers (called with the lock held) ----------------------------------------------------------------------
