@@ -36,23 +36,34 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
-    from fasm.stack import UpSettings, caps_text, plays_phantoms, up
+    from fasm.cli.services import live_view
+    from fasm.stack import UpSettings, caps_text, listening, plays_phantoms, up
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
+    view = live_view(args.view)
     settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
-                          duration_s=args.duration_s, rate_hz=args.rate_hz)
+                          duration_s=args.duration_s, rate_hz=args.rate_hz,
+                          view=None if view is None else view.flag())
     for line in caps_text(settings):
         print(f"fasm up: {line}", flush=True)
+    if view is not None and not view.serves:
+        print(f"fasm up: {view.describe()}", flush=True)
     if args.plant == "ur" and not plays_phantoms(settings):
         print("fasm up: WARNING: no phantom obstacles (--obstacles none, or nothing to play): unless a tracker of yours "
               "puts measurements (docs/PERCEPTION.md), nothing senses obstacles and the arm avoids nothing",
               file=sys.stderr)
     tty = sys.stderr.isatty()
+    relay = view.port if view is not None else None  # a served live view is announced once the recorder serves it
+    watch = f"fasm up: {view.describe()}" if view is not None else ""
 
     def progress(elapsed: float) -> None:
+        nonlocal relay
+        if relay is not None and listening(relay):
+            relay = None
+            print(("\n" if tty else "") + watch, flush=True)
         line = f"fasm up: running {args.scenario} ({'realtime' if args.realtime else 'lockstep'}), {elapsed:5.1f} s"
         sys.stderr.write(("\r" + line) if tty else "")
         sys.stderr.flush()
@@ -71,6 +82,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 def add_up(sub: Any) -> None:
     """`fasm up`."""
     from fasm.cell import GATEWAY_DEFAULT_ACCEL_RAD_S2, GATEWAY_DEFAULT_MAX_SPEED_RAD_S
+    from fasm.cli.services import add_view_flag
 
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
                        description="Start the Zenoh router and every service as separate processes, show progress, "
@@ -107,5 +119,6 @@ def add_up(sub: Any) -> None:
                    "plant's 500 Hz; in realtime its periods are the deadlines [Hz] (default: 1 / ts_s, 25 Hz at "
                    "ts_s = 0.04)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/up-SCENARIO)")
+    add_view_flag(p)
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)

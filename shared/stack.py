@@ -34,17 +34,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def listening(port: int) -> bool:
+    """Whether something listens on 127.0.0.1:port now."""
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
 def wait_for_port(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
     """Wait until something listens on the port; raise if `proc` (the router) exits or timeout_s passes first."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise FasmError(f"the router exited with code {proc.returncode} before listening on port {port}")
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            time.sleep(0.05)
+        if listening(port):
+            return
+        time.sleep(0.05)
     raise FasmError(f"the router did not listen on 127.0.0.1:{port} within {timeout_s} s")
 
 
@@ -131,6 +138,7 @@ class UpSettings:
     duration_s: float | None = None  # run the plant this long instead of the task's duration
     rate_hz: float | None = None  # the controller's planning rate (and the sim's deadlines); None: 1 / ts_s
     recorder: bool = True  # False: no recorder (no recording, metrics or figures; `fasm bench stack --no-recorder`)
+    view: str | None = None  # the recorder's --view: a loopback port it serves the live view on, or a viewer's URL
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
     acceleration_rad_s2: float | None = None
@@ -225,7 +233,12 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
 
         control_rate_hz(s.rate_hz, load_cell(s.scenario).controller.ts_s)
     recorded = s.recorder and not cell_alone
-    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + connect, "recorder")} if recorded else {}
+    if s.view is not None and not recorded:
+        raise ConfigError(f"--view {s.view}: the live view is the recorder's, and this run has none "
+                          f"({'a cell alone records nothing' if cell_alone else 'the recorder is off'})")
+    view = ["--view", s.view] if s.view is not None else []
+    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + view + connect, "recorder")} \
+        if recorded else {}
     rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.
     # The observer is on the control path too: its estimates go stale for the controller when it is starved.

@@ -22,7 +22,7 @@ from zenoh_fixtures import client, hard_timeout, keys, put_reliably, router, ser
 from fasm.errors import ConfigError
 from fasm.messages import JointState
 from fasm.recorder.live_view import LiveView
-from fasm.stack import free_port
+from fasm.stack import UpSettings, free_port, service_commands
 
 TEST_TIMEOUT_S = 40.0
 RERUN = str(Path(sys.executable).with_name("rerun"))
@@ -172,6 +172,52 @@ def test_the_view_flag_is_a_port_to_serve_or_a_viewer_url():
         LiveView.parse("127.0.0.1:9876")
     with pytest.raises(ConfigError, match="a live view is a port to serve or a URL to connect to"):
         LiveView(port=1, url="rerun://a:1/relay")
+
+
+def test_fasm_up_passes_its_view_to_the_recorder_only():
+    from fasm.cli import build_parser
+    from fasm.cli.services import live_view
+
+    args = build_parser().parse_args(["up", "exp1-large-fast", "--view"])
+    view = live_view(args.view)  # the flag alone: a free loopback port, chosen before the processes start
+    assert view is not None and view.serves and 1 <= view.port <= 65535
+    assert live_view(build_parser().parse_args(["up", "exp1-large-fast"]).view) is None
+    cmds = service_commands(UpSettings("exp1-large-fast", view=view.flag()), "tcp/127.0.0.1:7447")
+    argv = cmds["recorder"][0]
+    assert argv[argv.index("--view") + 1] == str(view.port)
+    assert all("--view" not in argv for name, (argv, _) in cmds.items() if name != "recorder")
+    with pytest.raises(ConfigError, match="--view 9877: the live view is the recorder's, and this run has none"):
+        service_commands(UpSettings("exp1-large-fast", view="9877", recorder=False), "tcp/127.0.0.1:7447")
+
+
+def test_fasm_up_prints_the_command_to_watch_once_the_relay_listens(monkeypatch, capsys, tmp_path):
+    """The relay is the recorder's: `fasm up --view PORT` prints its `rerun --connect` line only once something
+    listens there (a viewer started on the printed line at once would find nothing and stop)."""
+    import socket
+
+    import fasm.stack
+    from fasm.cli import main
+
+    port = free_port()
+    seen: list[str] = []
+
+    def fake_up(settings, progress=None):
+        assert settings.view == str(port)
+        progress(0.1)
+        seen.append(capsys.readouterr().out)
+        with socket.socket() as relay:  # the recorder's relay comes up
+            relay.bind(("127.0.0.1", port))
+            relay.listen()
+            progress(0.3)
+            progress(0.5)
+        seen.append(capsys.readouterr().out)
+        return {}
+
+    monkeypatch.setattr(fasm.stack, "up", fake_up)
+    assert main(["up", "exp1-large-fast", "--view", str(port), "--out", str(tmp_path)]) == 0
+    watch = f"fasm up: live view served: watch with `rerun --connect rerun+http://127.0.0.1:{port}/relay`\n"
+    assert "rerun --connect" not in seen[0]
+    assert seen[1] == watch  # printed once
 
 
 def test_a_port_already_taken_is_refused_with_what_to_do(tmp_path, robot):
