@@ -13,8 +13,9 @@ if TYPE_CHECKING:
     from fasm.cell import Cap, Cell
     from fasm.keys import Keys
 
-__all__ = ["VersionAction", "add_rt_priority", "add_stack_rt_priority", "cap_flags", "controller_kinds", "deprecated",
-           "keys", "progress", "scenario_argument", "summary_text", "version_text", "warn_deprecated"]
+__all__ = ["VersionAction", "add_overrides", "add_rt_priority", "add_stack_rt_priority", "cap_flags", "controller_kinds",
+           "deprecated", "keys", "overrides", "progress", "scenario_argument", "summary_text", "version_text",
+           "warn_deprecated"]
 
 
 def version_text() -> str:
@@ -41,6 +42,29 @@ def controller_kinds() -> tuple[str, ...]:
     from fasm.controller_config import CONTROLLER_KINDS
 
     return tuple(CONTROLLER_KINDS)
+
+
+def add_overrides(parser: argparse.ArgumentParser, what: str = "the scenario's") -> None:
+    """--controller, --horizon, --p-gamma and --set: overrides of keys of the file a command runs, read by
+    `overrides` into one list of settings (fasm.scenario.apply_settings applies them to the file's table)."""
+    parser.add_argument("--controller", choices=controller_kinds(), help=f"override {what} controller: fasm (flexible "
+                        "decay rates), mpc-dc (distance constraint H >= 0), cbf-fixed (CBF with a fixed decay rate)")
+    parser.add_argument("--horizon", type=int, metavar="N", help="override the prediction horizon, in steps of ts")
+    parser.add_argument("--p-gamma", type=float, metavar="P", help="override the penalty P_gamma on the end-effector "
+                        "decay rate")
+    parser.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                        help=f"set one key of {what} task, controller, observer, plant or sensor table, the value in "
+                        "TOML (e.g. --set sensor.noise_std_m=0 --set controller.fallback='\"brake\"'); repeatable")
+
+
+def overrides(args: argparse.Namespace) -> tuple[str, ...]:
+    """The settings ("section.key=value") that `add_overrides`' flags (and --delay-s, where a command has it) give:
+    every --set in turn, then the flags, which win over a --set of the same key."""
+    from fasm.scenario import flag_settings
+
+    flags = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma,
+                          delay_s=getattr(args, "delay_s", None))
+    return (*(args.set or ()), *flags)
 
 
 def progress(label: str) -> Callable[[int, int], None]:

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import controller_kinds, deprecated, progress, summary_text, warn_deprecated
+from fasm.cli.common import add_overrides, deprecated, overrides, progress, summary_text, warn_deprecated
 from fasm.provenance import write_metrics
 
 
@@ -15,10 +15,9 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     """Run one scenario closed loop and write its metrics and figures."""
     from fasm.evaluation.experiment import run_experiment
     from fasm.recorder.figures import write_figures
-    from fasm.scenario import flag_settings, load_scenario
+    from fasm.scenario import load_scenario
 
-    flags = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma, delay_s=args.delay_s)
-    scenario = load_scenario(args.scenario, (*(args.set or ()), *flags))
+    scenario = load_scenario(args.scenario, overrides(args))
     out = Path(args.out or f"out/{scenario.name}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -75,14 +74,8 @@ def add_experiment(sub: Any) -> None:
                        description="Run one scenario closed loop in the deterministic kinematic simulator, with an "
                        "obstacle-free twin run for the trigger moment, and write DIR/metrics.json and PNG figures.")
     p.add_argument("scenario", metavar="SCENARIO", help="a built-in scenario (`fasm scenarios list`) or a .toml file")
-    p.add_argument("--controller", choices=controller_kinds(), help="override the scenario's controller: fasm (flexible "
-                   "decay rates), mpc-dc (distance constraint H >= 0), cbf-fixed (CBF with a fixed decay rate)")
-    p.add_argument("--horizon", type=int, metavar="N", help="override the prediction horizon, in steps of ts")
-    p.add_argument("--p-gamma", type=float, metavar="P", help="override the penalty P_gamma on the end-effector decay rate")
+    add_overrides(p)
     p.add_argument("--delay-s", type=float, metavar="S", help="override the plant's actuation delay [s]")
-    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                   help="set one key of the scenario's task, controller, observer, plant or sensor table, the value "
-                   "in TOML (e.g. --set sensor.noise_std_m=0 --set controller.fallback='\"brake\"'); repeatable")
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/SCENARIO)")
     p.set_defaults(func=cmd_experiment)
 

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import add_stack_rt_priority, summary_text
+from fasm.cli.common import add_overrides, add_stack_rt_priority, overrides, summary_text
 
 
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
@@ -36,10 +36,13 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
-    from fasm.stack import UpSettings, caps_text, plays_phantoms, up
+    from fasm.stack import UpSettings, caps_text, plays_phantoms, up, with_overrides
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
-    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
+    scenario = with_overrides(args.scenario, overrides(args), out)
+    if scenario != args.scenario:
+        print(f"fasm up: {args.scenario} with {' '.join(overrides(args))}: every service reads {scenario}", flush=True)
+    settings = UpSettings(scenario, args.plant, not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           acceleration_rad_s2=args.acceleration_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
@@ -75,11 +78,14 @@ def add_up(sub: Any) -> None:
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
                        description="Start the Zenoh router and every service as separate processes, show progress, "
                        "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
-                       "(the same metrics as `fasm experiment`), the figures and one log per service.")
+                       "(the same metrics as `fasm experiment`), the figures and one log per service. --controller, "
+                       "--horizon, --p-gamma and --set override the file's keys as `fasm experiment`'s do: the result "
+                       "is written once to DIR/scenario.toml (a cell: DIR/cell.toml), which every service reads.")
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
                    "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
                    "stop with Ctrl-C)")
     p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="the MuJoCo simulator or the UR5 gateway")
+    add_overrides(p, "the scenario's or cell's")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", default=True,
                    help="the sim advances only when the command for its latest state has arrived (default: "

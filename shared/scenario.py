@@ -476,6 +476,21 @@ def scenario_to_toml(scenario: Scenario) -> str:
     return "\n".join(lines) + "\n"
 
 
+def cell_to_toml(cell: Cell) -> str:
+    """The cell as a cell file `fasm.cell.load_cell` reads back to an equal Cell (its clock, host for every cell
+    file, excepted), every key written out: [controller] holds the [limits] values, as a loaded cell's does."""
+    lines = [f"{key} = {_toml_value(getattr(cell, key))}" for key in
+             ("name", "robot", "description", "obstacle_slots", "measurement_rate_hz", "track_timeout_s",
+              "clock_tolerance_s")]
+    limits = _toml_table(cell.limits)
+    lines += ["", "[limits]"] + limits if limits else []
+    for section in ("controller", "observer"):
+        lines += ["", f"[{section}]"] + _toml_table(getattr(cell, section), skip=NOT_IN_FILES)
+    for sensor in cell.perception:
+        lines += ["", "[[perception]]"] + _toml_table(sensor)
+    return "\n".join(lines) + "\n"
+
+
 def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     """The joint angles [rad] of the task's start pose, on the inverse-kinematics branch that ik_seed_rad picks."""
     task = scenario.task

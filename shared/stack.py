@@ -137,6 +137,22 @@ class UpSettings:
     max_speed_rad_s: float | None = None
 
 
+def with_overrides(name_or_path: str, settings: tuple[str, ...], out: Path) -> str:
+    """The cell or scenario the stack runs: `name_or_path` itself without `settings`, else the file it becomes with
+    them applied ("section.key=value", as `fasm experiment --set` takes them), written once to `out`/scenario.toml
+    (a cell: `out`/cell.toml) with every key resolved, so that every service reads the same configuration."""
+    from fasm.cell import load_cell_or_scenario
+    from fasm.scenario import cell_to_toml, scenario_to_toml
+
+    if not settings:
+        return name_or_path
+    cell, scenario = load_cell_or_scenario(name_or_path, settings)
+    path = out / ("cell.toml" if scenario is None else "scenario.toml")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(cell_to_toml(cell) if scenario is None else scenario_to_toml(scenario))
+    return str(path)
+
+
 def up_caps(s: UpSettings):
     """With --plant ur, the caps the controller and the gateway share (fasm.cell.Caps), resolved once: the flags,
     else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's own)."""
