@@ -25,7 +25,7 @@ def test_the_shipped_cell_has_the_recommended_safety_configuration():
     cell = load_cell("ur5-cell")
     c = cell.controller
     assert (cell.name, cell.robot, cell.clock, cell.obstacle_slots) == ("ur5-cell", "ur5", "host", 3)
-    assert (c.kind, c.horizon, c.p_gamma) == ("fasm", 1, 2000.0)
+    assert (c.kind, c.horizon, c.p_gamma, c.robot_model) == ("fasm", 5, 1000.0, "body")
     assert (c.fallback, c.gamma_floor_inside, c.joint_stop_s, c.obstacle_lookahead_s) == ("least-violation", 0.5, 0.3, 3.0)
     assert cell.observer.start_at_rest and not c.accel_limit_from_plant
     # the [limits] are what the QP plans with
@@ -56,7 +56,7 @@ def test_a_cell_names_where_its_caps_come_from():
     ("sensor_id = \"phantom\"", "sensor_id = \"a/b\"", "sensor_id='a/b'"),
     ("accel_limit_from_plant = false", "accel_limit_from_plant = false\naccel_limit_rad_s2 = 4.0",
      "[controller] accel_limit_rad_s2 = 4.0 and [limits] accel_limit_rad_s2 = 1.4 disagree"),
-    ("p_gamma = 2000.0", "p_gamma = 2000.0\nu_max_rad_s = 1.0",
+    ("p_gamma = 1000.0", "p_gamma = 1000.0\nu_max_rad_s = 1.0",
      "[controller] u_max_rad_s = 1.0 and [limits] max_speed_rad_s = 0.6 disagree"),
     ("accel_limit_from_plant = false", "accel_limit_from_plant = true",
      "accel_limit_from_plant = true and [limits] accel_limit_rad_s2 = 1.4"),
