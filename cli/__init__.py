@@ -1,6 +1,6 @@
 """The `fasm` command: one sub-module per command group, each adding its own sub-commands.
 
-experiments (experiment, reproduce, scenarios), tools (observer-bound, ur-emulator), bench, stack (up), services
+experiments (experiment, reproduce, scenarios), tools (observer-bound, ur-emulator), bench, stack (up), goto, services
 (router, observer, controller, sim, obstacles, recorder, ur-gateway), sweeps (sweep, sweeps, sweep-diff, escape) and
 the QP corpus (corpus, bench solvers). Every parser follows one convention (fasm.command_line): units in the names
 of numeric options, defaults in the help, old spellings kept for one release with a deprecation message.
@@ -16,7 +16,7 @@ from fasm.errors import FasmError
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of every command, in the order `fasm --help` lists them."""
-    from fasm.cli import bench, experiments, qp_corpus, services, stack, sweeps, tools
+    from fasm.cli import bench, experiments, goto, qp_corpus, services, stack, sweeps, tools
     from fasm.cli.common import VersionAction
     from fasm.command_line import Parser
 
@@ -33,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     tools.add_body(sub)
     bench.add_bench(sub)
     stack.add_up(sub)
+    goto.add_goto(sub)
     services.add_services(sub)
     tools.add_ur_emulator(sub)
     sweeps.add_sweep(sub)

@@ -41,15 +41,55 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+POLYSCOPE_JOINTS = ("Base", "Shoulder", "Elbow", "Wrist 1", "Wrist 2", "Wrist 3")
+
+
+def start_joints_text(scenario: Any) -> str:
+    """The joint angles to jog the arm to before `fasm up SCENARIO --plant ur` (the start pose the gateway checks),
+    in degrees as PolyScope shows them and in radians, and the flange's pose in UR's base frame as PolyScope's Move
+    tab shows it with no TCP offset (fasm.ur_gateway.frames: base is base_link turned by pi about z; joint angles
+    are the same in both)."""
+    import numpy as np
+
+    from fasm.robot import JOINT_NAMES, ur5
+    from fasm.scenario import initial_configuration
+    from fasm.ur_gateway.frames import rotvec_from_rotation_matrix, ur_base_from_base_link
+
+    robot = ur5()
+    q = initial_configuration(scenario, robot)
+    p_W, R_W = robot.frame_pose_W(q, "tool0")
+    p_base, rotvec_base = ur_base_from_base_link(p_W, rotvec_from_rotation_matrix(R_W))
+    task = scenario.task
+    lines = [f"{scenario.name}: jog the arm to these joint angles before `fasm up {scenario.name} --plant ur`",
+             f"(the task's start pose p_W = {list(task.start_position_m)} m, q_wxyz = {list(task.quat_wxyz)}, on the "
+             "branch ik_seed_rad picks; the UR gateway checks the arm is there)",
+             f"  {'PolyScope':9s} {'URDF joint':20s} {'[deg]':>9s} {'[rad]':>9s}"]
+    lines += [f"  {ui:9s} {name:20s} {deg:9.2f} {rad:9.4f}"
+              for ui, name, deg, rad in zip(POLYSCOPE_JOINTS, JOINT_NAMES, np.degrees(q), q)]
+    x, y, z = (1e3 * p_base).tolist()
+    rx, ry, rz = rotvec_base.tolist()
+    lines.append(f"  tool flange (tool0) in UR base, as PolyScope's Move tab shows it with no TCP offset: X {x:.1f} mm, "
+                 f"Y {y:.1f} mm, Z {z:.1f} mm, RX {rx:.4f} rad, RY {ry:.4f} rad, RZ {rz:.4f} rad")
+    return "\n".join(lines)
+
+
 def cmd_scenarios(args: argparse.Namespace) -> int:
     """`fasm scenarios list`: the built-in scenarios and cells; `fasm scenarios show NAME`: one's TOML."""
     import importlib.resources
 
-    from fasm.cell import load_cell
+    from fasm.cell import load_cell, load_cell_or_scenario
+    from fasm.errors import ConfigError
     from fasm.scenario import builtin_names, builtin_scenarios, load_scenario
 
     root = importlib.resources.files("fasm.scenarios")
     name = getattr(args, "name", None)  # `show NAME`, or the deprecated --show NAME
+    if name is not None and getattr(args, "start_joints", False):
+        scenario = load_cell_or_scenario(name)[1]
+        if scenario is None:
+            raise ConfigError(f"{name} is a cell: it has no start pose (a scenario's [task] has one); the arm holds "
+                              "the pose it is in, and `fasm goto X Y Z` gives it a goal")
+        print(start_joints_text(scenario))
+        return 0
     if name is not None:
         if name in builtin_names("cells") and name not in builtin_scenarios():
             load_cell(name)
@@ -99,8 +139,14 @@ def add_scenarios(sub: Any) -> None:
     actions = p.add_subparsers(dest="action", metavar="ACTION")
     actions.add_parser("list", help="the built-in scenarios and cells, one line each",
                        description="The built-in scenarios and cells, one line each.")
-    show = actions.add_parser("show", help="print a built-in scenario's or cell's TOML",
-                              description="Print a built-in scenario's or cell's TOML.")
-    show.add_argument("name", metavar="NAME", help="a built-in scenario or cell (`fasm scenarios list`)")
+    show = actions.add_parser("show", help="print a built-in scenario's or cell's TOML, or a scenario's start joints",
+                              description="Print a built-in scenario's or cell's TOML; with --start-joints, the joint "
+                              "angles to jog a real arm to before `fasm up SCENARIO --plant ur`.")
+    show.add_argument("name", metavar="NAME", help="a built-in scenario or cell (`fasm scenarios list`); with "
+                      "--start-joints also a scenario .toml file")
+    show.add_argument("--start-joints", action="store_true", help="print the scenario's start joint angles instead "
+                      "(its task's start pose on the branch ik_seed_rad picks, which the UR gateway checks the arm "
+                      "is at), in degrees as PolyScope shows them and in radians, and the flange's pose in UR's base "
+                      "frame")
     deprecated(p, "--show", "fasm scenarios show NAME", "name", metavar="NAME")
     p.set_defaults(func=cmd_scenarios)

@@ -36,7 +36,7 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
 
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
-    from fasm.stack import UpSettings, caps_text, plays_phantoms, up, with_overrides
+    from fasm.stack import UpSettings, caps_text, is_cell, plays_phantoms, up, with_overrides
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     scenario = with_overrides(args.scenario, overrides(args), out)
@@ -55,13 +55,19 @@ def cmd_up(args: argparse.Namespace) -> int:
               file=sys.stderr)
     tty = sys.stderr.isatty()
 
+    def on_router(endpoint: str) -> None:
+        if args.plant == "ur" and is_cell(scenario):  # the arm holds its pose: say where a goal goes
+            print(f"fasm up: the router listens on {endpoint}; give the arm a goal with `fasm goto X Y Z --cell "
+                  f"{scenario} --connect {endpoint}` (identity operator: its password by --password or "
+                  "FASM_ZENOH_PASSWORD, the demo's in services/router/credentials.txt)", flush=True)
+
     def progress(elapsed: float) -> None:
         line = f"fasm up: running {args.scenario} ({'realtime' if args.realtime else 'lockstep'}), {elapsed:5.1f} s"
         sys.stderr.write(("\r" + line) if tty else "")
         sys.stderr.flush()
 
     t0 = time.perf_counter()
-    metrics = up(settings, progress)
+    metrics = up(settings, progress, on_router)
     if tty:
         sys.stderr.write("\n")
     if not metrics:  # a cell alone: no task to judge

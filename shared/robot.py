@@ -174,6 +174,13 @@ class RobotModel:
         return Kinematics(points, J_every[:P], points[0].copy(), quat_wxyz, J_ee, every[P:].reshape(K, 2, 3),
                           J_every[P:].reshape(K, 2, 3, self.nq), self.capsule_radii_m)
 
+    def frame_pose_W(self, q: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """The position (3,) [m] and rotation matrix (3, 3) in W of a frame of the URDF (e.g. "tool0") at q [rad]."""
+        fid = self._frame_id(frame)
+        self._pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        pose = self.data.oMf[fid]
+        return np.array(pose.translation), np.array(pose.rotation)
+
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector); q of shape
         (S, 6) gives them at each of S configurations, (S, P+1, 3)."""

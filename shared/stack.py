@@ -273,9 +273,10 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     return cmds
 
 
-def up(s: UpSettings, progress=None) -> dict:
+def up(s: UpSettings, progress=None, on_router=None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
-    task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}."""
+    task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
+    `on_router(endpoint)` is called once the router listens, before the services start."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
     procs = group.procs
@@ -283,6 +284,8 @@ def up(s: UpSettings, progress=None) -> dict:
     recorded = True
     try:
         endpoint = start_router(group, s.port, s.rt_priority)
+        if on_router is not None:
+            on_router(endpoint)
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
