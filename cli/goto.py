@@ -135,9 +135,9 @@ def add_goto(sub: Any) -> None:
                        "must reach it (seeded with the arm's current joints, then the scenario's ik_seed_rad, then an "
                        "elbow-up branch) with joint angles inside the cell's joint box. Prints the pose and the joint "
                        "angles it put; refuses, saying why, a pose out of reach or outside the box (nothing is put).")
-    p.add_argument("x_m", type=float, metavar="X", help="the goal's position in W [m]")
-    p.add_argument("y_m", type=float, metavar="Y", help="[m]")
-    p.add_argument("z_m", type=float, metavar="Z", help="[m]")
+    p.add_argument("x_m", type=float, metavar="X", help="the goal's x in W [m]")
+    p.add_argument("y_m", type=float, metavar="Y", help="the goal's y in W [m]")
+    p.add_argument("z_m", type=float, metavar="Z", help="the goal's z in W [m]")
     p.add_argument("quat", type=float, nargs="*", metavar="Q", help="QW QX QY QZ: the goal's orientation as a unit "
                    "quaternion in W (default: the arm's own, else the scenario's task's)")
     p.add_argument("--cell", default="ur5-cell", metavar="CELL_OR_SCENARIO", help="the cell or scenario the stack "

@@ -88,8 +88,8 @@ def add_up(sub: Any) -> None:
                        "--horizon, --p-gamma and --set override the file's keys as `fasm experiment`'s do: the result "
                        "is written once to DIR/scenario.toml (a cell: DIR/cell.toml), which every service reads.")
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
-                   "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
-                   "stop with Ctrl-C)")
+                   "task), or with --plant ur a cell alone (the arm holds its pose until `fasm goto` puts a reference "
+                   "pose; stop with Ctrl-C)")
     p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="the MuJoCo simulator or the UR5 gateway")
     add_overrides(p, "the scenario's or cell's")
     g = p.add_mutually_exclusive_group()
