@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from fasm.cli.common import add_stack_rt_priority, deprecated, summary_text
+from fasm.cli.common import add_overrides, add_stack_rt_priority, deprecated, overrides, summary_text
 
 
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
@@ -37,11 +37,14 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
     from fasm.cli.services import live_view
-    from fasm.stack import UpSettings, caps_text, listening, plays_phantoms, up
+    from fasm.stack import UpSettings, caps_text, is_cell, listening, plays_phantoms, up, with_overrides
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     view = live_view(args.view)
-    settings = UpSettings(args.scenario, args.plant, not args.realtime, out, args.robot_ip,
+    scenario = with_overrides(args.scenario, overrides(args), out)
+    if scenario != args.scenario:
+        print(f"fasm up: {args.scenario} with {' '.join(overrides(args))}: every service reads {scenario}", flush=True)
+    settings = UpSettings(scenario, args.plant, not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           accel_limit_rad_s2=args.accel_limit_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
@@ -59,6 +62,12 @@ def cmd_up(args: argparse.Namespace) -> int:
     relay = view.port if view is not None else None  # a served live view is announced once the recorder serves it
     watch = f"fasm up: {view.describe()}" if view is not None else ""
 
+    def on_router(endpoint: str) -> None:
+        if args.plant == "ur" and is_cell(scenario):  # the arm holds its pose: say where a goal goes
+            print(f"fasm up: the router listens on {endpoint}; give the arm a goal with `fasm goto X Y Z --cell "
+                  f"{scenario} --connect {endpoint}` (identity operator: its password by --password or "
+                  "FASM_ZENOH_PASSWORD, the demo's in services/router/credentials.txt)", flush=True)
+
     def progress(elapsed: float) -> None:
         nonlocal relay
         if relay is not None and listening(relay):
@@ -69,7 +78,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         sys.stderr.flush()
 
     t0 = time.perf_counter()
-    metrics = up(settings, progress)
+    metrics = up(settings, progress, on_router)
     if tty:
         sys.stderr.write("\n")
     if not metrics:  # a cell alone: no task to judge
@@ -87,11 +96,14 @@ def add_up(sub: Any) -> None:
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
                        description="Start the Zenoh router and every service as separate processes, show progress, "
                        "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
-                       "(the same metrics as `fasm experiment`), the figures and one log per service.")
+                       "(the same metrics as `fasm experiment`), the figures and one log per service. --controller, "
+                       "--horizon, --p-gamma and --set override the file's keys as `fasm experiment`'s do: the result "
+                       "is written once to DIR/scenario.toml (a cell: DIR/cell.toml), which every service reads.")
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
-                   "task), or with --plant ur a cell alone (the arm holds its pose until a reference pose comes; "
-                   "stop with Ctrl-C)")
+                   "task), or with --plant ur a cell alone (the arm holds its pose until `fasm goto` puts a reference "
+                   "pose; stop with Ctrl-C)")
     p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="the MuJoCo simulator or the UR5 gateway")
+    add_overrides(p, "the scenario's or cell's")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", default=True,
                    help="the sim advances only when the command for its latest state has arrived (default: "

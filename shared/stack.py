@@ -145,6 +145,22 @@ class UpSettings:
     max_speed_rad_s: float | None = None
 
 
+def with_overrides(name_or_path: str, settings: tuple[str, ...], out: Path) -> str:
+    """The cell or scenario the stack runs: `name_or_path` itself without `settings`, else the file it becomes with
+    them applied ("section.key=value", as `fasm experiment --set` takes them), written once to `out`/scenario.toml
+    (a cell: `out`/cell.toml) with every key resolved, so that every service reads the same configuration."""
+    from fasm.cell import load_cell_or_scenario
+    from fasm.scenario import cell_to_toml, scenario_to_toml
+
+    if not settings:
+        return name_or_path
+    cell, scenario = load_cell_or_scenario(name_or_path, settings)
+    path = out / ("cell.toml" if scenario is None else "scenario.toml")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(cell_to_toml(cell) if scenario is None else scenario_to_toml(scenario))
+    return str(path)
+
+
 def up_caps(s: UpSettings):
     """With --plant ur, the caps the controller and the gateway share (fasm.cell.Caps), resolved once: the flags,
     else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's own)."""
@@ -270,9 +286,10 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     return cmds
 
 
-def up(s: UpSettings, progress=None) -> dict:
+def up(s: UpSettings, progress=None, on_router=None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
-    task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}."""
+    task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
+    `on_router(endpoint)` is called once the router listens, before the services start."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
     procs = group.procs
@@ -280,6 +297,8 @@ def up(s: UpSettings, progress=None) -> dict:
     recorded = True
     try:
         endpoint = start_router(group, s.port, s.rt_priority)
+        if on_router is not None:
+            on_router(endpoint)
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
