@@ -270,3 +270,35 @@ def test_needed_services_are_the_controller_and_the_observer_when_there_are_obst
         "controller", "observer"]
     assert needed_services(None, SimpleNamespace(perception=["camera"])) == ["controller", "observer"]
     assert needed_services(None, SimpleNamespace(perception=[])) == ["controller"]
+
+
+def test_the_status_names_what_holds_the_arm_and_goes_out_at_once_when_that_changes():
+    """Not started, then no command yet, then free; a stopped program, re-uploaded, then free at the next command;
+    a protective stop; the run's end. Each change forces a status (the phantom player waits on it)."""
+    from fasm.holds import HoldCause
+
+    c = Cell()
+    c.tick()
+    assert c.path.hold_cause() is HoldCause.NOT_STARTED and c.path.status_payload()["hold"] == "not_started"
+    c.path.start_run()
+    c.out.statuses.clear()
+    c.tick()
+    assert c.path.hold_cause() is HoldCause.NO_COMMAND and c.out.statuses == [True]
+    seen = []
+    for step in ("command", dict(runtime_state=1), dict(runtime_state=1), {}, "command", dict(safety_mode=3), {},
+                 "command"):
+        if step == "command":
+            assert c.command()
+            c.out.statuses.clear()
+            c.tick()
+        else:
+            c.out.statuses.clear()
+            c.tick(**step)
+        seen.append((c.path.status_payload()["hold"], any(c.out.statuses)))  # a forced status went out
+    assert seen == [(None, True), ("program_stopped", True), ("program_stopped", False), ("no_command", True),
+                    (None, True), ("safety_stop", True), ("no_command", True), (None, True)]
+    c.path.shutdown("done")
+    assert c.path.hold_cause() is HoldCause.RUN_ENDED
+    dry = running(dry_run=True)
+    dry.tick(runtime_state=1)  # a dry run needs no program: its commands are logged, so nothing holds it
+    assert dry.path.hold_cause() is None

@@ -11,7 +11,9 @@ speaks through :class:`Outputs` (the Zenoh shell of :mod:`fasm.ur_gateway.node`,
 - a stop (``speedJ(0)`` at the link's stop deceleration) goes out when commands stop for ``command_timeout_s``, when
   the robot's clock stops advancing for ``state_timeout_s``, when the robot leaves normal / running / playing (a
   fault), when the controller goes, on every new link, and at shutdown;
-- the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``.
+- the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``;
+- the status names what holds the arm (``"hold"``, :meth:`CommandPath.hold_cause`), and goes out at once when that
+  changes: the phantom player moves its obstacles only while it is null, the recorder reports every hold.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Protocol
 
 import numpy as np
 
+from fasm.holds import HoldCause
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
 from fasm.ur_gateway.clock import HostClockMap
@@ -43,6 +46,9 @@ ROBOT_WATCHDOG_S = 0.08
 HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
 LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
 STATUS_LATENCY_WINDOW = 2000
+# the robot's motion refusal (RobotState.motion_refusal) as the cause of a hold
+FAULT_HOLDS = {"disconnected": HoldCause.LINK_DOWN, "safety_mode": HoldCause.SAFETY_STOP,
+               "robot_mode": HoldCause.ROBOT_MODE, "runtime_state": HoldCause.PROGRAM_STOPPED}
 
 
 def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
@@ -140,6 +146,7 @@ class CommandPath:
         self.last_housekeeping = -math.inf
         self.last_dry_print = 0.0
         self.dry_printed = 0
+        self.last_hold: HoldCause | None = HoldCause.NOT_STARTED  # the hold the state loop last saw
 
     # ------------------------------------------------------------------------------------------ the run
     def on_link_event(self, ev: LinkEvent) -> None:
@@ -185,6 +192,35 @@ class CommandPath:
         if self.settings.dry_run:
             return "dry run"
         return "commanding" if self.commanding else "holding"
+
+    def hold_cause(self) -> HoldCause | None:
+        """What holds the arm now (the first of :meth:`state_name`'s reasons), None when the controller's commands
+        move it (in a dry run: are logged)."""
+        if self.closing:
+            return HoldCause.RUN_ENDED
+        if not self.link.is_connected():
+            return HoldCause.LINK_DOWN
+        if not self.state_fresh:
+            return HoldCause.STATE_STALE
+        if self.fault is not None:
+            return FAULT_HOLDS.get(self.fault, HoldCause.ROBOT_MODE)
+        if self.resume_reason is not None:
+            return HoldCause.LINK_RECHECK
+        if self.controller_gone:
+            return HoldCause.CONTROLLER_GONE
+        if not self.publishing:
+            return HoldCause.NOT_STARTED
+        if self.settings.dry_run or self.commanding:
+            return None
+        return HoldCause.NO_COMMAND
+
+    def _check_hold(self) -> bool:
+        """True when the hold changed since the last round (its status goes out at once)."""
+        cause = self.hold_cause()
+        if cause == self.last_hold:
+            return False
+        self.last_hold = cause
+        return True
 
     # ------------------------------------------------------------------------------------------ reporting
     def _counts(self) -> dict:
@@ -245,6 +281,7 @@ class CommandPath:
             "controller_gone": self.controller_gone, "commanding": self.commanding,
             "command_to_speedj_ms": latency_stats(recent),
             "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
+            "hold": None if (hold := self.hold_cause()) is None else hold.key,
             "link_process_pid": self.link.child_pid,
         }
 
@@ -389,6 +426,7 @@ class CommandPath:
             elif fresh and s.connected and self.fault is None:
                 self.last_good = s
         force |= self._check_commands(fresh, now)
+        force |= self._check_hold()
         if not force and now - self.last_housekeeping < HOUSEKEEPING_S:
             return
         self.last_housekeeping = now
