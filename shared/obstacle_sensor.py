@@ -5,6 +5,7 @@ capsule's sample carries its half-axis, which the sensor reports exactly (its or
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,13 +40,15 @@ class ObstacleSensor:
         """When the next sample is taken [s]."""
         return self._next_sample * self.period_s
 
-    def poll(self, t_s: float) -> list[Measurement]:
-        """Take the samples due by t_s and return those that have arrived by t_s, oldest first."""
+    def poll(self, t_s: float, motion_time: Callable[[float], float] | None = None) -> list[Measurement]:
+        """Take the samples due by t_s and return those that have arrived by t_s, oldest first. `motion_time` maps a
+        sample's time to the time the obstacles have moved for (default the same: the phantom player's obstacles
+        stand still while the arm is held)."""
         while self._next_sample * self.period_s <= t_s + 1e-9:
             t_meas = self._next_sample * self.period_s
             for i, obstacle in enumerate(self.obstacles):
                 noise = self._rng.normal(0.0, self.settings.noise_std_m, 3) if self.settings.noise_std_m > 0 else 0.0
-                position = obstacle.position_at(t_meas) + noise
+                position = obstacle.position_at(t_meas if motion_time is None else motion_time(t_meas)) + noise
                 self._in_flight.append(Measurement(i, t_meas, t_meas + self.settings.latency_s, position,
                                                    obstacle.half_axis_W))
             self._next_sample += 1
