@@ -14,8 +14,8 @@ if TYPE_CHECKING:
     from fasm.keys import Keys
 
 __all__ = ["VersionAction", "add_overrides", "add_rt_priority", "add_stack_rt_priority", "cap_flags", "controller_kinds",
-           "deprecated", "keys", "overrides", "progress", "scenario_argument", "summary_text", "version_text",
-           "warn_deprecated"]
+           "deprecated", "holds_text", "keys", "overrides", "progress", "scenario_argument", "summary_text",
+           "version_text", "warn_deprecated"]
 
 
 def version_text() -> str:
@@ -109,7 +109,26 @@ def summary_text(m: dict[str, Any], wall_s: float | None = None) -> str:
     ]
     if m["trigger_time_s"] is None and m.get("trigger_time_note"):
         lines.insert(3, f"  no trigger moment: {m['trigger_time_note']}")
+    lines[3:3] = holds_text(m)
     return "\n".join(lines)
+
+
+def holds_text(m: dict[str, Any]) -> list[str]:
+    """A real arm's holds beside the collision verdict: each interval with its cause (and the causes that followed
+    within it), and how long the phantom obstacles waited; nothing for a run without a gateway (the sim)."""
+    if "holds" not in m:
+        return []
+    holds = m["holds"]
+    held = f"{len(holds)} time(s), {m.get('held_s', 0.0):.2f} s in all" if holds else "never"
+    lines = [f"  arm held: {held}"]
+    for h in holds:
+        end = "the end" if h["end_s"] is None else f"{h['end_s']:.2f} s"
+        then = f" (then: {', '.join(h['then'])})" if h["then"] else ""
+        lines.append(f"    {h['start_s']:.2f} s to {end}: {h['cause']}: {h['message']}{then}")
+    if m.get("phantoms_waited_s") is not None:
+        lines.append(f"  the phantom obstacles waited {m['phantoms_waited_s']:.2f} s for the arm (they move only while it "
+                     "is ready; a real obstacle does not wait)")
+    return lines
 
 
 def keys(args: argparse.Namespace, cell: Cell | None = None) -> Keys:

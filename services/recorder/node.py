@@ -9,11 +9,13 @@ commands, truth) is counted with the drops the recorder prints when it stops.
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 
 import numpy as np
 
+from fasm.holds import hold_of_status
 from fasm.keys import Keys
 from fasm.messages import (ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement,
                            PHANTOM_SENSOR, PlantTruth, ServiceStatus)
@@ -28,6 +30,7 @@ from fasm.provenance import provenance, write_metrics
 from fasm.realtime import lower_priority
 
 PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
+HELD = ("ur-gateway", "obstacles")  # the statuses that say when the arm was held and how the phantoms waited
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
 RECORDER_NICE = 10  # the recorder's nice value: the control path's processes (nice 0) take the CPU first
 BATCH_PERIOD_S = 0.05  # the recorder decodes and writes what arrived every 50 ms
@@ -47,6 +50,18 @@ class SequenceGaps:
         last = self._last.get(stream)
         self._last[stream] = seq
         return seq - last - 1 if last is not None and seq > last + 1 else 0
+
+
+def _status_entry(st: ServiceStatus):
+    """What the judgement takes from a status: the gateway's (t_s, hold), the phantom player's clock; None when
+    the status does not carry it (a service of another version)."""
+    try:
+        if st.service == "ur-gateway":
+            return st.t_s, hold_of_status(st.dropped_json)
+        clock = json.loads(st.dropped_json).get("clock")
+        return clock if isinstance(clock, dict) else None
+    except (ValueError, AttributeError):
+        return None
 
 
 class _Writer:
@@ -127,7 +142,14 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
 
         def on_status(sample) -> None:
             st = node.decode(ServiceStatus, sample)
-            if st is not None and st.service in PLANTS and st.state == "done":
+            if st is None:
+                return
+            if st.service in HELD and (entry := _status_entry(st)) is not None:  # before "done" ends the run
+                if st.service == "ur-gateway":
+                    log.gateway_holds.append(entry)
+                else:
+                    log.phantom_clock = entry
+            if st.service in PLANTS and st.state == "done":
                 done.set()
 
         ring = node.zenoh.handlers.RingChannel

@@ -3,7 +3,9 @@
 Every time of the judgement is the run's own: seconds since its first joint state. The stack clock the messages
 carry starts at 0 with the simulator but is Unix time with a real arm (about 1.7e9 s), so the task's reference, the
 scenario's obstacles, the trace and the duration are all taken relative to the first state (`t_start_s` in the
-metrics says where that was on the stack clock).
+metrics says where that was on the stack clock). With a UR the arm's holds come from the gateway's statuses
+(`holds` in the metrics), and phantom obstacles are judged where the phantom player put them: on its clock, which
+stands still while the arm is held (`phantoms_waited_s`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fasm.holds import Hold, HoldCause, HoldLog
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
 from fasm.robot import RobotModel
 from fasm.scenario import Scenario
@@ -27,6 +30,33 @@ class StreamLog:
     diagnostics: list[ControllerDiagnostics] = field(default_factory=list)
     truths: list[PlantTruth] = field(default_factory=list)
     estimates: list[ObstacleEstimateMessage] = field(default_factory=list)
+    gateway_holds: list[tuple[float, HoldCause | None]] = field(default_factory=list)  # (status t_s, hold) in order
+    phantom_clock: dict | None = None  # the phantom player's latest clock (PhantomObstacles.clock), None: no player
+
+
+def arm_holds(statuses: list[tuple[float, HoldCause | None]], t0_s: float) -> list[Hold]:
+    """The holds of the run from the gateway's statuses (t_s, hold), in arrival order: those before the run started
+    (NOT_STARTED) left out, a status stamped before the first state (the gateway's t_s is 0 until then) counted from
+    it, and the run's end (RUN_ENDED) closing the last hold."""
+    log = HoldLog()
+    for t_s, cause in statuses:
+        if cause is HoldCause.NOT_STARTED:
+            continue
+        if cause is HoldCause.RUN_ENDED:
+            log.update(max(t_s, t0_s), None)
+            break
+        log.update(max(t_s, t0_s), cause)
+    return log.holds
+
+
+def phantom_time(clock: dict | None, t0_s: float):
+    """Stack time -> the time the scenario's obstacles have moved for: the phantom player's clock (its start and the
+    holds it stood still through), or the time since the first state without one."""
+    if clock is None:
+        return lambda t_s: t_s - t0_s
+    start = float(clock["t0_s"])
+    log = HoldLog([Hold.from_dict(h, start) for h in clock["holds"]])
+    return lambda t_s: log.free_time_s(start, t_s)
 
 
 def _body_rows(t_rows_s: np.ndarray, truths: list[PlantTruth], M: int
@@ -56,7 +86,8 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     """One Trace row per controller step (the state it answered); h and the joint box on every state sample, the
     body's clearance on every PlantTruth (the sim's MuJoCo measure of the link shapes).
 
-    Times are relative to the first state: the scenario's obstacles and task are evaluated at ``t_s - t0``.
+    Times are relative to the first state: the task is evaluated at ``t_s - t0``, the scenario's obstacles there
+    too, or on the phantom player's clock when one played them (:func:`phantom_time`).
     """
     c = scenario.controller
     states = sorted(log.states.values(), key=lambda s: s.seq)
@@ -64,18 +95,20 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     if not states or not diags:
         raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
     t0 = states[0].t_s
+    obstacle_time = phantom_time(log.phantom_clock, t0)
     # H and gamma per barrier element of the controller (its points, or the body's capsules), h per point
     M, P = len(scenario.obstacles), diags[0].n_points or robot.n_points
     lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
 
-    def centres(t: float) -> np.ndarray:
+    def centres(t_s: float) -> np.ndarray:  # at `t_s` on the stack clock
+        t = obstacle_time(t_s)
         return np.array([o.position_at(t) for o in scenario.obstacles]).reshape(M, 3)
 
     min_h, collided, box = np.inf, False, False
     for s in states:
         box |= bool(np.any(s.q_rad < lo - JOINT_BOX_TOL_RAD) or np.any(s.q_rad > hi + JOINT_BOX_TOL_RAD))
         if M:
-            h = true_clearance(robot.point_positions(s.q_rad), centres(s.t_s - t0), scenario.obstacles, c.d_min_m)
+            h = true_clearance(robot.point_positions(s.q_rad), centres(s.t_s), scenario.obstacles, c.d_min_m)
             min_h = min(min_h, float(h.min()))
             collided |= bool(np.any(h + c.d_min_m < 0))
     truths = sorted((t for t in log.truths if t.min_distance_m.size == M), key=lambda t: t.t_s)
@@ -100,7 +133,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             if e.obstacle_id < M:
                 D = e.D.reshape(-1, 3)
                 est[e.obstacle_id], vel[e.obstacle_id] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
-        o = centres(s.t_s - t0)
+        o = centres(s.t_s)
         h = true_clearance(kin.points_W, o, scenario.obstacles, c.d_min_m)
         for key, value in (("t", s.t_s - t0), ("q", s.q_rad), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
                            ("ref", ref_pos), ("refq", ref_quat), ("H", H), ("h", h), ("gamma", gamma), ("obs", o),
@@ -127,4 +160,18 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     metrics["t_start_s"] = float(t0)
     metrics["state_to_command_latency_ms"] = median_p99_max([d.latency_ms for d in diags])
     metrics["states"] = len(states)
+    metrics.update(_hold_metrics(log, t0, states[-1].t_s, obstacle_time))
     return RunResult(scenario, trace, metrics, None)
+
+
+def _hold_metrics(log: StreamLog, t0_s: float, t_last_s: float, obstacle_time) -> dict:
+    """With a UR, every interval the arm was held on the run's time base (`holds`, `held_s`), and with phantoms how
+    long they waited (`phantoms_waited_s`); nothing for the sim."""
+    m: dict = {}
+    if log.gateway_holds:
+        holds = arm_holds(log.gateway_holds, t0_s)
+        m["holds"] = [h.to_dict(t0_s) for h in holds]
+        m["held_s"] = round(sum(h.held_s(t_last_s) for h in holds), 4)
+    if log.phantom_clock is not None:
+        m["phantoms_waited_s"] = round((t_last_s - t0_s) - obstacle_time(t_last_s), 4)
+    return m
