@@ -114,8 +114,8 @@ def summary_text(m: dict[str, Any], wall_s: float | None = None) -> str:
 
 
 def holds_text(m: dict[str, Any]) -> list[str]:
-    """A real arm's holds beside the collision verdict: each interval with its cause (and the causes that followed
-    within it), and how long the phantom obstacles waited; nothing for a run without a gateway (the sim)."""
+    """A real arm's holds beside the collision verdict: each interval with the cause that held it longest (and all
+    its causes in turn), and how long the phantom obstacles waited; nothing for a run without a gateway (the sim)."""
     if "holds" not in m:
         return []
     holds = m["holds"]
@@ -123,11 +123,11 @@ def holds_text(m: dict[str, Any]) -> list[str]:
     lines = [f"  arm held: {held}"]
     for h in holds:
         end = "the end" if h["end_s"] is None else f"{h['end_s']:.2f} s"
-        then = f" (then: {', '.join(h['then'])})" if h["then"] else ""
-        lines.append(f"    {h['start_s']:.2f} s to {end}: {h['cause']}: {h['message']}{then}")
+        steps = f" (in turn: {', '.join(f'{c} at {t:.2f} s' for c, t in h['causes'])})" if len(h["causes"]) > 1 else ""
+        lines.append(f"    {h['start_s']:.2f} s to {end}: {h['cause']}: {h['message']}{steps}")
     if m.get("phantoms_waited_s") is not None:
-        lines.append(f"  the phantom obstacles waited {m['phantoms_waited_s']:.2f} s for the arm (they move only while it "
-                     "is ready; a real obstacle does not wait)")
+        lines.append(f"  the phantom obstacles waited {m['phantoms_waited_s']:.2f} s for the arm and moved for "
+                     f"{m['phantom_time_s']:.2f} s (only while it was ready; a real obstacle does not wait)")
     return lines
 
 

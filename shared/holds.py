@@ -9,8 +9,10 @@ timing relative to the arm is the scenario's whatever the robot does at start-up
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import NamedTuple
 
 
 class HoldCause(Enum):
@@ -40,13 +42,19 @@ class HoldCause(Enum):
         raise ValueError(f"hold cause {key!r}: expected one of {', '.join(c.key for c in cls)}")
 
 
-def hold_of_status(payload_json: str) -> HoldCause | None:
-    """The hold a gateway status names (its ``dropped_json`` payload's ``"hold"``), None when the arm is ready.
-    ValueError when the payload is not a JSON object with a known ``"hold"`` (a gateway that does not say)."""
+STOPPED = "stopped"  # the last status of every service (fasm.node.ServiceNode.close), which carries no fields
+
+
+def hold_of_status(payload_json: str, state: str = "") -> HoldCause | None:
+    """The hold a gateway status names (its ``dropped_json`` payload's ``"hold"``), None when the arm is ready;
+    RUN_ENDED for the gateway's last status (`state` "stopped"). ValueError when the payload is not a JSON object
+    with a known ``"hold"`` (a gateway that does not say)."""
     try:
         payload = json.loads(payload_json)
     except ValueError as e:
         raise ValueError(f"a gateway status whose payload is not JSON: {payload_json[:80]!r}") from e
+    if state == STOPPED and isinstance(payload, dict) and "hold" not in payload:
+        return HoldCause.RUN_ENDED
     if not isinstance(payload, dict) or "hold" not in payload:
         raise ValueError("a gateway status without \"hold\" (the cause that holds the arm, or null): a gateway of "
                          "another version")
@@ -54,15 +62,31 @@ def hold_of_status(payload_json: str) -> HoldCause | None:
     return None if key is None else HoldCause.from_key(str(key))
 
 
-@dataclass(frozen=True)
-class Hold:
-    """One interval in which the arm was held [s, stack clock]: the cause that held it first, and the causes that
-    followed within the same interval (a stopped program re-uploaded: a link check, then the first command)."""
+class Step(NamedTuple):
+    """A cause within a hold, from `start_s` [s, stack clock]."""
 
     cause: HoldCause
     start_s: float
+
+
+@dataclass(frozen=True)
+class Hold:
+    """One interval in which the arm was held [s, stack clock], and its causes in turn (a stopped program: the
+    program, then the first command after its re-upload). Its `cause` is the one that held it longest."""
+
+    steps: tuple[Step, ...]
     end_s: float | None = None  # None: held to the end of the record
-    then: tuple[HoldCause, ...] = ()
+
+    @property
+    def start_s(self) -> float:
+        return self.steps[0].start_s
+
+    @property
+    def cause(self) -> HoldCause:
+        """The cause that held the arm longest in this interval (the first of equals)."""
+        ends = [s.start_s for s in self.steps[1:]] + [self.end_s]
+        spans = [(math.inf if end is None else end) - s.start_s for s, end in zip(self.steps, ends)]
+        return self.steps[spans.index(max(spans))].cause
 
     def held_s(self, until_s: float) -> float:
         """How long it held before `until_s` [s]."""
@@ -70,48 +94,47 @@ class Hold:
         return max(0.0, end - self.start_s)
 
     def to_dict(self, t0_s: float = 0.0) -> dict:
-        """For metrics.json and a status: times relative to `t0_s` [s], the causes by key and the first in words."""
+        """For metrics.json and a status: times relative to `t0_s` [s], the main cause by key and in words, and
+        every cause in turn with its start."""
         return {"cause": self.cause.key, "message": self.cause.message, "start_s": round(self.start_s - t0_s, 4),
                 "end_s": None if self.end_s is None else round(self.end_s - t0_s, 4),
                 "duration_s": None if self.end_s is None else round(self.end_s - self.start_s, 4),
-                "then": [c.key for c in self.then]}
+                "causes": [[s.cause.key, round(s.start_s - t0_s, 4)] for s in self.steps]}
 
     @classmethod
     def from_dict(cls, d: dict, t0_s: float = 0.0) -> Hold:
-        """The inverse of :meth:`to_dict` (ValueError or KeyError on a malformed one)."""
+        """The inverse of :meth:`to_dict` (ValueError, KeyError or TypeError on a malformed one)."""
         end = d["end_s"]
-        return cls(HoldCause.from_key(d["cause"]), float(d["start_s"]) + t0_s,
-                   None if end is None else float(end) + t0_s, tuple(HoldCause.from_key(k) for k in d["then"]))
+        return cls(tuple(Step(HoldCause.from_key(k), float(t) + t0_s) for k, t in d["causes"]),
+                   None if end is None else float(end) + t0_s)
 
 
 @dataclass
 class HoldLog:
     """The holds of a run, from causes given in time order: a hold opens at the first cause after a ready (None) and
-    closes at the next ready; a cause that changes within it is kept in its `then`."""
+    closes at the next ready; a cause that changes within it is a further step of it."""
 
     holds: list[Hold] = field(default_factory=list)
 
     @property
     def held(self) -> HoldCause | None:
-        """The cause of the open hold, None when the arm is free."""
+        """The cause holding the arm now, None when it is free."""
         last = self.holds[-1] if self.holds else None
-        return None if last is None or last.end_s is not None else (last.then[-1] if last.then else last.cause)
+        return None if last is None or last.end_s is not None else last.steps[-1].cause
 
     def update(self, t_s: float, cause: HoldCause | None) -> bool:
         """The cause at `t_s` (None: ready); True when it changed. Times never go back: an earlier `t_s` than the
-        open hold's start counts from that start."""
+        hold's last step (or the last hold's end) counts from there."""
         current = self.held
         if cause == current:
             return False
         if cause is not None and current is None:  # a new hold, from the end of the last
             start = max(t_s, self.holds[-1].end_s or t_s) if self.holds else t_s
-            self.holds.append(Hold(cause, start))
+            self.holds.append(Hold((Step(cause, start),)))
             return True
         last = self.holds[-1]
-        if cause is None:
-            self.holds[-1] = Hold(last.cause, last.start_s, max(t_s, last.start_s), last.then)
-        else:
-            self.holds[-1] = Hold(last.cause, last.start_s, None, last.then + (cause,))
+        t_s = max(t_s, last.steps[-1].start_s)
+        self.holds[-1] = Hold(last.steps, t_s) if cause is None else Hold(last.steps + (Step(cause, t_s),))
         return True
 
     def held_s(self, until_s: float) -> float:

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from fasm.cli.common import summary_text
-from fasm.holds import Hold, HoldCause, HoldLog, hold_of_status
+from fasm.holds import Hold, HoldCause, HoldLog, Step, hold_of_status
 from fasm.messages import ControllerDiagnostics, JointState
 from fasm.perception.phantom import PhantomObstacles
-from fasm.recorder.stream_metrics import StreamLog, arm_holds, build_result, phantom_time
+from fasm.recorder.stream_metrics import StreamLog, build_result, phantom_time
 from fasm.robot import ur5
 from fasm.scenario import initial_configuration, load_scenario
 
@@ -22,13 +22,16 @@ SCENARIO = "exp1-large-fast"  # one obstacle from [0.60, -0.40, 0.18] along +y a
 
 def test_a_hold_opens_at_the_first_cause_keeps_the_causes_that_follow_and_closes_when_ready():
     log = HoldLog()
-    assert log.update(T0, HoldCause.PROGRAM_STOPPED) and log.held is HoldCause.PROGRAM_STOPPED
+    assert log.update(T0, HoldCause.NO_COMMAND) and log.held is HoldCause.NO_COMMAND
+    assert log.update(T0 + 0.01, HoldCause.PROGRAM_STOPPED) and log.held is HoldCause.PROGRAM_STOPPED
     assert not log.update(T0 + 1.0, HoldCause.PROGRAM_STOPPED)  # the same cause again: no change
     assert log.update(T0 + 4.0, HoldCause.LINK_RECHECK) and log.update(T0 + 4.5, HoldCause.NO_COMMAND)
     assert log.update(T0 + 4.6, None) and log.held is None
     assert log.update(T0 + 20.0, HoldCause.SAFETY_STOP)
-    assert log.holds == [Hold(HoldCause.PROGRAM_STOPPED, T0, T0 + 4.6, (HoldCause.LINK_RECHECK, HoldCause.NO_COMMAND)),
-                         Hold(HoldCause.SAFETY_STOP, T0 + 20.0)]
+    first = Hold((Step(HoldCause.NO_COMMAND, T0), Step(HoldCause.PROGRAM_STOPPED, T0 + 0.01),
+                  Step(HoldCause.LINK_RECHECK, T0 + 4.0), Step(HoldCause.NO_COMMAND, T0 + 4.5)), T0 + 4.6)
+    assert log.holds == [first, Hold((Step(HoldCause.SAFETY_STOP, T0 + 20.0),))]
+    assert first.cause is HoldCause.PROGRAM_STOPPED  # the one that held it longest, not the first
     assert log.held_s(T0 + 22.0) == pytest.approx(6.6)
     # the time not held: 10 s from the start less the 4.6 s hold; from 20 s on it stands still
     assert log.free_time_s(T0, T0 + 10.0) == pytest.approx(5.4)
@@ -38,10 +41,11 @@ def test_a_hold_opens_at_the_first_cause_keeps_the_causes_that_follow_and_closes
     # times never go back: a ready stamped before the hold began ends it at its start
     log.update(T0 + 19.0, None)
     assert log.holds[-1].end_s == T0 + 20.0
-    d = log.holds[0].to_dict(T0)
+    d = first.to_dict(T0)
     assert d == {"cause": "program_stopped", "message": HoldCause.PROGRAM_STOPPED.message, "start_s": 0.0,
-                 "end_s": 4.6, "duration_s": 4.6, "then": ["link_recheck", "no_command"]}
-    assert Hold.from_dict(d, T0) == log.holds[0]
+                 "end_s": 4.6, "duration_s": 4.6, "causes": [["no_command", 0.0], ["program_stopped", 0.01],
+                                                             ["link_recheck", 4.0], ["no_command", 4.5]]}
+    assert Hold.from_dict(json.loads(json.dumps(d)), T0) == first
 
 
 def test_a_gateway_status_names_its_hold_or_says_why_it_cannot_be_read():
@@ -53,6 +57,8 @@ def test_a_gateway_status_names_its_hold_or_says_why_it_cannot_be_read():
         hold_of_status(json.dumps({"hold": "asleep"}))
     with pytest.raises(ValueError, match="not JSON"):
         hold_of_status("{")
+    # the last status of a stopping gateway (every service's "stopped") carries no fields: the run is over
+    assert hold_of_status(json.dumps({"dropped": {}}), "stopped") is HoldCause.RUN_ENDED
 
 
 def test_phantoms_wait_at_their_pose_with_fresh_stamps_while_the_arm_is_held():
@@ -82,16 +88,6 @@ def test_phantoms_wait_at_their_pose_with_fresh_stamps_while_the_arm_is_held():
     assert phantom_time(json.loads(json.dumps(clock)), T0)(T0 + 6.0) == pytest.approx(3.0)
 
 
-def test_the_runs_holds_leave_out_the_wait_before_the_run_and_end_with_it():
-    statuses = [(0.0, HoldCause.NOT_STARTED), (0.0, HoldCause.NO_COMMAND), (T0 + 0.01, HoldCause.PROGRAM_STOPPED),
-                (T0 + 4.5, HoldCause.NO_COMMAND), (T0 + 4.52, None), (T0 + 20.0, HoldCause.PROGRAM_STOPPED),
-                (T0 + 23.0, None), (T0 + 44.0, HoldCause.RUN_ENDED), (T0 + 44.1, HoldCause.NO_COMMAND)]
-    holds = arm_holds(statuses, T0)
-    assert holds == [Hold(HoldCause.NO_COMMAND, T0, T0 + 4.52, (HoldCause.PROGRAM_STOPPED, HoldCause.NO_COMMAND)),
-                     Hold(HoldCause.PROGRAM_STOPPED, T0 + 20.0, T0 + 23.0)]
-    assert arm_holds(statuses[:6], T0)[-1].end_s is None  # still held when the record ends
-
-
 def stream(t0_s: float, seconds: float = 6.0, every: int = 20) -> StreamLog:
     """The arm standing at the start pose, a controller step every `every` states at 500 Hz."""
     sc = load_scenario(SCENARIO)
@@ -115,8 +111,9 @@ def test_the_recorder_judges_phantoms_on_the_players_clock_and_reports_the_holds
     unheld = build_result(sc, robot, stream(T0)).metrics
     assert unheld["min_h_m"] < 0 and unheld["collided_points"] and "holds" not in unheld
     log = stream(T0)
-    log.gateway_holds = [(0.0, HoldCause.NO_COMMAND), (T0 + 0.02, HoldCause.PROGRAM_STOPPED), (T0 + 4.0, None)]
-    log.phantom_clock = {"t0_s": T0, "holds": [Hold(HoldCause.NO_COMMAND, T0, T0 + 4.0).to_dict(T0)]}
+    log.gateway_holds = [Hold((Step(HoldCause.NO_COMMAND, T0), Step(HoldCause.PROGRAM_STOPPED, T0 + 0.02)),
+                              T0 + 4.0).to_dict()]
+    log.phantom_clock = {"t0_s": T0, "holds": [Hold((Step(HoldCause.NO_COMMAND, T0),), T0 + 4.0).to_dict(T0)]}
     result = build_result(sc, robot, log)
     m = result.metrics
     two_s = build_result(sc, robot, stream(T0, seconds=2.0)).metrics
@@ -126,13 +123,14 @@ def test_the_recorder_judges_phantoms_on_the_players_clock_and_reports_the_holds
     waited = result.trace.t_s < 4.0
     assert np.allclose(result.trace.obstacle_W[waited, 0], start)
     np.testing.assert_allclose(result.trace.obstacle_W[-1, 0], sc.obstacles[0].position_at(result.trace.t_s[-1] - 4.0))
-    assert m["holds"] == [{"cause": "no_command", "message": HoldCause.NO_COMMAND.message, "start_s": 0.0,
-                           "end_s": 4.0, "duration_s": 4.0, "then": ["program_stopped"]}]
+    assert m["holds"] == [{"cause": "program_stopped", "message": HoldCause.PROGRAM_STOPPED.message, "start_s": 0.0,
+                           "end_s": 4.0, "duration_s": 4.0, "causes": [["no_command", 0.0], ["program_stopped", 0.02]]}]
     assert m["held_s"] == pytest.approx(4.0) and m["phantoms_waited_s"] == pytest.approx(4.0)
+    assert m["phantom_time_s"] == pytest.approx(result.trace.t_s[-1] - 4.0, abs=0.04)
     text = summary_text(m)
     lines = text.splitlines()
     assert lines[3] == "  arm held: 1 time(s), 4.00 s in all"
-    assert lines[4] == ("    0.00 s to 4.00 s: no_command: no command of the controller has moved the arm since the "
-                        "last stop (then: program_stopped)")
+    assert lines[4] == ("    0.00 s to 4.00 s: program_stopped: the control program is not running (the gateway "
+                        "re-uploads it) (in turn: no_command at 0.00 s, program_stopped at 0.02 s)")
     assert lines[5].startswith("  the phantom obstacles waited 4.00 s for the arm")
     assert "arm held" not in summary_text(unheld)  # the sim's runs: no gateway, no holds

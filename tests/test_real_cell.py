@@ -1,16 +1,20 @@
 """A real cell, through the project's UR emulator: `fasm up SCENARIO --plant ur` with the phantom player as its
 perception keeps the arm clear of the scenario's obstacle while the controller plans with the gateway's
 acceleration cap; a sensor clock offset that the cell states is corrected, and one it does not is refused with
-a message naming both clocks."""
+a message naming both clocks; a control program stopped at start-up and mid-run holds the arm, the phantoms wait,
+and the summary names both holds."""
 
 from __future__ import annotations
 
 import os
 import re
+import threading
+import time
 from pathlib import Path
 
 import pytest
 
+from fasm.cli.common import summary_text
 from fasm.errors import FasmError
 from fasm.robot import ur5
 from fasm.scenario import load_scenario, read_toml
@@ -124,3 +128,79 @@ def test_a_dry_run_of_the_stack_sends_no_speedj_and_no_script_to_the_robot(tmp_p
     report = next(ln for ln in gateway.splitlines() if ln.startswith("fasm ur-gateway: report "))
     assert '"dry_run": true' in report and "DRY RUN" in gateway
     assert int(re.search(r'"dry_run_commands": (\d+)', report).group(1)) > 100  # the controller did command
+
+
+HELD_RUN_S = 20.0  # two holds of a few seconds each and the obstacle's pass of the arm (PASS_S) between them
+PASS_S = 7.0  # the phantom's centre crosses the arm's start (y 0.368 m) less its radius from y -0.40 m at 0.145 m/s
+MID_RUN_S = 2.5  # the second stop comes when the phantoms have moved this long: 0.2 m from the arm, nearing it
+
+
+def phantom_clock_s(log: str) -> float | None:
+    """The phantoms' clock now, from the player's log (its start on the host clock and its holds); None before."""
+    start = re.search(r"from t0 = ([0-9.]+) s", log)
+    if start is None:
+        return None
+    clock, since = 0.0, None
+    for t, ready, at in re.findall(r"t = ([0-9.]+) s: the arm is (ready|held)(?:: the phantoms move \(their clock at "
+                                   r"([0-9.]+) s\))?", log):
+        clock, since = (float(at), float(start.group(1)) + float(t)) if ready == "ready" else (clock, None)
+    return clock if since is None else clock + time.time() - since
+
+
+def stop_program_at_start_up_and_mid_run(emu: EmulatorProcess, out: Path, done: threading.Event) -> list[float]:
+    """The fault port's stop_program as the gateway starts its run, and again when the phantoms have moved MID_RUN_S;
+    the host times at which each was sent."""
+    sent: list[float] = []
+
+    def log(name: str) -> str:
+        path = out / f"{name}.log"
+        return path.read_text() if path.is_file() else ""
+
+    while "running: joint state out" not in log("ur-gateway"):
+        if done.wait(0.01):
+            return sent
+    sent.append(time.time())
+    assert emu.control("stop_program") == "ok stop_program"
+    while (phantom_clock_s(log("obstacles")) or 0.0) < MID_RUN_S:
+        if done.wait(0.01):
+            return sent
+    sent.append(time.time())
+    assert emu.control("stop_program") == "ok stop_program"
+    return sent
+
+
+@pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
+def test_the_phantoms_wait_while_a_stopped_program_holds_the_arm_at_start_up_and_mid_run(tmp_path):
+    """The issue's run: the control program stops as the run starts and again as the phantom nears the arm; the
+    gateway re-uploads it each time, refusing commands meanwhile. The phantom waits both times, so the arm stays
+    clear of it, and the summary and metrics.json name both holds and their cause."""
+    out = tmp_path / "up"
+    emu = emulator_at_start_pose("exp1-large-fast")
+    done = threading.Event()
+    sent: list[float] = []
+    injector = threading.Thread(target=lambda: sent.extend(stop_program_at_start_up_and_mid_run(emu, out, done)))
+    injector.start()
+    try:
+        metrics = up(UpSettings("exp1-large-fast", plant="ur", out=out, robot_ip=emu.ip, timeout_s=120.0,
+                                duration_s=HELD_RUN_S))
+    finally:
+        done.set()
+        injector.join()
+        emu.stop()
+    summary = summary_text(metrics)
+    print(summary, f"stop_program sent at {[round(t - metrics['t_start_s'], 3) for t in sent]} s", sep="\n")
+    assert len(sent) == 2, sent
+    lines = summary.splitlines()
+    for t_sent in sent:  # each stop is a hold of the program's, from when the gateway saw it, named in the summary
+        hold = next((h for h in metrics["holds"] if h["cause"] == "program_stopped" and h["end_s"] is not None
+                     and any(c == "program_stopped" and -0.05 < metrics["t_start_s"] + t - t_sent < 1.0
+                             for c, t in h["causes"])), None)
+        assert hold is not None, (t_sent - metrics["t_start_s"], metrics["holds"])
+        assert any(ln.startswith(f"    {hold['start_s']:.2f} s to {hold['end_s']:.2f} s: ") and "program_stopped" in ln
+                   and "the control program is not running" in ln for ln in lines), summary
+    # the phantoms waited through the holds, crossed the arm's path in the time it was free, and never reached it
+    assert metrics["phantoms_waited_s"] == pytest.approx(metrics["held_s"], abs=0.5), metrics
+    assert metrics["phantom_time_s"] > PASS_S, metrics
+    assert not metrics["collided_points"] and metrics["min_h_m"] > 0.0, summary
+    obstacles = (out / "obstacles.log").read_text()
+    assert obstacles.count("the phantoms wait") >= 2, obstacles

@@ -299,6 +299,13 @@ def test_the_status_names_what_holds_the_arm_and_goes_out_at_once_when_that_chan
                     (None, True), ("safety_stop", True), ("no_command", True), (None, True)]
     c.path.shutdown("done")
     assert c.path.hold_cause() is HoldCause.RUN_ENDED
+    # every hold of the run on the stack clock, from its first state to its end (the phantom player's start-up wait
+    # and the stopped program among them), in the status and the report
+    holds = c.path.status_payload()["holds"]
+    assert [[c for c, _ in h["causes"]] for h in holds] == [["no_command"], ["program_stopped", "no_command"],
+                                                            ["safety_stop", "no_command"]]
+    assert holds[0]["start_s"] == pytest.approx(c.out.states[0].t_s) and all(h["end_s"] for h in holds)
+    assert c.path.report()["holds"] == holds
     dry = running(dry_run=True)
     dry.tick(runtime_state=1)  # a dry run needs no program: its commands are logged, so nothing holds it
     assert dry.path.hold_cause() is None

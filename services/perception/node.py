@@ -59,7 +59,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
             if msg is None:
                 return
             try:
-                cause = hold_of_status(msg.dropped_json)
+                cause = hold_of_status(msg.dropped_json, msg.state)
             except ValueError as e:
                 node.count_drop("gateway status without a hold", str(e))
                 return

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from fasm.holds import hold_of_status
 from fasm.keys import Keys
 from fasm.messages import (ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement,
                            PHANTOM_SENSOR, PlantTruth, ServiceStatus)
@@ -53,15 +52,13 @@ class SequenceGaps:
 
 
 def _status_entry(st: ServiceStatus):
-    """What the judgement takes from a status: the gateway's (t_s, hold), the phantom player's clock; None when
-    the status does not carry it (a service of another version)."""
+    """What the judgement takes from a status: the gateway's holds of the run, the phantom player's clock; None when
+    the status does not carry it (the last status of a service, a service of another version)."""
     try:
-        if st.service == "ur-gateway":
-            return st.t_s, hold_of_status(st.dropped_json)
-        clock = json.loads(st.dropped_json).get("clock")
-        return clock if isinstance(clock, dict) else None
+        entry = json.loads(st.dropped_json).get("holds" if st.service == "ur-gateway" else "clock")
     except (ValueError, AttributeError):
         return None
+    return entry if isinstance(entry, (list if st.service == "ur-gateway" else dict)) else None
 
 
 class _Writer:
@@ -146,7 +143,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
                 return
             if st.service in HELD and (entry := _status_entry(st)) is not None:  # before "done" ends the run
                 if st.service == "ur-gateway":
-                    log.gateway_holds.append(entry)
+                    log.gateway_holds = entry
                 else:
                     log.phantom_clock = entry
             if st.service in PLANTS and st.state == "done":

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fasm.holds import Hold, HoldCause, HoldLog
+from fasm.holds import Hold, HoldLog
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
 from fasm.robot import RobotModel
 from fasm.scenario import Scenario
@@ -30,23 +30,8 @@ class StreamLog:
     diagnostics: list[ControllerDiagnostics] = field(default_factory=list)
     truths: list[PlantTruth] = field(default_factory=list)
     estimates: list[ObstacleEstimateMessage] = field(default_factory=list)
-    gateway_holds: list[tuple[float, HoldCause | None]] = field(default_factory=list)  # (status t_s, hold) in order
+    gateway_holds: list[dict] | None = None  # the run's holds in the gateway's latest status (stack clock), None: no UR
     phantom_clock: dict | None = None  # the phantom player's latest clock (PhantomObstacles.clock), None: no player
-
-
-def arm_holds(statuses: list[tuple[float, HoldCause | None]], t0_s: float) -> list[Hold]:
-    """The holds of the run from the gateway's statuses (t_s, hold), in arrival order: those before the run started
-    (NOT_STARTED) left out, a status stamped before the first state (the gateway's t_s is 0 until then) counted from
-    it, and the run's end (RUN_ENDED) closing the last hold."""
-    log = HoldLog()
-    for t_s, cause in statuses:
-        if cause is HoldCause.NOT_STARTED:
-            continue
-        if cause is HoldCause.RUN_ENDED:
-            log.update(max(t_s, t0_s), None)
-            break
-        log.update(max(t_s, t0_s), cause)
-    return log.holds
 
 
 def phantom_time(clock: dict | None, t0_s: float):
@@ -168,10 +153,12 @@ def _hold_metrics(log: StreamLog, t0_s: float, t_last_s: float, obstacle_time) -
     """With a UR, every interval the arm was held on the run's time base (`holds`, `held_s`), and with phantoms how
     long they waited (`phantoms_waited_s`); nothing for the sim."""
     m: dict = {}
-    if log.gateway_holds:
-        holds = arm_holds(log.gateway_holds, t0_s)
+    if log.gateway_holds is not None:  # from the gateway's first state: a hold before the recording's starts before 0
+        holds = [Hold.from_dict(h) for h in log.gateway_holds]
         m["holds"] = [h.to_dict(t0_s) for h in holds]
         m["held_s"] = round(sum(h.held_s(t_last_s) for h in holds), 4)
-    if log.phantom_clock is not None:
-        m["phantoms_waited_s"] = round((t_last_s - t0_s) - obstacle_time(t_last_s), 4)
+    if log.phantom_clock is not None:  # on the player's own clock, from its first state
+        start = float(log.phantom_clock["t0_s"])
+        m["phantom_time_s"] = round(obstacle_time(t_last_s), 4)
+        m["phantoms_waited_s"] = round((t_last_s - start) - obstacle_time(t_last_s), 4)
     return m

@@ -13,7 +13,9 @@ speaks through :class:`Outputs` (the Zenoh shell of :mod:`fasm.ur_gateway.node`,
   fault), when the controller goes, on every new link, and at shutdown;
 - the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``;
 - the status names what holds the arm (``"hold"``, :meth:`CommandPath.hold_cause`), and goes out at once when that
-  changes: the phantom player moves its obstacles only while it is null, the recorder reports every hold.
+  changes: the phantom player moves its obstacles only while it is null. Every interval in which it held the arm
+  since the run's first state is kept on the stack clock (``"holds"``, :class:`fasm.holds.HoldLog`): the recorder
+  reports them all, also those from before it joined.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
-from fasm.holds import HoldCause
+from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
 from fasm.ur_gateway.clock import HostClockMap
@@ -46,6 +48,7 @@ ROBOT_WATCHDOG_S = 0.08
 HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
 LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
 STATUS_LATENCY_WINDOW = 2000
+HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this many
 # the robot's motion refusal (RobotState.motion_refusal) as the cause of a hold
 FAULT_HOLDS = {"disconnected": HoldCause.LINK_DOWN, "safety_mode": HoldCause.SAFETY_STOP,
                "robot_mode": HoldCause.ROBOT_MODE, "runtime_state": HoldCause.PROGRAM_STOPPED}
@@ -147,6 +150,7 @@ class CommandPath:
         self.last_dry_print = 0.0
         self.dry_printed = 0
         self.last_hold: HoldCause | None = HoldCause.NOT_STARTED  # the hold the state loop last saw
+        self.holds = HoldLog()  # the run's holds on the stack clock, from its first published state to its end
 
     # ------------------------------------------------------------------------------------------ the run
     def on_link_event(self, ev: LinkEvent) -> None:
@@ -172,6 +176,8 @@ class CommandPath:
         with self.lock:
             self.closing = True
             self.stop(reason)
+        if self.seq:  # the run's end ends its last hold
+            self.holds.update(self.last_t_s, None)
 
     def state_name(self) -> str:
         """The gateway's state in words, for its status."""
@@ -215,8 +221,11 @@ class CommandPath:
         return HoldCause.NO_COMMAND
 
     def _check_hold(self) -> bool:
-        """True when the hold changed since the last round (its status goes out at once)."""
+        """Log the hold at the last state's time; True when it changed since the last round (its status goes out at
+        once)."""
         cause = self.hold_cause()
+        if self.publishing and self.seq and cause is not HoldCause.RUN_ENDED:
+            self.holds.update(self.last_t_s, cause)
         if cause == self.last_hold:
             return False
         self.last_hold = cause
@@ -254,6 +263,7 @@ class CommandPath:
             "command_to_speedj_ms": latency_stats(lat),
             "link_epochs": link.epoch, "resumes": list(self.resumes),
             "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
+            "holds": [h.to_dict() for h in self.holds.holds],
         }
         if elapsed_s:
             r["seconds"] = round(elapsed_s, 3)
@@ -282,6 +292,7 @@ class CommandPath:
             "command_to_speedj_ms": latency_stats(recent),
             "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
             "hold": None if (hold := self.hold_cause()) is None else hold.key,
+            "holds": [h.to_dict() for h in self.holds.holds[-HOLDS_IN_STATUS:]],
             "link_process_pid": self.link.child_pid,
         }
 
