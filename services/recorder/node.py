@@ -51,6 +51,18 @@ class SequenceGaps:
         return seq - last - 1 if last is not None and seq > last + 1 else 0
 
 
+def _take_status(st: ServiceStatus, log, done: threading.Event) -> None:
+    """A service's status: the gateway's holds and the phantom player's clock into the log (taken before "done"
+    ends the run), a plant's "done" ends the recording."""
+    if st.service in HELD and (entry := _status_entry(st)) is not None:
+        if st.service == "ur-gateway":
+            log.gateway_holds = entry
+        else:
+            log.phantom_clock = entry
+    if st.service in PLANTS and st.state == "done":
+        done.set()
+
+
 def _status_entry(st: ServiceStatus):
     """What the judgement takes from a status: the gateway's holds of the run, the phantom player's clock; None when
     the status does not carry it (the last status of a service, a service of another version)."""
@@ -139,15 +151,8 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
 
         def on_status(sample) -> None:
             st = node.decode(ServiceStatus, sample)
-            if st is None:
-                return
-            if st.service in HELD and (entry := _status_entry(st)) is not None:  # before "done" ends the run
-                if st.service == "ur-gateway":
-                    log.gateway_holds = entry
-                else:
-                    log.phantom_clock = entry
-            if st.service in PLANTS and st.state == "done":
-                done.set()
+            if st is not None:
+                _take_status(st, log, done)
 
         ring = node.zenoh.handlers.RingChannel
         subs = [(cls, node.session.declare_subscriber(key, ring(RING_CAPACITY))) for key, cls in (
