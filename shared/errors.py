@@ -19,3 +19,7 @@ class ObserverError(FasmError, ValueError):
 
 class SolverError(FasmError):
     """The QP solver could not be set up (a failed solve is not an error: the controller brakes)."""
+
+
+class WireError(FasmError, ValueError):
+    """A key expression, liveliness token, attachment or payload that does not follow a peer's wire contract."""
