@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[stack,reference,solvers,cluster,test]"
+	$(BIN)/python -m pip install --quiet -e ".[stack,reference,solvers,cluster,test,ros2-test]"
 	touch $(STAMP)
 
 venv: $(STAMP)
