@@ -17,7 +17,7 @@ def test_the_readme_stays_under_12_kb():
 
 
 def test_the_readme_names_every_document_and_only_documents_that_exist():
-    named = set(re.findall(r"docs/([A-Z_]+\.md)", README.read_text()))
+    named = set(re.findall(r"docs/([A-Z0-9_]+\.md)", README.read_text()))
     present = {p.name for p in (ROOT / "docs").glob("*.md")}
     assert named == present, f"not named: {sorted(present - named)}; missing: {sorted(named - present)}"
 
