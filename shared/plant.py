@@ -79,6 +79,8 @@ class JointVelocityPlant:
         self._target = np.zeros_like(q0)
         self._t_issued_s: float | None = None  # the newest accepted command's issue time
         self._t_active_s: float | None = None  # when the active command was due (t + delay); None: none (braking)
+        # The compiled substep is loaded (or compiled) here, not in a realtime loop's first substep.
+        _capped_substep(np.zeros_like(q0), np.zeros_like(q0), np.zeros_like(q0), 0.0, -1.0, self.settings.substep_s)
 
     @property
     def t_s(self) -> float:
