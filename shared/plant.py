@@ -1,5 +1,6 @@
 """The joint-velocity plant every simulation drives: a command acts after a delay, the joints follow it with a
-first-order lag under a speedj-like acceleration cap, and a watchdog brakes when commands stop (numpy, its substep compiled by numba).
+first-order lag under a speedj-like acceleration cap, and a watchdog brakes when commands stop (numpy; the substep
+compiled by numba).
 
 The closed loop of the evaluation (`fasm.evaluation.experiment`), the escape oracle's replay and the MuJoCo sim
 (`fasm.sim.mujoco_plant`, which adds only geometry and distances) all move the joints with this one model, so a
