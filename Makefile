@@ -20,8 +20,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/fasm up exp1-large-fast --out out/demo
 
+# Two phases: the in-process tests on two workers, then the wall_clock ones (real-time processes, rates) alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not wall_clock"
+	$(BIN)/python -m pytest -q -m wall_clock
 
 # Speed targets of docs/BENCHMARKS.md.
 bench: $(STAMP)

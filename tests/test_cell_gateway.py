@@ -14,6 +14,8 @@ from fasm.keys import Keys
 from fasm.messages import ServiceStatus
 from stack_helpers import FASM, client, router, spawn, start_emulator, stop, time_limit, wait_until
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 KEYS = Keys("ur5")
 CELL_TEXT = """name = "test-cell"
 obstacle_slots = 2

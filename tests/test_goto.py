@@ -22,6 +22,8 @@ from fasm.scenario import initial_configuration, load_scenario
 from fasm.stack import credentials
 from stack_helpers import FASM, start_emulator, time_limit
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 BOX = load_cell("ur5-cell").controller
 START = load_scenario("exp1-large-fast")
 
@@ -151,6 +153,10 @@ def test_goto_moves_an_emulated_cells_arm_to_a_reachable_pose_and_refuses_an_unr
         stack.send_signal(signal.SIGINT)
         try:
             stack.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # fail, but leave no stack running for the next test
+            os.killpg(stack.pid, signal.SIGKILL)
+            stack.wait()
+            raise AssertionError("`fasm up` did not stop within 30 s of Ctrl-C") from None
         finally:
             emu.stop()
     print(f"goto: {np.linalg.norm(p - target) * 1e3:.2f} mm from the goal")

@@ -23,6 +23,8 @@ from fasm.stack import UpSettings, up
 from fasm.ur_emulator.process import EmulatorProcess
 from stack_helpers import start_emulator, time_limit
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 TEST_TIMEOUT_S = 150
 OFFSET_S = 2.0  # the phantom player's clock runs this far ahead of the host's
 

@@ -21,6 +21,8 @@ from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.scenario import initial_configuration
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 TEST_TIMEOUT_S = 40.0
 SCENARIO = "exp1-small-fast"
 U_MAX = 0.6  # [rad/s], the scenario's u_max_rad_s

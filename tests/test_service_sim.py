@@ -15,6 +15,8 @@ from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.scenario import initial_configuration
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 TEST_TIMEOUT_S = 40.0
 SCENARIO = "exp1-small-fast"
 STEP_S = 0.002  # 500 Hz

@@ -19,6 +19,8 @@ from fasm.scenario import load_scenario
 from fasm.evaluation.experiment import run_experiment
 from stack_helpers import FASM, client, router, spawn, stop, wait_until
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = Keys("ur5")
 

@@ -9,6 +9,8 @@ from fasm.cell import control_rate_hz
 from fasm.errors import ConfigError
 from fasm.stack import UpSettings, runs_table, service_commands
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 ENDPOINT = "tcp/127.0.0.1:7447"
 
 

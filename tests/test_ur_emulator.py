@@ -20,6 +20,8 @@ import pytest
 from fasm.ur_emulator.process import EmulatorProcess, main as emulator_main, send_control
 from stack_helpers import time_limit
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 
 TEST_TIMEOUT_S = 30
 PREFERRED_IP = "127.0.0.2"

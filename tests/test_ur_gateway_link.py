@@ -15,10 +15,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from fasm.keys import Keys
 from fasm.messages import JointVelocityCommand, ServiceStatus
 from stack_helpers import FASM, client, router, spawn, start_emulator, stop, time_limit, wait_until
+
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
 
 
 KEYS = Keys("ur5")

@@ -23,6 +23,8 @@ from fasm.ur_emulator.process import EmulatorProcess
 import stack_helpers
 from stack_helpers import FASM, client, router, spawn, stop, time_limit, wait_until
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 KEYS = Keys("ur5")
 TEST_TIMEOUT_S = 40
 PREFERRED_IPS = ("127.0.0.3", "127.0.0.2")
