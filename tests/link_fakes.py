@@ -1,69 +1,90 @@
-"""A stand-in for the gateway's link process (no ur_rtde): its behaviour is chosen by LinkOptions.host.
+"""The gateway's link process over a fake robot link (no ur_rtde): its behaviour is chosen by LinkOptions.host.
 
 "ok": connects and streams; "crash": streams 20 samples, then dies of SIGSEGV (what ur_rtde does now and then);
 "hang": streams 20 samples, then goes silent for ever; "fail": its connect fails; "lost": streams 20 samples,
-then reports its link lost. The robot's clock reads 1000 s and more (the monotonic clock modulo 100 s on top).
+then reports its link lost; "stopped": streams with the control script stopped (runtime state 1). The robot's
+clock reads 1000 s and more (the monotonic clock modulo 100 s on top).
 """
 
 from __future__ import annotations
 
 import os
-import pickle
 import signal
-import socket
-import threading
 import time
+from collections import Counter, deque
 
 import numpy as np
 import pytest
 
+from fasm.ur_gateway.link import DryRunLink
+from fasm.ur_gateway.link_child import child_main
 from fasm.ur_gateway.robot import RobotState
+from fasm.ur_gateway.supervision import LinkEvent
 
 
-def fake_child(sock: socket.socket, options) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    sock.setblocking(True)
-    mode = options.host
-    lock = threading.Lock()
+class FakeRobotLink:
+    """A RobotLink without a robot, served by the real link process code (fasm.ur_gateway.link_child)."""
 
-    def send(msg) -> None:
-        with lock:
-            sock.send(pickle.dumps(msg))
+    def __init__(self, options, on_event) -> None:
+        self.mode = options.host
+        self.counters: Counter[str] = Counter()
+        self.events: deque[LinkEvent] = deque()
+        self.t0 = time.monotonic()
+        self.t_robot0 = 1000.0 + (self.t0 % 100.0)
+        self.samples = 0
 
-    if mode == "fail":
-        send(("fail", "connect_failed", "robot does not answer (fake)"))
-        os._exit(2)
-    send(("up", {"pid": os.getpid(), "dry_run": options.dry_run}))
+    def connect(self, timeout_s=None) -> bool:
+        if self.mode == "fail":
+            self.events.append(LinkEvent(time.monotonic(), "connect_failed", "robot does not answer (fake)"))
+            return False
+        return True
 
-    def stream() -> None:
-        t_robot = 1000.0 + (time.monotonic() % 100.0)
-        n = 0
-        while True:
-            n += 1
-            t_robot += 0.002
-            send(("s", t_robot, (0.1,) * 6, (0.0,) * 6, 1, 7, 2, 1.0, True, time.time()))
-            if n == 20 and mode == "crash":
-                os.kill(os.getpid(), signal.SIGSEGV)
-            if n == 20 and mode == "hang":
-                time.sleep(3600)
-            if n == 20 and mode == "lost":
-                send(("lost", "fake link lost"))
-                os._exit(3)
-            time.sleep(0.002)
+    def read_timestamp(self) -> float:
+        return self.t_robot0 + 0.002 * int((time.monotonic() - self.t0) / 0.002)
 
-    threading.Thread(target=stream, daemon=True).start()
-    while True:
-        data = sock.recv(65536)
-        if not data:
-            os._exit(4)
-        msg = pickle.loads(data)
-        if msg[0] == "j" and msg[2] is not None:
-            send(("lat", [time.perf_counter() - msg[2]]))
-        elif msg[0] == "speed_stop":
-            send(("speed_stop_done", True))
-        elif msg[0] == "close":
-            send(("closed", {"fake_closed": 1}))
-            os._exit(0)
+    def read_state(self) -> RobotState:
+        self.samples += 1
+        if self.samples == 20 and self.mode == "crash":
+            os.kill(os.getpid(), signal.SIGSEGV)
+        if self.samples == 20 and self.mode == "hang":
+            time.sleep(3600)
+        runtime_state = 1 if self.mode == "stopped" else 2  # "stopped": the robot ended the control script
+        return RobotState(self.read_timestamp(), np.full(6, 0.1), np.zeros(6), 1, 7, runtime_state)
+
+    def is_connected(self) -> bool:
+        return not (self.mode == "lost" and self.samples >= 20)
+
+    def lost_interfaces(self) -> str:
+        return "fake link lost"
+
+    def speed_j(self, qd_rad_s, acceleration_rad_s2) -> bool:
+        self.counters["fake_speed_j"] += 1
+        return True
+
+    def stop(self, deceleration_rad_s2=None) -> bool:
+        return True
+
+    def kick_watchdog(self) -> bool:
+        return True
+
+    def rearm(self) -> bool:
+        self.counters["fake_rearm"] += 1
+        return True
+
+    def speed_stop(self, timeout_s=2.0) -> bool:
+        return True
+
+    def close(self, timeout_s=3.0) -> None:
+        self.counters["fake_closed"] = 1
+
+
+def _make_fake(options, on_event):
+    link = FakeRobotLink(options, on_event)
+    return DryRunLink(link) if options.dry_run else link
+
+
+def fake_child(sock, options) -> None:
+    child_main(sock, options, make=_make_fake)
 
 
 @pytest.fixture(autouse=True)

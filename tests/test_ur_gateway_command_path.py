@@ -25,7 +25,6 @@ class FakeLink:
         self.last_state: RobotState | None = None
         self.last_state_epoch = 0
         self.latencies_s: deque[float] = deque()
-        self.dry_run_log: deque = deque()
         self.child_pid = None
         self.counters: Counter = Counter()
         self.calls: list[tuple] = []
@@ -242,13 +241,14 @@ def test_shutdown_stops_the_arm_and_refuses_every_command_after():
     assert report["refused"] == {"shutdown": 1} and report["stops"] == {"new_link": 1, "done": 1}
 
 
-def test_a_dry_run_needs_no_playing_program_and_measures_its_own_latency():
+def test_a_dry_run_needs_no_playing_program_and_hands_its_commands_to_the_link():
     c = Cell(dry_run=True)
     c.tick(runtime_state=1)  # no control script plays in a dry run
     c.path.start_run()
     assert c.path.fault is None and c.path.checked_epoch == 1
-    assert c.command() and not c.path.commanding and len(c.path.latencies_s) == 1
-    assert c.path.state_name() == "dry run"
+    c.link.calls.clear()
+    assert c.command() and not c.path.commanding and c.link.kinds() == ["speed_j"]  # the link logs it (DryRunLink)
+    assert c.path.state_name() == "dry run" and c.path.latencies_s is c.link.latencies_s
 
 
 # ----------------------------------------------------------------------------------------------- start-up checks

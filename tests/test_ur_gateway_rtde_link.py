@@ -14,8 +14,9 @@ import pytest
 from fasm.errors import ConfigError
 from fasm.ur_gateway.command_filter import SafeCommandFilter
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S
+from fasm.ur_gateway.link import DryRunLink, LinkOptions
+from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.rtde_link import RtdeLink
-from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
 from link_fakes import fake_child
 from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
 
@@ -137,10 +138,10 @@ class Fakes:
         return self.controls[-1]
 
 
-def make_link(fakes: Fakes, **kw) -> RtdeLink:
-    kw.setdefault("probe", None)
-    kw.setdefault("hang_guard_s", None)
-    return RtdeLink("robot.invalid", receive_factory=fakes.receive, control_factory=fakes.control, **kw)
+def make_link(fakes: Fakes, control: bool = True, **options) -> RtdeLink:
+    options.setdefault("hang_guard_s", None)
+    return RtdeLink(LinkOptions("robot.invalid", **options), control=control, receive_factory=fakes.receive,
+                    control_factory=fakes.control, probe=None)
 
 
 # ----------------------------------------------------------------------------------------------- RtdeLink
@@ -175,29 +176,32 @@ def test_connect_builds_receive_then_control_and_arms_the_robot_watchdog():
     assert fakes.controls[0].watchdog_calls == [25.0]
     assert link.event_kinds() == ["connected"]
     s = link.read_state()
-    assert s.safety_mode == 1 and s.q_rad.shape == (6,) and link.state_fresh()
+    assert s.safety_mode == 1 and s.q_rad.shape == (6,)
     assert link.kick_watchdog() and fakes.controls[0].kicks == 1
 
 
 def test_dry_run_streams_state_and_logs_commands_without_speedj():
     fakes = Fakes()
-    link = make_link(fakes, dry_run=True)
+    link = DryRunLink(make_link(fakes, control=False))
     assert link.connect()
     assert fakes.controls == []  # no control interface at all: speedJ cannot be called
     assert link.read_state() is not None
     assert link.speed_j([0.2, 0, 0, 0, 0, 0], 1.0) and link.stop() and link.speed_stop()
-    assert [cmd for _, cmd, _ in link.dry_run_log] == [(0.2, 0, 0, 0, 0, 0), (0.0,) * 6, (0.0,) * 6]
-    assert link.counters["dry_run_commands"] == 1 and "dry run" in link.events[0].message
+    assert link.kick_watchdog() and link.rearm()
+    assert [cmd for _, cmd, _ in link.log] == [(0.2, 0, 0, 0, 0, 0), (0.0,) * 6, (0.0,) * 6]
+    assert not link.speed_j([math.nan] * 6, 1.0) and link.counters["speed_j_refused"] == 1
+    assert link.counters["dry_run_commands"] == 1 and "receive interface only" in link.events[0].message
 
 
 def test_a_silent_robot_is_reported_and_ur_rtde_is_not_called():
     fakes = Fakes()
-    link = make_link(fakes, probe=lambda host, timeout, control: "RTDE robot.invalid:30004: TimeoutError")
-    assert link.connect() is False and link.connect() is False
+    link = RtdeLink(LinkOptions("robot.invalid"), receive_factory=fakes.receive, control_factory=fakes.control,
+                    probe=lambda host, timeout, control: "RTDE robot.invalid:30004: TimeoutError")
+    assert link.connect() is False
     assert fakes.receives == [] and fakes.controls == []
-    assert link.event_kinds() == ["connect_failed"]  # reported once, counted twice
-    assert link.counters["connect_failed"] == 2 and "not called" in link.events[0].message
-    assert link.read_state() is None and link.speed_j([0.0] * 6) is False
+    assert link.event_kinds() == ["connect_failed"] and link.counters["connect_failed"] == 1
+    assert "not called" in link.events[0].message
+    assert link.read_state() is None and link.speed_j([0.0] * 6, 1.4) is False
 
 
 def test_a_hanging_constructor_times_out_and_is_reported():
@@ -208,86 +212,50 @@ def test_a_hanging_constructor_times_out_and_is_reported():
         release.wait(5.0)  # a constructor stuck on a socket (with the GIL released)
         return fakes.receive(*args)
 
-    link = RtdeLink("robot.invalid", receive_factory=slow_receive, control_factory=fakes.control, probe=None,
-                    hang_guard_s=None)
+    link = RtdeLink(LinkOptions("robot.invalid", hang_guard_s=None), receive_factory=slow_receive,
+                    control_factory=fakes.control, probe=None)
     t = time.monotonic()
     assert link.connect(timeout_s=0.2) is False
     assert time.monotonic() - t < 1.0
-    assert link.event_kinds() == ["connect_timeout"]
-    assert link.connect(timeout_s=0.2) is False and "still running" in link.events[-1].message
+    assert link.event_kinds() == ["connect_timeout"] and "left running in its thread" in link.events[0].message
     release.set()
-    deadline = time.monotonic() + 2.0
-    while link.receive is None and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert link.connect(timeout_s=1.0)  # the late build is used, then control is built
 
 
-def test_a_lost_link_is_reported_and_reconnected():
-    fakes = Fakes()
-    link = make_link(fakes, watchdog_min_frequency_hz=10.0)
-    assert link.connect()
-    r, c = fakes.receives[0], fakes.controls[0]
-    r.connected = c.connected = False
-    assert link.speed_j([0.1] * 6) is False and c.speedj_calls == []  # no speedJ into a dead link
-    link.supervise_once()
-    assert link.event_kinds() == ["connected", "lost", "reconnected"]
-    assert "receive and control" in link.events[1].message
-    assert r.reconnects == 1 and c.reconnects == 1 and c.watchdog_calls == [10.0, 10.0]
-    assert len(fakes.receives) == 1 and len(fakes.controls) == 1  # reused, not rebuilt
-    assert link.speed_j([0.1] * 6) and len(c.speedj_calls) == 1
-
-
-def test_a_control_interface_that_cannot_reconnect_is_replaced_and_kept():
+def test_a_lost_link_gets_no_speedj_and_says_which_interfaces_dropped():
     fakes = Fakes()
     link = make_link(fakes)
     assert link.connect()
-    old = fakes.controls[0]
-    old.connected = False
-    old.reconnect_error = RuntimeError("Failed to execute: stop")
-    link.supervise_once()
-    assert len(fakes.controls) == 2 and link.control is fakes.controls[1]
-    assert old.disconnects == 1 and old in link._graveyard  # its destructor would hold the GIL for 0.5 s
-    assert "reconnected" in link.event_kinds()
+    r, c = fakes.receives[0], fakes.controls[0]
+    r.connected = False
+    assert not link.is_connected() and link.speed_j([0.1] * 6, 1.4) is False and c.speedj_calls == []
+    assert link.lost_interfaces() == "receive interface disconnected"
+    c.connected = False
+    assert link.lost_interfaces() == "receive and control interface disconnected"
+    assert link.counters["speed_j_no_link"] == 1 and r.reconnects == 0 and c.reconnects == 0  # never reconnected
 
 
 def test_speed_stop_on_a_stale_link_only_sends_speedj_zero():
-    now = [0.0]
     fakes = Fakes()
-    link = make_link(fakes, clock=lambda: now[0], state_timeout_s=0.05)
+    link = make_link(fakes, state_timeout_s=0.05)
     assert link.connect()
     r, c = fakes.receives[0], fakes.controls[0]
-    link.read_state()
     r.advance = False  # frozen controller: ur_rtde still says connected
-    now[0] = 1.0
     assert link.speed_stop(timeout_s=0.5) is False
     assert c.speedstop_calls == [] and c.speedj_calls == [([0.0] * 6, 10.0)]
     assert link.event_kinds()[-1] == "speed_stop_skipped"
     r.advance = True
-    now[0] = 1.01
     assert link.speed_stop(timeout_s=0.5) and c.speedstop_calls == [10.0]
 
 
-def test_supervisor_reports_a_stuck_clock_and_rearms_a_stopped_program():
-    now = [0.0]
+def test_rearm_reuploads_only_a_stopped_script_and_arms_the_robot_watchdog_again():
     fakes = Fakes()
-    link = make_link(fakes, clock=lambda: now[0], watchdog_min_frequency_hz=10.0)
+    link = make_link(fakes, watchdog_min_frequency_hz=10.0)
     assert link.connect()
-    r, c = fakes.receives[0], fakes.controls[0]
-    link.supervise_once()
-    r.advance = False
-    now[0] = 0.5
-    link.supervise_once()
-    link.supervise_once()
-    assert link.event_kinds() == ["connected", "stale"]
-    r.advance = True
-    # a protective stop ended the control script: nothing is re-uploaded while the robot is not normal
-    r.safety_mode, r.runtime_state, c.running = 3, 1, False
-    now[0] = 3.0
-    link.supervise_once()
-    assert link.event_kinds() == ["connected", "stale", "fresh"] and c.uploads == 0
-    r.safety_mode = 1  # the operator unlocked the protective stop
-    link.supervise_once()
-    assert c.uploads == 1 and link.event_kinds()[-1] == "rearmed" and c.watchdog_calls == [10.0, 10.0]
+    c = fakes.controls[0]
+    assert link.rearm() and c.uploads == 0  # the script runs: nothing to do
+    c.running = False  # a protective stop (or the robot-side watchdog) ended it
+    assert link.rearm() and c.uploads == 1 and c.watchdog_calls == [10.0, 10.0]
+    assert link.event_kinds()[-1] == "rearmed" and link.counters["rearmed"] == 1
 
 
 def test_close_stops_the_arm_and_disconnects():
@@ -301,26 +269,10 @@ def test_close_stops_the_arm_and_disconnects():
     assert link.event_kinds()[-1] == "closed"
 
 
-def test_supervisor_thread_reconnects_in_the_background():
-    fakes = Fakes()
-    link = make_link(fakes)
-    link.start(period_s=0.01)
-    try:
-        deadline = time.monotonic() + 2.0
-        while "connected" not in link.event_kinds() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        fakes.receives[0].connected = False
-        while "reconnected" not in link.event_kinds() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert link.event_kinds()[:3] == ["connected", "lost", "reconnected"]
-    finally:
-        link.close()
-
-
 @pytest.mark.parametrize("kw", [dict(watchdog_min_frequency_hz=0.0), dict(stop_deceleration_rad_s2=-1.0)])
-def test_rtdelink_rejects_bad_settings(kw):
+def test_link_options_reject_bad_settings(kw):
     with pytest.raises(ConfigError):
-        RtdeLink("robot.invalid", **kw)
+        LinkOptions("robot.invalid", **kw)
 
 
 
@@ -406,15 +358,38 @@ def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reac
     assert "closed" in link.event_kinds() and link.counters["fake_closed"] == 1
 
 
-def test_a_dry_run_link_sends_nothing_to_its_process():
+def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_link():
     link = SupervisedLink(LinkOptions("ok", dry_run=True), child_target=fake_child)
     try:
         assert link.connect(timeout_s=8.0)
-        assert link.speed_j([0.1] * 6, 1.4) and link.stop() and link.kick_watchdog()
-        assert link.counters["dry_run_commands"] == 1 and len(link.dry_run_log) == 2 and link.control is None
-        assert not link.latencies_s
+        for _ in range(5):
+            assert link.speed_j([0.1] * 6, 1.4, t_arrival=time.perf_counter())
+        assert link.stop() and link.kick_watchdog() and link.speed_stop(1.0)
+        _wait(lambda: link.counters["dry_run_commands"] == 5, 2.0, "5 commands logged")
     finally:
         link.close(1.0)
+    assert link.counters["fake_speed_j"] == 0 and link.counters["dry_run_commands"] == 5
+    assert len(link.latencies_s) == 5  # measured to the dry run's log, as to a speedJ's return
+
+
+def test_the_supervisor_rearms_a_stopped_control_script_at_most_every_two_seconds():
+    link = SupervisedLink(LinkOptions("stopped"), child_target=fake_child)
+    try:
+        assert link.connect(timeout_s=8.0)
+        link.start(period_s=0.01)
+        _wait(lambda: link.counters["fake_rearm"] >= 1, 2.0, "a re-arm")
+        time.sleep(0.5)
+        assert link.counters["fake_rearm"] == 1
+    finally:
+        link.close(1.0)
+    ok = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
+    try:
+        assert ok.connect(timeout_s=8.0)
+        ok.start(period_s=0.01)
+        time.sleep(0.3)
+    finally:
+        ok.close(1.0)
+    assert ok.counters["fake_rearm"] == 0  # the script plays: nothing to re-arm
 
 
 # ----------------------------------------------------------------------------------------------- supervision

@@ -12,8 +12,9 @@ speaks through :class:`Outputs` (the Zenoh shell of :mod:`fasm.ur_gateway.node`,
   the robot's clock stops advancing for ``state_timeout_s``, when the robot leaves normal / running / playing (a
   fault), when the controller goes, on every new link, and at shutdown;
 - the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``;
-- the status names what holds the arm (``"hold"``, :meth:`CommandPath.hold_cause`), and goes out at once when that
-  changes: the phantom player moves its obstacles only while it is null. Every interval in which it held the arm
+- its state is the set of what holds the arm (:mod:`fasm.ur_gateway.path_state`), changed by one transition
+  function; the status names the first of them (``"hold"``) and goes out at once when that changes: the phantom
+  player moves its obstacles only while it is null. Every interval in which it held the arm
   since the run's first state is kept on the stack clock (``"holds"``, :class:`fasm.holds.HoldLog`): the recorder
   reports them all, also those from before it joined.
 """
@@ -32,26 +33,24 @@ import numpy as np
 from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
+from fasm.ur_gateway import path_state
 from fasm.ur_gateway.clock import HostClockMap
 from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.path_state import Event, Hold
 from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD, drift_allowance_rad, resume_check
-from fasm.ur_gateway.robot import RobotState
+from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState
 from fasm.ur_gateway.startup import GatewaySettings
 from fasm.ur_gateway.supervision import LinkEvent
-from fasm.ur_gateway.watchdog import Watchdog
+from fasm.ur_gateway.watchdog import KickSpacing, Watchdog
 
 KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
 # setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
 # gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
 # robot's stop: nothing the gateway sends can cross a link that is gone.
 ROBOT_WATCHDOG_S = 0.08
-HOUSEKEEPING_S = 0.01  # full state reads without a new sample, link events, status: at most this often
 LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
 STATUS_LATENCY_WINDOW = 2000
 HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this many
-# the robot's motion refusal (RobotState.motion_refusal) as the cause of a hold
-FAULT_HOLDS = {"disconnected": HoldCause.LINK_DOWN, "safety_mode": HoldCause.SAFETY_STOP,
-               "robot_mode": HoldCause.ROBOT_MODE, "runtime_state": HoldCause.PROGRAM_STOPPED}
 
 
 def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
@@ -70,13 +69,12 @@ def latency_stats(samples_s) -> dict | None:
 
 
 class Link(Protocol):
-    """What the command path needs of a link (:class:`~fasm.ur_gateway.link_process.SupervisedLink`)."""
+    """What the command path needs of its link (:class:`~fasm.ur_gateway.link_process.SupervisedLink`)."""
 
     epoch: int
     last_state: RobotState | None
     last_state_epoch: int
     latencies_s: deque[float]
-    dry_run_log: deque
 
     @property
     def child_pid(self) -> int | None: ...
@@ -103,35 +101,32 @@ class Outputs(Protocol):
 class CommandPath:
     """The gateway's state between the callbacks (commands, liveliness) and the state loop; no Zenoh.
 
-    `lock` serialises every control call (speedJ, stops, kicks) of the process; :meth:`command` and :meth:`token`
-    may come from other threads than :meth:`poll`. `events` is the queue the link's supervisor thread appends its
-    events to (:meth:`on_link_event` does it too). `clock` is monotonic seconds.
+    `lock` serialises every transition and every control call (speedJ, stops, kicks) of the process;
+    :meth:`command` and :meth:`token` may come from other threads than :meth:`poll`. `events` is the queue the link's
+    supervisor thread appends its events to. `clock` is monotonic seconds.
     """
 
     def __init__(self, link: Link, settings: GatewaySettings, out: Outputs, *,
                  events: deque[LinkEvent] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.link, self.settings, self.out, self.clock = link, settings, out, clock
-        self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=not settings.dry_run)
+        self.moves_arm = not settings.dry_run  # a dry run's commands are logged: no control script needs to play
+        self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=self.moves_arm)
         self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s, clock=clock)
+        self.kicks = KickSpacing(KICK_PERIOD_S)
         self.lock = threading.Lock()
+        self.state = path_state.INITIAL
         self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
         self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
         self.stops: Counter[str] = Counter()  # stops by reason
-        # command arrival -> speedJ return: measured by the link process's acks (here, in a dry run)
-        self.latencies_s: deque[float] = deque(maxlen=LATENCY_KEEP) if settings.dry_run else link.latencies_s
+        self.latencies_s = link.latencies_s  # command arrival -> speedJ return, measured by the link process
         self.events: deque[LinkEvent] = deque() if events is None else events  # link events, said by poll()
         self.alive: set[str] = set()
-        self.commanding = False  # a motion command went out since the last stop
-        self.publishing = False  # the run started: state out, commands in
-        self.closing = False
-        self.controller_gone = False
         self.fault: str | None = None  # the robot's motion refusal reason, or None
-        self.fault_text = ""
-        self.state_fresh = False
         self.seq = 0
         self.clock_map = HostClockMap()  # t_s (host clock) = robot timestamp + offset fixed per link
         self.last_ts: float | None = None
         self.last_t_s = 0.0
+        self.last_sent: tuple[tuple[float, ...], float] | None = None  # the last speedJ handed to the link
         # motion after a new link: only once the robot was checked again (resume_check)
         self.checked_epoch = 0  # the link epoch whose checks passed
         self.checking_epoch = 0  # the link epoch being checked
@@ -139,7 +134,6 @@ class CommandPath:
         self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
         self.lost_state: RobotState | None = None  # last_good when the new link came
         self.resumes: deque[dict] = deque(maxlen=100)  # per new link: when its checks passed (robot clock)
-        self.last_control = -math.inf  # monotonic time of the last control input (speedJ, stop, kick)
         self.last_seen_ts: float | None = None
         self.seen_epoch = 0
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
@@ -152,11 +146,47 @@ class CommandPath:
         self.last_hold: HoldCause | None = HoldCause.NOT_STARTED  # the hold the state loop last saw
         self.holds = HoldLog()  # the run's holds on the stack clock, from its first published state to its end
 
-    # ------------------------------------------------------------------------------------------ the run
-    def on_link_event(self, ev: LinkEvent) -> None:
-        """A link event (from the supervisor's thread): queued for the state loop to say."""
-        self.events.append(ev)
+    # ------------------------------------------------------------------------------------------ the state
+    def fire(self, event: Event, stop_reason: str = "") -> bool:
+        """Apply `event` to the state (call with self.lock held); brake now (speedJ(0) at the link's stop
+        deceleration, never blocks) when the transition says so, counted under `stop_reason`. True when it did."""
+        self.state, stop = path_state.transition(self.state, event)
+        if stop:
+            self.link.stop()
+            self.kicks.fed(self.clock())
+            self.stops[stop_reason] += 1
+        return stop
 
+    @property
+    def publishing(self) -> bool:
+        return not self.state & Hold.NOT_STARTED
+
+    @property
+    def closing(self) -> bool:
+        return bool(self.state & Hold.RUN_ENDED)
+
+    @property
+    def state_fresh(self) -> bool:
+        return not self.state & Hold.STATE_STALE
+
+    @property
+    def controller_gone(self) -> bool:
+        return bool(self.state & Hold.CONTROLLER_GONE)
+
+    @property
+    def commanding(self) -> bool:
+        """A motion command went out since the last stop."""
+        return not self.state & Hold.NO_COMMAND
+
+    def state_name(self) -> str:
+        """The gateway's state in words, for its status."""
+        return path_state.name(self.state, self.moves_arm, self.fault, self.resume_reason)
+
+    def hold_cause(self) -> HoldCause | None:
+        """What holds the arm now, None when the controller's commands move it (in a dry run: are logged)."""
+        return path_state.cause(self.state, self.moves_arm, self.fault)
+
+    # ------------------------------------------------------------------------------------------ the run
     def say_events(self) -> bool:
         """Say every queued link event; True when there was one."""
         said = False
@@ -169,56 +199,14 @@ class CommandPath:
     def start_run(self) -> None:
         """The run starts: state out, commands in."""
         with self.lock:
-            self.publishing = True
+            self.fire(Event.RUN_STARTED)
 
     def shutdown(self, reason: str) -> None:
         """The run ends (`reason` "done" or "shutdown"): stop the arm, refuse every command from now on."""
         with self.lock:
-            self.closing = True
-            self.stop(reason)
+            self.fire(Event.SHUTDOWN, reason)
         if self.seq:  # the run's end ends its last hold
             self.holds.update(self.last_t_s, None)
-
-    def state_name(self) -> str:
-        """The gateway's state in words, for its status."""
-        if self.closing:
-            return "stopping"
-        if not self.link.is_connected():
-            return "link down"
-        if not self.state_fresh:
-            return "robot state stale"
-        if self.fault is not None:
-            return f"robot not ready ({self.fault})"
-        if self.resume_reason is not None:
-            return f"new link: checking the robot ({self.resume_reason})"
-        if self.controller_gone:
-            return "controller gone"
-        if not self.publishing:
-            return "waiting for the controller"
-        if self.settings.dry_run:
-            return "dry run"
-        return "commanding" if self.commanding else "holding"
-
-    def hold_cause(self) -> HoldCause | None:
-        """What holds the arm now (the first of :meth:`state_name`'s reasons), None when the controller's commands
-        move it (in a dry run: are logged)."""
-        if self.closing:
-            return HoldCause.RUN_ENDED
-        if not self.link.is_connected():
-            return HoldCause.LINK_DOWN
-        if not self.state_fresh:
-            return HoldCause.STATE_STALE
-        if self.fault is not None:
-            return FAULT_HOLDS.get(self.fault, HoldCause.ROBOT_MODE)
-        if self.resume_reason is not None:
-            return HoldCause.LINK_RECHECK
-        if self.controller_gone:
-            return HoldCause.CONTROLLER_GONE
-        if not self.publishing:
-            return HoldCause.NOT_STARTED
-        if self.settings.dry_run or self.commanding:
-            return None
-        return HoldCause.NO_COMMAND
 
     def _check_hold(self) -> bool:
         """Log the hold at the last state's time; True when it changed since the last round (its status goes out at
@@ -234,11 +222,12 @@ class CommandPath:
     # ------------------------------------------------------------------------------------------ reporting
     def _counts(self) -> dict:
         """The counters that the report and the status share."""
+        link_counters = self.link.counters
         return {
             "states_published": self.counts["states_published"],
             "samples_missed": self.counts["samples_missed"], "max_gap_ms": self.counts["max_gap_ms"],
             "commands_received": self.counts["commands_received"], "commands_sent": self.counts["commands_sent"],
-            "dry_run_commands": self.link.counters["dry_run_commands"], "limited": self.filter.limited,
+            "dry_run_commands": link_counters["dry_run_commands"], "limited": self.filter.limited,
             "refused": {**{k: v for k, v in self.filter.counts().items() if k not in ("passed", "limited") and v},
                         **{k: v for k, v in self.refused.items() if v}},
             "stops": dict(self.stops),
@@ -249,16 +238,10 @@ class CommandPath:
         link = self.link
         with self.lock:
             lat = list(self.latencies_s)
-        c = self._counts()
         r = {
-            "robot_ip": self.settings.robot_ip, "dry_run": self.settings.dry_run,
-            "states_published": c["states_published"],
-            "samples_missed": c["samples_missed"], "max_gap_ms": c["max_gap_ms"],
+            "robot_ip": self.settings.robot_ip, "dry_run": self.settings.dry_run, **self._counts(),
             "robot_period_ms": round(1e3 * self.period_s, 3) if self.period_s else None,
             "max_loop_gap_ms": round(1e3 * self.max_loop_gap_s, 1),
-            "commands_received": c["commands_received"], "commands_sent": c["commands_sent"],
-            "dry_run_commands": c["dry_run_commands"], "limited": c["limited"], "refused": c["refused"],
-            "stops": c["stops"],
             "link": {k: v for k, v in link.counters.items() if k != "dry_run_commands"},
             "command_to_speedj_ms": latency_stats(lat),
             "link_epochs": link.epoch, "resumes": list(self.resumes),
@@ -276,13 +259,8 @@ class CommandPath:
         with self.lock:
             n = len(self.latencies_s)
             recent = [self.latencies_s[i] for i in range(max(0, n - STATUS_LATENCY_WINDOW), n)]
-        c = self._counts()
         return {
-            "states_published": c["states_published"], "seq": self.seq,
-            "samples_missed": c["samples_missed"], "max_gap_ms": c["max_gap_ms"],
-            "commands_received": c["commands_received"], "commands_sent": c["commands_sent"],
-            "dry_run_commands": c["dry_run_commands"], "limited": c["limited"], "refused": c["refused"],
-            "stops": c["stops"], "link": dict(self.link.counters),
+            **self._counts(), "seq": self.seq, "link": dict(self.link.counters),
             "connected": self.link.is_connected(), "state_fresh": self.state_fresh, "fault": self.fault,
             "robot": s.describe() if s is not None else None,
             "safety_mode": s.safety_mode if s is not None else None,
@@ -297,33 +275,17 @@ class CommandPath:
         }
 
     # ------------------------------------------------------------------------------------------ motion
-    def stop(self, reason: str) -> None:
-        """Brake now (speedJ(0) at the link's stop deceleration, never blocks); call with self.lock held."""
-        self.link.stop()
-        self.last_control = self.clock()
-        self.stops[reason] += 1
-        self.commanding = False
-
-    def _gate(self) -> str | None:
-        """Why no command may reach the filter now (a refusal reason), or None."""
-        if self.closing:
-            return "shutdown"
-        if not self.publishing:
-            return "not_started"
-        if self.controller_gone:
-            return "controller_gone"
-        if not self.watchdog.state_fresh():
-            return "state_stale"
-        if self.resume_reason is not None or self.link.last_state_epoch != self.checked_epoch:
-            return "link_recheck"
-        return None
-
     def command(self, u_rad_s, t_arrival: float) -> bool:
         """One decoded command (joint velocities [rad/s], arrived at ``time.perf_counter()`` `t_arrival`): through
-        the gate and the filter to speedJ. True when speedJ was handed to the link."""
+        the state's refusals and the filter to speedJ. True when speedJ was handed to the link."""
         with self.lock:
             self.counts["commands_received"] += 1
-            why = self._gate()
+            live = self.state  # what the state loop has not seen yet: a stale clock, a new link's first state
+            if not self.watchdog.state_fresh():
+                live |= Hold.STATE_STALE
+            if self.link.last_state_epoch != self.checked_epoch:
+                live |= Hold.LINK_RECHECK
+            why = path_state.refusal(live)
             if why is not None:
                 self.refused[why] += 1
                 return False
@@ -331,16 +293,14 @@ class CommandPath:
             if qd is None:
                 return False
             self.watchdog.feed_command()
-            ok = self.link.speed_j(qd, self.settings.acceleration_rad_s2, t_arrival)
-            t_done = time.perf_counter()
-            if not ok:
+            if not self.link.speed_j(qd, self.settings.acceleration_rad_s2, t_arrival):
                 self.refused["speed_j_failed"] += 1
                 return False
-            self.last_control = self.clock()
+            self.kicks.fed(self.clock())
+            self.last_sent = (tuple(float(x) for x in qd), self.settings.acceleration_rad_s2)
             self.counts["commands_sent"] += 1
-            self.commanding = not self.settings.dry_run
-            if self.settings.dry_run:
-                self.latencies_s.append(t_done - t_arrival)
+            if self.moves_arm:
+                self.fire(Event.COMMAND_SENT)
             return True
 
     def token(self, name: str, alive: bool) -> None:
@@ -349,14 +309,13 @@ class CommandPath:
             self.alive.add(name)
             if name == "controller" and self.controller_gone:
                 with self.lock:
-                    self.controller_gone = False
+                    self.fire(Event.CONTROLLER_BACK)
                 self.out.say("the controller is back: its commands move the arm again")
             return
         self.alive.discard(name)
         if name == "controller":
             with self.lock:
-                self.controller_gone = True
-                self.stop("controller_gone")
+                self.fire(Event.CONTROLLER_GONE, "controller_gone")
             self.out.say(f"the controller is gone at t={self.last_t_s:.3f} s: arm stopped, commands refused until "
                          "it is back")
 
@@ -387,23 +346,24 @@ class CommandPath:
             self.lost_state = self.last_good  # the last fresh state of the last checked link
             with self.lock:
                 self.resume_reason = "pending"
-                self.stop("new_link")  # the new link's first input: zero velocity
+                self.fire(Event.NEW_LINK, "new_link")  # the new link's first input: zero velocity
         expected = tol = None
         if self.lost_state is not None:
             expected = self.lost_state.q_rad
             tol = POSE_TOLERANCE_RAD + drift_allowance_rad(self.lost_state.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S,
                                                            self.settings.acceleration_rad_s2)
         verdict = resume_check(s, state_fresh=fresh, expected_q_rad=expected, tolerance_rad=tol,
-                               require_playing=not self.settings.dry_run, controller_alive=not self.controller_gone)
+                               require_playing=self.moves_arm, controller_alive=not self.controller_gone)
         if verdict.ok:
             with self.lock:
                 self.checked_epoch = epoch
                 self.resume_reason = None
                 self.last_good = s
+                self.fire(Event.CHECKS_PASSED)
             self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
                                  "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
-            self.out.say(f"link {epoch}: {verdict.message}: " + ("commands are logged (dry run)"
-                         if self.settings.dry_run else "commands move the arm" + (" again" if epoch > 1 else "")))
+            self.out.say(f"link {epoch}: {verdict.message}: " + ("commands move the arm" + (" again" if epoch > 1
+                         else "") if self.moves_arm else "commands are logged (dry run)"))
             return True
         if verdict.reason != self.resume_reason:
             with self.lock:
@@ -428,6 +388,10 @@ class CommandPath:
             s = self.link.read_state()
             self.last_full_read = now
         self._take(samples, now)
+        connected = self.link.is_connected()
+        if connected == bool(self.state & Hold.LINK_DOWN):
+            with self.lock:
+                self.fire(Event.LINK_UP if connected else Event.LINK_LOST)
         force = self._check_fault(s) if s is not None else False
         fresh = self.watchdog.state_fresh(now)
         force |= self._check_freshness(fresh, now)
@@ -442,7 +406,7 @@ class CommandPath:
             return
         self.last_housekeeping = now
         force |= self.say_events()
-        if self.settings.dry_run:
+        if not self.moves_arm:
             self._say_dry_run(now)
         self.out.status(force)
 
@@ -467,18 +431,16 @@ class CommandPath:
     def _check_fault(self, s: RobotState) -> bool:
         """Stop when the robot leaves normal / running / playing; True when its readiness changed."""
         reason = s.motion_refusal()
-        if reason == "runtime_state" and self.settings.dry_run:
+        if reason == "runtime_state" and not self.moves_arm:
             reason = None
         if reason == self.fault:
             return False
         with self.lock:
             self.fault = reason
-            if reason is not None:
-                self.stop("fault")
+            self.fire(Event.READY if reason is None else Event.FAULT, "fault")
         if reason is not None:
-            self.fault_text = s.describe()
             self.counts["faults"] += 1
-            self.out.say(f"robot not ready for motion: {self.fault_text}; arm stopped, commands refused")
+            self.out.say(f"robot not ready for motion: {s.describe()}; arm stopped, commands refused")
         else:
             self.out.say(f"robot ready for motion again ({s.describe()})")
         return True
@@ -487,10 +449,9 @@ class CommandPath:
         """Stop when the robot's clock stopped advancing; True when the freshness changed."""
         if fresh == self.state_fresh:
             return False
-        self.state_fresh = fresh
+        with self.lock:
+            self.fire(Event.STATE_FRESH if fresh else Event.STATE_STALE, "state_stale")
         if not fresh:
-            with self.lock:
-                self.stop("state_stale")
             self.counts["stale"] += 1
             self.out.say(f"robot state stale ({self.watchdog.check(now).describe()}): arm stopped, no state "
                          "published, commands refused")
@@ -500,29 +461,24 @@ class CommandPath:
         return True
 
     def _check_commands(self, fresh: bool, now: float) -> bool:
-        """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog."""
+        """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog whenever
+        nothing else went to the robot for KICK_PERIOD_S, commanding or not, so that only a dead gateway or link
+        trips it."""
         verdict = self.watchdog.check(now)
         stopped = False
         with self.lock:
-            if self.commanding and "command_stale" in verdict.reasons:
-                self.stop("command_stale")
+            if "command_stale" in verdict.reasons and self.fire(Event.COMMAND_STALE, "command_stale"):
                 self.out.say(f"{verdict.describe()}: arm stopped")
                 stopped = True
-            # The robot-side watchdog is fed whenever nothing else went to the robot for KICK_PERIOD_S, commanding
-            # or not, so that only a dead gateway or link trips it. The control script reads its input registers
-            # once a robot period and the last package wins: a kick (command register 0) right after a speedJ(0)
-            # would overwrite the stop before the robot saw it, hence the gap (the link process enforces it too).
-            if fresh and now - self.last_control >= KICK_PERIOD_S:
-                self.last_control = now
+            if fresh and self.kicks.kick_due(now):
+                self.kicks.fed(now)
                 self.link.kick_watchdog()
         return stopped
 
     def _say_dry_run(self, now: float) -> None:
         """In a dry run: say how many commands were logged instead of sent, every 2 s at most."""
-        link = self.link
-        n = link.counters["dry_run_commands"]
+        n = self.link.counters["dry_run_commands"]
         if n > self.dry_printed and (self.dry_printed == 0 or now - self.last_dry_print > 2.0):
-            last = link.dry_run_log[-1] if link.dry_run_log else None
-            self.out.say(f"dry run: {n} commands logged, none sent; last speedJ({list(last[1]) if last else '?'}, "
-                         f"{last[2] if last else '?'}) not called")
+            qd, acc = self.last_sent if self.last_sent is not None else ("?", "?")
+            self.out.say(f"dry run: {n} commands logged, none sent; last speedJ({list(qd)}, {acc}) not called")
             self.dry_printed, self.last_dry_print = n, now

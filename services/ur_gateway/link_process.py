@@ -1,36 +1,24 @@
-"""ur_rtde in a supervised child process: what can crash or hang stays out of the gateway's own process.
+"""The robot link in a supervised child process: what can crash or hang stays out of the gateway's own process.
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
 the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL. So the gateway
-(:mod:`fasm.ur_gateway.node`: Zenoh, the command policy, the stop path) never loads it: a child process
-(:mod:`fasm.ur_gateway.link_child`) owns the :class:`~fasm.ur_gateway.rtde_link.RtdeLink` and talks to the parent
-over one Unix ``SOCK_SEQPACKET`` socket pair (whole messages, so a non-blocking send either goes out entire or not at
-all):
-
-- parent -> child: ``("j", seq, t_arrival, qd, acceleration)`` speedJ; ``("stop", deceleration)`` speedJ(0);
-  ``("kick",)`` the robot-side watchdog; ``("speed_stop", timeout_s)``; ``("close", timeout_s)``.
-- child -> parent: ``("up", info)`` once connected, or ``("fail", kind, message)`` and exit; ``("s", ...)`` every
-  new robot sample and at least every ``HOUSEKEEPING_S`` (the heartbeat); ``("lat", [...])`` command-to-speedJ
-  latencies and ``("counters", {...})`` every ``COUNTERS_PERIOD_S``; ``("ev", kind, message)`` link events;
-  ``("lost", message)`` and exit when the link drops; replies ``("speed_stop_done", ok)``, ``("closed", counters)``.
-
-A lost link is never reconnected inside the child (``RtdeLink(reconnect=False)``): the child reports it and exits,
-and the parent's :class:`SupervisedLink` starts a fresh one with backoff. The parent also replaces a child that
-crashed (exit code or signal) or went silent for ``heartbeat_timeout_s`` (killed by its pid). Children start from a
+(:mod:`fasm.ur_gateway.node`: Zenoh, the command path, the stop path) never loads it: a child process
+(:mod:`fasm.ur_gateway.link_child`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the
+messages of :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never
+reconnected inside a child (the child reports it and exits); a child that lost its link, crashed (exit code or
+signal) or went silent for ``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail;
+a control script the robot ended is re-armed once the robot is normal and running again. Children start from a
 forkserver that has numpy and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole
-drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about 0.6 s).
-When the parent disappears (EOF on the socket) the child sends speedJ(0) and exits; when both are gone the
-robot-side watchdog stops the arm.
+drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears
+(EOF on the socket) the child sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import logging
 import math
 import multiprocessing
 import os
-import pickle
 import select
 import signal
 import socket
@@ -40,22 +28,16 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from fasm.errors import ConfigError
-from fasm.ur_gateway.link_child import MAX_MESSAGE, PARENT_OWNED, LinkOptions, child_main
-from fasm.ur_gateway.robot import (
-    DEFAULT_ACCELERATION_RAD_S2, HARD_SPEED_LIMIT_RAD_S, N_JOINTS, RobotState, speedj_arguments,
-)
+from fasm.ur_gateway import wire
+from fasm.ur_gateway.link import LinkOptions
+from fasm.ur_gateway.link_child import child_main
+from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
+from fasm.ur_gateway.robot import DEFAULT_ACCELERATION_RAD_S2, RobotState, checked_speedj, log
 from fasm.ur_gateway.supervision import EventLog, LinkEvent, Supervisor
-from fasm.ur_gateway.watchdog import Watchdog
-
-log = logging.getLogger("fasm.ur_gateway")
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_child"]
-
-
-# ----------------------------------------------------------------------------------------------- the parent
+REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
 _CONTEXT: multiprocessing.context.BaseContext | None = None
 
 
@@ -84,14 +66,13 @@ class _Child:
 
 
 class SupervisedLink:
-    """The gateway's side of the link process: the real-time interface of :class:`RtdeLink`, none of its risks.
+    """The gateway's side of the link process: the link's real-time calls, none of its risks.
 
-    Real-time calls (never block, never raise): :meth:`read_state`, :meth:`read_timestamp`, :meth:`speed_j`,
+    Real-time calls (never block, never raise): :meth:`read_state`, :meth:`take_samples`, :meth:`speed_j`,
     :meth:`stop`, :meth:`kick_watchdog`, :meth:`is_connected`. Blocking: :meth:`connect` (start a child and wait
-    for its link), :meth:`speed_stop`, :meth:`close`. :meth:`start` runs the supervisor thread that replaces a
-    child that crashed, hung or lost its link, with backoff (``backoff_s`` doubling to ``max_backoff_s`` while the
-    new ones fail). `epoch` counts the children that came up: a new epoch is a new link, on which the gateway
-    checks the robot again before it lets motion resume.
+    for its link), :meth:`speed_stop`, :meth:`close`. :meth:`start` runs the supervisor thread (:meth:`supervise_once`).
+    `epoch` counts the children that came up: a new epoch is a new link, on which the gateway checks the robot again
+    before it lets motion resume.
     """
 
     def __init__(self, options: LinkOptions, *, heartbeat_timeout_s: float = 1.0, backoff_s: float = 0.1,
@@ -103,10 +84,7 @@ class SupervisedLink:
                 raise ConfigError(f"{name} {v!r}: expected a positive time [s]")
         self.options = options
         self.host = options.host
-        self.dry_run = options.dry_run
-        self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.backoff_s = backoff_s
-        self.max_backoff_s = max_backoff_s
+        self.heartbeat_timeout_s, self.backoff_s, self.max_backoff_s = heartbeat_timeout_s, backoff_s, max_backoff_s
         self._target = child_target
         self.clock = clock
         self._own: Counter[str] = Counter()  # the parent's counters
@@ -123,25 +101,18 @@ class SupervisedLink:
         self._state_epoch = 0
         self.host_arrival_s: float | None = None  # host clock (time.time()) at the child's read of the last sample
         self.last_state: RobotState | None = None  # as of the last read_state, with:
-        self.last_host_arrival_s: float | None = None  # the host clock at the child's read of that sample
         self.last_state_epoch = 0  # the link (child) that sent it
-        self._freshness = Watchdog(command_timeout_s=1.0, state_timeout_s=options.state_timeout_s, clock=clock)
         self._events = EventLog(options.host, clock, on_event)
         self.events = self._events.events
-        self.dry_run_log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
-        self._seq = 0
         self._lost_at: float | None = None
         self._failures = 0
         self._last_failure: tuple[str, str] | None = None
         self._next_start_at = -math.inf
+        self._last_rearm_at = -math.inf
+        self._advanced_at = -math.inf  # when the robot's clock last advanced (a new sample came)
         self._supervisor = Supervisor(self.supervise_once, f"ur-link-supervisor-{options.host}", "link supervisor")
         self._closed = False
-        self.connected_once = False
-
-    # -------------------------------------------------------------------------------------------- events
-    def _event(self, kind: str, message: str) -> None:
-        self._events.emit(kind, message)
 
     def event_kinds(self) -> list[str]:
         return self._events.kinds()
@@ -150,14 +121,8 @@ class SupervisedLink:
     def counters(self) -> Counter:
         c = Counter(self._own)
         c.update(self._past_child)
-        c.update({k: v for k, v in self._child_counters.items() if k not in PARENT_OWNED})
+        c.update(self._child_counters)
         return c
-
-    @property
-    def control(self):
-        """Truthy while a child with a control interface is up (None in a dry run or without a link)."""
-        ch = self._child
-        return ch if ch is not None and ch.up and not self.dry_run else None
 
     @property
     def child_pid(self) -> int | None:
@@ -186,7 +151,7 @@ class SupervisedLink:
             try:
                 if not poller.poll(100):
                     continue
-                data = ch.sock.recv(MAX_MESSAGE)
+                data = ch.sock.recv(wire.MAX_MESSAGE)
             except BlockingIOError:
                 continue
             except OSError:
@@ -194,57 +159,56 @@ class SupervisedLink:
             if not data:
                 break
             try:
-                self._dispatch(ch, pickle.loads(data))
+                self._dispatch(ch, wire.decode(data, wire.TO_GATEWAY))
             except Exception:  # noqa: BLE001 - a bad message must not end the reader
                 log.exception("bad message from the link process")
 
-    def _dispatch(self, ch: _Child, msg: tuple) -> None:
+    def _dispatch(self, ch: _Child, msg: object) -> None:
         ch.last_message_at = self.clock()
-        op = msg[0]
-        if op == "s":
+        if isinstance(msg, wire.Sample):
             if ch is not self._child or not ch.up:
                 return
-            _, ts, q, qd, safety, robot, runtime, scaling, connected, host_s = msg
-            state = RobotState(ts, np.array(q, dtype=float), np.array(qd, dtype=float), int(safety), int(robot),
-                               int(runtime), float(scaling), bool(connected), self.clock())
+            state = dataclasses.replace(msg.state, received_at_s=self.clock())
             with self._lock:
-                new = self._state is None or ts != self._state.timestamp_s or self._state_epoch != self.epoch
-                self._state, self.host_arrival_s, self._state_epoch = state, float(host_s), self.epoch
+                new = self._state is None or state.timestamp_s != self._state.timestamp_s or \
+                    self._state_epoch != self.epoch
+                self._state, self.host_arrival_s, self._state_epoch = state, float(msg.host_s), self.epoch
                 if new:
-                    self._samples.append((state, float(host_s), self.epoch))
+                    self._samples.append((state, float(msg.host_s), self.epoch))
             if new:
+                self._advanced_at = self.clock()
                 self._new_state.set()
-        elif op == "lat":
-            self.latencies_s.extend(msg[1])
-        elif op == "up":
-            with self._lock:
-                ch.up = True
-                self.epoch += 1
-            self._failures = 0
-            self._last_failure = None
-            if self._lost_at is not None:
-                self._own["reconnected"] += 1
-                self._event("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
-                            f"{ch.number}, pid {ch.proc.pid}){' (dry run)' if self.dry_run else ''}; motion waits for "
-                            "the robot to be checked again")
-                self._lost_at = None
-            else:
-                self._event("connected", f"RTDE link up in link process pid {ch.proc.pid}"
-                            f"{' (dry run: speedJ is never called)' if self.dry_run else ''}")
-            self.connected_once = True
-        elif op == "fail":
-            ch.failed = (msg[1], msg[2])
-        elif op == "lost":
-            ch.lost = msg[1]
-        elif op == "ev":
-            self._event(msg[1], msg[2])
-        elif op == "counters":
+        elif isinstance(msg, wire.Latencies):
+            self.latencies_s.extend(msg.values_s)
+        elif isinstance(msg, wire.Up):
+            self._up(ch)
+        elif isinstance(msg, wire.Failed):
+            ch.failed = (msg.kind, msg.message)
+        elif isinstance(msg, wire.Lost):
+            ch.lost = msg.message
+        elif isinstance(msg, wire.Event):
+            self._events.emit(msg.kind, msg.message)
+        elif isinstance(msg, wire.Counters):
             if ch is self._child:
-                self._child_counters = dict(msg[1])
-        elif op == "speed_stop_done":
-            ch.speed_stop_result = bool(msg[1])
-        elif op == "closed":
-            ch.closed_counters = dict(msg[1])
+                self._child_counters = dict(msg.values)
+        elif isinstance(msg, wire.SpeedStopDone):
+            ch.speed_stop_result = msg.ok
+        elif isinstance(msg, wire.Closed):
+            ch.closed_counters = dict(msg.counters)
+
+    def _up(self, ch: _Child) -> None:
+        with self._lock:
+            ch.up = True
+            self.epoch += 1
+        self._failures = 0
+        self._last_failure = None
+        if self._lost_at is not None:
+            self._own["reconnected"] += 1
+            self._events.emit("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
+                              f"{ch.number}, pid {ch.proc.pid}); motion waits for the robot to be checked again")
+            self._lost_at = None
+        else:
+            self._events.emit("connected", f"RTDE link up in link process pid {ch.proc.pid}")
 
     def _alive(self, ch: _Child) -> bool:
         with self._proc_lock:
@@ -266,8 +230,7 @@ class SupervisedLink:
         with self._lock:
             if self._child is ch:
                 self._child = None
-                self._past_child.update({k: v for k, v in (ch.closed_counters or self._child_counters).items()
-                                         if k not in PARENT_OWNED})
+                self._past_child.update(ch.closed_counters or self._child_counters)
                 self._child_counters = {}
                 if self._state is not None:  # the last state stays known, but not as connected
                     self._state = dataclasses.replace(self._state, connected=False)
@@ -285,9 +248,9 @@ class SupervisedLink:
             return "child_crashed", f"the link process died ({how})"
         if ch.up and now - ch.last_message_at > self.heartbeat_timeout_s:
             return "child_hung", f"the link process sent nothing for {now - ch.last_message_at:.2f} s"
-        if not ch.up and now - ch.started_at > self.options.connect_timeout_s + 2.0:
-            return "connect_timeout", (f"the link process did not connect within "
-                                       f"{self.options.connect_timeout_s + 2.0:.1f} s (killed)")
+        limit_s = self.options.connect_timeout_s + 2.0
+        if not ch.up and now - ch.started_at > limit_s:
+            return "connect_timeout", f"the link process did not connect within {limit_s:.1f} s (killed)"
         return None
 
     def _handle_problem(self, ch: _Child, kind: str, message: str) -> None:
@@ -298,18 +261,18 @@ class SupervisedLink:
             if kind != "lost":
                 self._own[kind] += 1
             self._lost_at = self.clock() if self._lost_at is None else self._lost_at
-            self._event("lost", f"{message}; a new link process follows")
+            self._events.emit("lost", f"{message}; a new link process follows")
             self._failures = 0
         else:
             self._own[kind if kind in ("connect_failed", "connect_timeout", "child_crashed") else "connect_failed"] += 1
             self._failures += 1
             if (kind, message) != self._last_failure:  # no event storm while the robot stays away
-                self._event(kind, message)
+                self._events.emit(kind, message)
             self._last_failure = (kind, message)
         delay = min(self.max_backoff_s, self.backoff_s * 2 ** max(0, self._failures - 1)) if not was_up else 0.0
         self._next_start_at = self.clock() + delay
 
-    # ------------------------------------------------------------------------------------------ building
+    # ------------------------------------------------------------------------------------------ supervision
     def connect(self, timeout_s: float | None = None) -> bool:
         """Start a link process (when none runs) and wait until its link is up; False when it failed or timed out.
 
@@ -331,18 +294,26 @@ class SupervisedLink:
         return False
 
     def supervise_once(self) -> None:
-        """One round of the supervisor: replace a failed child, start a new one when its backoff has passed."""
+        """One round of the supervisor: replace a failed child, start a new one when its backoff has passed,
+        re-arm a control script the robot ended once the robot is normal and running again."""
         if self._closed:
             return
         ch = self._child
-        if ch is not None:
-            problem = self._child_problem(ch)
-            if problem is not None:
-                self._handle_problem(ch, *problem)
+        if ch is None:
+            if self.clock() >= self._next_start_at:
+                self._own["restarts"] += 1
+                self._child = self._spawn()
             return
-        if self.clock() >= self._next_start_at:
-            self._own["restarts"] += 1
-            self._child = self._spawn()
+        problem = self._child_problem(ch)
+        if problem is not None:
+            self._handle_problem(ch, *problem)
+            return
+        s, now = self._state, self.clock()
+        if (ch.up and s is not None and now - self._advanced_at <= self.options.state_timeout_s
+                and s.safety_mode == SAFETY_MODE_NORMAL and s.robot_mode == ROBOT_MODE_RUNNING
+                and s.runtime_state != RUNTIME_PLAYING and now - self._last_rearm_at > REARM_SPACING_S):
+            self._last_rearm_at = now
+            self._post(wire.Rearm(), "rearm")
 
     def start(self, period_s: float = 0.01) -> None:
         """Run the supervisor in a daemon thread."""
@@ -355,13 +326,11 @@ class SupervisedLink:
         return ch is not None and ch.up and s is not None and s.connected and self._state_epoch == self.epoch
 
     def read_state(self) -> RobotState | None:
-        """The latest robot state the link process sent (None before the first); feeds the freshness check."""
+        """The latest robot state the link process sent (None before the first)."""
         with self._lock:
-            s, host_s, epoch = self._state, self.host_arrival_s, self._state_epoch
-        if s is None:
-            return None
-        self._freshness.feed_state(s.timestamp_s)
-        self.last_state, self.last_host_arrival_s, self.last_state_epoch = s, host_s, epoch
+            s, epoch = self._state, self._state_epoch
+        if s is not None:
+            self.last_state, self.last_state_epoch = s, epoch
         return s
 
     def take_samples(self) -> list[tuple[RobotState, float, int]]:
@@ -372,26 +341,19 @@ class SupervisedLink:
             self._samples.clear()
         return out
 
-    def read_timestamp(self) -> float | None:
-        s = self._state
-        return None if s is None else s.timestamp_s
-
-    def state_fresh(self) -> bool:
-        return self._freshness.state_fresh()
-
     def wait_state(self, timeout_s: float) -> bool:
         """Block until a sample arrived since the last call (True) or `timeout_s` passed (False)."""
         got = self._new_state.wait(timeout_s)
         self._new_state.clear()
         return got
 
-    def _post(self, msg: tuple, what: str) -> bool:
+    def _post(self, msg: object, what: str) -> bool:
         ch = self._child
         if ch is None or not ch.up:
             self._own[f"{what}_no_link"] += 1
             return False
         try:
-            ch.sock.send(pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL))
+            ch.sock.send(wire.encode(msg))
             return True
         except BlockingIOError:  # the child does not read: it hangs (the supervisor will see it)
             self._own[f"{what}_busy"] += 1
@@ -404,44 +366,25 @@ class SupervisedLink:
         """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
         With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
         its speedJ's return and sends it back in batches (`latencies_s`)."""
-        v = speedj_arguments(qd_rad_s, acceleration_rad_s2)
-        if v is None:
-            self._own["speed_j_refused"] += 1
-            log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
-                      qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
-            return False
-        if self.dry_run:
-            self.dry_run_log.append((self.clock(), v, float(acceleration_rad_s2)))
-            self._own["dry_run_commands"] += 1
-            return True
-        self._seq += 1
-        return self._post(("j", self._seq, t_arrival, v, float(acceleration_rad_s2)), "speed_j")
+        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self._own)
+        return v is not None and self._post(wire.SpeedJ(v, float(acceleration_rad_s2), t_arrival), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
         """speedJ(0) now, at the link's stop deceleration (never blocks)."""
         self._own["stop"] += 1
-        dec = self.options.stop_deceleration_rad_s2 if deceleration_rad_s2 is None else deceleration_rad_s2
-        if self.dry_run:
-            self.dry_run_log.append((self.clock(), (0.0,) * N_JOINTS, float(dec)))
-            return True
-        return self._post(("stop", float(dec)), "stop")
+        return self._post(wire.Stop(deceleration_rad_s2), "stop")
 
     def kick_watchdog(self) -> bool:
-        if self.dry_run or self.options.watchdog_min_frequency_hz is None:
-            return True
-        return self._post(("kick",), "kick_watchdog")
+        return self._post(wire.Kick(), "kick_watchdog")
 
     # ------------------------------------------------------------------------------------------ blocking
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
-        """speedJ(0) at once, then speedStop in the link process (which waits for the arm to stand still)."""
-        if self.dry_run:
-            self.stop()
-            return True
+        """Stop the arm and wait for it to stand still: speedStop in the link process, speedJ(0) at once first."""
         ch = self._child
         if ch is None or not ch.up:
             return False
         ch.speed_stop_result = None
-        if not self._post(("speed_stop", float(timeout_s)), "speed_stop"):
+        if not self._post(wire.SpeedStop(float(timeout_s)), "speed_stop"):
             return False
         deadline = self.clock() + timeout_s + 0.5
         while self.clock() < deadline and ch.speed_stop_result is None and self._alive(ch):
@@ -458,10 +401,10 @@ class SupervisedLink:
         if ch is not None:
             if ch.up:
                 try:
-                    ch.sock.send(pickle.dumps(("close", float(timeout_s))))
+                    ch.sock.send(wire.encode(wire.Close(float(timeout_s))))
                 except OSError:
                     pass
                 with self._proc_lock:
                     ch.proc.join(timeout_s + 1.0)
             self._retire(ch, kill=True)
-        self._event("closed", "link closed")
+        self._events.emit("closed", "link closed")

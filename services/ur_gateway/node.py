@@ -1,48 +1,25 @@
 """`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys.
 
-A thin Zenoh shell around the command path of :mod:`fasm.ur_gateway.command_path` (its policy, without Zenoh) and
-the start-up checks of :mod:`fasm.ur_gateway.startup`:
+A thin Zenoh shell around the command path of :mod:`fasm.ur_gateway.command_path` (its policy and its stops, without
+Zenoh), the start-up checks of :mod:`fasm.ur_gateway.startup` and the supervised link process of
+:mod:`fasm.ur_gateway.link_process` (ur_rtde's crashes and hangs never take Zenoh or the stop path with them):
 
-- **state out**: the robot's joint angles and velocities (RTDEReceive) as ``JointState`` on ``keys.joint_state`` at
-  the robot's rate (500 Hz e-Series, 125 Hz CB3). ``t_s`` is in the host clock (Unix time, the stack clock of a real
-  cell): the robot's own clock (``getTimestamp()``, its controller's uptime) plus an offset fixed at the first
-  sample of every link (:class:`HostClockMap`), so it advances exactly as the robot's; ``seq`` counts up. A sample
-  is published only when the robot's timestamp advanced: the state of a frozen robot or a dead link (ur_rtde keeps
-  returning its cached values) is never re-published as fresh.
-- **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), checked
-  (:class:`SafeCommandFilter`: shape, finiteness, safety mode normal, robot mode running, program running; fast
-  commands scaled down to ``max_speed_rad_s``), then ``speedJ(qd, acceleration_rad_s2)``. Refused as well: commands
-  while the robot state is stale, before the run started, after the controller's liveliness token went away (until
-  it is back), during shutdown. Every refusal is counted by reason in the status.
-- **stops** (``speedJ(0)`` at 10 rad/s^2 at once, ``speedStop`` on shutdown and at the end of the run): when commands
-  stop for ``command_timeout_s`` (:class:`Watchdog`), when the robot's clock stops advancing for ``state_timeout_s``,
-  when the robot leaves normal / running / playing (a fault), when the controller's liveliness token disappears
-  (seen within milliseconds of a killed controller), on SIGINT / SIGTERM and after ``duration_s``. The robot-side
-  watchdog (``setWatchdog``, ``ROBOT_WATCHDOG_S``; fed by every input and by a kick after ``KICK_PERIOD_S`` without
-  one) stops the arm when this process, its link process or the network dies: across a dropped link nothing the
-  gateway sends arrives, so that watchdog is the command to rest (80 ms after the last input).
-- **link**: ur_rtde runs in a supervised child process (:class:`~fasm.ur_gateway.link_process.SupervisedLink`), so
-  that its crashes and hangs never take Zenoh or the stop path with them. A child that crashes, hangs or loses its
-  link is replaced with backoff (counted, one line on stdout per event, a forced status); every new link starts
-  with speedJ(0) and commands are refused (``link_recheck``) until :func:`resume_check` passes on it: the robot's
-  clock advancing, safety mode normal, robot mode running, program playing, the arm where the link left it (within
-  ``POSE_TOLERANCE_RAD`` plus the drift the robot-side watchdog allows) and the controller alive. The status lists,
-  per link, the robot time at which its checks passed (``resumes``).
-- **status**: ``ServiceStatus`` (``node.publish_status``) twice a second and on every change, with the counters;
-  after ``duration_s`` the arm is stopped and the state is ``"done"`` (the recorder ends its recording on it). The
-  last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency from a command's arrival in
-  the callback to the return of ``speedJ`` (median, p99, max).
+- **state out**: ``JointState`` on ``keys.joint_state`` at the robot's rate (500 Hz e-Series, 125 Hz CB3), only when
+  the robot's timestamp advanced; ``t_s`` is the robot's own clock plus an offset fixed at the first sample of every
+  link (:class:`~fasm.ur_gateway.clock.HostClockMap`: the host's Unix time, the stack clock of a real cell).
+- **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), refused or
+  filtered by the command path, then ``speedJ(qd, acceleration_rad_s2)``; every refusal counted by reason.
+- **status**: ``ServiceStatus`` twice a second and on every change, with the counters; after ``duration_s`` the arm is
+  stopped and the state is ``"done"``. The last line on stdout is ``fasm ur-gateway: report {...}``: the counters and
+  the latency from a command's arrival in the callback to the return of ``speedJ`` (median, p99, max).
 
 With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when the
 scenario has obstacles or the cell perception sources, and up to 3 s for a recorder) before it publishes the first
 state, so that they all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved) when the controller's
-status announces another acceleration cap than its own speedJ acceleration, naming both and where each came from.
-With a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there
-itself) and runs for the scenario's task duration unless ``duration_s`` is given. Commands before that are refused
-(``not_started``).
-
-Joint angles are frame-free; nothing Cartesian is published (UR's ``base`` frame would need
-:func:`fasm.ur_gateway.frames.base_link_from_ur_base` to become the stack's world frame ``base_link``).
+status announces other caps than its own speedJ acceleration and speed, naming both and where each came from. With
+a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there itself) and
+runs for the scenario's task duration unless ``duration_s`` is given. Joint angles are frame-free; nothing Cartesian
+is published (:mod:`fasm.ur_gateway.frames` converts UR's ``base`` frame to the stack's ``base_link``).
 """
 
 from __future__ import annotations
@@ -56,12 +33,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from fasm.errors import FasmError
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.node import ServiceNode
 from fasm.transport import Connection
 from fasm.ur_gateway.command_path import CommandPath, robot_watchdog_hz
-from fasm.ur_gateway.link_process import LinkOptions, SupervisedLink
+from fasm.ur_gateway.link import LinkOptions
+from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_pose, needed_services
 from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
 
@@ -139,9 +118,10 @@ class _Gateway:
 
     def on_token(self, sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if str(sample.kind).endswith("PUT"):
+        kind = self.node.zenoh.SampleKind
+        if sample.kind == kind.PUT:
             self.core.token(name, alive=True)
-        elif str(sample.kind).endswith("DELETE"):
+        elif sample.kind == kind.DELETE:
             self.core.token(name, alive=False)
 
     def on_controller_status(self, sample) -> None:
@@ -259,7 +239,7 @@ class _Gateway:
                 sub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        stopped = self.link.speed_stop(STOP_TIMEOUT_S) if self.link.control is not None else True
+        stopped = self.link.speed_stop(STOP_TIMEOUT_S)
         elapsed = time.monotonic() - t_run if t_run is not None else None
         report = self.core.report(elapsed)
         report["speed_stop"] = bool(stopped)
@@ -271,7 +251,7 @@ class _Gateway:
         self.say("report " + json.dumps(report))
 
 
-class _Failed(Exception):
+class _Failed(FasmError):
     """The run cannot go on: the message says why."""
 
 

@@ -3,7 +3,9 @@ speedJ accepts (the check every sender of speedJ applies last)."""
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +20,9 @@ HARD_SPEED_LIMIT_RAD_S = 3.15  # no link ever sends more than this, whatever the
 MAX_ACCELERATION_RAD_S2 = 40.0  # the largest speedJ acceleration a link sends
 DEFAULT_ACCELERATION_RAD_S2 = 1.4
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
+HOUSEKEEPING_S = 0.01  # a full state read (and the link process's heartbeat) at least this often without a sample
+
+log = logging.getLogger("fasm.ur_gateway")
 
 
 @dataclass(frozen=True)
@@ -64,4 +69,14 @@ def speedj_arguments(qd_rad_s, acceleration_rad_s2: float) -> tuple[float, ...] 
         return None
     if not (math.isfinite(acceleration_rad_s2) and 0 < acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2):
         return None
+    return v
+
+
+def checked_speedj(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str]) -> tuple[float, ...] | None:
+    """`speedj_arguments`, a refusal counted (``speed_j_refused``) and logged: what every link does first."""
+    v = speedj_arguments(qd_rad_s, acceleration_rad_s2)
+    if v is None:
+        counters["speed_j_refused"] += 1
+        log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
+                  qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
     return v

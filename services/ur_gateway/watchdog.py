@@ -1,4 +1,4 @@
-"""The gateway's watchdog: stop when commands stop coming or the robot's own clock (``getTimestamp()``) stops
+"""The gateway's watchdogs: stop when commands stop coming or the robot's own clock (``getTimestamp()``) stops
 advancing. ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s (docs:
 shared/notes/ur_rtde.md)."""
 
@@ -94,3 +94,21 @@ class Watchdog:
     def state_fresh(self, now: float | None = None) -> bool:
         now = self.clock() if now is None else now
         return self.last_advance_at is not None and now - self.last_advance_at <= self.state_timeout_s
+
+
+class KickSpacing:
+    """When the robot-side watchdog may be kicked: only after `gap_s` without any other input to the robot.
+
+    The control script reads its input registers once a robot period and the last package wins, so a kick right
+    behind a speedJ (or a stop) would overwrite it before the robot saw it; the command fed the watchdog anyway.
+    """
+
+    def __init__(self, gap_s: float) -> None:
+        self.gap_s = gap_s
+        self.last_input_s = -math.inf  # local monotonic time of the last input (speedJ, stop, kick)
+
+    def fed(self, now_s: float) -> None:
+        self.last_input_s = now_s
+
+    def kick_due(self, now_s: float) -> bool:
+        return now_s - self.last_input_s >= self.gap_s

@@ -1,0 +1,114 @@
+"""The gateway's hardware interface, in the manner of ros2_control's: one protocol (:class:`RobotLink`: read the
+state, speedJ, stop, kick the robot-side watchdog, re-arm) with two implementations, the ur_rtde adapter
+(:class:`~fasm.ur_gateway.rtde_link.RtdeLink`) and :class:`DryRunLink`; and the options a link is built with."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Protocol
+
+from fasm.errors import ConfigError
+from fasm.ur_gateway.robot import DEFAULT_STOP_DECELERATION_RAD_S2, N_JOINTS, RobotState, checked_speedj, log
+from fasm.ur_gateway.supervision import LinkEvent
+
+
+@dataclass(frozen=True)
+class LinkOptions:
+    """How a link to one UR is built (picklable: the link process gets it): the robot, the RTDE rate [Hz] (-1: the
+    robot's), whether it is a dry run, the timeouts [s], the robot-side watchdog's minimum input rate [Hz] (None:
+    not armed) and the stop deceleration [rad/s^2]."""
+
+    host: str
+    frequency_hz: float = -1.0
+    dry_run: bool = False
+    connect_timeout_s: float = 5.0
+    probe_timeout_s: float = 0.5
+    watchdog_min_frequency_hz: float | None = 10.0
+    stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
+    state_timeout_s: float = 0.05
+    hang_guard_s: float | None = 10.0  # a ur_rtde constructor hung this long ends the process (None: never)
+
+    def __post_init__(self) -> None:
+        hz = self.watchdog_min_frequency_hz
+        if hz is not None and not (math.isfinite(hz) and hz > 0):
+            raise ConfigError(f"watchdog_min_frequency_hz {hz!r}: expected > 0 Hz or None")
+        if not (math.isfinite(self.stop_deceleration_rad_s2) and self.stop_deceleration_rad_s2 > 0):
+            raise ConfigError(f"stop_deceleration_rad_s2 {self.stop_deceleration_rad_s2!r}: expected > 0 rad/s^2")
+
+
+class RobotLink(Protocol):
+    """One robot's hardware interface. Real-time calls return at once and never raise (False: not sent; True is no
+    acknowledgement); `connect`, `speed_stop`, `rearm` and `close` block, under timeouts."""
+
+    counters: Counter[str]
+    events: deque[LinkEvent]
+
+    def connect(self, timeout_s: float | None = None) -> bool: ...
+    def is_connected(self) -> bool: ...
+    def lost_interfaces(self) -> str: ...
+    def read_state(self) -> RobotState | None: ...
+    def read_timestamp(self) -> float | None: ...
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float) -> bool: ...
+    def stop(self, deceleration_rad_s2: float | None = None) -> bool: ...
+    def kick_watchdog(self) -> bool: ...
+    def rearm(self) -> bool: ...
+    def speed_stop(self, timeout_s: float = 2.0) -> bool: ...
+    def close(self, timeout_s: float = 3.0) -> None: ...
+
+
+class DryRunLink:
+    """The dry run: the robot's state read through `reader` (a link built without its control interface), every
+    command logged and counted, none sent (``dry_run_commands``, `log`). Nothing feeds the robot-side watchdog, so
+    nothing needs re-arming."""
+
+    def __init__(self, reader: RobotLink, stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2) -> None:
+        self.reader = reader
+        self.stop_deceleration_rad_s2 = stop_deceleration_rad_s2
+        self.counters = reader.counters
+        self.events = reader.events
+        self.log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)  # (time, speedJ's arguments)
+
+    def connect(self, timeout_s: float | None = None) -> bool:
+        return self.reader.connect(timeout_s)
+
+    def is_connected(self) -> bool:
+        return self.reader.is_connected()
+
+    def lost_interfaces(self) -> str:
+        return self.reader.lost_interfaces()
+
+    def read_state(self) -> RobotState | None:
+        return self.reader.read_state()
+
+    def read_timestamp(self) -> float | None:
+        return self.reader.read_timestamp()
+
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float) -> bool:
+        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self.counters)
+        if v is None:
+            return False
+        self.log.append((time.monotonic(), v, float(acceleration_rad_s2)))
+        self.counters["dry_run_commands"] += 1
+        log.debug("dry run: speedJ(%s, %.3f) not sent", v, acceleration_rad_s2)
+        return True
+
+    def stop(self, deceleration_rad_s2: float | None = None) -> bool:
+        dec = self.stop_deceleration_rad_s2 if deceleration_rad_s2 is None else deceleration_rad_s2
+        self.counters["stop"] += 1
+        self.log.append((time.monotonic(), (0.0,) * N_JOINTS, float(dec)))
+        return True
+
+    def kick_watchdog(self) -> bool:
+        return True
+
+    def rearm(self) -> bool:
+        return True
+
+    def speed_stop(self, timeout_s: float = 2.0) -> bool:
+        return self.stop()
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        self.reader.close(timeout_s)

@@ -1,0 +1,145 @@
+"""The link process's messages: one dataclass per message, one codec (:func:`encode` / :func:`decode`) over the
+``SOCK_SEQPACKET`` socket pair of :mod:`fasm.ur_gateway.link_process` (whole messages: a non-blocking send goes out
+entire or not at all)."""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass, field
+
+from fasm.errors import WireError
+from fasm.ur_gateway.robot import RobotState
+
+MAX_MESSAGE = 65536
+
+
+# ----------------------------------------------------------------------------------------------- gateway -> child
+@dataclass(frozen=True)
+class SpeedJ:
+    """speedJ(qd [rad/s], acceleration [rad/s^2]); `t_arrival` (``time.perf_counter()`` at the command's arrival)
+    asks for the latency to speedJ's return."""
+
+    qd_rad_s: tuple[float, ...]
+    acceleration_rad_s2: float
+    t_arrival: float | None = None
+
+
+@dataclass(frozen=True)
+class Stop:
+    """speedJ(0) at `deceleration_rad_s2` (None: the link's stop deceleration)."""
+
+    deceleration_rad_s2: float | None = None
+
+
+@dataclass(frozen=True)
+class Kick:
+    """Feed the robot-side watchdog (skipped when another input went out within the kick gap)."""
+
+
+@dataclass(frozen=True)
+class Rearm:
+    """Re-upload the control script if the robot ended it, and re-arm the robot-side watchdog."""
+
+
+@dataclass(frozen=True)
+class SpeedStop:
+    """speedStop, waiting up to `timeout_s` for the arm to stand still; answered by :class:`SpeedStopDone`."""
+
+    timeout_s: float
+
+
+@dataclass(frozen=True)
+class Close:
+    """Stop the arm, disconnect, answer :class:`Closed` and exit."""
+
+    timeout_s: float
+
+
+# ----------------------------------------------------------------------------------------------- child -> gateway
+@dataclass(frozen=True)
+class Up:
+    """The link is up in process `pid`."""
+
+    pid: int
+
+
+@dataclass(frozen=True)
+class Failed:
+    """The link did not come up (`kind`: connect_failed, connect_timeout); the process exits."""
+
+    kind: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Sample:
+    """A robot state, read at host clock (``time.time()``) `host_s`: every new one, and every HOUSEKEEPING_S."""
+
+    state: RobotState
+    host_s: float
+
+
+@dataclass(frozen=True)
+class Latencies:
+    """Command arrival -> speedJ return [s], batched."""
+
+    values_s: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Counters:
+    """The link's counters (every COUNTERS_PERIOD_S)."""
+
+    values: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Event:
+    """A link event (`kind` and `message` of a :class:`~fasm.ur_gateway.supervision.LinkEvent`)."""
+
+    kind: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Lost:
+    """The link is down; the process exits."""
+
+    message: str
+
+
+@dataclass(frozen=True)
+class SpeedStopDone:
+    """The answer to SpeedStop: did the arm stop?"""
+
+    ok: bool
+
+
+@dataclass(frozen=True)
+class Closed:
+    """The process closed its link (its last counters) and exits."""
+
+    counters: dict[str, int]
+
+
+TO_CHILD = (SpeedJ, Stop, Kick, Rearm, SpeedStop, Close)
+TO_GATEWAY = (Up, Failed, Sample, Latencies, Counters, Event, Lost, SpeedStopDone, Closed)
+
+
+def encode(msg: object) -> bytes:
+    """One message as one packet."""
+    if not isinstance(msg, TO_CHILD + TO_GATEWAY):
+        raise WireError(f"{msg!r} is no link message: expected one of "
+                        f"{', '.join(t.__name__ for t in TO_CHILD + TO_GATEWAY)}")
+    return pickle.dumps(msg, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def decode(data: bytes, expected: tuple[type, ...]) -> object:
+    """The message of one packet, one of the `expected` types (WireError otherwise)."""
+    try:
+        msg = pickle.loads(data)
+    except Exception as e:  # noqa: BLE001 - any undecodable packet
+        raise WireError(f"undecodable link message ({type(e).__name__}: {e})") from e
+    if not isinstance(msg, expected):
+        raise WireError(f"link message {msg!r}: expected one of {', '.join(t.__name__ for t in expected)}")
+    return msg
