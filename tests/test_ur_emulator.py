@@ -266,8 +266,9 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
     out = run_child("""
         import rtde_control
         from fasm.ur_gateway.command_filter import SafeCommandFilter
+        from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
-        link = RtdeLink(IP, watchdog_min_frequency_hz=None, hang_guard_s=None)
+        link = RtdeLink(LinkOptions(IP, watchdog_min_frequency_hz=None, hang_guard_s=None))
         assert link.connect()
         f = SafeCommandFilter()
         before = f.filter([0.2, 0, 0, 0, 0, 0], link.read_state())
@@ -326,10 +327,12 @@ def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(em
     assert out["trips"] >= 1
 
 
-def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
+def test_drop_disconnects_and_a_new_rtdelink_connects_after_resume(emu):
     out = run_child("""
+        from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
-        link = RtdeLink(IP, watchdog_min_frequency_hz=20.0, hang_guard_s=15.0)
+        options = LinkOptions(IP, watchdog_min_frequency_hz=20.0, hang_guard_s=15.0)
+        link = RtdeLink(options)
         assert link.connect()
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
         ctl("drop")
@@ -337,44 +340,44 @@ def test_drop_disconnects_and_rtdelink_reconnects_after_resume(emu):
         while (link.is_connected() or link.receive.isConnected()) and time.monotonic() - t < 2.0:
             time.sleep(0.005)
         down_after = time.monotonic() - t  # both interfaces report the loss
-        receive_connected = link.receive.isConnected()
-        for _ in range(5):
-            link.supervise_once(); time.sleep(0.1)
-        kinds_down = link.event_kinds()
+        lost = link.lost_interfaces()
+        sent_down = link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
         time.sleep(0.3)
         st_down = status()
         ctl("resume")
         t = time.monotonic()
-        while "reconnected" not in link.event_kinds() and time.monotonic() - t < 5.0:
-            link.supervise_once(); link.kick_watchdog(); time.sleep(0.01)  # as the real-time loop would
+        new = RtdeLink(options)  # what the link process does: a lost link is replaced, never reconnected
+        while not new.connect() and time.monotonic() - t < 5.0:
+            time.sleep(0.1)
         reconnect_s = time.monotonic() - t
         for _ in range(60):
-            link.read_state(); link.speed_j([0, 0.15, 0, 0, 0, 0], 5.0); time.sleep(0.004)
-        s = link.read_state()
-        print(json.dumps({"down_after": down_after, "receive_connected": receive_connected, "kinds_down": kinds_down,
-                          "kinds": link.event_kinds(), "reconnect_s": reconnect_s, "fresh": link.state_fresh(),
-                          "connected": link.is_connected(), "runtime": s.runtime_state, "qd": status()["qd"],
+            new.read_state(); new.speed_j([0, 0.15, 0, 0, 0, 0], 5.0); time.sleep(0.004)
+        s = new.read_state()
+        print(json.dumps({"down_after": down_after, "lost": lost, "sent_down": sent_down,
+                          "kinds": new.event_kinds(), "reconnect_s": reconnect_s,
+                          "connected": new.is_connected(), "runtime": s.runtime_state, "qd": status()["qd"],
                           "watchdog_trips": st_down["counters"]["watchdog_trips"], "qd_down": st_down["qd"],
-                          "events": [e.message for e in link.events]}))
-        link.close()
+                          "events": [e.message for e in new.events]}))
+        new.close()
     """, emu)
-    assert out["down_after"] < 0.5 and not out["receive_connected"]
-    assert out["kinds_down"][:3] == ["connected", "lost", "connect_failed"]
+    assert out["down_after"] < 0.5 and out["lost"] == "receive and control interface disconnected"
+    assert out["sent_down"] is False  # no speedJ into a dropped link
     # the robot-side watchdog (20 Hz) stopped the arm while the link was down
     assert out["watchdog_trips"] == 1 and out["qd_down"] == [0.0] * 6
-    assert "reconnected" in out["kinds"] and out["reconnect_s"] < 3.0, out["events"]
-    assert out["connected"] and out["fresh"] and out["runtime"] == 2
+    assert "connected" in out["kinds"] and out["reconnect_s"] < 3.0, out["events"]
+    assert out["connected"] and out["runtime"] == 2
     assert out["qd"][1] == pytest.approx(0.15)
 
 
 def test_connecting_to_a_frozen_robot_times_out_without_calling_ur_rtde(emu):
     emu.control("freeze")
     out = run_child("""
+        from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
         calls = []
         def receive_factory(*a):
             calls.append("receive"); raise AssertionError("ur_rtde must not be called")
-        link = RtdeLink(IP, probe_timeout_s=0.3, receive_factory=receive_factory, hang_guard_s=5.0)
+        link = RtdeLink(LinkOptions(IP, probe_timeout_s=0.3, hang_guard_s=5.0), receive_factory=receive_factory)
         t = time.monotonic()
         ok = link.connect()
         print(json.dumps({"ok": ok, "elapsed": time.monotonic() - t, "calls": calls,

@@ -68,7 +68,7 @@ class _LinkServer:
                 last_full = now
                 if s is not None:
                     last_ts = s.timestamp_s
-                    if not self.send(wire.Sample(s, time.time())):
+                    if not self.send(wire.Sample.of(s, time.time())):
                         break
                 if not link.is_connected() and not self.done.is_set():
                     self.send(wire.Counters(dict(link.counters)))
@@ -104,6 +104,7 @@ class _LinkServer:
         elif isinstance(msg, wire.SpeedStop):
             ok = link.speed_stop(msg.timeout_s)
             self.flush_latencies()  # before the reply: the gateway reports once it has it
+            self.send(wire.Counters(dict(link.counters)))
             self.send(wire.SpeedStopDone(ok))
         elif isinstance(msg, wire.Close):
             self.done.set()

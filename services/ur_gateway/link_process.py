@@ -168,7 +168,7 @@ class SupervisedLink:
         if isinstance(msg, wire.Sample):
             if ch is not self._child or not ch.up:
                 return
-            state = dataclasses.replace(msg.state, received_at_s=self.clock())
+            state = msg.state(self.clock())
             with self._lock:
                 new = self._state is None or state.timestamp_s != self._state.timestamp_s or \
                     self._state_epoch != self.epoch

@@ -7,6 +7,8 @@ from __future__ import annotations
 import pickle
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from fasm.errors import WireError
 from fasm.ur_gateway.robot import RobotState
 
@@ -73,10 +75,25 @@ class Failed:
 
 @dataclass(frozen=True)
 class Sample:
-    """A robot state, read at host clock (``time.time()``) `host_s`: every new one, and every HOUSEKEEPING_S."""
+    """A robot state (plain floats: a third of the decoding time of arrays), read at host clock (``time.time()``)
+    `host_s`: every new one, and every HOUSEKEEPING_S."""
 
-    state: RobotState
+    timestamp_s: float
+    q_rad: tuple[float, ...]
+    qd_rad_s: tuple[float, ...]
+    modes: tuple[int, int, int]  # safety mode, robot mode, runtime state
+    speed_scaling: float
+    connected: bool
     host_s: float
+
+    @classmethod
+    def of(cls, s: RobotState, host_s: float) -> Sample:
+        return cls(s.timestamp_s, tuple(s.q_rad.tolist()), tuple(s.qd_rad_s.tolist()),
+                   (s.safety_mode, s.robot_mode, s.runtime_state), s.speed_scaling, s.connected, host_s)
+
+    def state(self, received_at_s: float) -> RobotState:
+        return RobotState(self.timestamp_s, np.array(self.q_rad), np.array(self.qd_rad_s), *self.modes,
+                          self.speed_scaling, self.connected, received_at_s)
 
 
 @dataclass(frozen=True)
