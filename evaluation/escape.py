@@ -39,7 +39,7 @@ import numpy as np
 
 from fasm.controller.mpc import ControlStep, StepDiagnostics
 from fasm.controller_config import ROBOT_MODELS, MPCConfig
-from fasm.errors import ConfigError
+from fasm.errors import ConfigError, RunError
 from fasm.robot import RobotModel, ur5
 from fasm.scenario import PlantSettings, Scenario
 from fasm.metrics import JOINT_BOX_TOL_RAD
@@ -503,7 +503,7 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
         if result.escapes:
             collided, box_violated = judged_by_simulate(scenario, commands, robot, kind)
             if collided or box_violated:  # the two judges must agree; a disagreement is a bug to see, not a proof
-                raise RuntimeError(f"{scenario.name}: replay and simulate disagree on guess {name!r}")
+                raise RunError(f"{scenario.name}: replay and simulate disagree on guess {name!r}")
         if best is None or (result.escapes, result.min_clearance_m) > (best[0].escapes, best[0].min_clearance_m):
             best = (result, commands, name, s, status)
         if result.escapes:

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
+from fasm.errors import RunError
 from fasm.controller.mpc import FasmController, compile_kernels
 from fasm.controller.supervisor import ControllerNodeSettings, ControllerSupervisor, Tick
 from fasm.controller_config import MPCConfig
@@ -174,7 +175,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
         supervisor.joint_state(state)
         tick = supervisor.tick(fresh=True)
         if tick.command is None or tick.diagnostics is None:
-            raise RuntimeError(f"{sc.name}: the supervisor made no step at t = {t} s ({tick.status}): the loop steps "
+            raise RunError(f"{sc.name}: the supervisor made no step at t = {t} s ({tick.status}): the loop steps "
                                f"once per state at the controller's own period")
         plant.command(t, tick.command.u_rad_s)
         reference = supervisor.reference_at(state)

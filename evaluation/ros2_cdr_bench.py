@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import Callable
 
+from fasm.errors import RunError
+
 JOINTS = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
           "wrist_3_joint"]
 MARKERS = 8
@@ -176,9 +178,9 @@ def bench(repeats: int) -> dict[str, dict[str, float]]:
         rb_bytes = bytes(store.serialize_cdr(rb_msg, typename))
         pc_bytes = pc_msg.serialize()
         if type(pc_msg).deserialize(rb_bytes) != pc_msg:
-            raise RuntimeError(f"pycdr2 reads rosbags' {label} as other values")
+            raise RunError(f"pycdr2 reads rosbags' {label} as other values")
         if bytes(store.serialize_cdr(store.deserialize_cdr(pc_bytes, typename), typename)) != rb_bytes:
-            raise RuntimeError(f"rosbags reads pycdr2's {label} as other values")
+            raise RunError(f"rosbags reads pycdr2's {label} as other values")
         calls = {"rosbags": (partial(store.serialize_cdr, rb_msg, typename),
                              partial(store.deserialize_cdr, rb_bytes, typename)),
                  "pycdr2": (pc_msg.serialize, partial(type(pc_msg).deserialize, pc_bytes))}

@@ -23,3 +23,12 @@ class SolverError(FasmError):
 
 class WireError(FasmError, ValueError):
     """A key expression, liveliness token, attachment or payload that does not follow a peer's wire contract."""
+
+
+class InputError(FasmError, ValueError):
+    """A value handed to a function that is not one it accepts (the wrong shape, not finite, empty, unknown)."""
+
+
+class RunError(FasmError, RuntimeError):
+    """A run or a check could not complete as it must: a process that did not start, two computations that must
+    agree and do not, a loop that made no step."""

@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import NamedTuple
 
+from fasm.errors import InputError, WireError
+
 
 class HoldCause(Enum):
     """Why the gateway's commands do not move the arm now; each with its message."""
@@ -39,7 +41,7 @@ class HoldCause(Enum):
         for cause in cls:
             if cause.key == key:
                 return cause
-        raise ValueError(f"hold cause {key!r}: expected one of {', '.join(c.key for c in cls)}")
+        raise InputError(f"hold cause {key!r}: expected one of {', '.join(c.key for c in cls)}")
 
 
 STOPPED = "stopped"  # the last status of every service (fasm.node.ServiceNode.close), which carries no fields
@@ -52,11 +54,11 @@ def hold_of_status(payload_json: str, state: str = "") -> HoldCause | None:
     try:
         payload = json.loads(payload_json)
     except ValueError as e:
-        raise ValueError(f"a gateway status whose payload is not JSON: {payload_json[:80]!r}") from e
+        raise WireError(f"a gateway status whose payload is not JSON: {payload_json[:80]!r}") from e
     if state == STOPPED and isinstance(payload, dict) and "hold" not in payload:
         return HoldCause.RUN_ENDED
     if not isinstance(payload, dict) or "hold" not in payload:
-        raise ValueError("a gateway status without \"hold\" (the cause that holds the arm, or null): a gateway of "
+        raise WireError("a gateway status without \"hold\" (the cause that holds the arm, or null): a gateway of "
                          "another version")
     key = payload["hold"]
     return None if key is None else HoldCause.from_key(str(key))

@@ -116,9 +116,11 @@ def wait_for_services(session, keys: Keys, names: list[str], timeout_s: float, s
     seen: set[str] = set()
     event = threading.Event()
 
+    import zenoh
+
     def on_token(sample) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if str(sample.kind).endswith("PUT"):
+        if sample.kind == zenoh.SampleKind.PUT:
             seen.add(name)
             if set(names) <= seen:
                 event.set()

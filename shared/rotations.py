@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fasm.errors import InputError
+
 
 def quat_wxyz_from_xyzw(quat_xyzw: np.ndarray) -> np.ndarray:
     """Reorder a pinocchio (x, y, z, w) quaternion to (w, x, y, z)."""
@@ -23,7 +25,7 @@ def normalized(quat_wxyz: np.ndarray) -> np.ndarray:
     quat_wxyz = np.asarray(quat_wxyz, dtype=float)
     norm = float(np.linalg.norm(quat_wxyz))
     if not np.isfinite(norm) or norm < 1e-9:
-        raise ValueError(f"quaternion {quat_wxyz} has no direction: expected a non-zero finite 4-vector (w, x, y, z)")
+        raise InputError(f"quaternion {quat_wxyz} has no direction: expected a non-zero finite 4-vector (w, x, y, z)")
     return quat_wxyz / norm
 
 

@@ -17,7 +17,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from fasm.errors import SolverError
+from fasm.errors import InputError, SolverError
 from fasm.controller_config import QP_SOLVERS, SolverSettings
 from fasm.controller.kernels import all_finite, any_nan, normalised_objective, qp_max_violation, rows_left_to_the_box
 
@@ -249,7 +249,7 @@ class ProxQPSolver:
             shapes = tuple(a.shape for a in qp)
             n, m = self.n, self.m
             if shapes != ((n, n), (n,), (m, n), (m,), (m,), (n,), (n,)):
-                raise ValueError(f"H, g, C, l, u, l_box and u_box have shapes {shapes}")
+                raise InputError(f"H, g, C, l, u, l_box and u_box have shapes {shapes}")
             H, g, l, u = qp.H, qp.g, qp.l, qp.u
             if self.settings.normalise_objective and normalised_objective(qp.H, qp.g, self._H_scaled, self._g_scaled):
                 H, g = self._H_scaled, self._g_scaled

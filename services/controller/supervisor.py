@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from fasm.errors import InputError
 from fasm.controller.mpc import FasmController, Reference, braking_command
 from fasm.controller.obstacle_slots import ObstacleBook
 from fasm.messages import ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ReferencePose
@@ -214,7 +215,7 @@ class ControllerSupervisor:
     def answered(self, tick: Tick) -> ControllerDiagnostics:
         """The step's diagnostics once its command is out, with the latency from its state's arrival."""
         if tick.diagnostics is None:
-            raise ValueError("answered(): this tick made no step (its diagnostics is None)")
+            raise InputError("answered(): this tick made no step (its diagnostics is None)")
         state_seq = tick.diagnostics.state_seq
         now = self._clock()
         with self._lock:
@@ -262,7 +263,7 @@ class ControllerSupervisor:
         if self.task is not None and self._t_first is not None:
             return Reference(*self.task.target_at(state.t_s - self._t_first))
         if self._held is None:
-            raise ValueError("reference_at(): no task, no reference pose and no first joint state yet")
+            raise InputError("reference_at(): no task, no reference pose and no first joint state yet")
         return self._held
 
     def _step(self, state: JointState, known: ObstacleBook, expected: int, tick: Tick) -> Tick:

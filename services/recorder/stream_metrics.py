@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fasm.errors import InputError
 from fasm.holds import Hold, HoldLog
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage, PlantTruth
 from fasm.robot import RobotModel
@@ -78,7 +79,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     states = sorted(log.states.values(), key=lambda s: s.seq)
     diags = sorted((d for d in log.diagnostics if d.state_seq in log.states), key=lambda d: d.seq)
     if not states or not diags:
-        raise ValueError("the recording holds no joint state answered by a controller step: nothing to judge")
+        raise InputError("the recording holds no joint state answered by a controller step: nothing to judge")
     t0 = states[0].t_s
     obstacle_time = phantom_time(log.phantom_clock, t0)
     # H and gamma per barrier element of the controller (its points, or the body's capsules), h per point

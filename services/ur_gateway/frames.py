@@ -7,12 +7,14 @@ import math
 
 import numpy as np
 
+from fasm.errors import InputError
+
 
 def rotation_matrix_from_rotvec(rotvec) -> np.ndarray:
     """Rodrigues: the rotation by |rotvec| [rad] about rotvec / |rotvec| (UR's pose convention)."""
     r = np.asarray(rotvec, dtype=float)
     if r.shape != (3,) or not np.all(np.isfinite(r)):
-        raise ValueError(f"rotation vector {rotvec!r}: expected 3 finite numbers [rad]")
+        raise InputError(f"rotation vector {rotvec!r}: expected 3 finite numbers [rad]")
     theta = float(np.linalg.norm(r))
     k = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
     if theta < 1e-12:
@@ -25,7 +27,7 @@ def rotvec_from_rotation_matrix(rotation) -> np.ndarray:
     """The rotation vector (angle in [0, pi] times the unit axis) of a rotation matrix; stable near 0 and pi."""
     m = np.asarray(rotation, dtype=float)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise ValueError(f"rotation {rotation!r}: expected a finite 3 x 3 matrix")
+        raise InputError(f"rotation {rotation!r}: expected a finite 3 x 3 matrix")
     w = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])  # 2 sin(theta) axis
     cos = (float(np.trace(m)) - 1.0) / 2.0
     theta = math.atan2(0.5 * float(np.linalg.norm(w)), cos)  # accurate over all of [0, pi], unlike acos
@@ -57,7 +59,7 @@ def base_link_from_ur_base(position_base_m, rotvec_base_rad) -> tuple[np.ndarray
     """A Cartesian pose (position [m], rotation vector [rad]) in UR `base` -> the same pose in URDF `base_link`."""
     p = np.asarray(position_base_m, dtype=float)
     if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise ValueError(f"position {position_base_m!r}: expected 3 finite numbers [m]")
+        raise InputError(f"position {position_base_m!r}: expected 3 finite numbers [m]")
     R = R_BASE_LINK_BASE @ rotation_matrix_from_rotvec(rotvec_base_rad)
     return R_BASE_LINK_BASE @ p, rotvec_from_rotation_matrix(R)
 
@@ -66,6 +68,6 @@ def ur_base_from_base_link(position_base_link_m, rotvec_base_link_rad) -> tuple[
     """A Cartesian pose in URDF `base_link` -> the same pose in UR `base` (what RTDE's TCP pose and speedL use)."""
     p = np.asarray(position_base_link_m, dtype=float)
     if p.shape != (3,) or not np.all(np.isfinite(p)):
-        raise ValueError(f"position {position_base_link_m!r}: expected 3 finite numbers [m]")
+        raise InputError(f"position {position_base_link_m!r}: expected 3 finite numbers [m]")
     R = R_BASE_LINK_BASE.T @ rotation_matrix_from_rotvec(rotvec_base_link_rad)
     return R_BASE_LINK_BASE.T @ p, rotvec_from_rotation_matrix(R)

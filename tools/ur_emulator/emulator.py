@@ -37,6 +37,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fasm.errors import ConfigError
 from fasm.ur_emulator.dashboard import DashboardServer
 from fasm.ur_emulator.faults import FaultInjection
 from fasm.ur_emulator.robot import DEFAULT_Q, Arm
@@ -77,10 +78,10 @@ class Emulator(RtdeServer, DashboardServer, ScriptServer, FaultInjection):
                  q0=DEFAULT_Q, dump_dir: Path | None = None, use_stdin: bool = False, verbose: bool = False) -> None:
         addr = ipaddress.ip_address(ip)
         if not (addr.version == 4 and addr in ipaddress.ip_network("127.0.0.0/8")):
-            raise ValueError(f"--robot-ip {ip!r}: expected a loopback address in 127.0.0.0/8 (the emulator never serves "
+            raise ConfigError(f"--robot-ip {ip!r}: expected a loopback address in 127.0.0.0/8 (the emulator never serves "
                              "other networks)")
         if not (1.0 <= frequency <= 2000.0):
-            raise ValueError(f"--rate-hz {frequency}: expected 1..2000 Hz (an e-Series runs at 500 Hz)")
+            raise ConfigError(f"--rate-hz {frequency}: expected 1..2000 Hz (an e-Series runs at 500 Hz)")
         self.ip = ip
         self.frequency = float(frequency)
         self.dt = 1.0 / self.frequency

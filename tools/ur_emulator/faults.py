@@ -46,6 +46,7 @@ import math
 
 from typing import TYPE_CHECKING
 
+from fasm.errors import InputError
 from fasm.ur_gateway.protocol import (
     ROBOT_MODE_RUNNING, SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP, SAFETY_MODE_REDUCED,
 )
@@ -84,7 +85,7 @@ class FaultInjection:
             elif op == "drop-link":
                 duration_s = float(args[0]) if args else 0.3
                 if not (math.isfinite(duration_s) and 0 <= duration_s <= 60):
-                    raise ValueError("expected a duration in [0, 60] s")
+                    raise InputError("expected a duration in [0, 60] s")
                 self.drop_link(duration_s)
             elif op == "protective_stop":
                 self.set_safety_mode(SAFETY_MODE_PROTECTIVE_STOP)
@@ -100,14 +101,14 @@ class FaultInjection:
             elif op == "skip":
                 n = int(args[0])
                 if n < 0:
-                    raise ValueError("expected a number of periods >= 0")
+                    raise InputError("expected a number of periods >= 0")
                 self.skip_until_tick = self.tick + n
             elif op == "speed_scaling":
                 self.arm.speed_scaling = min(1.0, max(0.0, float(args[0])))
             elif op == "set_q":
                 q = [float(x) for x in args]
                 if len(q) != 6:
-                    raise ValueError("expected 6 joint angles")
+                    raise InputError("expected 6 joint angles")
                 self.arm.q = q
                 self.arm.halt()
             elif op == "stop_program":
@@ -178,7 +179,7 @@ class FaultInjection:
 
     def set_safety_mode(self, mode: int) -> None:
         if not 1 <= mode <= 11:
-            raise ValueError(f"safety mode {mode}: expected 1..11")
+            raise InputError(f"safety mode {mode}: expected 1..11")
         self.safety_mode = mode
         if mode not in (SAFETY_MODE_NORMAL, SAFETY_MODE_REDUCED):
             # the arm brakes and a program sent over 30003 ends (ur_rtde then needs reuploadScript())

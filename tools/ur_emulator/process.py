@@ -15,6 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from fasm.errors import RunError
 from fasm.ur_emulator.emulator import DEFAULT_CONTROL_PORT, Emulator
 from fasm.ur_emulator.emulator import __doc__ as emulator_doc
 from fasm.ur_emulator.robot import DEFAULT_Q
@@ -62,7 +63,7 @@ class EmulatorProcess:
                 break
         err = self.stderr_path.read_text(errors="replace")[-2000:]
         self.stop()
-        raise RuntimeError(f"the UR emulator on {self.ip} did not start within {timeout_s} s: {err or line!r}")
+        raise RunError(f"the UR emulator on {self.ip} did not start within {timeout_s} s: {err or line!r}")
 
     def control(self, command: str, timeout_s: float = 2.0) -> str:
         return send_control(self.ip, command, self.control_port, timeout_s)
