@@ -1,11 +1,11 @@
-"""The link process's messages: one dataclass per message, one codec (:func:`encode` / :func:`decode`) over the
-``SOCK_SEQPACKET`` socket pair of :mod:`fasm.ur_gateway.link_process` (whole messages: a non-blocking send goes out
-entire or not at all)."""
+"""The link process's messages: one frozen dataclass per message, one codec (:func:`encode` / :func:`decode`) over
+the ``SOCK_SEQPACKET`` socket pair of :mod:`fasm.ur_gateway.link_process` (whole messages: a non-blocking send goes
+out entire or not at all)."""
 
 from __future__ import annotations
 
 import pickle
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -13,59 +13,59 @@ from fasm.errors import WireError
 from fasm.ur_gateway.robot import RobotState
 
 MAX_MESSAGE = 65536
+message = dataclass(frozen=True)
 
 
 # ----------------------------------------------------------------------------------------------- gateway -> child
-@dataclass(frozen=True)
+@message
 class SpeedJ:
-    """speedJ(qd [rad/s], acceleration [rad/s^2]); `t_arrival` (``time.perf_counter()`` at the command's arrival)
-    asks for the latency to speedJ's return."""
+    """speedJ; `t_arrival` (``time.perf_counter()`` at the command's arrival) asks for the latency to its return."""
 
     qd_rad_s: tuple[float, ...]
     acceleration_rad_s2: float
     t_arrival: float | None = None
 
 
-@dataclass(frozen=True)
+@message
 class Stop:
     """speedJ(0) at `deceleration_rad_s2` (None: the link's stop deceleration)."""
 
     deceleration_rad_s2: float | None = None
 
 
-@dataclass(frozen=True)
+@message
 class Kick:
     """Feed the robot-side watchdog (skipped when another input went out within the kick gap)."""
 
 
-@dataclass(frozen=True)
+@message
 class Rearm:
     """Re-upload the control script if the robot ended it, and re-arm the robot-side watchdog."""
 
 
-@dataclass(frozen=True)
+@message
 class SpeedStop:
-    """speedStop, waiting up to `timeout_s` for the arm to stand still; answered by :class:`SpeedStopDone`."""
+    """speedStop, waiting up to `timeout_s` for the arm to stand still; answered by SpeedStopDone."""
 
     timeout_s: float
 
 
-@dataclass(frozen=True)
+@message
 class Close:
-    """Stop the arm, disconnect, answer :class:`Closed` and exit."""
+    """Stop the arm, disconnect, answer Closed and exit."""
 
     timeout_s: float
 
 
 # ----------------------------------------------------------------------------------------------- child -> gateway
-@dataclass(frozen=True)
+@message
 class Up:
     """The link is up in process `pid`."""
 
     pid: int
 
 
-@dataclass(frozen=True)
+@message
 class Failed:
     """The link did not come up (`kind`: connect_failed, connect_timeout); the process exits."""
 
@@ -73,10 +73,10 @@ class Failed:
     message: str
 
 
-@dataclass(frozen=True)
+@message
 class Sample:
-    """A robot state (plain floats: a third of the decoding time of arrays), read at host clock (``time.time()``)
-    `host_s`: every new one, and every HOUSEKEEPING_S."""
+    """A robot state at host clock (``time.time()``) `host_s`, in plain floats (a fifth of the encoding time of
+    arrays): every new one, and every HOUSEKEEPING_S (the heartbeat)."""
 
     timestamp_s: float
     q_rad: tuple[float, ...]
@@ -96,43 +96,43 @@ class Sample:
                           self.speed_scaling, self.connected, received_at_s)
 
 
-@dataclass(frozen=True)
+@message
 class Latencies:
     """Command arrival -> speedJ return [s], batched."""
 
     values_s: tuple[float, ...]
 
 
-@dataclass(frozen=True)
+@message
 class Counters:
-    """The link's counters (every COUNTERS_PERIOD_S)."""
+    """The link's counters, every COUNTERS_PERIOD_S and before a lost link's exit or a SpeedStopDone."""
 
-    values: dict[str, int] = field(default_factory=dict)
+    values: dict[str, int]
 
 
-@dataclass(frozen=True)
+@message
 class Event:
-    """A link event (`kind` and `message` of a :class:`~fasm.ur_gateway.supervision.LinkEvent`)."""
+    """A link event (:class:`~fasm.ur_gateway.supervision.LinkEvent` without its time)."""
 
     kind: str
     message: str
 
 
-@dataclass(frozen=True)
+@message
 class Lost:
     """The link is down; the process exits."""
 
     message: str
 
 
-@dataclass(frozen=True)
+@message
 class SpeedStopDone:
     """The answer to SpeedStop: did the arm stop?"""
 
     ok: bool
 
 
-@dataclass(frozen=True)
+@message
 class Closed:
     """The process closed its link (its last counters) and exits."""
 
