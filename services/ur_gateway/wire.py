@@ -13,11 +13,10 @@ from fasm.errors import WireError
 from fasm.ur_gateway.robot import RobotState
 
 MAX_MESSAGE = 65536
-message = dataclass(frozen=True)
 
 
 # ----------------------------------------------------------------------------------------------- gateway -> child
-@message
+@dataclass(frozen=True)
 class SpeedJ:
     """speedJ; `t_arrival` (``time.perf_counter()`` at the command's arrival) asks for the latency to its return."""
 
@@ -26,31 +25,31 @@ class SpeedJ:
     t_arrival: float | None = None
 
 
-@message
+@dataclass(frozen=True)
 class Stop:
     """speedJ(0) at `deceleration_rad_s2` (None: the link's stop deceleration)."""
 
     deceleration_rad_s2: float | None = None
 
 
-@message
+@dataclass(frozen=True)
 class Kick:
     """Feed the robot-side watchdog (skipped when another input went out within the kick gap)."""
 
 
-@message
+@dataclass(frozen=True)
 class Rearm:
     """Re-upload the control script if the robot ended it, and re-arm the robot-side watchdog."""
 
 
-@message
+@dataclass(frozen=True)
 class SpeedStop:
     """speedStop, waiting up to `timeout_s` for the arm to stand still; answered by SpeedStopDone."""
 
     timeout_s: float
 
 
-@message
+@dataclass(frozen=True)
 class Close:
     """Stop the arm, disconnect, answer Closed and exit."""
 
@@ -58,14 +57,14 @@ class Close:
 
 
 # ----------------------------------------------------------------------------------------------- child -> gateway
-@message
+@dataclass(frozen=True)
 class Up:
     """The link is up in process `pid`."""
 
     pid: int
 
 
-@message
+@dataclass(frozen=True)
 class Failed:
     """The link did not come up (`kind`: connect_failed, connect_timeout); the process exits."""
 
@@ -73,7 +72,7 @@ class Failed:
     message: str
 
 
-@message
+@dataclass(frozen=True)
 class Sample:
     """A robot state at host clock (``time.time()``) `host_s`, in plain floats (a fifth of the encoding time of
     arrays): every new one, and every HOUSEKEEPING_S (the heartbeat)."""
@@ -96,21 +95,21 @@ class Sample:
                           self.speed_scaling, self.connected, received_at_s)
 
 
-@message
+@dataclass(frozen=True)
 class Latencies:
     """Command arrival -> speedJ return [s], batched."""
 
     values_s: tuple[float, ...]
 
 
-@message
+@dataclass(frozen=True)
 class Counters:
     """The link's counters, every COUNTERS_PERIOD_S and before a lost link's exit or a SpeedStopDone."""
 
     values: dict[str, int]
 
 
-@message
+@dataclass(frozen=True)
 class Event:
     """A link event (:class:`~fasm.ur_gateway.supervision.LinkEvent` without its time)."""
 
@@ -118,21 +117,21 @@ class Event:
     message: str
 
 
-@message
+@dataclass(frozen=True)
 class Lost:
     """The link is down; the process exits."""
 
     message: str
 
 
-@message
+@dataclass(frozen=True)
 class SpeedStopDone:
     """The answer to SpeedStop: did the arm stop?"""
 
     ok: bool
 
 
-@message
+@dataclass(frozen=True)
 class Closed:
     """The process closed its link (its last counters) and exits."""
 
