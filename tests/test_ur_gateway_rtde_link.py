@@ -1,5 +1,5 @@
-"""The UR gateway's link to the robot without a robot: RtdeLink over fake ur_rtde objects, the supervised link
-process over a fake child."""
+"""The UR gateway's link to the robot without a robot: RtdeLink and DryRunLink over fake ur_rtde objects, the
+supervised link process (its real child code) over a fake robot link."""
 
 from __future__ import annotations
 

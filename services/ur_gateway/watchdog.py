@@ -1,6 +1,6 @@
-"""The gateway's watchdogs: stop when commands stop coming or the robot's own clock (``getTimestamp()``) stops
-advancing. ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s (docs:
-shared/notes/ur_rtde.md)."""
+"""The gateway's watchdog (stop when commands stop coming or the robot's own clock, ``getTimestamp()``, stops
+advancing; ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s, docs:
+shared/notes/ur_rtde.md) and the spacing of the robot-side watchdog's kicks."""
 
 from __future__ import annotations
 
@@ -22,19 +22,10 @@ class WatchdogVerdict:
     state_age_s: float | None  # local time since the robot's timestamp last advanced
 
     def describe(self) -> str:
-        if self.ok:
-            return "fresh"
-        parts = []
-        for r in self.reasons:
-            if r == "command_stale":
-                parts.append(f"no command for {self.command_age_s:.3f} s")
-            elif r == "state_stale":
-                parts.append(f"robot timestamp not advancing for {self.state_age_s:.3f} s")
-            elif r == "no_command":
-                parts.append("no command yet")
-            elif r == "no_state":
-                parts.append("no robot state yet")
-        return ", ".join(parts)
+        words = {"command_stale": f"no command for {self.command_age_s or 0.0:.3f} s", "no_command": "no command yet",
+                 "state_stale": f"robot timestamp not advancing for {self.state_age_s or 0.0:.3f} s",
+                 "no_state": "no robot state yet"}
+        return ", ".join(words[r] for r in self.reasons) if not self.ok else "fresh"
 
 
 class Watchdog:
