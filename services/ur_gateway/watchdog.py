@@ -1,6 +1,6 @@
-"""The gateway's watchdog: stop when commands stop coming or the robot's own clock (``getTimestamp()``) stops
-advancing. ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s (docs:
-shared/notes/ur_rtde.md)."""
+"""The gateway's watchdog (stop when commands stop coming or the robot's own clock, ``getTimestamp()``, stops
+advancing; ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s, docs:
+shared/notes/ur_rtde.md) and the spacing of the robot-side watchdog's kicks."""
 
 from __future__ import annotations
 
@@ -22,19 +22,10 @@ class WatchdogVerdict:
     state_age_s: float | None  # local time since the robot's timestamp last advanced
 
     def describe(self) -> str:
-        if self.ok:
-            return "fresh"
-        parts = []
-        for r in self.reasons:
-            if r == "command_stale":
-                parts.append(f"no command for {self.command_age_s:.3f} s")
-            elif r == "state_stale":
-                parts.append(f"robot timestamp not advancing for {self.state_age_s:.3f} s")
-            elif r == "no_command":
-                parts.append("no command yet")
-            elif r == "no_state":
-                parts.append("no robot state yet")
-        return ", ".join(parts)
+        words = {"command_stale": f"no command for {self.command_age_s or 0.0:.3f} s", "no_command": "no command yet",
+                 "state_stale": f"robot timestamp not advancing for {self.state_age_s or 0.0:.3f} s",
+                 "no_state": "no robot state yet"}
+        return ", ".join(words[r] for r in self.reasons) if not self.ok else "fresh"
 
 
 class Watchdog:
@@ -94,3 +85,21 @@ class Watchdog:
     def state_fresh(self, now: float | None = None) -> bool:
         now = self.clock() if now is None else now
         return self.last_advance_at is not None and now - self.last_advance_at <= self.state_timeout_s
+
+
+class KickSpacing:
+    """When the robot-side watchdog may be kicked: only after `gap_s` without any other input to the robot.
+
+    The control script reads its input registers once a robot period and the last package wins, so a kick right
+    behind a speedJ (or a stop) would overwrite it before the robot saw it; the command fed the watchdog anyway.
+    """
+
+    def __init__(self, gap_s: float) -> None:
+        self.gap_s = gap_s
+        self.last_input_s = -math.inf  # local monotonic time of the last input (speedJ, stop, kick)
+
+    def fed(self, now_s: float) -> None:
+        self.last_input_s = now_s
+
+    def kick_due(self, now_s: float) -> bool:
+        return now_s - self.last_input_s >= self.gap_s
