@@ -17,7 +17,7 @@ DEFAULT_CORPUS = "tests/corpus/hard.npz"
 
 def add_corpus_parser(sub: argparse._SubParsersAction, name: str = "corpus") -> None:
     """The `corpus` command."""
-    from fasm.evaluation.qp_corpus import DEFAULT_RUNS
+    from fasm.evaluation.corpus_runs import DEFAULT_RUNS
 
     p = sub.add_parser(name, help="record the controller's QPs of sweep runs; keep the hard steps",
                        description="Run sweep runs in closed loop, record every QP the controller solved (matrices, "

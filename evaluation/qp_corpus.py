@@ -31,6 +31,7 @@ from fasm.controller.mpc import ControlStep, FasmController, Reference
 from fasm.controller.qp import DenseQP, ProxQPSolver, QPSolution
 from fasm.controller_config import MPCConfig, SolverSettings
 from fasm.errors import ConfigError
+from fasm.evaluation.corpus_runs import DEFAULT_RUNS, SweepRun
 from fasm.obstacle import ObstacleEstimate
 from fasm.robot import Kinematics, RobotModel
 
@@ -272,34 +273,6 @@ def record_scenario(scenario, name: str, corpus: Corpus, robot: RobotModel | Non
 
     corpus.runs.append(info)
     simulate(scenario, robot, controller_factory=factory)
-
-
-class SweepRun(NamedTuple):
-    """Run `index` of sweep `sweep` (a built-in name or a file) for controller `label`, as
-    `fasm sweep SWEEP --export INDEX --controller LABEL` exports it."""
-
-    sweep: str
-    index: int
-    label: str
-
-    @classmethod
-    def parse(cls, text: str) -> SweepRun:
-        """SWEEP:INDEX:LABEL, e.g. "slow-remedies:289:fasm-N5-P1000-options"."""
-        parts = text.rsplit(":", 2)
-        if len(parts) != 3 or not parts[1].isdigit():
-            raise ConfigError(f"run {text!r}: expected SWEEP:INDEX:LABEL, e.g. slow-remedies:289:fasm-N5-P1000-options")
-        return cls(parts[0], int(parts[1]), parts[2])
-
-    def __str__(self) -> str:
-        return f"{self.sweep}:{self.index}:{self.label}"
-
-
-# The hard multi-obstacle runs of docs/SAFETY.md's recommended configuration (issue: three obstacles near the arm,
-# most steps on the fallback, the longest steps over the control period): tests/corpus/ is built from them.
-DEFAULT_RUNS = (SweepRun("slow-remedies", 289, "fasm-N5-P1000-options"),
-                SweepRun("slow-remedies", 60, "fasm-N5-P1000-options"),
-                SweepRun("slow-remedies", 528, "fasm-N5-P1000-options"),
-                SweepRun("slow-remedies-n10", 289, "fasm-N10-P1000-options"))
 
 
 def record_sweep_runs(runs: Sequence[SweepRun], robot: RobotModel | None = None,
