@@ -116,13 +116,13 @@ def scenario_sections() -> list[str]:
 
 def cell_sections() -> list[str]:
     """The cell file's sections: its top level, [limits], [controller], [observer] and [[perception]]."""
-    from fasm.cell import CELL_KEYS, CONTROLLER_NOT_IN_FILES, Cell, Limits, ObserverSettings, PerceptionSensor
+    from fasm.cell import CELL_KEYS, CONTROLLER_NOT_IN_FILES, Cell, Limits, ObserverSettings, PerceptionSensor, Ros2Settings
     from fasm.controller_config import CONTROLLER_KINDS, FALLBACKS, QP_SOLVERS, ROBOT_MODELS, MPCConfig
 
     own = {r.name: r for r in dataclass_keys(Cell, defaults={"name": "(the file's name)"})}
     tables = {"limits": _table("limits", Limits), "controller": _table("controller", MPCConfig),
               "observer": _table("observer", ObserverSettings),
-              "perception": _table("perception", PerceptionSensor, array=True)}
+              "perception": _table("perception", PerceptionSensor, array=True), "ros2": _table("ros2", Ros2Settings)}
     rows = [tables.get(key) or own[key] for key in CELL_KEYS]
     choices = {"kind": CONTROLLER_KINDS, "fallback": FALLBACKS, "qp_solver": QP_SOLVERS, "robot_model": ROBOT_MODELS}
     return [
@@ -137,6 +137,7 @@ def cell_sections() -> list[str]:
         _markdown("`[observer]`", dataclass_keys(ObserverSettings), _intro(ObserverSettings.__doc__)),
         _markdown("`[[perception]]`", _required(dataclass_keys(PerceptionSensor), PerceptionSensor),
                   _intro(PerceptionSensor.__doc__)),
+        _markdown("`[ros2]`", dataclass_keys(Ros2Settings), _intro(Ros2Settings.__doc__)),
     ]
 
 

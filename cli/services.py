@@ -129,6 +129,21 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
     return main(connection_from_args(args), keys(args, cell), settings, caps)
 
 
+def cmd_ros2(args: argparse.Namespace) -> int:
+    """The ROS 2 bridge of the cell, its speed cap the cell's (the flag's where given)."""
+    from fasm.cell import Cap, gateway_caps, load_cell_or_scenario
+    from fasm.ros2.node import BridgeSettings, main
+    from fasm.transport import connection_from_args
+
+    cell, scenario = load_cell_or_scenario(args.scenario)
+    speed = None if args.max_speed_rad_s is None else Cap(args.max_speed_rad_s, args.max_speed_source
+                                                          or "fasm ros2 --max-speed-rad-s")
+    caps = gateway_caps(cell, max_speed=speed)
+    settings = BridgeSettings(caps.max_speed.value, caps.max_speed.source, args.duration_s,
+                              wait_for_stack=not args.no_wait)
+    return main(connection_from_args(args), keys(args, cell), cell, scenario, settings)
+
+
 def _service(sub: Any, name: str, help_text: str, description: str, user: str | None, scenario: bool = True,
              cell: bool = False) -> argparse.ArgumentParser:
     """A service's sub-parser: its cell or scenario argument, --robot, the connection flags and --rt-priority."""
@@ -276,9 +291,31 @@ def _add_ur_gateway(sub: Any) -> None:
     p.set_defaults(func=cmd_ur_gateway)
 
 
+def _add_ros2(sub: Any) -> None:
+    from fasm.cell import GATEWAY_DEFAULT_MAX_SPEED_RAD_S
+
+    p = _service(sub, "ros2", "the ROS 2 bridge: the stack on a cell's ROS 2 topics (rmw_zenoh, ur_robot_driver)",
+                 "Speak rmw_zenoh's wire contract over Zenoh, no ROS installation needed (docs/ROS2.md): "
+                 "/joint_states in as the plant's joint state, /fasm/obstacles (MarkerArray) as obstacle measurements, "
+                 "/fasm/goal_pose (PoseStamped) as the reference pose once checked; the controller's commands out on "
+                 "/forward_velocity_controller/commands (ur_robot_driver's forward_velocity_controller), zero when "
+                 "the joint states go stale, the controller goes, a command exceeds the speed cap, at the end and on "
+                 "Ctrl-C; the estimates on /fasm/markers and each step on /fasm/diagnostics for rviz2. Topic names "
+                 "and the domain id from the cell's [ros2].", "ros2", cell=True)
+    p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="refuse (and send zero for) a command faster "
+                   f"than this [rad/s] (default: the cell's [limits] max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
+    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)  # where `fasm up` took the cap it passes from
+    p.add_argument("--duration-s", type=float, metavar="S", help="send zero and finish after this long (default: a "
+                   "scenario's task duration; a cell: until stopped) [s]")
+    p.add_argument("--no-wait", action="store_true", help="let commands pass without waiting for the controller "
+                   "and the observer to come up (they must still be alive for a command to pass)")
+    p.set_defaults(func=cmd_ros2)
+
+
 def add_services(sub: Any) -> None:
     """Every service's sub-parser, in the order `fasm --help` lists them."""
     _add_router_and_observer(sub)
     _add_controller(sub)
     _add_sim_obstacles_recorder(sub)
     _add_ur_gateway(sub)
+    _add_ros2(sub)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Sequence
 
@@ -23,6 +24,8 @@ CLOCKS = ("host", "sim")  # the stack clock: Unix time of the cell's hosts, or t
 # joint speed it passes on.
 GATEWAY_DEFAULT_ACCEL_RAD_S2 = 1.4
 GATEWAY_DEFAULT_MAX_SPEED_RAD_S = 0.6
+ROS_TOPIC = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")  # a fully qualified ROS 2 topic name
+ROS_NODE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,39 @@ class PerceptionSensor:
             + np.asarray(self.position_W_m)
 
 
+@dataclass(frozen=True)
+class Ros2Settings:
+    """The ROS 2 bridge's side of the cell (`fasm ros2`, docs/ROS2.md): its ROS domain, node and topic names, and
+    the sensor id of the obstacles it hears when a marker's namespace names none."""
+
+    domain_id: int = 0  # the ROS_DOMAIN_ID of the cell's ROS 2 nodes, the first chunk of every rmw_zenoh key
+    node_name: str = "fasm_bridge"  # the bridge's ROS 2 node name, as `ros2 node list` shows it
+    joint_states_topic: str = "/joint_states"  # in: sensor_msgs/JointState of the arm, matched by joint name
+    obstacles_topic: str = "/fasm/obstacles"  # in: visualization_msgs/MarkerArray of obstacle measurements
+    goal_pose_topic: str = "/fasm/goal_pose"  # in: geometry_msgs/PoseStamped, the operator's reference pose
+    command_topic: str = "/forward_velocity_controller/commands"  # out: std_msgs/Float64MultiArray joint velocities
+    markers_topic: str = "/fasm/markers"  # out: visualization_msgs/MarkerArray of the estimates and their margins
+    diagnostics_topic: str = "/fasm/diagnostics"  # out: diagnostic_msgs/DiagnosticArray of every control step
+    world_frame: str = "base_link"  # the ROS frame that is FASM's world frame W (URDF base_link)
+    sensor_id: str = "ros2"  # the sensor id of a marker whose ns is empty (the cell's [[perception]] lists it)
+    state_timeout_s: float = 0.05  # a zero command when no joint state came this long [s]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.domain_id, bool) or not 0 <= self.domain_id <= 232:
+            raise ConfigError(f"domain_id={self.domain_id!r}: expected a ROS domain id from 0 to 232")
+        topics = [f.name for f in dataclasses.fields(self) if f.name.endswith("_topic")]
+        for name in topics:
+            value = getattr(self, name)
+            if not ROS_TOPIC.fullmatch(value):
+                raise ConfigError(f"{name}={value!r}: expected a fully qualified ROS 2 topic such as /fasm/markers")
+        if not ROS_NODE_NAME.fullmatch(self.node_name):
+            raise ConfigError(f"node_name={self.node_name!r}: expected a ROS 2 node name (letters, digits, _)")
+        if not NAME.match(self.sensor_id):
+            raise ConfigError(f"sensor_id={self.sensor_id!r}: expected 1-64 letters, digits, '-', '_' or '.'")
+        if not (math.isfinite(self.state_timeout_s) and self.state_timeout_s > 0):
+            raise ConfigError(f"state_timeout_s={self.state_timeout_s!r}: expected a positive time [s]")
+
+
 # The simulator's obstacle sensor and the phantom player (`fasm obstacles`): what a scenario's cell listens to.
 SCENARIO_SENSORS = (PerceptionSensor("sim", description="the simulator's obstacle sensor"),
                     PerceptionSensor(PHANTOM_SENSOR, description="fasm obstacles: the scenario's obstacles played as measurements"))
@@ -111,6 +147,7 @@ class Cell:
     # before the observer refuses the sensor.
     clock_tolerance_s: float = 0.1
     clock: str = "host"
+    ros2: Ros2Settings = field(default_factory=Ros2Settings)
     sources: tuple[tuple[str, str], ...] = field(default=(), compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -227,7 +264,7 @@ def with_caps(config: MPCConfig, caps: Caps) -> MPCConfig:
 
 
 CELL_KEYS = ("name", "robot", "description", "limits", "controller", "obstacle_slots", "observer",
-             "measurement_rate_hz", "perception", "track_timeout_s", "clock_tolerance_s")
+             "measurement_rate_hz", "perception", "track_timeout_s", "clock_tolerance_s", "ros2")
 CONTROLLER_NOT_IN_FILES = ("solver", "max_obstacles")  # controller settings no file sets: defaults, and the slots
 
 
@@ -256,6 +293,7 @@ def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | 
         scalars["name"] = data.get("name", file_name.removesuffix(".toml"))
         cell = from_table(Cell, scalars, "cell", limits=limits, controller=controller, perception=sensors,
                           observer=from_table(ObserverSettings, data.get("observer", {}), "observer"), clock=clock,
+                          ros2=from_table(Ros2Settings, data.get("ros2", {}), "ros2"),
                           sources=tuple(sorted(sources.items())))
         check_observer(cell)
         return cell

@@ -488,6 +488,8 @@ def cell_to_toml(cell: Cell) -> str:
         lines += ["", f"[{section}]"] + _toml_table(getattr(cell, section), skip=NOT_IN_FILES)
     for sensor in cell.perception:
         lines += ["", "[[perception]]"] + _toml_table(sensor)
+    ros2 = _toml_table(cell.ros2)
+    lines += ["", "[ros2]"] + ros2 if ros2 else []
     return "\n".join(lines) + "\n"
 
 

@@ -70,7 +70,7 @@ def loaders_keys() -> dict[tuple[str, str], set[str]]:
                           ("sensor", ("sensor",)), ("obstacles", ("obstacles", 0))):
         keys[("scenario", section)] = accepted(lambda p=path: scenario_from_dict(with_bogus(scenario, *p), "s.toml"))
     for section, path in (("", ()), ("limits", ("limits",)), ("controller", ("controller",)),
-                          ("observer", ("observer",)), ("perception", ("perception", 0))):
+                          ("observer", ("observer",)), ("perception", ("perception", 0)), ("ros2", ("ros2",))):
         keys[("cell", section)] = accepted(lambda p=path: cell_from_dict(with_bogus(cell, *p), "c.toml"))
     for section, path in (("", ()), ("obstacles", ("obstacles",)), ("sensor", ("sensor",)), ("plant", ("plant",)),
                           ("controllers", ("controllers", 0))):

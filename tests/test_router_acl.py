@@ -25,16 +25,16 @@ from fasm.transport import Connection, open_session, router_config_path
 TEST_TIMEOUT_S = 30.0
 DELIVERY_S = 5.0
 
-# identity -> the service name it runs as (its status and liveliness keys)
+# identity -> the service name it runs as (its status and liveliness keys); ros, the cell's ROS 2 nodes, runs none
 SERVICE_OF = {"controller": "controller", "sim": "sim", "gateway": "ur-gateway", "observer": "observer",
-              "perception": "obstacles", "operator": "operator", "recorder": "recorder"}
+              "perception": "obstacles", "operator": "operator", "recorder": "recorder", "ros2": "ros2", "ros": None}
 OWN = "own"  # a key of the service itself: only the identity that runs it may put (or declare) it
 # key of Keys -> the identities that may put on it
 PUTS: dict[str, set[str] | str] = {
-    "joint_state": {"sim", "gateway"},
+    "joint_state": {"sim", "gateway", "ros2"},
     "command": {"controller"},
-    "reference": {"operator"},
-    "measurement": {"sim", "perception"},
+    "reference": {"operator", "ros2"},
+    "measurement": {"sim", "perception", "ros2"},
     "estimate": {"observer"},
     "estimate_held": {"controller"},
     "diagnostics": {"controller"},
@@ -44,7 +44,7 @@ PUTS: dict[str, set[str] | str] = {
 }
 NOBODY = {"root": set(), "everything": None}  # the namespace itself, and the wildcard every recorder subscribes to
 # A method's argument values: obstacle ids, and every service name plus one that no identity runs.
-ARGUMENTS = {"obstacle_id": (0, 7), "service": (*SERVICE_OF.values(), "intruder")}
+ARGUMENTS = {"obstacle_id": (0, 7), "service": (*filter(None, SERVICE_OF.values()), "ros", "intruder")}
 
 
 def key_members() -> dict[str, Callable[[Keys], list[tuple[str, object]]]]:
@@ -66,7 +66,7 @@ def key_members() -> dict[str, Callable[[Keys], list[tuple[str, object]]]]:
 def may_put(member: str, argument) -> set[str]:
     rule = PUTS[member] if member in PUTS else NOBODY[member]
     if rule == OWN:
-        return {ident for ident, service in SERVICE_OF.items() if service == argument}
+        return {ident for ident, service in SERVICE_OF.items() if service is not None and service == argument}
     return set(rule)
 
 
@@ -137,18 +137,19 @@ class Received:
 
 def test_only_each_keys_producers_puts_arrive(client, keys):
     """Every identity puts on every key; every other identity's subscriber hears exactly the allowed puts (a put
-    delivered inside its own session is never checked by the router, so a session's own puts are not counted)."""
+    delivered inside its own session is never checked by the router, so a session's own puts are not counted).
+    ros, which may put no FASM key, puts first and has no closing put of its own: the others' come after it."""
     sessions = {ident: client(ident) for ident in SERVICE_OF}
     inboxes = {ident: Received(s, keys) for ident, s in sessions.items()}
-    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items()}
+    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items() if service}
 
     # Warm-up: each session's subscription is known to the router once another session's put has reached it.
-    hellos = {(ident, own_status[ident]) for ident in SERVICE_OF}
+    hellos = {(ident, key) for ident, key in own_status.items()}
     deadline = time.monotonic() + DELIVERY_S
-    while not all(inboxes[b].wait_for(hellos - {(b, own_status[b])}, 0.05) for b in SERVICE_OF):
+    while not all(inboxes[b].wait_for(hellos - {(b, own_status.get(b))}, 0.05) for b in SERVICE_OF):
         assert time.monotonic() < deadline, "the sessions did not hear each other's statuses"
-        for ident, s in sessions.items():
-            s.put(own_status[ident], f"{ident} {own_status[ident]}".encode())
+        for ident, key in own_status.items():
+            sessions[ident].put(key, f"{ident} {key}".encode())
     for box in inboxes.values():
         with box.cond:
             box.items.clear()
@@ -156,9 +157,13 @@ def test_only_each_keys_producers_puts_arrive(client, keys):
     targets = [(member, key, arg) for member, concrete in key_members().items() if member != "alive"
                for key, arg in concrete(keys) if "*" not in key]
     assert {m for m, _, _ in targets} == set(PUTS) - {"alive"} | {"root"}
-    for ident, s in sessions.items():
+    for ident in sorted(SERVICE_OF, key=lambda i: i in own_status):  # ros first
+        s = sessions[ident]
         for _, key, _ in targets:
             s.put(key, f"{ident} {key}".encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+        if ident not in own_status:
+            time.sleep(0.3)
+            continue
         # Last, on a key it may put: what was allowed arrived before it (one link, one priority, in order).
         s.put(own_status[ident], f"{ident}/done {own_status[ident]}".encode(),
               congestion_control=zenoh.CongestionControl.BLOCK)
@@ -167,7 +172,7 @@ def test_only_each_keys_producers_puts_arrive(client, keys):
     problems = []
     for b, box in inboxes.items():
         expected = {(a, key) for a, key in allowed if a != b}
-        done = {(f"{a}/done", own_status[a]) for a in SERVICE_OF if a != b}
+        done = {(f"{a}/done", own_status[a]) for a in own_status if a != b}
         box.wait_for(expected | done, DELIVERY_S)
         with box.cond:
             got = {(a, key) for a, key in box.items if a != b and not a.endswith("/done")}
@@ -184,7 +189,7 @@ def test_each_identity_declares_a_liveliness_token_only_on_its_own_alive_key(cli
     spaces = {ident: Keys(f"{keys.robot}-{ident}") for ident in SERVICE_OF}
     tokens = [sessions[ident].liveliness().declare_token(spaces[ident].alive(service))
               for ident in SERVICE_OF for service in ARGUMENTS["service"]]
-    expected = {spaces[ident].alive(SERVICE_OF[ident]) for ident in SERVICE_OF}
+    expected = {spaces[ident].alive(SERVICE_OF[ident]) for ident in SERVICE_OF if SERVICE_OF[ident]}
     seen: dict[str, set[str]] = {ident: set() for ident in SERVICE_OF}
     lock = threading.Lock()
 
@@ -200,7 +205,7 @@ def test_each_identity_declares_a_liveliness_token_only_on_its_own_alive_key(cli
     deadline = time.monotonic() + DELIVERY_S
 
     def others(b: str) -> set[str]:
-        return expected - {spaces[b].alive(SERVICE_OF[b])}
+        return expected - {spaces[b].alive(SERVICE_OF[b] or "ros")}
 
     while time.monotonic() < deadline:
         with lock:
@@ -236,19 +241,23 @@ def test_only_each_keys_producers_deletes_arrive(client, keys):
         return on_sample
 
     subs = [s.declare_subscriber(keys.everything, listener(ident)) for ident, s in sessions.items()]
-    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items()}
+    own_status = {ident: keys.status(service) for ident, service in SERVICE_OF.items() if service}
     targets = [(member, key, arg) for member, concrete in key_members().items() if member != "alive"
                for key, arg in concrete(keys) if "*" not in key]
     time.sleep(0.5)  # the subscriptions reach the router
-    for ident, s in sessions.items():
+    for ident in sorted(SERVICE_OF, key=lambda i: i in own_status):  # ros, with no key of its own, first
+        s = sessions[ident]
         for _, key, _ in targets:
             s.delete(key, attachment=ident.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+        if ident not in own_status:
+            time.sleep(0.3)
+            continue
         s.delete(own_status[ident], attachment=f"{ident}/done".encode(), congestion_control=zenoh.CongestionControl.BLOCK)
     allowed = {(ident, key) for member, key, arg in targets for ident in may_put(member, arg)}
     problems = []
     for b in SERVICE_OF:
         expected = {(a, key) for a, key in allowed if a != b}
-        done = {(f"{a}/done", own_status[a]) for a in SERVICE_OF if a != b}
+        done = {(f"{a}/done", own_status[a]) for a in own_status if a != b}
         deadline = time.monotonic() + DELIVERY_S
         with cond:
             while not (expected | done) <= heard[b] and time.monotonic() < deadline:
@@ -258,4 +267,81 @@ def test_only_each_keys_producers_deletes_arrive(client, keys):
         problems += [f"{a}'s delete of {key} reached {b}: the router should refuse it" for a, key in sorted(got - expected)]
     for sub in subs:
         sub.undeclare()
+    assert not problems, "\n".join(problems)
+
+
+def ros_keys(domain_id: int) -> dict[str, set[str]]:
+    """rmw_zenoh data keys of the cell's default [ros2] topics and one of the rest of a ROS graph (/rosout) -> the
+    identities that may put them: the bridge its outputs, the cell's ROS nodes everything but FASM's keys."""
+    from fasm.cell import Ros2Settings
+    from fasm.ros2.contract import RosType, topic_key
+    from fasm.ros2.graph import ROLES
+
+    ros = Ros2Settings(domain_id=domain_id)
+    table = {topic_key(domain_id, getattr(ros, f"{role}_topic"), ros_type): {"ros"} if kind.value == "MS" else
+             {"ros", "ros2"} for role, ros_type, kind in ROLES}
+    log = RosType("rcl_interfaces/msg/Log", "RIHS01_" + "0" * 64)
+    table[topic_key(domain_id, "/rosout", log)] = {"ros"}
+    return table
+
+
+def test_only_the_bridge_and_the_ros_nodes_put_rmw_zenoh_keys_and_tokens(client):
+    """Every identity puts on the rmw_zenoh key of each default [ros2] topic and of /rosout, and declares an
+    `@ros2_lv` token; a second ros session (which may read the whole ROS graph) hears exactly the allowed ones, and
+    the bridge hears the ROS nodes' /joint_states."""
+    import random
+
+    domain = random.randrange(100, 233)  # the tests share the router: a domain of its own
+    table = ros_keys(domain)
+    sessions = {ident: client(ident) for ident in SERVICE_OF}
+    listener = client("ros")
+    heard: set[tuple[str, str]] = set()
+    tokens_seen: set[str] = set()
+    bridge_heard: set[str] = set()
+    cond = threading.Condition()
+
+    def on_sample(sample) -> None:
+        with cond:
+            heard.add((sample.payload.to_bytes().decode(), str(sample.key_expr)))
+            cond.notify_all()
+
+    def on_token(sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            with cond:
+                tokens_seen.add(str(sample.key_expr))
+                cond.notify_all()
+
+    joint_states = next(k for k in table if "/joint_states/" in k)
+
+    def on_bridge(sample) -> None:
+        with cond:
+            bridge_heard.add(sample.payload.to_bytes().decode())
+            cond.notify_all()
+
+    subs = [listener.declare_subscriber(f"{domain}/**", on_sample),
+            listener.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", on_token, history=True),
+            sessions["ros2"].declare_subscriber(joint_states, on_bridge)]
+    time.sleep(0.5)  # the subscriptions reach the router
+    tokens = [s.liveliness().declare_token(f"@ros2_lv/{domain}/{ident}/0/0/NN/%/%/n") for ident, s in sessions.items()]
+    for ident, s in sessions.items():
+        for key in table:
+            s.put(key, ident.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+    expected = {(ident, key) for key, who in table.items() for ident in who}
+    expected_tokens = {f"@ros2_lv/{domain}/{ident}/0/0/NN/%/%/n" for ident in ("ros", "ros2")}
+    deadline = time.monotonic() + DELIVERY_S
+    with cond:
+        while not (expected <= heard and expected_tokens <= tokens_seen and "ros" in bridge_heard) \
+                and time.monotonic() < deadline:
+            cond.wait(0.05)
+    time.sleep(0.3)  # a put or token the router let through late would show here
+    with cond:
+        problems = [f"{a}'s put on {k} did not arrive" for a, k in sorted(expected - heard)]
+        problems += [f"{a}'s put on {k} arrived: the router should refuse it" for a, k in sorted(heard - expected)]
+        problems += [f"token {t} {'missing' if t in expected_tokens else 'let through'}"
+                     for t in sorted(tokens_seen ^ expected_tokens)]
+        # the bridge's own put reaches its own subscriber unchecked
+        problems += [f"the bridge heard /joint_states from {sorted(bridge_heard - {'ros2'})}, not only from ros"] \
+            if bridge_heard - {"ros2"} != {"ros"} else []
+    for item in subs + tokens:
+        item.undeclare()
     assert not problems, "\n".join(problems)

@@ -28,7 +28,7 @@ from fasm.transport import Connection
 from fasm.provenance import provenance, write_metrics
 from fasm.realtime import lower_priority
 
-PLANTS = ("sim", "ur-gateway")  # the services whose "done" status ends a recording
+PLANTS = ("sim", "ur-gateway", "ros2")  # the services whose "done" status ends a recording
 HELD = ("ur-gateway", "obstacles")  # the statuses that say when the arm was held and how the phantoms waited
 STATE_LOG_PERIOD_S = 0.02  # rerun gets at most 50 joint states a second of plant time; metrics get all of them
 RECORDER_NICE = 10  # the recorder's nice value: the control path's processes (nice 0) take the CPU first
