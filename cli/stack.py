@@ -54,7 +54,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"fasm up: {line}", flush=True)
     if view is not None and not view.serves:
         print(f"fasm up: {view.describe()}", flush=True)
-    if args.plant == "ur" and not plays_phantoms(settings):
+    if args.plant in ("ur", "ros2") and not plays_phantoms(settings):
         print("fasm up: WARNING: no phantom obstacles (--obstacles none, or nothing to play): unless a tracker of yours "
               "puts measurements (docs/PERCEPTION.md), nothing senses obstacles and the arm avoids nothing",
               file=sys.stderr)
@@ -63,7 +63,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     watch = f"fasm up: {view.describe()}" if view is not None else ""
 
     def on_router(endpoint: str) -> None:
-        if args.plant == "ur" and is_cell(scenario):  # the arm holds its pose: say where a goal goes
+        if args.plant in ("ur", "ros2") and is_cell(scenario):  # the arm holds its pose: say where a goal goes
             print(f"fasm up: the router listens on {endpoint}; give the arm a goal with `fasm goto X Y Z --cell "
                   f"{scenario} --connect {endpoint}` (identity operator: its password by --password or "
                   "FASM_ZENOH_PASSWORD, the demo's in services/router/credentials.txt)", flush=True)
@@ -102,7 +102,8 @@ def add_up(sub: Any) -> None:
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
                    "task), or with --plant ur a cell alone (the arm holds its pose until `fasm goto` puts a reference "
                    "pose; stop with Ctrl-C)")
-    p.add_argument("--plant", choices=["sim", "ur"], default="sim", help="the MuJoCo simulator or the UR5 gateway")
+    p.add_argument("--plant", choices=["sim", "ur", "ros2"], default="sim", help="the MuJoCo simulator, the UR5 "
+                   "gateway, or the ROS 2 bridge to a UR5 that ur_robot_driver drives (docs/ROS2.md)")
     add_overrides(p, "the scenario's or cell's")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", default=True,

@@ -18,6 +18,7 @@ from fasm.transport import router_config_path
 from fasm.statistics import median_p99_max
 
 SERVICES = ("recorder", "observer", "controller")
+REAL_PLANTS = ("ur", "ros2")  # the plants that are a real arm: the UR gateway, the ROS 2 bridge (ur_robot_driver)
 
 
 def credentials() -> dict[str, str]:
@@ -123,7 +124,7 @@ def start_router(group: ProcessGroup, port: int | None = None, rt_priority: int 
 
 @dataclass(frozen=True)
 class UpSettings:
-    """What `fasm up` runs: the scenario or cell, the plant (sim or ur) and the options of its services."""
+    """What `fasm up` runs: the scenario or cell, the plant (sim, ur or ros2) and the options of its services."""
 
     scenario: str
     plant: str = "sim"
@@ -162,11 +163,15 @@ def with_overrides(name_or_path: str, settings: tuple[str, ...], out: Path) -> s
 
 
 def up_caps(s: UpSettings):
-    """With --plant ur, the caps the controller and the gateway share (fasm.cell.Caps), resolved once: the flags,
-    else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's own)."""
+    """With --plant ur or ros2, the caps the controller and the gateway (or bridge) share (fasm.cell.Caps), resolved
+    once: the flags, else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's
+    own)."""
     from fasm.cell import Cap, gateway_caps, load_cell
 
-    if s.plant != "ur":
+    if s.plant == "ros2" and s.dry_run:
+        raise ConfigError("--dry-run: the UR gateway's; with --plant ros2 keep ur_robot_driver's "
+                          "forward_velocity_controller inactive for a run that moves nothing (docs/ROS2.md)")
+    if s.plant not in REAL_PLANTS:
         given = [f for f, v in (("--dry-run", s.dry_run), ("--accel-limit-rad-s2", s.accel_limit_rad_s2),
                                 ("--max-speed-rad-s", s.max_speed_rad_s)) if v not in (None, False)]
         if given:
@@ -211,7 +216,7 @@ def plays_phantoms(s: UpSettings) -> bool:
     --obstacles phantom insists (an error without any), --obstacles none never."""
     from fasm.cell import load_cell_or_scenario
 
-    if s.plant != "ur" or s.obstacles == "none":
+    if s.plant not in REAL_PLANTS or s.obstacles == "none":
         return False
     scenario = load_cell_or_scenario(s.scenario)[1]
     if scenario is None or not scenario.obstacles:
@@ -236,10 +241,10 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     rt = rt_flags(s.rt_priority)
     duration = ["--duration-s", repr(s.duration_s)] if s.duration_s is not None else []
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
-    mode = ["--lockstep"] if s.lockstep and s.plant != "ur" else ["--realtime"]
+    mode = ["--lockstep"] if s.lockstep and s.plant not in REAL_PLANTS else ["--realtime"]
     caps = up_caps(s)
     cell_alone = is_cell(s.scenario)
-    if cell_alone and s.plant != "ur":
+    if cell_alone and s.plant not in REAL_PLANTS:
         raise ConfigError(f"{s.scenario} is a cell: the simulator needs a scenario (a task and obstacles; "
                           f'`cell = "{s.scenario}"` in one), or run the cell on a robot with --plant ur')
     # With a UR both plan and drive with the caps resolved once: the controller's QP takes the gateway's speedJ
@@ -258,7 +263,8 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.
     # The observer is on the control path too: its estimates go stale for the controller when it is starved.
-    cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant == "ur" else []) + connect + rt,
+    cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant in REAL_PLANTS else [])
+                        + connect + rt,
                         "observer")
     cmds["controller"] = (fasm + ["controller", s.scenario] + mode + rate
                           + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
@@ -272,16 +278,19 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
                               + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--accel-limit-rad-s2")
                               + duration + connect + rt, "gateway")
-        if plays_phantoms(s):
-            cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
-                                 + connect, "perception")
+    elif s.plant == "ros2":
+        cmds["ros2"] = (fasm + ["ros2", s.scenario, "--max-speed-rad-s", repr(caps.max_speed.value),
+                                "--max-speed-source", caps.max_speed.source] + duration + connect + rt, "ros2")
     else:
-        raise ConfigError(f"--plant {s.plant!r}: choose sim or ur")
+        raise ConfigError(f"--plant {s.plant!r}: choose sim, ur or ros2")
+    if s.plant in REAL_PLANTS and plays_phantoms(s):
+        cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
+                             + connect, "perception")
     if s.phantom_clock_offset_s and "obstacles" not in cmds:
         raise ConfigError("--phantom-clock-offset-s: no phantom player runs (it runs with --plant ur and a scenario, "
                           "unless --obstacles none)")
-    if s.obstacles not in (None, "phantom", "none") or (s.obstacles is not None and s.plant != "ur"):
-        raise ConfigError(f"--obstacles {s.obstacles}: with --plant ur choose phantom (the scenario's obstacles played "
+    if s.obstacles not in (None, "phantom", "none") or (s.obstacles is not None and s.plant not in REAL_PLANTS):
+        raise ConfigError(f"--obstacles {s.obstacles}: with --plant ur or ros2 choose phantom (the scenario's obstacles played "
                           "as measurements, the default) or none (no obstacle source); the sim senses its own obstacles")
     return cmds
 
@@ -302,7 +311,7 @@ def up(s: UpSettings, progress=None, on_router=None) -> dict:
         commands = service_commands(s, endpoint)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
-        plant = "sim" if "sim" in commands else "ur-gateway"
+        plant = next(name for name in ("sim", "ur-gateway", "ros2") if name in commands)
         recorded = "recorder" in commands
         t0 = time.monotonic()
         while procs[plant].poll() is None:
@@ -351,7 +360,7 @@ def stack_reports(out: Path) -> dict:
     """What the plant and the controller reported at the end of a run (`fasm NAME: report {...}` in their logs):
     the sim's deadlines and state-to-command latency, the controller's counts; {} for a service that printed none."""
     reports = {}
-    for name in ("sim", "ur-gateway", "controller"):
+    for name in ("sim", "ur-gateway", "ros2", "controller"):
         if (out / f"{name}.log").is_file():
             reports[name] = _service_report(out, name) or {}
     return reports

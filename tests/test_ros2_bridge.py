@@ -182,3 +182,21 @@ def test_markers_and_diagnostics_decode_in_rclpy_to_what_the_bridge_meant(codec)
     assert status.level == bytes([bridge.DIAGNOSTIC_WARN]) and status.message == "braking (obstacle 0 stale)"
     assert (values["min_H_m"], values["braking"], values["solve_time_ms"], values["commands_refused"]) == \
         ("0.05", "True", "0.3", "2")
+
+
+def test_up_with_ros2_runs_the_bridge_and_the_phantoms_with_the_caps_the_controller_plans_with():
+    from fasm.stack import UpSettings, service_commands
+
+    cmds = service_commands(UpSettings("exp1-large-fast", plant="ros2", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
+    assert set(cmds) == {"recorder", "observer", "controller", "ros2", "obstacles"}
+    argv, user = cmds["ros2"]
+    assert user == "ros2" and argv[argv.index("--max-speed-rad-s") + 1] == "0.5"
+    controller = cmds["controller"][0]
+    assert "--realtime" in controller and controller[controller.index("--max-speed-rad-s") + 1] == "0.5"
+    assert "--accel-limit-rad-s2" in controller
+    observer = cmds["observer"][0]
+    assert observer[observer.index("--clock") + 1] == "host"
+    assert "obstacles" not in service_commands(UpSettings("exp1-large-fast", plant="ros2", obstacles="none"),
+                                               "tcp/127.0.0.1:1")
+    with pytest.raises(ConfigError, match="--dry-run: the UR gateway's"):
+        service_commands(UpSettings("exp1-large-fast", plant="ros2", dry_run=True), "tcp/127.0.0.1:1")
