@@ -318,14 +318,20 @@ def test_only_the_bridge_and_the_ros_nodes_put_rmw_zenoh_keys_and_tokens(client)
             bridge_heard.add(sample.payload.to_bytes().decode())
             cond.notify_all()
 
-    subs = [listener.declare_subscriber(f"{domain}/**", on_sample),
-            listener.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", on_token, history=True),
-            sessions["ros2"].declare_subscriber(joint_states, on_bridge)]
+    # each key on its own, as rmw_zenoh's subscriptions are declared (a bridge's publisher is told of a subscription
+    # its rules include, not of a wildcard over the whole domain)
+    subs = [listener.declare_subscriber(key, on_sample) for key in table] + [
+        listener.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", on_token, history=True),
+        sessions["ros2"].declare_subscriber(joint_states, on_bridge)]
     time.sleep(0.5)  # the subscriptions reach the router
     tokens = [s.liveliness().declare_token(f"@ros2_lv/{domain}/{ident}/0/0/NN/%/%/n") for ident, s in sessions.items()]
-    for ident, s in sessions.items():
-        for key in table:
-            s.put(key, ident.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
+    # Declared publishers, as rmw_zenoh's and the bridge's are: they put only once the router has told them of a
+    # subscriber (writer-side filtering), so the identity must also be told of the subscriptions it serves.
+    publishers = {(ident, key): s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                  for ident, s in sessions.items() for key in table}
+    time.sleep(0.3)
+    for (ident, key), publisher in publishers.items():
+        publisher.put(ident.encode())
     expected = {(ident, key) for key, who in table.items() for ident in who}
     expected_tokens = {f"@ros2_lv/{domain}/{ident}/0/0/NN/%/%/n" for ident in ("ros", "ros2")}
     deadline = time.monotonic() + DELIVERY_S
@@ -342,6 +348,6 @@ def test_only_the_bridge_and_the_ros_nodes_put_rmw_zenoh_keys_and_tokens(client)
         # the bridge's own put reaches its own subscriber unchecked
         problems += [f"the bridge heard /joint_states from {sorted(bridge_heard - {'ros2'})}, not only from ros"] \
             if bridge_heard - {"ros2"} != {"ros"} else []
-    for item in subs + tokens:
+    for item in subs + tokens + list(publishers.values()):
         item.undeclare()
     assert not problems, "\n".join(problems)

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 
 from fasm.errors import WireError
+from fasm.holds import HoldCause
 from fasm.messages import (ControllerDiagnostics, JointState, MessageError, ObstacleEstimateMessage,
                            ObstacleMeasurement, ReferencePose)
 from fasm.robot import JOINT_NAMES
@@ -156,6 +157,19 @@ class Hold(Enum):
     FINISHED = "the run is over"
 
 
+_CAUSES = {Hold.NOT_STARTED: HoldCause.NOT_STARTED, Hold.NO_STATE: HoldCause.STATE_STALE,
+           Hold.STATE_STALE: HoldCause.STATE_STALE, Hold.NO_CONTROLLER: HoldCause.CONTROLLER_GONE,
+           Hold.FINISHED: HoldCause.RUN_ENDED}
+
+
+def hold_cause(hold: Hold, moved: bool) -> HoldCause | None:
+    """The gateway's name for a hold (fasm.holds, which the phantom player waits on): None once a command has moved
+    the arm since the last hold (`moved`), NO_COMMAND before."""
+    if hold is Hold.MOVING:
+        return None if moved else HoldCause.NO_COMMAND
+    return _CAUSES[hold]
+
+
 @dataclass(frozen=True)
 class Verdict:
     """What the gate does with a command: the velocities to send [rad/s] (zeros when held) and the reason."""
@@ -166,7 +180,8 @@ class Verdict:
 
 
 class CommandGate:
-    """The safety policy between the controller's commands and the arm. Times are monotonic seconds, given."""
+    """The safety policy between the controller's commands and the arm. Times are given, on the host clock [s]: a
+    joint state's time is its stamp there (a state that arrives late is as old as its stamp says)."""
 
     def __init__(self, max_speed_rad_s: float, state_timeout_s: float, n_joints: int = len(JOINT_NAMES)) -> None:
         self.max_speed_rad_s, self.state_timeout_s, self.n = max_speed_rad_s, state_timeout_s, n_joints
@@ -176,6 +191,7 @@ class CommandGate:
         self.counts: Counter[str] = Counter()
         self._held: Hold | None = None  # the hold last said, None before the first
         self._last_zero_s = -math.inf
+        self.moved = False  # a command has passed since the last hold
 
     def state(self, now_s: float) -> None:
         self.last_state_s = now_s
@@ -211,7 +227,7 @@ class CommandGate:
             return Verdict(zero, hold, f"command {np.round(u, 4).tolist()} rad/s: joint {int(np.argmax(np.abs(u)))} at "
                            f"{peak:.4f} rad/s is above the cell's speed cap {self.max_speed_rad_s} rad/s; sent zero")
         self.counts["sent"] += 1
-        self._held = Hold.MOVING
+        self._held, self.moved = Hold.MOVING, True
         return Verdict(u, hold)
 
     def poll(self, now_s: float) -> Verdict | None:
@@ -224,7 +240,7 @@ class CommandGate:
         if changed or (self._held is not None and now_s - self._last_zero_s >= ZERO_REPEAT_S):
             if changed:
                 self.counts[f"zero: {hold.value}"] += 1
-            self._held, self._last_zero_s = hold, now_s
+            self._held, self._last_zero_s, self.moved = hold, now_s, False
             return Verdict(np.zeros(self.n), hold)
         return None
 

@@ -97,6 +97,7 @@ class _Bridge:
         self.ros = cell.ros2
         self.codec = Codec()
         self.robot = ur5()
+        self.robot.kinematics(np.zeros(6))  # compiles its kernels now, not in the run
         self.graph: Graph = graph(self.ros, str(node.session.zid()))
         self.gate = bridge.CommandGate(settings.max_speed_rad_s, self.ros.state_timeout_s)
         self.lock = threading.Lock()
@@ -133,7 +134,6 @@ class _Bridge:
         msg = self._ros_message("joint_states", sample)
         if msg is None:
             return
-        now = time.monotonic()
         with self.lock:
             t_s = self.clock(bridge.stamp_ns(msg.header) * 1e-9, time.time())
             try:
@@ -142,7 +142,7 @@ class _Bridge:
                 self.node.count_drop("bad /joint_states", str(e))
                 return
             self.q_rad = state.q_rad
-            self.gate.state(now)
+            self.gate.state(t_s)  # its stamp: a state that comes late is as old as it is
             started = self.gate.started and not self.gate.finished
             if started:
                 self.state_seq += 1
@@ -196,23 +196,23 @@ class _Bridge:
         msg = self.node.decode(JointVelocityCommand, sample)
         if msg is None:
             return
-        with self.lock:
-            verdict = self.gate.command(msg.u_rad_s, time.monotonic())
-        if verdict.hold is not bridge.Hold.MOVING:
-            return  # the loop sends the zero command of a hold
+        with self.lock:  # held while it puts: a zero of the loop cannot overtake it
+            verdict = self.gate.command(msg.u_rad_s, time.time())
+            if verdict.hold is not bridge.Hold.MOVING:
+                return  # the loop sends the zero command of a hold
+            self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
         if verdict.refused and verdict.refused.split(":")[0] != self.last_refusal.split(":")[0]:
             self.say(f"command refused: {verdict.refused}")
         self.last_refusal = verdict.refused
-        self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
         self.latency_ms.append(1e3 * (time.perf_counter() - t_arrival))
 
     def on_controller_token(self, sample: Any) -> None:
         alive = sample.kind == self.node.zenoh.SampleKind.PUT
         with self.lock:
             self.gate.controller_alive = alive
-            verdict = self.gate.poll(time.monotonic()) if not alive else None
-        if verdict is not None:  # at once, not at the loop's next round
-            self.send_zero(verdict)
+            verdict = self.gate.poll(time.time()) if not alive else None
+            if verdict is not None:  # at once, not at the loop's next round
+                self.send_zero(verdict)
 
     def on_estimate(self, sample: Any) -> None:
         obstacle = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -247,10 +247,22 @@ class _Bridge:
         self.pubs["markers"].put(bridge.markers_message(self.codec, time.time_ns(), self.ros.world_frame, estimates,
                                                         points))
 
+    def hold(self) -> str | None:
+        """The key of the cause that holds the arm now (fasm.holds), None when commands move it."""
+        with self.lock:
+            cause = bridge.hold_cause(self.gate.hold(time.time()), self.gate.moved)
+        return None if cause is None else cause.key
+
+    def markers_loop(self) -> None:
+        """/fasm/markers every MARKERS_PERIOD_S while the run lasts (apart from the loop that sends the zeros)."""
+        while not self.node.stop.wait(MARKERS_PERIOD_S) and not self.gate.finished:
+            self.publish_markers()
+
     def status_payload(self) -> dict[str, Any]:
         with self.lock:
             counts = dict(self.gate.counts)
-        return {"commands": counts, "joint_states": self.state_seq, "sent": {r: p.seq for r, p in self.pubs.items()}}
+        return {"hold": self.hold(), "commands": counts, "joint_states": self.state_seq,
+                "sent": {r: p.seq for r, p in self.pubs.items()}}
 
     # ------------------------------------------------------------------------------------------ the sequence
     def declare(self) -> None:
@@ -278,7 +290,7 @@ class _Bridge:
         self.say(f"waiting for {self.ros.joint_states_topic} on {self.graph.endpoints['joint_states'].key}")
         t0 = time.monotonic()
         while not self.first_state.wait(0.1):
-            self.node.publish_status("waiting")
+            self.node.publish_status("waiting", **self.status_payload())
             if self.node.stop.is_set():
                 return 0
             if time.monotonic() - t0 > FIRST_STATE_TIMEOUT_S:
@@ -321,19 +333,20 @@ class _Bridge:
                  f"{self.settings.max_speed_rad_s} rad/s, {self.settings.max_speed_source})"
                  + (f" for {duration_s:.1f} s" if duration_s else ""))
         end = time.monotonic() + duration_s if duration_s else math.inf
-        next_markers = 0.0
+        markers = threading.Thread(target=self.markers_loop, name="ros2-markers", daemon=True)
+        markers.start()
+        said: str | None = ""
         while not self.node.stop.is_set():
             now = time.monotonic()
             if now >= end:
                 return True
             with self.lock:
-                verdict = self.gate.poll(now)
-            if verdict is not None:
-                self.send_zero(verdict)
-            if now >= next_markers:
-                next_markers = now + MARKERS_PERIOD_S
-                self.publish_markers()
-            self.node.publish_status("running", **self.status_payload())
+                verdict = self.gate.poll(time.time())
+                if verdict is not None:
+                    self.send_zero(verdict)
+            hold = self.hold()
+            self.node.publish_status("running", force=hold != said, **self.status_payload())
+            said = hold
             time.sleep(LOOP_S)
         return False
 
@@ -341,9 +354,9 @@ class _Bridge:
         """The zero command, the ROS graph undeclared; the report."""
         with self.lock:
             self.gate.finished = True
-            verdict = self.gate.poll(time.monotonic())
-        if verdict is not None:
-            self.send_zero(verdict)
+            verdict = self.gate.poll(time.time())
+            if verdict is not None:
+                self.send_zero(verdict)
         for item in self.subs + self.tokens:
             try:
                 item.undeclare()
@@ -352,14 +365,18 @@ class _Bridge:
         report = {**self.status_payload(), "command_latency_ms": median_p99_max(np.asarray(self.latency_ms))
                   if self.latency_ms else None, "dropped": dict(self.node.dropped)}
         if finished:
-            self.node.publish_status("done", force=True, progress=1.0, report=report)
+            self.node.publish_status("done", force=True, progress=1.0, hold=self.hold(), report=report)
         return report
 
 
-def main(conn: Connection, keys: Keys, cell: Cell, scenario: Scenario | None, settings: BridgeSettings) -> int:
-    """`fasm ros2`: the bridge of the cell (a scenario's cell, with its task's length and start pose)."""
+def main(conn: Connection, keys: Keys, cell: Cell, scenario: Scenario | None, settings: BridgeSettings,
+         stop: threading.Event | None = None) -> int:
+    """`fasm ros2`: the bridge of the cell (a scenario's cell, with its task's length and start pose). `stop` (a
+    bridge in a thread) ends it as SIGINT does."""
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
     with ServiceNode(SERVICE, conn, keys) as node:
+        if stop is not None:
+            node.stop = stop
         b = _Bridge(node, cell, scenario, settings)
         finished = False
         try:
