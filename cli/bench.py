@@ -40,6 +40,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from fasm.evaluation.gateway_bench import bench_gateway
 
         result = bench_gateway(args.duration_s, args.robot_ip, Path(args.out))
+    elif args.target == "ros2":
+        from fasm.evaluation.ros2_bench import bench_ros2
+
+        result = bench_ros2(args.duration_s, Path(args.out))
     elif args.target == "transport":
         from fasm.stack import bench_transport
 
@@ -143,6 +147,17 @@ def _add_gateway_reference_transport(bench_sub: Any) -> None:
     pb.set_defaults(func=cmd_bench)
 
 
+def _add_ros2(bench_sub: Any) -> None:
+    pb = bench_sub.add_parser("ros2", help="the ROS 2 bridge: /joint_states in to the velocity command out, no "
+                              "controller step", description="Start a router and `fasm ros2 ur5-cell` as processes, "
+                              "a driver putting /joint_states at 500 Hz in rmw_zenoh's contract and a fake controller "
+                              "answering each joint state at once; time each joint state from its put to the command "
+                              "the bridge puts for it on /forward_velocity_controller/commands (four router hops).")
+    pb.add_argument("--duration-s", type=float, default=10.0, metavar="S", help="how long to send joint states [s]")
+    pb.add_argument("--out", default="out/bench-ros2", metavar="DIR", help="folder for the processes' logs")
+    pb.set_defaults(func=cmd_bench)
+
+
 def add_bench(sub: Any) -> None:
     """`fasm bench` and its targets."""
     p = sub.add_parser("bench", help="benchmarks: the controller step, the stack, the gateway, the transport, ...",
@@ -151,6 +166,7 @@ def add_bench(sub: Any) -> None:
     bench_sub = p.add_subparsers(dest="target", required=True, metavar="TARGET")
     _add_controller_and_stack(bench_sub)
     _add_gateway_reference_transport(bench_sub)
+    _add_ros2(bench_sub)
     from fasm.cli.qp_corpus import add_bench_solvers_parser
 
     add_bench_solvers_parser(bench_sub)

@@ -108,6 +108,7 @@ class _Bridge:
         self.estimates: dict[int, ObstacleEstimateMessage] = {}
         self.latency_ms: list[float] = []  # a command's arrival to the return of its ROS put
         self.last_refusal = ""
+        self.said_hold: bridge.Hold | None = None
         e = self.graph.endpoints
         self.pubs = {role: _RosPublisher(node.session, e[role], self.codec) for role in ("command", "markers",
                                                                                          "diagnostics")}
@@ -236,9 +237,11 @@ class _Bridge:
         print(f"fasm {SERVICE}: {text}", flush=True)
 
     def send_zero(self, verdict: bridge.Verdict) -> None:
+        """Put a zero command; say why once per hold (it is sent again every ZERO_REPEAT_S while the hold lasts)."""
         self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
-        if verdict.hold is not bridge.Hold.NOT_STARTED:
+        if verdict.hold is not self.said_hold and verdict.hold is not bridge.Hold.NOT_STARTED:
             self.say(f"zero command: {verdict.hold.value}")
+        self.said_hold = verdict.hold
 
     def publish_markers(self) -> None:
         with self.lock:
