@@ -200,3 +200,17 @@ def test_up_with_ros2_runs_the_bridge_and_the_phantoms_with_the_caps_the_control
                                                "tcp/127.0.0.1:1")
     with pytest.raises(ConfigError, match="--dry-run: the UR gateway's"):
         service_commands(UpSettings("exp1-large-fast", plant="ros2", dry_run=True), "tcp/127.0.0.1:1")
+
+
+def test_the_shipped_rviz_file_shows_the_bridges_markers_in_its_world_frame():
+    import importlib.resources
+
+    import yaml
+
+    path = importlib.resources.files("fasm.ros2") / "fasm.rviz"
+    config = yaml.safe_load(path.read_text())["Visualization Manager"]
+    ros = Ros2Settings()
+    assert config["Global Options"]["Fixed Frame"] == ros.world_frame
+    markers = [d for d in config["Displays"] if d["Class"] == "rviz_default_plugins/MarkerArray"]
+    assert [d["Topic"]["Value"] for d in markers] == [ros.markers_topic]
+    assert set(markers[0]["Namespaces"]) == {"fasm/obstacle", "fasm/margin", "fasm/points", "fasm/nearest"}
