@@ -47,12 +47,6 @@ def test_a_joint_state_without_velocities_is_refused(codec):
         bridge.fasm_joint_state(codec.joint_state(0, list(JOINT_NAMES), np.zeros(6)), 1, 0.0)
 
 
-def test_the_host_clock_keeps_the_publishers_steps():
-    clock = bridge.HostClock()
-    assert clock(100.0, 5000.0) == 5000.0
-    assert clock(100.002, 5000.9) == pytest.approx(5000.002)
-
-
 def _marker(codec, kind, marker_id=3, ns="", frame="base_link", scale=(0.4, 0.4, 0.3), quat_xyzw=(0, 0, 0, 1),
             action=bridge.ADD):
     m = bridge._marker(codec, codec.header(2_500_000_000, frame), ns, marker_id, kind, (1, 1, 1, 1),

@@ -63,19 +63,6 @@ def joint_order(names: Sequence[str], joints: Sequence[str] = JOINT_NAMES) -> np
     return np.asarray(order)
 
 
-class HostClock:
-    """Stamps of a ROS publisher on the host clock: its stamp plus an offset fixed at its first sample (arrival minus
-    stamp), so the times advance exactly as the publisher's stamps do (the gateway's HostClockMap)."""
-
-    def __init__(self) -> None:
-        self.offset_s: float | None = None
-
-    def __call__(self, stamp_s: float, arrival_s: float) -> float:
-        if self.offset_s is None:
-            self.offset_s = arrival_s - stamp_s
-        return stamp_s + self.offset_s
-
-
 def fasm_joint_state(msg: Any, seq: int, t_s: float) -> JointState:
     """The FASM joint state of a sensor_msgs/JointState: angles [rad] and velocities [rad/s] in the UR5's joint order;
     WireError when a joint is missing or the message has no velocities."""
@@ -180,8 +167,9 @@ class Verdict:
 
 
 class CommandGate:
-    """The safety policy between the controller's commands and the arm. Times are given, on the host clock [s]: a
-    joint state's time is its stamp there (a state that arrives late is as old as its stamp says)."""
+    """The safety policy between the controller's commands and the arm. Times are given, on the host clock [s] (the
+    stack clock, which the driver's stamps are on too): a joint state's time is its stamp, so a state that arrives
+    late is as old as its stamp says."""
 
     def __init__(self, max_speed_rad_s: float, state_timeout_s: float, n_joints: int = len(JOINT_NAMES)) -> None:
         self.max_speed_rad_s, self.state_timeout_s, self.n = max_speed_rad_s, state_timeout_s, n_joints

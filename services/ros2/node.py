@@ -7,7 +7,7 @@ A thin Zenoh shell around the pure core (fasm.ros2.bridge, fasm.ros2.graph). On 
   (sequence number, source timestamp, GID), and a sample it hears without a positional one is dropped and counted
   (an rmw_zenoh older than 0.2.4 / 0.6.0 is named in the message).
 - **in**: `/joint_states` as FASM's ``JointState`` on ``keys.joint_state`` (the plant's key, as the sim and the UR
-  gateway put it; ``t_s`` the stamp on the host clock), `/fasm/obstacles` as ``ObstacleMeasurement`` on
+  gateway put it; ``t_s`` its stamp: the driver's host and this one share one clock, the stack clock), `/fasm/obstacles` as ``ObstacleMeasurement`` on
   ``keys.measurement(id)``, `/fasm/goal_pose` as ``ReferencePose`` on ``keys.reference`` once fasm.goal accepts
   it (as `fasm goto` does).
 - **out**: the controller's commands on `/forward_velocity_controller/commands` through the :class:`CommandGate`,
@@ -101,7 +101,7 @@ class _Bridge:
         self.graph: Graph = graph(self.ros, str(node.session.zid()))
         self.gate = bridge.CommandGate(settings.max_speed_rad_s, self.ros.state_timeout_s)
         self.lock = threading.Lock()
-        self.clock = bridge.HostClock()
+        self.last_skew_s: float | None = None  # the newest joint state's stamp minus its arrival [s]
         self.q_rad: np.ndarray | None = None  # the newest joint angles from /joint_states
         self.first_state = threading.Event()
         self.state_seq = self.measurement_seq = self.reference_seq = 0
@@ -116,6 +116,9 @@ class _Bridge:
         self.reference_pub = node.publisher(node.keys.reference)
         self.tokens: list[Any] = []
         self.subs: list[Any] = []
+        self.newest_state: Any = None  # the newest /joint_states sample not yet taken, and how many were passed over
+        self.superseded = 0
+        self.state_ready = threading.Event()
 
     # ------------------------------------------------------------------------------------------ ROS in
     def _ros_message(self, role: str, sample: Any) -> Any | None:
@@ -131,12 +134,38 @@ class _Bridge:
             self.node.count_drop(f"bad {endpoint.topic}", str(e))
             return None
 
+    def on_joint_state_sample(self, sample: Any) -> None:
+        """Keep only the newest joint state: when the bridge falls behind, the states it could not take in time are
+        passed over (counted), not queued."""
+        with self.lock:
+            if self.newest_state is not None:
+                self.superseded += 1
+            self.newest_state = sample
+        self.state_ready.set()
+
+    def state_loop(self) -> None:
+        """Take the newest joint state as it comes, until the node stops."""
+        while not self.node.stop.is_set() and not self.gate.finished:
+            if not self.state_ready.wait(0.1):
+                continue
+            self.state_ready.clear()
+            with self.lock:
+                sample, self.newest_state = self.newest_state, None
+            if sample is not None:
+                self.on_joint_state(sample)
+
     def on_joint_state(self, sample: Any) -> None:
         msg = self._ros_message("joint_states", sample)
         if msg is None:
             return
+        t_s, now = bridge.stamp_ns(msg.header) * 1e-9, time.time()
         with self.lock:
-            t_s = self.clock(bridge.stamp_ns(msg.header) * 1e-9, time.time())
+            self.last_skew_s = t_s - now
+            if t_s - now > self.cell.clock_tolerance_s:
+                self.node.count_drop("/joint_states stamped ahead of this host's clock",
+                                     f"{t_s - now:+.3f} s, beyond clock_tolerance_s = {self.cell.clock_tolerance_s} s: "
+                                     "the driver's host and this one need one clock (NTP or chrony), and no sim time")
+                return
             try:
                 state = bridge.fasm_joint_state(msg, self.state_seq + 1, t_s)
             except WireError as e:
@@ -144,10 +173,12 @@ class _Bridge:
                 return
             self.q_rad = state.q_rad
             self.gate.state(t_s)  # its stamp: a state that comes late is as old as it is
+            fresh = now - t_s <= self.ros.state_timeout_s
             started = self.gate.started and not self.gate.finished
             if started:
                 self.state_seq += 1
-        self.first_state.set()
+        if fresh:
+            self.first_state.set()
         if started:
             self.state_pub.put(state.encode())
 
@@ -265,13 +296,15 @@ class _Bridge:
         with self.lock:
             counts = dict(self.gate.counts)
         return {"hold": self.hold(), "commands": counts, "joint_states": self.state_seq,
+                "joint_states_passed_over": self.superseded,
                 "sent": {r: p.seq for r, p in self.pubs.items()}}
 
     # ------------------------------------------------------------------------------------------ the sequence
     def declare(self) -> None:
         """The ROS subscriptions and tokens, the FASM subscriptions, then FASM's liveliness token."""
         s, keys, e = self.node.session, self.node.keys, self.graph.endpoints
-        self.subs += [s.declare_subscriber(e["joint_states"].key, self.on_joint_state),
+        threading.Thread(target=self.state_loop, name="ros2-joint-states", daemon=True).start()
+        self.subs += [s.declare_subscriber(e["joint_states"].key, self.on_joint_state_sample),
                       s.declare_subscriber(e["obstacles"].key, self.on_obstacles),
                       s.declare_subscriber(e["goal_pose"].key, self.on_goal),
                       s.declare_subscriber(keys.command, self.on_command),
@@ -297,6 +330,11 @@ class _Bridge:
             if self.node.stop.is_set():
                 return 0
             if time.monotonic() - t0 > FIRST_STATE_TIMEOUT_S:
+                if self.last_skew_s is not None:
+                    return self.fail(f"no fresh {self.ros.joint_states_topic} within {FIRST_STATE_TIMEOUT_S:.0f} s: "
+                                     f"the newest is stamped {self.last_skew_s:+.3f} s from this host's clock (fresh: "
+                                     f"within {self.ros.state_timeout_s} s behind); the driver's host and this one "
+                                     "need one clock (NTP or chrony), and the driver no sim time")
                 return self.fail(f"no {self.ros.joint_states_topic} within {FIRST_STATE_TIMEOUT_S:.0f} s: is the "
                                  "driver running with RMW_IMPLEMENTATION=rmw_zenoh_cpp, in domain "
                                  f"{self.ros.domain_id}, on this router?")
