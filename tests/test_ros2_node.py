@@ -142,3 +142,27 @@ def test_stale_joint_states_and_commands_above_the_cap_give_zero(stack, client, 
     wait_until(lambda: "rc" in result, 10.0, "the bridge did not stop")
     final = peer.heard_since(0.0)[-1]
     assert not final.u_rad_s.any(), "the bridge's last command is not zero"
+
+
+def test_the_bridge_is_in_the_ros_graph_as_ros2_node_list_and_topic_list_read_it(stack):
+    """The driver's view of the graph, as `ros2 node list` and `ros2 topic list` build it: a liveliness query of
+    `@ros2_lv/<domain>/**`, each token split into its chunks (design.md: ..., kind, enclave, namespace, node name,
+    then the mangled topic, type and hash of an entity)."""
+    stop, peer, result = stack
+    wait_until(lambda: "fasm_bridge" in " ".join(tokens(peer)), 15.0, "the bridge's node token did not show")
+    entities = {tuple(t.split("/")[5:10]) for t in tokens(peer) if t.split("/")[8] == "fasm_bridge"}
+    assert entities == {("NN", "%", "%", "fasm_bridge"),
+                        ("MS", "%", "%", "fasm_bridge", "%joint_states"),
+                        ("MS", "%", "%", "fasm_bridge", "%fasm%obstacles"),
+                        ("MS", "%", "%", "fasm_bridge", "%fasm%goal_pose"),
+                        ("MP", "%", "%", "fasm_bridge", "%forward_velocity_controller%commands"),
+                        ("MP", "%", "%", "fasm_bridge", "%fasm%markers"),
+                        ("MP", "%", "%", "fasm_bridge", "%fasm%diagnostics")}, entities
+    command = next(t for t in tokens(peer) if "%forward_velocity_controller%commands" in t and "/MP/" in t)
+    assert command.split("/")[10:12] == ["std_msgs::msg::dds_::Float64MultiArray_",
+                                         "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f"]
+
+
+def tokens(peer: DriverPeer) -> list[str]:
+    return [str(reply.ok.key_expr) for reply in peer.session.liveliness().get(f"@ros2_lv/{peer.domain_id}/**",
+                                                                              timeout=2.0) if reply.ok is not None]
