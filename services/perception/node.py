@@ -3,10 +3,10 @@
 The player waits for the plant's first joint state (its time is the task's t = 0 for the controller too), then
 puts each obstacle's sensed position on `fasm/<robot>/obstacles/measurement/<id>` at the scenario's sensor rate,
 stamped on the host clock (the stack clock of a real cell) plus an optional offset, until stopped or `duration_s`.
-The obstacles move only while the UR gateway's (or the ROS 2 bridge's) status says the arm is ready (its ``"hold"`` is null: its commands
-move the arm); from the first joint state until then, and during every hold, they wait where they are
-(:class:`~fasm.perception.phantom.PhantomObstacles`). The player's status carries that clock (``"clock"``), which
-the recorder judges the run on.
+The obstacles move only while the plant's status (the UR gateway's or the ROS 2 bridge's, ``HOLDING_PLANTS``) says
+the arm is ready (its ``"hold"`` is null: its commands move the arm); from the first joint state until then, and
+during every hold, they wait where they are (:class:`~fasm.perception.phantom.PhantomObstacles`). The player's
+status carries that clock (``"clock"``), which the recorder judges the run on.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from fasm.node import ServiceNode
 from fasm.perception.phantom import PhantomObstacles
 from fasm.scenario import Scenario
 from fasm.transport import Connection
+
+HOLDING_PLANTS = ("ur-gateway", "ros2")  # the plants of a real arm, whose statuses say its holds alike
 
 
 @dataclass(frozen=True)
@@ -56,7 +58,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
 
         def on_gateway_status(sample) -> None:
             msg = node.decode(ServiceStatus, sample)
-            if msg is None:
+            if msg is None or msg.service not in HOLDING_PLANTS:
                 return
             try:
                 cause = hold_of_status(msg.dropped_json, msg.state)
@@ -69,9 +71,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
                 wake.set()
 
         sub = node.session.declare_subscriber(keys.joint_state, on_state)
-        # the plant of a real arm: the UR gateway, or the ROS 2 bridge (fasm ros2), which say its holds alike
-        gateway_subs = [node.session.declare_subscriber(keys.status(plant), on_gateway_status)
-                        for plant in ("ur-gateway", "ros2")]
+        gateway_sub = node.session.declare_subscriber(keys.status("*"), on_gateway_status)
         publishers = [node.publisher(keys.measurement(i)) for i in range(len(scenario.obstacles))]
         node.announce()
         node.publish_status("waiting for the plant's first joint state", force=True)
@@ -114,7 +114,6 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
                                 force=changed, measurements=sent, clock=player.clock())
             wake.wait(max(0.0, min(0.05, player.next_due_s() - time.time())))
             wake.clear()
-        for gateway_sub in gateway_subs:
-            gateway_sub.undeclare()
+        gateway_sub.undeclare()
         node.publish_status("done", time.time() - t0, force=True, measurements=sent, clock=player.clock())
     return 0
