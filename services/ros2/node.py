@@ -7,9 +7,9 @@ A thin Zenoh shell around the pure core (fasm.ros2.bridge, fasm.ros2.graph). On 
   (sequence number, source timestamp, GID), and a sample it hears without a positional one is dropped and counted
   (an rmw_zenoh older than 0.2.4 / 0.6.0 is named in the message).
 - **in**: `/joint_states` as FASM's ``JointState`` on ``keys.joint_state`` (the plant's key, as the sim and the UR
-  gateway put it; ``t_s`` its stamp: the driver's host and this one share one clock, the stack clock), `/fasm/obstacles` as ``ObstacleMeasurement`` on
-  ``keys.measurement(id)``, `/fasm/goal_pose` as ``ReferencePose`` on ``keys.reference`` once fasm.goal accepts
-  it (as `fasm goto` does).
+  gateway put it; ``t_s`` its stamp: the driver's host and this one share one clock, the stack clock),
+  `/fasm/obstacles` as ``ObstacleMeasurement`` on ``keys.measurement(id)``, `/fasm/goal_pose` as
+  ``ReferencePose`` on ``keys.reference`` once fasm.goal accepts it (as `fasm goto` does).
 - **out**: the controller's commands on `/forward_velocity_controller/commands` through the :class:`CommandGate`,
   the observer's estimates and the barrier points on `/fasm/markers` (10 Hz), each control step on
   `/fasm/diagnostics`.
@@ -260,7 +260,7 @@ class _Bridge:
     def on_diagnostics(self, sample: Any) -> None:
         msg = self.node.decode(ControllerDiagnostics, sample)
         if msg is not None:
-            refused = self.gate.counts["refused: above the speed cap"] + self.gate.counts["refused: not 6 finite velocities"]
+            refused = sum(n for reason, n in self.gate.counts.items() if reason.startswith("refused"))
             self.pubs["diagnostics"].put(bridge.diagnostics_message(self.codec, time.time_ns(), msg, refused))
 
     # ------------------------------------------------------------------------------------------ out
