@@ -111,12 +111,14 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
             rtt_ms.clear()
             sent.clear()
         first = k + 1
+        cpu_before, t_before = _cpu_s(bridge.pid), time.perf_counter()
         next_t = time.perf_counter()
         for k in range(first, first + max(1, round(duration_s / PERIOD_S))):
             put_state(k)
             next_t += PERIOD_S
             time.sleep(max(0.0, next_t - time.perf_counter()))
         time.sleep(0.2)
+        bridge_cpu = (_cpu_s(bridge.pid) - cpu_before) / (time.perf_counter() - t_before)
         count = k - first + 1
         for t in [*tokens, controller_token]:
             t.undeclare()
@@ -130,5 +132,15 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
     lat = np.asarray(rtt_ms)
     return {"samples": count, "answered": int(lat.size), "period_s": PERIOD_S,
             "round_trip_ms": median_p99_max(lat) if lat.size else None,
-            "bridge_command_to_put_ms": bridge_report.get("command_latency_ms"), "out": str(out),
+            "bridge_command_to_put_ms": bridge_report.get("command_latency_ms"),
+            "bridge_cpu_share": round(bridge_cpu, 3), "joint_states_passed_over":
+            bridge_report.get("joint_states_passed_over"), "out": str(out),
             "machine": machine_report(since)}
+
+
+def _cpu_s(pid: int) -> float:
+    """The CPU time [s] process `pid` has used (user and system, from /proc)."""
+    import os
+
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")

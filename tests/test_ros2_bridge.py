@@ -42,6 +42,15 @@ def test_a_driver_prefix_matches_and_a_missing_or_doubled_joint_is_refused_by_na
         bridge.joint_order([j for j in JOINT_NAMES if j != "elbow_joint"] + ["a_elbow_joint", "b_elbow_joint"])
 
 
+def test_the_joint_matcher_matches_again_only_when_the_names_change():
+    match = bridge.JointMatcher()
+    first = match(list(JOINT_NAMES))
+    assert match(list(JOINT_NAMES)) is first and first.tolist() == [0, 1, 2, 3, 4, 5]
+    assert match(list(reversed(JOINT_NAMES))).tolist() == [5, 4, 3, 2, 1, 0]
+    with pytest.raises(WireError, match="wrist_3_joint"):
+        match(list(JOINT_NAMES[:5]))
+
+
 def test_a_joint_state_without_velocities_is_refused(codec):
     with pytest.raises(WireError, match="needs both for every joint"):
         bridge.fasm_joint_state(codec.joint_state(0, list(JOINT_NAMES), np.zeros(6)), 1, 0.0)

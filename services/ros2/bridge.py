@@ -63,10 +63,26 @@ def joint_order(names: Sequence[str], joints: Sequence[str] = JOINT_NAMES) -> np
     return np.asarray(order)
 
 
-def fasm_joint_state(msg: Any, seq: int, t_s: float) -> JointState:
-    """The FASM joint state of a sensor_msgs/JointState: angles [rad] and velocities [rad/s] in the UR5's joint order;
-    WireError when a joint is missing or the message has no velocities."""
-    order = joint_order(list(msg.name))
+class JointMatcher:
+    """:func:`joint_order` of the names a driver sends, worked out again only when they change (they do not, from
+    one sample to the next: the match is most of the cost of a joint state)."""
+
+    def __init__(self) -> None:
+        self.names: tuple[str, ...] | None = None
+        self.order = np.zeros(0, dtype=int)
+
+    def __call__(self, names: Sequence[str]) -> np.ndarray:
+        key = tuple(names)
+        if key != self.names:
+            self.order, self.names = joint_order(key), key
+        return self.order
+
+
+def fasm_joint_state(msg: Any, seq: int, t_s: float, order: np.ndarray | None = None) -> JointState:
+    """The FASM joint state of a sensor_msgs/JointState: angles [rad] and velocities [rad/s] in the UR5's joint order
+    (`order`: the index of each joint in msg.name, else :func:`joint_order` of them); WireError when a joint is
+    missing or the message has no velocities."""
+    order = joint_order(list(msg.name)) if order is None else order
     position, velocity = np.asarray(msg.position, dtype=float), np.asarray(msg.velocity, dtype=float)
     if position.size != len(msg.name) or velocity.size != len(msg.name):
         raise WireError(f"JointState of {len(msg.name)} names has {position.size} positions and {velocity.size} "

@@ -101,6 +101,7 @@ class _Bridge:
         self.graph: Graph = graph(self.ros, str(node.session.zid()))
         self.gate = bridge.CommandGate(settings.max_speed_rad_s, self.ros.state_timeout_s)
         self.lock = threading.Lock()
+        self.joints = bridge.JointMatcher()
         self.last_skew_s: float | None = None  # the newest joint state's stamp minus its arrival [s]
         self.q_rad: np.ndarray | None = None  # the newest joint angles from /joint_states
         self.first_state = threading.Event()
@@ -167,7 +168,7 @@ class _Bridge:
                                      "the driver's host and this one need one clock (NTP or chrony), and no sim time")
                 return
             try:
-                state = bridge.fasm_joint_state(msg, self.state_seq + 1, t_s)
+                state = bridge.fasm_joint_state(msg, self.state_seq + 1, t_s, self.joints(msg.name))
             except WireError as e:
                 self.node.count_drop("bad /joint_states", str(e))
                 return
@@ -377,6 +378,7 @@ class _Bridge:
         markers = threading.Thread(target=self.markers_loop, name="ros2-markers", daemon=True)
         markers.start()
         said: str | None = ""
+        next_status = 0.0
         while not self.node.stop.is_set():
             now = time.monotonic()
             if now >= end:
@@ -386,7 +388,9 @@ class _Bridge:
                 if verdict is not None:
                     self.send_zero(verdict)
             hold = self.hold()
-            self.node.publish_status("running", force=hold != said, **self.status_payload())
+            if hold != said or now >= next_status:  # the payload only when a status goes out
+                next_status = now + ServiceNode.STATUS_PERIOD_S
+                self.node.publish_status("running", force=True, **self.status_payload())
             said = hold
             time.sleep(LOOP_S)
         return False
