@@ -18,6 +18,8 @@ from fasm.cell import load_cell
 from fasm.messages import JointState, JointVelocityCommand
 from fasm.stack import credentials
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 TEST_TIMEOUT_S = 40.0
 Q0 = np.array([0.38, -0.9, 1.35, -2.0, -1.57, -0.05])
 

@@ -19,6 +19,8 @@ from fasm.robot import ur5
 from fasm.scenario import initial_configuration, load_scenario
 from fasm.stack import UpSettings, credentials, up
 
+pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
+
 TEST_TIMEOUT_S = 150.0
 SCENARIO = "exp1-large-fast"
 
