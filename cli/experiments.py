@@ -47,13 +47,13 @@ POLYSCOPE_JOINTS = ("Base", "Shoulder", "Elbow", "Wrist 1", "Wrist 2", "Wrist 3"
 def start_joints_text(scenario: Any) -> str:
     """The joint angles to jog the arm to before `fasm up SCENARIO --plant ur` (the start pose the gateway checks),
     in degrees as PolyScope shows them and in radians, and the flange's pose in UR's base frame as PolyScope's Move
-    tab shows it with no TCP offset (fasm.ur_gateway.frames: base is base_link turned by pi about z; joint angles
+    tab shows it with no TCP offset (fasm.rotations: base is base_link turned by pi about z; joint angles
     are the same in both)."""
     import numpy as np
 
     from fasm.robot import JOINT_NAMES, ur5
     from fasm.scenario import initial_configuration
-    from fasm.ur_gateway.frames import rotvec_from_rotation_matrix, ur_base_from_base_link
+    from fasm.rotations import rotvec_from_rotation_matrix, ur_base_from_base_link
 
     robot = ur5()
     q = initial_configuration(scenario, robot)

@@ -85,7 +85,7 @@ def ur_dh_flange(q) -> np.ndarray:
 
 def test_start_joints_are_the_gateways_start_pose_in_polyscope_degrees_with_the_flange_in_ur_base(capsys):
     from fasm.cli import main
-    from fasm.ur_gateway.frames import rotation_matrix_from_rotvec
+    from fasm.rotations import rotation_matrix_from_rotvec
 
     assert main(["scenarios", "show", "exp1-large-fast", "--start-joints"]) == 0
     out = capsys.readouterr().out
