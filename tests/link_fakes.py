@@ -19,7 +19,7 @@ import pytest
 from fasm.ur_gateway.link import DryRunLink
 from fasm.ur_gateway.link_child import child_main
 from fasm.ur_gateway.robot import RobotState
-from fasm.ur_gateway.supervision import LinkEvent
+from fasm.ur_gateway.link import LinkEvent
 
 
 class FakeRobotLink:

@@ -356,7 +356,7 @@ def test_drop_disconnects_and_a_new_rtdelink_connects_after_resume(emu):
             new.read_state(); new.speed_j([0, 0.15, 0, 0, 0, 0], 5.0); time.sleep(0.004)
         s = new.read_state()
         print(json.dumps({"down_after": down_after, "lost": lost, "sent_down": sent_down,
-                          "kinds": new.event_kinds(), "reconnect_s": reconnect_s,
+                          "kinds": new.events.kinds(), "reconnect_s": reconnect_s,
                           "connected": new.is_connected(), "runtime": s.runtime_state, "qd": status()["qd"],
                           "watchdog_trips": st_down["counters"]["watchdog_trips"], "qd_down": st_down["qd"],
                           "events": [e.message for e in new.events]}))

@@ -12,7 +12,7 @@ import pytest
 from fasm.errors import FasmError
 from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
 from fasm.ur_gateway.robot import RobotState
-from fasm.ur_gateway.startup import START_POSE_TOLERANCE_RAD, GatewaySettings, check_start_pose, needed_services
+from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, check_start_pose, needed_services
 
 Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
 
@@ -261,7 +261,7 @@ def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
     with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.05 rad\): move the arm to the start pose"):
         check_start_pose(q_start, off, dry_run=False)
     assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
-    assert START_POSE_TOLERANCE_RAD == 0.05
+    assert POSE_TOLERANCE_RAD == 0.05
 
 
 def test_needed_services_are_the_controller_and_the_observer_when_there_are_obstacles():

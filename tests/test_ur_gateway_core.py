@@ -1,4 +1,4 @@
-"""The UR gateway's core values and checks: command filter, watchdog, base frames, resume checks, the host clock."""
+"""The UR gateway's core values and checks: command filter, watchdog, resume checks, the host clock."""
 
 from __future__ import annotations
 
@@ -8,13 +8,9 @@ import numpy as np
 import pytest
 
 from fasm.errors import ConfigError
-from fasm.ur_gateway.clock import HostClockMap
+from fasm.ur_gateway.command_path import HostClockMap
 from fasm.ur_gateway.command_filter import SafeCommandFilter
-from fasm.ur_gateway.frames import (
-    T_base_link_base, base_link_from_ur_base, rotation_matrix_from_rotvec, rotvec_from_rotation_matrix,
-    ur_base_from_base_link,
-)
-from fasm.ur_gateway.resume import drift_allowance_rad, resume_check
+from fasm.ur_gateway.startup import drift_allowance_rad, resume_check
 from fasm.ur_gateway.watchdog import Watchdog
 from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
 
@@ -134,46 +130,6 @@ def test_watchdog_treats_a_restarted_controller_as_fresh_and_ignores_nan():
 def test_watchdog_rejects_bad_timeouts(kw):
     with pytest.raises(ConfigError):
         Watchdog(**kw)
-
-
-# ----------------------------------------------------------------------------------------------- frames
-def test_T_base_link_base_is_a_half_turn_about_z():
-    T = T_base_link_base()
-    assert T == pytest.approx(np.array([[-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
-    p, r = base_link_from_ur_base([0.4, -0.1, 0.3], [0.0, 0.0, 0.0])
-    assert p == pytest.approx([-0.4, 0.1, 0.3])
-    assert rotation_matrix_from_rotvec(r) == pytest.approx(T[:3, :3])  # base axes seen from base_link
-
-
-def test_frame_conversion_round_trips_and_matches_the_matrices(rng):
-    T = T_base_link_base()
-    for _ in range(200):
-        p = rng.uniform(-1, 1, 3)
-        axis = rng.normal(size=3)
-        r = axis / np.linalg.norm(axis) * rng.uniform(0, math.pi)
-        p2, r2 = base_link_from_ur_base(p, r)
-        pose_base = np.eye(4)
-        pose_base[:3, :3], pose_base[:3, 3] = rotation_matrix_from_rotvec(r), p
-        expected = T @ pose_base
-        assert p2 == pytest.approx(expected[:3, 3])
-        assert rotation_matrix_from_rotvec(r2) == pytest.approx(expected[:3, :3], abs=1e-9)
-        p3, r3 = ur_base_from_base_link(p2, r2)
-        assert p3 == pytest.approx(p)
-        assert rotation_matrix_from_rotvec(r3) == pytest.approx(rotation_matrix_from_rotvec(r), abs=1e-9)
-
-
-@pytest.mark.parametrize("rotvec", [[0, 0, 0], [1e-9, 0, 0], [math.pi, 0, 0], [0, 0, -math.pi],
-                                    [math.pi / math.sqrt(2), math.pi / math.sqrt(2), 0], [0, 0, math.pi - 1e-7]])
-def test_rotvec_conversions_are_stable_at_zero_and_pi(rotvec):
-    R = rotation_matrix_from_rotvec(rotvec)
-    assert rotation_matrix_from_rotvec(rotvec_from_rotation_matrix(R)) == pytest.approx(R, abs=1e-9)
-    assert np.linalg.norm(rotvec_from_rotation_matrix(R)) <= math.pi + 1e-12
-
-
-@pytest.mark.parametrize("p, r", [([0, 0], [0, 0, 0]), ([0, 0, math.nan], [0, 0, 0]), ([0, 0, 0], [0, 1])])
-def test_frame_conversion_rejects_bad_input(p, r):
-    with pytest.raises(ValueError):
-        base_link_from_ur_base(p, r)
 
 
 # ----------------------------------------------------------------------------------------------- resuming

@@ -174,7 +174,7 @@ def test_connect_builds_receive_then_control_and_arms_the_robot_watchdog():
     assert link.connect()
     assert fakes.receives[0].args[0] == "robot.invalid" and "actual_q" in fakes.receives[0].args[2]
     assert fakes.controls[0].watchdog_calls == [25.0]
-    assert link.event_kinds() == ["connected"]
+    assert link.events.kinds() == ["connected"]
     s = link.read_state()
     assert s.safety_mode == 1 and s.q_rad.shape == (6,)
     assert link.kick_watchdog() and fakes.controls[0].kicks == 1
@@ -199,7 +199,7 @@ def test_a_silent_robot_is_reported_and_ur_rtde_is_not_called():
                     probe=lambda host, timeout, control: "RTDE robot.invalid:30004: TimeoutError")
     assert link.connect() is False
     assert fakes.receives == [] and fakes.controls == []
-    assert link.event_kinds() == ["connect_failed"] and link.counters["connect_failed"] == 1
+    assert link.events.kinds() == ["connect_failed"] and link.counters["connect_failed"] == 1
     assert "not called" in link.events[0].message
     assert link.read_state() is None and link.speed_j([0.0] * 6, 1.4) is False
 
@@ -217,7 +217,7 @@ def test_a_hanging_constructor_times_out_and_is_reported():
     t = time.monotonic()
     assert link.connect(timeout_s=0.2) is False
     assert time.monotonic() - t < 1.0
-    assert link.event_kinds() == ["connect_timeout"] and "left running in its thread" in link.events[0].message
+    assert link.events.kinds() == ["connect_timeout"] and "left running in its thread" in link.events[0].message
     release.set()
 
 
@@ -242,7 +242,7 @@ def test_speed_stop_on_a_stale_link_only_sends_speedj_zero():
     r.advance = False  # frozen controller: ur_rtde still says connected
     assert link.speed_stop(timeout_s=0.5) is False
     assert c.speedstop_calls == [] and c.speedj_calls == [([0.0] * 6, 10.0)]
-    assert link.event_kinds()[-1] == "speed_stop_skipped"
+    assert link.events.kinds()[-1] == "speed_stop_skipped"
     r.advance = True
     assert link.speed_stop(timeout_s=0.5) and c.speedstop_calls == [10.0]
 
@@ -255,7 +255,7 @@ def test_rearm_reuploads_only_a_stopped_script_and_arms_the_robot_watchdog_again
     assert link.rearm() and c.uploads == 0  # the script runs: nothing to do
     c.running = False  # a protective stop (or the robot-side watchdog) ended it
     assert link.rearm() and c.uploads == 1 and c.watchdog_calls == [10.0, 10.0]
-    assert link.event_kinds()[-1] == "rearmed" and link.counters["rearmed"] == 1
+    assert link.events.kinds()[-1] == "rearmed" and link.counters["rearmed"] == 1
 
 
 def test_close_stops_the_arm_and_disconnects():
@@ -266,7 +266,7 @@ def test_close_stops_the_arm_and_disconnects():
     link.close()
     r, c = fakes.receives[0], fakes.controls[0]
     assert c.speedstop_calls == [10.0] and r.disconnects == 1 and c.disconnects == 1
-    assert link.event_kinds()[-1] == "closed"
+    assert link.events.kinds()[-1] == "closed"
 
 
 @pytest.mark.parametrize("kw", [dict(watchdog_min_frequency_hz=0.0), dict(stop_deceleration_rad_s2=-1.0)])
@@ -307,7 +307,7 @@ def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, k
     try:
         assert link.connect(timeout_s=8.0)
         first = link.child_pid
-        assert link.epoch == 1 and link.event_kinds() == ["connected"]
+        assert link.epoch == 1 and link.events.kinds() == ["connected"]
         link.start(period_s=0.01)
         _wait(lambda: link.epoch >= 3, 8.0, "two replacements")
         c = link.counters
@@ -328,13 +328,13 @@ def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported
     link = SupervisedLink(LinkOptions("fail"), backoff_s=0.1, max_backoff_s=0.4, child_target=fake_child)
     try:
         assert not link.connect(timeout_s=8.0)
-        assert link.event_kinds() == ["connect_failed"] and "fake" in link.events[0].message
+        assert link.events.kinds() == ["connect_failed"] and "fake" in link.events[0].message
         link.start(period_s=0.01)
         t0 = time.monotonic()
         _wait(lambda: link.counters["children_started"] >= 5, 8.0, "four retries")
         # backoff 0.1, 0.2, 0.4, 0.4 s: the fifth child no sooner than 1.1 s after the first failure
         assert time.monotonic() - t0 >= 1.0
-        assert link.event_kinds() == ["connect_failed"]  # the same failure is not repeated
+        assert link.events.kinds() == ["connect_failed"]  # the same failure is not repeated
         assert not link.speed_j([0.1] * 6, 1.0) and link.counters["speed_j_no_link"] == 1
         assert not link.is_connected() and link.read_state() is None
     finally:
@@ -355,7 +355,7 @@ def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reac
         assert link.speed_stop(1.0)
     finally:
         link.close(1.0)
-    assert "closed" in link.event_kinds() and link.counters["fake_closed"] == 1
+    assert "closed" in link.events.kinds() and link.counters["fake_closed"] == 1
 
 
 def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_link():
@@ -393,9 +393,8 @@ def test_the_supervisor_rearms_a_stopped_control_script_at_most_every_two_second
 
 
 # ----------------------------------------------------------------------------------------------- supervision
-def test_a_supervisor_keeps_running_after_a_failing_round_and_stops_when_asked():
-    from fasm.ur_gateway.supervision import Supervisor
-
+def test_the_supervisor_keeps_running_after_a_failing_round_and_stops_at_close():
+    link = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
     rounds = []
 
     def round_fn():
@@ -403,19 +402,19 @@ def test_a_supervisor_keeps_running_after_a_failing_round_and_stops_when_asked()
         if len(rounds) == 2:
             raise RuntimeError("a bad round")
 
-    sup = Supervisor(round_fn, "test-supervisor", "test supervisor")
-    sup.start(0.005)
-    sup.start(0.005)  # a second start leaves the running thread alone
+    link.supervise_once = round_fn
+    link.start(0.005)
+    link.start(0.005)  # a second start leaves the running thread alone
     _wait(lambda: len(rounds) >= 5, 2.0, "five supervisor rounds")
-    sup.stop(1.0)
+    link.close(1.0)
     n = len(rounds)
     time.sleep(0.05)
     assert len(rounds) == n
-    assert [t.name for t in threading.enumerate()].count("test-supervisor") == 0
+    assert [t.name for t in threading.enumerate()].count("ur-link-supervisor-ok") == 0
 
 
 def test_the_event_log_keeps_logs_and_passes_on_events_and_survives_a_failing_listener():
-    from fasm.ur_gateway.supervision import EventLog
+    from fasm.ur_gateway.link import EventLog
 
     seen = []
     log = EventLog("127.0.0.9", clock=lambda: 7.0, on_event=seen.append, maxlen=2)
@@ -428,10 +427,14 @@ def test_the_event_log_keeps_logs_and_passes_on_events_and_survives_a_failing_li
 
 
 def test_speedj_arguments_are_six_finite_velocities_within_the_hard_limit_and_a_sane_acceleration():
+    from collections import Counter
+
     from fasm.ur_gateway.robot import speedj_arguments
 
-    assert speedj_arguments(np.full(6, 0.5), 1.4) == (0.5,) * 6
-    assert speedj_arguments([HARD_SPEED_LIMIT_RAD_S] * 6, 40.0) == (HARD_SPEED_LIMIT_RAD_S,) * 6
+    refused = Counter()
+    assert speedj_arguments(np.full(6, 0.5), 1.4, refused) == (0.5,) * 6
+    assert speedj_arguments([HARD_SPEED_LIMIT_RAD_S] * 6, 40.0, refused) == (HARD_SPEED_LIMIT_RAD_S,) * 6
     for qd, acc in (([0.1] * 5, 1.4), ([math.nan] + [0.0] * 5, 1.4), ([HARD_SPEED_LIMIT_RAD_S + 0.01] + [0.0] * 5, 1.4),
                     ([0.0] * 6, 0.0), ([0.0] * 6, 40.1), ([0.0] * 6, math.inf), ("abcdef", 1.4), (None, 1.4)):
-        assert speedj_arguments(qd, acc) is None, (qd, acc)
+        assert speedj_arguments(qd, acc, refused) is None, (qd, acc)
+    assert refused == {"speed_j_refused": 8}

@@ -77,9 +77,7 @@ class SafeCommandFilter:
         if state is None:
             self._refuse("no_state", "no robot state yet: motion needs a known safety and robot mode")
             return None
-        reason = state.motion_refusal()
-        if reason == "runtime_state" and not self.require_playing:
-            reason = None
+        reason = state.motion_refusal(self.require_playing)
         if reason is not None:
             self._refuse(reason, f"robot not ready for motion ({state.describe()}); expected safety mode 1 "
                          "(normal), robot mode 7 (running), runtime state 2 (playing)")

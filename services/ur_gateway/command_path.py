@@ -1,9 +1,7 @@
 """The gateway's command path without Zenoh: commands in -> the gate of the run's state -> :class:`SafeCommandFilter`
--> ``speedJ``, and the state loop that publishes the robot's samples and decides every stop.
-
-:class:`CommandPath` holds the policy between the callbacks (a command, a liveliness change) and the state loop
-(:meth:`CommandPath.poll`). It drives a link (:class:`Link`: the supervised link process, or a fake in tests) and
-speaks through :class:`Outputs` (the Zenoh shell of :mod:`fasm.ur_gateway.node`, or a recorder in tests):
+-> ``speedJ``, and the state loop (:meth:`CommandPath.poll`) that publishes the robot's samples and decides every
+stop. It drives the supervised link process (a fake in tests) and speaks through :class:`Outputs` (the Zenoh shell
+of :mod:`fasm.ur_gateway.node`, or a recorder in tests):
 
 - a command is refused while the run has not started (``not_started``), during shutdown, after the controller's
   liveliness token went away (until it is back), while the robot's state is stale, and on a new link until the
@@ -26,7 +24,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -34,30 +32,24 @@ from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
 from fasm.ur_gateway import path_state
-from fasm.ur_gateway.clock import HostClockMap
 from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.link import LinkEvent
 from fasm.ur_gateway.path_state import Event, Hold
-from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD, drift_allowance_rad, resume_check
 from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState
-from fasm.ur_gateway.startup import GatewaySettings
-from fasm.ur_gateway.supervision import LinkEvent
+from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, drift_allowance_rad, resume_check
 from fasm.ur_gateway.watchdog import KickSpacing, Watchdog
 
+if TYPE_CHECKING:
+    from fasm.ur_gateway.link_process import SupervisedLink
+
 KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any other input (> a CB3 period)
-# setWatchdog: the robot ends its control script (the arm brakes) after this long without any input. With the
-# gateway's kicks the only silence that long is a dead gateway or a dead link, and then this is the time to the
-# robot's stop: nothing the gateway sends can cross a link that is gone.
+# setWatchdog: the robot ends its control script (the arm brakes) after this long without any input, the last line
+# of defence when this process, its link process or the network dies. The gateway feeds it (speedJ, its stops, kicks
+# every KICK_PERIOD_S otherwise) whether or not commands come, so the only silence that long is a dead gateway or a
+# dead link, and then this is the time to the robot's stop: nothing the gateway sends can cross a link that is gone.
 ROBOT_WATCHDOG_S = 0.08
-LATENCY_KEEP = 500_000  # latency samples kept (about 17 min at 500 Hz)
 STATUS_LATENCY_WINDOW = 2000
 HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this many
-
-
-def robot_watchdog_hz(robot_watchdog_s: float = ROBOT_WATCHDOG_S) -> float:
-    """The robot-side watchdog's minimum input frequency: the last line of defence when this process, its link
-    process or the network dies. The gateway feeds it (speedJ, its stops, kicks every KICK_PERIOD_S otherwise)
-    whether or not commands come, so it fires only when nothing reaches the robot any more."""
-    return 1.0 / robot_watchdog_s
 
 
 def latency_stats(samples_s) -> dict | None:
@@ -68,25 +60,39 @@ def latency_stats(samples_s) -> dict | None:
     return {**median_p99_max(1e3 * a, digits=4), "n": int(a.size)}
 
 
-class Link(Protocol):
-    """What the command path needs of its link (:class:`~fasm.ur_gateway.link_process.SupervisedLink`)."""
+class HostClockMap:
+    """The robot's clock (``getTimestamp()``: seconds since its controller started) mapped onto the host clock.
 
-    epoch: int
-    last_state: RobotState | None
-    last_state_epoch: int
-    latencies_s: deque[float]
+    ``t_host = t_robot + offset_s``, the offset fixed at the first sample of every link (a new `link_epoch`) and
+    when the robot's clock goes back (a restarted controller): ``offset_s = host time of that sample's arrival -
+    t_robot``. It then stays fixed for the link's life, so the published times advance exactly as the robot's
+    (freshness is judged on the robot's own timestamp, never on the mapped one). The mapped time never goes back:
+    a new offset that would put a sample at or before the last one published is raised to just after it.
+    """
 
-    @property
-    def child_pid(self) -> int | None: ...
+    MIN_STEP_S = 1e-6
 
-    @property
-    def counters(self) -> Counter: ...
-    def is_connected(self) -> bool: ...
-    def read_state(self) -> RobotState | None: ...
-    def take_samples(self) -> list[tuple[RobotState, float, int]]: ...
-    def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool: ...
-    def stop(self, deceleration_rad_s2: float | None = None) -> bool: ...
-    def kick_watchdog(self) -> bool: ...
+    def __init__(self) -> None:
+        self.offset_s: float | None = None
+        self.link_epoch: object = None
+        self.estimates = 0  # how often the offset was (re)estimated
+        self.last_robot_s: float | None = None
+        self.last_host_s: float | None = None
+
+    def map(self, t_robot_s: float, t_host_arrival_s: float, link_epoch: object = 0) -> float:
+        """The host time [s] of a robot sample taken at `t_robot_s`, which arrived at host time `t_host_arrival_s`."""
+        restarted = self.last_robot_s is not None and t_robot_s < self.last_robot_s
+        if self.offset_s is None or link_epoch != self.link_epoch or restarted:
+            offset = t_host_arrival_s - t_robot_s
+            if self.last_host_s is not None and t_robot_s + offset <= self.last_host_s:
+                offset = self.last_host_s + self.MIN_STEP_S - t_robot_s
+            self.offset_s = offset
+            self.link_epoch = link_epoch
+            self.estimates += 1
+        self.last_robot_s = t_robot_s
+        t = t_robot_s + self.offset_s
+        self.last_host_s = t
+        return t
 
 
 class Outputs(Protocol):
@@ -106,7 +112,7 @@ class CommandPath:
     supervisor thread appends its events to. `clock` is monotonic seconds.
     """
 
-    def __init__(self, link: Link, settings: GatewaySettings, out: Outputs, *,
+    def __init__(self, link: SupervisedLink, settings: GatewaySettings, out: Outputs, *,
                  events: deque[LinkEvent] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
         self.link, self.settings, self.out, self.clock = link, settings, out, clock
         self.moves_arm = not settings.dry_run  # a dry run's commands are logged: no control script needs to play
@@ -160,10 +166,6 @@ class CommandPath:
     @property
     def publishing(self) -> bool:
         return not self.state & Hold.NOT_STARTED
-
-    @property
-    def closing(self) -> bool:
-        return bool(self.state & Hold.RUN_ENDED)
 
     @property
     def state_fresh(self) -> bool:
@@ -430,9 +432,7 @@ class CommandPath:
 
     def _check_fault(self, s: RobotState) -> bool:
         """Stop when the robot leaves normal / running / playing; True when its readiness changed."""
-        reason = s.motion_refusal()
-        if reason == "runtime_state" and not self.moves_arm:
-            reason = None
+        reason = s.motion_refusal(require_playing=self.moves_arm)
         if reason == self.fault:
             return False
         with self.lock:

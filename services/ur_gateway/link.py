@@ -1,18 +1,22 @@
 """The gateway's hardware interface, in the manner of ros2_control's: one protocol (:class:`RobotLink`: read the
 state, speedJ, stop, kick the robot-side watchdog, re-arm) with two implementations, the ur_rtde adapter
-(:class:`~fasm.ur_gateway.rtde_link.RtdeLink`) and :class:`DryRunLink`; and the options a link is built with."""
+(:class:`~fasm.ur_gateway.rtde_link.RtdeLink`) and :class:`DryRunLink`; the options a link is built with and its
+event log."""
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
 from fasm.errors import ConfigError
-from fasm.ur_gateway.robot import DEFAULT_STOP_DECELERATION_RAD_S2, N_JOINTS, RobotState, checked_speedj, log
-from fasm.ur_gateway.supervision import LinkEvent
+from fasm.ur_gateway.robot import DEFAULT_STOP_DECELERATION_RAD_S2, N_JOINTS, RobotState, log, speedj_arguments
+
+INFO_EVENTS = ("connected", "reconnected", "fresh", "rearmed", "closed")  # logged at INFO, the others at WARNING
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,41 @@ class LinkOptions:
             raise ConfigError(f"watchdog_min_frequency_hz {hz!r}: expected > 0 Hz or None")
         if not (math.isfinite(self.stop_deceleration_rad_s2) and self.stop_deceleration_rad_s2 > 0):
             raise ConfigError(f"stop_deceleration_rad_s2 {self.stop_deceleration_rad_s2!r}: expected > 0 rad/s^2")
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """One event of a link (connected, connect_failed, lost, reconnected, rearmed, ...), for the gateway's output."""
+
+    at_s: float  # local monotonic time
+    kind: str
+    message: str
+
+
+class EventLog(deque):
+    """A link's events, the last `maxlen` kept, each logged and handed to the `on_event` listener."""
+
+    def __init__(self, host: str, clock: Callable[[], float],
+                 on_event: Callable[[LinkEvent], None] | None = None, maxlen: int = 500) -> None:
+        super().__init__(maxlen=maxlen)
+        self.host, self.clock, self.on_event = host, clock, on_event
+
+    def emit(self, kind: str, message: str) -> LinkEvent:
+        """Record, log and pass on one event; a failing listener is logged, never raised."""
+        ev = LinkEvent(self.clock(), kind, message)
+        self.append(ev)
+        log.log(logging.INFO if kind in INFO_EVENTS else logging.WARNING, "RTDE link %s: %s: %s", self.host, kind,
+                message)
+        if self.on_event is not None:
+            try:
+                self.on_event(ev)
+            except Exception:  # noqa: BLE001 - a listener must not break the link
+                log.exception("on_event listener failed")
+        return ev
+
+    def kinds(self) -> list[str]:
+        """The kinds of the kept events, oldest first."""
+        return [e.kind for e in self]
 
 
 class RobotLink(Protocol):
@@ -65,34 +104,19 @@ class DryRunLink:
     nothing needs re-arming."""
 
     def __init__(self, reader: RobotLink, stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2) -> None:
-        self.reader = reader
-        self.stop_deceleration_rad_s2 = stop_deceleration_rad_s2
-        self.counters = reader.counters
-        self.events = reader.events
+        self.reader, self.stop_deceleration_rad_s2 = reader, stop_deceleration_rad_s2
+        self.counters, self.events = reader.counters, reader.events
+        self.connect, self.is_connected, self.close = reader.connect, reader.is_connected, reader.close
+        self.read_state, self.read_timestamp = reader.read_state, reader.read_timestamp
+        self.lost_interfaces = reader.lost_interfaces
         self.log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)  # (time, speedJ's arguments)
 
-    def connect(self, timeout_s: float | None = None) -> bool:
-        return self.reader.connect(timeout_s)
-
-    def is_connected(self) -> bool:
-        return self.reader.is_connected()
-
-    def lost_interfaces(self) -> str:
-        return self.reader.lost_interfaces()
-
-    def read_state(self) -> RobotState | None:
-        return self.reader.read_state()
-
-    def read_timestamp(self) -> float | None:
-        return self.reader.read_timestamp()
-
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float) -> bool:
-        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self.counters)
+        v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self.counters)
         if v is None:
             return False
         self.log.append((time.monotonic(), v, float(acceleration_rad_s2)))
         self.counters["dry_run_commands"] += 1
-        log.debug("dry run: speedJ(%s, %.3f) not sent", v, acceleration_rad_s2)
         return True
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
@@ -109,6 +133,3 @@ class DryRunLink:
 
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
         return self.stop()
-
-    def close(self, timeout_s: float = 3.0) -> None:
-        self.reader.close(timeout_s)

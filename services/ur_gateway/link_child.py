@@ -14,9 +14,8 @@ import time
 from collections.abc import Callable
 
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import DryRunLink, LinkOptions, RobotLink
-from fasm.ur_gateway.robot import HOUSEKEEPING_S
-from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
+from fasm.ur_gateway.link import DryRunLink, LinkEvent, LinkOptions, RobotLink
+from fasm.ur_gateway.robot import HOUSEKEEPING_S, quiet_core_logging
 from fasm.ur_gateway.watchdog import KickSpacing
 
 CHILD_POLL_S = 0.0005

@@ -30,11 +30,10 @@ from dataclasses import dataclass
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import LinkOptions
+from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions
 from fasm.ur_gateway.link_child import child_main
 from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
-from fasm.ur_gateway.robot import DEFAULT_ACCELERATION_RAD_S2, RobotState, checked_speedj, log
-from fasm.ur_gateway.supervision import EventLog, LinkEvent, Supervisor
+from fasm.ur_gateway.robot import RobotState, log, speedj_arguments
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_child"]
 REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
@@ -99,11 +98,9 @@ class SupervisedLink:
         self._samples: deque[tuple[RobotState, float, int]] = deque(maxlen=1000)  # not yet taken, oldest first
         self._state: RobotState | None = None
         self._state_epoch = 0
-        self.host_arrival_s: float | None = None  # host clock (time.time()) at the child's read of the last sample
         self.last_state: RobotState | None = None  # as of the last read_state, with:
         self.last_state_epoch = 0  # the link (child) that sent it
-        self._events = EventLog(options.host, clock, on_event)
-        self.events = self._events.events
+        self.events = EventLog(options.host, clock, on_event)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._lost_at: float | None = None
         self._failures = 0
@@ -111,11 +108,8 @@ class SupervisedLink:
         self._next_start_at = -math.inf
         self._last_rearm_at = -math.inf
         self._advanced_at = -math.inf  # when the robot's clock last advanced (a new sample came)
-        self._supervisor = Supervisor(self.supervise_once, f"ur-link-supervisor-{options.host}", "link supervisor")
-        self._closed = False
-
-    def event_kinds(self) -> list[str]:
-        return self._events.kinds()
+        self._supervisor: threading.Thread | None = None
+        self._closing = threading.Event()
 
     @property
     def counters(self) -> Counter:
@@ -172,7 +166,7 @@ class SupervisedLink:
             with self._lock:
                 new = self._state is None or state.timestamp_s != self._state.timestamp_s or \
                     self._state_epoch != self.epoch
-                self._state, self.host_arrival_s, self._state_epoch = state, float(msg.host_s), self.epoch
+                self._state, self._state_epoch = state, self.epoch
                 if new:
                     self._samples.append((state, float(msg.host_s), self.epoch))
             if new:
@@ -187,7 +181,7 @@ class SupervisedLink:
         elif isinstance(msg, wire.Lost):
             ch.lost = msg.message
         elif isinstance(msg, wire.Event):
-            self._events.emit(msg.kind, msg.message)
+            self.events.emit(msg.kind, msg.message)
         elif isinstance(msg, wire.Counters):
             if ch is self._child:
                 self._child_counters = dict(msg.values)
@@ -204,11 +198,11 @@ class SupervisedLink:
         self._last_failure = None
         if self._lost_at is not None:
             self._own["reconnected"] += 1
-            self._events.emit("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
+            self.events.emit("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
                               f"{ch.number}, pid {ch.proc.pid}); motion waits for the robot to be checked again")
             self._lost_at = None
         else:
-            self._events.emit("connected", f"RTDE link up in link process pid {ch.proc.pid}")
+            self.events.emit("connected", f"RTDE link up in link process pid {ch.proc.pid}")
 
     def _alive(self, ch: _Child) -> bool:
         with self._proc_lock:
@@ -261,13 +255,13 @@ class SupervisedLink:
             if kind != "lost":
                 self._own[kind] += 1
             self._lost_at = self.clock() if self._lost_at is None else self._lost_at
-            self._events.emit("lost", f"{message}; a new link process follows")
+            self.events.emit("lost", f"{message}; a new link process follows")
             self._failures = 0
         else:
             self._own[kind if kind in ("connect_failed", "connect_timeout", "child_crashed") else "connect_failed"] += 1
             self._failures += 1
             if (kind, message) != self._last_failure:  # no event storm while the robot stays away
-                self._events.emit(kind, message)
+                self.events.emit(kind, message)
             self._last_failure = (kind, message)
         delay = min(self.max_backoff_s, self.backoff_s * 2 ** max(0, self._failures - 1)) if not was_up else 0.0
         self._next_start_at = self.clock() + delay
@@ -296,7 +290,7 @@ class SupervisedLink:
     def supervise_once(self) -> None:
         """One round of the supervisor: replace a failed child, start a new one when its backoff has passed,
         re-arm a control script the robot ended once the robot is normal and running again."""
-        if self._closed:
+        if self._closing.is_set():
             return
         ch = self._child
         if ch is None:
@@ -316,8 +310,21 @@ class SupervisedLink:
             self._post(wire.Rearm(), "rearm")
 
     def start(self, period_s: float = 0.01) -> None:
-        """Run the supervisor in a daemon thread."""
-        self._supervisor.start(period_s)
+        """Run :meth:`supervise_once` every `period_s` in a daemon thread until :meth:`close` (a running supervisor is
+        left as it is); a failing round is logged and the thread goes on: the supervisor must keep running."""
+        if self._supervisor is not None or self._closing.is_set():
+            return
+
+        def loop() -> None:
+            while not self._closing.is_set():
+                try:
+                    self.supervise_once()
+                except Exception:  # noqa: BLE001 - the supervisor must keep running
+                    log.exception("link supervisor round failed")
+                self._closing.wait(period_s)
+
+        self._supervisor = threading.Thread(target=loop, name=f"ur-link-supervisor-{self.host}", daemon=True)
+        self._supervisor.start()
 
     # ------------------------------------------------------------------------------------------ real time
     def is_connected(self) -> bool:
@@ -361,12 +368,11 @@ class SupervisedLink:
             self._own[f"{what}_no_link"] += 1
         return False
 
-    def speed_j(self, qd_rad_s, acceleration_rad_s2: float = DEFAULT_ACCELERATION_RAD_S2,
-                t_arrival: float | None = None) -> bool:
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool:
         """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
         With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
         its speedJ's return and sends it back in batches (`latencies_s`)."""
-        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self._own)
+        v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self._own)
         return v is not None and self._post(wire.SpeedJ(v, float(acceleration_rad_s2), t_arrival), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
@@ -393,10 +399,11 @@ class SupervisedLink:
 
     def close(self, timeout_s: float = 3.0) -> None:
         """Stop the supervisor, ask the link process to stop the arm and disconnect, then reap it (killed if late)."""
-        if self._closed:
+        if self._closing.is_set():
             return
-        self._closed = True
-        self._supervisor.stop(timeout_s)
+        self._closing.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout_s)
         ch = self._child
         if ch is not None:
             if ch.up:
@@ -407,4 +414,4 @@ class SupervisedLink:
                 with self._proc_lock:
                     ch.proc.join(timeout_s + 1.0)
             self._retire(ch, kill=True)
-        self._events.emit("closed", "link closed")
+        self.events.emit("closed", "link closed")

@@ -6,7 +6,7 @@ Zenoh), the start-up checks of :mod:`fasm.ur_gateway.startup` and the supervised
 
 - **state out**: ``JointState`` on ``keys.joint_state`` at the robot's rate (500 Hz e-Series, 125 Hz CB3), only when
   the robot's timestamp advanced; ``t_s`` is the robot's own clock plus an offset fixed at the first sample of every
-  link (:class:`~fasm.ur_gateway.clock.HostClockMap`: the host's Unix time, the stack clock of a real cell).
+  link (:class:`~fasm.ur_gateway.command_path.HostClockMap`: the host's Unix time, the stack clock of a real cell).
 - **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), refused or
   filtered by the command path, then ``speedJ(qd, acceleration_rad_s2)``; every refusal counted by reason.
 - **status**: ``ServiceStatus`` twice a second and on every change, with the counters; after ``duration_s`` the arm is
@@ -19,7 +19,7 @@ state, so that they all share its first ``t_s``, and refuses to start (exit 1, t
 status announces other caps than its own speedJ acceleration and speed, naming both and where each came from. With
 a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there itself) and
 runs for the scenario's task duration unless ``duration_s`` is given. Joint angles are frame-free; nothing Cartesian
-is published (:mod:`fasm.ur_gateway.frames` converts UR's ``base`` frame to the stack's ``base_link``).
+is published (:mod:`fasm.rotations` converts UR's ``base`` frame to the stack's ``base_link``).
 """
 
 from __future__ import annotations
@@ -38,11 +38,11 @@ from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.node import ServiceNode
 from fasm.transport import Connection
-from fasm.ur_gateway.command_path import CommandPath, robot_watchdog_hz
-from fasm.ur_gateway.link import LinkOptions
+from fasm.ur_gateway.command_path import ROBOT_WATCHDOG_S, CommandPath
+from fasm.ur_gateway.link import LinkEvent, LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink
+from fasm.ur_gateway.robot import quiet_core_logging
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_pose, needed_services
-from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
 
 if TYPE_CHECKING:
     from fasm.cell import Caps, Cell
@@ -71,7 +71,7 @@ class _Gateway:
         self.events: deque[LinkEvent] = deque()  # filled by the link's supervisor thread, said by the state loop
         # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
         self.link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz,
-                                               dry_run=settings.dry_run, watchdog_min_frequency_hz=robot_watchdog_hz(),
+                                               dry_run=settings.dry_run, watchdog_min_frequency_hz=1.0 / ROBOT_WATCHDOG_S,
                                                state_timeout_s=settings.state_timeout_s),
                                    on_event=self.events.append)
         self.core = CommandPath(self.link, settings, self, events=self.events)

@@ -1,10 +1,11 @@
-"""The robot as the gateway sees it: one state snapshot, the UR5's joint count and hard limits, and the arguments
-speedJ accepts (the check every sender of speedJ applies last)."""
+"""The robot as the gateway sees it: one state snapshot, the UR5's joint count and hard limits, the check every
+sender of speedJ applies last, and the core's logger."""
 
 from __future__ import annotations
 
 import logging
 import math
+import sys
 from collections import Counter
 from dataclasses import dataclass
 
@@ -18,7 +19,6 @@ from fasm.ur_gateway.protocol import (
 N_JOINTS = 6
 HARD_SPEED_LIMIT_RAD_S = 3.15  # no link ever sends more than this, whatever the filter is configured to
 MAX_ACCELERATION_RAD_S2 = 40.0  # the largest speedJ acceleration a link sends
-DEFAULT_ACCELERATION_RAD_S2 = 1.4
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
 HOUSEKEEPING_S = 0.01  # a full state read (and the link process's heartbeat) at least this often without a sample
 
@@ -39,15 +39,16 @@ class RobotState:
     connected: bool = True
     received_at_s: float = 0.0  # local monotonic time of the read
 
-    def motion_refusal(self) -> str | None:
-        """Why the robot must not be commanded to move now (a reason key), or None when it may."""
+    def motion_refusal(self, require_playing: bool = True) -> str | None:
+        """Why the robot must not be commanded to move now (a reason key), or None when it may; without
+        `require_playing` (a dry run: no control script plays) the runtime state does not matter."""
         if not self.connected:
             return "disconnected"
         if self.safety_mode != SAFETY_MODE_NORMAL:
             return "safety_mode"
         if self.robot_mode != ROBOT_MODE_RUNNING:
             return "robot_mode"
-        if self.runtime_state != RUNTIME_PLAYING:
+        if require_playing and self.runtime_state != RUNTIME_PLAYING:
             return "runtime_state"
         return None
 
@@ -58,25 +59,30 @@ class RobotState:
                 f"{'' if self.connected else ', link down'}")
 
 
-def speedj_arguments(qd_rad_s, acceleration_rad_s2: float) -> tuple[float, ...] | None:
-    """The joint velocities [rad/s] of a speedJ as plain floats, or None when the call must not go out: not
-    N_JOINTS finite numbers within HARD_SPEED_LIMIT_RAD_S, or an acceleration outside (0, 40] rad/s^2."""
+def speedj_arguments(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str]) -> tuple[float, ...] | None:
+    """The joint velocities [rad/s] of a speedJ as plain floats, or None when the call must not go out (counted as
+    ``speed_j_refused`` and logged): not N_JOINTS finite numbers within HARD_SPEED_LIMIT_RAD_S, or an acceleration
+    outside (0, MAX_ACCELERATION_RAD_S2] rad/s^2. What every link does first."""
     try:
         v = tuple(float(x) for x in qd_rad_s)
+        ok = (len(v) == N_JOINTS and all(math.isfinite(x) and abs(x) <= HARD_SPEED_LIMIT_RAD_S for x in v)
+              and math.isfinite(acceleration_rad_s2) and 0 < acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2)
     except (TypeError, ValueError):
-        return None
-    if len(v) != N_JOINTS or not all(math.isfinite(x) and abs(x) <= HARD_SPEED_LIMIT_RAD_S for x in v):
-        return None
-    if not (math.isfinite(acceleration_rad_s2) and 0 < acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2):
-        return None
-    return v
+        ok = False
+    if ok:
+        return v
+    counters["speed_j_refused"] += 1
+    log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
+              qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
+    return None
 
 
-def checked_speedj(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str]) -> tuple[float, ...] | None:
-    """`speedj_arguments`, a refusal counted (``speed_j_refused``) and logged: what every link does first."""
-    v = speedj_arguments(qd_rad_s, acceleration_rad_s2)
-    if v is None:
-        counters["speed_j_refused"] += 1
-        log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
-                  qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
-    return v
+def quiet_core_logging(prefix: str) -> None:
+    """Let only the errors of the core's logger (every link event, every filter refusal) through, on stderr with
+    `prefix`: the gateway prints the events itself, once, in its own words."""
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter(f"{prefix}: %(message)s"))
+        log.addHandler(handler)
+    log.setLevel(logging.ERROR)
+    log.propagate = False

@@ -7,7 +7,7 @@ is built so:
 
 - a constructor talking to a peer that accepts and never answers hangs for ever **holding the GIL**: not even
   ``Thread.join(timeout)`` in another thread returns. RtdeLink therefore first probes the robot with plain Python
-  sockets under a timeout (:func:`~fasm.ur_gateway.probe.probe_robot`) and calls ur_rtde only when the robot
+  sockets under a timeout (:func:`probe_robot`) and calls ur_rtde only when the robot
   answered. Against the remaining race (the robot freezes between the probe and the constructor) ``hang_guard_s``
   arms :func:`faulthandler.dump_traceback_later`: a hung process prints where it hangs and exits, for its
   supervisor to replace it, instead of hanging silently;
@@ -25,23 +25,99 @@ is built so:
 from __future__ import annotations
 
 import faulthandler
+import socket
+import struct
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from fasm.ur_gateway.link import LinkOptions
-from fasm.ur_gateway.probe import probe_robot
-from fasm.ur_gateway.robot import N_JOINTS, RobotState, checked_speedj, log
-from fasm.ur_gateway.supervision import EventLog, LinkEvent, run_with_timeout
+from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions
+from fasm.ur_gateway.protocol import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
+from fasm.ur_gateway.robot import N_JOINTS, RobotState, log, speedj_arguments
 
 # What the receive interface subscribes to (every getter read_state uses, and the status bits).
 RECEIVE_VARIABLES = ("timestamp", "actual_q", "actual_qd", "robot_mode", "safety_mode", "runtime_state",
                      "speed_scaling", "robot_status_bits", "safety_status_bits")
 SHORT_LOCK_WAIT_S = 0.002  # a real-time call waits this long at most for another call into the control interface
+
+
+def _recv_exact(sock: socket.socket, n: int, deadline: float) -> bytes:
+    data = b""
+    while len(data) < n:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise TimeoutError("timed out")
+        sock.settimeout(remaining)
+        chunk = sock.recv(n - len(data))
+        if not chunk:
+            raise ConnectionError("closed by the robot")
+        data += chunk
+    return data
+
+
+def probe_robot(host: str, timeout_s: float = 0.5, control: bool = True) -> str | None:
+    """Check with plain sockets (interruptible, under `timeout_s` each) that the robot answers on its ports.
+
+    Returns None when it does, else what failed. RTDE 30004: a protocol-version request must be answered; with
+    `control`, also the dashboard 29999 must greet and the script port 30003 accept. Harmless for a real robot.
+    """
+    deadline = time.monotonic() + timeout_s
+    try:
+        with socket.create_connection((host, RTDE_PORT), timeout=timeout_s) as s:
+            s.sendall(struct.pack(">HBH", 5, ord("V"), 2))
+            size, ptype = struct.unpack(">HB", _recv_exact(s, 3, deadline))
+            if ptype != ord("V") or size < 4:
+                return f"RTDE {host}:{RTDE_PORT} answered package type {ptype} size {size}: expected 'V'"
+            _recv_exact(s, size - 3, deadline)
+    except (OSError, TimeoutError, ConnectionError) as e:
+        return f"RTDE {host}:{RTDE_PORT}: {type(e).__name__}: {e}"
+    if not control:
+        return None
+    deadline = time.monotonic() + timeout_s
+    try:
+        with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as s:
+            greeting = b""
+            while b"\n" not in greeting:
+                greeting += _recv_exact(s, 1, deadline)
+    except (OSError, TimeoutError, ConnectionError) as e:
+        return f"dashboard {host}:{DASHBOARD_PORT}: {type(e).__name__}: {e}"
+    try:
+        with socket.create_connection((host, SCRIPT_PORT), timeout=timeout_s):
+            pass
+    except OSError as e:
+        return f"script port {host}:{SCRIPT_PORT}: {type(e).__name__}: {e}"
+    return None
+
+
+@dataclass
+class Call:
+    """The outcome of a blocking call run in a helper thread."""
+
+    done: threading.Event = field(default_factory=threading.Event)
+    value: object = None
+    error: BaseException | None = None
+
+
+def run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> Call:
+    """Run `fn` in a daemon thread named `name` and wait up to `timeout_s`; a call still running is left to run."""
+    call = Call()
+
+    def target() -> None:
+        try:
+            call.value = fn()
+        except BaseException as e:  # noqa: BLE001 - reported to the caller
+            call.error = e
+        finally:
+            call.done.set()
+
+    threading.Thread(target=target, name=name, daemon=True).start()
+    call.done.wait(timeout_s)
+    return call
 
 
 def _default_receive_factory(host: str, frequency_hz: float, variables: Sequence[str]):
@@ -93,13 +169,9 @@ class RtdeLink:
         self.control = None
         self._control_lock = threading.Lock()  # held by every call into the control interface
         self._control_was_connected = False
-        self._events = EventLog(options.host, time.monotonic, on_event)
-        self.events = self._events.events
+        self.events = EventLog(options.host, time.monotonic, on_event)
         self.counters: Counter[str] = Counter()
         self._closed = False
-
-    def event_kinds(self) -> list[str]:
-        return self._events.kinds()
 
     # ------------------------------------------------------------------------------------------ building
     def connect(self, timeout_s: float | None = None) -> bool:
@@ -116,12 +188,12 @@ class RtdeLink:
                               "its thread)")
         if call.error is not None:
             return self._fail("connect_failed", f"{type(call.error).__name__}: {call.error}")
-        self._events.emit("connected", "RTDE link up" + ("" if self.has_control else " (receive interface only)"))
+        self.events.emit("connected", "RTDE link up" + ("" if self.has_control else " (receive interface only)"))
         return True
 
     def _fail(self, kind: str, message: str) -> bool:
         self.counters[kind] += 1
-        self._events.emit(kind, message)
+        self.events.emit(kind, message)
         return False
 
     def _build(self) -> None:
@@ -216,7 +288,7 @@ class RtdeLink:
 
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float) -> bool:
         """One joint-velocity command (speedJ). False when refused or not sent; True is no acknowledgement."""
-        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self.counters)
+        v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self.counters)
         if v is None:
             return False
         return self._control_call("speed_j", lambda c: c.speedJ(list(v), float(acceleration_rad_s2), 0.0))
@@ -276,7 +348,7 @@ class RtdeLink:
         if c is None:
             return False
         if not self._clock_advances():
-            self._events.emit("speed_stop_skipped", "robot state stale: sent speedJ(0) only; the robot-side watchdog "
+            self.events.emit("speed_stop_skipped", "robot state stale: sent speedJ(0) only; the robot-side watchdog "
                               "stops the arm if the link is gone")
             return False
 
@@ -286,10 +358,10 @@ class RtdeLink:
 
         call = run_with_timeout(do, timeout_s, f"rtde-speedstop-{self.host}")
         if not call.done.is_set():
-            self._events.emit("speed_stop_timeout", f"speedStop did not return within {timeout_s:.1f} s")
+            self.events.emit("speed_stop_timeout", f"speedStop did not return within {timeout_s:.1f} s")
             return False
         if call.error is not None:
-            self._events.emit("speed_stop_failed", f"{type(call.error).__name__}: {call.error}")
+            self.events.emit("speed_stop_failed", f"{type(call.error).__name__}: {call.error}")
             return False
         return bool(call.value) and sent
 
@@ -316,10 +388,10 @@ class RtdeLink:
         if call.done.is_set() and call.error is None:
             if call.value:
                 self.counters["rearmed"] += 1
-                self._events.emit("rearmed", "control script re-uploaded"
+                self.events.emit("rearmed", "control script re-uploaded"
                                   + (f", robot-side watchdog at {hz} Hz" if hz else ""))
             return True
-        self._events.emit("rearm_failed", f"{call.error or 'timed out'}")
+        self.events.emit("rearm_failed", f"{call.error or 'timed out'}")
         return False
 
     def close(self, timeout_s: float = 3.0) -> None:
@@ -341,5 +413,5 @@ class RtdeLink:
         call = run_with_timeout(do, timeout_s, f"rtde-close-{self.host}")
         if not call.done.is_set():
             log.warning("RTDE link %s: disconnect did not finish within %.1f s", self.host, timeout_s)
-        self._events.emit("closed", "link closed")
+        self.events.emit("closed", "link closed")
         # the objects die with this RtdeLink: 0.5 s of GIL each (their destructors sleep), off the real-time path

@@ -1,5 +1,6 @@
-"""The gateway's settings and its start-up checks, without Zenoh: which services it waits for, whether the arm
-stands at the scenario's start pose, and whether the controller plans with the caps speedJ drives the arm at."""
+"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the arm stands at the
+scenario's start pose, whether the controller plans with the caps speedJ drives the arm at, and whether motion may
+resume on a new link (every condition of a first start again, and how far the arm may have drifted meanwhile)."""
 
 from __future__ import annotations
 
@@ -10,14 +11,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fasm.errors import ConfigError, FasmError
-from fasm.ur_gateway.resume import POSE_TOLERANCE_RAD
-from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, RobotState
+from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S2, RobotState
 
 if TYPE_CHECKING:
     from fasm.cell import Cell
     from fasm.scenario import Scenario
 
-START_POSE_TOLERANCE_RAD = POSE_TOLERANCE_RAD
+POSE_TOLERANCE_RAD = 0.05  # the arm must stand within this of the expected pose (start pose, or where the link left it)
 
 
 @dataclass(frozen=True)
@@ -38,8 +38,9 @@ class GatewaySettings:
     def __post_init__(self) -> None:
         if not self.robot_ip:
             raise ConfigError("robot_ip is empty: expected the UR controller's address")
-        if not (math.isfinite(self.acceleration_rad_s2) and 0 < self.acceleration_rad_s2 <= 40.0):
-            raise ConfigError(f"acceleration_rad_s2 {self.acceleration_rad_s2!r}: expected (0, 40] rad/s^2")
+        if not (math.isfinite(self.acceleration_rad_s2) and 0 < self.acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2):
+            raise ConfigError(f"acceleration_rad_s2 {self.acceleration_rad_s2!r}: expected (0, {MAX_ACCELERATION_RAD_S2:g}] "
+                              "rad/s^2")
         if not (math.isfinite(self.max_speed_rad_s) and 0 < self.max_speed_rad_s <= HARD_SPEED_LIMIT_RAD_S):
             raise ConfigError(f"max_speed_rad_s {self.max_speed_rad_s!r}: expected (0, {HARD_SPEED_LIMIT_RAD_S}] rad/s")
         for name in ("command_timeout_s", "state_timeout_s"):
@@ -61,14 +62,14 @@ def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
 
 def check_start_pose(q_start_rad: np.ndarray, state: RobotState, dry_run: bool) -> str:
     """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
-    elsewhere (by more than START_POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
+    elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
     err = np.abs(np.asarray(state.q_rad) - q_start_rad)
     j = int(np.argmax(err))
-    if err[j] <= START_POSE_TOLERANCE_RAD:
+    if err[j] <= POSE_TOLERANCE_RAD:
         return f"the arm stands at the scenario's start pose (largest difference {err[j]:.4f} rad)"
     text = (f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, the scenario starts at "
             f"q={np.round(q_start_rad, 4).tolist()} rad (joint {j} differs by {err[j]:.3f} rad > "
-            f"{START_POSE_TOLERANCE_RAD} rad)")
+            f"{POSE_TOLERANCE_RAD} rad)")
     if dry_run:
         return f"warning: {text} (dry run: nothing moves, going on)"
     raise FasmError(f"{text}: move the arm to the start pose first (e.g. moveJ from the teach pendant); the gateway "
@@ -90,3 +91,56 @@ def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, 
             return (f"the controller plans {plans} ({where}) but the gateway drives speedJ at {mine} {unit} ({source}): "
                     f"give both one {what} cap (the cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
     return None
+
+
+
+def drift_allowance_rad(qd_rad_s, robot_watchdog_s: float, deceleration_rad_s2: float) -> np.ndarray:
+    """How far each joint may have moved on its own after the link went down while it moved at `qd_rad_s`: it
+    coasts until the robot-side watchdog fires (`robot_watchdog_s` after the last input), then brakes at no less
+    than `deceleration_rad_s2` [rad]."""
+    qd = np.abs(np.asarray(qd_rad_s, dtype=float))
+    return qd * robot_watchdog_s + qd ** 2 / (2.0 * deceleration_rad_s2)
+
+
+@dataclass(frozen=True)
+class ResumeCheck:
+    """The verdict on resuming motion after the link came back: `reason` None when every check passed."""
+
+    reason: str | None  # no_state, state_stale, disconnected, safety_mode, robot_mode, runtime_state, pose_moved,
+    #                     controller_gone
+    message: str
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+def resume_check(state: RobotState | None, *, state_fresh: bool, expected_q_rad, tolerance_rad,
+                 require_playing: bool = True, controller_alive: bool = True) -> ResumeCheck:
+    """May motion resume after a (re)connection? Every condition of a first start, checked again on a new link:
+    the robot's clock advancing, safety mode normal, robot mode running, the control program playing (not in a dry
+    run), the arm within `tolerance_rad` (per joint, or one value) of `expected_q_rad` (where the link left it, or
+    the start pose), and the controller alive."""
+    if state is None:
+        return ResumeCheck("no_state", "no robot state on the new link yet")
+    if not state.connected:
+        return ResumeCheck("disconnected", "the new link is down again")
+    if not state_fresh:
+        return ResumeCheck("state_stale", f"the robot's clock does not advance (stuck at {state.timestamp_s:.3f} s)")
+    reason = state.motion_refusal(require_playing)
+    if reason is not None:
+        return ResumeCheck(reason, f"robot not ready for motion ({state.describe()})")
+    if expected_q_rad is not None:
+        err = np.abs(np.asarray(state.q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
+        tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
+        bad = np.flatnonzero(~(err <= tol))
+        if bad.size:
+            j = int(bad[np.argmax(err[bad] - tol[bad])])
+            return ResumeCheck("pose_moved", f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, expected "
+                               f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} "
+                               f"differs by {err[j]:.3f} rad > {tol[j]:.3f} rad): was it moved while the link was "
+                               "down? Check the cell, move it back or restart the gateway")
+    if not controller_alive:
+        return ResumeCheck("controller_gone", "the controller's liveliness token is gone")
+    return ResumeCheck(None, "robot state fresh, safety mode normal, robot mode running"
+                       + (", program running" if require_playing else "") + ", pose as expected, controller alive")

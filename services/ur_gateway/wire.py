@@ -111,7 +111,7 @@ class Counters:
 
 @dataclass(frozen=True)
 class Event:
-    """A link event (:class:`~fasm.ur_gateway.supervision.LinkEvent` without its time)."""
+    """A link event (:class:`~fasm.ur_gateway.link.LinkEvent` without its time)."""
 
     kind: str
     message: str
