@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 
 from fasm.ur_gateway.link import DryRunLink
-from fasm.ur_gateway.link_child import child_main
+from fasm.ur_gateway.link_process import child_main
 from fasm.ur_gateway.robot import RobotState
 from fasm.ur_gateway.link import LinkEvent
 
 
 class FakeRobotLink:
-    """A RobotLink without a robot, served by the real link process code (fasm.ur_gateway.link_child)."""
+    """A RobotLink without a robot, served by the real link process code (fasm.ur_gateway.link_process.child_main)."""
 
     def __init__(self, options, on_event) -> None:
         self.mode = options.host

@@ -1,16 +1,17 @@
-"""The robot link in a supervised child process: what can crash or hang stays out of the gateway's own process.
+"""The robot link in a supervised child process, both sides: what can crash or hang stays out of the gateway's own
+process.
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
 the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL. So the gateway
 (:mod:`fasm.ur_gateway.node`: Zenoh, the command path, the stop path) never loads it: a child process
-(:mod:`fasm.ur_gateway.link_child`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the
-messages of :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never
-reconnected inside a child (the child reports it and exits); a child that lost its link, crashed (exit code or
-signal) or went silent for ``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail;
-a control script the robot ended is re-armed once the robot is normal and running again. Children start from a
-forkserver that has numpy and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole
-drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears
-(EOF on the socket) the child sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
+(:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the messages of
+:mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never reconnected inside a
+child (the child reports it and exits); a child that lost its link, crashed (exit code or signal) or went silent for
+``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail; a control script the
+robot ended is re-armed once the robot is normal and running again. Children start from a forkserver that has numpy
+and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole drop-to-motion cycle against the
+emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears (EOF on the socket) the child
+sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
 """
 
 from __future__ import annotations
@@ -30,16 +31,146 @@ from dataclasses import dataclass
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions
-from fasm.ur_gateway.link_child import child_main
+from fasm.ur_gateway.link import DryRunLink, EventLog, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
-from fasm.ur_gateway.robot import RobotState, log, speedj_arguments
+from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState, log, quiet_core_logging, speedj_arguments
+from fasm.ur_gateway.watchdog import KickSpacing
 
-PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_child"]
+PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
 REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
+CHILD_POLL_S = 0.0005
+COUNTERS_PERIOD_S = 0.2
+MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick (they may arrive bunched)
+GATEWAY_SAYS = ("connected", "connect_failed", "connect_timeout", "closed")  # the gateway says these itself
 _CONTEXT: multiprocessing.context.BaseContext | None = None
 
 
+# ----------------------------------------------------------------------------------------------- the child
+class _LinkServer:
+    """Between the socket and the link, in the child: the state stream (a thread) and the command loop."""
+
+    def __init__(self, sock: socket.socket, link: RobotLink) -> None:
+        self.sock, self.link = sock, link
+        self.lock = threading.Lock()  # serialises every send of this process
+        self.done = threading.Event()
+        self.latencies: list[float] = []  # command arrival in the gateway -> speedJ return here, sent in reports
+        self.spacing = KickSpacing(MIN_KICK_GAP_S)
+        self.rearming: threading.Thread | None = None
+
+    def send(self, msg: object) -> bool:
+        """Send one whole message; False when the socket is gone."""
+        try:
+            with self.lock:
+                self.sock.send(wire.encode(msg))
+            return True
+        except OSError:
+            return False
+
+    def report(self) -> None:
+        batch = self.latencies[:]
+        del self.latencies[:len(batch)]
+        self.send(wire.Report(dict(self.link.counters), tuple(batch)))
+
+    def stream(self) -> None:
+        """Send every new robot sample, a full state at least every HOUSEKEEPING_S, a report every
+        COUNTERS_PERIOD_S; report a lost link and exit."""
+        link = self.link
+        last_ts = None
+        last_full = last_report = -math.inf
+        while not self.done.is_set():
+            now = time.monotonic()
+            ts = link.read_timestamp()
+            if (ts is not None and ts != last_ts) or now - last_full >= HOUSEKEEPING_S:
+                s = link.read_state()
+                last_full = now
+                if s is not None:
+                    last_ts = s.timestamp_s
+                    if not self.send(wire.Sample.of(s, time.time())):
+                        break
+                if not link.is_connected() and not self.done.is_set():
+                    self.report()
+                    self.send(wire.Ended("lost", link.lost_interfaces()))
+                    os._exit(3)  # no destructors: they hold the GIL and touch the dead sockets
+            if now - last_report >= COUNTERS_PERIOD_S:
+                last_report = now
+                self.report()
+            time.sleep(CHILD_POLL_S)
+
+    def handle(self, msg: object) -> None:
+        """Execute one message of the gateway."""
+        link = self.link
+        if isinstance(msg, wire.SpeedJ):
+            ok = link.speed_j(msg.qd_rad_s, msg.acceleration_rad_s2)
+            self.spacing.fed(time.monotonic())
+            if ok and msg.t_arrival is not None:
+                self.latencies.append(time.perf_counter() - msg.t_arrival)  # one clock (CLOCK_MONOTONIC) for both
+        elif isinstance(msg, wire.Stop):
+            link.stop(msg.deceleration_rad_s2)
+            self.spacing.fed(time.monotonic())
+        elif isinstance(msg, wire.Kick):  # a kick right behind a command (both delayed) would overwrite it
+            if self.spacing.kick_due(time.monotonic()):
+                link.kick_watchdog()
+                self.spacing.fed(time.monotonic())
+            else:
+                link.counters["kick_skipped"] += 1
+        elif isinstance(msg, wire.Rearm):  # blocking (seconds): beside the command loop, one at a time
+            if self.rearming is None or not self.rearming.is_alive():
+                self.rearming = threading.Thread(target=link.rearm, name="link-rearm", daemon=True)
+                self.rearming.start()
+        elif isinstance(msg, wire.SpeedStop):
+            ok = link.speed_stop(msg.timeout_s)
+            self.report()  # before the reply: the gateway reports once it has it
+            self.send(wire.SpeedStopDone(ok))
+        elif isinstance(msg, wire.Close):
+            self.done.set()
+            link.close(msg.timeout_s)
+            self.report()
+            os._exit(0)
+
+    def serve(self) -> None:
+        """The command loop: until the gateway is gone (then brake and exit) or says Close."""
+        while True:
+            try:
+                data = self.sock.recv(wire.MAX_MESSAGE)
+            except OSError:
+                data = b""
+            if not data:  # the gateway is gone: brake now; the robot-side watchdog covers the rest
+                self.link.stop()
+                os._exit(4)
+            self.handle(wire.decode(data, wire.TO_CHILD))
+
+
+def make_link(options: LinkOptions, on_event: Callable[[LinkEvent], None]) -> RobotLink:
+    """The link a process serves: the ur_rtde adapter, or in a dry run its receive interface under a DryRunLink."""
+    from fasm.ur_gateway.rtde_link import RtdeLink
+
+    rtde = RtdeLink(options, control=not options.dry_run, on_event=on_event)
+    return DryRunLink(rtde, options.stop_deceleration_rad_s2) if options.dry_run else rtde
+
+
+def child_main(sock: socket.socket, options: LinkOptions,
+               make: Callable[[LinkOptions, Callable[[LinkEvent], None]], RobotLink] = make_link) -> None:
+    """The link process: connect, stream the state, execute the gateway's messages; exit when the link is lost."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway decides when to stop (it sends Close)
+    quiet_core_logging(f"fasm ur-gateway (link process {os.getpid()})")
+    sock.setblocking(True)
+    server: _LinkServer | None = None
+
+    def on_event(ev: LinkEvent) -> None:
+        if ev.kind not in GATEWAY_SAYS and server is not None:
+            server.send(wire.Event(ev.kind, ev.message))
+
+    server = _LinkServer(sock, make(options, on_event))
+    if not server.link.connect():
+        last = server.link.events[-1] if server.link.events else None
+        server.send(wire.Ended(last.kind if last else "connect_failed", last.message if last else "no answer"))
+        os._exit(2)
+    server.send(wire.Up(os.getpid()))
+    threading.Thread(target=server.stream, name="link-stream", daemon=True).start()
+    server.serve()
+
+
+# ----------------------------------------------------------------------------------------------- the gateway's side
 def _context():
     """The forkserver context, its server preloaded with numpy and ur_rtde (made once per process)."""
     global _CONTEXT
@@ -57,11 +188,10 @@ class _Child:
     number: int
     started_at: float
     up: bool = False
-    failed: tuple[str, str] | None = None
-    lost: str | None = None
+    ended: tuple[str, str] | None = None  # why the child said it ends (a failed connect, a lost link)
     last_message_at: float = 0.0
-    closed_counters: dict | None = None
     speed_stop_result: bool | None = None
+    reader: threading.Thread | None = None
 
 
 class SupervisedLink:
@@ -134,7 +264,8 @@ class SupervisedLink:
         self._children += 1
         self._own["children_started"] += 1
         ch = _Child(proc, parent_sock, self._children, self.clock(), last_message_at=self.clock())
-        threading.Thread(target=self._reader, args=(ch,), name=f"ur-link-reader-{ch.number}", daemon=True).start()
+        ch.reader = threading.Thread(target=self._reader, args=(ch,), name=f"ur-link-reader-{ch.number}", daemon=True)
+        ch.reader.start()
         return ch
 
     def _reader(self, ch: _Child) -> None:
@@ -172,23 +303,18 @@ class SupervisedLink:
             if new:
                 self._advanced_at = self.clock()
                 self._new_state.set()
-        elif isinstance(msg, wire.Latencies):
-            self.latencies_s.extend(msg.values_s)
+        elif isinstance(msg, wire.Report):
+            self.latencies_s.extend(msg.latencies_s)
+            if ch is self._child:
+                self._child_counters = dict(msg.counters)
         elif isinstance(msg, wire.Up):
             self._up(ch)
-        elif isinstance(msg, wire.Failed):
-            ch.failed = (msg.kind, msg.message)
-        elif isinstance(msg, wire.Lost):
-            ch.lost = msg.message
+        elif isinstance(msg, wire.Ended):
+            ch.ended = (msg.kind, msg.message)
         elif isinstance(msg, wire.Event):
             self.events.emit(msg.kind, msg.message)
-        elif isinstance(msg, wire.Counters):
-            if ch is self._child:
-                self._child_counters = dict(msg.values)
         elif isinstance(msg, wire.SpeedStopDone):
             ch.speed_stop_result = msg.ok
-        elif isinstance(msg, wire.Closed):
-            ch.closed_counters = dict(msg.counters)
 
     def _up(self, ch: _Child) -> None:
         with self._lock:
@@ -217,6 +343,8 @@ class SupervisedLink:
                 pass
         with self._proc_lock:
             ch.proc.join(1.0)
+        if ch.reader is not None and ch.reader is not threading.current_thread():
+            ch.reader.join(0.5)  # the child's last messages (its last report) before its socket's end
         try:
             ch.sock.close()
         except OSError:
@@ -224,7 +352,7 @@ class SupervisedLink:
         with self._lock:
             if self._child is ch:
                 self._child = None
-                self._past_child.update(ch.closed_counters or self._child_counters)
+                self._past_child.update(self._child_counters)
                 self._child_counters = {}
                 if self._state is not None:  # the last state stays known, but not as connected
                     self._state = dataclasses.replace(self._state, connected=False)
@@ -232,12 +360,10 @@ class SupervisedLink:
     def _child_problem(self, ch: _Child) -> tuple[str, str] | None:
         """Why this child must be replaced, or None while it is healthy (or still connecting)."""
         now = self.clock()
-        if ch.lost is not None:
-            return "lost", ch.lost
+        if ch.ended is not None:
+            return ch.ended
         if not self._alive(ch):
             code = ch.proc.exitcode
-            if ch.failed is not None:
-                return ch.failed
             how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
             return "child_crashed", f"the link process died ({how})"
         if ch.up and now - ch.last_message_at > self.heartbeat_timeout_s:

@@ -51,7 +51,7 @@ class SpeedStop:
 
 @dataclass(frozen=True)
 class Close:
-    """Stop the arm, disconnect, answer Closed and exit."""
+    """Stop the arm, disconnect, send a last Report and exit."""
 
     timeout_s: float
 
@@ -65,8 +65,9 @@ class Up:
 
 
 @dataclass(frozen=True)
-class Failed:
-    """The link did not come up (`kind`: connect_failed, connect_timeout); the process exits."""
+class Ended:
+    """The link did not come up (`kind`: connect_failed, connect_timeout) or is down (`kind` lost): the process
+    exits."""
 
     kind: str
     message: str
@@ -96,17 +97,12 @@ class Sample:
 
 
 @dataclass(frozen=True)
-class Latencies:
-    """Command arrival -> speedJ return [s], batched."""
+class Report:
+    """The link's counters and the command arrival -> speedJ return latencies [s] since the last report: every
+    COUNTERS_PERIOD_S, before a SpeedStopDone and before the process exits."""
 
-    values_s: tuple[float, ...]
-
-
-@dataclass(frozen=True)
-class Counters:
-    """The link's counters, every COUNTERS_PERIOD_S and before a lost link's exit or a SpeedStopDone."""
-
-    values: dict[str, int]
+    counters: dict[str, int]
+    latencies_s: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -118,28 +114,14 @@ class Event:
 
 
 @dataclass(frozen=True)
-class Lost:
-    """The link is down; the process exits."""
-
-    message: str
-
-
-@dataclass(frozen=True)
 class SpeedStopDone:
     """The answer to SpeedStop: did the arm stop?"""
 
     ok: bool
 
 
-@dataclass(frozen=True)
-class Closed:
-    """The process closed its link (its last counters) and exits."""
-
-    counters: dict[str, int]
-
-
 TO_CHILD = (SpeedJ, Stop, Kick, Rearm, SpeedStop, Close)
-TO_GATEWAY = (Up, Failed, Sample, Latencies, Counters, Event, Lost, SpeedStopDone, Closed)
+TO_GATEWAY = (Up, Ended, Sample, Report, Event, SpeedStopDone)
 
 
 def encode(msg: object) -> bytes:
