@@ -115,7 +115,8 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
     """The UR gateway with the cell's caps, the flags' where given."""
     from fasm.cell import gateway_caps, load_cell
     from fasm.transport import connection_from_args
-    from fasm.ur_gateway.node import GatewaySettings, main
+    from fasm.ur_gateway.node import main
+    from fasm.ur_gateway.startup import GatewaySettings
 
     name = args.scenario
     cell = load_cell(name) if name else None

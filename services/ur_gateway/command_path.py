@@ -10,11 +10,10 @@ of :mod:`fasm.ur_gateway.node`, or a recorder in tests):
   the robot's clock stops advancing for ``state_timeout_s``, when the robot leaves normal / running / playing (a
   fault), when the controller goes, on every new link, and at shutdown;
 - the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``;
-- its state is the set of what holds the arm (:mod:`fasm.ur_gateway.path_state`), changed by one transition
-  function; the status names the first of them (``"hold"``) and goes out at once when that changes: the phantom
-  player moves its obstacles only while it is null. Every interval in which it held the arm
-  since the run's first state is kept on the stack clock (``"holds"``, :class:`fasm.holds.HoldLog`): the recorder
-  reports them all, also those from before it joined.
+- the status names what holds the arm (``"hold"``, from :mod:`fasm.ur_gateway.path_state`) and goes out at once when
+  that changes: the phantom player moves its obstacles only while it is null. Every interval in which it held the
+  arm since the run's first state is kept on the stack clock (``"holds"``): the recorder reports them all, also
+  those from before it joined.
 """
 
 from __future__ import annotations
@@ -55,9 +54,7 @@ HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this
 def latency_stats(samples_s) -> dict | None:
     """median, p99, max [ms] and the count of latency samples given in seconds (None without samples)."""
     a = np.asarray(samples_s, dtype=float)
-    if a.size == 0:
-        return None
-    return {**median_p99_max(1e3 * a, digits=4), "n": int(a.size)}
+    return {**median_p99_max(1e3 * a, digits=4), "n": int(a.size)} if a.size else None
 
 
 class HostClockMap:
@@ -86,13 +83,10 @@ class HostClockMap:
             offset = t_host_arrival_s - t_robot_s
             if self.last_host_s is not None and t_robot_s + offset <= self.last_host_s:
                 offset = self.last_host_s + self.MIN_STEP_S - t_robot_s
-            self.offset_s = offset
-            self.link_epoch = link_epoch
+            self.offset_s, self.link_epoch = offset, link_epoch
             self.estimates += 1
-        self.last_robot_s = t_robot_s
-        t = t_robot_s + self.offset_s
-        self.last_host_s = t
-        return t
+        self.last_robot_s, self.last_host_s = t_robot_s, t_robot_s + self.offset_s
+        return self.last_host_s
 
 
 class Outputs(Protocol):

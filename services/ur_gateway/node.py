@@ -1,25 +1,21 @@
-"""`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys.
+"""`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys; a thin Zenoh shell
+around the command path (:mod:`fasm.ur_gateway.command_path`), the start-up checks and the supervised link process
+(ur_rtde's crashes and hangs never take Zenoh or the stop path with them).
 
-A thin Zenoh shell around the command path of :mod:`fasm.ur_gateway.command_path` (its policy and its stops, without
-Zenoh), the start-up checks of :mod:`fasm.ur_gateway.startup` and the supervised link process of
-:mod:`fasm.ur_gateway.link_process` (ur_rtde's crashes and hangs never take Zenoh or the stop path with them):
-
-- **state out**: ``JointState`` on ``keys.joint_state`` at the robot's rate (500 Hz e-Series, 125 Hz CB3), only when
-  the robot's timestamp advanced; ``t_s`` is the robot's own clock plus an offset fixed at the first sample of every
-  link (:class:`~fasm.ur_gateway.command_path.HostClockMap`: the host's Unix time, the stack clock of a real cell).
+- **state out**: ``JointState`` on ``keys.joint_state`` at the robot's rate, only when the robot's timestamp
+  advanced; ``t_s`` is the robot's own clock plus an offset fixed at the first sample of every link (the host's
+  Unix time, the stack clock of a real cell). Joint angles are frame-free; nothing Cartesian is published.
 - **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), refused or
-  filtered by the command path, then ``speedJ(qd, acceleration_rad_s2)``; every refusal counted by reason.
-- **status**: ``ServiceStatus`` twice a second and on every change, with the counters; after ``duration_s`` the arm is
-  stopped and the state is ``"done"``. The last line on stdout is ``fasm ur-gateway: report {...}``: the counters and
-  the latency from a command's arrival in the callback to the return of ``speedJ`` (median, p99, max).
+  filtered by the command path, then ``speedJ(qd, acceleration_rad_s2)``.
+- **status**: ``ServiceStatus`` twice a second and on every change; after ``duration_s`` the arm is stopped and the
+  state is ``"done"``. The last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency
+  from a command's arrival in the callback to the return of ``speedJ``.
 
-With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when the
-scenario has obstacles or the cell perception sources, and up to 3 s for a recorder) before it publishes the first
-state, so that they all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved) when the controller's
-status announces other caps than its own speedJ acceleration and speed, naming both and where each came from. With
-a scenario it also checks that the arm stands at the scenario's start pose (it never moves the arm there itself) and
-runs for the scenario's task duration unless ``duration_s`` is given. Joint angles are frame-free; nothing Cartesian
-is published (:mod:`fasm.rotations` converts UR's ``base`` frame to the stack's ``base_link``).
+With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when there
+are obstacles, and up to 3 s for a recorder) before it publishes the first state, so that they all share its first
+``t_s``, and refuses to start (exit 1, the arm unmoved) when the controller's status announces other caps than its
+own speedJ acceleration and speed. With a scenario it also checks that the arm stands at the scenario's start pose
+(it never moves the arm there itself) and runs for the scenario's task duration unless ``duration_s`` is given.
 """
 
 from __future__ import annotations
@@ -47,8 +43,6 @@ from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_p
 if TYPE_CHECKING:
     from fasm.cell import Caps, Cell
     from fasm.scenario import Scenario
-
-__all__ = ["GatewaySettings", "caps_refusal", "main"]
 
 SERVICE = "ur-gateway"
 PAUSE_MAX_S = 0.002  # the state loop runs at least this often (it wakes on every sample from the link process)
@@ -90,10 +84,7 @@ class _Gateway:
     def drop(self, reason: str, detail: str) -> None:
         self.node.count_drop(reason, detail)
 
-    def status(self, force: bool) -> None:
-        self.publish_status(force)
-
-    def publish_status(self, force: bool = False, state: str | None = None, **extra) -> None:
+    def status(self, force: bool = False, state: str | None = None, **extra) -> None:
         """The status at most every STATUS_PERIOD_S (at once when `force`d), with the command path's counters."""
         now = time.monotonic()
         if not force and now - self.last_status < ServiceNode.STATUS_PERIOD_S:
@@ -106,7 +97,7 @@ class _Gateway:
     def fail(self, text: str) -> int:
         """Say why the gateway gives up, publish the "failed" status; the exit status 1."""
         self.say(f"error: {text}")
-        self.publish_status(force=True, state="failed")
+        self.status(force=True, state="failed")
         return 1
 
     # ------------------------------------------------------------------------------------------ inputs
@@ -163,7 +154,7 @@ class _Gateway:
         state; None when up, else the exit status."""
         t0 = time.monotonic()
         while not self.link.connect():
-            self.publish_status(state="connecting")
+            self.status(state="connecting")
             self.core.say_events()
             if self.node.stop.is_set():
                 return 0
@@ -217,7 +208,7 @@ class _Gateway:
         self.core.start_run()
         end = time.monotonic() + duration_s if duration_s else math.inf
         self.say("running: joint state out, commands in" + (f" for {duration_s:.1f} s" if duration_s else ""))
-        self.publish_status(force=True)
+        self.status(force=True)
         checked = self.controller_config
         while not self.node.stop.is_set():
             if time.monotonic() >= end:
@@ -244,7 +235,7 @@ class _Gateway:
         report = self.core.report(elapsed)
         report["speed_stop"] = bool(stopped)
         if finished:
-            self.publish_status(force=True, state="done", progress=1.0, report=report)
+            self.status(force=True, state="done", progress=1.0, report=report)
             self.say(f"done after {elapsed:.1f} s: arm stopped")
         self.link.close(STOP_TIMEOUT_S)
         self.core.say_events()

@@ -1,6 +1,6 @@
 """The gateway's watchdog (stop when commands stop coming or the robot's own clock, ``getTimestamp()``, stops
-advancing; ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s, docs:
-shared/notes/ur_rtde.md) and the spacing of the robot-side watchdog's kicks."""
+advancing; ``isConnected()`` is not trusted: a frozen controller keeps it True for 2.5 s) and the spacing of the
+robot-side watchdog's kicks."""
 
 from __future__ import annotations
 
