@@ -17,6 +17,7 @@ sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -42,7 +43,6 @@ CHILD_POLL_S = 0.0005
 COUNTERS_PERIOD_S = 0.2
 MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick (they may arrive bunched)
 GATEWAY_SAYS = ("connected", "connect_failed", "connect_timeout", "closed")  # the gateway says these itself
-_CONTEXT: multiprocessing.context.BaseContext | None = None
 
 
 # ----------------------------------------------------------------------------------------------- the child
@@ -171,14 +171,12 @@ def child_main(sock: socket.socket, options: LinkOptions,
 
 
 # ----------------------------------------------------------------------------------------------- the gateway's side
-def _context():
+@functools.cache
+def _context() -> multiprocessing.context.ForkServerContext:
     """The forkserver context, its server preloaded with numpy and ur_rtde (made once per process)."""
-    global _CONTEXT
-    if _CONTEXT is None:
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
-        _CONTEXT = ctx
-    return _CONTEXT
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
 
 
 @dataclass
