@@ -52,7 +52,7 @@ class LinkEvent:
     message: str
 
 
-class EventLog(deque):
+class EventLog(deque[LinkEvent]):
     """A link's events, the last `maxlen` kept, each logged and handed to the `on_event` listener."""
 
     def __init__(self, host: str, clock: Callable[[], float],
@@ -83,7 +83,7 @@ class RobotLink(Protocol):
     acknowledgement); `connect`, `speed_stop`, `rearm` and `close` block, under timeouts."""
 
     counters: Counter[str]
-    events: deque[LinkEvent]
+    events: EventLog
 
     def connect(self, timeout_s: float | None = None) -> bool: ...
     def is_connected(self) -> bool: ...
