@@ -1,21 +1,23 @@
-"""The robot link in a supervised child process: what can crash or hang stays out of the gateway's own process.
+"""The robot link in a supervised child process, both sides: what can crash or hang stays out of the gateway's own
+process.
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
 the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL. So the gateway
 (:mod:`fasm.ur_gateway.node`: Zenoh, the command path, the stop path) never loads it: a child process
-(:mod:`fasm.ur_gateway.link_child`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the
-messages of :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never
-reconnected inside a child (the child reports it and exits); a child that lost its link, crashed (exit code or
-signal) or went silent for ``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail;
-a control script the robot ended is re-armed once the robot is normal and running again. Children start from a
-forkserver that has numpy and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole
-drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears
-(EOF on the socket) the child sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
+(:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the messages of
+:mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never reconnected inside a
+child (the child reports it and exits); a child that lost its link, crashed (exit code or signal) or went silent for
+``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail; a control script the
+robot ended is re-armed once the robot is normal and running again. Children start from a forkserver that has numpy
+and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole drop-to-motion cycle against the
+emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears (EOF on the socket) the child
+sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import multiprocessing
 import os
@@ -30,25 +32,151 @@ from dataclasses import dataclass
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import LinkOptions
-from fasm.ur_gateway.link_child import child_main
+from fasm.ur_gateway.link import DryRunLink, EventLog, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
-from fasm.ur_gateway.robot import DEFAULT_ACCELERATION_RAD_S2, RobotState, checked_speedj, log
-from fasm.ur_gateway.supervision import EventLog, LinkEvent, Supervisor
+from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState, log, quiet_core_logging, speedj_arguments
+from fasm.ur_gateway.watchdog import KickSpacing
 
-PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_child"]
+PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
 REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
-_CONTEXT: multiprocessing.context.BaseContext | None = None
+CHILD_POLL_S = 0.0005
+COUNTERS_PERIOD_S = 0.2
+MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick (they may arrive bunched)
+GATEWAY_SAYS = ("connected", "connect_failed", "connect_timeout", "closed")  # the gateway says these itself
 
 
-def _context():
+# ----------------------------------------------------------------------------------------------- the child
+class _LinkServer:
+    """Between the socket and the link, in the child: the state stream (a thread) and the command loop."""
+
+    def __init__(self, sock: socket.socket, link: RobotLink) -> None:
+        self.sock, self.link = sock, link
+        self.lock = threading.Lock()  # serialises every send of this process
+        self.done = threading.Event()
+        self.latencies: list[float] = []  # command arrival in the gateway -> speedJ return here, sent in reports
+        self.spacing = KickSpacing(MIN_KICK_GAP_S)
+        self.rearming: threading.Thread | None = None
+
+    def send(self, msg: object) -> bool:
+        """Send one whole message; False when the socket is gone."""
+        try:
+            with self.lock:
+                self.sock.send(wire.encode(msg))
+            return True
+        except OSError:
+            return False
+
+    def report(self) -> None:
+        batch = self.latencies[:]
+        del self.latencies[:len(batch)]
+        self.send(wire.Report(dict(self.link.counters), tuple(batch)))
+
+    def stream(self) -> None:
+        """Send every new robot sample, a full state at least every HOUSEKEEPING_S, a report every
+        COUNTERS_PERIOD_S; report a lost link and exit."""
+        link = self.link
+        last_ts = None
+        last_full = last_report = -math.inf
+        while not self.done.is_set():
+            now = time.monotonic()
+            ts = link.read_timestamp()
+            if (ts is not None and ts != last_ts) or now - last_full >= HOUSEKEEPING_S:
+                s = link.read_state()
+                last_full = now
+                if s is not None:
+                    last_ts = s.timestamp_s
+                    if not self.send(wire.Sample.of(s, time.time())):
+                        break
+                if not link.is_connected() and not self.done.is_set():
+                    self.report()
+                    self.send(wire.Ended("lost", link.lost_interfaces()))
+                    os._exit(3)  # no destructors: they hold the GIL and touch the dead sockets
+            if now - last_report >= COUNTERS_PERIOD_S:
+                last_report = now
+                self.report()
+            time.sleep(CHILD_POLL_S)
+
+    def handle(self, msg: object) -> None:
+        """Execute one message of the gateway."""
+        link = self.link
+        if isinstance(msg, wire.SpeedJ):
+            ok = link.speed_j(msg.qd_rad_s, msg.acceleration_rad_s2)
+            self.spacing.fed(time.monotonic())
+            if ok and msg.t_arrival is not None:
+                self.latencies.append(time.perf_counter() - msg.t_arrival)  # one clock (CLOCK_MONOTONIC) for both
+        elif isinstance(msg, wire.Stop):
+            link.stop(msg.deceleration_rad_s2)
+            self.spacing.fed(time.monotonic())
+        elif isinstance(msg, wire.Kick):  # a kick right behind a command (both delayed) would overwrite it
+            if self.spacing.kick_due(time.monotonic()):
+                link.kick_watchdog()
+                self.spacing.fed(time.monotonic())
+            else:
+                link.counters["kick_skipped"] += 1
+        elif isinstance(msg, wire.Rearm):  # blocking (seconds): beside the command loop, one at a time
+            if self.rearming is None or not self.rearming.is_alive():
+                self.rearming = threading.Thread(target=link.rearm, name="link-rearm", daemon=True)
+                self.rearming.start()
+        elif isinstance(msg, wire.SpeedStop):
+            ok = link.speed_stop(msg.timeout_s)
+            self.report()  # before the reply: the gateway reports once it has it
+            self.send(wire.SpeedStopDone(ok))
+        elif isinstance(msg, wire.Close):
+            self.done.set()
+            link.close(msg.timeout_s)
+            self.report()
+            os._exit(0)
+
+    def serve(self) -> None:
+        """The command loop: until the gateway is gone (then brake and exit) or says Close."""
+        while True:
+            try:
+                data = self.sock.recv(wire.MAX_MESSAGE)
+            except OSError:
+                data = b""
+            if not data:  # the gateway is gone: brake now; the robot-side watchdog covers the rest
+                self.link.stop()
+                os._exit(4)
+            self.handle(wire.decode(data, wire.TO_CHILD))
+
+
+def make_link(options: LinkOptions, on_event: Callable[[LinkEvent], None]) -> RobotLink:
+    """The link a process serves: the ur_rtde adapter, or in a dry run its receive interface under a DryRunLink."""
+    from fasm.ur_gateway.rtde_link import RtdeLink
+
+    rtde = RtdeLink(options, control=not options.dry_run, on_event=on_event)
+    return DryRunLink(rtde, options.stop_deceleration_rad_s2) if options.dry_run else rtde
+
+
+def child_main(sock: socket.socket, options: LinkOptions,
+               make: Callable[[LinkOptions, Callable[[LinkEvent], None]], RobotLink] = make_link) -> None:
+    """The link process: connect, stream the state, execute the gateway's messages; exit when the link is lost."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway decides when to stop (it sends Close)
+    quiet_core_logging(f"fasm ur-gateway (link process {os.getpid()})")
+    sock.setblocking(True)
+    server: _LinkServer | None = None
+
+    def on_event(ev: LinkEvent) -> None:
+        if ev.kind not in GATEWAY_SAYS and server is not None:
+            server.send(wire.Event(ev.kind, ev.message))
+
+    server = _LinkServer(sock, make(options, on_event))
+    if not server.link.connect():
+        last = server.link.events[-1] if server.link.events else None
+        server.send(wire.Ended(last.kind if last else "connect_failed", last.message if last else "no answer"))
+        os._exit(2)
+    server.send(wire.Up(os.getpid()))
+    threading.Thread(target=server.stream, name="link-stream", daemon=True).start()
+    server.serve()
+
+
+# ----------------------------------------------------------------------------------------------- the gateway's side
+@functools.cache
+def _context() -> multiprocessing.context.ForkServerContext:
     """The forkserver context, its server preloaded with numpy and ur_rtde (made once per process)."""
-    global _CONTEXT
-    if _CONTEXT is None:
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
-        _CONTEXT = ctx
-    return _CONTEXT
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(PRELOAD)
+    return ctx
 
 
 @dataclass
@@ -58,11 +186,10 @@ class _Child:
     number: int
     started_at: float
     up: bool = False
-    failed: tuple[str, str] | None = None
-    lost: str | None = None
+    ended: tuple[str, str] | None = None  # why the child said it ends (a failed connect, a lost link)
     last_message_at: float = 0.0
-    closed_counters: dict | None = None
     speed_stop_result: bool | None = None
+    reader: threading.Thread | None = None
 
 
 class SupervisedLink:
@@ -99,11 +226,9 @@ class SupervisedLink:
         self._samples: deque[tuple[RobotState, float, int]] = deque(maxlen=1000)  # not yet taken, oldest first
         self._state: RobotState | None = None
         self._state_epoch = 0
-        self.host_arrival_s: float | None = None  # host clock (time.time()) at the child's read of the last sample
         self.last_state: RobotState | None = None  # as of the last read_state, with:
         self.last_state_epoch = 0  # the link (child) that sent it
-        self._events = EventLog(options.host, clock, on_event)
-        self.events = self._events.events
+        self.events = EventLog(options.host, clock, on_event)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._lost_at: float | None = None
         self._failures = 0
@@ -111,11 +236,8 @@ class SupervisedLink:
         self._next_start_at = -math.inf
         self._last_rearm_at = -math.inf
         self._advanced_at = -math.inf  # when the robot's clock last advanced (a new sample came)
-        self._supervisor = Supervisor(self.supervise_once, f"ur-link-supervisor-{options.host}", "link supervisor")
-        self._closed = False
-
-    def event_kinds(self) -> list[str]:
-        return self._events.kinds()
+        self._supervisor: threading.Thread | None = None
+        self._closing = threading.Event()
 
     @property
     def counters(self) -> Counter:
@@ -140,7 +262,8 @@ class SupervisedLink:
         self._children += 1
         self._own["children_started"] += 1
         ch = _Child(proc, parent_sock, self._children, self.clock(), last_message_at=self.clock())
-        threading.Thread(target=self._reader, args=(ch,), name=f"ur-link-reader-{ch.number}", daemon=True).start()
+        ch.reader = threading.Thread(target=self._reader, args=(ch,), name=f"ur-link-reader-{ch.number}", daemon=True)
+        ch.reader.start()
         return ch
 
     def _reader(self, ch: _Child) -> None:
@@ -172,29 +295,24 @@ class SupervisedLink:
             with self._lock:
                 new = self._state is None or state.timestamp_s != self._state.timestamp_s or \
                     self._state_epoch != self.epoch
-                self._state, self.host_arrival_s, self._state_epoch = state, float(msg.host_s), self.epoch
+                self._state, self._state_epoch = state, self.epoch
                 if new:
                     self._samples.append((state, float(msg.host_s), self.epoch))
             if new:
                 self._advanced_at = self.clock()
                 self._new_state.set()
-        elif isinstance(msg, wire.Latencies):
-            self.latencies_s.extend(msg.values_s)
+        elif isinstance(msg, wire.Report):
+            self.latencies_s.extend(msg.latencies_s)
+            if ch is self._child:
+                self._child_counters = dict(msg.counters)
         elif isinstance(msg, wire.Up):
             self._up(ch)
-        elif isinstance(msg, wire.Failed):
-            ch.failed = (msg.kind, msg.message)
-        elif isinstance(msg, wire.Lost):
-            ch.lost = msg.message
+        elif isinstance(msg, wire.Ended):
+            ch.ended = (msg.kind, msg.message)
         elif isinstance(msg, wire.Event):
-            self._events.emit(msg.kind, msg.message)
-        elif isinstance(msg, wire.Counters):
-            if ch is self._child:
-                self._child_counters = dict(msg.values)
+            self.events.emit(msg.kind, msg.message)
         elif isinstance(msg, wire.SpeedStopDone):
             ch.speed_stop_result = msg.ok
-        elif isinstance(msg, wire.Closed):
-            ch.closed_counters = dict(msg.counters)
 
     def _up(self, ch: _Child) -> None:
         with self._lock:
@@ -204,11 +322,11 @@ class SupervisedLink:
         self._last_failure = None
         if self._lost_at is not None:
             self._own["reconnected"] += 1
-            self._events.emit("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
+            self.events.emit("reconnected", f"link back after {self.clock() - self._lost_at:.2f} s (link process "
                               f"{ch.number}, pid {ch.proc.pid}); motion waits for the robot to be checked again")
             self._lost_at = None
         else:
-            self._events.emit("connected", f"RTDE link up in link process pid {ch.proc.pid}")
+            self.events.emit("connected", f"RTDE link up in link process pid {ch.proc.pid}")
 
     def _alive(self, ch: _Child) -> bool:
         with self._proc_lock:
@@ -223,6 +341,8 @@ class SupervisedLink:
                 pass
         with self._proc_lock:
             ch.proc.join(1.0)
+        if ch.reader is not None and ch.reader is not threading.current_thread():
+            ch.reader.join(0.5)  # the child's last messages (its last report) before its socket's end
         try:
             ch.sock.close()
         except OSError:
@@ -230,7 +350,7 @@ class SupervisedLink:
         with self._lock:
             if self._child is ch:
                 self._child = None
-                self._past_child.update(ch.closed_counters or self._child_counters)
+                self._past_child.update(self._child_counters)
                 self._child_counters = {}
                 if self._state is not None:  # the last state stays known, but not as connected
                     self._state = dataclasses.replace(self._state, connected=False)
@@ -238,12 +358,10 @@ class SupervisedLink:
     def _child_problem(self, ch: _Child) -> tuple[str, str] | None:
         """Why this child must be replaced, or None while it is healthy (or still connecting)."""
         now = self.clock()
-        if ch.lost is not None:
-            return "lost", ch.lost
+        if ch.ended is not None:
+            return ch.ended
         if not self._alive(ch):
             code = ch.proc.exitcode
-            if ch.failed is not None:
-                return ch.failed
             how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
             return "child_crashed", f"the link process died ({how})"
         if ch.up and now - ch.last_message_at > self.heartbeat_timeout_s:
@@ -261,13 +379,13 @@ class SupervisedLink:
             if kind != "lost":
                 self._own[kind] += 1
             self._lost_at = self.clock() if self._lost_at is None else self._lost_at
-            self._events.emit("lost", f"{message}; a new link process follows")
+            self.events.emit("lost", f"{message}; a new link process follows")
             self._failures = 0
         else:
             self._own[kind if kind in ("connect_failed", "connect_timeout", "child_crashed") else "connect_failed"] += 1
             self._failures += 1
             if (kind, message) != self._last_failure:  # no event storm while the robot stays away
-                self._events.emit(kind, message)
+                self.events.emit(kind, message)
             self._last_failure = (kind, message)
         delay = min(self.max_backoff_s, self.backoff_s * 2 ** max(0, self._failures - 1)) if not was_up else 0.0
         self._next_start_at = self.clock() + delay
@@ -296,7 +414,7 @@ class SupervisedLink:
     def supervise_once(self) -> None:
         """One round of the supervisor: replace a failed child, start a new one when its backoff has passed,
         re-arm a control script the robot ended once the robot is normal and running again."""
-        if self._closed:
+        if self._closing.is_set():
             return
         ch = self._child
         if ch is None:
@@ -316,8 +434,21 @@ class SupervisedLink:
             self._post(wire.Rearm(), "rearm")
 
     def start(self, period_s: float = 0.01) -> None:
-        """Run the supervisor in a daemon thread."""
-        self._supervisor.start(period_s)
+        """Run :meth:`supervise_once` every `period_s` in a daemon thread until :meth:`close` (a running supervisor is
+        left as it is); a failing round is logged and the thread goes on: the supervisor must keep running."""
+        if self._supervisor is not None or self._closing.is_set():
+            return
+
+        def loop() -> None:
+            while not self._closing.is_set():
+                try:
+                    self.supervise_once()
+                except Exception:  # noqa: BLE001 - the supervisor must keep running
+                    log.exception("link supervisor round failed")
+                self._closing.wait(period_s)
+
+        self._supervisor = threading.Thread(target=loop, name=f"ur-link-supervisor-{self.host}", daemon=True)
+        self._supervisor.start()
 
     # ------------------------------------------------------------------------------------------ real time
     def is_connected(self) -> bool:
@@ -361,12 +492,11 @@ class SupervisedLink:
             self._own[f"{what}_no_link"] += 1
         return False
 
-    def speed_j(self, qd_rad_s, acceleration_rad_s2: float = DEFAULT_ACCELERATION_RAD_S2,
-                t_arrival: float | None = None) -> bool:
+    def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool:
         """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
         With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
         its speedJ's return and sends it back in batches (`latencies_s`)."""
-        v = checked_speedj(qd_rad_s, acceleration_rad_s2, self._own)
+        v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self._own)
         return v is not None and self._post(wire.SpeedJ(v, float(acceleration_rad_s2), t_arrival), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
@@ -393,10 +523,11 @@ class SupervisedLink:
 
     def close(self, timeout_s: float = 3.0) -> None:
         """Stop the supervisor, ask the link process to stop the arm and disconnect, then reap it (killed if late)."""
-        if self._closed:
+        if self._closing.is_set():
             return
-        self._closed = True
-        self._supervisor.stop(timeout_s)
+        self._closing.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout_s)
         ch = self._child
         if ch is not None:
             if ch.up:
@@ -407,4 +538,4 @@ class SupervisedLink:
                 with self._proc_lock:
                     ch.proc.join(timeout_s + 1.0)
             self._retire(ch, kill=True)
-        self._events.emit("closed", "link closed")
+        self.events.emit("closed", "link closed")
