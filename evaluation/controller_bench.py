@@ -15,6 +15,7 @@ from fasm.provenance import machine_line
 from fasm.scenario import Scenario, flag_settings, load_scenario
 from fasm.evaluation.experiment import simulate
 from fasm.statistics import median_p99_max
+from fasm.status import StepStatus
 
 # The hard runs of obstacles closing on the arm, three (289, 60) and two (528) (the runs the QP corpus,
 # tests/corpus/hard.npz, was recorded from), by horizon: (sweep, run, controller), the recommended options on.
@@ -76,7 +77,7 @@ def step_summary(traces: Sequence[Trace]) -> dict:
     def joined(name: str) -> np.ndarray:
         return np.concatenate([getattr(t, name) for t in traces])
 
-    statuses = [s for t in traces for s in t.qp_status]
+    statuses = [s for t in traces for s in t.status]
     return {
         "steps": len(statuses),
         "step_time_ms": median_p99_max(joined("step_time_ms")),
@@ -84,7 +85,7 @@ def step_summary(traces: Sequence[Trace]) -> dict:
         "library_time_ms": median_p99_max(joined("library_time_ms")),  # of the solve, inside the solver library
         "qp_iterations": median_p99_max(joined("iterations")),
         "braking_steps": int(sum(int(t.braking.sum()) for t in traces)),
-        "least_violation_steps": sum(s == "LEAST_VIOLATION" for s in statuses),
-        "over_budget_steps": sum(s.startswith("BUDGET_") for s in statuses),
+        "least_violation_steps": sum(s is StepStatus.LEAST_VIOLATION for s in statuses),
+        "over_budget_steps": sum(s.over_budget for s in statuses),
         "collided_runs": sum(bool(t.collided) for t in traces),
     }

@@ -41,6 +41,7 @@ from fasm.controller.mpc import ControlStep, StepDiagnostics
 from fasm.controller_config import ROBOT_MODELS, MPCConfig
 from fasm.errors import ConfigError, RunError
 from fasm.robot import RobotModel, ur5
+from fasm.status import StepStatus
 from fasm.scenario import PlantSettings, Scenario
 from fasm.metrics import JOINT_BOX_TOL_RAD
 from fasm.obstacle import segment_distance
@@ -249,8 +250,8 @@ class Playback:
         self.k += 1
         self.u_prev = u.copy()
         n = len(estimates)
-        d = StepDiagnostics(np.full((n, self.n_barriers), np.inf), np.full((n, self.n_barriers), np.nan), "playback",
-                            True, False, 0, 0.0, 0.0, 0.0, n)
+        d = StepDiagnostics(np.full((n, self.n_barriers), np.inf), np.full((n, self.n_barriers), np.nan),
+                            StepStatus.SOLVED, "playback", True, False, 0, 0.0, 0.0, 0.0, n)
         return ControlStep(u.copy(), d)
 
 

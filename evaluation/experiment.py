@@ -29,8 +29,8 @@ from fasm.metrics import JOINT_BOX_TOL_RAD, RunResult, Trace, compute_metrics, t
 if TYPE_CHECKING:
     from fasm.sim.body_clearance import BodyClearanceMeter
 
-RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status", "iter",
-            "solve", "step", "library")
+RECORDED = ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel", "brake", "status",
+            "qp_status", "iter", "solve", "step", "library")
 
 
 
@@ -67,7 +67,7 @@ class _Record:
         h = true_clearance(kin.points_W, centres, sc.obstacles, cfg.d_min_m)
         for key, value in (("t", t), ("q", q), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
                            ("ref", ref[0]), ("refq", ref[1]), ("H", H), ("h", h), ("gamma", gamma), ("obs", centres),
-                           ("est", est), ("vel", vel), ("brake", d.braking), ("status", d.qp_status),
+                           ("est", est), ("vel", vel), ("brake", d.braking), ("status", d.status), ("qp_status", d.qp_status),
                            ("iter", d.iterations), ("solve", d.solve_time_ms), ("step", d.step_time_ms),
                            ("library", tick.library_time_ms)):
             self.series[key].append(value)
@@ -97,15 +97,15 @@ class _Record:
 
     def trace(self, n_steps: int, M: int, P: int) -> Trace:
         """The run's Trace."""
-        arr = {k: np.asarray(v) for k, v in self.series.items() if k != "status"}
+        arr = {k: np.asarray(v) for k, v in self.series.items() if k not in ("status", "qp_status")}
         return Trace(
             t_s=arr["t"], q_rad=arr["q"], u_rad_s=arr["u"], ee_pos_W=arr["ee"], ee_quat_wxyz=arr["quat"],
             ref_pos_W=arr["ref"], ref_quat_wxyz=arr["refq"], H_m=arr["H"].reshape(n_steps, M, P),
             h_true_m=arr["h"].reshape(n_steps, M, -1 if M else 0), gamma=arr["gamma"].reshape(n_steps, M, P),
             obstacle_W=arr["obs"].reshape(n_steps, M, 3), obstacle_est_W=arr["est"].reshape(n_steps, M, 3),
             obstacle_vel_est=arr["vel"].reshape(n_steps, M, 3), braking=arr["brake"].astype(bool),
-            qp_status=self.series["status"], iterations=arr["iter"], solve_time_ms=arr["solve"],
-            step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided_points=self.collided,
+            status=self.series["status"], qp_status=self.series["qp_status"], iterations=arr["iter"],
+            solve_time_ms=arr["solve"], step_time_ms=arr["step"], min_h_fine_m=float(self.min_h), collided_points=self.collided,
             joint_limits_violated=self.box_violated, library_time_ms=arr["library"],
             body_clearance_m=None if self.body is None else np.array(self.body_series).reshape(n_steps, M),
             body_link=None if self.body is None else np.array(self.body_links, dtype=object).reshape(n_steps, M),

@@ -32,6 +32,7 @@ from fasm.errors import ConfigError, ModelError, SolverError
 from fasm.obstacle import ObstacleEstimate, predict_positions
 from fasm.robot import RobotModel
 from fasm.rotations import quat_wxyz_from_xyzw
+from fasm.status import StepStatus
 
 if TYPE_CHECKING:
     import casadi
@@ -372,7 +373,8 @@ class NonlinearReference:
         box_lo, box_hi = joint_box_step(self._joint_min, self._joint_max, q)
         t_built = time.perf_counter()
         if not (np.isfinite(p).all() and np.isfinite(lbx).all() and np.isfinite(ubx).all() and not np.isnan(lbg).any() and not np.isnan(ubg).any()):
-            status, found, iterations, x = "INVALID_INPUT: non-finite state, reference or obstacle estimate", False, 0, None
+            status, found, iterations, x = "", False, 0, None
+            step_status, detail = StepStatus.INVALID_INPUT, "non-finite state, reference or obstacle estimate"
         else:
             args = {"x0": self._initial_guess(q, lbx, ubx), "p": p, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
             if self.settings.warm_start_duals and self._lam_g0 is not None:
@@ -385,8 +387,9 @@ class NonlinearReference:
             g = sol["g"].full().reshape(-1)
             violation = max(np.max(lbg - g, initial=0.0), np.max(g - ubg, initial=0.0), np.max(lbx - x, initial=0.0), np.max(x - ubx, initial=0.0))
             found = status in IPOPT_SUCCESS and bool(np.isfinite(x).all()) and violation <= self.settings.feasibility_tol
-            if status in IPOPT_SUCCESS and not found:
-                status = f"{status}: a constraint is broken by {violation:.1e} (> feasibility_tol)"
+            step_status = StepStatus.SOLVED if found else StepStatus.NO_SOLUTION
+            broken = status in IPOPT_SUCCESS and not found
+            detail = f"a constraint is broken by {violation:.1e} (> feasibility_tol)" if broken else ""
         t_solved = time.perf_counter()
         if found:
             u_all = x[: lay.n_u].reshape(c.horizon, N_JOINTS)
@@ -411,13 +414,15 @@ class NonlinearReference:
         diagnostics = StepDiagnostics(
             H_m=H_now,
             gamma=gamma,
+            status=step_status,
             qp_status=status,
             qp_found=found,
-            braking=not found,
+            braking=step_status.braking,
             iterations=iterations,
             build_time_ms=1e3 * (t_built - t0),
             solve_time_ms=1e3 * (t_solved - t_built),
             step_time_ms=1e3 * (t_end - t0),
             n_obstacles=len(obstacles),
+            detail=detail,
         )
         return ControlStep(u, diagnostics)

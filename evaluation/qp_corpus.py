@@ -78,7 +78,7 @@ class StepRecord(NamedTuple):
 
     run: int
     step: int
-    status: str
+    status: str  # StepStatus's value
     found: bool
     braking: bool
     fallback_used: bool  # the least-violation QP was solved in this step
@@ -243,7 +243,7 @@ class RecordingController:
                 times[role] += solution.solve_time_ms
                 counts[role] += 1
         self.corpus.steps.append(StepRecord(
-            self.run, self._k, d.qp_status, d.qp_found, d.braking, counts["fallback"] > 0, d.iterations, d.n_obstacles,
+            self.run, self._k, d.status.value, d.qp_found, d.braking, counts["fallback"] > 0, d.iterations, d.n_obstacles,
             self.robot.kinematics_ms, d.build_time_ms - self.robot.kinematics_ms, times["main"], times["fallback"],
             counts["main"], counts["fallback"], d.solve_time_ms, d.step_time_ms))
         self._k += 1

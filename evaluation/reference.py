@@ -34,7 +34,8 @@ def _summary(scenario: Scenario, factory: Callable, robot) -> dict:
     trace = simulate(scenario, robot, controller_factory=factory)
     wall_s = time.perf_counter() - t0
     metrics = compute_metrics(scenario, trace, None)
-    statuses = collections.Counter(s for s, braking in zip(trace.qp_status, trace.braking) if braking)
+    statuses = collections.Counter(f"{s.value} ({word})" if word else s.value
+                                   for s, word, braking in zip(trace.status, trace.qp_status, trace.braking) if braking)
     out = {key: metrics[key] for key in RUN_KEYS}
     step = median_p99_max(trace.step_time_ms)
     out.update(
@@ -65,10 +66,10 @@ def compare_with_reference(
     Returns {"runs": [{"scenario", "horizon", "duration_s", "ours": {...}, "reference": {...}, "step_time_ratio_median",
     "step_time_ratio_p99", "step_time_ratio_max", "step_time_ms_for_50x"}, ...]}; each controller's entry has the
     safety and tracking metrics of compute_metrics (min_h_m, min_H_m, collided, final errors, infeasible_steps =
-    braking steps), the statuses of the failed steps, step-time median, p99 and max [ms], the median iteration count
-    and the wall time of the whole run [s]; ours also the median and p99 of the time inside the QP solver's own
-    calls. The ratios are reference over ours; step_time_ms_for_50x is the step time of ours (median, p99) at which
-    they would be 50.
+    braking steps), the statuses of the failed steps (each a StepStatus and the solver's own word), step-time
+    median, p99 and max [ms], the median iteration count and the wall time of the whole run [s]; ours also the
+    median and p99 of the time inside the QP solver's own calls. The ratios are reference over ours;
+    step_time_ms_for_50x is the step time of ours (median, p99) at which they would be 50.
     """
     from fasm.evaluation.nmpc import NonlinearReference
 

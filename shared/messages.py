@@ -9,6 +9,7 @@ layout, sizes and finiteness and raises MessageError; services drop and count su
 
 from __future__ import annotations
 
+import enum
 import re
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -16,8 +17,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from fasm.errors import FasmError
+from fasm.status import StepStatus
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 N_JOINTS = 6
 NAME = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")  # sensor ids and frame names
 PHANTOM_SENSOR = "phantom"  # a sensor id starting so reports phantom obstacles (played to a real arm, not there)
@@ -76,9 +78,23 @@ def _check_lengths(cls, payload: bytes) -> None:
             pos += 1
         else:
             n, pos = _varint(payload, pos)
-            pos += n * (1 if wire == "str" else 8)
+            pos += n * (1 if wire == "str" or _is_enum(wire) else 8)
         if pos > len(payload):
             raise MessageError(f"{cls.__name__}.{name}: the payload ends before the field does")
+
+
+def _is_enum(wire) -> bool:
+    """A wire type that is an Enum class: its value travels as a string."""
+    return isinstance(wire, type) and issubclass(wire, enum.Enum)
+
+
+def _member(cls, name: str, wire: type[enum.Enum], value: str):
+    """The member of `wire` whose value is `value`, or MessageError naming the valid ones."""
+    try:
+        return wire(value)
+    except ValueError:
+        valid = ", ".join(str(m.value) for m in wire)
+        raise MessageError(f"{cls.__name__}.{name} = {value!r} is not a {wire.__name__}; expected one of {valid}") from None
 
 
 _LAYOUTS: dict = {}
@@ -90,7 +106,7 @@ class Message:
     """The base of every message: its kind, its wire layout, and the encoding and decoding they define."""
 
     KIND: ClassVar[int] = 0
-    # field name -> wire type: "u64", "f64", "str", "bool", "vec", or ("vec", size)
+    # field name -> wire type: "u64", "f64", "str", "bool", "vec", ("vec", size), or an Enum class (its value, a str)
     WIRE: ClassVar[dict] = {}
 
     def encode(self) -> bytes:
@@ -107,6 +123,8 @@ class Message:
                 body.append(float(value))
             elif wire == "bool":
                 body.append(bool(value))
+            elif _is_enum(wire):
+                body.append(str(wire(value).value))
             else:
                 body.append(str(value))
         return bytes([SCHEMA_VERSION, self.KIND]) + z_serialize(tuple(body)).to_bytes()
@@ -127,7 +145,8 @@ class Message:
         layout = _LAYOUTS.get(cls)
         if layout is None:
             types = {"u64": UInt64, "f64": float, "str": str, "bool": bool}
-            fields = tuple(list[float] if isinstance(w, tuple) else types.get(w, list[float]) for w in cls.WIRE.values())
+            fields = tuple(list[float] if isinstance(w, tuple) else str if _is_enum(w) else types.get(w, list[float])
+                           for w in cls.WIRE.values())
             layout = _LAYOUTS[cls] = tuple[fields]  # type: ignore[valid-type]  # built at run time from WIRE
         try:
             body = z_deserialize(layout, ZBytes(bytes(payload[2:])))
@@ -143,6 +162,8 @@ class Message:
                 if not np.isfinite(value):
                     raise MessageError(f"{cls.__name__}.{name} = {value} is not finite")
                 values[name] = float(value)
+            elif _is_enum(wire):
+                values[name] = _member(cls, name, wire, value)
             else:
                 values[name] = value
         msg = cls(**values)
@@ -276,9 +297,10 @@ class ControllerDiagnostics(Message):
 
     KIND: ClassVar[int] = 6
     WIRE: ClassVar[dict] = {"seq": "u64", "t_s": "f64", "state_seq": "u64", "n_obstacles": "u64", "n_points": "u64",
-                            "H_m": "vec", "gamma": "vec", "u_rad_s": ("vec", N_JOINTS), "qp_status": "str",
+                            "H_m": "vec", "gamma": "vec", "u_rad_s": ("vec", N_JOINTS), "status": StepStatus,
                             "braking": "bool", "stale": "str", "iterations": "u64", "solve_time_ms": "f64",
-                            "step_time_ms": "f64", "latency_ms": "f64", "n_unconsidered": "u64"}
+                            "step_time_ms": "f64", "latency_ms": "f64", "n_unconsidered": "u64", "qp_status": "str",
+                            "detail": "str"}
     seq: int
     t_s: float
     state_seq: int
@@ -287,7 +309,7 @@ class ControllerDiagnostics(Message):
     H_m: np.ndarray
     gamma: np.ndarray
     u_rad_s: np.ndarray
-    qp_status: str
+    status: StepStatus  # the step's outcome (StepStatus.message says what it means for the arm)
     braking: bool
     stale: str  # "" or the inputs that were too old ("state", "obstacle 0", ...)
     iterations: int
@@ -295,6 +317,8 @@ class ControllerDiagnostics(Message):
     step_time_ms: float
     latency_ms: float  # state arrival to command publication
     n_unconsidered: int = 0  # obstacles known but left out of the QP's slots (the nearest take them)
+    qp_status: str = ""  # the solver's own exit word ("" when no solver ran)
+    detail: str = ""  # why, where the status alone does not say (the reason an input was refused)
 
     def check(self) -> None:
         size = self.n_obstacles * self.n_points

@@ -16,6 +16,7 @@ from fasm.obstacle import obstacle_distance
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import ObstacleSettings, Scenario
 from fasm.statistics import median_p99_max
+from fasm.status import StepStatus
 
 TRIGGER_RISE_M = 0.005  # docs/DECISIONS.md, "The trigger moment"
 JOINT_BOX_TOL_RAD = 1e-6
@@ -49,7 +50,8 @@ class Trace:
     obstacle_est_W: np.ndarray  # (K, M, 3) estimated centres at the step (NaN before the observer starts)
     obstacle_vel_est: np.ndarray  # (K, M, 3)
     braking: np.ndarray  # (K,) bool
-    qp_status: list[str]
+    status: list[StepStatus]  # (K,) the step's outcome
+    qp_status: list[str]  # (K,) the solver's own exit word ("" where no solver ran)
     iterations: np.ndarray
     solve_time_ms: np.ndarray
     step_time_ms: np.ndarray
@@ -160,7 +162,7 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
         "joint_limits_violated": bool(trace.joint_limits_violated),
         "infeasible_steps": int(trace.braking.sum()),
         # Steps whose solve stopped at its budget (the previous plan's next command, or braking).
-        "over_budget_steps": sum(status.startswith("BUDGET_") for status in trace.qp_status),
+        "over_budget_steps": sum(status.over_budget for status in trace.status),
         "steps": int(len(trace.t_s)),
         "solve_time_ms": median_p99_max(trace.solve_time_ms),
         "step_time_ms": median_p99_max(trace.step_time_ms),

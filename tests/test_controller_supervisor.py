@@ -15,6 +15,7 @@ from fasm.messages import JointState, ObstacleEstimateMessage, ReferencePose
 from fasm.robot import ur5
 from fasm.rotations import normalized
 from fasm.scenario import Leg, Task, initial_configuration, load_scenario
+from fasm.status import StepStatus
 
 SCENARIO = "exp1-small-fast"
 TS_S = 0.04
@@ -38,7 +39,8 @@ class FakeController:
         slots, points = self.config.max_obstacles, ur5().n_points
         H = np.arange(slots * points, dtype=float).reshape(slots, points)
         gamma = np.full((slots, points), np.nan)
-        d = SimpleNamespace(H_m=H, gamma=gamma, qp_status="SOLVED", braking=self.braking, iterations=4,
+        d = SimpleNamespace(H_m=H, gamma=gamma, status=StepStatus.SOLVED, qp_status="DAQP_OPTIMAL", detail="",
+                            braking=self.braking, iterations=4,
                             solve_time_ms=0.1, step_time_ms=0.2, library_time_ms=0.05)
         return SimpleNamespace(u_rad_s=U.copy(), diagnostics=d)
 
@@ -99,7 +101,8 @@ def test_a_step_answers_the_state_with_the_controllers_command_and_diagnostics(s
     assert tick.status == "running" and tick.t_s == 1.0 and tick.log == []
     clock.t += 0.001
     d = sup.answered(tick)
-    assert (d.seq, d.state_seq, d.n_obstacles, d.n_points, d.qp_status, d.braking, d.stale) == (1, 7, 0, robot.n_points, "SOLVED", False, "")
+    assert (d.seq, d.state_seq, d.n_obstacles, d.n_points, d.status, d.qp_status, d.braking, d.stale) == (
+        1, 7, 0, robot.n_points, StepStatus.SOLVED, "DAQP_OPTIMAL", False, "")
     assert d.latency_ms == pytest.approx(4.0)  # from the state's arrival to the command's put
     assert d.H_m.size == 0 and d.gamma.size == 0
     np.testing.assert_array_equal(d.u_rad_s, U)

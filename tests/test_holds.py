@@ -15,6 +15,7 @@ from fasm.perception.phantom import PhantomObstacles
 from fasm.recorder.stream_metrics import StreamLog, build_result, phantom_time
 from fasm.robot import ur5
 from fasm.scenario import initial_configuration, load_scenario
+from fasm.status import StepStatus
 
 T0 = 1.7e9  # a Unix time: the host clock of a real cell
 SCENARIO = "exp1-large-fast"  # one obstacle from [0.60, -0.40, 0.18] along +y at 0.145 m/s, sensed at 25 Hz
@@ -98,7 +99,7 @@ def stream(t0_s: float, seconds: float = 6.0, every: int = 20) -> StreamLog:
         log.states[k + 1] = JointState(k + 1, t, q0, np.zeros(6))
         if k % every == 0:
             log.diagnostics.append(ControllerDiagnostics(len(log.diagnostics) + 1, t, k + 1, 0, 0, np.zeros(0),
-                                                         np.zeros(0), np.zeros(6), "solved", False, "", 3, 0.1, 0.2,
+                                                         np.zeros(0), np.zeros(6), StepStatus.SOLVED, False, "", 3, 0.1, 0.2,
                                                          0.5))
     return log
 

@@ -18,6 +18,7 @@ from fasm.robot import CriticalPoint, DEFAULT_CRITICAL_POINTS, ur5
 from fasm.scenario import load_scenario
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.reference import compare_with_reference, format_comparison, shortened
+from fasm.status import StepStatus
 
 TS = 0.04
 U_MAX = 0.6
@@ -219,7 +220,7 @@ def test_an_infeasible_distance_constraint_brakes_to_zero(robot, config, start_q
     engulfing = estimate(robot.kinematics(start_q).ee_pos_W, radius=5.0)
     step = controller.step(start_q, Reference(*exp1_scenario.task.target_at(0.0)), [engulfing], 0.0)
     d = step.diagnostics
-    assert d.braking and not d.qp_found and d.qp_status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert d.braking and not d.qp_found and d.status is StepStatus.NO_SOLUTION
     assert np.all(d.H_m < 0)
     np.testing.assert_array_equal(step.u_rad_s, np.zeros(6))
 
@@ -229,7 +230,9 @@ def test_a_nan_estimate_brakes_and_the_next_step_recovers(robot, config, start_q
     reference = Reference(*exp1_scenario.task.target_at(0.0))
     bad = ObstacleEstimate(0, 0.0, np.array([[np.nan, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]), TS, SMALL_RADIUS, R_D)
     step = controller.step(start_q, reference, [bad], 0.0)
-    assert step.diagnostics.braking and step.diagnostics.qp_status.startswith("INVALID_INPUT")
+    d = step.diagnostics
+    assert d.braking and d.status is StepStatus.INVALID_INPUT and d.qp_status == ""
+    assert d.detail == "non-finite state, reference or obstacle estimate"
     np.testing.assert_array_equal(step.u_rad_s, np.zeros(6))
     recovered = controller.step(start_q, reference, [], TS)
     assert recovered.diagnostics.qp_found and np.any(recovered.u_rad_s != 0)

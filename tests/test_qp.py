@@ -12,6 +12,7 @@ from fasm.controller.mpc import FasmController
 from fasm.controller.qp import DenseQP, ProxQPSolver
 from fasm.controller_config import SolverSettings
 from fasm.errors import SolverError
+from fasm.status import StepStatus
 from sweep_helpers import run_case
 
 INF = np.inf
@@ -279,6 +280,7 @@ def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name, backend):
     trace = simulate(load_scenario(scenario_name, settings))
     assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
     assert set(trace.qp_status) == {"PROXQP_SOLVED" if backend == "proxqp" else "DAQP_OPTIMAL"}
+    assert set(trace.status) == {StepStatus.SOLVED}
     if backend == "proxqp":
         assert np.percentile(trace.iterations, 99) <= 20
 

@@ -20,6 +20,7 @@ from sweep_helpers import load_case
 from fasm.provenance import config_hash
 from fasm.robot import ur5
 from fasm.scenario import scenario_to_toml
+from fasm.status import StepStatus
 
 CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 
@@ -40,7 +41,7 @@ def recorded():
 def test_recording_changes_no_command(recorded):
     plain, trace, _ = recorded
     np.testing.assert_array_equal(plain.u_rad_s, trace.u_rad_s)
-    assert list(plain.qp_status) == list(trace.qp_status)
+    assert list(plain.qp_status) == list(trace.qp_status) and list(plain.status) == list(trace.status)
 
 
 def test_every_step_keeps_its_own_qp_and_its_time_split(recorded):
@@ -51,7 +52,7 @@ def test_every_step_keeps_its_own_qp_and_its_time_split(recorded):
     assert waiting == [0]  # the start hold: the first estimates come with the first measurements
     assert [r.step for r in mains] == list(range(1, 20))  # the step's own QP, every step
     assert any(r.role == "fallback" for r in corpus.solves) and any(s.fallback_used for s in corpus.steps)
-    assert any(s.status == "LEAST_VIOLATION" for s in corpus.steps)
+    assert any(s.status == StepStatus.LEAST_VIOLATION.value for s in corpus.steps)
     for s in corpus.steps:
         assert s.main_solve_ms + s.fallback_solve_ms == pytest.approx(s.solve_ms, rel=1e-9, abs=1e-9)
         assert s.kinematics_ms > 0 and s.assembly_ms > 0

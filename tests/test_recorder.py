@@ -16,6 +16,7 @@ from rerun.chunk import RrdReader
 from fasm.errors import ConfigError, FasmError
 from fasm.recorder.rerun_log import RerunRecorder, link_meshes, point_names
 from fasm.robot import JOINT_NAMES, RobotModel
+from fasm.status import StepStatus
 
 K = 50  # joint states, commands and controller steps
 DT_S = 0.01
@@ -69,7 +70,8 @@ def run(tmp_path_factory: pytest.TempPathFactory, robot: RobotModel) -> Run:
             braking = 30 <= k < 40
             rec.log_diagnostics(
                 t[k], H[k], gamma[k], solve_time_ms=0.5 + 0.01 * k, step_time_ms=1.0 + 0.01 * k,
-                qp_status="PROXQP_MAX_ITER_REACHED" if braking else "PROXQP_SOLVED", braking=braking,
+                status=StepStatus.NO_SOLUTION if braking else StepStatus.SOLVED, braking=braking,
+                qp_status="PROXQP_MAX_ITER_REACHED" if braking else "PROXQP_SOLVED",
                 position_error_m=0.1 / (1 + k), orientation_error_rad=0.05 / (1 + k),
             )
             if k % 2 == 0:  # 25 obstacle estimates; the last 5 without a prediction
@@ -273,7 +275,9 @@ def test_qp_status_is_a_text_line_per_change(back: Readback, run: Run):
     times, texts = back.rows("plots/qp/status", "TextLog:text")
     _, levels = back.rows("plots/qp/status", "TextLog:level")
     np.testing.assert_array_equal(times, ns(run.t_s[[0, 30, 40]]))
-    assert texts == [["QP PROXQP_SOLVED"], ["QP PROXQP_MAX_ITER_REACHED: braking"], ["QP PROXQP_SOLVED"]]
+    solved = f"QP SOLVED (PROXQP_SOLVED): {StepStatus.SOLVED.message}"
+    failed = f"QP NO_SOLUTION (PROXQP_MAX_ITER_REACHED): {StepStatus.NO_SOLUTION.message}"
+    assert texts == [[solved], [failed], [solved]]
     assert levels == [["INFO"], ["WARN"], ["INFO"]]
 
 

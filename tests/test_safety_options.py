@@ -17,6 +17,7 @@ from fasm.obstacle import ObstacleEstimate
 from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.observer.gpio import GpioObserver
 from fasm.scenario import load_scenario
+from fasm.status import StepStatus
 from sweep_helpers import assert_same_draws, run_case
 
 GAINS = GpioGains(alpha=(5.0, 10.0, 2.0), ts_s=0.04, eta=0.9999, delta_cm=0.8)
@@ -93,7 +94,7 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     assert braking.diagnostics.braking and not braking.diagnostics.qp_found
     np.testing.assert_array_equal(braking.u_rad_s, np.zeros(6))
     rescue = FasmController(dataclasses.replace(base, fallback="least-violation"), robot).step(start_q, reference, [fast], 0.0)
-    assert rescue.diagnostics.qp_status == "LEAST_VIOLATION" and rescue.diagnostics.braking  # counted as a fallback
+    assert rescue.diagnostics.status is StepStatus.LEAST_VIOLATION and rescue.diagnostics.braking  # counted as a fallback
     assert np.max(np.abs(rescue.u_rad_s)) <= base.u_max_rad_s + 1e-9
     away = (kin.J_points[4] @ rescue.u_rad_s) @ (kin.points_W[4] - centre)
     assert away > 0  # the wrist moves away from the obstacle
@@ -117,7 +118,7 @@ def test_the_least_violation_fallback_solves_a_second_qp_only_without_a_solution
     cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
     controller = FasmController(cfg, robot)
     out = controller.step(start_q, reference, [fast], 0.0)
-    assert out.diagnostics.qp_status == "LEAST_VIOLATION" and out.diagnostics.braking
+    assert out.diagnostics.status is StepStatus.LEAST_VIOLATION and out.diagnostics.braking
     solver, rqp = controller.least_violation.rescue
     n = controller.layout.n
     assert rqp.H[n, n] == 2 * SLACK_WEIGHT and rqp.H[n + 1, n + 1] == 2 * PATH_SLACK_WEIGHT < rqp.H[n, n]
@@ -125,10 +126,11 @@ def test_the_least_violation_fallback_solves_a_second_qp_only_without_a_solution
     rescue_solve = solver.solve
     solver.solve = lambda qp: calls.append(1) or rescue_solve(qp)
     clear = controller.step(start_q, reference, [far], 0.08)
-    assert clear.diagnostics.qp_status == "DAQP_OPTIMAL" and calls == []
+    assert clear.diagnostics.status is StepStatus.SOLVED and clear.diagnostics.qp_status == "DAQP_OPTIMAL"
+    assert calls == []
     controller.reset()
     again = controller.step(start_q, reference, [fast], 0.0)
-    assert again.diagnostics.qp_status == "LEAST_VIOLATION" and calls == [1]
+    assert again.diagnostics.status is StepStatus.LEAST_VIOLATION and calls == [1]
     assert np.max(np.abs(again.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
 
 
@@ -148,11 +150,12 @@ def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, sta
         return solutions[-1].z[c.layout.slack0:]
     for step in range(2):
         out = controller.step(start_q, reference, [fast], 0.0)
-        assert out.diagnostics.qp_status == "LEAST_VIOLATION" and len(calls) == step + 1
+        assert out.diagnostics.status is StepStatus.LEAST_VIOLATION and len(calls) == step + 1
         assert np.max(np.abs(out.u_rad_s)) <= cfg.u_max_rad_s + 1e-9
         assert not hard.step(start_q, reference, [fast], 0.0).diagnostics.qp_found
     clear = controller.step(start_q, reference, [far], 0.08)
-    assert clear.diagnostics.qp_found and clear.diagnostics.qp_status == "DAQP_OPTIMAL" and len(calls) == 3
+    assert clear.diagnostics.status is StepStatus.SOLVED and clear.diagnostics.qp_status == "DAQP_OPTIMAL"
+    assert clear.diagnostics.qp_found and len(calls) == 3
     assert not clear.diagnostics.braking and np.all(np.abs(clear_slacks(controller)) < 1e-12)
 
 
@@ -161,7 +164,8 @@ def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_s
     controller = FasmController(cfg, robot)
     held = controller.step(start_q, reference, [], 0.0)
     np.testing.assert_array_equal(held.u_rad_s, np.zeros(6))
-    assert held.diagnostics.qp_status == "WAITING_FOR_OBSTACLES"
+    assert held.diagnostics.status is StepStatus.WAITING_FOR_OBSTACLES and held.diagnostics.qp_status == ""
+    assert held.diagnostics.braking
     far = estimate(robot.kinematics(start_q).ee_pos_W + np.array([0, 0, 2.0]), 0.05)
     assert np.max(np.abs(controller.step(start_q, reference, [far], 0.04).u_rad_s)) > 0
 

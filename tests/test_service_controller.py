@@ -20,6 +20,7 @@ from fasm.messages import (
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.scenario import initial_configuration
+from fasm.status import StepStatus
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
 
@@ -92,7 +93,7 @@ def test_lockstep_answers_every_state_once(client, keys, service, q0):
         assert np.abs(c.u_rad_s).max() <= U_MAX + 1e-9
         np.testing.assert_array_equal(d.u_rad_s, c.u_rad_s)
         assert not d.braking and d.stale == "" and d.n_obstacles == 0
-        assert d.qp_status and d.latency_ms >= 0
+        assert d.status is StepStatus.SOLVED and d.qp_status and d.latency_ms >= 0
     assert max(np.abs(c.u_rad_s).max() for c in cmds) > 0.05, "the arm was never driven"
     err = np.linalg.norm(robot.kinematics(loop.q).ee_pos_W - target)
     assert err < err0 - 0.02, f"closed loop over {n * TS_S:.1f} s: error {err0:.3f} m -> {err:.3f} m"

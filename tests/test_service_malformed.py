@@ -26,6 +26,7 @@ from fasm.messages import (
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.scenario import initial_configuration
+from fasm.status import StepStatus
 
 TEST_TIMEOUT_S = 45.0
 SCENARIO = "exp1-small-fast"
@@ -38,8 +39,8 @@ VALID: dict[type[Message], Message] = {
     ReferencePose: ReferencePose(7, 1.5, np.array([0.5, 0.1, 0.3]), np.array([1.0, 0.0, 0.0, 0.0])),
     ObstacleMeasurement: ObstacleMeasurement(7, 1.5, 0, 0.1, np.array([0.5, 0.0, 0.2])),
     ObstacleEstimateMessage: ObstacleEstimateMessage(7, 1.54, 0, 1.5, 0.04, 0.1, 0.0426, np.arange(9.0)),
-    ControllerDiagnostics: ControllerDiagnostics(7, 1.5, 7, 1, 2, np.ones(2), np.ones(2), np.zeros(6), "solved", False,
-                                                 "", 3, 0.1, 0.2, 0.3),
+    ControllerDiagnostics: ControllerDiagnostics(7, 1.5, 7, 1, 2, np.ones(2), np.ones(2), np.zeros(6),
+                                                 StepStatus.SOLVED, False, "", 3, 0.1, 0.2, 0.3),
     PlantTruth: PlantTruth(7, 1.5, np.array([0.5, 0.0, 0.2]), np.array([0.1]), np.array([0.3]), "forearm_link",
                            np.array([0.4]), "shoulder_link"),
     ServiceStatus: ServiceStatus(7, 1.5, "sim", "running", '{"dropped": {}}'),
@@ -234,7 +235,7 @@ def test_recorder_survives_and_counts_malformed_messages(client, keys, service, 
     put_reliably(plant, keys.joint_state, JointState(1, 0.0, q0, np.zeros(6)).encode())
     n_points = ur5().n_points
     diag = ControllerDiagnostics(1, 0.0, 1, 1, n_points, np.full(n_points, 0.5), np.full(n_points, 0.1), np.zeros(6),
-                                 "solved", False, "", 3, 0.1, 0.2, 0.3)
+                                 StepStatus.SOLVED, False, "", 3, 0.1, 0.2, 0.3)
     put_reliably(ctl, keys.diagnostics, diag.encode())
     assert statuses.wait_for(lambda ms: status_extra(ms[-1])["states"] == 1, 5.0), "a valid state after the flood was not recorded"
     assert rec.stop() == 0, rec.log()

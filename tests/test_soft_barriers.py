@@ -17,6 +17,7 @@ from fasm.controller.qp import DaqpSolver, DenseQP
 from fasm.controller_config import MPCConfig, SolverSettings
 from fasm.evaluation.qp_corpus import read_corpus
 from fasm.obstacle import ObstacleEstimate
+from fasm.status import StepStatus
 
 CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 
@@ -151,7 +152,7 @@ def test_a_solve_over_its_budget_applies_the_previous_plan(robot, start_q, refer
     tight.memory = normal.memory  # the plan of a solved step
     out = tight.step(start_q, reference, [far], 0.04)
     d = out.diagnostics
-    assert d.over_budget and d.qp_status == "BUDGET_PLAN" and d.qp_found and not d.braking
+    assert d.over_budget and d.status is StepStatus.BUDGET_PLAN and d.qp_found and not d.braking
     np.testing.assert_allclose(out.u_rad_s, normal.memory.u_reference[0], atol=1e-12)  # the plan's next command
 
 
@@ -165,7 +166,7 @@ def test_a_solve_over_its_budget_brakes_when_the_plan_breaks_a_row(robot, start_
     close = estimate(kin.ee_pos_W + np.array([0.0, 0.0, 0.02]), velocity=(0.0, 0.0, -0.5))
     out = tight.step(start_q, reference, [close], 0.04)
     d = out.diagnostics
-    assert d.over_budget and d.qp_status == "BUDGET_BRAKE" and not d.qp_found and d.braking
+    assert d.over_budget and d.status is StepStatus.BUDGET_BRAKE and not d.qp_found and d.braking
     np.testing.assert_allclose(out.u_rad_s, tight.parts.braking.command(normal.memory.u_prev))
 
 
@@ -175,7 +176,8 @@ def test_the_time_budget_stops_a_solve(robot, start_q, reference):
     controller = FasmController(config, robot)
     kin = robot.kinematics(start_q)
     out = controller.step(start_q, reference, [estimate(kin.ee_pos_W + np.array([0.0, 0.0, 0.3]))], 0.0)
-    assert out.diagnostics.over_budget and out.diagnostics.qp_status.startswith("BUDGET_")
+    assert out.diagnostics.over_budget and out.diagnostics.status in (StepStatus.BUDGET_PLAN, StepStatus.BUDGET_BRAKE)
+    assert out.diagnostics.qp_status == "DAQP_TIME_LIMIT"
 
 
 def test_the_metrics_count_the_steps_over_budget():
@@ -187,6 +189,8 @@ def test_the_metrics_count_the_steps_over_budget():
     scenario = load_scenario("exp1-large-fast", ["controller.solve_budget_ms=1e-6", "controller.horizon=10"])
     scenario = scenario.replace(task=scenario.task.cut(0.6))
     result = run_experiment(scenario, with_baseline=False)
-    statuses = result.trace.qp_status
-    assert result.metrics["over_budget_steps"] == sum(s.startswith("BUDGET_") for s in statuses) > 0
-    assert not result.trace.collided
+    trace = result.trace
+    over = sum(s in (StepStatus.BUDGET_PLAN, StepStatus.BUDGET_BRAKE) for s in trace.status)
+    assert result.metrics["over_budget_steps"] == over > 0
+    assert over == sum(word in ("DAQP_TIME_LIMIT", "DAQP_ITERLIMIT") for word in trace.qp_status)  # the solver's word
+    assert not trace.collided

@@ -14,6 +14,7 @@ from fasm.recorder.stream_metrics import StreamLog, build_result
 from fasm.robot import ur5
 from fasm.scenario import load_scenario
 from fasm.scenario import initial_configuration
+from fasm.status import StepStatus
 
 RATE_HZ = 500.0
 RUN_S = 3.0
@@ -34,8 +35,8 @@ def stream(t0_s: float, every: int) -> StreamLog:
         log.states[k + 1] = JointState(k + 1, t0_s + t_rel, q, u)
         if k % every == 0:
             log.diagnostics.append(ControllerDiagnostics(
-                len(log.diagnostics) + 1, t0_s + t_rel, k + 1, 0, 0, np.zeros(0), np.zeros(0), u, "solved", False,
-                "", 3, 0.1, 0.2, 0.5))
+                len(log.diagnostics) + 1, t0_s + t_rel, k + 1, 0, 0, np.zeros(0), np.zeros(0), u, StepStatus.SOLVED,
+                False, "", 3, 0.1, 0.2, 0.5))
     return log
 
 

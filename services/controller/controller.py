@@ -36,6 +36,7 @@ from fasm.controller_config import N_JOINTS, MPCConfig
 from fasm.obstacle import ObstacleEstimate
 from fasm.body import body_capsules
 from fasm.robot import Kinematics, RobotModel, ur5
+from fasm.status import StepStatus
 
 
 class StepDiagnostics(NamedTuple):
@@ -44,7 +45,8 @@ class StepDiagnostics(NamedTuple):
 
     H_m: np.ndarray  # H(x_p, o) with r_safe = d_min + R_o + r_d [m]; +inf for an empty slot
     gamma: np.ndarray  # decay rates chosen (or fixed)
-    qp_status: str
+    status: StepStatus  # what the step did and what that means for the arm (StepStatus.message)
+    qp_status: str  # the solver's own exit word (QPSolution.status; "" when no solver ran)
     qp_found: bool
     braking: bool
     iterations: int
@@ -53,9 +55,10 @@ class StepDiagnostics(NamedTuple):
     step_time_ms: float
     n_obstacles: int
     library_time_ms: float = 0.0  # of solve_time_ms, inside the solver library's calls (QPSolution.library_time_ms)
-    # The solve stopped at its budget: the command is the previous plan's next one (qp_status "BUDGET_PLAN") or the
-    # braking command ("BUDGET_BRAKE").
+    # The solve stopped at its budget: the command is the previous plan's next one (StepStatus.BUDGET_PLAN) or the
+    # braking command (StepStatus.BUDGET_BRAKE).
     over_budget: bool = False
+    detail: str = ""  # why, where the status alone does not say: the reason an input was refused
 
 
 class ControlStep(NamedTuple):
@@ -130,25 +133,26 @@ class FasmController:
         t_built = time.perf_counter()
         expected = lay.max_obstacles if expected_obstacles is None else min(expected_obstacles, lay.max_obstacles)
         if parts.wait_for_obstacles and len(obstacles) < expected:
-            solution = QPSolution(np.zeros(lay.n), False, "WAITING_FOR_OBSTACLES", 0, 0.0, np.inf)
+            solution, status = QPSolution(np.zeros(lay.n), False, "", 0, 0.0, np.inf), StepStatus.WAITING_FOR_OBSTACLES
         else:
-            solution = self._solve(assembly)
+            solution, status = self._solve(assembly)
         if solution.found and parts.soft_barriers is not None:
             slack = SoftBarriers.slack(lay, solution.z)
             if slack > self.config.solver.feasibility_tol:  # the barrier rows could not all be kept
-                solution = solution._replace(status="LEAST_VIOLATION", max_violation=slack)
+                solution, status = solution._replace(max_violation=slack), StepStatus.LEAST_VIOLATION
         if solution.over_budget:
             plan = self._plan_within_rows(assembly)
-            solution = solution._replace(z=solution.z if plan is None else plan, found=plan is not None,
-                                         status="BUDGET_BRAKE" if plan is None else "BUDGET_PLAN")
+            solution = solution._replace(z=solution.z if plan is None else plan, found=plan is not None)
+            status = StepStatus.BUDGET_BRAKE if plan is None else StepStatus.BUDGET_PLAN
         u, gamma = self._command(solution, assembly)
         t_end = time.perf_counter()
         diagnostics = StepDiagnostics(
             H_m=assembly.H_now,
             gamma=gamma,
+            status=status,
             qp_status=solution.status,
             qp_found=solution.found,
-            braking=not solution.found or solution.status == "LEAST_VIOLATION",
+            braking=status.braking,
             iterations=solution.iterations,
             build_time_ms=1e3 * (t_built - t0),
             solve_time_ms=solution.solve_time_ms,
@@ -156,23 +160,29 @@ class FasmController:
             n_obstacles=len(obstacles),
             library_time_ms=solution.library_time_ms,
             over_budget=solution.over_budget,
+            detail=solution.invalid_input,
         )
         return ControlStep(u, diagnostics)
 
-    def _solve(self, assembly: Assembly) -> QPSolution:
-        """The step's QP solved; with the least-violation fallback, when it has no solution (and its solve did not
-        stop at the budget), the least-violation QP within what is left of the budget. The solution carries the
-        iterations and times of both solves."""
+    def _solve(self, assembly: Assembly) -> tuple[QPSolution, StepStatus]:
+        """The step's QP solved, and the step's status; with the least-violation fallback, when it has no solution
+        (and its solve did not stop at the budget), the least-violation QP within what is left of the budget. The
+        solution carries the iterations and times of both solves. (A solve stopped at its budget is given its
+        status by the caller, which looks for a plan.)"""
         solution = self.solver.solve(assembly.qp)
         if solution.found or solution.over_budget or self.least_violation is None:
-            return solution
+            return solution, _failed_or_solved(solution)
         budget = self.config.solve_budget_ms
         left = None if budget is None else max(budget - solution.solve_time_ms, 1e-3)
         rescue = self.least_violation.solve(assembly.qp, assembly.path_rows, left)
-        return rescue._replace(iterations=solution.iterations + rescue.iterations,
-                               solve_time_ms=solution.solve_time_ms + rescue.solve_time_ms,
-                               library_time_ms=solution.library_time_ms + rescue.library_time_ms,
-                               status=rescue.status if rescue.found or rescue.over_budget else solution.status)
+        merged = rescue._replace(iterations=solution.iterations + rescue.iterations,
+                                 solve_time_ms=solution.solve_time_ms + rescue.solve_time_ms,
+                                 library_time_ms=solution.library_time_ms + rescue.library_time_ms)
+        if rescue.found:
+            return merged, StepStatus.LEAST_VIOLATION
+        if not rescue.over_budget:  # the step's own solve says why there is no command
+            merged = merged._replace(status=solution.status, invalid_input=solution.invalid_input)
+        return merged, _failed_or_solved(merged)
 
     def _command(self, solution: QPSolution, assembly: Assembly) -> tuple[np.ndarray, np.ndarray]:
         """The command of a solution and its decay rates (the braking command and NaN without one); advances the
@@ -206,6 +216,13 @@ class FasmController:
             if qp.max_violation(z) <= self.config.solver.feasibility_tol:
                 return z
         return None
+
+
+def _failed_or_solved(solution: QPSolution) -> StepStatus:
+    """The status of one solve's outcome: solved, refused input, or no solution."""
+    if solution.found:
+        return StepStatus.SOLVED
+    return StepStatus.INVALID_INPUT if solution.invalid_input else StepStatus.NO_SOLUTION
 
 
 def compile_kernels(config: MPCConfig | None = None, robot: RobotModel | None = None) -> None:

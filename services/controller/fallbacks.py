@@ -16,7 +16,7 @@ QP is then feasible by construction whenever u = 0 keeps the hard rows (the join
 a step makes one solve: when the barrier rows can be kept, the slacks stay at zero and the minimiser is the hard QP's
 (an exact penalty: the prices are above the rows' multipliers, tests/test_soft_barriers.py); when they cannot, the
 minimiser breaks the path's rows before the rows of where the obstacles are, and the least it can (it moves away from
-an obstacle that a stop would let in). Such a step is flagged "LEAST_VIOLATION". One solve a step, but where the
+an obstacle that a stop would let in). Such a step is flagged StepStatus.LEAST_VIOLATION. One solve a step, but where the
 rows cannot be kept its motion still pursues the task among the least-violating ones, where LeastViolation's is the
 smallest: on the slow-remedies sweep it collided in two escapable runs at N = 5 where LeastViolation collides in
 one (docs/SAFETY.md, "Safety options"), so it is not the recommended option.
@@ -109,8 +109,9 @@ class LeastViolation:
         self.rescue: tuple[QPSolver, DenseQP] | None = None
 
     def solve(self, qp: DenseQP, path_rows: np.ndarray, budget_ms: float | None) -> QPSolution:
-        """The least-violation QP's solution, z without the slacks, status "LEAST_VIOLATION" and max_violation the
-        larger slack (how far it breaks the step's own rows); a failed solution when it has none either."""
+        """The least-violation QP's solution (the step is then StepStatus.LEAST_VIOLATION), z without the slacks
+        and max_violation the larger slack (how far it breaks the step's own rows); a failed solution when it has
+        none either."""
         n = self.layout.n
         solver, rqp = self.prepare()
         # Only the copied parts change with the step, and which slack each barrier row takes.
@@ -125,7 +126,7 @@ class LeastViolation:
         if not rescue.found:
             return rescue._replace(z=rescue.z[:n])
         slack = max(float(rescue.z[n]), float(rescue.z[n + 1]))
-        return rescue._replace(z=rescue.z[:n], status="LEAST_VIOLATION", max_violation=max(slack, rescue.max_violation))
+        return rescue._replace(z=rescue.z[:n], max_violation=max(slack, rescue.max_violation))
 
     def prepare(self) -> tuple[QPSolver, DenseQP]:
         """Its solver and arrays, made now if not yet (before a first failed step, for a caller that wraps the

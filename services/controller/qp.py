@@ -67,11 +67,11 @@ class DenseQP(NamedTuple):
 
 
 class QPSolution(NamedTuple):
-    """A solve's outcome: the point z, whether it counts as solved, ProxQP's status and its cost."""
+    """A solve's outcome: the point z, whether it counts as solved, the solver's status and its cost."""
 
     z: np.ndarray
     found: bool  # solved to tolerance and checked feasible
-    status: str
+    status: str  # the solver's own exit word ("DAQP_OPTIMAL", "PROXQP_SOLVED", ...); "" when it was not called
     iterations: int
     solve_time_ms: float
     max_violation: float
@@ -81,6 +81,8 @@ class QPSolution(NamedTuple):
     # The solve stopped at its budget (time or iterations) without an answer: the step applies a safe command
     # (FasmController.step), not the braking of an infeasible QP.
     over_budget: bool = False
+    # Why the problem's numbers were refused before any solve ("": they were not): a failed step, not a crash.
+    invalid_input: str = ""
 
 
 class QPSolver(Protocol):
@@ -207,7 +209,7 @@ def _invalid(qp: DenseQP, n: int, m: int, t0: float) -> QPSolution | None:
         reason = "non-finite bounds"
     except SolverError as e:
         reason = str(e)
-    return QPSolution(np.zeros(n), False, f"INVALID_INPUT: {reason}", 0, _ms(t0), float("inf"))
+    return QPSolution(np.zeros(n), False, "", 0, _ms(t0), float("inf"), invalid_input=reason)
 
 
 class ProxQPSolver:
@@ -243,7 +245,8 @@ class ProxQPSolver:
                 reason = "non-finite bounds"
             except SolverError as e:
                 reason = str(e)
-            return QPSolution(np.zeros(self.n), False, f"INVALID_INPUT: {reason}", 0, 1e3 * (time.perf_counter() - t0), float("inf"))
+            return QPSolution(np.zeros(self.n), False, "", 0, 1e3 * (time.perf_counter() - t0), float("inf"),
+                              invalid_input=reason)
         try:
             # Before the compiled calls below write into our arrays: numba checks no index and would broadcast nothing.
             shapes = tuple(a.shape for a in qp)

@@ -293,7 +293,7 @@ class ControllerSupervisor:
         tick.command = JointVelocityCommand(self._seq, state.t_s, state.seq, u)
         tick.diagnostics = ControllerDiagnostics(
             self._seq, state.t_s, state.seq, n_obs, d.H_m.shape[1], d.H_m[:n_obs].reshape(-1),
-            np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.qp_status, braking, ", ".join(stale),
-            d.iterations, d.solve_time_ms, d.step_time_ms, 0.0, selection.n_unconsidered)
+            np.nan_to_num(d.gamma[:n_obs], nan=-1.0).reshape(-1), u, d.status, braking, ", ".join(stale),
+            d.iterations, d.solve_time_ms, d.step_time_ms, 0.0, selection.n_unconsidered, d.qp_status, d.detail)
         tick.status, tick.t_s, tick.library_time_ms = "running", state.t_s, d.library_time_ms
         return tick

@@ -112,7 +112,8 @@ class _Writer:
                 g = np.where(msg.gamma < 0, np.nan, msg.gamma).reshape(msg.n_obstacles, P)
             else:
                 H, g = np.full((1, P), np.inf), np.full((1, P), np.nan)
-            rec.log_diagnostics(self.rel(msg.t_s), H, g, msg.solve_time_ms, msg.step_time_ms, msg.qp_status, msg.braking, pos_err, rot_err)
+            rec.log_diagnostics(self.rel(msg.t_s), H, g, msg.solve_time_ms, msg.step_time_ms, msg.status, msg.braking,
+                                pos_err, rot_err, qp_status=msg.qp_status, detail=msg.detail, stale=msg.stale)
             rec.log_latency(self.rel(msg.t_s), "state_to_command", msg.latency_ms)
         elif isinstance(msg, ObstacleEstimateMessage):
             self.log.estimates.append(msg)

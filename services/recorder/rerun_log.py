@@ -38,6 +38,7 @@ from fasm.errors import ConfigError, FasmError, ModelError
 from fasm.recorder.live_view import LOOPBACK, LiveView
 from fasm.robot import RobotModel, example_robot_data_dir, ur5_urdf_path
 from fasm.rotations import quat_wxyz_from_rotation_matrix, quat_xyzw_from_wxyz
+from fasm.status import StepStatus
 
 TIMELINE = "sim_time"
 WORLD = "world"
@@ -165,6 +166,15 @@ def _path(*parts: object) -> str:
     return "/".join(rr.escape_entity_path_part(t) for t in texts)
 
 
+def _outcome_text(status: StepStatus, qp_status: str, detail: str, stale: str, braking: bool) -> str:
+    """A step's outcome as one line: "QP NO_SOLUTION (DAQP_INFEASIBLE): the solver found no solution ..."."""
+    text = f"QP {status.value}" + (f" ({qp_status})" if qp_status else "") + f": {status.message}"
+    text += f" ({detail})" if detail else ""
+    if braking and not status.braking:  # the controller brakes for another reason than its QP
+        text += f"; braking: {stale} too old" if stale else "; braking"
+    return text
+
+
 def _transform(T_W_mesh: Any, scale: tuple[float, float, float]) -> rr.Transform3D:
     """A pinocchio SE3 (and the URDF mesh scale) as a rerun transform: translation [m], quaternion x, y, z, w."""
     quat_xyzw = quat_xyzw_from_wxyz(quat_wxyz_from_rotation_matrix(T_W_mesh.rotation))
@@ -222,7 +232,7 @@ class RerunRecorder:
         self._shown: set[str] = set()  # optional entities (predictions, shells) currently holding data
         self._closest_links: dict[int, str] = {}  # obstacle -> the closest link last logged
         self._series_slots: dict[str, int] = {}  # H/gamma entity -> number of obstacle slots its series names cover
-        self._last_status: tuple[str, bool] | None = None
+        self._last_status: tuple[StepStatus, str, str, str, bool] | None = None
         self._lock = threading.Lock()
         self._closed = False
 
@@ -394,14 +404,19 @@ class RerunRecorder:
         gamma: np.ndarray,
         solve_time_ms: float,
         step_time_ms: float,
-        qp_status: str,
+        status: StepStatus,
         braking: bool,
         position_error_m: float | None = None,
         orientation_error_rad: float | None = None,
+        qp_status: str = "",
+        detail: str = "",
+        stale: str = "",
     ) -> None:
-        """One controller step: H [m] and gamma, both (M obstacle slots, P barrier points), times [ms], QP outcome.
+        """One controller step: H [m] and gamma, both (M obstacle slots, P barrier points), times [ms], its outcome
+        (the step's status, the solver's own word, the why of a refused input, the inputs too old).
 
-        Non-finite H (an empty slot is +inf) is logged as NaN, a gap in the plot.
+        Non-finite H (an empty slot is +inf) is logged as NaN, a gap in the plot. The outcome is a text line when it
+        changes: the status, the solver's word and what the status means for the arm.
         """
         H = np.asarray(H_m, dtype=float)
         g = np.asarray(gamma, dtype=float)
@@ -426,10 +441,10 @@ class RerunRecorder:
                 self._stream.log(f"{PLOTS}/errors/position_m", rr.Scalars(float(position_error_m)))
             if orientation_error_rad is not None:
                 self._stream.log(f"{PLOTS}/errors/orientation_rad", rr.Scalars(float(orientation_error_rad)))
-            status = (str(qp_status), bool(braking))
-            if status != self._last_status:
-                self._last_status = status
-                text = f"QP {qp_status}" + (": braking" if braking else "")
+            outcome = (StepStatus(status), str(qp_status), str(detail), str(stale), bool(braking))
+            if outcome != self._last_status:
+                self._last_status = outcome
+                text = _outcome_text(*outcome)
                 level = rr.TextLogLevel.WARN if braking else rr.TextLogLevel.INFO
                 self._stream.log(f"{PLOTS}/qp/status", rr.TextLog(text, level=level))
 

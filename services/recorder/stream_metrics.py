@@ -133,7 +133,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         ref_quat_wxyz=a["refq"], H_m=a["H"].reshape(K, M, P), h_true_m=a["h"].reshape(K, M, -1 if M else 0),
         gamma=a["gamma"].reshape(K, M, P), obstacle_W=a["obs"].reshape(K, M, 3), obstacle_est_W=a["est"].reshape(K, M, 3),
         obstacle_vel_est=a["vel"].reshape(K, M, 3), braking=np.array([d.braking for d in diags]),
-        qp_status=[d.qp_status for d in diags], iterations=np.array([d.iterations for d in diags]),
+        status=[d.status for d in diags], qp_status=[d.qp_status for d in diags], iterations=np.array([d.iterations for d in diags]),
         solve_time_ms=np.array([d.solve_time_ms for d in diags]), step_time_ms=np.array([d.step_time_ms for d in diags]),
         min_h_fine_m=float(min_h), collided_points=collided, joint_limits_violated=box,
         body_clearance_m=body, body_link=link, fixed_link_hit=fixed_link,
