@@ -48,7 +48,7 @@ def test_every_step_keeps_its_own_qp_and_its_time_split(recorded):
     _, trace, corpus = recorded
     assert len(corpus.steps) == len(trace.t_s) == 20
     mains = [r for r in corpus.solves if r.role == "main"]
-    waiting = [s.step for s in corpus.steps if s.status == "WAITING_FOR_OBSTACLES"]
+    waiting = [s.step for s in corpus.steps if s.status == StepStatus.WAITING_FOR_OBSTACLES.value]
     assert waiting == [0]  # the start hold: the first estimates come with the first measurements
     assert [r.step for r in mains] == list(range(1, 20))  # the step's own QP, every step
     assert any(r.role == "fallback" for r in corpus.solves) and any(s.fallback_used for s in corpus.steps)
