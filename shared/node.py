@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import gc
 import json
+import logging
 import signal
-import sys
 import threading
 import time
 from collections import Counter
@@ -28,6 +28,7 @@ class ServiceNode:
 
         self.zenoh = zenoh
         self.name = name
+        self.log = logging.getLogger(f"fasm.{name}")  # fasm.logs.configure(name) gives it the one format
         self.keys = keys
         self.stop = threading.Event()
         self.dropped: Counter[str] = Counter()
@@ -77,7 +78,7 @@ class ServiceNode:
             first = self.dropped[reason] == 0
             self.dropped[reason] += n
         if first:
-            print(f"fasm {self.name}: dropped {reason}{': ' + detail if detail else ''} (counted in its status)", file=sys.stderr, flush=True)
+            self.log.warning("dropped %s%s (counted in its status)", reason, ": " + detail if detail else "")
 
     def publish_status(self, state: str, t_s: float = 0.0, force: bool = False, **extra: Any) -> None:
         now = time.monotonic()
@@ -94,7 +95,7 @@ class ServiceNode:
         with self._lock:
             dropped = dict(self.dropped)
         summary = ", ".join(f"{n} {r}" for r, n in sorted(dropped.items())) or "nothing"
-        print(f"fasm {self.name}: stopped; dropped {summary}", file=sys.stderr, flush=True)
+        self.log.info("stopped; dropped %s", summary)
         try:
             self.publish_status("stopped", force=True)
             if self._token is not None:

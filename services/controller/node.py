@@ -12,6 +12,7 @@ import dataclasses
 import json
 import time
 
+from fasm import logs
 from fasm.cell import Caps, Cell, controller_caps, with_caps
 from fasm.controller.mpc import FasmController, compile_kernels
 from fasm.controller.supervisor import ControllerNodeSettings, ControllerSupervisor
@@ -68,7 +69,7 @@ def _subscribe(node: ServiceNode, keys: Keys, sup: ControllerSupervisor, lockste
     def on_observer_token(sample) -> None:
         message = sup.observer(sample.kind == put)
         if message:
-            print(f"fasm controller: {message}", flush=True)
+            node.log.info(message)
 
     ring = None
     if lockstep:
@@ -99,13 +100,14 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
          caps: Caps | None = None, expected_obstacles: int = 0) -> int:
     """Run until stopped. `expected_obstacles`: how many obstacles wait_for_obstacles waits for at least (a
     scenario's); it also waits for every obstacle the perception has reported."""
+    log = logs.configure("controller")
     robot = ur5()
     caps = caps if caps is not None else controller_caps(cell)
     config = with_caps(dataclasses.replace(cell.controller, max_obstacles=cell.obstacle_slots), caps)
     controller = FasmController(config, robot)
     compile_kernels(config, robot)  # not in the first step of the loop
-    print(f"fasm controller: {cell.name}, {config.kind} N={config.horizon}, {cell.obstacle_slots} obstacle slot(s), "
-          f"plans with {caps.describe()}", flush=True)
+    log.info("%s, %s N=%d, %d obstacle slot(s), plans with %s", cell.name, config.kind, config.horizon,
+             cell.obstacle_slots, caps.describe())
     sup = ControllerSupervisor(controller, robot, settings, task, expected_obstacles)
     with ServiceNode("controller", conn, keys) as node:
         node.config_json = json.dumps(caps.to_json())
@@ -123,7 +125,7 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
                 fresh = _take_newest_state(node, ring, sup)
             tick = sup.tick(fresh)
             for line in tick.log:
-                print(f"fasm controller: {line}", flush=True)
+                log.info(line)
             if tick.command is not None:
                 cmd_pub.put(tick.command.encode())
             if tick.diagnostics is not None:
@@ -132,5 +134,5 @@ def main(conn: Connection, keys: Keys, cell: Cell, settings: ControllerNodeSetti
                 node.publish_status(tick.status, tick.t_s, **sup.counts)
             if ring is not None:
                 due = sup.next_period(due, time.perf_counter())
-        print("fasm controller: report " + json.dumps(sup.report()), flush=True)
+        logs.report("controller", sup.report())
     return 0

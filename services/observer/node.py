@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 from typing import Any
 
+from fasm import logs
 from fasm.keys import Keys
 from fasm.messages import ObstacleEstimateMessage, ObstacleMeasurement
 from fasm.node import ServiceNode
@@ -18,6 +18,7 @@ EXPIRE_PERIOD_S = 0.05
 
 def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
     """Run until stopped; 2 when a sensor's clock disagrees with the stack clock (the message says how to fix it)."""
+    log = logs.configure("observer")
     with ServiceNode("observer", conn, keys) as node:
         lock = threading.Lock()
         publishers: dict[int, Any] = {}  # obstacle id -> its estimate key's zenoh publisher
@@ -80,6 +81,6 @@ def main(conn: Connection, keys: Keys, tracks: Tracks) -> int:
         if fatal:
             node.publish_status("error: " + fatal[0], force=True, **counts)
     if fatal:  # after the node's own closing line, so that it is the last word a supervisor shows
-        print(f"fasm observer: {fatal[0]}", file=sys.stderr, flush=True)
+        log.error(fatal[0])
         return 2
     return 0

@@ -16,6 +16,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+from fasm import logs
 from fasm.holds import HoldCause, hold_of_status
 from fasm.keys import Keys
 from fasm.messages import PHANTOM_SENSOR, JointState, ServiceStatus
@@ -37,6 +38,7 @@ class PhantomSettings:
 
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSettings) -> int:
     """Play until stopped or `duration_s`; 1 when no joint state came within `start_timeout_s`."""
+    log = logs.configure("obstacles")
     with ServiceNode("obstacles", conn, keys) as node:
         first_state: list[float] = []
         started = threading.Event()
@@ -78,20 +80,20 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
             if node.stop.is_set():
                 return 0
             if time.monotonic() > deadline:
-                print(f"fasm obstacles: no joint state on {keys.joint_state} within {settings.start_timeout_s} s; "
-                      "is the plant (fasm ur-gateway or fasm sim) running?", flush=True)
+                log.error(f"no joint state on {keys.joint_state} within {settings.start_timeout_s} s; "
+                          "is the plant (fasm ur-gateway or fasm sim) running?")
                 return 1
         sub.undeclare()
         t0 = first_state[0]
         skew = time.time() - t0
         if abs(skew) > 1.0:
-            print(f"fasm obstacles: the plant's first joint state is stamped {t0:.3f} s, {skew:+.3f} s from this host's "
-                  "clock: phantoms are played on the host clock, which only a real cell's stack clock is", flush=True)
+            log.warning(f"the plant's first joint state is stamped {t0:.3f} s, {skew:+.3f} s from this host's "
+                        "clock: phantoms are played on the host clock, which only a real cell's stack clock is")
         holds.clear()  # the player starts from the latest hold; the changes after it come in order
         player = PhantomObstacles(scenario, t0, settings.clock_offset_s, settings.sensor_id, latest[0])
-        print(f"fasm obstacles: playing {len(scenario.obstacles)} phantom obstacle(s) of {scenario.name} from "
-              f"t0 = {t0:.3f} s (host clock), sensor {settings.sensor_id!r}, clock offset {settings.clock_offset_s} s; "
-              "they move while the gateway says the arm is ready", flush=True)
+        log.info(f"playing {len(scenario.obstacles)} phantom obstacle(s) of {scenario.name} from "
+                 f"t0 = {t0:.3f} s (host clock), sensor {settings.sensor_id!r}, clock offset {settings.clock_offset_s} s; "
+                 "they move while the gateway says the arm is ready")
         sent = 0
         while not node.stop.is_set():
             changed = False
@@ -99,9 +101,9 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
                 t_s, cause = holds.popleft()
                 if player.hold(t_s, cause):
                     changed = True
-                    print(f"fasm obstacles: t = {t_s - t0:.3f} s: " + (
-                          f"the arm is ready: the phantoms move (their clock at {player.obstacle_time_s(t_s):.3f} s)"
-                          if cause is None else f"the arm is held ({cause.message}): the phantoms wait"), flush=True)
+                    log.info(f"t = {t_s - t0:.3f} s: " + (
+                             f"the arm is ready: the phantoms move (their clock at {player.obstacle_time_s(t_s):.3f} s)"
+                             if cause is None else f"the arm is held ({cause.message}): the phantoms wait"))
             now = time.time()
             if settings.duration_s is not None and now - t0 > settings.duration_s:
                 break

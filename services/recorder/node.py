@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fasm import logs
 from fasm.keys import Keys
 from fasm.messages import (ControllerDiagnostics, JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement,
                            PHANTOM_SENSOR, PlantTruth, ServiceStatus)
@@ -138,6 +139,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
     from fasm.recorder.rerun_log import RerunRecorder
     from fasm.recorder.stream_metrics import StreamLog, build_result
 
+    say = logs.configure("recorder")
     lower_priority(RECORDER_NICE)  # before the session and the recording start their threads: they inherit it
     robot = ur5()
     out.mkdir(parents=True, exist_ok=True)
@@ -146,7 +148,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
     gaps = SequenceGaps()
     with ServiceNode("recorder", conn, keys) as node, RerunRecorder(out / "recording.rrd", robot, view=view) as rec:
         if view is not None:
-            print(f"fasm recorder: {view.describe()}", flush=True)
+            say.info(view.describe())
         rec.log_provenance(provenance(scenario_to_toml(scenario)))  # the same block as metrics.json's
         writer = _Writer(scenario, robot, rec, log)
 
@@ -196,15 +198,14 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
         except ValueError as e:
             # Stopped before any controller step: a finished plant run with nothing recorded is a failure,
             # a recorder stopped on purpose is not.
-            print(f"fasm recorder: {e}", flush=True)
+            (say.error if done.is_set() else say.info)(e)
             code = 1 if done.is_set() else 0
         else:
             write_metrics(out / "metrics.json", result.metrics, scenario)
             from fasm.recorder.figures import write_figures
 
             write_figures(result, out)
-            print(f"fasm recorder: wrote {out / 'recording.rrd'}, {out / 'metrics.json'} and figures", flush=True)
+            say.info("wrote %s, %s and figures", out / "recording.rrd", out / "metrics.json")
     if view is not None and rec.view_error is not None:
-        print(f"fasm recorder: the live view at {view.viewer_url} did not get the whole run: {rec.view_error}",
-              flush=True)
+        say.warning("the live view at %s did not get the whole run: %s", view.viewer_url, rec.view_error)
     return code

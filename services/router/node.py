@@ -8,6 +8,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+from fasm import logs
 from fasm.errors import ConfigError
 
 # Files a router configuration names: a relative path is found beside the configuration file.
@@ -61,6 +62,7 @@ def main(config_file: Path, listen: list[str] | None = None, ready: threading.Ev
     """Route until `stop` (or SIGINT, SIGTERM); `ready` is set once it listens."""
     import zenoh
 
+    log = logs.configure("router")
     conf = router_config(config_file, listen, tls)
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
@@ -72,9 +74,9 @@ def main(config_file: Path, listen: list[str] | None = None, ready: threading.Ev
         raise ConfigError(f"the router could not start from {config_file}: {e}") from e
     with session:
         endpoints = json.loads(conf.get_json("listen/endpoints"))
-        print(f"fasm router {session.zid()} listening on {', '.join(endpoints)}", flush=True)
+        log.info("%s listening on %s", session.zid(), ", ".join(endpoints))
         if ready is not None:
             ready.set()
         stop.wait()
-    print("fasm router stopped", flush=True)
+    log.info("stopped")
     return 0

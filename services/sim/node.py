@@ -3,8 +3,7 @@
 
 from __future__ import annotations
 
-import json
-
+from fasm import logs
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ObstacleEstimateMessage, ObstacleMeasurement, PlantTruth
 from fasm.node import ServiceNode, wait_for_services
@@ -48,7 +47,7 @@ def _subscribe(node: ServiceNode, keys: Keys, sim: Lockstep) -> None:
         # A dead controller is seen in milliseconds through its liveliness token: brake without waiting for
         # the command timeout.
         if sample.kind == node.zenoh.SampleKind.DELETE:
-            print(f"fasm sim: {sim.controller_gone()}", flush=True)
+            node.log.warning(sim.controller_gone())
 
     node.session.liveliness().declare_subscriber(keys.alive("controller"), on_controller_token)
     node.session.declare_subscriber(keys.command, on_command)
@@ -62,6 +61,7 @@ def _subscribe(node: ServiceNode, keys: Keys, sim: Lockstep) -> None:
 def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings) -> int:
     """Run the scenario's task (or `settings.duration_s`) once the services waited for are up; 1 when they are
     not, or when the controller stops answering in lockstep."""
+    log = logs.configure("sim")
     plant = make_plant(scenario, settings)
     with ServiceNode("sim", conn, keys) as node:
         sim = Lockstep(plant, scenario, settings, _Publishers(node, keys, len(scenario.obstacles)), node.stop)
@@ -69,21 +69,20 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: SimSettings
         node.announce()
         missing = wait_for_services(node.session, keys, list(settings.wait_for), settings.start_timeout_s, node.stop)
         if missing:
-            print(f"fasm sim: gave up waiting for {', '.join(missing)} after {settings.start_timeout_s} s", flush=True)
+            log.error("gave up waiting for %s after %s s", ", ".join(missing), settings.start_timeout_s)
             return 1
         sim.start()
-        print(f"fasm sim: {scenario.name}, {'lockstep' if settings.lockstep else 'realtime'}, {sim.duration_s:.1f} s",
-              flush=True)
+        log.info("%s, %s, %.1f s", scenario.name, "lockstep" if settings.lockstep else "realtime", sim.duration_s)
         for k in range(sim.n_periods):
             if node.stop.is_set():
                 break
             failure = sim.period()
             if failure:
-                print(f"fasm sim: {failure}", flush=True)
+                log.error(failure)
                 return 1
             node.publish_status("running", plant.t_s, progress=(k + 1) / sim.n_periods, braking=bool(plant.braking))
         report = sim.finish()
         node.publish_status("done", plant.t_s, force=True, progress=1.0, wall_s=sim.wall_s, **report)
-        print(f"fasm sim: done, {plant.t_s:.2f} s simulated in {sim.wall_s:.1f} s", flush=True)
-        print("fasm sim: report " + json.dumps(report), flush=True)
+        log.info("done, %.2f s simulated in %.1f s", plant.t_s, sim.wall_s)
+        logs.report("sim", report)
     return 0

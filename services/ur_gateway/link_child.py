@@ -13,10 +13,11 @@ import threading
 import time
 from collections.abc import Callable
 
+from fasm import logs
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, LinkOptions, RobotLink
 from fasm.ur_gateway.robot import HOUSEKEEPING_S
-from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
+from fasm.ur_gateway.supervision import CORE_LOGGER, LinkEvent
 from fasm.ur_gateway.watchdog import KickSpacing
 
 CHILD_POLL_S = 0.0005
@@ -138,7 +139,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
                make: Callable[[LinkOptions, Callable[[LinkEvent], None]], RobotLink] = make_link) -> None:
     """The link process: connect, stream the state, execute the gateway's messages; exit when the link is lost."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway decides when to stop (it sends Close)
-    quiet_core_logging(f"fasm ur-gateway (link process {os.getpid()})")
+    logs.configure(f"ur-gateway (link process {os.getpid()})", quiet=(CORE_LOGGER,))
     sock.setblocking(True)
     lock = threading.Lock()
 

@@ -25,6 +25,7 @@ is published (:mod:`fasm.ur_gateway.frames` converts UR's ``base`` frame to the 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from collections import deque
@@ -33,6 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from fasm import logs
 from fasm.errors import FasmError
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
@@ -42,7 +44,7 @@ from fasm.ur_gateway.command_path import CommandPath, robot_watchdog_hz
 from fasm.ur_gateway.link import LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_pose, needed_services
-from fasm.ur_gateway.supervision import LinkEvent, quiet_core_logging
+from fasm.ur_gateway.supervision import CORE_LOGGER, LinkEvent
 
 if TYPE_CHECKING:
     from fasm.cell import Caps, Cell
@@ -82,7 +84,7 @@ class _Gateway:
 
     # ------------------------------------------------------------------------------------------ outputs
     def say(self, text: str) -> None:
-        print(f"fasm {SERVICE}: {text}", flush=True)
+        logging.getLogger(f"fasm.{SERVICE}").info(text)
 
     def publish_state(self, msg: JointState) -> None:
         self.state_pub.put(msg.encode())
@@ -248,7 +250,7 @@ class _Gateway:
             self.say(f"done after {elapsed:.1f} s: arm stopped")
         self.link.close(STOP_TIMEOUT_S)
         self.core.say_events()
-        self.say("report " + json.dumps(report))
+        logs.report(SERVICE, report)
 
 
 class _Failed(FasmError):
@@ -285,7 +287,7 @@ def _say_settings(gw: _Gateway, settings: GatewaySettings, caps: Caps | None, du
 def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | None = None) -> int:
     """`fasm ur-gateway`. `caps` (fasm.cell.Caps): the settings' speedJ acceleration and speed with where they came
     from, for the message that refuses a controller planning with another acceleration cap."""
-    quiet_core_logging(f"fasm {SERVICE}")
+    logs.configure(SERVICE, quiet=(CORE_LOGGER,))  # the gateway tells the core's events itself, in its own words
     cell, scenario, q_start = _load(settings)
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
     with ServiceNode(SERVICE, conn, keys) as node:

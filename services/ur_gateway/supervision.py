@@ -4,13 +4,13 @@ checks at a fixed period, and blocking calls run in a helper thread under a time
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-log = logging.getLogger("fasm.ur_gateway")
+CORE_LOGGER = "fasm.ur_gateway"  # every module of the gateway logs here
+log = logging.getLogger(CORE_LOGGER)
 
 INFO_EVENTS = ("connected", "reconnected", "fresh", "rearmed", "closed")  # logged at INFO, the others at WARNING
 
@@ -110,15 +110,3 @@ def run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> C
     threading.Thread(target=target, name=name, daemon=True).start()
     call.done.wait(timeout_s)
     return call
-
-
-def quiet_core_logging(prefix: str) -> None:
-    """Let only the errors of the core's logger (``fasm.ur_gateway``: every link event, every filter refusal)
-    through, on stderr with `prefix`: the gateway prints the events itself, once, in its own words."""
-    core = logging.getLogger("fasm.ur_gateway")
-    if not core.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter(f"{prefix}: %(message)s"))
-        core.addHandler(handler)
-    core.setLevel(logging.ERROR)
-    core.propagate = False
