@@ -84,8 +84,7 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, settings: PhantomSett
                           "is the plant (fasm ur-gateway or fasm sim) running?")
                 return 1
         sub.undeclare()
-        t0 = first_state[0]
-        skew = time.time() - t0
+        t0, skew = first_state[0], time.time() - first_state[0]  # skew: the host's clock less the plant's
         if abs(skew) > 1.0:
             log.warning(f"the plant's first joint state is stamped {t0:.3f} s, {skew:+.3f} s from this host's "
                         "clock: phantoms are played on the host clock, which only a real cell's stack clock is")
