@@ -20,6 +20,7 @@ from sweep_helpers import load_case
 from fasm.provenance import config_hash
 from fasm.robot import ur5
 from fasm.scenario import scenario_to_toml
+from fasm.status import StepStatus
 
 CORPUS = Path(__file__).parent / "corpus" / "hard.npz"
 
@@ -40,18 +41,18 @@ def recorded():
 def test_recording_changes_no_command(recorded):
     plain, trace, _ = recorded
     np.testing.assert_array_equal(plain.u_rad_s, trace.u_rad_s)
-    assert list(plain.qp_status) == list(trace.qp_status)
+    assert list(plain.qp_status) == list(trace.qp_status) and list(plain.status) == list(trace.status)
 
 
 def test_every_step_keeps_its_own_qp_and_its_time_split(recorded):
     _, trace, corpus = recorded
     assert len(corpus.steps) == len(trace.t_s) == 20
     mains = [r for r in corpus.solves if r.role == "main"]
-    waiting = [s.step for s in corpus.steps if s.status == "WAITING_FOR_OBSTACLES"]
+    waiting = [s.step for s in corpus.steps if s.status == StepStatus.WAITING_FOR_OBSTACLES.value]
     assert waiting == [0]  # the start hold: the first estimates come with the first measurements
     assert [r.step for r in mains] == list(range(1, 20))  # the step's own QP, every step
     assert any(r.role == "fallback" for r in corpus.solves) and any(s.fallback_used for s in corpus.steps)
-    assert any(s.status == "LEAST_VIOLATION" for s in corpus.steps)
+    assert any(s.status == StepStatus.LEAST_VIOLATION.value for s in corpus.steps)
     for s in corpus.steps:
         assert s.main_solve_ms + s.fallback_solve_ms == pytest.approx(s.solve_ms, rel=1e-9, abs=1e-9)
         assert s.kinematics_ms > 0 and s.assembly_ms > 0

@@ -30,11 +30,12 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from fasm import logs
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, EventLog, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
-from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState, log, quiet_core_logging, speedj_arguments
+from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
 from fasm.ur_gateway.watchdog import KickSpacing
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
@@ -152,7 +153,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
                make: Callable[[LinkOptions, Callable[[LinkEvent], None]], RobotLink] = make_link) -> None:
     """The link process: connect, stream the state, execute the gateway's messages; exit when the link is lost."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway decides when to stop (it sends Close)
-    quiet_core_logging(f"fasm ur-gateway (link process {os.getpid()})")
+    logs.configure(f"ur-gateway (link process {os.getpid()})", quiet=(CORE_LOGGER,))
     sock.setblocking(True)
     server: _LinkServer | None = None
 

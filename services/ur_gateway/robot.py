@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 from collections import Counter
 from dataclasses import dataclass
 
@@ -22,7 +21,8 @@ MAX_ACCELERATION_RAD_S2 = 40.0  # the largest speedJ acceleration a link sends
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
 HOUSEKEEPING_S = 0.01  # a full state read (and the link process's heartbeat) at least this often without a sample
 
-log = logging.getLogger("fasm.ur_gateway")
+CORE_LOGGER = "fasm.ur_gateway"  # every module of the gateway logs here; the gateway quiets it to errors
+log = logging.getLogger(CORE_LOGGER)
 
 
 @dataclass(frozen=True)
@@ -75,14 +75,3 @@ def speedj_arguments(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str
     log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
               qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
     return None
-
-
-def quiet_core_logging(prefix: str) -> None:
-    """Let only the errors of the core's logger (every link event, every filter refusal) through, on stderr with
-    `prefix`: the gateway prints the events itself, once, in its own words."""
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter(f"{prefix}: %(message)s"))
-        log.addHandler(handler)
-    log.setLevel(logging.ERROR)
-    log.propagate = False
