@@ -295,6 +295,21 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
     return cmds
 
 
+def _sigterm_as_ctrl_c():
+    """SIGTERM (`kill`, systemd, a CI's time limit) stops the stack as Ctrl-C does: each service runs in its own
+    session, so only `up`'s own stop reaches them; without this they would outlive it. The handler it replaces, or
+    None off the main thread (where no handler can be set)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def interrupt(_signum, _frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, interrupt)
+
+
 def up(s: UpSettings, progress=None, on_router=None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
     task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
@@ -304,6 +319,7 @@ def up(s: UpSettings, progress=None, on_router=None) -> dict:
     procs = group.procs
     interrupted = False
     recorded = True
+    previous_sigterm = _sigterm_as_ctrl_c()
     try:
         endpoint = start_router(group, s.port, s.rt_priority)
         if on_router is not None:
@@ -337,6 +353,8 @@ def up(s: UpSettings, progress=None, on_router=None) -> dict:
         interrupted = True
     finally:
         group.close()
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
     if not recorded:
         return {}
     if interrupted:

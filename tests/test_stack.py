@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -163,3 +165,45 @@ def test_killing_the_controller_brings_the_arm_to_rest_within_100_ms_and_a_new_o
         wait_until(lambda: states[-1][0] > resumed_from and np.max(np.abs(states[-1][1].qd_rad_s)) > 0.01, 30, "motion under the restarted controller")
         watcher.close()
         assert stop([sim, restarted, observer]) == [0, 0, 0]
+
+
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is `pid` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_sigterm_stops_fasm_up_and_every_service_it_started(tmp_path):
+    """`kill` (SIGTERM, as systemd or a CI's time limit sends) stops the stack as Ctrl-C does: each service runs
+    in its own session, so nothing but `fasm up`'s own stop reaches them, and none may outlive it."""
+    proc = subprocess.Popen(FASM + ["up", "exp1-large-fast", "--out", str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_until(lambda: len(children_of(proc.pid)) >= 5, 60.0, "fasm up's five processes")
+        services = children_of(proc.pid)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    try:
+        wait_until(lambda: not any(alive(p) for p in services), 10.0, "every service to stop with fasm up")
+    finally:  # a failure leaves none running into the next test
+        for pid in filter(alive, services):
+            os.kill(pid, signal.SIGKILL)
+    assert proc.returncode != 0  # interrupted, not a finished run
