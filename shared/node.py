@@ -125,6 +125,8 @@ def wait_for_services(session, keys: Keys, names: list[str], timeout_s: float, s
             seen.add(name)
             if set(names) <= seen:
                 event.set()
+        else:  # the token went: that service is gone again
+            seen.discard(name)
 
     sub = session.liveliness().declare_subscriber(keys.alive("*"), on_token, history=True)
     deadline = time.monotonic() + timeout_s

@@ -13,6 +13,9 @@ def test_wait_for_services_sees_the_tokens_put_and_not_the_ones_gone(client, key
     token = controller.liveliness().declare_token(keys.alive("controller"))
     gone = observer.liveliness().declare_token(keys.alive("observer"))
     gone.undeclare()
+    deadline = time.monotonic() + 5.0  # the router forgets the token a moment later: wait until the operator does
+    while list(operator.liveliness().get(keys.alive("observer"), timeout=0.2)) and time.monotonic() < deadline:
+        time.sleep(0.02)
     t0 = time.monotonic()
     assert wait_for_services(operator, keys, ["controller"], 5.0) == []
     assert time.monotonic() - t0 < 2.0
