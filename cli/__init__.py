@@ -9,7 +9,9 @@ of numeric options, defaults in the help, old spellings kept for one release wit
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 from fasm.errors import FasmError
 
@@ -46,8 +48,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _hear_sigint() -> None:
+    """SIGINT is how Ctrl-C and `fasm up` stop every fasm process. A process started in the background of a
+    non-interactive shell inherits it ignored, and so would each service `fasm up` starts: the stop unheard, the
+    launcher waiting out its timeouts. Restore Python's handler."""
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command `argv` names (default the process's arguments); its exit status."""
+    _hear_sigint()
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
     try:

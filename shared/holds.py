@@ -74,7 +74,8 @@ class Step(NamedTuple):
 @dataclass(frozen=True)
 class Hold:
     """One interval in which the arm was held [s, stack clock], and its causes in turn (a stopped program: the
-    program, then the first command after its re-upload). Its `cause` is the one that held it longest."""
+    program, then the first command after its re-upload). Its `cause` is the one that held it longest, waiting for
+    a command only when nothing else held it."""
 
     steps: tuple[Step, ...]
     end_s: float | None = None  # None: held to the end of the record
@@ -85,9 +86,12 @@ class Hold:
 
     @property
     def cause(self) -> HoldCause:
-        """The cause that held the arm longest in this interval (the first of equals)."""
+        """The cause that held the arm longest in this interval (the first of equals), NO_COMMAND only when nothing
+        else held it: every stop ends waiting for the controller's next command, however short the stop was."""
         ends = [s.start_s for s in self.steps[1:]] + [self.end_s]
         spans = [(math.inf if end is None else end) - s.start_s for s, end in zip(self.steps, ends)]
+        if any(s.cause is not HoldCause.NO_COMMAND for s in self.steps):
+            spans = [-math.inf if s.cause is HoldCause.NO_COMMAND else span for s, span in zip(self.steps, spans)]
         return self.steps[spans.index(max(spans))].cause
 
     def held_s(self, until_s: float) -> float:

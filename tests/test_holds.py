@@ -33,6 +33,10 @@ def test_a_hold_opens_at_the_first_cause_keeps_the_causes_that_follow_and_closes
                   Step(HoldCause.LINK_RECHECK, T0 + 4.0), Step(HoldCause.NO_COMMAND, T0 + 4.5)), T0 + 4.6)
     assert log.holds == [first, Hold((Step(HoldCause.SAFETY_STOP, T0 + 20.0),))]
     assert first.cause is HoldCause.PROGRAM_STOPPED  # the one that held it longest, not the first
+    # a program re-uploaded in 18 ms, then 28 ms to the controller's next command: the program held it
+    quick = Hold((Step(HoldCause.PROGRAM_STOPPED, T0), Step(HoldCause.NO_COMMAND, T0 + 0.018)), T0 + 0.046)
+    assert quick.cause is HoldCause.PROGRAM_STOPPED
+    assert Hold((Step(HoldCause.NO_COMMAND, T0),), T0 + 1.0).cause is HoldCause.NO_COMMAND
     assert log.held_s(T0 + 22.0) == pytest.approx(6.6)
     # the time not held: 10 s from the start less the 4.6 s hold; from 20 s on it stands still
     assert log.free_time_s(T0, T0 + 10.0) == pytest.approx(5.4)
