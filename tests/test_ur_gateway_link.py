@@ -135,7 +135,14 @@ def test_fifty_link_drops_while_commanding(tmp_path: Path):
             ctl.velocity = np.zeros(6)
             elapsed = time.monotonic() - t_start
             st = emu.status()
-            _, status = op.status()
+            heard: list = []  # the gateway's status goes out at its own pace: wait until it holds the last resume
+
+            def last_resume_heard() -> bool:
+                heard[:] = [op.status()[1]]
+                return any(r["checks_passed_robot_s"] >= st["link_drops"][-1]["t_back"] for r in heard[0]["resumes"])
+
+            wait_until(last_resume_heard, 5.0, "the gateway's status to report its last resume")
+            status = heard[0]
             assert gw.poll() is None and gw.pid == gw_pid  # the gateway process never exited
         finally:
             if ctl is not None:
