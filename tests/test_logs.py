@@ -18,6 +18,7 @@ def fasm_logger():
     """The fasm logger as the test found it, restored after."""
     root = logging.getLogger(logs.LOGGER)
     saved = (list(root.handlers), root.level, root.propagate)
+    root.handlers[:] = []  # from a clean logger: earlier tests in this worker may have left theirs on it
     core = logging.getLogger("fasm.test_core")
     yield root
     root.handlers[:], root.level, root.propagate = saved
