@@ -22,8 +22,8 @@ demo: $(STAMP)
 
 # Two phases: the in-process tests on two workers, then the wall_clock ones (real-time processes, rates) alone.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not wall_clock"
-	$(BIN)/python -m pytest -q -m wall_clock
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not wall_clock" --durations=25
+	$(BIN)/python -m pytest -q -m wall_clock --durations=40
 
 # Speed targets of docs/BENCHMARKS.md.
 bench: $(STAMP)
