@@ -25,6 +25,11 @@ def fasm_logger():
     core.setLevel(logging.NOTSET)
 
 
+def log_handler_of(logger: logging.Logger) -> logging.Handler:
+    """The handler `logs.configure` put on `logger`: the last one, which writes in the one format."""
+    return logger.handlers[-1]
+
+
 def test_every_fasm_logger_writes_one_line_in_the_format_naming_the_service(fasm_logger, capsys):
     log = logs.configure("sim")
     log.info("done, %.2f s simulated", 1.5)
@@ -41,7 +46,8 @@ def test_every_fasm_logger_writes_one_line_in_the_format_naming_the_service(fasm
 def test_configured_again_it_replaces_its_handler_and_quiets_only_the_loggers_named(fasm_logger, capsys):
     logs.configure("sim")
     log = logs.configure("ur-gateway", quiet=("fasm.test_core",))
-    assert sum(isinstance(h, logging.StreamHandler) for h in fasm_logger.handlers) == 1
+    ours = [h for h in fasm_logger.handlers if isinstance(h, type(log_handler_of(fasm_logger)))]
+    assert len(ours) == 1, fasm_logger.handlers  # a foreign handler (another library's, a test's) is left alone
     core = logging.getLogger("fasm.test_core")
     core.warning("told by the service itself")
     core.error("an error gets through")
