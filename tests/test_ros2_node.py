@@ -151,15 +151,22 @@ def test_the_bridge_is_in_the_ros_graph_as_ros2_node_list_and_topic_list_read_it
     `@ros2_lv/<domain>/**`, each token split into its chunks (design.md: ..., kind, enclave, namespace, node name,
     then the mangled topic, type and hash of an entity)."""
     stop, peer, result = stack
-    wait_until(lambda: "fasm_bridge" in " ".join(tokens(peer)), 15.0, "the bridge's node token did not show")
-    entities = {tuple(t.split("/")[5:10]) for t in tokens(peer) if t.split("/")[8] == "fasm_bridge"}
-    assert entities == {("NN", "%", "%", "fasm_bridge"),
-                        ("MS", "%", "%", "fasm_bridge", "%joint_states"),
-                        ("MS", "%", "%", "fasm_bridge", "%fasm%obstacles"),
-                        ("MS", "%", "%", "fasm_bridge", "%fasm%goal_pose"),
-                        ("MP", "%", "%", "fasm_bridge", "%forward_velocity_controller%commands"),
-                        ("MP", "%", "%", "fasm_bridge", "%fasm%markers"),
-                        ("MP", "%", "%", "fasm_bridge", "%fasm%diagnostics")}, entities
+    expected = {("NN", "%", "%", "fasm_bridge"),
+                ("MS", "%", "%", "fasm_bridge", "%joint_states"),
+                ("MS", "%", "%", "fasm_bridge", "%fasm%obstacles"),
+                ("MS", "%", "%", "fasm_bridge", "%fasm%goal_pose"),
+                ("MP", "%", "%", "fasm_bridge", "%forward_velocity_controller%commands"),
+                ("MP", "%", "%", "fasm_bridge", "%fasm%markers"),
+                ("MP", "%", "%", "fasm_bridge", "%fasm%diagnostics")}
+
+    def entities() -> set[tuple[str, ...]]:
+        return {tuple(t.split("/")[5:10]) for t in tokens(peer) if t.split("/")[8] == "fasm_bridge"}
+
+    # The node's token comes first and each entity's as it is declared: wait for the whole set, then compare.
+    deadline = time.monotonic() + 15.0
+    while not entities() >= expected and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert entities() == expected, entities()
     command = next(t for t in tokens(peer) if "%forward_velocity_controller%commands" in t and "/MP/" in t)
     assert command.split("/")[10:12] == ["std_msgs::msg::dds_::Float64MultiArray_",
                                          "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f"]

@@ -10,6 +10,7 @@ stands still while the arm is held (`phantoms_waited_s`).
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +44,22 @@ def phantom_time(clock: dict | None, t0_s: float):
     start = float(clock["t0_s"])
     log = HoldLog([Hold.from_dict(h, start) for h in clock["holds"]])
     return lambda t_s: log.free_time_s(start, t_s)
+
+
+def _latest_estimates(estimates: list[ObstacleEstimateMessage], M: int):
+    """latest(k, t_s) -> obstacle k's last estimate stamped at or before `t_s` (None before its first): a
+    bisection in each obstacle's time-ordered estimates, so a run's rows cost O(K log E), not O(K E)."""
+    by_id: list[list[ObstacleEstimateMessage]] = [[] for _ in range(M)]
+    for e in sorted(estimates, key=lambda e: e.t_s):
+        if e.obstacle_id < M:
+            by_id[e.obstacle_id].append(e)
+    times = [[e.t_s for e in es] for es in by_id]
+
+    def latest(k: int, t_s: float) -> ObstacleEstimateMessage | None:
+        i = bisect.bisect_right(times[k], t_s)
+        return by_id[k][i - 1] if i else None
+
+    return latest
 
 
 def _body_rows(t_rows_s: np.ndarray, truths: list[PlantTruth], M: int
@@ -99,7 +116,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             collided |= bool(np.any(h + c.d_min_m < 0))
     truths = sorted((t for t in log.truths if t.min_distance_m.size == M), key=lambda t: t.t_s)
 
-    estimates = sorted(log.estimates, key=lambda e: e.t_s)
+    latest_estimate = _latest_estimates(log.estimates, M)
     rows: dict[str, list] = {k: [] for k in ("t", "q", "u", "ee", "quat", "ref", "refq", "H", "h", "gamma", "obs", "est", "vel")}
     for d in diags:
         s = log.states[d.state_seq]
@@ -113,12 +130,10 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
             gamma[: d.n_obstacles] = np.where(g < 0, np.nan, g)
         est = np.full((M, 3), np.nan)
         vel = np.full((M, 3), np.nan)
-        for e in estimates:
-            if e.t_s > s.t_s + c.ts_s:
-                break
-            if e.obstacle_id < M:
+        for k in range(M):
+            if (e := latest_estimate(k, s.t_s + c.ts_s)) is not None:
                 D = e.D.reshape(-1, 3)
-                est[e.obstacle_id], vel[e.obstacle_id] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
+                est[k], vel[k] = D[0] + (s.t_s - e.t_s) * D[1], D[1]
         o = centres(s.t_s)
         h = true_clearance(kin.points_W, o, scenario.obstacles, c.d_min_m)
         for key, value in (("t", s.t_s - t0), ("q", s.q_rad), ("u", d.u_rad_s), ("ee", kin.ee_pos_W), ("quat", kin.ee_quat_wxyz),
