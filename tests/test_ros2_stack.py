@@ -3,7 +3,10 @@ closes through ROS 2 topics only (rmw_zenoh's contract: /joint_states in, forwar
 out), the arm keeps clear of the scenario's obstacle (min h > 0) and ends within 5 mm of the goal; the obstacle
 played as phantoms by `fasm obstacles`, and published by the stand-in on /fasm/obstacles.
 
-Each run is the scenario's whole 45 s task on the wall clock (about 55 s with the start)."""
+The phantom run is the scenario's whole 45 s task on the wall clock (about 55 s with the start) and ends at the goal;
+the run with the obstacle on /fasm/obstacles stops after OBSTACLE_RUN_S, when the obstacle has passed the arm (its
+nearest approach comes about 3 s into the task): the loop to the goal is the phantom run's claim, the obstacle's path
+through ROS topics this one's."""
 
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial
 
 TEST_TIMEOUT_S = 150.0
 SCENARIO = "exp1-large-fast"
+OBSTACLE_RUN_S = 12.0
 
 
 def play_obstacles(peer: DriverPeer, scenario, stop: threading.Event) -> None:
@@ -54,7 +58,8 @@ def test_the_loop_closes_through_ros2_topics_clear_of_the_obstacle_and_at_the_go
             threading.Thread(target=play_obstacles, args=(peer, scenario, stop), daemon=True).start()
 
     settings = UpSettings(SCENARIO, plant="ros2", out=tmp_path / "up", timeout_s=120.0,
-                          obstacles="none" if obstacles == "ros2" else None)
+                          obstacles="none" if obstacles == "ros2" else None,
+                          duration_s=OBSTACLE_RUN_S if obstacles == "ros2" else None)
     try:
         metrics = up(settings, on_router=on_router)
     finally:
@@ -62,10 +67,14 @@ def test_the_loop_closes_through_ros2_topics_clear_of_the_obstacle_and_at_the_go
         for peer in peers:
             peer.close()
     peer = peers[0]
-    summary = {k: metrics.get(k) for k in ("min_h_m", "final_position_error_m", "duration_s")}
+    summary = {k: metrics.get(k) for k in ("min_h_m", "min_H_m", "final_position_error_m", "duration_s")}
     print(f"{SCENARIO}, obstacle {obstacles}: {summary}, {len(peer.commands)} commands")
     assert metrics["min_h_m"] > 0.0, summary
-    assert metrics["final_position_error_m"] <= 0.005, summary
+    assert metrics["min_H_m"] < 0.5, summary  # the controller's barriers saw the obstacle near the arm
+    if obstacles == "phantom":
+        assert metrics["final_position_error_m"] <= 0.005, summary
+    else:
+        assert metrics["duration_s"] == pytest.approx(OBSTACLE_RUN_S, abs=1.0), summary
     assert not peer.commands[-1].u_rad_s.any(), "the bridge's last command is not zero"
     assert peer.bad_attachments == 0
     log = (tmp_path / "up" / "ros2.log").read_text()
