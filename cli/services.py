@@ -101,6 +101,13 @@ def add_view_flag(parser: argparse.ArgumentParser) -> None:
                         "(`rerun` listens on rerun+http://127.0.0.1:9876/proxy); the .rrd is written all the same")
 
 
+def add_figures_flag(parser: argparse.ArgumentParser) -> None:
+    """`--figures/--no-figures`, the same on `fasm recorder` and `fasm up`."""
+    parser.add_argument("--figures", action=argparse.BooleanOptionalAction, default=True,
+                        help="write the figures (PNG) beside metrics.json at the end (the default); --no-figures "
+                        "writes the recording and metrics.json only, a few seconds sooner")
+
+
 def cmd_recorder(args: argparse.Namespace) -> int:
     """The rerun recorder of the scenario's run."""
     from fasm.recorder.node import main
@@ -108,7 +115,7 @@ def cmd_recorder(args: argparse.Namespace) -> int:
     from fasm.transport import connection_from_args
 
     return main(connection_from_args(args), keys(args), load_scenario(args.scenario), Path(args.out),
-                live_view(args.view))
+                live_view(args.view), figures=args.figures)
 
 
 def cmd_ur_gateway(args: argparse.Namespace) -> int:
@@ -257,6 +264,7 @@ def _add_sim_obstacles_recorder(sub: Any) -> None:
                  "when the sim is done, DIR/metrics.json and the figures.", "recorder")
     p.add_argument("--out", default="out/recording", metavar="DIR", help="output folder")
     add_view_flag(p)
+    add_figures_flag(p)
     p.set_defaults(func=cmd_recorder)
 
 

@@ -11,7 +11,7 @@ from typing import Any
 from fasm.cli.common import add_overrides, add_stack_rt_priority, deprecated, overrides, summary_text
 
 
-def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
+def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path, figures: bool = True) -> None:
     """The run's summary (the body's clearance with its link, the points' min h), the controller's latency and the
     deadlines (realtime)."""
     from fasm.stack import stack_reports
@@ -31,7 +31,7 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path) -> None:
     controller = stack_reports(out).get("controller") or {}
     if controller.get("stale_state"):
         print(f"  the controller braked {controller['stale_state']} times on a joint state older than its limit")
-    print(f"wrote {out}/recording.rrd, {out}/metrics.json, figures and one log per service")
+    print(f"wrote {out}/recording.rrd, {out}/metrics.json{', figures' if figures else ''} and one log per service")
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -49,7 +49,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                           accel_limit_rad_s2=args.accel_limit_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
                           duration_s=args.duration_s, rate_hz=args.rate_hz,
-                          view=None if view is None else view.flag())
+                          view=None if view is None else view.flag(), figures=args.figures)
     for line in caps_text(settings):
         print(f"fasm up: {line}", flush=True)
     if view is not None and not view.serves:
@@ -84,14 +84,14 @@ def cmd_up(args: argparse.Namespace) -> int:
     if not metrics:  # a cell alone: no task to judge
         print(f"fasm up: stopped; one log per service in {out}")
         return 0
-    _print_metrics(metrics, time.perf_counter() - t0, out)
+    _print_metrics(metrics, time.perf_counter() - t0, out, args.figures)
     return 0
 
 
 def add_up(sub: Any) -> None:
     """`fasm up`."""
     from fasm.cell import GATEWAY_DEFAULT_ACCEL_RAD_S2, GATEWAY_DEFAULT_MAX_SPEED_RAD_S
-    from fasm.cli.services import add_view_flag
+    from fasm.cli.services import add_figures_flag, add_view_flag
 
     p = sub.add_parser("up", help="run the whole distributed stack (router + services as processes)",
                        description="Start the Zenoh router and every service as separate processes, show progress, "
@@ -134,5 +134,6 @@ def add_up(sub: Any) -> None:
                    "ts_s = 0.04)")
     p.add_argument("--out", metavar="DIR", help="output folder (default: out/up-SCENARIO)")
     add_view_flag(p)
+    add_figures_flag(p)
     add_stack_rt_priority(p)
     p.set_defaults(func=cmd_up)

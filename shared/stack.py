@@ -139,6 +139,7 @@ class UpSettings:
     duration_s: float | None = None  # run the plant this long instead of the task's duration
     rate_hz: float | None = None  # the controller's planning rate (and the sim's deadlines); None: 1 / ts_s
     recorder: bool = True  # False: no recorder (no recording, metrics or figures; `fasm bench stack --no-recorder`)
+    figures: bool = True  # False: the recorder writes the recording and metrics.json only (`--no-figures`)
     view: str | None = None  # the recorder's --view: a loopback port it serves the live view on, or a viewer's URL
     # --plant ur only: the gateway's dry run and caps (None: the cell's [limits], else the gateway's defaults)
     dry_run: bool = False
@@ -258,7 +259,8 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
         raise ConfigError(f"--view {s.view}: the live view is the recorder's, and this run has none "
                           f"({'a cell alone records nothing' if cell_alone else 'the recorder is off'})")
     view = ["--view", s.view] if s.view is not None else []
-    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + view + connect, "recorder")} \
+    figures = [] if s.figures else ["--no-figures"]
+    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + view + figures + connect, "recorder")} \
         if recorded else {}
     rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.

@@ -286,6 +286,7 @@ def test_the_demo_runs_from_the_image_install(installed):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["provenance"]["git_commit"] == "not a git checkout"  # the installed copy ran, not this checkout
     assert (out / "recording.rrd").stat().st_size > 0
+    assert {p.name for p in out.glob("*.png")} >= {"trajectory.png", "safety_H.png", "decay_rates.png"}  # the figures
     for name in ("observer", "controller", "sim", "recorder"):
         assert "stopped; dropped nothing" in (out / f"{name}.log").read_text(), name
 

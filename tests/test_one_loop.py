@@ -23,7 +23,7 @@ def both_ways(tmp_path_factory):
     processes, lockstep) and by the evaluation loop."""
     out = tmp_path_factory.mktemp("up")
     with time_limit(150):
-        done = subprocess.run(FASM + ["up", "exp1-large-fast", "--duration-s", str(DURATION_S), "--out", str(out)],
+        done = subprocess.run(FASM + ["up", "exp1-large-fast", "--duration-s", str(DURATION_S), "--no-figures", "--out", str(out)],
                               capture_output=True, text=True, timeout=140)
     assert done.returncode == 0, done.stdout + done.stderr
     scenario = load_scenario("exp1-large-fast")

@@ -51,7 +51,7 @@ def run(scenario: str, out: Path, final: dict | None = None, **settings) -> tupl
     final = {} if final is None else final
     emu = emulator_at_start_pose(str(scenario))
     try:
-        metrics = up(UpSettings(str(scenario), plant="ur", out=out, robot_ip=emu.ip, timeout_s=120.0, **settings))
+        metrics = up(UpSettings(str(scenario), plant="ur", figures=False, out=out, robot_ip=emu.ip, timeout_s=120.0, **settings))
     finally:
         final.update(emu.status())
         emu.stop()
@@ -117,7 +117,7 @@ def test_a_dry_run_of_the_stack_sends_no_speedj_and_no_script_to_the_robot(tmp_p
     emu = emulator_at_start_pose("exp1-large-fast")
     try:
         q_before = emu.status()["q"]
-        up(UpSettings("exp1-large-fast", plant="ur", out=tmp_path / "up", robot_ip=emu.ip, timeout_s=60.0,
+        up(UpSettings("exp1-large-fast", plant="ur", figures=False, out=tmp_path / "up", robot_ip=emu.ip, timeout_s=60.0,
                       dry_run=True, duration_s=6.0))
         st = emu.status()
     finally:
@@ -183,7 +183,7 @@ def test_the_phantoms_wait_while_a_stopped_program_holds_the_arm_at_start_up_and
     injector = threading.Thread(target=lambda: sent.extend(stop_program_at_start_up_and_mid_run(emu, out, done)))
     injector.start()
     try:
-        metrics = up(UpSettings("exp1-large-fast", plant="ur", out=out, robot_ip=emu.ip, timeout_s=120.0,
+        metrics = up(UpSettings("exp1-large-fast", plant="ur", figures=False, out=out, robot_ip=emu.ip, timeout_s=120.0,
                                 duration_s=HELD_RUN_S))
     finally:
         done.set()

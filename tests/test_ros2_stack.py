@@ -57,7 +57,7 @@ def test_the_loop_closes_through_ros2_topics_clear_of_the_obstacle_and_at_the_go
         if obstacles == "ros2":
             threading.Thread(target=play_obstacles, args=(peer, scenario, stop), daemon=True).start()
 
-    settings = UpSettings(SCENARIO, plant="ros2", out=tmp_path / "up", timeout_s=120.0,
+    settings = UpSettings(SCENARIO, plant="ros2", out=tmp_path / "up", timeout_s=120.0, figures=False,
                           obstacles="none" if obstacles == "ros2" else None,
                           duration_s=OBSTACLE_RUN_S if obstacles == "ros2" else None)
     try:

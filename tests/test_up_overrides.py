@@ -85,11 +85,12 @@ def test_fasm_up_runs_the_stack_with_the_overrides(tmp_path):
     least-violation fallback, and the recorder's metrics carry the overridden scenario's hash."""
     out = tmp_path / "up"
     argv = ["up", "exp1-large-fast", "--horizon", "5", "--set", 'controller.fallback="least-violation"', "--duration-s",
-            "2", "--out", str(out)]
+            "2", "--no-figures", "--out", str(out)]
     run = subprocess.run(FASM + argv, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout + run.stderr
     assert f"every service reads {out / 'scenario.toml'}" in run.stdout
     assert "fasm N=5" in run.stdout  # the summary's controller line
+    assert (out / "metrics.json").is_file() and not list(out.glob("*.png"))  # --no-figures
     assert "exp1-large-fast, fasm N=5" in (out / "controller.log").read_text()
     metrics = json.loads((out / "metrics.json").read_text())
     expected = load_scenario("exp1-large-fast", ('controller.fallback="least-violation"', "controller.horizon=5"))

@@ -451,7 +451,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     try:
         assert emu.status()["q"] == pytest.approx(q0.tolist())
         t0, wall_start = time.monotonic(), time.time()
-        metrics = up(UpSettings(str(toml), plant="ur", lockstep=True, out=tmp_path / "up", robot_ip=emu.ip,
+        metrics = up(UpSettings(str(toml), plant="ur", lockstep=True, figures=False, out=tmp_path / "up", robot_ip=emu.ip,
                                 port=port, timeout_s=75.0))
         wall = time.monotonic() - t0
         thread.join(1.0)

@@ -133,9 +133,11 @@ class _Writer:
                 rec.log_body_clearance(self.rel(msg.t_s), msg.min_distance_m, msg.links)
 
 
-def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: LiveView | None = None) -> int:
+def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: LiveView | None = None,
+         figures: bool = True) -> int:
     """Record until a plant says "done" or the recorder is stopped; 1 when a finished run recorded no step.
-    With `view` the recording also streams to a live viewer while it runs (fasm.recorder.live_view)."""
+    With `view` the recording also streams to a live viewer while it runs (fasm.recorder.live_view); without
+    `figures` it writes the recording and metrics.json only (the figures take seconds after the run)."""
     from fasm.recorder.rerun_log import RerunRecorder
     from fasm.recorder.stream_metrics import StreamLog, build_result
 
@@ -202,10 +204,11 @@ def main(conn: Connection, keys: Keys, scenario: Scenario, out: Path, view: Live
             code = 1 if done.is_set() else 0
         else:
             write_metrics(out / "metrics.json", result.metrics, scenario)
-            from fasm.recorder.figures import write_figures
+            if figures:
+                from fasm.recorder.figures import write_figures
 
-            write_figures(result, out)
-            say.info("wrote %s, %s and figures", out / "recording.rrd", out / "metrics.json")
+                write_figures(result, out)
+            say.info("wrote %s, %s%s", out / "recording.rrd", out / "metrics.json", " and figures" if figures else "")
     if view is not None and rec.view_error is not None:
         say.warning("the live view at %s did not get the whole run: %s", view.viewer_url, rec.view_error)
     return code
