@@ -11,7 +11,7 @@ COPY evaluation evaluation
 COPY tools tools
 COPY cli cli
 RUN pip install --no-cache-dir ".[stack]"
-# numba compiles the controller's kernels once, into the image, instead of at every container start.
-RUN python -c "from fasm.controller.mpc import compile_kernels; compile_kernels()"
+# numba compiles the kernels once, into the image, instead of in every service at every container start.
+RUN fasm precompile
 # Outputs (recordings, metrics, figures) go to /app/out, a volume in docker-compose.yml.
 ENTRYPOINT ["fasm"]

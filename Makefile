@@ -1,5 +1,6 @@
 # Two commands for a fresh machine with only Python 3.11+: `make demo` runs the main job, `make test` the tests.
-# Each creates (or refreshes) the virtual environment .venv and installs what FASM needs into it.
+# Each creates (or refreshes) the virtual environment .venv, installs what FASM needs into it and compiles the
+# kernels into their cache (`fasm precompile`).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -11,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[stack,reference,solvers,cluster,test,ros2-test]"
+	$(BIN)/fasm precompile
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     goto.add_goto(sub)
     services.add_services(sub)
     tools.add_ur_emulator(sub)
+    tools.add_precompile(sub)
     sweeps.add_sweep(sub)
     sweeps.add_escape(sub)
     qp_corpus.add_corpus_parser(sub)

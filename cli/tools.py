@@ -1,5 +1,5 @@
-"""`fasm observer-bound`, `fasm body` and `fasm ur-emulator`: the GPIO's error bound, the body model's capsules and
-the UR controller emulator."""
+"""`fasm observer-bound`, `fasm body`, `fasm ur-emulator` and `fasm precompile`: the GPIO's error bound, the body
+model's capsules, the UR controller emulator and the kernels' cache."""
 
 from __future__ import annotations
 
@@ -105,3 +105,20 @@ def add_ur_emulator(sub: Any) -> None:
                        "port listens and serves until stopped.")
     add_emulator_args(p)
     p.set_defaults(func=cmd_ur_emulator)
+
+
+def cmd_precompile(args: argparse.Namespace) -> int:
+    """Compile the numba kernels into their cache."""
+    from fasm.evaluation.precompile import precompile
+
+    return 0 if precompile() else 1
+
+
+def add_precompile(sub: Any) -> None:
+    """`fasm precompile`."""
+    p = sub.add_parser("precompile", help="compile the numba kernels into their on-disk cache (make venv and the image "
+                       "run it)", description="Compile the controller's and the robot model's numba kernels into their "
+                       "cache (__pycache__ beside the source, or NUMBA_CACHE_DIR) by running the paper's and the "
+                       "recommended controller for a few steps (about 30 s of CPU the first time, 2 s after). Without "
+                       "it the first run compiles them in every service that starts before a cache exists.")
+    p.set_defaults(func=cmd_precompile)

@@ -101,6 +101,20 @@ def test_bench_reference_runs_both_controllers_side_by_side(tmp_path, capsys):
     assert "| exp1-large-fast | 1 | reference |" in capsys.readouterr().out
 
 
+def test_precompile_leaves_every_kernel_the_controllers_call_compiled(capsys):
+    """`fasm precompile` (make venv, the image): the paper's and the recommended controller's kernels compiled or
+    loaded from the cache, counted in its line."""
+    from fasm.cli import main
+    from fasm.evaluation.precompile import kernels
+
+    assert main(["precompile"]) == 0
+    ready = {name for name, d in kernels().items() if d.signatures}
+    assert {"fasm.robot._chain_kinematics", "fasm.robot._chain_points", "fasm.plant._capped_substep",
+            "fasm.controller.kernels.fill_cbf_rows", "fasm.controller.kernels.fill_body_rows",
+            "fasm.controller.kernels.fill_tracking", "fasm.controller.kernels.normalised_objective"} <= ready, ready
+    assert f"fasm precompile: {len(ready)} of {len(kernels())} kernels ready" in capsys.readouterr().out
+
+
 def test_the_convenience_flags_are_settings_applied_after_set():
     """--controller, --horizon, --p-gamma and --delay-s stand for --set settings, applied after the --set ones (so a
     flag wins over a --set of the same key), and change the scenario exactly as those settings do."""
