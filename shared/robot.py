@@ -163,7 +163,7 @@ class RobotModel:
         """Positions and Jacobians of every barrier point and capsule end, and the end-effector pose, at joint angles
         q [rad]: the chain's forward kinematics in one compiled kernel (`_chain_kinematics`; tests/test_robot.py
         holds it to pinocchio's frames and Jacobians)."""
-        q = np.asarray(q, dtype=float)
+        q = np.array(q, dtype=float)  # writable and contiguous: the one signature compiled (fasm precompile)
         n = len(self._parent)
         every, J_every = np.empty((n, 3)), np.empty((n, 3, self.nq))
         J_ee, quat_wxyz = np.empty((7, self.nq)), np.empty(4)
@@ -184,7 +184,7 @@ class RobotModel:
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector); q of shape
         (S, 6) gives them at each of S configurations, (S, P+1, 3)."""
-        q = np.asarray(q, dtype=float)
+        q = np.array(q, dtype=float)  # writable and contiguous: the one signature compiled (fasm precompile)
         P = len(self.point_frame_ids)
         many = q.reshape(-1, self.nq)
         out = np.empty((len(many), P, 3))

@@ -127,7 +127,7 @@ class FasmController:
         still while fewer than `expected_obstacles` (default: every slot) have an estimate."""
         lay, parts = self.layout, self.parts
         t0 = time.perf_counter()
-        q = np.asarray(q, dtype=float)
+        q = np.array(q, dtype=float)  # a writable copy: a decoded message's q is read-only, another kernel signature
         kin = self.robot.kinematics(q)
         assembly = self._assemble(q, kin, reference, obstacles, t_s)
         t_built = time.perf_counter()

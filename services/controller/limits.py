@@ -32,7 +32,7 @@ def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.n
     (docs/DECISIONS.md, "The joint box and the world frame"), so the bounds always hold 0."""
     box_lo, box_hi = np.empty(N_JOINTS), np.empty(N_JOINTS)
     kernels.joint_box(np.asarray(joint_min_rad, dtype=float), np.asarray(joint_max_rad, dtype=float),
-                      np.asarray(q, dtype=float), box_lo, box_hi)
+                      np.array(q, dtype=float), box_lo, box_hi)  # writable, as every kernel's arrays: one signature
     return box_lo, box_hi
 
 
