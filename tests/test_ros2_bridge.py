@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from fasm.cell import Ros2Settings, cell_from_dict
+from fasm.command_policy import Hold
 from fasm.errors import ConfigError, WireError
+from fasm.holds import HoldCause
 from fasm.messages import ControllerDiagnostics, ObstacleEstimateMessage
 from fasm.robot import JOINT_NAMES
 from fasm.ros2 import bridge
@@ -97,44 +99,50 @@ def test_a_goal_in_another_frame_is_refused(codec):
 def test_no_motion_before_a_fresh_state_and_a_live_controller():
     gate = bridge.CommandGate(0.6, 0.05)
     u = np.full(6, 0.1)
-    assert gate.command(u, 0.0).hold is bridge.Hold.NOT_STARTED
-    gate.started = True
-    assert gate.command(u, 0.0).hold is bridge.Hold.NO_STATE
+    assert gate.command(u, 0.0).hold is Hold.NOT_STARTED and gate.cause(0.0) is HoldCause.NOT_STARTED
+    gate.start()
+    verdict = gate.command(u, 0.0)
+    assert verdict.hold is Hold.STATE_STALE and gate.message(verdict.hold) == "no joint state yet"
     gate.state(0.0)
-    assert gate.command(u, 0.01).hold is bridge.Hold.NO_CONTROLLER
-    gate.controller_alive = True
+    assert gate.command(u, 0.01).hold is Hold.CONTROLLER_GONE and gate.cause(0.01) is HoldCause.CONTROLLER_GONE
+    gate.controller(alive=True)
+    assert gate.cause(0.02) is HoldCause.NO_COMMAND
     verdict = gate.command(u, 0.02)
-    assert verdict.hold is bridge.Hold.MOVING and not verdict.refused
+    assert verdict.hold is None and not verdict.refused and gate.cause(0.02) is None
     np.testing.assert_array_equal(verdict.u_rad_s, u)
 
 
 def test_stale_states_a_gone_controller_and_the_end_send_zero_once_then_again_while_held():
     gate = bridge.CommandGate(0.6, 0.05)
-    gate.started = gate.controller_alive = True
+    gate.start()
+    gate.controller(alive=True)
     gate.state(0.0)
-    assert gate.command(np.full(6, 0.1), 0.01).hold is bridge.Hold.MOVING
+    assert gate.command(np.full(6, 0.1), 0.01).hold is None
     assert gate.poll(0.04) is None
     zero = gate.poll(0.051)
-    assert zero.hold is bridge.Hold.STATE_STALE and not zero.u_rad_s.any()
-    assert gate.command(np.full(6, 0.1), 0.052).hold is bridge.Hold.STATE_STALE
-    assert gate.poll(0.06) is None and gate.poll(0.051 + bridge.ZERO_REPEAT_S).hold is bridge.Hold.STATE_STALE
+    assert zero.hold is Hold.STATE_STALE and not zero.u_rad_s.any()
+    assert gate.message(zero.hold) == "the joint states went stale"
+    assert gate.command(np.full(6, 0.1), 0.052).hold is Hold.STATE_STALE
+    assert gate.poll(0.06) is None and gate.poll(0.051 + bridge.ZERO_REPEAT_S).hold is Hold.STATE_STALE
     gate.state(1.0)
-    assert gate.poll(1.0) is None
-    gate.controller_alive = False
-    assert gate.poll(1.001).hold is bridge.Hold.NO_CONTROLLER
-    gate.finished = True
-    assert gate.poll(1.002).hold is bridge.Hold.FINISHED
+    assert gate.poll(1.0) is None and gate.cause(1.0) is HoldCause.NO_COMMAND  # fresh again: waits for a command
+    gate.controller(alive=False)
+    assert gate.poll(1.001).hold is Hold.CONTROLLER_GONE
+    gate.finish()
+    assert gate.poll(1.002).hold is Hold.RUN_ENDED and gate.cause(1.002) is HoldCause.RUN_ENDED
     assert gate.counts["zero: the joint states went stale"] == 1 and gate.counts["held: the joint states went stale"] == 1
 
 
 def test_a_command_above_the_speed_cap_is_refused_with_zero_and_counted():
     gate = bridge.CommandGate(0.6, 0.05)
-    gate.started = gate.controller_alive = True
+    gate.start()
+    gate.controller(alive=True)
     gate.state(0.0)
     verdict = gate.command([0.0, 0.0, -0.61, 0.0, 0.0, 0.0], 0.0)
-    assert verdict.hold is bridge.Hold.MOVING and not verdict.u_rad_s.any()
-    assert "joint 2 at 0.6100 rad/s is above the cell's speed cap 0.6 rad/s" in verdict.refused
+    assert verdict.hold is None and not verdict.u_rad_s.any()
+    assert "joint 2 at 0.6100 rad/s is above the cell's speed cap 0.6 rad/s; sent zero" in verdict.refused
     assert "not 6 finite" in gate.command([np.nan] * 6, 0.0).refused
+    assert gate.counts["refused: not 6 finite velocities"] == 1
     assert gate.counts["refused: above the speed cap"] == 1 and gate.counts["sent"] == 0
 
 

@@ -298,7 +298,7 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
 def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(emu):
     out = run_child("""
         import rtde_receive
-        from fasm.ur_gateway.watchdog import Watchdog
+        from fasm.command_policy import Watchdog
         r = rtde_receive.RTDEReceiveInterface(IP)
         wd = Watchdog(command_timeout_s=10.0, state_timeout_s=0.05)
         wd.feed_command()

@@ -11,7 +11,7 @@ from fasm.errors import ConfigError
 from fasm.ur_gateway.command_path import HostClockMap
 from fasm.ur_gateway.command_filter import SafeCommandFilter
 from fasm.ur_gateway.startup import drift_allowance_rad, resume_check
-from fasm.ur_gateway.watchdog import Watchdog
+from fasm.command_policy import Watchdog
 from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
 
 

@@ -7,10 +7,10 @@ scale.x), geometry_msgs/PoseStamped to :class:`fasm.messages.ReferencePose` afte
 joint velocities as std_msgs/Float64MultiArray in ur_robot_driver's joint order, the observer's estimates and the
 barrier points as a MarkerArray, each control step as a diagnostic_msgs/DiagnosticArray.
 
-:class:`CommandGate` is the gateway's safety policy for a controller that cannot refuse a command itself
-(forward_velocity_controller holds the last command it got, for ever): no motion command before a fresh joint state
-and a live controller; a zero command when the joint states go stale, when the controller's liveliness goes, when a
-command exceeds the speed cap (refused, counted, said once) and at the end.
+:class:`CommandGate` applies the UR gateway's command policy (:mod:`fasm.command_policy`) for a controller that
+cannot refuse a command itself (forward_velocity_controller holds the last command it got, for ever): no motion
+command before a fresh joint state and a live controller; a zero command when the joint states go stale, when the
+controller's liveliness goes, when a command exceeds the speed cap (refused, counted, said once) and at the end.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
-from enum import Enum
 from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from fasm.command_policy import CAUSES, Event, Hold, Watchdog, refusing, speed_refusal, transition
 from fasm.errors import WireError
 from fasm.holds import HoldCause
 from fasm.messages import (ControllerDiagnostics, JointState, MessageError, ObstacleEstimateMessage,
@@ -149,102 +149,108 @@ def pose_goal(msg: Any, world_frame: str) -> tuple[tuple[float, ...], tuple[floa
     return (float(p.x), float(p.y), float(p.z)), (float(o.w), float(o.x), float(o.y), float(o.z))
 
 
-class Hold(Enum):
-    """Why the gate holds the arm (sends zero), each with its message; MOVING when commands pass."""
-
-    MOVING = "commands pass"
-    NOT_STARTED = "the run has not started"
-    NO_STATE = "no joint state yet"
-    STATE_STALE = "the joint states went stale"
-    NO_CONTROLLER = "the controller is not alive"
-    FINISHED = "the run is over"
-
-
-_CAUSES = {Hold.NOT_STARTED: HoldCause.NOT_STARTED, Hold.NO_STATE: HoldCause.STATE_STALE,
-           Hold.STATE_STALE: HoldCause.STATE_STALE, Hold.NO_CONTROLLER: HoldCause.CONTROLLER_GONE,
-           Hold.FINISHED: HoldCause.RUN_ENDED}
-
-
-def hold_cause(hold: Hold, moved: bool) -> HoldCause | None:
-    """The gateway's name for a hold (fasm.holds, which the phantom player waits on): None once a command has moved
-    the arm since the last hold (`moved`), NO_COMMAND before."""
-    if hold is Hold.MOVING:
-        return None if moved else HoldCause.NO_COMMAND
-    return _CAUSES[hold]
+# what the gate says of the hold that refuses commands (in fasm.command_policy.REFUSALS's order)
+HOLD_MESSAGES = {Hold.RUN_ENDED: "the run is over", Hold.NOT_STARTED: "the run has not started",
+                 Hold.STATE_STALE: "the joint states went stale", Hold.CONTROLLER_GONE: "the controller is not alive"}
+NO_STATE_MESSAGE = "no joint state yet"
 
 
 @dataclass(frozen=True)
 class Verdict:
-    """What the gate does with a command: the velocities to send [rad/s] (zeros when held) and the reason."""
+    """What the gate does with a command: the velocities to send [rad/s] (zeros when held) and the hold that
+    refuses commands (None when they pass)."""
 
     u_rad_s: np.ndarray
-    hold: Hold
+    hold: Hold | None
     refused: str = ""  # a command refused though the arm may move: why (above the speed cap, not finite)
 
 
 class CommandGate:
-    """The safety policy between the controller's commands and the arm. Times are given, on the host clock [s] (the
+    """fasm.command_policy between the controller's commands and the arm. Times are given, on the host clock [s] (the
     stack clock, which the driver's stamps are on too): a joint state's time is its stamp, so a state that arrives
     late is as old as its stamp says."""
 
     def __init__(self, max_speed_rad_s: float, state_timeout_s: float, n_joints: int = len(JOINT_NAMES)) -> None:
-        self.max_speed_rad_s, self.state_timeout_s, self.n = max_speed_rad_s, state_timeout_s, n_joints
-        self.started = self.finished = False
-        self.controller_alive = False
-        self.last_state_s: float | None = None
+        self.max_speed_rad_s, self.n = max_speed_rad_s, n_joints
+        self.freshness = Watchdog(state_timeout_s=state_timeout_s)
+        self.holds = Hold.NOT_STARTED | Hold.STATE_STALE | Hold.CONTROLLER_GONE | Hold.NO_COMMAND
         self.counts: Counter[str] = Counter()
-        self._held: Hold | None = None  # the hold last said, None before the first
+        self._held: Hold | None = None  # the hold whose zero went out last (None: none yet, or a command passed since)
         self._last_zero_s = -math.inf
-        self.moved = False  # a command has passed since the last hold
 
-    def state(self, now_s: float) -> None:
-        self.last_state_s = now_s
+    def _fire(self, event: Event) -> None:
+        self.holds = transition(self.holds, event)[0]
 
-    def hold(self, now_s: float) -> Hold:
-        """Why the arm is held now, or MOVING."""
-        if self.finished:
-            return Hold.FINISHED
-        if not self.started:
-            return Hold.NOT_STARTED
-        if self.last_state_s is None:
-            return Hold.NO_STATE
-        if now_s - self.last_state_s > self.state_timeout_s:
-            return Hold.STATE_STALE
-        if not self.controller_alive:
-            return Hold.NO_CONTROLLER
-        return Hold.MOVING
+    @property
+    def started(self) -> bool:
+        return not self.holds & Hold.NOT_STARTED
+
+    @property
+    def finished(self) -> bool:
+        return bool(self.holds & Hold.RUN_ENDED)
+
+    def start(self) -> None:
+        self._fire(Event.RUN_STARTED)
+
+    def finish(self) -> None:
+        self._fire(Event.SHUTDOWN)
+
+    def controller(self, alive: bool) -> None:
+        """The controller's liveliness token came (`alive`) or went."""
+        self._fire(Event.CONTROLLER_BACK if alive else Event.CONTROLLER_GONE)
+
+    def state(self, stamp_s: float) -> None:
+        """A joint state stamped `stamp_s`."""
+        self.freshness.feed_state(stamp_s, now=stamp_s)
+
+    def hold(self, now_s: float) -> Hold | None:
+        """The hold that refuses commands now, or None."""
+        fresh = self.freshness.state_fresh(now_s)
+        if fresh == bool(self.holds & Hold.STATE_STALE):
+            self._fire(Event.STATE_FRESH if fresh else Event.STATE_STALE)
+        return refusing(self.holds)
+
+    def message(self, hold: Hold | None) -> str:
+        """What the gate says of `hold`."""
+        if hold is None:
+            return "commands pass"
+        no_state = hold is Hold.STATE_STALE and self.freshness.last_advance_at is None
+        return NO_STATE_MESSAGE if no_state else HOLD_MESSAGES[hold]
+
+    def cause(self, now_s: float) -> HoldCause | None:
+        """The hold's cause in fasm.holds's terms (which the phantom player waits on): None once a command has moved
+        the arm since the last hold, NO_COMMAND before."""
+        hold = self.hold(now_s)
+        return CAUSES[hold] if hold is not None else CAUSES.get(self.holds & Hold.NO_COMMAND)
 
     def command(self, u_rad_s: Any, now_s: float) -> Verdict:
         """The controller's command through the gate: itself, or zeros with the reason (counted)."""
         zero = np.zeros(self.n)
         hold = self.hold(now_s)
-        if hold is not Hold.MOVING:
-            self.counts[f"held: {hold.value}"] += 1
+        if hold is not None:
+            self.counts[f"held: {self.message(hold)}"] += 1
             return Verdict(zero, hold)
-        u = np.asarray(u_rad_s, dtype=float)
-        if u.shape != (self.n,) or not np.isfinite(u).all():
-            self.counts["refused: not 6 finite velocities"] += 1
-            return Verdict(zero, hold, f"command {u.tolist()} is not {self.n} finite joint velocities [rad/s]")
-        peak = float(np.max(np.abs(u)))
-        if peak > self.max_speed_rad_s:
-            self.counts["refused: above the speed cap"] += 1
-            return Verdict(zero, hold, f"command {np.round(u, 4).tolist()} rad/s: joint {int(np.argmax(np.abs(u)))} at "
-                           f"{peak:.4f} rad/s is above the cell's speed cap {self.max_speed_rad_s} rad/s; sent zero")
+        refused = speed_refusal(u_rad_s, self.max_speed_rad_s, self.n, "the cell's speed cap")
+        if refused is not None:
+            key = "above the speed cap" if refused.reason == "too_fast" else f"not {self.n} finite velocities"
+            self.counts[f"refused: {key}"] += 1
+            return Verdict(zero, hold, refused.message + ("; sent zero" if refused.reason == "too_fast" else ""))
         self.counts["sent"] += 1
-        self._held, self.moved = Hold.MOVING, True
-        return Verdict(u, hold)
+        self._held = None
+        self._fire(Event.COMMAND_SENT)
+        return Verdict(np.asarray(u_rad_s, dtype=float), hold)
 
     def poll(self, now_s: float) -> Verdict | None:
-        """A zero command to send now, or None: at once when the arm becomes held (the state goes stale, the
-        controller goes, the run ends), then every ZERO_REPEAT_S while it stays held once it has moved."""
+        """A zero command to send now, or None: at once when the hold changes (the state goes stale, the controller
+        goes, the run ends), then every ZERO_REPEAT_S while it lasts."""
         hold = self.hold(now_s)
-        if hold is Hold.MOVING:
+        if hold is None:
             return None
         changed = hold is not self._held
-        if changed or (self._held is not None and now_s - self._last_zero_s >= ZERO_REPEAT_S):
+        if changed or now_s - self._last_zero_s >= ZERO_REPEAT_S:
             if changed:
-                self.counts[f"zero: {hold.value}"] += 1
-            self._held, self._last_zero_s, self.moved = hold, now_s, False
+                self.counts[f"zero: {self.message(hold)}"] += 1
+            self._held, self._last_zero_s = hold, now_s
             return Verdict(np.zeros(self.n), hold)
         return None
 

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fasm.command_policy import Hold
 from fasm.errors import FasmError, WireError
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointVelocityCommand, ObstacleEstimateMessage
@@ -109,7 +110,7 @@ class _Bridge:
         self.estimates: dict[int, ObstacleEstimateMessage] = {}
         self.latency_ms: list[float] = []  # a command's arrival to the return of its ROS put
         self.last_refusal = ""
-        self.said_hold: bridge.Hold | None = None
+        self.said_hold: Hold | None = None
         e = self.graph.endpoints
         self.pubs = {role: _RosPublisher(node.session, e[role], self.codec) for role in ("command", "markers",
                                                                                          "diagnostics")}
@@ -231,7 +232,7 @@ class _Bridge:
             return
         with self.lock:  # held while it puts: a zero of the loop cannot overtake it
             verdict = self.gate.command(msg.u_rad_s, time.time())
-            if verdict.hold is not bridge.Hold.MOVING:
+            if verdict.hold is not None:
                 return  # the loop sends the zero command of a hold
             self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
         if verdict.refused and verdict.refused.split(":")[0] != self.last_refusal.split(":")[0]:
@@ -242,7 +243,7 @@ class _Bridge:
     def on_controller_token(self, sample: Any) -> None:
         alive = sample.kind == self.node.zenoh.SampleKind.PUT
         with self.lock:
-            self.gate.controller_alive = alive
+            self.gate.controller(alive)
             verdict = self.gate.poll(time.time()) if not alive else None
             if verdict is not None:  # at once, not at the loop's next round
                 self.send_zero(verdict)
@@ -271,8 +272,8 @@ class _Bridge:
     def send_zero(self, verdict: bridge.Verdict) -> None:
         """Put a zero command; say why once per hold (it is sent again every ZERO_REPEAT_S while the hold lasts)."""
         self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
-        if verdict.hold is not self.said_hold and verdict.hold is not bridge.Hold.NOT_STARTED:
-            self.say(f"zero command: {verdict.hold.value}")
+        if verdict.hold is not self.said_hold and verdict.hold is not Hold.NOT_STARTED:
+            self.say(f"zero command: {self.gate.message(verdict.hold)}")
         self.said_hold = verdict.hold
 
     def publish_markers(self) -> None:
@@ -285,7 +286,7 @@ class _Bridge:
     def hold(self) -> str | None:
         """The key of the cause that holds the arm now (fasm.holds), None when commands move it."""
         with self.lock:
-            cause = bridge.hold_cause(self.gate.hold(time.time()), self.gate.moved)
+            cause = self.gate.cause(time.time())
         return None if cause is None else cause.key
 
     def markers_loop(self) -> None:
@@ -370,7 +371,7 @@ class _Bridge:
     def run(self, duration_s: float | None) -> bool:
         """Joint states out, commands in, until `duration_s` (True) or a stop (False)."""
         with self.lock:
-            self.gate.started = True
+            self.gate.start()
         self.say(f"running: {self.ros.joint_states_topic} in, {self.ros.command_topic} out (speed cap "
                  f"{self.settings.max_speed_rad_s} rad/s, {self.settings.max_speed_source})"
                  + (f" for {duration_s:.1f} s" if duration_s else ""))
@@ -398,7 +399,7 @@ class _Bridge:
     def finish(self, finished: bool) -> dict[str, Any]:
         """The zero command, the ROS graph undeclared; the report."""
         with self.lock:
-            self.gate.finished = True
+            self.gate.finish()
             verdict = self.gate.poll(time.time())
             if verdict is not None:
                 self.send_zero(verdict)

@@ -5,11 +5,13 @@ out. Refused: the wrong shape, not finite, no robot state, the link down, or the
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 
 import numpy as np
 
+from fasm.command_policy import speed_refusal
 from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, N_JOINTS, RobotState
 
@@ -60,20 +62,11 @@ class SafeCommandFilter:
 
     def filter(self, qd_rad_s, state: RobotState | None) -> np.ndarray | None:
         """The command to send, limited, or None (refused: see ``last_reason`` / ``rejected``)."""
-        try:
-            qd = np.asarray(qd_rad_s, dtype=float)
-        except (TypeError, ValueError):
-            self._refuse("shape", f"command {qd_rad_s!r} is not numeric: expected {self.n_joints} joint "
-                         "velocities [rad/s]")
+        refused = speed_refusal(qd_rad_s, math.inf, self.n_joints, "no cap")
+        if refused is not None:
+            self._refuse(refused.reason, refused.message)
             return None
-        if qd.shape != (self.n_joints,):
-            self._refuse("shape", f"command of shape {qd.shape}: expected ({self.n_joints},) joint "
-                         "velocities [rad/s]")
-            return None
-        if not np.all(np.isfinite(qd)):
-            self._refuse("non_finite", f"command {qd.tolist()} is not finite: expected finite joint "
-                         "velocities [rad/s]")
-            return None
+        qd = np.asarray(qd_rad_s, dtype=float)
         if state is None:
             self._refuse("no_state", "no robot state yet: motion needs a known safety and robot mode")
             return None

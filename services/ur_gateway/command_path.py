@@ -1,19 +1,12 @@
-"""The gateway's command path without Zenoh: commands in -> the gate of the run's state -> :class:`SafeCommandFilter`
--> ``speedJ``, and the state loop (:meth:`CommandPath.poll`) that publishes the robot's samples and decides every
-stop. It drives the supervised link process (a fake in tests) and speaks through :class:`Outputs` (the Zenoh shell
-of :mod:`fasm.ur_gateway.node`, or a recorder in tests):
-
-- a command is refused while the run has not started (``not_started``), during shutdown, after the controller's
-  liveliness token went away (until it is back), while the robot's state is stale, and on a new link until the
-  robot passed :func:`resume_check` on it (``link_recheck``); else the filter decides, and speedJ goes out;
-- a stop (``speedJ(0)`` at the link's stop deceleration) goes out when commands stop for ``command_timeout_s``, when
-  the robot's clock stops advancing for ``state_timeout_s``, when the robot leaves normal / running / playing (a
-  fault), when the controller goes, on every new link, and at shutdown;
-- the robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``;
-- the status names what holds the arm (``"hold"``, from :mod:`fasm.ur_gateway.path_state`) and goes out at once when
-  that changes: the phantom player moves its obstacles only while it is null. Every interval in which it held the
-  arm since the run's first state is kept on the stack clock (``"holds"``): the recorder reports them all, also
-  those from before it joined.
+"""The gateway's command path without Zenoh: commands in -> the refusals of :mod:`fasm.command_policy`'s state ->
+:class:`SafeCommandFilter` -> ``speedJ``, and the state loop (:meth:`CommandPath.poll`) that publishes the robot's
+samples, feeds the events of the policy's state machine and sends the stops it asks for (``speedJ(0)`` at the
+link's stop deceleration: commands stop for ``command_timeout_s``, the robot's clock for ``state_timeout_s``, a
+fault, the controller gone, a new link, shutdown). Motion resumes on a new link only once the robot passed
+:func:`resume_check` on it. The robot-side watchdog is kicked whenever nothing else went to the robot for
+``KICK_PERIOD_S``. The status names what holds the arm (``"hold"``), at once when that changes: the phantom player
+moves its obstacles only while it is null; every hold since the run's first state is kept on the stack clock
+(``"holds"``), for the recorder, also those from before it joined. It speaks through :class:`Outputs`.
 """
 
 from __future__ import annotations
@@ -27,16 +20,15 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from fasm import command_policy as policy
+from fasm.command_policy import Event, Hold, Watchdog
 from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
-from fasm.ur_gateway import path_state
 from fasm.ur_gateway.command_filter import SafeCommandFilter
-from fasm.ur_gateway.link import LinkEvent
-from fasm.ur_gateway.path_state import Event, Hold
+from fasm.ur_gateway.link import KickSpacing, LinkEvent
 from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState
 from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, drift_allowance_rad, resume_check
-from fasm.ur_gateway.watchdog import KickSpacing, Watchdog
 
 if TYPE_CHECKING:
     from fasm.ur_gateway.link_process import SupervisedLink
@@ -49,6 +41,20 @@ KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any
 ROBOT_WATCHDOG_S = 0.08
 STATUS_LATENCY_WINDOW = 2000
 HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this many
+INITIAL = Hold.NOT_STARTED | Hold.LINK_DOWN | Hold.STATE_STALE | Hold.NO_COMMAND
+NAMES = {Hold.RUN_ENDED: "stopping", Hold.LINK_DOWN: "link down", Hold.STATE_STALE: "robot state stale",
+         Hold.NOT_READY: "robot not ready ({fault})", Hold.LINK_RECHECK: "new link: checking the robot ({resume})",
+         Hold.CONTROLLER_GONE: "controller gone", Hold.NOT_STARTED: "waiting for the controller",
+         Hold.NO_COMMAND: "holding"}
+
+
+def state_name(state: Hold, moves_arm: bool, fault: str | None = None, resume: str | None = None) -> str:
+    """The state in words, for the status; "dry run" when a link that never moves the arm is held by nothing but
+    the lack of a command."""
+    h = policy.first(state)
+    if not moves_arm and h in (None, Hold.NO_COMMAND):
+        return "dry run"
+    return "commanding" if h is None else NAMES[h].format(fault=fault, resume=resume)
 
 
 def latency_stats(samples_s) -> dict | None:
@@ -114,7 +120,7 @@ class CommandPath:
         self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s, clock=clock)
         self.kicks = KickSpacing(KICK_PERIOD_S)
         self.lock = threading.Lock()
-        self.state = path_state.INITIAL
+        self.state = INITIAL
         self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
         self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
         self.stops: Counter[str] = Counter()  # stops by reason
@@ -150,7 +156,7 @@ class CommandPath:
     def fire(self, event: Event, stop_reason: str = "") -> bool:
         """Apply `event` to the state (call with self.lock held); brake now (speedJ(0) at the link's stop
         deceleration, never blocks) when the transition says so, counted under `stop_reason`. True when it did."""
-        self.state, stop = path_state.transition(self.state, event)
+        self.state, stop = policy.transition(self.state, event)
         if stop:
             self.link.stop()
             self.kicks.fed(self.clock())
@@ -176,11 +182,11 @@ class CommandPath:
 
     def state_name(self) -> str:
         """The gateway's state in words, for its status."""
-        return path_state.name(self.state, self.moves_arm, self.fault, self.resume_reason)
+        return state_name(self.state, self.moves_arm, self.fault, self.resume_reason)
 
     def hold_cause(self) -> HoldCause | None:
         """What holds the arm now, None when the controller's commands move it (in a dry run: are logged)."""
-        return path_state.cause(self.state, self.moves_arm, self.fault)
+        return policy.cause(self.state, self.moves_arm, self.fault)
 
     # ------------------------------------------------------------------------------------------ the run
     def say_events(self) -> bool:
@@ -281,7 +287,7 @@ class CommandPath:
                 live |= Hold.STATE_STALE
             if self.link.last_state_epoch != self.checked_epoch:
                 live |= Hold.LINK_RECHECK
-            why = path_state.refusal(live)
+            why = policy.refusal(live)
             if why is not None:
                 self.refused[why] += 1
                 return False

@@ -133,3 +133,19 @@ class DryRunLink:
 
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
         return self.stop()
+
+
+class KickSpacing:
+    """When the robot-side watchdog may be kicked: only after `gap_s` without any other input to the robot (the
+    control script reads its input registers once a robot period and the last package wins, so a kick right behind
+    a speedJ or a stop would overwrite it before the robot saw it; the command fed the watchdog anyway)."""
+
+    def __init__(self, gap_s: float) -> None:
+        self.gap_s = gap_s
+        self.last_input_s = -math.inf  # local monotonic time of the last input (speedJ, stop, kick)
+
+    def fed(self, now_s: float) -> None:
+        self.last_input_s = now_s
+
+    def kick_due(self, now_s: float) -> bool:
+        return now_s - self.last_input_s >= self.gap_s

@@ -33,10 +33,9 @@ from dataclasses import dataclass
 from fasm import logs
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import DryRunLink, EventLog, LinkEvent, LinkOptions, RobotLink
+from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
-from fasm.ur_gateway.watchdog import KickSpacing
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
 REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fasm.command_policy import speed_refusal
 from fasm.ur_gateway.protocol import (
     ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES,
     SAFETY_MODE_NORMAL, describe,
@@ -63,15 +64,14 @@ def speedj_arguments(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str
     """The joint velocities [rad/s] of a speedJ as plain floats, or None when the call must not go out (counted as
     ``speed_j_refused`` and logged): not N_JOINTS finite numbers within HARD_SPEED_LIMIT_RAD_S, or an acceleration
     outside (0, MAX_ACCELERATION_RAD_S2] rad/s^2. What every link does first."""
+    refused = speed_refusal(qd_rad_s, HARD_SPEED_LIMIT_RAD_S, N_JOINTS, "the UR5's hard limit")
     try:
-        v = tuple(float(x) for x in qd_rad_s)
-        ok = (len(v) == N_JOINTS and all(math.isfinite(x) and abs(x) <= HARD_SPEED_LIMIT_RAD_S for x in v)
-              and math.isfinite(acceleration_rad_s2) and 0 < acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2)
-    except (TypeError, ValueError):
-        ok = False
-    if ok:
-        return v
+        acceleration_ok = math.isfinite(acceleration_rad_s2) and 0 < acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2
+    except TypeError:
+        acceleration_ok = False
+    if refused is None and acceleration_ok:
+        return tuple(float(x) for x in qd_rad_s)
     counters["speed_j_refused"] += 1
-    log.error("speed_j refused %r (acceleration %r): expected %d finite joint velocities within %.2f rad/s",
-              qd_rad_s, acceleration_rad_s2, N_JOINTS, HARD_SPEED_LIMIT_RAD_S)
+    log.error("speed_j refused: %s", refused.message if refused else
+              f"acceleration {acceleration_rad_s2!r}: expected (0, {MAX_ACCELERATION_RAD_S2:g}] rad/s^2")
     return None

@@ -1,12 +1,15 @@
-"""The command path's state machine: every event in every state the gateway reaches, against a table written out
-by hand (not derived from the transition table), and what each state refuses, is named and reports."""
+"""The command policy's state machine: every event in every state the UR gateway reaches, against a table written
+out by hand (not derived from the transition table), and what each state refuses, is named and reports; the speed
+refusal."""
 
 from __future__ import annotations
 
 import pytest
 
 from fasm.holds import HoldCause
-from fasm.ur_gateway.path_state import INITIAL, MOVING, Event, Hold, cause, first, name, refusal, transition
+from fasm.command_policy import MOVING, Event, Hold, cause, first, refusal, speed_refusal, transition
+from fasm.ur_gateway.command_path import INITIAL
+from fasm.ur_gateway.command_path import state_name as name
 
 # one letter per hold, in their order: E run ended, D link down, S state stale, F not ready (a fault), R link
 # recheck, G controller gone, N not started, C no command; "-" nothing holds the arm; "!" the arm is stopped
@@ -75,6 +78,7 @@ def test_only_a_command_frees_the_arm_and_only_when_nothing_else_holds_it(state)
     ("C", None, "holding", HoldCause.NO_COMMAND),
     ("-", None, "commanding", None),
     ("GNC", "not_started", "controller gone", HoldCause.CONTROLLER_GONE),  # refusals and names differ in order
+    ("SGC", "state_stale", "robot state stale", HoldCause.STATE_STALE),
 ])
 def test_what_each_state_refuses_is_named_and_reports(letters, refused, named, reported):
     state = _state(letters)
@@ -88,3 +92,18 @@ def test_a_dry_run_is_named_so_and_nothing_holds_it_but_the_robot_and_the_run():
     assert name(_state("SC"), moves_arm=False) == "robot state stale"
     assert cause(_state("FC"), False, fault="runtime_state") is HoldCause.PROGRAM_STOPPED
     assert [first(s) for s in (MOVING, INITIAL)] == [None, Hold.LINK_DOWN]
+
+
+@pytest.mark.parametrize("u, reason, message", [
+    ([0.1] * 6, None, None),
+    ([0.1] * 5, "shape", "command [0.1, 0.1, 0.1, 0.1, 0.1] is not 6 finite joint velocities [rad/s]"),
+    ("fast", "shape", "command 'fast' is not 6 finite joint velocities [rad/s]"),
+    ([0.1] * 5 + [float("inf")], "non_finite", "command [0.1, 0.1, 0.1, 0.1, 0.1, inf] is not 6 finite joint"),
+    ([0, 0, -0.61, 0, 0, 0], "too_fast", "command [0.0, 0.0, -0.61, 0.0, 0.0, 0.0] rad/s: joint 2 at 0.6100 rad/s "
+     "is above the cap 0.6 rad/s"),
+])
+def test_the_speed_refusal_names_the_reason_and_the_joint(u, reason, message):
+    refused = speed_refusal(u, 0.6, 6, "the cap")
+    assert (refused is None) == (reason is None)
+    if refused is not None:
+        assert refused.reason == reason and refused.message.startswith(message)
