@@ -267,7 +267,7 @@ def test_speedj_moves_the_arm_and_speedstop_stops_it(emu):
 def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
     out = run_child("""
         import rtde_control
-        from fasm.ur_gateway.command_filter import SafeCommandFilter
+        from fasm.ur_gateway.robot import SafeCommandFilter
         from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(LinkOptions(IP, watchdog_min_frequency_hz=None, hang_guard_s=None))

@@ -258,7 +258,7 @@ def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
     assert check_start_pose(q_start, at, dry_run=False) == (
         "the arm stands at the scenario's start pose (largest difference 0.0100 rad)")
     off = RobotState(1.0, q_start + np.array([0, 0, 0.2, 0, 0, 0]), np.zeros(6), 1, 7, 2)
-    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.05 rad\): move the arm to the start pose"):
+    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.050 rad\): move the arm to the start pose"):
         check_start_pose(q_start, off, dry_run=False)
     assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
     assert POSE_TOLERANCE_RAD == 0.05

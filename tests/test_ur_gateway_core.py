@@ -9,7 +9,7 @@ import pytest
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway.command_path import HostClockMap
-from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.robot import SafeCommandFilter
 from fasm.ur_gateway.startup import drift_allowance_rad, resume_check
 from fasm.command_policy import Watchdog
 from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
@@ -31,11 +31,6 @@ def test_filter_scales_fast_commands_keeping_their_direction():
     out = f.filter([3.0, 0.0, -1.5, 2.0, 0.0, 0.0], state())
     assert out == pytest.approx([1.0, 0.0, -0.5, 2.0 / 3.0, 0.0, 0.0])
     assert np.all(np.abs(out) <= f.limits_rad_s + 1e-12) and f.limited == 1
-
-
-def test_filter_clip_mode_clips_each_joint():
-    f = SafeCommandFilter(max_speed_rad_s=1.0, mode="clip")
-    assert f.filter([3.0, 0.5, -2.0, 0, 0, 0], state()) == pytest.approx([1.0, 0.5, -1.0, 0, 0, 0])
 
 
 @pytest.mark.parametrize("bad, reason", [

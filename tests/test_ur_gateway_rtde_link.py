@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fasm.errors import ConfigError
-from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.robot import SafeCommandFilter
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S
 from fasm.ur_gateway.link import DryRunLink, LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink

@@ -25,7 +25,7 @@ from fasm.command_policy import Event, Hold, Watchdog
 from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
-from fasm.ur_gateway.command_filter import SafeCommandFilter
+from fasm.ur_gateway.robot import SafeCommandFilter
 from fasm.ur_gateway.link import KickSpacing, LinkEvent
 from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState
 from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, drift_allowance_rad, resume_check

@@ -1,17 +1,14 @@
-"""The robot link in a supervised child process, both sides: what can crash or hang stays out of the gateway's own
-process.
+"""The robot link in a supervised child process, both sides.
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
-the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL. So the gateway
-(:mod:`fasm.ur_gateway.node`: Zenoh, the command path, the stop path) never loads it: a child process
-(:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` and the two talk in the messages of
-:mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a lost link is never reconnected inside a
-child (the child reports it and exits); a child that lost its link, crashed (exit code or signal) or went silent for
-``heartbeat_timeout_s`` (killed by its pid) is replaced, with backoff while new ones fail; a control script the
-robot ended is re-armed once the robot is normal and running again. Children start from a forkserver that has numpy
-and ur_rtde loaded, so a restart costs a fork, not an interpreter start (a whole drop-to-motion cycle against the
-emulator, 0.15 s of drop included, takes about 0.6 s). When the gateway disappears (EOF on the socket) the child
-sends speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
+the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL, so the gateway never
+loads it: a child (:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink`, the two speaking the
+messages of :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a child that lost its link
+(it reports that and exits: no reconnect inside a child), crashed or went silent for ``heartbeat_timeout_s`` (killed
+by its pid) is replaced, with backoff while new ones fail; a control script the robot ended is re-armed once the
+robot is normal and running. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle
+against the emulator, 0.15 s of drop included, takes about 0.6 s). A child whose gateway is gone (EOF) sends
+speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
 """
 
 from __future__ import annotations
@@ -47,7 +44,7 @@ GATEWAY_SAYS = ("connected", "connect_failed", "connect_timeout", "closed")  # t
 
 # ----------------------------------------------------------------------------------------------- the child
 class _LinkServer:
-    """Between the socket and the link, in the child: the state stream (a thread) and the command loop."""
+    """In the child, between the socket and the link: the state stream (a thread) and the command loop."""
 
     def __init__(self, sock: socket.socket, link: RobotLink) -> None:
         self.sock, self.link = sock, link
@@ -58,12 +55,11 @@ class _LinkServer:
         self.rearming: threading.Thread | None = None
 
     def send(self, msg: object) -> bool:
-        """Send one whole message; False when the socket is gone."""
         try:
             with self.lock:
                 self.sock.send(wire.encode(msg))
             return True
-        except OSError:
+        except OSError:  # the socket is gone
             return False
 
     def report(self) -> None:
@@ -72,8 +68,8 @@ class _LinkServer:
         self.send(wire.Report(dict(self.link.counters), tuple(batch)))
 
     def stream(self) -> None:
-        """Send every new robot sample, a full state at least every HOUSEKEEPING_S, a report every
-        COUNTERS_PERIOD_S; report a lost link and exit."""
+        """Every new sample, a state at least every HOUSEKEEPING_S, a report every COUNTERS_PERIOD_S; a lost link
+        reported, and the process ends."""
         link = self.link
         last_ts = None
         last_full = last_report = -math.inf
@@ -97,7 +93,6 @@ class _LinkServer:
             time.sleep(CHILD_POLL_S)
 
     def handle(self, msg: object) -> None:
-        """Execute one message of the gateway."""
         link = self.link
         if isinstance(msg, wire.SpeedJ):
             ok = link.speed_j(msg.qd_rad_s, msg.acceleration_rad_s2)
@@ -150,7 +145,7 @@ def make_link(options: LinkOptions, on_event: Callable[[LinkEvent], None]) -> Ro
 
 def child_main(sock: socket.socket, options: LinkOptions,
                make: Callable[[LinkOptions, Callable[[LinkEvent], None]], RobotLink] = make_link) -> None:
-    """The link process: connect, stream the state, execute the gateway's messages; exit when the link is lost."""
+    """The link process: connect, stream the state, serve the gateway's messages; exit when the link is lost."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the gateway decides when to stop (it sends Close)
     logs.configure(f"ur-gateway (link process {os.getpid()})", quiet=(CORE_LOGGER,))
     sock.setblocking(True)
@@ -173,7 +168,6 @@ def child_main(sock: socket.socket, options: LinkOptions,
 # ----------------------------------------------------------------------------------------------- the gateway's side
 @functools.cache
 def _context() -> multiprocessing.context.ForkServerContext:
-    """The forkserver context, its server preloaded with numpy and ur_rtde (made once per process)."""
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(PRELOAD)
     return ctx
@@ -193,14 +187,9 @@ class _Child:
 
 
 class SupervisedLink:
-    """The gateway's side of the link process: the link's real-time calls, none of its risks.
-
-    Real-time calls (never block, never raise): :meth:`read_state`, :meth:`take_samples`, :meth:`speed_j`,
-    :meth:`stop`, :meth:`kick_watchdog`, :meth:`is_connected`. Blocking: :meth:`connect` (start a child and wait
-    for its link), :meth:`speed_stop`, :meth:`close`. :meth:`start` runs the supervisor thread (:meth:`supervise_once`).
-    `epoch` counts the children that came up: a new epoch is a new link, on which the gateway checks the robot again
-    before it lets motion resume.
-    """
+    """The gateway's side of the link process: the RobotLink's calls (real-time ones never block nor raise;
+    :meth:`connect`, :meth:`speed_stop` and :meth:`close` block), none of its risks. :meth:`start` runs the
+    supervisor thread. `epoch` counts the children that came up: on a new one the robot is checked again."""
 
     def __init__(self, options: LinkOptions, *, heartbeat_timeout_s: float = 1.0, backoff_s: float = 0.1,
                  max_backoff_s: float = 5.0, on_event: Callable[[LinkEvent], None] | None = None,
@@ -209,35 +198,28 @@ class SupervisedLink:
                         ("max_backoff_s", max_backoff_s)):
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} {v!r}: expected a positive time [s]")
-        self.options = options
-        self.host = options.host
+        self.options, self.host, self._target, self.clock = options, options.host, child_target, clock
         self.heartbeat_timeout_s, self.backoff_s, self.max_backoff_s = heartbeat_timeout_s, backoff_s, max_backoff_s
-        self._target = child_target
-        self.clock = clock
         self._own: Counter[str] = Counter()  # the parent's counters
         self._past_child: Counter[str] = Counter()  # the counters of children that ended
         self._child_counters: dict = {}
         self._child: _Child | None = None
-        self._children = 0
-        self.epoch = 0  # children that came up
-        self._lock = threading.Lock()
-        self._proc_lock = threading.Lock()
-        self._new_state = threading.Event()
+        self._children = self.epoch = 0  # children started, children that came up
+        self._lock, self._proc_lock = threading.Lock(), threading.Lock()
+        self._new_state, self._closing = threading.Event(), threading.Event()
         self._samples: deque[tuple[RobotState, float, int]] = deque(maxlen=1000)  # not yet taken, oldest first
         self._state: RobotState | None = None
         self._state_epoch = 0
-        self.last_state: RobotState | None = None  # as of the last read_state, with:
-        self.last_state_epoch = 0  # the link (child) that sent it
+        self.last_state: RobotState | None = None  # as of the last read_state, and the link (child) that sent it:
+        self.last_state_epoch = 0
         self.events = EventLog(options.host, clock, on_event)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._lost_at: float | None = None
         self._failures = 0
         self._last_failure: tuple[str, str] | None = None
-        self._next_start_at = -math.inf
-        self._last_rearm_at = -math.inf
+        self._next_start_at = self._last_rearm_at = -math.inf
         self._advanced_at = -math.inf  # when the robot's clock last advanced (a new sample came)
         self._supervisor: threading.Thread | None = None
-        self._closing = threading.Event()
 
     @property
     def counters(self) -> Counter:
@@ -267,7 +249,6 @@ class SupervisedLink:
         return ch
 
     def _reader(self, ch: _Child) -> None:
-        """Receive the child's messages until its socket closes."""
         poller = select.poll()
         poller.register(ch.sock, select.POLLIN)
         while True:
@@ -393,8 +374,7 @@ class SupervisedLink:
     # ------------------------------------------------------------------------------------------ supervision
     def connect(self, timeout_s: float | None = None) -> bool:
         """Start a link process (when none runs) and wait until its link is up; False when it failed or timed out.
-
-        Blocking: for the start sequence (the supervisor thread replaces children afterwards)."""
+        For the start sequence: the supervisor thread replaces children afterwards."""
         timeout_s = self.options.connect_timeout_s + 2.5 if timeout_s is None else timeout_s
         if self._child is None:
             self._child = self._spawn()
@@ -434,8 +414,8 @@ class SupervisedLink:
             self._post(wire.Rearm(), "rearm")
 
     def start(self, period_s: float = 0.01) -> None:
-        """Run :meth:`supervise_once` every `period_s` in a daemon thread until :meth:`close` (a running supervisor is
-        left as it is); a failing round is logged and the thread goes on: the supervisor must keep running."""
+        """Run :meth:`supervise_once` every `period_s` in a daemon thread (once) until :meth:`close`; a failing round
+        is logged and the thread goes on: the supervisor must keep running."""
         if self._supervisor is not None or self._closing.is_set():
             return
 
@@ -457,7 +437,6 @@ class SupervisedLink:
         return ch is not None and ch.up and s is not None and s.connected and self._state_epoch == self.epoch
 
     def read_state(self) -> RobotState | None:
-        """The latest robot state the link process sent (None before the first)."""
         with self._lock:
             s, epoch = self._state, self._state_epoch
         if s is not None:
@@ -465,15 +444,15 @@ class SupervisedLink:
         return s
 
     def take_samples(self) -> list[tuple[RobotState, float, int]]:
-        """Every new robot sample since the last call, oldest first: (state, host clock at the child's read of it,
-        link epoch). A loop that ran late still gets each of them (the link process reads every one)."""
+        """Every new sample since the last call, oldest first (a late loop gets each): (state, host clock at the
+        child's read of it, link epoch)."""
         with self._lock:
             out = list(self._samples)
             self._samples.clear()
         return out
 
     def wait_state(self, timeout_s: float) -> bool:
-        """Block until a sample arrived since the last call (True) or `timeout_s` passed (False)."""
+        """Block until a sample arrived since the last call (True) or for `timeout_s`."""
         got = self._new_state.wait(timeout_s)
         self._new_state.clear()
         return got
@@ -493,14 +472,12 @@ class SupervisedLink:
         return False
 
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float, t_arrival: float | None = None) -> bool:
-        """Hand one speedJ to the link process. False when refused or not handed over; True is no acknowledgement.
-        With `t_arrival` (``time.perf_counter()`` at the command's arrival) the link process measures the latency to
-        its speedJ's return and sends it back in batches (`latencies_s`)."""
+        """Hand one speedJ to the link process (True is no acknowledgement). With `t_arrival` (``perf_counter()`` at
+        the command's arrival) it measures the latency to speedJ's return, sent back in batches (`latencies_s`)."""
         v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self._own)
         return v is not None and self._post(wire.SpeedJ(v, float(acceleration_rad_s2), t_arrival), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
-        """speedJ(0) now, at the link's stop deceleration (never blocks)."""
         self._own["stop"] += 1
         return self._post(wire.Stop(deceleration_rad_s2), "stop")
 
@@ -509,7 +486,7 @@ class SupervisedLink:
 
     # ------------------------------------------------------------------------------------------ blocking
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
-        """Stop the arm and wait for it to stand still: speedStop in the link process, speedJ(0) at once first."""
+        """SpeedStop in the link process (speedJ(0) at once first), waiting for the arm to stand still."""
         ch = self._child
         if ch is None or not ch.up:
             return False
@@ -522,7 +499,7 @@ class SupervisedLink:
         return bool(ch.speed_stop_result)
 
     def close(self, timeout_s: float = 3.0) -> None:
-        """Stop the supervisor, ask the link process to stop the arm and disconnect, then reap it (killed if late)."""
+        """Stop the supervisor, ask the child to stop the arm and disconnect, then reap it (killed if late)."""
         if self._closing.is_set():
             return
         self._closing.set()

@@ -1,16 +1,18 @@
-"""The robot as the gateway sees it: one state snapshot, the UR5's joint count and hard limits, the check every
-sender of speedJ applies last, and the core's logger."""
+"""The robot as the gateway sees it: one state snapshot, the UR5's joint count and hard limits, the command filter
+every command passes first, the check every sender of speedJ applies last, and the core's logger."""
 
 from __future__ import annotations
 
 import logging
 import math
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from fasm.command_policy import speed_refusal
+from fasm.errors import ConfigError
 from fasm.ur_gateway.protocol import (
     ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES,
     SAFETY_MODE_NORMAL, describe,
@@ -20,6 +22,7 @@ N_JOINTS = 6
 HARD_SPEED_LIMIT_RAD_S = 3.15  # no link ever sends more than this, whatever the filter is configured to
 MAX_ACCELERATION_RAD_S2 = 40.0  # the largest speedJ acceleration a link sends
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
+DEFAULT_MAX_SPEED_RAD_S = 1.0  # the filter's cap; the MPC's own |u| <= 0.6 rad/s passes untouched
 HOUSEKEEPING_S = 0.01  # a full state read (and the link process's heartbeat) at least this often without a sample
 
 CORE_LOGGER = "fasm.ur_gateway"  # every module of the gateway logs here; the gateway quiets it to errors
@@ -58,6 +61,70 @@ class RobotState:
                 f"{self.robot_mode} ({describe(ROBOT_MODE_NAMES, self.robot_mode)}), runtime state "
                 f"{self.runtime_state} ({describe(RUNTIME_STATE_NAMES, self.runtime_state)})"
                 f"{'' if self.connected else ', link down'}")
+
+
+class SafeCommandFilter:
+    """Joint-velocity commands in, commands fit for ``speedJ`` (or None) out; every refusal is counted by reason.
+
+    Refused: not N_JOINTS finite numbers, no robot state, the link down, the robot not in safety mode 1 (normal),
+    robot mode 7 (running) and runtime state 2 (playing; not with ``require_playing=False``, a dry run's, where no
+    control script runs). A fast command is divided by its largest ratio |qd_i| / limit_i, so it keeps its
+    direction: a command that satisfies the controller's CBF constraints (affine in qd, satisfied by qd = 0 while
+    the barrier is non-negative) still satisfies them after scaling.
+    """
+
+    REASONS = ("shape", "non_finite", "no_state", "disconnected", "safety_mode", "robot_mode", "runtime_state")
+
+    def __init__(self, max_speed_rad_s: float | Sequence[float] = DEFAULT_MAX_SPEED_RAD_S,
+                 require_playing: bool = True) -> None:
+        limits = np.broadcast_to(np.asarray(max_speed_rad_s, dtype=float), (N_JOINTS,)).copy() \
+            if np.ndim(max_speed_rad_s) == 0 else np.asarray(max_speed_rad_s, dtype=float)
+        if limits.shape != (N_JOINTS,) or not np.all(np.isfinite(limits)) or np.any(limits <= 0):
+            raise ConfigError(f"max_speed_rad_s {max_speed_rad_s!r}: expected a positive finite number or "
+                              f"{N_JOINTS} of them [rad/s]")
+        if np.any(limits > HARD_SPEED_LIMIT_RAD_S):
+            raise ConfigError(f"max_speed_rad_s {max_speed_rad_s!r}: above the UR5's {HARD_SPEED_LIMIT_RAD_S} rad/s")
+        self.limits_rad_s = limits
+        self.limits_rad_s.setflags(write=False)
+        self.require_playing = require_playing
+        self.rejected: Counter[str] = Counter()
+        self.passed = self.limited = 0
+        self.last_reason: str | None = None
+        self.last_message = ""
+
+    def _refuse(self, reason: str, message: str) -> None:
+        self.rejected[reason] += 1
+        if reason != self.last_reason:  # log each change of reason once, not every cycle
+            log.warning("command refused: %s", message)
+        self.last_reason, self.last_message = reason, message
+
+    def filter(self, qd_rad_s, state: RobotState | None) -> np.ndarray | None:
+        """The command to send, limited, or None (refused: see ``last_reason`` / ``rejected``)."""
+        refused = speed_refusal(qd_rad_s, math.inf, N_JOINTS, "no cap")
+        if refused is not None:
+            self._refuse(refused.reason, refused.message)
+            return None
+        if state is None:
+            self._refuse("no_state", "no robot state yet: motion needs a known safety and robot mode")
+            return None
+        reason = state.motion_refusal(self.require_playing)
+        if reason is not None:
+            self._refuse(reason, f"robot not ready for motion ({state.describe()}); expected safety mode 1 "
+                         "(normal), robot mode 7 (running), runtime state 2 (playing)")
+            return None
+        qd = np.asarray(qd_rad_s, dtype=float)
+        ratio = float(np.max(np.abs(qd) / self.limits_rad_s))
+        if ratio > 1.0:
+            self.limited += 1
+            qd = qd / ratio
+        self.passed += 1
+        if self.last_reason is not None:
+            log.info("commands accepted again (after %s)", self.last_reason)
+        self.last_reason = None
+        return qd
+
+    def counts(self) -> dict[str, int]:
+        return {"passed": self.passed, "limited": self.limited, **{r: self.rejected.get(r, 0) for r in self.REASONS}}
 
 
 def speedj_arguments(qd_rad_s, acceleration_rad_s2: float, counters: Counter[str]) -> tuple[float, ...] | None:

@@ -60,16 +60,27 @@ def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
     return ["controller"] + (["observer"] if has_obstacles else [])
 
 
+def pose_error(q_rad, expected_q_rad, tolerance_rad, expected: str = "expected") -> str | None:
+    """Why the arm at `q_rad` does not stand within `tolerance_rad` (per joint, or one value) of `expected_q_rad`
+    (the joint furthest beyond it named), or None."""
+    err = np.abs(np.asarray(q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
+    tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
+    bad = np.flatnonzero(~(err <= tol))
+    if not bad.size:
+        return None
+    j = int(bad[np.argmax(err[bad] - tol[bad])])
+    return (f"the arm is at q={np.round(q_rad, 4).tolist()} rad, {expected} "
+            f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} differs by "
+            f"{err[j]:.3f} rad > {tol[j]:.3f} rad)")
+
+
 def check_start_pose(q_start_rad: np.ndarray, state: RobotState, dry_run: bool) -> str:
     """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
     elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
-    err = np.abs(np.asarray(state.q_rad) - q_start_rad)
-    j = int(np.argmax(err))
-    if err[j] <= POSE_TOLERANCE_RAD:
-        return f"the arm stands at the scenario's start pose (largest difference {err[j]:.4f} rad)"
-    text = (f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, the scenario starts at "
-            f"q={np.round(q_start_rad, 4).tolist()} rad (joint {j} differs by {err[j]:.3f} rad > "
-            f"{POSE_TOLERANCE_RAD} rad)")
+    text = pose_error(state.q_rad, q_start_rad, POSE_TOLERANCE_RAD, "the scenario starts at")
+    if text is None:
+        largest = float(np.max(np.abs(np.asarray(state.q_rad) - q_start_rad)))
+        return f"the arm stands at the scenario's start pose (largest difference {largest:.4f} rad)"
     if dry_run:
         return f"warning: {text} (dry run: nothing moves, going on)"
     raise FasmError(f"{text}: move the arm to the start pose first (e.g. moveJ from the teach pendant); the gateway "
@@ -91,7 +102,6 @@ def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, 
             return (f"the controller plans {plans} ({where}) but the gateway drives speedJ at {mine} {unit} ({source}): "
                     f"give both one {what} cap (the cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
     return None
-
 
 
 def drift_allowance_rad(qd_rad_s, robot_watchdog_s: float, deceleration_rad_s2: float) -> np.ndarray:
@@ -130,16 +140,10 @@ def resume_check(state: RobotState | None, *, state_fresh: bool, expected_q_rad,
     reason = state.motion_refusal(require_playing)
     if reason is not None:
         return ResumeCheck(reason, f"robot not ready for motion ({state.describe()})")
-    if expected_q_rad is not None:
-        err = np.abs(np.asarray(state.q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
-        tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
-        bad = np.flatnonzero(~(err <= tol))
-        if bad.size:
-            j = int(bad[np.argmax(err[bad] - tol[bad])])
-            return ResumeCheck("pose_moved", f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, expected "
-                               f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} "
-                               f"differs by {err[j]:.3f} rad > {tol[j]:.3f} rad): was it moved while the link was "
-                               "down? Check the cell, move it back or restart the gateway")
+    moved = None if expected_q_rad is None else pose_error(state.q_rad, expected_q_rad, tolerance_rad)
+    if moved is not None:
+        return ResumeCheck("pose_moved", f"{moved}: was it moved while the link was down? Check the cell, move it "
+                           "back or restart the gateway")
     if not controller_alive:
         return ResumeCheck("controller_gone", "the controller's liveliness token is gone")
     return ResumeCheck(None, "robot state fresh, safety mode normal, robot mode running"
