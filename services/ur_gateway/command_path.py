@@ -1,12 +1,12 @@
 """The gateway's command path without Zenoh: commands in -> the refusals of :mod:`fasm.command_policy`'s state ->
 :class:`SafeCommandFilter` -> ``speedJ``, and the state loop (:meth:`CommandPath.poll`) that publishes the robot's
-samples, feeds the events of the policy's state machine and sends the stops it asks for (``speedJ(0)`` at the
-link's stop deceleration: commands stop for ``command_timeout_s``, the robot's clock for ``state_timeout_s``, a
-fault, the controller gone, a new link, shutdown). Motion resumes on a new link only once the robot passed
-:func:`resume_check` on it. The robot-side watchdog is kicked whenever nothing else went to the robot for
-``KICK_PERIOD_S``. The status names what holds the arm (``"hold"``), at once when that changes: the phantom player
-moves its obstacles only while it is null; every hold since the run's first state is kept on the stack clock
-(``"holds"``), for the recorder, also those from before it joined. It speaks through :class:`Outputs`.
+samples, feeds the policy's state machine its events and sends the stops it asks for (``speedJ(0)`` at the link's
+stop deceleration: commands stop for ``command_timeout_s``, the robot's clock for ``state_timeout_s``, a fault, the
+controller gone, a new link, shutdown). Motion resumes on a new link only once the robot passed :func:`resume_check`
+on it. The robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``. The status
+names what holds the arm (``"hold"``), at once when that changes: the phantom player moves its obstacles only while
+it is null; every hold since the run's first state is kept on the stack clock (``"holds"``), for the recorder, also
+those from before it joined.
 """
 
 from __future__ import annotations
@@ -25,9 +25,8 @@ from fasm.command_policy import Event, Hold, Watchdog
 from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
-from fasm.ur_gateway.robot import SafeCommandFilter
 from fasm.ur_gateway.link import KickSpacing, LinkEvent
-from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState
+from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState, SafeCommandFilter
 from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, drift_allowance_rad, resume_check
 
 if TYPE_CHECKING:
@@ -105,11 +104,11 @@ class Outputs(Protocol):
 
 
 class CommandPath:
-    """The gateway's state between the callbacks (commands, liveliness) and the state loop; no Zenoh.
+    """The gateway's state between the callbacks (commands, liveliness) and the state loop.
 
-    `lock` serialises every transition and every control call (speedJ, stops, kicks) of the process;
-    :meth:`command` and :meth:`token` may come from other threads than :meth:`poll`. `events` is the queue the link's
-    supervisor thread appends its events to. `clock` is monotonic seconds.
+    `lock` serialises every transition and every control call (speedJ, stops, kicks): :meth:`command` and
+    :meth:`token` may come from other threads than :meth:`poll`. `events` is the queue the link's supervisor thread
+    appends its events to. `clock` is monotonic seconds.
     """
 
     def __init__(self, link: SupervisedLink, settings: GatewaySettings, out: Outputs, *,
@@ -129,13 +128,11 @@ class CommandPath:
         self.alive: set[str] = set()
         self.fault: str | None = None  # the robot's motion refusal reason, or None
         self.seq = 0
-        self.clock_map = HostClockMap()  # t_s (host clock) = robot timestamp + offset fixed per link
-        self.last_ts: float | None = None
+        self.clock_map = HostClockMap()
+        self.last_ts: float | None = None  # the robot timestamp last published, and its host time:
         self.last_t_s = 0.0
         self.last_sent: tuple[tuple[float, ...], float] | None = None  # the last speedJ handed to the link
-        # motion after a new link: only once the robot was checked again (resume_check)
-        self.checked_epoch = 0  # the link epoch whose checks passed
-        self.checking_epoch = 0  # the link epoch being checked
+        self.checked_epoch = self.checking_epoch = 0  # the link epoch whose checks passed, the one being checked
         self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
         self.last_good: RobotState | None = None  # the last fresh state on a checked link: where the arm should be
         self.lost_state: RobotState | None = None  # last_good when the new link came
@@ -145,17 +142,14 @@ class CommandPath:
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
         self.last_poll: float | None = None
         self.max_loop_gap_s = 0.0
-        self.last_full_read = -math.inf
-        self.last_housekeeping = -math.inf
-        self.last_dry_print = 0.0
-        self.dry_printed = 0
+        self.last_full_read = self.last_housekeeping = -math.inf
+        self.last_dry_print, self.dry_printed = 0.0, 0
         self.last_hold: HoldCause | None = HoldCause.NOT_STARTED  # the hold the state loop last saw
         self.holds = HoldLog()  # the run's holds on the stack clock, from its first published state to its end
 
-    # ------------------------------------------------------------------------------------------ the state
     def fire(self, event: Event, stop_reason: str = "") -> bool:
-        """Apply `event` to the state (call with self.lock held); brake now (speedJ(0) at the link's stop
-        deceleration, never blocks) when the transition says so, counted under `stop_reason`. True when it did."""
+        """Apply `event` to the state (with self.lock held); brake now (speedJ(0), never blocks) when the transition
+        says so, counted under `stop_reason`. True when it did."""
         self.state, stop = policy.transition(self.state, event)
         if stop:
             self.link.stop()
@@ -181,20 +175,17 @@ class CommandPath:
         return not self.state & Hold.NO_COMMAND
 
     def state_name(self) -> str:
-        """The gateway's state in words, for its status."""
         return state_name(self.state, self.moves_arm, self.fault, self.resume_reason)
 
     def hold_cause(self) -> HoldCause | None:
         """What holds the arm now, None when the controller's commands move it (in a dry run: are logged)."""
         return policy.cause(self.state, self.moves_arm, self.fault)
 
-    # ------------------------------------------------------------------------------------------ the run
     def say_events(self) -> bool:
         """Say every queued link event; True when there was one."""
-        said = False
+        said = bool(self.events)
         while self.events:
             ev = self.events.popleft()
-            said = True
             self.out.say(f"RTDE link {ev.kind}: {ev.message}")
         return said
 
@@ -211,25 +202,21 @@ class CommandPath:
             self.holds.update(self.last_t_s, None)
 
     def _check_hold(self) -> bool:
-        """Log the hold at the last state's time; True when it changed since the last round (its status goes out at
-        once)."""
+        """Log the hold at the last state's time; True when it changed (its status goes out at once)."""
         cause = self.hold_cause()
         if self.publishing and self.seq and cause is not HoldCause.RUN_ENDED:
             self.holds.update(self.last_t_s, cause)
-        if cause == self.last_hold:
-            return False
-        self.last_hold = cause
-        return True
+        changed, self.last_hold = cause != self.last_hold, cause
+        return changed
 
     # ------------------------------------------------------------------------------------------ reporting
     def _counts(self) -> dict:
         """The counters that the report and the status share."""
-        link_counters = self.link.counters
+        c = self.counts
         return {
-            "states_published": self.counts["states_published"],
-            "samples_missed": self.counts["samples_missed"], "max_gap_ms": self.counts["max_gap_ms"],
-            "commands_received": self.counts["commands_received"], "commands_sent": self.counts["commands_sent"],
-            "dry_run_commands": link_counters["dry_run_commands"], "limited": self.filter.limited,
+            **{k: c[k] for k in ("states_published", "samples_missed", "max_gap_ms", "commands_received",
+                                 "commands_sent")},
+            "dry_run_commands": self.link.counters["dry_run_commands"], "limited": self.filter.limited,
             "refused": {**{k: v for k, v in self.filter.counts().items() if k not in ("passed", "limited") and v},
                         **{k: v for k, v in self.refused.items() if v}},
             "stops": dict(self.stops),
@@ -237,16 +224,14 @@ class CommandPath:
 
     def report(self, elapsed_s: float | None = None) -> dict:
         """The run's counters and command-to-speedJ latency, for the last line of the gateway's output."""
-        link = self.link
         with self.lock:
             lat = list(self.latencies_s)
         r = {
             "robot_ip": self.settings.robot_ip, "dry_run": self.settings.dry_run, **self._counts(),
             "robot_period_ms": round(1e3 * self.period_s, 3) if self.period_s else None,
             "max_loop_gap_ms": round(1e3 * self.max_loop_gap_s, 1),
-            "link": {k: v for k, v in link.counters.items() if k != "dry_run_commands"},
-            "command_to_speedj_ms": latency_stats(lat),
-            "link_epochs": link.epoch, "resumes": list(self.resumes),
+            "link": {k: v for k, v in self.link.counters.items() if k != "dry_run_commands"},
+            "command_to_speedj_ms": latency_stats(lat), "link_epochs": self.link.epoch, "resumes": list(self.resumes),
             "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
             "holds": [h.to_dict() for h in self.holds.holds],
         }
@@ -265,9 +250,7 @@ class CommandPath:
             **self._counts(), "seq": self.seq, "link": dict(self.link.counters),
             "connected": self.link.is_connected(), "state_fresh": self.state_fresh, "fault": self.fault,
             "robot": s.describe() if s is not None else None,
-            "safety_mode": s.safety_mode if s is not None else None,
-            "robot_mode": s.robot_mode if s is not None else None,
-            "runtime_state": s.runtime_state if s is not None else None,
+            **{k: getattr(s, k) if s is not None else None for k in ("safety_mode", "robot_mode", "runtime_state")},
             "controller_gone": self.controller_gone, "commanding": self.commanding,
             "command_to_speedj_ms": latency_stats(recent),
             "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
@@ -278,11 +261,11 @@ class CommandPath:
 
     # ------------------------------------------------------------------------------------------ motion
     def command(self, u_rad_s, t_arrival: float) -> bool:
-        """One decoded command (joint velocities [rad/s], arrived at ``time.perf_counter()`` `t_arrival`): through
-        the state's refusals and the filter to speedJ. True when speedJ was handed to the link."""
+        """One decoded command [rad/s] that arrived at ``perf_counter()`` `t_arrival`: through the state's refusals
+        and the filter to speedJ. True when speedJ was handed to the link."""
         with self.lock:
             self.counts["commands_received"] += 1
-            live = self.state  # what the state loop has not seen yet: a stale clock, a new link's first state
+            live = self.state  # with what the state loop has not seen yet: a stale clock, a new link's first state
             if not self.watchdog.state_fresh():
                 live |= Hold.STATE_STALE
             if self.link.last_state_epoch != self.checked_epoch:
@@ -349,32 +332,29 @@ class CommandPath:
             with self.lock:
                 self.resume_reason = "pending"
                 self.fire(Event.NEW_LINK, "new_link")  # the new link's first input: zero velocity
-        expected = tol = None
-        if self.lost_state is not None:
-            expected = self.lost_state.q_rad
-            tol = POSE_TOLERANCE_RAD + drift_allowance_rad(self.lost_state.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S,
-                                                           self.settings.acceleration_rad_s2)
-        verdict = resume_check(s, state_fresh=fresh, expected_q_rad=expected, tolerance_rad=tol,
-                               require_playing=self.moves_arm, controller_alive=not self.controller_gone)
+        lost = self.lost_state
+        tol = None if lost is None else POSE_TOLERANCE_RAD + drift_allowance_rad(
+            lost.qd_rad_s, ROBOT_WATCHDOG_S + KICK_PERIOD_S, self.settings.acceleration_rad_s2)
+        verdict = resume_check(s, state_fresh=fresh, expected_q_rad=None if lost is None else lost.q_rad,
+                               tolerance_rad=tol, require_playing=self.moves_arm,
+                               controller_alive=not self.controller_gone)
         if verdict.ok:
             with self.lock:
-                self.checked_epoch = epoch
-                self.resume_reason = None
-                self.last_good = s
+                self.checked_epoch, self.resume_reason, self.last_good = epoch, None, s
                 self.fire(Event.CHECKS_PASSED)
             self.resumes.append({"epoch": epoch, "checks_passed_robot_s": s.timestamp_s,
-                                 "lost_robot_s": self.lost_state.timestamp_s if self.lost_state is not None else None})
+                                 "lost_robot_s": lost.timestamp_s if lost is not None else None})
             self.out.say(f"link {epoch}: {verdict.message}: " + ("commands move the arm" + (" again" if epoch > 1
                          else "") if self.moves_arm else "commands are logged (dry run)"))
             return True
-        if verdict.reason != self.resume_reason:
-            with self.lock:
-                self.resume_reason = verdict.reason
-            self.refused[f"link_check_{verdict.reason}"] += 1
-            if verdict.reason not in ("no_state", "state_stale"):  # the usual first moments of a link: not news
-                self.out.say(f"link {epoch}: motion waits: {verdict.message}")
-            return True
-        return False
+        if verdict.reason == self.resume_reason:
+            return False
+        with self.lock:
+            self.resume_reason = verdict.reason
+        self.refused[f"link_check_{verdict.reason}"] += 1
+        if verdict.reason not in ("no_state", "state_stale"):  # the usual first moments of a link: not news
+            self.out.say(f"link {epoch}: motion waits: {verdict.message}")
+        return True
 
     def poll(self) -> None:
         """One round of the state loop: read, publish when the robot's clock advanced, stop when need be."""
@@ -382,8 +362,8 @@ class CommandPath:
         if self.publishing and self.last_poll is not None:  # a late round: this process did not get the CPU
             self.max_loop_gap_s = max(self.max_loop_gap_s, now - self.last_poll)
         self.last_poll = now
-        # every new sample the link process sent since the last round, oldest first (a late round publishes them
-        # all); the latest state at least every HOUSEKEEPING_S anyway, so that a dead link or a mode change is seen
+        # every new sample since the last round, oldest first (a late round publishes them all); the latest state
+        # at least every HOUSEKEEPING_S anyway, so that a dead link or a mode change is seen
         samples = self.link.take_samples()
         s = None
         if samples or now - self.last_full_read >= HOUSEKEEPING_S:
@@ -416,16 +396,14 @@ class CommandPath:
         """Feed the watchdog every sample, count the robot periods that never arrived, publish the new ones."""
         for sample, host_s, epoch in samples:
             if epoch != self.seen_epoch:  # a new link: its first sample follows no other
-                self.seen_epoch = epoch
-                self.last_seen_ts = None
+                self.seen_epoch, self.last_seen_ts = epoch, None
             if self.last_seen_ts is not None and sample.timestamp_s > self.last_seen_ts:
                 delta = sample.timestamp_s - self.last_seen_ts
                 self.period_s = delta if self.period_s is None else min(self.period_s, delta)
-                if self.publishing:  # robot periods whose sample never reached this process (a starved CPU)
-                    missed = int(round(delta / self.period_s)) - 1
-                    if missed > 0:
-                        self.counts["samples_missed"] += missed
-                        self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
+                missed = int(round(delta / self.period_s)) - 1  # robot periods whose sample never came (a starved CPU)
+                if self.publishing and missed > 0:
+                    self.counts["samples_missed"] += missed
+                    self.counts["max_gap_ms"] = max(self.counts["max_gap_ms"], int(round(1e3 * delta)))
             self.last_seen_ts = sample.timestamp_s
             if self.watchdog.feed_state(sample.timestamp_s, now) and self.publishing:
                 self.publish_state(sample, host_s, epoch)
@@ -462,14 +440,12 @@ class CommandPath:
 
     def _check_commands(self, fresh: bool, now: float) -> bool:
         """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog whenever
-        nothing else went to the robot for KICK_PERIOD_S, commanding or not, so that only a dead gateway or link
-        trips it."""
+        nothing else went to the robot for KICK_PERIOD_S, commanding or not: only a dead gateway or link trips it."""
         verdict = self.watchdog.check(now)
-        stopped = False
         with self.lock:
-            if "command_stale" in verdict.reasons and self.fire(Event.COMMAND_STALE, "command_stale"):
+            stopped = "command_stale" in verdict.reasons and self.fire(Event.COMMAND_STALE, "command_stale")
+            if stopped:
                 self.out.say(f"{verdict.describe()}: arm stopped")
-                stopped = True
             if fresh and self.kicks.kick_due(now):
                 self.kicks.fed(now)
                 self.link.kick_watchdog()

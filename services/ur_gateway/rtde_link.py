@@ -1,30 +1,25 @@
 """The ur_rtde adapter: one UR's ``RTDEReceiveInterface`` / ``RTDEControlInterface`` behind the calls of
-:class:`~fasm.ur_gateway.link.RobotLink`, built once (no reconnect: a lost link ends the link process, see
-:mod:`fasm.ur_gateway.link_process`).
+:class:`~fasm.ur_gateway.link.RobotLink`, built once (a lost link ends the link process).
 
-What ur_rtde 1.6.5 does under faults, measured against the UR emulator (:mod:`fasm.ur_emulator`), and why RtdeLink
-is built so:
+What ur_rtde 1.6.5 does under faults, measured against the UR emulator, and why RtdeLink is built so:
 
-- a constructor talking to a peer that accepts and never answers hangs for ever **holding the GIL**: not even
-  ``Thread.join(timeout)`` in another thread returns. RtdeLink therefore first probes the robot with plain Python
-  sockets under a timeout (:func:`probe_robot`) and calls ur_rtde only when the robot
-  answered. Against the remaining race (the robot freezes between the probe and the constructor) ``hang_guard_s``
-  arms :func:`faulthandler.dump_traceback_later`: a hung process prints where it hangs and exits, for its
-  supervisor to replace it, instead of hanging silently;
-- the other calls release the GIL, but ``speedStop()`` on a frozen link blocks until the link recovers (it waits
-  for the script's "done" that never comes) and the ``disconnect()`` calls sleep 0.5 s: RtdeLink runs them in a
-  helper thread with a timeout and, when the robot's clock does not advance, only sends ``speedJ(0)`` (which never
+- a constructor talking to a peer that accepts and never answers hangs for ever **holding the GIL** (not even
+  ``Thread.join(timeout)`` elsewhere returns): the robot is first probed with plain sockets under a timeout
+  (:func:`probe_robot`); against the race of a robot that freezes after the probe, ``hang_guard_s`` arms
+  :func:`faulthandler.dump_traceback_later`, so a hung process says where and exits, for its supervisor to replace;
+- ``speedStop()`` on a frozen link blocks until it recovers and ``disconnect()`` sleeps 0.5 s: both run in a helper
+  thread with a timeout, and speedStop only while the robot's clock advances (else only ``speedJ(0)``, which never
   blocks);
 - a speedJ that meets a broken socket makes ur_rtde reconnect inside the call, racing its own receive thread, and
-  any other call into the object meanwhile can crash the process: every control call holds one lock and none goes
-  out once either interface reports the link down;
-- ``speedJ`` returns True while the link is frozen: its return value is no acknowledgement; the robot-side
-  watchdog (``setWatchdog``) is what stops the arm when the gateway or the network stops.
+  any other call meanwhile can crash the process: every control call holds one lock, and none goes out once either
+  interface reports the link down;
+- ``speedJ`` returns True on a frozen link: no acknowledgement; the robot-side watchdog stops the arm then.
 """
 
 from __future__ import annotations
 
 import faulthandler
+import importlib
 import socket
 import struct
 import threading
@@ -96,7 +91,7 @@ def probe_robot(host: str, timeout_s: float = 0.5, control: bool = True) -> str 
 
 @dataclass
 class Call:
-    """The outcome of a blocking call run in a helper thread."""
+    """The outcome of a call run in a helper thread."""
 
     done: threading.Event = field(default_factory=threading.Event)
     value: object = None
@@ -120,16 +115,12 @@ def run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> C
     return call
 
 
-def _default_receive_factory(host: str, frequency_hz: float, variables: Sequence[str]):
-    import rtde_receive
-
-    return rtde_receive.RTDEReceiveInterface(host, frequency_hz, list(variables))
+def _receive_interface(host: str, frequency_hz: float, variables: Sequence[str]):
+    return importlib.import_module("rtde_receive").RTDEReceiveInterface(host, frequency_hz, list(variables))
 
 
-def _default_control_factory(host: str, frequency_hz: float):
-    import rtde_control
-
-    return rtde_control.RTDEControlInterface(host, frequency_hz)
+def _control_interface(host: str, frequency_hz: float):
+    return importlib.import_module("rtde_control").RTDEControlInterface(host, frequency_hz)
 
 
 @contextmanager
@@ -146,37 +137,26 @@ def _hang_guard(seconds: float | None):
 
 
 class RtdeLink:
-    """The ur_rtde adapter: a :class:`~fasm.ur_gateway.link.RobotLink` on one UR.
-
-    Real-time calls (return at once, never raise): :meth:`read_state`, :meth:`read_timestamp`, :meth:`speed_j`,
-    :meth:`stop`, :meth:`kick_watchdog`. Blocking calls (under timeouts): :meth:`connect`, :meth:`speed_stop`,
-    :meth:`rearm`, :meth:`close`. With `control` False only the receive interface is built (the robot is read,
-    never commanded: what :class:`~fasm.ur_gateway.link.DryRunLink` wraps). `receive_factory` / `control_factory` /
-    `probe` replace ur_rtde and the socket probe in tests.
-    """
+    """The ur_rtde adapter, a :class:`~fasm.ur_gateway.link.RobotLink` on one UR. With `control` False only the
+    receive interface is built (read, never commanded: what DryRunLink wraps). `receive_factory`,
+    `control_factory` and `probe` replace ur_rtde and the socket probe in tests."""
 
     def __init__(self, options: LinkOptions, *, control: bool = True, receive_factory: Callable | None = None,
                  control_factory: Callable | None = None,
                  probe: Callable[[str, float, bool], str | None] | None = probe_robot,
                  on_event: Callable[[LinkEvent], None] | None = None) -> None:
-        self.options = options
-        self.host = options.host
-        self.has_control = control
-        self._receive_factory = receive_factory or _default_receive_factory
-        self._control_factory = control_factory or _default_control_factory
-        self._probe = probe
-        self.receive = None
-        self.control = None
+        self.options, self.host, self.has_control, self._probe = options, options.host, control, probe
+        self._receive_factory = receive_factory or _receive_interface
+        self._control_factory = control_factory or _control_interface
+        self.receive = self.control = None
         self._control_lock = threading.Lock()  # held by every call into the control interface
-        self._control_was_connected = False
+        self._control_was_connected = self._closed = False
         self.events = EventLog(options.host, time.monotonic, on_event)
         self.counters: Counter[str] = Counter()
-        self._closed = False
 
-    # ------------------------------------------------------------------------------------------ building
     def connect(self, timeout_s: float | None = None) -> bool:
         """Probe the robot, then build the ur_rtde interfaces in a helper thread (at most `timeout_s`, by default
-        the options' connect timeout); True when up. Blocking: never from the real-time loop. Once per link."""
+        the options' connect timeout); True when up. Once per link."""
         timeout_s = self.options.connect_timeout_s if timeout_s is None else timeout_s
         if self._probe is not None:
             problem = self._probe(self.host, self.options.probe_timeout_s, self.has_control)
@@ -197,7 +177,7 @@ class RtdeLink:
         return False
 
     def _build(self) -> None:
-        """In the helper thread: receive first (so state streams even when control fails), then control."""
+        """Receive first (so state streams even when control fails), then control."""
         guard_s = self.options.hang_guard_s
         with _hang_guard(guard_s):
             self.receive = self._receive_factory(self.host, self.options.frequency_hz, RECEIVE_VARIABLES)
@@ -221,7 +201,7 @@ class RtdeLink:
         return False
 
     def is_connected(self) -> bool:
-        """Both interfaces (the receive one only, without control) report a connection. Not a freshness test."""
+        """Both interfaces (without control the receive one) report a connection: no freshness test."""
         r = self.receive
         try:
             return r is not None and bool(r.isConnected()) and (not self.has_control or self._control_connected())
@@ -229,8 +209,8 @@ class RtdeLink:
             return False
 
     def _control_connected(self) -> bool:
-        """The control interface's isConnected(), asked only under the control lock (the last answer while another
-        call holds it)."""
+        """The control interface's isConnected(), asked under the control lock (while another call holds it: the
+        last answer)."""
         c = self.control
         if c is None:
             return False
@@ -245,7 +225,6 @@ class RtdeLink:
         return self._control_was_connected
 
     def lost_interfaces(self) -> str:
-        """Which interfaces report the link down, in words (for the message of a lost link)."""
         what = []
         try:
             if self.receive is not None and not self.receive.isConnected():
@@ -256,9 +235,7 @@ class RtdeLink:
             pass
         return f"{' and '.join(what) or 'link'} interface disconnected"
 
-    # ------------------------------------------------------------------------------------------ real time
     def read_state(self) -> RobotState | None:
-        """The latest robot state (None before the connection); never blocks, never raises."""
         r = self.receive
         if r is None:
             return None
@@ -275,8 +252,7 @@ class RtdeLink:
             return None
 
     def read_timestamp(self) -> float | None:
-        """Only the robot's clock (``getTimestamp()``, about 1 us against 17 us for :meth:`read_state`), for a loop
-        that polls for the next sample; None before the connection. Never blocks, never raises."""
+        """Only the robot's clock (about 1 us against read_state's 17 us), for a loop polling for the next sample."""
         r = self.receive
         if r is None:
             return None
@@ -287,20 +263,18 @@ class RtdeLink:
             return None
 
     def speed_j(self, qd_rad_s, acceleration_rad_s2: float) -> bool:
-        """One joint-velocity command (speedJ). False when refused or not sent; True is no acknowledgement."""
         v = speedj_arguments(qd_rad_s, acceleration_rad_s2, self.counters)
         if v is None:
             return False
         return self._control_call("speed_j", lambda c: c.speedJ(list(v), float(acceleration_rad_s2), 0.0))
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
-        """Brake now with speedJ(0, deceleration): never blocks (unlike speedStop) so it suits the real-time path."""
+        """Brake with speedJ(0, deceleration): unlike speedStop it never blocks."""
         dec = self.options.stop_deceleration_rad_s2 if deceleration_rad_s2 is None else deceleration_rad_s2
         self.counters["stop"] += 1
         return self._control_call("stop", lambda c: c.speedJ([0.0] * N_JOINTS, float(dec), 0.0))
 
     def kick_watchdog(self) -> bool:
-        """Keep the robot-side watchdog fed while not commanding (speedJ feeds it too)."""
         if self.options.watchdog_min_frequency_hz is None:
             return True
         return self._control_call("kick_watchdog", lambda c: c.kickWatchdog())
@@ -326,9 +300,8 @@ class RtdeLink:
         finally:
             self._control_lock.release()
 
-    # ------------------------------------------------------------------------------------------ blocking
     def _clock_advances(self) -> bool:
-        """Does the robot's clock advance within the options' state timeout? (Blocking, that long at most.)"""
+        """Does the robot's clock advance within the options' state timeout?"""
         t0 = self.read_timestamp()
         deadline = time.monotonic() + self.options.state_timeout_s
         while t0 is not None and time.monotonic() < deadline:
@@ -338,11 +311,8 @@ class RtdeLink:
         return False
 
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
-        """Stop the arm with speedStop, waiting (up to `timeout_s`) for it to stand still; for shutdown and faults.
-
-        speedJ(0) goes first, at once. ur_rtde's speedStop blocks until the robot reports it done, and for ever on a
-        frozen link, so it is only called while the robot's clock advances, in a helper thread with a timeout.
-        """
+        """speedJ(0) at once, then speedStop, waiting up to `timeout_s` for the arm to stand still (it blocks for
+        ever on a frozen link: only while the robot's clock advances, in a helper thread)."""
         sent = self.stop()
         c = self.control
         if c is None:
@@ -366,8 +336,8 @@ class RtdeLink:
         return bool(call.value) and sent
 
     def rearm(self, timeout_s: float = 5.0) -> bool:
-        """Re-upload the control script when the robot ended it (a protective stop, the robot-side watchdog) and
-        re-arm the robot-side watchdog; True when the script runs (nothing done when it ran already)."""
+        """Re-upload the control script the robot ended (a protective stop, the robot-side watchdog) and re-arm the
+        robot-side watchdog; True when the script runs."""
         c = self.control
         if c is None:
             return False
@@ -395,7 +365,7 @@ class RtdeLink:
         return False
 
     def close(self, timeout_s: float = 3.0) -> None:
-        """Stop the arm (speedStop when the robot's clock advances), disconnect. Blocking."""
+        """Stop the arm (speedStop when the robot's clock advances), disconnect."""
         if self._closed:
             return
         if self.control is not None:
