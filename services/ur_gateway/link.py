@@ -1,7 +1,6 @@
-"""The gateway's hardware interface, in the manner of ros2_control's: one protocol (:class:`RobotLink`: read the
-state, speedJ, stop, kick the robot-side watchdog, re-arm) with two implementations, the ur_rtde adapter
-(:class:`~fasm.ur_gateway.rtde_link.RtdeLink`) and :class:`DryRunLink`; the options a link is built with and its
-event log."""
+"""The gateway's hardware interface, in the manner of ros2_control's: one protocol (:class:`RobotLink`) with two
+implementations, the ur_rtde adapter (:class:`~fasm.ur_gateway.rtde_link.RtdeLink`) and :class:`DryRunLink`; the
+options a link is built with, its event log, and the spacing of the robot-side watchdog's kicks."""
 
 from __future__ import annotations
 
@@ -53,7 +52,8 @@ class LinkEvent:
 
 
 class EventLog(deque[LinkEvent]):
-    """A link's events, the last `maxlen` kept, each logged and handed to the `on_event` listener."""
+    """A link's events, the last `maxlen` kept, each logged and handed to the `on_event` listener (whose failure
+    is logged, never raised)."""
 
     def __init__(self, host: str, clock: Callable[[], float],
                  on_event: Callable[[LinkEvent], None] | None = None, maxlen: int = 500) -> None:
@@ -61,7 +61,6 @@ class EventLog(deque[LinkEvent]):
         self.host, self.clock, self.on_event = host, clock, on_event
 
     def emit(self, kind: str, message: str) -> LinkEvent:
-        """Record, log and pass on one event; a failing listener is logged, never raised."""
         ev = LinkEvent(self.clock(), kind, message)
         self.append(ev)
         log.log(logging.INFO if kind in INFO_EVENTS else logging.WARNING, "RTDE link %s: %s: %s", self.host, kind,
@@ -74,13 +73,14 @@ class EventLog(deque[LinkEvent]):
         return ev
 
     def kinds(self) -> list[str]:
-        """The kinds of the kept events, oldest first."""
         return [e.kind for e in self]
 
 
 class RobotLink(Protocol):
-    """One robot's hardware interface. Real-time calls return at once and never raise (False: not sent; True is no
-    acknowledgement); `connect`, `speed_stop`, `rearm` and `close` block, under timeouts."""
+    """One robot's hardware interface: read the state, speedJ, stop (speedJ(0), never blocks), kick the robot-side
+    watchdog, re-arm. Real-time calls return at once and never raise (False: not sent; True is no acknowledgement);
+    `connect`, `speed_stop` (speedStop, waiting for the arm to stand still), `rearm` and `close` block, under
+    timeouts."""
 
     counters: Counter[str]
     events: EventLog
@@ -99,9 +99,9 @@ class RobotLink(Protocol):
 
 
 class DryRunLink:
-    """The dry run: the robot's state read through `reader` (a link built without its control interface), every
-    command logged and counted, none sent (``dry_run_commands``, `log`). Nothing feeds the robot-side watchdog, so
-    nothing needs re-arming."""
+    """The dry run: the robot read through `reader` (a link built without its control interface), every command
+    logged and counted (``dry_run_commands``, `log`), none sent; nothing feeds the robot-side watchdog, nothing
+    needs re-arming."""
 
     def __init__(self, reader: RobotLink, stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2) -> None:
         self.reader, self.stop_deceleration_rad_s2 = reader, stop_deceleration_rad_s2

@@ -313,9 +313,9 @@ class SupervisedLink:
         with self._proc_lock:
             return ch.proc.is_alive()
 
-    def _retire(self, ch: _Child, kill: bool) -> None:
-        """Forget a child: kill it (by its pid) if asked, reap it, keep its counters."""
-        if kill and self._alive(ch) and ch.proc.pid is not None:
+    def _retire(self, ch: _Child) -> None:
+        """Forget a child: kill it (by its pid), reap it, keep its counters."""
+        if self._alive(ch) and ch.proc.pid is not None:
             try:
                 os.kill(ch.proc.pid, signal.SIGKILL)
             except OSError:
@@ -354,7 +354,7 @@ class SupervisedLink:
 
     def _handle_problem(self, ch: _Child, kind: str, message: str) -> None:
         was_up = ch.up
-        self._retire(ch, kill=True)
+        self._retire(ch)
         if was_up:
             self._own["lost"] += 1
             if kind != "lost":
@@ -514,5 +514,5 @@ class SupervisedLink:
                     pass
                 with self._proc_lock:
                     ch.proc.join(timeout_s + 1.0)
-            self._retire(ch, kill=True)
+            self._retire(ch)
         self.events.emit("closed", "link closed")

@@ -1,6 +1,5 @@
-"""The link process's messages: one frozen dataclass per message, one codec (:func:`encode` / :func:`decode`) over
-the ``SOCK_SEQPACKET`` socket pair of :mod:`fasm.ur_gateway.link_process` (whole messages: a non-blocking send goes
-out entire or not at all)."""
+"""The link process's messages: one frozen dataclass each, one codec (:func:`encode` / :func:`decode`) over a
+``SOCK_SEQPACKET`` socket pair (whole messages: a non-blocking send goes out entire or not at all)."""
 
 from __future__ import annotations
 
@@ -18,7 +17,7 @@ MAX_MESSAGE = 65536
 # ----------------------------------------------------------------------------------------------- gateway -> child
 @dataclass(frozen=True)
 class SpeedJ:
-    """speedJ; `t_arrival` (``time.perf_counter()`` at the command's arrival) asks for the latency to its return."""
+    """speedJ; `t_arrival` (``perf_counter()`` at the command's arrival) asks for the latency to its return."""
 
     qd_rad_s: tuple[float, ...]
     acceleration_rad_s2: float
@@ -66,8 +65,7 @@ class Up:
 
 @dataclass(frozen=True)
 class Ended:
-    """The link did not come up (`kind`: connect_failed, connect_timeout) or is down (`kind` lost): the process
-    exits."""
+    """The link did not come up (`kind` connect_failed, connect_timeout) or is down (lost): the process exits."""
 
     kind: str
     message: str
@@ -75,7 +73,7 @@ class Ended:
 
 @dataclass(frozen=True)
 class Sample:
-    """A robot state at host clock (``time.time()``) `host_s`, in plain floats (a fifth of the encoding time of
+    """A robot state read at host clock (``time.time()``) `host_s`, in plain floats (a fifth of the encoding time of
     arrays): every new one, and every HOUSEKEEPING_S (the heartbeat)."""
 
     timestamp_s: float
@@ -98,8 +96,7 @@ class Sample:
 
 @dataclass(frozen=True)
 class Report:
-    """The link's counters and the command arrival -> speedJ return latencies [s] since the last report: every
-    COUNTERS_PERIOD_S, before a SpeedStopDone and before the process exits."""
+    """The link's counters and the latencies [s] (command arrival -> speedJ return) since the last report."""
 
     counters: dict[str, int]
     latencies_s: tuple[float, ...] = ()
