@@ -3,7 +3,8 @@
 Its state is the set of what holds the arm (:class:`Hold`), changed only by :func:`transition` on an :class:`Event`,
 which also says when to stop it; the empty set is the one state in which the controller's commands move the arm.
 What refuses a command, and the hold cause a status names, follow from the state. :class:`Watchdog` judges
-freshness; :func:`speed_refusal` is the one check (and message) of a joint-velocity command's size.
+freshness; :func:`speed_refusal` is the one check (and message) of a joint-velocity command's size;
+:func:`check_start_pose` refuses to start an arm that does not stand at the start pose (no adapter moves it there).
 """
 
 from __future__ import annotations
@@ -17,8 +18,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fasm.errors import ConfigError
+from fasm.errors import ConfigError, FasmError
 from fasm.holds import HoldCause
+
+
+POSE_TOLERANCE_RAD = 0.05  # the arm must stand within this of the expected pose (start pose, or where a link left it)
 
 
 class Hold(Flag):
@@ -157,6 +161,33 @@ def speed_refusal(u_rad_s, cap_rad_s: float, n_joints: int, cap_name: str) -> Re
         return Refusal("too_fast", f"command {np.round(u, 4).tolist()} rad/s: joint {j} at {abs(u[j]):.4f} rad/s is "
                        f"above {cap_name} {cap_rad_s} rad/s")
     return None
+
+
+def pose_error(q_rad, expected_q_rad, tolerance_rad, expected: str = "expected") -> str | None:
+    """Why the arm at `q_rad` does not stand within `tolerance_rad` (per joint, or one value) of `expected_q_rad`
+    (the joint furthest beyond it named), or None."""
+    err = np.abs(np.asarray(q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
+    tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
+    bad = np.flatnonzero(~(err <= tol))
+    if not bad.size:
+        return None
+    j = int(bad[np.argmax(err[bad] - tol[bad])])
+    return (f"the arm is at q={np.round(q_rad, 4).tolist()} rad, {expected} "
+            f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} differs by "
+            f"{err[j]:.3f} rad > {tol[j]:.3f} rad)")
+
+
+def check_start_pose(q_start_rad, q_rad, dry_run: bool = False) -> str:
+    """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
+    elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
+    text = pose_error(q_rad, q_start_rad, POSE_TOLERANCE_RAD, "the scenario starts at")
+    if text is None:
+        largest = float(np.max(np.abs(np.asarray(q_rad, dtype=float) - np.asarray(q_start_rad, dtype=float))))
+        return f"the arm stands at the scenario's start pose (largest difference {largest:.4f} rad)"
+    if dry_run:
+        return f"warning: {text} (dry run: nothing moves, going on)"
+    raise FasmError(f"{text}: move the arm to the start pose first (e.g. moveJ from the teach pendant); FASM never "
+                    "moves it there by itself")
 
 
 @dataclass(frozen=True)

@@ -1,13 +1,17 @@
 """The command policy's state machine: every event in every state the UR gateway reaches, against a table written
 out by hand (not derived from the transition table), and what each state refuses, is named and reports; the speed
-refusal."""
+refusal and the start pose check."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
+from fasm.command_policy import (
+    MOVING, POSE_TOLERANCE_RAD, Event, Hold, cause, check_start_pose, first, refusal, speed_refusal, transition,
+)
+from fasm.errors import FasmError
 from fasm.holds import HoldCause
-from fasm.command_policy import MOVING, Event, Hold, cause, first, refusal, speed_refusal, transition
 from fasm.ur_gateway.command_path import INITIAL
 from fasm.ur_gateway.command_path import state_name as name
 
@@ -107,3 +111,15 @@ def test_the_speed_refusal_names_the_reason_and_the_joint(u, reason, message):
     assert (refused is None) == (reason is None)
     if refused is not None:
         assert refused.reason == reason and refused.message.startswith(message)
+
+
+def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
+    q_start = np.array([0.1, -1.5, 1.5, -1.5, -1.5, 0.0])
+    at = q_start + 0.01
+    assert check_start_pose(q_start, at, dry_run=False) == (
+        "the arm stands at the scenario's start pose (largest difference 0.0100 rad)")
+    off = q_start + np.array([0, 0, 0.2, 0, 0, 0])
+    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.050 rad\): move the arm to the start pose"):
+        check_start_pose(q_start, off, dry_run=False)
+    assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
+    assert POSE_TOLERANCE_RAD == 0.05

@@ -9,10 +9,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from fasm.errors import FasmError
 from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
 from fasm.ur_gateway.robot import RobotState
-from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, check_start_pose, needed_services
+from fasm.ur_gateway.startup import GatewaySettings, needed_services
 
 Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
 
@@ -252,18 +251,6 @@ def test_a_dry_run_needs_no_playing_program_and_hands_its_commands_to_the_link()
 
 
 # ----------------------------------------------------------------------------------------------- start-up checks
-def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
-    q_start = np.array(Q0)
-    at = RobotState(1.0, q_start + 0.01, np.zeros(6), 1, 7, 2)
-    assert check_start_pose(q_start, at, dry_run=False) == (
-        "the arm stands at the scenario's start pose (largest difference 0.0100 rad)")
-    off = RobotState(1.0, q_start + np.array([0, 0, 0.2, 0, 0, 0]), np.zeros(6), 1, 7, 2)
-    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.050 rad\): move the arm to the start pose"):
-        check_start_pose(q_start, off, dry_run=False)
-    assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
-    assert POSE_TOLERANCE_RAD == 0.05
-
-
 def test_needed_services_are_the_controller_and_the_observer_when_there_are_obstacles():
     assert needed_services(SimpleNamespace(obstacles=[]), SimpleNamespace(perception=["camera"])) == ["controller"]
     assert needed_services(SimpleNamespace(obstacles=["sphere"]), SimpleNamespace(perception=[])) == [

@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fasm.command_policy import Hold
+from fasm.command_policy import Hold, check_start_pose
 from fasm.errors import FasmError, WireError
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointVelocityCommand, ObstacleEstimateMessage
@@ -54,7 +54,6 @@ MARKERS_PERIOD_S = 0.1
 FIRST_STATE_TIMEOUT_S = 30.0
 START_TIMEOUT_S = 60.0
 OPTIONAL_WAIT_S = 3.0
-START_POSE_TOLERANCE_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -342,15 +341,10 @@ class _Bridge:
                                  f"{self.ros.domain_id}, on this router?")
         q = np.asarray(self.q_rad)  # set with the first state
         self.say(f"joint states: q = {np.round(q, 4).tolist()} rad")
-        if self.scenario is not None:
+        if self.scenario is not None:  # FasmError (the run fails) when the arm stands elsewhere
             from fasm.scenario import initial_configuration
 
-            q0 = initial_configuration(self.scenario, self.robot)
-            off = np.abs(q - q0)
-            if off.max() > START_POSE_TOLERANCE_RAD:
-                return self.fail(f"the arm is not at {self.scenario.name}'s start pose q0 = {np.round(q0, 4).tolist()}"
-                                 f" rad: joint {int(np.argmax(off))} is {off.max():.3f} rad away (tolerance "
-                                 f"{START_POSE_TOLERANCE_RAD} rad); move it there first, the bridge never does")
+            check_start_pose(initial_configuration(self.scenario, self.robot), q)
         if self.settings.wait_for_stack:
             needed = self.needed()
             self.say(f"waiting for {', '.join(needed)}")

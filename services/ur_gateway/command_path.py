@@ -21,13 +21,13 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from fasm import command_policy as policy
-from fasm.command_policy import Event, Hold, Watchdog
+from fasm.command_policy import POSE_TOLERANCE_RAD, Event, Hold, Watchdog
 from fasm.holds import HoldCause, HoldLog
 from fasm.messages import JointState
 from fasm.statistics import median_p99_max
 from fasm.ur_gateway.link import KickSpacing, LinkEvent
 from fasm.ur_gateway.robot import HOUSEKEEPING_S, RobotState, SafeCommandFilter
-from fasm.ur_gateway.startup import POSE_TOLERANCE_RAD, GatewaySettings, drift_allowance_rad, resume_check
+from fasm.ur_gateway.startup import GatewaySettings, drift_allowance_rad, resume_check
 
 if TYPE_CHECKING:
     from fasm.ur_gateway.link_process import SupervisedLink

@@ -1,21 +1,14 @@
-"""`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys; a thin Zenoh shell
-around the command path (:mod:`fasm.ur_gateway.command_path`), the start-up checks and the supervised link process
-(ur_rtde's crashes and hangs never take Zenoh or the stop path with them).
+"""`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys (docs/REAL_CELL.md);
+a thin Zenoh shell around the command path, the start-up checks and the supervised link process (ur_rtde's crashes
+and hangs never take Zenoh or the stop path with them).
 
-- **state out**: ``JointState`` on ``keys.joint_state`` at the robot's rate, only when the robot's timestamp
-  advanced; ``t_s`` is the robot's own clock plus an offset fixed at the first sample of every link (the host's
-  Unix time, the stack clock of a real cell). Joint angles are frame-free; nothing Cartesian is published.
-- **commands in**: ``JointVelocityCommand`` on ``keys.command``, decoded (bad ones dropped and counted), refused or
-  filtered by the command path, then ``speedJ(qd, acceleration_rad_s2)``.
-- **status**: ``ServiceStatus`` twice a second and on every change; after ``duration_s`` the arm is stopped and the
-  state is ``"done"``. The last line on stdout is ``fasm ur-gateway: report {...}``: the counters and the latency
-  from a command's arrival in the callback to the return of ``speedJ``.
-
-With a cell or a scenario (``fasm up --plant ur``) the gateway waits for the controller (and the observer when there
-are obstacles, and up to 3 s for a recorder) before it publishes the first state, so that they all share its first
-``t_s``, and refuses to start (exit 1, the arm unmoved) when the controller's status announces other caps than its
-own speedJ acceleration and speed. With a scenario it also checks that the arm stands at the scenario's start pose
-(it never moves the arm there itself) and runs for the scenario's task duration unless ``duration_s`` is given.
+``JointState`` out at the robot's rate, only when its timestamp advanced, ``t_s`` on the host's clock (the stack
+clock of a real cell); ``JointVelocityCommand`` in, through the command path to ``speedJ``; ``ServiceStatus`` twice a
+second and on every change, ``"done"`` after ``duration_s``; the last stdout line is ``fasm ur-gateway: report
+{...}``. With a cell or scenario it waits for the controller (the observer with obstacles, up to 3 s for a
+recorder) before its first state, so all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved)
+when the controller announces other caps than its own speedJ acceleration and speed; with a scenario it checks
+that the arm stands at the start pose (it never moves it there) and runs for the task's duration.
 """
 
 from __future__ import annotations
@@ -31,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fasm import logs
+from fasm.command_policy import check_start_pose
 from fasm.errors import FasmError
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
@@ -40,7 +34,7 @@ from fasm.ur_gateway.command_path import ROBOT_WATCHDOG_S, CommandPath
 from fasm.ur_gateway.link import LinkEvent, LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.robot import CORE_LOGGER
-from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, check_start_pose, needed_services
+from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, needed_services
 
 if TYPE_CHECKING:
     from fasm.cell import Caps, Cell
@@ -294,7 +288,7 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | N
             assert s is not None, "connect() returns None only once the link has a fresh state"
             gw.say(f"robot state: {s.describe()}, q={np.round(s.q_rad, 4).tolist()}")
             if q_start is not None:
-                gw.say(check_start_pose(q_start, s, settings.dry_run))
+                gw.say(check_start_pose(q_start, s.q_rad, settings.dry_run))
             gw.subscribe(cell is not None)
             if cell is not None:
                 code = gw.wait_for_stack(needed_services(scenario, cell))

@@ -1,6 +1,6 @@
-"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the arm stands at the
-scenario's start pose, whether the controller plans with the caps speedJ drives the arm at, and whether motion may
-resume on a new link (every condition of a first start again, and how far the arm may have drifted meanwhile)."""
+"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the controller plans
+with the caps speedJ drives the arm at, and whether motion may resume on a new link (every condition of a first
+start again, and how far the arm may have drifted meanwhile)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fasm.errors import ConfigError, FasmError
+from fasm.command_policy import pose_error
+from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S2, RobotState
 
 if TYPE_CHECKING:
     from fasm.cell import Cell
     from fasm.scenario import Scenario
 
-POSE_TOLERANCE_RAD = 0.05  # the arm must stand within this of the expected pose (start pose, or where the link left it)
 
 
 @dataclass(frozen=True)
@@ -58,33 +58,6 @@ def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
     scenario has obstacles (or, without a scenario, the cell has perception sources)."""
     has_obstacles = scenario.obstacles if scenario is not None else cell.perception
     return ["controller"] + (["observer"] if has_obstacles else [])
-
-
-def pose_error(q_rad, expected_q_rad, tolerance_rad, expected: str = "expected") -> str | None:
-    """Why the arm at `q_rad` does not stand within `tolerance_rad` (per joint, or one value) of `expected_q_rad`
-    (the joint furthest beyond it named), or None."""
-    err = np.abs(np.asarray(q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
-    tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
-    bad = np.flatnonzero(~(err <= tol))
-    if not bad.size:
-        return None
-    j = int(bad[np.argmax(err[bad] - tol[bad])])
-    return (f"the arm is at q={np.round(q_rad, 4).tolist()} rad, {expected} "
-            f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} differs by "
-            f"{err[j]:.3f} rad > {tol[j]:.3f} rad)")
-
-
-def check_start_pose(q_start_rad: np.ndarray, state: RobotState, dry_run: bool) -> str:
-    """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
-    elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
-    text = pose_error(state.q_rad, q_start_rad, POSE_TOLERANCE_RAD, "the scenario starts at")
-    if text is None:
-        largest = float(np.max(np.abs(np.asarray(state.q_rad) - q_start_rad)))
-        return f"the arm stands at the scenario's start pose (largest difference {largest:.4f} rad)"
-    if dry_run:
-        return f"warning: {text} (dry run: nothing moves, going on)"
-    raise FasmError(f"{text}: move the arm to the start pose first (e.g. moveJ from the teach pendant); the gateway "
-                    "never moves it there by itself")
 
 
 def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, speed_source: str) -> str | None:
