@@ -19,7 +19,6 @@ if TYPE_CHECKING:
     from fasm.scenario import Scenario
 
 
-
 @dataclass(frozen=True)
 class GatewaySettings:
     """What `fasm ur-gateway` is run with: the robot, the speedJ caps [rad/s^2, rad/s], the timeouts [s], the
