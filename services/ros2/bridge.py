@@ -166,9 +166,10 @@ class Verdict:
 
 
 class CommandGate:
-    """fasm.command_policy between the controller's commands and the arm. Times are given, on the host clock [s] (the
-    stack clock, which the driver's stamps are on too): a joint state's time is its stamp, so a state that arrives
-    late is as old as its stamp says."""
+    """The command policy (:mod:`fasm.command_policy`) between the controller's commands and the arm; a hold's zero
+    is sent at once when the hold changes and repeated while it lasts (the controller holds the last command it got).
+    Times are given, on the host clock [s] (the stack clock, which the driver's stamps are on too): a joint state's
+    time is its stamp, so a state that arrives late is as old as its stamp says."""
 
     def __init__(self, max_speed_rad_s: float, state_timeout_s: float, n_joints: int = len(JOINT_NAMES)) -> None:
         self.max_speed_rad_s, self.n = max_speed_rad_s, n_joints
