@@ -31,7 +31,6 @@ from fasm import logs
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
-from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING, SAFETY_MODE_NORMAL
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
@@ -408,8 +407,7 @@ class SupervisedLink:
             return
         s, now = self._state, self.clock()
         if (ch.up and s is not None and now - self._advanced_at <= self.options.state_timeout_s
-                and s.safety_mode == SAFETY_MODE_NORMAL and s.robot_mode == ROBOT_MODE_RUNNING
-                and s.runtime_state != RUNTIME_PLAYING and now - self._last_rearm_at > REARM_SPACING_S):
+                and s.motion_refusal() == "runtime_state" and now - self._last_rearm_at > REARM_SPACING_S):
             self._last_rearm_at = now
             self._post(wire.Rearm(), "rearm")
 
