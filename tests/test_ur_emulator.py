@@ -267,7 +267,7 @@ def test_speedj_moves_the_arm_and_speedstop_stops_it(emu):
 def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
     out = run_child("""
         import rtde_control
-        from fasm.ur_gateway.command_filter import SafeCommandFilter
+        from fasm.ur_gateway.robot import SafeCommandFilter
         from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
         link = RtdeLink(LinkOptions(IP, watchdog_min_frequency_hz=None, hang_guard_s=None))
@@ -298,7 +298,7 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
 def test_freeze_stops_the_timestamp_and_the_watchdog_declares_the_state_stale(emu):
     out = run_child("""
         import rtde_receive
-        from fasm.ur_gateway.watchdog import Watchdog
+        from fasm.command_policy import Watchdog
         r = rtde_receive.RTDEReceiveInterface(IP)
         wd = Watchdog(command_timeout_s=10.0, state_timeout_s=0.05)
         wd.feed_command()

@@ -1,6 +1,6 @@
-"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the arm stands at the
-scenario's start pose, whether the controller plans with the caps speedJ drives the arm at, and whether motion may
-resume on a new link (every condition of a first start again, and how far the arm may have drifted meanwhile)."""
+"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the controller plans
+with the caps speedJ drives the arm at, and whether motion may resume on a new link (every condition of a first
+start again, and how far the arm may have drifted meanwhile)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fasm.errors import ConfigError, FasmError
+from fasm.command_policy import pose_error
+from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S2, RobotState
 
 if TYPE_CHECKING:
     from fasm.cell import Cell
     from fasm.scenario import Scenario
-
-POSE_TOLERANCE_RAD = 0.05  # the arm must stand within this of the expected pose (start pose, or where the link left it)
 
 
 @dataclass(frozen=True)
@@ -60,22 +59,6 @@ def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
     return ["controller"] + (["observer"] if has_obstacles else [])
 
 
-def check_start_pose(q_start_rad: np.ndarray, state: RobotState, dry_run: bool) -> str:
-    """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
-    elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""
-    err = np.abs(np.asarray(state.q_rad) - q_start_rad)
-    j = int(np.argmax(err))
-    if err[j] <= POSE_TOLERANCE_RAD:
-        return f"the arm stands at the scenario's start pose (largest difference {err[j]:.4f} rad)"
-    text = (f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, the scenario starts at "
-            f"q={np.round(q_start_rad, 4).tolist()} rad (joint {j} differs by {err[j]:.3f} rad > "
-            f"{POSE_TOLERANCE_RAD} rad)")
-    if dry_run:
-        return f"warning: {text} (dry run: nothing moves, going on)"
-    raise FasmError(f"{text}: move the arm to the start pose first (e.g. moveJ from the teach pendant); the gateway "
-                    "never moves it there by itself")
-
-
 def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, speed_source: str) -> str | None:
     """Why the gateway must not drive the arm for a controller that announced `announced` (its status's
     config_json), or None: the controller's QP must plan with the acceleration and the speed speedJ drives the arm
@@ -91,7 +74,6 @@ def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, 
             return (f"the controller plans {plans} ({where}) but the gateway drives speedJ at {mine} {unit} ({source}): "
                     f"give both one {what} cap (the cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
     return None
-
 
 
 def drift_allowance_rad(qd_rad_s, robot_watchdog_s: float, deceleration_rad_s2: float) -> np.ndarray:
@@ -130,16 +112,10 @@ def resume_check(state: RobotState | None, *, state_fresh: bool, expected_q_rad,
     reason = state.motion_refusal(require_playing)
     if reason is not None:
         return ResumeCheck(reason, f"robot not ready for motion ({state.describe()})")
-    if expected_q_rad is not None:
-        err = np.abs(np.asarray(state.q_rad, dtype=float) - np.asarray(expected_q_rad, dtype=float))
-        tol = np.broadcast_to(np.asarray(tolerance_rad, dtype=float), err.shape)
-        bad = np.flatnonzero(~(err <= tol))
-        if bad.size:
-            j = int(bad[np.argmax(err[bad] - tol[bad])])
-            return ResumeCheck("pose_moved", f"the arm is at q={np.round(state.q_rad, 4).tolist()} rad, expected "
-                               f"q={np.round(np.asarray(expected_q_rad, dtype=float), 4).tolist()} rad (joint {j} "
-                               f"differs by {err[j]:.3f} rad > {tol[j]:.3f} rad): was it moved while the link was "
-                               "down? Check the cell, move it back or restart the gateway")
+    moved = None if expected_q_rad is None else pose_error(state.q_rad, expected_q_rad, tolerance_rad)
+    if moved is not None:
+        return ResumeCheck("pose_moved", f"{moved}: was it moved while the link was down? Check the cell, move it "
+                           "back or restart the gateway")
     if not controller_alive:
         return ResumeCheck("controller_gone", "the controller's liveliness token is gone")
     return ResumeCheck(None, "robot state fresh, safety mode normal, robot mode running"

@@ -1,12 +1,19 @@
-"""The command path's state machine: every event in every state the gateway reaches, against a table written out
-by hand (not derived from the transition table), and what each state refuses, is named and reports."""
+"""The command policy's state machine: every event in every state the UR gateway reaches, against a table written
+out by hand (not derived from the transition table), and what each state refuses, is named and reports; the speed
+refusal and the start pose check."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
+from fasm.command_policy import (
+    MOVING, POSE_TOLERANCE_RAD, Event, Hold, cause, check_start_pose, first, refusal, speed_refusal, transition,
+)
+from fasm.errors import FasmError
 from fasm.holds import HoldCause
-from fasm.ur_gateway.path_state import INITIAL, MOVING, Event, Hold, cause, first, name, refusal, transition
+from fasm.ur_gateway.command_path import INITIAL
+from fasm.ur_gateway.command_path import state_name as name
 
 # one letter per hold, in their order: E run ended, D link down, S state stale, F not ready (a fault), R link
 # recheck, G controller gone, N not started, C no command; "-" nothing holds the arm; "!" the arm is stopped
@@ -75,6 +82,7 @@ def test_only_a_command_frees_the_arm_and_only_when_nothing_else_holds_it(state)
     ("C", None, "holding", HoldCause.NO_COMMAND),
     ("-", None, "commanding", None),
     ("GNC", "not_started", "controller gone", HoldCause.CONTROLLER_GONE),  # refusals and names differ in order
+    ("SGC", "state_stale", "robot state stale", HoldCause.STATE_STALE),
 ])
 def test_what_each_state_refuses_is_named_and_reports(letters, refused, named, reported):
     state = _state(letters)
@@ -88,3 +96,30 @@ def test_a_dry_run_is_named_so_and_nothing_holds_it_but_the_robot_and_the_run():
     assert name(_state("SC"), moves_arm=False) == "robot state stale"
     assert cause(_state("FC"), False, fault="runtime_state") is HoldCause.PROGRAM_STOPPED
     assert [first(s) for s in (MOVING, INITIAL)] == [None, Hold.LINK_DOWN]
+
+
+@pytest.mark.parametrize("u, reason, message", [
+    ([0.1] * 6, None, None),
+    ([0.1] * 5, "shape", "command [0.1, 0.1, 0.1, 0.1, 0.1] is not 6 finite joint velocities [rad/s]"),
+    ("fast", "shape", "command 'fast' is not 6 finite joint velocities [rad/s]"),
+    ([0.1] * 5 + [float("inf")], "non_finite", "command [0.1, 0.1, 0.1, 0.1, 0.1, inf] is not 6 finite joint"),
+    ([0, 0, -0.61, 0, 0, 0], "too_fast", "command [0.0, 0.0, -0.61, 0.0, 0.0, 0.0] rad/s: joint 2 at 0.6100 rad/s "
+     "is above the cap 0.6 rad/s"),
+])
+def test_the_speed_refusal_names_the_reason_and_the_joint(u, reason, message):
+    refused = speed_refusal(u, 0.6, 6, "the cap")
+    assert (refused is None) == (reason is None)
+    if refused is not None:
+        assert refused.reason == reason and refused.message.startswith(message)
+
+
+def test_check_start_pose_says_where_the_arm_stands_and_refuses_another_pose():
+    q_start = np.array([0.1, -1.5, 1.5, -1.5, -1.5, 0.0])
+    at = q_start + 0.01
+    assert check_start_pose(q_start, at, dry_run=False) == (
+        "the arm stands at the scenario's start pose (largest difference 0.0100 rad)")
+    off = q_start + np.array([0, 0, 0.2, 0, 0, 0])
+    with pytest.raises(FasmError, match=r"joint 2 differs by 0.200 rad > 0.050 rad\): move the arm to the start pose"):
+        check_start_pose(q_start, off, dry_run=False)
+    assert check_start_pose(q_start, off, dry_run=True).endswith("(dry run: nothing moves, going on)")
+    assert POSE_TOLERANCE_RAD == 0.05
