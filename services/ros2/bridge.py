@@ -163,6 +163,7 @@ class Verdict:
     u_rad_s: np.ndarray
     hold: Hold | None
     refused: str = ""  # a command refused though the arm may move: why (above the speed cap, not finite)
+    refusal: str = ""  # its fasm.command_policy reason ("too_fast", "non_finite", "shape"): said once per reason
 
 
 class CommandGate:
@@ -176,6 +177,7 @@ class CommandGate:
         self.freshness = Watchdog(state_timeout_s=state_timeout_s)
         self.holds = Hold.NOT_STARTED | Hold.STATE_STALE | Hold.CONTROLLER_GONE | Hold.NO_COMMAND
         self.counts: Counter[str] = Counter()
+        self.refused_total = 0  # commands refused by the speed or shape check, as /fasm/diagnostics reports them
         self._held: Hold | None = None  # the hold whose zero went out last (None: none yet, or a command passed since)
         self._last_zero_s = -math.inf
 
@@ -235,7 +237,9 @@ class CommandGate:
         if refused is not None:
             key = "above the speed cap" if refused.reason == "too_fast" else f"not {self.n} finite velocities"
             self.counts[f"refused: {key}"] += 1
-            return Verdict(zero, hold, refused.message + ("; sent zero" if refused.reason == "too_fast" else ""))
+            self.refused_total += 1
+            return Verdict(zero, hold, refused.message + ("; sent zero" if refused.reason == "too_fast" else ""),
+                           refused.reason)
         self.counts["sent"] += 1
         self._held = None
         self._fire(Event.COMMAND_SENT)

@@ -234,9 +234,9 @@ class _Bridge:
             if verdict.hold is not None:
                 return  # the loop sends the zero command of a hold
             self.pubs["command"].put(bridge.command_message(self.codec, verdict.u_rad_s))
-        if verdict.refused and verdict.refused.split(":")[0] != self.last_refusal.split(":")[0]:
+        if verdict.refusal and verdict.refusal != self.last_refusal:  # once per reason, until a command passes
             self.say(f"command refused: {verdict.refused}")
-        self.last_refusal = verdict.refused
+        self.last_refusal = verdict.refusal
         self.latency_ms.append(1e3 * (time.perf_counter() - t_arrival))
 
     def on_controller_token(self, sample: Any) -> None:
@@ -260,9 +260,12 @@ class _Bridge:
 
     def on_diagnostics(self, sample: Any) -> None:
         msg = self.node.decode(ControllerDiagnostics, sample)
-        if msg is not None:
-            refused = sum(n for reason, n in self.gate.counts.items() if reason.startswith("refused"))
-            self.pubs["diagnostics"].put(bridge.diagnostics_message(self.codec, time.time_ns(), msg, refused))
+        if msg is None:
+            return
+        with self.lock:  # never after finish(): the session closes behind it
+            if not self.gate.finished:
+                self.pubs["diagnostics"].put(bridge.diagnostics_message(self.codec, time.time_ns(), msg,
+                                                                        self.gate.refused_total))
 
     # ------------------------------------------------------------------------------------------ out
     def say(self, text: str) -> None:
@@ -279,8 +282,10 @@ class _Bridge:
         with self.lock:
             estimates, q = list(self.estimates.values()), self.q_rad
         points = self.robot.kinematics(q).points_W if q is not None else None
-        self.pubs["markers"].put(bridge.markers_message(self.codec, time.time_ns(), self.ros.world_frame, estimates,
-                                                        points))
+        message = bridge.markers_message(self.codec, time.time_ns(), self.ros.world_frame, estimates, points)
+        with self.lock:  # never after finish(): the session closes behind it
+            if not self.gate.finished:
+                self.pubs["markers"].put(message)
 
     def hold(self) -> str | None:
         """The key of the cause that holds the arm now (fasm.holds), None when commands move it."""
