@@ -228,12 +228,12 @@ class _Gateway:
                 pass
         stopped = self.link.speed_stop(STOP_TIMEOUT_S)
         elapsed = time.monotonic() - t_run if t_run is not None else None
+        self.link.close(STOP_TIMEOUT_S)  # before the report: the link process's last one holds the last latencies
         report = self.core.report(elapsed)
         report["speed_stop"] = bool(stopped)
         if finished:
             self.status(force=True, state="done", progress=1.0, report=report)
             self.say(f"done after {elapsed:.1f} s: arm stopped")
-        self.link.close(STOP_TIMEOUT_S)
         self.core.say_events()
         logs.report(SERVICE, report)
 
