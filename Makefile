@@ -2,6 +2,9 @@
 # Each creates (or refreshes) the virtual environment .venv, installs what FASM needs into it and compiles the
 # kernels into their cache (`fasm precompile`).
 PYTHON ?= python3
+# Bytecode caches on, whatever the environment says (some images set PYTHONDONTWRITEBYTECODE): without them every
+# service process and test worker compiles FASM's sources, and pytest rewrites every test module, anew at each start.
+unexport PYTHONDONTWRITEBYTECODE
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
