@@ -107,13 +107,14 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
         t = obstacle_time(t_s)
         return np.array([o.position_at(t) for o in scenario.obstacles]).reshape(M, 3)
 
-    min_h, collided, box = np.inf, False, False
-    for s in states:
-        box |= bool(np.any(s.q_rad < lo - JOINT_BOX_TOL_RAD) or np.any(s.q_rad > hi + JOINT_BOX_TOL_RAD))
-        if M:
-            h = true_clearance(robot.point_positions(s.q_rad), centres(s.t_s), scenario.obstacles, c.d_min_m)
-            min_h = min(min_h, float(h.min()))
-            collided |= bool(np.any(h + c.d_min_m < 0))
+    # Every state sample at once (a UR streams 500 a second: one kernel call, not one per state).
+    q_all = np.array([s.q_rad for s in states])
+    box = bool(np.any(q_all < lo - JOINT_BOX_TOL_RAD) or np.any(q_all > hi + JOINT_BOX_TOL_RAD))
+    min_h, collided = np.inf, False
+    if M:
+        h_all = true_clearance(robot.point_positions(q_all), np.array([centres(s.t_s) for s in states]),
+                               scenario.obstacles, c.d_min_m)
+        min_h, collided = float(h_all.min()), bool(np.any(h_all + c.d_min_m < 0))
     truths = sorted((t for t in log.truths if t.min_distance_m.size == M), key=lambda t: t.t_s)
 
     latest_estimate = _latest_estimates(log.estimates, M)
