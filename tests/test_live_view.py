@@ -24,8 +24,6 @@ from fasm.messages import JointState
 from fasm.recorder.live_view import LiveView
 from fasm.stack import UpSettings, free_port, service_commands
 
-pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
-
 TEST_TIMEOUT_S = 40.0
 RERUN = str(Path(sys.executable).with_name("rerun"))
 SCENARIO = "exp1-small-fast"

@@ -21,8 +21,6 @@ from fasm.evaluation.sweep_cluster import _worker_builds, build_mismatch, cluste
 from fasm.stack import free_port
 from test_sweep import SMALL
 
-pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
-
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory) -> Path:
