@@ -82,6 +82,20 @@ def offset_scenario(name: str, folder: Path) -> Path:
     return path
 
 
+# The demo's obstacle with the phantom player's clock OFFSET_S ahead of the host's and the offset stated in the cell,
+# which the observer corrects (one full 45 s run keeps the suite's time; the offset-free path is the default one).
+@pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
+@pytest.mark.parametrize("scenario, offset_s", [("exp1-large-fast", OFFSET_S)])
+def test_the_real_arm_avoids_the_phantom_obstacle_with_the_gateways_cap(scenario, offset_s, tmp_path):
+    path = offset_scenario(scenario, tmp_path) if offset_s else scenario
+    metrics, logs, final = run(path, tmp_path / "up", phantom_clock_offset_s=offset_s)
+    print(f"{scenario}, phantom clock {offset_s:+} s: min h {metrics['min_h_m'] * 100:.2f} cm, final error "
+          f"{metrics['final_position_error_m'] * 1e3:.2f} mm, {metrics['duration_s']:.1f} s")
+    assert f"clock offset {offset_s} s" in logs["obstacles"]
+    assert_clear_and_on_target(metrics, logs, final)
+    assert (tmp_path / "up" / "recording.rrd").stat().st_size > 0
+
+
 def test_a_sensor_clock_beyond_the_tolerance_stops_the_stack_naming_both_clocks(tmp_path):
     final: dict = {}
     with pytest.raises(FasmError) as e:
@@ -118,6 +132,7 @@ def test_a_dry_run_of_the_stack_sends_no_speedj_and_no_script_to_the_robot(tmp_p
     assert int(re.search(r'"dry_run_commands": (\d+)', report).group(1)) > 100  # the controller did command
 
 
+HELD_RUN_S = 20.0  # two holds of a few seconds each and the obstacle's pass of the arm (PASS_S) between them
 PASS_S = 7.0  # the phantom's centre crosses the arm's start (y 0.368 m) less its radius from y -0.40 m at 0.145 m/s
 MID_RUN_S = 2.5  # the second stop comes when the phantoms have moved this long: 0.2 m from the arm, nearing it
 
@@ -157,34 +172,25 @@ def stop_program_at_start_up_and_mid_run(emu: EmulatorProcess, out: Path, done: 
 
 
 @pytest.mark.flaky(reruns=2)  # wall-clock rates and latencies on a shared 2-core machine: rerun, never loosened
-def test_the_real_arm_avoids_the_phantom_obstacle_through_two_stops_of_its_program(tmp_path):
-    """The whole 45 s task of exp1-large-fast through the emulator, the phantom player's clock OFFSET_S ahead of the
-    host's and the offset stated in the cell (the observer corrects it; the offset-free path is the default one).
-    The control program stops as the run starts and again as the phantom nears the arm; the gateway re-uploads it
-    each time, refusing commands meanwhile. The phantom waits both times, so the arm stays clear of it and still
-    ends at the goal, the controller planning with the gateway's acceleration cap, and the summary and
-    metrics.json name both holds and their cause."""
+def test_the_phantoms_wait_while_a_stopped_program_holds_the_arm_at_start_up_and_mid_run(tmp_path):
+    """The issue's run: the control program stops as the run starts and again as the phantom nears the arm; the
+    gateway re-uploads it each time, refusing commands meanwhile. The phantom waits both times, so the arm stays
+    clear of it, and the summary and metrics.json name both holds and their cause."""
     out = tmp_path / "up"
     emu = emulator_at_start_pose("exp1-large-fast")
     done = threading.Event()
     sent: list[float] = []
     injector = threading.Thread(target=lambda: sent.extend(stop_program_at_start_up_and_mid_run(emu, out, done)))
     injector.start()
-    final: dict = {}
     try:
-        metrics = up(UpSettings(str(offset_scenario("exp1-large-fast", tmp_path)), plant="ur", figures=False, out=out,
-                                robot_ip=emu.ip, timeout_s=120.0, phantom_clock_offset_s=OFFSET_S))
+        metrics = up(UpSettings("exp1-large-fast", plant="ur", figures=False, out=out, robot_ip=emu.ip, timeout_s=120.0,
+                                duration_s=HELD_RUN_S))
     finally:
         done.set()
         injector.join()
-        final.update(emu.status())
         emu.stop()
-    logs = {p.stem: p.read_text() for p in out.glob("*.log")}
     summary = summary_text(metrics)
     print(summary, f"stop_program sent at {[round(t - metrics['t_start_s'], 3) for t in sent]} s", sep="\n")
-    assert f"clock offset {OFFSET_S} s" in logs["obstacles"]
-    assert_clear_and_on_target(metrics, logs, final)
-    assert (out / "recording.rrd").stat().st_size > 0
     assert len(sent) == 2, sent
     lines = summary.splitlines()
     for t_sent in sent:  # each stop is a hold of the program's, from when the gateway saw it, named in the summary
