@@ -163,7 +163,7 @@ class RobotModel:
         """Positions and Jacobians of every barrier point and capsule end, and the end-effector pose, at joint angles
         q [rad]: the chain's forward kinematics in one compiled kernel (`_chain_kinematics`; tests/test_robot.py
         holds it to pinocchio's frames and Jacobians)."""
-        q = np.array(q, dtype=float)  # writable and contiguous: the one signature compiled (fasm precompile)
+        q = kernel_array(q)
         n = len(self._parent)
         every, J_every = np.empty((n, 3)), np.empty((n, 3, self.nq))
         J_ee, quat_wxyz = np.empty((7, self.nq)), np.empty(4)
@@ -184,7 +184,7 @@ class RobotModel:
     def point_positions(self, q: np.ndarray) -> np.ndarray:
         """Barrier-point positions (P+1, 3) [m] in W at q, without Jacobians (row 0: end effector); q of shape
         (S, 6) gives them at each of S configurations, (S, P+1, 3)."""
-        q = np.array(q, dtype=float)  # writable and contiguous: the one signature compiled (fasm precompile)
+        q = kernel_array(q)
         P = len(self.point_frame_ids)
         many = q.reshape(-1, self.nq)
         out = np.empty((len(many), P, 3))
@@ -214,6 +214,12 @@ class RobotModel:
             f"no inverse-kinematics solution near q_seed={np.round(q_seed, 3).tolist()} for the end-effector pose "
             f"p={list(ee_pos_W)} m, q_wxyz={list(ee_quat_wxyz)}: the pose may be out of reach; give a closer seed"
         )
+
+
+def kernel_array(x) -> np.ndarray:
+    """`x` as the kernels take it: float, C-contiguous and writable (a decoded message's arrays are read-only views,
+    which numba would compile a second signature for), copied only when it is not already."""
+    return np.require(x, dtype=float, requirements=("C", "W"))
 
 
 @functools.lru_cache(maxsize=8)

@@ -35,7 +35,7 @@ from fasm.controller.qp import DenseQP, QPSolution, make_solver
 from fasm.controller_config import N_JOINTS, MPCConfig
 from fasm.obstacle import ObstacleEstimate
 from fasm.body import body_capsules
-from fasm.robot import Kinematics, RobotModel, ur5
+from fasm.robot import Kinematics, RobotModel, kernel_array, ur5
 from fasm.status import StepStatus
 
 
@@ -127,7 +127,7 @@ class FasmController:
         still while fewer than `expected_obstacles` (default: every slot) have an estimate."""
         lay, parts = self.layout, self.parts
         t0 = time.perf_counter()
-        q = np.array(q, dtype=float)  # a writable copy: a decoded message's q is read-only, another kernel signature
+        q = kernel_array(q)
         kin = self.robot.kinematics(q)
         assembly = self._assemble(q, kin, reference, obstacles, t_s)
         t_built = time.perf_counter()

@@ -19,6 +19,7 @@ from fasm.controller import kernels
 from fasm.controller.layout import ProblemLayout, stage_weights
 from fasm.controller.qp import DenseQP
 from fasm.controller_config import N_JOINTS, MPCConfig
+from fasm.robot import kernel_array
 
 
 # The rows keep the predicted joints this far inside the configured box: the plant does not stop exactly where the
@@ -32,7 +33,7 @@ def joint_box_step(joint_min_rad: np.ndarray, joint_max_rad: np.ndarray, q: np.n
     (docs/DECISIONS.md, "The joint box and the world frame"), so the bounds always hold 0."""
     box_lo, box_hi = np.empty(N_JOINTS), np.empty(N_JOINTS)
     kernels.joint_box(np.asarray(joint_min_rad, dtype=float), np.asarray(joint_max_rad, dtype=float),
-                      np.array(q, dtype=float), box_lo, box_hi)  # writable, as every kernel's arrays: one signature
+                      kernel_array(q), box_lo, box_hi)
     return box_lo, box_hi
 
 
