@@ -45,11 +45,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = bench_ros2(args.duration_s, Path(args.out))
     elif args.target == "transport":
-        from fasm.stack import bench_transport
+        from fasm.evaluation.stack_bench import bench_transport
 
         result = bench_transport(max(1, round(args.duration_s / TRANSPORT_PERIOD_S)), TRANSPORT_PERIOD_S)
     elif args.target == "stack":
-        from fasm.stack import bench_stack
+        from fasm.evaluation.stack_bench import bench_stack
 
         def progress(row: dict) -> None:
             print(f"fasm bench stack: run {row['run']} of {args.runs}: {row.get('missed_deadlines')} of "

@@ -86,7 +86,7 @@ def live_view(value: str | None) -> LiveView | None:
     """`--view`'s value as a fasm.recorder.live_view.LiveView (None without the flag); the flag alone serves the
     live view on a free loopback port."""
     from fasm.recorder.live_view import LiveView
-    from fasm.stack import free_port
+    from fasm.evaluation.launcher import free_port
 
     if value is None:
         return None

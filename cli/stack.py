@@ -14,7 +14,7 @@ from fasm.cli.common import add_overrides, add_stack_rt_priority, deprecated, ov
 def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path, figures: bool = True) -> None:
     """The run's summary (the body's clearance with its link, the points' min h), the controller's latency and the
     deadlines (realtime)."""
-    from fasm.stack import stack_reports
+    from fasm.evaluation.launcher import stack_reports
 
     print(summary_text(metrics, wall_s))
     lat = metrics.get("state_to_command_latency_ms")
@@ -37,7 +37,7 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path, figures: b
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
     from fasm.cli.services import live_view
-    from fasm.stack import UpSettings, caps_text, is_cell, listening, plays_phantoms, up, with_overrides
+    from fasm.evaluation.launcher import UpSettings, caps_text, is_cell, listening, plays_phantoms, up, with_overrides
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     view = live_view(args.view)

@@ -45,7 +45,7 @@ def bench_gateway(seconds: float = 10.0, robot_ip: str = "127.0.0.2", out_dir: P
     from fasm.errors import FasmError
     from fasm.keys import Keys
     from fasm.messages import JointVelocityCommand, ServiceStatus
-    from fasm.stack import FASM, ProcessGroup, credentials, start_router
+    from fasm.evaluation.launcher import FASM, ProcessGroup, credentials, start_router
     from fasm.transport import Connection, open_session
     from fasm.ur_emulator.process import EmulatorProcess
 

@@ -38,7 +38,7 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
     from fasm.ros2.contract import Attachment, EntityKind, Node, Qos, encode_attachment, entity_gid, entity_token, \
         node_token, topic_key
     from fasm.ros2.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, Codec
-    from fasm.stack import FASM, ProcessGroup, credentials, free_port, wait_for_port
+    from fasm.evaluation.launcher import FASM, ProcessGroup, credentials, free_port, wait_for_port
     from fasm.statistics import median_p99_max
     from fasm.transport import Connection, open_session
 

@@ -53,5 +53,5 @@ def configure(service: str, level: int = logging.INFO, quiet: tuple[str, ...] = 
 
 def report(service: str, payload: dict) -> None:
     """The service's end-of-run report, `fasm SERVICE: report {json}` on stdout: a result the launcher reads
-    (fasm.stack's service reports), not a log record, so it carries no time or level."""
+    (the launcher's service reports, fasm.evaluation.launcher), not a log record, so it carries no time or level."""
     print(f"fasm {service}: report " + json.dumps(payload), flush=True)

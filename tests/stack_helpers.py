@@ -10,7 +10,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from fasm.stack import credentials, free_port, wait_for_port
+from fasm.evaluation.launcher import credentials, free_port, wait_for_port
 from fasm.transport import Connection, open_session
 
 FASM = [sys.executable, "-m", "fasm.cli"]

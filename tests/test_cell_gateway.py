@@ -133,7 +133,7 @@ def flag(argv: list[str], name: str) -> str:
 
 
 def test_up_with_a_ur_passes_dry_run_caps_and_ip_through_and_gives_both_the_same_caps():
-    from fasm.stack import UpSettings, service_commands
+    from fasm.evaluation.launcher import UpSettings, service_commands
 
     s = UpSettings("exp1-large-fast-remedies", plant="ur", robot_ip="127.0.0.7", dry_run=True,
                    accel_limit_rad_s2=1.2, max_speed_rad_s=0.3)
@@ -159,7 +159,7 @@ def test_up_with_a_ur_passes_dry_run_caps_and_ip_through_and_gives_both_the_same
 
 def test_the_gateways_flags_are_refused_with_the_sim_and_a_cell_needs_a_robot():
     from fasm.errors import ConfigError
-    from fasm.stack import UpSettings, service_commands
+    from fasm.evaluation.launcher import UpSettings, service_commands
 
     with pytest.raises(ConfigError, match="--dry-run, --accel-limit-rad-s2: the UR gateway's; with --plant sim"):
         service_commands(UpSettings("exp1-large-fast", dry_run=True, accel_limit_rad_s2=1.0), "tcp/127.0.0.1:1")
@@ -168,7 +168,7 @@ def test_the_gateways_flags_are_refused_with_the_sim_and_a_cell_needs_a_robot():
 
 
 def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypatch, capsys, tmp_path):
-    import fasm.stack
+    import fasm.evaluation.launcher
     from fasm.cli import main
 
     printed_before: list[str] = []
@@ -178,7 +178,7 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
         assert (settings.dry_run, settings.accel_limit_rad_s2, settings.robot_ip) == (True, None, "127.0.0.7")
         return {}
 
-    monkeypatch.setattr(fasm.stack, "up", fake_up)
+    monkeypatch.setattr(fasm.evaluation.launcher, "up", fake_up)
     assert main(["up", "exp1-large-fast-remedies", "--plant", "ur", "--robot-ip", "127.0.0.7", "--dry-run",
                  "--max-speed-rad-s", "0.4", "--out", str(tmp_path)]) == 0
     (out,) = printed_before

@@ -14,7 +14,7 @@ import pytest
 yaml = pytest.importorskip("yaml")
 jsonschema = pytest.importorskip("jsonschema")
 
-from fasm.stack import FASM, UpSettings, credentials, service_commands  # noqa: E402
+from fasm.evaluation.launcher import FASM, UpSettings, credentials, service_commands  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"

@@ -19,7 +19,7 @@ from fasm.errors import ConfigError
 from fasm.goal import Seed, check_goal, elbow_up_seed
 from fasm.robot import ur5
 from fasm.scenario import initial_configuration, load_scenario
-from fasm.stack import credentials
+from fasm.evaluation.launcher import credentials
 from stack_helpers import FASM, start_emulator, time_limit
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`

@@ -22,7 +22,7 @@ from zenoh_fixtures import client, hard_timeout, keys, put_reliably, router, ser
 from fasm.errors import ConfigError
 from fasm.messages import JointState
 from fasm.recorder.live_view import LiveView
-from fasm.stack import UpSettings, free_port, service_commands
+from fasm.evaluation.launcher import UpSettings, free_port, service_commands
 
 TEST_TIMEOUT_S = 40.0
 RERUN = str(Path(sys.executable).with_name("rerun"))
@@ -195,7 +195,7 @@ def test_fasm_up_prints_the_command_to_watch_once_the_relay_listens(monkeypatch,
     listens there (a viewer started on the printed line at once would find nothing and stop)."""
     import socket
 
-    import fasm.stack
+    import fasm.evaluation.launcher
     from fasm.cli import main
 
     port = free_port()
@@ -213,7 +213,7 @@ def test_fasm_up_prints_the_command_to_watch_once_the_relay_listens(monkeypatch,
         seen.append(capsys.readouterr().out)
         return {}
 
-    monkeypatch.setattr(fasm.stack, "up", fake_up)
+    monkeypatch.setattr(fasm.evaluation.launcher, "up", fake_up)
     assert main(["up", "exp1-large-fast", "--view", str(port), "--out", str(tmp_path)]) == 0
     watch = f"fasm up: live view served: watch with `rerun --connect rerun+http://127.0.0.1:{port}/relay`\n"
     assert "rerun --connect" not in seen[0]

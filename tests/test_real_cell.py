@@ -19,7 +19,7 @@ from fasm.errors import FasmError
 from fasm.robot import ur5
 from fasm.scenario import load_scenario, read_toml
 from fasm.scenario import initial_configuration
-from fasm.stack import UpSettings, up
+from fasm.evaluation.launcher import UpSettings, up
 from fasm.ur_emulator.process import EmulatorProcess
 from stack_helpers import start_emulator, time_limit
 

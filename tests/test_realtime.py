@@ -11,7 +11,7 @@ import pytest
 
 from fasm.errors import ConfigError
 from fasm.realtime import priority_from_env, use_realtime_priority
-from fasm.stack import UpSettings, free_port, service_commands, wait_for_port
+from fasm.evaluation.launcher import UpSettings, free_port, service_commands, wait_for_port
 from stack_helpers import FASM, spawn, stop
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`

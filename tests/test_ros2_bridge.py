@@ -196,7 +196,7 @@ def test_markers_and_diagnostics_decode_in_rclpy_to_what_the_bridge_meant(codec)
 
 
 def test_up_with_ros2_runs_the_bridge_and_the_phantoms_with_the_caps_the_controller_plans_with():
-    from fasm.stack import UpSettings, service_commands
+    from fasm.evaluation.launcher import UpSettings, service_commands
 
     cmds = service_commands(UpSettings("exp1-large-fast", plant="ros2", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
     assert set(cmds) == {"recorder", "observer", "controller", "ros2", "obstacles"}

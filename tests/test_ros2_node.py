@@ -16,7 +16,7 @@ from zenoh_fixtures import client, hard_timeout, keys, router, zenoh  # noqa: F4
 
 from fasm.cell import load_cell
 from fasm.messages import JointState, JointVelocityCommand
-from fasm.stack import credentials
+from fasm.evaluation.launcher import credentials
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
 

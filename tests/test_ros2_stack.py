@@ -20,7 +20,7 @@ from ros2_peer import DriverPeer
 from fasm.cell import gateway_caps
 from fasm.robot import ur5
 from fasm.scenario import initial_configuration, load_scenario
-from fasm.stack import UpSettings, credentials, up
+from fasm.evaluation.launcher import UpSettings, credentials, up
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
 

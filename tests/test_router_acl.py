@@ -19,7 +19,7 @@ from zenoh_fixtures import client, hard_timeout, keys, router, zenoh  # noqa: F4
 
 from fasm.errors import ConfigError
 from fasm.keys import Keys
-from fasm.stack import credentials
+from fasm.evaluation.launcher import credentials
 from fasm.transport import Connection, open_session, router_config_path
 
 TEST_TIMEOUT_S = 30.0

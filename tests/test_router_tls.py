@@ -20,7 +20,7 @@ trustme = pytest.importorskip("trustme")
 from fasm.errors import ConfigError  # noqa: E402
 from fasm.keys import Keys  # noqa: E402
 from fasm.router.node import RouterTls, main  # noqa: E402
-from fasm.stack import free_port  # noqa: E402
+from fasm.evaluation.launcher import free_port  # noqa: E402
 from fasm.transport import add_connection_args, connection_from_args, open_session, router_config_path  # noqa: E402
 
 TEST_TIMEOUT_S = 30.0

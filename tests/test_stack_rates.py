@@ -7,7 +7,8 @@ import pytest
 
 from fasm.cell import control_rate_hz
 from fasm.errors import ConfigError
-from fasm.stack import UpSettings, runs_table, service_commands
+from fasm.evaluation.launcher import UpSettings, service_commands
+from fasm.evaluation.stack_bench import runs_table
 
 pytestmark = pytest.mark.wall_clock  # real time and other processes: the serial phase of `make test`
 

@@ -18,7 +18,7 @@ from fasm.errors import ConfigError
 from fasm.evaluation.sweep import read_csv, run_sweep
 from fasm.evaluation.sweep_file import load_sweep
 from fasm.evaluation.sweep_cluster import _worker_builds, build_mismatch, cluster_client, sweep_build
-from fasm.stack import free_port
+from fasm.evaluation.launcher import free_port
 from test_sweep import SMALL
 
 

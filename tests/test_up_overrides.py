@@ -13,7 +13,7 @@ import pytest
 from fasm.cell import load_cell, load_cell_or_scenario
 from fasm.provenance import config_hash
 from fasm.scenario import load_scenario, scenario_to_toml
-from fasm.stack import UpSettings, service_commands, with_overrides
+from fasm.evaluation.launcher import UpSettings, service_commands, with_overrides
 from stack_helpers import FASM
 
 FLAGS = ["--controller", "fasm", "--horizon", "5", "--p-gamma", "1500", "--set", 'controller.fallback="least-violation"',

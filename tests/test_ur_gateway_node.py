@@ -422,7 +422,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
     from fasm.scenario import load_scenario
     from fasm.evaluation.experiment import simulate
     from fasm.scenario import initial_configuration
-    from fasm.stack import UpSettings, free_port, up
+    from fasm.evaluation.launcher import UpSettings, free_port, up
 
     leg_s = 7.0
     toml = obstacle_free_scenario(tmp_path / "exp1-free-short.toml", leg_s)
@@ -519,7 +519,7 @@ def test_end_to_end_the_arm_follows_the_fasm_commands_like_the_simulator(tmp_pat
 
 
 def test_up_with_a_ur_runs_the_controller_on_the_wall_clock_and_no_sim():
-    from fasm.stack import UpSettings, service_commands
+    from fasm.evaluation.launcher import UpSettings, service_commands
 
     cmds = service_commands(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.3"), "tcp/127.0.0.1:1")
     assert "sim" not in cmds and cmds["ur-gateway"][1] == "gateway"

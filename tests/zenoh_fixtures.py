@@ -26,7 +26,7 @@ import zenoh
 
 from fasm.keys import Keys  # noqa: E402
 from fasm.messages import Message, MessageError, ServiceStatus  # noqa: E402
-from fasm.stack import credentials, free_port  # noqa: E402
+from fasm.evaluation.launcher import credentials, free_port  # noqa: E402
 from fasm.transport import Connection, open_session, router_config_path  # noqa: E402
 
 DEFAULT_TEST_TIMEOUT_S = 45.0
