@@ -140,6 +140,7 @@ def test_stale_joint_states_and_commands_above_the_cap_give_zero(stack, client, 
     time.sleep(0.3)
     late = peer.heard_since(t_fast + 0.05)
     assert late and not any(h.u_rad_s.any() for h in late), "a command above the speed cap reached the driver"
+    controller.die()  # its thread must not put on the session the fixture closes
     stop.set()
     wait_until(lambda: "rc" in result, 10.0, "the bridge did not stop")
     final = peer.heard_since(0.0)[-1]

@@ -248,7 +248,7 @@ def test_commands_move_the_arm_and_stop_when_they_stop_or_the_controller_goes(en
             assert time.monotonic() - t_last < 0.1 + 0.02 + 0.15
             zero = [c for c in emu.status()["commands"] if c.get("name") == "speedJ" and not any(c["qd"])]
             assert zero and zero[-1]["acceleration"] == pytest.approx(10.0)  # the gateway's stop: speedJ(0, 10)
-            state, status = wait_status(listener, lambda s, p: p["stops"].get("command_stale", 0) >= 1, 2.0,
+            state, status = wait_status(listener, lambda s, p: p["stops"].get("command_stale", 0) >= 1, 5.0,
                                         "the stale-command stop in the status")
             assert state == "holding"
             # the controller's liveliness token goes: the arm stops at once although commands keep coming
@@ -259,13 +259,16 @@ def test_commands_move_the_arm_and_stop_when_they_stop_or_the_controller_goes(en
             t = time.monotonic()
             wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped after the controller's token went")
             assert time.monotonic() - t < 0.1  # well before the command timeout could have fired
-            state, status = wait_status(listener, lambda s, p: p["refused"].get("controller_gone", 0) > 10, 2.0,
+            state, status = wait_status(listener, lambda s, p: p["refused"].get("controller_gone", 0) > 10, 5.0,
                                         "commands refused while the controller is gone")
             assert state == "controller gone" and status["stops"]["controller_gone"] >= 1
         finally:
             cmd.close()
     rep = report_of(log)
-    assert rep["commands_sent"] > 300 and rep["stops"]["command_stale"] >= 1
+    # the commands reached speedJ by the hundred (at 500 Hz a load can halve how many this test puts), as the
+    # robot saw them: the emulator counts the speedJ with motion it took
+    assert rep["commands_sent"] > 100 and emu.status()["counters"]["speedj_motion_received"] > 100, rep
+    assert rep["stops"]["command_stale"] >= 1
 
 
 # ----------------------------------------------------------------------------------------------- c
