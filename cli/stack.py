@@ -37,7 +37,7 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path, figures: b
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
     from fasm.cli.services import live_view
-    from fasm.evaluation.launcher import UpSettings, caps_text, is_cell, listening, plays_phantoms, up, with_overrides
+    from fasm.evaluation.launcher import UpSettings, caps_text, listening, plays_phantoms, resolve, up, with_overrides
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     view = live_view(args.view)
@@ -50,11 +50,12 @@ def cmd_up(args: argparse.Namespace) -> int:
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
                           duration_s=args.duration_s, rate_hz=args.rate_hz,
                           view=None if view is None else view.flag(), figures=args.figures)
-    for line in caps_text(settings):
+    resolved = resolve(settings)  # the file read once: what is printed here is what the services are started with
+    for line in caps_text(settings, resolved):
         print(f"fasm up: {line}", flush=True)
     if view is not None and not view.serves:
         print(f"fasm up: {view.describe()}", flush=True)
-    if args.plant in ("ur", "ros2") and not plays_phantoms(settings):
+    if args.plant in ("ur", "ros2") and not plays_phantoms(settings, resolved):
         print("fasm up: WARNING: no phantom obstacles (--obstacles none, or nothing to play): unless a tracker of yours "
               "puts measurements (docs/PERCEPTION.md), nothing senses obstacles and the arm avoids nothing",
               file=sys.stderr)
@@ -63,7 +64,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     watch = f"fasm up: {view.describe()}" if view is not None else ""
 
     def on_router(endpoint: str) -> None:
-        if args.plant in ("ur", "ros2") and is_cell(scenario):  # the arm holds its pose: say where a goal goes
+        if args.plant in ("ur", "ros2") and resolved.scenario is None:  # the arm holds its pose: say where a goal goes
             print(f"fasm up: the router listens on {endpoint}; give the arm a goal with `fasm goto X Y Z --cell "
                   f"{scenario} --connect {endpoint}` (identity operator: its password by --password or "
                   "FASM_ZENOH_PASSWORD, the demo's in services/router/credentials.txt)", flush=True)
@@ -78,7 +79,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         sys.stderr.flush()
 
     t0 = time.perf_counter()
-    metrics = up(settings, progress, on_router)
+    metrics = up(settings, progress, on_router, resolved)
     if tty:
         sys.stderr.write("\n")
     if not metrics:  # a cell alone: no task to judge

@@ -11,9 +11,14 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fasm.errors import ConfigError, FasmError
 from fasm.transport import router_config_path
+
+if TYPE_CHECKING:
+    from fasm.cell import Caps, Cell
+    from fasm.scenario import Scenario
 
 SERVICES = ("recorder", "observer", "controller")
 REAL_PLANTS = ("ur", "ros2")  # the plants that are a real arm: the UR gateway, the ROS 2 bridge (ur_robot_driver)
@@ -161,25 +166,36 @@ def with_overrides(name_or_path: str, settings: tuple[str, ...], out: Path) -> s
     return str(path)
 
 
-def up_caps(s: UpSettings):
-    """With --plant ur or ros2, the caps the controller and the gateway (or bridge) share (fasm.cell.Caps), resolved
-    once: the flags, else the cell's [limits], else the gateway's defaults; None with --plant sim (the scenario's
-    own)."""
-    from fasm.cell import Cap, gateway_caps, load_cell
+@dataclass(frozen=True)
+class Resolved:
+    """The configuration `fasm up` runs, resolved once: the cell, the scenario (None: a cell alone) and, with a
+    real arm (--plant ur or ros2), the caps the controller and the gateway (or bridge) share (None with --plant sim:
+    the scenario's own)."""
+
+    cell: Cell
+    scenario: Scenario | None
+    caps: Caps | None
+
+
+def resolve(s: UpSettings) -> Resolved:
+    """Read `s.scenario` once and the caps of the run: the flags, else the cell's [limits], else the gateway's
+    defaults (fasm.cell.gateway_caps)."""
+    from fasm.cell import Cap, gateway_caps, load_cell_or_scenario
 
     if s.plant == "ros2" and s.dry_run:
         raise ConfigError("--dry-run: the UR gateway's; with --plant ros2 keep ur_robot_driver's "
                           "forward_velocity_controller inactive for a run that moves nothing (docs/ROS2.md)")
+    cell, scenario = load_cell_or_scenario(s.scenario)
     if s.plant not in REAL_PLANTS:
         given = [f for f, v in (("--dry-run", s.dry_run), ("--accel-limit-rad-s2", s.accel_limit_rad_s2),
                                 ("--max-speed-rad-s", s.max_speed_rad_s)) if v not in (None, False)]
         if given:
             raise ConfigError(f"{', '.join(given)}: the UR gateway's; with --plant {s.plant} the scenario's plant "
                               "and [controller] set the motion (use --plant ur)")
-        return None
+        return Resolved(cell, scenario, None)
     accel = None if s.accel_limit_rad_s2 is None else Cap(s.accel_limit_rad_s2, "fasm up --accel-limit-rad-s2")
     speed = None if s.max_speed_rad_s is None else Cap(s.max_speed_rad_s, "fasm up --max-speed-rad-s")
-    return gateway_caps(load_cell(s.scenario), accel, speed)
+    return Resolved(cell, scenario, gateway_caps(cell, accel, speed))
 
 
 def _caps_flags(caps, accel_flag: str) -> list[str]:
@@ -187,16 +203,13 @@ def _caps_flags(caps, accel_flag: str) -> list[str]:
             "--max-speed-rad-s", repr(caps.max_speed.value), "--max-speed-source", caps.max_speed.source]
 
 
-def caps_text(s: UpSettings) -> list[str]:
+def caps_text(s: UpSettings, r: Resolved) -> list[str]:
     """What `fasm up` prints before starting: the caps in force and where each came from (none with --plant sim:
     the scenario's own), and where the controller's plan differs from what its cell alone would give."""
-    from fasm.cell import load_cell_or_scenario
-
-    caps = up_caps(s)
+    caps, scenario = r.caps, r.scenario
     if caps is None:
         return []
     lines = [f"caps in force (the controller's QP and the gateway's speedJ): {caps.describe()}"]
-    cell, scenario = load_cell_or_scenario(s.scenario)
     own = scenario.controller_caps() if scenario is not None else None
     if own is not None and own.accel.value != caps.accel.value:
         plan = "no acceleration cap" if own.accel.value is None else f"{own.accel.value} rad/s^2"
@@ -210,15 +223,12 @@ def caps_text(s: UpSettings) -> list[str]:
     return lines
 
 
-def plays_phantoms(s: UpSettings) -> bool:
+def plays_phantoms(s: UpSettings, r: Resolved) -> bool:
     """Whether `fasm up --plant ur` starts the phantom player: by default when the scenario has obstacles to play;
     --obstacles phantom insists (an error without any), --obstacles none never."""
-    from fasm.cell import load_cell_or_scenario
-
     if s.plant not in REAL_PLANTS or s.obstacles == "none":
         return False
-    scenario = load_cell_or_scenario(s.scenario)[1]
-    if scenario is None or not scenario.obstacles:
+    if r.scenario is None or not r.scenario.obstacles:
         if s.obstacles == "phantom":
             raise ConfigError(f"--obstacles phantom: {s.scenario} has no obstacles to play; give a scenario with "
                               "obstacles (they become phantoms) or run your tracker with --obstacles none")
@@ -226,32 +236,26 @@ def plays_phantoms(s: UpSettings) -> bool:
     return True
 
 
-def is_cell(name_or_path: str) -> bool:
-    """Whether `fasm up` runs a cell alone (no task, no simulated obstacles) rather than a scenario."""
-    from fasm.cell import load_cell_or_scenario
-
-    return load_cell_or_scenario(name_or_path)[1] is None
-
-
-def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str], str]]:
-    """Name -> (argv, zenoh user) of every service process."""
+def service_commands(s: UpSettings, endpoint: str, r: Resolved | None = None) -> dict[str, tuple[list[str], str]]:
+    """Name -> (argv, zenoh user) of every service process, of `r` (default: `s` resolved now)."""
+    r = resolve(s) if r is None else r
     fasm = FASM
     connect = ["--connect", endpoint]
     rt = rt_flags(s.rt_priority)
     duration = ["--duration-s", repr(s.duration_s)] if s.duration_s is not None else []
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant not in REAL_PLANTS else ["--realtime"]
-    caps = up_caps(s)
-    cell_alone = is_cell(s.scenario)
+    caps = r.caps
+    cell_alone = r.scenario is None
     if cell_alone and s.plant not in REAL_PLANTS:
         raise ConfigError(f"{s.scenario} is a cell: the simulator needs a scenario (a task and obstacles; "
                           f'`cell = "{s.scenario}"` in one), or run the cell on a robot with --plant ur')
     # With a UR both plan and drive with the caps resolved once: the controller's QP takes the gateway's speedJ
     # acceleration (a scenario's simulated [plant] cap does not describe the arm).
     if s.rate_hz is not None:  # checked here rather than as a controller that exits at once
-        from fasm.cell import control_rate_hz, load_cell
+        from fasm.cell import control_rate_hz
 
-        control_rate_hz(s.rate_hz, load_cell(s.scenario).controller.ts_s)
+        control_rate_hz(s.rate_hz, r.cell.controller.ts_s)
     recorded = s.recorder and not cell_alone
     if s.view is not None and not recorded:
         raise ConfigError(f"--view {s.view}: the live view is the recorder's, and this run has none "
@@ -279,11 +283,12 @@ def service_commands(s: UpSettings, endpoint: str) -> dict[str, tuple[list[str],
                               + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--accel-limit-rad-s2")
                               + duration + connect + rt, "gateway")
     elif s.plant == "ros2":
+        assert caps is not None  # resolve() gives every real plant its caps
         cmds["ros2"] = (fasm + ["ros2", s.scenario, "--max-speed-rad-s", repr(caps.max_speed.value),
                                 "--max-speed-source", caps.max_speed.source] + duration + connect + rt, "ros2")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim, ur or ros2")
-    if s.plant in REAL_PLANTS and plays_phantoms(s):
+    if s.plant in REAL_PLANTS and plays_phantoms(s, r):
         cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
                              + connect, "perception")
     if s.phantom_clock_offset_s and "obstacles" not in cmds:
@@ -310,10 +315,11 @@ def _sigterm_as_ctrl_c():
     return signal.signal(signal.SIGTERM, interrupt)
 
 
-def up(s: UpSettings, progress=None, on_router=None) -> dict:
+def up(s: UpSettings, progress=None, on_router=None, resolved: Resolved | None = None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
     task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
-    `on_router(endpoint)` is called once the router listens, before the services start."""
+    `on_router(endpoint)` is called once the router listens, before the services start; `resolved`: `s` as
+    `resolve` reads it (default: read now)."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
     procs = group.procs
@@ -324,7 +330,7 @@ def up(s: UpSettings, progress=None, on_router=None) -> dict:
         endpoint = start_router(group, s.port, s.rt_priority)
         if on_router is not None:
             on_router(endpoint)
-        commands = service_commands(s, endpoint)
+        commands = service_commands(s, endpoint, resolve(s) if resolved is None else resolved)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
         plant = next(name for name in ("sim", "ur-gateway", "ros2") if name in commands)

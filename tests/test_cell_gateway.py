@@ -173,7 +173,7 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
 
     printed_before: list[str] = []
 
-    def fake_up(settings, progress=None, on_router=None):
+    def fake_up(settings, progress=None, on_router=None, resolved=None):
         printed_before.append(capsys.readouterr().out)
         assert (settings.dry_run, settings.accel_limit_rad_s2, settings.robot_ip) == (True, None, "127.0.0.7")
         return {}

@@ -201,7 +201,7 @@ def test_fasm_up_prints_the_command_to_watch_once_the_relay_listens(monkeypatch,
     port = free_port()
     seen: list[str] = []
 
-    def fake_up(settings, progress=None, on_router=None):
+    def fake_up(settings, progress=None, on_router=None, resolved=None):
         assert settings.view == str(port)
         progress(0.1)
         seen.append(capsys.readouterr().out)
