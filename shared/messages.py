@@ -10,7 +10,9 @@ layout, sizes and finiteness and raises MessageError; services drop and count su
 from __future__ import annotations
 
 import enum
+import math
 import re
+import struct
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -102,6 +104,41 @@ _FIXED_SIZES: dict = {}  # message class -> encoded size, for classes whose ever
 
 
 @dataclass(frozen=True)
+class _Packed:
+    """The bytes of a message class whose every field has a fixed size (u64, f64, bool, a vector of a fixed length
+    below 128): exactly what z_serialize writes for its tuple (little endian; a vector as its length in one LEB128
+    byte and its values), header included, as one struct. The 500 Hz messages take this path: a struct packs and
+    unpacks them about ten times faster than z_serialize's typed walk (tests/test_messages.py checks both agree)."""
+
+    layout: struct.Struct
+    fields: tuple  # (name, wire, first index, end index into the unpacked values), the length byte before a vector's
+
+
+def _packed(cls) -> _Packed | None:
+    """The struct of `cls`, or None when a field has a variable size (a string, an enum, an unsized vector)."""
+    if cls in _PACKED:
+        return _PACKED[cls]
+    fmt, fields, i = "<BB", [], 2
+    for name, wire in cls.WIRE.items():
+        if wire in ("u64", "f64", "bool"):
+            fmt += {"u64": "Q", "f64": "d", "bool": "B"}[wire]
+            fields.append((name, wire, i, i + 1))
+            i += 1
+        elif isinstance(wire, tuple) and wire[1] < 128:
+            fmt += f"B{wire[1]}d"
+            fields.append((name, wire, i + 1, i + 1 + wire[1]))
+            i += 1 + wire[1]
+        else:
+            _PACKED[cls] = None
+            return None
+    packed = _PACKED[cls] = _Packed(struct.Struct(fmt), tuple(fields))
+    return packed
+
+
+_PACKED: dict = {}
+
+
+@dataclass(frozen=True)
 class Message:
     """The base of every message: its kind, its wire layout, and the encoding and decoding they define."""
 
@@ -110,6 +147,23 @@ class Message:
     WIRE: ClassVar[dict] = {}
 
     def encode(self) -> bytes:
+        packed = _packed(type(self))
+        if packed is not None:
+            flat: list = [SCHEMA_VERSION, self.KIND]
+            for name, wire, _, _ in packed.fields:
+                value = getattr(self, name)
+                if isinstance(wire, tuple):
+                    values = np.asarray(value, dtype=float).ravel()
+                    if values.size != wire[1]:  # z_serialize writes it as it is, and the decoder refuses it
+                        return self._encode_serialized()
+                    flat += [wire[1], *values.tolist()]
+                else:
+                    flat.append(int(value) if wire == "u64" else float(value) if wire == "f64" else int(bool(value)))
+            return packed.layout.pack(*flat)
+        return self._encode_serialized()
+
+    def _encode_serialized(self) -> bytes:
+        """The payload through z_serialize (every class; the struct of `_packed` writes the same bytes)."""
         from zenoh.ext import UInt64, z_serialize
 
         body = []
@@ -132,15 +186,21 @@ class Message:
     @classmethod
     def decode(cls, payload: bytes):
         """The message in `payload`, or MessageError naming what is wrong."""
-        from zenoh import ZBytes
-        from zenoh.ext import UInt64, ZDeserializeError, z_deserialize
-
         if len(payload) < 2:
             raise MessageError(f"{cls.__name__}: payload of {len(payload)} bytes is too short for a header")
         if payload[0] != SCHEMA_VERSION:
             raise MessageError(f"{cls.__name__}: schema version {payload[0]}, expected {SCHEMA_VERSION}")
         if payload[1] != cls.KIND:
             raise MessageError(f"{cls.__name__}: message kind {payload[1]}, expected {cls.KIND}")
+        packed = _packed(cls)
+        return cls._decode_serialized(payload) if packed is None else cls._decode_packed(packed, payload)
+
+    @classmethod
+    def _decode_serialized(cls, payload: bytes):
+        """`decode` through z_deserialize (every class), the header checked."""
+        from zenoh import ZBytes
+        from zenoh.ext import UInt64, ZDeserializeError, z_deserialize
+
         _check_lengths(cls, payload)
         layout = _LAYOUTS.get(cls)
         if layout is None:
@@ -176,6 +236,35 @@ class Message:
                 _FIXED_SIZES[cls] = size
         if size != len(payload):
             raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {size}")
+        return msg
+
+    @classmethod
+    def _decode_packed(cls, packed: _Packed, payload: bytes):
+        """`decode` of a class of fixed-size fields, the header checked: the same checks, the same messages."""
+        if len(payload) != packed.layout.size:
+            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {packed.layout.size}")
+        flat = packed.layout.unpack(payload)
+        values: dict[str, Any] = {}
+        for name, wire, start, end in packed.fields:
+            if isinstance(wire, tuple):
+                if flat[start - 1] != wire[1]:
+                    raise MessageError(f"{cls.__name__}.{name} has {flat[start - 1]} values, expected {wire[1]}")
+                part = flat[start:end]
+                if not all(map(math.isfinite, part)):
+                    raise MessageError(f"{cls.__name__}.{name} holds a non-finite value: {list(part)}")
+                values[name] = np.array(part)
+            elif wire == "f64":
+                if not math.isfinite(flat[start]):
+                    raise MessageError(f"{cls.__name__}.{name} = {flat[start]} is not finite")
+                values[name] = flat[start]
+            elif wire == "bool":
+                if flat[start] > 1:
+                    raise MessageError(f"{cls.__name__}.{name}: byte {flat[start]} is not a bool")
+                values[name] = bool(flat[start])
+            else:
+                values[name] = flat[start]
+        msg = cls(**values)
+        msg.check()
         return msg
 
     def check(self) -> None:
