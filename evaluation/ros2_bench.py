@@ -1,18 +1,21 @@
 """The ROS 2 bridge's round trip: a joint state in on /joint_states to the velocity command out on
 /forward_velocity_controller/commands, the controller's step excluded (`fasm bench ros2`).
 
-Starts a `fasm router` and `fasm ros2 ur5-cell --no-wait` (identity ros2) as processes, and in this process a driver
-(identity ros: rmw_zenoh keys, tokens and attachments, /joint_states at 500 Hz) and a fake controller (identity
-controller) that answers every FASM joint state at once with a command whose first velocity is the state's
-wrist_3 angle: the driver numbers its samples in that angle (1e-6 rad a sample) and times each from its put to the
-command that carries its number. The path is driver -> router -> bridge -> router -> controller -> router -> bridge
--> router -> driver: four router hops, two in each of the bridge's directions. The bridge reports its own share
-(a command's arrival to the return of its ROS put) in its last log line.
+Starts a `fasm router`, `fasm ros2 ur5-cell --no-wait` (identity ros2) and an echoing controller (identity
+controller, a process of its own as the controller is in a stack: it answers every FASM joint state at once with a
+command whose first velocity is the state's wrist_3 angle) as processes, and in this process a driver (identity ros:
+rmw_zenoh keys, tokens and attachments, /joint_states at 500 Hz): the driver numbers its samples in that angle
+(1e-6 rad a sample) and times each from its put to the command that carries its number. The path is driver ->
+router -> bridge -> router -> controller -> router -> bridge -> router -> driver: four router hops, two in each of
+the bridge's directions. The bridge reports its own share (a command's arrival to the return of its ROS put) in its
+last log line.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import sys
 import threading
 import time
 from pathlib import Path
@@ -31,21 +34,20 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
     import zenoh
 
     from fasm.cell import load_cell
-    from fasm.keys import Keys
+    from fasm.errors import FasmError
+    from fasm.evaluation.launcher import FASM, ProcessGroup, credentials, free_port, wait_for_port
     from fasm.machine import cpu_ticks, machine_report
-    from fasm.messages import JointState, JointVelocityCommand
     from fasm.robot import JOINT_NAMES
     from fasm.ros2.contract import Attachment, EntityKind, Node, Qos, encode_attachment, entity_gid, entity_token, \
         node_token, topic_key
     from fasm.ros2.messages import FLOAT64_MULTI_ARRAY, JOINT_STATE, Codec
-    from fasm.evaluation.launcher import FASM, ProcessGroup, credentials, free_port, wait_for_port
     from fasm.statistics import median_p99_max
     from fasm.transport import Connection, open_session
 
     out = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="fasm-bench-ros2-"))
     out.mkdir(parents=True, exist_ok=True)
     ros = load_cell("ur5-cell").ros2
-    keys, creds, codec = Keys("ur5"), credentials(), Codec()
+    creds, codec = credentials(), Codec()
     since = cpu_ticks()
     group = ProcessGroup(out)
     sent: dict[int, float] = {}
@@ -56,19 +58,7 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
         endpoint = f"tcp/127.0.0.1:{port}"
         wait_for_port(port, 20.0, group.start("router", FASM + ["router", "--listen", endpoint], None))
         bridge = group.start("ros2", FASM + ["ros2", "ur5-cell", "--no-wait", "--connect", endpoint], "ros2")
-
-        controller = open_session(Connection(connect=(endpoint,), user="controller", password=creds["controller"]))
-        command_pub = controller.declare_publisher(keys.command, congestion_control=zenoh.CongestionControl.DROP,
-                                                   priority=zenoh.Priority.REAL_TIME)
-
-        def on_state(sample) -> None:
-            state = JointState.decode(sample.payload.to_bytes())
-            u = np.zeros(6)
-            u[0] = state.q_rad[5]
-            command_pub.put(JointVelocityCommand(state.seq, state.t_s, state.seq, u).encode())
-
-        controller.declare_subscriber(keys.joint_state, on_state)
-        controller_token = controller.liveliness().declare_token(keys.alive("controller"))
+        echo = group.start("controller", [sys.executable, "-m", "fasm.evaluation.ros2_bench", endpoint], "controller")
 
         driver = open_session(Connection(connect=(endpoint,), user="ros", password=creds["ros"]))
         node = Node(ros.domain_id, str(driver.zid()), 0, "bench_driver")
@@ -102,8 +92,8 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
         # warm-up: until the bridge passes commands (it waits for the first joint state and the controller)
         k, deadline = 0, time.monotonic() + 60.0
         while not rtt_ms:
-            if bridge.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the bridge passed no command (see {out / 'ros2.log'})")
+            if bridge.poll() is not None or echo.poll() is not None or time.monotonic() > deadline:
+                raise FasmError(f"the bridge passed no command (see {out / 'ros2.log'} and {out / 'controller.log'})")
             k += 1
             put_state(k)
             time.sleep(PERIOD_S)
@@ -120,10 +110,9 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
         time.sleep(0.2)
         bridge_cpu = (_cpu_s(bridge.pid) - cpu_before) / (time.perf_counter() - t_before)
         count = k - first + 1
-        for t in [*tokens, controller_token]:
+        for t in tokens:
             t.undeclare()
         driver.close()
-        controller.close()
     finally:
         group.close()
     log = (out / "ros2.log").read_text()
@@ -138,9 +127,44 @@ def bench_ros2(duration_s: float = 10.0, out_dir: Path | str | None = None) -> d
             "machine": machine_report(since)}
 
 
+def echo_controller(endpoint: str) -> None:
+    """The bench's controller (identity from FASM_ZENOH_USER / _PASSWORD): every FASM joint state answered at once
+    with a command carrying the state's wrist_3 angle, its liveliness token declared, until SIGINT."""
+    import signal
+
+    import zenoh
+
+    from fasm.keys import Keys
+    from fasm.messages import JointState, JointVelocityCommand
+    from fasm.transport import Connection, open_session
+
+    keys = Keys("ur5")
+    session = open_session(Connection(connect=(endpoint,), user=os.environ["FASM_ZENOH_USER"],
+                                      password=os.environ["FASM_ZENOH_PASSWORD"]))
+    command_pub = session.declare_publisher(keys.command, congestion_control=zenoh.CongestionControl.DROP,
+                                            priority=zenoh.Priority.REAL_TIME)
+    u = np.zeros(6)
+
+    def on_state(sample) -> None:
+        state = JointState.decode(sample.payload.to_bytes())
+        u[0] = state.q_rad[5]
+        command_pub.put(JointVelocityCommand(state.seq, state.t_s, state.seq, u).encode())
+
+    session.declare_subscriber(keys.joint_state, on_state)
+    token = session.liveliness().declare_token(keys.alive("controller"))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop.wait()
+    token.undeclare()
+    session.close()
+
+
 def _cpu_s(pid: int) -> float:
     """The CPU time [s] process `pid` has used (user and system, from /proc)."""
-    import os
-
     fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+if __name__ == "__main__":
+    echo_controller(sys.argv[1])
