@@ -61,9 +61,9 @@ def inescapable_reason(scenario: Scenario, points0_W: np.ndarray, speed_bounds_m
 def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
     """Whether an obstacle starts closer to a barrier point than the controller's safe radius less R_o (the
     observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
-    from fasm.gpio_bound import gpio_bound, scenario_gains
+    from fasm.cell import observer_margin_m
 
-    margin = (gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0) + scenario.controller.d_min_m
+    margin = observer_margin_m(scenario.cell) + scenario.controller.d_min_m
     return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
                for o in scenario.obstacles)
 

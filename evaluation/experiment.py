@@ -16,7 +16,7 @@ from fasm.errors import RunError
 from fasm.controller.mpc import FasmController, compile_kernels
 from fasm.controller.supervisor import ControllerNodeSettings, ControllerSupervisor, Tick
 from fasm.controller_config import MPCConfig
-from fasm.gpio_bound import scenario_gains
+from fasm.cell import observer_gains
 from fasm.messages import ControllerDiagnostics, JointState, ObstacleEstimateMessage
 from fasm.obstacle import ObstacleEstimate
 from fasm.observer.gpio import GpioObserver
@@ -142,7 +142,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
     supervisor = ControllerSupervisor(controller, robot, ControllerNodeSettings(realtime=False), sc.task,
                                       expected_obstacles=len(sc.obstacles), clock=lambda: plant.t_s)
     supervisor.observer(True)  # the observer's liveliness token
-    gains = scenario_gains(sc)
+    gains = observer_gains(sc.cell)
     observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest, o.half_axis_W)
                  for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)

@@ -20,7 +20,7 @@ import numpy as np
 
 from fasm.controller_config import CONTROLLER_KINDS, ROBOT_MODELS
 from fasm.errors import ConfigError
-from fasm.scenario import Scenario, builtin_names, load_scenario, read_toml
+from fasm.scenario import builtin_names, load_scenario, read_toml
 
 PLANT_KINDS = ("ideal", "ur")  # ideal: the command acts at once; ur: the base scenario's lag and acceleration cap
 SOLVERS = ("qp", "nonlinear")
@@ -291,16 +291,9 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
         )
         if spec.approach_time_s.hi > spec.duration_s:
             raise ConfigError(f"obstacles.approach_time_s reaches {spec.approach_time_s.hi} s, after the run ends at {spec.duration_s} s")
-        base = load_scenario(spec.base)
-        # The GPIO must have an error bound at every sensor rate the sweep can draw.
-        for rate in (spec.sensor_rate_hz.lo, spec.sensor_rate_hz.hi):
-            _check_observer(base.replace(sensor=dataclasses.replace(base.sensor, rate_hz=rate)))
+        cell = load_scenario(spec.base).cell
+        for rate in (spec.sensor_rate_hz.lo, spec.sensor_rate_hz.hi):  # the cell checks its observer at each rate
+            dataclasses.replace(cell, measurement_rate_hz=rate)
         return spec
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from e
-
-
-def _check_observer(scenario: Scenario) -> None:
-    from fasm.gpio_bound import gpio_bound, scenario_gains
-
-    gpio_bound(scenario_gains(scenario))

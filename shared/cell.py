@@ -16,7 +16,8 @@ import numpy as np
 
 from fasm.config import from_table
 from fasm.controller_config import MPCConfig
-from fasm.errors import ConfigError
+from fasm.errors import ConfigError, ObserverError
+from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.messages import NAME, PHANTOM_SENSOR
 
 CLOCKS = ("host", "sim")  # the stack clock: Unix time of the cell's hosts, or the simulation's time
@@ -131,7 +132,8 @@ SCENARIO_SENSORS = (PerceptionSensor("sim", description="the simulator's obstacl
 @dataclass(frozen=True)
 class Cell:
     """What a cell's services share. `controller` is the MPCConfig as the cell runs it: a [limits] value is its
-    accel_limit_rad_s2 and u_max_rad_s. `sources` says which file each section came from (for messages)."""
+    accel_limit_rad_s2 and u_max_rad_s. `sources` says which file each section came from (for messages). A cell is
+    checked whole when made: its observer must give an error bound at its measurement rate."""
 
     name: str  # the cell's name (default: the file's name without .toml)
     robot: str = "ur5"  # the robot's key namespace: its keys are fasm/<robot>/...
@@ -167,6 +169,11 @@ class Cell:
         if twice:
             raise ConfigError(f"perception sensor_id {', '.join(twice)} given more than once: each sensor once")
         _check_limits(self.limits, vars(self.controller))
+        try:
+            gpio_bound(observer_gains(self))
+        except ObserverError as e:
+            raise ConfigError(f"[observer] gives no error bound at {self.measurement_rate_hz:g} Hz measurements (the "
+                              f"GPIO steps at their period): {e}") from e
 
     def where(self, section: str, key: str = "") -> str:
         """Where a section (or one key of it) came from, e.g. "ur5-cell.toml [limits]"."""
@@ -291,29 +298,24 @@ def cell_from_dict(data: dict[str, Any], source: str, sources: dict[str, str] | 
         scalars: dict[str, Any] = {k: data[k] for k in ("robot", "description", "obstacle_slots", "measurement_rate_hz",
                                         "track_timeout_s", "clock_tolerance_s") if k in data}
         scalars["name"] = data.get("name", file_name.removesuffix(".toml"))
-        cell = from_table(Cell, scalars, "cell", limits=limits, controller=controller, perception=sensors,
+        return from_table(Cell, scalars, "cell", limits=limits, controller=controller, perception=sensors,
                           observer=from_table(ObserverSettings, data.get("observer", {}), "observer"), clock=clock,
                           ros2=from_table(Ros2Settings, data.get("ros2", {}), "ros2"),
                           sources=tuple(sorted(sources.items())))
-        check_observer(cell)
-        return cell
-    except (ConfigError, TypeError, ValueError) as e:  # ObserverError is a ValueError
+    except (ConfigError, TypeError, ValueError) as e:
         raise ConfigError(f"{source}: {e}") from e
 
 
-def check_observer(cell: Cell) -> None:
-    """The observer's gains must give an error bound at the measurement rate (the GPIO runs at that rate)."""
-    from fasm.gpio_bound import gpio_bound
-
-    gpio_bound(observer_gains(cell))
-
-
-def observer_gains(cell: Cell):
-    """The GPIO gains of the cell's [observer] at its measurement period."""
-    from fasm.gpio_bound import GpioGains
-
+def observer_gains(cell: Cell) -> GpioGains:
+    """The GPIO gains of the cell's [observer] at its measurement period: the one place they are computed (a
+    scenario's are its cell's, `Scenario.cell`, whose measurements come at the sensor's rate)."""
     o = cell.observer
     return GpioGains(tuple(o.alpha), 1.0 / cell.measurement_rate_hz, o.eta, o.delta_cm)
+
+
+def observer_margin_m(cell: Cell) -> float:
+    """The radius r_d [m] the cell's observer adds to every obstacle's margin (0 with use_margin = false)."""
+    return gpio_bound(observer_gains(cell)).r_d_m if cell.observer.use_margin else 0.0
 
 
 def load_cell(name_or_path: str) -> Cell:

@@ -4,7 +4,8 @@ the observer adds to every obstacle's margin.
     E_{k+1} = Phi E_k,   rho(Phi) < eta < 1,   (Phi/eta)^T W (Phi/eta) - W = -I   (docs/DECISIONS.md, "The GPIO's Lyapunov matrix W")
     c1 = lambda_min(W), c2 = lambda_max(W), phi_0 = sqrt(c2/c1), r_d = delta phi_0
 
-A cell or scenario file is checked against it when read, so it lives below the observer service.
+A cell's gains (`fasm.cell.observer_gains`) are checked against it when the cell is made, so it lives below the
+observer service.
 """
 
 from __future__ import annotations
@@ -48,12 +49,6 @@ class GpioBound:
     def phi(self, k: int) -> float:
         """phi_k = eta^k sqrt(c2 / c1)."""
         return self.eta**k * np.sqrt(self.c2 / self.c1)
-
-
-def scenario_gains(scenario) -> GpioGains:
-    """The gains of a scenario's [observer]; the GPIO runs at the sensor's rate, so its ts is the sensor period."""
-    o = scenario.observer
-    return GpioGains(tuple(o.alpha), 1.0 / scenario.sensor.rate_hz, o.eta, o.delta_cm)
 
 
 def error_matrix(alpha: tuple[float, ...], ts_s: float) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from fasm.gpio_bound import gpio_bound, scenario_gains
+from fasm.cell import observer_margin_m
 from fasm.obstacle import obstacle_distance
 from fasm.rotations import rotation_angle_between
 from fasm.scenario import ObstacleSettings, Scenario
@@ -135,7 +135,7 @@ def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) ->
     final_pos_err = float(np.linalg.norm(trace.ee_pos_W[-1] - trace.ref_pos_W[-1]))
     final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])
     finite_gamma = gamma_e[np.isfinite(gamma_e)]
-    r_d = gpio_bound(scenario_gains(scenario)).r_d_m if scenario.observer.use_margin else 0.0
+    r_d = observer_margin_m(scenario.cell)
     trigger = trigger_time(trace, baseline) if baseline is not None and scenario.obstacles else None
     return {
         "scenario": scenario.name,

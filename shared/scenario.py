@@ -246,13 +246,6 @@ def _check_quat(value: tuple[float, ...]) -> None:
         raise ConfigError(f"quat_wxyz={list(value)}: expected a unit quaternion (w, x, y, z), norm {np.linalg.norm(value):.3f}")
 
 
-def _check_observer(scenario: Scenario) -> None:
-    """The observer's gains must give an error bound at the sensor's rate (the GPIO runs at that rate)."""
-    from fasm.gpio_bound import gpio_bound, scenario_gains
-
-    gpio_bound(scenario_gains(scenario))
-
-
 # What a scenario sets of its cell (a cell file's sections and keys; [[perception]] replaces the cell's list).
 CELL_SECTIONS = ("controller", "observer", "limits", "obstacle_slots", "perception", "track_timeout_s", "clock_tolerance_s")
 SECTIONS = ("name", "description", "cell", "task", *CELL_SECTIONS, "plant", "sensor", "obstacles")
@@ -332,11 +325,9 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
             sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
             obstacles=tuple(obstacles),
         )
-        _check_observer(scenario)
+        _ = scenario.cell  # the cell it runs, made and so checked (the observer's bound at the sensor's rate)
         return scenario
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from e
-    except (TypeError, ValueError) as e:  # ObserverError is a ValueError
+    except (ConfigError, TypeError, ValueError) as e:
         raise ConfigError(f"{source}: {e}") from e
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import re
 import subprocess
 import sys
 
@@ -148,13 +149,28 @@ def test_a_scenario_of_its_own_cell_may_set_its_limits_and_slots(tmp_path):
 
 @pytest.mark.parametrize("name", ["exp1-large-fast", "exp2-small-slow"])
 def test_the_observer_of_a_scenarios_cell_runs_at_the_sensors_rate(name):
-    from fasm.cell import observer_gains
-    from fasm.gpio_bound import scenario_gains
+    from fasm.cell import observer_gains, observer_margin_m
+    from fasm.gpio_bound import GpioGains, gpio_bound
 
     sc = load_scenario(name)
-    assert observer_gains(sc.cell) == scenario_gains(sc)
+    o = sc.observer
+    assert observer_gains(sc.cell) == GpioGains(tuple(o.alpha), 1.0 / sc.sensor.rate_hz, o.eta, o.delta_cm)
     slow = sc.replace(sensor=dataclasses.replace(sc.sensor, rate_hz=10.0))
     assert observer_gains(slow.cell).ts_s == pytest.approx(0.1)
+    assert observer_margin_m(sc.cell) == gpio_bound(observer_gains(sc.cell)).r_d_m > 0
+    unmarked = sc.replace(observer=dataclasses.replace(o, use_margin=False))
+    assert observer_margin_m(unmarked.cell) == 0.0
+
+
+def test_a_cell_whose_observer_gives_no_bound_at_its_rate_is_refused(tmp_path):
+    """The paper's gains at 25 Hz, but measurements at 1 Hz: rho(Phi) >= 1, in a cell file and in a scenario."""
+    path = write(tmp_path / "c.toml", 'name = "c"\nmeasurement_rate_hz = 1.0\n')
+    with pytest.raises(ConfigError, match=rf"^{re.escape(path)}: .*\[observer\] gives no error bound at 1 Hz "
+                                          r"measurements .*rho\(Phi\)=.* >= 1"):
+        load_cell(path)
+    with pytest.raises(ConfigError, match=r"^exp1-large-fast\.toml with --set sensor\.rate_hz=1\.0: \[observer\] "
+                                          r"gives no error bound at 1 Hz measurements"):
+        load_scenario("exp1-large-fast", ["sensor.rate_hz=1.0"])
 
 
 def test_a_scenario_may_list_its_cells_sensors_and_round_trips_them(tmp_path):

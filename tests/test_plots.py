@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from fasm.cli.common import summary_text
-from fasm.gpio_bound import gpio_bound, scenario_gains
+from fasm.cell import observer_gains
+from fasm.gpio_bound import gpio_bound
 from fasm.metrics import compute_metrics
 from fasm.scenario import ObstacleSettings, load_scenario
 from fasm.evaluation.experiment import run_experiment
@@ -86,7 +87,7 @@ def test_the_safety_figure_marks_the_runs_minima_in_cm_and_zooms_on_them(encount
     m = encounter.metrics
     assert s is not None
     assert s.min_h_cm == pytest.approx(m["min_h_m"] * 100) and s.min_H_cm == pytest.approx(m["min_H_m"] * 100)
-    assert s.r_d_cm == pytest.approx(gpio_bound(scenario_gains(encounter.scenario)).r_d_m * 100)
+    assert s.r_d_cm == pytest.approx(gpio_bound(observer_gains(encounter.scenario.cell)).r_d_m * 100)
     # The plotted h is the trace's, min over obstacles and points; the metrics' minimum is over every 2 ms plant step,
     # so at most the control steps' and within a step's motion of it.
     np.testing.assert_allclose(s.h_cm, encounter.trace.h_true_m.min(axis=(1, 2)) * 100)
