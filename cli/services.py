@@ -47,11 +47,13 @@ def cmd_controller(args: argparse.Namespace) -> int:
     from fasm.transport import connection_from_args
 
     settings = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
+    if args.estimate_max_age_s is not None:  # a [controller] key: the cell checks it against its track_timeout_s
+        settings += (f"controller.estimate_max_age_s={float(args.estimate_max_age_s)!r}",)
     cell, sc = load_cell_or_scenario(args.scenario, settings)
     accel, speed = cap_flags(args, "--accel-limit-rad-s2")
     caps = sc.controller_caps(accel, speed) if sc is not None else controller_caps(cell, accel=accel, max_speed=speed)
     rate_hz = control_rate_hz(args.rate_hz, cell.controller.ts_s)
-    node = ControllerNodeSettings(rate_hz, args.state_max_age_s, args.estimate_max_age_s, realtime=not args.lockstep)
+    node = ControllerNodeSettings(rate_hz, args.state_max_age_s, realtime=not args.lockstep)
     return main(connection_from_args(args), keys(args, cell), cell, node, sc.task if sc is not None else None, caps,
                 len(sc.obstacles) if sc is not None else 0)
 
@@ -217,8 +219,9 @@ def _add_controller(sub: Any) -> None:
                    "1 / ts_s)")
     p.add_argument("--state-max-age-s", type=float, default=0.05, metavar="S", help="brake when the newest joint state "
                    "is older than this at planning (its age from its own timestamp, not the wait since the last step) [s]")
-    p.add_argument("--estimate-max-age-s", type=float, default=0.25, metavar="S",
-                   help="brake when an obstacle estimate is older [s]")
+    p.add_argument("--estimate-max-age-s", type=float, default=None, metavar="S",
+                   help="override the cell's or scenario's [controller] estimate_max_age_s: brake when an obstacle "
+                   "estimate is older [s] (below the cell's track_timeout_s)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--lockstep", action="store_true", help="plant time only: no wall-clock staleness check of the state")
     g.add_argument("--realtime", action="store_true", help="the plant's state is also checked against the wall clock "

@@ -169,6 +169,12 @@ class Cell:
         if twice:
             raise ConfigError(f"perception sensor_id {', '.join(twice)} given more than once: each sensor once")
         _check_limits(self.limits, vars(self.controller))
+        if not self.track_timeout_s > self.controller.estimate_max_age_s:
+            raise ConfigError(
+                f"track_timeout_s = {self.track_timeout_s} s does not exceed the controller's estimate_max_age_s = "
+                f"{self.controller.estimate_max_age_s} s: a sensor that stops would end its track before the "
+                "controller brakes on the stale estimate, and the obstacle would vanish from the QP instead; set "
+                "track_timeout_s above estimate_max_age_s (or [controller] estimate_max_age_s below track_timeout_s)")
         try:
             gpio_bound(observer_gains(self))
         except ObserverError as e:

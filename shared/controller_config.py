@@ -96,6 +96,10 @@ class MPCConfig:
     accel_limit_from_plant: bool = False
     d_min_m: float = 0.001  # the smallest distance the barrier divides by (a point at an obstacle's centre)
     max_obstacles: int = 1  # the QP's obstacle slots, set from the cell's obstacle_slots
+    # How long [s] of plant time the controller trusts an obstacle estimate (either side of the joint state's time):
+    # an older one brakes the arm. A cell's track_timeout_s must exceed it, so that a sensor that stops is braked on
+    # before its track ends.
+    estimate_max_age_s: float = 0.25
     # Beyond the paper (docs/SAFETY.md, "Safety options"); the defaults are the paper's controller.
 
     # What a step does when its QP has no solution: "brake" (the paper's safe action); "least-violation": solve a
@@ -152,7 +156,8 @@ class MPCConfig:
             raise ConfigError(f"controller kind {self.kind!r} is unknown; choose one of {', '.join(CONTROLLER_KINDS)}")
         if not (isinstance(self.horizon, int) and 1 <= self.horizon <= 50):
             raise ConfigError(f"horizon={self.horizon!r}: expected a whole number of steps from 1 to 50")
-        positive = {"ts_s": self.ts_s, "Q": self.Q, "R": self.R, "p_gamma": self.p_gamma, "u_max_rad_s": self.u_max_rad_s}
+        positive = {"ts_s": self.ts_s, "Q": self.Q, "R": self.R, "p_gamma": self.p_gamma, "u_max_rad_s": self.u_max_rad_s,
+                    "estimate_max_age_s": self.estimate_max_age_s}
         if self.p_j is not None:
             positive["p_j"] = self.p_j
         if self.accel_limit_rad_s2 is not None:

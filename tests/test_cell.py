@@ -173,6 +173,23 @@ def test_a_cell_whose_observer_gives_no_bound_at_its_rate_is_refused(tmp_path):
         load_scenario("exp1-large-fast", ["sensor.rate_hz=1.0"])
 
 
+def test_a_track_must_outlive_the_controllers_trust_in_its_estimate(tmp_path):
+    """A sensor that stops: the controller brakes once its estimate is estimate_max_age_s old; a track that ends
+    sooner takes the obstacle out of the QP first. Refused, saying why and what to change."""
+    ok = load_cell(write(tmp_path / "ok.toml", 'name = "ok"\ntrack_timeout_s = 0.3\n'))
+    assert ok.track_timeout_s > ok.controller.estimate_max_age_s == 0.25
+    for text in ('track_timeout_s = 0.25\n', 'track_timeout_s = 0.3\n[controller]\nestimate_max_age_s = 0.4\n'):
+        with pytest.raises(ConfigError) as e:
+            load_cell(write(tmp_path / "c.toml", 'name = "c"\n' + text))
+        message = str(e.value)
+        assert message.startswith(f"{tmp_path / 'c.toml'}: "), message
+        assert "does not exceed the controller's estimate_max_age_s" in message
+        assert "a sensor that stops would end its track before the controller brakes" in message
+        assert "set track_timeout_s above estimate_max_age_s" in message
+    with pytest.raises(ConfigError, match="estimate_max_age_s"):
+        load_scenario("exp1-large-fast", ["controller.estimate_max_age_s=0.6"]).cell
+
+
 def test_a_scenario_may_list_its_cells_sensors_and_round_trips_them(tmp_path):
     """An experiment commissions a sensor's clock offset: its [[perception]] replaces the cell's list (the
     simulator's sensor is added, as every scenario's cell listens to it), and its file is written back whole."""

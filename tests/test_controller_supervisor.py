@@ -307,7 +307,7 @@ def test_a_plant_whose_time_goes_back_starts_over(scenario, robot, q0):
 
 
 def test_an_estimate_too_old_or_from_the_future_brakes_and_is_logged_once(scenario, robot, q0):
-    sup, ctl, _ = make(scenario, robot, estimate_max_age_s=0.25)
+    sup, ctl, _ = make(scenario, robot, config_changes={"estimate_max_age_s": 0.25})
     far = [2.0, 2.0, 2.0]  # nowhere near the arm: only the age matters
     sup.joint_state(state(1, 1.0, q0))
     assert not sup.answered(sup.tick(fresh=True)).braking

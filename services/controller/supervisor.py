@@ -8,7 +8,7 @@ on plant time, one step per state. The plant applies the newest command every cy
 A joint state is stale when it is old, not when the loop was late: its age at planning is the time since the plant
 took it, `now - t_s - lag_floor`, against the smallest arrival lag (`arrival - t_s`) seen on this plant's clock, so a
 loop that wakes late with a fresh state in hand steps on it. A state older than `state_max_age_s` (realtime only),
-or an obstacle estimate older than `estimate_max_age_s` of plant time, gives a braking command, counted in the
+or an obstacle estimate older than the controller's `estimate_max_age_s` of plant time, gives a braking command, counted in the
 diagnostics; so does an observer whose liveliness token went away (its obstacles are unknown). Newer states that
 replaced one before any step read it are counted (`states_superseded`), by design at a rate below the plant's. A
 plant whose time goes back has restarted: the task starts over and the old run's estimates are forgotten.
@@ -47,7 +47,6 @@ class ControllerNodeSettings:
 
     rate_hz: float | None = None  # planning steps per second; None: 1 / ts_s of the controller (the paper's 25 Hz)
     state_max_age_s: float = 0.05  # realtime: the age of the newest joint state at planning beyond which it brakes
-    estimate_max_age_s: float = 0.25  # plant time an obstacle estimate is trusted for, either side of the state's
     realtime: bool = True  # False: lockstep, one step per joint state and no stale-state braking
 
 
@@ -84,7 +83,7 @@ class ControllerSupervisor:
         self._clock = clock
         self._lock = threading.Lock()
         self._new_state = threading.Event()
-        self._book = ObstacleBook(config.max_obstacles, settings.estimate_max_age_s,
+        self._book = ObstacleBook(config.max_obstacles, config.estimate_max_age_s,
                                   lookahead_s=max(config.horizon * config.ts_s, config.obstacle_lookahead_s))
         self._state: JointState | None = None
         self._read_seq = -1  # the joint state the loop read last
