@@ -1,5 +1,5 @@
 """`fasm docs configuration`: docs/CONFIGURATION.md, every key of a scenario, a cell and a sweep file, written from
-the configuration types (their fields, annotations, defaults and comments) and the sweep file's key table."""
+the configuration types (their fields, annotations, defaults and comments)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 import math
 from collections.abc import Iterable
 
-from fasm.config import KeyDoc, dataclass_keys, toml_text, unit_of
+from fasm.config import KeyDoc, dataclass_keys
 
 HEADER = """# Configuration reference
 
@@ -145,20 +145,46 @@ def _bounds(lo: float, hi: float) -> str:
     return f"from {lo:g}" if hi == math.inf else f"{lo:g} to {hi:g}"
 
 
+def _sweep_rows(cls: type, **options) -> tuple[KeyDoc, ...]:
+    """The keys of a sweep file's section type: a range's type with its bounds (the type's BOUNDS) and its default
+    as a file writes it."""
+    import dataclasses
+
+    from fasm.evaluation.sweep_file import Count, Range
+
+    types_, defaults = dict(options.pop("types_", {})), dict(options.pop("defaults", {}))
+    bounds = getattr(cls, "BOUNDS", {})
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if isinstance(f.default, (Range, Count)):
+            number = "a whole number" if isinstance(f.default, Count) else "a number"
+            types_.setdefault(f.name, f"{number} or a range [low, high], {_bounds(*bounds.get(f.name, (0.0, math.inf)))}")
+            defaults.setdefault(f.name, f.default.toml())
+        elif f.name in bounds:
+            types_.setdefault(f.name, f"a number, {_bounds(*bounds[f.name])}")
+    return dataclass_keys(cls, types_=types_, defaults=defaults, **options)
+
+
 def sweep_sections() -> list[str]:
-    """The sweep file's sections, from its key table (fasm.evaluation.sweep_file.SWEEP_FILE)."""
-    from fasm.evaluation.sweep_file import SWEEP_FILE, SweepKey
+    """The sweep file's sections, from its types (fasm.evaluation.sweep_file: SweepFile and its tables' types)."""
+    import json
 
-    def row(k: SweepKey) -> KeyDoc:
-        kind = k.type if k.bounds is None else f"{k.type}, {_bounds(*k.bounds)}"
-        return KeyDoc(k.name, kind, unit_of(k.name), toml_text(k.default), k.meaning)
+    from fasm.controller_config import CONTROLLER_KINDS, ROBOT_MODELS
+    from fasm.evaluation.sweep_file import PLANT_KINDS, SOLVERS, TABLES, ControllerChoice, SweepFile
 
-    titles = {"": "top level", "obstacles": "`[obstacles]`", "sensor": "`[sensor]`", "plant": "`[plant]`",
-              "controllers": "`[[controllers]]`"}
+    tables = {key: _table(key, cls) for key, cls in TABLES.items()}
+    tables["controllers"] = _table("controllers", ControllerChoice, array=True)._replace(
+        meaning="[[controllers]], below: the controllers every run is run with, at least one")
+    top = tuple(tables.get(r.name, r) for r in _sweep_rows(SweepFile))
+    kinds = "a list of " + " and ".join(map(json.dumps, PLANT_KINDS))
+    choices = {"kind": CONTROLLER_KINDS, "solver": SOLVERS, "robot_model": ROBOT_MODELS}
     return ["## Sweep file\n\nA Monte-Carlo sweep: the runs are drawn around a base scenario from these "
             "distributions (a range [low, high] is drawn uniformly for each run, a number is fixed), and every "
             "controller runs every run. `fasm sweeps list` lists the built-in ones.\n",
-            *(_markdown(titles[section], map(row, keys)) for section, keys in SWEEP_FILE.items())]
+            _markdown("top level", top),
+            *(_markdown(f"`[{key}]`", _sweep_rows(cls, types_={"kinds": kinds}), _intro(cls.__doc__))
+              for key, cls in TABLES.items()),
+            _markdown("`[[controllers]]`", _sweep_rows(ControllerChoice, choices=choices, defaults={"label": ""}),
+                      _intro(ControllerChoice.__doc__))]
 
 
 def configuration_reference() -> str:

@@ -138,8 +138,7 @@ def draw_run(spec: SweepSpec, nominal: Nominal, index: int) -> RunSpec:
 def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
     """The run's scenario with the controller `choice` runs: its kind and horizon, and its P_gamma and robot model if
     it has them."""
-    own = {k: v for k, v in (("p_gamma", choice.p_gamma), ("robot_model", choice.robot_model)) if v is not None}
-    controller = dataclasses.replace(run.scenario.controller, kind=choice.kind, horizon=choice.horizon, **own)
+    controller = choice.config(run.scenario.controller)
     return run.scenario.replace(controller=controller)
 
 

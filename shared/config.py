@@ -23,14 +23,17 @@ def _describe(hint: Any) -> str:
     origin = typing.get_origin(hint)
     if origin is tuple:
         inner = typing.get_args(hint)
-        return "a list of lists of numbers" if inner and typing.get_origin(inner[0]) is tuple else "a list of numbers"
+        if inner and typing.get_origin(inner[0]) is tuple:
+            return "a list of lists of numbers"
+        return "a list of strings" if inner and inner[0] is str else "a list of numbers"
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(a) for a in typing.get_args(hint) if a is not type(None))
     return {float: "a number", int: "a whole number", bool: "true or false", str: "a string"}.get(hint, str(hint))
 
 
 def coerce(value: Any, hint: Any, where: str) -> Any:
-    """`value` as the type `hint` names (float, int, bool, str, tuple[float, ...], X | None), or ConfigError."""
+    """`value` as the type `hint` names (float, int, bool, str, tuple[X, ...], X | None, or a class with a
+    `from_toml(value, where)` of its own, such as a sweep's ranges), or ConfigError."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(hint) if a is not type(None)]
@@ -38,7 +41,10 @@ def coerce(value: Any, hint: Any, where: str) -> Any:
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where} = {value!r}: expected {_describe(hint)}")
-        return tuple(coerce(v, float, f"{where}[{i}]") for i, v in enumerate(value))
+        inner = typing.get_args(hint)[0] if typing.get_args(hint) else float
+        return tuple(coerce(v, inner, f"{where}[{i}]") for i, v in enumerate(value))
+    if callable(getattr(hint, "from_toml", None)):
+        return hint.from_toml(value, where)
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{where} = {value!r}: expected true or false")

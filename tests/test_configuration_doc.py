@@ -41,7 +41,7 @@ def accepted(load: Callable[[], Any]) -> set[str]:
         load()
     text = str(refused.value)
     assert BOGUS in text, text
-    listed = re.search(r"(?:valid keys are|a scenario has|a cell has|allowed): ([\w, ]+)$", text)
+    listed = re.search(r"(?:valid keys are|a scenario has|a cell has|a sweep has): ([\w, ]+)$", text)
     assert listed, text
     return set(listed.group(1).split(", "))
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from fasm.metrics import compute_metrics
 from fasm.evaluation.experiment import simulate
 from fasm.evaluation.escapability import inescapable_reason, point_speed_bounds
 from fasm.evaluation.sweep import controller_scenario, draw_run, nominal_motion, read_csv, run_sweep
-from fasm.evaluation.sweep_file import load_sweep
+from fasm.evaluation.sweep_file import Range, load_sweep, sweep_from_dict
 from fasm.evaluation.sweep_report import band_of, summarise, summary_markdown, timing_table, wilson_interval
 from sweep_helpers import CASES, assert_same_draws, load_case
 
@@ -151,6 +152,38 @@ def test_bad_sweep_files_say_what_is_wrong(tmp_path, change, message):
     path.write_text(text)
     with pytest.raises(ConfigError, match=message):
         load_sweep(str(path))
+
+
+@pytest.mark.parametrize("section, key, value, message", [
+    ("controllers", "horizon", 0, r"\[controllers\[0\]\] horizon=0: expected a whole number of steps from 1 to 50"),
+    ("controllers", "p_gamma", -1.0, r"\[controllers\[0\]\] p_gamma=-1\.0: expected a positive finite number"),
+    ("controllers", "robot_model", "mesh", r"\[controllers\[0\]\] robot_model='mesh': choose one of points, body"),
+    ("controllers", "horizon", 1.5, r"controllers\[0\]\.horizon = 1\.5: expected a whole number"),
+    ("obstacles", "count", [1, 9], r"\[obstacles\] count = \[1, 9\]: expected 1 <= low <= high <= 8"),
+    ("obstacles", "count", 1.5, r"obstacles\.count = 1\.5: expected a whole number or a range \[low, high\]"),
+    ("sensor", "noise_std_m", [0.0, 0.2], r"\[sensor\] noise_std_m = \[0\.0, 0\.2\]: expected 0 <= low <= high <= 0\.1"),
+    ("sensor", "rate_hz", 1.0, r"\[observer\] gives no error bound at 1 Hz measurements"),
+    ("plant", "kinds", ["ideal", "real"], r"\[plant\] kinds = \['ideal', 'real'\]: expected a list of ideal, ur"),
+    ("", "runs", 0, r"\[sweep\] runs = 0: expected a whole number >= 1"),
+    ("", "goal_tolerance_m", 2.0, r"\[sweep\] goal_tolerance_m = 2\.0: expected 0\.0001 <= value <= 1"),
+])
+def test_a_sweep_files_values_are_checked_as_its_runs_use_them(section, key, value, message):
+    """Each table read as a scenario's are, each controller checked as the run's MPCConfig, each end of the sensor's
+    rates as the base scenario's cell: the message names the file and the key."""
+    data = tomllib.loads(SMALL)
+    table = data if not section else data["controllers"][0] if section == "controllers" else data[section]
+    table[key] = value
+    with pytest.raises(ConfigError, match="^w\\.toml: " + message):
+        sweep_from_dict(data, "w.toml")
+
+
+def test_a_sweep_file_of_one_controller_takes_the_documented_defaults():
+    spec = sweep_from_dict({"controllers": [{}]}, "sweeps/m.toml")
+    assert (spec.name, spec.base, spec.duration_s, spec.runs, spec.seed) == ("m", "exp1-large-fast", 10.0, 100, 0)
+    assert spec.obstacle_count == (1, 3) and spec.speed_m_s == Range(0.0, 0.5) and spec.sensor_rate_hz == Range(25.0, 25.0)
+    assert spec.plants == ("ideal", "ur") and spec.goal_tolerance_m == 0.1 and not spec.escapable_only
+    (choice,) = spec.controllers
+    assert (choice.label, choice.kind, choice.horizon, choice.p_gamma, choice.solver) == ("fasm-N1", "fasm", 1, None, "qp")
 
 
 def test_point_speed_bounds_hold_in_any_configuration():
