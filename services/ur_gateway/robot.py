@@ -13,7 +13,7 @@ import numpy as np
 
 from fasm.command_policy import speed_refusal
 from fasm.errors import ConfigError
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES,
     SAFETY_MODE_NORMAL, describe,
 )

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions
-from fasm.ur_gateway.protocol import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
+from fasm.ur_protocol import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
 from fasm.ur_gateway.robot import N_JOINTS, RobotState, log, speedj_arguments
 
 # What the receive interface subscribes to (every getter read_state uses, and the status bits).

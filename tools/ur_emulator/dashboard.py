@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 from fasm.ur_emulator.robot import STOP_DECELERATION
 from fasm.ur_emulator.rtde import CONTROLLER_VERSION
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     ROBOT_MODE_IDLE, ROBOT_MODE_NAMES, ROBOT_MODE_POWER_OFF, ROBOT_MODE_RUNNING, RUNTIME_PAUSED, RUNTIME_PLAYING,
     RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES, SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP,
 )

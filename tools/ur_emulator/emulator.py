@@ -43,7 +43,7 @@ from fasm.ur_emulator.faults import FaultInjection
 from fasm.ur_emulator.robot import DEFAULT_Q, Arm
 from fasm.ur_emulator.rtde import INPUT_VARIABLES, Recipe, RtdeServer, zero_value
 from fasm.ur_emulator.script import ControlProgram, ScriptServer
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     DASHBOARD_PORT, ROBOT_MODE_RUNNING, RTDE_PORT, RUNTIME_PLAYING, RUNTIME_STOPPED, SAFETY_MODE_NORMAL, SCRIPT_PORT,
 )
 

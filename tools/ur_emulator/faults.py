@@ -47,7 +47,7 @@ import math
 from typing import TYPE_CHECKING
 
 from fasm.errors import InputError
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     ROBOT_MODE_RUNNING, SAFETY_MODE_NORMAL, SAFETY_MODE_PROTECTIVE_STOP, SAFETY_MODE_REDUCED,
 )
 

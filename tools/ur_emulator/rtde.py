@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from fasm.ur_emulator.script import CMD_SPEEDJ
-from fasm.ur_gateway.protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING
+from fasm.ur_protocol import ROBOT_MODE_RUNNING, RUNTIME_PLAYING
 
 if TYPE_CHECKING:
     from fasm.ur_emulator.emulator import Conn

@@ -11,7 +11,7 @@ import time
 from typing import TYPE_CHECKING
 
 from fasm.ur_emulator.robot import STOP_DECELERATION
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STOPPED, SAFETY_MODE_PROTECTIVE_STOP,
 )
 

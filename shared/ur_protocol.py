@@ -1,4 +1,4 @@
-"""UR controller numbering shared by the gateway and the emulator: the ports, robot modes, safety modes, runtime
+"""UR controller numbering shared by the UR gateway and its emulator: the ports, robot modes, safety modes, runtime
 states (the RTDE guide's numbers, with the dashboard server's names)."""
 
 RTDE_PORT = 30004
