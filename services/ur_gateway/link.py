@@ -135,6 +135,16 @@ class DryRunLink:
         return self.stop()
 
 
+def wait_until(predicate: Callable[[], object], timeout_s: float, poll_s: float) -> bool:
+    """Poll `predicate` every `poll_s` until it holds (True) or `timeout_s` passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return False
+
+
 class KickSpacing:
     """When the robot-side watchdog may be kicked: only after `gap_s` without any other input to the robot (the
     control script reads its input registers once a robot period and the last package wins, so a kick right behind

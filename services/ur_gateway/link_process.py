@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from fasm import logs
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
+from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink, wait_until
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
@@ -94,10 +94,9 @@ class _LinkServer:
     def handle(self, msg: object) -> None:
         link = self.link
         if isinstance(msg, wire.SpeedJ):
-            ok = link.speed_j(msg.qd_rad_s, msg.acceleration_rad_s2)
-            self.spacing.fed(time.monotonic())
-            if ok and msg.t_arrival is not None:
+            if link.speed_j(msg.qd_rad_s, msg.acceleration_rad_s2) and msg.t_arrival is not None:
                 self.latencies.append(time.perf_counter() - msg.t_arrival)  # one clock (CLOCK_MONOTONIC) for both
+            self.spacing.fed(time.monotonic())
         elif isinstance(msg, wire.Stop):
             link.stop(msg.deceleration_rad_s2)
             self.spacing.fed(time.monotonic())
@@ -152,7 +151,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
 
     def on_event(ev: LinkEvent) -> None:
         if ev.kind not in GATEWAY_SAYS and server is not None:
-            server.send(wire.Event(ev.kind, ev.message))
+            server.send(ev)
 
     server = _LinkServer(sock, make(options, on_event))
     if not server.link.connect():
@@ -192,18 +191,18 @@ class SupervisedLink:
 
     def __init__(self, options: LinkOptions, *, heartbeat_timeout_s: float = 1.0, backoff_s: float = 0.1,
                  max_backoff_s: float = 5.0, on_event: Callable[[LinkEvent], None] | None = None,
-                 child_target: Callable = child_main, clock: Callable[[], float] = time.monotonic) -> None:
+                 child_target: Callable = child_main) -> None:
         for name, v in (("heartbeat_timeout_s", heartbeat_timeout_s), ("backoff_s", backoff_s),
                         ("max_backoff_s", max_backoff_s)):
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} {v!r}: expected a positive time [s]")
-        self.options, self.host, self._target, self.clock = options, options.host, child_target, clock
+        self.options, self.host, self._target, self.clock = options, options.host, child_target, time.monotonic
         self.heartbeat_timeout_s, self.backoff_s, self.max_backoff_s = heartbeat_timeout_s, backoff_s, max_backoff_s
         self._own: Counter[str] = Counter()  # the parent's counters
         self._past_child: Counter[str] = Counter()  # the counters of children that ended
         self._child_counters: dict = {}
         self._child: _Child | None = None
-        self._children = self.epoch = 0  # children started, children that came up
+        self.epoch = 0  # children that came up
         self._lock, self._proc_lock = threading.Lock(), threading.Lock()
         self._new_state, self._closing = threading.Event(), threading.Event()
         self._samples: deque[tuple[RobotState, float, int]] = deque(maxlen=1000)  # not yet taken, oldest first
@@ -211,7 +210,7 @@ class SupervisedLink:
         self._state_epoch = 0
         self.last_state: RobotState | None = None  # as of the last read_state, and the link (child) that sent it:
         self.last_state_epoch = 0
-        self.events = EventLog(options.host, clock, on_event)
+        self.events = EventLog(options.host, time.monotonic, on_event)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._lost_at: float | None = None
         self._failures = 0
@@ -240,9 +239,8 @@ class SupervisedLink:
         proc.start()
         child_sock.close()
         parent_sock.setblocking(False)
-        self._children += 1
         self._own["children_started"] += 1
-        ch = _Child(proc, parent_sock, self._children, self.clock(), last_message_at=self.clock())
+        ch = _Child(proc, parent_sock, self._own["children_started"], self.clock(), last_message_at=self.clock())
         ch.reader = threading.Thread(target=self._reader, args=(ch,), name=f"ur-link-reader-{ch.number}", daemon=True)
         ch.reader.start()
         return ch
@@ -289,7 +287,7 @@ class SupervisedLink:
             self._up(ch)
         elif isinstance(msg, wire.Ended):
             ch.ended = (msg.kind, msg.message)
-        elif isinstance(msg, wire.Event):
+        elif isinstance(msg, LinkEvent):
             self.events.emit(msg.kind, msg.message)
         elif isinstance(msg, wire.SpeedStopDone):
             ch.speed_stop_result = msg.ok
@@ -378,16 +376,10 @@ class SupervisedLink:
         if self._child is None:
             self._child = self._spawn()
         ch = self._child
-        deadline = self.clock() + timeout_s
-        while self.clock() < deadline:
-            if ch.up:
-                return True
-            problem = self._child_problem(ch)
-            if problem is not None:
-                self._handle_problem(ch, *problem)
-                return False
-            time.sleep(0.005)
-        self._handle_problem(ch, "connect_timeout", f"the link process did not connect within {timeout_s:.1f} s")
+        if wait_until(lambda: ch.up or self._child_problem(ch) is not None, timeout_s, 0.005) and ch.up:
+            return True
+        late = f"the link process did not connect within {timeout_s:.1f} s"
+        self._handle_problem(ch, *(self._child_problem(ch) or ("connect_timeout", late)))
         return False
 
     def supervise_once(self) -> None:
@@ -491,9 +483,7 @@ class SupervisedLink:
         ch.speed_stop_result = None
         if not self._post(wire.SpeedStop(float(timeout_s)), "speed_stop"):
             return False
-        deadline = self.clock() + timeout_s + 0.5
-        while self.clock() < deadline and ch.speed_stop_result is None and self._alive(ch):
-            time.sleep(0.005)
+        wait_until(lambda: ch.speed_stop_result is not None or not self._alive(ch), timeout_s + 0.5, 0.005)
         return bool(ch.speed_stop_result)
 
     def close(self, timeout_s: float = 3.0) -> None:

@@ -25,13 +25,13 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions
+from fasm.ur_gateway.link import EventLog, LinkEvent, LinkOptions, wait_until
 from fasm.ur_protocol import DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT
 from fasm.ur_gateway.robot import N_JOINTS, RobotState, log, speedj_arguments
 
@@ -115,12 +115,9 @@ def run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> C
     return call
 
 
-def _receive_interface(host: str, frequency_hz: float, variables: Sequence[str]):
-    return importlib.import_module("rtde_receive").RTDEReceiveInterface(host, frequency_hz, list(variables))
-
-
-def _control_interface(host: str, frequency_hz: float):
-    return importlib.import_module("rtde_control").RTDEControlInterface(host, frequency_hz)
+def _ur_rtde(module: str, interface: str) -> Callable:
+    """A ur_rtde interface's constructor, imported at the first call (in the connect thread)."""
+    return lambda *args: getattr(importlib.import_module(module), interface)(*args)
 
 
 @contextmanager
@@ -146,8 +143,8 @@ class RtdeLink:
                  probe: Callable[[str, float, bool], str | None] | None = probe_robot,
                  on_event: Callable[[LinkEvent], None] | None = None) -> None:
         self.options, self.host, self.has_control, self._probe = options, options.host, control, probe
-        self._receive_factory = receive_factory or _receive_interface
-        self._control_factory = control_factory or _control_interface
+        self._receive_factory = receive_factory or _ur_rtde("rtde_receive", "RTDEReceiveInterface")
+        self._control_factory = control_factory or _ur_rtde("rtde_control", "RTDEControlInterface")
         self.receive = self.control = None
         self._control_lock = threading.Lock()  # held by every call into the control interface
         self._control_was_connected = self._closed = False
@@ -180,33 +177,31 @@ class RtdeLink:
         """Receive first (so state streams even when control fails), then control."""
         guard_s = self.options.hang_guard_s
         with _hang_guard(guard_s):
-            self.receive = self._receive_factory(self.host, self.options.frequency_hz, RECEIVE_VARIABLES)
+            self.receive = self._receive_factory(self.host, self.options.frequency_hz, list(RECEIVE_VARIABLES))
         if not self.has_control:
             return
         with self._control_lock:
             with _hang_guard(guard_s):
                 self.control = c = self._control_factory(self.host, self.options.frequency_hz)
-            self._wait_program_running(c, 5.0)
+            wait_until(c.isProgramRunning, 5.0, 0.005)
             hz = self.options.watchdog_min_frequency_hz
             if hz is not None and not c.setWatchdog(hz):
                 raise ConnectionError(f"setWatchdog({hz}) failed")
 
-    @staticmethod
-    def _wait_program_running(c, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if c.isProgramRunning():
-                return True
-            time.sleep(0.005)
-        return False
+    def _down(self) -> list[str]:
+        """The interfaces that do not report a connection (no freshness test; without control only the receive one)."""
+        r, down = self.receive, []
+        try:
+            if r is None or not r.isConnected():
+                down.append("receive")
+        except Exception:  # noqa: BLE001
+            down.append("receive")
+        if self.has_control and not self._control_connected():
+            down.append("control")
+        return down
 
     def is_connected(self) -> bool:
-        """Both interfaces (without control the receive one) report a connection: no freshness test."""
-        r = self.receive
-        try:
-            return r is not None and bool(r.isConnected()) and (not self.has_control or self._control_connected())
-        except Exception:  # noqa: BLE001
-            return False
+        return not self._down()
 
     def _control_connected(self) -> bool:
         """The control interface's isConnected(), asked under the control lock (while another call holds it: the
@@ -225,15 +220,7 @@ class RtdeLink:
         return self._control_was_connected
 
     def lost_interfaces(self) -> str:
-        what = []
-        try:
-            if self.receive is not None and not self.receive.isConnected():
-                what.append("receive")
-            if self.has_control and not self._control_connected():
-                what.append("control")
-        except Exception:  # noqa: BLE001
-            pass
-        return f"{' and '.join(what) or 'link'} interface disconnected"
+        return f"{' and '.join(self._down()) or 'link'} interface disconnected"
 
     def read_state(self) -> RobotState | None:
         r = self.receive
@@ -300,16 +287,6 @@ class RtdeLink:
         finally:
             self._control_lock.release()
 
-    def _clock_advances(self) -> bool:
-        """Does the robot's clock advance within the options' state timeout?"""
-        t0 = self.read_timestamp()
-        deadline = time.monotonic() + self.options.state_timeout_s
-        while t0 is not None and time.monotonic() < deadline:
-            if self.read_timestamp() != t0:
-                return True
-            time.sleep(0.001)
-        return False
-
     def speed_stop(self, timeout_s: float = 2.0) -> bool:
         """speedJ(0) at once, then speedStop, waiting up to `timeout_s` for the arm to stand still (it blocks for
         ever on a frozen link: only while the robot's clock advances, in a helper thread)."""
@@ -317,7 +294,8 @@ class RtdeLink:
         c = self.control
         if c is None:
             return False
-        if not self._clock_advances():
+        t0 = self.read_timestamp()  # speedStop only while the robot's clock advances
+        if t0 is None or not wait_until(lambda: self.read_timestamp() != t0, self.options.state_timeout_s, 0.001):
             self.events.emit("speed_stop_skipped", "robot state stale: sent speedJ(0) only; the robot-side watchdog "
                               "stops the arm if the link is gone")
             return False
@@ -348,7 +326,7 @@ class RtdeLink:
                 if c.isProgramRunning():
                     return False
                 c.reuploadScript()
-                if not self._wait_program_running(c, timeout_s):
+                if not wait_until(c.isProgramRunning, timeout_s, 0.005):
                     raise TimeoutError("the control script did not start")
                 if hz is not None and not c.setWatchdog(hz):
                     raise ConnectionError("setWatchdog failed")

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fasm.errors import WireError
+from fasm.ur_gateway.link import LinkEvent
 from fasm.ur_gateway.robot import RobotState
 
 MAX_MESSAGE = 65536
@@ -103,14 +104,6 @@ class Report:
 
 
 @dataclass(frozen=True)
-class Event:
-    """A link event (:class:`~fasm.ur_gateway.link.LinkEvent` without its time)."""
-
-    kind: str
-    message: str
-
-
-@dataclass(frozen=True)
 class SpeedStopDone:
     """The answer to SpeedStop: did the arm stop?"""
 
@@ -118,7 +111,7 @@ class SpeedStopDone:
 
 
 TO_CHILD = (SpeedJ, Stop, Kick, Rearm, SpeedStop, Close)
-TO_GATEWAY = (Up, Ended, Sample, Report, Event, SpeedStopDone)
+TO_GATEWAY = (Up, Ended, Sample, Report, LinkEvent, SpeedStopDone)  # a LinkEvent: the child's
 
 
 def encode(msg: object) -> bytes:
