@@ -107,24 +107,24 @@ class CommandPath:
     """The gateway's state between the callbacks (commands, liveliness) and the state loop.
 
     `lock` serialises every transition and every control call (speedJ, stops, kicks): :meth:`command` and
-    :meth:`token` may come from other threads than :meth:`poll`. `events` is the queue the link's supervisor thread
-    appends its events to. `clock` is monotonic seconds.
+    :meth:`token` may come from other threads than :meth:`poll`. The link's threads append its events to `events`.
+    `clock` is monotonic seconds.
     """
 
     def __init__(self, link: SupervisedLink, settings: GatewaySettings, out: Outputs, *,
-                 events: deque[LinkEvent] | None = None, clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.link, self.settings, self.out, self.clock = link, settings, out, clock
         self.moves_arm = not settings.dry_run  # a dry run's commands are logged: no control script needs to play
         self.filter = SafeCommandFilter(settings.max_speed_rad_s, require_playing=self.moves_arm)
         self.watchdog = Watchdog(settings.command_timeout_s, settings.state_timeout_s, clock=clock)
         self.kicks = KickSpacing(KICK_PERIOD_S)
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()
         self.state = INITIAL
         self.counts: Counter[str] = Counter()  # commands_received, commands_sent, states_published, ...
         self.refused: Counter[str] = Counter()  # the gateway's own refusals (the filter counts its own)
         self.stops: Counter[str] = Counter()  # stops by reason
         self.latencies_s = link.latencies_s  # command arrival -> speedJ return, measured by the link process
-        self.events: deque[LinkEvent] = deque() if events is None else events  # link events, said by poll()
+        self.events: deque[LinkEvent] = deque()  # said by poll()
         self.alive: set[str] = set()
         self.fault: str | None = None  # the robot's motion refusal reason, or None
         self.seq = 0
@@ -148,14 +148,15 @@ class CommandPath:
         self.holds = HoldLog()  # the run's holds on the stack clock, from its first published state to its end
 
     def fire(self, event: Event, stop_reason: str = "") -> bool:
-        """Apply `event` to the state (with self.lock held); brake now (speedJ(0), never blocks) when the transition
-        says so, counted under `stop_reason`. True when it did."""
-        self.state, stop = policy.transition(self.state, event)
-        if stop:
-            self.link.stop()
-            self.kicks.fed(self.clock())
-            self.stops[stop_reason] += 1
-        return stop
+        """Apply `event` to the state under the lock; brake now (speedJ(0), never blocks) when the transition says
+        so, counted under `stop_reason`. True when it did."""
+        with self.lock:
+            self.state, stop = policy.transition(self.state, event)
+            if stop:
+                self.link.stop()
+                self.kicks.fed(self.clock())
+                self.stops[stop_reason] += 1
+            return stop
 
     @property
     def publishing(self) -> bool:
@@ -191,13 +192,11 @@ class CommandPath:
 
     def start_run(self) -> None:
         """The run starts: state out, commands in."""
-        with self.lock:
-            self.fire(Event.RUN_STARTED)
+        self.fire(Event.RUN_STARTED)
 
     def shutdown(self, reason: str) -> None:
         """The run ends (`reason` "done" or "shutdown"): stop the arm, refuse every command from now on."""
-        with self.lock:
-            self.fire(Event.SHUTDOWN, reason)
+        self.fire(Event.SHUTDOWN, reason)
         if self.seq:  # the run's end ends its last hold
             self.holds.update(self.last_t_s, None)
 
@@ -293,14 +292,12 @@ class CommandPath:
         if alive:
             self.alive.add(name)
             if name == "controller" and self.controller_gone:
-                with self.lock:
-                    self.fire(Event.CONTROLLER_BACK)
+                self.fire(Event.CONTROLLER_BACK)
                 self.out.say("the controller is back: its commands move the arm again")
             return
         self.alive.discard(name)
         if name == "controller":
-            with self.lock:
-                self.fire(Event.CONTROLLER_GONE, "controller_gone")
+            self.fire(Event.CONTROLLER_GONE, "controller_gone")
             self.out.say(f"the controller is gone at t={self.last_t_s:.3f} s: arm stopped, commands refused until "
                          "it is back")
 
@@ -372,8 +369,7 @@ class CommandPath:
         self._take(samples, now)
         connected = self.link.is_connected()
         if connected == bool(self.state & Hold.LINK_DOWN):
-            with self.lock:
-                self.fire(Event.LINK_UP if connected else Event.LINK_LOST)
+            self.fire(Event.LINK_UP if connected else Event.LINK_LOST)
         force = self._check_fault(s) if s is not None else False
         fresh = self.watchdog.state_fresh(now)
         force |= self._check_freshness(fresh, now)
@@ -427,8 +423,7 @@ class CommandPath:
         """Stop when the robot's clock stopped advancing; True when the freshness changed."""
         if fresh == self.state_fresh:
             return False
-        with self.lock:
-            self.fire(Event.STATE_FRESH if fresh else Event.STATE_STALE, "state_stale")
+        self.fire(Event.STATE_FRESH if fresh else Event.STATE_STALE, "state_stale")
         if not fresh:
             self.counts["stale"] += 1
             self.out.say(f"robot state stale ({self.watchdog.check(now).describe()}): arm stopped, no state "

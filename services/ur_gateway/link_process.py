@@ -269,7 +269,7 @@ class SupervisedLink:
         if isinstance(msg, wire.Sample):
             if ch is not self._child or not ch.up:
                 return
-            state = msg.state(self.clock())
+            state = msg.state()
             with self._lock:
                 new = self._state is None or state.timestamp_s != self._state.timestamp_s or \
                     self._state_epoch != self.epoch

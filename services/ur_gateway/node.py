@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -31,7 +30,7 @@ from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
 from fasm.node import ServiceNode
 from fasm.transport import Connection
 from fasm.ur_gateway.command_path import ROBOT_WATCHDOG_S, CommandPath
-from fasm.ur_gateway.link import LinkEvent, LinkOptions
+from fasm.ur_gateway.link import LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.robot import CORE_LOGGER
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, needed_services
@@ -41,7 +40,7 @@ if TYPE_CHECKING:
     from fasm.scenario import Scenario
 
 SERVICE = "ur-gateway"
-PAUSE_MAX_S = 0.002  # the state loop runs at least this often (it wakes on every sample from the link process)
+PAUSE_MAX_S = 0.002  # the state loop runs at least this often, for its stops and kicks (it wakes on every sample)
 FIRST_CONNECT_TIMEOUT_S = 15.0  # give up at start when the robot does not answer this long
 FIRST_STATE_TIMEOUT_S = 2.0  # then wait this long for the robot's clock to advance
 START_TIMEOUT_S = 60.0  # with a scenario: wait this long for the controller
@@ -58,13 +57,12 @@ class _Gateway:
         self.node, self.settings = node, settings
         self.accel_source = caps.accel.source if caps is not None else "GatewaySettings.acceleration_rad_s2"
         self.speed_source = caps.max_speed.source if caps is not None else "GatewaySettings.max_speed_rad_s"
-        self.events: deque[LinkEvent] = deque()  # filled by the link's supervisor thread, said by the state loop
         # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
         self.link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz,
                                                dry_run=settings.dry_run, watchdog_min_frequency_hz=1.0 / ROBOT_WATCHDOG_S,
                                                state_timeout_s=settings.state_timeout_s),
-                                   on_event=self.events.append)
-        self.core = CommandPath(self.link, settings, self, events=self.events)
+                                   on_event=lambda ev: self.core.events.append(ev))  # said by the state loop
+        self.core = CommandPath(self.link, settings, self)
         self.state_pub = node.publisher(node.keys.joint_state, realtime=True)
         self.controller_config: dict | None = None  # the caps the controller announces in its status
         self.last_status = -math.inf
@@ -125,11 +123,6 @@ class _Gateway:
         self.controller_config = config
 
     # ------------------------------------------------------------------------------------------ the sequence
-    def pause(self) -> None:
-        """Wait for the link process's next sample, at most PAUSE_MAX_S (the stops and kicks need a round that
-        often even when no sample comes)."""
-        self.link.wait_state(PAUSE_MAX_S)
-
     def wait(self, until: Callable[[], bool], timeout_s: float,
              failure: Callable[[], str] | None = None) -> int | None:
         """Run the state loop (the link fresh, the robot-side watchdog kicked) until `until()` holds: None then.
@@ -142,7 +135,7 @@ class _Gateway:
             if time.monotonic() - t0 > timeout_s:
                 return None if failure is None else self.fail(failure())
             self.core.poll()
-            self.pause()
+            self.link.wait_state(PAUSE_MAX_S)
         return None
 
     def connect(self) -> int | None:
@@ -215,7 +208,7 @@ class _Gateway:
                 if refusal:
                     raise _Failed(f"{refusal}; the arm was stopped")
             self.core.poll()
-            self.pause()
+            self.link.wait_state(PAUSE_MAX_S)
         return False
 
     def finish(self, finished: bool, t_run: float | None) -> None:

@@ -41,7 +41,6 @@ class RobotState:
     runtime_state: int
     speed_scaling: float = 1.0
     connected: bool = True
-    received_at_s: float = 0.0  # local monotonic time of the read
 
     def motion_refusal(self, require_playing: bool = True) -> str | None:
         """Why the robot must not be commanded to move now (a reason key), or None when it may; without

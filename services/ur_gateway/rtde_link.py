@@ -231,8 +231,7 @@ class RtdeLink:
                 timestamp_s=float(r.getTimestamp()), q_rad=np.array(r.getActualQ(), dtype=float),
                 qd_rad_s=np.array(r.getActualQd(), dtype=float), safety_mode=int(r.getSafetyMode()),
                 robot_mode=int(r.getRobotMode()), runtime_state=int(r.getRuntimeState()),
-                speed_scaling=float(r.getSpeedScaling()), connected=bool(r.isConnected()),
-                received_at_s=time.monotonic())
+                speed_scaling=float(r.getSpeedScaling()), connected=bool(r.isConnected()))
         except Exception as e:  # noqa: BLE001
             self.counters["read_error"] += 1
             log.debug("read_state failed: %s", e)

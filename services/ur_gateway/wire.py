@@ -90,9 +90,9 @@ class Sample:
         return cls(s.timestamp_s, tuple(s.q_rad.tolist()), tuple(s.qd_rad_s.tolist()),
                    (s.safety_mode, s.robot_mode, s.runtime_state), s.speed_scaling, s.connected, host_s)
 
-    def state(self, received_at_s: float) -> RobotState:
+    def state(self) -> RobotState:
         return RobotState(self.timestamp_s, np.array(self.q_rad), np.array(self.qd_rad_s), *self.modes,
-                          self.speed_scaling, self.connected, received_at_s)
+                          self.speed_scaling, self.connected)
 
 
 @dataclass(frozen=True)
