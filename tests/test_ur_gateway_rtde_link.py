@@ -417,7 +417,7 @@ def test_the_event_log_keeps_logs_and_passes_on_events_and_survives_a_failing_li
     from fasm.ur_gateway.link import EventLog
 
     seen = []
-    log = EventLog("127.0.0.9", clock=lambda: 7.0, on_event=seen.append, maxlen=2)
+    log = EventLog(clock=lambda: 7.0, on_event=seen.append, maxlen=2)
     log.emit("connected", "up")
     log.on_event = lambda ev: 1 / 0
     log.emit("lost", "gone")

@@ -4,7 +4,6 @@ options a link is built with, its event log, and the spacing of the robot-side w
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from collections import Counter, deque
@@ -14,8 +13,6 @@ from typing import Protocol
 
 from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import DEFAULT_STOP_DECELERATION_RAD_S2, N_JOINTS, RobotState, log, speedj_arguments
-
-INFO_EVENTS = ("connected", "reconnected", "fresh", "rearmed", "closed")  # logged at INFO, the others at WARNING
 
 
 @dataclass(frozen=True)
@@ -52,19 +49,17 @@ class LinkEvent:
 
 
 class EventLog(deque[LinkEvent]):
-    """A link's events, the last `maxlen` kept, each logged and handed to the `on_event` listener (whose failure
-    is logged, never raised)."""
+    """A link's events, the last `maxlen` kept, each handed to the `on_event` listener (whose failure is logged,
+    never raised): the gateway says them, in its own words."""
 
-    def __init__(self, host: str, clock: Callable[[], float],
-                 on_event: Callable[[LinkEvent], None] | None = None, maxlen: int = 500) -> None:
+    def __init__(self, clock: Callable[[], float], on_event: Callable[[LinkEvent], None] | None = None,
+                 maxlen: int = 500) -> None:
         super().__init__(maxlen=maxlen)
-        self.host, self.clock, self.on_event = host, clock, on_event
+        self.clock, self.on_event = clock, on_event
 
     def emit(self, kind: str, message: str) -> LinkEvent:
         ev = LinkEvent(self.clock(), kind, message)
         self.append(ev)
-        log.log(logging.INFO if kind in INFO_EVENTS else logging.WARNING, "RTDE link %s: %s: %s", self.host, kind,
-                message)
         if self.on_event is not None:
             try:
                 self.on_event(ev)

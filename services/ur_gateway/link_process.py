@@ -210,7 +210,7 @@ class SupervisedLink:
         self._state_epoch = 0
         self.last_state: RobotState | None = None  # as of the last read_state, and the link (child) that sent it:
         self.last_state_epoch = 0
-        self.events = EventLog(options.host, time.monotonic, on_event)
+        self.events = EventLog(time.monotonic, on_event)
         self.latencies_s: deque[float] = deque(maxlen=500_000)  # command arrival -> speedJ return in the child
         self._lost_at: float | None = None
         self._failures = 0

@@ -93,8 +93,6 @@ class SafeCommandFilter:
 
     def _refuse(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
-        if reason != self.last_reason:  # log each change of reason once, not every cycle
-            log.warning("command refused: %s", message)
         self.last_reason, self.last_message = reason, message
 
     def filter(self, qd_rad_s, state: RobotState | None) -> np.ndarray | None:
@@ -117,8 +115,6 @@ class SafeCommandFilter:
             self.limited += 1
             qd = qd / ratio
         self.passed += 1
-        if self.last_reason is not None:
-            log.info("commands accepted again (after %s)", self.last_reason)
         self.last_reason = None
         return qd
 

@@ -148,7 +148,7 @@ class RtdeLink:
         self.receive = self.control = None
         self._control_lock = threading.Lock()  # held by every call into the control interface
         self._control_was_connected = self._closed = False
-        self.events = EventLog(options.host, time.monotonic, on_event)
+        self.events = EventLog(time.monotonic, on_event)
         self.counters: Counter[str] = Counter()
 
     def connect(self, timeout_s: float | None = None) -> bool:
