@@ -1,12 +1,8 @@
-"""The gateway's command path without Zenoh: commands in -> the refusals of :mod:`fasm.command_policy`'s state ->
-:class:`SafeCommandFilter` -> ``speedJ``, and the state loop (:meth:`CommandPath.poll`) that publishes the robot's
-samples, feeds the policy's state machine its events and sends the stops it asks for (``speedJ(0)`` at the link's
-stop deceleration: commands stop for ``command_timeout_s``, the robot's clock for ``state_timeout_s``, a fault, the
-controller gone, a new link, shutdown). Motion resumes on a new link only once the robot passed :func:`resume_check`
-on it. The robot-side watchdog is kicked whenever nothing else went to the robot for ``KICK_PERIOD_S``. The status
-names what holds the arm (``"hold"``), at once when that changes: the phantom player moves its obstacles only while
-it is null; every hold since the run's first state is kept on the stack clock (``"holds"``), for the recorder, also
-those from before it joined.
+"""The gateway's command path without Zenoh: commands through :mod:`fasm.command_policy`'s refusals and
+:class:`SafeCommandFilter` to ``speedJ``; the state loop (:meth:`CommandPath.poll`) publishes the robot's samples,
+feeds the policy its events and sends the stops it asks for. The status names what holds the arm (``"hold"``) at once
+when that changes (the phantom player moves its obstacles only while it is null) and keeps every hold of the run on
+the stack clock (``"holds"``: for the recorder, also those from before it joined).
 """
 
 from __future__ import annotations
