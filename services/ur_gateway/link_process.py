@@ -158,7 +158,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
         last = server.link.events[-1] if server.link.events else None
         server.send(wire.Ended(last.kind if last else "connect_failed", last.message if last else "no answer"))
         os._exit(2)
-    server.send(wire.Up(os.getpid()))
+    server.send(wire.Up())
     threading.Thread(target=server.stream, name="link-stream", daemon=True).start()
     server.serve()
 

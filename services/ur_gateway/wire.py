@@ -59,9 +59,7 @@ class Close:
 # ----------------------------------------------------------------------------------------------- child -> gateway
 @dataclass(frozen=True)
 class Up:
-    """The link is up in process `pid`."""
-
-    pid: int
+    """The link is up."""
 
 
 @dataclass(frozen=True)
