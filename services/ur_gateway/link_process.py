@@ -28,6 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from fasm import logs
+from fasm.command_policy import Watchdog
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink, wait_until
@@ -216,7 +217,7 @@ class SupervisedLink:
         self._failures = 0
         self._last_failure: tuple[str, str] | None = None
         self._next_start_at = self._last_rearm_at = -math.inf
-        self._advanced_at = -math.inf  # when the robot's clock last advanced (a new sample came)
+        self._freshness = Watchdog(state_timeout_s=options.state_timeout_s)  # the robot's clock, for re-arming
         self._supervisor: threading.Thread | None = None
 
     @property
@@ -277,7 +278,7 @@ class SupervisedLink:
                 if new:
                     self._samples.append((state, float(msg.host_s), self.epoch))
             if new:
-                self._advanced_at = self.clock()
+                self._freshness.feed_state(state.timestamp_s)
                 self._new_state.set()
         elif isinstance(msg, wire.Report):
             self.latencies_s.extend(msg.latencies_s)
@@ -398,7 +399,7 @@ class SupervisedLink:
             self._handle_problem(ch, *problem)
             return
         s, now = self._state, self.clock()
-        if (ch.up and s is not None and now - self._advanced_at <= self.options.state_timeout_s
+        if (ch.up and s is not None and self._freshness.state_fresh(now)
                 and s.motion_refusal() == "runtime_state" and now - self._last_rearm_at > REARM_SPACING_S):
             self._last_rearm_at = now
             self._post(wire.Rearm(), "rearm")
