@@ -13,7 +13,7 @@ import numpy as np
 
 from fasm.command_policy import speed_refusal
 from fasm.errors import ConfigError
-from fasm.ur_gateway.protocol import (
+from fasm.ur_protocol import (
     ROBOT_MODE_NAMES, ROBOT_MODE_RUNNING, RUNTIME_PLAYING, RUNTIME_STATE_NAMES, SAFETY_MODE_NAMES,
     SAFETY_MODE_NORMAL, describe,
 )
@@ -41,7 +41,6 @@ class RobotState:
     runtime_state: int
     speed_scaling: float = 1.0
     connected: bool = True
-    received_at_s: float = 0.0  # local monotonic time of the read
 
     def motion_refusal(self, require_playing: bool = True) -> str | None:
         """Why the robot must not be commanded to move now (a reason key), or None when it may; without
@@ -94,8 +93,6 @@ class SafeCommandFilter:
 
     def _refuse(self, reason: str, message: str) -> None:
         self.rejected[reason] += 1
-        if reason != self.last_reason:  # log each change of reason once, not every cycle
-            log.warning("command refused: %s", message)
         self.last_reason, self.last_message = reason, message
 
     def filter(self, qd_rad_s, state: RobotState | None) -> np.ndarray | None:
@@ -118,8 +115,6 @@ class SafeCommandFilter:
             self.limited += 1
             qd = qd / ratio
         self.passed += 1
-        if self.last_reason is not None:
-            log.info("commands accepted again (after %s)", self.last_reason)
         self.last_reason = None
         return qd
 

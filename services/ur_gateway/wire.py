@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fasm.errors import WireError
+from fasm.ur_gateway.link import LinkEvent
 from fasm.ur_gateway.robot import RobotState
 
 MAX_MESSAGE = 65536
@@ -58,9 +59,7 @@ class Close:
 # ----------------------------------------------------------------------------------------------- child -> gateway
 @dataclass(frozen=True)
 class Up:
-    """The link is up in process `pid`."""
-
-    pid: int
+    """The link is up."""
 
 
 @dataclass(frozen=True)
@@ -89,9 +88,9 @@ class Sample:
         return cls(s.timestamp_s, tuple(s.q_rad.tolist()), tuple(s.qd_rad_s.tolist()),
                    (s.safety_mode, s.robot_mode, s.runtime_state), s.speed_scaling, s.connected, host_s)
 
-    def state(self, received_at_s: float) -> RobotState:
+    def state(self) -> RobotState:
         return RobotState(self.timestamp_s, np.array(self.q_rad), np.array(self.qd_rad_s), *self.modes,
-                          self.speed_scaling, self.connected, received_at_s)
+                          self.speed_scaling, self.connected)
 
 
 @dataclass(frozen=True)
@@ -103,14 +102,6 @@ class Report:
 
 
 @dataclass(frozen=True)
-class Event:
-    """A link event (:class:`~fasm.ur_gateway.link.LinkEvent` without its time)."""
-
-    kind: str
-    message: str
-
-
-@dataclass(frozen=True)
 class SpeedStopDone:
     """The answer to SpeedStop: did the arm stop?"""
 
@@ -118,7 +109,7 @@ class SpeedStopDone:
 
 
 TO_CHILD = (SpeedJ, Stop, Kick, Rearm, SpeedStop, Close)
-TO_GATEWAY = (Up, Ended, Sample, Report, Event, SpeedStopDone)
+TO_GATEWAY = (Up, Ended, Sample, Report, LinkEvent, SpeedStopDone)  # a LinkEvent: the child's
 
 
 def encode(msg: object) -> bytes:
