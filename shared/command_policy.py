@@ -177,6 +177,18 @@ def pose_error(q_rad, expected_q_rad, tolerance_rad, expected: str = "expected")
             f"{err[j]:.3f} rad > {tol[j]:.3f} rad)")
 
 
+def services_to_wait_for(scenario, cell) -> list[str]:
+    """The services a real arm's adapter waits for before it lets a command move the arm: the controller, and the
+    observer when there is anything to observe: the scenario's obstacles, or a sensor of the cell's beyond the
+    scenario's own (the simulator's and the phantom player's); without a scenario, any sensor of the cell's. An
+    obstacle a cell's tracker reports while no observer runs would go unseen."""
+    from fasm.cell import SCENARIO_SENSORS
+
+    own = {p.sensor_id for p in SCENARIO_SENSORS} if scenario is not None else set()
+    sensors = any(p.sensor_id not in own for p in cell.perception)
+    return ["controller"] + (["observer"] if (scenario is not None and scenario.obstacles) or sensors else [])
+
+
 def check_start_pose(q_start_rad, q_rad, dry_run: bool = False) -> str:
     """The line to say about the arm's pose against the scenario's start pose; raises FasmError when the arm stands
     elsewhere (by more than POSE_TOLERANCE_RAD on a joint), except in a dry run, where it is a warning."""

@@ -11,7 +11,8 @@ import pytest
 
 from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
 from fasm.ur_gateway.robot import RobotState
-from fasm.ur_gateway.startup import GatewaySettings, needed_services
+from fasm.command_policy import services_to_wait_for
+from fasm.ur_gateway.startup import GatewaySettings
 
 Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
 
@@ -251,12 +252,17 @@ def test_a_dry_run_needs_no_playing_program_and_hands_its_commands_to_the_link()
 
 
 # ----------------------------------------------------------------------------------------------- start-up checks
-def test_needed_services_are_the_controller_and_the_observer_when_there_are_obstacles():
-    assert needed_services(SimpleNamespace(obstacles=[]), SimpleNamespace(perception=["camera"])) == ["controller"]
-    assert needed_services(SimpleNamespace(obstacles=["sphere"]), SimpleNamespace(perception=[])) == [
-        "controller", "observer"]
-    assert needed_services(None, SimpleNamespace(perception=["camera"])) == ["controller", "observer"]
-    assert needed_services(None, SimpleNamespace(perception=[])) == ["controller"]
+def test_a_real_arm_waits_for_the_observer_when_there_is_anything_to_observe():
+    from fasm.cell import SCENARIO_SENSORS, PerceptionSensor
+
+    camera, own = (PerceptionSensor("camera"),), SCENARIO_SENSORS
+    scenario = SimpleNamespace(obstacles=[]), SimpleNamespace(obstacles=["sphere"])
+    both = ["controller", "observer"]
+    assert services_to_wait_for(scenario[0], SimpleNamespace(perception=own)) == ["controller"]  # nothing to observe
+    assert services_to_wait_for(scenario[1], SimpleNamespace(perception=own)) == both  # its obstacles, played
+    assert services_to_wait_for(scenario[0], SimpleNamespace(perception=own + camera)) == both  # the cell's camera
+    assert services_to_wait_for(None, SimpleNamespace(perception=camera)) == both
+    assert services_to_wait_for(None, SimpleNamespace(perception=())) == ["controller"]
 
 
 def test_the_status_names_what_holds_the_arm_and_goes_out_at_once_when_that_changes():

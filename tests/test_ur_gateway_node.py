@@ -548,9 +548,9 @@ def test_gateway_refuses_a_start_pose_other_than_the_scenarios(endpoint, emu, tm
     proc = spawn(FASM + ["ur-gateway", "exp1-large-fast", "--robot-ip", emu.ip, "--connect", endpoint],
                  "gateway", log)
     try:
-        assert proc.wait(timeout=30) == 2
+        assert proc.wait(timeout=30) == 1
     finally:
         stop([proc])
     text = log.read_text()
-    assert "move the arm to the start pose first" in text
+    assert "error: the arm is at q=" in text and "move the arm to the start pose first" in text
     assert emu.status()["counters"]["speedj_motion_received"] == 0  # only its stops (speedJ(0)) reached the robot

@@ -14,7 +14,7 @@ A thin Zenoh shell around the pure core (fasm.ros2.bridge, fasm.ros2.graph). On 
   the observer's estimates and the barrier points on `/fasm/markers` (10 Hz), each control step on
   `/fasm/diagnostics`.
 - **sequence**: the first `/joint_states` (the start pose checked with a scenario), then the controller and the
-  observer (when there are obstacles or sensors) and up to 3 s for a recorder; then FASM's joint states flow and
+  observer (when there is anything to observe, fasm.command_policy.services_to_wait_for) and up to 3 s for a recorder; then FASM's joint states flow and
   commands pass, for the scenario's task duration (or `duration_s`, or until stopped). A zero command at once when
   the joint states go stale, the controller's liveliness token goes, at the end and on SIGINT / SIGTERM. The status
   (``ServiceStatus``, service ``ros2``) counts everything; "done" at the end ends a recording. The last line on
@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fasm.command_policy import Hold, check_start_pose
+from fasm.command_policy import Hold, check_start_pose, services_to_wait_for
 from fasm.errors import FasmError, WireError
 from fasm.keys import Keys
 from fasm.messages import ControllerDiagnostics, JointVelocityCommand, ObstacleEstimateMessage
@@ -322,10 +322,6 @@ class _Bridge:
         self.tokens = [s.liveliness().declare_token(t) for t in tokens]
         self.node.announce()
 
-    def needed(self) -> list[str]:
-        obstacles = bool(self.scenario is not None and self.scenario.obstacles) or bool(self.cell.perception)
-        return ["controller"] + (["observer"] if obstacles else [])
-
     def start(self) -> int | None:
         """The first joint state and the start pose, then the stack; None when the run may start, else the exit
         status."""
@@ -351,7 +347,7 @@ class _Bridge:
 
             check_start_pose(initial_configuration(self.scenario, self.robot), q)
         if self.settings.wait_for_stack:
-            needed = self.needed()
+            needed = services_to_wait_for(self.scenario, self.cell)
             self.say(f"waiting for {', '.join(needed)}")
             missing = wait_for_services(self.node.session, self.node.keys, needed, self.settings.start_timeout_s,
                                         self.node.stop)

@@ -5,7 +5,7 @@ and hangs never take Zenoh or the stop path with them).
 ``JointState`` out at the robot's rate, only when its timestamp advanced, ``t_s`` on the host's clock (the stack
 clock of a real cell); ``JointVelocityCommand`` in, through the command path to ``speedJ``; ``ServiceStatus`` twice a
 second and on every change, ``"done"`` after ``duration_s``; the last stdout line is ``fasm ur-gateway: report
-{...}``. With a cell or scenario it waits for the controller (the observer with obstacles, up to 3 s for a
+{...}``. With a cell or scenario it waits for the controller (the observer when there is anything to observe, up to 3 s for a
 recorder) before its first state, so all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved)
 when the controller announces other caps than its own speedJ acceleration and speed; with a scenario it checks
 that the arm stands at the start pose (it never moves it there) and runs for the task's duration.
@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fasm import logs
-from fasm.command_policy import check_start_pose
+from fasm.command_policy import check_start_pose, services_to_wait_for
 from fasm.errors import FasmError
 from fasm.keys import Keys
 from fasm.messages import JointState, JointVelocityCommand, ServiceStatus
@@ -33,7 +33,7 @@ from fasm.ur_gateway.command_path import ROBOT_WATCHDOG_S, CommandPath
 from fasm.ur_gateway.link import LinkOptions
 from fasm.ur_gateway.link_process import SupervisedLink
 from fasm.ur_gateway.robot import CORE_LOGGER
-from fasm.ur_gateway.startup import GatewaySettings, caps_refusal, needed_services
+from fasm.ur_gateway.startup import GatewaySettings, caps_refusal
 
 if TYPE_CHECKING:
     from fasm.cell import Caps, Cell
@@ -284,13 +284,13 @@ def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | N
                 gw.say(check_start_pose(q_start, s.q_rad, settings.dry_run))
             gw.subscribe(cell is not None)
             if cell is not None:
-                code = gw.wait_for_stack(needed_services(scenario, cell))
+                code = gw.wait_for_stack(services_to_wait_for(scenario, cell))
                 if code is not None:
                     return code
             t_run = time.monotonic()
             finished = gw.run(duration_s, cell is not None)
             return 0
-        except _Failed as e:
+        except FasmError as e:  # _Failed, a start pose elsewhere: said, the "failed" status out, exit 1
             return gw.fail(str(e))
         finally:
             gw.finish(finished, t_run)

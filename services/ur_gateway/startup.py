@@ -1,4 +1,4 @@
-"""The gateway's settings and its checks, without Zenoh: which services it waits for, whether the controller plans
+"""The gateway's settings and its checks, without Zenoh: whether the controller plans
 with the caps speedJ drives the arm at, and whether motion may resume on a new link (every condition of a first
 start again, and how far the arm may have drifted meanwhile)."""
 
@@ -6,17 +6,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fasm.command_policy import pose_error
 from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S2, RobotState
-
-if TYPE_CHECKING:
-    from fasm.cell import Cell
-    from fasm.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -50,13 +45,6 @@ class GatewaySettings:
             raise ConfigError(f"frequency_hz {self.frequency_hz!r}: expected -1 (the robot's rate) or (0, 500] Hz")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"duration_s {self.duration_s!r}: expected a positive time [s] or none")
-
-
-def needed_services(scenario: Scenario | None, cell: Cell) -> list[str]:
-    """The services the gateway waits for before its first state: the controller, and the observer when the
-    scenario has obstacles (or, without a scenario, the cell has perception sources)."""
-    has_obstacles = scenario.obstacles if scenario is not None else cell.perception
-    return ["controller"] + (["observer"] if has_obstacles else [])
 
 
 def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, speed_source: str) -> str | None:
