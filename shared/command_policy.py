@@ -123,7 +123,8 @@ CAUSES = {Hold.RUN_ENDED: HoldCause.RUN_ENDED, Hold.LINK_DOWN: HoldCause.LINK_DO
           Hold.NO_COMMAND: HoldCause.NO_COMMAND}
 # the robot's motion refusal (a reason key of the UR gateway's RobotState.motion_refusal) as a NOT_READY hold's cause
 FAULT_CAUSES = {"disconnected": HoldCause.LINK_DOWN, "safety_mode": HoldCause.SAFETY_STOP,
-                "robot_mode": HoldCause.ROBOT_MODE, "runtime_state": HoldCause.PROGRAM_STOPPED}
+                "robot_mode": HoldCause.ROBOT_MODE, "runtime_state": HoldCause.PROGRAM_STOPPED,
+                "speed_scaling": HoldCause.SPEED_SCALED}
 
 
 def cause(state: Hold, moves_arm: bool = True, fault: str | None = None) -> HoldCause | None:

@@ -26,6 +26,8 @@ class HoldCause(Enum):
     SAFETY_STOP = ("safety_stop", "the robot is not in normal safety mode (a protective or emergency stop)")
     ROBOT_MODE = ("robot_mode", "the robot is not running (robot mode)")
     PROGRAM_STOPPED = ("program_stopped", "the control program is not running (the gateway re-uploads it)")
+    SPEED_SCALED = ("speed_scaled", "the robot scales its speed below 100 % (the pendant's speed slider, or a safety "
+                    "limit): it would move slower than the controller plans; set the slider to 100 %")
     LINK_RECHECK = ("link_recheck", "a new link: the robot is being checked again")
     CONTROLLER_GONE = ("controller_gone", "the controller is gone")
     NO_COMMAND = ("no_command", "no command of the controller has moved the arm since the last stop")

@@ -12,6 +12,7 @@ import pytest
 from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
 from fasm.ur_gateway.robot import RobotState
 from fasm.command_policy import services_to_wait_for
+from fasm.holds import HoldCause
 from fasm.ur_gateway.startup import GatewaySettings
 
 Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
@@ -192,6 +193,19 @@ def test_a_fault_stops_the_arm_and_the_filter_refuses_motion_until_the_robot_is_
     assert c.path.state_name() == "robot not ready (safety_mode)"
     assert not c.command() and c.path.filter.counts()["safety_mode"] == 1
     c.tick()
+    assert c.path.fault is None and c.command()
+
+
+def test_a_robot_that_scales_its_speed_down_is_not_commanded_until_it_runs_at_full_speed_again():
+    """The pendant's speed slider below 100 %: speedJ would move the arm slower than the controller plans."""
+    c = running()
+    assert c.command()
+    c.tick(speed_scaling=0.5)
+    assert c.path.fault == "speed_scaling" and c.path.stops["fault"] == 1
+    assert c.path.hold_cause() is HoldCause.SPEED_SCALED
+    assert not c.command() and c.path.filter.counts()["speed_scaling"] == 1
+    assert any("speed scaling 50 %" in line for line in c.out.lines)
+    c.tick(speed_scaling=0.995)  # within rounding of full speed
     assert c.path.fault is None and c.command()
 
 

@@ -341,6 +341,25 @@ def test_protective_stop_halts_commanding_and_is_reported(endpoint, emu, listene
     assert "protective stop" in log.read_text()
 
 
+def test_a_speed_slider_below_full_speed_stops_commanding_until_it_is_back(endpoint, emu, listener, commander,
+                                                                           tmp_path):
+    """The arm would follow speedJ at half the velocity the controller plans with: no command moves it."""
+    with gateway(endpoint, emu, tmp_path) as (proc, log):
+        wait_running(listener)
+        commander.velocity = QD
+        wait_emulator_qd(emu, QD, 5.0, "the arm moving")
+        emu.control("speed_scaling 0.5")
+        state, status = wait_status(listener, lambda s, p: p["fault"] == "speed_scaling", 2.0, "the fault reported")
+        assert state == "robot not ready (speed_scaling)" and status["hold"] == "speed_scaled"
+        wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped")
+        before = speedj_counts(emu)
+        time.sleep(0.3)  # commands keep coming at 500 Hz
+        assert speedj_counts(emu) == before
+        emu.control("speed_scaling 1.0")
+        wait_emulator_qd(emu, QD, 5.0, "commands moving the arm once the slider is back at 100 %")
+    assert "speed scaling 50 %" in log.read_text()
+
+
 # ----------------------------------------------------------------------------------------------- e
 def test_fast_commands_are_scaled_and_nan_commands_never_reach_speedj(endpoint, emu, listener, commander, tmp_path):
     with gateway(endpoint, emu, tmp_path, "--max-speed-rad-s", "0.5") as (proc, log):

@@ -23,6 +23,9 @@ HARD_SPEED_LIMIT_RAD_S = 3.15  # no link ever sends more than this, whatever the
 MAX_ACCELERATION_RAD_S2 = 40.0  # the largest speedJ acceleration a link sends
 DEFAULT_STOP_DECELERATION_RAD_S2 = 10.0  # ur_rtde's speedStop default
 DEFAULT_MAX_SPEED_RAD_S = 1.0  # the filter's cap; the MPC's own |u| <= 0.6 rad/s passes untouched
+# Below this the robot moves slower than speedJ asks (the pendant's speed slider, or a safety limit scaling the
+# motion): the controller's plan, an evasion included, assumes the commanded velocity.
+SPEED_SCALING_MIN = 0.99
 HOUSEKEEPING_S = 0.01  # a full state read (and the link process's heartbeat) at least this often without a sample
 
 CORE_LOGGER = "fasm.ur_gateway"  # every module of the gateway logs here; the gateway quiets it to errors
@@ -53,26 +56,34 @@ class RobotState:
             return "robot_mode"
         if require_playing and self.runtime_state != RUNTIME_PLAYING:
             return "runtime_state"
+        if require_playing and self.speed_scaling < SPEED_SCALING_MIN:
+            return "speed_scaling"
         return None
 
     def describe(self) -> str:
         return (f"safety mode {self.safety_mode} ({describe(SAFETY_MODE_NAMES, self.safety_mode)}), robot mode "
                 f"{self.robot_mode} ({describe(ROBOT_MODE_NAMES, self.robot_mode)}), runtime state "
                 f"{self.runtime_state} ({describe(RUNTIME_STATE_NAMES, self.runtime_state)})"
+                f"{self._scaling_text()}"
                 f"{'' if self.connected else ', link down'}")
+
+
+    def _scaling_text(self) -> str:
+        return f", speed scaling {100 * self.speed_scaling:.0f} %" if self.speed_scaling < SPEED_SCALING_MIN else ""
 
 
 class SafeCommandFilter:
     """Joint-velocity commands in, commands fit for ``speedJ`` (or None) out; every refusal is counted by reason.
 
     Refused: not N_JOINTS finite numbers, no robot state, the link down, the robot not in safety mode 1 (normal),
-    robot mode 7 (running) and runtime state 2 (playing; not with ``require_playing=False``, a dry run's, where no
-    control script runs). A fast command is divided by its largest ratio |qd_i| / limit_i, so it keeps its
+    robot mode 7 (running), runtime state 2 (playing) and speed scaling at 100 % (the last two not with
+    ``require_playing=False``, a dry run's, where no control script runs). A fast command is divided by its largest ratio |qd_i| / limit_i, so it keeps its
     direction: a command that satisfies the controller's CBF constraints (affine in qd, satisfied by qd = 0 while
     the barrier is non-negative) still satisfies them after scaling.
     """
 
-    REASONS = ("shape", "non_finite", "no_state", "disconnected", "safety_mode", "robot_mode", "runtime_state")
+    REASONS = ("shape", "non_finite", "no_state", "disconnected", "safety_mode", "robot_mode", "runtime_state",
+               "speed_scaling")
 
     def __init__(self, max_speed_rad_s: float | Sequence[float] = DEFAULT_MAX_SPEED_RAD_S,
                  require_playing: bool = True) -> None:
