@@ -62,6 +62,7 @@ class FakeRobotLink:
         return True
 
     def stop(self, deceleration_rad_s2=None) -> bool:
+        self.counters["stop"] += 1  # as RtdeLink and DryRunLink count it
         return True
 
     def kick_watchdog(self) -> bool:

@@ -15,7 +15,7 @@ from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import SafeCommandFilter
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S
 from fasm.ur_gateway.link import DryRunLink, LinkOptions
-from fasm.ur_gateway.link_process import SupervisedLink
+from fasm.ur_gateway.link_process import COUNTERS_PERIOD_S, SupervisedLink
 from fasm.ur_gateway.rtde_link import RtdeLink
 from link_fakes import fake_child
 from link_fakes import hard_timeout, state  # noqa: F401  (hard_timeout: an autouse fixture)
@@ -352,6 +352,10 @@ def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reac
         assert all(0 < x < 1.0 for x in link.latencies_s)
         assert not link.speed_j([math.nan] * 6, 1.4) and not link.speed_j([4.0] * 6, 1.4)
         assert not link.speed_j([0.1] * 5, 1.4) and link.counters["speed_j_refused"] == 3
+        assert link.stop() and link.stop()
+        _wait(lambda: link.counters["stop"] >= 2, 2.0, "the stops taken")
+        time.sleep(3 * COUNTERS_PERIOD_S)  # the child's counters come in its reports
+        assert link.counters["stop"] == 2  # counted once each, where the link takes them
         assert link.speed_stop(1.0)
     finally:
         link.close(1.0)

@@ -469,7 +469,7 @@ class SupervisedLink:
         return v is not None and self._post(wire.SpeedJ(v, float(acceleration_rad_s2), t_arrival), "speed_j")
 
     def stop(self, deceleration_rad_s2: float | None = None) -> bool:
-        self._own["stop"] += 1
+        """speedJ(0) in the link process; its link counts it (a stop with no link to take it: stop_no_link)."""
         return self._post(wire.Stop(deceleration_rad_s2), "stop")
 
     def kick_watchdog(self) -> bool:
