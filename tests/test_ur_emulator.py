@@ -339,7 +339,8 @@ def test_drop_disconnects_and_a_new_rtdelink_connects_after_resume(emu):
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
         ctl("drop")
         t = time.monotonic()
-        while (link.is_connected() or link.receive.isConnected()) and time.monotonic() - t < 2.0:
+        both = "receive and control interface disconnected"
+        while link.lost_interfaces() != both and time.monotonic() - t < 2.0:  # each notices the loss in its own time
             time.sleep(0.005)
         down_after = time.monotonic() - t  # both interfaces report the loss
         lost = link.lost_interfaces()
