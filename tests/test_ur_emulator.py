@@ -219,7 +219,7 @@ def test_receive_interface_reads_q_and_an_advancing_timestamp(emu):
         t0 = r.getTimestamp(); time.sleep(0.2); t1 = r.getTimestamp()
         print(json.dumps({"connected": r.isConnected(), "q": r.getActualQ(), "qd": r.getActualQd(), "t0": t0,
                           "t1": t1, "safety": r.getSafetyMode(), "robot_mode": r.getRobotMode(),
-                          "runtime": r.getRuntimeState(), "scaling": r.getSpeedScaling()}))
+                          "runtime": r.getRuntimeState(), "scaling": r.getSpeedScalingCombined()}))
         r.disconnect()
     """, emu)
     assert out["connected"]

@@ -57,6 +57,9 @@ class FakeReceive:
     def getSpeedScaling(self):
         return 1.0
 
+    def getSpeedScalingCombined(self):
+        return 1.0
+
     def isConnected(self):
         return self.connected
 

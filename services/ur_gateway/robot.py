@@ -42,7 +42,7 @@ class RobotState:
     safety_mode: int
     robot_mode: int
     runtime_state: int
-    speed_scaling: float = 1.0
+    speed_scaling: float = 1.0  # the speed slider times the trajectory limiter's scaling (ur_rtde's combined one)
     connected: bool = True
 
     def motion_refusal(self, require_playing: bool = True) -> str | None:

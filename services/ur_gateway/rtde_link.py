@@ -37,7 +37,7 @@ from fasm.ur_gateway.robot import N_JOINTS, RobotState, log, speedj_arguments
 
 # What the receive interface subscribes to (every getter read_state uses, and the status bits).
 RECEIVE_VARIABLES = ("timestamp", "actual_q", "actual_qd", "robot_mode", "safety_mode", "runtime_state",
-                     "speed_scaling", "robot_status_bits", "safety_status_bits")
+                     "speed_scaling", "target_speed_fraction", "robot_status_bits", "safety_status_bits")
 SHORT_LOCK_WAIT_S = 0.002  # a real-time call waits this long at most for another call into the control interface
 
 
@@ -231,7 +231,8 @@ class RtdeLink:
                 timestamp_s=float(r.getTimestamp()), q_rad=np.array(r.getActualQ(), dtype=float),
                 qd_rad_s=np.array(r.getActualQd(), dtype=float), safety_mode=int(r.getSafetyMode()),
                 robot_mode=int(r.getRobotMode()), runtime_state=int(r.getRuntimeState()),
-                speed_scaling=float(r.getSpeedScaling()), connected=bool(r.isConnected()))
+                # the speed slider times the trajectory limiter's scaling: how fast the arm follows speedJ
+                speed_scaling=float(r.getSpeedScalingCombined()), connected=bool(r.isConnected()))
         except Exception as e:  # noqa: BLE001
             self.counters["read_error"] += 1
             log.debug("read_state failed: %s", e)

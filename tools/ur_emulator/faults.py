@@ -29,7 +29,7 @@
 ``robot_mode N``            set robot mode N (7 running); anything but 7 brakes the arm and ends the program
 ``slow HZ``                 send output data packages at most HZ times per second (0 = back to the robot rate)
 ``skip N``                  send nothing for the next N robot periods (the timestamp then jumps by N periods)
-``speed_scaling X``         the speed slider / scaling, 0..1, applied to the arm's motion
+``speed_scaling X``         the pendant's speed slider (target_speed_fraction), 0..1, applied to the motion
 ``set_q q0 .. q5``          teleport the arm (stopped) to these joint angles [rad]
 ``stop_program``            stop the running program (as the dashboard's stop)
 ``resume``                  undo freeze, drop, drop-link, slow and skip

@@ -280,8 +280,10 @@ class RtdeServer:
             return self.safety_mode
         if name == "runtime_state":
             return self.runtime_state
-        if name == "speed_scaling" or name == "target_speed_fraction":
+        if name == "target_speed_fraction":  # the pendant's speed slider
             return a.speed_scaling
+        if name == "speed_scaling":  # the trajectory limiter's own scaling: never below 1 here
+            return 1.0
         if name == "robot_status_bits":
             bits = 0
             if self.robot_mode >= 4:
