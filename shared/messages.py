@@ -99,8 +99,8 @@ def _member(cls, name: str, wire: type[enum.Enum], value: str):
         raise MessageError(f"{cls.__name__}.{name} = {value!r} is not a {wire.__name__}; expected one of {valid}") from None
 
 
-_LAYOUTS: dict = {}
-_FIXED_SIZES: dict = {}  # message class -> encoded size, for classes whose every field has a fixed size
+_LAYOUTS: dict = {}  # message class -> the tuple type z_deserialize reads its body as
+_PACKED: dict = {}  # message class -> its _Packed, or None when a field has a variable size
 
 
 @dataclass(frozen=True)
@@ -133,9 +133,6 @@ def _packed(cls) -> _Packed | None:
             return None
     packed = _PACKED[cls] = _Packed(struct.Struct(fmt), tuple(fields))
     return packed
-
-
-_PACKED: dict = {}
 
 
 @dataclass(frozen=True)
@@ -229,11 +226,7 @@ class Message:
         msg = cls(**values)
         msg.check()
         # The decoder ignores bytes after the body: a payload must be exactly as long as its message's encoding.
-        size = _FIXED_SIZES.get(cls)
-        if size is None:
-            size = len(msg.encode())
-            if all(isinstance(w, tuple) or w in ("u64", "f64", "bool") for w in cls.WIRE.values()):
-                _FIXED_SIZES[cls] = size
+        size = len(msg.encode())
         if size != len(payload):
             raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {size}")
         return msg
