@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fasm.cell import SCENARIO_SENSORS
 from fasm.errors import ConfigError, FasmError
 from fasm.holds import HoldCause
 
@@ -183,8 +184,6 @@ def services_to_wait_for(scenario, cell) -> list[str]:
     observer when there is anything to observe: the scenario's obstacles, or a sensor of the cell's beyond the
     scenario's own (the simulator's and the phantom player's); without a scenario, any sensor of the cell's. An
     obstacle a cell's tracker reports while no observer runs would go unseen."""
-    from fasm.cell import SCENARIO_SENSORS
-
     own = {p.sensor_id for p in SCENARIO_SENSORS} if scenario is not None else set()
     sensors = any(p.sensor_id not in own for p in cell.perception)
     return ["controller"] + (["observer"] if (scenario is not None and scenario.obstacles) or sensors else [])
