@@ -45,9 +45,9 @@ def job_scenario(job: Job) -> Scenario:
     return load_scenario(scenario_name, flag_settings(controller=kind, horizon=horizon, p_gamma=p_gamma))
 
 
-def _run(job: Job) -> RunResult:
+def _run(job: Job, with_baseline: bool = True) -> RunResult:
     """One run; with an output folder, also its metrics.json and figures there."""
-    result = run_experiment(job_scenario(job))
+    result = run_experiment(job_scenario(job), with_baseline)
     if job[4] is not None:
         from fasm.recorder.figures import write_figures
 
@@ -58,9 +58,10 @@ def _run(job: Job) -> RunResult:
     return result
 
 
-def run_one(job: Job) -> dict:
-    """Metrics of one run; with an output folder, also its metrics.json and figures there."""
-    return _run(job).metrics
+def run_one(job: Job, with_baseline: bool = True) -> dict:
+    """Metrics of one run; with an output folder, also its metrics.json and figures there. Without `with_baseline`
+    the obstacle-free twin is not run (half the time): the metrics have no trigger moment."""
+    return _run(job, with_baseline).metrics
 
 
 def run_with_series(job: Job) -> tuple[dict, RunSeries]:

@@ -1,15 +1,21 @@
 """The paper's experiments reproduced in the simulator: outcomes and trends (docs/RESULTS.md)."""
 
+from functools import partial
+
 import pytest
 
-from fasm.evaluation.paper import RUNS, run_many
+from fasm.evaluation.paper import RUNS, run_many, run_one
 
 
 @pytest.fixture(scope="module")
 def paper_runs() -> dict[tuple[str, str, int, float | None], dict]:
-    jobs = [job for exp in ("exp1", "exp2", "exp3") for job in RUNS[exp]]
-    metrics = run_many([(*job, None) for job in jobs])
-    return dict(zip(jobs, metrics))
+    """Every run of `fasm reproduce`; the obstacle-free twin (the trigger moment) only for experiment 2's, the one
+    test that reads a trigger."""
+    twin = RUNS["exp2"]
+    alone = [job for exp in ("exp1", "exp3") for job in RUNS[exp]]
+    metrics = run_many([(*job, None) for job in twin]) + run_many([(*job, None) for job in alone],
+                                                                   worker=partial(run_one, with_baseline=False))
+    return dict(zip(twin + alone, metrics))
 
 
 def test_exp1_fasm_avoids_both_fast_obstacles_with_horizon_1(paper_runs):
