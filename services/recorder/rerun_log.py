@@ -28,7 +28,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import rerun as rr
@@ -177,12 +177,47 @@ def _outcome_text(status: StepStatus, qp_status: str, detail: str, stale: str, b
 
 def _transform(T_W_mesh: Any, scale: tuple[float, float, float]) -> rr.Transform3D:
     """A pinocchio SE3 (and the URDF mesh scale) as a rerun transform: translation [m], quaternion x, y, z, w."""
-    quat_xyzw = quat_xyzw_from_wxyz(quat_wxyz_from_rotation_matrix(T_W_mesh.rotation))
     return rr.Transform3D(
         translation=T_W_mesh.translation,
-        quaternion=rr.Quaternion(xyzw=quat_xyzw),
+        quaternion=rr.Quaternion(xyzw=_quat_xyzw(T_W_mesh)),
         scale=None if scale == (1.0, 1.0, 1.0) else scale,
     )
+
+
+def _quat_xyzw(T: Any) -> np.ndarray:
+    return np.asarray(quat_xyzw_from_wxyz(quat_wxyz_from_rotation_matrix(T.rotation)), dtype=float)
+
+
+def _scalar_columns(rows: list) -> Any:
+    """Rows of one scalar series (a number, or one per obstacle slot) as rerun columns."""
+    arrays = [np.atleast_1d(np.asarray(r, dtype=float)) for r in rows]
+    return rr.Scalars.columns(scalars=np.concatenate(arrays)).partition([a.size for a in arrays])
+
+
+def _points_columns(rows: list) -> Any:
+    """Rows of a point set, each (k, 3) [m], as rerun columns."""
+    return rr.Points3D.columns(positions=np.concatenate(rows)).partition([len(r) for r in rows])
+
+
+def _transform_columns(scale: tuple[float, float, float]) -> Callable[[list], Any]:
+    """Rows (translation [m], quaternion x, y, z, w) of a mesh's pose, scaled by its URDF `scale`, as rerun columns."""
+    def columns(rows: list) -> Any:
+        n = len(rows)
+        return rr.Transform3D.columns(translation=np.array([r[0] for r in rows]), quaternion=np.array([r[1] for r in rows]),
+                                      scale=None if scale == (1.0, 1.0, 1.0) else np.tile(scale, (n, 1)))
+    return columns
+
+
+class _Series:
+    """The rows of one entity waiting to be sent as one chunk (`send_columns`): rerun's cost is ~0.2-0.4 ms a call
+    whatever its rows, so a run's 500 Hz series are sent a quarter second at a time rather than a row per call."""
+
+    __slots__ = ("columns", "times", "rows")
+
+    def __init__(self, columns: Callable[[list], Any]) -> None:
+        self.columns = columns
+        self.times: list[float] = []
+        self.rows: list = []
 
 
 def _vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
@@ -198,9 +233,11 @@ class RerunRecorder:
 
     Every `log_*` call stamps its data at `t_s` [s] on the `sim_time` timeline. Methods may be called from several
     threads (a lock serialises them); `close()` finishes the file, after which logging raises `FasmError`.
-    The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since the last one
-    and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for long runs.
-    A joint state costs about 2 ms (21 rows), so the service should decimate joint states above ~200 Hz.
+    The time series, link poses and barrier points are held and sent every `series_flush_s` [s] of wall time (by a
+    thread of the recorder's) as one chunk per entity, the rest (obstacles, text lines, the path) at once: a viewer
+    sees the series up to that much later. The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since
+    the last one and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for
+    long runs.
     """
 
     def __init__(
@@ -212,6 +249,7 @@ class RerunRecorder:
         point_radius_m: float = 0.02,
         ee_path_min_step_m: float = 0.005,
         view: LiveView | None = None,
+        series_flush_s: float = 0.25,
     ) -> None:
         import pinocchio as pin
 
@@ -235,6 +273,11 @@ class RerunRecorder:
         self._last_status: tuple[StepStatus, str, str, str, bool] | None = None
         self._lock = threading.Lock()
         self._closed = False
+        self._t_s = 0.0  # the time of the rows being logged
+        self._series: dict[str, _Series] = {}
+        self._series_flush_s = float(series_flush_s)
+        self._stop_flushing = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_every_period, name="rerun-series", daemon=True)
 
         # Link geometry first, so a broken model fails before any file is opened.
         pin.framesForwardKinematics(self._model, self._data, pin.neutral(self._model))
@@ -281,6 +324,7 @@ class RerunRecorder:
         )
         self._stream.log(CRITICAL_POINTS, style, static=True)
         self._stream.log(EE_PATH, rr.LineStrips3D.from_fields(colors=_PATH_RGBA, radii=0.003), static=True)
+        self._flusher.start()
 
     # -- context manager ------------------------------------------------------------------------------------------
 
@@ -304,18 +348,19 @@ class RerunRecorder:
             pin, data = self._pin, self._data
             pin.framesForwardKinematics(self._model, data, q)
             for entity, fid, T_link_mesh, mesh in self._moving:
-                self._stream.log(entity, _transform(data.oMf[fid] * T_link_mesh, mesh.scale))
+                T = data.oMf[fid] * T_link_mesh
+                self._row(entity, (T.translation.copy(), _quat_xyzw(T)), _transform_columns(mesh.scale))
             points_W = np.array([data.oMf[fid].translation for fid in self._point_frame_ids])
-            self._stream.log(EE, rr.Points3D(points_W[:1]))
-            self._stream.log(CRITICAL_POINTS, rr.Points3D(points_W[1:]))
+            self._row(EE, points_W[:1], _points_columns)
+            self._row(CRITICAL_POINTS, points_W[1:], _points_columns)
             ee = points_W[0]
             if not self._ee_path or float(np.linalg.norm(ee - self._ee_path[-1])) >= self._ee_path_min_step_m:
                 self._ee_path.append(ee)
                 self._stream.log(EE_PATH, rr.LineStrips3D([np.array(self._ee_path)]))
             for name, value in zip(self._joint_names, q):
-                self._stream.log(_path(PLOTS, "q", name), rr.Scalars(value))
+                self._row(_path(PLOTS, "q", name), value)
             for name, value in zip(self._joint_names, qd):
-                self._stream.log(_path(PLOTS, "qd", name), rr.Scalars(value))
+                self._row(_path(PLOTS, "qd", name), value)
 
     def log_obstacle(
         self,
@@ -395,7 +440,7 @@ class RerunRecorder:
         with self._lock:
             self._set_time(t_s)
             for name, value in zip(self._joint_names, u):
-                self._stream.log(_path(PLOTS, "u", name), rr.Scalars(value))
+                self._row(_path(PLOTS, "u", name), value)
 
     def log_diagnostics(
         self,
@@ -433,14 +478,14 @@ class RerunRecorder:
                     for p, point in enumerate(self.point_names):
                         entity = _path(PLOTS, name, point)
                         self._name_series(entity, values.shape[0])
-                        self._stream.log(entity, rr.Scalars(np.where(np.isfinite(values[:, p]), values[:, p], np.nan)))
-            self._stream.log(f"{PLOTS}/timing/solve_ms", rr.Scalars(float(solve_time_ms)))
-            self._stream.log(f"{PLOTS}/timing/step_ms", rr.Scalars(float(step_time_ms)))
-            self._stream.log(f"{PLOTS}/qp/braking", rr.Scalars(1.0 if braking else 0.0))
+                        self._row(entity, np.where(np.isfinite(values[:, p]), values[:, p], np.nan))
+            self._row(f"{PLOTS}/timing/solve_ms", float(solve_time_ms))
+            self._row(f"{PLOTS}/timing/step_ms", float(step_time_ms))
+            self._row(f"{PLOTS}/qp/braking", 1.0 if braking else 0.0)
             if position_error_m is not None:
-                self._stream.log(f"{PLOTS}/errors/position_m", rr.Scalars(float(position_error_m)))
+                self._row(f"{PLOTS}/errors/position_m", float(position_error_m))
             if orientation_error_rad is not None:
-                self._stream.log(f"{PLOTS}/errors/orientation_rad", rr.Scalars(float(orientation_error_rad)))
+                self._row(f"{PLOTS}/errors/orientation_rad", float(orientation_error_rad))
             outcome = (StepStatus(status), str(qp_status), str(detail), str(stale), bool(braking))
             if outcome != self._last_status:
                 self._last_status = outcome
@@ -457,7 +502,7 @@ class RerunRecorder:
         with self._lock:
             self._set_time(t_s)
             for i, (value, link) in enumerate(zip(d, links)):
-                self._stream.log(_path(PLOTS, "body_clearance_m", str(i)), rr.Scalars(float(value)))
+                self._row(_path(PLOTS, "body_clearance_m", str(i)), float(value))
                 if self._closest_links.get(i) != link:
                     self._closest_links[i] = link
                     self._stream.log(_path(PLOTS, "body_clearance_m", str(i), "link"), rr.TextLog(f"closest link {link}"))
@@ -477,14 +522,18 @@ class RerunRecorder:
         """Latency [ms] of the message stream `key` at time t_s [s]; a Zenoh key `a/b` becomes `plots/latency/a/b`."""
         with self._lock:
             self._set_time(t_s)
-            self._stream.log(_path(PLOTS, "latency", *str(key).split("/")), rr.Scalars(float(latency_ms)))
+            self._row(_path(PLOTS, "latency", *str(key).split("/")), float(latency_ms))
 
     def close(self) -> None:
         """Flush every pending row and close the file (idempotent). A live viewer that cannot be reached does not
         fail the file: rerun gives up on it after some seconds, and `view_error` then says why."""
+        self._stop_flushing.set()
+        if self._flusher.is_alive() and self._flusher is not threading.current_thread():
+            self._flusher.join()
         with self._lock:
             if self._closed:
                 return
+            self._send_series()
             self._closed = True
             try:
                 self._stream.flush()
@@ -502,6 +551,29 @@ class RerunRecorder:
         if not math.isfinite(t_s):
             raise ConfigError(f"t_s={t_s} must be a finite time [s]")
         self._stream.set_time(TIMELINE, duration=float(t_s))
+        self._t_s = float(t_s)
+
+    def _row(self, entity: str, row: Any, columns: Callable[[list], Any] = _scalar_columns) -> None:
+        """One row of `entity` at the current time, sent with the entity's other rows at the next flush."""
+        series = self._series.get(entity)
+        if series is None:
+            series = self._series[entity] = _Series(columns)
+        series.times.append(self._t_s)
+        series.rows.append(row)
+
+    def _flush_every_period(self) -> None:
+        while not self._stop_flushing.wait(self._series_flush_s):
+            with self._lock:
+                if not self._closed:
+                    self._send_series()
+
+    def _send_series(self) -> None:
+        """Every held row, one chunk per entity."""
+        for entity, series in self._series.items():
+            if series.times:
+                self._stream.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=np.array(series.times))],
+                                          columns=series.columns(series.rows))
+                series.times, series.rows = [], []
 
     def _show(self, entity: str, present: bool) -> None:
         """Record whether `entity` holds data now; clear it when it held data and no longer does."""
