@@ -17,7 +17,8 @@
 # client certificate, no passwords; put the cell's certificates in ./certs first (docs/SECURITY.md, "TLS on the
 # cell network"): ca.pem, router.pem (with the name cell-router and the host's own), router-key.pem, and NAME.pem,
 # NAME-key.pem for recorder, observer, controller, gateway and perception.
-# FASM_SCENARIO chooses the scenario (default exp1-large-fast); outputs land in ./out/compose.
+# FASM_SCENARIO chooses the scenario (default exp1-large-fast); outputs land in ./out/compose. depends_on starts a
+# router first but does not wait for it to listen: each service waits up to FASM_ZENOH_CONNECT_TIMEOUT_S for it.
 x-fasm: &fasm
   build: .
   image: fasm:latest
@@ -51,6 +52,7 @@ services:
     command: ["recorder", "${FASM_SCENARIO:-exp1-large-fast}", "--out", "out/compose"]
     environment:
       FASM_ZENOH_CONNECT: tcp/router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_USER: recorder
       FASM_ZENOH_PASSWORD: ${FASM_RECORDER_PASSWORD:-fasm-recorder-secret}
 
@@ -59,6 +61,7 @@ services:
     command: ["observer", "${FASM_SCENARIO:-exp1-large-fast}"]
     environment:
       FASM_ZENOH_CONNECT: tcp/router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_USER: observer
       FASM_ZENOH_PASSWORD: ${FASM_OBSERVER_PASSWORD:-fasm-observer-secret}
 
@@ -67,6 +70,7 @@ services:
     command: ["controller", "${FASM_SCENARIO:-exp1-large-fast}", "--lockstep"]
     environment:
       FASM_ZENOH_CONNECT: tcp/router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_USER: controller
       FASM_ZENOH_PASSWORD: ${FASM_CONTROLLER_PASSWORD:-fasm-controller-secret}
 
@@ -75,6 +79,7 @@ services:
     command: ["sim", "${FASM_SCENARIO:-exp1-large-fast}", "--lockstep", "--wait-for", "controller,observer,recorder"]
     environment:
       FASM_ZENOH_CONNECT: tcp/router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_USER: sim
       FASM_ZENOH_PASSWORD: ${FASM_SIM_PASSWORD:-fasm-sim-secret}
 
@@ -96,6 +101,7 @@ services:
     command: ["recorder", "${FASM_SCENARIO:-exp1-large-fast}", "--out", "out/compose"]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_TLS_CA: /certs/ca.pem
       FASM_ZENOH_TLS_CERT: /certs/recorder.pem
       FASM_ZENOH_TLS_KEY: /certs/recorder-key.pem
@@ -106,6 +112,7 @@ services:
     command: ["observer", "${FASM_SCENARIO:-exp1-large-fast}", "--clock", "host"]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_TLS_CA: /certs/ca.pem
       FASM_ZENOH_TLS_CERT: /certs/observer.pem
       FASM_ZENOH_TLS_KEY: /certs/observer-key.pem
@@ -123,6 +130,7 @@ services:
     cap_add: [SYS_NICE]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_TLS_CA: /certs/ca.pem
       FASM_ZENOH_TLS_CERT: /certs/controller.pem
       FASM_ZENOH_TLS_KEY: /certs/controller-key.pem
@@ -139,6 +147,7 @@ services:
     cap_add: [SYS_NICE]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_TLS_CA: /certs/ca.pem
       FASM_ZENOH_TLS_CERT: /certs/gateway.pem
       FASM_ZENOH_TLS_KEY: /certs/gateway-key.pem
@@ -151,6 +160,7 @@ services:
     command: ["obstacles", "${FASM_SCENARIO:-exp1-large-fast}", "--clock-offset-s", "0.0"]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
+      FASM_ZENOH_CONNECT_TIMEOUT_S: "30"
       FASM_ZENOH_TLS_CA: /certs/ca.pem
       FASM_ZENOH_TLS_CERT: /certs/perception.pem
       FASM_ZENOH_TLS_KEY: /certs/perception-key.pem

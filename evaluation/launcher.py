@@ -74,6 +74,7 @@ class ProcessGroup:
         env = dict(os.environ)
         if user is not None:
             env["FASM_ZENOH_USER"], env["FASM_ZENOH_PASSWORD"] = user, self._creds[user]
+            env["FASM_ZENOH_CONNECT_TIMEOUT_S"] = repr(ROUTER_START_TIMEOUT_S)  # started beside the router
         log = open(self.out / f"{name}.log", "w")
         self._logs.append(log)
         proc = subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -109,6 +110,7 @@ class ProcessGroup:
 
 
 FASM = [sys.executable, "-m", "fasm.cli"]
+ROUTER_START_TIMEOUT_S = 20.0  # a router listens within this; the services started beside it wait this long for it
 
 
 def rt_flags(priority: int) -> list[str]:
@@ -116,13 +118,21 @@ def rt_flags(priority: int) -> list[str]:
     return ["--rt-priority", str(priority)] if priority else []
 
 
-def start_router(group: ProcessGroup, port: int | None = None, rt_priority: int = 0) -> str:
-    """A `fasm router` in the group on a loopback port (a free one by default); its endpoint once it listens."""
+def start_router(group: ProcessGroup, port: int | None = None, rt_priority: int = 0, wait: bool = True) -> str:
+    """A `fasm router` in the group on a loopback port (a free one by default); its endpoint once it listens
+    (without `wait` at once: the group's services wait for it themselves, `wait_for_router` checks it came up)."""
     port = port or free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     argv = FASM + ["router", "--listen", endpoint] + rt_flags(rt_priority)
-    wait_for_port(port, 20.0, group.start("router", argv, None))
+    group.start("router", argv, None)
+    if wait:
+        wait_for_router(group, endpoint)
     return endpoint
+
+
+def wait_for_router(group: ProcessGroup, endpoint: str) -> None:
+    """Wait until the group's router listens on `endpoint`; raise if it exits or ROUTER_START_TIMEOUT_S passes."""
+    wait_for_port(int(endpoint.rsplit(":", 1)[1]), ROUTER_START_TIMEOUT_S, group.procs["router"])
 
 
 @dataclass(frozen=True)
@@ -318,7 +328,7 @@ def _sigterm_as_ctrl_c():
 def up(s: UpSettings, progress=None, on_router=None, resolved: Resolved | None = None) -> dict:
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
     task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
-    `on_router(endpoint)` is called once the router listens, before the services start; `resolved`: `s` as
+    `on_router(endpoint)` is called once the router listens (the services are starting); `resolved`: `s` as
     `resolve` reads it (default: read now)."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
@@ -327,12 +337,14 @@ def up(s: UpSettings, progress=None, on_router=None, resolved: Resolved | None =
     recorded = True
     previous_sigterm = _sigterm_as_ctrl_c()
     try:
-        endpoint = start_router(group, s.port, s.rt_priority)
-        if on_router is not None:
-            on_router(endpoint)
+        # The services start beside the router (they import for seconds) and connect once it listens.
+        endpoint = start_router(group, s.port, s.rt_priority, wait=False)
         commands = service_commands(s, endpoint, resolve(s) if resolved is None else resolved)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
+        wait_for_router(group, endpoint)
+        if on_router is not None:
+            on_router(endpoint)
         plant = next(name for name in ("sim", "ur-gateway", "ros2") if name in commands)
         recorded = "recorder" in commands
         t0 = time.monotonic()

@@ -31,6 +31,7 @@ class Connection:
     tls_ca: str | None = None  # the CA that signed the router's certificate (and the clients')
     tls_cert: str | None = None  # this client's certificate, its common name the identity
     tls_key: str | None = None  # that certificate's private key
+    connect_timeout_s: float = 0.0  # how long a client waits for its router to listen (0: it fails at once)
     extra: dict = field(default_factory=dict)  # dotted config keys -> JSON values
 
 
@@ -42,6 +43,10 @@ def add_connection_args(parser: argparse.ArgumentParser, user: str | None = None
     g.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help=f"endpoint to connect to, repeatable (default: $FASM_ZENOH_CONNECT or {DEFAULT_ROUTER})")
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on, repeatable")
+    g.add_argument("--connect-timeout-s", type=float, metavar="S",
+                   default=float(os.environ.get("FASM_ZENOH_CONNECT_TIMEOUT_S", "0")),
+                   help="wait up to S seconds for the router to listen, for a service started beside it (fasm up, "
+                   "docker compose) (default: $FASM_ZENOH_CONNECT_TIMEOUT_S or 0: fail at once)")
     g.add_argument("--config", metavar="FILE", help="a zenoh JSON5 configuration file to start from")
     g.add_argument("--user", default=os.environ.get("FASM_ZENOH_USER", user),
                    help="zenoh user name ($FASM_ZENOH_USER sets the default)")
@@ -73,8 +78,11 @@ def connection_from_args(args: argparse.Namespace) -> Connection:
     # With a client certificate the certificate is the identity: the service's default user name is not sent.
     password = args.password if args.password is not None else os.environ.get("FASM_ZENOH_PASSWORD")
     user = args.user if args.tls_cert is None or password is not None else None
+    if not args.connect_timeout_s >= 0.0:
+        raise ConfigError(f"--connect-timeout-s {args.connect_timeout_s}: give the seconds to wait for the router, >= 0 "
+                          "(0: fail at once)")
     return Connection(args.mode, tuple(connect), tuple(args.listen or ()), user, password, args.config,
-                      args.tls_ca, args.tls_cert, args.tls_key)
+                      args.tls_ca, args.tls_cert, args.tls_key, args.connect_timeout_s)
 
 
 def zenoh_config(conn: Connection):
@@ -86,6 +94,10 @@ def zenoh_config(conn: Connection):
     conf.insert_json5("scouting/multicast/enabled", "false")
     if conn.connect and conn.mode != "router":
         conf.insert_json5("connect/endpoints", json.dumps(list(conn.connect)))
+        if conn.connect_timeout_s > 0.0:  # retried every 50-100 ms: the session opens as soon as the router listens
+            conf.insert_json5("connect/timeout_ms", str(round(conn.connect_timeout_s * 1000)))
+            conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 100,
+                                                           "period_increase_factor": 1.5}))
     if conn.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(conn.listen)))
     elif conn.mode == "peer":
@@ -106,7 +118,8 @@ def zenoh_config(conn: Connection):
 
 
 def open_session(conn: Connection):
-    """A zenoh session; a client whose router is down fails here at once with the endpoint in the message."""
+    """A zenoh session; a client whose router is down fails here (at once, or after its connect timeout) with the
+    endpoint in the message."""
     import zenoh
 
     from fasm.errors import ConfigError
@@ -115,8 +128,9 @@ def open_session(conn: Connection):
         return zenoh.open(zenoh_config(conn))
     except zenoh.ZError as e:
         who = f"with the certificate {conn.tls_cert}" if conn.tls_cert else f"as user {conn.user!r}"
+        waited = f" within {conn.connect_timeout_s:g} s" if conn.connect_timeout_s > 0.0 else ""
         raise ConfigError(
-            f"cannot open a zenoh {conn.mode} session to {', '.join(conn.connect)} {who}: {e}; "
+            f"cannot open a zenoh {conn.mode} session to {', '.join(conn.connect)}{waited} {who}: {e}; "
             "is the router running (`fasm router`) and are the credentials right?"
         ) from e
 

@@ -109,6 +109,32 @@ def test_unauthenticated_wrong_password_and_unknown_users_are_refused(router):
             open_session(Connection(connect=(router.endpoint,), user=user, password=password)).close()
 
 
+def test_a_client_started_before_its_router_connects_once_it_listens_or_says_how_long_it_waited():
+    """`--connect-timeout-s` (what `fasm up` and docker compose give the services started beside their router): the
+    session opens as soon as the router listens; with no router it fails after the timeout, saying so."""
+    from fasm.router.node import main
+    from fasm.evaluation.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conn = Connection(connect=(endpoint,), user="sim", password=credentials()["sim"], connect_timeout_s=10.0)
+    ready, stop = threading.Event(), threading.Event()
+    started = threading.Timer(1.0, lambda: main(router_config_path(), listen=[endpoint], ready=ready, stop=stop))
+    t0 = time.monotonic()
+    started.start()
+    try:
+        session = open_session(conn)
+        opened = time.monotonic() - t0
+        assert 1.0 <= opened < 5.0, opened  # it waited for the router (started after 1 s), not for its timeout
+        session.close()
+    finally:
+        stop.set()
+        started.join(10.0)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=r"cannot open a zenoh client session to tcp/127\.0\.0\.1:\d+ within 1\.5 s "):
+        open_session(Connection(connect=(f"tcp/127.0.0.1:{free_port()}",), user="sim", connect_timeout_s=1.5))
+    assert 1.4 <= time.monotonic() - t0 < 5.0
+
+
 class Received:
     """(producer, key) of every sample a session hears on the robot's keys, from the payload `producer key`."""
 
