@@ -9,7 +9,8 @@
 # between a simulated and a real arm. Setting COMPOSE_PROFILES=sim (or ur) in the environment chooses as well.
 # Each profile has its own router and services, and only one runs at a time (both routers publish port 7447);
 # tests/test_compose.py checks that, the file against the Compose Specification's schema, and that the commands are
-# the ones `fasm up` runs.
+# the ones `fasm up` runs, given the scenario by name instead of `fasm up`'s run file (and with a UR the caps that
+# file holds as flags).
 #
 # The routers are zenohd with the JSON5 files `fasm router` reads. The sim profile logs every service in with its
 # own user and password (services/router/credentials.txt) on the containers' network, and publishes the router on
@@ -115,11 +116,10 @@ services:
     # A robot cannot wait for the controller: with the UR the controller runs on the wall clock.
     # The QP plans with the acceleration and speed the gateway drives speedJ with: one variable each for both
     # (FASM_ACCEL_LIMIT_RAD_S2, FASM_MAX_SPEED_RAD_S; the defaults are the gateway's, set them to your cell's
-    # [limits] and FASM_CAPS_SOURCE to say where they came from), as `fasm up --plant ur` passes one value to both;
-    # the gateway refuses a controller whose caps differ from its own.
+    # [limits]), as `fasm up --plant ur` gives both one value in its run file's [caps]; the gateway refuses a
+    # controller whose caps differ from its own.
     command: ["controller", "${FASM_SCENARIO:-exp1-large-fast}", "--realtime",
-              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
-              "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}"]
+              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}"]
     cap_add: [SYS_NICE]
     environment:
       FASM_ZENOH_CONNECT: tls/cell-router:7447
@@ -132,8 +132,7 @@ services:
     <<: [*ur, *fasm]
     # --dry-run last, as the bring-up of docs/REAL_CELL.md starts: remove it to let the controller move the arm.
     command: ["ur-gateway", "${FASM_SCENARIO:-exp1-large-fast}", "--robot-ip", "${FASM_ROBOT_IP:-192.168.1.10}",
-              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--accel-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
-              "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}", "--max-speed-source", "${FASM_CAPS_SOURCE:-the UR gateway's default}",
+              "--accel-limit-rad-s2", "${FASM_ACCEL_LIMIT_RAD_S2:-1.4}", "--max-speed-rad-s", "${FASM_MAX_SPEED_RAD_S:-0.6}",
               "--dry-run"]
     # SCHED_FIFO for the gateway's threads when FASM_RT_PRIORITY is set (1-99); the capability permits it
     cap_add: [SYS_NICE]

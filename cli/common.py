@@ -139,13 +139,12 @@ def keys(args: argparse.Namespace, cell: Cell | None = None) -> Keys:
 
 
 def cap_flags(args: argparse.Namespace, accel_flag: str) -> tuple[Cap | None, Cap | None]:
-    """The caps given on the command line as fasm.cell.Cap (None where not given), named by their flag or by
-    --accel-source / --max-speed-source (where `fasm up` resolved them from)."""
+    """The caps given on the command line as fasm.cell.Cap (None where not given), each named by its flag."""
     from fasm.cell import Cap
 
     accel, speed = getattr(args, accel_flag.strip("-").replace("-", "_")), args.max_speed_rad_s
-    return (None if accel is None else Cap(accel, args.accel_source or accel_flag),
-            None if speed is None else Cap(speed, args.max_speed_source or "--max-speed-rad-s"))
+    return (None if accel is None else Cap(accel, accel_flag),
+            None if speed is None else Cap(speed, "--max-speed-rad-s"))
 
 
 def add_stack_rt_priority(parser: argparse.ArgumentParser) -> None:

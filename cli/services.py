@@ -40,8 +40,9 @@ def cmd_observer(args: argparse.Namespace) -> int:
 
 
 def cmd_controller(args: argparse.Namespace) -> int:
-    """The controller on the cell or scenario, its caps from the flags where given."""
-    from fasm.cell import control_rate_hz, controller_caps, load_cell_or_scenario
+    """The controller on the cell or scenario, its caps the flags' where given, else the run file's [caps], else
+    the cell's or scenario's own."""
+    from fasm.cell import caps_in_force, control_rate_hz, controller_caps, load_run
     from fasm.controller.node import ControllerNodeSettings, main
     from fasm.scenario import flag_settings
     from fasm.transport import connection_from_args
@@ -49,9 +50,9 @@ def cmd_controller(args: argparse.Namespace) -> int:
     settings = flag_settings(controller=args.controller, horizon=args.horizon, p_gamma=args.p_gamma)
     if args.estimate_max_age_s is not None:  # a [controller] key: the cell checks it against its track_timeout_s
         settings += (f"controller.estimate_max_age_s={float(args.estimate_max_age_s)!r}",)
-    cell, sc = load_cell_or_scenario(args.scenario, settings)
-    accel, speed = cap_flags(args, "--accel-limit-rad-s2")
-    caps = sc.controller_caps(accel, speed) if sc is not None else controller_caps(cell, accel=accel, max_speed=speed)
+    cell, sc, resolved = load_run(args.scenario, settings)
+    own = resolved if resolved is not None else sc.controller_caps() if sc is not None else controller_caps(cell)
+    caps = caps_in_force(own, *cap_flags(args, "--accel-limit-rad-s2"))
     rate_hz = control_rate_hz(args.rate_hz, cell.controller.ts_s)
     node = ControllerNodeSettings(rate_hz, args.state_max_age_s, realtime=not args.lockstep)
     return main(connection_from_args(args), keys(args, cell), cell, node, sc.task if sc is not None else None, caps,
@@ -121,15 +122,17 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 
 
 def cmd_ur_gateway(args: argparse.Namespace) -> int:
-    """The UR gateway with the cell's caps, the flags' where given."""
-    from fasm.cell import gateway_caps, load_cell
+    """The UR gateway with the caps the flags give, else the run file's [caps], else the cell's (or its defaults)."""
+    from fasm.cell import caps_in_force, gateway_caps, load_run
     from fasm.transport import connection_from_args
     from fasm.ur_gateway.node import main
     from fasm.ur_gateway.startup import GatewaySettings
 
     name = args.scenario
-    cell = load_cell(name) if name else None
-    caps = gateway_caps(cell, *cap_flags(args, "--accel-limit-rad-s2"))
+    run = load_run(name) if name else None
+    cell = run.cell if run is not None else None
+    own = run.caps if run is not None and run.caps is not None else gateway_caps(cell)
+    caps = caps_in_force(own, *cap_flags(args, "--accel-limit-rad-s2"))
     settings = GatewaySettings(
         robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
         max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
@@ -140,15 +143,15 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_ros2(args: argparse.Namespace) -> int:
-    """The ROS 2 bridge of the cell, its speed cap the cell's (the flag's where given)."""
-    from fasm.cell import Cap, gateway_caps, load_cell_or_scenario
+    """The ROS 2 bridge of the cell, its speed cap the flag's where given, else the run file's [caps], else the
+    cell's."""
+    from fasm.cell import Cap, caps_in_force, gateway_caps, load_run
     from fasm.ros2.node import BridgeSettings, main
     from fasm.transport import connection_from_args
 
-    cell, scenario = load_cell_or_scenario(args.scenario)
-    speed = None if args.max_speed_rad_s is None else Cap(args.max_speed_rad_s, args.max_speed_source
-                                                          or "fasm ros2 --max-speed-rad-s")
-    caps = gateway_caps(cell, max_speed=speed)
+    cell, scenario, resolved = load_run(args.scenario)
+    speed = None if args.max_speed_rad_s is None else Cap(args.max_speed_rad_s, "fasm ros2 --max-speed-rad-s")
+    caps = caps_in_force(resolved if resolved is not None else gateway_caps(cell), max_speed=speed)
     settings = BridgeSettings(caps.max_speed.value, caps.max_speed.source, args.duration_s,
                               wait_for_stack=not args.no_wait)
     return main(connection_from_args(args), keys(args, cell), cell, scenario, settings)
@@ -204,12 +207,10 @@ def _add_controller(sub: Any) -> None:
                  "the reference pose, else the scenario's task, else (a cell alone) holds the pose of the first "
                  "joint state.", "controller", cell=True)
     p.add_argument("--accel-limit-rad-s2", type=float, metavar="A",
-                   help="plan with this acceleration cap [rad/s^2] instead of the cell's (a UR: the gateway's speedJ "
-                   "acceleration, which `fasm up --plant ur` passes)")
+                   help="plan with this acceleration cap [rad/s^2] instead of a run file's [caps] or the cell's (a "
+                   "UR: the gateway's speedJ acceleration, which `fasm up --plant ur` puts in its run file's [caps])")
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="plan with this joint speed cap [rad/s] instead "
-                   "of the cell's")
-    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
-    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
+                   "of a run file's [caps] or the cell's")
     p.add_argument("--controller", choices=controller_kinds(), help="override the cell's or scenario's controller kind")
     p.add_argument("--horizon", type=int, metavar="N", help="override the prediction horizon, in steps of ts")
     p.add_argument("--p-gamma", type=float, metavar="P", help="override the penalty P_gamma on the end-effector "
@@ -285,12 +286,12 @@ def _add_ur_gateway(sub: Any) -> None:
                    help="the robot's address: the UR controller (or `fasm ur-emulator`)")
     p.add_argument("--dry-run", action="store_true", help="stream state and log commands, never call speedJ")
     p.add_argument("--accel-limit-rad-s2", type=float, metavar="A", help="speedJ acceleration [rad/s^2] (default: "
-                   f"the cell's [limits] accel_limit_rad_s2, else {GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
+                   "a run file's [caps] (`fasm up` writes one), else the cell's [limits] accel_limit_rad_s2, else "
+                   f"{GATEWAY_DEFAULT_ACCEL_RAD_S2:g})")
     deprecated(p, "--acceleration-rad-s2", "--accel-limit-rad-s2", "accel_limit_rad_s2", type=float)
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="clamp every joint command to this [rad/s] "
-                   f"(default: the cell's [limits] max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
-    p.add_argument("--accel-source", help=argparse.SUPPRESS)  # where `fasm up` took the caps it passes from
-    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)
+                   "(default: a run file's [caps], else the cell's [limits] max_speed_rad_s, else "
+                   f"{GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
     p.add_argument("--command-timeout-s", type=float, default=0.1, metavar="S",
                    help="stop the arm when no fresh command came this long [s]")
     p.add_argument("--state-timeout-s", type=float, default=0.05, metavar="S",
@@ -315,8 +316,8 @@ def _add_ros2(sub: Any) -> None:
                  "Ctrl-C; the estimates on /fasm/markers and each step on /fasm/diagnostics for rviz2. Topic names "
                  "and the domain id from the cell's [ros2].", "ros2", cell=True)
     p.add_argument("--max-speed-rad-s", type=float, metavar="V", help="refuse (and send zero for) a command faster "
-                   f"than this [rad/s] (default: the cell's [limits] max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
-    p.add_argument("--max-speed-source", help=argparse.SUPPRESS)  # where `fasm up` took the cap it passes from
+                   "than this [rad/s] (default: a run file's [caps] (`fasm up` writes one), else the cell's [limits] "
+                   f"max_speed_rad_s, else {GATEWAY_DEFAULT_MAX_SPEED_RAD_S:g})")
     p.add_argument("--duration-s", type=float, metavar="S", help="send zero and finish after this long (default: a "
                    "scenario's task duration; a cell: until stopped) [s]")
     p.add_argument("--no-wait", action="store_true", help="let commands pass without waiting for the controller "

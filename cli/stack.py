@@ -37,20 +37,20 @@ def _print_metrics(metrics: dict[str, Any], wall_s: float, out: Path, figures: b
 def cmd_up(args: argparse.Namespace) -> int:
     """Start the stack, show its progress, stop it and summarise the run."""
     from fasm.cli.services import live_view
-    from fasm.evaluation.launcher import UpSettings, caps_text, listening, plays_phantoms, resolve, up, with_overrides
+    from fasm.evaluation.launcher import UpSettings, caps_text, listening, plays_phantoms, resolve, run_path, up
 
     out = Path(args.out or f"out/up-{Path(args.scenario).stem}")
     view = live_view(args.view)
-    scenario = with_overrides(args.scenario, overrides(args), out)
-    if scenario != args.scenario:
-        print(f"fasm up: {args.scenario} with {' '.join(overrides(args))}: every service reads {scenario}", flush=True)
-    settings = UpSettings(scenario, args.plant, not args.realtime, out, args.robot_ip,
+    settings = UpSettings(args.scenario, args.plant, overrides(args), not args.realtime, out, args.robot_ip,
                           rt_priority=args.stack_rt_priority, dry_run=args.dry_run,
                           accel_limit_rad_s2=args.accel_limit_rad_s2, max_speed_rad_s=args.max_speed_rad_s,
                           obstacles=args.obstacles, phantom_clock_offset_s=args.phantom_clock_offset_s,
                           duration_s=args.duration_s, rate_hz=args.rate_hz,
                           view=None if view is None else view.flag(), figures=args.figures)
     resolved = resolve(settings)  # the file read once: what is printed here is what the services are started with
+    scenario = str(run_path(settings, resolved))
+    given = f" with {' '.join(settings.settings)}" if settings.settings else ""
+    print(f"fasm up: {args.scenario}{given} resolved with the caps in force: every service reads {scenario}", flush=True)
     for line in caps_text(settings, resolved):
         print(f"fasm up: {line}", flush=True)
     if view is not None and not view.serves:
@@ -98,8 +98,10 @@ def add_up(sub: Any) -> None:
                        description="Start the Zenoh router and every service as separate processes, show progress, "
                        "stop them all at the end (or on Ctrl-C) and write DIR/recording.rrd, DIR/metrics.json "
                        "(the same metrics as `fasm experiment`), the figures and one log per service. --controller, "
-                       "--horizon, --p-gamma and --set override the file's keys as `fasm experiment`'s do: the result "
-                       "is written once to DIR/scenario.toml (a cell: DIR/cell.toml), which every service reads.")
+                       "--horizon, --p-gamma and --set override the file's keys as `fasm experiment`'s do. The "
+                       "configuration is resolved once and written to DIR/scenario.toml (a cell: DIR/cell.toml) with "
+                       "every key and, in [caps], the caps in force and where each came from; every service is given "
+                       "that file.")
     p.add_argument("scenario", metavar="CELL_OR_SCENARIO", help="a scenario (the sim, or a UR with the scenario's "
                    "task), or with --plant ur a cell alone (the arm holds its pose until `fasm goto` puts a reference "
                    "pose; stop with Ctrl-C)")

@@ -131,6 +131,7 @@ class UpSettings:
 
     scenario: str
     plant: str = "sim"
+    settings: tuple[str, ...] = ()  # overrides of the file's keys, "section.key=value" as `--set` takes them
     lockstep: bool = True
     out: Path = Path("out/up")
     robot_ip: str | None = None
@@ -150,22 +151,6 @@ class UpSettings:
     max_speed_rad_s: float | None = None
 
 
-def with_overrides(name_or_path: str, settings: tuple[str, ...], out: Path) -> str:
-    """The cell or scenario the stack runs: `name_or_path` itself without `settings`, else the file it becomes with
-    them applied ("section.key=value", as `fasm experiment --set` takes them), written once to `out`/scenario.toml
-    (a cell: `out`/cell.toml) with every key resolved, so that every service reads the same configuration."""
-    from fasm.cell import load_cell_or_scenario
-    from fasm.scenario import cell_to_toml, scenario_to_toml
-
-    if not settings:
-        return name_or_path
-    cell, scenario = load_cell_or_scenario(name_or_path, settings)
-    path = out / ("cell.toml" if scenario is None else "scenario.toml")
-    out.mkdir(parents=True, exist_ok=True)
-    path.write_text(cell_to_toml(cell) if scenario is None else scenario_to_toml(scenario))
-    return str(path)
-
-
 @dataclass(frozen=True)
 class Resolved:
     """The configuration `fasm up` runs, resolved once: the cell, the scenario (None: a cell alone) and, with a
@@ -178,14 +163,14 @@ class Resolved:
 
 
 def resolve(s: UpSettings) -> Resolved:
-    """Read `s.scenario` once and the caps of the run: the flags, else the cell's [limits], else the gateway's
-    defaults (fasm.cell.gateway_caps)."""
+    """Read `s.scenario` once, with `s.settings` applied, and the caps of the run: the flags, else the cell's
+    [limits], else the gateway's defaults (fasm.cell.gateway_caps)."""
     from fasm.cell import Cap, gateway_caps, load_cell_or_scenario
 
     if s.plant == "ros2" and s.dry_run:
         raise ConfigError("--dry-run: the UR gateway's; with --plant ros2 keep ur_robot_driver's "
                           "forward_velocity_controller inactive for a run that moves nothing (docs/ROS2.md)")
-    cell, scenario = load_cell_or_scenario(s.scenario)
+    cell, scenario = load_cell_or_scenario(s.scenario, s.settings)
     if s.plant not in REAL_PLANTS:
         given = [f for f, v in (("--dry-run", s.dry_run), ("--accel-limit-rad-s2", s.accel_limit_rad_s2),
                                 ("--max-speed-rad-s", s.max_speed_rad_s)) if v not in (None, False)]
@@ -198,9 +183,37 @@ def resolve(s: UpSettings) -> Resolved:
     return Resolved(cell, scenario, gateway_caps(cell, accel, speed))
 
 
-def _caps_flags(caps, accel_flag: str) -> list[str]:
-    return [accel_flag, repr(caps.accel.value), "--accel-source", caps.accel.source,
-            "--max-speed-rad-s", repr(caps.max_speed.value), "--max-speed-source", caps.max_speed.source]
+def run_path(s: UpSettings, r: Resolved) -> Path:
+    """The run file every service of `fasm up` is given: `s.out`/scenario.toml, or `s.out`/cell.toml for a cell
+    alone."""
+    return s.out / ("cell.toml" if r.scenario is None else "scenario.toml")
+
+
+def run_caps(r: Resolved) -> Caps:
+    """The caps in force, as the run file holds them: with a real arm those resolved for the controller and the
+    plant alike, else the scenario's own (their sources name the files they came from)."""
+    if r.caps is not None:
+        return r.caps
+    if r.scenario is None:
+        raise ConfigError(f"{r.cell.name} is a cell: the simulator needs a scenario")
+    return r.scenario.controller_caps()
+
+
+def run_file_text(r: Resolved) -> str:
+    """The run file: the cell or scenario with every key resolved, then [caps], the caps in force and where each
+    came from (`fasm.cell.load_run` reads both back)."""
+    from fasm.scenario import caps_to_toml, cell_to_toml, scenario_to_toml
+
+    config = cell_to_toml(r.cell) if r.scenario is None else scenario_to_toml(r.scenario)
+    return config + "\n" + caps_to_toml(run_caps(r))
+
+
+def write_run_file(s: UpSettings, r: Resolved) -> Path:
+    """Write the run file into `s.out` (created if missing); its path."""
+    path = run_path(s, r)
+    s.out.mkdir(parents=True, exist_ok=True)
+    path.write_text(run_file_text(r))
+    return path
 
 
 def caps_text(s: UpSettings, r: Resolved) -> list[str]:
@@ -237,21 +250,20 @@ def plays_phantoms(s: UpSettings, r: Resolved) -> bool:
 
 
 def service_commands(s: UpSettings, endpoint: str, r: Resolved | None = None) -> dict[str, tuple[list[str], str]]:
-    """Name -> (argv, zenoh user) of every service process, of `r` (default: `s` resolved now)."""
+    """Name -> (argv, zenoh user) of every service process, of `r` (default: `s` resolved now). Each is given the
+    run file's path (`run_path`, which `up` writes) and nothing else of the configuration."""
     r = resolve(s) if r is None else r
+    config = str(run_path(s, r))
     fasm = FASM
     connect = ["--connect", endpoint]
     rt = rt_flags(s.rt_priority)
     duration = ["--duration-s", repr(s.duration_s)] if s.duration_s is not None else []
     # A robot cannot wait for the controller: with --plant ur the controller always runs on the wall clock.
     mode = ["--lockstep"] if s.lockstep and s.plant not in REAL_PLANTS else ["--realtime"]
-    caps = r.caps
     cell_alone = r.scenario is None
     if cell_alone and s.plant not in REAL_PLANTS:
         raise ConfigError(f"{s.scenario} is a cell: the simulator needs a scenario (a task and obstacles; "
                           f'`cell = "{s.scenario}"` in one), or run the cell on a robot with --plant ur')
-    # With a UR both plan and drive with the caps resolved once: the controller's QP takes the gateway's speedJ
-    # acceleration (a scenario's simulated [plant] cap does not describe the arm).
     if s.rate_hz is not None:  # checked here rather than as a controller that exits at once
         from fasm.cell import control_rate_hz
 
@@ -262,34 +274,32 @@ def service_commands(s: UpSettings, endpoint: str, r: Resolved | None = None) ->
                           f"({'a cell alone records nothing' if cell_alone else 'the recorder is off'})")
     view = ["--view", s.view] if s.view is not None else []
     figures = [] if s.figures else ["--no-figures"]
-    cmds = {"recorder": (fasm + ["recorder", s.scenario, "--out", str(s.out)] + view + figures + connect, "recorder")} \
+    cmds = {"recorder": (fasm + ["recorder", config, "--out", str(s.out)] + view + figures + connect, "recorder")} \
         if recorded else {}
     rate = ["--rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []
     # A UR runs on the host clock: the observer checks every sensor's clock against its own.
     # The observer is on the control path too: its estimates go stale for the controller when it is starved.
-    cmds["observer"] = (fasm + ["observer", s.scenario] + (["--clock", "host"] if s.plant in REAL_PLANTS else [])
+    cmds["observer"] = (fasm + ["observer", config] + (["--clock", "host"] if s.plant in REAL_PLANTS else [])
                         + connect + rt,
                         "observer")
-    cmds["controller"] = (fasm + ["controller", s.scenario] + mode + rate
-                          + (_caps_flags(caps, "--accel-limit-rad-s2") if caps else []) + connect + rt, "controller")
+    # With a UR both plan and drive with the caps resolved once, the run file's [caps]: the controller's QP takes the
+    # gateway's speedJ acceleration (a scenario's simulated [plant] cap does not describe the arm).
+    cmds["controller"] = (fasm + ["controller", config] + mode + rate + connect + rt, "controller")
     if s.plant == "sim":
         wait_for = "controller,observer" + (",recorder" if recorded else "")
-        cmds["sim"] = (fasm + ["sim", s.scenario] + mode + ["--wait-for", wait_for] + duration
+        cmds["sim"] = (fasm + ["sim", config] + mode + ["--wait-for", wait_for] + duration
                        + (["--control-rate-hz", repr(s.rate_hz)] if s.rate_hz is not None else []) + connect + rt, "sim")
     elif s.plant == "ur":
         if not s.robot_ip:
             raise ConfigError("--plant ur needs --robot-ip IP (the UR controller, or an emulator: fasm ur-emulator)")
-        cmds["ur-gateway"] = (fasm + ["ur-gateway", s.scenario, "--robot-ip", s.robot_ip]
-                              + (["--dry-run"] if s.dry_run else []) + _caps_flags(caps, "--accel-limit-rad-s2")
-                              + duration + connect + rt, "gateway")
+        cmds["ur-gateway"] = (fasm + ["ur-gateway", config, "--robot-ip", s.robot_ip]
+                              + (["--dry-run"] if s.dry_run else []) + duration + connect + rt, "gateway")
     elif s.plant == "ros2":
-        assert caps is not None  # resolve() gives every real plant its caps
-        cmds["ros2"] = (fasm + ["ros2", s.scenario, "--max-speed-rad-s", repr(caps.max_speed.value),
-                                "--max-speed-source", caps.max_speed.source] + duration + connect + rt, "ros2")
+        cmds["ros2"] = (fasm + ["ros2", config] + duration + connect + rt, "ros2")
     else:
         raise ConfigError(f"--plant {s.plant!r}: choose sim, ur or ros2")
     if s.plant in REAL_PLANTS and plays_phantoms(s, r):
-        cmds["obstacles"] = (fasm + ["obstacles", s.scenario, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
+        cmds["obstacles"] = (fasm + ["obstacles", config, "--clock-offset-s", repr(s.phantom_clock_offset_s)]
                              + connect, "perception")
     if s.phantom_clock_offset_s and "obstacles" not in cmds:
         raise ConfigError("--phantom-clock-offset-s: no phantom player runs (it runs with --plant ur and a scenario, "
@@ -319,7 +329,7 @@ def up(s: UpSettings, progress=None, on_router=None, resolved: Resolved | None =
     """Run the stack to the end of the scenario; return the recorder's metrics. A cell alone (--plant ur) has no
     task to end or judge: it runs without a recorder until Ctrl-C (or the gateway exits) and returns {}.
     `on_router(endpoint)` is called once the router listens, before the services start; `resolved`: `s` as
-    `resolve` reads it (default: read now)."""
+    `resolve` reads it (default: read now), written to the run file every service is given."""
     s.out.mkdir(parents=True, exist_ok=True)
     group = ProcessGroup(s.out)
     procs = group.procs
@@ -330,7 +340,9 @@ def up(s: UpSettings, progress=None, on_router=None, resolved: Resolved | None =
         endpoint = start_router(group, s.port, s.rt_priority)
         if on_router is not None:
             on_router(endpoint)
-        commands = service_commands(s, endpoint, resolve(s) if resolved is None else resolved)
+        resolved = resolve(s) if resolved is None else resolved
+        commands = service_commands(s, endpoint, resolved)
+        write_run_file(s, resolved)
         for name, (argv, user) in commands.items():
             group.start(name, argv, user)
         plant = next(name for name in ("sim", "ur-gateway", "ros2") if name in commands)

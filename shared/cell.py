@@ -10,7 +10,7 @@ import dataclasses
 import math
 import re
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -19,6 +19,9 @@ from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError, ObserverError
 from fasm.gpio_bound import GpioGains, gpio_bound
 from fasm.messages import NAME, PHANTOM_SENSOR
+
+if TYPE_CHECKING:
+    from fasm.scenario import Scenario
 
 CLOCKS = ("host", "sim")  # the stack clock: Unix time of the cell's hosts, or the simulation's time
 # The UR gateway's caps when neither a flag nor a cell's [limits] gives one: speedJ's acceleration and the largest
@@ -324,6 +327,55 @@ def observer_margin_m(cell: Cell) -> float:
     return gpio_bound(observer_gains(cell)).r_d_m if cell.observer.use_margin else 0.0
 
 
+CAPS_KEYS = ("accel_limit_rad_s2", "accel_limit_source", "max_speed_rad_s", "max_speed_source")
+
+
+def caps_from_table(table: Any, source: str) -> Caps:
+    """The caps of a run file's [caps] (the keys of `Caps.to_json`, as the controller announces them; no
+    accel_limit_rad_s2: no acceleration cap), or ConfigError naming the bad key."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [caps] must be a table with {', '.join(CAPS_KEYS)}, got {table!r}")
+    unknown = sorted(set(table) - set(CAPS_KEYS))
+    if unknown:
+        raise ConfigError(f"{source}: [caps] unknown key(s) {', '.join(unknown)}; valid keys are: {', '.join(CAPS_KEYS)}")
+    caps = []
+    for value_key, source_key, unit in (("accel_limit_rad_s2", "accel_limit_source", "rad/s^2"),
+                                        ("max_speed_rad_s", "max_speed_source", "rad/s")):
+        value, where = table.get(value_key), table.get(source_key)
+        if not isinstance(where, str) or not where:
+            raise ConfigError(f"{source}: [caps] {source_key} = {where!r}: expected where {value_key} came from, "
+                              "e.g. \"ur5-cell.toml [limits]\"")
+        if value is None and value_key == "accel_limit_rad_s2":  # no acceleration cap
+            caps.append(Cap(None, where))
+        elif isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise ConfigError(f"{source}: [caps] {value_key} = {value!r}: expected a positive finite cap [{unit}]")
+        else:
+            caps.append(Cap(float(value), where))
+    return Caps(*caps)
+
+
+def split_caps(data: dict[str, Any], source: str) -> tuple[dict[str, Any], Caps | None]:
+    """A cell or scenario file's table without its [caps] (a run file's, which `fasm up` writes) and those caps
+    (None: the file has none)."""
+    if "caps" not in data:
+        return data, None
+    return {k: v for k, v in data.items() if k != "caps"}, caps_from_table(data["caps"], source)
+
+
+class Run(NamedTuple):
+    """A configuration as a service is given it: the cell, the scenario (None: a cell alone) and the caps in force
+    (a run file's [caps], resolved once by `fasm up`; None: a file without them, whose caps each service resolves)."""
+
+    cell: Cell
+    scenario: Scenario | None
+    caps: Caps | None
+
+
+def caps_in_force(own: Caps, accel: Cap | None = None, max_speed: Cap | None = None) -> Caps:
+    """`own` with a flag's cap where one is given."""
+    return Caps(own.accel if accel is None else accel, own.max_speed if max_speed is None else max_speed)
+
+
 def load_cell(name_or_path: str) -> Cell:
     """A cell: a built-in cell (`fasm scenarios list` lists them) or a cell file by path, or the cell of a scenario
     (built-in name or path)."""
@@ -334,7 +386,13 @@ def load_cell_or_scenario(name_or_path: str, settings: Sequence[str] = ()):
     """(cell, scenario or None) of a cell or scenario name or path: what a service's positional argument names,
     with `settings` ("section.key=value", as `--set` takes them) applied to its file. A file is a cell file when it
     has no [task] (a scenario always has one)."""
-    from fasm.scenario import apply_settings, builtin_names, load_scenario, read_toml
+    return load_run(name_or_path, settings)[:2]
+
+
+def load_run(name_or_path: str, settings: Sequence[str] = ()) -> Run:
+    """The cell, scenario or None and [caps] or None of a cell or scenario name or path (a run file `fasm up` wrote,
+    or any cell or scenario file), with `settings` ("section.key=value") applied as `load_cell_or_scenario` does."""
+    from fasm.scenario import apply_settings, builtin_names, read_toml, scenario_from_file
 
     def cell(data: dict[str, Any], source: str) -> Cell:
         if not settings:
@@ -345,13 +403,15 @@ def load_cell_or_scenario(name_or_path: str, settings: Sequence[str] = ()):
             raise ConfigError(f"{e} (with --set {' '.join(settings)})") from e
 
     if name_or_path in builtin_names("cells"):
-        return cell(*read_toml(name_or_path, "cells", what="cell")), None
-    if name_or_path.endswith(".toml"):
-        data, source = read_toml(name_or_path)
-        if "task" not in data:
-            return cell(data, source), None
-    scenario = load_scenario(name_or_path, settings)
-    return scenario.cell, scenario
+        data, source = read_toml(name_or_path, "cells", what="cell")
+        data, caps = split_caps(data, source)
+        return Run(cell(data, source), None, caps)
+    data, source = read_toml(name_or_path)
+    data, caps = split_caps(data, source)
+    if name_or_path.endswith(".toml") and "task" not in data:
+        return Run(cell(data, source), None, caps)
+    scenario = scenario_from_file(data, source, settings)
+    return Run(scenario.cell, scenario, caps)
 
 
 MAX_CONTROL_RATE_HZ = 500.0  # the plant's joint state rate (the sim's, a UR e-Series's): no faster plan is news

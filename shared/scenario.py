@@ -17,7 +17,8 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
-from fasm.cell import CONTROLLER_NOT_IN_FILES as NOT_IN_FILES, SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings, cell_from_dict, controller_caps
+from fasm.cell import (CONTROLLER_NOT_IN_FILES as NOT_IN_FILES, SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings,
+                       cell_from_dict, controller_caps, split_caps)
 from fasm.config import coerce, from_table
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
@@ -406,8 +407,14 @@ def flag_settings(*, controller: str | None = None, horizon: int | None = None, 
 
 
 def load_scenario(name_or_path: str, settings: Sequence[str] = ()) -> Scenario:
-    """A built-in scenario by name, or a scenario file by path, with `settings` ("section.key=value") applied."""
+    """A built-in scenario by name, or a scenario file by path (a run file's [caps] aside: the controller's and the
+    gateway's, `fasm.cell.load_run`), with `settings` ("section.key=value") applied."""
     data, source = read_toml(name_or_path)
+    return scenario_from_file(split_caps(data, source)[0], source, settings)
+
+
+def scenario_from_file(data: dict[str, Any], source: str, settings: Sequence[str] = ()) -> Scenario:
+    """The scenario of a scenario file's table read from `source`, with `settings` applied."""
     if settings:
         # the name stays the file's: the source named below is not a file
         data = {"name": Path(source).stem} | apply_settings(data, settings)
@@ -465,6 +472,13 @@ def scenario_to_toml(scenario: Scenario) -> str:
     for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():
         lines += ["", "[[perception]]"] + _toml_table(sensor)
     return "\n".join(lines) + "\n"
+
+
+def caps_to_toml(caps: Caps) -> str:
+    """The [caps] table of a run file (`fasm.cell.caps_from_table` reads it back): each cap and where it came from;
+    no acceleration cap leaves accel_limit_rad_s2 out."""
+    lines = [f"{key} = {_toml_value(value)}" for key, value in caps.to_json().items() if value is not None]
+    return "\n".join(["[caps]"] + lines) + "\n"
 
 
 def cell_to_toml(cell: Cell) -> str:

@@ -29,11 +29,6 @@ DIMENSIONLESS = {
     "--control-port": "a TCP port number",
     "--obstacles": "a number of obstacles",
 }
-# Options hidden from --help that are not old spellings, and why.
-INTERNAL = {
-    "--accel-source": "`fasm up` passes where it took the caps from",
-    "--max-speed-source": "`fasm up` passes where it took the caps from",
-}
 # Spellings the convention replaced: only deprecated aliases may still carry them.
 OLD = {"--seconds", "--frequency", "--frequency-hz", "--ip", "--count", "--repeat", "--scenario", "--ts", "--delta",
        "--q0", "--acceleration-rad-s2"}
@@ -78,7 +73,7 @@ def test_every_option_and_argument_has_help():
             for action in parser._actions:
                 name = action.option_strings[-1] if action.option_strings else action.metavar or action.dest
                 hidden = action.help is argparse.SUPPRESS
-                if isinstance(action, DeprecatedAlias) or (hidden and name in INTERNAL):
+                if isinstance(action, DeprecatedAlias):
                     continue
                 if isinstance(action, argparse._SubParsersAction):
                     continue

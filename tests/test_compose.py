@@ -14,7 +14,8 @@ import pytest
 yaml = pytest.importorskip("yaml")
 jsonschema = pytest.importorskip("jsonschema")
 
-from fasm.evaluation.launcher import FASM, UpSettings, credentials, service_commands  # noqa: E402
+from fasm.evaluation.launcher import (FASM, UpSettings, credentials, resolve, run_caps, run_path,  # noqa: E402
+                                      service_commands)
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "docker-compose.yml"
@@ -91,16 +92,27 @@ def test_a_profiles_services_reach_only_its_own_router(compose):
 
 @pytest.mark.parametrize("profile", ["sim", "ur"])
 def test_the_services_run_the_commands_of_fasm_up(compose, profile):
+    """The same argv, but for the configuration: compose names the scenario where `fasm up` gives its run file, and
+    with a UR passes the caps that file's [caps] holds as the controller's and the gateway's flags."""
     settings = UpSettings("exp1-large-fast", plant=PLANT[profile], out=Path("out/compose"), robot_ip="192.168.1.10")
-    expected = service_commands(settings, ENDPOINT)
+    resolved = resolve(settings)
+    expected = service_commands(settings, ENDPOINT, resolved)
+    run_file = str(run_path(settings, resolved))
     services = {name: interpolate(s) for name, s in compose["services"].items() if s.get("profiles") == [profile]}
     services.pop(ROUTERS[profile])
     names = {(name if name == "ur-gateway" else PREFIX[profile] + name): name for name in expected}
     assert set(services) == set(names), f"profile {profile}: compose has {sorted(services)}, `fasm up` runs {sorted(expected)}"
+    caps = run_caps(resolved)
+    cap_flags = ["--accel-limit-rad-s2", repr(caps.accel.value), "--max-speed-rad-s", repr(caps.max_speed.value)]
     for compose_name, name in names.items():
         argv, _ = expected[name]
         assert argv[: len(FASM)] == FASM and argv[-2:] == ["--connect", ENDPOINT], argv
         argv = argv[len(FASM):-2]
+        assert argv[1] == run_file, argv
+        argv[1] = "exp1-large-fast"
+        if profile == "ur" and name in ("controller", "ur-gateway"):
+            at = argv.index("--robot-ip") + 2 if name == "ur-gateway" else 3
+            argv = argv[:at] + cap_flags + argv[at:]
         if name == "ur-gateway" and "--dry-run" not in argv:
             argv = argv + ["--dry-run"]  # compose starts a real arm dry, as docs/REAL_CELL.md's bring-up does
         assert services[compose_name]["command"] == argv, compose_name
