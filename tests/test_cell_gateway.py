@@ -6,6 +6,7 @@ Processes: a router, the UR emulator, `fasm controller` and `fasm ur-gateway` (s
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import pytest
@@ -79,6 +80,15 @@ def test_the_controller_announces_the_caps_it_plans_with_and_their_sources(endpo
     assert stop([proc]) == [0]
     assert config["accel_limit_rad_s2"] == 2.0 and config["accel_limit_source"] == "--accel-limit-rad-s2"
     assert config["max_speed_source"] == "exp1-large-fast-remedies.toml [controller] u_max_rad_s"
+    # the run file `fasm up` hands it: its [caps], with the sources up resolved them from
+    from fasm.evaluation.launcher import UpSettings, resolve, write_run_file
+
+    s = UpSettings("exp1-large-fast-remedies", plant="ur", robot_ip="127.0.0.7", max_speed_rad_s=0.4, out=tmp_path / "up")
+    run_file = write_run_file(s, resolve(s))
+    proc, config = controller_status(endpoint, [str(run_file)], tmp_path / "c3.log")
+    assert stop([proc]) == [0]
+    assert config == {"accel_limit_rad_s2": 1.4, "accel_limit_source": "the UR gateway's default",
+                      "max_speed_rad_s": 0.4, "max_speed_source": "fasm up --max-speed-rad-s"}
 
 
 def test_a_cell_whose_controller_and_limits_disagree_is_refused(tmp_path):
@@ -128,33 +138,65 @@ def test_the_gateway_runs_with_a_controller_of_its_cell_that_holds_the_arms_pose
     assert max(abs(a - b) for a, b in zip(st["q"], q0)) < 1e-3
 
 
-def flag(argv: list[str], name: str) -> str:
-    return argv[argv.index(name) + 1]
+def handed_over(s):
+    """`fasm up`'s commands for `s`, after checking that every service is given the one run file up writes and no
+    cap of its own; the file as `fasm.cell.load_run` reads it back."""
+    from fasm.cell import load_run
+    from fasm.evaluation.launcher import resolve, service_commands, write_run_file
+
+    resolved = resolve(s)
+    cmds = service_commands(s, "tcp/127.0.0.1:1", resolved)
+    path = write_run_file(s, resolved)
+    for name, (argv, _) in cmds.items():
+        assert argv[argv.index(name) + 1] == str(path), argv
+        assert not {"--accel-limit-rad-s2", "--max-speed-rad-s", "--accel-source", "--max-speed-source"} & set(argv)
+    return cmds, load_run(str(path))
 
 
-def test_up_with_a_ur_passes_dry_run_caps_and_ip_through_and_gives_both_the_same_caps():
-    from fasm.evaluation.launcher import UpSettings, service_commands
+def test_up_with_a_ur_gives_every_service_one_run_file_that_holds_the_caps_and_their_sources(tmp_path):
+    from fasm.cell import Cap, Caps, load_cell
+    from fasm.evaluation.launcher import UpSettings
+    from fasm.scenario import load_scenario
 
     s = UpSettings("exp1-large-fast-remedies", plant="ur", robot_ip="127.0.0.7", dry_run=True,
-                   accel_limit_rad_s2=1.2, max_speed_rad_s=0.3)
-    cmds = service_commands(s, "tcp/127.0.0.1:1")
-    gw, ctl = cmds["ur-gateway"][0], cmds["controller"][0]
+                   accel_limit_rad_s2=1.2, max_speed_rad_s=0.3, out=tmp_path / "flags")
+    cmds, run = handed_over(s)
+    assert set(cmds) == {"recorder", "observer", "controller", "ur-gateway", "obstacles"}
+    gw = cmds["ur-gateway"][0]
     assert gw[gw.index("ur-gateway"):gw.index("--connect")] == [
-        "ur-gateway", "exp1-large-fast-remedies", "--robot-ip", "127.0.0.7", "--dry-run",
-        "--accel-limit-rad-s2", "1.2", "--accel-source", "fasm up --accel-limit-rad-s2",
-        "--max-speed-rad-s", "0.3", "--max-speed-source", "fasm up --max-speed-rad-s"]
-    assert (flag(ctl, "--accel-limit-rad-s2"), flag(ctl, "--max-speed-rad-s")) == ("1.2", "0.3")
-    assert flag(ctl, "--accel-source") == "fasm up --accel-limit-rad-s2"
+        "ur-gateway", str(tmp_path / "flags" / "scenario.toml"), "--robot-ip", "127.0.0.7", "--dry-run"]
+    assert run.caps == Caps(Cap(1.2, "fasm up --accel-limit-rad-s2"), Cap(0.3, "fasm up --max-speed-rad-s"))
+    assert run.scenario == load_scenario("exp1-large-fast-remedies")  # every other key as the scenario's own
     # without flags: the gateway's defaults for a scenario, the cell's [limits] for a cell
-    plain = service_commands(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.7"), "tcp/127.0.0.1:1")
+    plain, run = handed_over(UpSettings("exp1-large-fast", plant="ur", robot_ip="127.0.0.7", out=tmp_path / "plain"))
     assert "--dry-run" not in plain["ur-gateway"][0]
-    for argv, accel_flag in ((plain["ur-gateway"][0], "--accel-limit-rad-s2"), (plain["controller"][0], "--accel-limit-rad-s2")):
-        assert (flag(argv, accel_flag), flag(argv, "--max-speed-rad-s")) == ("1.4", "0.6")
-        assert flag(argv, "--accel-source") == "the UR gateway's default"
-    cell = service_commands(UpSettings("ur5-cell", plant="ur", robot_ip="127.0.0.7", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
+    assert run.caps == Caps(Cap(1.4, "the UR gateway's default"), Cap(0.6, "the UR gateway's default"))
+    cell, run = handed_over(UpSettings("ur5-cell", plant="ur", robot_ip="127.0.0.7", max_speed_rad_s=0.5,
+                                       out=tmp_path / "cell"))
     assert "recorder" not in cell and "sim" not in cell  # a cell alone: no task to record or judge
-    for argv in (cell["ur-gateway"][0], cell["controller"][0]):
-        assert flag(argv, "--accel-source") == "ur5-cell.toml [limits]" and flag(argv, "--max-speed-rad-s") == "0.5"
+    assert cell["controller"][0][cell["controller"][0].index("controller") + 1] == str(tmp_path / "cell" / "cell.toml")
+    assert run.scenario is None and run.cell == load_cell("ur5-cell")
+    assert run.caps == Caps(Cap(1.4, "ur5-cell.toml [limits]"), Cap(0.5, "fasm up --max-speed-rad-s"))
+    # the sim: the scenario's own caps, named by the files they came from
+    _, run = handed_over(UpSettings("exp1-large-fast-remedies", out=tmp_path / "sim"))
+    assert run.caps == load_scenario("exp1-large-fast-remedies").controller_caps()
+    assert run.caps.accel == Cap(4.0, "exp1-large-fast-remedies.toml [plant] via accel_limit_from_plant")
+
+
+def test_a_run_files_caps_are_refused_when_they_are_not_caps(tmp_path):
+    from fasm.cell import load_run
+    from fasm.errors import ConfigError
+
+    path = tmp_path / "run.toml"
+    for caps, message in (('max_speed_rad_s = 0.6\nmax_speed_source = "x"', "accel_limit_source = None: expected where"),
+                          ('accel_limit_source = "a"\nmax_speed_rad_s = -1.0\nmax_speed_source = "b"',
+                           "max_speed_rad_s = -1.0: expected a positive finite cap [rad/s]"),
+                          ('accel_limit_source = "a"\nmax_speed_source = "b"', "max_speed_rad_s = None"),
+                          ('accel_limit_source = "a"\nmax_speed_rad_s = 0.6\nmax_speed_source = "b"\nspeed = 1',
+                           "unknown key(s) speed; valid keys are: accel_limit_rad_s2, accel_limit_source")):
+        path.write_text(CELL_TEXT + "\n[caps]\n" + caps + "\n")
+        with pytest.raises(ConfigError, match=re.escape(f"{path}: [caps] ") + ".*" + re.escape(message)):
+            load_run(str(path))
 
 
 def test_the_gateways_flags_are_refused_with_the_sim_and_a_cell_needs_a_robot():

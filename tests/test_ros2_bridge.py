@@ -196,15 +196,21 @@ def test_markers_and_diagnostics_decode_in_rclpy_to_what_the_bridge_meant(codec)
 
 
 def test_up_with_ros2_runs_the_bridge_and_the_phantoms_with_the_caps_the_controller_plans_with():
-    from fasm.evaluation.launcher import UpSettings, service_commands
+    from fasm.cell import Cap
+    from fasm.evaluation.launcher import UpSettings, resolve, run_caps, run_path, service_commands
 
-    cmds = service_commands(UpSettings("exp1-large-fast", plant="ros2", max_speed_rad_s=0.5), "tcp/127.0.0.1:1")
+    s = UpSettings("exp1-large-fast", plant="ros2", max_speed_rad_s=0.5)
+    resolved = resolve(s)
+    cmds = service_commands(s, "tcp/127.0.0.1:1", resolved)
     assert set(cmds) == {"recorder", "observer", "controller", "ros2", "obstacles"}
     argv, user = cmds["ros2"]
-    assert user == "ros2" and argv[argv.index("--max-speed-rad-s") + 1] == "0.5"
     controller = cmds["controller"][0]
-    assert "--realtime" in controller and controller[controller.index("--max-speed-rad-s") + 1] == "0.5"
-    assert "--accel-limit-rad-s2" in controller
+    # both are given the run file, whose [caps] both plan and refuse with
+    assert user == "ros2" and argv[argv.index("ros2") + 1] == controller[controller.index("controller") + 1] == \
+        str(run_path(s, resolved))
+    assert "--realtime" in controller and "--max-speed-rad-s" not in controller + argv
+    assert run_caps(resolved).max_speed == Cap(0.5, "fasm up --max-speed-rad-s")
+    assert run_caps(resolved).accel == Cap(1.4, "the UR gateway's default")
     observer = cmds["observer"][0]
     assert observer[observer.index("--clock") + 1] == "host"
     assert "obstacles" not in service_commands(UpSettings("exp1-large-fast", plant="ros2", obstacles="none"),

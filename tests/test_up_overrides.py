@@ -1,6 +1,6 @@
 """`fasm up` takes --controller, --horizon, --p-gamma and --set as `fasm experiment` does, through one mechanism: the
-overridden scenario or cell is written once to the run's folder and every service reads that file; and the
-recommended configuration runs by name."""
+overridden scenario or cell is written once to the run's folder (the run file, with the caps in force) and every
+service reads that file; and the recommended configuration runs by name."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import subprocess
 
 import pytest
 
-from fasm.cell import load_cell, load_cell_or_scenario
+from fasm.cell import load_cell, load_cell_or_scenario, load_run
 from fasm.provenance import config_hash
 from fasm.scenario import load_scenario, scenario_to_toml
-from fasm.evaluation.launcher import UpSettings, service_commands, with_overrides
+from fasm.evaluation.launcher import UpSettings, resolve, run_path, service_commands, write_run_file
 from stack_helpers import FASM
 
 FLAGS = ["--controller", "fasm", "--horizon", "5", "--p-gamma", "1500", "--set", 'controller.fallback="least-violation"',
@@ -33,36 +33,40 @@ def test_up_and_experiment_read_the_same_flags_into_the_same_settings():
 
 
 def test_the_overridden_scenario_is_one_file_that_every_service_reads(tmp_path):
-    assert with_overrides("exp1-large-fast", (), tmp_path) == "exp1-large-fast" and not list(tmp_path.iterdir())
-    path = with_overrides("exp1-large-fast", SETTINGS, tmp_path / "up")
-    assert path == str(tmp_path / "up" / "scenario.toml")
+    s = UpSettings("exp1-large-fast", settings=SETTINGS, out=tmp_path / "up")
+    resolved = resolve(s)
+    path = write_run_file(s, resolved)
+    assert path == tmp_path / "up" / "scenario.toml" and run_path(s, resolved) == path
     expected = load_scenario("exp1-large-fast", SETTINGS)
-    assert load_scenario(path) == expected and expected.controller.horizon == 5 and expected.observer.eta == 0.999
-    assert expected.controller.fallback == "least-violation" and load_scenario(path).name == "exp1-large-fast"
-    commands = service_commands(UpSettings(path), "tcp/127.0.0.1:1")
+    assert load_scenario(str(path)) == expected and expected.controller.horizon == 5 and expected.observer.eta == 0.999
+    assert expected.controller.fallback == "least-violation" and load_scenario(str(path)).name == "exp1-large-fast"
+    assert load_run(str(path)).caps == expected.controller_caps()
+    commands = service_commands(s, "tcp/127.0.0.1:1", resolved)
     assert set(commands) == {"recorder", "observer", "controller", "sim"}
-    assert all(argv[argv.index(name) + 1] == path for name, (argv, _) in commands.items())
+    assert all(argv[argv.index(name) + 1] == str(path) for name, (argv, _) in commands.items())
 
 
 def test_an_overridden_cell_is_a_cell_file_that_loads_to_the_same_cell(tmp_path):
     settings = ("controller.horizon=1", "controller.p_gamma=2000.0", "observer.eta=0.999")
-    path = with_overrides("ur5-cell", settings, tmp_path)
-    assert path == str(tmp_path / "cell.toml")
+    s = UpSettings("ur5-cell", plant="ur", robot_ip="127.0.0.9", settings=settings, out=tmp_path)
+    resolved = resolve(s)
+    path = write_run_file(s, resolved)
+    assert path == tmp_path / "cell.toml"
     expected, scenario = load_cell_or_scenario("ur5-cell", settings)
-    assert scenario is None and load_cell(path) == expected
+    assert scenario is None and load_cell(str(path)) == expected
     assert (expected.controller.horizon, expected.controller.p_gamma, expected.observer.eta) == (1, 2000.0, 0.999)
     assert expected.limits == load_cell("ur5-cell").limits and expected.perception == load_cell("ur5-cell").perception
-    commands = service_commands(UpSettings(path, plant="ur", robot_ip="127.0.0.9"), "tcp/127.0.0.1:1")
+    commands = service_commands(s, "tcp/127.0.0.1:1", resolved)
     assert set(commands) == {"observer", "controller", "ur-gateway"}
-    assert all(argv[argv.index(name) + 1] == path for name, (argv, _) in commands.items())
+    assert all(argv[argv.index(name) + 1] == str(path) for name, (argv, _) in commands.items())
 
 
 def test_a_bad_override_is_refused_before_anything_starts(tmp_path):
     from fasm.errors import ConfigError
 
     with pytest.raises(ConfigError, match="horizn"):
-        with_overrides("exp1-large-fast", ("controller.horizn=5",), tmp_path)
-    assert not (tmp_path / "scenario.toml").exists()
+        resolve(UpSettings("exp1-large-fast", settings=("controller.horizn=5",), out=tmp_path))
+    assert not list(tmp_path.iterdir())
 
 
 def test_the_recommended_scenario_is_the_recommended_configuration():

@@ -547,7 +547,7 @@ def test_up_with_a_ur_runs_the_controller_on_the_wall_clock_and_no_sim():
     assert "sim" not in cmds and cmds["ur-gateway"][1] == "gateway"
     assert "--realtime" in cmds["controller"][0] and "--lockstep" not in cmds["controller"][0]
     argv = cmds["ur-gateway"][0]
-    assert argv[argv.index("--robot-ip") + 1] == "127.0.0.3" and argv[argv.index("ur-gateway") + 1] == "exp1-large-fast"
+    assert argv[argv.index("--robot-ip") + 1] == "127.0.0.3" and argv[argv.index("ur-gateway") + 1] == "out/up/scenario.toml"
 
 
 def test_bench_gateway_reports_the_command_to_speedj_latency(tmp_path):
