@@ -15,7 +15,10 @@ Every key of a scenario file, a cell file and a sweep file (TOML): the values it
 what it means. A key left out takes its default; "not set" is a key that is off (or taken from elsewhere, as its
 meaning says) unless given. Units are SI; positions and orientations are in the world frame W (the URDF's
 `base_link`), quaternions (w, x, y, z). `fasm scenarios show NAME` and `fasm sweeps show NAME` print a built-in
-file to start from; a scenario's keys can also be set on the command line, `--set SECTION.KEY=VALUE`.
+file to start from; a scenario's keys can also be set on the command line, `--set SECTION.KEY=VALUE`. The file
+`fasm up` gives its services (DIR/scenario.toml, a cell: DIR/cell.toml) is such a file with every key written out and
+one more table, `[caps]`: the caps in force and where each came from (docs/ARCHITECTURE.md, "The configuration's
+path").
 
 This file is written by `fasm docs configuration` from the configuration types (`fasm.scenario`, `fasm.cell`,
 `fasm.controller_config`, `fasm.evaluation.sweep_file`); `tests/test_configuration_doc.py` checks that it is what
