@@ -221,7 +221,7 @@ def test_recorder_survives_and_counts_malformed_messages(client, keys, service, 
     plant = client("sim")  # each key from the identity that may put it
     ctl = client("controller")
     statuses = Inbox(plant, keys.status("recorder"), ServiceStatus)
-    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
+    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), "--no-figures", keys=keys, user="recorder")
     expected = flood(plant, [(keys.joint_state, JointState), (keys.truth, PlantTruth),
                              (keys.status("sim"), ServiceStatus)], seed=10)
     expected |= flood(client("observer"), [(keys.estimate(0), ObstacleEstimateMessage)], seed=15)
@@ -261,7 +261,7 @@ def crafted_string_length(cls: type[Message]) -> bytes:
 def test_recorder_survives_a_string_length_prefix_larger_than_the_payload(client, keys, service, tmp_path, cls):
     op = client("operator")
     statuses = Inbox(op, keys.status("recorder"), ServiceStatus)
-    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
+    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), "--no-figures", keys=keys, user="recorder")
     key, producer = (keys.status("sim"), "sim") if cls is ServiceStatus else (keys.diagnostics, "controller")
     put_reliably(client(producer), key, crafted_string_length(cls))
     counted = lambda ms: bool(ms) and dropped(ms[-1]).get(f"bad {cls.__name__}") == 1  # noqa: E731
@@ -276,7 +276,7 @@ def test_recorder_survives_a_string_length_prefix_larger_than_the_payload(client
 def test_recorder_survives_diagnostics_for_another_point_count(client, keys, service, tmp_path):
     ctl = client("controller")
     statuses = Inbox(ctl, keys.status("recorder"), ServiceStatus)
-    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), keys=keys, user="recorder")
+    rec = service("recorder", SCENARIO, "--out", str(tmp_path / "rec"), "--no-figures", keys=keys, user="recorder")
     odd = VALID[ControllerDiagnostics]  # n_obstacles 1, n_points 2
     assert odd.n_points != ur5().n_points
     ControllerDiagnostics.decode(odd.encode())  # valid as a message
