@@ -357,7 +357,7 @@ def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
     import time
 
     spec_path = tmp_path / "longer.toml"
-    spec_path.write_text(small.read_text().replace("runs = 3", "runs = 12"))
+    spec_path.write_text(small.read_text().replace("runs = 3", "runs = 6"))  # 12 records: stopped after 4
     out = tmp_path / "out"
     # The handler is set explicitly: a shell's background job starts with SIGINT ignored.
     code = "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); from fasm.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -372,9 +372,9 @@ def test_ctrl_c_stops_the_sweep_keeping_every_finished_run(small, tmp_path):
     assert proc.returncode == 130, err
     assert "run the same command to resume" in err
     kept = [json.loads(line) for line in records.read_text().splitlines()]
-    assert 4 <= len(kept) < 24
+    assert 4 <= len(kept) < 12
     resumed = run_sweep(load_sweep(str(spec_path)), out, workers=2)
-    assert resumed.complete and resumed.ran == 24 - len(kept)
+    assert resumed.complete and resumed.ran == 12 - len(kept)
 
 
 def test_the_builtin_sweeps_load_and_share_the_safety_sweeps_scenarios_where_they_say_so():
