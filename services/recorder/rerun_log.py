@@ -308,6 +308,11 @@ class RerunRecorder:
         except RuntimeError as e:  # the relay's port is taken
             raise FasmError(f"cannot serve the live view on {LOOPBACK}:{view and view.port}: {e}; give a free port "
                             "or a viewer's URL to --view") from e
+        self._log_scene(meshes, fixed)
+        self._flusher.start()
+
+    def _log_scene(self, meshes: Sequence[LinkMesh], fixed: list[tuple[str, Any, LinkMesh]]) -> None:
+        """The blueprint and the static scene: view coordinates, link meshes, the fixed links' poses, point styles."""
         self._stream.send_blueprint(blueprint(), make_active=True, make_default=True)
         self._stream.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for mesh in meshes:
@@ -324,7 +329,6 @@ class RerunRecorder:
         )
         self._stream.log(CRITICAL_POINTS, style, static=True)
         self._stream.log(EE_PATH, rr.LineStrips3D.from_fields(colors=_PATH_RGBA, radii=0.003), static=True)
-        self._flusher.start()
 
     # -- context manager ------------------------------------------------------------------------------------------
 
