@@ -264,31 +264,17 @@ def test_a_hard_stretch_does_not_slow_every_later_solve():
     assert trace.iterations.max() < 60
 
 
-@pytest.mark.parametrize("scenario_name", ["exp1-large-fast", "exp1-small-fast"])
-@pytest.mark.parametrize("backend", ["proxqp", "daqp"])
-def test_the_paper_runs_at_horizon_10_solve_every_step(scenario_name, backend):
+@pytest.mark.parametrize("scenario_name, backend", [("exp1-small-fast", "proxqp"), ("exp1-large-fast", "proxqp"),
+                                                    ("exp1-small-fast", "daqp"), ("exp1-large-fast", "daqp")])
+def test_the_paper_runs_at_horizon_10_solve_every_step_at_its_minimiser(scenario_name, backend):
     """FASM at N = 10 on the paper's fast obstacles: every step has a solution. With ProxQP's default penalty to
     reset to (mu_in 0.1), each hard step of the first second, the arm accelerating at its limits, spent its outer
     iterations driving mu_in down again, and one of them ran to the cap: a braking step with the obstacle 25 cm
     away (SolverSettings.reset_mu_in). Their iterations' p99 is 18 (ProxQP 0.8.0): it was 22-24 with the reset after
     20 inner iterations instead of 10 (SolverSettings.reset_after_inner_iterations), and it sets the step's p99.
-    DAQP, an active-set solver, finds each step's minimiser from the previous working set."""
-    from fasm.scenario import flag_settings, load_scenario
-    from fasm.evaluation.experiment import simulate
+    DAQP, an active-set solver, finds each step's minimiser from the previous working set.
 
-    settings = [*flag_settings(controller="fasm", horizon=10), f'controller.qp_solver="{backend}"']
-    trace = simulate(load_scenario(scenario_name, settings))
-    assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
-    assert set(trace.qp_status) == {"PROXQP_SOLVED" if backend == "proxqp" else "DAQP_OPTIMAL"}
-    assert set(trace.status) == {StepStatus.SOLVED}
-    if backend == "proxqp":
-        assert np.percentile(trace.iterations, 99) <= 20
-
-
-@pytest.mark.parametrize("scenario_name, backend", [("exp1-small-fast", "proxqp"), ("exp1-large-fast", "proxqp"),
-                                                    ("exp1-small-fast", "daqp"), ("exp1-large-fast", "daqp")])
-def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scenario_name, backend):
-    """A step reported solved applies the QP's minimiser. Without the duality-gap check and the objective's
+    And a step reported solved applies the QP's minimiser. Without the duality-gap check and the objective's
     normalisation, 111 steps of exp1-small-fast (one of exp1-large-fast) applied a first-stage command 5e-3 rad/s or
     more, at worst 0.26 rad/s, from the minimiser (SolverSettings.check_duality_gap, normalise_objective)."""
     from proxsuite import proxqp
@@ -311,8 +297,13 @@ def test_every_solved_step_of_the_paper_runs_at_horizon_10_is_the_minimiser(scen
         return controller
 
     settings = [*flag_settings(controller="fasm", horizon=10), f'controller.qp_solver="{backend}"']
-    simulate(load_scenario(scenario_name, settings), controller_factory=recording_controller)
-    assert len(solved) > 1000
+    trace = simulate(load_scenario(scenario_name, settings), controller_factory=recording_controller)
+    assert not trace.braking.any(), [trace.qp_status[i] for i in np.flatnonzero(trace.braking)]
+    assert set(trace.qp_status) == {"PROXQP_SOLVED" if backend == "proxqp" else "DAQP_OPTIMAL"}
+    assert set(trace.status) == {StepStatus.SOLVED}
+    if backend == "proxqp":
+        assert np.percentile(trace.iterations, 99) <= 20
+    assert len(solved) == len(trace.t_s)
     errors = []
     for qp, u0 in solved:
         exact = proxqp.dense.QP(qp.n, 0, qp.m, True)
