@@ -21,7 +21,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     out = Path(args.out or f"out/{scenario.name}")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    result = run_experiment(scenario, progress=progress(f"{scenario.name} ({scenario.controller.kind}, N={scenario.controller.horizon})"))
+    result = run_experiment(scenario, progress=progress(f"{scenario.name} ({scenario.cell.controller.kind}, N={scenario.cell.controller.horizon})"))
     write_metrics(out / "metrics.json", result.metrics, scenario)
     figures = write_figures(result, out)
     print(summary_text(result.metrics, time.perf_counter() - t0))

@@ -69,7 +69,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario, flag_settings(delay_s=args.delay_s))
     wait_for = tuple(n for n in args.wait_for.split(",") if n)
     if args.control_rate_hz is not None:
-        control_rate_hz(args.control_rate_hz, sc.controller.ts_s)  # the controller's own check
+        control_rate_hz(args.control_rate_hz, sc.cell.controller.ts_s)  # the controller's own check
     settings = SimSettings(args.lockstep, args.command_timeout_s, wait_for, duration_s=args.duration_s,
                            control_rate_hz=args.control_rate_hz)
     return main(connection_from_args(args), keys(args), sc, settings)

@@ -52,11 +52,11 @@ def bench_controller(scenario_name: str, horizon: int, kind: str = "fasm", repea
     else:
         raise ConfigError(f"--obstacles {obstacles}: choose 1 (the paper's scenarios) or 3 (the hard runs)")
     if robot_model is not None:
-        runs = [(name, sc.replace(controller=dataclasses.replace(sc.controller, robot_model=robot_model)))
+        runs = [(name, sc.replace(controller=dataclasses.replace(sc.cell.controller, robot_model=robot_model)))
                 for name, sc in runs]
     since = cpu_ticks()
     traces = {name: [simulate(scenario) for _ in range(max(1, repeat))] for name, scenario in runs}
-    first = runs[0][1].controller
+    first = runs[0][1].cell.controller
     result = {
         "scenario": scenario_name if obstacles == 1 else "hard three-obstacle runs",
         "obstacles": obstacles,

@@ -63,7 +63,7 @@ def starts_inside_margin(scenario: Scenario, points0_W: np.ndarray) -> bool:
     observer margin r_d plus d_min): H < 0 from the first estimate on, where FASM's decay rates relax the CBFSC."""
     from fasm.cell import observer_margin_m
 
-    margin = observer_margin_m(scenario.cell) + scenario.controller.d_min_m
+    margin = observer_margin_m(scenario.cell) + scenario.cell.controller.d_min_m
     return any(float(np.min(np.linalg.norm(points0_W - np.asarray(o.position_at(0.0)), axis=1))) - o.radius_m < margin
                for o in scenario.obstacles)
 
@@ -76,7 +76,7 @@ def fixed_link_reason(scenario: Scenario, q0_rad: np.ndarray) -> str | None:
     for every q."""
     if not scenario.obstacles:
         return None
-    ts, dt = scenario.controller.ts_s, scenario.plant.substep_s
+    ts, dt = scenario.cell.controller.ts_s, scenario.plant.substep_s
     n = int(round(scenario.task.duration_s / ts)) * max(1, int(round(ts / dt)))
     times = dt * np.arange(1, n + 1)  # the substeps the judge sees, t = dt, 2 dt, ...
     if not all(_misses_the_fixed_links(o, times) for o in scenario.obstacles):

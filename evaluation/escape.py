@@ -185,7 +185,7 @@ class EscapeResult:
 # -- the replay: the proof ------------------------------------------------------------------------------------
 
 def _steps(scenario: Scenario) -> tuple[int, int]:
-    ts = scenario.controller.ts_s
+    ts = scenario.cell.controller.ts_s
     return int(round(scenario.task.duration_s / ts)), max(1, int(round(ts / scenario.plant.substep_s)))
 
 
@@ -194,7 +194,7 @@ def replay(scenario: Scenario, u_rad_s: np.ndarray, robot: RobotModel | None = N
     every substep: a collision is a link's collision mesh within an obstacle (body, MuJoCo's distance, as the
     sweep's `collided`) or a barrier point strictly inside a true obstacle sphere (points)."""
     robot = robot or ur5()
-    c = scenario.controller
+    c = scenario.cell.controller
     n_steps, substeps = _steps(scenario)
     u = np.asarray(u_rad_s, dtype=float)
     if u.shape != (n_steps, robot.nq):
@@ -271,7 +271,7 @@ def hold_steps(scenario: Scenario, settings: EscapeSettings) -> int:
     """Control steps at the start whose command is zero: those before the first measurement arrives."""
     if not settings.hold_until_seen:
         return 0
-    return max(0, math.ceil(scenario.sensor.latency_s / scenario.controller.ts_s - 1e-9))
+    return max(0, math.ceil(scenario.sensor.latency_s / scenario.cell.controller.ts_s - 1e-9))
 
 
 # -- the search -----------------------------------------------------------------------------------------------
@@ -317,7 +317,7 @@ def _repulsive_wish(scenario: Scenario, elements: Elements, model: PlantModel, e
     """Joint velocities pushing every element away from where each obstacle (its spheres) will be lookahead_s
     later, weighted by closeness (a potential field with foresight): a heuristic start for IPOPT."""
     spheres = [obstacle_spheres(o, excess_m) for o in scenario.obstacles]
-    u_max = scenario.controller.u_max_rad_s
+    u_max = scenario.cell.controller.u_max_rad_s
     robot, start, end = elements.robot, elements.start, elements.end
 
     def wish(k: int, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
@@ -354,7 +354,7 @@ class EscapeProblem:
         from fasm.evaluation.escapability import point_speed_bounds
 
         self.scenario, self.robot, self.settings = scenario, robot, settings
-        c = scenario.controller
+        c = scenario.cell.controller
         self.config = c
         self.q0 = initial_configuration(scenario, robot)
         self.n_steps, _ = _steps(scenario)
@@ -512,7 +512,7 @@ def find_escape(scenario: Scenario, robot: RobotModel | None = None, settings: E
     rep, commands, name, s, status = best
     return EscapeResult(run, ESCAPE_SHOWN if rep.escapes else UNDECIDED, found, rep.escapes, rep.min_clearance_m,
                         rep.worst_part, rep.worst_obstacle, rep.worst_time_s, name, s, status,
-                        time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.controller.ts_s, kind)
+                        time.perf_counter() - t0, attempts, commands, problem.k_hold * scenario.cell.controller.ts_s, kind)
 
 
 def collided_runs(table: Path, labels: list[str], robot_model: str = "body") -> list[int]:

@@ -143,7 +143,7 @@ def simulate(scenario: Scenario, robot: RobotModel | None = None, progress: Call
                                       expected_obstacles=len(sc.obstacles), clock=lambda: plant.t_s)
     supervisor.observer(True)  # the observer's liveliness token
     gains = observer_gains(sc.cell)
-    observers = [GpioObserver(i, o.radius_m, gains, sc.observer.use_margin, sc.observer.start_at_rest, o.half_axis_W)
+    observers = [GpioObserver(i, o.radius_m, gains, sc.cell.observer.use_margin, sc.cell.observer.start_at_rest, o.half_axis_W)
                  for i, o in enumerate(sc.obstacles)]
     sensor = ObstacleSensor(sc.sensor, sc.obstacles)
     ts = cfg.ts_s

@@ -43,7 +43,7 @@ class RunSeries:
 
 def run_series(result: RunResult) -> RunSeries:
     """The curves of one run; gamma_e's maximum is the metrics' max_gamma_e with one obstacle."""
-    tr, c = result.trace, result.scenario.controller
+    tr, c = result.trace, result.scenario.cell.controller
     K = len(tr.t_s)
     if tr.H_m.shape[1]:
         H_e = np.where(np.isfinite(tr.H_m[:, :, 0]), tr.H_m[:, :, 0], np.inf)  # (K, M)

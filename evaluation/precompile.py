@@ -44,7 +44,7 @@ def precompile(say: Callable[[str], None] = print) -> int:
     t0 = time.perf_counter()
     for name, settings in VARIANTS:
         base = load_scenario(name)
-        controller = dataclasses.replace(base.controller, **settings)
+        controller = dataclasses.replace(base.cell.controller, **settings)
         simulate(base.replace(controller=controller, task=base.task.cut(RUN_S)))
     found = kernels()
     ready = sum(1 for d in found.values() if d.signatures)

@@ -261,7 +261,7 @@ def record_scenario(scenario, name: str, corpus: Corpus, robot: RobotModel | Non
 
     run = len(corpus.runs)
     info: dict[str, Any] = {"name": name, "n_obstacles": len(scenario.obstacles),
-                            "horizon": scenario.controller.horizon,
+                            "horizon": scenario.cell.controller.horizon,
                             "scenario_sha256": config_hash(scenario_to_toml(scenario))}
 
     def factory(config: MPCConfig, robot_model: RobotModel) -> RecordingController:

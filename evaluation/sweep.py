@@ -91,7 +91,7 @@ def nominal_motion(spec: SweepSpec, robot: RobotModel | None = None) -> Nominal:
     robot = robot or ur5()
     base = base_scenario(spec)
     ideal = base.replace(plant=PlantSettings(substep_s=base.plant.substep_s),
-                         controller=dataclasses.replace(base.controller, qp_solver=NOMINAL_QP_SOLVER,
+                         controller=dataclasses.replace(base.cell.controller, qp_solver=NOMINAL_QP_SOLVER,
                                                         fallback="brake"))
     trace = simulate(ideal, robot)
     return Nominal(trace.t_s, np.stack([robot.point_positions(q) for q in trace.q_rad]))
@@ -138,7 +138,7 @@ def draw_run(spec: SweepSpec, nominal: Nominal, index: int) -> RunSpec:
 def controller_scenario(run: RunSpec, choice: ControllerChoice) -> Scenario:
     """The run's scenario with the controller `choice` runs: its kind and horizon, and its P_gamma and robot model if
     it has them."""
-    controller = choice.config(run.scenario.controller)
+    controller = choice.config(run.scenario.cell.controller)
     return run.scenario.replace(controller=controller)
 
 
@@ -171,7 +171,7 @@ def judge(run: RunSpec, choice: ControllerChoice, seed: int, goal_tolerance_m: f
     row = {
         "run": run.index, "seed": seed, "controller": choice.label, "kind": choice.kind, "solver": choice.solver,
         "horizon": choice.horizon,
-        "p_gamma": scenario.controller.p_gamma, "n_obstacles": len(obstacles),
+        "p_gamma": scenario.cell.controller.p_gamma, "n_obstacles": len(obstacles),
         "max_speed_m_s": max(float(np.linalg.norm(o.velocity_m_s)) for o in obstacles),
         "max_radius_m": max(o.radius_m for o in obstacles),
         "sensor_rate_hz": scenario.sensor.rate_hz, "sensor_noise_m": scenario.sensor.noise_std_m,
@@ -226,7 +226,7 @@ def _draw_runs(spec: SweepSpec, done: dict) -> tuple[list, dict[int, dict], set[
     decides (the same for every controller) and the runs the controllers run on (all, or the escapable ones)."""
     robot = ur5()
     nominal = nominal_motion(spec, robot)
-    bounds = point_speed_bounds(robot, load_scenario(spec.base).controller.u_max_rad_s)
+    bounds = point_speed_bounds(robot, load_scenario(spec.base).cell.controller.u_max_rad_s)
     points0 = nominal.points_W[0]
     q0 = initial_configuration(load_scenario(spec.base), robot)
     todo = []

@@ -306,7 +306,7 @@ def sweep_from_dict(data: dict[str, Any], source: str) -> SweepSpec:
         base = load_scenario(file.base)
         for i, choice in enumerate(file.controllers):  # as the runs make them
             try:
-                choice.config(base.controller)
+                choice.config(base.cell.controller)
             except ConfigError as e:
                 raise ConfigError(f"[controllers[{i}]] {e}") from e
         for rate in (file.sensor.rate_hz.lo, file.sensor.rate_hz.hi):  # the cell checks its observer at each rate

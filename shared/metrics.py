@@ -130,7 +130,7 @@ def trigger_note(scenario: Scenario, baseline: Trace | None, trigger_s: float | 
 
 def compute_metrics(scenario: Scenario, trace: Trace, baseline: Trace | None) -> dict:
     """The run's summary, SI units (see docs/RESULTS.md for each definition)."""
-    c = scenario.controller
+    c = scenario.cell.controller
     gamma_e = trace.gamma[:, :, 0] if trace.gamma.shape[1] else np.full((len(trace.t_s), 1), np.nan)
     final_pos_err = float(np.linalg.norm(trace.ee_pos_W[-1] - trace.ref_pos_W[-1]))
     final_rot_err = rotation_angle_between(trace.ee_quat_wxyz[-1], trace.ref_quat_wxyz[-1])

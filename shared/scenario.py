@@ -1,4 +1,4 @@
-"""Scenarios: an experiment on a cell (its controller and observer) with a task, obstacles, plant and sensor.
+"""Scenarios: a cell (its controller and observer) and an experiment on it (a task, obstacles, plant and sensor).
 
 A scenario is a TOML file; the paper's experiments are built in (`fasm.scenarios`). Its [controller] and [observer]
 form its cell (:mod:`fasm.cell`), or `cell = "NAME-OR-PATH"` takes a cell file's, which the scenario's sections
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 
 from fasm.cell import (CONTROLLER_NOT_IN_FILES as NOT_IN_FILES, SCENARIO_SENSORS, Cap, Caps, Cell, ObserverSettings,
-                       cell_from_dict, controller_caps, split_caps)
+                       PerceptionSensor, cell_from_dict, controller_caps, split_caps)
 from fasm.config import coerce, from_table
 from fasm.controller_config import MPCConfig
 from fasm.errors import ConfigError
@@ -182,51 +182,74 @@ class ObstacleSettings:
 
 
 @dataclass(frozen=True)
-class Scenario:
-    """An experiment: the task, the cell's controller and observer, the plant, the sensor and the obstacles."""
+class Experiment:
+    """What a scenario adds to its cell: the task, the simulated plant, the obstacle sensor and the obstacles."""
 
-    name: str  # the scenario's name (default: the file's name without .toml)
     task: Task
-    description: str = ""  # what the scenario is, one line
-    controller: MPCConfig = field(default_factory=MPCConfig)  # max_obstacles follows the obstacles
-    observer: ObserverSettings = field(default_factory=ObserverSettings)
     plant: PlantSettings = field(default_factory=PlantSettings)
     sensor: SensorSettings = field(default_factory=SensorSettings)
     obstacles: tuple[ObstacleSettings, ...] = ()
-    # The cell file named by `cell = ...` ("": none) and the cell the file's sections made of it, [controller] and
-    # [observer] aside (those are the fields above). None: the scenario's own cell, one obstacle slot per obstacle.
-    cell_file: str = ""
-    cell_base: Cell | None = None
+
+
+EXPERIMENT_SECTIONS = tuple(f.name for f in dataclasses.fields(Experiment))
+CELL_PARTS = ("controller", "observer")  # what `Scenario.replace` replaces inside the cell
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """An experiment on a cell: `cell` is the cell it runs (its controller and observer, measurements at the sensor's
+    rate, the simulation's clock), `experiment` the task, plant, sensor and obstacles."""
+
+    name: str  # the scenario's name (default: the file's name without .toml)
+    cell: Cell
+    experiment: Experiment
+    description: str = ""  # what the scenario is, one line
+    cell_file: str = ""  # the cell file named by `cell = ...` ("": none)
+    # True: the scenario's own cell, made of its [controller] and [observer] alone, named as the scenario, with one
+    # obstacle slot per obstacle; false: a cell file's or the scenario's cell sections' (obstacle_slots, [limits], ...).
+    own_cell: bool = True
     source: str = field(default="", compare=False)  # the file it was read from, for messages
 
-    def replace(self, **sections: Any) -> "Scenario":
-        return dataclasses.replace(self, **sections)
+    @property
+    def task(self) -> Task:
+        return self.experiment.task
 
     @property
-    def cell(self) -> Cell:
-        """The cell the experiment runs: its controller and observer, the sensor's rate, the simulation's clock."""
-        if self.cell_base is None:
-            where = self.source_name
-            return Cell(name=self.name, description=self.description, controller=self.controller,
-                        obstacle_slots=max(1, len(self.obstacles)), observer=self.observer,
-                        measurement_rate_hz=self.sensor.rate_hz, perception=SCENARIO_SENSORS, clock="sim",
-                        sources=(("controller", where), ("observer", where)))
-        listed = {p.sensor_id for p in self.cell_base.perception}
-        perception = self.cell_base.perception + tuple(p for p in SCENARIO_SENSORS if p.sensor_id not in listed)
-        return dataclasses.replace(self.cell_base, controller=self.controller, observer=self.observer,
-                                   measurement_rate_hz=self.sensor.rate_hz, perception=perception, clock="sim")
+    def plant(self) -> PlantSettings:
+        return self.experiment.plant
+
+    @property
+    def sensor(self) -> SensorSettings:
+        return self.experiment.sensor
+
+    @property
+    def obstacles(self) -> tuple[ObstacleSettings, ...]:
+        return self.experiment.obstacles
+
+    def replace(self, **sections: Any) -> "Scenario":
+        """The scenario with `sections` replaced: controller and observer inside its cell, task, plant, sensor and
+        obstacles inside its experiment, the rest (name, description, cell, experiment, ...) as fields. Its cell
+        follows: measurements at the sensor's rate, and an own cell's name, description and obstacle slots."""
+        parts = {k: sections.pop(k) for k in CELL_PARTS if k in sections}
+        changes = {k: sections.pop(k) for k in EXPERIMENT_SECTIONS if k in sections}
+        experiment = dataclasses.replace(sections.pop("experiment", self.experiment), **changes)
+        scenario = dataclasses.replace(self, experiment=experiment, **sections)
+        cell = scenario.cell
+        return dataclasses.replace(scenario, cell=run_cell(
+            None if scenario.own_cell else cell, experiment, parts.get("controller", cell.controller),
+            parts.get("observer", cell.observer), scenario.name, scenario.description, scenario.source_name))
 
     @property
     def source_name(self) -> str:
         """The scenario's file name, e.g. "exp1-large-fast.toml" (for messages)."""
-        return (self.source or f"{self.name}.toml").rsplit("/", 1)[-1]
+        return _file_name(self.source, self.name)
 
     def controller_settings(self, max_obstacles: int | None = None) -> MPCConfig:
         """[controller] as the controller runs it in this scenario: `max_obstacles` obstacle slots (default the
         cell's), and with accel_limit_from_plant the plant's acceleration cap as its own (none for a plant without
         one)."""
         slots = self.cell.obstacle_slots if max_obstacles is None else max_obstacles
-        c = dataclasses.replace(self.controller, max_obstacles=slots)
+        c = dataclasses.replace(self.cell.controller, max_obstacles=slots)
         if c.accel_limit_from_plant:
             c = dataclasses.replace(c, accel_limit_rad_s2=self.plant.accel_limit_rad_s2, accel_limit_from_plant=False)
         return c
@@ -234,6 +257,38 @@ class Scenario:
     def controller_caps(self, accel: Cap | None = None, max_speed: Cap | None = None) -> Caps:
         """The caps the controller plans with in this scenario and where each came from (a flag's if given)."""
         return controller_caps(self.cell, self.plant.accel_limit_rad_s2, self.source_name, accel, max_speed)
+
+
+def _file_name(source: str, name: str) -> str:
+    return (source or f"{name}.toml").rsplit("/", 1)[-1]
+
+
+def run_cell(base: Cell | None, experiment: Experiment, controller: MPCConfig, observer: ObserverSettings,
+             name: str, description: str, where: str) -> Cell:
+    """The cell an experiment runs: `base` (a cell file's or the scenario's cell sections') with `controller`,
+    `observer`, the sensor's measurement rate, the simulation's clock and the simulator's sensors beside its own;
+    or (None) the scenario's own cell of `controller` and `observer` alone, named `name`, one obstacle slot per
+    obstacle, both from file `where`."""
+    rate_hz = experiment.sensor.rate_hz
+    if base is None:
+        return Cell(name=name, description=description, controller=controller,
+                    obstacle_slots=max(1, len(experiment.obstacles)), observer=observer, measurement_rate_hz=rate_hz,
+                    perception=SCENARIO_SENSORS, clock="sim", sources=(("controller", where), ("observer", where)))
+    listed = {p.sensor_id for p in base.perception}
+    perception = base.perception + tuple(p for p in SCENARIO_SENSORS if p.sensor_id not in listed)
+    return dataclasses.replace(base, controller=controller, observer=observer, measurement_rate_hz=rate_hz,
+                               perception=perception, clock="sim")
+
+
+def listed_perception(cell: Cell) -> tuple[PerceptionSensor, ...]:
+    """The sensors a scenario's files list for its cell: the cell's without the simulator's sensors that
+    `run_cell` added after them (an own cell lists none)."""
+    sensors = cell.perception
+    for added in (SCENARIO_SENSORS, SCENARIO_SENSORS[1:], SCENARIO_SENSORS[:1]):
+        head, tail = sensors[: len(sensors) - len(added)], sensors[len(sensors) - len(added):]
+        if tail == added and not {p.sensor_id for p in added} & {p.sensor_id for p in head}:
+            return head
+    return sensors
 
 
 def _check_vector(name: str, value: tuple[float, ...], size: int) -> None:
@@ -307,27 +362,20 @@ def scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
                 raise ConfigError(f"obstacles[{i}].waypoints must be a list of [t_s, x, y, z] rows")
             rows = tuple(coerce(row, tuple[float, ...], f"obstacles[{i}].waypoints[{j}]") for j, row in enumerate(rows))
             obstacles.append(from_table(ObstacleSettings, table, f"obstacles[{i}]", waypoints=rows))
-        cell_file, cell_base = _scenario_cell(data, source, len(obstacles))
-        if cell_base is not None:
-            controller, observer = cell_base.controller, cell_base.observer
+        experiment = Experiment(task=task, plant=from_table(PlantSettings, data.get("plant", {}), "plant"),
+                                sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
+                                obstacles=tuple(obstacles))
+        name, description = str(data.get("name", Path(source).stem)), str(data.get("description", ""))
+        cell_file, base = _scenario_cell(data, source, len(obstacles))
+        if base is not None:
+            controller, observer = base.controller, base.observer
         else:
             controller = from_table(MPCConfig, data.get("controller", {}), "controller", skip=NOT_IN_FILES)
             observer = from_table(ObserverSettings, data.get("observer", {}), "observer")
-        scenario = Scenario(
-            name=str(data.get("name", Path(source).stem)),
-            description=str(data.get("description", "")),
-            task=task,
-            controller=controller,
-            observer=observer,
-            cell_file=cell_file,
-            cell_base=cell_base,
-            source=source,
-            plant=from_table(PlantSettings, data.get("plant", {}), "plant"),
-            sensor=from_table(SensorSettings, data.get("sensor", {}), "sensor"),
-            obstacles=tuple(obstacles),
-        )
-        _ = scenario.cell  # the cell it runs, made and so checked (the observer's bound at the sensor's rate)
-        return scenario
+        # the cell it runs, made and so checked (the observer's bound at the sensor's rate)
+        cell = run_cell(base, experiment, controller, observer, name, description, _file_name(source, name))
+        return Scenario(name=name, cell=cell, experiment=experiment, description=description, cell_file=cell_file,
+                        own_cell=base is None, source=source)
     except (ConfigError, TypeError, ValueError) as e:
         raise ConfigError(f"{source}: {e}") from e
 
@@ -454,22 +502,23 @@ def scenario_to_toml(scenario: Scenario) -> str:
     lines = [f"name = {_toml_value(scenario.name)}", f"description = {_toml_value(scenario.description)}"]
     if scenario.cell_file:
         lines.append(f"cell = {_toml_value(scenario.cell_file)}")
-    if scenario.cell_base is not None:
-        cell = scenario.cell_base
+    cell = scenario.cell
+    if not scenario.own_cell:
         lines += [f"obstacle_slots = {cell.obstacle_slots}", f"track_timeout_s = {_toml_value(cell.track_timeout_s)}",
                   f"clock_tolerance_s = {_toml_value(cell.clock_tolerance_s)}"]
-        limits = _toml_table(scenario.cell_base.limits)
+        limits = _toml_table(cell.limits)
         lines += ["", "[limits]"] + limits if limits else []
     lines += ["", "[task]"] + _toml_table(scenario.task, skip=("legs",))
     for leg in scenario.task.legs:
         lines += ["", "[[task.legs]]"] + _toml_table(leg)
-    for section in ("controller", "observer", "plant", "sensor"):
-        lines += ["", f"[{section}]"] + _toml_table(getattr(scenario, section), skip=NOT_IN_FILES)
+    for section, part in (("controller", cell.controller), ("observer", cell.observer), ("plant", scenario.plant),
+                          ("sensor", scenario.sensor)):
+        lines += ["", f"[{section}]"] + _toml_table(part, skip=NOT_IN_FILES)
     for obstacle in scenario.obstacles:
         skip: tuple[str, ...] = ("position_m", "velocity_m_s") if obstacle.waypoints else ("waypoints",)
         skip += ("shape", "half_axis_m") if obstacle.shape == "sphere" else ()
         lines += ["", "[[obstacles]]"] + _toml_table(obstacle, skip=skip)
-    for sensor in scenario.cell_base.perception if scenario.cell_base is not None else ():
+    for sensor in listed_perception(cell):
         lines += ["", "[[perception]]"] + _toml_table(sensor)
     return "\n".join(lines) + "\n"
 
@@ -502,7 +551,8 @@ def initial_configuration(scenario: Scenario, robot: RobotModel) -> np.ndarray:
     """The joint angles [rad] of the task's start pose, on the inverse-kinematics branch that ik_seed_rad picks."""
     task = scenario.task
     q0 = robot.inverse_kinematics(np.array(task.start_position_m), np.array(task.quat_wxyz) / np.linalg.norm(task.quat_wxyz), np.array(task.ik_seed_rad))
-    lo, hi = np.array(scenario.controller.joint_min_rad), np.array(scenario.controller.joint_max_rad)
+    c = scenario.cell.controller
+    lo, hi = np.array(c.joint_min_rad), np.array(c.joint_max_rad)
     if np.any(q0 < lo) or np.any(q0 > hi):
         raise ConfigError(
             f"{scenario.name}: the start pose's inverse kinematics from ik_seed_rad gives q={np.round(q0, 3).tolist()}, "

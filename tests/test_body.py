@@ -199,7 +199,7 @@ def test_the_body_model_keeps_the_forearm_clear_where_the_points_let_it_in(robot
     base = exp1_scenario.replace(obstacles=(obstacle,), task=exp1_scenario.task.cut(2.4))
     results = {}
     for model in ("points", "body"):
-        scenario = base.replace(controller=dataclasses.replace(base.controller, robot_model=model))
+        scenario = base.replace(controller=dataclasses.replace(base.cell.controller, robot_model=model))
         results[model] = simulate(scenario, robot)
     assert results["points"].min_body_clearance_m < 0.0  # a link went in with the points clear
     assert results["points"].collided_points is False

@@ -149,7 +149,7 @@ def test_fasm_n1_avoids_a_moving_forearm_capsule(robot):
     sc = load_scenario(str(CASES / "capsule-forearm.toml"))
     o = sc.obstacles[0]
     assert o.shape == "capsule" and o.radius_m == 0.05 and 2 * np.linalg.norm(o.half_axis_W) == pytest.approx(0.3)
-    assert np.linalg.norm(o.velocity_m_s) > 0 and sc.controller.kind == "fasm" and sc.controller.horizon == 1
+    assert np.linalg.norm(o.velocity_m_s) > 0 and sc.cell.controller.kind == "fasm" and sc.cell.controller.horizon == 1
 
     blind = simulate(sc.replace(obstacles=()), robot)
     points = np.stack([robot.point_positions(q) for q in blind.q_rad])

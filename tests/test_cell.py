@@ -88,7 +88,7 @@ def test_a_cell_without_a_plant_cannot_take_the_plants_cap(tmp_path):
 def test_a_scenarios_own_cell_is_its_controller_and_observer(name):
     sc = load_scenario(name)
     cell = sc.cell
-    assert cell.controller is sc.controller and cell.observer is sc.observer
+    assert cell is sc.cell and not hasattr(sc, "controller") and not hasattr(sc, "observer")  # one copy, made once
     assert cell.obstacle_slots == max(1, len(sc.obstacles)) and cell.clock == "sim"
     assert cell.limits.accel_limit_rad_s2 is None and cell.limits.max_speed_rad_s is None
     assert sc.controller_settings() == sc.controller_settings(max_obstacles=len(sc.obstacles))
@@ -111,8 +111,8 @@ def test_a_scenario_on_a_cell_file_takes_it_and_overrides_it_key_by_key(tmp_path
     sc = load_scenario(write(tmp_path / "on-cell.toml", text))
     cell, ur5 = sc.cell, load_cell("ur5-cell")
     assert (cell.name, cell.clock, cell.obstacle_slots, sc.cell_file) == ("ur5-cell", "sim", 2, "ur5-cell")
-    assert sc.controller == dataclasses.replace(ur5.controller, horizon=3, u_max_rad_s=0.5)
-    assert sc.observer == dataclasses.replace(ur5.observer, eta=0.999)
+    assert sc.cell.controller == dataclasses.replace(ur5.controller, horizon=3, u_max_rad_s=0.5)
+    assert sc.cell.observer == dataclasses.replace(ur5.observer, eta=0.999)
     # the cell's sensors, and the simulator's, which the experiment runs
     assert [p.sensor_id for p in cell.perception] == [p.sensor_id for p in ur5.perception] + ["sim"]
     assert sc.controller_settings().max_obstacles == 2
@@ -142,7 +142,7 @@ def test_a_scenario_of_its_own_cell_may_set_its_limits_and_slots(tmp_path):
     text = text.replace('description = ', 'obstacle_slots = 2\ndescription = ', 1) + "\n[limits]\naccel_limit_rad_s2 = 1.4\n"
     sc = load_scenario(write(tmp_path / "own.toml", text))
     assert sc.cell_file == "" and sc.cell.name == "exp1-large-fast" and sc.cell.obstacle_slots == 2
-    assert sc.controller.accel_limit_rad_s2 == 1.4 and sc.controller_caps().accel == Cap(1.4, "own.toml [limits]")
+    assert sc.cell.controller.accel_limit_rad_s2 == 1.4 and sc.controller_caps().accel == Cap(1.4, "own.toml [limits]")
     assert sc.controller_settings().accel_limit_rad_s2 == 1.4
     assert load_scenario(write(tmp_path / "again.toml", scenario_to_toml(sc))) == sc
 
@@ -153,7 +153,7 @@ def test_the_observer_of_a_scenarios_cell_runs_at_the_sensors_rate(name):
     from fasm.gpio_bound import GpioGains, gpio_bound
 
     sc = load_scenario(name)
-    o = sc.observer
+    o = sc.cell.observer
     assert observer_gains(sc.cell) == GpioGains(tuple(o.alpha), 1.0 / sc.sensor.rate_hz, o.eta, o.delta_cm)
     slow = sc.replace(sensor=dataclasses.replace(sc.sensor, rate_hz=10.0))
     assert observer_gains(slow.cell).ts_s == pytest.approx(0.1)
@@ -201,7 +201,7 @@ def test_a_scenario_may_list_its_cells_sensors_and_round_trips_them(tmp_path):
     data["perception"] = [{"sensor_id": "phantom", "clock_offset_s": 2.0, "default_radius_m": 0.1}]
     data["track_timeout_s"] = 0.8
     sc = scenario_from_dict(data, "offset.toml")
-    assert sc.controller == load_scenario("exp1-large-fast").controller  # the experiment's own controller still
+    assert sc.cell.controller == load_scenario("exp1-large-fast").cell.controller  # the experiment's own controller still
     cell = sc.cell
     assert [(p.sensor_id, p.clock_offset_s) for p in cell.perception] == [("phantom", 2.0), ("sim", 0.0)]
     assert cell.track_timeout_s == 0.8 and cell.clock == "sim" and cell.obstacle_slots == 1

@@ -129,7 +129,7 @@ def test_the_convenience_flags_are_settings_applied_after_set():
     base = load_scenario("exp1-large-fast")
     changed = load_scenario("exp1-large-fast", ("controller.horizon=7", *flags))
     assert changed.name == base.name == "exp1-large-fast"
-    assert changed.controller == dataclasses.replace(base.controller, kind="mpc-dc", horizon=3, p_gamma=150.0)
+    assert changed.cell.controller == dataclasses.replace(base.cell.controller, kind="mpc-dc", horizon=3, p_gamma=150.0)
     assert changed.plant == dataclasses.replace(base.plant, delay_s=0.04)
     with pytest.raises(ConfigError, match=r"--delay-s -0.1: expected a delay >= 0 s"):
         flag_settings(delay_s=-0.1)

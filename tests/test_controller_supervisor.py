@@ -199,7 +199,7 @@ def test_next_period_keeps_the_grid_and_counts_the_periods_a_late_loop_skips(sce
 
 def test_the_default_rate_is_one_step_per_prediction_step(scenario, robot):
     sup, _, _ = make(scenario, robot)
-    assert sup.period_s == scenario.controller.ts_s
+    assert sup.period_s == scenario.cell.controller.ts_s
 
 
 def test_lockstep_never_brakes_for_want_of_a_state(scenario, robot, q0):

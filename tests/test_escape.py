@@ -91,12 +91,12 @@ def test_slow_obstacle_at_the_end_effector_has_a_verified_escape_for_the_points(
     result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",), robot_model="points"))
     assert result.verdict == ESCAPE_SHOWN and result.verified and result.found and result.robot_model == "points"
     assert result.min_clearance_m > 0.005  # the margin the search aims for, with room to spare
-    assert np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
+    assert np.abs(result.commands_rad_s).max() <= scenario.cell.controller.u_max_rad_s
     # The sweep's own judge agrees on the commands, and so does the replay's clearance with simulate's fine distance.
     assert judged_by_simulate(scenario, result.commands_rad_s, robot, "points") == (False, False)
     trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points),
                      measure_body=False)
-    assert trace.min_h_fine_m + scenario.controller.d_min_m == pytest.approx(result.min_clearance_m, abs=1e-9)
+    assert trace.min_h_fine_m + scenario.cell.controller.d_min_m == pytest.approx(result.min_clearance_m, abs=1e-9)
     json.dumps(result.to_json())  # the record is plain JSON
 
 
@@ -110,7 +110,7 @@ def test_an_arm_hit_between_its_points_escapes_on_the_body(robot):
     assert fixed_link_reason(scenario, initial_configuration(scenario, robot)) is None
     result = find_escape(scenario, robot, EscapeSettings(guesses=("rest",)))
     assert result.verdict == ESCAPE_SHOWN and result.verified and result.robot_model == "body"
-    assert result.min_clearance_m > 0.005 and np.abs(result.commands_rad_s).max() <= scenario.controller.u_max_rad_s
+    assert result.min_clearance_m > 0.005 and np.abs(result.commands_rad_s).max() <= scenario.cell.controller.u_max_rad_s
     # simulate's judge on the meshes agrees with the replay to the distance and the link, and the points stay clear.
     trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(result.commands_rad_s, cfg, rob.n_points))
     assert not trace.collided and not trace.collided_points and not trace.joint_limits_violated

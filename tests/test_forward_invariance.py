@@ -91,13 +91,13 @@ SETTINGS = settings(max_examples=25, deadline=None, database=None, derandomize=T
 @SETTINGS
 @given(case=cases)
 def test_fasm_horizon_1_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, case):
-    run_case(robot, exp1_scenario.controller, start_q, case, horizon=1)
+    run_case(robot, exp1_scenario.cell.controller, start_q, case, horizon=1)
 
 
 @SETTINGS
 @given(case=cases)
 def test_fasm_horizon_5_keeps_every_barrier_point_safe_while_chasing_an_unsafe_target(robot, exp1_scenario, start_q, case):
-    run_case(robot, exp1_scenario.controller, start_q, case, horizon=5)
+    run_case(robot, exp1_scenario.cell.controller, start_q, case, horizon=5)
 
 
 # Found by a random run of the test above: with P_gamma = 1 the N = 5 QP fails while a 3 cm/s
@@ -110,4 +110,4 @@ BRAKING_LETS_THE_OBSTACLE_IN = {"dq": [0.0, 0.0, 0.25, 0.0, 0.0, 0.0], "directio
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason="braking after a failed QP lets a moving obstacle into the margin r_d")
 def test_fasm_horizon_5_found_case_braking_lets_the_obstacle_into_the_margin(robot, exp1_scenario, start_q):
-    run_case(robot, exp1_scenario.controller, start_q, BRAKING_LETS_THE_OBSTACLE_IN, horizon=5, precondition=starts_outside)
+    run_case(robot, exp1_scenario.cell.controller, start_q, BRAKING_LETS_THE_OBSTACLE_IN, horizon=5, precondition=starts_outside)

@@ -29,7 +29,7 @@ def static_estimate(centre: np.ndarray, radius: float = SMALL_RADIUS, velocity=(
 
 @pytest.fixture
 def config(exp1_scenario) -> MPCConfig:
-    return exp1_scenario.controller
+    return exp1_scenario.cell.controller
 
 
 @pytest.fixture

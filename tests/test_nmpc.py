@@ -33,7 +33,7 @@ def estimate(centre, radius: float = SMALL_RADIUS, velocity=(0.0, 0.0, 0.0), t_s
 
 @pytest.fixture
 def config(exp1_scenario) -> MPCConfig:
-    return dataclasses.replace(exp1_scenario.controller, max_obstacles=1)
+    return dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1)
 
 
 def exact_cost(robot, config: MPCConfig, q: np.ndarray, u_plan: np.ndarray, reference: Reference) -> float:
@@ -192,7 +192,7 @@ def test_closed_loop_run_of_exp1_large_fast_keeps_h_positive(robot):
     obstacle = scenario.obstacles[0]
     centres = np.array([obstacle.position_at(t) for t in free.t_s])
     points = np.array([robot.point_positions(q) for q in free.q_rad])
-    h_free = np.linalg.norm(points - centres[:, None], axis=-1) - obstacle.radius_m - scenario.controller.d_min_m
+    h_free = np.linalg.norm(points - centres[:, None], axis=-1) - obstacle.radius_m - scenario.cell.controller.d_min_m
     assert h_free.min() < -0.05
 
 

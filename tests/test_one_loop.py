@@ -63,7 +63,7 @@ def test_the_joint_box_is_judged_on_every_substep_of_the_shared_plant(robot):
 
     base = load_scenario("exp1-large-fast")
     scenario = base.replace(obstacles=(), task=base.task.cut(0.4))
-    ts, n_sub = scenario.controller.ts_s, int(round(scenario.controller.ts_s / scenario.plant.substep_s))
+    ts, n_sub = scenario.cell.controller.ts_s, int(round(scenario.cell.controller.ts_s / scenario.plant.substep_s))
     n_steps = int(round(0.4 / ts))
     u = np.zeros((n_steps, 6))
     u[:1, 0], u[1:, 0] = 0.1, -0.1  # joint 0 out, then back: the lag (not the cap) shapes the turn
@@ -78,9 +78,9 @@ def test_the_joint_box_is_judged_on_every_substep_of_the_shared_plant(robot):
             fine.append(plant.q[0])
     assert max(fine) - max(sampled) > 10 * JOINT_BOX_TOL_RAD  # the peak lies between control instants
     upper = 0.5 * (max(fine) + max(sampled))
-    box = list(scenario.controller.joint_max_rad)
+    box = list(scenario.cell.controller.joint_max_rad)
     box[0] = upper
-    scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, joint_max_rad=tuple(box)))
+    scenario = scenario.replace(controller=dataclasses.replace(scenario.cell.controller, joint_max_rad=tuple(box)))
     trace = simulate(scenario, robot, controller_factory=lambda cfg, rob: Playback(u, cfg, rob.n_points))
     np.testing.assert_array_equal(trace.q_rad[:, 0], sampled)  # the loop's plant is the one above
     assert trace.q_rad[:, 0].max() < upper and trace.joint_limits_violated

@@ -60,7 +60,7 @@ def test_the_p_gamma_curves_are_the_runs_metrics(exp3):
         assert s.altitude.trigger_time_s == m["trigger_time_s"] is not None
         H_e = result.trace.H_m[:, 0, 0]
         np.testing.assert_allclose(s.H_e_cm[np.isfinite(H_e)], H_e[np.isfinite(H_e)] * 100)
-        assert s.p_gamma == result.scenario.controller.p_gamma
+        assert s.p_gamma == result.scenario.cell.controller.p_gamma
 
 
 def test_the_p_gamma_view_holds_the_triggers_the_peaks_and_the_encounters(exp3):

@@ -62,14 +62,14 @@ def test_the_controller_takes_the_plants_acceleration_cap_when_told(robot):
     from fasm.scenario import PlantSettings
 
     scenario = load_scenario("exp1-large-fast-remedies")
-    assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
+    assert scenario.cell.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
     config = scenario.controller_settings(max_obstacles=2)
     assert (config.accel_limit_rad_s2, config.accel_limit_from_plant, config.max_obstacles) == (4.0, False, 2)
     assert FasmController(config, robot).layout.has_accel_rows
     ideal = scenario.replace(plant=PlantSettings(delay_s=0.01))  # no cap: no rows
     assert ideal.controller_settings(max_obstacles=1).accel_limit_rad_s2 is None
     paper = load_scenario("exp1-large-fast")  # off by default: the paper's controller has no acceleration rows
-    assert paper.controller_settings(max_obstacles=1) == dataclasses.replace(paper.controller, max_obstacles=1)
+    assert paper.controller_settings(max_obstacles=1) == dataclasses.replace(paper.cell.controller, max_obstacles=1)
 
 
 def test_the_plants_acceleration_cap_in_the_qp_clears_an_obstacle_at_the_hand():
@@ -78,7 +78,7 @@ def test_the_plants_acceleration_cap_in_the_qp_clears_an_obstacle_at_the_hand():
     its barrier the joints cannot follow, and the obstacle reaches the end effector; with it, the QP plans the motion
     the joints can make, its barrier row fails at once and the least-violation fallback leaves at full acceleration."""
     _, scenario, trace = run_case("obstacle-at-the-hand-of-a-ur-plant")
-    assert scenario.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
+    assert scenario.cell.controller.accel_limit_from_plant and scenario.plant.accel_limit_rad_s2 == 4.0
     assert not trace.collided_points
     assert run_case("obstacle-at-the-hand-of-a-ur-plant", "controller.accel_limit_from_plant=false")[2].collided_points
 
@@ -89,7 +89,7 @@ def test_least_violation_moves_away_where_braking_stops(robot, exp1_scenario, st
     normal = np.array([0.0, 0.0, 1.0])
     centre = kin.points_W[4] + 0.10 * normal
     fast = estimate(centre, 0.05, velocity=-2.0 * normal)
-    base = dataclasses.replace(exp1_scenario.controller, max_obstacles=1)
+    base = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1)
     braking = FasmController(base, robot).step(start_q, reference, [fast], 0.0)
     assert braking.diagnostics.braking and not braking.diagnostics.qp_found
     np.testing.assert_array_equal(braking.u_rad_s, np.zeros(6))
@@ -115,7 +115,7 @@ def test_the_least_violation_fallback_solves_a_second_qp_only_without_a_solution
     from fasm.controller.fallbacks import PATH_SLACK_WEIGHT, SLACK_WEIGHT
 
     fast, far = closing_and_far(robot, start_q)
-    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="least-violation")
+    cfg = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1, fallback="least-violation")
     controller = FasmController(cfg, robot)
     out = controller.step(start_q, reference, [fast], 0.0)
     assert out.diagnostics.status is StepStatus.LEAST_VIOLATION and out.diagnostics.braking
@@ -139,7 +139,7 @@ def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, sta
     while the barrier rows cannot all be kept, an ordinary solution with both slacks zero once they can; the hard QP
     of the same step is infeasible then."""
     fast, far = closing_and_far(robot, start_q)
-    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, fallback="soft-barriers")
+    cfg = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1, fallback="soft-barriers")
     controller = FasmController(cfg, robot)
     hard = FasmController(dataclasses.replace(cfg, fallback="brake"), robot)
     calls, solutions = [], []
@@ -160,7 +160,7 @@ def test_with_soft_barrier_rows_a_step_makes_one_solve(robot, exp1_scenario, sta
 
 
 def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_scenario, start_q, reference):
-    cfg = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, wait_for_obstacles=True)
+    cfg = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1, wait_for_obstacles=True)
     controller = FasmController(cfg, robot)
     held = controller.step(start_q, reference, [], 0.0)
     np.testing.assert_array_equal(held.u_rad_s, np.zeros(6))
@@ -173,7 +173,7 @@ def test_wait_for_obstacles_holds_until_every_slot_has_an_estimate(robot, exp1_s
 def test_the_decay_rate_floor_applies_only_inside_the_margin(robot, exp1_scenario, start_q, reference):
     kin = robot.kinematics(start_q)
     near = estimate(kin.points_W[4] + np.array([0, 0, 0.08]), 0.05)  # inside r_safe of the wrist only
-    plain = dataclasses.replace(exp1_scenario.controller, max_obstacles=1)
+    plain = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1)
     floored = dataclasses.replace(plain, gamma_floor_inside=0.05)
     controller = FasmController(floored, robot)
     step = controller.step(start_q, reference, [near], 0.0)
@@ -191,8 +191,8 @@ def test_the_options_scenario_differs_from_exp1_only_in_the_options():
     a, b = load_scenario("exp1-large-fast"), load_scenario("exp1-large-fast-remedies")
     options = dict(fallback="least-violation", gamma_floor_inside=0.5, wait_for_obstacles=True, joint_stop_s=0.3,
                    obstacle_lookahead_s=3.0, accel_limit_from_plant=True, robot_model="body")
-    assert b.controller == dataclasses.replace(a.controller, **options)
-    assert b.observer == dataclasses.replace(a.observer, start_at_rest=True)
+    assert b.cell.controller == dataclasses.replace(a.cell.controller, **options)
+    assert b.cell.observer == dataclasses.replace(a.cell.observer, start_at_rest=True)
     assert (b.task, b.plant, b.sensor, b.obstacles) == (a.task, a.plant, a.sensor, a.obstacles)
 
 
@@ -215,7 +215,7 @@ def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
     goal[5] = 0.6
     kin_goal = robot.kinematics(goal)
     reference = Reference(kin_goal.ee_pos_W, kin_goal.ee_quat_wxyz)
-    config = dataclasses.replace(exp1_scenario.controller, max_obstacles=1, joint_stop_s=joint_stop_s)
+    config = dataclasses.replace(exp1_scenario.cell.controller, max_obstacles=1, joint_stop_s=joint_stop_s)
     controller = FasmController(config, robot)
     plant = JointVelocityPlant(PlantSettings(substep_s=0.002, delay_s=0.08, lag_s=0.03, accel_limit_rad_s2=4.0), q0)
     peak = -np.inf
@@ -229,13 +229,13 @@ def _wrist_3_peak(robot, exp1_scenario, start_q, joint_stop_s: float) -> float:
 
 
 def test_the_stop_time_keeps_a_lagging_plant_inside_the_joint_box(robot, exp1_scenario, start_q):
-    upper = exp1_scenario.controller.joint_max_rad[5]
+    upper = exp1_scenario.cell.controller.joint_max_rad[5]
     assert _wrist_3_peak(robot, exp1_scenario, start_q, 0.0) > upper + 0.01  # the paper's rows: carried past the box
     assert _wrist_3_peak(robot, exp1_scenario, start_q, 0.3) <= upper + 1e-6
 
 
 def test_the_stop_time_adds_to_the_joint_box_rows_and_is_checked(robot, exp1_scenario):
-    config = dataclasses.replace(exp1_scenario.controller, horizon=3, joint_stop_s=0.3)
+    config = dataclasses.replace(exp1_scenario.cell.controller, horizon=3, joint_stop_s=0.3)
     controller = FasmController(config, robot)
     lay = controller.layout
     rows = controller.workspace.qp.C[lay.n_cbf_rows : lay.n_cbf_rows + lay.n_u, : lay.n_u]
@@ -347,7 +347,7 @@ def test_the_lookahead_steps_out_of_the_path_instead_of_back_into_a_joint_box_co
     arm backs away in front of an obstacle until shoulder and elbow sit on their bounds, where the obstacle catches
     the upper arm; keeping 3 s of its path clear, the arm moves out of the way and no point is touched."""
     _, scenario, path = run_case(case)
-    assert scenario.controller.obstacle_lookahead_s == 3.0
+    assert scenario.cell.controller.obstacle_lookahead_s == 3.0
     assert run_case(case, "controller.obstacle_lookahead_s=0.0")[2].collided_points
     assert not path.collided_points and path.min_h_fine_m > 0.005
 
@@ -398,6 +398,6 @@ def test_the_fallback_keeps_the_sphere_before_the_path(case):
     and 2.3 mm (N = 1) inside a point, and do not without the look-ahead (docs/SAFETY.md, "The fallback's two
     slacks"). With the path's rows on a cheaper slack neither collides."""
     _, scenario, trace = run_case(case)
-    assert scenario.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
+    assert scenario.cell.controller.obstacle_lookahead_s > 0 and max(o.velocity_m_s[0] ** 2 + o.velocity_m_s[1] ** 2
                                                                  + o.velocity_m_s[2] ** 2 for o in scenario.obstacles) <= 0.15 ** 2
     assert not trace.collided_points and np.any(trace.braking)  # the fallback moved the arm

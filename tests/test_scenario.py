@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib.resources
 import re
 import tomllib
@@ -36,11 +37,11 @@ def test_the_papers_experiments_are_built_in():
 def test_every_builtin_scenario_loads(name):
     sc = load_scenario(name)
     assert isinstance(sc, Scenario) and sc.name == name
-    assert isinstance(sc.controller, MPCConfig)
+    assert isinstance(sc.cell.controller, MPCConfig)
     assert sc.task.legs and sc.task.duration_s > 0
     assert np.linalg.norm(sc.task.quat_wxyz) == pytest.approx(1.0, abs=1e-3)
     assert sc.task.quat_wxyz == pytest.approx(PAPER_QUAT)
-    assert sc.controller.ts_s == 0.04 and sc.controller.u_max_rad_s == 0.6
+    assert sc.cell.controller.ts_s == 0.04 and sc.cell.controller.u_max_rad_s == 0.6
     assert len(sc.obstacles) >= 1
     for obstacle in sc.obstacles:
         assert obstacle.radius_m in (pytest.approx(0.0866), pytest.approx(0.1965))
@@ -54,7 +55,7 @@ def test_experiment_1_matches_the_paper():
     assert obstacle.radius_m == pytest.approx(0.0866)
     np.testing.assert_allclose(obstacle.position_at(0.0), [0.60, -0.40, 0.16])
     np.testing.assert_allclose(obstacle.position_at(2.0), [0.60, -0.40 + 2 * 0.145, 0.16])
-    assert (sc.controller.kind, sc.controller.horizon, sc.controller.Q, sc.controller.R) == ("fasm", 1, 2000.0, 50.0)
+    assert (sc.cell.controller.kind, sc.cell.controller.horizon, sc.cell.controller.Q, sc.cell.controller.R) == ("fasm", 1, 2000.0, 50.0)
 
 
 def test_load_scenario_from_a_file_equals_the_builtin(tmp_path):
@@ -209,11 +210,47 @@ def test_a_written_scenario_keeps_waypoints_optional_keys_and_every_digit(tmp_pa
     assert load_scenario(write_toml(tmp_path / "out.toml", text)) == scenario
 
 
+def _replaced_as_edited(data: dict, obstacle: dict) -> tuple[Scenario, Scenario]:
+    """A scenario varied by `Scenario.replace` and the scenario of its file edited the same way."""
+    sc = scenario_from_dict(data, "exp1-large-fast.toml")
+    edited = copy.deepcopy(data)
+    edited["name"] = "varied"
+    edited.setdefault("controller", {})["horizon"] = 3
+    edited.setdefault("observer", {})["eta"] = 0.999
+    edited["sensor"]["rate_hz"] = 50.0
+    edited["plant"]["delay_s"] = 0.0
+    edited["obstacles"] = [obstacle, obstacle]
+    two = scenario_from_dict({"task": data["task"], "obstacles": [obstacle]}, "x.toml").obstacles * 2
+    varied = sc.replace(name="varied", controller=dataclasses.replace(sc.cell.controller, horizon=3),
+                        observer=dataclasses.replace(sc.cell.observer, eta=0.999),
+                        sensor=dataclasses.replace(sc.sensor, rate_hz=50.0),
+                        plant=dataclasses.replace(sc.plant, delay_s=0.0), obstacles=two)
+    return varied, scenario_from_dict(edited, "exp1-large-fast.toml")
+
+
+def test_replace_varies_the_cell_or_the_experiment_as_an_edited_file_does():
+    """Scenario.replace changes controller and observer inside the cell, task, plant, sensor and obstacles inside
+    the experiment; the cell follows (the sensor's rate; an own cell's name and slots), as a file edited so reads."""
+    data = builtin_dict("exp1-large-fast")
+    obstacle = {"radius_m": 0.05, "position_m": [0.4, 0.1, 0.3], "velocity_m_s": [0.0, 0.0, 0.0]}
+    varied, want = _replaced_as_edited(data, obstacle)
+    assert varied == want and varied.own_cell
+    assert (varied.cell.name, varied.cell.obstacle_slots, varied.cell.measurement_rate_hz) == ("varied", 2, 50.0)
+    assert (varied.cell.controller.horizon, varied.cell.observer.eta) == (3, 0.999)
+    on_cell = {k: v for k, v in data.items() if k not in ("controller", "observer")} | {"cell": "ur5-cell"}
+    varied, want = _replaced_as_edited(on_cell, obstacle)
+    assert varied == want and not varied.own_cell
+    assert (varied.cell.name, varied.cell.obstacle_slots, varied.cell.measurement_rate_hz) == ("ur5-cell", 3, 50.0)
+    assert varied.cell.limits == want.cell.limits and varied.cell.perception == want.cell.perception
+    with pytest.raises(ConfigError, match="no error bound at 1 Hz"):
+        varied.replace(sensor=dataclasses.replace(varied.sensor, rate_hz=1.0))
+
+
 def test_settings_set_keys_with_toml_values_and_are_checked_as_a_file_is():
     scenario = load_scenario("exp1-large-fast", ["sensor.noise_std_m=0.002", "controller.horizon = 5",
                                                  'controller.fallback="least-violation"', "plant.delay_s=0"])
-    assert scenario.sensor.noise_std_m == 0.002 and scenario.controller.horizon == 5
-    assert scenario.controller.fallback == "least-violation" and scenario.plant.delay_s == 0.0
+    assert scenario.sensor.noise_std_m == 0.002 and scenario.cell.controller.horizon == 5
+    assert scenario.cell.controller.fallback == "least-violation" and scenario.plant.delay_s == 0.0
     assert load_scenario("exp1-large-fast") == load_scenario("exp1-large-fast", [])  # the built-in is untouched
     with pytest.raises(ConfigError, match=r"unknown key\(s\) foo in \[sensor\].*rate_hz"):
         load_scenario("exp1-large-fast", ["sensor.foo=1"])

@@ -34,8 +34,8 @@ REPLY_S = 5.0  # the most a single command may take to come back (the first step
 @pytest.fixture(scope="module")
 def q0() -> np.ndarray:
     sc = load_scenario(SCENARIO)
-    assert sc.controller.u_max_rad_s == U_MAX and sc.controller.ts_s == TS_S
-    assert sc.controller.accel_limit_rad_s2 is None  # so braking_command is a full stop: zeros
+    assert sc.cell.controller.u_max_rad_s == U_MAX and sc.cell.controller.ts_s == TS_S
+    assert sc.cell.controller.accel_limit_rad_s2 is None  # so braking_command is a full stop: zeros
     return initial_configuration(sc, ur5())
 
 
@@ -264,7 +264,7 @@ def test_a_near_obstacle_arriving_after_a_far_one_takes_the_only_slot(client, ke
             break
     d = loop.diagnostics_for(loop.seq)
     assert d.n_obstacles == 1 and d.n_unconsidered == 1
-    r_safe = load_scenario(SCENARIO).controller.d_min_m + 0.0866 + 0.0426
+    r_safe = load_scenario(SCENARIO).cell.controller.d_min_m + 0.0866 + 0.0426
     H_near = np.linalg.norm(ur5().point_positions(loop.q) - near, axis=1).min() - r_safe
     assert d.H_m.min() == pytest.approx(H_near, abs=0.01), "the slot holds the far obstacle, not the near one"
     assert d.H_m.min() < H_far - 0.5

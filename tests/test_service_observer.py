@@ -24,7 +24,7 @@ MAX_TRACKS = 64
 
 def gains() -> GpioGains:
     sc = load_scenario(SCENARIO)
-    return GpioGains(tuple(sc.observer.alpha), 1.0 / sc.sensor.rate_hz, sc.observer.eta, sc.observer.delta_cm)
+    return GpioGains(tuple(sc.cell.observer.alpha), 1.0 / sc.sensor.rate_hz, sc.cell.observer.eta, sc.cell.observer.delta_cm)
 
 
 # Two constant-velocity obstacles; obstacle 7's first sample is off by 2 cm, so its observer starts with a wrong

@@ -176,7 +176,7 @@ def test_realtime_deadlines_are_the_controllers_periods(scenario):
     clock = Clock()
     stack = Stack(answer=lambda seq: seq in (1, 21, 61), latency_s=0.0003, clock=clock)
     sim = make(scenario, stack, clock, lockstep=False)  # the controller's rate by default 1 / ts_s: 25 Hz
-    assert sim.control_period_s == scenario.controller.ts_s
+    assert sim.control_period_s == scenario.cell.controller.ts_s
     assert sim.period() is None  # one control period: 20 plant steps, one state each
     assert [s.seq for s in stack.states] == list(range(1, 21))
     assert [s.t_s for s in stack.states] == pytest.approx([k * STEP_S for k in range(20)])

@@ -45,7 +45,7 @@ def judged():
     scenario = load_scenario("exp1-large-fast")
     robot = ur5()
     return {(t0, every): build_result(scenario, robot, stream(t0, every)) for t0 in (0.0, HOST_T0_S)
-            for every in (1, int(round(scenario.controller.ts_s * RATE_HZ)))}
+            for every in (1, int(round(scenario.cell.controller.ts_s * RATE_HZ)))}
 
 
 def test_metrics_on_the_host_clock_equal_those_on_a_clock_from_zero(judged):
@@ -63,7 +63,7 @@ def test_metrics_on_the_host_clock_equal_those_on_a_clock_from_zero(judged):
 
 
 def test_duration_is_the_runs_span_not_steps_times_ts(judged):
-    ts_s = load_scenario("exp1-large-fast").controller.ts_s
+    ts_s = load_scenario("exp1-large-fast").cell.controller.ts_s
     last = (int(RUN_S * RATE_HZ) - 1) / RATE_HZ
     every_state = judged[(HOST_T0_S, 1)]
     assert every_state.metrics["steps"] == int(RUN_S * RATE_HZ)  # 1500 steps x 0.04 s would say 60 s

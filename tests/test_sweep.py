@@ -461,7 +461,7 @@ def test_the_sweeps_still_draw_the_cases_the_tests_pin(sweep):
     for case, label, run in DRAWN_CASES[sweep]:
         pinned = load_case(case)
         drawn = controller_scenario(draw_run(spec, nominal, run), choices[label])
-        drawn = drawn.replace(controller=dataclasses.replace(drawn.controller, robot_model=pinned.controller.robot_model))
+        drawn = drawn.replace(controller=dataclasses.replace(drawn.cell.controller, robot_model=pinned.cell.controller.robot_model))
         assert drawn.replace(name=pinned.name, description=pinned.description) == pinned, case
 
 

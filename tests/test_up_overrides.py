@@ -38,8 +38,8 @@ def test_the_overridden_scenario_is_one_file_that_every_service_reads(tmp_path):
     path = write_run_file(s, resolved)
     assert path == tmp_path / "up" / "scenario.toml" and run_path(s, resolved) == path
     expected = load_scenario("exp1-large-fast", SETTINGS)
-    assert load_scenario(str(path)) == expected and expected.controller.horizon == 5 and expected.observer.eta == 0.999
-    assert expected.controller.fallback == "least-violation" and load_scenario(str(path)).name == "exp1-large-fast"
+    assert load_scenario(str(path)) == expected and expected.cell.controller.horizon == 5 and expected.cell.observer.eta == 0.999
+    assert expected.cell.controller.fallback == "least-violation" and load_scenario(str(path)).name == "exp1-large-fast"
     assert load_run(str(path)).caps == expected.controller_caps()
     commands = service_commands(s, "tcp/127.0.0.1:1", resolved)
     assert set(commands) == {"recorder", "observer", "controller", "sim"}
@@ -74,14 +74,13 @@ def test_the_recommended_scenario_is_the_recommended_configuration():
     P_gamma = 1000, the body model) on exp1-large-fast-remedies, the paper's scenario with the seven safety options."""
     recommended = load_scenario("exp1-large-fast-recommended")
     remedies = load_scenario("exp1-large-fast-remedies")
-    c = recommended.controller
+    c = recommended.cell.controller
     assert (c.kind, c.horizon, c.p_gamma, c.robot_model) == ("fasm", 5, 1000.0, "body")
     assert (c.fallback, c.gamma_floor_inside, c.wait_for_obstacles, c.joint_stop_s, c.obstacle_lookahead_s,
-            c.accel_limit_from_plant, recommended.observer.start_at_rest) == ("least-violation", 0.5, True, 0.3, 3.0,
+            c.accel_limit_from_plant, recommended.cell.observer.start_at_rest) == ("least-violation", 0.5, True, 0.3, 3.0,
                                                                              True, True)
-    assert c == dataclasses.replace(remedies.controller, horizon=5, p_gamma=1000.0, robot_model="body")
-    same = ("task", "observer", "plant", "sensor", "obstacles")
-    assert all(getattr(recommended, k) == getattr(remedies, k) for k in same)
+    assert c == dataclasses.replace(remedies.cell.controller, horizon=5, p_gamma=1000.0, robot_model="body")
+    assert recommended.experiment == remedies.experiment and recommended.cell.observer == remedies.cell.observer
 
 
 def test_fasm_up_runs_the_stack_with_the_overrides(tmp_path):

@@ -76,7 +76,7 @@ def _figure(plt, size: tuple[float, float]) -> Iterator:
 
 def _title(result: RunResult) -> str:
     c = result.metrics.get("controller") or {}
-    sc = result.scenario.controller
+    sc = result.scenario.cell.controller
     kind, horizon, p_gamma = c.get("kind", sc.kind), c.get("horizon", sc.horizon), c.get("p_gamma", sc.p_gamma)
     return f"{result.scenario.name}: {kind} controller, horizon N = {horizon}, $p_\\gamma$ = {p_gamma:g}"
 
@@ -282,7 +282,7 @@ def _spans(t_s: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
 def _draw_joint_velocities(fig, result: RunResult) -> None:
     """The six commanded joint velocities with the limits, braking steps shaded."""
     tr = result.trace
-    u_max = result.scenario.controller.u_max_rad_s
+    u_max = result.scenario.cell.controller.u_max_rad_s
     ax = fig.add_subplot()
     for j in range(tr.u_rad_s.shape[1]):
         ax.plot(tr.t_s, tr.u_rad_s[:, j], lw=1.2, label=JOINT_NAMES[j] if j < len(JOINT_NAMES) else f"joint {j}")

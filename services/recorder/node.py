@@ -119,9 +119,9 @@ class _Writer:
         elif isinstance(msg, ObstacleEstimateMessage):
             self.log.estimates.append(msg)
             est = msg.to_estimate()
-            times = est.t_s + sc.controller.ts_s * np.arange(sc.controller.horizon + 1)
+            times = est.t_s + sc.cell.controller.ts_s * np.arange(sc.cell.controller.horizon + 1)
             rec.log_obstacle(self.rel(msg.t_s), msg.obstacle_id, est.position_W, msg.radius_m,
-                             predict_positions(est, times), msg.r_d_m, d_min_m=sc.controller.d_min_m)
+                             predict_positions(est, times), msg.r_d_m, d_min_m=sc.cell.controller.d_min_m)
         elif isinstance(msg, ObstacleMeasurement):
             if msg.frame == "W" and self.t0 is not None:  # a sensor's own frame is placed in W by the observer's cell
                 t_stack = msg.t_s - self.clock_offset_s.get(msg.sensor_id, 0.0)

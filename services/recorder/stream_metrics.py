@@ -92,7 +92,7 @@ def build_result(scenario: Scenario, robot: RobotModel, log: StreamLog) -> RunRe
     Times are relative to the first state: the task is evaluated at ``t_s - t0``, the scenario's obstacles there
     too, or on the phantom player's clock when one played them (:func:`phantom_time`).
     """
-    c = scenario.controller
+    c = scenario.cell.controller
     states = sorted(log.states.values(), key=lambda s: s.seq)
     diags = sorted((d for d in log.diagnostics if d.state_seq in log.states), key=lambda d: d.seq)
     if not states or not diags:

@@ -96,7 +96,7 @@ class Lockstep:
         self.sensor = ObstacleSensor(scenario.sensor, scenario.obstacles)
         self.radii_m = np.array([o.radius_m for o in scenario.obstacles])
         self.body = BodyClearanceMeter.for_obstacles(scenario.obstacles)  # the plant's link shapes, as `simulate` judges
-        ts = scenario.controller.ts_s
+        ts = scenario.cell.controller.ts_s
         self.substeps = max(1, int(round(ts / STEP_S)))  # plant steps per control period
         self.duration_s = settings.duration_s or scenario.task.duration_s
         self.n_periods = int(round(self.duration_s / ts))
