@@ -229,7 +229,10 @@ class Scenario:
     def replace(self, **sections: Any) -> "Scenario":
         """The scenario with `sections` replaced: controller and observer inside its cell, task, plant, sensor and
         obstacles inside its experiment, the rest (name, description, cell, experiment, ...) as fields. Its cell
-        follows: measurements at the sensor's rate, and an own cell's name, description and obstacle slots."""
+        follows: measurements at the sensor's rate, and an own cell's name, description and obstacle slots (a
+        `cell` given is taken as a cell file's, as with `cell = ...`)."""
+        if "cell" in sections:
+            sections.setdefault("own_cell", False)
         parts = {k: sections.pop(k) for k in CELL_PARTS if k in sections}
         changes = {k: sections.pop(k) for k in EXPERIMENT_SECTIONS if k in sections}
         experiment = dataclasses.replace(sections.pop("experiment", self.experiment), **changes)

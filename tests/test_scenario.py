@@ -246,6 +246,18 @@ def test_replace_varies_the_cell_or_the_experiment_as_an_edited_file_does():
         varied.replace(sensor=dataclasses.replace(varied.sensor, rate_hz=1.0))
 
 
+def test_a_scenario_writes_the_sensors_its_file_lists_not_those_its_cell_adds(tmp_path):
+    """The cell a scenario runs adds the simulator's sensors after the ones its file lists; the file it is written
+    to lists only the latter, and reads back to the same scenario."""
+    data = {k: v for k, v in builtin_dict("exp1-large-fast").items() if k not in ("controller", "observer")}
+    data |= {"cell": "ur5-cell", "perception": [{"sensor_id": "cam0"}, {"sensor_id": "sim", "clock_offset_s": 1.0}]}
+    sc = scenario_from_dict(data, "listed.toml")
+    assert [(p.sensor_id, p.clock_offset_s) for p in sc.cell.perception] == [("cam0", 0.0), ("sim", 1.0), ("phantom", 0.0)]
+    written = tomllib.loads(scenario_to_toml(sc))["perception"]
+    assert [(p["sensor_id"], p["clock_offset_s"]) for p in written] == [("cam0", 0.0), ("sim", 1.0)]
+    assert load_scenario(write_toml(tmp_path / "out.toml", scenario_to_toml(sc))) == sc
+
+
 def test_settings_set_keys_with_toml_values_and_are_checked_as_a_file_is():
     scenario = load_scenario("exp1-large-fast", ["sensor.noise_std_m=0.002", "controller.horizon = 5",
                                                  'controller.fallback="least-violation"', "plant.delay_s=0"])
