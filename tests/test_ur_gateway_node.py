@@ -354,7 +354,9 @@ def test_a_speed_slider_below_full_speed_stops_commanding_until_it_is_back(endpo
         wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped")
         before = speedj_counts(emu)
         time.sleep(0.3)  # commands keep coming at 500 Hz
-        assert speedj_counts(emu) == before
+        # not one of them reached the robot: no speedJ that moves (the gateway's stop, a speedJ of zeros, may come
+        # again while the fault holds)
+        assert speedj_counts(emu)[1] == before[1], (before, speedj_counts(emu))
         emu.control("speed_scaling 1.0")
         wait_emulator_qd(emu, QD, 5.0, "commands moving the arm once the slider is back at 100 %")
     assert "speed scaling 50 %" in log.read_text()
