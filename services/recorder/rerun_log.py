@@ -36,6 +36,8 @@ import rerun.blueprint as rrb
 
 from fasm.errors import ConfigError, FasmError, ModelError
 from fasm.recorder.live_view import LOOPBACK, LiveView
+from fasm.recorder.rerun_columns import (Series, ellipsoid_columns, points_columns, scalar_columns, strip_columns,
+                                         transform_columns)
 from fasm.robot import RobotModel, example_robot_data_dir, ur5_urdf_path
 from fasm.rotations import quat_wxyz_from_rotation_matrix, quat_xyzw_from_wxyz
 from fasm.status import StepStatus
@@ -188,38 +190,6 @@ def _quat_xyzw(T: Any) -> np.ndarray:
     return np.asarray(quat_xyzw_from_wxyz(quat_wxyz_from_rotation_matrix(T.rotation)), dtype=float)
 
 
-def _scalar_columns(rows: list) -> Any:
-    """Rows of one scalar series (a number, or one per obstacle slot) as rerun columns."""
-    arrays = [np.atleast_1d(np.asarray(r, dtype=float)) for r in rows]
-    return rr.Scalars.columns(scalars=np.concatenate(arrays)).partition([a.size for a in arrays])
-
-
-def _points_columns(rows: list) -> Any:
-    """Rows of a point set, each (k, 3) [m], as rerun columns."""
-    return rr.Points3D.columns(positions=np.concatenate(rows)).partition([len(r) for r in rows])
-
-
-def _transform_columns(scale: tuple[float, float, float]) -> Callable[[list], Any]:
-    """Rows (translation [m], quaternion x, y, z, w) of a mesh's pose, scaled by its URDF `scale`, as rerun columns."""
-    def columns(rows: list) -> Any:
-        n = len(rows)
-        return rr.Transform3D.columns(translation=np.array([r[0] for r in rows]), quaternion=np.array([r[1] for r in rows]),
-                                      scale=None if scale == (1.0, 1.0, 1.0) else np.tile(scale, (n, 1)))
-    return columns
-
-
-class _Series:
-    """The rows of one entity waiting to be sent as one chunk (`send_columns`): rerun's cost is ~0.2-0.4 ms a call
-    whatever its rows, so a run's 500 Hz series are sent a quarter second at a time rather than a row per call."""
-
-    __slots__ = ("columns", "times", "rows")
-
-    def __init__(self, columns: Callable[[list], Any]) -> None:
-        self.columns = columns
-        self.times: list[float] = []
-        self.rows: list = []
-
-
 def _vector(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
     array = np.asarray(value, dtype=float)
     if array.shape != shape or not np.all(np.isfinite(array)):
@@ -233,9 +203,9 @@ class RerunRecorder:
 
     Every `log_*` call stamps its data at `t_s` [s] on the `sim_time` timeline. Methods may be called from several
     threads (a lock serialises them); `close()` finishes the file, after which logging raises `FasmError`.
-    The time series, link poses and barrier points are held and sent every `series_flush_s` [s] of wall time (by a
-    thread of the recorder's) as one chunk per entity, the rest (obstacles, text lines, the path) at once: a viewer
-    sees the series up to that much later. The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since
+    The time series, link poses, barrier points, obstacles and measurements are held and sent every
+    `series_flush_s` [s] of wall time (by a thread of the recorder's) as one chunk per entity, their look sent once
+    (static); text lines, clears and the end-effector path go at once: a viewer sees the rest up to that much later. The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since
     the last one and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for
     long runs.
     """
@@ -274,7 +244,8 @@ class RerunRecorder:
         self._lock = threading.Lock()
         self._closed = False
         self._t_s = 0.0  # the time of the rows being logged
-        self._series: dict[str, _Series] = {}
+        self._series: dict[str, Series] = {}
+        self._styled: set[str] = set()  # entities whose static look is sent
         self._series_flush_s = float(series_flush_s)
         self._stop_flushing = threading.Event()
         self._flusher = threading.Thread(target=self._flush_every_period, name="rerun-series", daemon=True)
@@ -353,10 +324,10 @@ class RerunRecorder:
             pin.framesForwardKinematics(self._model, data, q)
             for entity, fid, T_link_mesh, mesh in self._moving:
                 T = data.oMf[fid] * T_link_mesh
-                self._row(entity, (T.translation.copy(), _quat_xyzw(T)), _transform_columns(mesh.scale))
+                self._row(entity, (T.translation.copy(), _quat_xyzw(T)), transform_columns(mesh.scale))
             points_W = np.array([data.oMf[fid].translation for fid in self._point_frame_ids])
-            self._row(EE, points_W[:1], _points_columns)
-            self._row(CRITICAL_POINTS, points_W[1:], _points_columns)
+            self._row(EE, points_W[:1], points_columns)
+            self._row(CRITICAL_POINTS, points_W[1:], points_columns)
             ee = points_W[0]
             if not self._ee_path or float(np.linalg.norm(ee - self._ee_path[-1])) >= self._ee_path_min_step_m:
                 self._ee_path.append(ee)
@@ -394,33 +365,19 @@ class RerunRecorder:
         entity = _path(*OBSTACLES.split("/"), obstacle_id)
         with self._lock:
             self._set_time(t_s)
-            self._stream.log(
-                entity,
-                rr.Ellipsoids3D(
-                    centers=[centre],
-                    half_sizes=[[radius_m] * 3],
-                    colors=_OBSTACLE_RGBA,
-                    fill_mode=rr.components.FillMode.Solid,
-                    labels=[str(obstacle_id)],
-                    show_labels=False,
-                ),
-            )
+            self._style(entity, rr.Ellipsoids3D.from_fields(colors=_OBSTACLE_RGBA, fill_mode=rr.components.FillMode.Solid,
+                                                            labels=[str(obstacle_id)], show_labels=False))
+            self._row(entity, (centre, radius_m), ellipsoid_columns)
             shell = f"{entity}/r_safe"
             if r_d_m is not None:
-                r_safe = d_min_m + radius_m + r_d_m
-                self._stream.log(
-                    shell,
-                    rr.Ellipsoids3D(
-                        centers=[centre],
-                        half_sizes=[[r_safe] * 3],
-                        colors=_SHELL_RGBA,
-                        fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
-                    ),
-                )
+                self._style(shell, rr.Ellipsoids3D.from_fields(
+                    colors=_SHELL_RGBA, fill_mode=rr.components.FillMode.TransparentFillMajorWireframe))
+                self._row(shell, (centre, d_min_m + radius_m + r_d_m), ellipsoid_columns)
             self._show(shell, r_d_m is not None)
             path = f"{entity}/predicted"
             if predicted is not None:
-                self._stream.log(path, rr.LineStrips3D([predicted], colors=_PREDICTED_RGBA, radii=0.002))
+                self._style(path, rr.LineStrips3D.from_fields(colors=_PREDICTED_RGBA, radii=0.002))
+                self._row(path, predicted, strip_columns)
             self._show(path, predicted is not None)
 
     def log_measurement(self, t_s: float, sensor_id: str, obstacle_id: int, position_W: np.ndarray, radius_m: float,
@@ -431,12 +388,15 @@ class RerunRecorder:
         with self._lock:
             self._set_time(t_s)
             if phantom:
-                self._stream.log(_path(*PHANTOMS.split("/"), obstacle_id), rr.Ellipsoids3D(
-                    centers=[centre], half_sizes=[[radius_m] * 3], colors=_PHANTOM_RGBA,
-                    fill_mode=rr.components.FillMode.Solid, labels=[f"phantom {obstacle_id}"], show_labels=True))
+                entity = _path(*PHANTOMS.split("/"), obstacle_id)
+                self._style(entity, rr.Ellipsoids3D.from_fields(
+                    colors=_PHANTOM_RGBA, fill_mode=rr.components.FillMode.Solid, labels=[f"phantom {obstacle_id}"],
+                    show_labels=True))
+                self._row(entity, (centre, radius_m), ellipsoid_columns)
             else:
-                self._stream.log(_path(*MEASUREMENTS.split("/"), sensor_id, obstacle_id),
-                                 rr.Points3D([centre], colors=_MEASUREMENT_RGBA, radii=0.005))
+                entity = _path(*MEASUREMENTS.split("/"), sensor_id, obstacle_id)
+                self._style(entity, rr.Points3D.from_fields(colors=_MEASUREMENT_RGBA, radii=0.005))
+                self._row(entity, centre[None, :], points_columns)
 
     def log_command(self, t_s: float, u_rad_s: np.ndarray) -> None:
         """The joint-velocity command u [rad/s] sent at time t_s [s]."""
@@ -557,11 +517,17 @@ class RerunRecorder:
         self._stream.set_time(TIMELINE, duration=float(t_s))
         self._t_s = float(t_s)
 
-    def _row(self, entity: str, row: Any, columns: Callable[[list], Any] = _scalar_columns) -> None:
+    def _style(self, entity: str, style: Any) -> None:
+        """An entity's look (colours, labels, fill), static, sent once: its rows then carry positions only."""
+        if entity not in self._styled:
+            self._styled.add(entity)
+            self._stream.log(entity, style, static=True)
+
+    def _row(self, entity: str, row: Any, columns: Callable[[list], Any] = scalar_columns) -> None:
         """One row of `entity` at the current time, sent with the entity's other rows at the next flush."""
         series = self._series.get(entity)
         if series is None:
-            series = self._series[entity] = _Series(columns)
+            series = self._series[entity] = Series(columns)
         series.times.append(self._t_s)
         series.rows.append(row)
 
