@@ -319,13 +319,19 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
 
 
 # ----------------------------------------------------------------------------------------------- d
+def fault_while_moving(emu, listener, commander, control: str, fault: str):
+    """The arm moving at QD under the gateway's commands, then the emulator's `control` fault: the gateway's state
+    and status once its status reports `fault`."""
+    wait_running(listener)
+    commander.velocity = QD
+    wait_emulator_qd(emu, QD, 5.0, "the arm moving")
+    emu.control(control)
+    return wait_status(listener, lambda s, p: p["fault"] == fault, 2.0, "the fault reported")
+
+
 def test_protective_stop_halts_commanding_and_is_reported(endpoint, emu, listener, commander, tmp_path):
     with gateway(endpoint, emu, tmp_path) as (proc, log):
-        wait_running(listener)
-        commander.velocity = QD
-        wait_emulator_qd(emu, QD, 5.0, "the arm moving")
-        emu.control("protective_stop")
-        state, status = wait_status(listener, lambda s, p: p["fault"] == "safety_mode", 2.0, "the fault reported")
+        state, status = fault_while_moving(emu, listener, commander, "protective_stop", "safety_mode")
         assert status["safety_mode"] == 3 and state == "robot not ready (safety_mode)"
         before = speedj_counts(emu)
         time.sleep(0.5)  # commands keep coming at 500 Hz
@@ -345,11 +351,7 @@ def test_a_speed_slider_below_full_speed_stops_commanding_until_it_is_back(endpo
                                                                            tmp_path):
     """The arm would follow speedJ at half the velocity the controller plans with: no command moves it."""
     with gateway(endpoint, emu, tmp_path) as (proc, log):
-        wait_running(listener)
-        commander.velocity = QD
-        wait_emulator_qd(emu, QD, 5.0, "the arm moving")
-        emu.control("speed_scaling 0.5")
-        state, status = wait_status(listener, lambda s, p: p["fault"] == "speed_scaling", 2.0, "the fault reported")
+        state, status = fault_while_moving(emu, listener, commander, "speed_scaling 0.5", "speed_scaling")
         assert state == "robot not ready (speed_scaling)" and status["hold"] == "speed_scaled"
         wait_emulator_qd(emu, [0.0] * 6, 2.0, "the arm stopped")
         before = speedj_counts(emu)

@@ -253,7 +253,8 @@ class RerunRecorder:
         # Link geometry first, so a broken model fails before any file is opened.
         pin.framesForwardKinematics(self._model, self._data, pin.neutral(self._model))
         fixed: list[tuple[str, Any, LinkMesh]] = []  # links fixed to W: (entity, T_W_mesh, mesh)
-        self._moving: list[tuple[str, int, Any, LinkMesh]] = []  # moving links: (entity, frame id, T_link_mesh, mesh)
+        # moving links: (entity, frame id, T_link_mesh, the columns of its poses, scaled as its mesh)
+        self._moving: list[tuple[str, int, Any, Callable[[list], Any]]] = []
         meshes = link_meshes()
         for mesh in meshes:
             if not self._model.existFrame(mesh.link):
@@ -264,7 +265,7 @@ class RerunRecorder:
             if self._model.frames[fid].parentJoint == 0:
                 fixed.append((entity, self._data.oMf[fid] * T_link_mesh, mesh))
             else:
-                self._moving.append((entity, fid, T_link_mesh, mesh))
+                self._moving.append((entity, fid, T_link_mesh, transform_columns(mesh.scale)))
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream = rr.RecordingStream(application_id)
@@ -322,9 +323,9 @@ class RerunRecorder:
             self._set_time(t_s)
             pin, data = self._pin, self._data
             pin.framesForwardKinematics(self._model, data, q)
-            for entity, fid, T_link_mesh, mesh in self._moving:
+            for entity, fid, T_link_mesh, columns in self._moving:
                 T = data.oMf[fid] * T_link_mesh
-                self._row(entity, (T.translation.copy(), _quat_xyzw(T)), transform_columns(mesh.scale))
+                self._row(entity, (T.translation.copy(), _quat_xyzw(T)), columns)
             points_W = np.array([data.oMf[fid].translation for fid in self._point_frame_ids])
             self._row(EE, points_W[:1], points_columns)
             self._row(CRITICAL_POINTS, points_W[1:], points_columns)
