@@ -133,13 +133,10 @@ def cmd_ur_gateway(args: argparse.Namespace) -> int:
     cell = run.cell if run is not None else None
     own = run.caps if run is not None and run.caps is not None else gateway_caps(cell)
     caps = caps_in_force(own, *cap_flags(args, "--accel-limit-rad-s2"))
-    settings = GatewaySettings(
-        robot_ip=args.robot_ip, dry_run=args.dry_run, acceleration_rad_s2=caps.accel.value,
-        max_speed_rad_s=caps.max_speed.value, command_timeout_s=args.command_timeout_s,
-        state_timeout_s=args.state_timeout_s, frequency_hz=args.rate_hz, duration_s=args.duration_s,
-        scenario=name,
-    )
-    return main(connection_from_args(args), keys(args, cell), settings, caps)
+    settings = GatewaySettings(robot_ip=args.robot_ip, dry_run=args.dry_run, caps=caps,
+                               command_timeout_s=args.command_timeout_s, state_timeout_s=args.state_timeout_s,
+                               frequency_hz=args.rate_hz, duration_s=args.duration_s)
+    return main(connection_from_args(args), keys(args, cell), settings, run)
 
 
 def cmd_ros2(args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from fasm.cell import Cap, Caps
 from fasm.keys import Keys
 from fasm.messages import ServiceStatus
 from stack_helpers import FASM, client, router, spawn, start_emulator, stop, time_limit, wait_until
@@ -154,7 +155,7 @@ def handed_over(s):
 
 
 def test_up_with_a_ur_gives_every_service_one_run_file_that_holds_the_caps_and_their_sources(tmp_path):
-    from fasm.cell import Cap, Caps, load_cell
+    from fasm.cell import load_cell
     from fasm.evaluation.launcher import UpSettings
     from fasm.scenario import load_scenario
 
@@ -235,16 +236,17 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
 def test_the_gateway_refuses_a_controller_planning_another_acceleration_or_speed_cap():
     """caps_refusal, which the gateway applies at start and to every controller status while it runs (a
     controller that comes back must plan with the same caps)."""
-    from fasm.ur_gateway.startup import GatewaySettings, caps_refusal
+    from fasm.ur_gateway.startup import caps_refusal
 
-    settings = GatewaySettings(robot_ip="127.0.0.1", acceleration_rad_s2=1.4, max_speed_rad_s=0.6)
+    caps = Caps(Cap(1.4, "gw accel"), Cap(0.6, "gw speed"))
     same = {"accel_limit_rad_s2": 1.4, "accel_limit_source": "cell.toml [limits]", "max_speed_rad_s": 0.6,
             "max_speed_source": "cell.toml [limits]"}
-    assert caps_refusal(same, settings, "a", "b") is None
+    assert caps_refusal(same, caps) is None
     faster = dict(same, max_speed_rad_s=1.0, max_speed_source="exp.toml [controller]")
-    assert caps_refusal(faster, settings, "gw accel", "gw speed") == (
+    assert caps_refusal(faster, caps) == (
         "the controller plans with 1.0 rad/s (exp.toml [controller]) but the gateway drives speedJ at 0.6 rad/s "
         "(gw speed): give both one speed cap (the cell's [limits], or `fasm up --plant ur --max-speed-rad-s V`, "
         "which passes it to both)")
     for bad in ({**same, "accel_limit_rad_s2": None}, {**same, "accel_limit_rad_s2": "1.4"}, {}):
-        assert "acceleration" in caps_refusal(bad, settings, "a", "b")
+        assert "acceleration" in caps_refusal(bad, caps)
+    assert "--accel-limit-rad-s2 A" in caps_refusal({**same, "accel_limit_rad_s2": 2.0}, caps)

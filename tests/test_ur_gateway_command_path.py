@@ -13,6 +13,7 @@ from fasm.ur_gateway.command_path import KICK_PERIOD_S, CommandPath
 from fasm.ur_gateway.robot import RobotState
 from fasm.command_policy import services_to_wait_for
 from fasm.holds import HoldCause
+from fasm.cell import Cap, Caps
 from fasm.ur_gateway.startup import GatewaySettings
 
 Q0 = (0.1, -1.5, 1.5, -1.5, -1.5, 0.0)
@@ -121,7 +122,7 @@ def running(**settings) -> Cell:
 
 
 def test_commands_wait_for_the_run_and_the_checked_link_then_reach_speedj_with_the_acceleration_cap():
-    c = Cell(acceleration_rad_s2=2.0)
+    c = Cell(caps=Caps(Cap(2.0, "test"), Cap(0.6, "test")))
     assert not c.command()
     assert c.path.refused["not_started"] == 1
     c.path.start_run()
@@ -138,7 +139,7 @@ def test_commands_wait_for_the_run_and_the_checked_link_then_reach_speedj_with_t
 
 
 def test_a_fast_command_is_scaled_to_the_speed_cap_and_a_nan_one_never_reaches_speedj():
-    c = running(max_speed_rad_s=0.6)
+    c = running(caps=Caps(Cap(1.4, "test"), Cap(0.6, "test")))
     assert c.command((1.2, -0.6, 0, 0, 0, 0))
     assert c.link.calls == [("speed_j", (0.6, -0.3, 0.0, 0.0, 0.0, 0.0), 1.4)]
     c.link.calls.clear()

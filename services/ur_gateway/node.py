@@ -36,8 +36,7 @@ from fasm.ur_gateway.robot import CORE_LOGGER
 from fasm.ur_gateway.startup import GatewaySettings, caps_refusal
 
 if TYPE_CHECKING:
-    from fasm.cell import Caps, Cell
-    from fasm.scenario import Scenario
+    from fasm.cell import Run
 
 SERVICE = "ur-gateway"
 PAUSE_MAX_S = 0.002  # the state loop runs at least this often, for its stops and kicks (it wakes on every sample)
@@ -53,10 +52,8 @@ class _Gateway:
     """The Zenoh shell: the command path's outputs on the node's keys, its inputs from the node's subscriptions,
     and the start sequence, the run and the shutdown around its state loop."""
 
-    def __init__(self, node: ServiceNode, settings: GatewaySettings, caps: Caps | None = None) -> None:
+    def __init__(self, node: ServiceNode, settings: GatewaySettings) -> None:
         self.node, self.settings = node, settings
-        self.accel_source = caps.accel.source if caps is not None else "GatewaySettings.acceleration_rad_s2"
-        self.speed_source = caps.max_speed.source if caps is not None else "GatewaySettings.max_speed_rad_s"
         # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
         self.link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz,
                                                dry_run=settings.dry_run, watchdog_min_frequency_hz=1.0 / ROBOT_WATCHDOG_S,
@@ -184,7 +181,7 @@ class _Gateway:
         if code is not None:
             return code
         got = self.controller_config or {}
-        refusal = caps_refusal(got, self.settings, self.accel_source, self.speed_source)
+        refusal = caps_refusal(got, self.settings.caps)
         if refusal:
             return self.fail(f"{refusal}; the arm was not moved")
         self.say(f"the controller plans with the gateway's acceleration cap, {got['accel_limit_rad_s2']} rad/s^2 "
@@ -204,7 +201,7 @@ class _Gateway:
                 return True
             if with_cell and self.controller_config is not None and self.controller_config is not checked:
                 checked = self.controller_config
-                refusal = caps_refusal(checked, self.settings, self.accel_source, self.speed_source)
+                refusal = caps_refusal(checked, self.settings.caps)
                 if refusal:
                     raise _Failed(f"{refusal}; the arm was stopped")
             self.core.poll()
@@ -235,45 +232,32 @@ class _Failed(FasmError):
     """The run cannot go on: the message says why."""
 
 
-def _load(settings: GatewaySettings) -> tuple[Cell | None, Scenario | None, np.ndarray | None]:
-    """The cell and scenario of `settings.scenario` (each None when not given) and the scenario's start pose."""
-    cell = scenario = q_start = None
-    if settings.scenario:  # a cell, or a scenario (the experiment on its cell)
-        from fasm.cell import load_cell_or_scenario
-
-        cell, scenario = load_cell_or_scenario(settings.scenario)
-    if scenario is not None:
-        from fasm.robot import ur5
-        from fasm.scenario import initial_configuration
-
-        q_start = initial_configuration(scenario, ur5())
-    return cell, scenario, q_start
-
-
-def _say_settings(gw: _Gateway, settings: GatewaySettings, caps: Caps | None, duration_s: float | None,
-                  with_cell: bool) -> None:
+def _say_settings(gw: _Gateway, settings: GatewaySettings, duration_s: float | None, with_cell: bool) -> None:
     gw.say(f"robot {settings.robot_ip}{' (DRY RUN: speedJ is never called)' if settings.dry_run else ''}, "
-           f"max {settings.max_speed_rad_s} rad/s{f' ({caps.max_speed.source})' if caps else ''}, acceleration "
-           f"{settings.acceleration_rad_s2} rad/s^2{f' ({gw.accel_source})' if caps else ''}, command timeout "
-           f"{settings.command_timeout_s} s, state timeout {settings.state_timeout_s} s"
-           + (f", {duration_s:.1f} s run" if duration_s else ""))
+           f"speedJ caps: {settings.caps.describe()}, command timeout {settings.command_timeout_s} s, state timeout "
+           f"{settings.state_timeout_s} s" + (f", {duration_s:.1f} s run" if duration_s else ""))
     if not with_cell:
         gw.say("no cell or scenario given: the gateway neither waits for the controller nor checks the caps it "
                "plans with (a bench run; a cell's stack gives one: `fasm up CELL_OR_SCENARIO --plant ur`)")
 
 
-def main(conn: Connection, keys: Keys, settings: GatewaySettings, caps: Caps | None = None) -> int:
-    """`fasm ur-gateway`. `caps` (fasm.cell.Caps): the settings' speedJ acceleration and speed with where they came
-    from, for the message that refuses a controller planning with another acceleration cap."""
+def main(conn: Connection, keys: Keys, settings: GatewaySettings, run: Run | None = None) -> int:
+    """`fasm ur-gateway` on `run`'s cell or scenario (None: a bench run, no stack to wait for)."""
     logs.configure(SERVICE, quiet=(CORE_LOGGER,))  # the gateway tells the core's events itself, in its own words
-    cell, scenario, q_start = _load(settings)
+    cell, scenario = (run.cell, run.scenario) if run is not None else (None, None)
+    q_start = None
+    if scenario is not None:  # pinocchio's model, loaded only for a start pose to check
+        from fasm.robot import ur5
+        from fasm.scenario import initial_configuration
+
+        q_start = initial_configuration(scenario, ur5())
     duration_s = settings.duration_s or (scenario.task.duration_s if scenario is not None else None)
     with ServiceNode(SERVICE, conn, keys) as node:
-        gw = _Gateway(node, settings, caps)
+        gw = _Gateway(node, settings)
         finished = False
         t_run = None
         try:
-            _say_settings(gw, settings, caps, duration_s, cell is not None)
+            _say_settings(gw, settings, duration_s, cell is not None)
             code = gw.connect()
             if code is not None:
                 return code

@@ -5,10 +5,12 @@ start again, and how far the arm may have drifted meanwhile)."""
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
+from fasm.cell import Caps, gateway_caps
 from fasm.command_policy import pose_error
 from fasm.errors import ConfigError
 from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S2, RobotState
@@ -16,27 +18,25 @@ from fasm.ur_gateway.robot import HARD_SPEED_LIMIT_RAD_S, MAX_ACCELERATION_RAD_S
 
 @dataclass(frozen=True)
 class GatewaySettings:
-    """What `fasm ur-gateway` is run with: the robot, the speedJ caps [rad/s^2, rad/s], the timeouts [s], the
-    RTDE rate [Hz] (-1: the robot's), the run's duration [s] and the cell or scenario it serves."""
+    """What `fasm ur-gateway` is run with: the robot, the speedJ caps with their sources, the timeouts [s], the
+    RTDE rate [Hz] (-1: the robot's) and the run's duration [s] (None: the task's, or until stopped)."""
 
     robot_ip: str
     dry_run: bool = False
-    acceleration_rad_s2: float = 1.4
-    max_speed_rad_s: float = 0.6
+    caps: Caps = field(default_factory=lambda: gateway_caps(None))
     command_timeout_s: float = 0.1
     state_timeout_s: float = 0.05
     frequency_hz: float = -1.0
     duration_s: float | None = None
-    scenario: str | None = None
 
     def __post_init__(self) -> None:
         if not self.robot_ip:
             raise ConfigError("robot_ip is empty: expected the UR controller's address")
-        if not (math.isfinite(self.acceleration_rad_s2) and 0 < self.acceleration_rad_s2 <= MAX_ACCELERATION_RAD_S2):
-            raise ConfigError(f"acceleration_rad_s2 {self.acceleration_rad_s2!r}: expected (0, {MAX_ACCELERATION_RAD_S2:g}] "
-                              "rad/s^2")
-        if not (math.isfinite(self.max_speed_rad_s) and 0 < self.max_speed_rad_s <= HARD_SPEED_LIMIT_RAD_S):
-            raise ConfigError(f"max_speed_rad_s {self.max_speed_rad_s!r}: expected (0, {HARD_SPEED_LIMIT_RAD_S}] rad/s")
+        for cap, unit, top in ((self.caps.accel, "rad/s^2", MAX_ACCELERATION_RAD_S2),
+                               (self.caps.max_speed, "rad/s", HARD_SPEED_LIMIT_RAD_S)):
+            v = cap.value
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 < v <= top):
+                raise ConfigError(f"{cap.source}: the gateway's cap {v!r}: expected (0, {top:g}] {unit}")
         for name in ("command_timeout_s", "state_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 < v <= 5.0):
@@ -46,21 +46,28 @@ class GatewaySettings:
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError(f"duration_s {self.duration_s!r}: expected a positive time [s] or none")
 
+    @property
+    def acceleration_rad_s2(self) -> float:
+        return cast(float, self.caps.accel.value)
 
-def caps_refusal(announced: dict, settings: GatewaySettings, accel_source: str, speed_source: str) -> str | None:
+    @property
+    def max_speed_rad_s(self) -> float:
+        return cast(float, self.caps.max_speed.value)
+
+
+def caps_refusal(announced: dict, caps: Caps) -> str | None:
     """Why the gateway must not drive the arm for a controller that announced `announced` (its status's
     config_json), or None: the controller's QP must plan with the acceleration and the speed speedJ drives the arm
     at, or its barrier rows count on motion the arm does not make."""
-    for key, unit, mine, source in (("accel_limit_rad_s2", "rad/s^2", settings.acceleration_rad_s2, accel_source),
-                                    ("max_speed_rad_s", "rad/s", settings.max_speed_rad_s, speed_source)):
+    for what, unit, key, source_key, flag, cap in (
+            ("acceleration", "rad/s^2", "accel_limit_rad_s2", "accel_limit_source", "--accel-limit-rad-s2 A", caps.accel),
+            ("speed", "rad/s", "max_speed_rad_s", "max_speed_source", "--max-speed-rad-s V", caps.max_speed)):
         value = announced.get(key)
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isclose(value, mine, rel_tol=1e-9):
-            what = "acceleration" if key.startswith("accel") else "speed"
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isclose(value, cap.value or 0):
             plans = f"with no {what} cap" if value is None else f"with {value} {unit}"
-            where = announced.get(key.replace("_rad_s2", "_source").replace("_rad_s", "_source"), "no source announced")
-            flag = "--acceleration-rad-s2 A" if what == "acceleration" else "--max-speed-rad-s V"
-            return (f"the controller plans {plans} ({where}) but the gateway drives speedJ at {mine} {unit} ({source}): "
-                    f"give both one {what} cap (the cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
+            return (f"the controller plans {plans} ({announced.get(source_key, 'no source announced')}) but the "
+                    f"gateway drives speedJ at {cap.value} {unit} ({cap.source}): give both one {what} cap (the "
+                    f"cell's [limits], or `fasm up --plant ur {flag}`, which passes it to both)")
     return None
 
 
