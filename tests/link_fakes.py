@@ -1,7 +1,8 @@
 """The gateway's link process over a fake robot link (no ur_rtde): its behaviour is chosen by LinkOptions.host.
 
 "ok": connects and streams; "crash": streams 20 samples, then dies of SIGSEGV (what ur_rtde does now and then);
-"hang": streams 20 samples, then goes silent for ever; "fail": its connect fails; "lost": streams 20 samples,
+"hang": streams 20 samples, then goes silent for ever; "fail": its connect fails; "connect_hang": its connect never
+returns; "lost": streams 20 samples,
 then reports its link lost; "stopped": streams with the control script stopped (runtime state 1). The robot's
 clock reads 1000 s and more (the monotonic clock modulo 100 s on top).
 """
@@ -33,7 +34,9 @@ class FakeRobotLink:
         self.t_robot0 = 1000.0 + (self.t0 % 100.0)
         self.samples = 0
 
-    def connect(self, timeout_s=None) -> bool:
+    def connect(self) -> bool:
+        if self.mode == "connect_hang":
+            time.sleep(3600)
         if self.mode == "fail":
             self.events.append(LinkEvent(time.monotonic(), "connect_failed", "robot does not answer (fake)"))
             return False

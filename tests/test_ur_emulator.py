@@ -270,7 +270,7 @@ def test_protective_stop_is_reported_and_the_filter_refuses_motion(emu):
         from fasm.ur_gateway.robot import SafeCommandFilter
         from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
-        link = RtdeLink(LinkOptions(IP, watchdog_min_frequency_hz=None, hang_guard_s=None))
+        link = RtdeLink(LinkOptions(IP, watchdog_min_frequency_hz=None))
         assert link.connect()
         f = SafeCommandFilter()
         before = f.filter([0.2, 0, 0, 0, 0, 0], link.read_state())
@@ -333,7 +333,7 @@ def test_drop_disconnects_and_a_new_rtdelink_connects_after_resume(emu):
     out = run_child("""
         from fasm.ur_gateway.link import LinkOptions
         from fasm.ur_gateway.rtde_link import RtdeLink
-        options = LinkOptions(IP, watchdog_min_frequency_hz=20.0, hang_guard_s=15.0)
+        options = LinkOptions(IP, watchdog_min_frequency_hz=20.0)
         link = RtdeLink(options)
         assert link.connect()
         link.speed_j([0.1, 0, 0, 0, 0, 0], 5.0)
@@ -380,7 +380,7 @@ def test_connecting_to_a_frozen_robot_times_out_without_calling_ur_rtde(emu):
         calls = []
         def receive_factory(*a):
             calls.append("receive"); raise AssertionError("ur_rtde must not be called")
-        link = RtdeLink(LinkOptions(IP, probe_timeout_s=0.3, hang_guard_s=5.0), receive_factory=receive_factory)
+        link = RtdeLink(LinkOptions(IP, probe_timeout_s=0.3), receive_factory=receive_factory)
         t = time.monotonic()
         ok = link.connect()
         print(json.dumps({"ok": ok, "elapsed": time.monotonic() - t, "calls": calls,

@@ -142,7 +142,6 @@ class Fakes:
 
 
 def make_link(fakes: Fakes, control: bool = True, **options) -> RtdeLink:
-    options.setdefault("hang_guard_s", None)
     return RtdeLink(LinkOptions("robot.invalid", **options), control=control, receive_factory=fakes.receive,
                     control_factory=fakes.control, probe=None)
 
@@ -207,21 +206,15 @@ def test_a_silent_robot_is_reported_and_ur_rtde_is_not_called():
     assert link.read_state() is None and link.speed_j([0.0] * 6, 1.4) is False
 
 
-def test_a_hanging_constructor_times_out_and_is_reported():
-    release = threading.Event()
-    fakes = Fakes()
+def test_a_failing_constructor_is_reported():
+    def refusing_receive(*args):
+        raise RuntimeError("One of the RTDE input registers is already in use!")
 
-    def slow_receive(*args):
-        release.wait(5.0)  # a constructor stuck on a socket (with the GIL released)
-        return fakes.receive(*args)
-
-    link = RtdeLink(LinkOptions("robot.invalid", hang_guard_s=None), receive_factory=slow_receive,
-                    control_factory=fakes.control, probe=None)
-    t = time.monotonic()
-    assert link.connect(timeout_s=0.2) is False
-    assert time.monotonic() - t < 1.0
-    assert link.events.kinds() == ["connect_timeout"] and "left running in its thread" in link.events[0].message
-    release.set()
+    link = RtdeLink(LinkOptions("robot.invalid"), receive_factory=refusing_receive, control_factory=Fakes().control,
+                    probe=None)
+    assert link.connect() is False
+    assert link.events.kinds() == ["connect_failed"] and "already in use" in link.events[0].message
+    assert link.read_state() is None and link.speed_j([0.0] * 6, 1.4) is False
 
 
 def test_a_lost_link_gets_no_speedj_and_says_which_interfaces_dropped():
@@ -325,6 +318,20 @@ def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, k
     finally:
         link.close(1.0)
     assert link.child_pid is None
+
+
+def test_a_link_process_whose_connect_hangs_is_killed_and_reported():
+    """ur_rtde's constructor hung (holding the GIL, so nothing in the child can time it out): the supervisor kills
+    the child that did not come up in time."""
+    link = SupervisedLink(LinkOptions("connect_hang", connect_timeout_s=0.3), child_target=fake_child)
+    t = time.monotonic()
+    try:
+        assert not link.connect(timeout_s=8.0)
+        assert 2.3 <= time.monotonic() - t < 4.0  # connect_timeout_s and the process's start
+        assert link.events.kinds() == ["connect_timeout"] and "(killed)" in link.events[0].message
+        assert link.counters["connect_timeout"] == 1 and link.child_pid is None
+    finally:
+        link.close(1.0)
 
 
 def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported_once():

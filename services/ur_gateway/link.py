@@ -29,7 +29,6 @@ class LinkOptions:
     watchdog_min_frequency_hz: float | None = 10.0
     stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
     state_timeout_s: float = 0.05
-    hang_guard_s: float | None = 10.0  # a ur_rtde constructor hung this long ends the process (None: never)
 
     def __post_init__(self) -> None:
         hz = self.watchdog_min_frequency_hz
@@ -80,7 +79,7 @@ class RobotLink(Protocol):
     counters: Counter[str]
     events: EventLog
 
-    def connect(self, timeout_s: float | None = None) -> bool: ...
+    def connect(self) -> bool: ...
     def is_connected(self) -> bool: ...
     def lost_interfaces(self) -> str: ...
     def read_state(self) -> RobotState | None: ...

@@ -345,7 +345,7 @@ class SupervisedLink:
             return "child_crashed", f"the link process died ({how})"
         if ch.up and now - ch.last_message_at > self.heartbeat_timeout_s:
             return "child_hung", f"the link process sent nothing for {now - ch.last_message_at:.2f} s"
-        limit_s = self.options.connect_timeout_s + 2.0
+        limit_s = self.options.connect_timeout_s + 2.0  # the process's own start on top
         if not ch.up and now - ch.started_at > limit_s:
             return "connect_timeout", f"the link process did not connect within {limit_s:.1f} s (killed)"
         return None

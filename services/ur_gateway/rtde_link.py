@@ -5,8 +5,8 @@ What ur_rtde 1.6.5 does under faults, measured against the UR emulator, and why 
 
 - a constructor talking to a peer that accepts and never answers hangs for ever **holding the GIL** (not even
   ``Thread.join(timeout)`` elsewhere returns): the robot is first probed with plain sockets under a timeout
-  (:func:`probe_robot`); against the race of a robot that freezes after the probe, ``hang_guard_s`` arms
-  :func:`faulthandler.dump_traceback_later`, so a hung process says where and exits, for its supervisor to replace;
+  (:func:`probe_robot`); a robot that freezes after the probe leaves the constructor hung, and the supervisor
+  kills the link process that did not come up in time (:mod:`fasm.ur_gateway.link_process`);
 - ``speedStop()`` on a frozen link blocks until it recovers and ``disconnect()`` sleeps 0.5 s: both run in a helper
   thread with a timeout, and speedStop only while the robot's clock advances (else only ``speedJ(0)``, which never
   blocks);
@@ -18,7 +18,6 @@ What ur_rtde 1.6.5 does under faults, measured against the UR emulator, and why 
 
 from __future__ import annotations
 
-import faulthandler
 import importlib
 import socket
 import struct
@@ -26,7 +25,6 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,19 +118,6 @@ def _ur_rtde(module: str, interface: str) -> Callable:
     return lambda *args: getattr(importlib.import_module(module), interface)(*args)
 
 
-@contextmanager
-def _hang_guard(seconds: float | None):
-    """Exit with a traceback if the block (a ur_rtde constructor) hangs holding the GIL for `seconds`: faulthandler's
-    timer runs in a C thread that needs no GIL. Process-wide (one link per process)."""
-    if seconds:
-        faulthandler.dump_traceback_later(seconds, exit=True)
-    try:
-        yield
-    finally:
-        if seconds:
-            faulthandler.cancel_dump_traceback_later()
-
-
 class RtdeLink:
     """The ur_rtde adapter, a :class:`~fasm.ur_gateway.link.RobotLink` on one UR. With `control` False only the
     receive interface is built (read, never commanded: what DryRunLink wraps). `receive_factory`,
@@ -151,20 +136,17 @@ class RtdeLink:
         self.events = EventLog(time.monotonic, on_event)
         self.counters: Counter[str] = Counter()
 
-    def connect(self, timeout_s: float | None = None) -> bool:
-        """Probe the robot, then build the ur_rtde interfaces in a helper thread (at most `timeout_s`, by default
-        the options' connect timeout); True when up. Once per link."""
-        timeout_s = self.options.connect_timeout_s if timeout_s is None else timeout_s
+    def connect(self) -> bool:
+        """Probe the robot, then build the ur_rtde interfaces; True when up. Once per link, in a link process whose
+        supervisor kills it if this hangs."""
         if self._probe is not None:
             problem = self._probe(self.host, self.options.probe_timeout_s, self.has_control)
             if problem is not None:
                 return self._fail("connect_failed", f"robot does not answer ({problem}); ur_rtde not called")
-        call = run_with_timeout(self._build, timeout_s, f"rtde-connect-{self.host}")
-        if not call.done.is_set():
-            return self._fail("connect_timeout", f"ur_rtde did not connect within {timeout_s:.1f} s (left running in "
-                              "its thread)")
-        if call.error is not None:
-            return self._fail("connect_failed", f"{type(call.error).__name__}: {call.error}")
+        try:
+            self._build()
+        except Exception as e:  # noqa: BLE001 - any failure of ur_rtde's constructors or of the arming
+            return self._fail("connect_failed", f"{type(e).__name__}: {e}")
         self.events.emit("connected", "RTDE link up" + ("" if self.has_control else " (receive interface only)"))
         return True
 
@@ -175,14 +157,11 @@ class RtdeLink:
 
     def _build(self) -> None:
         """Receive first (so state streams even when control fails), then control."""
-        guard_s = self.options.hang_guard_s
-        with _hang_guard(guard_s):
-            self.receive = self._receive_factory(self.host, self.options.frequency_hz, list(RECEIVE_VARIABLES))
+        self.receive = self._receive_factory(self.host, self.options.frequency_hz, list(RECEIVE_VARIABLES))
         if not self.has_control:
             return
         with self._control_lock:
-            with _hang_guard(guard_s):
-                self.control = c = self._control_factory(self.host, self.options.frequency_hz)
+            self.control = c = self._control_factory(self.host, self.options.frequency_hz)
             wait_until(c.isProgramRunning, 5.0, 0.005)
             hz = self.options.watchdog_min_frequency_hz
             if hz is not None and not c.setWatchdog(hz):
