@@ -134,7 +134,7 @@ def test_commands_wait_for_the_run_and_the_checked_link_then_reach_speedj_with_t
     c.link.calls.clear()
     assert c.command((0.1, -0.2, 0.0, 0.3, 0.0, 0.05))
     assert c.link.calls == [("speed_j", (0.1, -0.2, 0.0, 0.3, 0.0, 0.05), 2.0)]
-    assert c.path.counts["commands_sent"] == 1 and c.path.commanding
+    assert c.path.counts["commands_sent"] == 1 and c.path.status_payload()["commanding"]
     assert c.path.state_name() == "commanding"
 
 
@@ -156,7 +156,7 @@ def test_commands_that_stop_coming_stop_the_arm_once():
     for _ in range(5):
         c.tick()
     assert c.link.kinds().count("stop") == 1 and c.path.stops["command_stale"] == 1
-    assert not c.path.commanding
+    assert not c.path.status_payload()["commanding"]
     assert any(line.startswith("no command for 0.10") and line.endswith("arm stopped") for line in c.out.lines)
 
 
@@ -262,7 +262,7 @@ def test_a_dry_run_needs_no_playing_program_and_hands_its_commands_to_the_link()
     c.path.start_run()
     assert c.path.fault is None and c.path.checked_epoch == 1
     c.link.calls.clear()
-    assert c.command() and not c.path.commanding and c.link.kinds() == ["speed_j"]  # the link logs it (DryRunLink)
+    assert c.command() and not c.path.status_payload()["commanding"] and c.link.kinds() == ["speed_j"]  # the link logs it (DryRunLink)
     assert c.path.state_name() == "dry run" and c.path.latencies_s is c.link.latencies_s
 
 

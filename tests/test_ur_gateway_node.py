@@ -315,7 +315,7 @@ def test_freeze_and_drop_stop_fresh_state_and_the_gateway_recovers(endpoint, emu
     assert "robot state stale" in text and "RTDE link lost" in text and "RTDE link reconnected" in text
     rep = report_of(log)
     assert rep["link"]["lost"] >= 1 and rep["link"]["reconnected"] >= 1
-    assert rep["clock_estimates"] >= 2 and rep["link_epochs"] >= 2 and len(rep["resumes"]) >= 2
+    assert rep["clock_estimates"] >= 2 and rep["link_epoch"] >= 2 and len(rep["resumes"]) >= 2
 
 
 # ----------------------------------------------------------------------------------------------- d

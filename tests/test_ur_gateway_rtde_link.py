@@ -284,6 +284,13 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def _started(link: SupervisedLink) -> SupervisedLink:
+    """`link` supervised, its first child up."""
+    link.start(period_s=0.01)
+    _wait(lambda: link.epoch >= 1, 8.0, "the first link process up")
+    return link
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -301,10 +308,9 @@ def _pid_alive(pid: int) -> bool:
 def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, kind, words):
     link = SupervisedLink(LinkOptions(mode), heartbeat_timeout_s=0.3, child_target=fake_child)
     try:
-        assert link.connect(timeout_s=8.0)
+        _started(link)
         first = link.child_pid
-        assert link.epoch == 1 and link.events.kinds() == ["connected"]
-        link.start(period_s=0.01)
+        assert link.events.kinds()[0] == "connected"
         _wait(lambda: link.epoch >= 3, 8.0, "two replacements")
         c = link.counters
         assert c["lost"] >= 2 and c["reconnected"] >= 2 and c["children_started"] >= 3
@@ -326,10 +332,12 @@ def test_a_link_process_whose_connect_hangs_is_killed_and_reported():
     link = SupervisedLink(LinkOptions("connect_hang", connect_timeout_s=0.3), child_target=fake_child)
     t = time.monotonic()
     try:
-        assert not link.connect(timeout_s=8.0)
+        link.start(period_s=0.01)
+        _wait(lambda: link.counters["connect_timeout"] >= 1, 8.0, "the hung child killed")
         assert 2.3 <= time.monotonic() - t < 4.0  # connect_timeout_s and the process's start
         assert link.events.kinds() == ["connect_timeout"] and "(killed)" in link.events[0].message
-        assert link.counters["connect_timeout"] == 1 and link.child_pid is None
+        assert link.epoch == 0 and link.counters["children_started"] == 1
+        _wait(lambda: link.counters["children_started"] == 2, 2.0, "a new child")
     finally:
         link.close(1.0)
 
@@ -337,10 +345,10 @@ def test_a_link_process_whose_connect_hangs_is_killed_and_reported():
 def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported_once():
     link = SupervisedLink(LinkOptions("fail"), backoff_s=0.1, max_backoff_s=0.4, child_target=fake_child)
     try:
-        assert not link.connect(timeout_s=8.0)
-        assert link.events.kinds() == ["connect_failed"] and "fake" in link.events[0].message
         link.start(period_s=0.01)
+        _wait(lambda: link.events, 8.0, "the first failure")
         t0 = time.monotonic()
+        assert link.events.kinds() == ["connect_failed"] and "fake" in link.events[0].message
         _wait(lambda: link.counters["children_started"] >= 5, 8.0, "four retries")
         # backoff 0.1, 0.2, 0.4, 0.4 s: the fifth child no sooner than 1.1 s after the first failure
         assert time.monotonic() - t0 >= 1.0
@@ -354,7 +362,7 @@ def test_a_link_process_that_cannot_connect_is_retried_with_backoff_and_reported
 def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reach_it():
     link = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
     try:
-        assert link.connect(timeout_s=8.0)
+        _started(link)
         for _ in range(20):
             assert link.speed_j([0.1, 0, 0, 0, 0, 0], 1.4, t_arrival=time.perf_counter())
             time.sleep(0.002)
@@ -375,7 +383,7 @@ def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reac
 def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_link():
     link = SupervisedLink(LinkOptions("ok", dry_run=True), child_target=fake_child)
     try:
-        assert link.connect(timeout_s=8.0)
+        _started(link)
         for _ in range(5):
             assert link.speed_j([0.1] * 6, 1.4, t_arrival=time.perf_counter())
         assert link.stop() and link.kick_watchdog() and link.speed_stop(1.0)
@@ -389,8 +397,7 @@ def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_
 def test_the_supervisor_rearms_a_stopped_control_script_at_most_every_two_seconds():
     link = SupervisedLink(LinkOptions("stopped"), child_target=fake_child)
     try:
-        assert link.connect(timeout_s=8.0)
-        link.start(period_s=0.01)
+        _started(link)
         _wait(lambda: link.counters["fake_rearm"] >= 1, 2.0, "a re-arm")
         time.sleep(0.5)
         assert link.counters["fake_rearm"] == 1
@@ -398,8 +405,7 @@ def test_the_supervisor_rearms_a_stopped_control_script_at_most_every_two_second
         link.close(1.0)
     ok = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
     try:
-        assert ok.connect(timeout_s=8.0)
-        ok.start(period_s=0.01)
+        _started(ok)
         time.sleep(0.3)
     finally:
         ok.close(1.0)

@@ -125,8 +125,7 @@ class CommandPath:
         self.fault: str | None = None  # the robot's motion refusal reason, or None
         self.seq = 0
         self.clock_map = HostClockMap()
-        self.last_ts: float | None = None  # the robot timestamp last published, and its host time:
-        self.last_t_s = 0.0
+        self.last_t_s = 0.0  # the host time of the last state published
         self.last_sent: tuple[tuple[float, ...], float] | None = None  # the last speedJ handed to the link
         self.checked_epoch = self.checking_epoch = 0  # the link epoch whose checks passed, the one being checked
         self.resume_reason: str | None = None  # why motion has not resumed yet on a new link
@@ -166,11 +165,6 @@ class CommandPath:
     def controller_gone(self) -> bool:
         return bool(self.state & Hold.CONTROLLER_GONE)
 
-    @property
-    def commanding(self) -> bool:
-        """A motion command went out since the last stop."""
-        return not self.state & Hold.NO_COMMAND
-
     def state_name(self) -> str:
         return state_name(self.state, self.moves_arm, self.fault, self.resume_reason)
 
@@ -206,15 +200,15 @@ class CommandPath:
 
     # ------------------------------------------------------------------------------------------ reporting
     def _counts(self) -> dict:
-        """The counters that the report and the status share."""
-        c = self.counts
+        """The fields that the report and the status share."""
+        c, link = self.counts, self.link.counters
         return {
             **{k: c[k] for k in ("states_published", "samples_missed", "max_gap_ms", "commands_received",
                                  "commands_sent")},
-            "dry_run_commands": self.link.counters["dry_run_commands"], "limited": self.filter.limited,
+            "dry_run_commands": link["dry_run_commands"], "limited": self.filter.limited,
             "refused": {**{k: v for k, v in self.filter.counts().items() if k not in ("passed", "limited") and v},
                         **{k: v for k, v in self.refused.items() if v}},
-            "stops": dict(self.stops),
+            "stops": dict(self.stops), "link": dict(link), "link_epoch": self.link.epoch, "resumes": list(self.resumes),
         }
 
     def report(self, elapsed_s: float | None = None) -> dict:
@@ -224,9 +218,7 @@ class CommandPath:
         r = {
             "robot_ip": self.settings.robot_ip, "dry_run": self.settings.dry_run, **self._counts(),
             "robot_period_ms": round(1e3 * self.period_s, 3) if self.period_s else None,
-            "max_loop_gap_ms": round(1e3 * self.max_loop_gap_s, 1),
-            "link": {k: v for k, v in self.link.counters.items() if k != "dry_run_commands"},
-            "command_to_speedj_ms": latency_stats(lat), "link_epochs": self.link.epoch, "resumes": list(self.resumes),
+            "max_loop_gap_ms": round(1e3 * self.max_loop_gap_s, 1), "command_to_speedj_ms": latency_stats(lat),
             "clock_offset_s": self.clock_map.offset_s, "clock_estimates": self.clock_map.estimates,
             "holds": [h.to_dict() for h in self.holds.holds],
         }
@@ -242,13 +234,12 @@ class CommandPath:
             n = len(self.latencies_s)
             recent = [self.latencies_s[i] for i in range(max(0, n - STATUS_LATENCY_WINDOW), n)]
         return {
-            **self._counts(), "seq": self.seq, "link": dict(self.link.counters),
+            **self._counts(), "seq": self.seq,
             "connected": self.link.is_connected(), "state_fresh": self.state_fresh, "fault": self.fault,
             "robot": s.describe() if s is not None else None,
             **{k: getattr(s, k) if s is not None else None for k in ("safety_mode", "robot_mode", "runtime_state")},
-            "controller_gone": self.controller_gone, "commanding": self.commanding,
-            "command_to_speedj_ms": latency_stats(recent),
-            "link_epoch": self.link.epoch, "resume_pending": self.resume_reason, "resumes": list(self.resumes),
+            "controller_gone": self.controller_gone, "commanding": not self.state & Hold.NO_COMMAND,
+            "command_to_speedj_ms": latency_stats(recent), "resume_pending": self.resume_reason,
             "hold": None if (hold := self.hold_cause()) is None else hold.key,
             "holds": [h.to_dict() for h in self.holds.holds[-HOLDS_IN_STATUS:]],
             "link_process_pid": self.link.child_pid,
@@ -304,14 +295,12 @@ class CommandPath:
                 and s.q_rad.shape == (6,) and s.qd_rad_s.shape == (6,)):
             self.out.drop("non-finite robot state", f"q={s.q_rad.tolist()} qd={s.qd_rad_s.tolist()}")
             return
-        ts = s.timestamp_s
-        if self.last_ts is not None and ts < self.last_ts:
-            self.out.say(f"the robot's clock restarted ({self.last_ts:.3f} s -> {ts:.3f} s); t_s continues")
-        estimates = self.clock_map.estimates
+        ts, last, estimates = s.timestamp_s, self.clock_map.last_robot_s, self.clock_map.estimates
+        if last is not None and ts < last:
+            self.out.say(f"the robot's clock restarted ({last:.3f} s -> {ts:.3f} s); t_s continues")
         self.last_t_s = self.clock_map.map(ts, host_arrival_s, link_epoch)
         if self.clock_map.estimates != estimates:
             self.out.say(f"host clock = robot clock + {self.clock_map.offset_s:.6f} s (fixed for this link)")
-        self.last_ts = ts
         self.seq += 1
         self.out.publish_state(JointState(self.seq, self.last_t_s, s.q_rad, s.qd_rad_s))
         self.counts["states_published"] += 1

@@ -39,7 +39,7 @@ REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal a
 CHILD_POLL_S = 0.0005
 COUNTERS_PERIOD_S = 0.2
 MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick (they may arrive bunched)
-GATEWAY_SAYS = ("connected", "connect_failed", "connect_timeout", "closed")  # the gateway says these itself
+GATEWAY_SAYS = ("connected", "connect_failed", "closed")  # the gateway says these itself
 
 
 # ----------------------------------------------------------------------------------------------- the child
@@ -199,9 +199,8 @@ class SupervisedLink:
                 raise ConfigError(f"{name} {v!r}: expected a positive time [s]")
         self.options, self.host, self._target, self.clock = options, options.host, child_target, time.monotonic
         self.heartbeat_timeout_s, self.backoff_s, self.max_backoff_s = heartbeat_timeout_s, backoff_s, max_backoff_s
-        self._own: Counter[str] = Counter()  # the parent's counters
-        self._past_child: Counter[str] = Counter()  # the counters of children that ended
-        self._child_counters: dict = {}
+        self._own: Counter[str] = Counter()  # the parent's counters, and those of the children that ended
+        self._child_counters: dict = {}  # the running child's, as of its last report
         self._child: _Child | None = None
         self.epoch = 0  # children that came up
         self._lock, self._proc_lock = threading.Lock(), threading.Lock()
@@ -223,7 +222,6 @@ class SupervisedLink:
     @property
     def counters(self) -> Counter:
         c = Counter(self._own)
-        c.update(self._past_child)
         c.update(self._child_counters)
         return c
 
@@ -329,7 +327,7 @@ class SupervisedLink:
         with self._lock:
             if self._child is ch:
                 self._child = None
-                self._past_child.update(self._child_counters)
+                self._own.update(self._child_counters)
                 self._child_counters = {}
                 if self._state is not None:  # the last state stays known, but not as connected
                     self._state = dataclasses.replace(self._state, connected=False)
@@ -370,19 +368,6 @@ class SupervisedLink:
         self._next_start_at = self.clock() + delay
 
     # ------------------------------------------------------------------------------------------ supervision
-    def connect(self, timeout_s: float | None = None) -> bool:
-        """Start a link process (when none runs) and wait until its link is up; False when it failed or timed out.
-        For the start sequence: the supervisor thread replaces children afterwards."""
-        timeout_s = self.options.connect_timeout_s + 2.5 if timeout_s is None else timeout_s
-        if self._child is None:
-            self._child = self._spawn()
-        ch = self._child
-        if wait_until(lambda: ch.up or self._child_problem(ch) is not None, timeout_s, 0.005) and ch.up:
-            return True
-        late = f"the link process did not connect within {timeout_s:.1f} s"
-        self._handle_problem(ch, *(self._child_problem(ch) or ("connect_timeout", late)))
-        return False
-
     def supervise_once(self) -> None:
         """One round of the supervisor: replace a failed child, start a new one when its backoff has passed,
         re-arm a control script the robot ended once the robot is normal and running again."""
@@ -391,7 +376,8 @@ class SupervisedLink:
         ch = self._child
         if ch is None:
             if self.clock() >= self._next_start_at:
-                self._own["restarts"] += 1
+                if self._own["children_started"]:
+                    self._own["restarts"] += 1
                 self._child = self._spawn()
             return
         problem = self._child_problem(ch)

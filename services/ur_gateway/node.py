@@ -136,21 +136,20 @@ class _Gateway:
         return None
 
     def connect(self) -> int | None:
-        """The link, off the real-time path (probe and ur_rtde constructors under timeouts), and its first fresh
-        state; None when up, else the exit status."""
+        """The link, off the real-time path (the supervisor starts link processes until one is up), and its first
+        fresh state; None when up, else the exit status."""
+        self.link.start()
         t0 = time.monotonic()
-        while not self.link.connect():
+        while self.link.epoch == 0:
             self.status(state="connecting")
             self.core.say_events()
-            if self.node.stop.is_set():
+            if self.node.stop.wait(0.01):
                 return 0
             if time.monotonic() - t0 > FIRST_CONNECT_TIMEOUT_S:
                 last = self.link.events[-1].message if self.link.events else "no answer"
                 return self.fail(f"cannot reach the robot at {self.settings.robot_ip} within "
                                  f"{FIRST_CONNECT_TIMEOUT_S:.0f} s ({last}); is it on, in remote control, on this "
                                  "network?")
-            self.node.stop.wait(0.5)
-        self.link.start(period_s=0.01)
         return self.wait(lambda: self.core.state_fresh and self.link.last_state is not None, FIRST_STATE_TIMEOUT_S,
                          lambda: "connected, but the robot's timestamp does not advance")
 

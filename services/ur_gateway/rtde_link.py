@@ -53,37 +53,36 @@ def _recv_exact(sock: socket.socket, n: int, deadline: float) -> bytes:
     return data
 
 
-def probe_robot(host: str, timeout_s: float = 0.5, control: bool = True) -> str | None:
-    """Check with plain sockets (interruptible, under `timeout_s` each) that the robot answers on its ports.
+def _rtde_version(s: socket.socket, deadline: float) -> str | None:
+    s.sendall(struct.pack(">HBH", 5, ord("V"), 2))  # a protocol-version request
+    size, ptype = struct.unpack(">HB", _recv_exact(s, 3, deadline))
+    if ptype != ord("V") or size < 4:
+        return f"answered package type {ptype} size {size}: expected 'V'"
+    _recv_exact(s, size - 3, deadline)
+    return None
 
-    Returns None when it does, else what failed. RTDE 30004: a protocol-version request must be answered; with
-    `control`, also the dashboard 29999 must greet and the script port 30003 accept. Harmless for a real robot.
-    """
-    deadline = time.monotonic() + timeout_s
-    try:
-        with socket.create_connection((host, RTDE_PORT), timeout=timeout_s) as s:
-            s.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-            size, ptype = struct.unpack(">HB", _recv_exact(s, 3, deadline))
-            if ptype != ord("V") or size < 4:
-                return f"RTDE {host}:{RTDE_PORT} answered package type {ptype} size {size}: expected 'V'"
-            _recv_exact(s, size - 3, deadline)
-    except (OSError, TimeoutError, ConnectionError) as e:
-        return f"RTDE {host}:{RTDE_PORT}: {type(e).__name__}: {e}"
-    if not control:
-        return None
-    deadline = time.monotonic() + timeout_s
-    try:
-        with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as s:
-            greeting = b""
-            while b"\n" not in greeting:
-                greeting += _recv_exact(s, 1, deadline)
-    except (OSError, TimeoutError, ConnectionError) as e:
-        return f"dashboard {host}:{DASHBOARD_PORT}: {type(e).__name__}: {e}"
-    try:
-        with socket.create_connection((host, SCRIPT_PORT), timeout=timeout_s):
-            pass
-    except OSError as e:
-        return f"script port {host}:{SCRIPT_PORT}: {type(e).__name__}: {e}"
+
+def _greeting(s: socket.socket, deadline: float) -> str | None:
+    while _recv_exact(s, 1, deadline) != b"\n":
+        pass
+    return None
+
+
+def probe_robot(host: str, timeout_s: float = 0.5, control: bool = True) -> str | None:
+    """Check with plain sockets (interruptible, under `timeout_s` each) that the robot answers on its ports: RTDE
+    30004 answers a protocol-version request; with `control`, the dashboard 29999 greets and the script port 30003
+    accepts. None when it does, else what failed. Harmless for a real robot."""
+    ports = [("RTDE", RTDE_PORT, _rtde_version)]
+    if control:
+        ports += [("dashboard", DASHBOARD_PORT, _greeting), ("script port", SCRIPT_PORT, lambda s, d: None)]
+    for name, port, exchange in ports:
+        try:
+            with socket.create_connection((host, port), timeout=timeout_s) as s:
+                problem = exchange(s, time.monotonic() + timeout_s)
+        except OSError as e:  # refused, timed out, closed
+            return f"{name} {host}:{port}: {type(e).__name__}: {e}"
+        if problem is not None:
+            return f"{name} {host}:{port} {problem}"
     return None
 
 
@@ -114,7 +113,7 @@ def run_with_timeout(fn: Callable[[], object], timeout_s: float, name: str) -> C
 
 
 def _ur_rtde(module: str, interface: str) -> Callable:
-    """A ur_rtde interface's constructor, imported at the first call (in the connect thread)."""
+    """A ur_rtde interface's constructor, imported at the first call."""
     return lambda *args: getattr(importlib.import_module(module), interface)(*args)
 
 
@@ -294,32 +293,25 @@ class RtdeLink:
 
     def rearm(self, timeout_s: float = 5.0) -> bool:
         """Re-upload the control script the robot ended (a protective stop, the robot-side watchdog) and re-arm the
-        robot-side watchdog; True when the script runs."""
-        c = self.control
+        robot-side watchdog; True when the script runs. Blocking: the link process calls it beside its command loop."""
+        c, hz = self.control, self.options.watchdog_min_frequency_hz
         if c is None:
             return False
-        hz = self.options.watchdog_min_frequency_hz
-
-        def do():
+        try:
             with self._control_lock:
                 if c.isProgramRunning():
-                    return False
+                    return True
                 c.reuploadScript()
                 if not wait_until(c.isProgramRunning, timeout_s, 0.005):
                     raise TimeoutError("the control script did not start")
                 if hz is not None and not c.setWatchdog(hz):
                     raise ConnectionError("setWatchdog failed")
-                return True
-
-        call = run_with_timeout(do, timeout_s + 1.0, f"rtde-rearm-{self.host}")
-        if call.done.is_set() and call.error is None:
-            if call.value:
-                self.counters["rearmed"] += 1
-                self.events.emit("rearmed", "control script re-uploaded"
-                                  + (f", robot-side watchdog at {hz} Hz" if hz else ""))
-            return True
-        self.events.emit("rearm_failed", f"{call.error or 'timed out'}")
-        return False
+        except Exception as e:  # noqa: BLE001 - said; the supervisor asks again
+            self.events.emit("rearm_failed", f"{type(e).__name__}: {e}")
+            return False
+        self.counters["rearmed"] += 1
+        self.events.emit("rearmed", "control script re-uploaded" + (f", robot-side watchdog at {hz} Hz" if hz else ""))
+        return True
 
     def close(self, timeout_s: float = 3.0) -> None:
         """Stop the arm (speedStop when the robot's clock advances), disconnect."""
