@@ -75,11 +75,9 @@ class FakeRobotLink:
         self.counters["fake_rearm"] += 1
         return True
 
-    def speed_stop(self, timeout_s=2.0) -> bool:
-        return True
-
-    def close(self, timeout_s=3.0) -> None:
+    def close(self, timeout_s=3.0) -> bool:
         self.counters["fake_closed"] = 1
+        return True
 
 
 def _make_fake(options, on_event):

@@ -188,7 +188,7 @@ def test_dry_run_streams_state_and_logs_commands_without_speedj():
     assert link.connect()
     assert fakes.controls == []  # no control interface at all: speedJ cannot be called
     assert link.read_state() is not None
-    assert link.speed_j([0.2, 0, 0, 0, 0, 0], 1.0) and link.stop() and link.speed_stop()
+    assert link.speed_j([0.2, 0, 0, 0, 0, 0], 1.0) and link.stop() and link.close()
     assert link.kick_watchdog() and link.rearm()
     assert [cmd for _, cmd, _ in link.log] == [(0.2, 0, 0, 0, 0, 0), (0.0,) * 6, (0.0,) * 6]
     assert not link.speed_j([math.nan] * 6, 1.0) and link.counters["speed_j_refused"] == 1
@@ -259,7 +259,7 @@ def test_close_stops_the_arm_and_disconnects():
     link = make_link(fakes)
     assert link.connect()
     link.read_state()
-    link.close()
+    assert link.close()
     r, c = fakes.receives[0], fakes.controls[0]
     assert c.speedstop_calls == [10.0] and r.disconnects == 1 and c.disconnects == 1
     assert link.events.kinds()[-1] == "closed"
@@ -374,7 +374,7 @@ def test_the_link_process_returns_the_speedj_latency_and_bad_commands_never_reac
         _wait(lambda: link.counters["stop"] >= 2, 2.0, "the stops taken")
         time.sleep(3 * COUNTERS_PERIOD_S)  # the child's counters come in its reports
         assert link.counters["stop"] == 2  # counted once each, where the link takes them
-        assert link.speed_stop(1.0)
+        assert link.close(1.0)  # speedStop in the link process: the arm stood still
     finally:
         link.close(1.0)
     assert "closed" in link.events.kinds() and link.counters["fake_closed"] == 1
@@ -386,7 +386,7 @@ def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_
         _started(link)
         for _ in range(5):
             assert link.speed_j([0.1] * 6, 1.4, t_arrival=time.perf_counter())
-        assert link.stop() and link.kick_watchdog() and link.speed_stop(1.0)
+        assert link.stop() and link.kick_watchdog()
         _wait(lambda: link.counters["dry_run_commands"] == 5, 2.0, "5 commands logged")
     finally:
         link.close(1.0)

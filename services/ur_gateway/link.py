@@ -24,18 +24,18 @@ class LinkOptions:
     host: str
     frequency_hz: float = -1.0
     dry_run: bool = False
-    connect_timeout_s: float = 5.0
+    connect_timeout_s: float = 5.0  # the link process must be up within this (and 2 s for its own start)
     probe_timeout_s: float = 0.5
     watchdog_min_frequency_hz: float | None = 10.0
     stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
     state_timeout_s: float = 0.05
 
     def __post_init__(self) -> None:
-        hz = self.watchdog_min_frequency_hz
+        hz, dec = self.watchdog_min_frequency_hz, self.stop_deceleration_rad_s2
         if hz is not None and not (math.isfinite(hz) and hz > 0):
             raise ConfigError(f"watchdog_min_frequency_hz {hz!r}: expected > 0 Hz or None")
-        if not (math.isfinite(self.stop_deceleration_rad_s2) and self.stop_deceleration_rad_s2 > 0):
-            raise ConfigError(f"stop_deceleration_rad_s2 {self.stop_deceleration_rad_s2!r}: expected > 0 rad/s^2")
+        if not (math.isfinite(dec) and dec > 0):
+            raise ConfigError(f"stop_deceleration_rad_s2 {dec!r}: expected > 0 rad/s^2")
 
 
 @dataclass(frozen=True)
@@ -48,8 +48,8 @@ class LinkEvent:
 
 
 class EventLog(deque[LinkEvent]):
-    """A link's events, the last `maxlen` kept, each handed to the `on_event` listener (whose failure is logged,
-    never raised): the gateway says them, in its own words."""
+    """A link's last `maxlen` events, each handed to the `on_event` listener (whose failure is logged, never
+    raised): the gateway says them, in its own words."""
 
     def __init__(self, clock: Callable[[], float], on_event: Callable[[LinkEvent], None] | None = None,
                  maxlen: int = 500) -> None:
@@ -73,8 +73,8 @@ class EventLog(deque[LinkEvent]):
 class RobotLink(Protocol):
     """One robot's hardware interface: read the state, speedJ, stop (speedJ(0), never blocks), kick the robot-side
     watchdog, re-arm. Real-time calls return at once and never raise (False: not sent; True is no acknowledgement);
-    `connect`, `speed_stop` (speedStop, waiting for the arm to stand still), `rearm` and `close` block, under
-    timeouts."""
+    `connect`, `rearm` and `close` (speedStop, waiting for the arm to stand still, then disconnect: True when it
+    stood still) block, under timeouts."""
 
     counters: Counter[str]
     events: EventLog
@@ -88,8 +88,7 @@ class RobotLink(Protocol):
     def stop(self, deceleration_rad_s2: float | None = None) -> bool: ...
     def kick_watchdog(self) -> bool: ...
     def rearm(self) -> bool: ...
-    def speed_stop(self, timeout_s: float = 2.0) -> bool: ...
-    def close(self, timeout_s: float = 3.0) -> None: ...
+    def close(self, timeout_s: float = 3.0) -> bool: ...
 
 
 class DryRunLink:
@@ -100,7 +99,7 @@ class DryRunLink:
     def __init__(self, reader: RobotLink, stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2) -> None:
         self.reader, self.stop_deceleration_rad_s2 = reader, stop_deceleration_rad_s2
         self.counters, self.events = reader.counters, reader.events
-        self.connect, self.is_connected, self.close = reader.connect, reader.is_connected, reader.close
+        self.connect, self.is_connected = reader.connect, reader.is_connected
         self.read_state, self.read_timestamp = reader.read_state, reader.read_timestamp
         self.lost_interfaces = reader.lost_interfaces
         self.log: deque[tuple[float, tuple[float, ...], float]] = deque(maxlen=1000)  # (time, speedJ's arguments)
@@ -125,8 +124,10 @@ class DryRunLink:
     def rearm(self) -> bool:
         return True
 
-    def speed_stop(self, timeout_s: float = 2.0) -> bool:
-        return self.stop()
+    def close(self, timeout_s: float = 3.0) -> bool:
+        self.stop()
+        self.reader.close(timeout_s)
+        return True  # nothing moved the arm
 
 
 def wait_until(predicate: Callable[[], object], timeout_s: float, poll_s: float) -> bool:
@@ -140,13 +141,12 @@ def wait_until(predicate: Callable[[], object], timeout_s: float, poll_s: float)
 
 
 class KickSpacing:
-    """When the robot-side watchdog may be kicked: only after `gap_s` without any other input to the robot (the
-    control script reads its input registers once a robot period and the last package wins, so a kick right behind
-    a speedJ or a stop would overwrite it before the robot saw it; the command fed the watchdog anyway)."""
+    """When the robot-side watchdog may be kicked: only `gap_s` after any other input to the robot (the control
+    script reads its input registers once a robot period and the last package wins, so a kick right behind a speedJ
+    or a stop would overwrite it before the robot saw it; the command fed the watchdog anyway)."""
 
     def __init__(self, gap_s: float) -> None:
-        self.gap_s = gap_s
-        self.last_input_s = -math.inf  # local monotonic time of the last input (speedJ, stop, kick)
+        self.gap_s, self.last_input_s = gap_s, -math.inf  # local monotonic time of the last input
 
     def fed(self, now_s: float) -> None:
         self.last_input_s = now_s

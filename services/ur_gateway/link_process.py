@@ -31,7 +31,7 @@ from fasm import logs
 from fasm.command_policy import Watchdog
 from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
-from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink, wait_until
+from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
@@ -111,14 +111,11 @@ class _LinkServer:
             if self.rearming is None or not self.rearming.is_alive():
                 self.rearming = threading.Thread(target=link.rearm, name="link-rearm", daemon=True)
                 self.rearming.start()
-        elif isinstance(msg, wire.SpeedStop):
-            ok = link.speed_stop(msg.timeout_s)
-            self.report()  # before the reply: the gateway reports once it has it
-            self.send(wire.SpeedStopDone(ok))
         elif isinstance(msg, wire.Close):
             self.done.set()
-            link.close(msg.timeout_s)
-            self.report()
+            stopped = link.close(msg.timeout_s)
+            self.report()  # before the reply: the gateway reports once it has it
+            self.send(wire.Closed(stopped))
             os._exit(0)
 
     def serve(self) -> None:
@@ -181,13 +178,13 @@ class _Child:
     up: bool = False
     ended: tuple[str, str] | None = None  # why the child said it ends (a failed connect, a lost link)
     last_message_at: float = 0.0
-    speed_stop_result: bool | None = None
+    stopped: bool | None = None  # the answer to Close
     reader: threading.Thread | None = None
 
 
 class SupervisedLink:
     """The gateway's side of the link process: the RobotLink's calls (real-time ones never block nor raise;
-    :meth:`connect`, :meth:`speed_stop` and :meth:`close` block), none of its risks. :meth:`start` runs the
+    :meth:`close` blocks), none of its risks. :meth:`start` runs the
     supervisor thread. `epoch` counts the children that came up: on a new one the robot is checked again."""
 
     def __init__(self, options: LinkOptions, *, heartbeat_timeout_s: float = 1.0, backoff_s: float = 0.1,
@@ -218,6 +215,7 @@ class SupervisedLink:
         self._next_start_at = self._last_rearm_at = -math.inf
         self._freshness = Watchdog(state_timeout_s=options.state_timeout_s)  # the robot's clock, for re-arming
         self._supervisor: threading.Thread | None = None
+        self._stopped = False  # the answer to Close
 
     @property
     def counters(self) -> Counter:
@@ -288,8 +286,8 @@ class SupervisedLink:
             ch.ended = (msg.kind, msg.message)
         elif isinstance(msg, LinkEvent):
             self.events.emit(msg.kind, msg.message)
-        elif isinstance(msg, wire.SpeedStopDone):
-            ch.speed_stop_result = msg.ok
+        elif isinstance(msg, wire.Closed):
+            ch.stopped = msg.stopped
 
     def _up(self, ch: _Child) -> None:
         with self._lock:
@@ -462,21 +460,11 @@ class SupervisedLink:
         return self._post(wire.Kick(), "kick_watchdog")
 
     # ------------------------------------------------------------------------------------------ blocking
-    def speed_stop(self, timeout_s: float = 2.0) -> bool:
-        """SpeedStop in the link process (speedJ(0) at once first), waiting for the arm to stand still."""
-        ch = self._child
-        if ch is None or not ch.up:
-            return False
-        ch.speed_stop_result = None
-        if not self._post(wire.SpeedStop(float(timeout_s)), "speed_stop"):
-            return False
-        wait_until(lambda: ch.speed_stop_result is not None or not self._alive(ch), timeout_s + 0.5, 0.005)
-        return bool(ch.speed_stop_result)
-
-    def close(self, timeout_s: float = 3.0) -> None:
-        """Stop the supervisor, ask the child to stop the arm and disconnect, then reap it (killed if late)."""
+    def close(self, timeout_s: float = 3.0) -> bool:
+        """Stop the supervisor, ask the child to stop the arm (speedStop) and disconnect, then reap it (killed if
+        late); True when the arm stood still."""
         if self._closing.is_set():
-            return
+            return self._stopped
         self._closing.set()
         if self._supervisor is not None:
             self._supervisor.join(timeout_s)
@@ -488,6 +476,8 @@ class SupervisedLink:
                 except OSError:
                     pass
                 with self._proc_lock:
-                    ch.proc.join(timeout_s + 1.0)
+                    ch.proc.join(2 * timeout_s + 1.0)  # speedStop, then the disconnect, each under timeout_s
             self._retire(ch)
+            self._stopped = bool(ch.stopped)
         self.events.emit("closed", "link closed")
+        return self._stopped

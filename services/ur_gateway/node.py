@@ -99,12 +99,9 @@ class _Gateway:
             self.core.command(msg.u_rad_s, t_arrival)
 
     def on_token(self, sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
         kind = self.node.zenoh.SampleKind
-        if sample.kind == kind.PUT:
-            self.core.token(name, alive=True)
-        elif sample.kind == kind.DELETE:
-            self.core.token(name, alive=False)
+        if sample.kind in (kind.PUT, kind.DELETE):
+            self.core.token(str(sample.key_expr).rsplit("/", 1)[-1], alive=sample.kind == kind.PUT)
 
     def on_controller_status(self, sample) -> None:
         msg = self.node.decode(ServiceStatus, sample)
@@ -194,32 +191,31 @@ class _Gateway:
         end = time.monotonic() + duration_s if duration_s else math.inf
         self.say("running: joint state out, commands in" + (f" for {duration_s:.1f} s" if duration_s else ""))
         self.status(force=True)
-        checked = self.controller_config
-        while not self.node.stop.is_set():
-            if time.monotonic() >= end:
-                return True
-            if with_cell and self.controller_config is not None and self.controller_config is not checked:
-                checked = self.controller_config
-                refusal = caps_refusal(checked, self.settings.caps)
+        checked = [self.controller_config]
+
+        def over() -> bool:
+            config = self.controller_config
+            if with_cell and config is not None and config is not checked[0]:
+                checked[0] = config
+                refusal = caps_refusal(config, self.settings.caps)
                 if refusal:
                     raise _Failed(f"{refusal}; the arm was stopped")
-            self.core.poll()
-            self.link.wait_state(PAUSE_MAX_S)
-        return False
+            return time.monotonic() >= end
+
+        return self.wait(over, math.inf) is None
 
     def finish(self, finished: bool, t_run: float | None) -> None:
-        """Stop the arm (speedStop), close the link, report."""
+        """Stop the arm (speedStop) and close the link, report."""
         self.core.shutdown("done" if finished else "shutdown")
         for sub in self.subs:
             try:
                 sub.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        stopped = self.link.speed_stop(STOP_TIMEOUT_S)
         elapsed = time.monotonic() - t_run if t_run is not None else None
-        self.link.close(STOP_TIMEOUT_S)  # before the report: the link process's last one holds the last latencies
+        stopped = self.link.close(STOP_TIMEOUT_S)  # before the report: the last latencies come with it
         report = self.core.report(elapsed)
-        report["speed_stop"] = bool(stopped)
+        report["speed_stop"] = stopped
         if finished:
             self.status(force=True, state="done", progress=1.0, report=report)
             self.say(f"done after {elapsed:.1f} s: arm stopped")

@@ -72,7 +72,7 @@ def probe_robot(host: str, timeout_s: float = 0.5, control: bool = True) -> str 
     """Check with plain sockets (interruptible, under `timeout_s` each) that the robot answers on its ports: RTDE
     30004 answers a protocol-version request; with `control`, the dashboard 29999 greets and the script port 30003
     accepts. None when it does, else what failed. Harmless for a real robot."""
-    ports = [("RTDE", RTDE_PORT, _rtde_version)]
+    ports: list[tuple[str, int, Callable[[socket.socket, float], str | None]]] = [("RTDE", RTDE_PORT, _rtde_version)]
     if control:
         ports += [("dashboard", DASHBOARD_PORT, _greeting), ("script port", SCRIPT_PORT, lambda s, d: None)]
     for name, port, exchange in ports:
@@ -313,12 +313,11 @@ class RtdeLink:
         self.events.emit("rearmed", "control script re-uploaded" + (f", robot-side watchdog at {hz} Hz" if hz else ""))
         return True
 
-    def close(self, timeout_s: float = 3.0) -> None:
-        """Stop the arm (speedStop when the robot's clock advances), disconnect."""
+    def close(self, timeout_s: float = 3.0) -> bool:
+        """Stop the arm (speedStop when the robot's clock advances), disconnect; True when the arm stood still."""
         if self._closed:
-            return
-        if self.control is not None:
-            self.speed_stop(timeout_s)
+            return False
+        stopped = self.control is not None and self.speed_stop(timeout_s)
         self._closed = True
         objs = [o for o in (self.control, self.receive) if o is not None]
 
@@ -333,4 +332,5 @@ class RtdeLink:
         if not call.done.is_set():
             log.warning("RTDE link %s: disconnect did not finish within %.1f s", self.host, timeout_s)
         self.events.emit("closed", "link closed")
+        return stopped
         # the objects die with this RtdeLink: 0.5 s of GIL each (their destructors sleep), off the real-time path

@@ -43,15 +43,8 @@ class Rearm:
 
 
 @dataclass(frozen=True)
-class SpeedStop:
-    """speedStop, waiting up to `timeout_s` for the arm to stand still; answered by SpeedStopDone."""
-
-    timeout_s: float
-
-
-@dataclass(frozen=True)
 class Close:
-    """Stop the arm, disconnect, send a last Report and exit."""
+    """Stop the arm (speedStop, waiting for it to stand still), disconnect, send a last Report and Closed, exit."""
 
     timeout_s: float
 
@@ -102,14 +95,14 @@ class Report:
 
 
 @dataclass(frozen=True)
-class SpeedStopDone:
-    """The answer to SpeedStop: did the arm stop?"""
+class Closed:
+    """The answer to Close: did the arm stand still before the link closed?"""
 
-    ok: bool
+    stopped: bool
 
 
-TO_CHILD = (SpeedJ, Stop, Kick, Rearm, SpeedStop, Close)
-TO_GATEWAY = (Up, Ended, Sample, Report, LinkEvent, SpeedStopDone)  # a LinkEvent: the child's
+TO_CHILD = (SpeedJ, Stop, Kick, Rearm, Close)
+TO_GATEWAY = (Up, Ended, Sample, Report, LinkEvent, Closed)  # a LinkEvent: the child's
 
 
 def encode(msg: object) -> bytes:
