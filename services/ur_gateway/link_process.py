@@ -2,14 +2,13 @@
 
 ur_rtde 1.6.5 can take its process down with the link (a speedJ that meets a broken socket makes it reconnect inside
 the call, racing its own receive thread: SIGSEGV) and its constructors can hang holding the GIL, so the gateway never
-loads it: a child (:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink`, the two speaking the
-messages of :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: a child that lost its link
-(it reports that and exits: no reconnect inside a child), crashed or went silent for ``heartbeat_timeout_s`` (killed
-by its pid) is replaced, with backoff while new ones fail; a control script the robot ended is re-armed once the
-robot is normal and running. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle
-against the emulator, 0.15 s of drop included, takes about 0.6 s). A child whose gateway is gone (EOF) sends
-speedJ(0) and exits; when both are gone the robot-side watchdog stops the arm.
-"""
+loads it: a child (:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` over the messages of
+:mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: it starts every child, replaces one that
+lost its link (it says so and exits: no reconnect inside a child), crashed, went silent for ``heartbeat_timeout_s``
+or did not come up in time (killed by its pid), with backoff while new ones fail, and re-arms a control script the
+robot ended. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle against the
+emulator, 0.15 s of drop included, takes about 0.6 s). A child whose gateway is gone (EOF) sends speedJ(0) and exits;
+when both are gone the robot-side watchdog stops the arm."""
 
 from __future__ import annotations
 
@@ -29,7 +28,6 @@ from dataclasses import dataclass
 
 from fasm import logs
 from fasm.command_policy import Watchdog
-from fasm.errors import ConfigError
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
@@ -184,16 +182,12 @@ class _Child:
 
 class SupervisedLink:
     """The gateway's side of the link process: the RobotLink's calls (real-time ones never block nor raise;
-    :meth:`close` blocks), none of its risks. :meth:`start` runs the
-    supervisor thread. `epoch` counts the children that came up: on a new one the robot is checked again."""
+    :meth:`close` blocks), none of its risks. :meth:`start` runs the supervisor thread. `epoch` counts the children
+    that came up: on a new one the robot is checked again."""
 
     def __init__(self, options: LinkOptions, *, heartbeat_timeout_s: float = 1.0, backoff_s: float = 0.1,
                  max_backoff_s: float = 5.0, on_event: Callable[[LinkEvent], None] | None = None,
                  child_target: Callable = child_main) -> None:
-        for name, v in (("heartbeat_timeout_s", heartbeat_timeout_s), ("backoff_s", backoff_s),
-                        ("max_backoff_s", max_backoff_s)):
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} {v!r}: expected a positive time [s]")
         self.options, self.host, self._target, self.clock = options, options.host, child_target, time.monotonic
         self.heartbeat_timeout_s, self.backoff_s, self.max_backoff_s = heartbeat_timeout_s, backoff_s, max_backoff_s
         self._own: Counter[str] = Counter()  # the parent's counters, and those of the children that ended

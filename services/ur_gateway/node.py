@@ -1,15 +1,13 @@
 """`fasm ur-gateway`: a UR5 over RTDE as the plant of the distributed stack, on the sim's keys (docs/REAL_CELL.md);
-a thin Zenoh shell around the command path, the start-up checks and the supervised link process (ur_rtde's crashes
-and hangs never take Zenoh or the stop path with them).
+a thin Zenoh shell around the command path, the start-up checks and the supervised link process.
 
 ``JointState`` out at the robot's rate, only when its timestamp advanced, ``t_s`` on the host's clock (the stack
 clock of a real cell); ``JointVelocityCommand`` in, through the command path to ``speedJ``; ``ServiceStatus`` twice a
 second and on every change, ``"done"`` after ``duration_s``; the last stdout line is ``fasm ur-gateway: report
-{...}``. With a cell or scenario it waits for the controller (the observer when there is anything to observe, up to 3 s for a
-recorder) before its first state, so all share its first ``t_s``, and refuses to start (exit 1, the arm unmoved)
-when the controller announces other caps than its own speedJ acceleration and speed; with a scenario it checks
-that the arm stands at the start pose (it never moves it there) and runs for the task's duration.
-"""
+{...}``. With a cell or scenario it waits for the controller (and the observer when there is anything to observe,
+up to 3 s for a recorder) before its first state, so all share its first ``t_s``, and refuses to start (exit 1, the
+arm unmoved) when the controller plans with other caps than its speedJ's; with a scenario it checks that the arm
+stands at the start pose (it never moves it there) and runs for the task's duration."""
 
 from __future__ import annotations
 

@@ -64,39 +64,32 @@ class RobotState:
         return (f"safety mode {self.safety_mode} ({describe(SAFETY_MODE_NAMES, self.safety_mode)}), robot mode "
                 f"{self.robot_mode} ({describe(ROBOT_MODE_NAMES, self.robot_mode)}), runtime state "
                 f"{self.runtime_state} ({describe(RUNTIME_STATE_NAMES, self.runtime_state)})"
-                f"{self._scaling_text()}"
-                f"{'' if self.connected else ', link down'}")
-
-
-    def _scaling_text(self) -> str:
-        return f", speed scaling {100 * self.speed_scaling:.0f} %" if self.speed_scaling < SPEED_SCALING_MIN else ""
+                + (f", speed scaling {100 * self.speed_scaling:.0f} %" if self.speed_scaling < SPEED_SCALING_MIN else "")
+                + ("" if self.connected else ", link down"))
 
 
 class SafeCommandFilter:
     """Joint-velocity commands in, commands fit for ``speedJ`` (or None) out; every refusal is counted by reason.
 
     Refused: not N_JOINTS finite numbers, no robot state, the link down, the robot not in safety mode 1 (normal),
-    robot mode 7 (running), runtime state 2 (playing) and speed scaling at 100 % (the last two not with
-    ``require_playing=False``, a dry run's, where no control script runs). A fast command is divided by its largest ratio |qd_i| / limit_i, so it keeps its
-    direction: a command that satisfies the controller's CBF constraints (affine in qd, satisfied by qd = 0 while
-    the barrier is non-negative) still satisfies them after scaling.
-    """
+    robot mode 7 (running), runtime state 2 (playing) and speed scaling at 100 % (the last two not in a dry run,
+    ``require_playing=False``, where no control script runs). A fast command is divided by its largest ratio
+    |qd_i| / limit_i, so it keeps its direction: a command that satisfies the controller's CBF constraints (affine in
+    qd, satisfied by qd = 0 while the barrier is non-negative) still satisfies them after scaling."""
 
     REASONS = ("shape", "non_finite", "no_state", "disconnected", "safety_mode", "robot_mode", "runtime_state",
                "speed_scaling")
 
     def __init__(self, max_speed_rad_s: float | Sequence[float] = DEFAULT_MAX_SPEED_RAD_S,
                  require_playing: bool = True) -> None:
-        limits = np.broadcast_to(np.asarray(max_speed_rad_s, dtype=float), (N_JOINTS,)).copy() \
-            if np.ndim(max_speed_rad_s) == 0 else np.asarray(max_speed_rad_s, dtype=float)
+        limits = np.array(max_speed_rad_s, dtype=float) * np.ones(N_JOINTS if np.ndim(max_speed_rad_s) == 0 else 1)
         if limits.shape != (N_JOINTS,) or not np.all(np.isfinite(limits)) or np.any(limits <= 0):
             raise ConfigError(f"max_speed_rad_s {max_speed_rad_s!r}: expected a positive finite number or "
                               f"{N_JOINTS} of them [rad/s]")
         if np.any(limits > HARD_SPEED_LIMIT_RAD_S):
             raise ConfigError(f"max_speed_rad_s {max_speed_rad_s!r}: above the UR5's {HARD_SPEED_LIMIT_RAD_S} rad/s")
-        self.limits_rad_s = limits
+        self.limits_rad_s, self.require_playing = limits, require_playing
         self.limits_rad_s.setflags(write=False)
-        self.require_playing = require_playing
         self.rejected: Counter[str] = Counter()
         self.passed = self.limited = 0
         self.last_reason: str | None = None
