@@ -56,7 +56,8 @@ def _vector(name: str, values, size: int | None) -> np.ndarray:
 
 
 def _varint(payload: bytes, pos: int) -> tuple[int, int]:
-    """A LEB128 length prefix (Zenoh's serialisation of sequence lengths) at pos: (value, next position)."""
+    """A LEB128 length prefix (Zenoh's serialisation of sequence lengths) at pos: (value, next position); one in more
+    bytes than its value needs is refused (it is not what encode writes)."""
     value, shift = 0, 0
     while True:
         if pos >= len(payload) or shift > 63:
@@ -65,13 +66,16 @@ def _varint(payload: bytes, pos: int) -> tuple[int, int]:
         value |= (byte & 0x7F) << shift
         pos += 1
         if not byte & 0x80:
+            if byte == 0 and shift:
+                raise MessageError("a length prefix in more bytes than its value needs")
             return value, pos
         shift += 7
 
 
-def _check_lengths(cls, payload: bytes) -> None:
+def _check_lengths(cls, payload: bytes) -> int:
     """Walk the body's layout and refuse a length prefix that claims more bytes than the payload holds: the
-    deserialiser would otherwise try to allocate what a hostile prefix claims (2**40 bytes aborts the process)."""
+    deserialiser would otherwise try to allocate what a hostile prefix claims (2**40 bytes aborts the process).
+    The length of the message the payload holds."""
     pos = 2
     for name, wire in cls.WIRE.items():
         if wire in ("u64", "f64"):
@@ -83,6 +87,7 @@ def _check_lengths(cls, payload: bytes) -> None:
             pos += n * (1 if wire == "str" or _is_enum(wire) else 8)
         if pos > len(payload):
             raise MessageError(f"{cls.__name__}.{name}: the payload ends before the field does")
+    return pos
 
 
 def _is_enum(wire) -> bool:
@@ -198,7 +203,10 @@ class Message:
         from zenoh import ZBytes
         from zenoh.ext import UInt64, ZDeserializeError, z_deserialize
 
-        _check_lengths(cls, payload)
+        # The decoder ignores bytes after the body: a payload must be exactly as long as its message's encoding.
+        size = _check_lengths(cls, payload)
+        if size != len(payload):
+            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {size}")
         layout = _LAYOUTS.get(cls)
         if layout is None:
             types = {"u64": UInt64, "f64": float, "str": str, "bool": bool}
@@ -225,10 +233,6 @@ class Message:
                 values[name] = value
         msg = cls(**values)
         msg.check()
-        # The decoder ignores bytes after the body: a payload must be exactly as long as its message's encoding.
-        size = len(msg.encode())
-        if size != len(payload):
-            raise MessageError(f"{cls.__name__}: {len(payload)} bytes where the message takes {size}")
         return msg
 
     @classmethod

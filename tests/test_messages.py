@@ -86,5 +86,16 @@ def test_a_vector_of_the_wrong_size_is_written_as_before_and_refused_when_read()
         JointVelocityCommand.decode(msg.encode())
 
 
+def test_a_payload_of_another_length_or_a_padded_length_prefix_is_refused():
+    from fasm.messages import ServiceStatus
+
+    payload = ServiceStatus(1, 0.5, "x", "running", "{}", "").encode()
+    with pytest.raises(MessageError, match=f"{len(payload) + 1} bytes where the message takes {len(payload)}"):
+        ServiceStatus.decode(payload + b"\x00")
+    at = payload.index(b"\x01x")  # the service name's length prefix, 1, in one byte
+    with pytest.raises(MessageError, match="more bytes than its value needs"):
+        ServiceStatus.decode(payload[:at] + b"\x81\x00" + payload[at + 1:])
+
+
 def test_messages_with_strings_or_unsized_vectors_keep_zenohs_path():
     assert _packed(ObstacleMeasurement) is None and _packed(ObstacleEstimateMessage) is None
