@@ -64,6 +64,10 @@ class FakeLink:
         self.calls.append(("kick",))
         return True
 
+    def rearm(self) -> bool:
+        self.calls.append(("rearm",))
+        return True
+
     def kinds(self) -> list[str]:
         return [c[0] for c in self.calls]
 
@@ -195,6 +199,23 @@ def test_a_fault_stops_the_arm_and_the_filter_refuses_motion_until_the_robot_is_
     assert not c.command() and c.path.filter.counts()["safety_mode"] == 1
     c.tick()
     assert c.path.fault is None and c.command()
+
+
+def test_a_control_script_the_robot_ended_is_rearmed_at_most_every_two_seconds_while_the_state_is_fresh():
+    c = running()
+    for _ in range(250):  # 0.5 s with the script stopped
+        c.tick(runtime_state=1)
+    assert c.link.kinds().count("rearm") == 1 and c.path.fault == "runtime_state"
+    for _ in range(5):  # a frozen robot clock: no re-arm into a link that may be gone
+        c.tick(dt=0.5, advance=False, runtime_state=1)
+    assert c.link.kinds().count("rearm") == 1
+    for _ in range(2):
+        c.tick(runtime_state=1)
+    assert c.link.kinds().count("rearm") == 2  # fresh again, more than two seconds on
+    c.link.calls.clear()
+    for _ in range(1500):  # 3 s playing: nothing to re-arm
+        c.tick()
+    assert "rearm" not in c.link.kinds() and c.path.fault is None
 
 
 def test_a_robot_that_scales_its_speed_down_is_not_commanded_until_it_runs_at_full_speed_again():

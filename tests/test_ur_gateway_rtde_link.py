@@ -394,22 +394,15 @@ def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_
     assert len(link.latencies_s) == 5  # measured to the dry run's log, as to a speedJ's return
 
 
-def test_the_supervisor_rearms_a_stopped_control_script_at_most_every_two_seconds():
+def test_a_rearm_reaches_the_link_process_only_while_a_link_is_up():
     link = SupervisedLink(LinkOptions("stopped"), child_target=fake_child)
+    assert not link.rearm() and link.counters["rearm_no_link"] == 1
     try:
         _started(link)
-        _wait(lambda: link.counters["fake_rearm"] >= 1, 2.0, "a re-arm")
-        time.sleep(0.5)
-        assert link.counters["fake_rearm"] == 1
+        assert link.rearm()
+        _wait(lambda: link.counters["fake_rearm"] == 1, 2.0, "the re-arm in the link process")
     finally:
         link.close(1.0)
-    ok = SupervisedLink(LinkOptions("ok"), child_target=fake_child)
-    try:
-        _started(ok)
-        time.sleep(0.3)
-    finally:
-        ok.close(1.0)
-    assert ok.counters["fake_rearm"] == 0  # the script plays: nothing to re-arm
 
 
 # ----------------------------------------------------------------------------------------------- supervision

@@ -34,6 +34,7 @@ KICK_PERIOD_S = 0.01  # kick the robot-side watchdog after this long without any
 # every KICK_PERIOD_S otherwise) whether or not commands come, so the only silence that long is a dead gateway or a
 # dead link, and then this is the time to the robot's stop: nothing the gateway sends can cross a link that is gone.
 ROBOT_WATCHDOG_S = 0.08
+REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
 STATUS_LATENCY_WINDOW = 2000
 HOLDS_IN_STATUS = 100  # the status carries the run's latest holds, at most this many
 INITIAL = Hold.NOT_STARTED | Hold.LINK_DOWN | Hold.STATE_STALE | Hold.NO_COMMAND
@@ -137,7 +138,7 @@ class CommandPath:
         self.period_s: float | None = None  # the robot's period: the smallest step of its timestamps
         self.last_poll: float | None = None
         self.max_loop_gap_s = 0.0
-        self.last_full_read = self.last_housekeeping = -math.inf
+        self.last_full_read = self.last_housekeeping = self.last_rearm = -math.inf
         self.last_dry_print, self.dry_printed = 0.0, 0
         self.last_hold: HoldCause | None = HoldCause.NOT_STARTED  # the hold the state loop last saw
         self.holds = HoldLog()  # the run's holds on the stack clock, from its first published state to its end
@@ -420,7 +421,11 @@ class CommandPath:
 
     def _check_commands(self, fresh: bool, now: float) -> bool:
         """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog whenever
-        nothing else went to the robot for KICK_PERIOD_S, commanding or not: only a dead gateway or link trips it."""
+        nothing else went to the robot for KICK_PERIOD_S, commanding or not: only a dead gateway or link trips it;
+        ask for a re-arm when the robot ended the control script (a protective stop cleared, the watchdog tripped)."""
+        if fresh and self.fault == "runtime_state" and now - self.last_rearm > REARM_SPACING_S:
+            self.last_rearm = now
+            self.link.rearm()
         verdict = self.watchdog.check(now)
         with self.lock:
             stopped = "command_stale" in verdict.reasons and self.fire(Event.COMMAND_STALE, "command_stale")

@@ -5,8 +5,7 @@ the call, racing its own receive thread: SIGSEGV) and its constructors can hang 
 loads it: a child (:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` over the messages of
 :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: it starts every child, replaces one that
 lost its link (it says so and exits: no reconnect inside a child), crashed, went silent for ``heartbeat_timeout_s``
-or did not come up in time (killed by its pid), with backoff while new ones fail, and re-arms a control script the
-robot ended. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle against the
+or did not come up in time (killed by its pid), with backoff while new ones fail. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle against the
 emulator, 0.15 s of drop included, takes about 0.6 s). A child whose gateway is gone (EOF) sends speedJ(0) and exits;
 when both are gone the robot-side watchdog stops the arm."""
 
@@ -27,13 +26,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from fasm import logs
-from fasm.command_policy import Watchdog
 from fasm.ur_gateway import wire
 from fasm.ur_gateway.link import DryRunLink, EventLog, KickSpacing, LinkEvent, LinkOptions, RobotLink
 from fasm.ur_gateway.robot import CORE_LOGGER, HOUSEKEEPING_S, RobotState, log, speedj_arguments
 
 PRELOAD = ["numpy", "rtde_receive", "rtde_control", "fasm.ur_gateway.rtde_link", "fasm.ur_gateway.link_process"]
-REARM_SPACING_S = 2.0  # a re-arm at most this often while the robot is normal and running with no script playing
 CHILD_POLL_S = 0.0005
 COUNTERS_PERIOD_S = 0.2
 MIN_KICK_GAP_S = 0.009  # more than a CB3's 8 ms period between a command and a kick (they may arrive bunched)
@@ -206,8 +203,7 @@ class SupervisedLink:
         self._lost_at: float | None = None
         self._failures = 0
         self._last_failure: tuple[str, str] | None = None
-        self._next_start_at = self._last_rearm_at = -math.inf
-        self._freshness = Watchdog(state_timeout_s=options.state_timeout_s)  # the robot's clock, for re-arming
+        self._next_start_at = -math.inf
         self._supervisor: threading.Thread | None = None
         self._stopped = False  # the answer to Close
 
@@ -268,7 +264,6 @@ class SupervisedLink:
                 if new:
                     self._samples.append((state, float(msg.host_s), self.epoch))
             if new:
-                self._freshness.feed_state(state.timestamp_s)
                 self._new_state.set()
         elif isinstance(msg, wire.Report):
             self.latencies_s.extend(msg.latencies_s)
@@ -361,8 +356,7 @@ class SupervisedLink:
 
     # ------------------------------------------------------------------------------------------ supervision
     def supervise_once(self) -> None:
-        """One round of the supervisor: replace a failed child, start a new one when its backoff has passed,
-        re-arm a control script the robot ended once the robot is normal and running again."""
+        """One round of the supervisor: replace a failed child, start a new one when its backoff has passed."""
         if self._closing.is_set():
             return
         ch = self._child
@@ -375,12 +369,6 @@ class SupervisedLink:
         problem = self._child_problem(ch)
         if problem is not None:
             self._handle_problem(ch, *problem)
-            return
-        s, now = self._state, self.clock()
-        if (ch.up and s is not None and self._freshness.state_fresh(now)
-                and s.motion_refusal() == "runtime_state" and now - self._last_rearm_at > REARM_SPACING_S):
-            self._last_rearm_at = now
-            self._post(wire.Rearm(), "rearm")
 
     def start(self, period_s: float = 0.01) -> None:
         """Run :meth:`supervise_once` every `period_s` in a daemon thread (once) until :meth:`close`; a failing round
@@ -452,6 +440,10 @@ class SupervisedLink:
 
     def kick_watchdog(self) -> bool:
         return self._post(wire.Kick(), "kick_watchdog")
+
+    def rearm(self) -> bool:
+        """Ask the link process to re-arm (it does, beside its command loop); True is no acknowledgement."""
+        return self._post(wire.Rearm(), "rearm")
 
     # ------------------------------------------------------------------------------------------ blocking
     def close(self, timeout_s: float = 3.0) -> bool:
