@@ -14,7 +14,8 @@ from fasm.gpio_bound import gpio_bound
 from fasm.metrics import compute_metrics
 from fasm.scenario import ObstacleSettings, load_scenario
 from fasm.evaluation.experiment import run_experiment
-from fasm.recorder.figures import altitude_series, safety_series, tracking_series, write_figures
+from fasm.recorder.figures import FIGURES as FIGURE_SPECS
+from fasm.recorder.figures import Margins, altitude_series, drawn, lay_out, safety_series, tracking_series, write_figures
 
 FIGURES = ("safety_H.png", "decay_rates.png", "obstacle_velocity.png", "tracking_errors.png", "joint_velocities.png",
            "trajectory.png", "altitude.png")
@@ -129,3 +130,46 @@ def test_without_a_twin_run_the_altitude_figure_and_the_metrics_say_why_there_is
     assert "altitude.png" in [p.name for p in write_figures(alone, tmp_path)]
     assert f"no trigger moment: {metrics['trigger_time_note']}" in summary_text(metrics)  # what `fasm up` prints
     assert "no trigger moment" not in summary_text(encounter.metrics)
+
+
+def layout_problems(fig) -> list[str]:
+    """What a reader would find clipped or overlapping: the drawn extent of an axes (its tick labels, axis labels,
+    title and legend) or the suptitle reaching out of the figure, or two of them overlapping."""
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    boxes = [(f"axes {i} ({ax.get_ylabel() or ax.get_title()})", ax.get_tightbbox(renderer)) for i, ax in enumerate(fig.axes)]
+    boxes += [(f"figure text {t.get_text()!r}", t.get_window_extent(renderer)) for t in fig.texts]  # the suptitle
+    inside = fig.bbox.padded(1.0)
+    problems = [f"{name} reaches out of the figure" for name, box in boxes
+                if not (inside.x0 <= box.x0 and inside.y0 <= box.y0 and box.x1 <= inside.x1 and box.y1 <= inside.y1)]
+    return problems + [f"{a} overlaps {b}" for i, (a, box_a) in enumerate(boxes) for b, box_b in boxes[i + 1:]
+                       if box_a.overlaps(box_b)]
+
+
+def test_the_fixed_layout_puts_the_margins_and_gaps_where_asked():
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(9.0, 5.0))
+    try:
+        top, bottom = fig.subplots(2, 1, height_ratios=(1.0, 2.4))
+        lay_out(fig, Margins(left_in=0.8, right_in=0.2, bottom_in=0.5, top_in=0.4, hgap_in=0.6))
+        (x0, y0), (x1, y1) = bottom.get_position().get_points() * (9.0, 5.0)
+        (_, t0), (_, t1) = top.get_position().get_points() * (9.0, 5.0)
+        assert (x0, 9.0 - x1, y0, 5.0 - t1, t0 - y1) == pytest.approx((0.8, 0.2, 0.5, 0.4, 0.6))
+        assert (y1 - y0) / (t1 - t0) == pytest.approx(2.4)
+    finally:
+        plt.close(fig)
+
+
+@pytest.mark.parametrize("variant", ["encounter", "no twin run", "no obstacle"])
+def test_no_label_is_clipped_or_overlaps_another_axes(encounter, variant):
+    if variant == "no obstacle":
+        result = run_experiment(short(0.5).replace(obstacles=()), with_baseline=False)
+    elif variant == "no twin run":  # the altitude figure's title says why there is no trigger moment
+        metrics = compute_metrics(encounter.scenario, encounter.trace, None)
+        result = dataclasses.replace(encounter, metrics=metrics, baseline=None)
+    else:
+        result = encounter
+    for spec in [s for s in FIGURE_SPECS if variant != "no twin run" or s.name == "altitude.png"]:
+        with drawn(spec, result) as fig:
+            assert layout_problems(fig) == [], spec.name

@@ -5,6 +5,8 @@ there is one).
 A figure's data comes from a pure function of the run (`safety_series`, `tracking_series`, `altitude_series`: the
 plotted arrays and axis limits), so tests compare what is drawn with the metrics; the drawers only draw it. Drawn
 with matplotlib's non-interactive Agg backend into PNG files; SI units unless an axis says cm, world frame W.
+Each drawer places its axes with fixed margins in inches (`lay_out`), chosen for its labels, not with a layout engine:
+matplotlib's constrained layout measures every artist before drawing, which would cost more than the drawing.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import contextlib
 import pathlib
 import textwrap
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
@@ -34,41 +36,65 @@ ZOOM_PAD_S = 1.0  # and this long before and after
 CM = 100.0  # [cm/m]
 
 
+class Margins(NamedTuple):
+    """A figure's fixed layout [in]: the space between the axes' frames and the figure's edges, and between axes.
+    Wide enough for the tick labels, axis labels, titles and suptitle each figure has."""
+
+    left_in: float = 0.85  # tick labels of up to about seven characters and the y label
+    right_in: float = 0.15  # the last x tick label's overhang
+    bottom_in: float = 0.5  # x tick labels and the x label
+    top_in: float = 0.42  # the suptitle, and half the top tick label below it
+    hgap_in: float = 0.0  # between rows of axes
+    wgap_in: float = 0.0  # between columns of axes
+
+
+def lay_out(fig, margins: Margins) -> None:
+    """Place the figure's subplot grid with the given margins, whatever the figure's size and grid shape."""
+    width_in, height_in = fig.get_size_inches()
+    grids = [ax.get_subplotspec().get_gridspec().get_geometry() for ax in fig.axes if ax.get_subplotspec() is not None]
+    rows, cols = max([r for r, _ in grids], default=1), max([c for _, c in grids], default=1)
+    axes_h = (height_in - margins.top_in - margins.bottom_in - (rows - 1) * margins.hgap_in) / rows
+    axes_w = (width_in - margins.left_in - margins.right_in - (cols - 1) * margins.wgap_in) / cols
+    fig.subplots_adjust(left=margins.left_in / width_in, right=1.0 - margins.right_in / width_in,
+                        bottom=margins.bottom_in / height_in, top=1.0 - margins.top_in / height_in,
+                        hspace=margins.hgap_in / axes_h, wspace=margins.wgap_in / axes_w)
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure of a run: its file name, its size [in] and the drawer that fills and lays out the figure."""
+
+    name: str
+    size_in: tuple[float, float]
+    draw: Callable[..., None]  # draw(figure, result)
+
+
 def write_figures(result: RunResult, out_dir: pathlib.Path) -> list[pathlib.Path]:
     """Write the run's PNG figures into out_dir (created if missing) and return their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from mpl_toolkits import mplot3d  # noqa: F401  (registers the "3d" projection)
-
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    drawers = [
-        ("safety_H.png", WIDE, _draw_safety),
-        ("decay_rates.png", WIDE, _draw_decay_rates),
-        ("obstacle_velocity.png", TALL, _draw_obstacle_velocity),
-        ("tracking_errors.png", TALL, _draw_tracking_errors),
-        ("joint_velocities.png", WIDE, _draw_joint_velocities),
-        ("trajectory.png", (13.0, 5.5), _draw_trajectory),
-        ("altitude.png", WIDE, _draw_altitude),
-    ]
     written = []
-    for name, size, draw in drawers:
-        path = out_dir / name
-        with _figure(plt, size) as fig:
-            draw(fig, result)
-            fig.suptitle(_title(result))
+    for spec in FIGURES:
+        path = out_dir / spec.name
+        with drawn(spec, result) as fig:
             fig.savefig(path, dpi=DPI)
         written.append(path)
     return written
 
 
 @contextlib.contextmanager
-def _figure(plt, size: tuple[float, float]) -> Iterator:
-    """A pyplot figure that is closed however the drawing ends."""
-    fig = plt.figure(figsize=size, layout="constrained")
+def drawn(spec: FigureSpec, result: RunResult) -> Iterator:
+    """The run's figure of spec, drawn, laid out and titled (on the Agg backend), closed however its use ends."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits import mplot3d  # noqa: F401  (registers the "3d" projection)
+
+    fig = plt.figure(figsize=spec.size_in, dpi=DPI)
     try:
+        spec.draw(fig, result)
+        fig.suptitle(_title(result))
         yield fig
     finally:
         plt.close(fig)
@@ -162,6 +188,7 @@ def _draw_safety(fig, result: RunResult) -> None:
         ax.set_ylim(-0.1, 1.0)
         ax.set_ylabel("safety distance h [m]")
         _note(ax)
+        lay_out(fig, Margins())
         return
     whole, zoom = fig.subplots(2, 1, height_ratios=(1.0, 2.4))
     whole.plot(s.t_s, s.h_cm / CM, color="k", lw=1.2)
@@ -184,6 +211,7 @@ def _draw_safety(fig, result: RunResult) -> None:
     zoom.grid(alpha=0.3)
     zoom.set(xlim=s.window_s, ylim=s.ylim_cm, xlabel="time t [s]", ylabel="h, H [cm] (the encounter)")
     zoom.legend(fontsize=8, loc="best")
+    lay_out(fig, Margins(hgap_in=0.6))
 
 
 def _draw_decay_rates(fig, result: RunResult) -> None:
@@ -192,6 +220,7 @@ def _draw_decay_rates(fig, result: RunResult) -> None:
     ax = fig.add_subplot()
     _time_axis(ax, tr.t_s)
     ax.set_ylabel(r"decay rate $\gamma$ [-]")
+    lay_out(fig, Margins())
     if tr.gamma.shape[1] == 0:
         _note(ax)
         return
@@ -209,6 +238,7 @@ def _draw_obstacle_velocity(fig, result: RunResult) -> None:
     """Estimated obstacle velocity per axis against the finite difference of the true centres."""
     tr = result.trace
     axes = fig.subplots(3, 1, sharex=True)
+    lay_out(fig, Margins(hgap_in=0.2))
     n_obstacles = tr.obstacle_W.shape[1]
     true_vel = np.gradient(tr.obstacle_W, tr.t_s, axis=0) if n_obstacles and len(tr.t_s) > 1 else np.zeros_like(tr.obstacle_W)
     for i, ax in enumerate(axes):
@@ -256,6 +286,7 @@ def _draw_tracking_errors(fig, result: RunResult) -> None:
     """Position error components and norm, and the orientation error angle, with their final values."""
     s = tracking_series(result)
     pos_ax, rot_ax = fig.subplots(2, 1, sharex=True)
+    lay_out(fig, Margins(hgap_in=0.2))
     for i, name in enumerate(AXES):
         pos_ax.plot(s.t_s, s.position_error_m[:, i], lw=1.2, label=f"$e_{name}$")
     pos_ax.plot(s.t_s, s.position_error_norm_m, color="k", lw=1.8,
@@ -294,6 +325,7 @@ def _draw_joint_velocities(fig, result: RunResult) -> None:
     ax.set_ylabel("commanded joint velocity u [rad/s]")
     ax.set_ylim(-1.25 * u_max, 1.25 * u_max)
     ax.legend(fontsize=8, ncol=2, loc="best")
+    lay_out(fig, Margins())
 
 
 def _targets(trace: Trace) -> np.ndarray:
@@ -345,6 +377,7 @@ def _draw_trajectory(fig, result: RunResult) -> None:
     side.set_aspect("equal", adjustable="datalim")
     side.legend(fontsize=8, loc="best")
     side.grid(alpha=0.3)
+    lay_out(fig, Margins(left_in=0.05, top_in=0.6, wgap_in=0.8))  # the 3-D axes keep their labels inside their box
 
 
 def _sphere(ax, centre: np.ndarray, radius: float, label: str) -> None:
@@ -392,8 +425,21 @@ def _draw_altitude(fig, result: RunResult) -> None:
         ax.plot(s.t_s, s.reference_altitude_m, color="0.5", ls=":", lw=1.2, label="reference")
     if s.trigger_time_s is not None:
         ax.axvline(s.trigger_time_s, color="tab:red", ls=":", lw=1.5, label=f"trigger, t = {s.trigger_time_s:.2f} s")
-    elif s.trigger_note:
-        ax.set_title(textwrap.fill(f"no trigger moment: {s.trigger_note}", 110), fontsize=8, color="0.35")
+    note = textwrap.fill(f"no trigger moment: {s.trigger_note}", 110) if s.trigger_time_s is None and s.trigger_note else ""
+    if note:
+        ax.set_title(note, fontsize=8, color="0.35")
     _time_axis(ax, s.t_s)
     ax.set_ylabel("end-effector altitude z [m] (W)")
     ax.legend(fontsize=9, loc="best")
+    lay_out(fig, Margins(top_in=0.42 + (0.17 * len(note.splitlines()) + 0.05 if note else 0.0)))
+
+
+FIGURES = (  # in the order write_figures writes them
+    FigureSpec("safety_H.png", WIDE, _draw_safety),
+    FigureSpec("decay_rates.png", WIDE, _draw_decay_rates),
+    FigureSpec("obstacle_velocity.png", TALL, _draw_obstacle_velocity),
+    FigureSpec("tracking_errors.png", TALL, _draw_tracking_errors),
+    FigureSpec("joint_velocities.png", WIDE, _draw_joint_velocities),
+    FigureSpec("trajectory.png", (13.0, 5.5), _draw_trajectory),
+    FigureSpec("altitude.png", WIDE, _draw_altitude),
+)
