@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from fasm.metrics import RunResult
-from fasm.recorder.figures import CM, AltitudeSeries, SafetySeries, altitude_series, safety_series
+from fasm.recorder.figures import CM, AltitudeSeries, Margins, SafetySeries, altitude_series, lay_out, safety_series
 
 DPI = 110
 EXP1_KINDS = ("fasm", "mpc-dc")  # the paper's comparison (cbf-fixed is ours; its run keeps its own figures)
@@ -114,7 +114,8 @@ def draw_exp1(series: list[RunSeries], path: Path) -> Path:
     """exp1_h.png: h(t) [cm] of FASM and MPC-DC at the encounter, one panel per obstacle, min h marked."""
     plt = _pyplot()
     panels = exp1_panels(series)
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), layout="constrained", squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.6), dpi=DPI, squeeze=False)
+    lay_out(fig, Margins(top_in=0.65, wgap_in=0.8))  # the suptitle and the panels' titles
     try:
         for ax, panel in zip(axes[0], panels):
             ax.axhspan(panel.ylim_cm[0], 0.0, color="0.5", alpha=0.15, lw=0, label="h < 0: collision")
@@ -143,8 +144,9 @@ def draw_p_gamma(series: list[RunSeries], title: str, path: Path) -> Path:
     gamma_e over time, one curve per P_gamma."""
     plt = _pyplot()
     view = p_gamma_view(series)
-    fig, (alt, H_ax, g_ax) = plt.subplots(3, 1, figsize=(8.0, 8.0), sharex=True, layout="constrained",
+    fig, (alt, H_ax, g_ax) = plt.subplots(3, 1, figsize=(8.0, 8.0), sharex=True, dpi=DPI,
                                           height_ratios=(1.3, 1.0, 1.0))
+    lay_out(fig, Margins(hgap_in=0.2))
     try:
         base = series[0].altitude
         if base.baseline_t_s is not None and base.baseline_altitude_m is not None:
