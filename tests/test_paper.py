@@ -1,21 +1,22 @@
 """The paper's experiments reproduced in the simulator: outcomes and trends (docs/RESULTS.md)."""
 
-from functools import partial
-
 import pytest
 
 from fasm.evaluation.paper import RUNS, run_many, run_one
 
+TWINNED = set(RUNS["exp2"])  # the runs whose obstacle-free twin is run too: the one test that reads a trigger
+
+
+def _paper_run(job) -> dict:
+    return run_one(job, with_baseline=job[:-1] in TWINNED)
+
 
 @pytest.fixture(scope="module")
 def paper_runs() -> dict[tuple[str, str, int, float | None], dict]:
-    """Every run of `fasm reproduce`; the obstacle-free twin (the trigger moment) only for experiment 2's, the one
-    test that reads a trigger."""
-    twin = RUNS["exp2"]
-    alone = [job for exp in ("exp1", "exp3") for job in RUNS[exp]]
-    metrics = run_many([(*job, None) for job in twin]) + run_many([(*job, None) for job in alone],
-                                                                   worker=partial(run_one, with_baseline=False))
-    return dict(zip(twin + alone, metrics))
+    """Every run of `fasm reproduce`, in one pool; the obstacle-free twin (the trigger moment) only for experiment
+    2's."""
+    jobs = RUNS["exp2"] + [job for exp in ("exp1", "exp3") for job in RUNS[exp]]  # the longest first
+    return dict(zip(jobs, run_many([(*job, None) for job in jobs], worker=_paper_run)))
 
 
 def test_exp1_fasm_avoids_both_fast_obstacles_with_horizon_1(paper_runs):
