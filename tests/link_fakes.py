@@ -2,7 +2,7 @@
 
 "ok": connects and streams; "crash": streams 20 samples, then dies of SIGSEGV (what ur_rtde does now and then);
 "hang": streams 20 samples, then goes silent for ever; "fail": its connect fails; "connect_hang": its connect never
-returns; "lost": streams 20 samples,
+returns; "rearm_hang": its re-arm never returns; "lost": streams 20 samples,
 then reports its link lost; "stopped": streams with the control script stopped (runtime state 1). The robot's
 clock reads 1000 s and more (the monotonic clock modulo 100 s on top).
 """
@@ -73,6 +73,8 @@ class FakeRobotLink:
 
     def rearm(self) -> bool:
         self.counters["fake_rearm"] += 1
+        if self.mode == "rearm_hang":  # ur_rtde's reuploadScript on a link that stopped answering
+            time.sleep(3600)
         return True
 
     def close(self, timeout_s=3.0) -> bool:

@@ -233,6 +233,17 @@ def test_up_prints_the_caps_in_force_and_their_sources_before_it_starts(monkeypa
     assert "dry run: the gateway streams the arm's state" in out
 
 
+def test_the_gateway_settings_refuse_a_cap_it_cannot_drive_speedj_with_naming_its_source():
+    from fasm.errors import ConfigError
+    from fasm.ur_gateway.startup import GatewaySettings
+
+    for caps, words in ((Caps(Cap(None, "run.toml [caps]"), Cap(0.6, "x")), "run.toml [caps]: the gateway's cap None"),
+                        (Caps(Cap(50.0, "--accel-limit-rad-s2"), Cap(0.6, "x")), "expected (0, 40] rad/s^2"),
+                        (Caps(Cap(1.4, "x"), Cap(4.0, "cell.toml [limits]")), "cell.toml [limits]: the gateway's cap 4.0")):
+        with pytest.raises(ConfigError, match=re.escape(words)):
+            GatewaySettings("127.0.0.1", caps=caps)
+
+
 def test_the_gateway_refuses_a_controller_planning_another_acceleration_or_speed_cap():
     """caps_refusal, which the gateway applies at start and to every controller status while it runs (a
     controller that comes back must plan with the same caps)."""

@@ -203,19 +203,19 @@ def test_a_fault_stops_the_arm_and_the_filter_refuses_motion_until_the_robot_is_
 
 def test_a_control_script_the_robot_ended_is_rearmed_at_most_every_two_seconds_while_the_state_is_fresh():
     c = running()
-    for _ in range(250):  # 0.5 s with the script stopped
-        c.tick(runtime_state=1)
-    assert c.link.kinds().count("rearm") == 1 and c.path.fault == "runtime_state"
-    for _ in range(5):  # a frozen robot clock: no re-arm into a link that may be gone
-        c.tick(dt=0.5, advance=False, runtime_state=1)
-    assert c.link.kinds().count("rearm") == 1
-    for _ in range(2):
-        c.tick(runtime_state=1)
-    assert c.link.kinds().count("rearm") == 2  # fresh again, more than two seconds on
-    c.link.calls.clear()
-    for _ in range(1500):  # 3 s playing: nothing to re-arm
-        c.tick()
-    assert "rearm" not in c.link.kinds() and c.path.fault is None
+
+    def rearms_after(seconds: float, dt: float = 0.002, **sample) -> int:
+        for _ in range(int(round(seconds / dt))):
+            c.tick(dt=dt, **sample)
+        return c.link.kinds().count("rearm")
+
+    assert rearms_after(0.002, runtime_state=1) == 1 and c.path.fault == "runtime_state"
+    assert rearms_after(1.9, runtime_state=1) == 1  # 1.9 s on: not yet
+    assert rearms_after(0.2, runtime_state=1) == 2  # 2.1 s on
+    assert rearms_after(3.0, dt=0.5, advance=False, runtime_state=1) == 2  # a frozen clock: not into a dead link
+    assert rearms_after(3.0, safety_mode=3, runtime_state=1) == 2  # a protective stop not yet cleared
+    assert rearms_after(0.002, runtime_state=1) == 3  # cleared: at once, more than two seconds since the last
+    assert rearms_after(3.0) == 3 and c.path.fault is None  # playing: nothing to re-arm
 
 
 def test_a_robot_that_scales_its_speed_down_is_not_commanded_until_it_runs_at_full_speed_again():

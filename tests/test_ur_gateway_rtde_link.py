@@ -284,11 +284,12 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def _started(link: SupervisedLink) -> SupervisedLink:
-    """`link` supervised, its first child up."""
+def _started(link: SupervisedLink) -> int:
+    """`link` supervised, its first child up; that child's pid (as its "connected" event names it: the child may be
+    gone already)."""
     link.start(period_s=0.01)
     _wait(lambda: link.epoch >= 1, 8.0, "the first link process up")
-    return link
+    return int(next(e for e in link.events if e.kind == "connected").message.rsplit("pid ", 1)[1])
 
 
 def _pid_alive(pid: int) -> bool:
@@ -308,9 +309,7 @@ def _pid_alive(pid: int) -> bool:
 def test_a_link_process_that_crashes_hangs_or_loses_its_link_is_replaced(mode, kind, words):
     link = SupervisedLink(LinkOptions(mode), heartbeat_timeout_s=0.3, child_target=fake_child)
     try:
-        _started(link)
-        first = link.child_pid
-        assert link.events.kinds()[0] == "connected"
+        first = _started(link)
         _wait(lambda: link.epoch >= 3, 8.0, "two replacements")
         c = link.counters
         assert c["lost"] >= 2 and c["reconnected"] >= 2 and c["children_started"] >= 3
@@ -334,10 +333,11 @@ def test_a_link_process_whose_connect_hangs_is_killed_and_reported():
     try:
         link.start(period_s=0.01)
         _wait(lambda: link.counters["connect_timeout"] >= 1, 8.0, "the hung child killed")
-        assert 2.3 <= time.monotonic() - t < 4.0  # connect_timeout_s and the process's start
+        assert 2.3 <= time.monotonic() - t < 6.0  # connect_timeout_s + 2 s, and the forkserver's first start
         assert link.events.kinds() == ["connect_timeout"] and "(killed)" in link.events[0].message
-        assert link.epoch == 0 and link.counters["children_started"] == 1
-        _wait(lambda: link.counters["children_started"] == 2, 2.0, "a new child")
+        assert link.epoch == 0
+        _wait(lambda: link.counters["children_started"] >= 2, 2.0, "a new child")
+        assert link.close(1.0) is False  # no link up: nothing stood the arm still
     finally:
         link.close(1.0)
 
@@ -392,6 +392,22 @@ def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_
         link.close(1.0)
     assert link.counters["fake_speed_j"] == 0 and link.counters["dry_run_commands"] == 5
     assert len(link.latencies_s) == 5  # measured to the dry run's log, as to a speedJ's return
+
+
+def test_a_rearm_that_hangs_in_ur_rtde_ends_its_link_process():
+    """A re-arm that never returns holds the control interface's lock: the link process ends when asked again,
+    and a new one follows."""
+    link = SupervisedLink(LinkOptions("rearm_hang", rearm_timeout_s=0.2), child_target=fake_child)
+    try:
+        first = _started(link)
+        assert link.rearm()
+        time.sleep(1.4)  # past rearm_timeout_s + 1 s
+        assert link.rearm()
+        _wait(lambda: link.counters["child_hung"] >= 1 and link.epoch >= 2, 5.0, "a new link process")
+        lost = [e.message for e in link.events if e.kind == "lost"]
+        assert "the re-arm did not return within 1.2 s" in lost[0] and not _pid_alive(first)
+    finally:
+        link.close(1.0)
 
 
 def test_a_rearm_reaches_the_link_process_only_while_a_link_is_up():

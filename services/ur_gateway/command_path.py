@@ -423,11 +423,11 @@ class CommandPath:
         """Stop when commands stopped coming while commanding (True then); kick the robot-side watchdog whenever
         nothing else went to the robot for KICK_PERIOD_S, commanding or not: only a dead gateway or link trips it;
         ask for a re-arm when the robot ended the control script (a protective stop cleared, the watchdog tripped)."""
-        if fresh and self.fault == "runtime_state" and now - self.last_rearm > REARM_SPACING_S:
-            self.last_rearm = now
-            self.link.rearm()
         verdict = self.watchdog.check(now)
         with self.lock:
+            if fresh and self.fault == "runtime_state" and now - self.last_rearm > REARM_SPACING_S:
+                self.last_rearm = now
+                self.link.rearm()
             stopped = "command_stale" in verdict.reasons and self.fire(Event.COMMAND_STALE, "command_stale")
             if stopped:
                 self.out.say(f"{verdict.describe()}: arm stopped")

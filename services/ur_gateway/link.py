@@ -29,6 +29,7 @@ class LinkOptions:
     watchdog_min_frequency_hz: float | None = 10.0
     stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
     state_timeout_s: float = 0.05
+    rearm_timeout_s: float = 5.0  # a re-uploaded control script must play within this
 
     def __post_init__(self) -> None:
         hz, dec = self.watchdog_min_frequency_hz, self.stop_deceleration_rad_s2
@@ -73,8 +74,9 @@ class EventLog(deque[LinkEvent]):
 class RobotLink(Protocol):
     """One robot's hardware interface: read the state, speedJ, stop (speedJ(0), never blocks), kick the robot-side
     watchdog, re-arm. Real-time calls return at once and never raise (False: not sent; True is no acknowledgement);
-    `connect`, `rearm` and `close` (speedStop, waiting for the arm to stand still, then disconnect: True when it
-    stood still) block, under timeouts."""
+    `connect` (which the link process's supervisor times out), `rearm` (its script start under a timeout) and
+    `close` (speedStop, waiting for the arm to stand still, then disconnect, under timeouts: True when it stood
+    still) block."""
 
     counters: Counter[str]
     events: EventLog

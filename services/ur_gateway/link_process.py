@@ -5,9 +5,10 @@ the call, racing its own receive thread: SIGSEGV) and its constructors can hang 
 loads it: a child (:func:`child_main`) serves the :class:`~fasm.ur_gateway.link.RobotLink` over the messages of
 :mod:`fasm.ur_gateway.wire`. :class:`SupervisedLink` is the one supervisor: it starts every child, replaces one that
 lost its link (it says so and exits: no reconnect inside a child), crashed, went silent for ``heartbeat_timeout_s``
-or did not come up in time (killed by its pid), with backoff while new ones fail. Children fork from a forkserver with numpy and ur_rtde loaded (a drop-to-motion cycle against the
-emulator, 0.15 s of drop included, takes about 0.6 s). A child whose gateway is gone (EOF) sends speedJ(0) and exits;
-when both are gone the robot-side watchdog stops the arm."""
+or did not come up in time (killed by its pid), with backoff while new ones fail. Children fork from a forkserver
+with numpy and ur_rtde loaded (a drop-to-motion cycle against the emulator, 0.15 s of drop included, takes about
+0.6 s). A child whose gateway is gone (EOF) sends speedJ(0) and exits; when both are gone the robot-side watchdog
+stops the arm."""
 
 from __future__ import annotations
 
@@ -41,13 +42,14 @@ GATEWAY_SAYS = ("connected", "connect_failed", "closed")  # the gateway says the
 class _LinkServer:
     """In the child, between the socket and the link: the state stream (a thread) and the command loop."""
 
-    def __init__(self, sock: socket.socket, link: RobotLink) -> None:
-        self.sock, self.link = sock, link
+    def __init__(self, sock: socket.socket, link: RobotLink, rearm_hung_s: float) -> None:
+        self.sock, self.link, self.rearm_hung_s = sock, link, rearm_hung_s  # a re-arm running this long hangs
         self.lock = threading.Lock()  # serialises every send of this process
         self.done = threading.Event()
         self.latencies: list[float] = []  # command arrival in the gateway -> speedJ return here, sent in reports
         self.spacing = KickSpacing(MIN_KICK_GAP_S)
         self.rearming: threading.Thread | None = None
+        self.rearm_started = 0.0
 
     def send(self, msg: object) -> bool:
         try:
@@ -104,8 +106,13 @@ class _LinkServer:
                 link.counters["kick_skipped"] += 1
         elif isinstance(msg, wire.Rearm):  # blocking (seconds): beside the command loop, one at a time
             if self.rearming is None or not self.rearming.is_alive():
-                self.rearming = threading.Thread(target=link.rearm, name="link-rearm", daemon=True)
+                self.rearming, self.rearm_started = threading.Thread(target=link.rearm, name="link-rearm",
+                                                                     daemon=True), time.monotonic()
                 self.rearming.start()
+            elif time.monotonic() - self.rearm_started > self.rearm_hung_s:  # it holds the control lock: end here
+                self.report()
+                self.send(wire.Ended("child_hung", f"the re-arm did not return within {self.rearm_hung_s:.1f} s"))
+                os._exit(3)
         elif isinstance(msg, wire.Close):
             self.done.set()
             stopped = link.close(msg.timeout_s)
@@ -146,7 +153,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
         if ev.kind not in GATEWAY_SAYS and server is not None:
             server.send(ev)
 
-    server = _LinkServer(sock, make(options, on_event))
+    server = _LinkServer(sock, make(options, on_event), options.rearm_timeout_s + 1.0)
     if not server.link.connect():
         last = server.link.events[-1] if server.link.events else None
         server.send(wire.Ended(last.kind if last else "connect_failed", last.message if last else "no answer"))
@@ -326,7 +333,8 @@ class SupervisedLink:
             return ch.ended
         if not self._alive(ch):
             code = ch.proc.exitcode
-            how = f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0 else f"exit code {code}"
+            how = (f"signal {-code} ({signal.Signals(-code).name})" if code is not None and code < 0
+                   else f"exit code {code}")
             return "child_crashed", f"the link process died ({how})"
         if ch.up and now - ch.last_message_at > self.heartbeat_timeout_s:
             return "child_hung", f"the link process sent nothing for {now - ch.last_message_at:.2f} s"
@@ -365,6 +373,8 @@ class SupervisedLink:
                 if self._own["children_started"]:
                     self._own["restarts"] += 1
                 self._child = self._spawn()
+                if self._closing.is_set():  # close() came while the child started (the forkserver's first start)
+                    self._retire(self._child)
             return
         problem = self._child_problem(ch)
         if problem is not None:
@@ -456,13 +466,11 @@ class SupervisedLink:
             self._supervisor.join(timeout_s)
         ch = self._child
         if ch is not None:
-            if ch.up:
-                try:
-                    ch.sock.send(wire.encode(wire.Close(float(timeout_s))))
-                except OSError:
-                    pass
-                with self._proc_lock:
-                    ch.proc.join(2 * timeout_s + 1.0)  # speedStop, then the disconnect, each under timeout_s
+            if ch.up and self._post(wire.Close(float(timeout_s)), "close"):
+                with self._proc_lock:  # a wait for the robot's clock, then speedStop and the disconnect
+                    ch.proc.join(self.options.state_timeout_s + 2 * timeout_s + 1.0)
+                if ch.reader is not None:
+                    ch.reader.join(2.0)  # its last messages (the report, Closed) read before the socket's end
             self._retire(ch)
             self._stopped = bool(ch.stopped)
         self.events.emit("closed", "link closed")

@@ -53,10 +53,10 @@ class _Gateway:
     def __init__(self, node: ServiceNode, settings: GatewaySettings) -> None:
         self.node, self.settings = node, settings
         # ur_rtde runs in a supervised child process: its crashes and hangs cost a new child, never this process
-        self.link = SupervisedLink(LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz,
-                                               dry_run=settings.dry_run, watchdog_min_frequency_hz=1.0 / ROBOT_WATCHDOG_S,
-                                               state_timeout_s=settings.state_timeout_s),
-                                   on_event=lambda ev: self.core.events.append(ev))  # said by the state loop
+        options = LinkOptions(settings.robot_ip, frequency_hz=settings.frequency_hz, dry_run=settings.dry_run,
+                              watchdog_min_frequency_hz=1.0 / ROBOT_WATCHDOG_S,
+                              state_timeout_s=settings.state_timeout_s)
+        self.link = SupervisedLink(options, on_event=lambda ev: self.core.events.append(ev))  # said by the state loop
         self.core = CommandPath(self.link, settings, self)
         self.state_pub = node.publisher(node.keys.joint_state, realtime=True)
         self.controller_config: dict | None = None  # the caps the controller announces in its status

@@ -64,7 +64,8 @@ class RobotState:
         return (f"safety mode {self.safety_mode} ({describe(SAFETY_MODE_NAMES, self.safety_mode)}), robot mode "
                 f"{self.robot_mode} ({describe(ROBOT_MODE_NAMES, self.robot_mode)}), runtime state "
                 f"{self.runtime_state} ({describe(RUNTIME_STATE_NAMES, self.runtime_state)})"
-                + (f", speed scaling {100 * self.speed_scaling:.0f} %" if self.speed_scaling < SPEED_SCALING_MIN else "")
+                + (f", speed scaling {100 * self.speed_scaling:.0f} %" if self.speed_scaling < SPEED_SCALING_MIN
+                   else "")
                 + ("" if self.connected else ", link down"))
 
 

@@ -291,7 +291,7 @@ class RtdeLink:
             return False
         return bool(call.value) and sent
 
-    def rearm(self, timeout_s: float = 5.0) -> bool:
+    def rearm(self) -> bool:
         """Re-upload the control script the robot ended (a protective stop, the robot-side watchdog) and re-arm the
         robot-side watchdog; True when the script runs. Blocking: the link process calls it beside its command loop."""
         c, hz = self.control, self.options.watchdog_min_frequency_hz
@@ -302,11 +302,11 @@ class RtdeLink:
                 if c.isProgramRunning():
                     return True
                 c.reuploadScript()
-                if not wait_until(c.isProgramRunning, timeout_s, 0.005):
+                if not wait_until(c.isProgramRunning, self.options.rearm_timeout_s, 0.005):
                     raise TimeoutError("the control script did not start")
                 if hz is not None and not c.setWatchdog(hz):
                     raise ConnectionError("setWatchdog failed")
-        except Exception as e:  # noqa: BLE001 - said; the supervisor asks again
+        except Exception as e:  # noqa: BLE001 - said; the command path asks again
             self.events.emit("rearm_failed", f"{type(e).__name__}: {e}")
             return False
         self.counters["rearmed"] += 1

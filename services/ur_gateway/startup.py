@@ -60,7 +60,8 @@ def caps_refusal(announced: dict, caps: Caps) -> str | None:
     config_json), or None: the controller's QP must plan with the acceleration and the speed speedJ drives the arm
     at, or its barrier rows count on motion the arm does not make."""
     for what, unit, key, source_key, flag, cap in (
-            ("acceleration", "rad/s^2", "accel_limit_rad_s2", "accel_limit_source", "--accel-limit-rad-s2 A", caps.accel),
+            ("acceleration", "rad/s^2", "accel_limit_rad_s2", "accel_limit_source", "--accel-limit-rad-s2 A",
+             caps.accel),
             ("speed", "rad/s", "max_speed_rad_s", "max_speed_source", "--max-speed-rad-s V", caps.max_speed)):
         value = announced.get(key)
         if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isclose(value, cap.value or 0):

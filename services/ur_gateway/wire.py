@@ -57,7 +57,8 @@ class Up:
 
 @dataclass(frozen=True)
 class Ended:
-    """The link did not come up (`kind` connect_failed, connect_timeout) or is down (lost): the process exits."""
+    """The link did not come up (`kind` connect_failed) or is down (lost; child_hung: a re-arm hung in ur_rtde):
+    the process exits."""
 
     kind: str
     message: str
