@@ -397,11 +397,11 @@ def test_a_dry_run_link_process_logs_commands_and_never_hands_them_to_the_robot_
 def test_a_rearm_that_hangs_in_ur_rtde_ends_its_link_process():
     """A re-arm that never returns holds the control interface's lock: the link process ends when asked again,
     and a new one follows."""
-    link = SupervisedLink(LinkOptions("rearm_hang", rearm_timeout_s=0.2), child_target=fake_child)
+    link = SupervisedLink(LinkOptions("rearm_hang", script_start_timeout_s=0.2), child_target=fake_child)
     try:
         first = _started(link)
         assert link.rearm()
-        time.sleep(1.4)  # past rearm_timeout_s + 1 s
+        time.sleep(1.4)  # past script_start_timeout_s + 1 s
         assert link.rearm()
         _wait(lambda: link.counters["child_hung"] >= 1 and link.epoch >= 2, 5.0, "a new link process")
         lost = [e.message for e in link.events if e.kind == "lost"]

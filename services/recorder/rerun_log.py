@@ -205,9 +205,9 @@ class RerunRecorder:
     threads (a lock serialises them); `close()` finishes the file, after which logging raises `FasmError`.
     The time series, link poses, barrier points, obstacles and measurements are held and sent every
     `series_flush_s` [s] of wall time (by a thread of the recorder's) as one chunk per entity, their look sent once
-    (static); text lines, clears and the end-effector path go at once: a viewer sees the rest up to that much later. The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since
-    the last one and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for
-    long runs.
+    (static); text lines, clears and the end-effector path go at once: a viewer sees the rest up to that much later.
+    The end-effector path gains a point when the end effector has moved `ee_path_min_step_m` [m] since the last one
+    and is then re-sent whole, so its size grows with (path length / step)^2: keep the step coarse for long runs.
     """
 
     def __init__(

@@ -29,7 +29,7 @@ class LinkOptions:
     watchdog_min_frequency_hz: float | None = 10.0
     stop_deceleration_rad_s2: float = DEFAULT_STOP_DECELERATION_RAD_S2
     state_timeout_s: float = 0.05
-    rearm_timeout_s: float = 5.0  # a re-uploaded control script must play within this
+    script_start_timeout_s: float = 5.0  # the control script (uploaded at connect, or again) must play within this
 
     def __post_init__(self) -> None:
         hz, dec = self.watchdog_min_frequency_hz, self.stop_deceleration_rad_s2

@@ -153,7 +153,7 @@ def child_main(sock: socket.socket, options: LinkOptions,
         if ev.kind not in GATEWAY_SAYS and server is not None:
             server.send(ev)
 
-    server = _LinkServer(sock, make(options, on_event), options.rearm_timeout_s + 1.0)
+    server = _LinkServer(sock, make(options, on_event), options.script_start_timeout_s + 1.0)
     if not server.link.connect():
         last = server.link.events[-1] if server.link.events else None
         server.send(wire.Ended(last.kind if last else "connect_failed", last.message if last else "no answer"))

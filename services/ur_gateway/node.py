@@ -189,12 +189,13 @@ class _Gateway:
         end = time.monotonic() + duration_s if duration_s else math.inf
         self.say("running: joint state out, commands in" + (f" for {duration_s:.1f} s" if duration_s else ""))
         self.status(force=True)
-        checked = [self.controller_config]
+        checked = self.controller_config
 
         def over() -> bool:
+            nonlocal checked
             config = self.controller_config
-            if with_cell and config is not None and config is not checked[0]:
-                checked[0] = config
+            if with_cell and config is not None and config is not checked:
+                checked = config
                 refusal = caps_refusal(config, self.settings.caps)
                 if refusal:
                     raise _Failed(f"{refusal}; the arm was stopped")

@@ -161,7 +161,7 @@ class RtdeLink:
             return
         with self._control_lock:
             self.control = c = self._control_factory(self.host, self.options.frequency_hz)
-            wait_until(c.isProgramRunning, 5.0, 0.005)
+            wait_until(c.isProgramRunning, self.options.script_start_timeout_s, 0.005)
             hz = self.options.watchdog_min_frequency_hz
             if hz is not None and not c.setWatchdog(hz):
                 raise ConnectionError(f"setWatchdog({hz}) failed")
@@ -302,7 +302,7 @@ class RtdeLink:
                 if c.isProgramRunning():
                     return True
                 c.reuploadScript()
-                if not wait_until(c.isProgramRunning, self.options.rearm_timeout_s, 0.005):
+                if not wait_until(c.isProgramRunning, self.options.script_start_timeout_s, 0.005):
                     raise TimeoutError("the control script did not start")
                 if hz is not None and not c.setWatchdog(hz):
                     raise ConnectionError("setWatchdog failed")
